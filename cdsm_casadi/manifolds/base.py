@@ -1,0 +1,178 @@
+"""The manifold interface, stated once.
+
+A manifold is a small immutable object describing a *space*; points and tangent vectors are
+plain arrays (numpy with optional leading batch axes, or CasADi ``SX``/``MX``/``DM``).
+
+Argument order, everywhere: base point first.
+
+* ``exp(x, v)``        point reached from ``x`` along the geodesic with initial velocity ``v``
+* ``log(x, y)``        tangent vector at ``x`` pointing to ``y`` (``exp(x, log(x, y)) == y``)
+* ``dist(x, y)``       geodesic distance, ``norm(x, log(x, y))``
+* ``sq_dist(x, y)``    its square: smooth at ``x == y``, use it in objectives
+* ``transport(x, y, v)``  parallel transport of ``v`` in T_x to T_y along the geodesic x → y
+* ``inner(x, u, v)``, ``norm(x, v)``
+
+Lie groups represent tangent vectors in the body frame (left-trivialised Lie algebra):
+``exp(x, v) = x · Exp(v)``, ``log(x, y) = Log(x⁻¹ y)`` and ``transport`` is the left translation,
+which leaves body coordinates unchanged (the paper's section 4-C "parallel transport coincides
+with group translation").
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from .._ops import backend, is_casadi
+
+
+def _rng(rng) -> np.random.Generator:
+    if isinstance(rng, np.random.Generator):
+        return rng
+    return np.random.default_rng(rng)
+
+
+@dataclass(frozen=True)
+class Manifold:
+    """Base class. Subclasses set ``point_shape``, ``tangent_shape`` and ``dim``."""
+
+    is_lie_group: ClassVar[bool] = False
+
+    # -- sizes ---------------------------------------------------------------------------
+    @property
+    def point_shape(self) -> tuple[int, ...]:
+        raise NotImplementedError
+
+    @property
+    def tangent_shape(self) -> tuple[int, ...]:
+        raise NotImplementedError
+
+    @property
+    def dim(self) -> int:
+        """Intrinsic dimension."""
+        raise NotImplementedError
+
+    @property
+    def name(self) -> str:
+        return type(self).__name__
+
+    # -- maps ----------------------------------------------------------------------------
+    def exp(self, x, v):
+        raise NotImplementedError
+
+    def log(self, x, y):
+        raise NotImplementedError
+
+    def transport(self, x, y, v):
+        raise NotImplementedError
+
+    def inner(self, x, u, v):
+        raise NotImplementedError
+
+    def norm(self, x, v):
+        ops, (x, v) = backend(x, v)
+        return ops.sqrt(self.inner(x, v, v))
+
+    def sq_dist(self, x, y):
+        ops, (x, y) = backend(x, y)
+        v = self.log(x, y)
+        return self.inner(x, v, v)
+
+    def dist(self, x, y):
+        """Geodesic distance. Its derivative is undefined at ``x == y``: optimise ``sq_dist``."""
+        ops, (x, y) = backend(x, y)
+        return ops.sqrt(ops.fmax(self.sq_dist(x, y), 0.0))
+
+    # -- sampling and validation --------------------------------------------------------
+    def random_point(self, rng=None, size=None) -> np.ndarray:
+        raise NotImplementedError
+
+    def random_tangent(self, x, rng=None, scale: float = 1.0) -> np.ndarray:
+        raise NotImplementedError
+
+    def check_point(self, x, atol: float = 1e-6) -> np.ndarray:
+        """Return ``x`` as a float array of shape ``(..., *point_shape)`` or raise ``ValueError``."""
+        x = self._check_shape_finite(x, self.point_shape, "point")
+        self._check_point_values(x, atol)
+        return x
+
+    def check_tangent(self, x, v, atol: float = 1e-6) -> np.ndarray:
+        v = self._check_shape_finite(v, self.tangent_shape, "tangent vector")
+        return v
+
+    def _check_point_values(self, x: np.ndarray, atol: float) -> None:
+        pass
+
+    def _check_shape_finite(self, x, shape, what) -> np.ndarray:
+        if is_casadi(x):
+            raise TypeError(f"{self.name}.check_point expects numeric input, got {type(x).__name__}")
+        try:
+            arr = np.asarray(x, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{self.name}: {what} is not numeric: {exc}") from None
+        k = len(shape)
+        if arr.ndim < k or arr.shape[arr.ndim - k:] != tuple(shape):
+            raise ValueError(
+                f"{self.name}: {what} must have trailing shape {tuple(shape)}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            bad = np.argwhere(~np.isfinite(arr))[0]
+            raise ValueError(f"{self.name}: {what} has a non-finite entry at index {tuple(bad)}")
+        return arr
+
+    # -- helpers ---------------------------------------------------------------------------
+    def geodesic(self, x, y, t):
+        """Point at fraction ``t`` of the geodesic from ``x`` to ``y``."""
+        ops, (x, y) = backend(x, y)
+        v = self.log(x, y)
+        return self.exp(x, t * v)
+
+
+@dataclass(frozen=True)
+class LieGroup(Manifold):
+    """A Lie group with body-frame (left-trivialised) tangent vectors.
+
+    Subclasses implement ``compose``, ``inverse``, ``group_exp``, ``group_log``, ``identity``
+    and the algebra metric ``inner_algebra``.
+    """
+
+    is_lie_group: ClassVar[bool] = True
+
+    def compose(self, g, h):
+        raise NotImplementedError
+
+    def inverse(self, g):
+        raise NotImplementedError
+
+    def group_exp(self, xi):
+        raise NotImplementedError
+
+    def group_log(self, g):
+        raise NotImplementedError
+
+    def identity(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def inner_algebra(self, u, v):
+        raise NotImplementedError
+
+    # Riemannian-style interface in terms of the group operations.
+    def exp(self, x, v):
+        ops, (x, v) = backend(x, v)
+        return self.compose(x, self.group_exp(v))
+
+    def log(self, x, y):
+        ops, (x, y) = backend(x, y)
+        return self.group_log(self.compose(self.inverse(x), y))
+
+    def transport(self, x, y, v):
+        """Left translation x → y: body-frame coordinates are unchanged."""
+        ops, (x, y, v) = backend(x, y, v)
+        if ops.name == "numpy":
+            lead = np.broadcast_shapes(x.shape[:-1], y.shape[:-1], v.shape[:-1])
+            return np.array(np.broadcast_to(v, lead + v.shape[-1:]))
+        return v
+
+    def inner(self, x, u, v):
+        ops, (x, u, v) = backend(x, u, v)
+        return self.inner_algebra(u, v)
