@@ -84,6 +84,24 @@ class Manifold:
         ops, (x, y) = backend(x, y)
         return ops.sqrt(ops.fmax(self.sq_dist(x, y), 0.0))
 
+    def dist_residual(self, x, y):
+        """A flat vector r (numpy ``(..., m)``, CasADi ``(m, 1)``) with ‖r‖² = sq_dist(x, y).
+
+        Gauss–Newton fitting uses it. Default: the log map (valid when the metric is the
+        ambient dot product of the tangent representation).
+        """
+        return self.log(x, y)
+
+    def to_tangent(self, x, v):
+        """Project an array of tangent shape onto T_x (identity where every such array is tangent)."""
+        ops, (x, v) = backend(x, v)
+        return v
+
+    def tangent_basis(self, x) -> np.ndarray:
+        """Numeric basis of T_x: ``(dim, *tangent_shape)`` (orthonormal in the ambient sense)."""
+        d = int(np.prod(self.tangent_shape))
+        return np.eye(d).reshape((d,) + tuple(self.tangent_shape))
+
     # -- sampling and validation --------------------------------------------------------
     def random_point(self, rng=None, size=None) -> np.ndarray:
         raise NotImplementedError

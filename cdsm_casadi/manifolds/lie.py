@@ -241,6 +241,12 @@ class SE3(LieGroup):
         return L2 * ops.dot(ops.segment(u, 0, 3), ops.segment(v, 0, 3)) + \
             ops.dot(ops.segment(u, 3, 6), ops.segment(v, 3, 6))
 
+    def dist_residual(self, x, y):
+        """(L_c ω, v) of log(x⁻¹ y): its squared norm is the screw distance squared."""
+        ops, (x, y) = backend(x, y)
+        xi = self.log(x, y)
+        return ops.concat([self.length_scale * ops.segment(xi, 0, 3), ops.segment(xi, 3, 6)])
+
     def act(self, g, p):
         """Transform the point(s) ``p``: R(q) p + t."""
         ops, (g, p) = backend(g, p)

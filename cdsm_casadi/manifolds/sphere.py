@@ -113,6 +113,14 @@ class Sphere(Manifold):
         ops, (x, v) = backend(x, v)
         return v - ops.scale(ops.dot(x, v), x)
 
+    def tangent_basis(self, x):
+        """Orthonormal basis (n, n+1) of T_x (numeric x)."""
+        x = np.asarray(x, dtype=float).reshape(-1)
+        # Complete x to an orthonormal basis of ℝⁿ⁺¹; the last n columns of Q span T_x.
+        q, _ = np.linalg.qr(np.column_stack([x, np.eye(self.n + 1)]))
+        basis = q[:, 1:self.n + 1].T
+        return basis
+
     def random_point(self, rng=None, size=None):
         shape = () if size is None else ((size,) if np.isscalar(size) else tuple(size))
         p = _rng(rng).normal(size=shape + (self.n + 1,))
