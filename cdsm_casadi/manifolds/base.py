@@ -38,6 +38,9 @@ class Manifold:
     """Base class. Subclasses set ``point_shape``, ``tangent_shape`` and ``dim``."""
 
     is_lie_group: ClassVar[bool] = False
+    #: True where one numeric tangent basis is valid at every point (ℝⁿ, Lie algebras, Sym(n)).
+    #: Embedded manifolds (spheres) set False and carry frames along curves by transport.
+    constant_tangent_frame: ClassVar[bool] = True
 
     # -- sizes ---------------------------------------------------------------------------
     @property
@@ -102,6 +105,28 @@ class Manifold:
         d = int(np.prod(self.tangent_shape))
         return np.eye(d).reshape((d,) + tuple(self.tangent_shape))
 
+    def ambient_to_tangent(self, x, xdot):
+        """Tangent vector of a curve through ``x`` from the derivative of its point coordinates.
+
+        Identity for manifolds whose tangent vectors are coordinate derivatives (ℝⁿ, Sⁿ, SPD);
+        Lie groups return the body-frame velocity x⁻¹ẋ.
+        """
+        ops, (x, xdot) = backend(x, xdot)
+        return xdot
+
+    def dexp(self, x, v, w):
+        """Directional derivative of ``exp_x`` at ``v`` along ``w``, as a tangent at exp_x(v).
+
+        Exact, via CasADi forward-mode AD of the same formulas (Lie groups: body frame).
+        """
+        fun = _dexp_function(self)
+        return _call(fun, self, [x, v, w], [self.point_shape, self.tangent_shape, self.tangent_shape],
+                     self.tangent_shape)
+
+    def canonicalize(self, demo: np.ndarray) -> np.ndarray:
+        """Representation fix-up along a sampled sequence (quaternion sign continuity)."""
+        return demo
+
     # -- sampling and validation --------------------------------------------------------
     def random_point(self, rng=None, size=None) -> np.ndarray:
         raise NotImplementedError
@@ -144,6 +169,52 @@ class Manifold:
         ops, (x, y) = backend(x, y)
         v = self.log(x, y)
         return self.exp(x, t * v)
+
+
+_DEXP_CACHE: dict = {}
+
+
+def _dexp_function(manifold):
+    fun = _DEXP_CACHE.get(manifold)
+    if fun is None:
+        import casadi as ca
+        x = ca.SX.sym("x", int(np.prod(manifold.point_shape)))
+        v = ca.SX.sym("v", int(np.prod(manifold.tangent_shape)))
+        w = ca.SX.sym("w", v.numel())
+        X = ca.reshape(x, *manifold.point_shape) if len(manifold.point_shape) == 2 else x
+        V = ca.reshape(v, *manifold.tangent_shape) if len(manifold.tangent_shape) == 2 else v
+        y = manifold.exp(X, V)
+        ydot = ca.jtimes(ca.vec(y), v, w)
+        Y = y
+        Ydot = ca.reshape(ydot, *manifold.point_shape) if len(manifold.point_shape) == 2 else ydot
+        out = ca.vec(manifold.ambient_to_tangent(Y, Ydot))
+        fun = ca.Function(f"dexp_{type(manifold).__name__}", [x, v, w], [out])
+        _DEXP_CACHE[manifold] = fun
+    return fun
+
+
+def _call(fun, manifold, args, shapes, out_shape):
+    """Evaluate a flat-vector CasADi function on manifold-shaped arguments of any backend."""
+    import casadi as ca
+    if any(is_casadi(a) for a in args):
+        flat = [ca.vec(a) if is_casadi(a) else ca.DM(np.asarray(a, float).reshape(-1, order="F"))
+                for a in args]
+        out = fun(*flat)
+        return ca.reshape(out, *out_shape) if len(out_shape) == 2 else out
+    arrs = [np.asarray(a, dtype=float) for a in args]
+    leads = [a.shape[:a.ndim - len(s)] for a, s in zip(arrs, shapes)]
+    lead = np.broadcast_shapes(*leads)
+    B = int(np.prod(lead)) if lead else 1
+    cols = []
+    for a, s in zip(arrs, shapes):
+        a = np.broadcast_to(a, lead + tuple(s)).reshape((B,) + tuple(s))
+        # column-major flattening per point (CasADi's vec)
+        cols.append(a.reshape(B, -1, order="C") if len(s) == 1 else
+                    np.swapaxes(a, -1, -2).reshape(B, -1))
+    res = np.array(fun.map(B)(*[c.T for c in cols])).T  # (B, m)
+    if len(out_shape) == 2:
+        res = np.swapaxes(res.reshape((B,) + tuple(out_shape)[::-1]), -1, -2)
+    return res.reshape(lead + tuple(out_shape))
 
 
 @dataclass(frozen=True)

@@ -114,6 +114,16 @@ def _quat_check(name, q, atol):
                          f"(| ‖q‖ − 1 | = {err[idx]:.3g} > {atol:g}); expected wxyz unit quaternion")
 
 
+def _sign_continuous(demo, qslice):
+    """Flip quaternion signs along a (I, ...) sequence so consecutive quaternions have q·q' ≥ 0."""
+    demo = np.array(demo, dtype=float, copy=True)
+    q = demo[:, qslice]
+    dots = np.sum(q[1:] * q[:-1], axis=-1)
+    flips = np.concatenate([[1.0], np.cumprod(np.where(dots < 0, -1.0, 1.0))])
+    demo[:, qslice] = q * flips[:, None]
+    return demo
+
+
 def _random_quat(rng, shape):
     q = rng.normal(size=shape + (4,))
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -161,6 +171,14 @@ class SO3(LieGroup):
     def inner_algebra(self, u, v):
         ops, (u, v) = backend(u, v)
         return ops.dot(u, v)
+
+    def ambient_to_tangent(self, x, xdot):
+        """Body angular velocity ω = 2 vec(q* q̇)."""
+        ops, (x, xdot) = backend(x, xdot)
+        return 2.0 * ops.segment(quat_mul(ops, quat_conj(ops, x), xdot), 1, 4)
+
+    def canonicalize(self, demo):
+        return _sign_continuous(demo, slice(0, 4))
 
     def act(self, g, p):
         """Rotate the vector(s) ``p`` by ``g``."""
@@ -240,6 +258,17 @@ class SE3(LieGroup):
         L2 = self.length_scale ** 2
         return L2 * ops.dot(ops.segment(u, 0, 3), ops.segment(v, 0, 3)) + \
             ops.dot(ops.segment(u, 3, 6), ops.segment(v, 3, 6))
+
+    def ambient_to_tangent(self, x, xdot):
+        """Body twist (ω, v) = (2 vec(q* q̇), R(q)ᵀ ṫ)."""
+        ops, (x, xdot) = backend(x, xdot)
+        q, qd = ops.segment(x, 0, 4), ops.segment(xdot, 0, 4)
+        qc = quat_conj(ops, q)
+        return ops.concat([2.0 * ops.segment(quat_mul(ops, qc, qd), 1, 4),
+                           quat_rotate(ops, qc, ops.segment(xdot, 4, 7))])
+
+    def canonicalize(self, demo):
+        return _sign_continuous(demo, slice(0, 4))
 
     def dist_residual(self, x, y):
         """(L_c ω, v) of log(x⁻¹ y): its squared norm is the screw distance squared."""

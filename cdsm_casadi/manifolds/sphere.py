@@ -5,6 +5,7 @@ Tangent vectors at ``x`` are ambient ``(n+1,)`` vectors orthogonal to ``x``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -54,6 +55,7 @@ class Sphere(Manifold):
     """The unit sphere Sⁿ embedded in ℝⁿ⁺¹ (``Sphere()`` is S²)."""
 
     n: int = 2
+    constant_tangent_frame: ClassVar[bool] = False
 
     def __post_init__(self):
         if not isinstance(self.n, (int, np.integer)) or self.n < 1:

@@ -1,0 +1,59 @@
+"""Compile CasADi functions to a shared library once, cache it on disk, load it back.
+
+The cache key is the SHA-256 of the generated C source and the compiler flags, so a rebuilt
+NLP with the same structure reuses the library across processes.  Directory:
+``$CDSM_CACHE_DIR`` or ``~/.cache/cdsm_casadi``.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import casadi as ca
+
+
+def cache_dir() -> Path:
+    d = Path(os.environ.get("CDSM_CACHE_DIR", Path.home() / ".cache" / "cdsm_casadi"))
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def find_compiler() -> str | None:
+    return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+
+
+def compile_cached(functions: Sequence[ca.Function], name: str,
+                   flags: Sequence[str] = ("-O1",)) -> dict[str, ca.Function]:
+    """Generate C for ``functions``, compile (or reuse a cached build) and load them.
+
+    Returns ``{function_name: casadi.external(...)}`` plus ``"_library"``: the library's path. Raises ``RuntimeError`` with the
+    compiler's message if compilation fails and ``FileNotFoundError`` if no compiler exists.
+    """
+    cc = find_compiler()
+    if cc is None:
+        raise FileNotFoundError("no C compiler found (set $CC or install gcc)")
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        for f in functions:
+            gen.add(f)
+        src_path = Path(gen.generate(tmp + os.sep))
+        src = src_path.read_bytes()
+    key = hashlib.sha256(src + " ".join(flags).encode()).hexdigest()[:20]
+    lib = cache_dir() / f"{name}_{key}.so"
+    if not lib.exists():
+        work = cache_dir() / f"{name}_{key}.c"
+        work.write_bytes(src)
+        tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
+        proc = subprocess.run([cc, *flags, "-shared", "-fPIC", str(work), "-o", str(tmp_lib), "-lm"],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"compiling {work} failed:\n{proc.stderr[-4000:]}")
+        os.replace(tmp_lib, lib)  # atomic: concurrent builders never see a partial file
+    out = {f.name(): ca.external(f.name(), str(lib)) for f in functions}
+    out["_library"] = str(lib)
+    return out

@@ -1,0 +1,268 @@
+"""Composite quadratic Bézier curves on a manifold (the paper's section 4-A).
+
+Segment j (0-based here) lives in the tangent space at its base point p_j with control points
+w₁ = 0, w₂, w₃ and is mapped back by exp_{p_j} (Lie groups: p_j · Exp(·))::
+
+    u_j(t) = 2(1 − t) t w₂ⱼ + t² w₃ⱼ,      γ_j(t) = exp_{p_j}(u_j(t)),   t ∈ [0, 1]
+
+Global phase s ∈ [0, 1]: j = min(⌊sJ⌋, J − 1), t = sJ − j.  Continuity:
+C⁰ p_{j+1} = exp_{p_j}(w₃ⱼ);  C¹ w₂,ⱼ₊₁ = d exp_{p_j}|_{w₃ⱼ}(w₃ⱼ − w₂ⱼ).
+
+The C¹ condition uses the differential of exp, which is what makes dγ/ds continuous. The
+paper writes it with parallel transport PT_{p_j→p_{j+1}}; the two agree on flat spaces and for
+the component of w₃ − w₂ along w₃ (Gauss' lemma) but differ by curvature terms otherwise, so
+the PT form leaves a kink of order ‖w₃‖·‖w₃ − w₂‖ on S², SO(3), SE(3) and SPD.
+:func:`chain_segments` offers both (``c1="dexp"`` default, ``c1="transport"`` as the paper).
+
+The flat parameter vector (see :meth:`BezierCurve.to_vector`) is the layout shared by the
+fitting NLP and generated code: base points, then w₂, then w₃, each segment-major and
+column-major (CasADi ``vec``) within a point.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from ._ops import is_casadi
+from .manifolds import Euclidean, Manifold, SE3, SO3, Sphere
+
+_MANIFOLDS = {"Euclidean": Euclidean, "Sphere": Sphere, "SO3": SO3, "SE3": SE3}
+
+
+def _flat_size(shape) -> int:
+    return int(np.prod(shape))
+
+
+def _to_cols(a: np.ndarray, shape) -> np.ndarray:
+    """(B, *shape) → (B, prod(shape)) in CasADi's column-major order."""
+    a = np.asarray(a, dtype=float)
+    return a.reshape(a.shape[0], -1) if len(shape) == 1 else np.swapaxes(a, -1, -2).reshape(a.shape[0], -1)
+
+
+def _from_cols(c: np.ndarray, shape) -> np.ndarray:
+    c = np.asarray(c, dtype=float)
+    if len(shape) == 1:
+        return c.reshape((c.shape[0],) + tuple(shape))
+    return np.swapaxes(c.reshape((c.shape[0],) + tuple(shape)[::-1]), -1, -2)
+
+
+def _sym(shape, name):
+    return ca.SX.sym(name, *shape) if len(shape) == 2 else ca.SX.sym(name, shape[0])
+
+
+def manifold_to_dict(m: Manifold) -> dict:
+    d = {"type": type(m).__name__}
+    d.update({f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
+    return d
+
+
+def manifold_from_dict(d: dict) -> Manifold:
+    d = dict(d)
+    kind = d.pop("type")
+    classes = dict(_MANIFOLDS)
+    from . import manifolds as _m
+    if hasattr(_m, "SPD"):
+        classes["SPD"] = _m.SPD
+    if kind not in classes:
+        raise ValueError(f"unknown manifold type {kind!r} (known: {sorted(classes)})")
+    return classes[kind](**d)
+
+
+@dataclass(frozen=True, eq=False)
+class BezierCurve:
+    """A composite quadratic Bézier curve on ``manifold`` with J = ``n_segments`` segments.
+
+    Attributes
+    ----------
+    base_points : (J, *point_shape) array, the p_j
+    w2, w3 : (J, *tangent_shape) arrays, control points in T_{p_j}
+    info : fit diagnostics (not part of the curve's identity)
+    """
+
+    manifold: Manifold
+    base_points: np.ndarray
+    w2: np.ndarray
+    w3: np.ndarray
+    info: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self):
+        M = self.manifold
+        bp = np.asarray(self.base_points, dtype=float)
+        w2 = np.asarray(self.w2, dtype=float)
+        w3 = np.asarray(self.w3, dtype=float)
+        if bp.ndim != 1 + len(M.point_shape) or bp.shape[1:] != tuple(M.point_shape):
+            raise ValueError(f"BezierCurve: base_points must be (J, {M.point_shape}), got {bp.shape}")
+        J = bp.shape[0]
+        if J < 1:
+            raise ValueError("BezierCurve: need at least one segment")
+        for name, w in (("w2", w2), ("w3", w3)):
+            if w.shape != (J,) + tuple(M.tangent_shape):
+                raise ValueError(f"BezierCurve: {name} must be {(J,) + tuple(M.tangent_shape)}, got {w.shape}")
+            if not np.all(np.isfinite(w)):
+                raise ValueError(f"BezierCurve: {name} has non-finite entries")
+        M.check_point(bp)
+        object.__setattr__(self, "base_points", bp)
+        object.__setattr__(self, "w2", w2)
+        object.__setattr__(self, "w3", w3)
+
+    # -- structure -------------------------------------------------------------------------
+    @property
+    def n_segments(self) -> int:
+        return self.base_points.shape[0]
+
+    @property
+    def segments(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per segment (p_j, w₂ⱼ, w₃ⱼ)."""
+        return [(self.base_points[j], self.w2[j], self.w3[j]) for j in range(self.n_segments)]
+
+    @property
+    def end_point(self) -> np.ndarray:
+        return self.manifold.exp(self.base_points[-1], self.w3[-1])
+
+    @property
+    def start_point(self) -> np.ndarray:
+        return self.base_points[0].copy()
+
+    # -- flat parameter vector ---------------------------------------------------------
+    @staticmethod
+    def param_size(manifold: Manifold, n_segments: int) -> int:
+        return n_segments * (_flat_size(manifold.point_shape) + 2 * _flat_size(manifold.tangent_shape))
+
+    def to_vector(self) -> np.ndarray:
+        M = self.manifold
+        return np.concatenate([_to_cols(self.base_points, M.point_shape).ravel(),
+                               _to_cols(self.w2, M.tangent_shape).ravel(),
+                               _to_cols(self.w3, M.tangent_shape).ravel()])
+
+    @classmethod
+    def from_vector(cls, manifold: Manifold, n_segments: int, vec, info=None) -> "BezierCurve":
+        vec = np.asarray(vec, dtype=float).ravel()
+        J, npt, ntg = n_segments, _flat_size(manifold.point_shape), _flat_size(manifold.tangent_shape)
+        if vec.size != cls.param_size(manifold, J):
+            raise ValueError(f"BezierCurve.from_vector: expected {cls.param_size(manifold, J)} "
+                             f"parameters for {J} segments on {manifold.name}, got {vec.size}")
+        a, b = J * npt, J * (npt + ntg)
+        return cls(manifold,
+                   _from_cols(vec[:a].reshape(J, npt), manifold.point_shape),
+                   _from_cols(vec[a:b].reshape(J, ntg), manifold.tangent_shape),
+                   _from_cols(vec[b:].reshape(J, ntg), manifold.tangent_shape),
+                   info=dict(info or {}))
+
+    # -- evaluation ----------------------------------------------------------------------
+    def _locate(self, s):
+        J = self.n_segments
+        s = np.asarray(s, dtype=float)
+        if not np.all(np.isfinite(s)):
+            raise ValueError("BezierCurve: phase s has non-finite entries")
+        s = np.clip(s, 0.0, 1.0)
+        j = np.minimum(np.floor(s * J).astype(int), J - 1)
+        return s, j, s * J - j
+
+    def __call__(self, s):
+        """γ(s). numpy s of any shape → (*s.shape, *point_shape); CasADi scalar s → symbolic point."""
+        if is_casadi(s):
+            return self.symbolic(s)[0]
+        s, j, t = self._locate(s)
+        u = self._u(j, t)
+        return self.manifold.exp(self.base_points[j], u)
+
+    def velocity(self, s):
+        """dγ/ds at γ(s), in T_{γ(s)} (Lie groups: body frame); right derivative at joints."""
+        if is_casadi(s):
+            return self.symbolic(s)[1]
+        s, j, t = self._locate(s)
+        J = self.n_segments
+        tt = t[..., None] if len(self.manifold.tangent_shape) == 1 else t[..., None, None]
+        du = J * (2.0 * (1.0 - 2.0 * tt) * self.w2[j] + 2.0 * tt * self.w3[j])
+        return self.manifold.dexp(self.base_points[j], self._u(j, t), du)
+
+    def _u(self, j, t):
+        tt = t[..., None] if len(self.manifold.tangent_shape) == 1 else t[..., None, None]
+        return 2.0 * (1.0 - tt) * tt * self.w2[j] + tt * tt * self.w3[j]
+
+    def symbolic(self, s, params=None):
+        """(γ(s), dγ/ds) as CasADi expressions of a scalar phase ``s``.
+
+        ``params`` (the flat vector layout of :meth:`to_vector`, e.g. an ``SX``/``MX`` symbol)
+        replaces this curve's numbers, so a generated function can take a re-fitted curve.
+        """
+        return symbolic_eval(self.manifold, self.n_segments, s,
+                             self.to_vector() if params is None else params)
+
+    # -- persistence ---------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return {"format": "cdsm-bezier-curve", "version": 1,
+                "manifold": manifold_to_dict(self.manifold), "n_segments": self.n_segments,
+                "params": self.to_vector().tolist()}
+
+    def save(self, path) -> Path:
+        """Write JSON (floats round-trip exactly through ``repr``)."""
+        path = Path(path)
+        path.write_text(json.dumps(self.to_dict()))
+        return path
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BezierCurve":
+        if d.get("format") != "cdsm-bezier-curve":
+            raise ValueError("not a cdsm-bezier-curve file (missing 'format' marker)")
+        return cls.from_vector(manifold_from_dict(d["manifold"]), int(d["n_segments"]), d["params"])
+
+    @classmethod
+    def load(cls, path) -> "BezierCurve":
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def next_segment(manifold: Manifold, p, w2, w3, c1: str = "dexp"):
+    """(p_{j+1}, w₂,ⱼ₊₁) from segment j's (p_j, w₂ⱼ, w₃ⱼ) by the C⁰ and C¹ conditions."""
+    pn = manifold.exp(p, w3)
+    if c1 == "dexp":
+        return pn, manifold.dexp(p, w3, w3 - w2)
+    if c1 == "transport":
+        return pn, manifold.transport(p, pn, w3 - w2)
+    raise ValueError(f"c1 must be 'dexp' or 'transport', got {c1!r}")
+
+
+def chain_segments(manifold: Manifold, p0, w2_0, w3s, c1: str = "dexp"):
+    """Base points and w₂ of all segments from p₀, w₂,₀ and the w₃ⱼ, continuous by construction.
+
+    Works on numpy or CasADi inputs; returns lists (p_j), (w₂ⱼ).
+    """
+    ps, w2s = [p0], [w2_0]
+    for j in range(len(w3s) - 1):
+        pn, w2n = next_segment(manifold, ps[j], w2s[j], w3s[j], c1)
+        ps.append(pn)
+        w2s.append(w2n)
+    return ps, w2s
+
+
+def symbolic_eval(manifold: Manifold, n_segments: int, s, params):
+    """(γ(s), dγ/ds) for a CasADi phase ``s`` and flat curve parameters ``params``.
+
+    The segment is selected by one-hot weights (linear in the parameters), so the graph has
+    one exp and one derivative regardless of J; s is clamped to [0, 1].
+    """
+    M, J = manifold, n_segments
+    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
+    if not is_casadi(params):
+        params = ca.DM(np.asarray(params, dtype=float).ravel())
+    s = ca.fmin(ca.fmax(s, 0.0), 1.0)
+    a, b = J * npt, J * (npt + ntg)
+    P = ca.reshape(params[:a], npt, J)
+    W2 = ca.reshape(params[a:b], ntg, J)
+    W3 = ca.reshape(params[b:], ntg, J)
+    sj = s * J
+    idx = ca.fmin(ca.floor(sj), J - 1)
+    onehot = ca.vertcat(*[idx == j for j in range(J)])
+    p, w2, w3 = ca.mtimes(P, onehot), ca.mtimes(W2, onehot), ca.mtimes(W3, onehot)
+    t = sj - idx
+    u = 2 * (1 - t) * t * w2 + t * t * w3
+    du = J * (2 * (1 - 2 * t) * w2 + 2 * t * w3)
+    shp = lambda v, sh: ca.reshape(v, *sh) if len(sh) == 2 else v  # noqa: E731
+    x = M.exp(shp(p, M.point_shape), shp(u, M.tangent_shape))
+    v = M.dexp(shp(p, M.point_shape), shp(u, M.tangent_shape), shp(du, M.tangent_shape))
+    return x, v

@@ -1,0 +1,256 @@
+"""Fit a composite Bézier curve to demonstrations on a manifold with IPOPT.
+
+``fit_curve`` validates the demos, makes an initial guess by linear least squares in one
+tangent space (as the paper), then solves the manifold NLP of :mod:`problems.curve_fit`.
+Solvers are cached per problem structure, so the second shape with the same sample layout
+costs only the solve.
+"""
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import casadi as ca
+import numpy as np
+
+from .curve import BezierCurve
+from .manifolds import Manifold
+
+
+class FitError(RuntimeError):
+    """IPOPT did not converge. Carries ``status``, ``residual`` (mean geodesic), ``iterations``."""
+
+    def __init__(self, message, status=None, residual=None, iterations=None, curve=None):
+        super().__init__(message)
+        self.status = status
+        self.residual = residual
+        self.iterations = iterations
+        self.curve = curve
+
+
+# -- validation -------------------------------------------------------------------------------
+def validate_demos(manifold: Manifold, demos, phases=None, atol: float = 1e-6):
+    """Checked float copies of the demos (representation fixed up) and their phases."""
+    if demos is None or (hasattr(demos, "__len__") and len(demos) == 0):
+        raise ValueError("fit_curve: no demonstrations given (K = 0)")
+    if isinstance(demos, np.ndarray) and demos.ndim == 1 + len(manifold.point_shape):
+        demos = [demos]
+    out = []
+    for k, demo in enumerate(demos):
+        try:
+            arr = np.asarray(demo, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"fit_curve: demo {k} is not numeric: {exc}") from None
+        if arr.ndim != 1 + len(manifold.point_shape) or arr.shape[1:] != tuple(manifold.point_shape):
+            raise ValueError(f"fit_curve: demo {k} must have shape (I, {', '.join(map(str, manifold.point_shape))}) "
+                             f"for {manifold.name}, got {arr.shape}")
+        if arr.shape[0] < 3:
+            raise ValueError(f"fit_curve: demo {k} has {arr.shape[0]} samples; need at least 3")
+        bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1)
+        if bad.any():
+            raise ValueError(f"fit_curve: demo {k}, sample {int(np.argmax(bad))} is not finite (NaN or inf)")
+        try:
+            manifold.check_point(arr, atol=atol)
+        except ValueError:
+            for i in range(arr.shape[0]):  # error path only: find and name the first bad sample
+                try:
+                    manifold.check_point(arr[i], atol=atol)
+                except ValueError as exc:
+                    raise ValueError(f"fit_curve: demo {k}, sample {i} is not on {manifold.name}: "
+                                     f"{exc}") from None
+            raise
+        out.append(manifold.canonicalize(arr))
+    if phases is None:
+        ph = [np.linspace(0.0, 1.0, d.shape[0]) for d in out]
+    else:
+        if len(phases) != len(out):
+            raise ValueError(f"fit_curve: {len(phases)} phase arrays for {len(out)} demos")
+        ph = []
+        for k, (s, d) in enumerate(zip(phases, out)):
+            s = np.asarray(s, dtype=float).ravel()
+            if s.shape[0] != d.shape[0]:
+                raise ValueError(f"fit_curve: phases of demo {k} have {s.shape[0]} entries for {d.shape[0]} samples")
+            if not np.all(np.isfinite(s)) or s.min() < 0 or s.max() > 1:
+                raise ValueError(f"fit_curve: phases of demo {k} must be finite and within [0, 1]")
+            ph.append(s)
+    return out, ph
+
+
+# -- geometry helpers ---------------------------------------------------------------------
+def karcher_mean(manifold: Manifold, points: np.ndarray, iters: int = 30, tol: float = 1e-12):
+    """Fréchet (Karcher) mean of (N, *point_shape) points by fixed-point iteration."""
+    m = points[0]
+    for _ in range(iters):
+        v = np.mean(manifold.log(m, points), axis=0)
+        m = manifold.exp(m, v)
+        if float(manifold.norm(m, manifold.to_tangent(m, v))) < tol:
+            break
+    return m
+
+
+def _coords(manifold, basis, v):
+    """Coordinates of tangent vectors v (..., *tangent_shape) in a basis (d, *tangent_shape)."""
+    k = len(manifold.tangent_shape)
+    axes = tuple(range(-k, 0))
+    return np.stack([np.sum(v * b, axis=axes) for b in basis], axis=-1)
+
+
+def _bezier_design(J, s):
+    """Rows giving u(s) as a linear map of the Euclidean chain parameters [P₀, W₂, W₃,₀..W₃,J−1]."""
+    n_par = J + 2
+    cp = np.zeros((J, n_par))
+    cw2 = np.zeros((J, n_par))
+    cw3 = np.zeros((J, n_par))
+    cp[0, 0], cw2[0, 1] = 1.0, 1.0
+    for j in range(J):
+        cw3[j, 2 + j] = 1.0
+        if j + 1 < J:
+            cp[j + 1] = cp[j] + cw3[j]
+            cw2[j + 1] = cw3[j] - cw2[j]
+    j = np.minimum(np.floor(s * J).astype(int), J - 1)
+    t = (s * J - j)[:, None]
+    return cp[j] + 2 * (1 - t) * t * cw2[j] + t * t * cw3[j]
+
+
+def initial_guess(manifold: Manifold, demos, phases, n_segments: int, x_end=None):
+    """Least-squares composite Bézier in the tangent space at the data's Karcher mean.
+
+    Returns (p̄₀, frame₀ (d, *tangent_shape), z₀).
+    """
+    M, J = manifold, n_segments
+    allx = np.concatenate(demos, axis=0)
+    sub = allx[:: max(1, allx.shape[0] // 400)]
+    ref = karcher_mean(M, sub)
+    B = M.tangent_basis(ref)
+    s = np.concatenate(phases)
+    U = _coords(M, B, M.log(ref, allx))                     # (N, d)
+    A = _bezier_design(J, s)                                 # (N, J + 2)
+    if x_end is not None:
+        a_end = _bezier_design(J, np.array([1.0]))
+        u_end = _coords(M, B, M.log(ref, x_end))[None, :]
+        n = A.shape[1]
+        K = np.block([[A.T @ A, a_end.T], [a_end, np.zeros((1, 1))]])
+        rhs = np.vstack([A.T @ U, u_end])
+        theta = np.linalg.lstsq(K, rhs, rcond=None)[0][:n]
+    else:
+        theta = np.linalg.lstsq(A, U, rcond=None)[0]        # (J + 2, d)
+    v0 = np.tensordot(theta[0], B, axes=(0, 0))
+    p0 = M.exp(ref, v0)
+    frame0 = B if M.constant_tangent_frame else np.stack([M.transport(ref, p0, b) for b in B])
+    n_w3 = J - 1 if x_end is not None else J
+    z0 = np.concatenate([np.zeros(M.dim), theta[1], theta[2:2 + n_w3].ravel()])
+    return p0, frame0, z0
+
+
+# -- the solver cache ------------------------------------------------------------------------
+_CACHE: dict = {}
+
+
+def _get_problem(manifold, J, counts, end_fixed, c1, hessian, compile_c, ipopt_options):
+    from problems.curve_fit import build_curve_fit_nlp, make_solver
+    key = (manifold, J, tuple(counts), end_fixed, c1, hessian, compile_c,
+           tuple(sorted((ipopt_options or {}).items())))
+    entry = _CACHE.get(key)
+    if entry is not None:
+        return entry, 0.0
+    t0 = time.perf_counter()
+    nlp = build_curve_fit_nlp(manifold, J, counts, end_fixed=end_fixed, c1=c1)
+    compiled = None
+    if compile_c and hessian == "gauss-newton":
+        from ._build import compile_cached
+        try:
+            # nlpsol sets up (and, with calc_lam_p off, never calls) a gradient of f; casadi.external
+            # finds the reverse derivative by its name adj1_cf_f in the same library.
+            adj = nlp.fval.reverse(1)
+            args = adj.mx_in()
+            adj = ca.Function("adj1_cf_f", args, adj.call(args), adj.name_in(), adj.name_out())
+            compiled = compile_cached([nlp.fval, adj, nlp.grad, nlp.hess_gn], "curve_fit")
+            compiled.pop("_library")
+        except FileNotFoundError:
+            import warnings
+            warnings.warn("no C compiler: the fitting NLP runs in CasADi's virtual machine (slower)")
+    solver = make_solver(nlp, hessian=hessian, options=ipopt_options, compiled=compiled)
+    entry = (nlp, solver)
+    _CACHE[key] = entry
+    return entry, time.perf_counter() - t0
+
+
+def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int = 6, phases=None,
+              end=None, c1: str = "dexp", hessian: str = "gauss-newton", compile: bool = True,
+              ipopt_options: dict | None = None, atol: float = 1e-6) -> BezierCurve:
+    """Fit a composite quadratic Bézier curve with J = ``n_segments`` segments to demos.
+
+    Parameters
+    ----------
+    manifold : the space of the demos (``Sphere()``, ``SO3()``, ``SE3(L)``, ``SPD(n)``, ...)
+    demos : list of K arrays (I_k, *point_shape); lengths may differ
+    phases : optional list of K arrays (I_k,) in [0, 1]; default: uniform per demo
+    end : None (free end), a point, or ``"mean"`` (Karcher mean of the demos' last samples):
+        the curve then satisfies γ(1) = end exactly
+    c1 : ``"dexp"`` (exact C¹, default) or ``"transport"`` (the paper's form)
+    hessian : ``"gauss-newton"`` (fast) or ``"exact"`` (reference)
+    compile : compile the NLP functions to C (cached on disk) for speed
+
+    Returns
+    -------
+    BezierCurve with ``info`` = {status, iterations, objective, residual_mean, residual_rms,
+    time_total, time_build, time_solve}
+
+    Raises
+    ------
+    ValueError for bad demos (K = 0, < 3 samples, NaN, off-manifold point: demo and sample
+    named); FitError when IPOPT fails (status, residual attached).
+    """
+    t_start = time.perf_counter()
+    M = manifold
+    J = int(n_segments)
+    if J < 1:
+        raise ValueError(f"fit_curve: n_segments must be ≥ 1, got {n_segments}")
+    X, S = validate_demos(M, demos, phases, atol=atol)
+    x_end = None
+    if isinstance(end, str):
+        if end != "mean":
+            raise ValueError(f"fit_curve: end must be None, a point or 'mean', got {end!r}")
+        x_end = karcher_mean(M, np.stack([d[-1] for d in X]))
+    elif end is not None:
+        try:
+            x_end = M.check_point(end, atol=atol)
+        except ValueError as exc:
+            raise ValueError(f"fit_curve: end point is not on {M.name}: {exc}") from None
+    s_all = np.concatenate(S)
+    x_all = np.concatenate(X, axis=0)
+    seg = np.minimum(np.floor(s_all * J).astype(int), J - 1)
+    t_all = s_all * J - seg
+    order = np.argsort(seg, kind="stable")
+    counts = np.bincount(seg, minlength=J)
+    t_loc, x_loc, start = [], [], 0
+    for j in range(J):
+        sel = order[start:start + counts[j]]
+        t_loc.append(t_all[sel])
+        x_loc.append(x_all[sel])
+        start += counts[j]
+
+    (nlp, solver), t_build = _get_problem(M, J, counts, x_end is not None, c1, hessian, compile,
+                                          ipopt_options)
+    p0, frame0, z0 = initial_guess(M, X, S, J, x_end)
+    P = nlp.pack(p0, frame0, x_end, t_loc, x_loc)
+    t0 = time.perf_counter()
+    sol = solver(x0=z0, p=P)
+    t_solve = time.perf_counter() - t0
+    stats = solver.stats()
+    z = np.array(sol["x"]).ravel()
+    status = stats.get("return_status", "unknown")
+    iters = int(stats.get("iter_count", -1))
+    curve = nlp.curve(z, P)
+    d = M.dist(curve(s_all), x_all)
+    info = {"status": status, "iterations": iters, "objective": float(sol["f"]),
+            "residual_mean": float(np.mean(d)), "residual_rms": float(np.sqrt(np.mean(d * d))),
+            "n_samples": int(s_all.size), "time_build": t_build, "time_solve": t_solve,
+            "time_total": time.perf_counter() - t_start}
+    curve.info.update(info)
+    ok = stats.get("success", False) or status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    if not ok or not np.all(np.isfinite(curve.to_vector())):
+        raise FitError(f"fit_curve: IPOPT failed on {M.name} with status {status!r} after {iters} "
+                       f"iterations (mean residual {info['residual_mean']:.3g})",
+                       status=status, residual=info["residual_mean"], iterations=iters, curve=curve)
+    return curve
