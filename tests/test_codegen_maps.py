@@ -144,3 +144,22 @@ def test_batch_layout_roundtrip():
     # columns of the map layout are the points
     s = Sphere().random_point(rng, 4)
     np.testing.assert_array_equal(batch_to_casadi(s, (3,))[:, 2], s[2])
+
+
+def test_bench_maps_smoke(tmp_path):
+    """``cdsm bench maps`` end to end on two small manifolds, writing JSON under tmp_path."""
+    import json
+
+    from cdsm_casadi.cli import main
+    out = tmp_path / "res" / "bench_maps.json"
+    rc = main(["bench", "maps", "--batch", "20", "--repeat", "1", "--vm-calls", "2",
+               "--only", r"^(Euclidean|Sphere)", "--build-dir", str(tmp_path / "build"),
+               "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert set(res["manifolds"]) == {"Euclidean(3)", "Sphere(2)"}
+    for r in res["manifolds"].values():
+        assert set(r["maps"]) == {"exp", "log", "dist", "transport"}
+        for d in r["maps"].values():
+            assert d["sx_nodes"] > 0 and d["c_s_per_point"] > 0
+            assert d["c_vs_numpy_max_abs_err"] < 1e-12

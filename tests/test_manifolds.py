@@ -76,11 +76,13 @@ def test_dist_symmetric(ev, kind):
                  f"{ev} sq_dist symmetry")
 
 
+# Sphere.transport uses v − (y·v)/(1 + x·y) (x + y): near the antipode 1 + x·y (≈ 5e-7 here)
+# cancels, and a rounding-level normal component of v is amplified by ≈ 2/(π − θ). Measured at
+# π − θ = 1e-3: isometry error 5.8e-9 (S²) / 3.3e-10 (S³), P(log_x y) + log_y x 9.2e-10 / 1.4e-9;
+# with den = ½‖x + y‖² and v projected onto T_x first, all ≤ 1.5e-12.
 SPHERE_TRANSPORT_NEAR_CUT = pytest.mark.xfail(strict=True, reason=(
-    "Sphere.transport loses ~4 digits 1e-3 from the antipode: den = 1 + x·y (≈ 5e-7) cancels, "
-    "and a rounding-level normal component of v is amplified by |x+y|/(1+x·y) ≈ 2/(π−θ). "
-    "Isometry error 5.8e-9 (S²) / 3.3e-10 (S³), P(log_x y) + log_y x error 9.2e-10 / 1.4e-9, "
-    "vs ≤ 1.5e-12 with den = ½‖x+y‖² and v projected onto T_x first."))
+    "Sphere.transport near the antipode: 1 + x·y cancels, errors ~1e-9 at π − θ = 1e-3 "
+    "(≤ 1.5e-12 with den = ½‖x+y‖² and v projected onto T_x)"))
 
 
 def _xfail_sphere_transport_near_cut(request, m, kind):
