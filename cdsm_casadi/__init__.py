@@ -6,12 +6,21 @@ Data flow::
 
 Public surface
 --------------
-Manifolds: ``Euclidean``, ``Sphere``, ``SO3``, ``SE3``, ``SPD`` (all share ``exp``, ``log``,
-``dist``, ``sq_dist``, ``transport``, ``inner``, ``norm``, ``random_point``, ``random_tangent``,
-``check_point``; base point first).
+Manifolds (``exp``, ``log``, ``dist``, ``sq_dist``, ``transport``, ``inner``, ``norm``,
+``random_point``, ``random_tangent``, ``check_point``; base point first; numpy or CasADi):
+    ``Euclidean(n)``, ``Sphere(n=2)``, ``SO3()``, ``SE3(length_scale)``, ``SPD(n)``
+Curves:
+    ``BezierCurve`` (composite quadratic Bézier on a manifold; ``curve(s)``, ``curve.velocity(s)``,
+    ``save``/``load``), ``fit_curve(manifold, demos, n_segments, ...)``, ``FitError``
+Data:
+    ``cdsm_casadi.datasets`` (LASA on S², the PUMA/LieFlows S² text format, synthetic demos)
 """
-from .manifolds import SE3, SO3, Euclidean, LieGroup, Manifold, Sphere
+from . import datasets
+from .curve import BezierCurve
+from .fitting import FitError, fit_curve
+from .manifolds import SE3, SO3, SPD, Euclidean, LieGroup, Manifold, Sphere
 
 __version__ = "0.1.0"
 
-__all__ = ["Manifold", "LieGroup", "Euclidean", "Sphere", "SO3", "SE3"]
+__all__ = ["Manifold", "LieGroup", "Euclidean", "Sphere", "SO3", "SE3", "SPD",
+           "BezierCurve", "fit_curve", "FitError", "datasets"]

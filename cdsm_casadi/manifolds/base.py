@@ -41,6 +41,8 @@ class Manifold:
     #: True where one numeric tangent basis is valid at every point (ℝⁿ, Lie algebras, Sym(n)).
     #: Embedded manifolds (spheres) set False and carry frames along curves by transport.
     constant_tangent_frame: ClassVar[bool] = True
+    #: Distance below which exp/log are one-to-one (π on the unit sphere and for rotations).
+    injectivity_radius: ClassVar[float] = float("inf")
 
     # -- sizes ---------------------------------------------------------------------------
     @property
@@ -86,6 +88,13 @@ class Manifold:
         """Geodesic distance. Its derivative is undefined at ``x == y``: optimise ``sq_dist``."""
         ops, (x, y) = backend(x, y)
         return ops.sqrt(ops.fmax(self.sq_dist(x, y), 0.0))
+
+    def proximity(self, x, y):
+        """A cheap quantity ordered like ``dist(x, y)`` (smaller is closer).
+
+        Used to pick the nearest of many curve samples; default ``sq_dist``.
+        """
+        return self.sq_dist(x, y)
 
     def dist_residual(self, x, y):
         """A flat vector r (numpy ``(..., m)``, CasADi ``(m, 1)``) with ‖r‖² = sq_dist(x, y).

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -137,6 +138,8 @@ def _shape(size):
 class SO3(LieGroup):
     """SO(3) via unit quaternions ``wxyz``; tangent vectors are body angular velocities."""
 
+    injectivity_radius: ClassVar[float] = float(np.pi)
+
     @property
     def point_shape(self):
         return (4,)
@@ -171,6 +174,11 @@ class SO3(LieGroup):
     def inner_algebra(self, u, v):
         ops, (u, v) = backend(u, v)
         return ops.dot(u, v)
+
+    def proximity(self, x, y):
+        """−|q·q'|: ordered like the rotation angle 2 arccos|q·q'|."""
+        ops, (x, y) = backend(x, y)
+        return -ops.fabs(ops.dot(x, y))
 
     def ambient_to_tangent(self, x, xdot):
         """Body angular velocity ω = 2 vec(q* q̇)."""

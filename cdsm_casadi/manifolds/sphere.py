@@ -56,6 +56,7 @@ class Sphere(Manifold):
 
     n: int = 2
     constant_tangent_frame: ClassVar[bool] = False
+    injectivity_radius: ClassVar[float] = float(np.pi)
 
     def __post_init__(self):
         if not isinstance(self.n, (int, np.integer)) or self.n < 1:
@@ -109,6 +110,11 @@ class Sphere(Manifold):
         r2 = ops.dot(u, u)
         # θ² = r² (atan2(r, c)/r)²: smooth at r = 0 (c > 0), unlike atan2(r, c)² with r = √r².
         return r2 * atan2_over_r(ops, r2, c) ** 2
+
+    def proximity(self, x, y):
+        """−x·y: ordered like the geodesic distance arccos(x·y)."""
+        ops, (x, y) = backend(x, y)
+        return -ops.dot(x, y)
 
     def to_tangent(self, x, v):
         """Orthogonal projection of an ambient vector onto T_x."""

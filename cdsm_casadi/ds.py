@@ -1,0 +1,419 @@
+"""The curve-induced dynamical system (the paper's sections 4-B and 4-C).
+
+    f(x) = k_TC ζ(s̃) PT_{π(x)→x}(γ'(s̃)) / T + k_NC log_x(π(x)),   ζ(s̃) = 1 − s̃^{k_g}
+
+with π(x) = γ(s̃(x)) the closest point of the curve (Lie groups: body-frame algebra elements,
+transport = left translation). T = ``duration`` (default 1: the phase advances one unit per
+time unit, as a demo normalised to duration 1).
+
+Projection. Before its start the curve is extended virtually by the geodesic tangent to
+γ'(0) (the paper's stability analysis), over a phase interval [−s_ext, 0). s̃(x) is found by
+
+1. a grid: the nearest of ``grid`` samples per segment (and on the extension), compared with
+   the manifold's cheap ``proximity`` (ordered like the distance); ties go to the largest phase;
+2. ``newton`` Newton steps on φ(s) = ½ d²(x, γ(s)) with exact derivatives (CasADi AD),
+   each clamped to the bracket between the neighbouring grid samples.
+
+The whole evaluation is one fixed-operation-count CasADi graph. Its inputs are the query point
+and a flat parameter vector (curve, extension, grid, gains; see :meth:`CurveDS.parameters`),
+so one compiled function serves every curve with the same manifold and segment count: a
+re-fitted curve needs no recompilation. ``ds(x)`` evaluates that function (compiled C when a
+compiler is available, cached on disk; CasADi's VM otherwise) through preallocated buffers.
+"""
+from __future__ import annotations
+
+import functools
+import warnings
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .curve import BezierCurve, _flat_size, _from_cols, _to_cols
+from .manifolds import Manifold
+
+
+def _shape(v, shape):
+    return ca.reshape(v, *shape) if len(shape) == 2 else v
+
+
+@dataclass(frozen=True)
+class ProjectionSettings:
+    """Grid density and Newton steps of the closest-point projection."""
+
+    grid: int = 16          # samples per segment
+    grid_extension: int = 8  # samples on the virtual extension before the start
+    newton: int = 3         # clamped Newton steps after the grid
+
+    def __post_init__(self):
+        if self.grid < 2 or self.grid_extension < 1 or self.newton < 0:
+            raise ValueError(f"invalid projection settings {self}")
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Sizes of the DS parameter vector for (manifold, J, settings)."""
+
+    manifold: Manifold
+    n_segments: int
+    settings: ProjectionSettings
+
+    @property
+    def n_ext_segments(self):
+        return self.n_segments + 1
+
+    @property
+    def grid_phases_count(self):
+        return self.settings.grid_extension + self.settings.grid * self.n_segments + 1
+
+    @property
+    def sizes(self):
+        M, K = self.manifold, self.n_ext_segments
+        npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
+        G = self.grid_phases_count
+        return {"curve": K * (npt + 2 * ntg), "knots": K + 1, "grid_s": G, "grid_x": G * npt,
+                "gains": 4}
+
+    @property
+    def size(self):
+        return sum(self.sizes.values())
+
+    def split(self, P):
+        out, off = {}, 0
+        for k, n in self.sizes.items():
+            out[k] = P[off:off + n]
+            off += n
+        return out
+
+
+def _eval_extended(M, K, params, knots, s):
+    """(γ(s), dγ/ds) on the extended curve: K segments with knots (K+1,), s scalar (SX)."""
+    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
+    a, b = K * npt, K * (npt + ntg)
+    Pm = ca.reshape(params[:a], npt, K)
+    W2 = ca.reshape(params[a:b], ntg, K)
+    W3 = ca.reshape(params[b:], ntg, K)
+    s = ca.fmin(ca.fmax(s, knots[0]), knots[K])
+    # segment k is active when knots[k] <= s < knots[k+1] (the last one includes its end)
+    ge = [s >= knots[k] for k in range(1, K)]
+    onehot = []
+    for k in range(K):
+        lo_ok = 1 if k == 0 else ge[k - 1]
+        hi_ok = 1 if k == K - 1 else (1 - ge[k])
+        onehot.append(lo_ok * hi_ok)
+    onehot = ca.vertcat(*onehot)
+    k0 = ca.dot(onehot, knots[:K])
+    length = ca.dot(onehot, knots[1:] - knots[:K])
+    p, w2, w3 = ca.mtimes(Pm, onehot), ca.mtimes(W2, onehot), ca.mtimes(W3, onehot)
+    t = (s - k0) / length
+    u = 2 * (1 - t) * t * w2 + t * t * w3
+    du = (2 * (1 - 2 * t) * w2 + 2 * t * w3) / length
+    P = _shape(p, M.point_shape)
+    x = M.exp(P, _shape(u, M.tangent_shape))
+    v = M.dexp(P, _shape(u, M.tangent_shape), _shape(du, M.tangent_shape))
+    return x, v
+
+
+@functools.lru_cache(maxsize=None)
+def _ds_function(layout: _Layout) -> ca.Function:
+    """SX Function (x, P) → (f(x), s̃(x), σ(x), π(x)); σ is the extended phase in [−s_ext, 1]."""
+    M, K, st = layout.manifold, layout.n_ext_segments, layout.settings
+    npt = _flat_size(M.point_shape)
+    xs = ca.SX.sym("x", npt)
+    Ps = ca.SX.sym("P", layout.size)
+    parts = layout.split(Ps)
+    X = _shape(xs, M.point_shape)
+    curve, knots = parts["curve"], parts["knots"]
+    G = layout.grid_phases_count
+    gs = parts["grid_s"]
+    gx = ca.reshape(parts["grid_x"], npt, G)
+    k_tc, k_nc, k_g, inv_T = (parts["gains"][i] for i in range(4))
+
+    # 1. grid: nearest sample, ties → largest phase (scan with <=)
+    best = M.proximity(X, _shape(gx[:, 0], M.point_shape))
+    s0, lo, hi = gs[0], gs[0], gs[1]
+    for k in range(1, G):
+        dk = M.proximity(X, _shape(gx[:, k], M.point_shape))
+        take = dk <= best
+        best = ca.if_else(take, dk, best)
+        s0 = ca.if_else(take, gs[k], s0)
+        lo = ca.if_else(take, gs[k - 1], lo)
+        hi = ca.if_else(take, gs[min(k + 1, G - 1)], hi)
+
+    # 2. clamped Newton on φ(s) = ½ d²(x, γ(s))
+    ssym = ca.SX.sym("s")
+    gam, _ = _eval_extended(M, K, curve, knots, ssym)
+    phi = 0.5 * M.sq_dist(X, gam)
+    dphi, ddphi = ca.gradient(phi, ssym), ca.hessian(phi, ssym)[0]
+    newton = ca.Function("cdsm_newton", [ssym, xs, Ps], [dphi, ddphi])
+    s = s0
+    for _ in range(st.newton):
+        g, h = newton(s, xs, Ps)
+        # positive curvature floor: a step never leaves the bracket and never goes uphill
+        h_safe = ca.fmax(h, 1e-9 + 0 * h)
+        s = ca.fmin(ca.fmax(s - g / h_safe, lo), hi)
+
+    pi, vel = _eval_extended(M, K, curve, knots, s)
+    s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
+    zeta = 1 - s_tilde ** k_g
+    prop = M.transport(pi, X, vel)
+    conv = M.log(X, pi)
+    f = k_tc * zeta * inv_T * prop + k_nc * conv
+    return ca.Function("cdsm_ds", [xs, Ps], [ca.vec(f), s_tilde, s, ca.vec(pi)],
+                       ["x", "P"], ["f", "s", "sigma", "pi"])
+
+
+@functools.lru_cache(maxsize=None)
+def _step_function(layout: _Layout) -> ca.Function:
+    """(x, P, dt) → exp_x(dt f(x)) (Lie groups: x · Exp(dt ξ))."""
+    M = layout.manifold
+    npt = _flat_size(M.point_shape)
+    xs, Ps, dt = ca.SX.sym("x", npt), ca.SX.sym("P", layout.size), ca.SX.sym("dt")
+    f = _ds_function(layout)(xs, Ps)[0]
+    X = _shape(xs, M.point_shape)
+    xn = M.exp(X, _shape(dt * f, M.tangent_shape))
+    return ca.Function("cdsm_step", [xs, Ps, dt], [ca.vec(xn)], ["x", "P", "dt"], ["x_next"])
+
+
+# -- compiled evaluators ------------------------------------------------------------------
+BATCH = 8        # points per call of the batch function (inputs are padded)
+BLOCK = 25       # rollout steps per call of the rollout function
+
+
+class _Buffered:
+    """A CasADi Function called through preallocated numpy buffers (≈0.4 µs overhead)."""
+
+    def __init__(self, fun: ca.Function):
+        self.fun = fun
+        self.buf, self.trigger = fun.buffer()
+        self.args = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+        self.res = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+        for i, a in enumerate(self.args):
+            self.buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self.buf.set_res(i, memoryview(r))
+
+    def __call__(self, *args):
+        for a, v in zip(self.args, args):
+            if v is not None:
+                a[:] = v
+        self.trigger()
+        return self.res
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled(layout: _Layout, compile_c: bool):
+    """{'single', 'batch', 'step_block'} Functions for a layout (compiled and cached on disk)."""
+    ds = _ds_function(layout)
+    step = _step_function(layout)
+    npt = _flat_size(layout.manifold.point_shape)
+    xs = ca.MX.sym("X", npt, BATCH)
+    Ps = ca.MX.sym("P", layout.size)
+    outs = ds.map("cdsm_ds_map", "serial", BATCH, [1], []).call([xs, Ps])
+    batch = ca.Function("cdsm_ds_batch", [xs, Ps], outs, ["X", "P"], ["F", "S", "SIGMA", "PI"])
+    dt = ca.MX.sym("dt")
+    x1 = ca.MX.sym("x0", npt)
+    traj, xk = [], x1
+    for _ in range(BLOCK):          # BLOCK call nodes of one step function: P and dt shared
+        xk = step(xk, Ps, dt)
+        traj.append(xk)
+    roll1 = ca.Function("cdsm_roll1", [x1, Ps, dt], [ca.horzcat(*traj)])
+    blocks = roll1.map("cdsm_roll_map", "serial", BATCH, [1, 2], [])
+    step_block = ca.Function("cdsm_rollout_block", [xs, Ps, dt], [blocks(xs, Ps, dt)],
+                             ["X0", "P", "dt"], ["X"])
+    funcs = {"single": ds, "batch": batch, "step_block": step_block}
+    if compile_c:
+        from ._build import compile_cached
+        try:
+            lib = compile_cached(list(funcs.values()), f"cdsm_ds_{type(layout.manifold).__name__}",
+                                 flags=("-O2",))
+            lib.pop("_library")
+            funcs = {k: lib[f.name()] for k, f in funcs.items()}
+        except FileNotFoundError:
+            warnings.warn("no C compiler found: the DS is evaluated by CasADi's virtual machine "
+                          "(slower); install gcc for compiled evaluation")
+    return funcs
+
+
+class CurveDS:
+    """The dynamical system induced by a curve γ on its manifold.
+
+    Parameters
+    ----------
+    curve : BezierCurve (γ(1) is the goal x*)
+    k_tc, k_nc : propagation and convergence gains (> 0)
+    k_g : goal exponent of ζ(s̃) = 1 − s̃^{k_g} (> 0)
+    duration : time to traverse the curve on it (phase rate 1/T)
+    projection : ProjectionSettings
+    compile : evaluate compiled C (default) or CasADi's VM
+    """
+
+    def __init__(self, curve: BezierCurve, k_tc: float = 1.0, k_nc: float = 3.0, k_g: float = 8.0,
+                 duration: float = 1.0, projection: ProjectionSettings = ProjectionSettings(),
+                 compile: bool = True):
+        for name, val in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
+            if not (np.isfinite(val) and val > 0):
+                raise ValueError(f"CurveDS: {name} must be positive and finite, got {val!r}")
+        self.curve = curve
+        self.manifold = curve.manifold
+        self.k_tc, self.k_nc, self.k_g, self.duration = float(k_tc), float(k_nc), float(k_g), float(duration)
+        self.layout = _Layout(self.manifold, curve.n_segments, projection)
+        self._params = self.parameters()
+        self._funcs = _compiled(self.layout, compile)
+        self._single = _Buffered(self._funcs["single"])
+        self._batch = _Buffered(self._funcs["batch"])
+        self._block = _Buffered(self._funcs["step_block"])
+        for buf in (self._single, self._batch, self._block):   # P stays in the buffers
+            buf.args[1][:] = self._params
+
+    # -- parameters ---------------------------------------------------------------------
+    def extension(self):
+        """(p_ext, s_ext): start and phase length of the virtual geodesic before γ(0)."""
+        M, c = self.manifold, self.curve
+        p0, v0 = c(0.0), c.velocity(0.0)
+        speed = float(M.norm(p0, v0))
+        s_ext = 1.0
+        if np.isfinite(M.injectivity_radius) and speed > 0:
+            s_ext = min(1.0, 0.5 * M.injectivity_radius / speed)
+        return M.exp(p0, -s_ext * v0), s_ext
+
+    def parameters(self) -> np.ndarray:
+        """The flat parameter vector of the DS graph for this curve and these gains."""
+        M, c, st = self.manifold, self.curve, self.layout.settings
+        J = c.n_segments
+        p_ext, s_ext = self.extension()
+        p0 = c.base_points[0]
+        w3_ext = M.log(p_ext, p0)
+        base = np.concatenate([p_ext[None], c.base_points])
+        w2 = np.concatenate([(0.5 * w3_ext)[None], c.w2])
+        w3 = np.concatenate([w3_ext[None], c.w3])
+        knots = np.concatenate([[-s_ext], np.arange(J + 1) / J])
+        gs = np.concatenate([np.linspace(-s_ext, 0.0, st.grid_extension, endpoint=False),
+                             np.linspace(0.0, 1.0, st.grid * J + 1)])
+        ext = BezierCurve(M, base, w2, w3)   # evaluated at its own uniform phase below
+        gx = self._eval_ext_numeric(ext, knots, gs)
+        vec = np.concatenate([
+            _to_cols(base, M.point_shape).ravel(), _to_cols(w2, M.tangent_shape).ravel(),
+            _to_cols(w3, M.tangent_shape).ravel(), knots, gs, _to_cols(gx, M.point_shape).ravel(),
+            [self.k_tc, self.k_nc, self.k_g, 1.0 / self.duration]])
+        if vec.size != self.layout.size:
+            raise RuntimeError("DS parameter layout mismatch")
+        return vec
+
+    @staticmethod
+    def _eval_ext_numeric(ext: BezierCurve, knots, s):
+        K = ext.n_segments
+        k = np.clip(np.searchsorted(knots, s, side="right") - 1, 0, K - 1)
+        t = (s - knots[k]) / (knots[k + 1] - knots[k])
+        # BezierCurve phase of segment k at local t: (k + t)/K
+        return ext((k + t) / K)
+
+    # -- evaluation ---------------------------------------------------------------------
+    def _as_points(self, x):
+        M = self.manifold
+        x = np.asarray(x, dtype=float)
+        single = x.shape == tuple(M.point_shape)
+        xb = x[None] if single else x
+        if xb.ndim != 1 + len(M.point_shape) or xb.shape[1:] != tuple(M.point_shape):
+            raise ValueError(f"CurveDS: x must have shape {M.point_shape} or (B, {M.point_shape}), got {x.shape}")
+        if not np.all(np.isfinite(xb)):
+            raise ValueError("CurveDS: x has non-finite entries")
+        return xb, single
+
+    def evaluate(self, x):
+        """dict(f, s, sigma, pi) for x of shape point_shape or (B, *point_shape)."""
+        M = self.manifold
+        xb, single = self._as_points(x)
+        B = xb.shape[0]
+        cols = _to_cols(xb, M.point_shape)
+        if single:
+            f, s, sig, pi = self._single(cols[0])
+            out = {"f": f.copy()[None], "s": s.copy(), "sigma": sig.copy(), "pi": pi.copy()[None]}
+        else:
+            parts = {"f": [], "s": [], "sigma": [], "pi": []}
+            pad = (-B) % BATCH
+            cols = np.concatenate([cols, np.repeat(cols[-1:], pad, axis=0)]) if pad else cols
+            for i in range(0, cols.shape[0], BATCH):
+                f, s, sig, pi = self._batch(cols[i:i + BATCH].ravel())
+                parts["f"].append(f.reshape(BATCH, -1).copy())
+                parts["s"].append(s.copy())
+                parts["sigma"].append(sig.copy())
+                parts["pi"].append(pi.reshape(BATCH, -1).copy())
+            out = {k: np.concatenate(v)[:B] for k, v in parts.items()}
+        out["f"] = _from_cols(out["f"], M.tangent_shape)
+        out["pi"] = _from_cols(out["pi"], M.point_shape)
+        if not np.all(np.isfinite(out["f"])):
+            raise FloatingPointError("CurveDS: non-finite velocity (please report: input "
+                                     f"{xb[~np.isfinite(out['f'].reshape(B, -1)).any(1)][0]})")
+        if single:
+            return {"f": out["f"][0], "s": float(out["s"][0]), "sigma": float(out["sigma"][0]),
+                    "pi": out["pi"][0]}
+        return out
+
+    def __call__(self, x):
+        """f(x): tangent vector at x (Lie groups: body frame)."""
+        M = self.manifold
+        x = np.asarray(x, dtype=float)
+        if x.shape == M.point_shape and len(M.point_shape) == 1:   # fast path: one vector point
+            if not np.isfinite(x).all():
+                raise ValueError("CurveDS: x has non-finite entries")
+            f = self._single(x)[0]
+            if not np.isfinite(f).all():
+                raise FloatingPointError(f"CurveDS: non-finite velocity at {x}")
+            return f.copy()
+        return self.evaluate(x)["f"]
+
+    def phase(self, x):
+        """s̃(x) ∈ [0, 1]."""
+        return self.evaluate(x)["s"]
+
+    def project(self, x):
+        """π(x) = γ(s̃(x)) (on the virtual extension for points before the start)."""
+        return self.evaluate(x)["pi"]
+
+    def lyapunov(self, x):
+        """V(x) = k_NC ½ d²(x, π(x)) + k_TC ½ (1 − s̃(x))² (the paper's Lyapunov candidate)."""
+        e = self.evaluate(x)
+        d2 = self.manifold.sq_dist(np.asarray(x, float), e["pi"])
+        return self.k_nc * 0.5 * d2 + self.k_tc * 0.5 * (1.0 - np.asarray(e["sigma"])) ** 2
+
+    def rollout(self, x0, dt: float, n_steps: int):
+        """Forward simulation x_{k+1} = exp_{x_k}(dt f(x_k)).
+
+        x0 of shape point_shape → (n_steps+1, *point_shape); (B, *point_shape) →
+        (B, n_steps+1, *point_shape).
+        """
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"CurveDS.rollout: dt must be positive, got {dt!r}")
+        n_steps = int(n_steps)
+        if n_steps < 0:
+            raise ValueError("CurveDS.rollout: n_steps must be ≥ 0")
+        M = self.manifold
+        xb, single = self._as_points(x0)
+        B = xb.shape[0]
+        npt = _flat_size(M.point_shape)
+        traj = np.empty((B, n_steps + 1, npt))
+        cols = _to_cols(xb, M.point_shape)
+        traj[:, 0] = cols
+        for b0 in range(0, B, BATCH):
+            nb = min(BATCH, B - b0)
+            cur = np.concatenate([cols[b0:b0 + nb], np.repeat(cols[b0 + nb - 1:b0 + nb], BATCH - nb, 0)])
+            done = 0
+            while done < n_steps:
+                (X,) = self._block(cur.ravel(), None, dt)
+                # layout: for each of BATCH starts, BLOCK steps of npt (column-major blocks)
+                X = X.reshape(BATCH, BLOCK, npt)
+                take = min(BLOCK, n_steps - done)
+                traj[b0:b0 + nb, done + 1:done + 1 + take] = X[:nb, :take]
+                cur = X[:, BLOCK - 1].copy()
+                done += take
+        if not np.all(np.isfinite(traj)):
+            raise FloatingPointError("CurveDS.rollout: non-finite state")
+        out = _from_cols(traj.reshape(B * (n_steps + 1), npt), M.point_shape)
+        out = out.reshape((B, n_steps + 1) + tuple(M.point_shape))
+        return out[0] if single else out
+
+    # -- symbolic ---------------------------------------------------------------------------
+    def function(self) -> ca.Function:
+        """The SX Function (x, P) → (f, s̃, σ, π); pass :meth:`parameters` as P."""
+        return _ds_function(self.layout)
