@@ -1,0 +1,324 @@
+"""the paper's Table I on LASA S²: fit, DS accuracy, success, timings (the main job)
+
+For each of the 26 unimodal LASA shapes on S²: fit 6 segments (end at the demos' mean goal),
+build the DS (k_NC = 3, k_TC = 1, k_g = 8) and measure as the paper's section 6-A:
+
+* trajectory distance, from each demo's first point, 100 steps of dt = 1/(I−1):
+  - spatial: mean over the 100 rollout points (k = 1..100) of the geodesic distance to the
+    nearest sample of the closest demo (the paper's magnitude);
+  - time-aligned: mean of d(x_k, demo_k) for the closest demo (LASA demos differ in timing, so
+    no single DS gets this near zero); compared with the fit's own time-aligned residual
+    d(γ(k/(I−1)), demo_k) over the same samples;
+* path distance: from x₀ = exp_{x_g}(log_{x_g}(x₀ⁱ) + δ), δ ~ U[−1, 1)² in the goal's tangent
+  plane (one per demo, fixed seed), 200 steps of dt = 0.01: mean over all trajectory points of
+  the geodesic distance to the nearest demo sample;
+* success: share of those runs with d(x(T), x_g) ≤ 0.2;
+* trajectory computation time: wall time of the batch of 7 rollouts (200 steps);
+* fit time (demos to DS ready) and query latency (one f(x) from Python).
+
+Harder case (not in the paper): starts on a 35 × 35 (θ, φ) grid over the whole sphere (the
+PUMA stability protocol), convergence rate and time to converge, with starts on or within
+0.05 rad of the cut locus of the curve's distance field reported separately.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+PAPER = {  # Table I of the paper (mean ± std over shapes)
+    "CDSM (paper)": {"traj": (0.0042, 0.0087), "path": (0.0339, 0.1292), "success": 1.0,
+                     "traj_time": (0.0039, 0.0006), "fit_time": (1.26, 0.16)},
+    "Lieflows": {"traj": (0.0131, 0.0072), "path": (0.0869, 0.5574), "success": 0.81,
+                 "traj_time": (0.5157, 0.0281), "fit_time": (1324.85, 8.47)},
+    "PUMA": {"traj": (0.0112, 0.0044), "path": (0.0982, 0.2092), "success": 1.0,
+             "traj_time": (0.0562, 0.0111), "fit_time": (204.03, 10.63)},
+}
+GOAL = np.array([0.0, 0.0, 1.0])
+SUCCESS_RADIUS = 0.2
+CUT_BAND = 0.05
+
+
+def add_arguments(p):
+    p.add_argument("--shapes", nargs="*", default=None, help="subset of shape names (default: all 26)")
+    p.add_argument("--segments", type=int, default=6)
+    p.add_argument("--out", default="results/lasa_s2", help="output directory")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--grid", type=int, default=35, help="(θ, φ) grid size of the whole-sphere test (0: skip)")
+    p.add_argument("--grid-steps", type=int, default=600, help="steps (dt = 0.01) of the whole-sphere test")
+    p.add_argument("--no-plots", action="store_true")
+
+
+def _nearest_dist(points, samples):
+    """Geodesic distance from each of points (N, 3) to its nearest of samples (M, 3)."""
+    dots = np.clip(points @ samples.T, -1.0, 1.0)
+    return np.arccos(dots.max(axis=1))
+
+
+def _progress(i, n, name, t0):
+    el = time.perf_counter() - t0
+    sys.stdout.write(f"\r  [{i + 1:2d}/{n}] {name:<14s} {el:6.1f} s")
+    sys.stdout.flush()
+
+
+def _time_query(ds, x, n=5000):
+    ds(x)
+    best = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            ds(x)
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
+
+
+def sphere_grid(n):
+    th = np.linspace(0.0, np.pi, n + 2)[1:-1]
+    ph = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    T, P = np.meshgrid(th, ph, indexing="ij")
+    return np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
+
+
+def near_cut_locus(ds, X, band=CUT_BAND, n_dirs=8):
+    """Starts whose projection jumps within ``band`` rad: on or near the cut locus."""
+    from ..manifolds import Sphere
+    M = Sphere()
+    e0 = ds.evaluate(X)["pi"]
+    near = np.zeros(X.shape[0], dtype=bool)
+    rng = np.random.default_rng(1)
+    for _ in range(n_dirs):
+        v = M.to_tangent(X, rng.normal(size=X.shape))
+        v *= band / np.linalg.norm(v, axis=1, keepdims=True)
+        e = ds.evaluate(M.exp(X, v))["pi"]
+        # a continuous projection moves by at most ~band·(1 + curvature); a jump is far larger
+        near |= M.dist(e, e0) > 4 * band
+    return near
+
+
+def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
+    import cdsm_casadi as cd
+    M = cd.Sphere()
+    demos = cd.datasets.lasa_s2(name)
+    t0 = time.perf_counter()
+    curve = cd.fit_curve(M, demos, n_segments=J, end="mean")
+    ds = cd.CurveDS(curve, k_tc=1.0, k_nc=3.0, k_g=8.0)
+    t_fit = time.perf_counter() - t0
+    build = curve.info["time_build"]
+    all_samples = np.concatenate(demos)
+    I = demos[0].shape[0]
+    X0 = np.stack([d[0] for d in demos])
+
+    # trajectory distance
+    R = ds.rollout(X0, 1.0 / (I - 1), 100)[:, 1:]                 # (7, 100, 3)
+    spatial, aligned, fit_aligned = [], [], []
+    for r in R:
+        sp = [np.mean(_nearest_dist(r, d)) for d in demos]
+        al = [np.mean(M.dist(r, d[1:101])) for d in demos]
+        spatial.append(min(sp))
+        aligned.append(min(al))
+    s_k = np.arange(1, 101) / (I - 1)
+    g_k = curve(s_k)
+    fit_aligned = [np.mean(M.dist(g_k, d[1:101])) for d in demos]
+
+    # path distance and success from randomised starts
+    delta = rng.uniform(-1.0, 1.0, size=(len(demos), 2))
+    v = M.log(GOAL, X0) + np.c_[delta, np.zeros(len(demos))]
+    Xr = M.exp(GOAL, v)
+    ds.rollout(Xr, 0.01, 200)                                      # warm
+    t1 = time.perf_counter()
+    Rr = ds.rollout(Xr, 0.01, 200)
+    t_traj = time.perf_counter() - t1
+    path = np.mean(_nearest_dist(Rr.reshape(-1, 3), all_samples))
+    final = M.dist(Rr[:, -1], GOAL)
+    success = float(np.mean(final <= SUCCESS_RADIUS))
+    t_query = _time_query(ds, X0[0])
+
+    res = {"shape": name, "fit_time": t_fit - build, "fit_build_time": build,
+           "fit_solve_time": curve.info["time_solve"], "ipopt_iterations": curve.info["iterations"],
+           "fit_residual_mean": curve.info["residual_mean"],
+           "traj_spatial": float(np.mean(spatial)), "traj_time_aligned": float(np.mean(aligned)),
+           "fit_time_aligned_residual": float(np.mean(fit_aligned)),
+           "path_distance": float(path), "success": success, "final_dist_max": float(final.max()),
+           "traj_comp_time": t_traj, "query_latency": t_query}
+
+    if grid_pts is not None:
+        Xg = grid_pts
+        near = near_cut_locus(ds, Xg)
+        t2 = time.perf_counter()
+        Rg = ds.rollout(Xg, 0.01, grid_steps)
+        dg = M.dist(Rg, GOAL)                                      # (N, steps+1)
+        conv = dg[:, -1] <= SUCCESS_RADIUS
+        hit = dg <= SUCCESS_RADIUS
+        t_conv = np.where(hit.any(1), hit.argmax(1) * 0.01, np.nan)
+        res.update({
+            "grid_n_starts": int(Xg.shape[0]), "grid_n_near_cut": int(near.sum()),
+            "grid_conv_rate": float(conv.mean()),
+            "grid_conv_rate_off_cut": float(conv[~near].mean()) if (~near).any() else float("nan"),
+            "grid_conv_rate_near_cut": float(conv[near].mean()) if near.any() else float("nan"),
+            "grid_time_to_converge_median": float(np.nanmedian(t_conv)) if conv.any() else float("nan"),
+            "grid_time_to_converge_max": float(np.nanmax(t_conv)) if conv.any() else float("nan"),
+            "grid_sim_wall_time": time.perf_counter() - t2,
+        })
+    if plots_dir is not None:
+        _plots(plots_dir, name, curve, ds, demos, Xr, Rr)
+    return res
+
+
+def _tangent_xy(P):
+    from ..manifolds import Sphere
+    return Sphere().log(GOAL, P)[..., :2]
+
+
+def _plots(out, name, curve, ds, demos, Xr, Rr):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
+    ax = axes[0]
+    for d in demos:
+        xy = _tangent_xy(d)
+        ax.plot(xy[:, 0], xy[:, 1], color="tab:blue", alpha=0.35, lw=1)
+    g = _tangent_xy(curve(np.linspace(0, 1, 600)))
+    bp = _tangent_xy(curve.base_points)
+    ax.plot(g[:, 0], g[:, 1], color="k", lw=2, label="fitted curve γ")
+    ax.plot(bp[:, 0], bp[:, 1], "o", color="tab:red", label="segment base points")
+    ax.set_title(f"{name}: curve fit (log map at the goal)")
+    ax.set_aspect("equal")
+    ax.legend(loc="best", fontsize=8)
+    ax = axes[1]
+    for d in demos:
+        xy = _tangent_xy(d)
+        ax.plot(xy[:, 0], xy[:, 1], color="tab:blue", alpha=0.25, lw=1)
+    for r in Rr:
+        xy = _tangent_xy(r)
+        ax.plot(xy[:, 0], xy[:, 1], color="tab:orange", lw=1.5)
+    x0 = _tangent_xy(Xr)
+    ax.plot(x0[:, 0], x0[:, 1], "x", color="tab:orange", label="random starts")
+    ax.plot(0, 0, "*", color="k", ms=12, label="goal")
+    ax.set_title("DS rollouts (200 × 0.01 s)")
+    ax.set_aspect("equal")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(Path(out) / f"{name}_fit_rollouts.png", dpi=110)
+    plt.close(fig)
+
+
+def _vector_field_plot(out, name):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import cdsm_casadi as cd
+    M = cd.Sphere()
+    demos = cd.datasets.lasa_s2(name)
+    curve = cd.fit_curve(M, demos, 6, end="mean")
+    ds = cd.CurveDS(curve)
+    u = np.linspace(-1.3, 1.3, 27)
+    U, V = np.meshgrid(u, u)
+    tang = np.stack([U.ravel(), V.ravel(), 0 * U.ravel()], axis=1)
+    X = M.exp(GOAL, tang)
+    F = ds(X)
+    # push the field forward to the log-map chart at the goal (finite difference)
+    h = 1e-4
+    dxy = (_tangent_xy(M.exp(X, h * F)) - _tangent_xy(X)) / h
+    fig, ax = plt.subplots(figsize=(6.5, 6))
+    ax.quiver(U.ravel(), V.ravel(), dxy[:, 0], dxy[:, 1], np.linalg.norm(dxy, axis=1), cmap="viridis",
+              angles="xy", scale_units="xy", scale=12, width=0.003)
+    for d in demos:
+        xy = _tangent_xy(d)
+        ax.plot(xy[:, 0], xy[:, 1], color="tab:blue", alpha=0.3, lw=1)
+    g = _tangent_xy(curve(np.linspace(0, 1, 600)))
+    ax.plot(g[:, 0], g[:, 1], color="k", lw=2)
+    ax.set_aspect("equal")
+    ax.set_title(f"{name}: DS vector field on S² (log map at the goal)")
+    fig.tight_layout()
+    fig.savefig(Path(out) / f"{name}_vector_field.png", dpi=110)
+    plt.close(fig)
+
+
+def _fmt(vals):
+    vals = np.asarray(vals, dtype=float)
+    return f"{np.nanmean(vals):.4f} ± {np.nanstd(vals):.4f}"
+
+
+def run(args) -> int:
+    import casadi
+    import cdsm_casadi as cd
+    names = args.shapes or cd.datasets.lasa_s2_names()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    plots = None if args.no_plots else out
+    rng = np.random.default_rng(args.seed)
+    grid = sphere_grid(args.grid) if args.grid > 0 else None
+    print(f"cdsm bench lasa-s2: {len(names)} shapes, {args.segments} segments, k_NC=3, k_TC=1, k_g=8")
+    t0 = time.perf_counter()
+    rows = []
+    for i, name in enumerate(names):
+        _progress(i, len(names), name, t0)
+        rows.append(run_shape(name, args.segments, rng, grid, args.grid_steps, plots))
+    print(f"\r  done: {len(names)} shapes in {time.perf_counter() - t0:.1f} s" + " " * 20)
+    if plots is not None:
+        _vector_field_plot(out, names[0])
+
+    col = lambda k: [r[k] for r in rows]  # noqa: E731
+    summary = {
+        "traj_spatial": _fmt(col("traj_spatial")), "traj_time_aligned": _fmt(col("traj_time_aligned")),
+        "fit_time_aligned_residual": _fmt(col("fit_time_aligned_residual")),
+        "path_distance": _fmt(col("path_distance")), "success": float(np.mean(col("success"))),
+        "shapes_all_success": int(sum(r["success"] == 1.0 for r in rows)),
+        "traj_comp_time": _fmt(col("traj_comp_time")), "fit_time": _fmt(col("fit_time")),
+        "fit_time_median": float(np.median(col("fit_time"))),
+        "fit_build_time_once": float(max(col("fit_build_time"))),
+        "query_latency_us": _fmt(np.array(col("query_latency")) * 1e6),
+    }
+    lines = ["| method | trajectory distance | path distance | success | trajectory time [s] | fit time [s] |",
+             "|---|---|---|---|---|---|",
+             f"| cdsm-casadi (this run) | {summary['traj_spatial']} | {summary['path_distance']} | "
+             f"{summary['success']:.3f} | {summary['traj_comp_time']} | {summary['fit_time']} |"]
+    for k, v in PAPER.items():
+        lines.append(f"| {k} | {v['traj'][0]:.4f} ± {v['traj'][1]:.4f} | {v['path'][0]:.4f} ± {v['path'][1]:.4f} | "
+                     f"{v['success']:.2f} | {v['traj_time'][0]:.4f} ± {v['traj_time'][1]:.4f} | "
+                     f"{v['fit_time'][0]:.2f} ± {v['fit_time'][1]:.2f} |")
+    extra = [
+        f"- time-aligned trajectory distance: {summary['traj_time_aligned']} "
+        f"(the fit's own time-aligned residual over the same samples: {summary['fit_time_aligned_residual']})",
+        f"- query latency (one f(x) from Python): {summary['query_latency_us']} µs",
+        f"- median fit time {summary['fit_time_median']:.4f} s; one-time NLP build/compile "
+        f"{summary['fit_build_time_once']:.2f} s (not in the fit times)",
+        f"- shapes with success 1.0: {summary['shapes_all_success']}/{len(rows)}",
+    ]
+    if grid is not None:
+        summary.update({
+            "grid_conv_rate": _fmt(col("grid_conv_rate")),
+            "grid_conv_rate_off_cut": _fmt(col("grid_conv_rate_off_cut")),
+            "grid_conv_rate_near_cut": _fmt(col("grid_conv_rate_near_cut")),
+            "grid_near_cut_share": _fmt(np.array(col("grid_n_near_cut")) / grid.shape[0]),
+            "grid_time_to_converge_median": _fmt(col("grid_time_to_converge_median")),
+            "grid_time_to_converge_max": _fmt(col("grid_time_to_converge_max")),
+        })
+        extra += [
+            f"- whole sphere, {args.grid}×{args.grid} (θ, φ) starts, {args.grid_steps} steps of 0.01 s: "
+            f"converged (d ≤ {SUCCESS_RADIUS}) {summary['grid_conv_rate']}; off the cut locus "
+            f"{summary['grid_conv_rate_off_cut']}, within {CUT_BAND} rad of it {summary['grid_conv_rate_near_cut']} "
+            f"(share of starts near it {summary['grid_near_cut_share']})",
+            f"- time to converge: median {summary['grid_time_to_converge_median']} s, "
+            f"max {summary['grid_time_to_converge_max']} s",
+        ]
+    table = "\n".join(lines + [""] + extra)
+    print(table)
+    per_shape = ["| shape | fit [s] | its | residual | traj (spatial) | traj (time-aligned) | path | success | traj time [ms] | query [µs] |",
+                 "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        per_shape.append(f"| {r['shape']} | {r['fit_time']:.3f} | {r['ipopt_iterations']} | {r['fit_residual_mean']:.4f} | "
+                         f"{r['traj_spatial']:.4f} | {r['traj_time_aligned']:.4f} | {r['path_distance']:.4f} | "
+                         f"{r['success']:.2f} | {r['traj_comp_time'] * 1e3:.2f} | {r['query_latency'] * 1e6:.1f} |")
+    (out / "table.md").write_text("# LASA on S²\n\n" + table + "\n\n## Per shape\n\n" + "\n".join(per_shape) + "\n")
+    meta = {"platform": platform.platform(), "python": sys.version.split()[0], "cpus": __import__("os").cpu_count(),
+            "casadi": casadi.__version__, "command": " ".join(sys.argv), "segments": args.segments, "seed": args.seed}
+    (out / "results.json").write_text(json.dumps({"meta": meta, "summary": summary, "paper": PAPER,
+                                                   "per_shape": rows}, indent=2))
+    print(f"wrote {out / 'results.json'}, {out / 'table.md'}" + ("" if plots is None else " and PNGs"))
+    return 0
