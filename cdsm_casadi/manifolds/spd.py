@@ -11,14 +11,16 @@ factor ``P = L Lᵀ`` and the whitened matrix ``S = L⁻¹ Q L⁻ᵀ`` (same eig
 * ``transport(P, Q, V) = E V Eᵀ``, ``E = (Q P⁻¹)^{1/2} = L S^{1/2} L⁻¹``
 
 These are exact for the affine-invariant metric (no ``P^{1/2}`` needed: the formulas are
-invariant under ``L → L R`` for orthogonal R).  The numpy path uses LAPACK (Cholesky, ``eigh``);
-the CasADi path uses the smooth fixed-operation-count functions of :mod:`cdsm_casadi.linalg`
+invariant under ``L → L R`` for orthogonal R).  The numpy path uses LAPACK: Cholesky, ``eigh``
+of the whitened tangent for ``exp``, and for ``log``/``dist``/``transport`` the SVD of the
+Cholesky factor of S, ``chol(S) = U Σ Wᵀ`` (``S = U Σ² Uᵀ``; more accurate than ``eigh(S)``
+when κ(S) is large).  The CasADi path uses the smooth fixed-operation-count functions of :mod:`cdsm_casadi.linalg`
 (each map is one SX ``Function`` per n, inlined for SX, one call node for MX, evaluated for DM),
 so values, gradients and Hessians are finite and correct also at ``Q = P``, ``P = I``, ``V = 0``.
 
 Symbolic validity (see :mod:`cdsm_casadi.linalg`): ``log``/``dist``/``transport`` for
 κ(P⁻¹Q) ≤ 1e8 (e.g. κ(P), κ(Q) ≤ 1e4), ``exp`` for ``‖X − (tr X / n) I‖₂ ≤ 40`` with
-``X = L⁻¹VL⁻ᵀ`` (an eigenvalue spread of the whitened tangent of about 40 or more).
+``X = L⁻¹VL⁻ᵀ`` (true whenever the eigenvalue spread of X is ≤ 40).
 Inputs are symmetrised ``(A + Aᵀ)/2`` inside the symbolic maps, so derivatives with respect to a
 full ``n × n`` symbol are symmetric matrices.
 """
@@ -89,13 +91,18 @@ def _eig_apply(S, fn):
     return _sym((U * fn(w)[..., None, :]) @ np.swapaxes(U, -1, -2))
 
 
+def _index(flat, shape) -> tuple:
+    """Batch index (plain ints) of a flat position; () for a single point."""
+    return tuple(int(i) for i in np.unravel_index(flat, shape)) if shape else ()
+
+
 def _congruence(G, X):
     return _sym(G @ X @ np.swapaxes(G, -1, -2))
 
 
 @dataclass(frozen=True)
 class SPD(Manifold):
-    """Symmetric positive definite ``n × n`` matrices (``SPD()`` is SPD(2)), affine-invariant metric."""
+    """Symmetric positive definite ``n × n`` matrices, affine-invariant metric (default n = 2)."""
 
     n: int = 2
 
@@ -139,6 +146,27 @@ class SPD(Manifold):
         L = self._np_chol(P)
         return L, la.whiten(L, Q)
 
+    def _np_factor_svd(self, P, Q):
+        """``(L, U, σ)`` with ``P = L Lᵀ`` and ``S = L⁻¹QL⁻ᵀ = U diag(σ²) Uᵀ``.
+
+        σ are the singular values of the Cholesky factor of S: small eigenvalues of S come out
+        with relative accuracy ~ε·√κ(S) rather than ~ε·κ(S) for ``eigh(S)``.  Measured against a
+        long-double reference, log for κ(P) = κ(Q) = 1e4 (κ(S) ~ 1e7): ≤ 4e-11 (``eigh``: 2e-10;
+        the SVD of L⁻¹L_Q instead: 1e-10 when κ(Q) ≫ κ(S)).
+        """
+        L = self._np_chol(P)
+        try:
+            U, sig = la._np_chol_svd(la.whiten(L, Q))
+        except np.linalg.LinAlgError:
+            raise ValueError(f"{self.name}: second point is not positive definite "
+                             f"(Cholesky of L⁻¹QL⁻ᵀ failed); use check_point for details") from None
+        return L, U, sig
+
+    def _np_log_whitened(self, P, Q):
+        """``(L, log S)`` with S = L⁻¹QL⁻ᵀ."""
+        L, U, sig = self._np_factor_svd(P, Q)
+        return L, _sym((U * (2.0 * np.log(sig))[..., None, :]) @ np.swapaxes(U, -1, -2))
+
     def _ca_call(self, name, *args):
         n = self.n
         for a in args:
@@ -160,16 +188,16 @@ class SPD(Manifold):
         if ops.name != "numpy":
             return self._ca_call("log", x, y)
         x, y = self._np_args(x, y)
-        L, S = self._np_whitened(x, y)
-        return _congruence(L, _eig_apply(S, np.log))
+        L, logS = self._np_log_whitened(x, y)
+        return _congruence(L, logS)
 
     def sq_dist(self, x, y):
         ops, (x, y) = backend(x, y)
         if ops.name != "numpy":
             return self._ca_call("sq_dist", x, y)
         x, y = self._np_args(x, y)
-        _, S = self._np_whitened(x, y)
-        return np.sum(np.log(np.linalg.eigvalsh(S)) ** 2, axis=-1)
+        _, _, sig = self._np_factor_svd(x, y)
+        return np.sum((2.0 * np.log(sig)) ** 2, axis=-1)
 
     def dist(self, x, y):
         """‖logm(L⁻¹QL⁻ᵀ)‖_F. Its derivative is undefined at ``x == y``: optimise ``sq_dist``."""
@@ -184,8 +212,7 @@ class SPD(Manifold):
         if ops.name != "numpy":
             return self._ca_call("dist_residual", x, y)
         x, y = self._np_args(x, y)
-        _, S = self._np_whitened(x, y)
-        logS = _eig_apply(S, np.log)
+        _, logS = self._np_log_whitened(x, y)
         return logS.reshape(logS.shape[:-2] + (self.n * self.n,))
 
     def transport(self, x, y, v):
@@ -194,8 +221,8 @@ class SPD(Manifold):
         if ops.name != "numpy":
             return self._ca_call("transport", x, y, v)
         x, y, v = self._np_args(x, y, v)
-        L, S = self._np_whitened(x, y)
-        H = _eig_apply(S, np.sqrt)
+        L, U, sig = self._np_factor_svd(x, y)
+        H = _sym((U * sig[..., None, :]) @ np.swapaxes(U, -1, -2))      # S^{1/2}
         return _congruence(L, _congruence(H, la.whiten(L, v)))
 
     def inner(self, x, u, v):
@@ -257,12 +284,12 @@ class SPD(Manifold):
         scale = np.maximum(1.0, np.linalg.norm(x, axis=(-2, -1)))
         rel = asym / scale
         if np.any(rel > atol):
-            idx = np.unravel_index(np.argmax(rel), rel.shape) if rel.ndim else ()
+            idx = _index(np.argmax(rel), rel.shape)
             raise ValueError(f"{self.name}: point {tuple(idx)} is not symmetric "
                              f"(‖P − Pᵀ‖_F / max(1, ‖P‖_F) = {rel[idx]:.3g} > {atol:g})")
         lam_min = np.linalg.eigvalsh(_sym(x))[..., 0]
         if np.any(lam_min <= 0):
-            idx = np.unravel_index(np.argmin(lam_min), lam_min.shape) if lam_min.ndim else ()
+            idx = _index(np.argmin(lam_min), lam_min.shape)
             raise ValueError(f"{self.name}: point {tuple(idx)} is not positive definite "
                              f"(smallest eigenvalue {lam_min[idx]:.3g} ≤ 0)")
 
