@@ -71,8 +71,14 @@ class _Layout:
         M, K = self.manifold, self.n_ext_segments
         npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
         G = self.grid_phases_count
-        return {"curve": K * (npt + 2 * ntg), "knots": K + 1, "grid_s": G, "grid_x": G * npt,
-                "gains": 4}
+        return {"curve": K * (npt + 2 * ntg), "knots": K + 1, "grid_s": G,
+                "grid_feat": G * self.n_features, "gains": 4}
+
+    @property
+    def n_features(self):
+        M = self.manifold
+        x = np.eye(M.point_shape[0]) if len(M.point_shape) == 2 else _unit(M)
+        return int(np.asarray(M.proximity_features(x)).size)
 
     @property
     def size(self):
@@ -84,6 +90,13 @@ class _Layout:
             out[k] = P[off:off + n]
             off += n
         return out
+
+
+def _unit(M):
+    """A valid point of M for size queries."""
+    x = np.zeros(M.point_shape)
+    x.flat[0] = 1.0
+    return x
 
 
 def _eval_extended(M, K, params, knots, s):
@@ -126,14 +139,16 @@ def _ds_function(layout: _Layout) -> ca.Function:
     curve, knots = parts["curve"], parts["knots"]
     G = layout.grid_phases_count
     gs = parts["grid_s"]
-    gx = ca.reshape(parts["grid_x"], npt, G)
+    nf = layout.n_features
+    gf = ca.reshape(parts["grid_feat"], nf, G)
+    fx = M.proximity_features(X)
     k_tc, k_nc, k_g, inv_T = (parts["gains"][i] for i in range(4))
 
     # 1. grid: nearest sample, ties → largest phase (scan with <=)
-    best = M.proximity(X, _shape(gx[:, 0], M.point_shape))
+    best = M.proximity_from_features(fx, gf[:, 0])
     s0, lo, hi = gs[0], gs[0], gs[1]
     for k in range(1, G):
-        dk = M.proximity(X, _shape(gx[:, k], M.point_shape))
+        dk = M.proximity_from_features(fx, gf[:, k])
         take = dk <= best
         best = ca.if_else(take, dk, best)
         s0 = ca.if_else(take, gs[k], s0)
@@ -145,13 +160,23 @@ def _ds_function(layout: _Layout) -> ca.Function:
     gam, _ = _eval_extended(M, K, curve, knots, ssym)
     phi = 0.5 * M.sq_dist(X, gam)
     dphi, ddphi = ca.gradient(phi, ssym), ca.hessian(phi, ssym)[0]
-    newton = ca.Function("cdsm_newton", [ssym, xs, Ps], [dphi, ddphi])
+    newton = ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, dphi, ddphi])
     s = s0
+    s_best, phi_best = s0, None
     for _ in range(st.newton):
-        g, h = newton(s, xs, Ps)
-        # positive curvature floor: a step never leaves the bracket and never goes uphill
+        ph, g, h = newton(s, xs, Ps)
+        if phi_best is None:
+            phi_best = ph
+        else:   # keep the best iterate: a Newton step in a non-convex bracket may overshoot
+            better = ph < phi_best
+            s_best = ca.if_else(better, s, s_best)
+            phi_best = ca.if_else(better, ph, phi_best)
+        # positive curvature floor: the step goes downhill and is clamped to the bracket
         h_safe = ca.fmax(h, 1e-9 + 0 * h)
         s = ca.fmin(ca.fmax(s - g / h_safe, lo), hi)
+    if st.newton > 0:
+        ph = newton(s, xs, Ps)[0]
+        s = ca.if_else(ph <= phi_best, s, s_best)
 
     pi, vel = _eval_extended(M, K, curve, knots, s)
     s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
@@ -250,13 +275,16 @@ class CurveDS:
 
     def __init__(self, curve: BezierCurve, k_tc: float = 1.0, k_nc: float = 3.0, k_g: float = 8.0,
                  duration: float = 1.0, projection: ProjectionSettings = ProjectionSettings(),
-                 compile: bool = True):
+                 extension: float | None = None, compile: bool = True):
         for name, val in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"CurveDS: {name} must be positive and finite, got {val!r}")
         self.curve = curve
         self.manifold = curve.manifold
         self.k_tc, self.k_nc, self.k_g, self.duration = float(k_tc), float(k_nc), float(k_g), float(duration)
+        if extension is not None and not (np.isfinite(extension) and extension > 0):
+            raise ValueError(f"CurveDS: extension must be a positive phase length, got {extension!r}")
+        self._extension = extension
         self.layout = _Layout(self.manifold, curve.n_segments, projection)
         self._params = self.parameters()
         self._funcs = _compiled(self.layout, compile)
@@ -268,13 +296,18 @@ class CurveDS:
 
     # -- parameters ---------------------------------------------------------------------
     def extension(self):
-        """(p_ext, s_ext): start and phase length of the virtual geodesic before γ(0)."""
+        """(p_ext, s_ext): start and phase length of the virtual geodesic before γ(0).
+
+        Default length: one segment (1/J of the phase), and at most half the injectivity
+        radius. Points behind it project onto its first point; a longer extension would make
+        them ride it at the curve's initial phase rate before reaching the curve.
+        """
         M, c = self.manifold, self.curve
         p0, v0 = c(0.0), c.velocity(0.0)
         speed = float(M.norm(p0, v0))
-        s_ext = 1.0
+        s_ext = self._extension if self._extension is not None else 1.0 / c.n_segments
         if np.isfinite(M.injectivity_radius) and speed > 0:
-            s_ext = min(1.0, 0.5 * M.injectivity_radius / speed)
+            s_ext = min(s_ext, 0.5 * M.injectivity_radius / speed)
         return M.exp(p0, -s_ext * v0), s_ext
 
     def parameters(self) -> np.ndarray:
@@ -292,9 +325,10 @@ class CurveDS:
                              np.linspace(0.0, 1.0, st.grid * J + 1)])
         ext = BezierCurve(M, base, w2, w3)   # evaluated at its own uniform phase below
         gx = self._eval_ext_numeric(ext, knots, gs)
+        gfeat = np.asarray(M.proximity_features(gx)).reshape(gs.size, -1)
         vec = np.concatenate([
             _to_cols(base, M.point_shape).ravel(), _to_cols(w2, M.tangent_shape).ravel(),
-            _to_cols(w3, M.tangent_shape).ravel(), knots, gs, _to_cols(gx, M.point_shape).ravel(),
+            _to_cols(w3, M.tangent_shape).ravel(), knots, gs, gfeat.ravel(),
             [self.k_tc, self.k_nc, self.k_g, 1.0 / self.duration]])
         if vec.size != self.layout.size:
             raise RuntimeError("DS parameter layout mismatch")

@@ -112,7 +112,7 @@ def _bezier_design(J, s):
     return cp[j] + 2 * (1 - t) * t * cw2[j] + t * t * cw3[j]
 
 
-def initial_guess(manifold: Manifold, demos, phases, n_segments: int, x_end=None):
+def initial_guess(manifold: Manifold, demos, phases, n_segments: int, x_end=None, x_start=None):
     """Least-squares composite Bézier in the tangent space at the data's Karcher mean.
 
     Returns (p̄₀, frame₀ (d, *tangent_shape), z₀).
@@ -125,36 +125,76 @@ def initial_guess(manifold: Manifold, demos, phases, n_segments: int, x_end=None
     s = np.concatenate(phases)
     U = _coords(M, B, M.log(ref, allx))                     # (N, d)
     A = _bezier_design(J, s)                                 # (N, J + 2)
-    if x_end is not None:
-        a_end = _bezier_design(J, np.array([1.0]))
-        u_end = _coords(M, B, M.log(ref, x_end))[None, :]
-        n = A.shape[1]
-        K = np.block([[A.T @ A, a_end.T], [a_end, np.zeros((1, 1))]])
-        rhs = np.vstack([A.T @ U, u_end])
-        theta = np.linalg.lstsq(K, rhs, rcond=None)[0][:n]
+    rows, vals = [], []
+    for s_fix, x_fix in ((1.0, x_end), (0.0, x_start)):
+        if x_fix is not None:
+            rows.append(_bezier_design(J, np.array([s_fix])))
+            vals.append(_coords(M, B, M.log(ref, x_fix))[None, :])
+    if rows:   # equality-constrained least squares through the KKT system
+        C, c = np.vstack(rows), np.vstack(vals)
+        n, m = A.shape[1], C.shape[0]
+        K = np.block([[A.T @ A, C.T], [C, np.zeros((m, m))]])
+        theta = np.linalg.lstsq(K, np.vstack([A.T @ U, c]), rcond=None)[0][:n]
     else:
         theta = np.linalg.lstsq(A, U, rcond=None)[0]        # (J + 2, d)
     v0 = np.tensordot(theta[0], B, axes=(0, 0))
-    p0 = M.exp(ref, v0)
+    p0 = M.exp(ref, v0) if x_start is None else np.array(x_start, dtype=float)
     frame0 = B if M.constant_tangent_frame else np.stack([M.transport(ref, p0, b) for b in B])
     n_w3 = J - 1 if x_end is not None else J
-    z0 = np.concatenate([np.zeros(M.dim), theta[1], theta[2:2 + n_w3].ravel()])
+    z0 = np.concatenate([np.zeros(0 if x_start is not None else M.dim), theta[1],
+                         theta[2:2 + n_w3].ravel()])
     return p0, frame0, z0
+
+
+def trim_leading_rest(manifold: Manifold, demos, phases, fraction: float):
+    """Drop leading samples until each demo has covered ``fraction`` of its path length.
+
+    The last sample before that point is kept (the demo still starts where it rested), and
+    each demo's phases are re-normalised to [0, 1] over what is kept.
+    """
+    if not (0.0 <= fraction < 0.5):
+        raise ValueError(f"fit_curve: trim_rest must be in [0, 0.5), got {fraction!r}")
+    out_x, out_s = [], []
+    for d, s in zip(demos, phases):
+        cum = np.concatenate([[0.0], np.cumsum(manifold.dist(d[:-1], d[1:]))])
+        first = int(np.argmax(cum >= fraction * cum[-1])) if cum[-1] > 0 else 0
+        first = max(first - 1, 0)
+        if d.shape[0] - first < 3:
+            first = max(d.shape[0] - 3, 0)
+        s_kept = s[first:]
+        span = s_kept[-1] - s_kept[0]
+        out_x.append(d[first:])
+        out_s.append((s_kept - s_kept[0]) / span if span > 0 else s_kept)
+    return out_x, out_s
+
+
+def _fixed_point(M, spec, candidates, what, atol):
+    """None, a point, or "mean" (Karcher mean of the candidates) → point or None."""
+    if spec is None:
+        return None
+    if isinstance(spec, str):
+        if spec != "mean":
+            raise ValueError(f"fit_curve: {what} must be None, a point or 'mean', got {spec!r}")
+        return karcher_mean(M, np.stack(candidates))
+    try:
+        return M.check_point(spec, atol=atol)
+    except ValueError as exc:
+        raise ValueError(f"fit_curve: {what} point is not on {M.name}: {exc}") from None
 
 
 # -- the solver cache ------------------------------------------------------------------------
 _CACHE: dict = {}
 
 
-def _get_problem(manifold, J, counts, end_fixed, c1, hessian, compile_c, ipopt_options):
+def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compile_c, ipopt_options):
     from problems.curve_fit import build_curve_fit_nlp, make_solver
-    key = (manifold, J, tuple(counts), end_fixed, c1, hessian, compile_c,
+    key = (manifold, J, tuple(counts), end_fixed, start_fixed, c1, hessian, compile_c,
            tuple(sorted((ipopt_options or {}).items())))
     entry = _CACHE.get(key)
     if entry is not None:
         return entry, 0.0
     t0 = time.perf_counter()
-    nlp = build_curve_fit_nlp(manifold, J, counts, end_fixed=end_fixed, c1=c1)
+    nlp = build_curve_fit_nlp(manifold, J, counts, end_fixed=end_fixed, c1=c1, start_fixed=start_fixed)
     compiled = None
     if compile_c and hessian == "gauss-newton":
         from ._build import compile_cached
@@ -176,7 +216,7 @@ def _get_problem(manifold, J, counts, end_fixed, c1, hessian, compile_c, ipopt_o
 
 
 def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int = 6, phases=None,
-              end=None, c1: str = "dexp", hessian: str = "gauss-newton", compile: bool = True,
+              end=None, start=None, trim_rest: float = 0.0, c1: str = "dexp", hessian: str = "gauss-newton", compile: bool = True,
               ipopt_options: dict | None = None, atol: float = 1e-6) -> BezierCurve:
     """Fit a composite quadratic Bézier curve with J = ``n_segments`` segments to demos.
 
@@ -187,6 +227,13 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
     phases : optional list of K arrays (I_k,) in [0, 1]; default: uniform per demo
     end : None (free end), a point, or ``"mean"`` (Karcher mean of the demos' last samples):
         the curve then satisfies γ(1) = end exactly
+    start : the same for γ(0) (``"mean"``: Karcher mean of the demos' first samples). Fixing
+        the start keeps a demo that begins at rest from folding the first segment into a hook
+    trim_rest : drop each demo's leading samples until it has covered this fraction of its
+        path length (e.g. 0.01). Demos that start at rest pile many samples on one spot; a
+        time-parameterised quadratic segment then bends into a tiny hook there, and points on
+        its convex side project onto the hook for a long time (the DS stalls). Phases are
+        re-normalised over the kept samples. Default 0 (the paper: all samples).
     c1 : ``"dexp"`` (exact C¹, default) or ``"transport"`` (the paper's form)
     hessian : ``"gauss-newton"`` (fast) or ``"exact"`` (reference)
     compile : compile the NLP functions to C (cached on disk) for speed
@@ -207,16 +254,10 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
     if J < 1:
         raise ValueError(f"fit_curve: n_segments must be ≥ 1, got {n_segments}")
     X, S = validate_demos(M, demos, phases, atol=atol)
-    x_end = None
-    if isinstance(end, str):
-        if end != "mean":
-            raise ValueError(f"fit_curve: end must be None, a point or 'mean', got {end!r}")
-        x_end = karcher_mean(M, np.stack([d[-1] for d in X]))
-    elif end is not None:
-        try:
-            x_end = M.check_point(end, atol=atol)
-        except ValueError as exc:
-            raise ValueError(f"fit_curve: end point is not on {M.name}: {exc}") from None
+    if trim_rest:
+        X, S = trim_leading_rest(M, X, S, trim_rest)
+    x_end = _fixed_point(M, end, [d[-1] for d in X], "end", atol)
+    x_start = _fixed_point(M, start, [d[0] for d in X], "start", atol)
     s_all = np.concatenate(S)
     x_all = np.concatenate(X, axis=0)
     seg = np.minimum(np.floor(s_all * J).astype(int), J - 1)
@@ -230,9 +271,9 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
         x_loc.append(x_all[sel])
         start += counts[j]
 
-    (nlp, solver), t_build = _get_problem(M, J, counts, x_end is not None, c1, hessian, compile,
-                                          ipopt_options)
-    p0, frame0, z0 = initial_guess(M, X, S, J, x_end)
+    (nlp, solver), t_build = _get_problem(M, J, counts, x_end is not None, x_start is not None, c1,
+                                          hessian, compile, ipopt_options)
+    p0, frame0, z0 = initial_guess(M, X, S, J, x_end, x_start)
     P = nlp.pack(p0, frame0, x_end, t_loc, x_loc)
     t0 = time.perf_counter()
     sol = solver(x0=z0, p=P)

@@ -4,7 +4,7 @@
 
 Decision variables ``z`` live in tangent spaces around a nominal curve (the initial guess):
 
-* δ ∈ ℝᵈ        first base point p₀ = exp_{p̄₀}(B₀ δ)
+* δ ∈ ℝᵈ        first base point p₀ = exp_{p̄₀}(B₀ δ)   (absent when the start is fixed: p₀ = p̄₀)
 * c₂ ∈ ℝᵈ       w₂,₀ = B₀ c₂
 * c₃ⱼ ∈ ℝᵈ      w₃ⱼ = Bⱼ c₃ⱼ  (j = 0..J−1, or J−2 when the end point is fixed)
 
@@ -54,6 +54,7 @@ class CurveFitNLP:
     hess_gn: ca.Function           # (z, p) -> (f, ∇f, H_GN)
     chain: ca.Function             # (z, p) -> curve parameter vector
     layout: dict = field(default_factory=dict)
+    start_fixed: bool = False
 
     # -- parameters ----------------------------------------------------------------------
     def pack(self, p0: np.ndarray, frame0: np.ndarray, x_end, t_local: list, x_data: list) -> np.ndarray:
@@ -111,7 +112,7 @@ def _sample_terms(M: Manifold) -> tuple[ca.Function, ca.Function]:
 
 
 def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: bool = False,
-                        c1: str = "dexp") -> CurveFitNLP:
+                        c1: str = "dexp", start_fixed: bool = False) -> CurveFitNLP:
     """Build the fitting NLP for J = ``n_segments`` with ``counts[j]`` samples in segment j."""
     M, J = manifold, int(n_segments)
     counts = tuple(int(c) for c in counts)
@@ -119,14 +120,14 @@ def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: 
         raise ValueError(f"counts has {len(counts)} entries for {J} segments")
     npt, ntg, d = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape)), M.dim
     n_free_w3 = J - 1 if end_fixed else J
-    n_z = d * (2 + n_free_w3)
+    n_z = d * (1 + (0 if start_fixed else 1) + n_free_w3)
 
     # -- the chain: z, nominal → curve parameters θ (and ∂θ/∂z for the derivatives) ------
     n_nom = npt + ntg * d + (npt if end_fixed else 0)
     z = ca.MX.sym("z", n_z)
     nom = ca.MX.sym("nominal", n_nom)
-    chain_theta = ca.Function("cf_chain", [z, nom], list(_chain(M, J, n_free_w3, c1, z, nom, False)))
-    chain_jac = ca.Function("cf_chain_jac", [z, nom], list(_chain(M, J, n_free_w3, c1, z, nom, True)))
+    chain_theta = ca.Function("cf_chain", [z, nom], list(_chain(M, J, n_free_w3, c1, z, nom, False, start_fixed)))
+    chain_jac = ca.Function("cf_chain_jac", [z, nom], list(_chain(M, J, n_free_w3, c1, z, nom, True, start_fixed)))
 
     # -- MX problem: per-segment reductions over samples ---------------------------------
     f1, f3 = _sample_terms(M)
@@ -160,10 +161,10 @@ def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: 
     hess = ca.Function("cf_hess", [z, p], [f_val, f_grad, ca.triu(f_hess)])
     chain = ca.Function("cf_theta", [z, p], [theta_f])
     return CurveFitNLP(M, J, counts, end_fixed, c1, n_z, n_p, z, p, f_val, fval, grad, hess, chain,
-                       layout={"n_nominal": n_nom})
+                       layout={"n_nominal": n_nom}, start_fixed=start_fixed)
 
 
-def _chain(M, J, n_free_w3, c1, z, nom, with_jac):
+def _chain(M, J, n_free_w3, c1, z, nom, with_jac, start_fixed=False):
     """θ = (p_j, w₂ⱼ, w₃ⱼ)_j from z and the nominal (p̄₀, B̄₀[, x*]); with ∂θ/∂z if asked.
 
     One SX function (plus its local Jacobian) per kind of step, called J times from an MX
@@ -177,10 +178,13 @@ def _chain(M, J, n_free_w3, c1, z, nom, with_jac):
     p0n, B0, xe = nom[:npt], nom[npt:npt + ntg * d], nom[npt + ntg * d:]
     eye = ca.MX.eye(n_z)
     Dz = lambda a, b: eye[a:b, :]  # noqa: E731  (∂ z[a:b] / ∂z)
-    outs = first.call([p0n, B0, z[:d], z[d:2 * d]])
+    o = 0 if start_fixed else d           # z = [δ (free start only), c₂, c₃,₀, ...]
+    delta = ca.MX(d, 1) if start_fixed else z[:d]
+    outs = first.call([p0n, B0, delta, z[o:o + d]])
     p_j, w2_j, B_j = outs[:3]
     if with_jac:
-        D_out = ca.mtimes(outs[3], ca.vertcat(ca.MX(npt + ntg * d, n_z), Dz(0, 2 * d)))
+        D_delta = ca.MX(d, n_z) if start_fixed else Dz(0, d)
+        D_out = ca.mtimes(outs[3], ca.vertcat(ca.MX(npt + ntg * d, n_z), D_delta, Dz(o, o + d)))
         Dp, Dw2, DB = D_out[:npt, :], D_out[npt:npt + ntg, :], D_out[npt + ntg:, :]
     ps, w2s, w3s, Dps, Dw2s, Dw3s = [], [], [], [], [], []
     for j in range(J):
@@ -190,7 +194,7 @@ def _chain(M, J, n_free_w3, c1, z, nom, with_jac):
             Dps.append(Dp)
             Dw2s.append(Dw2)
         if j < n_free_w3:
-            a = 2 * d + j * d
+            a = o + d + j * d
             outs = step.call([p_j, w2_j, B_j, z[a:a + d]])
             w3_j, p_j, w2_j, B_j = outs[:4]
             if with_jac:

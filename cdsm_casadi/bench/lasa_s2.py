@@ -1,6 +1,7 @@
 """the paper's Table I on LASA S²: fit, DS accuracy, success, timings (the main job)
 
-For each of the 26 unimodal LASA shapes on S²: fit 6 segments (end at the demos' mean goal),
+For each of the 26 unimodal LASA shapes on S²: fit 6 segments (end at the demos' mean goal,
+leading rest samples trimmed until 1 % of each path is covered, see ``fit_curve(trim_rest=)``),
 build the DS (k_NC = 3, k_TC = 1, k_g = 8) and measure as the paper's section 6-A:
 
 * trajectory distance, from each demo's first point, 100 steps of dt = 1/(I−1):
@@ -40,6 +41,8 @@ PAPER = {  # Table I of the paper (mean ± std over shapes)
 }
 GOAL = np.array([0.0, 0.0, 1.0])
 SUCCESS_RADIUS = 0.2
+# LASA demos start at rest: trim until 1 % of each path is covered (fit_curve's trim_rest)
+TRIM_REST = 0.01
 CUT_BAND = 0.05
 
 
@@ -104,7 +107,7 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2(name)
     t0 = time.perf_counter()
-    curve = cd.fit_curve(M, demos, n_segments=J, end="mean")
+    curve = cd.fit_curve(M, demos, n_segments=J, end="mean", trim_rest=TRIM_REST)
     ds = cd.CurveDS(curve, k_tc=1.0, k_nc=3.0, k_g=8.0)
     t_fit = time.perf_counter() - t0
     build = curve.info["time_build"]
@@ -214,7 +217,7 @@ def _vector_field_plot(out, name):
     import cdsm_casadi as cd
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2(name)
-    curve = cd.fit_curve(M, demos, 6, end="mean")
+    curve = cd.fit_curve(M, demos, 6, end="mean", trim_rest=TRIM_REST)
     ds = cd.CurveDS(curve)
     u = np.linspace(-1.3, 1.3, 27)
     U, V = np.meshgrid(u, u)

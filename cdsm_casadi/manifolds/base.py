@@ -96,6 +96,30 @@ class Manifold:
         """
         return self.sq_dist(x, y)
 
+    def proximity_features(self, x):
+        """Features of a point for the nearest-sample search: a flat vector (numpy ``(..., m)``,
+        CasADi ``(m, 1)``). Curve samples' features are precomputed once; a query computes its
+        own once, then :meth:`proximity_from_features` compares it with every sample."""
+        ops, (x,) = backend(x)
+        if ops.name == "casadi":
+            import casadi as ca
+            return ca.vec(x)
+        k = len(self.point_shape)
+        return x.reshape(x.shape[:x.ndim - k] + (-1,)) if k == 1 else \
+            np.swapaxes(x, -1, -2).reshape(x.shape[:x.ndim - k] + (-1,))
+
+    def proximity_from_features(self, fx, fy):
+        """Default: :meth:`proximity` of the points the features are."""
+        ops, (fx, fy) = backend(fx, fy)
+        if len(self.point_shape) == 2 and ops.name == "casadi":
+            import casadi as ca
+            fx, fy = ca.reshape(fx, *self.point_shape), ca.reshape(fy, *self.point_shape)
+        elif len(self.point_shape) == 2:
+            sh = self.point_shape
+            fx = np.swapaxes(fx.reshape(fx.shape[:-1] + sh[::-1]), -1, -2)
+            fy = np.swapaxes(fy.reshape(fy.shape[:-1] + sh[::-1]), -1, -2)
+        return self.proximity(fx, fy)
+
     def dist_residual(self, x, y):
         """A flat vector r (numpy ``(..., m)``, CasADi ``(m, 1)``) with ‖r‖² = sq_dist(x, y).
 
