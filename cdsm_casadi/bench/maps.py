@@ -13,8 +13,9 @@ each map this measures, on B random points:
 
 For SPD(6) log it also times the same map with scipy (Cholesky, triangular solves,
 ``scipy.linalg.logm``) and bare ``logm`` of the whitened matrices, in a Python loop, and prints
-the ratios to the generated C. Times are best of ``--repeat`` runs (``time.perf_counter``).
-All numbers go to ``--out`` (JSON).
+the ratios to the generated C. Times are best of ``--repeat`` runs (``time.perf_counter``; the
+scipy loops: best 50-point chunk). All numbers go to ``--out`` (JSON). Small-matrix LAPACK
+timings are steadier with ``OPENBLAS_NUM_THREADS=1`` (recorded in the JSON).
 
 Run: ``cdsm bench maps [--batch 10000] [--repeat 5] [--out results/bench_maps.json]``.
 """
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import re
 import tempfile
@@ -88,6 +90,21 @@ def _best(fn, repeat: int) -> float:
         t0 = time.perf_counter()
         fn()
         best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _best_chunked(fn, k: int, repeat: int, chunk: int = 50) -> float:
+    """Per-item time of a slow Python loop ``fn(lo, hi)``: best chunk over all repeats.
+
+    Short chunks make the minimum robust to other load on the machine.
+    """
+    best = np.inf
+    for _ in range(repeat):
+        for lo in range(0, k, chunk):
+            hi = min(k, lo + chunk)
+            t0 = time.perf_counter()
+            fn(lo, hi)
+            best = min(best, (time.perf_counter() - t0) / (hi - lo))
     return best
 
 
@@ -170,23 +187,23 @@ def _bench_scipy_logm(m, data, args, c_log: dict) -> dict:
         z = sl.solve_triangular(L, y, lower=True)
         Ss.append(sl.solve_triangular(L, z.T, lower=True))
 
-    def full_map():
+    def full_map(lo=0, hi=k):
         out = []
-        for x, y in zip(X, Y):
+        for x, y in zip(X[lo:hi], Y[lo:hi]):
             L = np.linalg.cholesky(x)
             z = sl.solve_triangular(L, y, lower=True)
             s = sl.solve_triangular(L, z.T, lower=True)
             out.append(L @ np.real(sl.logm(s)) @ L.T)
         return out
 
-    def bare():
-        for s in Ss:
+    def bare(lo=0, hi=k):
+        for s in Ss[lo:hi]:
             sl.logm(s)
 
     ref = np.stack(full_map())
     err = float(np.max(np.abs(ref - np.asarray(m.log(X, Y)))))
-    t_full = _best(full_map, args.repeat) / k
-    t_bare = _best(bare, args.repeat) / k
+    t_full = _best_chunked(full_map, k, args.repeat)
+    t_bare = _best_chunked(bare, k, args.repeat)
     return {"points": k, "scipy_log_map_s_per_point": t_full, "scipy_logm_s_per_point": t_bare,
             "ratio_scipy_map_over_c": t_full / c_log["c_s_per_point"],
             "ratio_scipy_logm_over_c": t_bare / c_log["c_s_per_point"],
@@ -222,12 +239,17 @@ def print_table(name: str, r: dict, b: int) -> None:
 
 def run(args) -> int:
     ms = bench_manifolds()
+    if os.environ.get("OPENBLAS_NUM_THREADS") is None:
+        print("note: OPENBLAS_NUM_THREADS is unset; small-matrix LAPACK timings (numpy SPD path, "
+              "scipy logm) are steadier with OPENBLAS_NUM_THREADS=1")
     if args.only:
         ms = [m for m in ms if re.search(args.only, m.name)]
     out = {"bench": "maps", "batch": args.batch, "repeat": args.repeat,
            "vm_calls": args.vm_calls, "casadi": ca.__version__, "numpy": np.__version__,
            "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                       "python": platform.python_version()},
+                       "python": platform.python_version(), "cpus": os.cpu_count(),
+                       "load_avg_1min": os.getloadavg()[0]},
+           "env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")},
            "c_flags": ["-O3", "-shared", "-fPIC"], "manifolds": {}}
     with tempfile.TemporaryDirectory(prefix="cdsm_bench_maps_") as tmp:
         root = Path(args.build_dir) if args.build_dir else Path(tmp)
