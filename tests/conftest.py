@@ -337,3 +337,51 @@ def assert_close(got, want, tol, what="", rel=True):
         i = np.unravel_index(np.argmax(err - bound), err.shape)
         raise AssertionError(f"{what}: max error {err.max():.3g} > tol {tol:g} "
                              f"(at {i}: got {got[i]!r}, want {want[i]!r})")
+
+
+# -- curves and fitting (tests/test_curve.py, tests/test_fitting.py) -------------------------
+# the manifolds the curve tests run over
+CURVE_MANIFOLDS = (Euclidean(2), Sphere(), SO3(), SE3(length_scale=0.1),
+                   cdsm_casadi.manifolds.SPD(2), cdsm_casadi.manifolds.SPD(3))
+CURVE_TOL = {
+    "joint": 1e-9,         # C⁰ distance and C¹ velocity jump at joints (relative to ‖dγ/ds‖)
+    "fd_trunc": 1e-10,     # self-check of the joint FD stencil: |D(h) − D(h/2)| / ‖dγ/ds‖
+    "kink": 1e-6,          # c1="transport" must leave a jump at least this big (curved spaces)
+    "fd_central": 1e-9,    # velocity vs 4th-order central FD inside segments (relative)
+}
+FIT_TOL = {
+    "end": 1e-10,          # γ(1) vs a requested end point
+    "exact_fit": 1e-6,     # noise-free composite-Bézier data: residual and distance to the truth
+    "hessian_rel": 1e-6,   # Gauss–Newton vs exact-Hessian optimum (relative objective)
+    "compiled": 1e-10,     # compiled vs CasADi-VM NLP: curve parameters
+    "sign": 1e-9,          # quaternion sign flips: curve points (up to sign), relative objective
+}
+
+
+def random_bezier_curve(m, n_segments, rng, size=0.3, c1="dexp"):
+    """A random continuous composite Bézier curve on ``m`` (``cdsm_casadi.curve.BezierCurve``).
+
+    ‖w₂,₀‖ = size, ‖w₃ⱼ‖ = 2·size (the manifold's metric).  Manifolds with a constant tangent
+    frame go through ``chain_segments``; embedded ones (spheres), whose w₃ⱼ must be tangent at
+    the not yet known p_j, are chained step by step with ``next_segment`` and ``to_tangent``.
+    """
+    from cdsm_casadi.curve import BezierCurve, chain_segments, next_segment
+
+    def tangent(p, norm):
+        v = m.to_tangent(p, m.random_tangent(p, rng))
+        return v * (norm / float(np.asarray(m.norm(p, v))))
+
+    p0 = m.random_point(rng)
+    w2_0 = tangent(p0, size)
+    if m.constant_tangent_frame:
+        w3s = [tangent(p0, 2 * size) for _ in range(n_segments)]  # any array is tangent
+        ps, w2s = chain_segments(m, p0, w2_0, w3s, c1=c1)
+    else:
+        ps, w2s, w3s = [p0], [w2_0], []
+        for j in range(n_segments):
+            w3s.append(tangent(ps[j], 2 * size))
+            if j + 1 < n_segments:
+                pn, w2n = next_segment(m, ps[j], w2s[j], w3s[j], c1=c1)
+                ps.append(pn)
+                w2s.append(w2n)
+    return BezierCurve(m, np.stack(ps), np.stack(w2s), np.stack(w3s))
