@@ -335,12 +335,13 @@ def _kernel(name: str, n: int, m: int = 0) -> ca.Function:
             U = [[A[i, j] if j >= i else None for j in range(n)] for i in range(n)]
             dinv = [1.0 / A[i, i] for i in range(n)]
             out = _sx_solve_upper(U, dinv, B)
-        return ca.Function(name, [A, B], [out], ["A", "B"], ["X"])
+        return ca.Function(f"{name}_{n}x{m}", [A, B], [out], ["A", "B"], ["X"])
     if name == "whiten":
         B = ca.SX.sym("B", n, n)
         L = [[A[i, j] if j <= i else None for j in range(n)] for i in range(n)]
         dinv = [1.0 / A[i, i] for i in range(n)]
-        return ca.Function(name, [A, B], [_sx_whiten(L, dinv, _sx_sym(B))], ["L", "B"], ["S"])
+        return ca.Function(f"{name}_{n}", [A, B], [_sx_whiten(L, dinv, _sx_sym(B))],
+                           ["L", "B"], ["S"])
     As = _sx_sym(A)
     if name == "cholesky":
         L, _, _ = _sx_chol(A)
@@ -358,7 +359,7 @@ def _kernel(name: str, n: int, m: int = 0) -> ca.Function:
         out = _sx_sqrtm_spd(As)
     else:  # pragma: no cover - internal
         raise KeyError(name)
-    return ca.Function(name, [A], [out], ["A"], ["out"])
+    return ca.Function(f"{name}_{n}", [A], [out], ["A"], ["out"])
 
 
 def _call(name, A, *more, m=0):

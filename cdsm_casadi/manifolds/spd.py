@@ -54,15 +54,15 @@ def _map(name: str, n: int) -> ca.Function:
     L, dinv = _sx_prep(Ps)
     if name == "exp":
         out = la._sx_unwhiten(L, la._sx_expm_sym(la._sx_whiten(L, dinv, As)))
-        return ca.Function("spd_exp", [P, A], [out], ["P", "V"], ["Q"])
+        return ca.Function(f"spd{n}_exp", [P, A], [out], ["P", "V"], ["Q"])
     if name == "inner":
         out = ca.dot(la._sx_whiten(L, dinv, As), la._sx_whiten(L, dinv, Bs))
-        return ca.Function("spd_inner", [P, A, B], [out], ["P", "U", "V"], ["ip"])
+        return ca.Function(f"spd{n}_inner", [P, A, B], [out], ["P", "U", "V"], ["ip"])
     if name == "transport":
         H = la._sx_sqrtm_spd(la._sx_whiten(L, dinv, As))
         Vt = la._sx_whiten(L, dinv, Bs)
         out = la._sx_unwhiten(L, la._sym_congruence(H, Vt))
-        return ca.Function("spd_transport", [P, A, B], [out], ["P", "Q", "V"], ["W"])
+        return ca.Function(f"spd{n}_transport", [P, A, B], [out], ["P", "Q", "V"], ["W"])
     logS = la._sx_logm_spd(la._sx_whiten(L, dinv, As))
     if name == "log":
         out = la._sx_unwhiten(L, logS)
@@ -78,7 +78,7 @@ def _map(name: str, n: int) -> ca.Function:
         names = ["r"]
     else:  # pragma: no cover - internal
         raise KeyError(name)
-    return ca.Function(f"spd_{name}", [P, A], [out], ["P", "Q"], names)
+    return ca.Function(f"spd{n}_{name}", [P, A], [out], ["P", "Q"], names)
 
 
 # -- numpy helpers (batched) ---------------------------------------------------------------------
