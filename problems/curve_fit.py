@@ -94,21 +94,31 @@ def _frame_flat(frame, M):
     return _cols(frame, M.tangent_shape).T
 
 
-def _sample_terms(M: Manifold) -> tuple[ca.Function, ca.Function]:
-    """Per-sample (r·r) and (r·r, 2 Jᵀr, 2 JᵀJ) in the local parameters θ = (p, w₂, w₃)."""
+def _sample_terms(M: Manifold) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """Per-sample (r·r), (r·r, 2 Jᵀr) and (r·r, 2 Jᵀr, 2 JᵀJ) in θ = (p, w₂, w₃).
+
+    r depends on w₂ and w₃ only through u = a w₂ + b w₃ (a = 2(1 − t)t, b = t²), so AD runs
+    over (p, u) and J_θ = [J_p, a J_u, b J_u]: a third fewer directions than over θ.
+    """
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
     th = ca.SX.sym("theta", npt + 2 * ntg)
     t = ca.SX.sym("t")
     x = ca.SX.sym("x", npt)
-    p, w2, w3 = th[:npt], th[npt:npt + ntg], th[npt + ntg:]
-    u = 2 * (1 - t) * t * w2 + t * t * w3
+    p, u = ca.SX.sym("p", npt), ca.SX.sym("u", ntg)
     y = M.exp(_shape(p, M.point_shape), _shape(u, M.tangent_shape))
-    r = ca.vec(M.dist_residual(_shape(x, M.point_shape), y))
+    r_pu = ca.vec(M.dist_residual(_shape(x, M.point_shape), y))
+    residual = ca.Function("cf_residual", [p, u, x], [r_pu])
+    local = ca.Function("cf_local", [p, u, x], [r_pu, ca.jacobian(r_pu, ca.vertcat(p, u))])
+    a, b = 2 * (1 - t) * t, t * t
+    u_t = a * th[npt:npt + ntg] + b * th[npt + ntg:]
+    r, Jpu = local(th[:npt], u_t, x)
+    Jr = ca.horzcat(Jpu[:, :npt], a * Jpu[:, npt:], b * Jpu[:, npt:])
     rr = ca.dot(r, r)
-    Jr = ca.jacobian(r, th)
-    f1 = ca.Function("cf_rr", [th, t, x], [rr])
-    f3 = ca.Function("cf_rr_g_h", [th, t, x], [rr, 2 * ca.mtimes(Jr.T, r), 2 * ca.mtimes(Jr.T, Jr)])
-    return f1, f3
+    g = 2 * ca.mtimes(Jr.T, r)
+    f1 = ca.Function("cf_rr", [th, t, x], [ca.sumsqr(residual(th[:npt], u_t, x))])
+    f2 = ca.Function("cf_rr_g", [th, t, x], [rr, g])
+    f3 = ca.Function("cf_rr_g_h", [th, t, x], [rr, g, 2 * ca.mtimes(Jr.T, Jr)])
+    return f1, f2, f3
 
 
 def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: bool = False,
@@ -130,13 +140,13 @@ def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: 
     chain_jac = ca.Function("cf_chain_jac", [z, nom], list(_chain(M, J, n_free_w3, c1, z, nom, True, start_fixed)))
 
     # -- MX problem: per-segment reductions over samples ---------------------------------
-    f1, f3 = _sample_terms(M)
+    f1, f2, f3 = _sample_terms(M)
     z = ca.MX.sym("z", n_z)
     n_p = n_nom + sum(c * (1 + npt) for c in counts)
     p = ca.MX.sym("p", n_p)
     theta_f = chain_theta(z, p[:n_nom])          # objective only: no chain Jacobian
     theta_mx, G = chain_jac(z, p[:n_nom])
-    f_val, f_grad, f_hess = 0, 0, 0
+    f_val, f_grad, f_hess, f_grad_only = 0, 0, 0, 0
     off = n_nom
     idx_p = lambda j: list(range(j * npt, (j + 1) * npt))  # noqa: E731
     idx_w2 = lambda j: list(range(J * npt + j * ntg, J * npt + (j + 1) * ntg))  # noqa: E731
@@ -151,13 +161,16 @@ def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: 
         idx = idx_p(j) + idx_w2(j) + idx_w3(j)
         th_j, G_j = theta_mx[idx], G[idx, :]
         m1 = f1.map(f"cf_rr_map{j}", "serial", n, [0], [0])
+        m2 = f2.map(f"cf_rg_map{j}", "serial", n, [0], [0, 1])
         m3 = f3.map(f"cf_rgh_map{j}", "serial", n, [0], [0, 1, 2])
         f_val = f_val + m1(theta_f[idx], t, X)
+        _, g_only = m2(th_j, t, X)
+        f_grad_only = f_grad_only + ca.mtimes(G_j.T, g_only)
         rr, g, H = m3(th_j, t, X)
         f_grad = f_grad + ca.mtimes(G_j.T, g)
         f_hess = f_hess + ca.mtimes(G_j.T, ca.mtimes(H, G_j))
     fval = ca.Function("cf_f", [z, p], [f_val])
-    grad = ca.Function("cf_grad", [z, p], [f_val, f_grad])
+    grad = ca.Function("cf_grad", [z, p], [f_val, f_grad_only])
     hess = ca.Function("cf_hess", [z, p], [f_val, f_grad, ca.triu(f_hess)])
     chain = ca.Function("cf_theta", [z, p], [theta_f])
     return CurveFitNLP(M, J, counts, end_fixed, c1, n_z, n_p, z, p, f_val, fval, grad, hess, chain,

@@ -76,24 +76,14 @@ def test_dist_symmetric(ev, kind):
                  f"{ev} sq_dist symmetry")
 
 
-# Sphere.transport uses v − (y·v)/(1 + x·y) (x + y): near the antipode 1 + x·y (≈ 5e-7 here)
-# cancels, and a rounding-level normal component of v is amplified by ≈ 2/(π − θ). Measured at
-# π − θ = 1e-3: isometry error 5.8e-9 (S²) / 3.3e-10 (S³), P(log_x y) + log_y x 9.2e-10 / 1.4e-9;
-# with den = ½‖x + y‖² and v projected onto T_x first, all ≤ 1.5e-12.
-SPHERE_TRANSPORT_NEAR_CUT = pytest.mark.xfail(strict=True, reason=(
-    "Sphere.transport near the antipode: 1 + x·y cancels, errors ~1e-9 at π − θ = 1e-3 "
-    "(≤ 1.5e-12 with den = ½‖x+y‖² and v projected onto T_x)"))
-
-
-def _xfail_sphere_transport_near_cut(request, m, kind):
-    if isinstance(m, Sphere) and kind == "cut":
-        request.applymarker(SPHERE_TRANSPORT_NEAR_CUT)
+# Regression: Sphere.transport once used 1 + x·y, which cancels near the antipode (isometry
+# error 5.8e-9 at π − θ = 1e-3); it now uses ½‖x + y‖² and projects v onto T_x first, so the
+# near-cut samples below meet the same 1e-10 tolerance as the other manifolds.
 
 
 @kinds
-def test_transport_isometry_into_tangent_space(ev, kind, request):
+def test_transport_isometry_into_tangent_space(ev, kind):
     m = ev.m
-    _xfail_sphere_transport_near_cut(request, m, kind)
     s = sample(m, kind)
     tv = ev.transport(s.x, s.y, s.v)
     tw = ev.transport(s.x, s.y, s.w)
@@ -108,8 +98,7 @@ def test_transport_isometry_into_tangent_space(ev, kind, request):
 
 
 @kinds
-def test_transport_of_log(ev, kind, request):
-    _xfail_sphere_transport_near_cut(request, ev.m, kind)
+def test_transport_of_log(ev, kind):
     s = sample(ev.m, kind)
     got = ev.transport(s.x, s.y, ev.log(s.x, s.y))
     assert_close(got, -ev.log(s.y, s.x), tol_for(kind), f"{ev} P(log_x y) = −log_y x")

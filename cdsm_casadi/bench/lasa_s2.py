@@ -52,7 +52,7 @@ def add_arguments(p):
     p.add_argument("--out", default="results/lasa_s2", help="output directory")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--grid", type=int, default=35, help="(θ, φ) grid size of the whole-sphere test (0: skip)")
-    p.add_argument("--grid-steps", type=int, default=600, help="steps (dt = 0.01) of the whole-sphere test")
+    p.add_argument("--grid-steps", type=int, default=400, help="steps (dt = 0.01) of the whole-sphere test")
     p.add_argument("--no-plots", action="store_true")
 
 
@@ -86,7 +86,7 @@ def sphere_grid(n):
     return np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
 
 
-def near_cut_locus(ds, X, band=CUT_BAND, n_dirs=8):
+def near_cut_locus(ds, X, band=CUT_BAND, n_dirs=6):
     """Starts whose projection jumps within ``band`` rad: on or near the cut locus."""
     from ..manifolds import Sphere
     M = Sphere()

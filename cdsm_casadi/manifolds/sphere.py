@@ -93,11 +93,16 @@ class Sphere(Manifold):
     def transport(self, x, y, v):
         """Parallel transport along the minimising geodesic: v − (y·v)/(1 + x·y) (x + y).
 
-        Undefined at the antipode; there the denominator is clamped so the result stays finite.
+        1 + x·y is evaluated as ½‖x + y‖² (equal on the sphere, no cancellation near the
+        antipode) and v is first projected onto T_x, so rounding-level normal components are
+        not amplified. Undefined at the antipode; there the denominator is clamped so the
+        result stays finite.
         """
         ops, (x, y, v) = backend(x, y, v)
-        den = ops.fmax(1.0 + ops.dot(x, y), 1e-12)
-        return v - ops.scale(ops.dot(y, v) / den, x + y)
+        v = v - ops.scale(ops.dot(x, v), x)
+        xy = x + y
+        den = ops.fmax(0.5 * ops.dot(xy, xy), 1e-12)
+        return v - ops.scale(ops.dot(y, v) / den, xy)
 
     def inner(self, x, u, v):
         ops, (x, u, v) = backend(x, u, v)
