@@ -192,6 +192,45 @@ def _ds_function(layout: _Layout) -> ca.Function:
 
 
 @functools.lru_cache(maxsize=None)
+def _prepare_function(layout: _Layout) -> ca.Function:
+    """SX Function (curve vector, gains (k_tc, k_nc, k_g, T), extension) → DS parameters P.
+
+    Builds the extended curve (a geodesic segment tangent to γ'(0) before the start, of phase
+    length ``extension`` — default 1/J when ≤ 0 — capped at half the injectivity radius), the
+    grid phases and the grid samples' proximity features.
+    """
+    M, J, st = layout.manifold, layout.n_segments, layout.settings
+    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
+    theta = ca.SX.sym("curve", BezierCurve.param_size(M, J))
+    gains = ca.SX.sym("gains", 4)
+    ext_req = ca.SX.sym("extension")
+    a, b = J * npt, J * (npt + ntg)
+    Pm = ca.reshape(theta[:a], npt, J)
+    W2 = ca.reshape(theta[a:b], ntg, J)
+    W3 = ca.reshape(theta[b:], ntg, J)
+    p0 = _shape(Pm[:, 0], M.point_shape)
+    v0 = _shape(2.0 * J * W2[:, 0], M.tangent_shape)      # γ'(0): d exp at 0 is the identity
+    s_ext = ca.if_else(ext_req > 0, ext_req, 1.0 / J)
+    if np.isfinite(M.injectivity_radius):
+        speed = M.norm(p0, v0)
+        s_ext = ca.fmin(s_ext, 0.5 * M.injectivity_radius / ca.fmax(speed, 1e-12))
+    p_ext = M.exp(p0, -s_ext * v0)
+    w3_ext = ca.vec(M.log(p_ext, p0))
+    curve = ca.vertcat(ca.vec(p_ext), theta[:a], 0.5 * w3_ext, theta[a:b], w3_ext, theta[b:])
+    knots = ca.vertcat(-s_ext, ca.DM(np.arange(J + 1) / J))
+    gs = ca.vertcat(-s_ext + s_ext * ca.DM(np.arange(st.grid_extension) / st.grid_extension),
+                    ca.DM(np.linspace(0.0, 1.0, st.grid * J + 1)))
+    K = J + 1
+    feats = [ca.vec(M.proximity_features(_eval_extended(M, K, curve, knots, gs[k])[0]))
+             for k in range(gs.numel())]
+    k_tc, k_nc, k_g, T = (gains[i] for i in range(4))
+    P = ca.vertcat(curve, knots, gs, *feats, k_tc, k_nc, k_g, 1.0 / T)
+    if P.numel() != layout.size:
+        raise RuntimeError("DS parameter layout mismatch")
+    return ca.Function("cdsm_prepare", [theta, gains, ext_req], [P], ["curve", "gains", "extension"], ["P"])
+
+
+@functools.lru_cache(maxsize=None)
 def _step_function(layout: _Layout) -> ca.Function:
     """(x, P, dt) → exp_x(dt f(x)) (Lie groups: x · Exp(dt ξ))."""
     M = layout.manifold
@@ -305,45 +344,24 @@ class CurveDS:
         radius. Points behind it project onto its first point; a longer extension would make
         them ride it at the curve's initial phase rate before reaching the curve.
         """
-        M, c = self.manifold, self.curve
-        p0, v0 = c(0.0), c.velocity(0.0)
-        speed = float(M.norm(p0, v0))
-        s_ext = self._extension if self._extension is not None else 1.0 / c.n_segments
-        if np.isfinite(M.injectivity_radius) and speed > 0:
-            s_ext = min(s_ext, 0.5 * M.injectivity_radius / speed)
-        return M.exp(p0, -s_ext * v0), s_ext
+        M, npt = self.manifold, _flat_size(self.manifold.point_shape)
+        parts = self.layout.split(self._params)
+        p_ext = _from_cols(parts["curve"][:npt][None], M.point_shape)[0]
+        return p_ext, float(-parts["knots"][0])
 
     def parameters(self) -> np.ndarray:
-        """The flat parameter vector of the DS graph for this curve and these gains."""
-        M, c, st = self.manifold, self.curve, self.layout.settings
-        J = c.n_segments
-        p_ext, s_ext = self.extension()
-        p0 = c.base_points[0]
-        w3_ext = M.log(p_ext, p0)
-        base = np.concatenate([p_ext[None], c.base_points])
-        w2 = np.concatenate([(0.5 * w3_ext)[None], c.w2])
-        w3 = np.concatenate([w3_ext[None], c.w3])
-        knots = np.concatenate([[-s_ext], np.arange(J + 1) / J])
-        gs = np.concatenate([np.linspace(-s_ext, 0.0, st.grid_extension, endpoint=False),
-                             np.linspace(0.0, 1.0, st.grid * J + 1)])
-        ext = BezierCurve(M, base, w2, w3)   # evaluated at its own uniform phase below
-        gx = self._eval_ext_numeric(ext, knots, gs)
-        gfeat = np.asarray(M.proximity_features(gx)).reshape(gs.size, -1)
-        vec = np.concatenate([
-            _to_cols(base, M.point_shape).ravel(), _to_cols(w2, M.tangent_shape).ravel(),
-            _to_cols(w3, M.tangent_shape).ravel(), knots, gs, gfeat.ravel(),
-            [self.k_tc, self.k_nc, self.k_g, 1.0 / self.duration]])
-        if vec.size != self.layout.size:
-            raise RuntimeError("DS parameter layout mismatch")
-        return vec
+        """The flat parameter vector of the DS graph for this curve and these gains.
 
-    @staticmethod
-    def _eval_ext_numeric(ext: BezierCurve, knots, s):
-        K = ext.n_segments
-        k = np.clip(np.searchsorted(knots, s, side="right") - 1, 0, K - 1)
-        t = (s - knots[k]) / (knots[k + 1] - knots[k])
-        # BezierCurve phase of segment k at local t: (k + t)/K
-        return ext((k + t) / K)
+        Computed by the same CasADi function that generated code exports as ``prepare``, so a
+        curve re-fitted elsewhere gives bit-identical parameters in C.
+        """
+        prep = _prepare_function(self.layout)
+        gains = [self.k_tc, self.k_nc, self.k_g, self.duration]
+        ext = -1.0 if self._extension is None else self._extension
+        vec = np.array(prep(self.curve.to_vector(), gains, ext)).ravel()
+        if not np.all(np.isfinite(vec)):
+            raise ValueError("CurveDS: the curve gives non-finite DS parameters (degenerate curve?)")
+        return vec
 
     # -- evaluation ---------------------------------------------------------------------
     def _as_points(self, x):

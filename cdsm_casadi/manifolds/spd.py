@@ -238,6 +238,29 @@ class SPD(Manifold):
         ops, (x, v) = backend(x, v)
         return 0.5 * (v + ops.T(v))
 
+    # -- nearest-sample search: Stein (Jensen–Bregman log-det) divergence -------------------
+    # S(X, Y) = log det((X + Y)/2) − ½ log det X − ½ log det Y ≈ d²(X, Y)/8 for nearby X, Y.
+    # One Cholesky per comparison instead of a matrix logarithm; it orders curve samples like
+    # the affine-invariant distance closely enough to pick the basin, and the DS's Newton steps
+    # then minimise the exact distance.
+    def proximity_features(self, x):
+        """(vec(X), log det X): features for :meth:`proximity_from_features`."""
+        ops, (x,) = backend(x)
+        if ops.name == "casadi":
+            return ca.vertcat(ca.vec(x), la.logdet_spd(x))
+        flat = np.swapaxes(x, -1, -2).reshape(x.shape[:-2] + (-1,))
+        return np.concatenate([flat, la.logdet_spd(x)[..., None]], axis=-1)
+
+    def proximity_from_features(self, fx, fy):
+        """Stein divergence of the matrices behind two feature vectors."""
+        ops, (fx, fy) = backend(fx, fy)
+        n, m = self.n, self.n * self.n
+        if ops.name == "casadi":
+            mid = ca.reshape(0.5 * (fx[:m] + fy[:m]), n, n)
+            return la.logdet_spd(mid) - 0.5 * (fx[m] + fy[m])
+        mid = np.swapaxes((0.5 * (fx[..., :m] + fy[..., :m])).reshape(fx.shape[:-1] + (n, n)), -1, -2)
+        return la.logdet_spd(mid) - 0.5 * (fx[..., m] + fy[..., m])
+
     def tangent_basis(self, x=None) -> np.ndarray:
         """Basis ``(dim, n, n)`` of symmetric matrices: E_ii, then (E_ij + E_ji)/√2 for i < j.
 
