@@ -2,7 +2,9 @@
 
 Data flow::
 
-    demos ─► manifolds ─► BezierCurve ─► fit_curve (IPOPT) ─► CurveDS ─► rollout / codegen
+    demos ─► manifolds ─► BezierCurve ─► fit_curve (IPOPT) ─► CurveDS ─► rollout / metrics
+                                                                      └─► generate ─► C library
+                                                                            └─► load_evaluator (ctypes)
 
 Public surface
 --------------
@@ -14,17 +16,42 @@ Curves:
     ``save``/``load``), ``fit_curve(manifold, demos, n_segments, ...)``, ``FitError``
 Dynamical system:
     ``CurveDS(curve, k_tc, k_nc, k_g)``: ``ds(x)``, ``ds.phase(x)``, ``ds.project(x)``,
-    ``ds.rollout(x0, dt, n_steps)``, ``ds.lyapunov(x)``
+    ``ds.rollout(x0, dt, n_steps)``, ``ds.lyapunov(x)``, ``ds.generate(directory, name)``
+Deployment:
+    ``load_evaluator(directory)`` (ctypes + numpy only: ``f``, ``f_batch``, ``rollout``,
+    ``set_curve``)
 Data:
     ``cdsm_casadi.datasets`` (LASA on S², the PUMA/LieFlows S² text format, synthetic demos)
+
+Names are imported on first use, so ``load_evaluator`` works without CasADi installed.
 """
-from . import datasets
-from .curve import BezierCurve
-from .ds import CurveDS, ProjectionSettings
-from .fitting import FitError, fit_curve
-from .manifolds import SE3, SO3, SPD, Euclidean, LieGroup, Manifold, Sphere
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["Manifold", "LieGroup", "Euclidean", "Sphere", "SO3", "SE3", "SPD",
-           "BezierCurve", "fit_curve", "FitError", "CurveDS", "ProjectionSettings", "datasets"]
+_NAMES = {
+    "Manifold": "manifolds", "LieGroup": "manifolds", "Euclidean": "manifolds", "Sphere": "manifolds",
+    "SO3": "manifolds", "SE3": "manifolds", "SPD": "manifolds",
+    "BezierCurve": "curve", "fit_curve": "fitting", "FitError": "fitting",
+    "CurveDS": "ds", "ProjectionSettings": "ds",
+    "load_evaluator": "evaluator", "EvaluatorMismatch": "evaluator",
+}
+_MODULES = ("datasets", "manifolds", "curve", "fitting", "ds", "codegen", "evaluator", "plotting", "linalg")
+
+__all__ = sorted(_NAMES) + ["datasets"]
+
+
+def __getattr__(name):
+    if name in _NAMES:
+        value = getattr(importlib.import_module(f".{_NAMES[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    if name in _MODULES:
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module 'cdsm_casadi' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_NAMES) | set(_MODULES))

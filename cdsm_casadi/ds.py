@@ -468,6 +468,15 @@ class CurveDS:
         out = out.reshape((B, n_steps + 1) + tuple(M.point_shape))
         return out[0] if single else out
 
+    # -- code generation ----------------------------------------------------------------
+    def generate(self, directory, name: str = "cdsm_ds", flags=("-O3",), werror: bool = False):
+        """Write and compile a C evaluator of this DS (see :mod:`cdsm_casadi.codegen`); returns
+        an evaluator loaded from it (ctypes; the CasADi fallback when there is no compiler)."""
+        from .codegen import generate
+        from .evaluator import load_evaluator
+        out = generate(self, directory, name=name, flags=flags, werror=werror)
+        return load_evaluator(out)
+
     # -- symbolic ---------------------------------------------------------------------------
     def function(self) -> ca.Function:
         """The SX Function (x, P) → (f, s̃, σ, π); pass :meth:`parameters` as P."""

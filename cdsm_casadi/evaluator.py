@@ -1,0 +1,336 @@
+"""Load a generated DS evaluator with ctypes and numpy only (no CasADi at run time).
+
+    ev = cdsm_casadi.load_evaluator("build/angle")
+    v = ev.f(x)                 # one query
+    V = ev.f_batch(X)           # (B, *point_shape) → (B, *tangent_shape)
+    X = ev.rollout(x0, dt, n)   # (n + 1, *point_shape)
+    ev.set_curve(curve)         # a re-fitted curve with the same manifold and J: no recompile
+
+Work arrays are allocated once per instance; a lock makes one instance safe to share between
+threads (for parallel evaluation give each thread its own instance).
+"""
+from __future__ import annotations
+
+import ctypes as C
+import json
+import threading
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+_DP = C.POINTER(C.c_double)
+
+
+class EvaluatorMismatch(ValueError):
+    """The library, its manifest, or a curve given to it disagree (manifold, segments, sizes)."""
+
+
+class _Workspace(C.Structure):
+    _fields_ = [("arg", C.POINTER(_DP)), ("res", C.POINTER(_DP)),
+                ("iw", C.POINTER(C.c_longlong)), ("w", _DP)]
+
+
+def _vec(x, shape):
+    """(..., *shape) → (..., prod(shape)) column-major per point."""
+    x = np.asarray(x, dtype=float)
+    k = len(shape)
+    lead = x.shape[:x.ndim - k]
+    if k == 1:
+        return np.ascontiguousarray(x.reshape(lead + (-1,)))
+    return np.ascontiguousarray(np.swapaxes(x, -1, -2).reshape(lead + (-1,)))
+
+
+def _unvec(v, shape):
+    v = np.asarray(v)
+    lead = v.shape[:-1]
+    if len(shape) == 1:
+        return v.reshape(lead + tuple(shape))
+    return np.swapaxes(v.reshape(lead + tuple(shape)[::-1]), -1, -2)
+
+
+def _manifest(directory: Path) -> dict:
+    files = sorted(directory.glob("*.json"))
+    for f in files:
+        try:
+            d = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(d, dict) and d.get("format") == "cdsm-evaluator":
+            return d
+    raise FileNotFoundError(f"load_evaluator: no cdsm-evaluator manifest (*.json) in {directory}")
+
+
+def _check_curve(manifest: dict, curve) -> np.ndarray:
+    """Curve vector from a BezierCurve, its dict, a JSON path or a flat vector; checked."""
+    if isinstance(curve, (str, Path)):
+        curve = json.loads(Path(curve).read_text())
+    if hasattr(curve, "to_dict"):
+        curve = curve.to_dict()
+    if isinstance(curve, dict):
+        want = manifest["manifold"]
+        if curve.get("manifold") != want:
+            raise EvaluatorMismatch(f"curve is on {curve.get('manifold')}, the evaluator was built for {want}")
+        if int(curve.get("n_segments", -1)) != manifest["n_segments"]:
+            raise EvaluatorMismatch(f"curve has {curve.get('n_segments')} segments, the evaluator was "
+                                    f"built for {manifest['n_segments']}")
+        curve = curve["params"]
+    vec = np.asarray(curve, dtype=float).ravel()
+    if vec.size != manifest["curve_size"]:
+        raise EvaluatorMismatch(f"curve vector has {vec.size} entries, the evaluator expects "
+                                f"{manifest['curve_size']} ({manifest['manifold_name']}, "
+                                f"{manifest['n_segments']} segments)")
+    if not np.all(np.isfinite(vec)):
+        raise ValueError("curve vector has non-finite entries")
+    return vec
+
+
+class Evaluator:
+    """ctypes evaluator of a generated library (see :func:`load_evaluator`)."""
+
+    def __init__(self, directory, manifest: dict, lib: C.CDLL):
+        self.directory = Path(directory)
+        self.manifest = manifest
+        self.name = n = manifest["name"]
+        self.point_shape = tuple(manifest["point_shape"])
+        self.tangent_shape = tuple(manifest["tangent_shape"])
+        self._lib = lib
+        self._lock = threading.Lock()
+        get = lambda s, res, args: self._fn(f"{n}_{s}", res, args)  # noqa: E731
+        for s in ("n_segments", "point_size", "tangent_size", "param_size", "curve_size"):
+            get(s, C.c_int, [])
+        get("manifold", C.c_char_p, [])
+        self._check_library()
+        ws = C.POINTER(_Workspace)
+        self._f = get("f", C.c_int, [_DP, _DP, _DP, _DP, _DP, ws])
+        self._fb = get("f_batch", C.c_int, [C.c_int, _DP, _DP, _DP, ws])
+        self._roll = get("rollout", C.c_int, [_DP, _DP, C.c_double, C.c_int, _DP, ws])
+        self._prep = get("prepare", C.c_int, [_DP, _DP, C.c_double, _DP, ws])
+        sizes = [C.c_longlong() for _ in range(4)]
+        get("work_sizes", None, [C.POINTER(C.c_longlong)] * 4)(*[C.byref(s) for s in sizes])
+        n_arg, n_res, n_iw, n_w = (max(int(s.value), 1) for s in sizes)
+        # work arrays, allocated once
+        self._arg = (_DP * n_arg)()
+        self._res = (_DP * n_res)()
+        self._iw = np.zeros(n_iw, dtype=np.int64)
+        self._w = np.zeros(n_w)
+        self._ws = _Workspace(C.cast(self._arg, C.POINTER(_DP)), C.cast(self._res, C.POINTER(_DP)),
+                              self._iw.ctypes.data_as(C.POINTER(C.c_longlong)), self._w.ctypes.data_as(_DP))
+        self._wsp = C.pointer(self._ws)
+        self.npt, self.ntg = manifest["point_shape"], manifest["tangent_shape"]
+        self._npt, self._ntg = int(np.prod(self.point_shape)), int(np.prod(self.tangent_shape))
+        self._x = np.zeros(self._npt)
+        self._fo = np.zeros(self._ntg)
+        self._so = np.zeros(1)
+        self._po = np.zeros(self._npt)
+        self._P = np.array(manifest["params"], dtype=float)
+        if self._P.size != manifest["param_size"]:
+            raise EvaluatorMismatch("manifest parameters do not match its param_size")
+        self._xp, self._fp, self._sp, self._pp = (a.ctypes.data_as(_DP) for a in (self._x, self._fo, self._so, self._po))
+        self._Pp = self._P.ctypes.data_as(_DP)
+
+    def _fn(self, sym, restype, argtypes):
+        try:
+            f = getattr(self._lib, sym)
+        except AttributeError:
+            raise EvaluatorMismatch(f"library {self.directory} has no symbol {sym}: built under another name?") from None
+        f.restype = restype
+        f.argtypes = argtypes
+        return f
+
+    def _check_library(self):
+        m, n = self.manifest, self.name
+        lib_m = getattr(self._lib, f"{n}_manifold")().decode()
+        checks = [("manifold", lib_m, m["manifold_name"]),
+                  ("segments", getattr(self._lib, f"{n}_n_segments")(), m["n_segments"]),
+                  ("point size", getattr(self._lib, f"{n}_point_size")(), int(np.prod(m["point_shape"]))),
+                  ("parameter size", getattr(self._lib, f"{n}_param_size")(), m["param_size"]),
+                  ("curve size", getattr(self._lib, f"{n}_curve_size")(), m["curve_size"])]
+        for what, got, want in checks:
+            if got != want:
+                raise EvaluatorMismatch(f"library {self.directory}: {what} is {got}, its manifest says {want}")
+
+    # -- parameters -------------------------------------------------------------------------
+    @property
+    def params(self) -> np.ndarray:
+        return self._P.copy()
+
+    def set_curve(self, curve, k_tc=None, k_nc=None, k_g=None, duration=None, extension=None):
+        """Re-target to another curve (same manifold and J) through the generated prepare."""
+        vec = np.ascontiguousarray(_check_curve(self.manifest, curve))
+        g = dict(self.manifest["gains"])
+        for k, v in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
+            if v is not None:
+                if not (np.isfinite(v) and v > 0):
+                    raise ValueError(f"set_curve: {k} must be positive and finite, got {v!r}")
+                g[k] = float(v)
+        gains = np.array([g["k_tc"], g["k_nc"], g["k_g"], g["duration"]])
+        ext = extension if extension is not None else (self.manifest.get("extension") or -1.0)
+        out = np.zeros_like(self._P)
+        with self._lock:
+            rc = self._prep(vec.ctypes.data_as(_DP), gains.ctypes.data_as(_DP), float(ext),
+                            out.ctypes.data_as(_DP), self._wsp)
+            if rc != 0 or not np.all(np.isfinite(out)):
+                raise ValueError("set_curve: the curve gives non-finite DS parameters")
+            self._P[:] = out
+            self.manifest["gains"] = g
+
+    # -- queries ------------------------------------------------------------------------------
+    def _point(self, x):
+        x = np.asarray(x, dtype=float)
+        if x.shape != self.point_shape:
+            raise ValueError(f"evaluator: x must have shape {self.point_shape}, got {x.shape}")
+        if not np.isfinite(x).all():
+            raise ValueError("evaluator: x has non-finite entries")
+        return x
+
+    def f(self, x):
+        """Tangent vector f(x) (Lie groups: body frame)."""
+        x = self._point(x)
+        with self._lock:
+            self._x[:] = x.ravel(order="F")
+            if self._f(self._xp, self._Pp, self._fp, None, None, self._wsp) != 0:
+                raise RuntimeError("evaluator: f failed")
+            out = self._fo.copy()
+        if not np.isfinite(out).all():
+            raise FloatingPointError(f"evaluator: non-finite velocity at {x}")
+        return _unvec(out, self.tangent_shape)
+
+    __call__ = f
+
+    def evaluate(self, x):
+        """dict(f, s, pi) for one point."""
+        x = self._point(x)
+        with self._lock:
+            self._x[:] = x.ravel(order="F")
+            if self._f(self._xp, self._Pp, self._fp, self._sp, self._pp, self._wsp) != 0:
+                raise RuntimeError("evaluator: f failed")
+            f, s, p = self._fo.copy(), float(self._so[0]), self._po.copy()
+        return {"f": _unvec(f, self.tangent_shape), "s": s, "pi": _unvec(p, self.point_shape)}
+
+    def phase(self, x):
+        return self.evaluate(x)["s"]
+
+    def project(self, x):
+        return self.evaluate(x)["pi"]
+
+    def f_batch(self, X):
+        """(B, *point_shape) → (B, *tangent_shape)."""
+        X = np.asarray(X, dtype=float)
+        if X.ndim != 1 + len(self.point_shape) or X.shape[1:] != self.point_shape:
+            raise ValueError(f"evaluator: X must have shape (B, {self.point_shape}), got {X.shape}")
+        if not np.isfinite(X).all():
+            raise ValueError("evaluator: X has non-finite entries")
+        Xv = _vec(X, self.point_shape)
+        F = np.zeros((X.shape[0], self._ntg))
+        with self._lock:
+            rc = self._fb(X.shape[0], Xv.ctypes.data_as(_DP), self._Pp, F.ctypes.data_as(_DP), self._wsp)
+        if rc != 0 or not np.isfinite(F).all():
+            raise FloatingPointError("evaluator: f_batch failed or gave non-finite velocities")
+        return _unvec(F, self.tangent_shape)
+
+    def rollout(self, x0, dt: float, n_steps: int):
+        """(n_steps + 1, *point_shape) for one start, or (B, n_steps + 1, ...) for a batch."""
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"evaluator: dt must be positive, got {dt!r}")
+        n = int(n_steps)
+        if n < 0:
+            raise ValueError("evaluator: n_steps must be ≥ 0")
+        x0 = np.asarray(x0, dtype=float)
+        single = x0.shape == self.point_shape
+        xb = x0[None] if single else x0
+        if xb.shape[1:] != self.point_shape or not np.isfinite(xb).all():
+            raise ValueError(f"evaluator: x0 must be finite with shape {self.point_shape} or (B, ...)")
+        Xv = _vec(xb, self.point_shape)
+        out = np.zeros((xb.shape[0], n + 1, self._npt))
+        with self._lock:
+            for b in range(xb.shape[0]):
+                rc = self._roll(Xv[b].ctypes.data_as(_DP), self._Pp, float(dt), n,
+                                out[b].ctypes.data_as(_DP), self._wsp)
+                if rc != 0:
+                    raise RuntimeError("evaluator: rollout failed")
+        if not np.isfinite(out).all():
+            raise FloatingPointError("evaluator: rollout produced non-finite states")
+        res = _unvec(out, self.point_shape)
+        return res[0] if single else res
+
+
+class CasadiEvaluator:
+    """The same API on the in-process CasADi function (the no-compiler fallback)."""
+
+    def __init__(self, directory, manifest: dict):
+        from .curve import BezierCurve
+        from .ds import CurveDS, ProjectionSettings
+        self.directory, self.manifest = Path(directory), manifest
+        curve = BezierCurve.from_dict(manifest["curve"])
+        g = manifest["gains"]
+        self._ds = CurveDS(curve, g["k_tc"], g["k_nc"], g["k_g"], g["duration"],
+                           ProjectionSettings(**manifest["projection"]),
+                           extension=manifest.get("extension"), compile=False)
+        self.point_shape = tuple(manifest["point_shape"])
+        self.tangent_shape = tuple(manifest["tangent_shape"])
+
+    def set_curve(self, curve, **kw):
+        from .curve import BezierCurve
+        from .ds import CurveDS
+        vec = _check_curve(self.manifest, curve)
+        c = BezierCurve.from_vector(self._ds.manifold, self.manifest["n_segments"], vec)
+        g = {k: kw.get(k) or getattr(self._ds, k) for k in ("k_tc", "k_nc", "k_g", "duration")}
+        self._ds = CurveDS(c, **g, projection=self._ds.layout.settings, compile=False)
+
+    def f(self, x):
+        return self._ds(x)
+
+    __call__ = f
+
+    def evaluate(self, x):
+        e = self._ds.evaluate(x)
+        return {"f": e["f"], "s": e["s"], "pi": e["pi"]}
+
+    def phase(self, x):
+        return self._ds.phase(x)
+
+    def project(self, x):
+        return self._ds.project(x)
+
+    def f_batch(self, X):
+        return self._ds(np.asarray(X, dtype=float))
+
+    def rollout(self, x0, dt, n_steps):
+        return self._ds.rollout(x0, dt, n_steps)
+
+    @property
+    def params(self):
+        return self._ds._params.copy()
+
+
+def load_evaluator(directory, curve=None):
+    """Load the evaluator written by :meth:`CurveDS.generate` / ``cdsm codegen``.
+
+    Uses the compiled library through ctypes (numpy only). Without the library (no compiler
+    when it was generated) it falls back to in-process CasADi with a warning. ``curve``
+    (optional: BezierCurve, its dict or JSON file, or a flat vector) re-targets the evaluator;
+    a curve on another manifold or with another number of segments raises EvaluatorMismatch.
+    """
+    directory = Path(directory)
+    manifest = _manifest(directory)
+    lib_path = directory / manifest["library"]
+    if lib_path.exists():
+        ev = Evaluator(directory, manifest, C.CDLL(str(lib_path.resolve())))
+    else:
+        warnings.warn(f"load_evaluator: {lib_path.name} not found (no compiler when it was generated?); "
+                      "falling back to the in-process CasADi function, which is slower")
+        ev = CasadiEvaluator(directory, manifest)
+    if curve is not None:
+        ev.set_curve(curve)
+    return ev
+
+
+def load_casadi_functions(directory) -> dict:
+    """The generated CasADi functions (NAME_eval, NAME_step, NAME_prepare_casadi) via casadi.external."""
+    import casadi as ca
+    directory = Path(directory)
+    m = _manifest(directory)
+    lib = str((directory / m["library"]).resolve())
+    n = m["name"]
+    return {k: ca.external(f"{n}_{k}", lib) for k in ("eval", "step", "prepare_casadi")}
