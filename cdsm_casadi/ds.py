@@ -44,10 +44,25 @@ class ProjectionSettings:
     grid: int = 16          # samples per segment
     grid_extension: int = 8  # samples on the virtual extension before the start
     newton: int = 3         # clamped Newton steps after the grid
+    #: "exact" second derivative of ½d² (forward-over-forward AD), "gauss-newton" (first step
+    #: with ‖dr/ds‖² of the distance residual, then secant steps from the last two gradients:
+    #: ~4× smaller graphs, superlinear), or "auto": Gauss–Newton/secant with two more steps on
+    #: SPD(n), whose matrix logarithm makes exact second derivatives large, exact elsewhere.
+    hessian: str = "auto"
 
     def __post_init__(self):
         if self.grid < 2 or self.grid_extension < 1 or self.newton < 0:
             raise ValueError(f"invalid projection settings {self}")
+        if self.hessian not in ("auto", "exact", "gauss-newton"):
+            raise ValueError(f"hessian must be 'auto', 'exact' or 'gauss-newton', got {self.hessian!r}")
+
+    def resolved(self, manifold) -> tuple[str, int]:
+        """(hessian mode, number of steps) for a manifold."""
+        if self.hessian != "auto":
+            return self.hessian, self.newton
+        if type(manifold).__name__ == "SPD":
+            return "gauss-newton", self.newton + 2
+        return "exact", self.newton
 
 
 @dataclass(frozen=True)
@@ -158,12 +173,20 @@ def _ds_function(layout: _Layout) -> ca.Function:
     # 2. clamped Newton on φ(s) = ½ d²(x, γ(s))
     ssym = ca.SX.sym("s")
     gam, _ = _eval_extended(M, K, curve, knots, ssym)
-    phi = 0.5 * M.sq_dist(X, gam)
-    dphi, ddphi = ca.gradient(phi, ssym), ca.hessian(phi, ssym)[0]
+    mode, n_steps = st.resolved(M)
+    if mode == "exact":
+        phi = 0.5 * M.sq_dist(X, gam)
+        dphi = ca.jtimes(phi, ssym, ca.DM(1.0))
+        ddphi = ca.jtimes(dphi, ssym, ca.DM(1.0))
+    else:
+        r = ca.vec(M.dist_residual(X, gam))
+        rd = ca.jtimes(r, ssym, ca.DM(1.0))
+        phi, dphi, ddphi = 0.5 * ca.dot(r, r), ca.dot(r, rd), ca.dot(rd, rd)
     newton = ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, dphi, ddphi])
     s = s0
     s_best, phi_best = s0, None
-    for _ in range(st.newton):
+    s_prev = g_prev = None
+    for _ in range(n_steps):
         ph, g, h = newton(s, xs, Ps)
         if phi_best is None:
             phi_best = ph
@@ -171,10 +194,18 @@ def _ds_function(layout: _Layout) -> ca.Function:
             better = ph < phi_best
             s_best = ca.if_else(better, s, s_best)
             phi_best = ca.if_else(better, ph, phi_best)
+        if mode != "exact" and s_prev is not None:
+            # secant curvature from the last two gradients (superlinear), Gauss–Newton's when
+            # the secant is degenerate or not positive
+            ds_ = s - s_prev
+            ok = ca.fabs(ds_) > 1e-13
+            sec = (g - g_prev) / ca.if_else(ok, ds_, 1.0)
+            h = ca.if_else(ok * (sec > 0), sec, h)
+        s_prev, g_prev = s, g
         # positive curvature floor: the step goes downhill and is clamped to the bracket
         h_safe = ca.fmax(h, 1e-9 + 0 * h)
         s = ca.fmin(ca.fmax(s - g / h_safe, lo), hi)
-    if st.newton > 0:
+    if n_steps > 0:
         ph = newton(s, xs, Ps)[0]
         s = ca.if_else(ph <= phi_best, s, s_best)
 
@@ -292,8 +323,10 @@ def _compiled(layout: _Layout, compile_c: bool):
     if compile_c:
         from ._build import compile_cached
         try:
+            # gcc -O2 on the largest graphs (SPD) costs minutes for little gain: -O1 there
+            flags = ("-O2",) if ds.n_nodes() < 50_000 else ("-O1",)
             lib = compile_cached(list(funcs.values()), f"cdsm_ds_{type(layout.manifold).__name__}",
-                                 flags=("-O2",))
+                                 flags=flags)
             lib.pop("_library")
             funcs = {k: lib[f.name()] for k, f in funcs.items()}
         except FileNotFoundError:

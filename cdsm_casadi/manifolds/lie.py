@@ -284,6 +284,17 @@ class SE3(LieGroup):
         xi = self.log(x, y)
         return ops.concat([self.length_scale * ops.segment(xi, 0, 3), ops.segment(xi, 3, 6)])
 
+    def proximity(self, x, y):
+        """8 L_c² (1 − |q·q'|) + ‖t − t'‖²: ≈ the squared screw distance for nearby poses.
+
+        A product-metric stand-in (no log, no V⁻¹) that picks the nearest curve sample's basin;
+        the DS's Newton steps then minimise the exact screw distance.
+        """
+        ops, (x, y) = backend(x, y)
+        qd = ops.fabs(ops.dot(ops.segment(x, 0, 4), ops.segment(y, 0, 4)))
+        dt = ops.segment(x, 4, 7) - ops.segment(y, 4, 7)
+        return 8.0 * self.length_scale ** 2 * (1.0 - qd) + ops.dot(dt, dt)
+
     def act(self, g, p):
         """Transform the point(s) ``p``: R(q) p + t."""
         ops, (g, p) = backend(g, p)
