@@ -1,0 +1,185 @@
+"""Generated C evaluators: agreement with the symbolic DS, re-targeting, mismatch errors, the
+casadi-free ctypes path, casadi.external and the no-compiler fallback."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+import cdsm_casadi as cd
+from cdsm_casadi import codegen
+from cdsm_casadi.evaluator import EvaluatorMismatch, load_casadi_functions, load_evaluator
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from test_ds import random_curve  # noqa: E402
+
+TOL = 1e-12
+FLAGS = ("-O1",)      # compile time matters more than speed here; -Wall -Werror is on
+
+
+def _cases():
+    return {
+        "S2": lambda: random_curve(cd.Sphere(), seed=1),
+        "SO3": lambda: random_curve(cd.SO3(), seed=2),
+        "SE3": lambda: random_curve(cd.SE3(length_scale=0.1), seed=3),
+        "R2": lambda: random_curve(cd.Euclidean(2), seed=4),
+        "SPD2": lambda: random_curve(cd.SPD(2), scale=0.3, seed=5),
+    }
+
+
+CASES = _cases()
+
+
+@pytest.fixture(scope="module", params=list(CASES), ids=list(CASES))
+def built(request, tmp_path_factory):
+    curve = CASES[request.param]()
+    ds = cd.CurveDS(curve, k_tc=1.0, k_nc=3.0, k_g=8.0)
+    out = tmp_path_factory.mktemp(f"gen_{request.param}")
+    ev = ds.generate(out, name=f"ds_{request.param.lower()}", flags=FLAGS, werror=True)
+    return request.param, curve, ds, ev, out
+
+
+def query_points(curve, rng, n=12):
+    """Near the start, the end, generic, and (spheres) the antipodes of curve points."""
+    M = curve.manifold
+    base = curve(np.r_[0.0, 1e-3, 0.5, 1.0 - 1e-3, 1.0, rng.uniform(0, 1, n)])
+    v = np.stack([M.to_tangent(b, M.random_tangent(b, rng, 0.2)) for b in base])
+    pts = [M.exp(base, v), base]
+    if isinstance(M, cd.Sphere):
+        pts.append(-curve(np.array([0.0, 0.5, 1.0])))
+    return np.concatenate(pts)
+
+
+def test_generated_matches_symbolic(built):
+    name, curve, ds, ev, _ = built
+    assert type(ev).__name__ == "Evaluator"
+    x = query_points(curve, np.random.default_rng(0))
+    ds_vm = cd.CurveDS(curve, k_tc=1.0, k_nc=3.0, k_g=8.0, compile=False)
+    ref = ds_vm(x)
+    np.testing.assert_allclose(ev.f_batch(x), ref, rtol=0, atol=TOL)
+    for xi, ri in zip(x, ref):
+        np.testing.assert_allclose(ev.f(xi), ri, rtol=0, atol=TOL)
+    e = ds_vm.evaluate(x)
+    for k in range(x.shape[0]):
+        ek = ev.evaluate(x[k])
+        assert abs(ek["s"] - e["s"][k]) <= TOL
+        np.testing.assert_allclose(ek["pi"], e["pi"][k], rtol=0, atol=TOL)
+    X0 = x[:3]
+    np.testing.assert_allclose(ev.rollout(X0, 0.01, 50), ds_vm.rollout(X0, 0.01, 50), rtol=0, atol=1e-10)
+
+
+def test_params_from_generated_prepare(built):
+    name, curve, ds, ev, _ = built
+    np.testing.assert_allclose(ev.params, ds.parameters(), rtol=0, atol=TOL)
+    other = CASES[name]().__class__.from_vector(curve.manifold, curve.n_segments,
+                                                curve.to_vector() * 1.0)
+    ev.set_curve(other)
+    np.testing.assert_allclose(ev.params, ds.parameters(), rtol=0, atol=TOL)
+
+
+def test_refit_curve_needs_no_recompile(built):
+    name, curve, ds, ev, out = built
+    M = curve.manifold
+    other = random_curve(M, seed=99) if not isinstance(M, cd.SPD) else random_curve(M, scale=0.3, seed=99)
+    ev2 = load_evaluator(out, curve=other)
+    x = query_points(other, np.random.default_rng(1))
+    np.testing.assert_allclose(ev2.f_batch(x), cd.CurveDS(other)(x), rtol=0, atol=TOL)
+    ev2.set_curve(other, k_nc=5.0)
+    np.testing.assert_allclose(ev2.f_batch(x), cd.CurveDS(other, k_nc=5.0)(x), rtol=0, atol=TOL)
+
+
+def test_mismatched_curve_is_refused(built):
+    name, curve, ds, ev, out = built
+    wrong_J = random_curve(curve.manifold, J=4, seed=3) if not isinstance(curve.manifold, cd.SPD) \
+        else random_curve(curve.manifold, J=4, scale=0.3, seed=3)
+    with pytest.raises(EvaluatorMismatch, match="segments"):
+        ev.set_curve(wrong_J)
+    other_m = random_curve(cd.Euclidean(3), seed=1) if not isinstance(curve.manifold, cd.Euclidean) \
+        else random_curve(cd.Sphere(), seed=1)
+    with pytest.raises(EvaluatorMismatch, match="built for"):
+        load_evaluator(out, curve=other_m)
+    with pytest.raises(EvaluatorMismatch, match="entries"):
+        ev.set_curve(np.zeros(5))
+
+
+def test_casadi_external_loads_the_same_library(built):
+    name, curve, ds, ev, out = built
+    funcs = load_casadi_functions(out)
+    x = query_points(curve, np.random.default_rng(2))[:4]
+    M = curve.manifold
+    for xi in x:
+        f = np.array(funcs["eval"](xi.T.ravel() if xi.ndim == 2 else xi, ev.params)[0]).ravel()
+        ref = ev.f(xi)
+        np.testing.assert_allclose(f, ref.T.ravel() if ref.ndim == 2 else ref, rtol=0, atol=TOL)
+
+
+def test_ctypes_path_runs_without_casadi(built, tmp_path):
+    name, curve, ds, ev, out = built
+    x = query_points(curve, np.random.default_rng(3))[:5]
+    np.save(tmp_path / "x.npy", x)
+    np.save(tmp_path / "ref.npy", ev.f_batch(x))
+    script = f"""
+import sys, numpy as np
+sys.modules["casadi"] = None            # any "import casadi" now raises ImportError
+import cdsm_casadi
+ev = cdsm_casadi.load_evaluator({str(out)!r})
+x = np.load({str(tmp_path / 'x.npy')!r})
+got = np.stack([ev.f(xi) for xi in x])
+assert "casadi" not in [m for m in sys.modules if sys.modules[m] is not None]
+np.testing.assert_allclose(got, np.load({str(tmp_path / 'ref.npy')!r}), rtol=0, atol=0)
+np.testing.assert_allclose(ev.f_batch(x), got, rtol=0, atol=0)
+print("ok", ev.rollout(x[0], 0.01, 3).shape)
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("ok")
+
+
+def test_library_for_another_manifold_refuses_to_load(tmp_path):
+    # generate only (never load: overwriting a loaded shared library would crash the process)
+    codegen.generate(cd.CurveDS(random_curve(cd.Sphere(), seed=1)), tmp_path / "a", name="same", flags=FLAGS)
+    codegen.generate(cd.CurveDS(random_curve(cd.SO3(), seed=1)), tmp_path / "b", name="same", flags=FLAGS)
+    # put the SO3 library beside the sphere manifest
+    (tmp_path / "a" / "libsame.so").write_bytes((tmp_path / "b" / "libsame.so").read_bytes())
+    with pytest.raises(EvaluatorMismatch, match="manifold is SO3, its manifest says Sphere"):
+        load_evaluator(tmp_path / "a")
+
+
+def test_missing_compiler_falls_back_with_a_warning(tmp_path, monkeypatch):
+    curve = random_curve(cd.Sphere(), seed=1)
+    monkeypatch.setattr(codegen, "find_compiler", lambda: None)
+    with pytest.warns(UserWarning, match="no C compiler"):
+        codegen.generate(cd.CurveDS(curve), tmp_path, name="nocc")
+    assert not (tmp_path / "libnocc.so").exists()
+    with pytest.warns(UserWarning, match="falling back"):
+        ev = load_evaluator(tmp_path)
+    x = query_points(curve, np.random.default_rng(4))
+    np.testing.assert_allclose(ev.f_batch(x), cd.CurveDS(curve)(x), rtol=0, atol=TOL)
+
+
+def test_bad_queries_raise(built):
+    name, curve, ds, ev, out = built
+    bad = np.full(curve.manifold.point_shape, np.nan)
+    with pytest.raises(ValueError, match="non-finite"):
+        ev.f(bad)
+    with pytest.raises(ValueError, match="shape"):
+        ev.f(np.zeros(11))
+    with pytest.raises(ValueError, match="dt"):
+        ev.rollout(curve(0.5), 0.0, 3)
+
+
+def test_cli_codegen(tmp_path):
+    curve = random_curve(cd.Sphere(), seed=1)
+    path = curve.save(tmp_path / "curve.json")
+    from cdsm_casadi.cli import main
+    assert main(["codegen", str(path), "--out", str(tmp_path / "gen"), "--manifold", "Sphere",
+                 "--flags=-O1"]) == 0
+    man = json.loads((tmp_path / "gen" / "cdsm_ds.json").read_text())
+    assert man["manifold_name"] == "Sphere(2)" and (tmp_path / "gen" / "libcdsm_ds.so").exists()
+    with pytest.raises(SystemExit, match="not SE3"):
+        main(["codegen", str(path), "--out", str(tmp_path / "gen2"), "--manifold", "SE3"])
+    warnings.simplefilter("default")
