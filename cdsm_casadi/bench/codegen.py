@@ -1,0 +1,153 @@
+"""latency of the generated C evaluator: C loop, ctypes, casadi.external, CasADi VM, rollouts
+
+For the S² DS of a LASA shape (6 segments) and an SE(3) DS (6 segments, synthetic demos):
+
+* single-query latency measured by a C driver loop (clock_gettime around N calls of NAME_f),
+  by ``f_batch`` ÷ B, from Python via ctypes (``load_evaluator``), via ``casadi.external`` and
+  via the plain CasADi ``Function`` (VM), all in one run and as ratios to the C loop;
+* the paper's "computation time trajectory": 7 starts × 200 steps through NAME_rollout;
+* where the time goes: the same DS generated with 0 Newton steps and with a coarser grid.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+_DRIVER = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "NAME.h"
+int main(int argc, char** argv) {
+  long long n_arg, n_res, n_iw, n_w; int i, reps = atoi(argv[1]);
+  NAME_work_sizes(&n_arg, &n_res, &n_iw, &n_w);
+  NAME_workspace ws;
+  ws.arg = malloc(sizeof(double*) * (n_arg + 1)); ws.res = malloc(sizeof(double*) * (n_res + 1));
+  ws.iw = malloc(sizeof(long long) * (n_iw + 1)); ws.w = malloc(sizeof(double) * (n_w + 1));
+  int np_ = NAME_param_size(), nx = NAME_point_size(), nt = NAME_tangent_size();
+  double* P = malloc(sizeof(double) * np_); double* x = malloc(sizeof(double) * nx);
+  double* f = malloc(sizeof(double) * nt); double acc = 0;
+  FILE* fp = fopen(argv[2], "rb");
+  if (!fp || fread(P, sizeof(double), np_, fp) != (size_t)np_ || fread(x, sizeof(double), nx, fp) != (size_t)nx) return 2;
+  fclose(fp);
+  struct timespec t0, t1;
+  for (i = 0; i < reps / 10; ++i) { NAME_f(x, P, f, 0, 0, &ws); acc += f[0]; }
+  clock_gettime(CLOCK_MONOTONIC, &t0);
+  for (i = 0; i < reps; ++i) { x[0] += 1e-12; NAME_f(x, P, f, 0, 0, &ws); acc += f[0]; }
+  clock_gettime(CLOCK_MONOTONIC, &t1);
+  printf("%.6f %g\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / reps / 1e3, acc);
+  return 0;
+}
+"""
+
+
+def add_arguments(p):
+    p.add_argument("--shape", default="Angle", help="LASA shape for the S² DS")
+    p.add_argument("--out", default="results/bench_codegen.json")
+    p.add_argument("--reps", type=int, default=20000)
+    p.add_argument("--flags", default="-O3")
+
+
+def _best(fn, n, repeat=3):
+    fn()
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
+
+
+def _c_loop(directory, name, ev, x, reps, flags):
+    src = Path(directory) / f"{name}_driver.c"
+    src.write_text(_DRIVER.replace("NAME", name))
+    exe = Path(directory) / f"{name}_driver"
+    subprocess.run(["gcc", *flags, "-o", str(exe), str(src), str(Path(directory) / f"{name}.c"),
+                    str(Path(directory) / f"{name}_casadi.c"), "-lm"], check=True, capture_output=True)
+    data = Path(directory) / "input.bin"
+    xv = np.asarray(x, float).T.ravel() if np.asarray(x).ndim == 2 else np.asarray(x, float)
+    data.write_bytes(np.concatenate([ev.params, xv]).astype(np.float64).tobytes())
+    out = subprocess.run([str(exe), str(reps), str(data)], check=True, capture_output=True, text=True)
+    return float(out.stdout.split()[0]) * 1e-6
+
+
+def _measure(label, ds, x, X0, reps, flags, tmp):
+    import casadi as ca
+    from cdsm_casadi.evaluator import load_casadi_functions
+    import re
+    name = "b_" + re.sub(r"[^0-9a-z]+", "_", label.lower())
+    d = Path(tmp) / name
+    ev = ds.generate(d, name=name, flags=flags)
+    res = {"label": label, "manifold": ds.manifold.name, "segments": ds.curve.n_segments,
+           "sx_nodes": int(ds.function().n_nodes())}
+    res["c_loop"] = _c_loop(d, name, ev, x, reps, flags)
+    B = 1000
+    Xb = np.repeat(np.asarray(x)[None], B, axis=0)
+    res["c_batch_per_query"] = _best(lambda: ev.f_batch(Xb), 5) / B
+    res["python_ctypes"] = _best(lambda: ev.f(x), reps // 4)
+    ext = load_casadi_functions(d)["eval"]
+    xv = ca.DM(np.asarray(x, float).T.ravel() if np.asarray(x).ndim == 2 else np.asarray(x, float))
+    Pd = ca.DM(ev.params)
+    res["casadi_external"] = _best(lambda: ext(xv, Pd), 2000)
+    vm = ds.function()
+    res["casadi_vm"] = _best(lambda: vm(xv, Pd), 500)
+    res["rollout_7x200"] = _best(lambda: ev.rollout(X0, 0.01, 200), 5)
+    res["rollout_per_step"] = res["rollout_7x200"] / 1400
+    return res
+
+
+def run(args) -> int:
+    import casadi
+    import cdsm_casadi as cd
+    from cdsm_casadi.ds import ProjectionSettings
+    flags = tuple(args.flags.split())
+    M = cd.Sphere()
+    demos = cd.datasets.lasa_s2(args.shape)
+    curve = cd.fit_curve(M, demos, 6, end="mean", trim_rest=0.01)
+    X0 = np.stack([d[0] for d in demos])
+    x = demos[0][0]
+    se3 = cd.SE3(length_scale=0.1)
+    sdemos, _ = cd.datasets.se3_demos(n_demos=5, n_samples=200, rng=0, length_scale=0.1)
+    scurve = cd.fit_curve(se3, sdemos, 6, end="mean")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        cases = [
+            (f"S2 {args.shape}", cd.CurveDS(curve), x, X0),
+            (f"S2 {args.shape} newton=0", cd.CurveDS(curve, projection=ProjectionSettings(newton=0)), x, X0),
+            (f"S2 {args.shape} grid=8", cd.CurveDS(curve, projection=ProjectionSettings(grid=8)), x, X0),
+            ("SE3", cd.CurveDS(scurve), sdemos[0][0], np.stack([d[0] for d in sdemos] + [sdemos[0][5], sdemos[1][5]])),
+        ]
+        for label, ds, xq, x0 in cases:
+            print(f"  {label} ...", flush=True)
+            rows.append(_measure(label, ds, xq, x0, args.reps, flags, tmp))
+    print(f"\ncdsm bench codegen ({' '.join(flags)}; µs per query unless noted)")
+    hdr = f"{'DS':<24s}{'nodes':>7s}{'C loop':>9s}{'C batch':>9s}{'ctypes':>9s}{'external':>10s}{'VM':>9s}{'7×200 [ms]':>12s}"
+    print(hdr)
+    for r in rows:
+        print(f"{r['label']:<24s}{r['sx_nodes']:>7d}{r['c_loop'] * 1e6:>9.2f}{r['c_batch_per_query'] * 1e6:>9.2f}"
+              f"{r['python_ctypes'] * 1e6:>9.2f}{r['casadi_external'] * 1e6:>10.1f}{r['casadi_vm'] * 1e6:>9.1f}"
+              f"{r['rollout_7x200'] * 1e3:>12.3f}")
+    base = rows[0]
+    print(f"\nratios to the C loop (S²): ctypes {base['python_ctypes'] / base['c_loop']:.1f}×, "
+          f"casadi.external {base['casadi_external'] / base['c_loop']:.0f}×, VM {base['casadi_vm'] / base['c_loop']:.0f}×")
+    print(f"targets: ≤ 3 µs per S² query in C, ≤ 10 µs from Python via ctypes, 7×200 rollout ≤ 1 ms "
+          f"(paper: 0.15 ms per query, 3.9 ms per rollout batch)")
+    newton = base["c_loop"] - rows[1]["c_loop"]
+    print(f"time split (S²): Newton steps ≈ {newton * 1e6:.2f} µs, grid + final evaluation ≈ {rows[1]['c_loop'] * 1e6:.2f} µs; "
+          f"halving the grid saves {(base['c_loop'] - rows[2]['c_loop']) * 1e6:.2f} µs")
+    meta = {"platform": platform.platform(), "cpus": os.cpu_count(), "casadi": casadi.__version__,
+            "python": sys.version.split()[0], "flags": list(flags), "load": os.getloadavg()}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    print(f"wrote {out}")
+    return 0
