@@ -83,9 +83,11 @@ int {name}_f_batch(int B, const double* X, const double* P, double* F, {name}_wo
 /* n explicit steps x_{{k+1}} = exp_{{x_k}}(dt f(x_k)); X receives n + 1 points (X[0] = x0). */
 int {name}_rollout(const double* x0, const double* P, double dt, int n, double* X, {name}_workspace* ws);
 
-/* DS parameters from a curve vector, gains = (k_tc, k_nc, k_g, duration) and the phase length
- * of the virtual extension before the start (<= 0: one segment). */
-int {name}_prepare(const double* curve, const double* gains, double extension, double* P, {name}_workspace* ws);
+/* DS parameters from a curve vector, gains = (k_tc, k_nc, k_g, duration), the phase length
+ * of the virtual extension before the start (<= 0: one segment) and the phase layer
+ * ({nphase} doubles: PhaseCurve.to_vector(); NULL when the library has no phase layer). */
+int {name}_prepare(const double* curve, const double* gains, double extension, const double* phase,
+                   double* P, {name}_workspace* ws);
 
 #ifdef __cplusplus
 }}
@@ -146,8 +148,9 @@ int {name}_rollout(const double* x0, const double* P, double dt, int n, double* 
   return 0;
 }}
 
-int {name}_prepare(const double* curve, const double* gains, double extension, double* P, {name}_workspace* ws) {{
-  ws->arg[0] = curve; ws->arg[1] = gains; ws->arg[2] = &extension;
+int {name}_prepare(const double* curve, const double* gains, double extension, const double* phase,
+                   double* P, {name}_workspace* ws) {{
+  ws->arg[0] = curve; ws->arg[1] = gains; ws->arg[2] = &extension; ws->arg[3] = phase;
   ws->res[0] = P;
   return {name}_prepare_casadi(ws->arg, ws->res, ws->iw, ws->w, 0);
 }}
@@ -185,7 +188,7 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
     gen.generate(str(out) + "/")
     fields = dict(name=name, version=VERSION, manifold=M.name, J=L.n_segments,
                   npt=int(np.prod(M.point_shape)), ntg=int(np.prod(M.tangent_shape)),
-                  npar=L.size, ncurve=ds.curve.to_vector().size,
+                  npar=L.size, ncurve=ds.curve.to_vector().size, nphase=L.sizes["phase"],
                   point_shape=str(tuple(M.point_shape)), tangent_shape=str(tuple(M.tangent_shape)),
                   guard=f"{name.upper()}_H")
     (out / f"{name}.h").write_text(_HEADER.format(**fields))
@@ -193,7 +196,8 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
     manifest = {"format": FORMAT, "version": VERSION, "name": name, "manifold": manifold_to_dict(M),
                 "manifold_name": M.name, "n_segments": L.n_segments,
                 "point_shape": list(M.point_shape), "tangent_shape": list(M.tangent_shape),
-                "param_size": L.size, "curve_size": fields["ncurve"],
+                "param_size": L.size, "curve_size": fields["ncurve"], "phase_size": L.sizes["phase"],
+                "phase": None if ds.phase is None else ds.phase.to_vector().tolist(),
                 "projection": {"grid": L.settings.grid, "grid_extension": L.settings.grid_extension,
                                "newton": L.settings.newton},
                 "gains": {"k_tc": ds.k_tc, "k_nc": ds.k_nc, "k_g": ds.k_g, "duration": ds.duration},

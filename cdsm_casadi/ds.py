@@ -72,6 +72,7 @@ class _Layout:
     manifold: Manifold
     n_segments: int
     settings: ProjectionSettings
+    phase_segments: int = 0    # > 0: a phase layer (PhaseCurve with that many segments)
 
     @property
     def n_ext_segments(self):
@@ -86,8 +87,10 @@ class _Layout:
         M, K = self.manifold, self.n_ext_segments
         npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
         G = self.grid_phases_count
+        Js = self.phase_segments
         return {"curve": K * (npt + 2 * ntg), "knots": K + 1, "grid_s": G,
-                "grid_feat": G * self.n_features, "gains": 4}
+                "grid_feat": G * self.n_features, "gains": 4,
+                "phase": (3 * Js + 2) if Js else 0}
 
     @property
     def n_features(self):
@@ -214,12 +217,24 @@ def _ds_function(layout: _Layout) -> ca.Function:
     zeta = 1 - s_tilde ** k_g
     prop = M.transport(pi, X, vel)
     conv = M.log(X, pi)
-    f = k_tc * zeta * inv_T * prop + k_nc * conv
+    rate = inv_T if not layout.phase_segments else _phase_rate(layout.phase_segments, parts["phase"], s_tilde)
+    f = k_tc * zeta * rate * prop + k_nc * conv
     # common-subexpression elimination: the unrolled Newton steps and the double-where
     # branches repeat many subexpressions (≈ 16 % fewer nodes on S²)
     outs = ca.vertsplit(ca.cse(ca.vertcat(ca.vec(f), s_tilde, s, ca.vec(pi))),
                         np.cumsum([0, f.numel(), 1, 1, pi.numel()]).tolist())
     return ca.Function("cdsm_ds", [xs, Ps], outs, ["x", "P"], ["f", "s", "sigma", "pi"])
+
+
+def _phase_rate(Js, ph, s):
+    """ds/dt of the phase layer at phase s: σ'(τ(s))/T with τ(s) the closed-form inverse."""
+    from .phase import _solve_local
+    knots, w2, w3, T = ph[:Js + 1], ph[Js + 1:2 * Js + 1], ph[2 * Js + 1:3 * Js + 1], ph[3 * Js + 1]
+    ge = [s >= knots[j] for j in range(1, Js)]
+    onehot = ca.vertcat(*[(1 if j == 0 else ge[j - 1]) * (1 if j == Js - 1 else 1 - ge[j]) for j in range(Js)])
+    k0, a, b = ca.dot(onehot, knots[:Js]), ca.dot(onehot, w2), ca.dot(onehot, w3)
+    u = _solve_local(s - k0, a, b, xp=ca)
+    return Js * (2 * (1 - 2 * u) * a + 2 * u * b) / T
 
 
 @functools.lru_cache(maxsize=None)
@@ -235,6 +250,7 @@ def _prepare_function(layout: _Layout) -> ca.Function:
     theta = ca.SX.sym("curve", BezierCurve.param_size(M, J))
     gains = ca.SX.sym("gains", 4)
     ext_req = ca.SX.sym("extension")
+    phase = ca.SX.sym("phase", layout.sizes["phase"])
     a, b = J * npt, J * (npt + ntg)
     Pm = ca.reshape(theta[:a], npt, J)
     W2 = ca.reshape(theta[a:b], ntg, J)
@@ -255,10 +271,11 @@ def _prepare_function(layout: _Layout) -> ca.Function:
     feats = [ca.vec(M.proximity_features(_eval_extended(M, K, curve, knots, gs[k])[0]))
              for k in range(gs.numel())]
     k_tc, k_nc, k_g, T = (gains[i] for i in range(4))
-    P = ca.vertcat(curve, knots, gs, *feats, k_tc, k_nc, k_g, 1.0 / T)
+    P = ca.vertcat(curve, knots, gs, *feats, k_tc, k_nc, k_g, 1.0 / T, phase)
     if P.numel() != layout.size:
         raise RuntimeError("DS parameter layout mismatch")
-    return ca.Function("cdsm_prepare", [theta, gains, ext_req], [P], ["curve", "gains", "extension"], ["P"])
+    return ca.Function("cdsm_prepare", [theta, gains, ext_req, phase], [P],
+                       ["curve", "gains", "extension", "phase"], ["P"])
 
 
 @functools.lru_cache(maxsize=None)
@@ -344,13 +361,15 @@ class CurveDS:
     k_tc, k_nc : propagation and convergence gains (> 0)
     k_g : goal exponent of ζ(s̃) = 1 − s̃^{k_g} (> 0)
     duration : time to traverse the curve on it (phase rate 1/T)
+    phase : optional PhaseCurve (:func:`cdsm_casadi.phase.fit_phase`): the propagation term is
+        scaled by its ds/dt at the current phase instead of 1/duration
     projection : ProjectionSettings
     compile : evaluate compiled C (default) or CasADi's VM
     """
 
     def __init__(self, curve: BezierCurve, k_tc: float = 1.0, k_nc: float = 3.0, k_g: float = 8.0,
                  duration: float = 1.0, projection: ProjectionSettings = ProjectionSettings(),
-                 extension: float | None = None, compile: bool = True):
+                 extension: float | None = None, phase=None, compile: bool = True):
         for name, val in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"CurveDS: {name} must be positive and finite, got {val!r}")
@@ -360,7 +379,11 @@ class CurveDS:
         if extension is not None and not (np.isfinite(extension) and extension > 0):
             raise ValueError(f"CurveDS: extension must be a positive phase length, got {extension!r}")
         self._extension = extension
-        self.layout = _Layout(self.manifold, curve.n_segments, projection)
+        self.phase = phase
+        if phase is not None and duration != 1.0:
+            raise ValueError("CurveDS: give either duration or a phase curve (its T sets the timing)")
+        self.layout = _Layout(self.manifold, curve.n_segments, projection,
+                              phase.n_segments if phase is not None else 0)
         self._params = self.parameters()
         self._funcs = _compiled(self.layout, compile)
         self._single = _Buffered(self._funcs["single"])
@@ -391,7 +414,8 @@ class CurveDS:
         prep = _prepare_function(self.layout)
         gains = [self.k_tc, self.k_nc, self.k_g, self.duration]
         ext = -1.0 if self._extension is None else self._extension
-        vec = np.array(prep(self.curve.to_vector(), gains, ext)).ravel()
+        ph = self.phase.to_vector() if self.phase is not None else np.zeros(0)
+        vec = np.array(prep(self.curve.to_vector(), gains, ext, ph)).ravel()
         if not np.all(np.isfinite(vec)):
             raise ValueError("CurveDS: the curve gives non-finite DS parameters (degenerate curve?)")
         return vec

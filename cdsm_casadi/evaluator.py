@@ -105,7 +105,7 @@ class Evaluator:
         self._f = get("f", C.c_int, [_DP, _DP, _DP, _DP, _DP, ws])
         self._fb = get("f_batch", C.c_int, [C.c_int, _DP, _DP, _DP, ws])
         self._roll = get("rollout", C.c_int, [_DP, _DP, C.c_double, C.c_int, _DP, ws])
-        self._prep = get("prepare", C.c_int, [_DP, _DP, C.c_double, _DP, ws])
+        self._prep = get("prepare", C.c_int, [_DP, _DP, C.c_double, _DP, _DP, ws])
         sizes = [C.c_longlong() for _ in range(4)]
         get("work_sizes", None, [C.POINTER(C.c_longlong)] * 4)(*[C.byref(s) for s in sizes])
         n_arg, n_res, n_iw, n_w = (max(int(s.value), 1) for s in sizes)
@@ -155,9 +155,20 @@ class Evaluator:
     def params(self) -> np.ndarray:
         return self._P.copy()
 
-    def set_curve(self, curve, k_tc=None, k_nc=None, k_g=None, duration=None, extension=None):
-        """Re-target to another curve (same manifold and J) through the generated prepare."""
+    def set_curve(self, curve, k_tc=None, k_nc=None, k_g=None, duration=None, extension=None, phase=None):
+        """Re-target to another curve (same manifold and J) through the generated prepare.
+
+        ``phase``: a PhaseCurve (or its to_vector()) for a library built with a phase layer of
+        the same number of segments; default: keep the current one."""
         vec = np.ascontiguousarray(_check_curve(self.manifest, curve))
+        nph = int(self.manifest.get("phase_size", 0))
+        if phase is None:
+            ph = np.asarray(self.manifest.get("phase") or np.zeros(nph), dtype=float)
+        else:
+            ph = np.asarray(phase.to_vector() if hasattr(phase, "to_vector") else phase, dtype=float).ravel()
+        if ph.size != nph:
+            raise EvaluatorMismatch(f"phase vector has {ph.size} entries, the evaluator expects {nph}")
+        ph = np.ascontiguousarray(ph) if nph else np.zeros(1)
         g = dict(self.manifest["gains"])
         for k, v in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
             if v is not None:
@@ -169,11 +180,13 @@ class Evaluator:
         out = np.zeros_like(self._P)
         with self._lock:
             rc = self._prep(vec.ctypes.data_as(_DP), gains.ctypes.data_as(_DP), float(ext),
-                            out.ctypes.data_as(_DP), self._wsp)
+                            ph.ctypes.data_as(_DP), out.ctypes.data_as(_DP), self._wsp)
             if rc != 0 or not np.all(np.isfinite(out)):
                 raise ValueError("set_curve: the curve gives non-finite DS parameters")
             self._P[:] = out
             self.manifest["gains"] = g
+            if nph:
+                self.manifest["phase"] = ph.tolist()
 
     # -- queries ------------------------------------------------------------------------------
     def _point(self, x):
@@ -263,10 +276,16 @@ class CasadiEvaluator:
         from .ds import CurveDS, ProjectionSettings
         self.directory, self.manifest = Path(directory), manifest
         curve = BezierCurve.from_dict(manifest["curve"])
+        from .phase import PhaseCurve
         g = manifest["gains"]
+        ph = manifest.get("phase")
+        phase = None
+        if ph:
+            Js = (len(ph) - 2) // 3
+            phase = PhaseCurve(ph[Js + 1:2 * Js + 1], ph[2 * Js + 1:3 * Js + 1], ph[-1])
         self._ds = CurveDS(curve, g["k_tc"], g["k_nc"], g["k_g"], g["duration"],
                            ProjectionSettings(**manifest["projection"]),
-                           extension=manifest.get("extension"), compile=False)
+                           extension=manifest.get("extension"), phase=phase, compile=False)
         self.point_shape = tuple(manifest["point_shape"])
         self.tangent_shape = tuple(manifest["tangent_shape"])
 
