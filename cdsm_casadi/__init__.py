@@ -17,6 +17,9 @@ Curves:
 Dynamical system:
     ``CurveDS(curve, k_tc, k_nc, k_g)``: ``ds(x)``, ``ds.phase(x)``, ``ds.project(x)``,
     ``ds.rollout(x0, dt, n_steps)``, ``ds.lyapunov(x)``, ``ds.generate(directory, name)``
+Timing:
+    ``fit_phase(curve, v_max=...)`` → ``PhaseCurve`` (re-time without changing the path);
+    ``CurveDS(curve, phase=...)``
 Deployment:
     ``load_evaluator(directory)`` (ctypes + numpy only: ``f``, ``f_batch``, ``rollout``,
     ``set_curve``)
@@ -37,8 +40,10 @@ _NAMES = {
     "BezierCurve": "curve", "fit_curve": "fitting", "FitError": "fitting",
     "CurveDS": "ds", "ProjectionSettings": "ds",
     "load_evaluator": "evaluator", "EvaluatorMismatch": "evaluator",
+    "PhaseCurve": "phase", "fit_phase": "phase", "PhaseInfeasible": "phase",
 }
-_MODULES = ("datasets", "manifolds", "curve", "fitting", "ds", "codegen", "evaluator", "plotting", "linalg")
+_MODULES = ("datasets", "manifolds", "curve", "fitting", "ds", "codegen", "evaluator", "plotting", "linalg",
+            "phase")
 
 __all__ = sorted(_NAMES) + ["datasets"]
 

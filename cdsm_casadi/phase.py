@@ -196,7 +196,12 @@ def fit_phase(curve, v_max: float | None = None, n_segments: int = 10, T: float 
 
 
 def _max_speed(curve, ph: PhaseCurve, n, offset=0.0):
+    """Max of ‖dx/dt‖ over a dense time grid plus the times of every curve and phase joint
+    (the speed is only piecewise smooth: its peaks sit at kinks or at stationary points)."""
     t = np.clip((np.arange(n) + offset) * ph.T / (n - 1), 0.0, ph.T)
+    joints = np.concatenate([ph.time_of(np.arange(curve.n_segments + 1) / curve.n_segments),
+                             np.arange(ph.n_segments + 1) / ph.n_segments * ph.T])
+    t = np.concatenate([t, joints, np.clip(joints - 1e-12 * ph.T, 0, ph.T)])
     s = ph(t)
     return float(np.max(curve.manifold.norm(curve(s), curve.velocity(s)) * ph.rate(t)))
 
