@@ -3,6 +3,7 @@
     cdsm bench maps        per-manifold node counts and timings of exp/log/dist/transport
     cdsm bench fit         fit all 26 LASA S² shapes (curve-fitting NLP)
     cdsm bench lasa-s2     the paper's Table I on LASA S² (the main job)
+    cdsm bench phase       phase modulation (speed limit) over the 26 LASA S² shapes
     cdsm bench codegen     latency of the generated C evaluator (C, ctypes, casadi.external, VM)
     cdsm codegen CURVE_FILE --out DIR   generate and compile a C evaluator of a curve's DS
 """
@@ -18,6 +19,7 @@ BENCHES = {
     "fit": "fit",
     "lasa-s2": "lasa_s2",
     "codegen": "codegen",
+    "phase": "phase",
 }
 
 

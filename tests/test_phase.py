@@ -136,3 +136,15 @@ def test_phase_layer_code_generates(lasa, tmp_path):
     ph2 = fit_phase(curve, v_max=2.0)
     ev.set_curve(curve, phase=ph2)
     np.testing.assert_allclose(ev.f_batch(x), cd.CurveDS(curve, phase=ph2)(x), rtol=0, atol=1e-12)
+
+
+def test_phase_speed_limit_script(tmp_path):
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "problems" / "phase_speed_limit.py"
+    spec = importlib.util.spec_from_file_location("phase_speed_limit", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--shape", "Angle", "--out", str(tmp_path)]) == 0
+    png = tmp_path / "phase_speed_limit_Angle.png"
+    assert png.exists() and png.stat().st_size > 10_000
