@@ -205,6 +205,11 @@ def backend(*args):
     return NP, [np.asarray(a, dtype=float) for a in args]
 
 
+def as_shape(v, shape):
+    """A flat CasADi column as a manifold object of ``shape`` ((n,) stays a column, (n, n) a matrix)."""
+    return ca.reshape(v, *shape) if len(shape) == 2 else v
+
+
 def polyval(coeffs: Sequence[float], t):
     """Horner evaluation of ``sum_k coeffs[k] * t**k``."""
     acc = coeffs[-1] + 0 * t

@@ -197,7 +197,7 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
                 "manifold_name": M.name, "n_segments": L.n_segments,
                 "point_shape": list(M.point_shape), "tangent_shape": list(M.tangent_shape),
                 "param_size": L.size, "curve_size": fields["ncurve"], "phase_size": L.sizes["phase"],
-                "phase": None if ds.phase is None else ds.phase.to_vector().tolist(),
+                "phase": None if ds.phase_curve is None else ds.phase_curve.to_vector().tolist(),
                 "projection": {"grid": L.settings.grid, "grid_extension": L.settings.grid_extension,
                                "newton": L.settings.newton},
                 "gains": {"k_tc": ds.k_tc, "k_nc": ds.k_nc, "k_g": ds.k_g, "duration": ds.duration},

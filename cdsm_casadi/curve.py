@@ -28,6 +28,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ._layout import from_cols as _from_cols
+from ._layout import to_cols as _to_cols
 from ._ops import is_casadi
 from .manifolds import Euclidean, Manifold, SE3, SO3, Sphere
 
@@ -36,19 +38,6 @@ _MANIFOLDS = {"Euclidean": Euclidean, "Sphere": Sphere, "SO3": SO3, "SE3": SE3}
 
 def _flat_size(shape) -> int:
     return int(np.prod(shape))
-
-
-def _to_cols(a: np.ndarray, shape) -> np.ndarray:
-    """(B, *shape) → (B, prod(shape)) in CasADi's column-major order."""
-    a = np.asarray(a, dtype=float)
-    return a.reshape(a.shape[0], -1) if len(shape) == 1 else np.swapaxes(a, -1, -2).reshape(a.shape[0], -1)
-
-
-def _from_cols(c: np.ndarray, shape) -> np.ndarray:
-    c = np.asarray(c, dtype=float)
-    if len(shape) == 1:
-        return c.reshape((c.shape[0],) + tuple(shape))
-    return np.swapaxes(c.reshape((c.shape[0],) + tuple(shape)[::-1]), -1, -2)
 
 
 def _sym(shape, name):

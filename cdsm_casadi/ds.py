@@ -29,12 +29,11 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .curve import BezierCurve, _flat_size, _from_cols, _to_cols
+from ._layout import from_cols as _from_cols
+from ._layout import to_cols as _to_cols
+from ._ops import as_shape as _shape
+from .curve import BezierCurve, _flat_size
 from .manifolds import Manifold
-
-
-def _shape(v, shape):
-    return ca.reshape(v, *shape) if len(shape) == 2 else v
 
 
 @dataclass(frozen=True)
@@ -379,7 +378,7 @@ class CurveDS:
         if extension is not None and not (np.isfinite(extension) and extension > 0):
             raise ValueError(f"CurveDS: extension must be a positive phase length, got {extension!r}")
         self._extension = extension
-        self.phase = phase
+        self.phase_curve = phase
         if phase is not None and duration != 1.0:
             raise ValueError("CurveDS: give either duration or a phase curve (its T sets the timing)")
         self.layout = _Layout(self.manifold, curve.n_segments, projection,
@@ -414,7 +413,7 @@ class CurveDS:
         prep = _prepare_function(self.layout)
         gains = [self.k_tc, self.k_nc, self.k_g, self.duration]
         ext = -1.0 if self._extension is None else self._extension
-        ph = self.phase.to_vector() if self.phase is not None else np.zeros(0)
+        ph = self.phase_curve.to_vector() if self.phase_curve is not None else np.zeros(0)
         vec = np.array(prep(self.curve.to_vector(), gains, ext, ph)).ravel()
         if not np.all(np.isfinite(vec)):
             raise ValueError("CurveDS: the curve gives non-finite DS parameters (degenerate curve?)")

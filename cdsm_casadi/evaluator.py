@@ -13,11 +13,15 @@ from __future__ import annotations
 
 import ctypes as C
 import json
+import math
 import threading
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+from ._layout import from_cols as _unvec
+from ._layout import to_cols as _vec
 
 _DP = C.POINTER(C.c_double)
 
@@ -29,24 +33,6 @@ class EvaluatorMismatch(ValueError):
 class _Workspace(C.Structure):
     _fields_ = [("arg", C.POINTER(_DP)), ("res", C.POINTER(_DP)),
                 ("iw", C.POINTER(C.c_longlong)), ("w", _DP)]
-
-
-def _vec(x, shape):
-    """(..., *shape) → (..., prod(shape)) column-major per point."""
-    x = np.asarray(x, dtype=float)
-    k = len(shape)
-    lead = x.shape[:x.ndim - k]
-    if k == 1:
-        return np.ascontiguousarray(x.reshape(lead + (-1,)))
-    return np.ascontiguousarray(np.swapaxes(x, -1, -2).reshape(lead + (-1,)))
-
-
-def _unvec(v, shape):
-    v = np.asarray(v)
-    lead = v.shape[:-1]
-    if len(shape) == 1:
-        return v.reshape(lead + tuple(shape))
-    return np.swapaxes(v.reshape(lead + tuple(shape)[::-1]), -1, -2)
 
 
 def _manifest(directory: Path) -> dict:
@@ -128,6 +114,11 @@ class Evaluator:
             raise EvaluatorMismatch("manifest parameters do not match its param_size")
         self._xp, self._fp, self._sp, self._pp = (a.ctypes.data_as(_DP) for a in (self._x, self._fo, self._so, self._po))
         self._Pp = self._P.ctypes.data_as(_DP)
+        # the hot path calls the raw symbol without argtypes conversion, with prebuilt pointers
+        self._f_raw = self._lib[f"{n}_f"]          # a separate function object (no argtypes)
+        self._f_raw.restype = C.c_int
+        self._f_args = (C.c_void_p(self._x.ctypes.data), C.c_void_p(self._P.ctypes.data),
+                        C.c_void_p(self._fo.ctypes.data), None, None, self._wsp)
 
     def _fn(self, sym, restype, argtypes):
         try:
@@ -198,16 +189,23 @@ class Evaluator:
         return x
 
     def f(self, x):
-        """Tangent vector f(x) (Lie groups: body frame)."""
-        x = self._point(x)
+        """Tangent vector f(x) (Lie groups: body frame). The hot path: one copy in, one C call
+        with prebuilt pointers, one copy out, one finiteness test of input and output."""
+        x = np.asarray(x, dtype=float)
+        if x.shape != self.point_shape:
+            raise ValueError(f"evaluator: x must have shape {self.point_shape}, got {x.shape}")
+        xv = x if x.ndim == 1 else x.T.ravel()
         with self._lock:
-            self._x[:] = x.ravel(order="F")
-            if self._f(self._xp, self._Pp, self._fp, None, None, self._wsp) != 0:
-                raise RuntimeError("evaluator: f failed")
+            self._x[:] = xv
+            rc = self._f_raw(*self._f_args)
             out = self._fo.copy()
-        if not np.isfinite(out).all():
-            raise FloatingPointError(f"evaluator: non-finite velocity at {x}")
-        return _unvec(out, self.tangent_shape)
+        if rc != 0 or not math.isfinite(float(np.dot(out, out)) + float(np.dot(xv, xv))):
+            self._point(x)                       # names a non-finite input
+            if rc != 0:
+                raise RuntimeError("evaluator: f failed")
+            if not np.isfinite(out).all():
+                raise FloatingPointError(f"evaluator: non-finite velocity at {x}")
+        return out if x.ndim == 1 else _unvec(out, self.tangent_shape)
 
     __call__ = f
 

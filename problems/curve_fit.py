@@ -27,12 +27,10 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from cdsm_casadi._layout import to_cols as _to_cols
+from cdsm_casadi._ops import as_shape as _shape
 from cdsm_casadi.curve import BezierCurve, next_segment
 from cdsm_casadi.manifolds import Manifold
-
-
-def _shape(v, shape):
-    return ca.reshape(v, *shape) if len(shape) == 2 else v
 
 
 @dataclass
@@ -61,12 +59,12 @@ class CurveFitNLP:
         """Parameter vector from the nominal start, its frame (d, *tangent_shape), the fixed
         end point (or None), and per-segment local phases (n_j,) and data (n_j, *point_shape)."""
         M = self.manifold
-        parts = [_vec(p0, M.point_shape), _frame_flat(frame0, M).ravel(order="F")]
+        parts = [_to_cols(p0, M.point_shape), _frame_flat(frame0, M).ravel(order="F")]
         if self.end_fixed:
-            parts.append(_vec(x_end, M.point_shape))
+            parts.append(_to_cols(x_end, M.point_shape))
         for t, x in zip(t_local, x_data):
             parts.append(np.asarray(t, dtype=float).ravel())
-            parts.append(_cols(x, M.point_shape).T.ravel(order="F"))
+            parts.append(_to_cols(x, M.point_shape).T.ravel(order="F"))
         out = np.concatenate(parts)
         if out.size != self.n_p:
             raise ValueError(f"parameter vector has {out.size} entries, NLP expects {self.n_p}")
@@ -77,21 +75,10 @@ class CurveFitNLP:
                                        np.array(self.chain(z, p)).ravel(), info=info)
 
 
-def _vec(x, shape):
-    x = np.asarray(x, dtype=float)
-    return x.ravel() if len(shape) == 1 else x.T.ravel()
-
-
-def _cols(x, shape):
-    """(n, *shape) → (n, prod(shape)) column-major per point."""
-    x = np.asarray(x, dtype=float)
-    return x.reshape(x.shape[0], -1) if len(shape) == 1 else np.swapaxes(x, -1, -2).reshape(x.shape[0], -1)
-
-
 def _frame_flat(frame, M):
     """(d, *tangent_shape) → (ntg, d): columns are the flattened basis vectors."""
     frame = np.asarray(frame, dtype=float)
-    return _cols(frame, M.tangent_shape).T
+    return _to_cols(frame, M.tangent_shape).T
 
 
 def _sample_terms(M: Manifold) -> tuple[ca.Function, ca.Function, ca.Function]:
