@@ -11,8 +11,10 @@ Projection. Before its start the curve is extended virtually by the geodesic tan
 
 1. a grid: the nearest of ``grid`` samples per segment (and on the extension), compared with
    the manifold's cheap ``proximity`` (ordered like the distance); ties go to the largest phase;
-2. ``newton`` Newton steps on φ(s) = ½ d²(x, γ(s)) with exact derivatives (CasADi AD),
-   each clamped to the bracket between the neighbouring grid samples.
+2. ``newton`` Newton steps on φ(s) = ½ d²(x, γ(s)) — or a cheaper function of the distance with
+   the same minimisers (``Manifold.projection_objective``: −x·γ on spheres, −(q·q_γ)² on SO(3))
+   — with exact derivatives (CasADi AD), each clamped to the bracket between the neighbouring
+   grid samples, keeping the best iterate.
 
 The whole evaluation is one fixed-operation-count CasADi graph. Its inputs are the query point
 and a flat parameter vector (curve, extension, grid, gains; see :meth:`CurveDS.parameters`),
@@ -42,7 +44,7 @@ class ProjectionSettings:
 
     grid: int = 16          # samples per segment
     grid_extension: int = 8  # samples on the virtual extension before the start
-    newton: int = 3         # clamped Newton steps after the grid
+    newton: int = 4         # clamped Newton steps after the grid
     #: "exact" second derivative of ½d² (forward-over-forward AD), "gauss-newton" (first step
     #: with ‖dr/ds‖² of the distance residual, then secant steps from the last two gradients:
     #: ~4× smaller graphs, superlinear), or "auto": Gauss–Newton/secant with two more steps on
@@ -177,7 +179,7 @@ def _ds_function(layout: _Layout) -> ca.Function:
     gam, _ = _eval_extended(M, K, curve, knots, ssym)
     mode, n_steps = st.resolved(M)
     if mode == "exact":
-        phi = 0.5 * M.sq_dist(X, gam)
+        phi = M.projection_objective(X, gam)
         dphi = ca.jtimes(phi, ssym, ca.DM(1.0))
         ddphi = ca.jtimes(dphi, ssym, ca.DM(1.0))
     else:

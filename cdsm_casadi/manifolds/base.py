@@ -96,6 +96,12 @@ class Manifold:
         """
         return self.sq_dist(x, y)
 
+    def projection_objective(self, x, y):
+        """A smooth function of y, strictly increasing in dist(x, y), minimised by the projection's
+        Newton steps (same minimisers as ½ d², cheaper where one exists). Default ½ sq_dist."""
+        ops, (x, y) = backend(x, y)
+        return 0.5 * self.sq_dist(x, y)
+
     def proximity_features(self, x):
         """Features of a point for the nearest-sample search: a flat vector (numpy ``(..., m)``,
         CasADi ``(m, 1)``). Curve samples' features are precomputed once; a query computes its

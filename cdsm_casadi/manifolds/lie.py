@@ -175,6 +175,12 @@ class SO3(LieGroup):
         ops, (u, v) = backend(u, v)
         return ops.dot(u, v)
 
+    def projection_objective(self, x, y):
+        """−(q·q')² = −cos²(θ/2): smooth, sign-invariant, same minimisers as the rotation angle."""
+        ops, (x, y) = backend(x, y)
+        d = ops.dot(x, y)
+        return -d * d
+
     def proximity(self, x, y):
         """−|q·q'|: ordered like the rotation angle 2 arccos|q·q'|."""
         ops, (x, y) = backend(x, y)

@@ -116,6 +116,11 @@ class Sphere(Manifold):
         # θ² = r² (atan2(r, c)/r)²: smooth at r = 0 (c > 0), unlike atan2(r, c)² with r = √r².
         return r2 * atan2_over_r(ops, r2, c) ** 2
 
+    def projection_objective(self, x, y):
+        """−x·y = −cos d(x, y): smooth, same minimisers as d², no arccos/log (short of the antipode)."""
+        ops, (x, y) = backend(x, y)
+        return -ops.dot(x, y)
+
     def proximity(self, x, y):
         """−x·y: ordered like the geodesic distance arccos(x·y)."""
         ops, (x, y) = backend(x, y)
