@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
-import subprocess
 import tempfile
 from pathlib import Path
 from typing import Sequence
 
 import casadi as ca
+
+from .codegen_util import CompilerNotFoundError, compile_c, find_compiler
 
 
 def cache_dir() -> Path:
@@ -23,20 +23,16 @@ def cache_dir() -> Path:
     return d
 
 
-def find_compiler() -> str | None:
-    return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
-
-
 def compile_cached(functions: Sequence[ca.Function], name: str,
                    flags: Sequence[str] = ("-O1",)) -> dict[str, ca.Function]:
     """Generate C for ``functions``, compile (or reuse a cached build) and load them.
 
-    Returns ``{function_name: casadi.external(...)}`` plus ``"_library"``: the library's path. Raises ``RuntimeError`` with the
-    compiler's message if compilation fails and ``FileNotFoundError`` if no compiler exists.
+    Returns ``{function_name: casadi.external(...)}`` plus ``"_library"``: the library's path.
+    Compilation errors come from :func:`cdsm_casadi.codegen_util.compile_c`. Raises ``RuntimeError`` with the
+    compiler's message if compilation fails and ``CompilerNotFoundError`` if no compiler exists.
     """
-    cc = find_compiler()
-    if cc is None:
-        raise FileNotFoundError("no C compiler found (set $CC or install gcc)")
+    if find_compiler() is None:
+        raise CompilerNotFoundError("no C compiler found (set $CC or install gcc)")
     with tempfile.TemporaryDirectory() as tmp:
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for f in functions:
@@ -49,10 +45,7 @@ def compile_cached(functions: Sequence[ca.Function], name: str,
         work = cache_dir() / f"{name}_{key}.c"
         work.write_bytes(src)
         tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
-        proc = subprocess.run([cc, *flags, "-shared", "-fPIC", str(work), "-o", str(tmp_lib), "-lm"],
-                              capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"compiling {work} failed:\n{proc.stderr[-4000:]}")
+        compile_c(work, tmp_lib, flags=flags)
         os.replace(tmp_lib, lib)  # atomic: concurrent builders never see a partial file
     out = {f.name(): ca.external(f.name(), str(lib)) for f in functions}
     out["_library"] = str(lib)

@@ -22,14 +22,13 @@ in a ``NAME_workspace``; the hot path allocates nothing. One workspace per threa
 from __future__ import annotations
 
 import json
-import subprocess
 import warnings
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from ._build import find_compiler
+from .codegen_util import compile_c, find_compiler
 from .curve import manifold_to_dict
 from .ds import CurveDS, _ds_function, _prepare_function, _step_function
 
@@ -211,11 +210,6 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
         warnings.warn("generate: no C compiler found; wrote the C sources only. load_evaluator() "
                       "will fall back to the in-process CasADi function (slower)")
         return out
-    cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(out / f"lib{name}.so"),
-           str(out / f"{name}.c"), str(out / f"{name}_casadi.c"), "-lm"]
-    if werror:
-        cmd[1:1] = ["-Wall", "-Werror"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise RuntimeError(f"generate: compiling the evaluator failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
+    compile_c([out / f"{name}.c", out / f"{name}_casadi.c"], out / f"lib{name}.so", flags=flags,
+              werror=werror, compiler=cc)
     return out

@@ -100,28 +100,36 @@ def generate_c(fun: FunctionOrList, directory, name: str | None = None,
     return Path(out)
 
 
-def compile_c(c_path, so_path=None, flags: Sequence[str] = ("-O2",), werror: bool = False,
-              compiler: str = "gcc") -> Path:
-    """Compile one C file into a shared object; return its path.
+def find_compiler(compiler: str | None = None) -> str | None:
+    """Path of the C compiler: ``compiler``, else ``$CC``, else gcc or cc on PATH (None if none)."""
+    if compiler is not None:
+        return shutil.which(compiler)
+    cc = os.environ.get("CC")
+    return shutil.which(cc) if cc else (shutil.which("gcc") or shutil.which("cc"))
 
-    Raises :class:`CompilerNotFoundError` if ``compiler`` is not on ``PATH`` and
-    :class:`CompilationError` (with the compiler's stderr) if compilation fails.
+
+def compile_c(c_path, so_path=None, flags: Sequence[str] = ("-O2",), werror: bool = False,
+              compiler: str | None = None) -> Path:
+    """Compile one C file (or a list of them) into a shared object; return its path.
+
+    Raises :class:`CompilerNotFoundError` if no compiler is found (``compiler``, ``$CC``, gcc, cc)
+    and :class:`CompilationError` (with the compiler's stderr) if compilation fails.
     """
-    c_path = Path(c_path)
-    so_path = c_path.with_suffix(".so") if so_path is None else Path(so_path)
-    exe = shutil.which(compiler)
+    sources = [Path(c) for c in (c_path if isinstance(c_path, (list, tuple)) else [c_path])]
+    so_path = sources[0].with_suffix(".so") if so_path is None else Path(so_path)
+    exe = find_compiler(compiler)
     if exe is None:
         raise CompilerNotFoundError(
-            f"C compiler {compiler!r} not found on PATH; it is needed to compile generated "
-            f"CasADi code (Debian/Ubuntu: apt-get install gcc)")
+            f"C compiler {compiler or os.environ.get('CC') or 'gcc'!r} not found on PATH; it is needed "
+            f"to compile generated CasADi code (Debian/Ubuntu: apt-get install gcc)")
     cmd = [exe, *flags]
     if werror:
         cmd += ["-Wall", "-Werror"]
-    cmd += ["-shared", "-fPIC", "-o", str(so_path), str(c_path), "-lm"]
+    cmd += ["-shared", "-fPIC", "-o", str(so_path), *map(str, sources), "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise CompilationError(
-            f"compiling {c_path} failed (exit {proc.returncode})\n"
+            f"compiling {', '.join(map(str, sources))} failed (exit {proc.returncode})\n"
             f"command: {' '.join(cmd)}\n{proc.stderr.strip()}")
     return so_path
 

@@ -340,6 +340,7 @@ def _compiled(layout: _Layout, compile_c: bool):
     funcs = {"single": ds, "batch": batch, "step_block": step_block}
     if compile_c:
         from ._build import compile_cached
+        from .codegen_util import CompilerNotFoundError
         try:
             # gcc -O2 on the largest graphs (SPD) costs minutes for little gain: -O1 there
             flags = ("-O2",) if ds.n_nodes() < 50_000 else ("-O1",)
@@ -347,7 +348,7 @@ def _compiled(layout: _Layout, compile_c: bool):
                                  flags=flags)
             lib.pop("_library")
             funcs = {k: lib[f.name()] for k, f in funcs.items()}
-        except FileNotFoundError:
+        except CompilerNotFoundError:
             warnings.warn("no C compiler found: the DS is evaluated by CasADi's virtual machine "
                           "(slower); install gcc for compiled evaluation")
     return funcs

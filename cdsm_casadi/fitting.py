@@ -198,6 +198,7 @@ def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compi
     compiled = None
     if compile_c and hessian == "gauss-newton":
         from ._build import compile_cached
+        from .codegen_util import CompilerNotFoundError
         try:
             # nlpsol sets up (and, with calc_lam_p off, never calls) a gradient of f; casadi.external
             # finds the reverse derivative by its name adj1_cf_f in the same library.
@@ -206,7 +207,7 @@ def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compi
             adj = ca.Function("adj1_cf_f", args, adj.call(args), adj.name_in(), adj.name_out())
             compiled = compile_cached([nlp.fval, adj, nlp.grad, nlp.hess_gn], "curve_fit")
             compiled.pop("_library")
-        except FileNotFoundError:
+        except CompilerNotFoundError:
             import warnings
             warnings.warn("no C compiler: the fitting NLP runs in CasADi's virtual machine (slower)")
     solver = make_solver(nlp, hessian=hessian, options=ipopt_options, compiled=compiled)
