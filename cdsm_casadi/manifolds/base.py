@@ -232,6 +232,20 @@ def _dexp_function(manifold):
     return fun
 
 
+_MAP_CACHE: dict = {}
+
+
+def _mapped(fun, B):
+    """``fun.map(B)``, built once per (function, B): constructing a map costs ~0.1 ms."""
+    key = (fun.name(), id(fun), B)
+    m = _MAP_CACHE.get(key)
+    if m is None:
+        if len(_MAP_CACHE) > 256:
+            _MAP_CACHE.clear()
+        m = _MAP_CACHE[key] = fun.map(B)
+    return m
+
+
 def _call(fun, manifold, args, shapes, out_shape):
     """Evaluate a flat-vector CasADi function on manifold-shaped arguments of any backend."""
     import casadi as ca
@@ -250,7 +264,7 @@ def _call(fun, manifold, args, shapes, out_shape):
         # column-major flattening per point (CasADi's vec)
         cols.append(a.reshape(B, -1, order="C") if len(s) == 1 else
                     np.swapaxes(a, -1, -2).reshape(B, -1))
-    res = np.array(fun.map(B)(*[c.T for c in cols])).T  # (B, m)
+    res = np.array(_mapped(fun, B)(*[c.T for c in cols])).T  # (B, m)
     if len(out_shape) == 2:
         res = np.swapaxes(res.reshape((B,) + tuple(out_shape)[::-1]), -1, -2)
     return res.reshape(lead + tuple(out_shape))
