@@ -14,6 +14,7 @@ from __future__ import annotations
 import ctypes as C
 import json
 import math
+import os
 import threading
 import warnings
 from pathlib import Path
@@ -94,15 +95,11 @@ class Evaluator:
         self._prep = get("prepare", C.c_int, [_DP, _DP, C.c_double, _DP, _DP, ws])
         sizes = [C.c_longlong() for _ in range(4)]
         get("work_sizes", None, [C.POINTER(C.c_longlong)] * 4)(*[C.byref(s) for s in sizes])
-        n_arg, n_res, n_iw, n_w = (max(int(s.value), 1) for s in sizes)
-        # work arrays, allocated once
-        self._arg = (_DP * n_arg)()
-        self._res = (_DP * n_res)()
-        self._iw = np.zeros(n_iw, dtype=np.int64)
-        self._w = np.zeros(n_w)
-        self._ws = _Workspace(C.cast(self._arg, C.POINTER(_DP)), C.cast(self._res, C.POINTER(_DP)),
-                              self._iw.ctypes.data_as(C.POINTER(C.c_longlong)), self._w.ctypes.data_as(_DP))
-        self._wsp = C.pointer(self._ws)
+        self._sizes = tuple(max(int(s.value), 1) for s in sizes)
+        # work arrays, allocated once (more for parallel batch rollouts, on first use)
+        self._wsp, self._ws_keep = self._new_workspace()
+        self._pool = None
+        self._pool_ws = []
         self.npt, self.ntg = manifest["point_shape"], manifest["tangent_shape"]
         self._npt, self._ntg = int(np.prod(self.point_shape)), int(np.prod(self.tangent_shape))
         self._x = np.zeros(self._npt)
@@ -119,6 +116,14 @@ class Evaluator:
         self._f_raw.restype = C.c_int
         self._f_args = (C.c_void_p(self._x.ctypes.data), C.c_void_p(self._P.ctypes.data),
                         C.c_void_p(self._fo.ctypes.data), None, None, self._wsp)
+
+    def _new_workspace(self):
+        n_arg, n_res, n_iw, n_w = self._sizes
+        arg, res = (_DP * n_arg)(), (_DP * n_res)()
+        iw, w = np.zeros(n_iw, dtype=np.int64), np.zeros(n_w)
+        ws = _Workspace(C.cast(arg, C.POINTER(_DP)), C.cast(res, C.POINTER(_DP)),
+                        iw.ctypes.data_as(C.POINTER(C.c_longlong)), w.ctypes.data_as(_DP))
+        return C.pointer(ws), (arg, res, iw, w, ws)   # keep the buffers alive with the pointer
 
     def _fn(self, sym, restype, argtypes):
         try:
@@ -240,8 +245,12 @@ class Evaluator:
             raise FloatingPointError("evaluator: f_batch failed or gave non-finite velocities")
         return _unvec(F, self.tangent_shape)
 
+    #: threads for batch rollouts (each start is independent; one workspace per thread)
+    parallel_workers: int = min(4, os.cpu_count() or 1)
+
     def rollout(self, x0, dt: float, n_steps: int):
-        """(n_steps + 1, *point_shape) for one start, or (B, n_steps + 1, ...) for a batch."""
+        """(n_steps + 1, *point_shape) for one start, or (B, n_steps + 1, ...) for a batch; a batch
+        is spread over ``parallel_workers`` threads (set it to 1 for a single thread)."""
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"evaluator: dt must be positive, got {dt!r}")
         n = int(n_steps)
@@ -253,13 +262,31 @@ class Evaluator:
         if xb.shape[1:] != self.point_shape or not np.isfinite(xb).all():
             raise ValueError(f"evaluator: x0 must be finite with shape {self.point_shape} or (B, ...)")
         Xv = _vec(xb, self.point_shape)
-        out = np.zeros((xb.shape[0], n + 1, self._npt))
-        with self._lock:
-            for b in range(xb.shape[0]):
-                rc = self._roll(Xv[b].ctypes.data_as(_DP), self._Pp, float(dt), n,
-                                out[b].ctypes.data_as(_DP), self._wsp)
-                if rc != 0:
+        B = xb.shape[0]
+        out = np.zeros((B, n + 1, self._npt))
+        P = self._P.copy()                      # a consistent snapshot for all workers
+        Pp = P.ctypes.data_as(_DP)
+
+        def work(idx, wsp):
+            for b in idx:
+                if self._roll(Xv[b].ctypes.data_as(_DP), Pp, float(dt), n, out[b].ctypes.data_as(_DP), wsp) != 0:
                     raise RuntimeError("evaluator: rollout failed")
+
+        workers = min(self.parallel_workers, B)
+        if workers <= 1:
+            with self._lock:
+                work(range(B), self._wsp)
+        else:
+            # ctypes releases the GIL during the C call: starts run in parallel, one workspace each
+            with self._lock:
+                if self._pool is None:
+                    from concurrent.futures import ThreadPoolExecutor
+                    self._pool = ThreadPoolExecutor(self.parallel_workers)
+                while len(self._pool_ws) < workers:
+                    self._pool_ws.append(self._new_workspace())
+                futs = [self._pool.submit(work, range(k, B, workers), self._pool_ws[k][0]) for k in range(workers)]
+                for f in futs:
+                    f.result()
         if not np.isfinite(out).all():
             raise FloatingPointError("evaluator: rollout produced non-finite states")
         res = _unvec(out, self.point_shape)

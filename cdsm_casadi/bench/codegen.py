@@ -100,8 +100,13 @@ def _measure(label, ds, x, X0, reps, flags, tmp):
     res["casadi_external"] = _best(lambda: ext(xv, Pd), 2000)
     vm = ds.function()
     res["casadi_vm"] = _best(lambda: vm(xv, Pd), 500)
+    workers = ev.parallel_workers
+    ev.parallel_workers = 1
     res["rollout_7x200"] = _best(lambda: ev.rollout(X0, 0.01, 200), 5)
-    res["rollout_per_step"] = res["rollout_7x200"] / 1400
+    res["rollout_per_step"] = res["rollout_7x200"] / (200 * len(X0))
+    ev.parallel_workers = workers
+    res["rollout_7x200_threads"] = workers
+    res["rollout_7x200_parallel"] = _best(lambda: ev.rollout(X0, 0.01, 200), 5)
     return res
 
 
@@ -130,12 +135,13 @@ def run(args) -> int:
             print(f"  {label} ...", flush=True)
             rows.append(_measure(label, ds, xq, x0, args.reps, flags, tmp))
     print(f"\ncdsm bench codegen ({' '.join(flags)}; µs per query unless noted)")
-    hdr = f"{'DS':<24s}{'nodes':>7s}{'C loop':>9s}{'C batch':>9s}{'ctypes':>9s}{'external':>10s}{'VM':>9s}{'7×200 [ms]':>12s}"
+    hdr = (f"{'DS':<24s}{'nodes':>7s}{'C loop':>9s}{'C batch':>9s}{'ctypes':>9s}{'external':>10s}{'VM':>9s}"
+           f"{'7×200 [ms]':>12s}{'threads':>9s}")
     print(hdr)
     for r in rows:
         print(f"{r['label']:<24s}{r['sx_nodes']:>7d}{r['c_loop'] * 1e6:>9.2f}{r['c_batch_per_query'] * 1e6:>9.2f}"
               f"{r['python_ctypes'] * 1e6:>9.2f}{r['casadi_external'] * 1e6:>10.1f}{r['casadi_vm'] * 1e6:>9.1f}"
-              f"{r['rollout_7x200'] * 1e3:>12.3f}")
+              f"{r['rollout_7x200'] * 1e3:>12.3f}{r['rollout_7x200_parallel'] * 1e3:>7.3f} ({r['rollout_7x200_threads']})")
     base = rows[0]
     print(f"\nratios to the C loop (S²): ctypes {base['python_ctypes'] / base['c_loop']:.1f}×, "
           f"casadi.external {base['casadi_external'] / base['c_loop']:.0f}×, VM {base['casadi_vm'] / base['c_loop']:.0f}×")
