@@ -31,9 +31,9 @@ import numpy as np
 from ._layout import from_cols as _from_cols
 from ._layout import to_cols as _to_cols
 from ._ops import is_casadi
-from .manifolds import Euclidean, Manifold, SE3, SO3, Sphere
+from .manifolds import SE3, SO3, SPD, Euclidean, Manifold, Sphere
 
-_MANIFOLDS = {"Euclidean": Euclidean, "Sphere": Sphere, "SO3": SO3, "SE3": SE3}
+_MANIFOLDS = {"Euclidean": Euclidean, "Sphere": Sphere, "SO3": SO3, "SE3": SE3, "SPD": SPD}
 
 
 def _flat_size(shape) -> int:
@@ -53,13 +53,9 @@ def manifold_to_dict(m: Manifold) -> dict:
 def manifold_from_dict(d: dict) -> Manifold:
     d = dict(d)
     kind = d.pop("type")
-    classes = dict(_MANIFOLDS)
-    from . import manifolds as _m
-    if hasattr(_m, "SPD"):
-        classes["SPD"] = _m.SPD
-    if kind not in classes:
-        raise ValueError(f"unknown manifold type {kind!r} (known: {sorted(classes)})")
-    return classes[kind](**d)
+    if kind not in _MANIFOLDS:
+        raise ValueError(f"unknown manifold type {kind!r} (known: {sorted(_MANIFOLDS)})")
+    return _MANIFOLDS[kind](**d)
 
 
 @dataclass(frozen=True, eq=False)

@@ -61,7 +61,7 @@ class ProjectionSettings:
         """(hessian mode, number of steps) for a manifold."""
         if self.hessian != "auto":
             return self.hessian, self.newton
-        if type(manifold).__name__ == "SPD":
+        if not manifold.exact_projection_hessian:
             return "gauss-newton", self.newton + 2
         return "exact", self.newton
 
@@ -118,6 +118,12 @@ def _unit(M):
     return x
 
 
+def _segment_onehot(s, knots, K):
+    """(K, 1) indicator of the segment k with knots[k] <= s < knots[k+1] (the last includes its end)."""
+    ge = [s >= knots[k] for k in range(1, K)]
+    return ca.vertcat(*[(1 if k == 0 else ge[k - 1]) * (1 if k == K - 1 else 1 - ge[k]) for k in range(K)])
+
+
 def _eval_extended(M, K, params, knots, s):
     """(γ(s), dγ/ds) on the extended curve: K segments with knots (K+1,), s scalar (SX)."""
     npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
@@ -127,13 +133,7 @@ def _eval_extended(M, K, params, knots, s):
     W3 = ca.reshape(params[b:], ntg, K)
     s = ca.fmin(ca.fmax(s, knots[0]), knots[K])
     # segment k is active when knots[k] <= s < knots[k+1] (the last one includes its end)
-    ge = [s >= knots[k] for k in range(1, K)]
-    onehot = []
-    for k in range(K):
-        lo_ok = 1 if k == 0 else ge[k - 1]
-        hi_ok = 1 if k == K - 1 else (1 - ge[k])
-        onehot.append(lo_ok * hi_ok)
-    onehot = ca.vertcat(*onehot)
+    onehot = _segment_onehot(s, knots, K)
     k0 = ca.dot(onehot, knots[:K])
     length = ca.dot(onehot, knots[1:] - knots[:K])
     p, w2, w3 = ca.mtimes(Pm, onehot), ca.mtimes(W2, onehot), ca.mtimes(W3, onehot)
@@ -231,8 +231,7 @@ def _phase_rate(Js, ph, s):
     """ds/dt of the phase layer at phase s: σ'(τ(s))/T with τ(s) the closed-form inverse."""
     from .phase import _solve_local
     knots, w2, w3, T = ph[:Js + 1], ph[Js + 1:2 * Js + 1], ph[2 * Js + 1:3 * Js + 1], ph[3 * Js + 1]
-    ge = [s >= knots[j] for j in range(1, Js)]
-    onehot = ca.vertcat(*[(1 if j == 0 else ge[j - 1]) * (1 if j == Js - 1 else 1 - ge[j]) for j in range(Js)])
+    onehot = _segment_onehot(s, knots, Js)
     k0, a, b = ca.dot(onehot, knots[:Js]), ca.dot(onehot, w2), ca.dot(onehot, w3)
     u = _solve_local(s - k0, a, b, xp=ca)
     return Js * (2 * (1 - 2 * u) * a + 2 * u * b) / T

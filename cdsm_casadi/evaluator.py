@@ -100,7 +100,6 @@ class Evaluator:
         self._wsp, self._ws_keep = self._new_workspace()
         self._pool = None
         self._pool_ws = []
-        self.npt, self.ntg = manifest["point_shape"], manifest["tangent_shape"]
         self._npt, self._ntg = int(np.prod(self.point_shape)), int(np.prod(self.tangent_shape))
         self._x = np.zeros(self._npt)
         self._fo = np.zeros(self._ntg)

@@ -117,7 +117,7 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
 
     # trajectory distance
     R = ds.rollout(X0, 1.0 / (I - 1), 100)[:, 1:]                 # (7, 100, 3)
-    spatial, aligned, fit_aligned = [], [], []
+    spatial, aligned = [], []
     for r in R:
         sp = [np.mean(_nearest_dist(r, d)) for d in demos]
         al = [np.mean(M.dist(r, d[1:101])) for d in demos]

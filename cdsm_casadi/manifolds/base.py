@@ -24,6 +24,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from .._layout import from_cols, to_cols
 from .._ops import backend, is_casadi
 
 
@@ -41,6 +42,9 @@ class Manifold:
     #: True where one numeric tangent basis is valid at every point (ℝⁿ, Lie algebras, Sym(n)).
     #: Embedded manifolds (spheres) set False and carry frames along curves by transport.
     constant_tangent_frame: ClassVar[bool] = True
+    #: False where exact second derivatives of the distance are very large graphs (SPD's matrix
+    #: logarithm): the DS projection then takes Gauss–Newton/secant steps instead.
+    exact_projection_hessian: ClassVar[bool] = True
     #: Distance below which exp/log are one-to-one (π on the unit sphere and for rotations).
     injectivity_radius: ClassVar[float] = float("inf")
 
@@ -255,20 +259,12 @@ def _call(fun, manifold, args, shapes, out_shape):
         out = fun(*flat)
         return ca.reshape(out, *out_shape) if len(out_shape) == 2 else out
     arrs = [np.asarray(a, dtype=float) for a in args]
-    leads = [a.shape[:a.ndim - len(s)] for a, s in zip(arrs, shapes)]
-    lead = np.broadcast_shapes(*leads)
+    lead = np.broadcast_shapes(*[a.shape[:a.ndim - len(s)] for a, s in zip(arrs, shapes)])
     B = int(np.prod(lead)) if lead else 1
-    cols = []
-    for a, s in zip(arrs, shapes):
-        a = np.broadcast_to(a, lead + tuple(s)).reshape((B,) + tuple(s))
-        # column-major flattening per point (CasADi's vec)
-        cols.append(a.reshape(B, -1, order="C") if len(s) == 1 else
-                    np.swapaxes(a, -1, -2).reshape(B, -1))
+    cols = [to_cols(np.broadcast_to(a, lead + tuple(s)).reshape((B,) + tuple(s)), s)
+            for a, s in zip(arrs, shapes)]
     res = np.array(_mapped(fun, B)(*[c.T for c in cols])).T  # (B, m)
-    if len(out_shape) == 2:
-        res = np.swapaxes(res.reshape((B,) + tuple(out_shape)[::-1]), -1, -2)
-    return res.reshape(lead + tuple(out_shape))
-
+    return from_cols(res, out_shape).reshape(lead + tuple(out_shape))
 
 @dataclass(frozen=True)
 class LieGroup(Manifold):

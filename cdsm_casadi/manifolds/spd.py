@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import ClassVar
 
 import casadi as ca
 import numpy as np
@@ -103,6 +104,8 @@ def _congruence(G, X):
 @dataclass(frozen=True)
 class SPD(Manifold):
     """Symmetric positive definite ``n × n`` matrices, affine-invariant metric (default n = 2)."""
+
+    exact_projection_hessian: ClassVar[bool] = False
 
     n: int = 2
 
