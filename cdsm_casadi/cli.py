@@ -5,7 +5,10 @@
     cdsm bench lasa-s2     the paper's Table I on LASA S² (the main job)
     cdsm bench phase       phase modulation (speed limit) over the 26 LASA S² shapes
     cdsm bench codegen     latency of the generated C evaluator (C, ctypes, casadi.external, VM)
+    cdsm bench damping     variable damping: covariance → SPD curve build time, D(x)f(x) latency
+    cdsm bench sim         real-time factor of the Franka dressing torque loop
     cdsm codegen CURVE_FILE --out DIR   generate and compile a C evaluator of a curve's DS
+    cdsm sim dressing --case iii        the Franka dressing simulation (needs the ``sim`` extra)
 """
 from __future__ import annotations
 
@@ -20,6 +23,8 @@ BENCHES = {
     "lasa-s2": "lasa_s2",
     "codegen": "codegen",
     "phase": "phase",
+    "damping": "damping",
+    "sim": "sim",
 }
 
 
@@ -39,6 +44,24 @@ def _codegen(args) -> int:
     print(f"wrote {out}/{args.name}.h, {args.name}.c, {args.name}_casadi.c, lib{args.name}.so, {args.name}.json "
           f"({curve.manifold.name}, {curve.n_segments} segments); f(γ(0.5)) = {ev.f(x)}")
     return 0
+
+
+def _add_sim(sub) -> None:
+    """``cdsm sim ...`` lives in the top-level ``sim`` package (Pinocchio, meshcat: the ``sim`` extra)."""
+    p = sub.add_parser("sim", help="robot simulations (Franka dressing); needs pip install -e '.[sim]'")
+    try:
+        module = importlib.import_module("sim.cli")
+    except ModuleNotFoundError as exc:
+        missing = exc.name
+
+        def unavailable(args):
+            raise SystemExit(f"cdsm sim: cannot import {missing!r}; install the simulation extra with "
+                             f"pip install -e '.[sim]'")
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.set_defaults(func=unavailable)
+        return
+    module.add_arguments(p)
+    p.set_defaults(func=module.run)
 
 
 def main(argv=None) -> int:
@@ -68,6 +91,7 @@ def main(argv=None) -> int:
     cg.add_argument("--duration", type=float, default=1.0)
     cg.add_argument("--flags", default="-O3", help="compiler flags, e.g. --flags='-O2 -march=native'")
     cg.set_defaults(func=_codegen)
+    _add_sim(sub)
     args = parser.parse_args(argv)
     return int(args.func(args) or 0)
 

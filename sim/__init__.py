@@ -1,0 +1,4 @@
+"""Robot side of cdsm-casadi: the Franka Panda dressing simulation (Pinocchio, meshcat).
+
+Needs the ``sim`` extra: ``pip install -e ".[sim]"``.
+"""
