@@ -20,6 +20,10 @@ Dynamical system:
 Timing:
     ``fit_phase(curve, v_max=...)`` → ``PhaseCurve`` (re-time without changing the path);
     ``CurveDS(curve, phase=...)``
+Variable damping (``cdsm_casadi.damping``):
+    ``damping_matrices(curve, demos, d)`` (phase-indexed D_s from the demos' covariance),
+    ``fit_damping_curve(s, D)`` → ``LogEuclideanSPDCurve``, ``LinearDiagonalDamping(n, 0.5, 2)``,
+    ``VariableDampingDS(ds, schedule, threshold)``: x ↦ D(x) f(x), D = I on the curve
 Deployment:
     ``load_evaluator(directory)`` (ctypes + numpy only: ``f``, ``f_batch``, ``rollout``,
     ``set_curve``)
@@ -41,9 +45,11 @@ _NAMES = {
     "CurveDS": "ds", "ProjectionSettings": "ds",
     "load_evaluator": "evaluator", "EvaluatorMismatch": "evaluator",
     "PhaseCurve": "phase", "fit_phase": "phase", "PhaseInfeasible": "phase",
+    "VariableDampingDS": "damping", "LinearDiagonalDamping": "damping", "LogEuclideanSPDCurve": "damping",
+    "fit_damping_curve": "damping", "damping_matrices": "damping",
 }
 _MODULES = ("datasets", "manifolds", "curve", "fitting", "ds", "codegen", "evaluator", "plotting", "linalg",
-            "phase")
+            "phase", "damping")
 
 __all__ = sorted(_NAMES) + ["datasets"]
 
