@@ -1,0 +1,171 @@
+"""The simulated human arm and the online SE(3) dressing curve built from its keypoints.
+
+Keypoints: shoulder S, elbow E, wrist W (3,) each, in the robot base frame. The robot holds the
+garment's ring at its rim, so the TCP travels *above* the arm axis by the ring radius, with
+the ring's plane across the arm:
+
+* travel direction d: the forearm direction (W → E) at the start, the bisector of forearm and
+  upper arm at the elbow, the upper-arm direction (E → S) at the end;
+* position: the arm-axis point + ``ring_radius`` · n, n the unit component of world +z across
+  d; the start lies ``approach`` beyond the wrist (the ring passes over the hand first), the end
+  ``shoulder_stop`` before the shoulder (the armpit stops the ring);
+* orientation (TCP frame): x along d, z = −n (the gripper points down at the arm axis, through
+  the ring centre), y = z × x.
+
+These three key poses P₀ (hand), P₁ (elbow), P₂ (shoulder) define the 2-segment composite
+quadratic Bézier on SE(3) in closed form (no fit), in the library's parametrisation
+γ_j(t) = p_j Exp(2(1 − t)t w₂ⱼ + t² w₃ⱼ):
+
+    p₀ = P₀,  w₃₀ = Log(P₀⁻¹ P₁),  w₂₀ = w₃₀ − ¼ Log(P₀⁻¹ P₂)
+    (p₁, w₂₁) from the C⁰/C¹ conditions (``cdsm_casadi.curve.next_segment``, d exp form)
+    w₃₁ = Log(p₁⁻¹ P₂)
+
+so γ(0) = P₀, γ(½) = P₁, γ(1) = P₂ (to rounding) and dγ/ds is continuous at the elbow by
+construction. The tangent at the elbow, 2(w₃₀ − w₂₀) per segment parameter, is the chord
+P₀ → P₂ seen from P₀ (Catmull–Rom-like), so a straight arm gives a straight curve at constant
+speed. Flat numpy (no CasADi) so the re-fit fits in a camera frame: see ``cdsm bench sim``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cdsm_casadi.curve import BezierCurve
+from cdsm_casadi.manifolds import SE3
+
+from . import se3np
+
+
+@dataclass(frozen=True)
+class RingGeometry:
+    """Offsets of the TCP path from the arm's keypoints [m]."""
+
+    ring_radius: float = 0.10     # TCP above the arm axis
+    approach: float = 0.18        # curve start beyond the wrist (over the hand)
+    shoulder_stop: float = 0.06   # curve end before the shoulder
+
+    def __post_init__(self):
+        for k in ("ring_radius", "approach", "shoulder_stop"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"RingGeometry: {k} must be finite and ≥ 0, got {v!r}")
+
+
+def check_keypoints(keypoints, min_segment: float = 0.05) -> np.ndarray:
+    """(3, 3) array of shoulder, elbow, wrist positions, validated.
+
+    Raises ValueError for a wrong shape, non-finite entries, segments shorter than
+    ``min_segment`` (coincident keypoints) or an arm pointing straight up or down (no "across"
+    direction for the ring offset).
+    """
+    k = np.asarray(keypoints, dtype=float)
+    if k.shape != (3, 3):
+        raise ValueError(f"keypoints must be (3, 3) = shoulder, elbow, wrist positions, got {k.shape}")
+    if not np.all(np.isfinite(k)):
+        raise ValueError("keypoints have non-finite entries")
+    S, E, W = k
+    for name, a, b in (("upper arm (shoulder–elbow)", S, E), ("forearm (elbow–wrist)", E, W)):
+        n = np.linalg.norm(a - b)
+        if n < min_segment:
+            raise ValueError(f"keypoints: {name} is {n:.3g} m long (< {min_segment} m): coincident keypoints?")
+    return k
+
+
+def _unit(v, what):
+    n = np.linalg.norm(v)
+    if n < 1e-9:
+        raise ValueError(f"{what}: zero direction")
+    return v / n
+
+
+def _frame_pose(p, d):
+    """TCP pose (7,) at arm-axis point ``p`` with travel direction ``d`` (unit)."""
+    up = np.array([0.0, 0.0, 1.0])
+    n = up - np.dot(up, d) * d
+    nn = np.linalg.norm(n)
+    if nn < 0.2:   # arm within ~11.5° of vertical
+        raise ValueError("keypoints: the arm is (nearly) vertical; the ring offset direction is undefined")
+    n /= nn
+    z = -n
+    y = np.cross(z, d)
+    R = np.column_stack([d, y, z])
+    return se3np.matrix_to_pose(R, p)
+
+
+def key_poses(keypoints, ring: RingGeometry = RingGeometry()) -> np.ndarray:
+    """(3, 7) TCP poses (q_wxyz, xyz) at the hand, the elbow and the shoulder (see module doc)."""
+    S, E, W = check_keypoints(keypoints)
+    d_fore = _unit(E - W, "forearm")
+    d_upper = _unit(S - E, "upper arm")
+    d_elbow = _unit(d_fore + d_upper, "elbow bisector (arm folded back on itself)")
+    out = np.empty((3, 7))
+    for i, (p, d) in enumerate(((W - ring.approach * d_fore, d_fore), (E, d_elbow),
+                                (S - ring.shoulder_stop * d_upper, d_upper))):
+        pose = _frame_pose(p, d)
+        # the ring offset along −z of the TCP frame (i.e. above the axis)
+        R = se3np.quat_to_matrix(pose[:4])
+        pose[4:] = p - ring.ring_radius * R[:, 2]
+        out[i] = pose
+    # one quaternion hemisphere along the curve (both signs are the same pose)
+    for i in (1, 2):
+        if np.dot(out[i, :4], out[i - 1, :4]) < 0:
+            out[i, :4] *= -1
+    return out
+
+
+def curve_vector_from_poses(P: np.ndarray) -> np.ndarray:
+    """Flat ``BezierCurve.to_vector()`` layout (2 segments on SE3) through the poses P (3, 7)."""
+    P0, P1, P2 = P
+    w3_0 = se3np.log(P0, P1)
+    w2_0 = w3_0 - 0.25 * se3np.log(P0, P2)
+    p1 = se3np.exp(P0, w3_0)
+    w2_1 = se3np.dexp(w3_0, w3_0 - w2_0)
+    w3_1 = se3np.log(p1, P2)
+    return np.concatenate([P0, p1, w2_0, w2_1, w3_0, w3_1])
+
+
+def arm_curve(keypoints, ring: RingGeometry = RingGeometry(),
+              manifold: SE3 = SE3(length_scale=0.1)) -> BezierCurve:
+    """The 2-segment SE(3) dressing curve along the arm (a ``BezierCurve``; see module doc)."""
+    if not isinstance(manifold, SE3):
+        raise TypeError(f"arm_curve: manifold must be SE3, got {manifold!r}")
+    return BezierCurve.from_vector(manifold, 2, curve_vector_from_poses(key_poses(keypoints, ring)))
+
+
+class ArmTracker:
+    """Keypoint estimates as a camera tracker delivers them: keep the last good one.
+
+    ``update(keypoints, confidence)`` accepts the estimate when ``confidence ≥ threshold`` and
+    the keypoints are valid; otherwise the last good estimate stays. Returns True when the
+    estimate changed (the curve must be rebuilt).
+    """
+
+    def __init__(self, keypoints, threshold: float = 0.9, ring: RingGeometry = RingGeometry()):
+        if not 0.0 <= threshold <= 1.0:
+            raise ValueError(f"ArmTracker: threshold must lie in [0, 1], got {threshold!r}")
+        self.threshold = float(threshold)
+        self.ring = ring
+        self.keypoints = check_keypoints(keypoints).copy()
+        key_poses(self.keypoints, ring)           # raises for an unusable first estimate
+        self.rejected = 0
+        self.accepted = 0
+
+    def update(self, keypoints, confidence: float) -> bool:
+        if not np.isfinite(confidence):
+            raise ValueError(f"ArmTracker: confidence must be finite, got {confidence!r}")
+        if confidence < self.threshold:
+            self.rejected += 1
+            return False
+        k = np.asarray(keypoints, dtype=float)
+        if k.shape != (3, 3):
+            raise ValueError(f"ArmTracker: keypoints must be (3, 3), got {k.shape}")
+        try:
+            key_poses(k, self.ring)
+        except ValueError:
+            # a confident but impossible estimate (NaN, coincident points): also a dropout
+            self.rejected += 1
+            return False
+        self.keypoints = k.copy()
+        self.accepted += 1
+        return True

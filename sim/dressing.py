@@ -1,0 +1,447 @@
+"""The dressing scenario: a simulated human arm, a camera tracker, pushes, and the 1 kHz loop.
+
+One run (:func:`run_case`) wires the pieces together, tick by tick (dt = 1 ms):
+
+1. camera (30 Hz): true keypoints (static, moving to a new configuration, or moving
+   continuously) + Gaussian noise, a confidence, occasional dropouts (confidence < 0.9 and a
+   wrong estimate: a jump); :class:`sim.arm.ArmTracker` keeps the last good estimate; when it
+   changes, the arm curve is rebuilt in closed form and the generated evaluator re-targeted
+   with ``set_curve`` (no recompilation);
+2. kinematics: TCP pose x (SE(3), base frame) and LOCAL twist ẋ = J q̇;
+3. DS: f(x) (body twist (ω, v)), phase s̃ and closest point π(x) from the generated C
+   evaluator; variable damping D(x) (:class:`VariableDamping`);
+4. controller: τ of :mod:`sim.controller` (applied), and the same law with the *other* damping
+   choice (fixed if variable is applied, and vice versa) for the paper's comparison plots;
+5. dynamics: external push wrench at the TCP, ``pin.aba``, semi-implicit Euler, joint stops.
+
+Goal behaviour: the DS's ζ(s̃) = 1 − s̃^{k_g} with k_g = 8 (the paper's k_g = 0 would remove the
+propagation term entirely, since s̃⁰ = 1): full speed along the arm, a smooth stop at γ(1), the
+pose ``shoulder_stop`` before the shoulder. Near the end ds̃/dt ≈ k_g (1 − s̃)/T on the curve,
+an exponential approach with time constant T/k_g (1.25 s for T = 10 s); the convergence term
+k_NC log_x(π(x)) holds the pose there against pushes.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import pinocchio as pin
+
+from . import se3np
+from .arm import ArmTracker, RingGeometry, curve_vector_from_poses, key_poses
+from .controller import ControllerGains, ImpedanceController, PandaSim, external_torque, solve_ik
+from .robot import Panda, load_panda
+from .se3np import SWAP
+
+#: nominal arm in the robot base frame: shoulder, elbow, wrist [m] (arm held out sideways in
+#: front of the robot, forearm slightly raised)
+ARM_NOMINAL = np.array([[0.45, 0.36, 0.25],
+                        [0.50, 0.06, 0.22],
+                        [0.48, -0.19, 0.27]])
+
+
+# -- variable damping ------------------------------------------------------------------------
+def smoothstep(u: float) -> float:
+    u = 0.0 if u <= 0.0 else (1.0 if u >= 1.0 else u)
+    return u * u * (3.0 - 2.0 * u)
+
+
+@dataclass(frozen=True)
+class VariableDamping:
+    """D(x) = D(s̃)^α, D(s) = (start + (end − start) s) I₆, α = smoothstep(dist(x, π(x))/threshold).
+
+    The paper's linear diagonal schedule from 0.5 to 2 along the phase, blended geodesically
+    (on SPD, the power of a diagonal matrix) towards the identity within ``threshold`` of the
+    curve, so the nominal behaviour on the curve is unchanged. Returns the scalar gain (all six
+    diagonal entries are equal).
+
+    This is the numpy stand-in for ``cdsm_casadi.damping`` (``LinearDiagonalDamping`` +
+    ``VariableDampingDS``); :func:`make_damping` picks the library version when it exists.
+    """
+
+    start: float = 0.5
+    end: float = 2.0
+    threshold: float = 0.05
+
+    def __post_init__(self):
+        if not (self.start > 0 and self.end > 0 and np.isfinite(self.start) and np.isfinite(self.end)):
+            raise ValueError(f"VariableDamping: start and end must be positive, got {self.start}, {self.end}")
+        if not (np.isfinite(self.threshold) and self.threshold > 0):
+            raise ValueError(f"VariableDamping: threshold must be positive, got {self.threshold!r}")
+
+    def __call__(self, s: float, dist: float) -> float:
+        base = self.start + (self.end - self.start) * min(max(s, 0.0), 1.0)
+        return base ** smoothstep(dist / self.threshold)
+
+
+# -- the scenario ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Push:
+    """An external wrench (force [N], torque [N m]) at the TCP, world axes, for t0 ≤ t < t1."""
+
+    t0: float
+    t1: float
+    wrench: tuple
+    label: str = ""
+
+    def __post_init__(self):
+        w = np.asarray(self.wrench, dtype=float)
+        if w.shape != (6,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"Push: wrench must be 6 finite numbers, got {self.wrench!r}")
+        if not (np.isfinite(self.t0) and np.isfinite(self.t1) and 0 <= self.t0 < self.t1):
+            raise ValueError(f"Push: need 0 ≤ t0 < t1, got {self.t0}, {self.t1}")
+
+    def as_dict(self) -> dict:
+        return {"t0": float(self.t0), "t1": float(self.t1), "wrench": [float(w) for w in self.wrench],
+                "label": self.label}
+
+
+def _rot_about_shoulder(K, angle_z, lift):
+    """Keypoints K (3, 3) rotated about the vertical through the shoulder, elbow and wrist lifted."""
+    c, s = np.cos(angle_z), np.sin(angle_z)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    out = (K - K[0]) @ R.T + K[0]
+    out[1:, 2] += np.array([0.5, 1.0]) * lift
+    return out
+
+
+@dataclass(frozen=True)
+class ArmMotion:
+    """True keypoints over time: static, a smooth move A → B over [t0, t1], or continuous sway."""
+
+    kind: str = "static"                 # "static" | "move" | "sway"
+    base: np.ndarray = field(default_factory=lambda: ARM_NOMINAL.copy())
+    target: np.ndarray | None = None     # kind "move"
+    t0: float = 0.0
+    t1: float = 0.0
+    amplitude: float = 0.03              # kind "sway" [m]
+
+    def __post_init__(self):
+        if self.kind not in ("static", "move", "sway"):
+            raise ValueError(f"ArmMotion: unknown kind {self.kind!r}")
+        if self.kind == "move" and (self.target is None or not self.t1 > self.t0):
+            raise ValueError("ArmMotion 'move' needs a target and t1 > t0")
+
+    def __call__(self, t: float) -> np.ndarray:
+        if self.kind == "static":
+            return self.base
+        if self.kind == "move":
+            a = smoothstep((t - self.t0) / (self.t1 - self.t0))
+            return (1 - a) * self.base + a * self.target
+        # sway: each keypoint on its own slow Lissajous figure (periods 5–9 s), growing in from 0
+        ramp = smoothstep(t / 2.0)
+        w = 2 * np.pi / np.array([[7.0, 9.0, 8.0], [6.0, 7.5, 5.5], [5.0, 6.5, 6.0]])
+        ph = np.array([[0.0, 1.0, 2.0], [0.5, 1.5, 2.5], [1.0, 2.0, 0.2]])
+        scale = np.array([[0.5], [0.8], [1.0]])          # the wrist moves most
+        return self.base + ramp * self.amplitude * scale * np.sin(w * t + ph)
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    title: str
+    arm: ArmMotion
+    pushes: tuple = ()
+    sim_time: float = 16.0
+
+
+def cases(T: float = 10.0) -> dict[str, Case]:
+    """The paper's five cases, timed for a DS duration T (push times scale with T)."""
+    k = T / 10.0
+    F = 20.0     # N
+    M = 2.5      # N m
+    ii = (Push(0.6 * k, 1.0 * k, (F, 0, 0, 0, 0, 0), "push lateral"),
+          Push(1.6 * k, 2.0 * k, (0, 0, F, 0, 0, 0), "push up"))
+    iii = (Push(4.0 * k, 4.4 * k, (F, 0, 0, 0, 0, 0), "push lateral"),
+           Push(6.0 * k, 6.4 * k, (0, 0, F, 0, 0, 0), "push up"),
+           Push(8.0 * k, 8.4 * k, (0, 0, 0, 0, 0, M), "twist counter-clockwise"),
+           Push(10.0 * k, 10.4 * k, (0, 0, 0, M, 0, 0), "tilt forward"))
+    moved = _rot_about_shoulder(ARM_NOMINAL, np.deg2rad(-12.0), 0.05)
+    iv = (Push(5.5 * k, 6.0 * k, (-F, 0, 0, 0, 0, 0), "push while the arm moves"),)
+    end = 1.6 * T
+    return {
+        "i": Case("i", "(i) static arm", ArmMotion("static"), (), end),
+        "ii": Case("ii", "(ii) pushes before the garment is on the arm", ArmMotion("static"), ii, end),
+        "iii": Case("iii", "(iii) pushes during the motion along a static arm", ArmMotion("static"), iii, end),
+        "iv": Case("iv", "(iv) push while the arm moves to a new configuration",
+                   ArmMotion("move", target=moved, t0=5.2 * k, t1=7.2 * k), iv, end),
+        "v": Case("v", "(v) continuously moving arm", ArmMotion("sway", amplitude=0.04), (), end),
+    }
+
+
+@dataclass(frozen=True)
+class Camera:
+    """30 Hz keypoint tracker: noise, confidence, dropouts (with a wrong, jumped estimate)."""
+
+    rate: float = 30.0
+    noise: float = 0.002             # std of each coordinate [m]
+    dropout_rate: float = 0.4        # dropouts per second (Poisson)
+    dropout_duration: tuple = (0.1, 0.4)
+    jump: float = 0.08               # size of the wrong estimate during a dropout [m]
+    threshold: float = 0.9           # tracker confidence threshold
+
+    def schedule(self, t_end: float, rng) -> list[tuple[float, float]]:
+        out, t = [], 0.0
+        if self.dropout_rate <= 0:
+            return out
+        while True:
+            t += rng.exponential(1.0 / self.dropout_rate)
+            if t >= t_end:
+                return out
+            d = rng.uniform(*self.dropout_duration)
+            out.append((t, t + d))
+            t += d
+
+
+@dataclass(frozen=True)
+class DressingConfig:
+    T: float = 10.0                  # DS duration (phase rate 1/T on the curve)
+    k_tc: float = 1.0
+    k_nc: float = 2.0
+    k_g: float = 8.0
+    dt: float = 1e-3
+    length_scale: float = 0.1        # L_c of distances (damping blend, metrics)
+    damping: VariableDamping = VariableDamping()
+    fixed_damping: bool = False      # apply D = I (the variable one is then the comparison)
+    gains: ControllerGains = ControllerGains()
+    ring: RingGeometry = RingGeometry()
+    camera: Camera = Camera()
+    joint_damping: float = 0.1
+    start_offset: tuple = (-0.10, 0.0, -0.06, 0.25)   # start pose: (dx, dy, dz) in the curve-start
+    #                                                   TCP frame [m], then a yaw [rad] about its z
+    seed: int = 0
+    sim_time: float | None = None    # default: the case's
+
+
+@dataclass
+class Result:
+    case: Case
+    config: DressingConfig
+    t: np.ndarray
+    q: np.ndarray
+    x: np.ndarray
+    f: np.ndarray           # DS twist (ω, v)
+    xd: np.ndarray          # applied desired twist (ω, v) = D f (or f with fixed damping)
+    xd_cmp: np.ndarray      # the other damping choice
+    twist: np.ndarray       # measured body twist (ω, v)
+    s: np.ndarray
+    dist: np.ndarray        # SE(3) distance to π(x) of the current curve
+    dist_pos: np.ndarray    # translational distance to π(x)
+    pi: np.ndarray
+    tau: np.ndarray         # applied (clipped) command
+    tau_cmp: np.ndarray     # command with the other damping choice
+    damping: np.ndarray
+    cam_t: np.ndarray
+    keypoints_true: np.ndarray
+    keypoints_est: np.ndarray
+    confidence: np.ndarray
+    curve_t: np.ndarray     # times of curve rebuilds
+    curve_vec: np.ndarray   # (K, 38) curve vectors (BezierCurve.to_vector layout)
+    goal: np.ndarray        # γ(1) of the final curve
+    stats: dict = field(default_factory=dict)
+
+    def curve_at(self, t: float) -> np.ndarray:
+        """The curve vector in force at time t."""
+        i = max(int(np.searchsorted(self.curve_t, t, side="right")) - 1, 0)
+        return self.curve_vec[i]
+
+
+def start_posture(panda: Panda, curve_start: np.ndarray, offset) -> np.ndarray:
+    """Joint angles of the start pose: the curve start moved by ``offset`` (see DressingConfig)."""
+    dx, dy, dz, yaw = offset
+    c, s = np.cos(yaw), np.sin(yaw)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    T0 = se3np.to_se3(curve_start)
+    T = T0 * pin.SE3(Rz, np.array([dx, dy, dz]))
+    return solve_ik(panda, se3np.from_se3(T), panda.q_neutral)
+
+
+def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=None, panda=None,
+             timers: bool = False) -> Result:
+    """Simulate one case; returns the recorded :class:`Result` (``stats`` has loop timings)."""
+    from .dsgen import dressing_evaluator
+    cfg = config
+    panda = panda or load_panda()
+    rng = np.random.default_rng(cfg.seed)
+    sim_time = cfg.sim_time if cfg.sim_time is not None else case.sim_time
+    n = int(round(sim_time / cfg.dt))
+    if n < 1:
+        raise ValueError("run_case: sim_time shorter than one tick")
+    cam, ring = cfg.camera, cfg.ring
+    tracker = ArmTracker(case.arm(0.0), threshold=cam.threshold, ring=ring)
+    vec = curve_vector_from_poses(key_poses(tracker.keypoints, ring))
+    from cdsm_casadi import SE3, BezierCurve
+    M = SE3(length_scale=cfg.length_scale)
+    curve0 = BezierCurve.from_vector(M, 2, vec)
+    gains = dict(k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g, duration=cfg.T)
+    if evaluator is None:
+        evaluator = dressing_evaluator(curve0, **gains)
+    ev = evaluator
+    ev.set_curve(vec, **gains)
+
+    q0 = start_posture(panda, vec[:7], cfg.start_offset)
+    ctrl = ImpedanceController(panda, cfg.gains, q_posture=q0)
+    sim = PandaSim(panda, q0, dt=cfg.dt, joint_damping=cfg.joint_damping)
+    model, data, tcp = panda.model, panda.model.createData(), panda.tcp
+    Dc = ctrl.Dc
+    damp = cfg.damping
+    Lc = cfg.length_scale
+    LOCAL = pin.LOCAL
+
+    cam_every = max(int(round(1.0 / (cam.rate * cfg.dt))), 1)
+    drop = cam.schedule(sim_time, rng)
+    pushes = [(int(round(p.t0 / cfg.dt)), int(round(p.t1 / cfg.dt)), np.asarray(p.wrench, float))
+              for p in case.pushes]
+
+    # recordings (preallocated)
+    rec = {k: np.empty((n, w)) for k, w in (("q", 7), ("x", 7), ("f", 6), ("xd", 6), ("xd_cmp", 6),
+                                             ("twist", 6), ("pi", 7), ("tau", 7), ("tau_cmp", 7))}
+    s_rec, d_rec, dp_rec, D_rec = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    n_cam = (n + cam_every - 1) // cam_every
+    cam_t, kp_true, kp_est, conf = np.empty(n_cam), np.empty((n_cam, 3, 3)), np.empty((n_cam, 3, 3)), np.empty(n_cam)
+    curve_t, curve_vec = [0.0], [vec.copy()]
+    t_ds = t_ctrl = t_dyn = t_cam = 0.0
+    refit_times = []
+    clock = time.perf_counter
+    ic = 0
+    di = 0
+    tau_ext = np.zeros(7)
+    wall0 = clock()
+    for k in range(n):
+        t = k * cfg.dt
+        # 1. camera frame
+        if k % cam_every == 0:
+            c0 = clock()
+            true = case.arm(t)
+            est = true + rng.normal(scale=cam.noise, size=(3, 3))
+            c = rng.uniform(0.92, 1.0)
+            while di < len(drop) and drop[di][1] <= t:
+                di += 1
+            if di < len(drop) and drop[di][0] <= t:
+                c = rng.uniform(0.3, 0.85)
+                est = true + cam.jump * rng.normal(size=3) / np.sqrt(3)
+            cam_t[ic], kp_true[ic], kp_est[ic], conf[ic] = t, true, est, c
+            ic += 1
+            if tracker.update(est, c):
+                r0 = clock()
+                vec = curve_vector_from_poses(key_poses(tracker.keypoints, ring))
+                ev.set_curve(vec, **gains)
+                refit_times.append(clock() - r0)
+                curve_t.append(t)
+                curve_vec.append(vec)
+            t_cam += clock() - c0
+        # 2. kinematics
+        c0 = clock()
+        q, v = sim.q, sim.v
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacement(model, data, tcp)
+        oMf = data.oMf[tcp]
+        J = pin.getFrameJacobian(model, data, tcp, LOCAL)
+        x = se3np.from_se3(oMf)
+        nu = J @ v                                     # LOCAL (v, ω)
+        c1 = clock()
+        # 3. DS + damping
+        e = ev.evaluate(x)
+        f, s, pi = e["f"], e["s"], e["pi"]
+        dist = se3np.dist(x, pi, Lc)
+        dval = damp(s, dist)
+        c2 = clock()
+        # 4. controller
+        f_loc = f[SWAP]
+        g = pin.computeGeneralizedGravity(model, data, q)
+        tau_sec = ctrl.secondary_torque(J, q, v) + g
+        a_app, a_cmp = (1.0, dval) if cfg.fixed_damping else (dval, 1.0)
+        err = Dc * (a_app * f_loc - nu)
+        tau = np.clip(J.T @ err + tau_sec, -ctrl.tau_max, ctrl.tau_max)
+        tau_cmp = np.clip(J.T @ (Dc * (a_cmp * f_loc - nu)) + tau_sec, -ctrl.tau_max, ctrl.tau_max)
+        c3 = clock()
+        # 5. dynamics (+ push)
+        tot = tau
+        for k0, k1, w in pushes:
+            if k0 <= k < k1:
+                tau_ext = external_torque(J, oMf.rotation, w)
+                tot = tau + tau_ext
+        rec["q"][k] = q
+        sim.step(tot)
+        c4 = clock()
+        t_ctrl += (c1 - c0) + (c3 - c2)
+        t_ds += c2 - c1
+        t_dyn += c4 - c3
+        # recordings
+        rec["x"][k] = x
+        rec["f"][k] = f
+        rec["xd"][k] = a_app * f
+        rec["xd_cmp"][k] = a_cmp * f
+        rec["twist"][k] = nu[SWAP]
+        rec["pi"][k] = pi
+        rec["tau"][k] = tau
+        rec["tau_cmp"][k] = tau_cmp
+        s_rec[k], d_rec[k], D_rec[k] = s, dist, dval
+        dp_rec[k] = np.sqrt((x[4] - pi[4]) ** 2 + (x[5] - pi[5]) ** 2 + (x[6] - pi[6]) ** 2)
+    wall = clock() - wall0
+    final_vec = curve_vec[-1]
+    goal = BezierCurve.from_vector(M, 2, final_vec).end_point
+    stats = {"wall_time": wall, "sim_time": n * cfg.dt, "real_time_factor": n * cfg.dt / wall,
+             "ticks": n, "per_tick": {"ds": t_ds / n, "controller": t_ctrl / n, "dynamics": t_dyn / n,
+                                      "camera_and_refit": t_cam / n, "total": wall / n},
+             "refits": len(refit_times), "refit_mean": float(np.mean(refit_times)) if refit_times else None,
+             "tracker_rejected": tracker.rejected, "tracker_accepted": tracker.accepted,
+             "dropouts": len(drop), "limit_hits": sim.limit_hits, "tau_max": panda.tau_max.tolist(),
+             "projection": "SE3(0.01)" if _has_projection_manifold() else f"SE3({cfg.length_scale:g}) (single length scale)",
+             "damping_impl": "numpy (sim.dressing.VariableDamping)"}
+    return Result(case, cfg, np.arange(n) * cfg.dt, rec["q"], rec["x"], rec["f"], rec["xd"], rec["xd_cmp"],
+                  rec["twist"], s_rec, d_rec, dp_rec, rec["pi"], rec["tau"], rec["tau_cmp"], D_rec,
+                  cam_t[:ic], kp_true[:ic], kp_est[:ic], conf[:ic], np.array(curve_t), np.array(curve_vec),
+                  goal, stats)
+
+
+def _has_projection_manifold() -> bool:
+    from .dsgen import projection_manifold
+    from cdsm_casadi import SE3
+    return projection_manifold(SE3(0.1)) is not None
+
+
+# -- figures of merit --------------------------------------------------------------------------
+def metrics(res: Result, tol: float = 0.01, settle_window: float = 0.0) -> dict:
+    """Distance to the curve after each push, time back within ``tol``, end pose error, peak torque.
+
+    Distances are SE(3) screw distances (L_c = config.length_scale: metres, rotations weighed
+    by L_c) to the closest point π(x) of the curve in force at that tick; ``*_pos`` the
+    translational part alone.
+    """
+    t, d = res.t, res.dist
+    out_p = []
+    for p in res.case.pushes:
+        i0, i1 = np.searchsorted(t, p.t0), np.searchsorted(t, p.t1)
+        after = np.nonzero(d[i1:] < tol)[0]
+        back = float(t[i1 + after[0]] - p.t1) if after.size else None
+        j_end = min(i1 + int(round(1.0 / res.config.dt)), len(t))
+        out_p.append({**p.as_dict(),
+                      "dist_before": float(d[max(i0 - 1, 0)]),
+                      "dist_at_release": float(d[min(i1, len(t) - 1)]),
+                      "dist_max": float(d[i0:j_end].max()),
+                      "dist_pos_max": float(res.dist_pos[i0:j_end].max()),
+                      "time_back_within_tol": back})
+    x_end = res.x[-1]
+    goal = res.goal
+    xi = se3np.log(x_end, goal)
+    tau_peak = np.abs(res.tau).max(axis=0)
+    return {
+        "case": res.case.name, "title": res.case.title,
+        "damping": "fixed" if res.config.fixed_damping else "variable",
+        "tolerance": tol, "pushes": out_p,
+        "end_pose_error": {"position": float(np.linalg.norm(x_end[4:] - goal[4:])),
+                           "rotation_rad": float(np.linalg.norm(xi[:3])),
+                           "se3_dist": se3np.dist(x_end, goal, res.config.length_scale)},
+        "final_phase": float(res.s[-1]),
+        "final_dist_to_curve": float(d[-1]),
+        "peak_torque": {"per_joint": tau_peak.tolist(), "max": float(tau_peak.max()),
+                        "max_over_limit": float((tau_peak / np.asarray(res.stats["tau_max"])).max()),
+                        "comparison_max": float(np.abs(res.tau_cmp).max())},
+        "stats": res.stats,
+    }
+
+
+def with_overrides(config: DressingConfig, **kw) -> DressingConfig:
+    return replace(config, **kw)
