@@ -136,9 +136,9 @@ def arm_curve(keypoints, ring: RingGeometry = RingGeometry(),
 class ArmTracker:
     """Keypoint estimates as a camera tracker delivers them: keep the last good one.
 
-    ``update(keypoints, confidence)`` accepts the estimate when ``confidence ≥ threshold`` and
-    the keypoints are valid; otherwise the last good estimate stays. Returns True when the
-    estimate changed (the curve must be rebuilt).
+    ``update(keypoints, confidence)`` accepts the estimate when ``confidence ≥ threshold``;
+    otherwise the last good estimate stays. Returns True when the estimate changed (the curve
+    must be rebuilt).
     """
 
     def __init__(self, keypoints, threshold: float = 0.9, ring: RingGeometry = RingGeometry()):
@@ -152,20 +152,20 @@ class ArmTracker:
         self.accepted = 0
 
     def update(self, keypoints, confidence: float) -> bool:
-        if not np.isfinite(confidence):
+        """Take the estimate if ``confidence ≥ threshold``; return True when it was taken.
+
+        A low-confidence estimate is ignored whatever it holds (NaN, jumps). A confident one
+        must be valid: an unusable confident estimate (NaN, coincident keypoints, wrong shape)
+        is an upstream bug and raises ValueError.
+        """
+        c = float(confidence)
+        if not np.isfinite(c):
             raise ValueError(f"ArmTracker: confidence must be finite, got {confidence!r}")
-        if confidence < self.threshold:
+        if c < self.threshold:
             self.rejected += 1
             return False
-        k = np.asarray(keypoints, dtype=float)
-        if k.shape != (3, 3):
-            raise ValueError(f"ArmTracker: keypoints must be (3, 3), got {k.shape}")
-        try:
-            key_poses(k, self.ring)
-        except ValueError:
-            # a confident but impossible estimate (NaN, coincident points): also a dropout
-            self.rejected += 1
-            return False
+        k = check_keypoints(keypoints)
+        key_poses(k, self.ring)
         self.keypoints = k.copy()
         self.accepted += 1
         return True

@@ -147,18 +147,24 @@ class Case:
 
 
 def cases(T: float = 10.0) -> dict[str, Case]:
-    """The paper's five cases, timed for a DS duration T (push times scale with T)."""
+    """The paper's five cases, timed for a DS duration T (push start times scale with T; each
+    push lasts 0.4 s: 20 N forces, 2.5 N m torques, world axes)."""
     k = T / 10.0
     F = 20.0     # N
     M = 2.5      # N m
-    ii = (Push(0.6 * k, 1.0 * k, (F, 0, 0, 0, 0, 0), "push lateral"),
-          Push(1.6 * k, 2.0 * k, (0, 0, F, 0, 0, 0), "push up"))
-    iii = (Push(4.0 * k, 4.4 * k, (F, 0, 0, 0, 0, 0), "push lateral"),
-           Push(6.0 * k, 6.4 * k, (0, 0, F, 0, 0, 0), "push up"),
-           Push(8.0 * k, 8.4 * k, (0, 0, 0, 0, 0, M), "twist counter-clockwise"),
-           Push(10.0 * k, 10.4 * k, (0, 0, 0, M, 0, 0), "tilt forward"))
+    d = 0.4      # s, every push
+
+    def push(t0, w, label):
+        return Push(t0 * k, t0 * k + d, w, label)
+
+    ii = (push(0.6, (F, 0, 0, 0, 0, 0), "push lateral"),
+          push(1.6, (0, 0, F, 0, 0, 0), "push up"))
+    iii = (push(4.0, (F, 0, 0, 0, 0, 0), "push lateral"),
+           push(6.0, (0, 0, F, 0, 0, 0), "push up"),
+           push(8.0, (0, 0, 0, 0, 0, M), "twist counter-clockwise"),
+           push(10.0, (0, 0, 0, M, 0, 0), "tilt forward"))
     moved = _rot_about_shoulder(ARM_NOMINAL, np.deg2rad(-12.0), 0.05)
-    iv = (Push(5.5 * k, 6.0 * k, (-F, 0, 0, 0, 0, 0), "push while the arm moves"),)
+    iv = (push(5.5, (-F, 0, 0, 0, 0, 0), "push while the arm moves"),)
     end = 1.6 * T
     return {
         "i": Case("i", "(i) static arm", ArmMotion("static"), (), end),
