@@ -1,0 +1,164 @@
+"""Figures of a dressing run, after the paper's ``fig:experiment_SE3``,
+``fig:experiment_twists_over_time`` and ``fig:experiment_torques_over_time``."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+PINK, BLUE, GRAY, LIGHTBLUE, VIOLET = "#d6336c", "#1c7ed6", "#868e96", "#74c0fc", "#5f3dc4"
+
+
+def _curve_points(vec, n=120):
+    from cdsm_casadi import SE3, BezierCurve
+    c = BezierCurve.from_vector(SE3(length_scale=0.1), 2, vec)
+    return c(np.linspace(0.0, 1.0, n))
+
+
+def _push_mask(res):
+    during = np.zeros(res.t.size, bool)
+    after = np.zeros(res.t.size, bool)
+    for p in res.case.pushes:
+        i0, i1 = np.searchsorted(res.t, p.t0), np.searchsorted(res.t, p.t1)
+        during[i0:i1] = True
+        back = np.nonzero(res.dist[i1:] < 0.01)[0]
+        i2 = i1 + (back[0] if back.size else res.t.size - i1)
+        after[i1:i2] = True
+    return during, after & ~during
+
+
+def _shade(ax, res):
+    for p in res.case.pushes:
+        ax.axvspan(p.t0, p.t1, color=GRAY, alpha=0.2, lw=0)
+
+
+def plot_se3(res, path):
+    """3D: the curve (at the first push, or the final one) with its key-pose frames, the arm,
+    the TCP path: unperturbed (pink), pushed (gray), recovering until within 1 cm (light blue)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from cdsm_casadi import SE3
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    t_snap = res.case.pushes[0].t0 if res.case.pushes else res.t[-1]
+    C = _curve_points(res.curve_at(t_snap))
+    ax.plot(C[:, 4], C[:, 5], C[:, 6], color=VIOLET, lw=2.5, label=f"curve (t = {t_snap:.1f} s)")
+    Mx = SE3(0.1).to_matrix(C[::20])
+    for T in Mx:
+        for k, col in enumerate(("r", "g", "b")):
+            a = T[:3, 3] + 0.04 * T[:3, k]
+            ax.plot(*zip(T[:3, 3], a), color=col, lw=1)
+    i = max(int(np.searchsorted(res.cam_t, t_snap, side="right")) - 1, 0)
+    K = res.keypoints_true[i]
+    ax.plot(K[:, 0], K[:, 1], K[:, 2], "o-", color="#e8a87c", lw=6, alpha=0.8, label="arm (shoulder, elbow, wrist)")
+    X = res.x[:, 4:]
+    during, after = _push_mask(res)
+    free = ~(during | after)
+    for mask, col, lab in ((free, PINK, "TCP, unperturbed"), (during, GRAY, "TCP, pushed"),
+                           (after, LIGHTBLUE, "TCP, recovering")):
+        Y = X.copy()
+        Y[~mask] = np.nan
+        ax.plot(Y[:, 0], Y[:, 1], Y[:, 2], color=col, lw=1.8, label=lab)
+    for p in res.case.pushes:
+        j = np.searchsorted(res.t, p.t0)
+        w = np.asarray(p.wrench)
+        if np.linalg.norm(w[:3]) > 0:
+            d = 0.05 * w[:3] / np.linalg.norm(w[:3])
+            ax.quiver(*X[j], *d, color="k", lw=1.5)
+        ax.text(*X[j], f" {p.label}", fontsize=7)
+    ax.scatter(*X[0], color="k", s=20, label="start")
+    ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+    lo, hi = np.minimum(X.min(0), C[:, 4:].min(0)), np.maximum(X.max(0), C[:, 4:].max(0))
+    c, r = (lo + hi) / 2, (hi - lo).max() / 2 + 0.03
+    ax.set_xlim(c[0] - r, c[0] + r), ax.set_ylim(c[1] - r, c[1] + r), ax.set_zlim(c[2] - r, c[2] + r)
+    ax.set_title(f"{res.case.title}: curve and end-effector path (robot base frame)", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
+
+
+def _pair(res):
+    """(variable, fixed) series: the applied one and the comparison, labelled by damping."""
+    if res.config.fixed_damping:
+        return (res.xd_cmp, res.tau_cmp), (res.xd, res.tau)
+    return (res.xd, res.tau), (res.xd_cmp, res.tau_cmp)
+
+
+def plot_twists(res, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    (xv, _), (xf, _) = _pair(res)
+    names = ["ω_x", "ω_y", "ω_z", "v_x", "v_y", "v_z"]
+    units = ["rad/s"] * 3 + ["m/s"] * 3
+    fig, axs = plt.subplots(6, 1, figsize=(8, 9), sharex=True)
+    for k, ax in enumerate(axs):
+        _shade(ax, res)
+        ax.plot(res.t, xf[:, k], color=BLUE, lw=1, label="fixed damping (f)")
+        ax.plot(res.t, xv[:, k], color=PINK, lw=1, label="variable damping (D(x) f)")
+        ax.set_ylabel(f"{names[k]} [{units[k]}]", fontsize=8)
+        ax2 = ax.twinx()
+        ax2.plot(res.t, res.s, color=GRAY, lw=1)
+        ax2.set_ylim(0, 1.05)
+        ax2.tick_params(labelsize=7, colors=GRAY)
+    axs[0].legend(fontsize=7, loc="upper right")
+    axs[0].set_title(f"{res.case.title}: desired body twists, phase s̃ in gray, pushes shaded "
+                     f"({'fixed' if res.config.fixed_damping else 'variable'} damping applied)", fontsize=8)
+    axs[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_torques(res, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    (_, tv), (_, tf) = _pair(res)
+    fig, axs = plt.subplots(7, 1, figsize=(8, 10), sharex=True)
+    for k, ax in enumerate(axs):
+        _shade(ax, res)
+        ax.plot(res.t, tf[:, k], color=BLUE, lw=1, label="fixed damping")
+        ax.plot(res.t, tv[:, k], color=PINK, lw=1, label="variable damping")
+        ax.set_ylabel(f"τ{k + 1} [N m]", fontsize=8)
+        ax2 = ax.twinx()
+        ax2.plot(res.t, res.s, color=GRAY, lw=1)
+        ax2.set_ylim(0, 1.05)
+        ax2.tick_params(labelsize=7, colors=GRAY)
+    axs[0].legend(fontsize=7, loc="upper right")
+    axs[0].set_title(f"{res.case.title}: joint torque commands (D_c = diag(90, 90, 90, 4, 4, 4)), "
+                     "phase in gray", fontsize=8)
+    axs[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_distance(res, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(8, 3))
+    _shade(ax, res)
+    ax.semilogy(res.t, np.maximum(res.dist, 1e-5), color=PINK, lw=1, label="SE(3) distance to π(x) (L_c = 0.1)")
+    ax.semilogy(res.t, np.maximum(res.dist_pos, 1e-5), color=BLUE, lw=1, label="position distance")
+    ax.axhline(0.01, color="k", ls="--", lw=0.8, label="1 cm")
+    ax.set_xlabel("t [s]"), ax.set_ylabel("[m]")
+    ax.legend(fontsize=7)
+    ax.set_title(f"{res.case.title}: distance to the curve", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def save_all(res, out_dir, stem):
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return [plot_se3(res, out / f"{stem}_se3.png"), plot_twists(res, out / f"{stem}_twists.png"),
+            plot_torques(res, out / f"{stem}_torques.png"), plot_distance(res, out / f"{stem}_distance.png")]
