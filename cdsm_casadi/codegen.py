@@ -87,7 +87,7 @@ int {name}_rollout(const double* x0, const double* P, double dt, int n, double* 
  * ({nphase} doubles: PhaseCurve.to_vector(); NULL when the library has no phase layer). */
 int {name}_prepare(const double* curve, const double* gains, double extension, const double* phase,
                    double* P, {name}_workspace* ws);
-
+{extra_header}
 #ifdef __cplusplus
 }}
 #endif
@@ -120,9 +120,13 @@ int {name}_tangent_size(void) {{ return NTG; }}
 int {name}_param_size(void) {{ return {npar}; }}
 int {name}_curve_size(void) {{ return {ncurve}; }}
 
+#define NEVAL_OUT {n_eval_out}
+
+static void clear_extra(double** res) {{ int i; for (i = 4; i < NEVAL_OUT; ++i) res[i] = 0; }}
+
 int {name}_f(const double* x, const double* P, double* f, double* s, double* pi, {name}_workspace* ws) {{
   ws->arg[0] = x; ws->arg[1] = P;
-  ws->res[0] = f; ws->res[1] = s; ws->res[2] = 0; ws->res[3] = pi;
+  ws->res[0] = f; ws->res[1] = s; ws->res[2] = 0; ws->res[3] = pi; clear_extra(ws->res);
   return {name}_eval(ws->arg, ws->res, ws->iw, ws->w, 0);
 }}
 
@@ -130,7 +134,7 @@ int {name}_f_batch(int B, const double* X, const double* P, double* F, {name}_wo
   int k;
   for (k = 0; k < B; ++k) {{
     ws->arg[0] = X + (long long)k * NPT; ws->arg[1] = P;
-    ws->res[0] = F + (long long)k * NTG; ws->res[1] = 0; ws->res[2] = 0; ws->res[3] = 0;
+    ws->res[0] = F + (long long)k * NTG; ws->res[1] = 0; ws->res[2] = 0; ws->res[3] = 0; clear_extra(ws->res);
     if ({name}_eval(ws->arg, ws->res, ws->iw, ws->w, 0)) return 1;
   }}
   return 0;
@@ -153,7 +157,7 @@ int {name}_prepare(const double* curve, const double* gains, double extension, c
   ws->res[0] = P;
   return {name}_prepare_casadi(ws->arg, ws->res, ws->iw, ws->w, 0);
 }}
-"""
+{extra_source}"""
 
 
 def _renamed(f: ca.Function, name: str) -> ca.Function:
@@ -179,7 +183,12 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     L, M = ds.layout, ds.manifold
-    funcs = [_renamed(_ds_function(L), f"{name}_eval"), _renamed(_step_function(L), f"{name}_step"),
+    # a DS wrapper (VariableDampingDS) brings its own evaluation and step graphs (the first four
+    # outputs f, s, σ, π as here), extra C API and manifest entries; prepare stays the DS's,
+    # writing the first layout.size entries of P
+    spec = ds._codegen_spec(name) if hasattr(ds, "_codegen_spec") else {}
+    eval_fn = spec.get("eval", _ds_function(L))
+    funcs = [_renamed(eval_fn, f"{name}_eval"), _renamed(spec.get("step", _step_function(L)), f"{name}_step"),
              _renamed(_prepare_function(L), f"{name}_prepare_casadi")]
     gen = ca.CodeGenerator(f"{name}_casadi.c", {"with_header": True})
     for f in funcs:
@@ -187,7 +196,9 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
     gen.generate(str(out) + "/")
     fields = dict(name=name, version=VERSION, manifold=M.name, J=L.n_segments,
                   npt=int(np.prod(M.point_shape)), ntg=int(np.prod(M.tangent_shape)),
-                  npar=L.size, ncurve=ds.curve.to_vector().size, nphase=L.sizes["phase"],
+                  npar=ds._params.size, ncurve=ds.curve.to_vector().size, nphase=L.sizes["phase"],
+                  n_eval_out=eval_fn.n_out(), extra_header=spec.get("header", "").format(name=name),
+                  extra_source=spec.get("source", "").format(name=name),
                   point_shape=str(tuple(M.point_shape)), tangent_shape=str(tuple(M.tangent_shape)),
                   guard=f"{name.upper()}_H")
     (out / f"{name}.h").write_text(_HEADER.format(**fields))
@@ -195,13 +206,15 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
     manifest = {"format": FORMAT, "version": VERSION, "name": name, "manifold": manifold_to_dict(M),
                 "manifold_name": M.name, "n_segments": L.n_segments,
                 "point_shape": list(M.point_shape), "tangent_shape": list(M.tangent_shape),
-                "param_size": L.size, "curve_size": fields["ncurve"], "phase_size": L.sizes["phase"],
+                "param_size": int(ds._params.size), "ds_param_size": L.size,
+                "curve_size": fields["ncurve"], "phase_size": L.sizes["phase"],
                 "phase": None if ds.phase_curve is None else ds.phase_curve.to_vector().tolist(),
                 "projection": {"grid": L.settings.grid, "grid_extension": L.settings.grid_extension,
                                "newton": L.settings.newton},
                 "gains": {"k_tc": ds.k_tc, "k_nc": ds.k_nc, "k_g": ds.k_g, "duration": ds.duration},
                 "extension": ds._extension, "params": ds._params.tolist(),
-                "curve": ds.curve.to_dict(), "library": f"lib{name}.so", "flags": list(flags)}
+                "curve": ds.curve.to_dict(), "library": f"lib{name}.so", "flags": list(flags),
+                **spec.get("manifest", {})}
     (out / f"{name}.json").write_text(json.dumps(manifest))
     if not compile:
         return out

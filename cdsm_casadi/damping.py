@@ -486,7 +486,7 @@ def _vds_function(layout, schedule_key, threshold_in_P: bool = True):
     alpha = smoothstep(dist / thr)
     D = schedule.symbolic_power(s, alpha, Psch)
     Df = ca.vec(M.to_tangent(X, _shape(ca.mtimes(D, f), M.tangent_shape)))
-    return ca.Function("cdsm_vds", [xs, P], [Df, s, sig, pi, ca.vec(D), dist, f],
+    return ca.Function("cdsm_vds", [xs, P], [Df, s, sig, pi, ca.vec(ca.densify(D)), dist, f],
                        ["x", "P"], ["Df", "s", "sigma", "pi", "D", "dist", "f"])
 
 
@@ -590,6 +590,62 @@ class VariableDampingDS:
     def function(self) -> ca.Function:
         """The SX Function (x, P) → (Df, s̃, σ, π, vec D, dist, f); pass :meth:`parameters` as P."""
         return self._fun
+
+    # -- code generation ----------------------------------------------------------------
+    # what cdsm_casadi.codegen.generate reads from the DS it generates
+    layout = property(lambda self: self.ds.layout)
+    phase_curve = property(lambda self: self.ds.phase_curve)
+    k_tc = property(lambda self: self.ds.k_tc)
+    k_nc = property(lambda self: self.ds.k_nc)
+    k_g = property(lambda self: self.ds.k_g)
+    duration = property(lambda self: self.ds.duration)
+    _extension = property(lambda self: self.ds._extension)
+    _params = property(lambda self: self._P)
+
+    def _codegen_spec(self, name: str) -> dict:
+        M = self.manifold
+        npt = _flat_size(M.point_shape)
+        xs, Ps, dt = ca.SX.sym("x", npt), ca.SX.sym("P", self._P.size), ca.SX.sym("dt")
+        from .ds import _shape
+        Df = self._fun(xs, Ps)[0]
+        xn = M.exp(_shape(xs, M.point_shape), _shape(dt * Df, M.tangent_shape))
+        step = ca.Function("cdsm_vds_step", [xs, Ps, dt], [ca.vec(xn)], ["x", "P", "dt"], ["x_next"])
+        n = int(self.schedule.n)
+        return {
+            "eval": self._fun, "step": step,
+            "header": _DAMPING_HEADER.replace("{n}", str(n)),
+            "source": _DAMPING_SOURCE,
+            "manifest": {"damping": {"n": n, "threshold": self.threshold,
+                                     "schedule": self.schedule.to_dict(),
+                                     "schedule_size": int(self.schedule.param_size)}},
+        }
+
+    def generate(self, directory, name: str = "cdsm_vds", flags=("-O3",), werror: bool = False):
+        """Write and compile a C evaluator of D(x) f(x) (same API as :meth:`CurveDS.generate`,
+        plus ``NAME_damping`` / ``Evaluator.damping``); returns the loaded evaluator."""
+        from .codegen import generate
+        from .evaluator import load_evaluator
+        return load_evaluator(generate(self, directory, name=name, flags=flags, werror=werror))
+
+
+_DAMPING_HEADER = """
+/* Variable damping (this library's f is D(x) f(x)): D(x) ({n}×{n}, column-major), D(x) f(x), the
+ * nominal f(x) and dist(x, pi(x)). Any output may be NULL. P holds the DS parameters first
+ * (what {name}_prepare writes), then the damping schedule's parameters and the blend threshold,
+ * which {name}_prepare leaves as they are. */
+int {name}_damping(const double* x, const double* P, double* Df, double* D, double* f, double* dist,
+                   {name}_workspace* ws);
+"""
+
+_DAMPING_SOURCE = """
+int {name}_damping(const double* x, const double* P, double* Df, double* D, double* f, double* dist,
+                   {name}_workspace* ws) {{
+  ws->arg[0] = x; ws->arg[1] = P;
+  ws->res[0] = Df; ws->res[1] = 0; ws->res[2] = 0; ws->res[3] = 0;
+  ws->res[4] = D; ws->res[5] = dist; ws->res[6] = f;
+  return {name}_eval(ws->arg, ws->res, ws->iw, ws->w, 0);
+}}
+"""
 
 
 BATCH = 64

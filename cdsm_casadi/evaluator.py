@@ -115,6 +115,12 @@ class Evaluator:
         self._f_raw.restype = C.c_int
         self._f_args = (C.c_void_p(self._x.ctypes.data), C.c_void_p(self._P.ctypes.data),
                         C.c_void_p(self._fo.ctypes.data), None, None, self._wsp)
+        # variable damping (VariableDampingDS.generate): f is D(x) f(x); D(x) on request
+        self._damp = manifest.get("damping")
+        if self._damp:
+            nd = int(self._damp["n"])
+            self._dmp = get("damping", C.c_int, [_DP, _DP, _DP, _DP, _DP, _DP, ws])
+            self._Do, self._fno, self._do = np.zeros(nd * nd), np.zeros(self._ntg), np.zeros(1)
 
     def _new_workspace(self):
         n_arg, n_res, n_iw, n_w = self._sizes
@@ -172,7 +178,7 @@ class Evaluator:
                 g[k] = float(v)
         gains = np.array([g["k_tc"], g["k_nc"], g["k_g"], g["duration"]])
         ext = extension if extension is not None else (self.manifest.get("extension") or -1.0)
-        out = np.zeros_like(self._P)
+        out = self._P.copy()       # prepare writes the DS part; a damping tail stays as it is
         with self._lock:
             rc = self._prep(vec.ctypes.data_as(_DP), gains.ctypes.data_as(_DP), float(ext),
                             ph.ctypes.data_as(_DP), out.ctypes.data_as(_DP), self._wsp)
@@ -228,6 +234,54 @@ class Evaluator:
 
     def project(self, x):
         return self.evaluate(x)["pi"]
+
+    # -- variable damping -------------------------------------------------------------------
+    def _need_damping(self):
+        if not self._damp:
+            raise AttributeError("evaluator: this library has no variable damping "
+                                 "(generate it from a VariableDampingDS)")
+
+    def damping(self, x):
+        """dict(D (n, n), Df = D(x) f(x), f (nominal), dist = d(x, π(x))) for one point."""
+        self._need_damping()
+        x = self._point(x)
+        n = int(self._damp["n"])
+        with self._lock:
+            self._x[:] = x.ravel(order="F")
+            rc = self._dmp(self._xp, self._Pp, self._fp, self._Do.ctypes.data_as(_DP),
+                           self._fno.ctypes.data_as(_DP), self._do.ctypes.data_as(_DP), self._wsp)
+            out = {"D": self._Do.reshape(n, n, order="F").copy(), "Df": _unvec(self._fo.copy(), self.tangent_shape),
+                   "f": _unvec(self._fno.copy(), self.tangent_shape), "dist": float(self._do[0])}
+        if rc != 0 or not np.isfinite(out["Df"]).all():
+            raise FloatingPointError(f"evaluator: damping failed or non-finite at {x}")
+        return out
+
+    def set_damping(self, schedule=None, threshold=None):
+        """Re-target the damping schedule (same kind and size: an object with ``param_vector()``
+        or the vector itself) and/or the blend threshold, without recompiling."""
+        self._need_damping()
+        n0 = int(self.manifest["ds_param_size"])
+        ns = int(self._damp["schedule_size"])
+        tail = self._P[n0:].copy()
+        if schedule is not None:
+            if hasattr(schedule, "to_dict") and schedule.to_dict().get("kind") != self._damp["schedule"]["kind"]:
+                raise EvaluatorMismatch(f"schedule is {schedule.to_dict().get('kind')}, the library was built "
+                                        f"for {self._damp['schedule']['kind']}")
+            v = np.asarray(schedule.param_vector() if hasattr(schedule, "param_vector") else schedule,
+                           dtype=float).ravel()
+            if v.size != ns or not np.all(np.isfinite(v)):
+                raise EvaluatorMismatch(f"schedule has {v.size} parameters, the library expects {ns} finite ones")
+            tail[:ns] = v
+        if threshold is not None:
+            if not (np.isfinite(threshold) and threshold > 0):
+                raise ValueError(f"set_damping: threshold must be a positive distance, got {threshold!r}")
+            tail[ns] = float(threshold)
+        with self._lock:
+            self._P[n0:] = tail
+            if schedule is not None and hasattr(schedule, "to_dict"):
+                self._damp["schedule"] = schedule.to_dict()
+            if threshold is not None:
+                self._damp["threshold"] = float(threshold)
 
     def f_batch(self, X):
         """(B, *point_shape) → (B, *tangent_shape)."""
@@ -312,6 +366,21 @@ class CasadiEvaluator:
                            extension=manifest.get("extension"), phase=phase, compile=False)
         self.point_shape = tuple(manifest["point_shape"])
         self.tangent_shape = tuple(manifest["tangent_shape"])
+        self._vds = None
+        if manifest.get("damping"):
+            from .damping import VariableDampingDS, schedule_from_dict
+            d = manifest["damping"]
+            self._vds = VariableDampingDS(self._ds, schedule_from_dict(d["schedule"]), d["threshold"], compile=False)
+
+    @property
+    def _top(self):
+        return self._vds if self._vds is not None else self._ds
+
+    def damping(self, x):
+        if self._vds is None:
+            raise AttributeError("evaluator: this library has no variable damping")
+        e = self._vds.evaluate(x)
+        return {"D": e["D"], "Df": e["Df"], "f": e["f"], "dist": e["dist"]}
 
     def set_curve(self, curve, **kw):
         from .curve import BezierCurve
@@ -320,15 +389,18 @@ class CasadiEvaluator:
         c = BezierCurve.from_vector(self._ds.manifold, self.manifest["n_segments"], vec)
         g = {k: kw.get(k) or getattr(self._ds, k) for k in ("k_tc", "k_nc", "k_g", "duration")}
         self._ds = CurveDS(c, **g, projection=self._ds.layout.settings, compile=False)
+        if self._vds is not None:
+            from .damping import VariableDampingDS
+            self._vds = VariableDampingDS(self._ds, self._vds.schedule, self._vds.threshold, compile=False)
 
     def f(self, x):
-        return self._ds(x)
+        return self._top(x)
 
     __call__ = f
 
     def evaluate(self, x):
-        e = self._ds.evaluate(x)
-        return {"f": e["f"], "s": e["s"], "pi": e["pi"]}
+        e = self._top.evaluate(x)
+        return {"f": e["Df"] if self._vds is not None else e["f"], "s": e["s"], "pi": e["pi"]}
 
     def phase(self, x):
         return self._ds.phase(x)
@@ -337,10 +409,10 @@ class CasadiEvaluator:
         return self._ds.project(x)
 
     def f_batch(self, X):
-        return self._ds(np.asarray(X, dtype=float))
+        return self._top(np.asarray(X, dtype=float))
 
     def rollout(self, x0, dt, n_steps):
-        return self._ds.rollout(x0, dt, n_steps)
+        return self._top.rollout(x0, dt, n_steps)
 
     @property
     def params(self):

@@ -252,3 +252,59 @@ def test_damped_ds_bad_input(se3_task):
     vds = dm.VariableDampingDS(ds, dm.LinearDiagonalDamping(6))
     with pytest.raises(ValueError, match="non-finite"):
         vds(np.full(7, np.nan))
+
+
+# ---------------------------------------------------------------------- generated C --
+@pytest.fixture(scope="module")
+def se3_vds_c(se3_vds, tmp_path_factory):
+    vds, _ = se3_vds
+    out = tmp_path_factory.mktemp("vds_c")
+    return vds, vds.generate(out, "vds_se3", flags=("-O1", "-Wall", "-Werror")), out
+
+
+def _points_near(curve, M, rng, n=30):
+    pts = [curve(0.0), curve(1.0), curve(0.5)]
+    for _ in range(n):
+        xi = rng.normal(size=6)
+        pts.append(M.exp(curve(rng.uniform(0, 1)), xi * rng.uniform(0.0, 0.15) / np.linalg.norm(xi)))
+    pts.append(M.exp(curve(0.0), np.array([0, 0, 0, -0.3, 0, 0])))     # behind the start
+    return pts
+
+
+def test_generated_damping_matches_python(se3_vds_c):
+    vds, ev, _ = se3_vds_c
+    M = vds.manifold
+    for x in _points_near(vds.curve, M, np.random.default_rng(11)):
+        e, c = vds.evaluate(x), ev.damping(x)
+        np.testing.assert_allclose(c["D"], e["D"], atol=1e-12)
+        np.testing.assert_allclose(c["Df"], e["Df"], atol=1e-12)
+        np.testing.assert_allclose(ev.f(x), e["Df"], atol=1e-12)
+        np.testing.assert_allclose(c["f"], e["f"], atol=1e-12)
+        assert abs(c["dist"] - e["dist"]) < 1e-12
+    X = np.stack(_points_near(vds.curve, M, np.random.default_rng(12), 10))
+    np.testing.assert_allclose(ev.f_batch(X), vds(X), atol=1e-12)
+    R = ev.rollout(X[:2], 0.01, 30)
+    np.testing.assert_allclose(R, vds.rollout(X[:2], 0.01, 30), atol=1e-10)
+
+
+def test_generated_damping_retargets_without_recompiling(se3_vds_c, se3_task):
+    vds, ev, out = se3_vds_c
+    curve, demos = se3_task
+    M = vds.manifold
+    # a new curve keeps the damping part of the parameters
+    shifted = cd.BezierCurve(M, M.compose(np.array([1.0, 0, 0, 0, 0.02, 0, 0]), curve.base_points),
+                             curve.w2, curve.w3)
+    ev.set_curve(shifted)
+    ref = cd.damping.VariableDampingDS(cd.CurveDS(shifted, k_tc=1.0, k_nc=2.0, k_g=8.0), vds.schedule, 0.05)
+    x = M.exp(shifted(0.4), np.array([0.05, 0, 0.02, 0.03, -0.02, 0.01]))
+    np.testing.assert_allclose(ev.damping(x)["Df"], ref(x), atol=1e-12)
+    # another schedule and threshold of the same kind
+    s, D, _ = dm.damping_matrices(shifted, demos, d=5e-2, n_phases=40, scale=5e-2)
+    sc2 = dm.fit_damping_curve(s, D, n_segments=4)
+    ev.set_damping(sc2, threshold=0.02)
+    ref2 = dm.VariableDampingDS(ref.ds, sc2, 0.02)
+    np.testing.assert_allclose(ev.damping(x)["D"], ref2.damping(x), atol=1e-12)
+    with pytest.raises(cd.EvaluatorMismatch, match="linear-diagonal"):
+        ev.set_damping(dm.LinearDiagonalDamping(6))
+    with pytest.raises(AttributeError, match="no variable damping"):
+        cd.CurveDS(curve).generate(out / "plain", "plain_se3", flags=("-O1",)).damping(x)
