@@ -55,42 +55,43 @@ class RingGeometry:
 def check_keypoints(keypoints, min_segment: float = 0.05) -> np.ndarray:
     """(3, 3) array of shoulder, elbow, wrist positions, validated.
 
-    Raises ValueError for a wrong shape, non-finite entries, segments shorter than
-    ``min_segment`` (coincident keypoints) or an arm pointing straight up or down (no "across"
-    direction for the ring offset).
+    Raises ValueError for a wrong shape, non-finite entries, or segments shorter than
+    ``min_segment`` (coincident keypoints). (An arm pointing straight up or down, with no
+    "across" direction for the ring offset, raises in :func:`key_poses`.)
     """
     k = np.asarray(keypoints, dtype=float)
     if k.shape != (3, 3):
         raise ValueError(f"keypoints must be (3, 3) = shoulder, elbow, wrist positions, got {k.shape}")
-    if not np.all(np.isfinite(k)):
+    if not np.isfinite(k).all():
         raise ValueError("keypoints have non-finite entries")
-    S, E, W = k
-    for name, a, b in (("upper arm (shoulder–elbow)", S, E), ("forearm (elbow–wrist)", E, W)):
-        n = np.linalg.norm(a - b)
+    for name, a, b in (("upper arm (shoulder–elbow)", 0, 1), ("forearm (elbow–wrist)", 1, 2)):
+        e = k[a] - k[b]
+        n = np.sqrt(e @ e)
         if n < min_segment:
             raise ValueError(f"keypoints: {name} is {n:.3g} m long (< {min_segment} m): coincident keypoints?")
     return k
 
 
 def _unit(v, what):
-    n = np.linalg.norm(v)
+    n = np.sqrt(v @ v)
     if n < 1e-9:
         raise ValueError(f"{what}: zero direction")
     return v / n
 
 
-def _frame_pose(p, d):
-    """TCP pose (7,) at arm-axis point ``p`` with travel direction ``d`` (unit)."""
-    up = np.array([0.0, 0.0, 1.0])
-    n = up - np.dot(up, d) * d
-    nn = np.linalg.norm(n)
+def _frame_pose(p, d, ring_radius):
+    """TCP pose (7,) for arm-axis point ``p`` and travel direction ``d`` (unit): x = d, z = −n,
+    position p + ring_radius · n, n the unit component of world +z across d."""
+    n = np.array([-d[2] * d[0], -d[2] * d[1], 1.0 - d[2] * d[2]])    # e_z − (e_z·d) d
+    nn = np.sqrt(n @ n)
     if nn < 0.2:   # arm within ~11.5° of vertical
         raise ValueError("keypoints: the arm is (nearly) vertical; the ring offset direction is undefined")
     n /= nn
-    z = -n
-    y = np.cross(z, d)
-    R = np.column_stack([d, y, z])
-    return se3np.matrix_to_pose(R, p)
+    R = np.empty((3, 3))
+    R[:, 0] = d
+    R[:, 1] = (d[1] * n[2] - d[2] * n[1], d[2] * n[0] - d[0] * n[2], d[0] * n[1] - d[1] * n[0])  # −n × d
+    R[:, 2] = -n
+    return se3np.matrix_to_pose(R, p + ring_radius * n)
 
 
 def key_poses(keypoints, ring: RingGeometry = RingGeometry()) -> np.ndarray:
@@ -100,16 +101,12 @@ def key_poses(keypoints, ring: RingGeometry = RingGeometry()) -> np.ndarray:
     d_upper = _unit(S - E, "upper arm")
     d_elbow = _unit(d_fore + d_upper, "elbow bisector (arm folded back on itself)")
     out = np.empty((3, 7))
-    for i, (p, d) in enumerate(((W - ring.approach * d_fore, d_fore), (E, d_elbow),
-                                (S - ring.shoulder_stop * d_upper, d_upper))):
-        pose = _frame_pose(p, d)
-        # the ring offset along −z of the TCP frame (i.e. above the axis)
-        R = se3np.quat_to_matrix(pose[:4])
-        pose[4:] = p - ring.ring_radius * R[:, 2]
-        out[i] = pose
+    out[0] = _frame_pose(W - ring.approach * d_fore, d_fore, ring.ring_radius)
+    out[1] = _frame_pose(E, d_elbow, ring.ring_radius)
+    out[2] = _frame_pose(S - ring.shoulder_stop * d_upper, d_upper, ring.ring_radius)
     # one quaternion hemisphere along the curve (both signs are the same pose)
     for i in (1, 2):
-        if np.dot(out[i, :4], out[i - 1, :4]) < 0:
+        if out[i, :4] @ out[i - 1, :4] < 0:
             out[i, :4] *= -1
     return out
 
