@@ -86,7 +86,8 @@ def run(args) -> int:
             t0 = time.perf_counter()
             vec = curve_vector_from_poses(key_poses(case.arm(0.0), cfg.ring))
             ev = dressing_evaluator(BezierCurve.from_vector(SE3(cfg.length_scale), 2, vec),
-                                    k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g, duration=cfg.T)
+                                    k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g, duration=cfg.T,
+                                    damping=cfg.damping)
             print(f"generated DS evaluator: {ev.directory} ({time.perf_counter() - t0:.1f} s)")
         res = run_case(replace(case), cfg, evaluator=ev, panda=panda)
         m = metrics(res)

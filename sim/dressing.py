@@ -8,8 +8,8 @@ One run (:func:`run_case`) wires the pieces together, tick by tick (dt = 1 ms):
    changes, the arm curve is rebuilt in closed form and the generated evaluator re-targeted
    with ``set_curve`` (no recompilation);
 2. kinematics: TCP pose x (SE(3), base frame) and LOCAL twist ẋ = J q̇;
-3. DS: f(x) (body twist (ω, v)), phase s̃ and closest point π(x) from the generated C
-   evaluator; variable damping D(x) (:class:`VariableDamping`);
+3. DS: D(x) f(x) and f(x) (body twists (ω, v)), phase s̃, closest point π(x) and the distance
+   to it, all from the generated C evaluator of ``VariableDampingDS`` (:class:`VariableDamping`);
 4. controller: τ of :mod:`sim.controller` (applied), and the same law with the *other* damping
    choice (fixed if variable is applied, and vice versa) for the paper's comparison plots;
 5. dynamics: external push wrench at the TCP, ``pin.aba``, semi-implicit Euler, joint stops.
@@ -49,15 +49,11 @@ def smoothstep(u: float) -> float:
 
 @dataclass(frozen=True)
 class VariableDamping:
-    """D(x) = D(s̃)^α, D(s) = (start + (end − start) s) I₆, α = smoothstep(dist(x, π(x))/threshold).
+    """The paper's damping schedule: D(s) = (start + (end − start) s) I₆ along the phase,
+    applied as D(x) = D(s̃)^α, α = smoothstep(dist(x, π(x))/threshold) (identity on the curve).
 
-    The paper's linear diagonal schedule from 0.5 to 2 along the phase, blended geodesically
-    (on SPD, the power of a diagonal matrix) towards the identity within ``threshold`` of the
-    curve, so the nominal behaviour on the curve is unchanged. Returns the scalar gain (all six
-    diagonal entries are equal).
-
-    This is the numpy stand-in for ``cdsm_casadi.damping`` (``LinearDiagonalDamping`` +
-    ``VariableDampingDS``); :func:`make_damping` picks the library version when it exists.
+    Evaluated by the generated C library of ``cdsm_casadi.damping.VariableDampingDS`` with
+    ``LinearDiagonalDamping`` (see :func:`sim.dsgen.dressing_evaluator`).
     """
 
     start: float = 0.5
@@ -70,9 +66,9 @@ class VariableDamping:
         if not (np.isfinite(self.threshold) and self.threshold > 0):
             raise ValueError(f"VariableDamping: threshold must be positive, got {self.threshold!r}")
 
-    def __call__(self, s: float, dist: float) -> float:
-        base = self.start + (self.end - self.start) * min(max(s, 0.0), 1.0)
-        return base ** smoothstep(dist / self.threshold)
+    def schedule(self):
+        from cdsm_casadi.damping import LinearDiagonalDamping
+        return LinearDiagonalDamping(6, self.start, self.end)
 
 
 # -- the scenario ----------------------------------------------------------------------------
@@ -282,17 +278,16 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
     curve0 = BezierCurve.from_vector(M, 2, vec)
     gains = dict(k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g, duration=cfg.T)
     if evaluator is None:
-        evaluator = dressing_evaluator(curve0, **gains)
+        evaluator = dressing_evaluator(curve0, **gains, damping=cfg.damping)
     ev = evaluator
     ev.set_curve(vec, **gains)
+    ev.set_damping(cfg.damping.schedule(), cfg.damping.threshold)
 
     q0 = start_posture(panda, vec[:7], cfg.start_offset)
     ctrl = ImpedanceController(panda, cfg.gains, q_posture=q0)
     sim = PandaSim(panda, q0, dt=cfg.dt, joint_damping=cfg.joint_damping)
     model, data, tcp = panda.model, panda.model.createData(), panda.tcp
     Dc = ctrl.Dc
-    damp = cfg.damping
-    Lc = cfg.length_scale
     LOCAL = pin.LOCAL
 
     cam_every = max(int(round(1.0 / (cam.rate * cfg.dt))), 1)
@@ -347,20 +342,18 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         x = se3np.from_se3(oMf)
         nu = J @ v                                     # LOCAL (v, ω)
         c1 = clock()
-        # 3. DS + damping
+        # 3. DS + damping (generated C: D(x) f(x), s̃, π(x); then D, nominal f, dist(x, π(x)))
         e = ev.evaluate(x)
-        f, s, pi = e["f"], e["s"], e["pi"]
-        dist = se3np.dist(x, pi, Lc)
-        dval = damp(s, dist)
+        s, pi = e["s"], e["pi"]
+        dm = ev.damping(x)
+        f, Df, dist = dm["f"], dm["Df"], dm["dist"]
         c2 = clock()
         # 4. controller
-        f_loc = f[SWAP]
+        app, cmp_ = (f, Df) if cfg.fixed_damping else (Df, f)
         g = pin.computeGeneralizedGravity(model, data, q)
         tau_sec = ctrl.secondary_torque(J, q, v) + g
-        a_app, a_cmp = (1.0, dval) if cfg.fixed_damping else (dval, 1.0)
-        err = Dc * (a_app * f_loc - nu)
-        tau = np.clip(J.T @ err + tau_sec, -ctrl.tau_max, ctrl.tau_max)
-        tau_cmp = np.clip(J.T @ (Dc * (a_cmp * f_loc - nu)) + tau_sec, -ctrl.tau_max, ctrl.tau_max)
+        tau = np.clip(J.T @ (Dc * (app[SWAP] - nu)) + tau_sec, -ctrl.tau_max, ctrl.tau_max)
+        tau_cmp = np.clip(J.T @ (Dc * (cmp_[SWAP] - nu)) + tau_sec, -ctrl.tau_max, ctrl.tau_max)
         c3 = clock()
         # 5. dynamics (+ push)
         tot = tau
@@ -377,13 +370,13 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         # recordings
         rec["x"][k] = x
         rec["f"][k] = f
-        rec["xd"][k] = a_app * f
-        rec["xd_cmp"][k] = a_cmp * f
+        rec["xd"][k] = app
+        rec["xd_cmp"][k] = cmp_
         rec["twist"][k] = nu[SWAP]
         rec["pi"][k] = pi
         rec["tau"][k] = tau
         rec["tau_cmp"][k] = tau_cmp
-        s_rec[k], d_rec[k], D_rec[k] = s, dist, dval
+        s_rec[k], d_rec[k], D_rec[k] = s, dist, dm["D"][0, 0]
         dp_rec[k] = np.sqrt((x[4] - pi[4]) ** 2 + (x[5] - pi[5]) ** 2 + (x[6] - pi[6]) ** 2)
     wall = clock() - wall0
     final_vec = curve_vec[-1]
@@ -395,7 +388,7 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
              "tracker_rejected": tracker.rejected, "tracker_accepted": tracker.accepted,
              "dropouts": len(drop), "limit_hits": sim.limit_hits, "tau_max": panda.tau_max.tolist(),
              "projection": "SE3(0.01)" if _has_projection_manifold() else f"SE3({cfg.length_scale:g}) (single length scale)",
-             "damping_impl": "numpy (sim.dressing.VariableDamping)"}
+             "damping_impl": "generated C (cdsm_casadi.damping.VariableDampingDS, LinearDiagonalDamping)"}
     return Result(case, cfg, np.arange(n) * cfg.dt, rec["q"], rec["x"], rec["f"], rec["xd"], rec["xd_cmp"],
                   rec["twist"], s_rec, d_rec, dp_rec, rec["pi"], rec["tau"], rec["tau_cmp"], D_rec,
                   cam_t[:ic], kp_true[:ic], kp_est[:ic], conf[:ic], np.array(curve_t), np.array(curve_vec),
@@ -403,8 +396,9 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
 
 
 def _has_projection_manifold() -> bool:
-    from .dsgen import projection_manifold
     from cdsm_casadi import SE3
+
+    from .dsgen import projection_manifold
     return projection_manifold(SE3(0.1)) is not None
 
 

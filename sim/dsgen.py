@@ -7,6 +7,10 @@ sibling directory and renamed into place, so a library a process has loaded is n
 overwritten). The curve, gains and duration are inputs of the generated library: one build
 serves every arm configuration; ``set_curve`` re-targets it. The cache directory is
 ``$CDSM_CACHE_DIR/sim`` (default ``~/.cache/cdsm_casadi/sim``).
+
+The closest-point projection uses ``SE3(length_scale=0.01)`` (the paper's L_c for projection)
+when ``CurveDS`` takes ``projection_manifold``; every other distance uses the curve's
+``SE3(length_scale=0.1)``.
 """
 from __future__ import annotations
 
@@ -48,16 +52,25 @@ def projection_manifold(manifold):
 
 
 def dressing_evaluator(curve, k_tc: float = 1.0, k_nc: float = 2.0, k_g: float = 8.0,
-                       duration: float = 10.0, flags=("-O2",), cache: Path | None = None):
-    """A generated, compiled evaluator of the dressing DS for ``curve``, re-targeted to it."""
+                       duration: float = 10.0, damping=None, flags=("-O2",), cache: Path | None = None):
+    """A generated, compiled evaluator of the dressing DS for ``curve``, re-targeted to it.
+
+    ``damping``: a :class:`sim.dressing.VariableDamping` (or anything with ``schedule()`` and
+    ``threshold``): the evaluator is then the generated ``VariableDampingDS`` (``f`` returns
+    D(x) f(x), ``damping(x)`` gives D, the nominal f and dist(x, π(x))).
+    """
     from cdsm_casadi.codegen import generate
     from cdsm_casadi.codegen_util import compile_c
     from cdsm_casadi.evaluator import load_evaluator
     root = Path(cache) if cache is not None else cache_root()
     root.mkdir(parents=True, exist_ok=True)
     ds = _ds(curve, k_tc, k_nc, k_g, duration)
+    obj = ds
+    if damping is not None:
+        from cdsm_casadi.damping import VariableDampingDS
+        obj = VariableDampingDS(ds, damping.schedule(), threshold=damping.threshold, compile=False)
     with tempfile.TemporaryDirectory(dir=root) as tmp:
-        generate(ds, tmp, name=NAME, flags=flags, compile=False)
+        generate(obj, tmp, name=NAME, flags=flags, compile=False)
         h = hashlib.sha256(" ".join(flags).encode())
         for f in sorted(Path(tmp).glob("*.[ch]")):
             h.update(f.name.encode() + f.read_bytes())
@@ -75,6 +88,8 @@ def dressing_evaluator(curve, k_tc: float = 1.0, k_nc: float = 2.0, k_g: float =
                 os.makedirs(tmp, exist_ok=True)  # TemporaryDirectory cleans up an empty dir
     ev = load_evaluator(final)
     ev.set_curve(curve.to_vector(), k_tc=k_tc, k_nc=k_nc, k_g=k_g, duration=duration)
+    if damping is not None:   # the cached manifest may hold another schedule or threshold
+        ev.set_damping(damping.schedule(), damping.threshold)
     return ev
 
 

@@ -29,11 +29,23 @@ def panda():
     return load_panda()
 
 
+DAMPING = VariableDamping(0.5, 2.0, 0.05)
+
+
 @pytest.fixture(scope="module")
-def evaluator(tmp_path_factory):
+def evaluator():
     from sim.dsgen import dressing_evaluator
     curve = arm_curve(ARM_NOMINAL)
-    return dressing_evaluator(curve, k_tc=1.0, k_nc=2.0, k_g=8.0, duration=4.0)
+    return dressing_evaluator(curve, k_tc=1.0, k_nc=2.0, k_g=8.0, duration=4.0, damping=DAMPING)
+
+
+def _reference_ds(curve):
+    """The DS the evaluator should compute, in process (CasADi VM)."""
+    from sim.dsgen import projection_manifold
+    kw = {}
+    if projection_manifold(M) is not None:
+        kw["projection_manifold"] = projection_manifold(M)
+    return CurveDS(curve, k_tc=1.0, k_nc=2.0, k_g=8.0, duration=4.0, compile=False, **kw)
 
 
 def _random_q(panda, rng):
@@ -190,24 +202,33 @@ def test_generated_evaluator_follows_curve_updates(evaluator):
     for _ in range(2):
         curve = arm_curve(ARM_NOMINAL + 0.03 * rng.normal(size=(3, 3)))
         evaluator.set_curve(curve.to_vector(), k_tc=1.0, k_nc=2.0, k_g=8.0, duration=4.0)
-        ds = CurveDS(curve, k_tc=1.0, k_nc=2.0, k_g=8.0, duration=4.0, compile=False)
-        X = [M.exp(curve(s), 0.05 * rng.normal(size=6)) for s in (0.1, 0.5, 0.9)]
-        for x in X:
-            np.testing.assert_allclose(evaluator.f(x), ds(x), atol=1e-9)
+        ds = _reference_ds(curve)
+        for s in (0.1, 0.5, 0.9):
+            x = M.exp(curve(s), 0.05 * rng.normal(size=6))
+            np.testing.assert_allclose(evaluator.damping(x)["f"], ds(x), atol=TOL)
+            np.testing.assert_allclose(evaluator.evaluate(x)["s"], ds.phase(x), atol=TOL)
 
 
-def test_variable_damping_matches_library():
-    from cdsm_casadi.damping import LinearDiagonalDamping, VariableDampingDS
+def test_variable_damping_is_the_papers_schedule(evaluator):
+    """D(x) = (0.5 + 1.5 s̃)^α I, α = smoothstep(d/0.05), d the SE(3) (L_c = 0.1) distance to π(x)
+    (checked with Pinocchio's log6), and the applied twist is D(x) f(x)."""
     curve = arm_curve(ARM_NOMINAL)
-    ds = CurveDS(curve, k_tc=1.0, k_nc=2.0, k_g=8.0, duration=4.0, compile=False)
-    vds = VariableDampingDS(ds, LinearDiagonalDamping(6, 0.5, 2.0), threshold=0.05, compile=False)
-    mine = VariableDamping(0.5, 2.0, 0.05)
+    evaluator.set_curve(curve.to_vector(), k_tc=1.0, k_nc=2.0, k_g=8.0, duration=4.0)
     rng = np.random.default_rng(6)
-    for s, r in ((0.1, 0.0), (0.4, 0.02), (0.7, 0.04), (0.9, 0.2)):
+    full = 0
+    for s, r in ((0.1, 0.0), (0.4, 0.02), (0.7, 0.04), (0.6, 0.3), (0.9, 0.3)):
         x = M.exp(curve(s), r * rng.normal(size=6) / np.sqrt(6))
-        e = vds.evaluate(x)
-        np.testing.assert_allclose(e["D"], mine(e["s"], e["dist"]) * np.eye(6), atol=1e-12)
-        np.testing.assert_allclose(e["dist"], se3np.dist(x, e["pi"], 0.1), atol=1e-12)
+        e, dm = evaluator.evaluate(x), evaluator.damping(x)
+        d = se3np.dist(x, e["pi"], 0.1)
+        u = min(d / 0.05, 1.0)
+        expected = (0.5 + 1.5 * e["s"]) ** (u * u * (3 - 2 * u))
+        np.testing.assert_allclose(dm["dist"], d, atol=TOL)
+        np.testing.assert_allclose(dm["D"], expected * np.eye(6), atol=TOL)
+        np.testing.assert_allclose(e["f"], expected * dm["f"], atol=TOL)
+        if d >= 0.05:                                   # beyond the threshold: fully applied
+            assert abs(expected - (0.5 + 1.5 * e["s"])) < 1e-12 and expected > 1.1
+            full += 1
+    assert full >= 1
 
 
 # -- tracking --------------------------------------------------------------------------------

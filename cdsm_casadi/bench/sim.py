@@ -47,7 +47,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     vec = curve_vector_from_poses(key_poses(case.arm(0.0), cfg.ring))
     ev = dressing_evaluator(BezierCurve.from_vector(SE3(cfg.length_scale), 2, vec),
-                            k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g, duration=cfg.T)
+                            k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g, duration=cfg.T, damping=cfg.damping)
     t_gen = time.perf_counter() - t0
     runs = []
     for r in range(max(args.repeats, 1)):
