@@ -629,19 +629,20 @@ class VariableDampingDS:
 
 
 _DAMPING_HEADER = """
-/* Variable damping (this library's f is D(x) f(x)): D(x) ({n}×{n}, column-major), D(x) f(x), the
- * nominal f(x) and dist(x, pi(x)). Any output may be NULL. P holds the DS parameters first
- * (what {name}_prepare writes), then the damping schedule's parameters and the blend threshold,
+/* Variable damping (this library's f is D(x) f(x)), everything one control tick needs in one
+ * call: D(x) f(x), D(x) ({n}×{n}, column-major), the nominal f(x), dist(x, pi(x)), the phase s
+ * and the closest point pi. Any output may be NULL. P holds the DS parameters first (what
+ * {name}_prepare writes), then the damping schedule's parameters and the blend threshold,
  * which {name}_prepare leaves as they are. */
 int {name}_damping(const double* x, const double* P, double* Df, double* D, double* f, double* dist,
-                   {name}_workspace* ws);
+                   double* s, double* pi, {name}_workspace* ws);
 """
 
 _DAMPING_SOURCE = """
 int {name}_damping(const double* x, const double* P, double* Df, double* D, double* f, double* dist,
-                   {name}_workspace* ws) {{
+                   double* s, double* pi, {name}_workspace* ws) {{
   ws->arg[0] = x; ws->arg[1] = P;
-  ws->res[0] = Df; ws->res[1] = 0; ws->res[2] = 0; ws->res[3] = 0;
+  ws->res[0] = Df; ws->res[1] = s; ws->res[2] = 0; ws->res[3] = pi;
   ws->res[4] = D; ws->res[5] = dist; ws->res[6] = f;
   return {name}_eval(ws->arg, ws->res, ws->iw, ws->w, 0);
 }}

@@ -119,8 +119,13 @@ class Evaluator:
         self._damp = manifest.get("damping")
         if self._damp:
             nd = int(self._damp["n"])
-            self._dmp = get("damping", C.c_int, [_DP, _DP, _DP, _DP, _DP, _DP, ws])
+            self._dmp = get("damping", C.c_int, [_DP] * 8 + [ws])
             self._Do, self._fno, self._do = np.zeros(nd * nd), np.zeros(self._ntg), np.zeros(1)
+            self._dmp_raw = self._lib[f"{n}_damping"]
+            self._dmp_raw.restype = C.c_int
+            self._dmp_args = tuple(C.c_void_p(a.ctypes.data) for a in
+                                   (self._x, self._P, self._fo, self._Do, self._fno, self._do, self._so,
+                                    self._po)) + (self._wsp,)
 
     def _new_workspace(self):
         n_arg, n_res, n_iw, n_w = self._sizes
@@ -242,19 +247,24 @@ class Evaluator:
                                  "(generate it from a VariableDampingDS)")
 
     def damping(self, x):
-        """dict(D (n, n), Df = D(x) f(x), f (nominal), dist = d(x, π(x))) for one point."""
+        """dict(D (n, n), Df = D(x) f(x), f (nominal), dist = d(x, π(x)), s = s̃(x), pi = π(x)) for one
+        point, from one C call (what a control tick needs)."""
         self._need_damping()
-        x = self._point(x)
+        x = np.asarray(x, dtype=float)
+        if x.shape != self.point_shape or len(self.point_shape) != 1:
+            x = self._point(x)
         n = int(self._damp["n"])
         with self._lock:
             self._x[:] = x.ravel(order="F")
-            rc = self._dmp(self._xp, self._Pp, self._fp, self._Do.ctypes.data_as(_DP),
-                           self._fno.ctypes.data_as(_DP), self._do.ctypes.data_as(_DP), self._wsp)
-            out = {"D": self._Do.reshape(n, n, order="F").copy(), "Df": _unvec(self._fo.copy(), self.tangent_shape),
-                   "f": _unvec(self._fno.copy(), self.tangent_shape), "dist": float(self._do[0])}
-        if rc != 0 or not np.isfinite(out["Df"]).all():
+            rc = self._dmp_raw(*self._dmp_args)
+            D = self._Do.reshape(n, n).T.copy()     # column-major in C
+            Df, f, dist = self._fo.copy(), self._fno.copy(), float(self._do[0])
+            s, pi = float(self._so[0]), self._po.copy()
+        if rc != 0 or not math.isfinite(float(np.dot(Df, Df)) + float(np.dot(self._x, self._x))):
+            self._point(x)                          # names a non-finite input
             raise FloatingPointError(f"evaluator: damping failed or non-finite at {x}")
-        return out
+        return {"D": D, "Df": _unvec(Df, self.tangent_shape), "f": _unvec(f, self.tangent_shape), "dist": dist,
+                "s": s, "pi": _unvec(pi, self.point_shape)}
 
     def set_damping(self, schedule=None, threshold=None):
         """Re-target the damping schedule (same kind and size: an object with ``param_vector()``
@@ -380,7 +390,7 @@ class CasadiEvaluator:
         if self._vds is None:
             raise AttributeError("evaluator: this library has no variable damping")
         e = self._vds.evaluate(x)
-        return {"D": e["D"], "Df": e["Df"], "f": e["f"], "dist": e["dist"]}
+        return {k: e[k] for k in ("D", "Df", "f", "dist", "s", "pi")}
 
     def set_curve(self, curve, **kw):
         from .curve import BezierCurve

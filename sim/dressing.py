@@ -342,10 +342,9 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         x = se3np.from_se3(oMf)
         nu = J @ v                                     # LOCAL (v, ω)
         c1 = clock()
-        # 3. DS + damping (generated C: D(x) f(x), s̃, π(x); then D, nominal f, dist(x, π(x)))
-        e = ev.evaluate(x)
-        s, pi = e["s"], e["pi"]
+        # 3. DS + damping, one generated-C call: D(x) f(x), D, nominal f, dist(x, π(x)), s̃, π(x)
         dm = ev.damping(x)
+        s, pi = dm["s"], dm["pi"]
         f, Df, dist = dm["f"], dm["Df"], dm["dist"]
         c2 = clock()
         # 4. controller

@@ -280,7 +280,8 @@ def test_generated_damping_matches_python(se3_vds_c):
         np.testing.assert_allclose(c["Df"], e["Df"], atol=1e-12)
         np.testing.assert_allclose(ev.f(x), e["Df"], atol=1e-12)
         np.testing.assert_allclose(c["f"], e["f"], atol=1e-12)
-        assert abs(c["dist"] - e["dist"]) < 1e-12
+        assert abs(c["dist"] - e["dist"]) < 1e-12 and abs(c["s"] - e["s"]) < 1e-12
+        np.testing.assert_allclose(c["pi"], e["pi"], atol=1e-12)
     X = np.stack(_points_near(vds.curve, M, np.random.default_rng(12), 10))
     np.testing.assert_allclose(ev.f_batch(X), vds(X), atol=1e-12)
     R = ev.rollout(X[:2], 0.01, 30)
