@@ -55,12 +55,15 @@ def find_chromium() -> str:
 
 
 def screenshot(html_path, png_path, *, size=(1280, 800), budget_ms=15000,
-               timeout_s: float | None = None) -> Path:
+               at: float | str | None = None, timeout_s: float | None = None) -> Path:
     """Render ``html_path`` in headless Chromium and write a PNG screenshot to ``png_path``.
 
     size : (width, height) in pixels. budget_ms : virtual time the page gets before the shot
     (meshcat animations advance in virtual time, so a non-looping animation shorter than the
-    budget is shown at its last frame). timeout_s : wall-clock limit (default budget + 90 s).
+    budget is shown at its last frame; how far a shorter budget gets is not reproducible: page
+    loading runs in real time). at : seconds into the animation, or ``"end"``, to hold it at
+    (pages from ``sim.viz`` read it from the URL fragment ``#t=...``); None lets it play.
+    timeout_s : wall-clock limit (default budget + 90 s).
 
     Raises :class:`ChromiumNotFound` if there is no Chromium, ``FileNotFoundError`` if the page
     does not exist, ``RuntimeError`` (with Chromium's stderr) if no screenshot was written.
@@ -74,6 +77,11 @@ def screenshot(html_path, png_path, *, size=(1280, 800), budget_ms=15000,
         raise ValueError(f"size must be positive, got {size!r}")
     if budget_ms <= 0:
         raise ValueError(f"budget_ms must be positive, got {budget_ms!r}")
+    url = html_path.as_uri()
+    if at is not None:
+        if at != "end" and not (isinstance(at, (int, float)) and at >= 0):
+            raise ValueError(f"at must be a time >= 0 or 'end', got {at!r}")
+        url += f"#t={at}"
     exe = find_chromium()
     png_path.parent.mkdir(parents=True, exist_ok=True)
     if png_path.exists():
@@ -82,7 +90,7 @@ def screenshot(html_path, png_path, *, size=(1280, 800), budget_ms=15000,
     with tempfile.TemporaryDirectory(prefix="cdsm-chromium-") as profile:
         cmd = [exe, *FLAGS, f"--user-data-dir={profile}", f"--window-size={w},{h}",
                f"--virtual-time-budget={int(budget_ms)}", f"--screenshot={png_path}",
-               html_path.as_uri()]
+               url]
         t0 = time.perf_counter()
         # own process group: Chromium forks zygote/renderer/GPU helpers; on a timeout the whole
         # group (and only it) is killed so that no helper outlives the call

@@ -45,7 +45,6 @@ import meshcat.geometry as mg
 import numpy as np
 import pinocchio as pin
 import umsgpack
-from meshcat import transformations as mtf
 from meshcat.animation import Animation
 from meshcat.commands import SetAnimation
 from meshcat.servers.tree import SceneTree, find_node, walk
@@ -77,9 +76,9 @@ CURVE_TRIADS = 5               # pose triads drawn along each curve snapshot
 ARROW_LENGTH = 0.18            # m
 MAX_CURVE_SNAPSHOTS = 150      # more snapshots than this are thinned (uniformly in time)
 MAX_TRAIL_POINTS = 2000
-#: camera direction in the world frame (from the scene centre): in front of the robot, to its
-#: right, raised, so that the robot and an arm held in front of it (+x) are both seen
-CAMERA_DIRECTION = np.array([0.75, -1.0, 0.55])
+#: camera direction in the world frame (from the scene centre): in front of the robot (+x), to
+#: its right, raised, so that an arm held across in front of it and the robot behind are seen
+CAMERA_DIRECTION = np.array([1.0, -0.7, 0.8])
 CAMERA_FOV_DEG = 75.0          # meshcat's default PerspectiveCamera (vertical)
 ANIMATION_NODE = "~animation"   # under /meshcat/scene, created last: see build_scene
 
@@ -255,7 +254,8 @@ def _tube(points: np.ndarray, radius: float, sides: int = 8):
         normals[k] = v / nv if nv > 1e-12 else normals[k - 1]
     binormals = np.cross(tang, normals)
     ang = 2 * np.pi * np.arange(sides) / sides
-    ring = np.cos(ang)[None, :, None] * normals[:, None] + np.sin(ang)[None, :, None] * binormals[:, None]
+    ring = (np.cos(ang)[None, :, None] * normals[:, None]
+            + np.sin(ang)[None, :, None] * binormals[:, None])
     verts = points[:, None] + radius * ring
     idx = np.arange(m * sides).reshape(m, sides)
     a, b = idx[:-1], np.roll(idx, -1, axis=1)[:-1]
@@ -296,6 +296,33 @@ def _robot_points(model, q_frames: np.ndarray) -> np.ndarray:
     return np.array(pts)
 
 
+def _fit_camera(pts: np.ndarray, direction: np.ndarray, fill: float = 0.6,
+                aspect: float = 1.25) -> np.ndarray:
+    """Camera position (relative to the look-at point, the origin) along ``direction``, as close
+    as keeps every point within ``fill`` of the half-width and half-height of a view of the
+    given aspect (wider windows get more margin). Bisection on the distance."""
+    f = -np.asarray(direction, float) / np.linalg.norm(direction)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    tan = np.tan(np.radians(CAMERA_FOV_DEG) / 2)
+    radius = max(float(np.max(np.linalg.norm(pts, axis=1))), 0.2)
+
+    def fits(d):
+        v = pts + d * f    # points relative to a camera at −d·f
+        depth = v @ f
+        if np.any(depth < 0.1):
+            return False
+        return bool(np.all(np.abs(v @ r) <= fill * tan * aspect * depth)
+                    and np.all(np.abs(v @ u) <= fill * tan * depth))
+
+    near, far = 0.0, 4.0 * radius / np.sin(np.arctan(tan)) + 1.0
+    for _ in range(40):
+        mid = 0.5 * (near + far)
+        near, far = (near, mid) if fits(mid) else (mid, far)
+    return -far * f
+
+
 def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoints=None,
                 pushes=(), fps=30, title="") -> dict[str, Any]:
     """Draw the scene into the meshcat ``vis`` and set its animation; return a summary.
@@ -315,7 +342,7 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
     kpf = None if d["keypoints"] is None else _resample(t, d["keypoints"], tf)
 
     # framing: everything drawn, at all times
-    pts = [_robot_points(model, qf[:: max(1, nf // 20)])]
+    pts = [_robot_points(model, qf[:: max(1, nf // 20)])]   # joint origins
     if d["ee"] is not None:
         pts.append(d["ee"][:, 4:])
     if d["curve"] is not None:
@@ -325,19 +352,18 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
     pts = np.concatenate(pts)
     lo, hi = pts.min(0), pts.max(0)
     center = 0.5 * (lo + hi)
-    radius = max(0.5 * float(np.linalg.norm(hi - lo)), 0.3) + ARM_JOINT_RADIUS
-    dist = 1.05 * radius / np.sin(np.radians(CAMERA_FOV_DEG) / 2)
-    cam = dist * CAMERA_DIRECTION / np.linalg.norm(CAMERA_DIRECTION)
+    cam = _fit_camera(pts - center, CAMERA_DIRECTION)
 
-    root = vis["scene"]
-    T_center = np.eye(4)
-    T_center[:3, 3] = -center
-    root.set_transform(T_center)
+    # viewer settings first: their tree nodes then precede /meshcat in the scene walk
     vis["/Grid"].set_property("visible", False)
     vis["/Axes"].set_property("visible", False)
     # three.js is Y-up: world (x, y, z) is (x, z, -y) in the camera's "rotated" frame
     vis["/Cameras/default/rotated/<object>"].set_property(
         "position", [float(cam[0]), float(cam[2]), float(-cam[1])])
+    root = vis["scene"]
+    T_center = np.eye(4)
+    T_center[:3, 3] = -center
+    root.set_transform(T_center)
 
     # floor grid on z = 0 around the scene
     step = 0.25
@@ -431,9 +457,12 @@ def _draw_pushes(root, anim, t, ee_all, tf, eef, pushes):
     marks = np.concatenate([m for m in marks if len(m)] or [np.zeros((0, 3))])
     if len(marks):
         marks = marks[:: max(1, len(marks) // 500)]
+        rgb = np.array([(COLORS["push"] >> s_) & 0xFF for s_ in (16, 8, 0)]) / 255.0
+        # meshcat's PointsMaterial always uses vertex colours: give every point the colour
         root["ee/push_points"].set_object(mg.Points(
-            mg.PointsGeometry(marks.T.astype(np.float32)),
-            mg.PointsMaterial(size=0.02, color=COLORS["push"])))
+            mg.PointsGeometry(marks.T.astype(np.float32),
+                              np.tile(rgb, (len(marks), 1)).T.astype(np.float32)),
+            mg.PointsMaterial(size=0.015)))
     # one arrow node, its tip at the EE, pointing along the force (torque if no force)
     arrow = root["push/arrow"]
     shaft = ARROW_LENGTH * 0.7
@@ -578,7 +607,8 @@ def scene_html(commands: Sequence[bytes], title: str = "") -> str:
 
     Unlike meshcat's own ``static_html`` (one ``fetch`` of a data URL per command, whose promises
     may settle out of order), the commands are decoded and applied synchronously, in order, so
-    the animation always finds the objects it drives.
+    the animation always finds the objects it drives. Opened as ``scene.html#t=1.5`` (seconds
+    from the animation's start) or ``#t=end``, the page holds the animation at that time.
     """
     js = (pathlib.Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js").read_text()
     blobs = ",\n".join(f'"{base64.b64encode(c).decode("ascii")}"' for c in commands)
@@ -609,6 +639,13 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
     var b = new Uint8Array(s.length);
     for (var j = 0; j < s.length; j++) b[j] = s.charCodeAt(j);
     viewer.handle_command_bytearray(b);
+  }}
+  // "#t=<seconds>" or "#t=end": hold the animation at that time (for screenshots)
+  var m = /(?:^#|&)t=([0-9.]+|end)(?:&|$)/.exec(location.hash);
+  var a = viewer.animator;
+  if (m && a && a.actions.length) {{
+    a.pause();
+    a.seek(m[1] === "end" ? a.duration : parseFloat(m[1]));
   }}
 }})();
 </script>
@@ -666,12 +703,24 @@ def open_live(model, visual_model, t, q, *, ee=None, curve=None, keypoints=None,
 
 
 # -- live server ---------------------------------------------------------------------------
-def _set_pdeathsig():  # runs in the child between fork and exec
+def _pdeathsig_hook():
+    """A ``preexec_fn`` that makes the child get SIGKILL when this process dies (Linux
+    ``PR_SET_PDEATHSIG``), or None where that is not available. libc's ``prctl`` is looked up
+    here, before the fork; the child only calls it."""
+    if not sys.platform.startswith("linux"):
+        return None
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except Exception:  # noqa: BLE001 (non-Linux: the atexit/finalizer cleanup remains)
-        pass
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def hook():
+        prctl(1, int(signal.SIGKILL))     # 1 = PR_SET_PDEATHSIG
+        if os.getppid() != parent:        # the parent died before prctl took effect
+            os._exit(1)
+
+    return hook
 
 
 def _start_server() -> tuple[subprocess.Popen, str]:
@@ -682,7 +731,7 @@ def _start_server() -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen([sys.executable, "-u", "-m", "meshcat.servers.zmqserver"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             stdin=subprocess.DEVNULL, env=env, start_new_session=True,
-                            preexec_fn=_set_pdeathsig if sys.platform.startswith("linux") else None)
+                            preexec_fn=_pdeathsig_hook())
     try:
         line = ""
         while not line.startswith("zmq_url="):
@@ -716,7 +765,6 @@ class _OwnedWindow(ViewerWindow):
         proc = None
         if zmq_url is None:
             proc, zmq_url = _start_server()
-        self.server_proc = proc
         self._finalizer = weakref.finalize(self, _stop, proc)
         atexit.register(self._finalizer)
         try:
@@ -724,6 +772,7 @@ class _OwnedWindow(ViewerWindow):
         except BaseException:
             self.close()
             raise
+        self.server_proc = proc   # after ViewerWindow.__init__, which sets it to None
 
     def close(self):
         sock = getattr(self, "zmq_socket", None)
