@@ -28,10 +28,10 @@ Scene tree (paths under ``/meshcat/scene``)::
 """
 from __future__ import annotations
 
-import atexit
 import base64
 import ctypes
 import html as _html
+import numbers
 import os
 import pathlib
 import signal
@@ -152,8 +152,10 @@ def _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps) -> d
     out["pushes"] = [_push(i, p) for i, p in enumerate(pushes)]
     if out["pushes"] and out["ee"] is None:
         raise ValueError("pushes: marking pushes needs the end-effector poses (ee)")
-    if not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
+    if isinstance(fps, bool) or not (isinstance(fps, numbers.Real) and np.isfinite(fps)
+                                     and fps > 0):
         raise ValueError(f"fps: expected a positive number, got {fps!r}")
+    out["fps"] = float(fps)   # a plain float: it goes into the msgpack'd animation clip
     return out
 
 
@@ -333,7 +335,7 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
     """
 
     d = _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps)
-    t, q = d["t"], d["q"]
+    t, q, fps = d["t"], d["q"], d["fps"]
     duration = float(t[-1] - t[0])
     nf = int(np.floor(duration * fps + 1e-9)) + 1
     tf = t[0] + np.arange(nf) / fps
@@ -383,12 +385,18 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
     data = model.createData()
     anim = Animation(default_framerate=fps)
     names = [g.name for g in visual_model.geometryObjects]
+    # keyframes hold position and quaternion; a mesh scale other than 1 needs its own track
+    scales = {gi: [float(v) for v in g.meshScale] for gi, g in
+              enumerate(visual_model.geometryObjects) if not np.allclose(g.meshScale, 1.0)}
     for k in range(nf):
         pin.forwardKinematics(model, data, qf[k])
         pin.updateGeometryPlacements(model, data, visual_model, gdata)
         with anim.at_frame(root, k) as frame:
             for gi, name in enumerate(names):
-                frame[f"robot/visuals/{name}"].set_transform(gdata.oMg[gi].homogeneous)
+                node = frame[f"robot/visuals/{name}"]
+                node.set_transform(gdata.oMg[gi].homogeneous)
+                if gi in scales:
+                    node.set_property("scale", "vector3", scales[gi])
 
     # end effector: trail, triad, pushes
     if eef is not None:
@@ -422,7 +430,10 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
         n_snap = _draw_curve(root, anim, d["curve_t"], d["curve"], tf)
 
     # the animation last, on a node created last: meshcat's scene walk (what a browser that
-    # connects later, and static_html, receive) then sends it after every object it drives
+    # connects later, and static_html, receive) then sends it after every object it drives,
+    # instead of first (the root node's slot). Defensive: with meshcat 0.3.2 an animation sent
+    # before the objects was measured to play too, but the viewer binds each clip to the
+    # object at its path when the animation is loaded.
     if nf > 1:
         _set_animation_last(root, anim)
     return {"frames": nf, "duration": duration, "center": center, "camera": cam + center,
@@ -605,9 +616,10 @@ class SceneRecorder:
 def scene_html(commands: Sequence[bytes], title: str = "") -> str:
     """One self-contained HTML page: meshcat's viewer (``main.min.js``, inline) and the commands.
 
-    Unlike meshcat's own ``static_html`` (one ``fetch`` of a data URL per command, whose promises
-    may settle out of order), the commands are decoded and applied synchronously, in order, so
-    the animation always finds the objects it drives. Opened as ``scene.html#t=1.5`` (seconds
+    Unlike meshcat's own ``static_html`` (one ``fetch`` of a data URL per command, applied when
+    each promise settles), the commands are decoded and applied synchronously, in the tree's
+    order, before the first frame is drawn. (The two pages rendered identically in the measured
+    cases; this one does not depend on promise order.) Opened as ``scene.html#t=1.5`` (seconds
     from the animation's start) or ``#t=end``, the page holds the animation at that time.
     """
     js = (pathlib.Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js").read_text()
@@ -765,8 +777,8 @@ class _OwnedWindow(ViewerWindow):
         proc = None
         if zmq_url is None:
             proc, zmq_url = _start_server()
+        # stops the server on close(), when garbage-collected, and at interpreter exit
         self._finalizer = weakref.finalize(self, _stop, proc)
-        atexit.register(self._finalizer)
         try:
             super().__init__(zmq_url=zmq_url, start_server=False, server_args=[])
         except BaseException:

@@ -299,6 +299,25 @@ def test_single_configuration_exports(panda, scene, tmp_path):
     assert path.stat().st_size > 1e6
 
 
+def test_scaled_meshes_keep_their_scale(panda, scene):
+    """Keyframes carry position and quaternion only: a mesh scale gets its own track."""
+    model, visual = panda
+    scaled = visual.copy()
+    scaled.geometryObjects[3].meshScale = np.array([2.0, 2.0, 2.0])
+    rec = viz.SceneRecorder()
+    viz.build_scene(meshcat.Visualizer(window=rec), model, scaled, scene["t"], scene["q"],
+                    fps=np.int64(10))
+    anim = umsgpack.unpackb(rec.commands()[-1])
+    name = scaled.geometryObjects[3].name
+    clip = next(a["clip"] for a in anim["animations"]
+                if a["path"] == f"/meshcat/scene/robot/visuals/{name}")
+    scale = next(tr for tr in clip["tracks"] if tr["name"] == ".scale")
+    assert len(scale["keys"]) == 16 and scale["keys"][0]["value"] == [2.0, 2.0, 2.0]
+    others = [a["clip"] for a in anim["animations"] if a["path"].endswith(
+        scaled.geometryObjects[2].name)]
+    assert all(tr["name"] != ".scale" for tr in others[0]["tracks"])
+
+
 # -- the visual check ----------------------------------------------------------------------
 def _chromium_or_skip():
     try:
@@ -422,7 +441,36 @@ def test_live_viewer_serves_and_stops(panda, scene, capsys):
         types = [umsgpack.unpackb(base64.b64decode(x))["type"] for x in blobs]
         assert types.count("set_animation") == 1 and types[-1] == "set_animation"
         assert types.count("set_object") > visual.ngeoms
+        # what a browser that connects now receives: every object, then the animation
+        received = _websocket_commands(url)
+        assert received[-1]["type"] == "set_animation"
+        got = {c["path"] for c in received if c["type"] == "set_object"}
+        for g in visual.geometryObjects:
+            assert f"/meshcat/scene/robot/visuals/{g.name}" in got
     assert proc.poll() is not None, "meshcat server still running after close()"
+
+
+def _websocket_commands(web_url, timeout=30.0):
+    """The commands a browser receives on connecting to the server, up to set_animation."""
+    import asyncio
+
+    import tornado.websocket
+
+    ws_url = re.sub(r"^http://([^/]+)/.*$", r"ws://\1/", web_url)
+
+    async def grab():
+        ws = await tornado.websocket.websocket_connect(ws_url)
+        out = []
+        try:
+            while not out or out[-1]["type"] != "set_animation":
+                msg = await asyncio.wait_for(ws.read_message(), timeout)
+                assert msg is not None, "the server closed the websocket"
+                out.append(umsgpack.unpackb(msg))
+        finally:
+            ws.close()
+        return out
+
+    return asyncio.run(grab())
 
 
 def test_live_server_dies_with_a_killed_parent(tmp_path):
