@@ -24,8 +24,11 @@ def cache_dir() -> Path:
 
 
 def compile_cached(functions: Sequence[ca.Function], name: str,
-                   flags: Sequence[str] = ("-O1",)) -> dict[str, ca.Function]:
+                   flags: Sequence[str] = ("-O1",), extra_source: str = "") -> dict[str, ca.Function]:
     """Generate C for ``functions``, compile (or reuse a cached build) and load them.
+
+    ``extra_source``: hand-written C compiled into the same library (e.g. a loop calling the
+    functions; load it with ctypes from the returned path).
 
     Returns ``{function_name: casadi.external(...)}`` plus ``"_library"``: the library's path.
     Compilation errors come from :func:`cdsm_casadi.codegen_util.compile_c`. Raises ``RuntimeError`` with the
@@ -38,7 +41,7 @@ def compile_cached(functions: Sequence[ca.Function], name: str,
         for f in functions:
             gen.add(f)
         src_path = Path(gen.generate(tmp + os.sep))
-        src = src_path.read_bytes()
+        src = src_path.read_bytes() + extra_source.encode()
     key = hashlib.sha256(src + " ".join(flags).encode()).hexdigest()[:20]
     lib = cache_dir() / f"{name}_{key}.so"
     if not lib.exists():

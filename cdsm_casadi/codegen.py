@@ -5,10 +5,12 @@ The library exports (``NAME`` is the chosen name)::
     NAME_f        (x, P)         -> f(x), s̃(x), π(x)       one query
     NAME_f_batch  (B, X, P)      -> F                       B queries
     NAME_rollout  (x0, P, dt, n) -> X (n + 1 points)        x_{k+1} = exp_{x_k}(dt f(x_k))
+    NAME_rollout_opts (x0, P, dt, n, check_every, ...)     the same, warm-start options, counters
     NAME_prepare  (curve, gains, extension) -> P            curve parameters → DS parameters
 
-and the CasADi functions they wrap (``NAME_eval``, ``NAME_step``, ``NAME_prepare_casadi``),
-which ``casadi.external`` loads from the same file.
+and the CasADi functions they wrap (``NAME_eval``, ``NAME_step``, ``NAME_prepare_casadi``, and
+for the warm-started rollout ``NAME_newton``, ``NAME_final``, ``NAME_prox``: see
+:mod:`cdsm_casadi.rollout`), which ``casadi.external`` loads from the same file.
 
 The curve is an *input* (the parameter vector P), not baked into the code: one library serves
 every curve with the same manifold and number of segments, so a curve re-fitted online (the
@@ -31,6 +33,7 @@ import numpy as np
 from .codegen_util import compile_c, find_compiler
 from .curve import manifold_to_dict
 from .ds import CurveDS, _ds_function, _prepare_function, _step_function
+from .rollout import driver_source, warm_functions
 
 FORMAT = "cdsm-evaluator"
 VERSION = 1
@@ -66,6 +69,7 @@ void {name}_work_sizes(long long* n_arg, long long* n_res, long long* n_iw, long
 
 /* What the library was built for (checked by cdsm_casadi.load_evaluator). */
 const char* {name}_manifold(void);     /* e.g. "Sphere(2)" */
+const char* {name}_projection_manifold(void);   /* the metric of the closest-point projection */
 int {name}_n_segments(void);
 int {name}_point_size(void);
 int {name}_tangent_size(void);
@@ -79,9 +83,9 @@ int {name}_f(const double* x, const double* P, double* f, double* s, double* pi,
 /* B queries: X is B points back to back, F receives B tangent vectors. */
 int {name}_f_batch(int B, const double* X, const double* P, double* F, {name}_workspace* ws);
 
-/* n explicit steps x_{{k+1}} = exp_{{x_k}}(dt f(x_k)); X receives n + 1 points (X[0] = x0). */
+/* n explicit steps x_{{k+1}} = exp_{{x_k}}(dt f(x_k)); X receives n + 1 points (X[0] = x0).{rollout_doc} */
 int {name}_rollout(const double* x0, const double* P, double dt, int n, double* X, {name}_workspace* ws);
-
+{rollout_opts_header}
 /* DS parameters from a curve vector, gains = (k_tc, k_nc, k_g, duration), the phase length
  * of the virtual extension before the start (<= 0: one segment) and the phase layer
  * ({nphase} doubles: PhaseCurve.to_vector(); NULL when the library has no phase layer). */
@@ -110,10 +114,11 @@ void {name}_work_sizes(long long* n_arg, long long* n_res, long long* n_iw, long
   {name}_eval_work(&sa, &sr, &si, &sw); grow(&a, sa); grow(&r, sr); grow(&i, si); grow(&w, sw);
   {name}_step_work(&sa, &sr, &si, &sw); grow(&a, sa); grow(&r, sr); grow(&i, si); grow(&w, sw);
   {name}_prepare_casadi_work(&sa, &sr, &si, &sw); grow(&a, sa); grow(&r, sr); grow(&i, si); grow(&w, sw);
-  *n_arg = a; *n_res = r; *n_iw = i; *n_w = w;
+{warm_work}  *n_arg = a; *n_res = r; *n_iw = i; *n_w = w;
 }}
 
 const char* {name}_manifold(void) {{ return "{manifold}"; }}
+const char* {name}_projection_manifold(void) {{ return "{projection_manifold}"; }}
 int {name}_n_segments(void) {{ return {J}; }}
 int {name}_point_size(void) {{ return NPT; }}
 int {name}_tangent_size(void) {{ return NTG; }}
@@ -140,17 +145,7 @@ int {name}_f_batch(int B, const double* X, const double* P, double* F, {name}_wo
   return 0;
 }}
 
-int {name}_rollout(const double* x0, const double* P, double dt, int n, double* X, {name}_workspace* ws) {{
-  int k;
-  memcpy(X, x0, sizeof(double) * NPT);
-  for (k = 0; k < n; ++k) {{
-    ws->arg[0] = X + (long long)k * NPT; ws->arg[1] = P; ws->arg[2] = &dt;
-    ws->res[0] = X + (long long)(k + 1) * NPT;
-    if ({name}_step(ws->arg, ws->res, ws->iw, ws->w, 0)) return 1;
-  }}
-  return 0;
-}}
-
+{rollout_source}
 int {name}_prepare(const double* curve, const double* gains, double extension, const double* phase,
                    double* P, {name}_workspace* ws) {{
   ws->arg[0] = curve; ws->arg[1] = gains; ws->arg[2] = &extension; ws->arg[3] = phase;
@@ -158,6 +153,42 @@ int {name}_prepare(const double* curve, const double* gains, double extension, c
   return {name}_prepare_casadi(ws->arg, ws->res, ws->iw, ws->w, 0);
 }}
 {extra_source}"""
+
+
+_ROLLOUT_PLAIN = """\
+int {name}_rollout(const double* x0, const double* P, double dt, int n, double* X, {name}_workspace* ws) {{
+  int k;
+  memcpy(X, x0, sizeof(double) * NPT);
+  for (k = 0; k < n; ++k) {{
+    ws->arg[0] = X + (long long)k * NPT; ws->arg[1] = P; ws->arg[2] = &dt;
+    ws->res[0] = X + (long long)(k + 1) * NPT; ws->res[1] = 0;
+    if ({name}_step(ws->arg, ws->res, ws->iw, ws->w, 0)) return 1;
+  }}
+  return 0;
+}}
+"""
+
+_ROLLOUT_WARM_HEADER = """
+/* The same steps with the projection warm-started from the previous phases (cdsm_casadi.rollout):
+ * check_every < 0: the full projection at every step; 0: warm starts never checked against the
+ * grid (diagnostics: may stay in a wrong basin); k >= 1: checked every k-th step ({name}_rollout:
+ * every step). sigma (n doubles) receives the extended phase used at each step; stats (4
+ * counters, accumulated: full projections, warm steps, Newton evaluations, rejected warm
+ * attempts); both may be NULL. */
+int {name}_rollout_opts(const double* x0, const double* P, double dt, int n, int check_every, double* X,
+                        double* sigma, long long* stats, {name}_workspace* ws);
+"""
+
+_ROLLOUT_WARM = """\
+int {name}_rollout_opts(const double* x0, const double* P, double dt, int n, int check_every, double* X,
+                        double* sigma, long long* stats, {name}_workspace* ws) {{
+  return {name}_warm_rollout(x0, P, dt, n, check_every, X, sigma, stats, ws->arg, ws->res, ws->iw, ws->w);
+}}
+
+int {name}_rollout(const double* x0, const double* P, double dt, int n, double* X, {name}_workspace* ws) {{
+  return {name}_rollout_opts(x0, P, dt, n, 1, X, 0, 0, ws);
+}}
+"""
 
 
 def _renamed(f: ca.Function, name: str) -> ca.Function:
@@ -190,6 +221,12 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
     eval_fn = spec.get("eval", _ds_function(L))
     funcs = [_renamed(eval_fn, f"{name}_eval"), _renamed(spec.get("step", _step_function(L)), f"{name}_step"),
              _renamed(_prepare_function(L), f"{name}_prepare_casadi")]
+    # the plain DS's rollout warm-starts each projection (cdsm_casadi.rollout); a wrapper's own
+    # step graph keeps the plain loop
+    warm = "step" not in spec
+    if warm:
+        wf = warm_functions(L)
+        funcs += [_renamed(wf[k], f"{name}_{k}") for k in ("newton", "final", "prox")]
     gen = ca.CodeGenerator(f"{name}_casadi.c", {"with_header": True})
     for f in funcs:
         gen.add(f)
@@ -199,12 +236,28 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
                   npar=ds._params.size, ncurve=ds.curve.to_vector().size, nphase=L.sizes["phase"],
                   n_eval_out=eval_fn.n_out(), extra_header=spec.get("header", "").format(name=name),
                   extra_source=spec.get("source", "").format(name=name),
+                  projection_manifold=L.projection_manifold.name,
+                  rollout_doc=("\n * Each projection is warm-started from the previous phases and checked against the grid "
+                               "of the\n * full projection at every step (see {name}_rollout_opts).").format(name=name)
+                  if warm else "",
+                  rollout_opts_header=_ROLLOUT_WARM_HEADER.format(name=name) if warm else "",
+                  warm_work=("  {name}_warm_work_sizes(&sa, &sr, &si, &sw); grow(&a, sa); grow(&r, sr); "
+                             "grow(&i, si); grow(&w, sw);\n").format(name=name) if warm else "",
+                  rollout_source=(_ROLLOUT_WARM if warm else _ROLLOUT_PLAIN).format(name=name),
                   point_shape=str(tuple(M.point_shape)), tangent_shape=str(tuple(M.tangent_shape)),
                   guard=f"{name.upper()}_H")
     (out / f"{name}.h").write_text(_HEADER.format(**fields))
-    (out / f"{name}.c").write_text(_SOURCE.format(**fields))
+    source = _SOURCE.format(**fields)
+    if warm:   # the loop goes before the wrappers that call it
+        head = f'#include "{name}_casadi.h"\n'
+        source = source.replace(head, head + driver_source(L, f"{name}_warm_", f"{name}_",
+                                                           cold_name=f"{name}_step"), 1)
+    (out / f"{name}.c").write_text(source)
     manifest = {"format": FORMAT, "version": VERSION, "name": name, "manifold": manifold_to_dict(M),
                 "manifold_name": M.name, "n_segments": L.n_segments,
+                "projection_manifold": manifold_to_dict(L.projection_manifold),
+                "projection_manifold_name": L.projection_manifold.name,
+                "rollout": "warm" if warm else "plain",
                 "point_shape": list(M.point_shape), "tangent_shape": list(M.tangent_shape),
                 "param_size": int(ds._params.size), "ds_param_size": L.size,
                 "curve_size": fields["ncurve"], "phase_size": L.sizes["phase"],

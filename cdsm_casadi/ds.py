@@ -74,6 +74,12 @@ class _Layout:
     n_segments: int
     settings: ProjectionSettings
     phase_segments: int = 0    # > 0: a phase layer (PhaseCurve with that many segments)
+    projection: Manifold | None = None   # metric of the projection (None: the curve's)
+
+    @property
+    def projection_manifold(self) -> Manifold:
+        """The manifold whose proximity and objective the closest-point projection uses."""
+        return self.manifold if self.projection is None else self.projection
 
     @property
     def n_ext_segments(self):
@@ -95,7 +101,7 @@ class _Layout:
 
     @property
     def n_features(self):
-        M = self.manifold
+        M = self.projection_manifold
         x = np.eye(M.point_shape[0]) if len(M.point_shape) == 2 else _unit(M)
         return int(np.asarray(M.proximity_features(x)).size)
 
@@ -146,10 +152,24 @@ def _eval_extended(M, K, params, knots, s):
     return x, v
 
 
+def _ds_field(layout: _Layout, X, parts, s, pi, vel):
+    """f(x) from the extended phase s of x's projection π = γ(s) and the velocity γ'(s)."""
+    M = layout.manifold
+    k_tc, k_nc, k_g, inv_T = (parts["gains"][i] for i in range(4))
+    s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
+    zeta = 1 - s_tilde ** k_g
+    prop = M.transport(pi, X, vel)
+    conv = M.log(X, pi)
+    rate = inv_T if not layout.phase_segments else _phase_rate(layout.phase_segments, parts["phase"], s_tilde)
+    return k_tc * zeta * rate * prop + k_nc * conv
+
+
 @functools.lru_cache(maxsize=None)
 def _ds_function(layout: _Layout) -> ca.Function:
     """SX Function (x, P) → (f(x), s̃(x), σ(x), π(x)); σ is the extended phase in [−s_ext, 1]."""
+    from .rollout import newton_derivatives
     M, K, st = layout.manifold, layout.n_ext_segments, layout.settings
+    Mp = layout.projection_manifold
     npt = _flat_size(M.point_shape)
     xs = ca.SX.sym("x", npt)
     Ps = ca.SX.sym("P", layout.size)
@@ -160,33 +180,27 @@ def _ds_function(layout: _Layout) -> ca.Function:
     gs = parts["grid_s"]
     nf = layout.n_features
     gf = ca.reshape(parts["grid_feat"], nf, G)
-    fx = M.proximity_features(X)
-    k_tc, k_nc, k_g, inv_T = (parts["gains"][i] for i in range(4))
+    fx = Mp.proximity_features(X)
 
     # 1. grid: nearest sample, ties → largest phase (scan with <=)
-    best = M.proximity_from_features(fx, gf[:, 0])
-    s0, lo, hi = gs[0], gs[0], gs[1]
+    best = Mp.proximity_from_features(fx, gf[:, 0])
+    s0 = gs[0]
     for k in range(1, G):
-        dk = M.proximity_from_features(fx, gf[:, k])
+        dk = Mp.proximity_from_features(fx, gf[:, k])
         take = dk <= best
         best = ca.if_else(take, dk, best)
         s0 = ca.if_else(take, gs[k], s0)
-        lo = ca.if_else(take, gs[k - 1], lo)
-        hi = ca.if_else(take, gs[min(k + 1, G - 1)], hi)
+    # the bracket between the neighbouring samples, from the grid's two spacings (uniform on
+    # the curve, uniform on the extension) rather than two more selects per sample
+    spacing, h_ext = 1.0 / (st.grid * layout.n_segments), gs[1] - gs[0]
+    lo = ca.if_else(s0 > 0, s0 - spacing, ca.fmax(s0 - h_ext, gs[0]))
+    hi = ca.if_else(s0 >= 0, ca.fmin(s0 + spacing, 1.0), s0 + h_ext)
 
-    # 2. clamped Newton on φ(s) = ½ d²(x, γ(s))
+    # 2. clamped Newton on φ(s) = ½ d²(x, γ(s)) (or a cheaper function with the same minimisers)
     ssym = ca.SX.sym("s")
     gam, _ = _eval_extended(M, K, curve, knots, ssym)
-    mode, n_steps = st.resolved(M)
-    if mode == "exact":
-        phi = M.projection_objective(X, gam)
-        dphi = ca.jtimes(phi, ssym, ca.DM(1.0))
-        ddphi = ca.jtimes(dphi, ssym, ca.DM(1.0))
-    else:
-        r = ca.vec(M.dist_residual(X, gam))
-        rd = ca.jtimes(r, ssym, ca.DM(1.0))
-        phi, dphi, ddphi = 0.5 * ca.dot(r, r), ca.dot(r, rd), ca.dot(rd, rd)
-    newton = ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, dphi, ddphi])
+    mode, n_steps = st.resolved(Mp)
+    newton = ca.Function("cdsm_newton", [ssym, xs, Ps], list(newton_derivatives(layout, X, gam, ssym)))
     s = s0
     s_best, phi_best = s0, None
     s_prev = g_prev = None
@@ -215,11 +229,7 @@ def _ds_function(layout: _Layout) -> ca.Function:
 
     pi, vel = _eval_extended(M, K, curve, knots, s)
     s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
-    zeta = 1 - s_tilde ** k_g
-    prop = M.transport(pi, X, vel)
-    conv = M.log(X, pi)
-    rate = inv_T if not layout.phase_segments else _phase_rate(layout.phase_segments, parts["phase"], s_tilde)
-    f = k_tc * zeta * rate * prop + k_nc * conv
+    f = _ds_field(layout, X, parts, s, pi, vel)
     # common-subexpression elimination: the unrolled Newton steps and the double-where
     # branches repeat many subexpressions (≈ 16 % fewer nodes on S²)
     outs = ca.vertsplit(ca.cse(ca.vertcat(ca.vec(f), s_tilde, s, ca.vec(pi))),
@@ -268,7 +278,8 @@ def _prepare_function(layout: _Layout) -> ca.Function:
     gs = ca.vertcat(-s_ext + s_ext * ca.DM(np.arange(st.grid_extension) / st.grid_extension),
                     ca.DM(np.linspace(0.0, 1.0, st.grid * J + 1)))
     K = J + 1
-    feats = [ca.vec(M.proximity_features(_eval_extended(M, K, curve, knots, gs[k])[0]))
+    Mp = layout.projection_manifold
+    feats = [ca.vec(Mp.proximity_features(_eval_extended(M, K, curve, knots, gs[k])[0]))
              for k in range(gs.numel())]
     k_tc, k_nc, k_g, T = (gains[i] for i in range(4))
     P = ca.vertcat(curve, knots, gs, *feats, k_tc, k_nc, k_g, 1.0 / T, phase)
@@ -280,14 +291,15 @@ def _prepare_function(layout: _Layout) -> ca.Function:
 
 @functools.lru_cache(maxsize=None)
 def _step_function(layout: _Layout) -> ca.Function:
-    """(x, P, dt) → exp_x(dt f(x)) (Lie groups: x · Exp(dt ξ))."""
+    """(x, P, dt) → (exp_x(dt f(x)), σ(x)) (Lie groups: x · Exp(dt ξ)); σ: the extended phase
+    of the projection used (a rollout warm-starts the next step's projection from it)."""
     M = layout.manifold
     npt = _flat_size(M.point_shape)
     xs, Ps, dt = ca.SX.sym("x", npt), ca.SX.sym("P", layout.size), ca.SX.sym("dt")
-    f = _ds_function(layout)(xs, Ps)[0]
+    f, _, sigma, _ = _ds_function(layout)(xs, Ps)
     X = _shape(xs, M.point_shape)
     xn = M.exp(X, _shape(dt * f, M.tangent_shape))
-    return ca.Function("cdsm_step", [xs, Ps, dt], [ca.vec(xn)], ["x", "P", "dt"], ["x_next"])
+    return ca.Function("cdsm_step", [xs, Ps, dt], [ca.vec(xn), sigma], ["x", "P", "dt"], ["x_next", "sigma"])
 
 
 # -- compiled evaluators ------------------------------------------------------------------
@@ -316,9 +328,36 @@ class _Buffered:
         return self.res
 
 
+class _Driver:
+    """The compiled warm-started rollout loop (:mod:`cdsm_casadi.rollout`) through ctypes, with
+    work arrays of its own (one per CurveDS)."""
+
+    def __init__(self, lib_path: str):
+        import ctypes as C
+        self._C = C
+        lib = C.CDLL(lib_path)
+        self._batch = lib.cdsm_drv_rollout_batch
+        self._batch.restype = C.c_int
+        sizes = [C.c_longlong() for _ in range(4)]
+        lib.cdsm_drv_work_sizes(*[C.byref(v) for v in sizes])
+        n_arg, n_res, n_iw, n_w = (max(int(v.value), 1) for v in sizes)
+        self._arg, self._res = (C.c_void_p * n_arg)(), (C.c_void_p * n_res)()
+        self._iw, self._w = np.zeros(n_iw, dtype=np.int64), np.zeros(n_w)
+        self._lib = lib        # keep the library loaded with the handles
+
+    def rollout(self, X0, P, dt, n, check_every, X, stats):
+        C = self._C
+        ptr = lambda a: C.c_void_p(a.ctypes.data)  # noqa: E731
+        return self._batch(C.c_int(X0.shape[0]), ptr(X0), ptr(P), C.c_double(dt), C.c_int(n),
+                           C.c_int(check_every), ptr(X), ptr(stats), self._arg, self._res,
+                           ptr(self._iw), ptr(self._w))
+
+
 @functools.lru_cache(maxsize=None)
 def _compiled(layout: _Layout, compile_c: bool):
-    """{'single', 'batch', 'step_block'} Functions for a layout (compiled and cached on disk)."""
+    """{'single', 'batch', 'step_block'} Functions for a layout (compiled and cached on disk),
+    plus 'driver': the path of the library with the warm-started rollout loop (None in the VM)."""
+    from .rollout import driver_source, warm_functions
     ds = _ds_function(layout)
     step = _step_function(layout)
     npt = _flat_size(layout.manifold.point_shape)
@@ -330,27 +369,51 @@ def _compiled(layout: _Layout, compile_c: bool):
     x1 = ca.MX.sym("x0", npt)
     traj, xk = [], x1
     for _ in range(BLOCK):          # BLOCK call nodes of one step function: P and dt shared
-        xk = step(xk, Ps, dt)
+        xk = step(xk, Ps, dt)[0]
         traj.append(xk)
     roll1 = ca.Function("cdsm_roll1", [x1, Ps, dt], [ca.horzcat(*traj)])
     blocks = roll1.map("cdsm_roll_map", "serial", BATCH, [1, 2], [])
     step_block = ca.Function("cdsm_rollout_block", [xs, Ps, dt], [blocks(xs, Ps, dt)],
                              ["X0", "P", "dt"], ["X"])
     funcs = {"single": ds, "batch": batch, "step_block": step_block}
-    if compile_c:
-        from ._build import compile_cached
-        from .codegen_util import CompilerNotFoundError
-        try:
-            # gcc -O2 on the largest graphs (SPD) costs minutes for little gain: -O1 there
-            flags = ("-O2",) if ds.n_nodes() < 50_000 else ("-O1",)
-            lib = compile_cached(list(funcs.values()), f"cdsm_ds_{type(layout.manifold).__name__}",
-                                 flags=flags)
-            lib.pop("_library")
-            funcs = {k: lib[f.name()] for k, f in funcs.items()}
-        except CompilerNotFoundError:
-            warnings.warn("no C compiler found: the DS is evaluated by CasADi's virtual machine "
-                          "(slower); install gcc for compiled evaluation")
-    return funcs
+    if not compile_c:
+        return {**funcs, "driver": None}
+    from ._build import compile_cached
+    from .codegen_util import CompilerNotFoundError
+    warm = warm_functions(layout)
+    drv = [_renamed(step, "cdsm_drv_cold")] + [_renamed(warm[k], f"cdsm_drv_{k}") for k in ("newton", "final", "prox")]
+    try:
+        # gcc -O2 on the largest graphs (SPD) costs minutes for little gain: -O1 there;
+        # -Bsymbolic: the loop calls this library's functions even where another DS library
+        # with the same symbol names is loaded
+        flags = ("-O3",) if ds.n_nodes() < 50_000 else ("-O1",)
+        lib = compile_cached(list(funcs.values()) + drv, f"cdsm_ds_{type(layout.manifold).__name__}",
+                             flags=flags + ("-Wl,-Bsymbolic",),
+                             extra_source=driver_source(layout, "cdsm_drv_", "cdsm_drv_"))
+    except CompilerNotFoundError:
+        warnings.warn("no C compiler found: the DS is evaluated by CasADi's virtual machine "
+                      "(slower); install gcc for compiled evaluation")
+        return {**funcs, "driver": None}
+    path = lib.pop("_library")
+    return {**{k: lib[f.name()] for k, f in funcs.items()}, "driver": path}
+
+
+def _renamed(f: ca.Function, name: str) -> ca.Function:
+    args = f.sx_in()
+    return ca.Function(name, args, f.call(args), f.name_in(), f.name_out())
+
+
+def _check_projection_manifold(M: Manifold, Mp) -> Manifold:
+    """The projection's manifold: ``M`` itself by default, else one of the same type and shapes."""
+    if Mp is None:
+        return M
+    if not isinstance(Mp, Manifold):
+        raise ValueError(f"CurveDS: projection_manifold must be a Manifold, got {type(Mp).__name__}")
+    if type(Mp) is not type(M) or tuple(Mp.point_shape) != tuple(M.point_shape) \
+            or tuple(Mp.tangent_shape) != tuple(M.tangent_shape):
+        raise ValueError(f"CurveDS: projection_manifold {Mp.name} is not of the curve's manifold type "
+                         f"and shape ({M.name}, points {tuple(M.point_shape)})")
+    return Mp
 
 
 class CurveDS:
@@ -366,11 +429,16 @@ class CurveDS:
         scaled by its ds/dt at the current phase instead of 1/duration
     projection : ProjectionSettings
     compile : evaluate compiled C (default) or CasADi's VM
+    projection_manifold : optional manifold of the same type and point shape as
+        ``curve.manifold`` whose metric the closest-point projection uses (grid proximity and
+        Newton objective), e.g. ``SE3(length_scale=0.01)`` for a curve on ``SE3(0.1)``; log,
+        distance, transport and the Lyapunov function stay on ``curve.manifold``
     """
 
     def __init__(self, curve: BezierCurve, k_tc: float = 1.0, k_nc: float = 3.0, k_g: float = 8.0,
                  duration: float = 1.0, projection: ProjectionSettings = ProjectionSettings(),
-                 extension: float | None = None, phase=None, compile: bool = True):
+                 extension: float | None = None, phase=None, compile: bool = True,
+                 projection_manifold: Manifold | None = None):
         for name, val in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"CurveDS: {name} must be positive and finite, got {val!r}")
@@ -383,10 +451,13 @@ class CurveDS:
         self.phase_curve = phase
         if phase is not None and duration != 1.0:
             raise ValueError("CurveDS: give either duration or a phase curve (its T sets the timing)")
+        self.projection_manifold = _check_projection_manifold(self.manifold, projection_manifold)
         self.layout = _Layout(self.manifold, curve.n_segments, projection,
-                              phase.n_segments if phase is not None else 0)
+                              phase.n_segments if phase is not None else 0,
+                              None if self.projection_manifold == self.manifold else self.projection_manifold)
         self._params = self.parameters()
         self._funcs = _compiled(self.layout, compile)
+        self._driver = _Driver(self._funcs["driver"]) if self._funcs["driver"] else None
         self._single = _Buffered(self._funcs["single"])
         self._batch = _Buffered(self._funcs["batch"])
         self._block = _Buffered(self._funcs["step_block"])
@@ -490,23 +561,57 @@ class CurveDS:
         d2 = self.manifold.sq_dist(np.asarray(x, float), e["pi"])
         return self.k_nc * 0.5 * d2 + self.k_tc * 0.5 * (1.0 - np.asarray(e["sigma"])) ** 2
 
-    def rollout(self, x0, dt: float, n_steps: int):
+    def rollout(self, x0, dt: float, n_steps: int, warm_start: bool = True, check_every: int = 1,
+                return_stats: bool = False):
         """Forward simulation x_{k+1} = exp_{x_k}(dt f(x_k)).
 
         x0 of shape point_shape → (n_steps+1, *point_shape); (B, *point_shape) →
         (B, n_steps+1, *point_shape).
+
+        With compiled C the whole batch is one call of the rollout loop of
+        :mod:`cdsm_casadi.rollout`: each step's projection is warm-started from the previous
+        phases and, every ``check_every`` steps (default: every step), checked against the grid
+        of the full projection, which takes over wherever the warm result is not in the basin
+        the full projection would pick. ``warm_start=False`` runs the full projection at every
+        step (the reference); ``check_every=0`` never checks (diagnostics only: it can stay in
+        a wrong basin). ``return_stats`` also returns the loop's counters (dict: ``cold``
+        full projections, ``warm`` warm steps, ``newton`` Newton evaluations, ``rejected``
+        warm attempts that fell back).
         """
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"CurveDS.rollout: dt must be positive, got {dt!r}")
         n_steps = int(n_steps)
         if n_steps < 0:
             raise ValueError("CurveDS.rollout: n_steps must be ≥ 0")
+        check_every = int(check_every)
+        if check_every < 0:
+            raise ValueError("CurveDS.rollout: check_every must be ≥ 0 (0: never check)")
         M = self.manifold
         xb, single = self._as_points(x0)
         B = xb.shape[0]
         npt = _flat_size(M.point_shape)
         traj = np.empty((B, n_steps + 1, npt))
         cols = _to_cols(xb, M.point_shape)
+        counters = np.zeros(4, dtype=np.int64)
+        if self._driver is not None:
+            if self._driver.rollout(cols, self._params, float(dt), n_steps, check_every if warm_start else -1,
+                                    traj, counters) != 0:
+                raise RuntimeError("CurveDS.rollout: the compiled rollout failed")
+        else:
+            self._rollout_blocks(cols, float(dt), n_steps, traj)
+            counters[0] = B * n_steps
+        if not np.all(np.isfinite(traj)):
+            raise FloatingPointError("CurveDS.rollout: non-finite state")
+        out = _from_cols(traj.reshape(B * (n_steps + 1), npt), M.point_shape)
+        out = out.reshape((B, n_steps + 1) + tuple(M.point_shape))
+        out = out[0] if single else out
+        if return_stats:
+            return out, dict(zip(("cold", "warm", "newton", "rejected"), map(int, counters)))
+        return out
+
+    def _rollout_blocks(self, cols, dt, n_steps, traj):
+        """Rollout by the block-step Function (full projection at every step; CasADi's VM)."""
+        B, npt = cols.shape
         traj[:, 0] = cols
         for b0 in range(0, B, BATCH):
             nb = min(BATCH, B - b0)
@@ -520,11 +625,6 @@ class CurveDS:
                 traj[b0:b0 + nb, done + 1:done + 1 + take] = X[:nb, :take]
                 cur = X[:, BLOCK - 1].copy()
                 done += take
-        if not np.all(np.isfinite(traj)):
-            raise FloatingPointError("CurveDS.rollout: non-finite state")
-        out = _from_cols(traj.reshape(B * (n_steps + 1), npt), M.point_shape)
-        out = out.reshape((B, n_steps + 1) + tuple(M.point_shape))
-        return out[0] if single else out
 
     # -- code generation ----------------------------------------------------------------
     def generate(self, directory, name: str = "cdsm_ds", flags=("-O3",), werror: bool = False):

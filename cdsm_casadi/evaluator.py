@@ -92,6 +92,10 @@ class Evaluator:
         self._f = get("f", C.c_int, [_DP, _DP, _DP, _DP, _DP, ws])
         self._fb = get("f_batch", C.c_int, [C.c_int, _DP, _DP, _DP, ws])
         self._roll = get("rollout", C.c_int, [_DP, _DP, C.c_double, C.c_int, _DP, ws])
+        # warm-started rollouts with options and counters (libraries of a plain CurveDS)
+        self._roll_opts = get("rollout_opts", C.c_int, [_DP, _DP, C.c_double, C.c_int, C.c_int, _DP, _DP,
+                                                        C.POINTER(C.c_longlong), ws]) \
+            if manifest.get("rollout") == "warm" else None
         self._prep = get("prepare", C.c_int, [_DP, _DP, C.c_double, _DP, _DP, ws])
         sizes = [C.c_longlong() for _ in range(4)]
         get("work_sizes", None, [C.POINTER(C.c_longlong)] * 4)(*[C.byref(s) for s in sizes])
@@ -152,6 +156,13 @@ class Evaluator:
                   ("point size", getattr(self._lib, f"{n}_point_size")(), int(np.prod(m["point_shape"]))),
                   ("parameter size", getattr(self._lib, f"{n}_param_size")(), m["param_size"]),
                   ("curve size", getattr(self._lib, f"{n}_curve_size")(), m["curve_size"])]
+        if "projection_manifold_name" in m:
+            sym = getattr(self._lib, f"{n}_projection_manifold", None)
+            if sym is None:
+                raise EvaluatorMismatch(f"library {self.directory} has no {n}_projection_manifold: built by "
+                                        f"another version?")
+            sym.restype = C.c_char_p
+            checks.append(("projection manifold", sym().decode(), m["projection_manifold_name"]))
         for what, got, want in checks:
             if got != want:
                 raise EvaluatorMismatch(f"library {self.directory}: {what} is {got}, its manifest says {want}")
@@ -311,14 +322,22 @@ class Evaluator:
     #: threads for batch rollouts (each start is independent; one workspace per thread)
     parallel_workers: int = min(4, os.cpu_count() or 1)
 
-    def rollout(self, x0, dt: float, n_steps: int):
+    def rollout(self, x0, dt: float, n_steps: int, warm_start: bool = True, check_every: int = 1,
+                return_stats: bool = False):
         """(n_steps + 1, *point_shape) for one start, or (B, n_steps + 1, ...) for a batch; a batch
-        is spread over ``parallel_workers`` threads (set it to 1 for a single thread)."""
+        is spread over ``parallel_workers`` threads (set it to 1 for a single thread).
+
+        ``warm_start``, ``check_every`` and ``return_stats`` as :meth:`CurveDS.rollout` (libraries
+        of a plain CurveDS; a wrapper's library runs its own step and ignores them)."""
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"evaluator: dt must be positive, got {dt!r}")
         n = int(n_steps)
         if n < 0:
             raise ValueError("evaluator: n_steps must be ≥ 0")
+        check_every = int(check_every)
+        if check_every < 0:
+            raise ValueError("evaluator: check_every must be ≥ 0 (0: never check)")
+        mode = check_every if warm_start else -1
         x0 = np.asarray(x0, dtype=float)
         single = x0.shape == self.point_shape
         xb = x0[None] if single else x0
@@ -330,9 +349,16 @@ class Evaluator:
         P = self._P.copy()                      # a consistent snapshot for all workers
         Pp = P.ctypes.data_as(_DP)
 
+        counters = np.zeros((B, 4), dtype=np.int64)
+
         def work(idx, wsp):
             for b in idx:
-                if self._roll(Xv[b].ctypes.data_as(_DP), Pp, float(dt), n, out[b].ctypes.data_as(_DP), wsp) != 0:
+                if self._roll_opts is not None:
+                    rc = self._roll_opts(Xv[b].ctypes.data_as(_DP), Pp, float(dt), n, mode, out[b].ctypes.data_as(_DP),
+                                         None, counters[b].ctypes.data_as(C.POINTER(C.c_longlong)), wsp)
+                else:
+                    rc = self._roll(Xv[b].ctypes.data_as(_DP), Pp, float(dt), n, out[b].ctypes.data_as(_DP), wsp)
+                if rc != 0:
                     raise RuntimeError("evaluator: rollout failed")
 
         workers = min(self.parallel_workers, B)
@@ -353,7 +379,16 @@ class Evaluator:
         if not np.isfinite(out).all():
             raise FloatingPointError("evaluator: rollout produced non-finite states")
         res = _unvec(out, self.point_shape)
-        return res[0] if single else res
+        res = res[0] if single else res
+        if return_stats:
+            return res, dict(zip(("cold", "warm", "newton", "rejected"), map(int, counters.sum(0))))
+        return res
+
+
+def _projection_manifold(manifest: dict):
+    from .curve import manifold_from_dict
+    d = manifest.get("projection_manifold")
+    return None if d is None else manifold_from_dict(d)
 
 
 class CasadiEvaluator:
@@ -373,7 +408,8 @@ class CasadiEvaluator:
             phase = PhaseCurve(ph[Js + 1:2 * Js + 1], ph[2 * Js + 1:3 * Js + 1], ph[-1])
         self._ds = CurveDS(curve, g["k_tc"], g["k_nc"], g["k_g"], g["duration"],
                            ProjectionSettings(**manifest["projection"]),
-                           extension=manifest.get("extension"), phase=phase, compile=False)
+                           extension=manifest.get("extension"), phase=phase, compile=False,
+                           projection_manifold=_projection_manifold(manifest))
         self.point_shape = tuple(manifest["point_shape"])
         self.tangent_shape = tuple(manifest["tangent_shape"])
         self._vds = None
@@ -398,7 +434,8 @@ class CasadiEvaluator:
         vec = _check_curve(self.manifest, curve)
         c = BezierCurve.from_vector(self._ds.manifold, self.manifest["n_segments"], vec)
         g = {k: kw.get(k) or getattr(self._ds, k) for k in ("k_tc", "k_nc", "k_g", "duration")}
-        self._ds = CurveDS(c, **g, projection=self._ds.layout.settings, compile=False)
+        self._ds = CurveDS(c, **g, projection=self._ds.layout.settings, compile=False,
+                           projection_manifold=self._ds.projection_manifold)
         if self._vds is not None:
             from .damping import VariableDampingDS
             self._vds = VariableDampingDS(self._ds, self._vds.schedule, self._vds.threshold, compile=False)
@@ -421,8 +458,8 @@ class CasadiEvaluator:
     def f_batch(self, X):
         return self._top(np.asarray(X, dtype=float))
 
-    def rollout(self, x0, dt, n_steps):
-        return self._top.rollout(x0, dt, n_steps)
+    def rollout(self, x0, dt, n_steps, **kw):
+        return self._top.rollout(x0, dt, n_steps, **kw) if self._vds is None else self._top.rollout(x0, dt, n_steps)
 
     @property
     def params(self):

@@ -18,6 +18,7 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_ds import random_curve  # noqa: E402
 
 TOL = 1e-12
+TOL_WARM = 2e-7       # warm-started vs full-projection rollouts (test_rollout.TOL_WARM)
 FLAGS = ("-O1",)      # compile time matters more than speed here; -Wall -Werror is on
 
 
@@ -69,7 +70,15 @@ def test_generated_matches_symbolic(built):
         assert abs(ek["s"] - e["s"][k]) <= TOL
         np.testing.assert_allclose(ek["pi"], e["pi"][k], rtol=0, atol=TOL)
     X0 = x[:3]
-    np.testing.assert_allclose(ev.rollout(X0, 0.01, 50), ds_vm.rollout(X0, 0.01, 50), rtol=0, atol=1e-10)
+    # the full projection at every step: the same steps as the VM
+    np.testing.assert_allclose(ev.rollout(X0, 0.01, 50, warm_start=False), ds_vm.rollout(X0, 0.01, 50),
+                               rtol=0, atol=1e-10)
+    # warm-started: the same loop as CurveDS.rollout's, and within the full projection's phase
+    # resolution of the reference (see test_rollout.py)
+    Xw, stats = ev.rollout(X0, 0.01, 50, return_stats=True)
+    np.testing.assert_allclose(Xw, ds.rollout(X0, 0.01, 50), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Xw, ds_vm.rollout(X0, 0.01, 50), rtol=0, atol=TOL_WARM)
+    assert stats["warm"] > stats["cold"], stats
 
 
 def test_params_from_generated_prepare(built):

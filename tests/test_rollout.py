@@ -1,0 +1,112 @@
+"""Warm-started rollouts (cdsm_casadi.rollout) against the full projection at every step, and the
+global check where the nearest basin jumps: a curve that crosses itself, checked step by step
+against a brute-force projection."""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+import cdsm_casadi as cd
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from test_ds import random_curve  # noqa: E402
+
+#: warm-started vs full-projection rollouts. The full projection keeps the best of its Newton
+#: iterates by the objective φ, which near its minimum is flat to rounding over a phase interval
+#: of ≈ √ε: it resolves the phase to ~1e-8, the warm start (converged on dφ/ds) better; measured
+#: ≤ 4e-8 over 200 steps on the LASA shapes.
+TOL_WARM = 2e-7
+DT, STEPS = 0.01, 200
+GOAL = np.array([0.0, 0.0, 1.0])
+
+
+def lasa_starts(demos, rng):
+    """The benchmark's starts: each demo's first point, and randomised ones around the goal."""
+    M = cd.Sphere()
+    X0 = np.stack([d[0] for d in demos])
+    v = M.log(GOAL, X0) + np.c_[rng.uniform(-1, 1, (len(demos), 2)), np.zeros(len(demos))]
+    return np.concatenate([X0, M.exp(GOAL, v)])
+
+
+@pytest.mark.parametrize("shape", ["Angle", "Sshape", "Snake", "Spoon", "Worm"])
+def test_warm_matches_full_projection_on_lasa(shape):
+    demos = cd.datasets.lasa_s2(shape)
+    curve = cd.fit_curve(cd.Sphere(), demos, 6, end="mean", trim_rest=0.01)
+    ds = cd.CurveDS(curve)
+    X0 = lasa_starts(demos, np.random.default_rng(0))
+    Xw, st = ds.rollout(X0, DT, STEPS, return_stats=True)
+    Xc, sc = ds.rollout(X0, DT, STEPS, warm_start=False, return_stats=True)
+    assert sc["cold"] == X0.shape[0] * STEPS and sc["warm"] == 0
+    assert st["warm"] >= 0.95 * X0.shape[0] * STEPS, st     # the warm path is what ran
+    np.testing.assert_allclose(Xw, Xc, rtol=0, atol=TOL_WARM)
+
+
+@pytest.mark.parametrize("name", ["SO3", "SE3", "R2"])
+def test_warm_matches_full_projection_on_groups(name):
+    M = {"SO3": cd.SO3(), "SE3": cd.SE3(length_scale=0.1), "R2": cd.Euclidean(2)}[name]
+    curve = random_curve(M, J=4, seed=11)
+    ds = cd.CurveDS(curve)
+    rng = np.random.default_rng(5)
+    base = curve(rng.uniform(0, 1, 8))
+    X0 = M.exp(base, np.stack([M.random_tangent(b, rng, 0.3) for b in base]))
+    Xw, st = ds.rollout(X0, DT, STEPS, return_stats=True)
+    Xc = ds.rollout(X0, DT, STEPS, warm_start=False)
+    assert st["warm"] >= 0.9 * X0.shape[0] * STEPS, st
+    np.testing.assert_allclose(Xw, Xc, rtol=0, atol=TOL_WARM)
+
+
+# -- a curve that crosses itself: the nearest basin jumps ------------------------------------
+def loop_curve():
+    """A loop on S² near the pole (an 'α': the arms at phases ≈ 0.2 and ≈ 0.8 cross)."""
+    t = np.linspace(0.0, 1.0, 400)
+    xy = np.c_[0.8 * (t - 0.5) + 0.25 * np.sin(2 * np.pi * t), 0.25 * (1 - np.cos(2 * np.pi * t))]
+    demo = cd.Sphere().exp(GOAL, np.c_[xy, np.zeros_like(t)])
+    return cd.fit_curve(cd.Sphere(), [demo], 6, end=demo[-1])
+
+
+def brute_phase(curve, x, n=200001):
+    s = np.linspace(0.0, 1.0, n)
+    return s[np.argmax(curve(s) @ x)]       # nearest on S²: largest x·γ(s)
+
+
+def test_basin_jump_takes_the_global_projection():
+    curve = loop_curve()
+    M = curve.manifold
+    ds = cd.CurveDS(curve, k_nc=1.0)
+    # start beside the first arm: riding along it, the state crosses the second arm
+    s0 = 0.05
+    n0 = np.cross(curve(s0), curve.velocity(s0))
+    x0 = M.exp(curve(s0), 0.06 * n0 / np.linalg.norm(n0))
+    Xc = ds.rollout(x0, DT, STEPS, warm_start=False)
+    Xw, st = ds.rollout(x0, DT, STEPS, return_stats=True)
+    Xl = ds.rollout(x0, DT, STEPS, check_every=0)
+    # the independent oracle: along the rollout the brute-force phase jumps between the arms
+    sb = np.array([brute_phase(curve, x) for x in Xw[:-1]])
+    jumps = np.flatnonzero(np.abs(np.diff(sb)) > 0.3)
+    assert jumps.size >= 1, "the test curve must make the nearest basin jump"
+    assert st["rejected"] >= 1, st                         # the check caught it ...
+    np.testing.assert_allclose(Xw, Xc, rtol=0, atol=TOL_WARM)   # ... and took the global basin
+    # without the check the warm start stays on the first arm: a different trajectory
+    assert np.max(M.dist(Xl, Xw)) > 0.05
+    # every step used the brute-force nearest phase, except within the grid's resolution of a
+    # tie (right at the crossing the full projection's 16 samples per segment cannot tell the
+    # arms apart): there the distance it reaches exceeds the brute-force one by less than half a
+    # grid spacing of arc length
+    e = ds.evaluate(Xw[:-1])
+    far = np.abs(e["sigma"] - sb) > 1e-3
+    assert far.sum() <= 3, np.flatnonzero(far)
+    s = np.linspace(0, 1, 2001)
+    half_spacing = 0.5 / (16 * curve.n_segments) * np.max(np.linalg.norm(curve.velocity(s), axis=1))
+    excess = M.dist(Xw[:-1][far], e["pi"][far]) - M.dist(Xw[:-1][far], curve(sb[far]))
+    assert np.all(excess <= half_spacing), (excess, half_spacing)
+    # and its f reproduces each warm-started step
+    step = M.exp(Xw[:-1], DT * e["f"])
+    np.testing.assert_allclose(step, Xw[1:], rtol=0, atol=TOL_WARM)
+
+
+def test_rollout_options_are_checked():
+    ds = cd.CurveDS(random_curve(cd.Sphere(), seed=1))
+    with pytest.raises(ValueError, match="check_every"):
+        ds.rollout(np.array([0.0, 0.0, 1.0]), 0.01, 5, check_every=-2)
