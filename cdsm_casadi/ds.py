@@ -25,6 +25,7 @@ compiler is available, cached on disk; CasADi's VM otherwise) through preallocat
 from __future__ import annotations
 
 import functools
+import os
 import warnings
 from dataclasses import dataclass
 
@@ -329,10 +330,10 @@ class _Buffered:
 
 
 class _Driver:
-    """The compiled warm-started rollout loop (:mod:`cdsm_casadi.rollout`) through ctypes, with
-    work arrays of its own (one per CurveDS)."""
+    """The compiled warm-started rollout loop (:mod:`cdsm_casadi.rollout`) through ctypes; work
+    arrays per thread (ctypes releases the GIL, so starts run in parallel)."""
 
-    def __init__(self, lib_path: str):
+    def __init__(self, lib_path: str, threads: int):
         import ctypes as C
         self._C = C
         lib = C.CDLL(lib_path)
@@ -340,17 +341,44 @@ class _Driver:
         self._batch.restype = C.c_int
         sizes = [C.c_longlong() for _ in range(4)]
         lib.cdsm_drv_work_sizes(*[C.byref(v) for v in sizes])
-        n_arg, n_res, n_iw, n_w = (max(int(v.value), 1) for v in sizes)
-        self._arg, self._res = (C.c_void_p * n_arg)(), (C.c_void_p * n_res)()
-        self._iw, self._w = np.zeros(n_iw, dtype=np.int64), np.zeros(n_w)
+        self._sizes = tuple(max(int(v.value), 1) for v in sizes)
         self._lib = lib        # keep the library loaded with the handles
+        self._work = [self._new_work() for _ in range(max(1, threads))]
+        self._pool = None
 
-    def rollout(self, X0, P, dt, n, check_every, X, stats):
+    def _new_work(self):
+        C = self._C
+        n_arg, n_res, n_iw, n_w = self._sizes
+        return (C.c_void_p * n_arg)(), (C.c_void_p * n_res)(), np.zeros(n_iw, dtype=np.int64), np.zeros(n_w)
+
+    def _run(self, work, X0, P, dt, n, check_every, X, stats):
         C = self._C
         ptr = lambda a: C.c_void_p(a.ctypes.data)  # noqa: E731
+        arg, res, iw, w = work
         return self._batch(C.c_int(X0.shape[0]), ptr(X0), ptr(P), C.c_double(dt), C.c_int(n),
-                           C.c_int(check_every), ptr(X), ptr(stats), self._arg, self._res,
-                           ptr(self._iw), ptr(self._w))
+                           C.c_int(check_every), ptr(X), ptr(stats), arg, res, ptr(iw), ptr(w))
+
+    def rollout(self, X0, P, dt, n, check_every, X, stats, threads=1):
+        """B starts X0 (B, npt) into X (B, n + 1, npt); stats (4,) accumulated. 0 on success."""
+        B = X0.shape[0]
+        threads = max(1, min(int(threads), B))
+        if threads == 1:
+            return self._run(self._work[0], X0, P, dt, n, check_every, X, stats)
+        while len(self._work) < threads:
+            self._work.append(self._new_work())
+        if self._pool is None or self._pool._max_workers < threads:
+            from concurrent.futures import ThreadPoolExecutor
+            self._pool = ThreadPoolExecutor(threads)
+        cuts = np.linspace(0, B, threads + 1).astype(int)
+        parts = [(np.ascontiguousarray(X0[a:b]), np.empty((b - a,) + X.shape[1:]), np.zeros(4, dtype=np.int64))
+                 for a, b in zip(cuts[:-1], cuts[1:])]
+        futs = [self._pool.submit(self._run, self._work[i], x0, P, dt, n, check_every, x, st)
+                for i, (x0, x, st) in enumerate(parts)]
+        rc = max(f.result() for f in futs)
+        for (a, b), (_, x, st) in zip(zip(cuts[:-1], cuts[1:]), parts):
+            X[a:b] = x
+            stats += st
+        return rc
 
 
 @functools.lru_cache(maxsize=None)
@@ -457,7 +485,7 @@ class CurveDS:
                               None if self.projection_manifold == self.manifold else self.projection_manifold)
         self._params = self.parameters()
         self._funcs = _compiled(self.layout, compile)
-        self._driver = _Driver(self._funcs["driver"]) if self._funcs["driver"] else None
+        self._driver = _Driver(self._funcs["driver"], 1) if self._funcs["driver"] else None
         self._single = _Buffered(self._funcs["single"])
         self._batch = _Buffered(self._funcs["batch"])
         self._block = _Buffered(self._funcs["step_block"])
@@ -561,6 +589,10 @@ class CurveDS:
         d2 = self.manifold.sq_dist(np.asarray(x, float), e["pi"])
         return self.k_nc * 0.5 * d2 + self.k_tc * 0.5 * (1.0 - np.asarray(e["sigma"])) ** 2
 
+    #: threads for batch rollouts in compiled C (each start is independent; one set of work
+    #: arrays per thread); 1: the calling thread only
+    rollout_threads: int = 1
+
     def rollout(self, x0, dt: float, n_steps: int, warm_start: bool = True, check_every: int = 1,
                 return_stats: bool = False):
         """Forward simulation x_{k+1} = exp_{x_k}(dt f(x_k)).
@@ -576,7 +608,9 @@ class CurveDS:
         step (the reference); ``check_every=0`` never checks (diagnostics only: it can stay in
         a wrong basin). ``return_stats`` also returns the loop's counters (dict: ``cold``
         full projections, ``warm`` warm steps, ``newton`` Newton evaluations, ``rejected``
-        warm attempts that fell back).
+        warm attempts that fell back). A batch of at least ``2 × 1000`` steps in total is
+        spread over :attr:`rollout_threads` threads. Without a compiler (CasADi's VM) every
+        step runs the full projection.
         """
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"CurveDS.rollout: dt must be positive, got {dt!r}")
@@ -594,8 +628,9 @@ class CurveDS:
         cols = _to_cols(xb, M.point_shape)
         counters = np.zeros(4, dtype=np.int64)
         if self._driver is not None:
+            threads = self.rollout_threads if B * n_steps >= 2000 else 1
             if self._driver.rollout(cols, self._params, float(dt), n_steps, check_every if warm_start else -1,
-                                    traj, counters) != 0:
+                                    traj, counters, threads) != 0:
                 raise RuntimeError("CurveDS.rollout: the compiled rollout failed")
         else:
             self._rollout_blocks(cols, float(dt), n_steps, traj)

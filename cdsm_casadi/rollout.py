@@ -209,6 +209,19 @@ static int {D}warm_newton(const double* x, const double* P, double* s, double wi
   return 0;
 }}
 
+/* smallest of p[0..n-1] (HUGE_VAL when n <= 0): four running minima, no loop-carried chain */
+static double {D}min_of(const double* p, int n) {{
+  double m0 = HUGE_VAL, m1 = HUGE_VAL, m2 = HUGE_VAL, m3 = HUGE_VAL;
+  int i;
+  for (i = 0; i + 4 <= n; i += 4) {{
+    m0 = p[i] < m0 ? p[i] : m0; m1 = p[i + 1] < m1 ? p[i + 1] : m1;
+    m2 = p[i + 2] < m2 ? p[i + 2] : m2; m3 = p[i + 3] < m3 ? p[i + 3] : m3;
+  }}
+  for (; i < n; ++i) m0 = p[i] < m0 ? p[i] : m0;
+  m0 = m1 < m0 ? m1 : m0; m2 = m3 < m2 ? m3 : m2;
+  return m2 < m0 ? m2 : m0;
+}}
+
 /* The full projection picks the nearest grid sample i* (ties -> largest index) and refines in
  * the bracket [gs[i*-1], gs[i*+1]]: is s in that bracket? With N = {{i : gs[i-1] <= s <= gs[i+1]}}
  * (a contiguous run of at most 4 samples around s) and m its smallest proximity, i* is in N
@@ -217,7 +230,7 @@ static int {D}warm_newton(const double* x, const double* P, double* s, double wi
 static int {D}global_check(const double* x, const double* P, double s, double* prox,
                            const double** arg, double** res, long long* iw, double* w) {{
   const double* gs = P + {OFF_GS};
-  double m = 0.0, below = HUGE_VAL, above = HUGE_VAL;
+  double m = 0.0, below, above;
   int a = 0, b = {D}G - 1, c, i, i0 = -1, i1 = -1;
   arg[0] = x; arg[1] = P; res[0] = prox;
   if ({F}prox(arg, res, iw, w, 0)) return 0;
@@ -230,8 +243,8 @@ static int {D}global_check(const double* x, const double* P, double s, double* p
     }}
   }}
   if (i0 < 0) return 0;
-  for (i = 0; i < i0; ++i) below = prox[i] < below ? prox[i] : below;
-  for (i = i1 + 1; i < {D}G; ++i) above = prox[i] < above ? prox[i] : above;
+  below = {D}min_of(prox, i0);
+  above = {D}min_of(prox + i1 + 1, {D}G - i1 - 1);
   return !(below < m) && !(above <= m);
 }}
 

@@ -14,7 +14,10 @@ build the DS (k_NC = 3, k_TC = 1, k_g = 8) and measure as the paper's section 6-
   plane (one per demo, fixed seed), 200 steps of dt = 0.01: mean over all trajectory points of
   the geodesic distance to the nearest demo sample;
 * success: share of those runs with d(x(T), x_g) ≤ 0.2;
-* trajectory computation time: wall time of the batch of 7 rollouts (200 steps);
+* trajectory computation time: wall time of the batch of 7 rollouts (200 steps) by
+  ``CurveDS.rollout`` (compiled C, one thread, warm-started projections checked at every step;
+  the best of ``TIMING_REPEATS`` runs), beside the same batch with the full projection at
+  every step;
 * fit time (demos to DS ready) and query latency (one f(x) from Python).
 
 Harder case (not in the paper): starts on a 35 × 35 (θ, φ) grid over the whole sphere (the
@@ -44,6 +47,8 @@ SUCCESS_RADIUS = 0.2
 # LASA demos start at rest: trim until 1 % of each path is covered (fit_curve's trim_rest)
 TRIM_REST = 0.01
 CUT_BAND = 0.05
+TIMING_REPEATS = 5
+TARGET_TRAJ_TIME = 0.39e-3      # issue 4: 10× below the paper's 3.9 ms
 
 
 def add_arguments(p):
@@ -132,9 +137,14 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
     v = M.log(GOAL, X0) + np.c_[delta, np.zeros(len(demos))]
     Xr = M.exp(GOAL, v)
     ds.rollout(Xr, 0.01, 200)                                      # warm
-    t1 = time.perf_counter()
-    Rr = ds.rollout(Xr, 0.01, 200)
-    t_traj = time.perf_counter() - t1
+    t_traj = t_full = np.inf
+    for _ in range(TIMING_REPEATS):
+        t1 = time.perf_counter()
+        Rr = ds.rollout(Xr, 0.01, 200)
+        t_traj = min(t_traj, time.perf_counter() - t1)
+        t1 = time.perf_counter()
+        ds.rollout(Xr, 0.01, 200, warm_start=False)
+        t_full = min(t_full, time.perf_counter() - t1)
     path = np.mean(_nearest_dist(Rr.reshape(-1, 3), all_samples))
     final = M.dist(Rr[:, -1], GOAL)
     success = float(np.mean(final <= SUCCESS_RADIUS))
@@ -146,7 +156,7 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
            "traj_spatial": float(np.mean(spatial)), "traj_time_aligned": float(np.mean(aligned)),
            "fit_time_aligned_residual": float(np.mean(fit_aligned)),
            "path_distance": float(path), "success": success, "final_dist_max": float(final.max()),
-           "traj_comp_time": t_traj, "query_latency": t_query}
+           "traj_comp_time": t_traj, "traj_comp_time_full_projection": t_full, "query_latency": t_query}
 
     if grid_pts is not None:
         Xg = grid_pts
@@ -242,6 +252,11 @@ def _vector_field_plot(out, name):
     plt.close(fig)
 
 
+def _fmt_ms(vals):
+    vals = 1e3 * np.asarray(vals, dtype=float)
+    return f"{np.nanmean(vals):.3f} ± {np.nanstd(vals):.3f}"
+
+
 def _fmt(vals):
     vals = np.asarray(vals, dtype=float)
     return f"{np.nanmean(vals):.4f} ± {np.nanstd(vals):.4f}"
@@ -273,6 +288,9 @@ def run(args) -> int:
         "path_distance": _fmt(col("path_distance")), "success": float(np.mean(col("success"))),
         "shapes_all_success": int(sum(r["success"] == 1.0 for r in rows)),
         "traj_comp_time": _fmt(col("traj_comp_time")), "fit_time": _fmt(col("fit_time")),
+        "traj_comp_time_full_projection": _fmt(col("traj_comp_time_full_projection")),
+        "traj_comp_time_target": TARGET_TRAJ_TIME,
+        "traj_comp_time_target_met": bool(np.mean(col("traj_comp_time")) <= TARGET_TRAJ_TIME),
         "fit_time_median": float(np.median(col("fit_time"))),
         "fit_build_time_once": float(max(col("fit_build_time"))),
         "query_latency_us": _fmt(np.array(col("query_latency")) * 1e6),
@@ -289,6 +307,10 @@ def run(args) -> int:
         f"- time-aligned trajectory distance: {summary['traj_time_aligned']} "
         f"(the fit's own time-aligned residual over the same samples: {summary['fit_time_aligned_residual']})",
         f"- query latency (one f(x) from Python): {summary['query_latency_us']} µs",
+        f"- trajectory computation time (7 × 200 steps, CurveDS.rollout, 1 thread, best of {TIMING_REPEATS}): "
+        f"{_fmt_ms(col('traj_comp_time'))} ms, target ≤ {TARGET_TRAJ_TIME * 1e3:.2f} ms: "
+        f"{'met' if summary['traj_comp_time_target_met'] else 'NOT met'} (mean over shapes); with the full "
+        f"projection at every step {_fmt_ms(col('traj_comp_time_full_projection'))} ms",
         f"- median fit time {summary['fit_time_median']:.4f} s; one-time NLP build/compile "
         f"{summary['fit_build_time_once']:.2f} s (not in the fit times)",
         f"- shapes with success 1.0: {summary['shapes_all_success']}/{len(rows)}",
