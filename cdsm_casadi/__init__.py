@@ -15,8 +15,10 @@ Curves:
     ``BezierCurve`` (composite quadratic Bézier on a manifold; ``curve(s)``, ``curve.velocity(s)``,
     ``save``/``load``), ``fit_curve(manifold, demos, n_segments, ...)``, ``FitError``
 Dynamical system:
-    ``CurveDS(curve, k_tc, k_nc, k_g)``: ``ds(x)``, ``ds.phase(x)``, ``ds.project(x)``,
-    ``ds.rollout(x0, dt, n_steps)``, ``ds.lyapunov(x)``, ``ds.generate(directory, name)``
+    ``CurveDS(curve, k_tc, k_nc, k_g, projection_manifold=None)``: ``ds(x)``, ``ds.phase(x)``,
+    ``ds.project(x)``, ``ds.rollout(x0, dt, n_steps)`` (warm-started projections, checked
+    against the grid at every step: :mod:`cdsm_casadi.rollout`), ``ds.lyapunov(x)``,
+    ``ds.generate(directory, name)``
 Timing:
     ``fit_phase(curve, v_max=...)`` → ``PhaseCurve`` (re-time without changing the path);
     ``CurveDS(curve, phase=...)``
