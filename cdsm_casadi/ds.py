@@ -366,15 +366,16 @@ class _Driver:
             return self._run(self._work[0], X0, P, dt, n, check_every, X, stats)
         while len(self._work) < threads:
             self._work.append(self._new_work())
-        if self._pool is None or self._pool._max_workers < threads:
+        if self._pool is None or self._pool._max_workers < threads - 1:
             from concurrent.futures import ThreadPoolExecutor
-            self._pool = ThreadPoolExecutor(threads)
+            self._pool = ThreadPoolExecutor(threads - 1)
         cuts = np.linspace(0, B, threads + 1).astype(int)
         parts = [(np.ascontiguousarray(X0[a:b]), np.empty((b - a,) + X.shape[1:]), np.zeros(4, dtype=np.int64))
                  for a, b in zip(cuts[:-1], cuts[1:])]
         futs = [self._pool.submit(self._run, self._work[i], x0, P, dt, n, check_every, x, st)
-                for i, (x0, x, st) in enumerate(parts)]
-        rc = max(f.result() for f in futs)
+                for i, (x0, x, st) in enumerate(parts) if i > 0]
+        rc = self._run(self._work[0], *parts[0][:1], P, dt, n, check_every, *parts[0][1:])   # this thread: the first part
+        rc = max([rc] + [f.result() for f in futs])
         for (a, b), (_, x, st) in zip(zip(cuts[:-1], cuts[1:]), parts):
             X[a:b] = x
             stats += st
@@ -608,7 +609,7 @@ class CurveDS:
         step (the reference); ``check_every=0`` never checks (diagnostics only: it can stay in
         a wrong basin). ``return_stats`` also returns the loop's counters (dict: ``cold``
         full projections, ``warm`` warm steps, ``newton`` Newton evaluations, ``rejected``
-        warm attempts that fell back). A batch of at least ``2 × 1000`` steps in total is
+        warm attempts that fell back). A batch of at least 1000 steps in total is
         spread over :attr:`rollout_threads` threads. Without a compiler (CasADi's VM) every
         step runs the full projection.
         """
@@ -628,7 +629,7 @@ class CurveDS:
         cols = _to_cols(xb, M.point_shape)
         counters = np.zeros(4, dtype=np.int64)
         if self._driver is not None:
-            threads = self.rollout_threads if B * n_steps >= 2000 else 1
+            threads = self.rollout_threads if B * n_steps >= 1000 else 1
             if self._driver.rollout(cols, self._params, float(dt), n_steps, check_every if warm_start else -1,
                                     traj, counters, threads) != 0:
                 raise RuntimeError("CurveDS.rollout: the compiled rollout failed")

@@ -27,6 +27,7 @@ PUMA stability protocol), convergence rate and time to converge, with starts on 
 from __future__ import annotations
 
 import json
+import os
 import platform
 import sys
 import time
@@ -137,14 +138,21 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
     v = M.log(GOAL, X0) + np.c_[delta, np.zeros(len(demos))]
     Xr = M.exp(GOAL, v)
     ds.rollout(Xr, 0.01, 200)                                      # warm
-    t_traj = t_full = np.inf
+    t_traj = t_full = t_par = np.inf
+    threads = min(4, os.cpu_count() or 1)
     for _ in range(TIMING_REPEATS):
+        ds.rollout_threads = 1
         t1 = time.perf_counter()
         Rr = ds.rollout(Xr, 0.01, 200)
         t_traj = min(t_traj, time.perf_counter() - t1)
         t1 = time.perf_counter()
         ds.rollout(Xr, 0.01, 200, warm_start=False)
         t_full = min(t_full, time.perf_counter() - t1)
+        ds.rollout_threads = threads
+        t1 = time.perf_counter()
+        ds.rollout(Xr, 0.01, 200)
+        t_par = min(t_par, time.perf_counter() - t1)
+    ds.rollout_threads = 1
     path = np.mean(_nearest_dist(Rr.reshape(-1, 3), all_samples))
     final = M.dist(Rr[:, -1], GOAL)
     success = float(np.mean(final <= SUCCESS_RADIUS))
@@ -156,7 +164,8 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
            "traj_spatial": float(np.mean(spatial)), "traj_time_aligned": float(np.mean(aligned)),
            "fit_time_aligned_residual": float(np.mean(fit_aligned)),
            "path_distance": float(path), "success": success, "final_dist_max": float(final.max()),
-           "traj_comp_time": t_traj, "traj_comp_time_full_projection": t_full, "query_latency": t_query}
+           "traj_comp_time": t_traj, "traj_comp_time_full_projection": t_full,
+           "traj_comp_time_parallel": t_par, "traj_comp_time_threads": threads, "query_latency": t_query}
 
     if grid_pts is not None:
         Xg = grid_pts
@@ -289,6 +298,7 @@ def run(args) -> int:
         "shapes_all_success": int(sum(r["success"] == 1.0 for r in rows)),
         "traj_comp_time": _fmt(col("traj_comp_time")), "fit_time": _fmt(col("fit_time")),
         "traj_comp_time_full_projection": _fmt(col("traj_comp_time_full_projection")),
+        "traj_comp_time_parallel": _fmt(col("traj_comp_time_parallel")),
         "traj_comp_time_target": TARGET_TRAJ_TIME,
         "traj_comp_time_target_met": bool(np.mean(col("traj_comp_time")) <= TARGET_TRAJ_TIME),
         "fit_time_median": float(np.median(col("fit_time"))),
@@ -310,7 +320,8 @@ def run(args) -> int:
         f"- trajectory computation time (7 × 200 steps, CurveDS.rollout, 1 thread, best of {TIMING_REPEATS}): "
         f"{_fmt_ms(col('traj_comp_time'))} ms, target ≤ {TARGET_TRAJ_TIME * 1e3:.2f} ms: "
         f"{'met' if summary['traj_comp_time_target_met'] else 'NOT met'} (mean over shapes); with the full "
-        f"projection at every step {_fmt_ms(col('traj_comp_time_full_projection'))} ms",
+        f"projection at every step {_fmt_ms(col('traj_comp_time_full_projection'))} ms; the batch spread over "
+        f"{rows[0]['traj_comp_time_threads']} threads {_fmt_ms(col('traj_comp_time_parallel'))} ms",
         f"- median fit time {summary['fit_time_median']:.4f} s; one-time NLP build/compile "
         f"{summary['fit_build_time_once']:.2f} s (not in the fit times)",
         f"- shapes with success 1.0: {summary['shapes_all_success']}/{len(rows)}",
