@@ -31,6 +31,7 @@ import pinocchio as pin
 from . import se3np
 from .arm import ArmTracker, RingGeometry, curve_vector_from_poses, key_poses
 from .controller import ControllerGains, ImpedanceController, PandaSim, external_torque, solve_ik
+from .dsgen import PROJECTION_LENGTH_SCALE
 from .robot import Panda, load_panda
 from .se3np import SWAP
 
@@ -386,19 +387,13 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
              "refits": len(refit_times), "refit_mean": float(np.mean(refit_times)) if refit_times else None,
              "tracker_rejected": tracker.rejected, "tracker_accepted": tracker.accepted,
              "dropouts": len(drop), "limit_hits": sim.limit_hits, "tau_max": panda.tau_max.tolist(),
-             "projection": "SE3(0.01)" if _has_projection_manifold() else f"SE3({cfg.length_scale:g}) (single length scale)",
+             "projection": f"SE3({PROJECTION_LENGTH_SCALE:g})",
              "damping_impl": "generated C (cdsm_casadi.damping.VariableDampingDS, LinearDiagonalDamping)"}
     return Result(case, cfg, np.arange(n) * cfg.dt, rec["q"], rec["x"], rec["f"], rec["xd"], rec["xd_cmp"],
                   rec["twist"], s_rec, d_rec, dp_rec, rec["pi"], rec["tau"], rec["tau_cmp"], D_rec,
                   cam_t[:ic], kp_true[:ic], kp_est[:ic], conf[:ic], np.array(curve_t), np.array(curve_vec),
                   goal, stats)
 
-
-def _has_projection_manifold() -> bool:
-    from cdsm_casadi import SE3
-
-    from .dsgen import projection_manifold
-    return projection_manifold(SE3(0.1)) is not None
 
 
 # -- figures of merit --------------------------------------------------------------------------

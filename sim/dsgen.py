@@ -8,8 +8,8 @@ overwritten). The curve, gains and duration are inputs of the generated library:
 serves every arm configuration; ``set_curve`` re-targets it. The cache directory is
 ``$CDSM_CACHE_DIR/sim`` (default ``~/.cache/cdsm_casadi/sim``).
 
-The closest-point projection uses ``SE3(length_scale=0.01)`` (the paper's L_c for projection)
-when ``CurveDS`` takes ``projection_manifold``; every other distance uses the curve's
+The closest-point projection uses ``SE3(length_scale=0.01)`` (the paper's L_c for projection,
+``CurveDS(..., projection_manifold=...)``); every other distance uses the curve's
 ``SE3(length_scale=0.1)``.
 """
 from __future__ import annotations
@@ -30,25 +30,23 @@ def cache_root() -> Path:
     return d
 
 
+#: the paper's L_c for the closest-point projection (0.1, the curve's, everywhere else)
+PROJECTION_LENGTH_SCALE = 0.01
+
+
 def _ds(curve, k_tc, k_nc, k_g, duration):
     from cdsm_casadi import CurveDS
-    kw = {}
-    proj = projection_manifold(curve.manifold)
-    if proj is not None:
-        kw["projection_manifold"] = proj
     # compile=False: no in-process library; the generated C is what the loop calls
-    return CurveDS(curve, k_tc=k_tc, k_nc=k_nc, k_g=k_g, duration=duration, compile=False, **kw)
+    return CurveDS(curve, k_tc=k_tc, k_nc=k_nc, k_g=k_g, duration=duration, compile=False,
+                   projection_manifold=projection_manifold(curve.manifold))
 
 
 def projection_manifold(manifold):
-    """SE3(length_scale=0.01) for the closest-point projection when the library supports it
-    (``CurveDS(..., projection_manifold=...)``), else None (one length scale for everything)."""
-    import inspect
-
-    from cdsm_casadi import SE3, CurveDS
-    if "projection_manifold" in inspect.signature(CurveDS.__init__).parameters:
-        return SE3(length_scale=0.01)
-    return None
+    """The projection metric of the dressing DS: ``SE3(length_scale=0.01)``."""
+    from cdsm_casadi import SE3
+    if not isinstance(manifold, SE3):
+        raise TypeError(f"the dressing DS lives on SE3, got {manifold.name}")
+    return SE3(length_scale=PROJECTION_LENGTH_SCALE)
 
 
 def dressing_evaluator(curve, k_tc: float = 1.0, k_nc: float = 2.0, k_g: float = 8.0,

@@ -41,11 +41,8 @@ def evaluator():
 
 def _reference_ds(curve):
     """The DS the evaluator should compute, in process (CasADi VM)."""
-    from sim.dsgen import projection_manifold
-    kw = {}
-    if projection_manifold(M) is not None:
-        kw["projection_manifold"] = projection_manifold(M)
-    return CurveDS(curve, k_tc=1.0, k_nc=2.0, k_g=8.0, duration=4.0, compile=False, **kw)
+    return CurveDS(curve, k_tc=1.0, k_nc=2.0, k_g=8.0, duration=4.0, compile=False,
+                   projection_manifold=SE3(length_scale=0.01))
 
 
 def _random_q(panda, rng):
