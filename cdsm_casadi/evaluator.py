@@ -391,6 +391,14 @@ def _projection_manifold(manifest: dict):
     return None if d is None else manifold_from_dict(d)
 
 
+def _phase_curve(vec):
+    """PhaseCurve from its to_vector() (the fallback's copy of what prepare reads)."""
+    from .phase import PhaseCurve
+    ph = np.asarray(vec, dtype=float).ravel()
+    Js = (len(ph) - 2) // 3
+    return PhaseCurve(ph[Js + 1:2 * Js + 1], ph[2 * Js + 1:3 * Js + 1], ph[-1])
+
+
 class CasadiEvaluator:
     """The same API on the in-process CasADi function (the no-compiler fallback)."""
 
@@ -399,13 +407,9 @@ class CasadiEvaluator:
         from .ds import CurveDS, ProjectionSettings
         self.directory, self.manifest = Path(directory), manifest
         curve = BezierCurve.from_dict(manifest["curve"])
-        from .phase import PhaseCurve
         g = manifest["gains"]
         ph = manifest.get("phase")
-        phase = None
-        if ph:
-            Js = (len(ph) - 2) // 3
-            phase = PhaseCurve(ph[Js + 1:2 * Js + 1], ph[2 * Js + 1:3 * Js + 1], ph[-1])
+        phase = _phase_curve(ph) if ph else None
         self._ds = CurveDS(curve, g["k_tc"], g["k_nc"], g["k_g"], g["duration"],
                            ProjectionSettings(**manifest["projection"]),
                            extension=manifest.get("extension"), phase=phase, compile=False,
@@ -422,6 +426,21 @@ class CasadiEvaluator:
     def _top(self):
         return self._vds if self._vds is not None else self._ds
 
+    def set_damping(self, schedule=None, threshold=None):
+        if self._vds is None:
+            raise AttributeError("evaluator: this library has no variable damping")
+        from .damping import VariableDampingDS, schedule_from_dict
+        sch = self._vds.schedule
+        if schedule is not None:
+            if not hasattr(schedule, "to_dict"):
+                raise EvaluatorMismatch("the CasADi fallback needs a schedule object, not a parameter vector")
+            if schedule.to_dict().get("kind") != sch.to_dict().get("kind"):
+                raise EvaluatorMismatch(f"schedule is {schedule.to_dict().get('kind')}, the library was built "
+                                        f"for {sch.to_dict().get('kind')}")
+            sch = schedule_from_dict(schedule.to_dict())
+        thr = self._vds.threshold if threshold is None else threshold
+        self._vds = VariableDampingDS(self._ds, sch, thr, compile=False)
+
     def damping(self, x):
         if self._vds is None:
             raise AttributeError("evaluator: this library has no variable damping")
@@ -434,8 +453,12 @@ class CasadiEvaluator:
         vec = _check_curve(self.manifest, curve)
         c = BezierCurve.from_vector(self._ds.manifold, self.manifest["n_segments"], vec)
         g = {k: kw.get(k) or getattr(self._ds, k) for k in ("k_tc", "k_nc", "k_g", "duration")}
-        self._ds = CurveDS(c, **g, projection=self._ds.layout.settings, compile=False,
-                           projection_manifold=self._ds.projection_manifold)
+        ext = kw.get("extension") if kw.get("extension") is not None else self._ds._extension
+        phase = kw.get("phase") if kw.get("phase") is not None else self._ds.phase_curve
+        if phase is not None and not hasattr(phase, "to_vector"):
+            phase = _phase_curve(phase)
+        self._ds = CurveDS(c, **g, projection=self._ds.layout.settings, compile=False, extension=ext,
+                           phase=phase, projection_manifold=self._ds.projection_manifold)
         if self._vds is not None:
             from .damping import VariableDampingDS
             self._vds = VariableDampingDS(self._ds, self._vds.schedule, self._vds.threshold, compile=False)

@@ -170,6 +170,21 @@ def test_missing_compiler_falls_back_with_a_warning(tmp_path, monkeypatch):
     np.testing.assert_allclose(ev.f_batch(x), cd.CurveDS(curve)(x), rtol=0, atol=TOL)
 
 
+def test_fallback_set_curve_keeps_extension_and_phase(tmp_path):
+    M = cd.Sphere()
+    curve = cd.fit_curve(M, cd.datasets.lasa_s2("Angle"), 6, end="mean", trim_rest=0.01)
+    ph = cd.fit_phase(curve, v_max=3.0, n_segments=4)
+    ds = cd.CurveDS(curve, phase=ph, extension=0.05)
+    codegen.generate(ds, tmp_path, name="fb", compile=False)
+    with pytest.warns(UserWarning, match="falling back"):
+        ev = load_evaluator(tmp_path)
+    refit = cd.fit_curve(M, cd.datasets.lasa_s2("Sine"), 6, end="mean", trim_rest=0.01)
+    ev.set_curve(refit)
+    x = query_points(refit, np.random.default_rng(5))
+    ref = cd.CurveDS(refit, phase=ph, extension=0.05)
+    np.testing.assert_allclose(ev.f_batch(x), ref(x), rtol=0, atol=TOL)
+
+
 def test_bad_queries_raise(built):
     name, curve, ds, ev, out = built
     bad = np.full(curve.manifold.point_shape, np.nan)

@@ -309,3 +309,21 @@ def test_generated_damping_retargets_without_recompiling(se3_vds_c, se3_task):
         ev.set_damping(dm.LinearDiagonalDamping(6))
     with pytest.raises(AttributeError, match="no variable damping"):
         cd.CurveDS(curve).generate(out / "plain", "plain_se3", flags=("-O1",)).damping(x)
+
+
+def test_damping_fallback_without_library(se3_vds, tmp_path):
+    """No compiled library: the CasADi fallback gives the same damping, re-targets the same way."""
+    from cdsm_casadi import codegen
+    vds, _ = se3_vds
+    codegen.generate(vds, tmp_path, name="vfb", compile=False)
+    with pytest.warns(UserWarning, match="falling back"):
+        ev = cd.load_evaluator(tmp_path)
+    x = vds.manifold.exp(vds.curve(0.3), np.array([0.05, 0, 0, 0.02, 0.03, 0]))
+    c, e = ev.damping(x), vds.evaluate(x)
+    for k in ("D", "Df", "f", "pi"):
+        np.testing.assert_allclose(c[k], e[k], atol=1e-12)
+    with pytest.raises(cd.EvaluatorMismatch, match="linear-diagonal"):
+        ev.set_damping(dm.LinearDiagonalDamping(6, 0.5, 2.0))
+    ev.set_damping(threshold=0.02)
+    ref = dm.VariableDampingDS(vds.ds, vds.schedule, 0.02)
+    np.testing.assert_allclose(ev.damping(x)["D"], ref.damping(x), atol=1e-12)
