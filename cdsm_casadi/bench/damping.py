@@ -21,20 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .maps import _best
+
 
 def add_arguments(p):
     p.add_argument("--repeats", type=int, default=20, help="timed repetitions of the build")
     p.add_argument("--queries", type=int, default=4000)
     p.add_argument("--out", default="results/bench_damping.json")
-
-
-def _best(fn, repeats):
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def _median(fn, repeats):
