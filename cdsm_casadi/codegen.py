@@ -32,7 +32,7 @@ import numpy as np
 
 from .codegen_util import compile_c, find_compiler
 from .curve import manifold_to_dict
-from .ds import CurveDS, _ds_function, _prepare_function, _step_function
+from .ds import CurveDS, _ds_function, _prepare_function, _renamed, _step_function
 from .rollout import driver_source, warm_functions
 
 FORMAT = "cdsm-evaluator"
@@ -189,11 +189,6 @@ int {name}_rollout(const double* x0, const double* P, double dt, int n, double* 
   return {name}_rollout_opts(x0, P, dt, n, 1, X, 0, 0, ws);
 }}
 """
-
-
-def _renamed(f: ca.Function, name: str) -> ca.Function:
-    args = f.sx_in()
-    return ca.Function(name, args, f.call(args), f.name_in(), f.name_out())
 
 
 def _check_name(name: str) -> str:

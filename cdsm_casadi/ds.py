@@ -153,6 +153,29 @@ def _eval_extended(M, K, params, knots, s):
     return x, v
 
 
+def _newton_by_segment(layout: _Layout, ssym, xs, curve, knots, Ps) -> ca.Function:
+    """MX (s, x, P) → (φ, dφ/ds, d²φ/ds²) on the extended curve, the SX graph's Newton function
+    (equal to rounding, ~1e-15): the segment containing s is selected in MX and the derivatives come from one SX
+    Function on that segment (:func:`cdsm_casadi.rollout.segment_newton`, also the warm
+    rollout's), so generated C holds one inlined kernel with exact s-derivatives instead of
+    generic forward derivatives of the matrix maps.  The clamp of s to the knots is applied
+    here, with CasADi's derivative of it (½ where s is exactly at a bound)."""
+    from .rollout import segment_newton
+    M, K = layout.manifold, layout.n_ext_segments
+    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
+    a, b = K * npt, K * (npt + ntg)
+    Pm = ca.reshape(curve[:a], npt, K)
+    W2 = ca.reshape(curve[a:b], ntg, K)
+    W3 = ca.reshape(curve[b:], ntg, K)
+    sc = ca.fmin(ca.fmax(ssym, knots[0]), knots[K])
+    c = ca.jtimes(sc, ssym, ca.DM(1.0))
+    onehot = _segment_onehot(sc, knots, K)
+    k0, k1 = ca.dot(onehot, knots[:K]), ca.dot(onehot, knots[1:])
+    phi, g, h = segment_newton(layout)(xs, sc, ca.mtimes(Pm, onehot), ca.mtimes(W2, onehot),
+                                       ca.mtimes(W3, onehot), k0, k1)
+    return ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, c * g, c * c * h])
+
+
 def _ds_field(layout: _Layout, X, parts, s, pi, vel):
     """f(x) from the extended phase s of x's projection π = γ(s) and the velocity γ'(s)."""
     M = layout.manifold
@@ -165,15 +188,45 @@ def _ds_field(layout: _Layout, X, parts, s, pi, vel):
     return k_tc * zeta * rate * prop + k_nc * conv
 
 
+def _sym(layout: _Layout):
+    """The symbol type of a layout's DS functions.
+
+    ``ca.SX`` (every kernel inlined: the fastest code) by default; ``ca.MX`` where the manifold
+    says its inlined graph is too large to compile (``Manifold.symbolic_call_nodes``: SPD(n ≥ 4)).
+    In an MX graph every matrix kernel (the SX Functions behind the SPD maps: exp, log,
+    transport, log-det; dexp) and the per-step Newton function are call nodes, and generated C
+    contains each of them once. No derivative of a call node is taken: the Newton derivatives
+    come from one SX Function on a segment (:func:`_newton_by_segment`), since CasADi's generic
+    forward derivative of the matrix logarithm alone would be ≈ 70k lines of C (gcc -O1 on
+    SPD(6): 53 s with it, 18 s without). The algorithm is the SX graph's; values agree to
+    rounding (≤ 2e-14 on SPD(6) test points) except where rounding decides between two
+    near-equal Newton iterates (seen once: 1e-9 near the start).
+    """
+    M, Mp = layout.manifold, layout.projection_manifold
+    return ca.MX if (M.symbolic_call_nodes or Mp.symbolic_call_nodes) else ca.SX
+
+
+def _renamed(f: ca.Function, name: str) -> ca.Function:
+    """``f`` under another name (SX: a copy of its expressions; MX: its graph inlined one level)."""
+    if f.is_a("SXFunction"):
+        args = f.sx_in()
+        return ca.Function(name, args, f.call(args), f.name_in(), f.name_out())
+    args = f.mx_in()
+    return ca.Function(name, args, f.call(args, True, False), f.name_in(), f.name_out())
+
+
 @functools.lru_cache(maxsize=None)
 def _ds_function(layout: _Layout) -> ca.Function:
-    """SX Function (x, P) → (f(x), s̃(x), σ(x), π(x)); σ is the extended phase in [−s_ext, 1]."""
+    """Function (x, P) → (f(x), s̃(x), σ(x), π(x)); σ is the extended phase in [−s_ext, 1].
+
+    SX, or MX with the matrix kernels as call nodes for large manifolds (:func:`_sym`)."""
     from .rollout import newton_derivatives
     M, K, st = layout.manifold, layout.n_ext_segments, layout.settings
     Mp = layout.projection_manifold
     npt = _flat_size(M.point_shape)
-    xs = ca.SX.sym("x", npt)
-    Ps = ca.SX.sym("P", layout.size)
+    sym = _sym(layout)
+    xs = sym.sym("x", npt)
+    Ps = sym.sym("P", layout.size)
     parts = layout.split(Ps)
     X = _shape(xs, M.point_shape)
     curve, knots = parts["curve"], parts["knots"]
@@ -198,10 +251,13 @@ def _ds_function(layout: _Layout) -> ca.Function:
     hi = ca.if_else(s0 >= 0, ca.fmin(s0 + spacing, 1.0), s0 + h_ext)
 
     # 2. clamped Newton on φ(s) = ½ d²(x, γ(s)) (or a cheaper function with the same minimisers)
-    ssym = ca.SX.sym("s")
-    gam, _ = _eval_extended(M, K, curve, knots, ssym)
+    ssym = sym.sym("s")
     mode, n_steps = st.resolved(Mp)
-    newton = ca.Function("cdsm_newton", [ssym, xs, Ps], list(newton_derivatives(layout, X, gam, ssym)))
+    if sym is ca.SX:
+        gam, _ = _eval_extended(M, K, curve, knots, ssym)
+        newton = ca.Function("cdsm_newton", [ssym, xs, Ps], list(newton_derivatives(layout, X, gam, ssym)))
+    else:
+        newton = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
     s = s0
     s_best, phi_best = s0, None
     s_prev = g_prev = None
@@ -258,10 +314,11 @@ def _prepare_function(layout: _Layout) -> ca.Function:
     """
     M, J, st = layout.manifold, layout.n_segments, layout.settings
     npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
-    theta = ca.SX.sym("curve", BezierCurve.param_size(M, J))
-    gains = ca.SX.sym("gains", 4)
-    ext_req = ca.SX.sym("extension")
-    phase = ca.SX.sym("phase", layout.sizes["phase"])
+    sym = _sym(layout)
+    theta = sym.sym("curve", BezierCurve.param_size(M, J))
+    gains = sym.sym("gains", 4)
+    ext_req = sym.sym("extension")
+    phase = sym.sym("phase", layout.sizes["phase"])
     a, b = J * npt, J * (npt + ntg)
     Pm = ca.reshape(theta[:a], npt, J)
     W2 = ca.reshape(theta[a:b], ntg, J)
@@ -296,7 +353,8 @@ def _step_function(layout: _Layout) -> ca.Function:
     of the projection used (a rollout warm-starts the next step's projection from it)."""
     M = layout.manifold
     npt = _flat_size(M.point_shape)
-    xs, Ps, dt = ca.SX.sym("x", npt), ca.SX.sym("P", layout.size), ca.SX.sym("dt")
+    sym = _sym(layout)
+    xs, Ps, dt = sym.sym("x", npt), sym.sym("P", layout.size), sym.sym("dt")
     f, _, sigma, _ = _ds_function(layout)(xs, Ps)
     X = _shape(xs, M.point_shape)
     xn = M.exp(X, _shape(dt * f, M.tangent_shape))
@@ -415,7 +473,8 @@ def _compiled(layout: _Layout, compile_c: bool):
         # gcc -O2 on the largest graphs (SPD) costs minutes for little gain: -O1 there;
         # -Bsymbolic: the loop calls this library's functions even where another DS library
         # with the same symbol names is loaded
-        flags = ("-O3",) if ds.n_nodes() < 50_000 else ("-O1",)
+        # (MX graphs of SPD(n ≥ 4): ≈ 130k lines of kernels, gcc -O1 18 s, -O3 30 s for SPD(6))
+        flags = ("-O3",) if ds.is_a("SXFunction") and ds.n_nodes() < 50_000 else ("-O1",)
         lib = compile_cached(list(funcs.values()) + drv, f"cdsm_ds_{type(layout.manifold).__name__}",
                              flags=flags + ("-Wl,-Bsymbolic",),
                              extra_source=driver_source(layout, "cdsm_drv_", "cdsm_drv_"))
@@ -425,11 +484,6 @@ def _compiled(layout: _Layout, compile_c: bool):
         return {**funcs, "driver": None}
     path = lib.pop("_library")
     return {**{k: lib[f.name()] for k, f in funcs.items()}, "driver": path}
-
-
-def _renamed(f: ca.Function, name: str) -> ca.Function:
-    args = f.sx_in()
-    return ca.Function(name, args, f.call(args), f.name_in(), f.name_out())
 
 
 def _check_projection_manifold(M: Manifold, Mp) -> Manifold:

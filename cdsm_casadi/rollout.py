@@ -78,21 +78,43 @@ def _cse_function(name, ins, outs, names_in, names_out):
 
 
 @functools.lru_cache(maxsize=None)
-def warm_functions(layout) -> dict:
-    """{'newton', 'final', 'prox'} SX Functions of a DS layout (see the module docstring)."""
-    from .ds import _ds_field
-    M, Mp = layout.manifold, layout.projection_manifold
+def segment_newton(layout) -> ca.Function:
+    """SX (x, s, p, w2, w3, k0, k1) → (φ, dφ/ds, d²φ/ds²) on one segment (no clamping of s).
+
+    The MX graphs of large manifolds (:func:`cdsm_casadi.ds._sym`) call it for every Newton
+    step, of the full projection and of the warm start."""
+    M = layout.manifold
     npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
     xs, s = ca.SX.sym("x", npt), ca.SX.sym("s")
     p, w2, w3 = ca.SX.sym("p", npt), ca.SX.sym("w2", ntg), ca.SX.sym("w3", ntg)
     k0, k1 = ca.SX.sym("k0"), ca.SX.sym("k1")
-    Ps, dt = ca.SX.sym("P", layout.size), ca.SX.sym("dt")
+    gam, _ = _segment_curve(M, p, w2, w3, k0, k1, s)
+    out = newton_derivatives(layout, _shape(xs, M.point_shape), gam, s)
+    return _cse_function("cdsm_segment_newton", [xs, s, p, w2, w3, k0, k1], list(out),
+                         ["x", "s", "p", "w2", "w3", "k0", "k1"], ["phi", "g", "h"])
+
+
+@functools.lru_cache(maxsize=None)
+def warm_functions(layout) -> dict:
+    """{'newton', 'final', 'prox'} Functions of a DS layout (see the module docstring; SX or MX
+    as the DS's, :func:`cdsm_casadi.ds._sym`)."""
+    from .ds import _ds_field, _sym
+    M, Mp = layout.manifold, layout.projection_manifold
+    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
+    sym = _sym(layout)          # SX, or MX with the matrix kernels as call nodes (SPD(n ≥ 4))
+    xs, s = sym.sym("x", npt), sym.sym("s")
+    p, w2, w3 = sym.sym("p", npt), sym.sym("w2", ntg), sym.sym("w3", ntg)
+    k0, k1 = sym.sym("k0"), sym.sym("k1")
+    Ps, dt = sym.sym("P", layout.size), sym.sym("dt")
     X = _shape(xs, M.point_shape)
     seg_in, seg_names = [xs, s, p, w2, w3, k0, k1], ["x", "s", "p", "w2", "w3", "k0", "k1"]
 
     gam, vel = _segment_curve(M, p, w2, w3, k0, k1, s)
-    _, dphi, ddphi = newton_derivatives(layout, X, gam, s)
-    newton = _cse_function("cdsm_warm_newton", seg_in, [dphi, ddphi], seg_names, ["g", "h"])
+    if sym is ca.SX:
+        _, dphi, ddphi = newton_derivatives(layout, X, gam, s)
+        newton = _cse_function("cdsm_warm_newton", seg_in, [dphi, ddphi], seg_names, ["g", "h"])
+    else:   # the full projection's kernel, shared in generated C
+        newton = ca.Function("cdsm_warm_newton", seg_in, segment_newton(layout)(*seg_in)[1:], seg_names, ["g", "h"])
 
     f = _ds_field(layout, X, layout.split(Ps), s, gam, vel)
     xn = M.exp(X, _shape(dt * f, M.tangent_shape))

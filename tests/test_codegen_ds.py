@@ -207,3 +207,47 @@ def test_cli_codegen(tmp_path):
     with pytest.raises(SystemExit, match="not SE3"):
         main(["codegen", str(path), "--out", str(tmp_path / "gen2"), "--manifold", "SE3"])
     warnings.simplefilter("default")
+
+
+@pytest.mark.slow
+def test_spd6_generated_evaluator_end_to_end(tmp_path):
+    """SPD(6): the DS graphs are MX with the matrix kernels as call nodes (the inlined SX graph,
+    ≈ 500k nodes, does not compile in practical time); generated C, the in-process compiled DS
+    and CasADi's VM of the same graph agree. Measured on a 2-core machine: ≈ 20 s per gcc -O1
+    build (two here: the generated library and CurveDS's own)."""
+    curve = random_curve(cd.SPD(6), scale=0.3, seed=6)
+    ds_vm = cd.CurveDS(curve, k_tc=1.0, k_nc=3.0, k_g=8.0, compile=False)
+    assert ds_vm.function().is_a("MXFunction")
+    ev = ds_vm.generate(tmp_path / "gen", name="ds_spd6", flags=FLAGS, werror=True)
+    assert type(ev).__name__ == "Evaluator"
+    x = query_points(curve, np.random.default_rng(0), n=6)
+    ref = ds_vm(x)
+    np.testing.assert_allclose(ev.f_batch(x), ref, rtol=0, atol=TOL)
+    e = ds_vm.evaluate(x)
+    for k in range(x.shape[0]):
+        np.testing.assert_allclose(ev.f(x[k]), ref[k], rtol=0, atol=TOL)
+        ek = ev.evaluate(x[k])
+        assert abs(ek["s"] - e["s"][k]) <= TOL
+        np.testing.assert_allclose(ek["pi"], e["pi"][k], rtol=0, atol=TOL)
+    # an independent reference for the field: the numpy (LAPACK) maps at the projection
+    M = curve.manifold
+    for k in range(x.shape[0]):
+        if not 0.0 < e["sigma"][k] < 1.0:       # on the curve itself (not its extension)
+            continue
+        v = curve.velocity(e["sigma"][k])
+        want = (1.0 - e["s"][k] ** 8) * M.transport(e["pi"][k], x[k], v) + 3.0 * M.log(x[k], e["pi"][k])
+        np.testing.assert_allclose(ref[k], want, rtol=0, atol=1e-9)
+    X0 = x[:2]
+    ds = cd.CurveDS(curve, k_tc=1.0, k_nc=3.0, k_g=8.0)        # compiled in-process (MX graphs)
+    np.testing.assert_allclose(ds(x), ref, rtol=0, atol=TOL)
+    np.testing.assert_allclose(ev.rollout(X0, 0.01, 20, warm_start=False), ds_vm.rollout(X0, 0.01, 20),
+                               rtol=0, atol=1e-10)
+    Xw, stats = ev.rollout(X0, 0.01, 20, return_stats=True)
+    np.testing.assert_allclose(Xw, ds.rollout(X0, 0.01, 20), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Xw, ds_vm.rollout(X0, 0.01, 20), rtol=0, atol=TOL_WARM)
+    assert stats["warm"] > stats["cold"], stats
+    other = random_curve(M, scale=0.3, seed=60)
+    ev.set_curve(other, k_nc=5.0)
+    ds_other = cd.CurveDS(other, k_nc=5.0, compile=False)
+    np.testing.assert_allclose(ev.params, ds_other.parameters(), rtol=0, atol=TOL)
+    np.testing.assert_allclose(ev.f_batch(x), ds_other(x), rtol=0, atol=TOL)

@@ -47,6 +47,10 @@ class Manifold:
     exact_projection_hessian: ClassVar[bool] = True
     #: Distance below which exp/log are one-to-one (π on the unit sphere and for rotations).
     injectivity_radius: ClassVar[float] = float("inf")
+    #: True where the inlined (SX) DS graph is too large to compile in practical time (SPD(n),
+    #: n ≥ 4: ≈ 500k nodes at n = 6): the DS functions are then MX graphs whose matrix kernels
+    #: are call nodes, emitted once each in generated C (see ``cdsm_casadi.ds._sym``).
+    symbolic_call_nodes: ClassVar[bool] = False
 
     # -- sizes ---------------------------------------------------------------------------
     @property

@@ -115,6 +115,12 @@ class SPD(Manifold):
             raise ValueError(f"SPD(n): n must be an integer in 1..{MAX_N}, got {self.n!r}")
 
     @property
+    def symbolic_call_nodes(self):
+        """n ≥ 4: DS graphs with the matrix kernels as call nodes (SX inlined: 93k nodes at
+        n = 3, ≈ 500k at n = 6, which gcc does not compile in practical time)."""
+        return self.n >= 4
+
+    @property
     def point_shape(self):
         return (self.n, self.n)
 
