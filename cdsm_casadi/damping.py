@@ -531,6 +531,8 @@ class VariableDampingDS:
         self._key = _schedule_key(schedule)
         self._fun = _vds_function(ds.layout, self._key)
         self._compiled = _compiled_vds(ds.layout, self._key, compile)
+        from .ds import _Buffered
+        self._single = _Buffered(self._compiled["single"])
         self._P = self.parameters()
 
     def parameters(self) -> np.ndarray:
@@ -543,7 +545,10 @@ class VariableDampingDS:
         xb, single = self.ds._as_points(x)
         from ._layout import from_cols, to_cols
         cols = to_cols(xb, M.point_shape)
-        outs = [np.asarray(o) for o in self._compiled["batch"](cols.T, self._P)]
+        if cols.shape[0] == 1:                  # one point: the buffered single function, no padding
+            outs = [np.array(o, dtype=float).reshape(-1, 1) for o in self._single(cols[0], self._P)]
+        else:
+            outs = [np.asarray(o) for o in self._compiled["batch"](cols.T, self._P)]
         Df, s, sig, pi, D, dist, f = outs
         B = xb.shape[0]
         n = self.schedule.n
