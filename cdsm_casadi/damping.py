@@ -43,8 +43,9 @@ import casadi as ca
 import numpy as np
 
 from . import linalg
+from ._layout import from_cols, to_cols
 from .curve import BezierCurve, _flat_size, symbolic_eval
-from .ds import CurveDS
+from .ds import CurveDS, _Buffered
 from .manifolds import SPD, Euclidean, Manifold
 
 __all__ = [
@@ -531,7 +532,6 @@ class VariableDampingDS:
         self._key = _schedule_key(schedule)
         self._fun = _vds_function(ds.layout, self._key)
         self._compiled = _compiled_vds(ds.layout, self._key, compile)
-        from .ds import _Buffered
         self._single = _Buffered(self._compiled["single"])
         self._P = self.parameters()
 
@@ -543,7 +543,6 @@ class VariableDampingDS:
         """dict(Df, f, D, s, sigma, pi, dist, alpha) for x of shape point_shape or (B, *point_shape)."""
         M = self.manifold
         xb, single = self.ds._as_points(x)
-        from ._layout import from_cols, to_cols
         cols = to_cols(xb, M.point_shape)
         if cols.shape[0] == 1:                  # one point: the buffered single function, no padding
             outs = [np.array(o, dtype=float).reshape(-1, 1) for o in self._single(cols[0], self._P)]
