@@ -63,6 +63,11 @@ def _viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: 
 def run(args) -> int:
     if args.sim_command != "dressing":
         raise SystemExit(f"cdsm sim: unknown command {args.sim_command!r}")
+    try:
+        import pinocchio  # noqa: F401
+    except ImportError as exc:
+        raise SystemExit(f"cdsm sim: needs Pinocchio ({exc}); install the simulation extra with "
+                         "pip install -e '.[sim]'") from None
     from .dressing import Camera, DressingConfig, VariableDamping, cases, metrics, run_case
     from .dsgen import dressing_evaluator
     from .robot import load_panda
