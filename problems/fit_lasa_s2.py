@@ -21,6 +21,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figures never touch 
 from cdsm_casadi import Sphere, fit_curve  # noqa: E402
 from cdsm_casadi.datasets import lasa_s2  # noqa: E402
 from cdsm_casadi.plotting import plot_s2_fit, save_figure  # noqa: E402
+from problems._report import print_fit  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -48,12 +49,7 @@ def main(argv=None) -> int:
     info = curve.info
     print(f"LASA S² {args.shape!r}: {len(demos)} demos × {demos[0].shape[0]} samples, "
           f"J = {args.segments}, end = {args.end}")
-    print(f"  IPOPT {info['status']}: {info['iterations']} iterations, objective {info['objective']:.6g}")
-    print(f"  mean geodesic residual {info['residual_mean']:.4g} rad (rms {info['residual_rms']:.4g})")
-    print(f"  fit time {info['time_total'] - info['time_build']:.3f} s (demos → curve, NLP built; "
-          f"IPOPT {info['time_solve']:.3f} s)")
-    print(f"  one-time build {info['time_build']:.3f} s (NLP + C compile or disk-cache load; "
-          f"0 when already built in this process)")
+    print_fit(info, unit="rad")
     fig = plot_s2_fit(curve, demos, show_tangent_spaces=args.tangent_spaces,
                       title=f"LASA {args.shape} on S² (J = {args.segments})")
     path = save_figure(fig, Path(args.out) / f"fit_lasa_s2_{args.shape}.png")

@@ -23,13 +23,12 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
-
 os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figures never touch pyplot anyway
 
 from cdsm_casadi import SPD, fit_curve  # noqa: E402
 from cdsm_casadi.datasets import spd_demos  # noqa: E402
 from cdsm_casadi.plotting import plot_components, plot_spd2_ellipses, save_figure  # noqa: E402
+from problems._report import print_fit, truth_gap  # noqa: E402
 
 COMPILE_MAX_N = 3   # --compile auto: compile the NLP for n ≤ this, else the virtual machine
 
@@ -54,15 +53,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def truth_gap(manifold, curve, truth, n_truth: int = 100, n_curve: int = 400) -> tuple[float, float]:
-    """Mean and max over the ground truth of the distance to the nearest fitted-curve sample
-    (independent of the phase parametrisation)."""
-    g = curve(np.linspace(0.0, 1.0, n_curve))
-    x = truth(np.linspace(0.0, 1.0, n_truth))
-    d = np.array([np.min(manifold.dist(g, np.broadcast_to(xi, g.shape))) for xi in x])
-    return float(d.mean()), float(d.max())
-
-
 def fit_one(n: int, args) -> Path:
     small = n <= COMPILE_MAX_N
     n_demos = args.demos or (5 if small else 3)
@@ -77,13 +67,9 @@ def fit_one(n: int, args) -> Path:
     curve = fit_curve(M, demos, n_segments=args.segments, phases=phases,
                       end="mean" if args.end == "mean" else None, compile=compile_c)
     info = curve.info
-    gap_mean, gap_max = truth_gap(M, curve, truth)
-    print(f"  IPOPT {info['status']}: {info['iterations']} iterations, objective {info['objective']:.6g}")
-    print(f"  mean geodesic residual {info['residual_mean']:.4g} (rms {info['residual_rms']:.4g})")
+    gap_mean, gap_max = truth_gap(M, curve, truth, n_truth=100, n_curve=400)
+    print_fit(info)
     print(f"  ground truth → curve distance: mean {gap_mean:.4g}, max {gap_max:.4g}")
-    print(f"  fit time {info['time_total'] - info['time_build']:.3f} s (demos → curve, NLP built; "
-          f"IPOPT {info['time_solve']:.3f} s)")
-    print(f"  one-time build {info['time_build']:.3f} s (NLP + C compile or disk-cache load)")
     if n == 2:
         fig = plot_spd2_ellipses(curve, demos, phases=phases)
     else:
