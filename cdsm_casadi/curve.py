@@ -225,6 +225,16 @@ def chain_segments(manifold: Manifold, p0, w2_0, w3s, c1: str = "dexp"):
     return ps, w2s
 
 
+def curve_blocks(manifold: Manifold, n_segments: int, params):
+    """(P (npt, J), W2 (ntg, J), W3 (ntg, J)): the columns p_j, w₂ⱼ, w₃ⱼ of a flat CasADi curve
+    vector (the :meth:`BezierCurve.to_vector` layout)."""
+    J = n_segments
+    npt, ntg = _flat_size(manifold.point_shape), _flat_size(manifold.tangent_shape)
+    a, b = J * npt, J * (npt + ntg)
+    return (ca.reshape(params[:a], npt, J), ca.reshape(params[a:b], ntg, J),
+            ca.reshape(params[b:], ntg, J))
+
+
 def symbolic_eval(manifold: Manifold, n_segments: int, s, params):
     """(γ(s), dγ/ds) for a CasADi phase ``s`` and flat curve parameters ``params``.
 
@@ -232,14 +242,10 @@ def symbolic_eval(manifold: Manifold, n_segments: int, s, params):
     one exp and one derivative regardless of J; s is clamped to [0, 1].
     """
     M, J = manifold, n_segments
-    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
     if not is_casadi(params):
         params = ca.DM(np.asarray(params, dtype=float).ravel())
     s = ca.fmin(ca.fmax(s, 0.0), 1.0)
-    a, b = J * npt, J * (npt + ntg)
-    P = ca.reshape(params[:a], npt, J)
-    W2 = ca.reshape(params[a:b], ntg, J)
-    W3 = ca.reshape(params[b:], ntg, J)
+    P, W2, W3 = curve_blocks(M, J, params)
     sj = s * J
     idx = ca.fmin(ca.floor(sj), J - 1)
     onehot = ca.vertcat(*[idx == j for j in range(J)])

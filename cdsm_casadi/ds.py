@@ -35,7 +35,7 @@ import numpy as np
 from ._layout import from_cols as _from_cols
 from ._layout import to_cols as _to_cols
 from ._ops import as_shape as _shape
-from .curve import BezierCurve, _flat_size
+from .curve import BezierCurve, _flat_size, curve_blocks
 from .manifolds import Manifold
 
 
@@ -133,11 +133,7 @@ def _segment_onehot(s, knots, K):
 
 def _eval_extended(M, K, params, knots, s):
     """(γ(s), dγ/ds) on the extended curve: K segments with knots (K+1,), s scalar (SX)."""
-    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
-    a, b = K * npt, K * (npt + ntg)
-    Pm = ca.reshape(params[:a], npt, K)
-    W2 = ca.reshape(params[a:b], ntg, K)
-    W3 = ca.reshape(params[b:], ntg, K)
+    Pm, W2, W3 = curve_blocks(M, K, params)
     s = ca.fmin(ca.fmax(s, knots[0]), knots[K])
     # segment k is active when knots[k] <= s < knots[k+1] (the last one includes its end)
     onehot = _segment_onehot(s, knots, K)
@@ -162,11 +158,7 @@ def _newton_by_segment(layout: _Layout, ssym, xs, curve, knots, Ps) -> ca.Functi
     here, with CasADi's derivative of it (½ where s is exactly at a bound)."""
     from .rollout import segment_newton
     M, K = layout.manifold, layout.n_ext_segments
-    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
-    a, b = K * npt, K * (npt + ntg)
-    Pm = ca.reshape(curve[:a], npt, K)
-    W2 = ca.reshape(curve[a:b], ntg, K)
-    W3 = ca.reshape(curve[b:], ntg, K)
+    Pm, W2, W3 = curve_blocks(M, K, curve)
     sc = ca.fmin(ca.fmax(ssym, knots[0]), knots[K])
     c = ca.jtimes(sc, ssym, ca.DM(1.0))
     onehot = _segment_onehot(sc, knots, K)
@@ -320,9 +312,7 @@ def _prepare_function(layout: _Layout) -> ca.Function:
     ext_req = sym.sym("extension")
     phase = sym.sym("phase", layout.sizes["phase"])
     a, b = J * npt, J * (npt + ntg)
-    Pm = ca.reshape(theta[:a], npt, J)
-    W2 = ca.reshape(theta[a:b], ntg, J)
-    W3 = ca.reshape(theta[b:], ntg, J)
+    Pm, W2, _ = curve_blocks(M, J, theta)
     p0 = _shape(Pm[:, 0], M.point_shape)
     v0 = _shape(2.0 * J * W2[:, 0], M.tangent_shape)      # γ'(0): d exp at 0 is the identity
     s_ext = ca.if_else(ext_req > 0, ext_req, 1.0 / J)
