@@ -1,4 +1,5 @@
-"""Flat layouts of points and tangent vectors (numpy only: the ctypes evaluator imports it).
+"""Flat layouts of points and tangent vectors, and the rollout arguments' checks (numpy only: the
+ctypes evaluator imports it).
 
 CasADi flattens matrices column-major (``vec``); these helpers do the same for batches of
 numpy points ``(B, *shape)`` so arrays can be handed to generated code and back.
@@ -24,3 +25,16 @@ def from_cols(c, shape) -> np.ndarray:
     if len(shape) == 1:
         return c.reshape(lead + tuple(shape))
     return np.swapaxes(c.reshape(lead + tuple(shape)[::-1]), -1, -2)
+
+
+def rollout_args(who: str, dt, n_steps, check_every=1) -> tuple[float, int, int]:
+    """(dt, n_steps, check_every) of a rollout, checked: dt > 0 finite, n_steps ≥ 0, check_every ≥ 0."""
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"{who}: dt must be positive, got {dt!r}")
+    n = int(n_steps)
+    if n < 0:
+        raise ValueError(f"{who}: n_steps must be ≥ 0")
+    k = int(check_every)
+    if k < 0:
+        raise ValueError(f"{who}: check_every must be ≥ 0 (0: never check)")
+    return float(dt), n, k

@@ -43,7 +43,7 @@ import casadi as ca
 import numpy as np
 
 from . import linalg
-from ._layout import from_cols, to_cols
+from ._layout import from_cols, rollout_args, to_cols
 from .curve import BezierCurve, _flat_size, symbolic_eval
 from .ds import CurveDS, _Buffered
 from .manifolds import SPD, Euclidean, Manifold
@@ -574,11 +574,7 @@ class VariableDampingDS:
 
     def rollout(self, x0, dt: float, n_steps: int):
         """x_{k+1} = exp_{x_k}(dt D(x_k) f(x_k)); shapes as :meth:`CurveDS.rollout`."""
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"VariableDampingDS.rollout: dt must be positive, got {dt!r}")
-        n = int(n_steps)
-        if n < 0:
-            raise ValueError("VariableDampingDS.rollout: n_steps must be ≥ 0")
+        dt, n, _ = rollout_args("VariableDampingDS.rollout", dt, n_steps)
         M = self.manifold
         xb, single = self.ds._as_points(x0)
         out = np.empty((xb.shape[0], n + 1) + tuple(M.point_shape))

@@ -33,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from ._layout import from_cols as _from_cols
+from ._layout import rollout_args as _rollout_args
 from ._layout import to_cols as _to_cols
 from ._ops import as_shape as _shape
 from .curve import BezierCurve, _flat_size, curve_blocks
@@ -657,14 +658,7 @@ class CurveDS:
         spread over :attr:`rollout_threads` threads. Without a compiler (CasADi's VM) every
         step runs the full projection.
         """
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"CurveDS.rollout: dt must be positive, got {dt!r}")
-        n_steps = int(n_steps)
-        if n_steps < 0:
-            raise ValueError("CurveDS.rollout: n_steps must be ≥ 0")
-        check_every = int(check_every)
-        if check_every < 0:
-            raise ValueError("CurveDS.rollout: check_every must be ≥ 0 (0: never check)")
+        dt, n_steps, check_every = _rollout_args("CurveDS.rollout", dt, n_steps, check_every)
         M = self.manifold
         xb, single = self._as_points(x0)
         B = xb.shape[0]

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ._layout import from_cols as _unvec
+from ._layout import rollout_args
 from ._layout import to_cols as _vec
 
 _DP = C.POINTER(C.c_double)
@@ -329,14 +330,7 @@ class Evaluator:
 
         ``warm_start``, ``check_every`` and ``return_stats`` as :meth:`CurveDS.rollout` (libraries
         of a plain CurveDS; a wrapper's library runs its own step and ignores them)."""
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"evaluator: dt must be positive, got {dt!r}")
-        n = int(n_steps)
-        if n < 0:
-            raise ValueError("evaluator: n_steps must be ≥ 0")
-        check_every = int(check_every)
-        if check_every < 0:
-            raise ValueError("evaluator: check_every must be ≥ 0 (0: never check)")
+        dt, n, check_every = rollout_args("evaluator", dt, n_steps, check_every)
         mode = check_every if warm_start else -1
         x0 = np.asarray(x0, dtype=float)
         single = x0.shape == self.point_shape
