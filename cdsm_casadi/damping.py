@@ -319,6 +319,14 @@ class LogEuclideanSPDCurve:
         if self.log_curve.manifold != Euclidean(m):
             raise ValueError(f"LogEuclideanSPDCurve: log_curve must live on Euclidean({m}) for n = {self.n}, "
                              f"got {self.log_curve.manifold.name}")
+        # the symbolic (generated) expm is accurate for eigenvalue spreads up to EXPM_VALID_NORM:
+        # refuse a schedule beyond it rather than evaluate it wrongly in C
+        lam = np.linalg.eigvalsh(self.log(np.linspace(0.0, 1.0, 201)))
+        spread = float(np.max(lam[:, -1] - lam[:, 0]))
+        if spread > linalg.EXPM_VALID_NORM:
+            raise ValueError(f"LogEuclideanSPDCurve: the gains span a factor e^{spread:.1f} along the curve, "
+                             f"beyond the e^{linalg.EXPM_VALID_NORM:g} the symbolic matrix exponential "
+                             f"handles accurately (raise d in damping_from_covariance)")
 
     @property
     def n_segments(self) -> int:

@@ -162,6 +162,13 @@ def test_affine_invariant_fit_small_n(r2_task):
     np.testing.assert_allclose(sc.power(0.3, 0.4), sla.fractional_matrix_power(sc(0.3), 0.4).real, atol=1e-10)
 
 
+def test_log_euclidean_schedule_beyond_the_expm_range_is_refused():
+    s = np.linspace(0, 1, 10)
+    D = np.stack([np.diag([np.exp(25.0), np.exp(-20.0)])] * 10)      # gains spanning e^45
+    with pytest.raises(ValueError, match="span a factor"):
+        dm.fit_damping_curve(s, D, n_segments=1)
+
+
 def test_fit_damping_curve_bad_input():
     s = np.linspace(0, 1, 5)
     D = np.stack([np.eye(3)] * 5)
