@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+#: the warm-started rollout loop's counters, in the order of its C ``stats`` array
+#: (:mod:`cdsm_casadi.rollout`)
+ROLLOUT_COUNTERS = ("cold", "warm", "newton", "rejected", "full_checks")
+
 
 def to_cols(a, shape) -> np.ndarray:
     """(..., *shape) → (..., prod(shape)), column-major within each point."""

@@ -33,7 +33,7 @@ import numpy as np
 from .codegen_util import compile_c, find_compiler
 from .curve import manifold_to_dict
 from .ds import CurveDS, _ds_function, _prepare_function, _renamed, _step_function
-from .rollout import driver_source, warm_functions
+from .rollout import driver_source, warm_functions, warm_names
 
 FORMAT = "cdsm-evaluator"
 VERSION = 1
@@ -172,9 +172,9 @@ _ROLLOUT_WARM_HEADER = """
 /* The same steps with the projection warm-started from the previous phases (cdsm_casadi.rollout):
  * check_every < 0: the full projection at every step; 0: warm starts never checked against the
  * grid (diagnostics: may stay in a wrong basin); k >= 1: checked every k-th step ({name}_rollout:
- * every step). sigma (n doubles) receives the extended phase used at each step; stats (4
+ * every step). sigma (n doubles) receives the extended phase used at each step; stats (5
  * counters, accumulated: full projections, warm steps, Newton evaluations, rejected warm
- * attempts); both may be NULL. */
+ * attempts, global checks that recomputed every grid sample); both may be NULL. */
 int {name}_rollout_opts(const double* x0, const double* P, double dt, int n, int check_every, double* X,
                         double* sigma, long long* stats, {name}_workspace* ws);
 """
@@ -221,7 +221,7 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
     warm = "step" not in spec
     if warm:
         wf = warm_functions(L)
-        funcs += [_renamed(wf[k], f"{name}_{k}") for k in ("newton", "final", "prox")]
+        funcs += [_renamed(wf[k], f"{name}_{k}") for k in warm_names(L)]
     gen = ca.CodeGenerator(f"{name}_casadi.c", {"with_header": True})
     for f in funcs:
         gen.add(f)

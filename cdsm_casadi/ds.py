@@ -38,6 +38,7 @@ from ._layout import to_cols as _to_cols
 from ._ops import as_shape as _shape
 from .curve import BezierCurve, _flat_size, curve_blocks
 from .manifolds import Manifold
+from ._layout import ROLLOUT_COUNTERS as COUNTERS
 
 
 @dataclass(frozen=True)
@@ -388,6 +389,8 @@ class _Driver:
         lib = C.CDLL(lib_path)
         self._batch = lib.cdsm_drv_rollout_batch
         self._batch.restype = C.c_int
+        vp = C.c_void_p      # every pointer goes in as an address (int): the cheapest ctypes call
+        self._batch.argtypes = [C.c_int, vp, vp, C.c_double, C.c_int, C.c_int, vp, vp, vp, vp, vp, vp]
         sizes = [C.c_longlong() for _ in range(4)]
         lib.cdsm_drv_work_sizes(*[C.byref(v) for v in sizes])
         self._sizes = tuple(max(int(v.value), 1) for v in sizes)
@@ -396,19 +399,19 @@ class _Driver:
         self._pool = None
 
     def _new_work(self):
+        """(addresses of arg, res, iw, w; the buffers themselves, kept alive with them)"""
         C = self._C
         n_arg, n_res, n_iw, n_w = self._sizes
-        return (C.c_void_p * n_arg)(), (C.c_void_p * n_res)(), np.zeros(n_iw, dtype=np.int64), np.zeros(n_w)
+        bufs = (C.c_void_p * n_arg)(), (C.c_void_p * n_res)(), np.zeros(n_iw, dtype=np.int64), np.zeros(n_w)
+        return (C.addressof(bufs[0]), C.addressof(bufs[1]), bufs[2].ctypes.data, bufs[3].ctypes.data), bufs
 
     def _run(self, work, X0, P, dt, n, check_every, X, stats):
-        C = self._C
-        ptr = lambda a: C.c_void_p(a.ctypes.data)  # noqa: E731
-        arg, res, iw, w = work
-        return self._batch(C.c_int(X0.shape[0]), ptr(X0), ptr(P), C.c_double(dt), C.c_int(n),
-                           C.c_int(check_every), ptr(X), ptr(stats), arg, res, ptr(iw), ptr(w))
+        (arg, res, iw, w), _ = work
+        return self._batch(X0.shape[0], X0.ctypes.data, P.ctypes.data, dt, n, check_every,
+                           X.ctypes.data, stats.ctypes.data, arg, res, iw, w)
 
     def rollout(self, X0, P, dt, n, check_every, X, stats, threads=1):
-        """B starts X0 (B, npt) into X (B, n + 1, npt); stats (4,) accumulated. 0 on success."""
+        """B starts X0 (B, npt) into X (B, n + 1, npt); stats (len(COUNTERS),) accumulated. 0 on success."""
         B = X0.shape[0]
         threads = max(1, min(int(threads), B))
         if threads == 1:
@@ -419,7 +422,7 @@ class _Driver:
             from concurrent.futures import ThreadPoolExecutor
             self._pool = ThreadPoolExecutor(threads - 1)
         cuts = np.linspace(0, B, threads + 1).astype(int)
-        parts = [(np.ascontiguousarray(X0[a:b]), np.empty((b - a,) + X.shape[1:]), np.zeros(4, dtype=np.int64))
+        parts = [(np.ascontiguousarray(X0[a:b]), np.empty((b - a,) + X.shape[1:]), np.zeros(len(COUNTERS), dtype=np.int64))
                  for a, b in zip(cuts[:-1], cuts[1:])]
         futs = [self._pool.submit(self._run, self._work[i], x0, P, dt, n, check_every, x, st)
                 for i, (x0, x, st) in enumerate(parts) if i > 0]
@@ -435,7 +438,7 @@ class _Driver:
 def _compiled(layout: _Layout, compile_c: bool):
     """{'single', 'batch', 'step_block'} Functions for a layout (compiled and cached on disk),
     plus 'driver': the path of the library with the warm-started rollout loop (None in the VM)."""
-    from .rollout import driver_source, warm_functions
+    from .rollout import driver_source, warm_functions, warm_names
     ds = _ds_function(layout)
     step = _step_function(layout)
     npt = _flat_size(layout.manifold.point_shape)
@@ -459,13 +462,15 @@ def _compiled(layout: _Layout, compile_c: bool):
     from ._build import compile_cached
     from .codegen_util import CompilerNotFoundError
     warm = warm_functions(layout)
-    drv = [_renamed(step, "cdsm_drv_cold")] + [_renamed(warm[k], f"cdsm_drv_{k}") for k in ("newton", "final", "prox")]
+    drv = [_renamed(step, "cdsm_drv_cold")] + [_renamed(warm[k], f"cdsm_drv_{k}") for k in warm_names(layout)]
     try:
         # gcc -O2 on the largest graphs (SPD) costs minutes for little gain: -O1 there;
         # -Bsymbolic: the loop calls this library's functions even where another DS library
         # with the same symbol names is loaded
-        # (MX graphs of SPD(n ≥ 4): ≈ 130k lines of kernels, gcc -O1 18 s, -O3 30 s for SPD(6))
-        flags = ("-O3",) if ds.is_a("SXFunction") and ds.n_nodes() < 50_000 else ("-O1",)
+        # (MX graphs of SPD(n ≥ 4): ≈ 130k lines of kernels, gcc -O1 18 s, -O3 30 s for SPD(6));
+        # -fno-semantic-interposition: the loop's calls of the step kernels in the same file
+        # are direct (S² 7 × 200 rollout 0.39 → 0.35 ms, same code otherwise)
+        flags = ("-O3", "-fno-semantic-interposition", "-fno-math-errno") if ds.is_a("SXFunction") and ds.n_nodes() < 50_000 else ("-O1",)
         lib = compile_cached(list(funcs.values()) + drv, f"cdsm_ds_{type(layout.manifold).__name__}",
                              flags=flags + ("-Wl,-Bsymbolic",),
                              extra_source=driver_source(layout, "cdsm_drv_", "cdsm_drv_"))
@@ -665,7 +670,7 @@ class CurveDS:
         npt = _flat_size(M.point_shape)
         traj = np.empty((B, n_steps + 1, npt))
         cols = _to_cols(xb, M.point_shape)
-        counters = np.zeros(4, dtype=np.int64)
+        counters = np.zeros(len(COUNTERS), dtype=np.int64)
         if self._driver is not None:
             threads = self.rollout_threads if B * n_steps >= 1000 else 1
             if self._driver.rollout(cols, self._params, float(dt), n_steps, check_every if warm_start else -1,
@@ -674,13 +679,13 @@ class CurveDS:
         else:
             self._rollout_blocks(cols, float(dt), n_steps, traj)
             counters[0] = B * n_steps
-        if not np.all(np.isfinite(traj)):
+        if not np.isfinite(traj.sum()):     # NaN / ±inf anywhere propagate into the sum
             raise FloatingPointError("CurveDS.rollout: non-finite state")
         out = _from_cols(traj.reshape(B * (n_steps + 1), npt), M.point_shape)
         out = out.reshape((B, n_steps + 1) + tuple(M.point_shape))
         out = out[0] if single else out
         if return_stats:
-            return out, dict(zip(("cold", "warm", "newton", "rejected"), map(int, counters)))
+            return out, dict(zip(COUNTERS, map(int, counters)))
         return out
 
     def _rollout_blocks(self, cols, dt, n_steps, traj):

@@ -23,6 +23,7 @@ import numpy as np
 
 from ._layout import from_cols as _unvec
 from ._layout import rollout_args
+from ._layout import ROLLOUT_COUNTERS as COUNTERS
 from ._layout import to_cols as _vec
 
 _DP = C.POINTER(C.c_double)
@@ -343,7 +344,7 @@ class Evaluator:
         P = self._P.copy()                      # a consistent snapshot for all workers
         Pp = P.ctypes.data_as(_DP)
 
-        counters = np.zeros((B, 4), dtype=np.int64)
+        counters = np.zeros((B, len(COUNTERS)), dtype=np.int64)
 
         def work(idx, wsp):
             for b in idx:
@@ -375,7 +376,7 @@ class Evaluator:
         res = _unvec(out, self.point_shape)
         res = res[0] if single else res
         if return_stats:
-            return res, dict(zip(("cold", "warm", "newton", "rejected"), map(int, counters.sum(0))))
+            return res, dict(zip(COUNTERS, map(int, counters.sum(0))))
         return res
 
 

@@ -9,13 +9,21 @@ here is, in C:
 2. *refine* it by Newton steps on the projection objective of the one segment that contains σ
    (no one-hot selection over segments; exact second derivatives, or Gauss–Newton where the
    DS's projection uses it), inside a window of one grid spacing around the prediction, until
-   a step is ≤ ``NEWTON_TOL`` (exact steps: then the phase error is ≈ C · step²);
+   a step is ≤ ``NEWTON_TOL`` and lands on the segment whose model made it (exact steps: then
+   the phase error is ≈ C · step²); at an end of the curve with the objective falling outwards
+   (past the goal its curvature is often ≤ 0) that end is the answer;
 3. *check* that the result is global (every ``check_every`` steps, default every step): the
    proximities of x to all grid samples are computed (one cheap generated function) and the
    warm phase must lie in the bracket of the nearest sample — the bracket the full projection
    would refine (ties → largest phase, as there). The warm result is then the one the full
    projection finds, and where the nearest basin jumps (a curve that comes back near itself)
-   the check fails and the step is redone by the full projection;
+   the check fails and the step is redone by the full projection. Where the projection
+   manifold's proximity is a function of a metric (:meth:`Manifold.proximity_metric`: S², SO(3),
+   SE(3), ℝⁿ, SPD), only a window of ``BOUND_WINDOW`` samples around σ is recomputed; the
+   others are bounded from below by the triangle inequality from the last point x_ref where
+   all were computed, d(x, g) ≥ d(x_ref, g) − d(x, x_ref), and all are recomputed (x_ref := x)
+   only when that bound cannot exclude them. The decision is the full check's, bit for bit;
+   a 7 × 200 S² batch recomputes the whole grid at ≈ 7 % of its steps;
 4. *fall back* to the full ("cold") projection when there is no history (the first step), when
    Newton leaves the window, meets non-positive curvature, or does not converge in
    ``NEWTON_MAX`` steps, or when the check fails. The phase history restarts there.
@@ -26,6 +34,8 @@ The per-step CasADi functions (built here, code-generated with the DS) are
     newton (x, s, p, w2, w3, k0, k1)           → dφ/ds, d²φ/ds²  on one segment
     final  (x, s, p, w2, w3, k0, k1, P, dt)    → x_next          f at phase s, then the step
     prox   (x, P)                              → (G,)            proximity to every grid sample
+    proxwin (x, GF)                            → (W,)            ... to W consecutive samples
+    bound  (x, x_ref, m, p_far)                → metric(p_far) − d(x, x_ref) − metric(m)
 
 and :data:`DRIVER_C` is the C loop that strings them together. The same loop serves
 ``CurveDS.rollout`` (compiled into the DS's cached library) and the generated evaluator's
@@ -43,7 +53,7 @@ from .curve import _flat_size
 
 #: Newton converged when a step moves the phase by at most this: exact steps converge
 #: quadratically (phase error ≈ C · step²), Gauss–Newton steps (SPD) only linearly
-NEWTON_TOL = {"exact": 1e-5, "gauss-newton": 1e-9}
+NEWTON_TOL = {"exact": 3e-5, "gauss-newton": 1e-9}
 #: at most this many Newton steps per warm projection before falling back to the full one
 NEWTON_MAX = {"exact": 4, "gauss-newton": 8}
 
@@ -126,7 +136,56 @@ def warm_functions(layout) -> dict:
     fx = Mp.proximity_features(X)
     prox = ca.vertcat(*[Mp.proximity_from_features(fx, gf[:, k]) for k in range(G)])
     prox = _cse_function("cdsm_warm_prox", [xs, Ps], [prox], ["x", "P"], ["prox"])
-    return {"newton": newton, "final": final, "prox": prox}
+    out = {"newton": newton, "final": final, "prox": prox}
+    W = bound_window(layout)
+    if W:       # the bounded check's kernels (see DRIVER_C's global_check)
+        gw = sym.sym("GF", nf * W)
+        gwm = ca.reshape(gw, nf, W)
+        pw = ca.vertcat(*[Mp.proximity_from_features(fx, gwm[:, k]) for k in range(W)])
+        out["proxwin"] = _cse_function("cdsm_warm_proxwin", [xs, gw], [pw], ["x", "GF"], ["prox"])
+        ys, pm, pf = sym.sym("y", npt), sym.sym("m"), sym.sym("pfar")
+        r = Mp.proximity_metric(Mp.proximity_from_features(fx, Mp.proximity_features(_shape(ys, M.point_shape))))
+        margin = Mp.proximity_metric(pf) - r - Mp.proximity_metric(pm)
+        out["bound"] = _cse_function("cdsm_warm_bound", [xs, ys, pm, pf], [margin],
+                                     ["x", "xref", "m", "pfar"], ["margin"])
+    return out
+
+
+#: names of :func:`warm_functions`' Functions, in the order the C driver declares them
+def warm_names(layout) -> tuple:
+    return ("newton", "final", "prox") + (("proxwin", "bound") if bound_window(layout) else ())
+
+
+#: grid samples whose proximities the bounded check recomputes at every step (around the
+#: warm phase); the others are bounded from the last full check (see DRIVER_C)
+BOUND_WINDOW = 24
+#: the bound must clear the bracket's metric value by this much (rounding of the metrics)
+BOUND_SLACK = 1e-6
+
+
+def bound_window(layout) -> int:
+    """The bounded check's window (0: the projection manifold has no proximity metric, or the
+    grid is too small for a window to pay: every check recomputes every sample)."""
+    Mp = layout.projection_manifold
+    G = layout.grid_phases_count
+    if G < 2 * BOUND_WINDOW:
+        return 0
+    return BOUND_WINDOW if has_proximity_metric(Mp) else 0
+
+
+def has_proximity_metric(M) -> bool:
+    """Whether ``M.proximity_metric`` is known to belong to M's proximity: it returns something,
+    and no class below the one that defines it redefines the proximity (a subclass of Sphere
+    with its own proximity inherits a metric of another function)."""
+    def home(name):
+        return next(c for c in type(M).__mro__ if name in c.__dict__)
+    h = home("proximity_metric")
+    if not (issubclass(h, home("proximity")) and issubclass(h, home("proximity_from_features"))):
+        return False
+    try:
+        return M.proximity_metric(ca.SX.sym("p")) is not None
+    except NotImplementedError:
+        return False
 
 
 def driver_constants(layout) -> dict:
@@ -135,8 +194,12 @@ def driver_constants(layout) -> dict:
     npt, ntg, K = _flat_size(M.point_shape), _flat_size(M.tangent_shape), layout.n_ext_segments
     off_knots = K * (npt + 2 * ntg)
     mode, _ = layout.settings.resolved(layout.projection_manifold)
-    return dict(NPT=npt, NTG=ntg, K=K, G=layout.grid_phases_count, OFF_W2=K * npt,
+    G = layout.grid_phases_count
+    return dict(NPT=npt, NTG=ntg, K=K, G=G, OFF_W2=K * npt,
                 OFF_W3=K * (npt + ntg), OFF_KNOTS=off_knots, OFF_GS=off_knots + K + 1,
+                OFF_GF=off_knots + K + 1 + G, NF=layout.n_features,
+                BOUND=1 if bound_window(layout) else 0, W=bound_window(layout) or 1,
+                SLACK=repr(BOUND_SLACK),
                 NEWTON_TOL=repr(NEWTON_TOL[mode]), NEWTON_MAX=NEWTON_MAX[mode])
 
 
@@ -160,17 +223,22 @@ int {F}prox_work(long long* a, long long* r, long long* i, long long* w);
 #define {D}NPT {NPT}
 #define {D}K {K}
 #define {D}G {G}
+#define {D}W {W}
+#define {D}BOUND {BOUND}
+{BOUND_DECLS}#define {D}NB (({D}G + 7) / 8)
+/* the driver's scratch after the functions' w: prox[G], gh[2], pre[NB], suf[NB], xref[NPT], pw[W] */
+#define {D}SCRATCH ({D}G + 2 + 2 * {D}NB + {D}NPT + {D}W)
 
 static void {D}grow(long long* a, long long b) {{ if (b > *a) *a = b; }}
 
-/* w entries the CasADi functions need; the driver's scratch (G + 2 doubles) follows them */
+/* w entries the CasADi functions need; the driver's scratch ({D}SCRATCH doubles) follows them */
 static long long {D}fun_w(void) {{
   long long a, r, i, w, m = 0;
   {COLD}_work(&a, &r, &i, &w); {D}grow(&m, w);
   {F}newton_work(&a, &r, &i, &w); {D}grow(&m, w);
   {F}final_work(&a, &r, &i, &w); {D}grow(&m, w);
   {F}prox_work(&a, &r, &i, &w); {D}grow(&m, w);
-  return m;
+{BOUND_GROW_W}  return m;
 }}
 
 /* sizes of the work arrays for {D}rollout (at least 9 arg and 2 res pointers) */
@@ -180,7 +248,7 @@ void {D}work_sizes(long long* n_arg, long long* n_res, long long* n_iw, long lon
   {F}newton_work(&sa, &sr, &si, &sw); {D}grow(&a, sa); {D}grow(&r, sr); {D}grow(&i, si);
   {F}final_work(&sa, &sr, &si, &sw); {D}grow(&a, sa); {D}grow(&r, sr); {D}grow(&i, si);
   {F}prox_work(&sa, &sr, &si, &sw); {D}grow(&a, sa); {D}grow(&r, sr); {D}grow(&i, si);
-  w = {D}fun_w() + {D}G + 2;
+{BOUND_GROW_ARI}  w = {D}fun_w() + {D}SCRATCH;
   *n_arg = a; *n_res = r; *n_iw = i; *n_w = w;
 }}
 
@@ -210,10 +278,15 @@ static int {D}warm_newton(const double* x, const double* P, double* s, double wi
   if (lo < smin) lo = smin;
   if (hi > smax) hi = smax;
   for (it = 0; it < {NEWTON_MAX}; ++it) {{
-    arg[0] = x; arg[1] = &sc; {D}seg_args(arg, P, {D}segment(knots, sc));
+    int seg = {D}segment(knots, sc);
+    arg[0] = x; arg[1] = &sc; {D}seg_args(arg, P, seg);
     res[0] = gh; res[1] = gh + 1;
     if ({F}newton(arg, res, iw, w, 0)) return 0;
     if (n_evals) ++*n_evals;
+    /* at an end of the curve with the objective falling outwards, that end is a strict local
+     * minimum on [smin, smax] whatever the curvature (past the goal it is often <= 0) */
+    if (sc >= smax && gh[0] < 0.0) {{ *s = smax; return 1; }}
+    if (sc <= smin && gh[0] > 0.0) {{ *s = smin; return 1; }}
     if (!(gh[1] > 0.0)) return 0;                 /* not a strict local model (or NaN) */
     sn = sc - gh[0] / gh[1];
     if (sn < lo) {{
@@ -225,7 +298,9 @@ static int {D}warm_newton(const double* x, const double* P, double* s, double wi
       if (sc >= smax) {{ *s = smax; return 1; }}  /* at the goal, pushing outwards: done */
       sn = smax;
     }}
-    if (fabs(sn - sc) <= {NEWTON_TOL}) {{ *s = sn; return 1; }}
+    /* converged, on the segment whose model gave the step (one that crossed a knot came from
+     * the other segment's model: one more step) */
+    if (fabs(sn - sc) <= {NEWTON_TOL} && {D}segment(knots, sn) == seg) {{ *s = sn; return 1; }}
     sc = sn;
   }}
   return 0;
@@ -248,33 +323,116 @@ static double {D}min_of(const double* p, int n) {{
  * the bracket [gs[i*-1], gs[i*+1]]: is s in that bracket? With N = {{i : gs[i-1] <= s <= gs[i+1]}}
  * (a contiguous run of at most 4 samples around s) and m its smallest proximity, i* is in N
  * exactly when no sample below N is closer than m and none above N is as close: two min
- * reductions instead of an arg-min. */
-static int {D}global_check(const double* x, const double* P, double s, double* prox,
-                           const double** arg, double** res, long long* iw, double* w) {{
-  const double* gs = P + {OFF_GS};
-  double m = 0.0, below, above;
-  int a = 0, b = {D}G - 1, c, i, i0 = -1, i1 = -1;
-  arg[0] = x; arg[1] = P; res[0] = prox;
-  if ({F}prox(arg, res, iw, w, 0)) return 0;
-  while (b - a > 1) {{ c = (a + b) / 2; if (gs[c] <= s) a = c; else b = c; }}   /* gs[a] <= s <= gs[a+1] */
+ * reductions instead of an arg-min.
+ *
+ * Bounded form (BOUND: the proximity has a metric d = metric(prox), increasing in prox, with a
+ * triangle inequality): the last full check, at x_ref, left prox[] (the proximities to x_ref)
+ * and pre[b] / suf[b], their smallest over the blocks of 8 samples <= b / >= b. At x, only the W
+ * samples of a window around s are recomputed; every sample j outside it has d(x, g_j) >=
+ * d(x_ref, g_j) - d(x, x_ref) >= metric(pfar) - d(x, x_ref), pfar the smallest far proximity to
+ * x_ref (whole blocks from pre / suf, the partial blocks at the window's edges from prox), so when that clears
+ * metric(m) by SLACK no far sample can be as close as the bracket and the answer is the full
+ * check's. Otherwise (or with no x_ref yet) the full check runs and x_ref becomes x. A window
+ * sample closer than the bracket is a failure either way. *n_full counts the full checks. */
+static int {D}in_bracket(const double* gs, double s, const double* prox, int off, int n, int a,
+                         double* m, int* i0, int* i1) {{
+  int i;
+  *i0 = *i1 = -1;
   for (i = a > 0 ? a - 1 : 0; i <= a + 2 && i < {D}G; ++i) {{
     if (gs[i > 0 ? i - 1 : 0] <= s && s <= gs[i < {D}G - 1 ? i + 1 : {D}G - 1]) {{
-      if (i0 < 0 || prox[i] <= m) m = prox[i];
-      if (i0 < 0) i0 = i;
-      i1 = i;
+      if (i < off || i >= off + n) return 0;     /* not in the window: cannot decide here */
+      if (*i0 < 0 || prox[i - off] <= *m) *m = prox[i - off];
+      if (*i0 < 0) *i0 = i;
+      *i1 = i;
     }}
   }}
-  if (i0 < 0) return 0;
-  below = {D}min_of(prox, i0);
-  above = {D}min_of(prox + i1 + 1, {D}G - i1 - 1);
-  return !(below < m) && !(above <= m);
+  return *i0 >= 0;
+}}
+
+/* a with gs[a] <= s <= gs[a + 1] (0 <= a <= G - 2), walking from *hint (the last step's a): the
+ * phase moves by about a grid spacing per step at most, so this is a step or two, not a search */
+static int {D}grid_cell(const double* gs, double s, int* hint) {{
+  int a = *hint;
+  if (a < 0 || a > {D}G - 2) a = 0;
+  while (a > 0 && gs[a] > s) --a;
+  while (a < {D}G - 2 && gs[a + 1] <= s) ++a;
+  return *hint = a;
+}}
+
+#if {D}BOUND
+/* smallest of prox[j] over j < w0 and j >= w1 (HUGE_VAL if none): whole blocks of 8 from the
+ * block prefix / suffix minima, the partial blocks by a scan */
+static double {D}far_min(const double* prox, const double* pre, const double* suf, int w0, int w1) {{
+  double m = HUGE_VAL, v;
+  int b0 = w0 / 8, b1 = (w1 + 7) / 8, e1 = 8 * b1 < {D}G ? 8 * b1 : {D}G;
+  if (b0 > 0) m = pre[b0 - 1];
+  v = {D}min_of(prox + 8 * b0, w0 - 8 * b0); if (v < m) m = v;
+  if (w1 < {D}G) {{
+    v = {D}min_of(prox + w1, e1 - w1); if (v < m) m = v;
+    if (b1 < {D}NB && suf[b1] < m) m = suf[b1];
+  }}
+  return m;
+}}
+#endif
+
+static int {D}global_check(const double* x, const double* P, double s, double* scratch, int* have_ref,
+                           int* cell, long long* n_full, const double** arg, double** res, long long* iw, double* w) {{
+  const double* gs = P + {OFF_GS};
+  double* prox = scratch;
+  double m = 0.0, below, above;
+  int a = {D}grid_cell(gs, s, cell), i, i0, i1, ok;
+#if {D}BOUND
+  double* pre = scratch + {D}G + 2;
+  double* suf = pre + {D}NB;
+  double* xref = suf + {D}NB;
+  double* pw = xref + {D}NPT;
+  if (*have_ref) {{
+    int w0 = a - {D}W / 2 + 1;
+    double pfar, margin;
+    if (w0 > {D}G - {D}W) w0 = {D}G - {D}W;
+    if (w0 < 0) w0 = 0;
+    arg[0] = x; arg[1] = P + {OFF_GF} + (long long)w0 * {NF}; res[0] = pw;
+    if ({F}proxwin(arg, res, iw, w, 0)) return 0;
+    if ({D}in_bracket(gs, s, pw, w0, {D}W, a, &m, &i0, &i1)) {{
+      if ({D}min_of(pw, i0 - w0) < m || {D}min_of(pw + (i1 - w0) + 1, w0 + {D}W - i1 - 1) <= m) return 0;
+      pfar = {D}far_min(prox, pre, suf, w0, w0 + {D}W);
+      if (pfar == HUGE_VAL) return 1;            /* the window is the whole grid */
+      arg[0] = x; arg[1] = xref; arg[2] = &m; arg[3] = &pfar; res[0] = &margin;
+      if ({F}bound(arg, res, iw, w, 0)) return 0;
+      if (margin > {SLACK}) return 1;            /* NaN: not proven, the full check runs */
+    }}
+  }}
+#endif
+  if (n_full) ++*n_full;
+  arg[0] = x; arg[1] = P; res[0] = prox;
+  if ({F}prox(arg, res, iw, w, 0)) return 0;
+  ok = {D}in_bracket(gs, s, prox, 0, {D}G, a, &m, &i0, &i1);
+  if (ok) {{
+    below = {D}min_of(prox, i0);
+    above = {D}min_of(prox + i1 + 1, {D}G - i1 - 1);
+    ok = !(below < m) && !(above <= m);
+  }}
+#if {D}BOUND
+  for (i = 0; i < {D}NB; ++i) {{
+    int n8 = {D}G - 8 * i < 8 ? {D}G - 8 * i : 8;
+    pre[i] = suf[i] = {D}min_of(prox + 8 * i, n8);
+  }}
+  for (i = 1; i < {D}NB; ++i) if (pre[i - 1] < pre[i]) pre[i] = pre[i - 1];
+  for (i = {D}NB - 2; i >= 0; --i) if (suf[i + 1] < suf[i]) suf[i] = suf[i + 1];
+  memcpy(xref, x, sizeof(double) * {D}NPT);
+  *have_ref = 1;
+#else
+  (void)have_ref;
+#endif
+  return ok;
 }}
 
 /* n steps from x0 into X ((n + 1) * NPT, X[0] = x0); sigma (n doubles, may be NULL) receives the
  * extended phase used at each step. check_every: < 0 full projection at every step; 0 warm
  * starts never checked (diagnostics); k >= 1 global check every k-th warm step.
- * stats (may be NULL, 4 counters, accumulated): full projections, warm steps, Newton
- * evaluations, warm attempts rejected. Returns 0 on success. */
+ * stats (may be NULL, 5 counters, accumulated): full projections, warm steps, Newton
+ * evaluations, warm attempts rejected, global checks that recomputed every grid sample.
+ * Returns 0 on success. */
 int {D}rollout(const double* x0, const double* P, double dt, int n, int check_every, double* X,
                double* sigma, long long* stats, const double** arg, double** res, long long* iw, double* w) {{
   double* scratch = w + {D}fun_w();
@@ -282,7 +440,7 @@ int {D}rollout(const double* x0, const double* P, double dt, int n, int check_ev
   const double* gs = P + {OFF_GS};
   double win = gs[1] - gs[0], h = gs[{G} - 1] - gs[{G} - 2];
   double hist[3] = {{0.0, 0.0, 0.0}}, s = 0.0;
-  int k, nh = 0, ok;
+  int k, nh = 0, ok, have_ref = 0, cell = 0;
   if (h > win) win = h;
   memcpy(X, x0, sizeof(double) * {NPT});
   for (k = 0; k < n; ++k) {{
@@ -293,7 +451,7 @@ int {D}rollout(const double* x0, const double* P, double dt, int n, int check_ev
       s = nh >= 3 ? 3.0 * hist[0] - 3.0 * hist[1] + hist[2] : nh == 2 ? 2.0 * hist[0] - hist[1] : hist[0];
       ok = {D}warm_newton(xk, P, &s, win, gh, arg, res, iw, w, stats ? stats + 2 : 0);
       if (ok && check_every > 0 && k % check_every == 0)
-        ok = {D}global_check(xk, P, s, scratch, arg, res, iw, w);
+        ok = {D}global_check(xk, P, s, scratch, &have_ref, &cell, stats ? stats + 4 : 0, arg, res, iw, w);
       if (ok) {{
         arg[0] = xk; arg[1] = &s; {D}seg_args(arg, P, {D}segment(P + {OFF_KNOTS}, s)); arg[7] = P; arg[8] = &dt;
         res[0] = xn;
@@ -329,5 +487,12 @@ int {D}rollout_batch(int B, const double* X0, const double* P, double dt, int n,
 def driver_source(layout, driver_prefix: str, function_prefix: str, cold_name: str | None = None) -> str:
     """The C rollout loop for a layout, with its symbols prefixed; ``cold_name``: the full step
     function (x, P, dt) → (x_next, σ) (default ``function_prefix + "cold"``)."""
-    return DRIVER_C.format(D=driver_prefix, F=function_prefix, COLD=cold_name or function_prefix + "cold",
-                           **driver_constants(layout))
+    F = function_prefix
+    bound = warm_names(layout)[3:]
+    decls = "".join(f"int {F}{b}(const double** arg, double** res, long long* iw, double* w, int mem);\n"
+                    f"int {F}{b}_work(long long* a, long long* r, long long* i, long long* w);\n" for b in bound)
+    grow_w = "".join(f"  {F}{b}_work(&a, &r, &i, &w); {driver_prefix}grow(&m, w);\n" for b in bound)
+    grow_ari = "".join(f"  {F}{b}_work(&sa, &sr, &si, &sw); {driver_prefix}grow(&a, sa); {driver_prefix}grow(&r, sr); "
+                       f"{driver_prefix}grow(&i, si);\n" for b in bound)
+    return DRIVER_C.format(D=driver_prefix, F=F, COLD=cold_name or F + "cold", BOUND_DECLS=decls,
+                           BOUND_GROW_W=grow_w, BOUND_GROW_ARI=grow_ari, **driver_constants(layout))

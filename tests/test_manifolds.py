@@ -431,3 +431,76 @@ def test_manifold_list_includes_spd_when_present():
     assert len(names) == len(set(names))
     assert ("SPD" in " ".join(names)) == hasattr(cdsm_casadi, "SPD")
     assert all(has_cut_locus(m) == isinstance(m, (Sphere, SO3, SE3)) for m in manifolds())
+
+
+# -- proximity metrics (the warm rollout's bounded global check relies on them) -----------------
+def _chordal_rot(q, r):
+    return min(np.linalg.norm(q - r), np.linalg.norm(q + r))
+
+
+def _stein(X, Y):
+    ld = lambda A: np.linalg.slogdet(A)[1]  # noqa: E731
+    return ld(0.5 * (X + Y)) - 0.5 * (ld(X) + ld(Y))
+
+
+def _metric_cases():
+    from cdsm_casadi import SPD
+    L = 0.3
+    return [
+        (Sphere(), lambda x, y: np.linalg.norm(x - y)),
+        (Sphere(3), lambda x, y: np.linalg.norm(x - y)),
+        (SO3(), _chordal_rot),
+        (SE3(L), lambda x, y: np.hypot(2 * L * _chordal_rot(x[:4], y[:4]), np.linalg.norm(x[4:] - y[4:]))),
+        (Euclidean(3), lambda x, y: np.linalg.norm(x - y)),
+        (SPD(3), lambda x, y: np.sqrt(max(_stein(x, y), 0.0))),
+    ]
+
+
+@pytest.mark.parametrize("case", range(6), ids=["S2", "S3", "SO3", "SE3", "R3", "SPD3"])
+def test_proximity_metric_is_the_named_metric(case):
+    """metric(proximity) equals an independent closed form, is symmetric, increases with the
+    proximity and obeys the triangle inequality (what the bounded check's proof needs)."""
+    m, oracle = _metric_cases()[case]
+    rng = np.random.default_rng(40 + case)
+    pts = [m.random_point(rng) for _ in range(24)]
+    # include near-coincident points, where √ of a rounded difference is most fragile
+    pts += [m.exp(p, m.random_tangent(p, rng, 1e-7)) for p in pts[:4]]
+
+    def d(x, y):
+        fx, fy = m.proximity_features(x), m.proximity_features(y)
+        return float(m.proximity_metric(m.proximity_from_features(fx, fy)))
+
+    prox, met = [], []
+    for i, x in enumerate(pts):
+        for y in pts[i + 1:i + 6]:
+            assert d(x, y) == pytest.approx(oracle(x, y), abs=1e-7, rel=1e-9)
+            assert d(x, y) == pytest.approx(d(y, x), abs=1e-12)
+            fx, fy = m.proximity_features(x), m.proximity_features(y)
+            prox.append(float(m.proximity_from_features(fx, fy)))
+            met.append(d(x, y))
+    order = np.argsort(prox)
+    assert np.all(np.diff(np.asarray(met)[order]) >= -1e-12)     # ordered like the proximity
+    worst = 0.0
+    for _ in range(400):
+        a, b, c = (pts[k] for k in rng.choice(len(pts), 3, replace=False))
+        worst = max(worst, d(a, c) - d(a, b) - d(b, c))
+    assert worst <= 1e-9, worst
+
+
+def test_proximity_metric_unknown_for_a_redefined_proximity():
+    class Odd(Euclidean):
+        def proximity(self, x, y):       # not a function of a metric that we know
+            return float(np.sum(np.abs(x - y) ** 3))
+    assert Odd(2).proximity_metric(1.0) is None
+    assert Euclidean(2).proximity_metric(4.0) == pytest.approx(2.0)
+
+
+def test_bounded_check_only_where_the_metric_belongs_to_the_proximity():
+    from cdsm_casadi import SPD
+    from cdsm_casadi.rollout import has_proximity_metric
+
+    class Squashed(Sphere):
+        def proximity(self, x, y):       # a different function: Sphere's metric no longer fits
+            return -np.tanh(3 * (x @ y)) if isinstance(x, np.ndarray) else -ca.tanh(3 * ca.dot(x, y))
+    assert all(has_proximity_metric(m) for m in (Sphere(), SO3(), SE3(0.1), Euclidean(2), SPD(3)))
+    assert not has_proximity_metric(Squashed())

@@ -87,6 +87,7 @@ def test_basin_jump_takes_the_global_projection():
     jumps = np.flatnonzero(np.abs(np.diff(sb)) > 0.3)
     assert jumps.size >= 1, "the test curve must make the nearest basin jump"
     assert st["rejected"] >= 1, st                         # the check caught it ...
+    assert st["full_checks"] < st["warm"] / 2, st          # ... mostly by the bounded form
     np.testing.assert_allclose(Xw, Xc, rtol=0, atol=TOL_WARM)   # ... and took the global basin
     # without the check the warm start stays on the first arm: a different trajectory
     assert np.max(M.dist(Xl, Xw)) > 0.05
@@ -104,6 +105,37 @@ def test_basin_jump_takes_the_global_projection():
     # and its f reproduces each warm-started step
     step = M.exp(Xw[:-1], DT * e["f"])
     np.testing.assert_allclose(step, Xw[1:], rtol=0, atol=TOL_WARM)
+
+
+class SphereNoBound(cd.Sphere):
+    """S² without a known proximity metric: every global check recomputes every grid sample."""
+
+    def proximity_metric(self, p):
+        return None
+
+
+@pytest.mark.parametrize("case", ["loop", "Sharpc", "Spoon"])
+def test_bounded_check_decides_as_the_full_check(case):
+    """The bounded check (window + triangle-inequality bound on the far samples) only skips work:
+    rollouts equal, bit for bit, those of the same DS whose every check recomputes every sample."""
+    if case == "loop":
+        curve = loop_curve()
+        s0 = np.linspace(0.02, 0.3, 6)
+        n0 = np.cross(curve(s0), curve.velocity(s0))
+        X0 = cd.Sphere().exp(curve(s0), 0.06 * n0 / np.linalg.norm(n0, axis=1, keepdims=True))
+    else:
+        demos = cd.datasets.lasa_s2(case)
+        curve = cd.fit_curve(cd.Sphere(), demos, 6, end="mean", trim_rest=0.01)
+        X0 = lasa_starts(demos, np.random.default_rng(3))
+    exact = cd.BezierCurve.from_vector(SphereNoBound(), curve.n_segments, curve.to_vector())
+    ds_b, ds_e = cd.CurveDS(curve, k_nc=1.0), cd.CurveDS(exact, k_nc=1.0)
+    Xb, sb = ds_b.rollout(X0, DT, STEPS, return_stats=True)
+    Xe, se = ds_e.rollout(X0, DT, STEPS, return_stats=True)
+    assert se["full_checks"] >= se["warm"], se             # every check recomputed every sample
+    assert sb["full_checks"] < 0.3 * sb["warm"], sb
+    assert {k: sb[k] for k in ("cold", "warm", "newton", "rejected")} == \
+        {k: se[k] for k in ("cold", "warm", "newton", "rejected")}
+    np.testing.assert_array_equal(Xb, Xe)
 
 
 def test_rollout_options_are_checked():

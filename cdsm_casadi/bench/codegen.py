@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._layout import ROLLOUT_COUNTERS as COUNTERS
+
 _ROLL_DRIVER = r"""
 #include <stdio.h>
 #include <stdlib.h>
@@ -33,7 +35,7 @@ _ROLL_DRIVER = r"""
 #include "NAME_casadi.h"
 static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec + 1e-9 * t.tv_nsec; }
 int main(int argc, char** argv) {
-  long long n_arg, n_res, n_iw, n_w, st[4]; int i, r, m, b, reps = atoi(argv[1]), B = atoi(argv[3]), n = atoi(argv[4]);
+  long long n_arg, n_res, n_iw, n_w, st[5]; int i, r, m, b, reps = atoi(argv[1]), B = atoi(argv[3]), n = atoi(argv[4]);
   int modes[3] = {-1, 0, 1};
   NAME_work_sizes(&n_arg, &n_res, &n_iw, &n_w);
   NAME_workspace ws;
@@ -52,9 +54,9 @@ int main(int argc, char** argv) {
       for (b = 0; b < B; ++b) NAME_rollout_opts(X0 + b * nx, P, 0.01, n, modes[m], X + b * nx * (n + 1), 0, 0, &ws);
       t0 = now() - t0; if (t0 < best) best = t0;
     }
-    for (i = 0; i < 4; ++i) st[i] = 0;
+    for (i = 0; i < 5; ++i) st[i] = 0;
     for (b = 0; b < B; ++b) NAME_rollout_opts(X0 + b * nx, P, 0.01, n, modes[m], X + b * nx * (n + 1), 0, st, &ws);
-    printf("%d %.9f %lld %lld %lld %lld\n", modes[m], best, st[0], st[1], st[2], st[3]);
+    printf("%d %.9f %lld %lld %lld %lld %lld\n", modes[m], best, st[0], st[1], st[2], st[3], st[4]);
   }
   /* the warm step's parts on the first start's first point, at its phase */
   {
@@ -167,7 +169,7 @@ def _c_rollouts(directory, name, ev, X0, flags, n=200, reps=20):
         f = line.split()
         if f and f[0] in keys:
             res[f"c_rollout_{keys[f[0]]}"] = float(f[1])
-            res[f"c_rollout_{keys[f[0]]}_counters"] = dict(zip(("cold", "warm", "newton", "rejected"), map(int, f[2:6])))
+            res[f"c_rollout_{keys[f[0]]}_counters"] = dict(zip(COUNTERS, map(int, f[2:7])))
         elif f and f[0] in ("newton", "final", "prox"):
             res[f"c_{f[0]}_eval"] = float(f[1])
     return res

@@ -48,7 +48,7 @@ SUCCESS_RADIUS = 0.2
 # LASA demos start at rest: trim until 1 % of each path is covered (fit_curve's trim_rest)
 TRIM_REST = 0.01
 CUT_BAND = 0.05
-TIMING_REPEATS = 5
+TIMING_REPEATS = 100
 TARGET_TRAJ_TIME = 0.39e-3      # issue 4: 10× below the paper's 3.9 ms
 
 

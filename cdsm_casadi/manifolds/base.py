@@ -122,6 +122,22 @@ class Manifold:
         return x.reshape(x.shape[:x.ndim - k] + (-1,)) if k == 1 else \
             np.swapaxes(x, -1, -2).reshape(x.shape[:x.ndim - k] + (-1,))
 
+    def proximity_metric(self, p):
+        """A function of :meth:`proximity_from_features`' value that is a metric (it obeys the
+        triangle inequality) and grows with it, or ``None`` when none is known.
+
+        Warm-started rollouts use it to bound the proximities of far curve samples from an
+        earlier query point instead of recomputing them (:mod:`cdsm_casadi.rollout`); ``None``
+        makes them recompute every sample at every check. Default: √(sq_dist), the geodesic
+        distance, where the proximity is the default one (``sq_dist``); ``None`` for a subclass
+        that redefines the proximity without redefining this.
+        """
+        if type(self).proximity is Manifold.proximity and \
+                type(self).proximity_from_features is Manifold.proximity_from_features:
+            ops, (p,) = backend(p)
+            return ops.sqrt(ops.fabs(p))
+        return None
+
     def proximity_from_features(self, fx, fy):
         """Default: :meth:`proximity` of the points the features are."""
         ops, (fx, fy) = backend(fx, fy)

@@ -270,6 +270,12 @@ class SPD(Manifold):
         mid = np.swapaxes((0.5 * (fx[..., :m] + fy[..., :m])).reshape(fx.shape[:-1] + (n, n)), -1, -2)
         return la.logdet_spd(mid) - 0.5 * (fx[..., m] + fy[..., m])
 
+    def proximity_metric(self, p):
+        """√S: the square root of the Stein divergence is a metric (S. Sra, "Positive definite
+        matrices and the S-divergence", Proc. AMS 2016)."""
+        ops, (p,) = backend(p)
+        return ops.sqrt(ops.fabs(p))
+
     def tangent_basis(self, x=None) -> np.ndarray:
         """Basis ``(dim, n, n)`` of symmetric matrices: E_ii, then (E_ij + E_ji)/√2 for i < j.
 

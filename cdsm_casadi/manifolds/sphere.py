@@ -126,6 +126,11 @@ class Sphere(Manifold):
         ops, (x, y) = backend(x, y)
         return -ops.dot(x, y)
 
+    def proximity_metric(self, p):
+        """‖x − y‖ = √(2 + 2p) for p = −x·y: the chordal distance."""
+        ops, (p,) = backend(p)
+        return ops.sqrt(ops.fabs(2.0 + 2.0 * p))
+
     def to_tangent(self, x, v):
         """Orthogonal projection of an ambient vector onto T_x."""
         ops, (x, v) = backend(x, v)
