@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -380,8 +381,8 @@ class _Buffered:
 
 
 class _Driver:
-    """The compiled warm-started rollout loop (:mod:`cdsm_casadi.rollout`) through ctypes; work
-    arrays per thread (ctypes releases the GIL, so starts run in parallel)."""
+    """The compiled warm-started rollout loop (:mod:`cdsm_casadi.rollout`) through ctypes; a
+    batch over several threads is split in C (POSIX threads), one set of work arrays each."""
 
     def __init__(self, lib_path: str, threads: int):
         import ctypes as C
@@ -391,12 +392,16 @@ class _Driver:
         self._batch.restype = C.c_int
         vp = C.c_void_p      # every pointer goes in as an address (int): the cheapest ctypes call
         self._batch.argtypes = [C.c_int, vp, vp, C.c_double, C.c_int, C.c_int, vp, vp, vp, vp, vp, vp]
+        self._batch_threads = lib.cdsm_drv_rollout_batch_threads
+        self._batch_threads.restype = C.c_int
+        self._batch_threads.argtypes = [C.c_int] + self._batch.argtypes
         sizes = [C.c_longlong() for _ in range(4)]
         lib.cdsm_drv_work_sizes(*[C.byref(v) for v in sizes])
         self._sizes = tuple(max(int(v.value), 1) for v in sizes)
         self._lib = lib        # keep the library loaded with the handles
         self._work = [self._new_work() for _ in range(max(1, threads))]
-        self._pool = None
+        self._tables = {}
+        self._lock = threading.Lock()    # one call at a time: the work arrays are shared
 
     def _new_work(self):
         """(addresses of arg, res, iw, w; the buffers themselves, kept alive with them)"""
@@ -412,33 +417,29 @@ class _Driver:
 
     def rollout(self, X0, P, dt, n, check_every, X, stats, threads=1):
         """B starts X0 (B, npt) into X (B, n + 1, npt); stats (len(COUNTERS),) accumulated. 0 on success."""
+        with self._lock:
+            return self._rollout(X0, P, dt, n, check_every, X, stats, threads)
+
+    def _rollout(self, X0, P, dt, n, check_every, X, stats, threads):
         B = X0.shape[0]
-        threads = max(1, min(int(threads), B))
+        threads = max(1, min(int(threads), B, 64))
         if threads == 1:
             return self._run(self._work[0], X0, P, dt, n, check_every, X, stats)
         while len(self._work) < threads:
             self._work.append(self._new_work())
-        if self._pool is None or self._pool._max_workers < threads - 1:
-            from concurrent.futures import ThreadPoolExecutor
-            self._pool = ThreadPoolExecutor(threads - 1)
-        cuts = np.linspace(0, B, threads + 1).astype(int)
-        parts = [(np.ascontiguousarray(X0[a:b]), np.empty((b - a,) + X.shape[1:]), np.zeros(len(COUNTERS), dtype=np.int64))
-                 for a, b in zip(cuts[:-1], cuts[1:])]
-        futs = [self._pool.submit(self._run, self._work[i], x0, P, dt, n, check_every, x, st)
-                for i, (x0, x, st) in enumerate(parts) if i > 0]
-        rc = self._run(self._work[0], *parts[0][:1], P, dt, n, check_every, *parts[0][1:])   # this thread: the first part
-        rc = max([rc] + [f.result() for f in futs])
-        for (a, b), (_, x, st) in zip(zip(cuts[:-1], cuts[1:]), parts):
-            X[a:b] = x
-            stats += st
-        return rc
+        if threads not in self._tables:     # arg, res, iw, w of each thread: four C arrays of pointers
+            C = self._C
+            tabs = [(C.c_void_p * threads)(*[w[0][k] for w in self._work[:threads]]) for k in range(4)]
+            self._tables[threads] = (tabs, [C.addressof(t) for t in tabs])
+        return self._batch_threads(threads, B, X0.ctypes.data, P.ctypes.data, dt, n, check_every,
+                                   X.ctypes.data, stats.ctypes.data, *self._tables[threads][1])
 
 
 @functools.lru_cache(maxsize=None)
 def _compiled(layout: _Layout, compile_c: bool):
     """{'single', 'batch', 'step_block'} Functions for a layout (compiled and cached on disk),
     plus 'driver': the path of the library with the warm-started rollout loop (None in the VM)."""
-    from .rollout import driver_source, warm_functions, warm_names
+    from .rollout import driver_source, threads_source, warm_functions, warm_names
     ds = _ds_function(layout)
     step = _step_function(layout)
     npt = _flat_size(layout.manifold.point_shape)
@@ -472,8 +473,9 @@ def _compiled(layout: _Layout, compile_c: bool):
         # are direct (S² 7 × 200 rollout 0.39 → 0.35 ms, same code otherwise)
         flags = ("-O3", "-fno-semantic-interposition", "-fno-math-errno") if ds.is_a("SXFunction") and ds.n_nodes() < 50_000 else ("-O1",)
         lib = compile_cached(list(funcs.values()) + drv, f"cdsm_ds_{type(layout.manifold).__name__}",
-                             flags=flags + ("-Wl,-Bsymbolic",),
-                             extra_source=driver_source(layout, "cdsm_drv_", "cdsm_drv_"))
+                             flags=flags + ("-pthread", "-Wl,-Bsymbolic"),
+                             extra_source=driver_source(layout, "cdsm_drv_", "cdsm_drv_")
+                             + threads_source(layout, "cdsm_drv_"))
     except CompilerNotFoundError:
         warnings.warn("no C compiler found: the DS is evaluated by CasADi's virtual machine "
                       "(slower); install gcc for compiled evaluation")

@@ -484,6 +484,61 @@ int {D}rollout_batch(int B, const double* X0, const double* P, double dt, int n,
 """
 
 
+#: C source of a threaded batch over :data:`DRIVER_C`'s ``rollout_batch`` (POSIX threads; only the
+#: in-process DS library has it, a generated evaluator stays free of threads). ``{D}``: as there.
+THREADS_C = r"""
+/* B starts over T threads (this one and T - 1 POSIX threads), start b to thread b * T / B; thread
+ * t uses the work arrays args[t], ress[t], iws[t], ws[t]. Counters are summed into stats (5). */
+#include <pthread.h>
+
+typedef struct {{
+  int B, n, check_every, rc; const double *X0, *P; double dt, *X; long long st[5];
+  const double** arg; double** res; long long* iw; double* w;
+}} {D}part;
+
+static void* {D}run_part(void* q) {{
+  {D}part* t = ({D}part*)q;
+  t->rc = {D}rollout_batch(t->B, t->X0, t->P, t->dt, t->n, t->check_every, t->X, t->st, t->arg, t->res, t->iw, t->w);
+  return 0;
+}}
+
+int {D}rollout_batch_threads(int T, int B, const double* X0, const double* P, double dt, int n, int check_every,
+                             double* X, long long* stats, const double*** args, double*** ress, long long** iws,
+                             double** ws) {{
+  {D}part parts[64];
+  pthread_t tid[64];
+  int started[64], t, i, rc = 0;
+  if (T > B) T = B;
+  if (T > 64) T = 64;
+  if (T < 1) T = 1;
+  for (t = 0; t < T; ++t) {{
+    int a = (int)((long long)B * t / T), b = (int)((long long)B * (t + 1) / T);
+    {D}part* q = parts + t;
+    q->B = b - a; q->n = n; q->check_every = check_every; q->rc = 0;
+    q->X0 = X0 + (long long)a * {NPT}; q->P = P; q->dt = dt; q->X = X + (long long)a * (n + 1) * {NPT};
+    for (i = 0; i < 5; ++i) q->st[i] = 0;
+    q->arg = args[t]; q->res = ress[t]; q->iw = iws[t]; q->w = ws[t];
+    started[t] = t > 0 && pthread_create(tid + t, 0, {D}run_part, q) == 0;
+  }}
+  {D}run_part(parts);
+  for (t = 1; t < T; ++t) {{
+    if (started[t]) pthread_join(tid[t], 0);
+    else {D}run_part(parts + t);             /* no thread to be had: run it here */
+  }}
+  for (t = 0; t < T; ++t) {{
+    if (parts[t].rc) rc = parts[t].rc;
+    if (stats) for (i = 0; i < 5; ++i) stats[i] += parts[t].st[i];
+  }}
+  return rc;
+}}
+"""
+
+
+def threads_source(layout, driver_prefix: str) -> str:
+    """:data:`THREADS_C` for a layout (after :func:`driver_source` with the same prefix)."""
+    return THREADS_C.format(D=driver_prefix, NPT=driver_constants(layout)["NPT"])
+
+
 def driver_source(layout, driver_prefix: str, function_prefix: str, cold_name: str | None = None) -> str:
     """The C rollout loop for a layout, with its symbols prefixed; ``cold_name``: the full step
     function (x, P, dt) → (x_next, σ) (default ``function_prefix + "cold"``)."""

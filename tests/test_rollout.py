@@ -142,3 +142,18 @@ def test_rollout_options_are_checked():
     ds = cd.CurveDS(random_curve(cd.Sphere(), seed=1))
     with pytest.raises(ValueError, match="check_every"):
         ds.rollout(np.array([0.0, 0.0, 1.0]), 0.01, 5, check_every=-2)
+
+
+@pytest.mark.parametrize("threads", [2, 3, 8])
+def test_threaded_batch_equals_one_thread(threads):
+    """The batch split over POSIX threads in C: the same states and counters as one thread
+    (each start is independent), with more threads than starts too."""
+    demos = cd.datasets.lasa_s2("Angle")
+    curve = cd.fit_curve(cd.Sphere(), demos, 6, end="mean", trim_rest=0.01)
+    ds = cd.CurveDS(curve)
+    X0 = lasa_starts(demos, np.random.default_rng(1))[:5]
+    X1, s1 = ds.rollout(X0, DT, STEPS, return_stats=True)
+    ds.rollout_threads = threads
+    Xt, st = ds.rollout(X0, DT, STEPS, return_stats=True)
+    np.testing.assert_array_equal(Xt, X1)
+    assert st == s1

@@ -15,8 +15,9 @@ build the DS (k_NC = 3, k_TC = 1, k_g = 8) and measure as the paper's section 6-
   the geodesic distance to the nearest demo sample;
 * success: share of those runs with d(x(T), x_g) ≤ 0.2;
 * trajectory computation time: wall time of the batch of 7 rollouts (200 steps) by
-  ``CurveDS.rollout`` (compiled C, one thread, warm-started projections checked at every step;
-  the best of ``TIMING_REPEATS`` runs), beside the same batch with the full projection at
+  ``CurveDS.rollout`` (compiled C, warm-started projections checked at every step; the best of
+  ``TIMING_REPEATS`` runs, and their median): on one thread, and split over up to 4 threads
+  (``rollout_threads``, POSIX threads in C), beside the same batch with the full projection at
   every step;
 * fit time (demos to DS ready) and query latency (one f(x) from Python).
 
@@ -138,13 +139,14 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
     v = M.log(GOAL, X0) + np.c_[delta, np.zeros(len(demos))]
     Xr = M.exp(GOAL, v)
     ds.rollout(Xr, 0.01, 200)                                      # warm
-    t_traj = t_full = t_par = np.inf
+    t_full = t_par = np.inf
+    runs = []
     threads = min(4, os.cpu_count() or 1)
     for _ in range(TIMING_REPEATS):
         ds.rollout_threads = 1
         t1 = time.perf_counter()
         Rr = ds.rollout(Xr, 0.01, 200)
-        t_traj = min(t_traj, time.perf_counter() - t1)
+        runs.append(time.perf_counter() - t1)
         t1 = time.perf_counter()
         ds.rollout(Xr, 0.01, 200, warm_start=False)
         t_full = min(t_full, time.perf_counter() - t1)
@@ -153,6 +155,7 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
         ds.rollout(Xr, 0.01, 200)
         t_par = min(t_par, time.perf_counter() - t1)
     ds.rollout_threads = 1
+    t_traj, t_traj_median = min(runs), float(np.median(runs))
     path = np.mean(_nearest_dist(Rr.reshape(-1, 3), all_samples))
     final = M.dist(Rr[:, -1], GOAL)
     success = float(np.mean(final <= SUCCESS_RADIUS))
@@ -164,7 +167,8 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
            "traj_spatial": float(np.mean(spatial)), "traj_time_aligned": float(np.mean(aligned)),
            "fit_time_aligned_residual": float(np.mean(fit_aligned)),
            "path_distance": float(path), "success": success, "final_dist_max": float(final.max()),
-           "traj_comp_time": t_traj, "traj_comp_time_full_projection": t_full,
+           "traj_comp_time": t_traj, "traj_comp_time_median": t_traj_median,
+           "traj_comp_time_full_projection": t_full,
            "traj_comp_time_parallel": t_par, "traj_comp_time_threads": threads, "query_latency": t_query}
 
     if grid_pts is not None:
@@ -301,6 +305,8 @@ def run(args) -> int:
         "traj_comp_time_parallel": _fmt(col("traj_comp_time_parallel")),
         "traj_comp_time_target": TARGET_TRAJ_TIME,
         "traj_comp_time_target_met": bool(np.mean(col("traj_comp_time")) <= TARGET_TRAJ_TIME),
+        "traj_comp_time_target_met_parallel": bool(np.mean(col("traj_comp_time_parallel")) <= TARGET_TRAJ_TIME),
+        "traj_comp_time_median": _fmt(col("traj_comp_time_median")),
         "fit_time_median": float(np.median(col("fit_time"))),
         "fit_build_time_once": float(max(col("fit_build_time"))),
         "query_latency_us": _fmt(np.array(col("query_latency")) * 1e6),
@@ -317,11 +323,13 @@ def run(args) -> int:
         f"- time-aligned trajectory distance: {summary['traj_time_aligned']} "
         f"(the fit's own time-aligned residual over the same samples: {summary['fit_time_aligned_residual']})",
         f"- query latency (one f(x) from Python): {summary['query_latency_us']} µs",
-        f"- trajectory computation time (7 × 200 steps, CurveDS.rollout, 1 thread, best of {TIMING_REPEATS}): "
-        f"{_fmt_ms(col('traj_comp_time'))} ms, target ≤ {TARGET_TRAJ_TIME * 1e3:.2f} ms: "
-        f"{'met' if summary['traj_comp_time_target_met'] else 'NOT met'} (mean over shapes); with the full "
-        f"projection at every step {_fmt_ms(col('traj_comp_time_full_projection'))} ms; the batch spread over "
-        f"{rows[0]['traj_comp_time_threads']} threads {_fmt_ms(col('traj_comp_time_parallel'))} ms",
+        f"- trajectory computation time (7 × 200 steps, CurveDS.rollout, best of {TIMING_REPEATS}): 1 thread "
+        f"{_fmt_ms(col('traj_comp_time'))} ms (median of the runs {_fmt_ms(col('traj_comp_time_median'))} ms), "
+        f"the batch split over {rows[0]['traj_comp_time_threads']} threads {_fmt_ms(col('traj_comp_time_parallel'))} ms; "
+        f"target ≤ {TARGET_TRAJ_TIME * 1e3:.2f} ms (mean over shapes): 1 thread "
+        f"{'met' if summary['traj_comp_time_target_met'] else 'NOT met'}, {rows[0]['traj_comp_time_threads']} threads "
+        f"{'met' if summary['traj_comp_time_target_met_parallel'] else 'NOT met'}; with the full projection at every "
+        f"step {_fmt_ms(col('traj_comp_time_full_projection'))} ms (1 thread)",
         f"- median fit time {summary['fit_time_median']:.4f} s; one-time NLP build/compile "
         f"{summary['fit_build_time_once']:.2f} s (not in the fit times)",
         f"- shapes with success 1.0: {summary['shapes_all_success']}/{len(rows)}",
