@@ -410,10 +410,17 @@ class _Driver:
         bufs = (C.c_void_p * n_arg)(), (C.c_void_p * n_res)(), np.zeros(n_iw, dtype=np.int64), np.zeros(n_w)
         return (C.addressof(bufs[0]), C.addressof(bufs[1]), bufs[2].ctypes.data, bufs[3].ctypes.data), bufs
 
+    def _addr(self, a):
+        """Data address of a C-contiguous array (``from_buffer`` is ~3× cheaper than ``.ctypes``,
+        for writable, non-empty arrays)."""
+        if a.flags.writeable and a.nbytes:
+            return self._C.addressof(self._C.c_char.from_buffer(a))
+        return a.ctypes.data
+
     def _run(self, work, X0, P, dt, n, check_every, X, stats):
         (arg, res, iw, w), _ = work
-        return self._batch(X0.shape[0], X0.ctypes.data, P.ctypes.data, dt, n, check_every,
-                           X.ctypes.data, stats.ctypes.data, arg, res, iw, w)
+        A = self._addr
+        return self._batch(X0.shape[0], A(X0), A(P), dt, n, check_every, A(X), A(stats), arg, res, iw, w)
 
     def rollout(self, X0, P, dt, n, check_every, X, stats, threads=1):
         """B starts X0 (B, npt) into X (B, n + 1, npt); stats (len(COUNTERS),) accumulated. 0 on success."""
@@ -431,8 +438,9 @@ class _Driver:
             C = self._C
             tabs = [(C.c_void_p * threads)(*[w[0][k] for w in self._work[:threads]]) for k in range(4)]
             self._tables[threads] = (tabs, [C.addressof(t) for t in tabs])
-        return self._batch_threads(threads, B, X0.ctypes.data, P.ctypes.data, dt, n, check_every,
-                                   X.ctypes.data, stats.ctypes.data, *self._tables[threads][1])
+        A = self._addr
+        return self._batch_threads(threads, B, A(X0), A(P), dt, n, check_every, A(X), A(stats),
+                                   *self._tables[threads][1])
 
 
 @functools.lru_cache(maxsize=None)
