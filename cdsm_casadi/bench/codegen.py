@@ -9,8 +9,9 @@ For the S² DS of a LASA shape (6 segments) and an SE(3) DS (6 segments, synthet
   Python (1 thread and parallel) and from a C loop, the latter also with the full projection at
   every step and with the warm start unchecked, with the loop's counters;
 * where the time goes: the same DS generated with 0 Newton steps and with a coarser grid, and
-  the warm step's parts (Newton evaluation, final evaluation + step, grid proximities, the
-  check's scan) timed in C.
+  the warm step's parts timed in C (Newton evaluation, final evaluation + step, the proximities
+  of the whole grid), the global check per warm step (checked − unchecked loop) and how many
+  checks had to recompute the whole grid.
 """
 from __future__ import annotations
 
@@ -250,7 +251,7 @@ def run(args) -> int:
           f"{rows[1]['c_loop'] * 1e6:.2f} µs; halving the grid saves {(base['c_loop'] - rows[2]['c_loop']) * 1e6:.2f} µs")
     print("\n7×200 rollouts in a C loop (NAME_rollout_opts, 1 thread) [ms], and the warm step's parts [ns]:")
     print(f"{'DS':<24s}{'full':>8s}{'warm':>8s}{'no check':>10s}{'Newton/step':>13s}{'full steps':>12s}"
-          f"{'newton':>8s}{'final':>8s}{'prox':>8s}{'scan+loop':>11s}")
+          f"{'newton':>8s}{'final':>8s}{'prox (all)':>12s}{'check':>8s}{'full checks':>13s}")
     for r in rows:
         if "c_rollout_warm" not in r:
             continue
@@ -262,7 +263,7 @@ def run(args) -> int:
         print(f"{r['label']:<24s}{r['c_rollout_full'] * 1e3:>8.3f}{r['c_rollout_warm'] * 1e3:>8.3f}"
               f"{r['c_rollout_warm_unchecked'] * 1e3:>10.3f}{c['newton'] / max(c['warm'], 1):>13.2f}"
               f"{c['cold']:>12d}{r['c_newton_eval'] * 1e9:>8.0f}{r['c_final_eval'] * 1e9:>8.0f}"
-              f"{r['c_prox_eval'] * 1e9:>8.0f}{(check - r['c_prox_eval']) * 1e9:>11.0f}")
+              f"{r['c_prox_eval'] * 1e9:>12.0f}{check * 1e9:>8.0f}{c['full_checks']:>13d}")
     w = rows[0]
     if "c_rollout_warm" in w:
         print(f"S² warm step ≈ {w['warm_step_time'] * 1e9:.0f} ns (of which the global check ≈ {w['check_time'] * 1e9:.0f} ns) "

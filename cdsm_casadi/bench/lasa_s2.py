@@ -13,7 +13,8 @@ build the DS (k_NC = 3, k_TC = 1, k_g = 8) and measure as the paper's section 6-
 * path distance: from x₀ = exp_{x_g}(log_{x_g}(x₀ⁱ) + δ), δ ~ U[−1, 1)² in the goal's tangent
   plane (one per demo, fixed seed), 200 steps of dt = 0.01: mean over all trajectory points of
   the geodesic distance to the nearest demo sample;
-* success: share of those runs with d(x(T), x_g) ≤ 0.2;
+* success: share of those runs with d(x(T), x_g) ≤ 0.2; both also for ``EXTRA_DRAWS`` more
+  draws of δ (other seeds), to show how much the figure owes to one draw;
 * trajectory computation time: wall time of the batch of 7 rollouts (200 steps) by
   ``CurveDS.rollout`` (compiled C, warm-started projections checked at every step; the best of
   ``TIMING_REPEATS`` runs, and their median): on one thread, and split over up to 4 threads
@@ -51,6 +52,7 @@ TRIM_REST = 0.01
 CUT_BAND = 0.05
 TIMING_REPEATS = 100
 TARGET_TRAJ_TIME = 0.39e-3      # issue 4: 10× below the paper's 3.9 ms
+EXTRA_DRAWS = 9                 # more draws of the random starts, for the path distance's spread
 
 
 def add_arguments(p):
@@ -109,7 +111,7 @@ def near_cut_locus(ds, X, band=CUT_BAND, n_dirs=6):
     return near
 
 
-def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
+def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None, draws=()):
     import cdsm_casadi as cd
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2(name)
@@ -159,6 +161,13 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
     path = np.mean(_nearest_dist(Rr.reshape(-1, 3), all_samples))
     final = M.dist(Rr[:, -1], GOAL)
     success = float(np.mean(final <= SUCCESS_RADIUS))
+    # the same protocol with other draws of δ: how much the figure owes to one draw
+    path_draws, success_draws = [], []
+    for r2 in draws:
+        d2 = r2.uniform(-1.0, 1.0, size=(len(demos), 2))
+        R2 = ds.rollout(M.exp(GOAL, M.log(GOAL, X0) + np.c_[d2, np.zeros(len(demos))]), 0.01, 200)
+        path_draws.append(float(np.mean(_nearest_dist(R2.reshape(-1, 3), all_samples))))
+        success_draws.append(float(np.mean(M.dist(R2[:, -1], GOAL) <= SUCCESS_RADIUS)))
     t_query = _time_query(ds, X0[0])
 
     res = {"shape": name, "fit_time": t_fit - build, "fit_build_time": build,
@@ -166,7 +175,8 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None):
            "fit_residual_mean": curve.info["residual_mean"],
            "traj_spatial": float(np.mean(spatial)), "traj_time_aligned": float(np.mean(aligned)),
            "fit_time_aligned_residual": float(np.mean(fit_aligned)),
-           "path_distance": float(path), "success": success, "final_dist_max": float(final.max()),
+           "path_distance": float(path), "success": success,
+           "path_distance_draws": path_draws, "success_draws": success_draws, "final_dist_max": float(final.max()),
            "traj_comp_time": t_traj, "traj_comp_time_median": t_traj_median,
            "traj_comp_time_full_projection": t_full,
            "traj_comp_time_parallel": t_par, "traj_comp_time_threads": threads, "query_latency": t_query}
@@ -289,12 +299,15 @@ def run(args) -> int:
     rows = []
     for i, name in enumerate(names):
         _progress(i, len(names), name, t0)
-        rows.append(run_shape(name, args.segments, rng, grid, args.grid_steps, plots))
+        draws = [np.random.default_rng([args.seed, 1 + k, i]) for k in range(EXTRA_DRAWS)]
+        rows.append(run_shape(name, args.segments, rng, grid, args.grid_steps, plots, draws))
     print(f"\r  done: {len(names)} shapes in {time.perf_counter() - t0:.1f} s" + " " * 20)
     if plots is not None:
         _vector_field_plot(out, names[0])
 
     col = lambda k: [r[k] for r in rows]  # noqa: E731
+    per_draw_path = np.mean(col("path_distance_draws"), axis=0)        # mean over shapes, per draw
+    per_draw_success = np.mean(col("success_draws"), axis=0)
     summary = {
         "traj_spatial": _fmt(col("traj_spatial")), "traj_time_aligned": _fmt(col("traj_time_aligned")),
         "fit_time_aligned_residual": _fmt(col("fit_time_aligned_residual")),
@@ -304,6 +317,8 @@ def run(args) -> int:
         "traj_comp_time_full_projection": _fmt(col("traj_comp_time_full_projection")),
         "traj_comp_time_parallel": _fmt(col("traj_comp_time_parallel")),
         "traj_comp_time_target": TARGET_TRAJ_TIME,
+        "path_distance_draws": _fmt(per_draw_path), "path_distance_draws_min": float(np.min(per_draw_path)),
+        "path_distance_draws_max": float(np.max(per_draw_path)), "success_draws": _fmt(per_draw_success),
         "traj_comp_time_target_met": bool(np.mean(col("traj_comp_time")) <= TARGET_TRAJ_TIME),
         "traj_comp_time_target_met_parallel": bool(np.mean(col("traj_comp_time_parallel")) <= TARGET_TRAJ_TIME),
         "traj_comp_time_median": _fmt(col("traj_comp_time_median")),
@@ -333,6 +348,9 @@ def run(args) -> int:
         f"- median fit time {summary['fit_time_median']:.4f} s; one-time NLP build/compile "
         f"{summary['fit_build_time_once']:.2f} s (not in the fit times)",
         f"- shapes with success 1.0: {summary['shapes_all_success']}/{len(rows)}",
+        f"- the random starts drawn {EXTRA_DRAWS} more times (other seeds): mean path distance per draw "
+        f"{summary['path_distance_draws']} (min {summary['path_distance_draws_min']:.4f}, max "
+        f"{summary['path_distance_draws_max']:.4f}); success {summary['success_draws']}",
     ]
     if grid is not None:
         summary.update({
