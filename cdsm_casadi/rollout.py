@@ -81,6 +81,24 @@ def newton_derivatives(layout, X, gam, s):
     return 0.5 * ca.dot(r, r), ca.dot(r, rd), ca.dot(rd, rd)
 
 
+def segment_derivatives(layout, X, p, w2, w3, k0, k1, s):
+    """(φ, dφ/ds, d²φ/ds²) of the projection objective on one segment at phase s.
+
+    The manifold's closed form where it has one (``projection_segment_derivatives``: the
+    sphere's, about half the operations of forward differentiation) and the projection uses
+    the exact Hessian on the DS's own manifold; :func:`newton_derivatives` of the segment
+    otherwise. The two agree to rounding (tests/test_rollout.py)."""
+    M, Mp = layout.manifold, layout.projection_manifold
+    mode, _ = layout.settings.resolved(Mp)
+    if mode == "exact" and Mp == M and _owns(M, "projection_segment_derivatives",
+                                               ("projection_objective", "exp")):
+        closed = M.projection_segment_derivatives
+        inv_len = 1 / (k1 - k0)
+        return closed(ca.vec(X), p, w2, w3, (s - k0) * inv_len, inv_len)
+    gam, _ = _segment_curve(M, p, w2, w3, k0, k1, s)
+    return newton_derivatives(layout, X, gam, s)
+
+
 def _cse_function(name, ins, outs, names_in, names_out):
     outs = ca.vertsplit(ca.cse(ca.vertcat(*[ca.vec(o) for o in outs])),
                         [0] + list(itertools.accumulate(o.numel() for o in outs)))
@@ -98,8 +116,7 @@ def segment_newton(layout) -> ca.Function:
     xs, s = ca.SX.sym("x", npt), ca.SX.sym("s")
     p, w2, w3 = ca.SX.sym("p", npt), ca.SX.sym("w2", ntg), ca.SX.sym("w3", ntg)
     k0, k1 = ca.SX.sym("k0"), ca.SX.sym("k1")
-    gam, _ = _segment_curve(M, p, w2, w3, k0, k1, s)
-    out = newton_derivatives(layout, _shape(xs, M.point_shape), gam, s)
+    out = segment_derivatives(layout, _shape(xs, M.point_shape), p, w2, w3, k0, k1, s)
     return _cse_function("cdsm_segment_newton", [xs, s, p, w2, w3, k0, k1], list(out),
                          ["x", "s", "p", "w2", "w3", "k0", "k1"], ["phi", "g", "h"])
 
@@ -121,7 +138,7 @@ def warm_functions(layout) -> dict:
 
     gam, vel = _segment_curve(M, p, w2, w3, k0, k1, s)
     if sym is ca.SX:
-        _, dphi, ddphi = newton_derivatives(layout, X, gam, s)
+        _, dphi, ddphi = segment_derivatives(layout, X, p, w2, w3, k0, k1, s)
         newton = _cse_function("cdsm_warm_newton", seg_in, [dphi, ddphi], seg_names, ["g", "h"])
     else:   # the full projection's kernel, shared in generated C
         newton = ca.Function("cdsm_warm_newton", seg_in, segment_newton(layout)(*seg_in)[1:], seg_names, ["g", "h"])
@@ -173,14 +190,23 @@ def bound_window(layout) -> int:
     return BOUND_WINDOW if has_proximity_metric(Mp) else 0
 
 
+def _home(M, name):
+    """The class in M's MRO that defines ``name`` (None if none does)."""
+    return next((c for c in type(M).__mro__ if name in c.__dict__), None)
+
+
+def _owns(M, name, depends_on) -> bool:
+    """Whether M defines ``name`` and no class below the one defining it redefines any of
+    ``depends_on`` (so a closed form still describes the functions it was derived from)."""
+    h = _home(M, name)
+    return h is not None and all(issubclass(h, _home(M, d)) for d in depends_on)
+
+
 def has_proximity_metric(M) -> bool:
     """Whether ``M.proximity_metric`` is known to belong to M's proximity: it returns something,
     and no class below the one that defines it redefines the proximity (a subclass of Sphere
     with its own proximity inherits a metric of another function)."""
-    def home(name):
-        return next(c for c in type(M).__mro__ if name in c.__dict__)
-    h = home("proximity_metric")
-    if not (issubclass(h, home("proximity")) and issubclass(h, home("proximity_from_features"))):
+    if not _owns(M, "proximity_metric", ("proximity", "proximity_from_features")):
         return False
     try:
         return M.proximity_metric(ca.SX.sym("p")) is not None

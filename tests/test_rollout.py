@@ -157,3 +157,45 @@ def test_threaded_batch_equals_one_thread(threads):
     Xt, st = ds.rollout(X0, DT, STEPS, return_stats=True)
     np.testing.assert_array_equal(Xt, X1)
     assert st == s1
+
+
+# -- the sphere's closed-form Newton derivatives -----------------------------------------------
+@pytest.mark.parametrize("theta", [0.0, 1e-6, 0.05, 0.3, 0.316, 0.32, 1.0, 2.5, 3.1])
+def test_sphere_segment_derivatives_match_differentiation(theta):
+    """Sphere.projection_segment_derivatives (the warm Newton step's kernel) against forward
+    differentiation of −x·exp_p(u(s)) and against central differences, on both sides of its
+    series switch (θ² = 0.1) and up to θ near π."""
+    import casadi as ca
+    rng = np.random.default_rng(int(theta * 1000) + 3)
+    M = cd.Sphere()
+    p = M.random_point(rng)
+    x = M.exp(p, M.random_tangent(p, rng, 0.4))
+    w2, w3 = (M.random_tangent(p, rng, 1.0) for _ in range(2))
+    k0, k1, s0 = 0.2, 0.5, 0.41
+    t0 = (s0 - k0) / (k1 - k0)
+    scale = theta / max(np.linalg.norm(2 * (1 - t0) * t0 * w2 + t0 * t0 * w3), 1e-300)
+    w2, w3 = scale * w2, scale * w3                    # |u(s0)| = θ
+
+    s = ca.SX.sym("s")
+    t = (s - k0) / (k1 - k0)
+    phi_ad = -ca.dot(ca.DM(x), M.exp(ca.DM(p), 2 * (1 - t) * t * ca.DM(w2) + t * t * ca.DM(w3)))
+    g_ad = ca.jacobian(phi_ad, s)
+    ad = ca.Function("ad", [s], [phi_ad, g_ad, ca.jacobian(g_ad, s)])
+    inv = 1 / (k1 - k0)
+    closed = ca.Function("closed", [s], list(M.projection_segment_derivatives(
+        ca.DM(x), ca.DM(p), ca.DM(w2), ca.DM(w3), (s - k0) * inv, inv)))
+    want, got = [float(v) for v in ad(s0)], [float(v) for v in closed(s0)]
+    np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-13)
+
+    def phi(sv):           # numpy oracle: the sphere's exp written out, no CasADi
+        tv = (sv - k0) / (k1 - k0)
+        u = 2 * (1 - tv) * tv * w2 + tv * tv * w3
+        n = np.linalg.norm(u)
+        return -x @ (np.cos(n) * p + (np.sinc(n / np.pi) * u))
+    h = 1e-5
+    fd_g = (phi(s0 + h) - phi(s0 - h)) / (2 * h)
+    h = 1e-4
+    fd_h = (phi(s0 + h) - 2 * phi(s0) + phi(s0 - h)) / h ** 2
+    assert got[0] == pytest.approx(phi(s0), abs=1e-14)
+    assert got[1] == pytest.approx(fd_g, abs=1e-6 * max(1, abs(fd_g)))
+    assert got[2] == pytest.approx(fd_h, abs=1e-4 * max(1, abs(fd_h)))
