@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .fit import _cpu_model
+
 PAPER = {  # Table I of the paper (mean ± std over shapes)
     "CDSM (paper)": {"traj": (0.0042, 0.0087), "path": (0.0339, 0.1292), "success": 1.0,
                      "traj_time": (0.0039, 0.0006), "fit_time": (1.26, 0.16)},
@@ -344,7 +346,8 @@ def run(args) -> int:
         f"target ≤ {TARGET_TRAJ_TIME * 1e3:.2f} ms (mean over shapes): 1 thread "
         f"{'met' if summary['traj_comp_time_target_met'] else 'NOT met'}, {rows[0]['traj_comp_time_threads']} threads "
         f"{'met' if summary['traj_comp_time_target_met_parallel'] else 'NOT met'}; with the full projection at every "
-        f"step {_fmt_ms(col('traj_comp_time_full_projection'))} ms (1 thread)",
+        f"step {_fmt_ms(col('traj_comp_time_full_projection'))} ms (1 thread); on {_cpu_model()}, "
+        f"{os.cpu_count()} CPUs (timings compare only on one machine)",
         f"- median fit time {summary['fit_time_median']:.4f} s; one-time NLP build/compile "
         f"{summary['fit_build_time_once']:.2f} s (not in the fit times)",
         f"- shapes with success 1.0: {summary['shapes_all_success']}/{len(rows)}",
@@ -378,7 +381,8 @@ def run(args) -> int:
                          f"{r['traj_spatial']:.4f} | {r['traj_time_aligned']:.4f} | {r['path_distance']:.4f} | "
                          f"{r['success']:.2f} | {r['traj_comp_time'] * 1e3:.2f} | {r['query_latency'] * 1e6:.1f} |")
     (out / "table.md").write_text("# LASA on S²\n\n" + table + "\n\n## Per shape\n\n" + "\n".join(per_shape) + "\n")
-    meta = {"platform": platform.platform(), "python": sys.version.split()[0], "cpus": __import__("os").cpu_count(),
+    meta = {"platform": platform.platform(), "cpu": _cpu_model(), "python": sys.version.split()[0],
+            "cpus": os.cpu_count(),
             "casadi": casadi.__version__, "command": " ".join(sys.argv), "segments": args.segments, "seed": args.seed}
     (out / "results.json").write_text(json.dumps({"meta": meta, "summary": summary, "paper": PAPER,
                                                    "per_shape": rows}, indent=2))
