@@ -199,3 +199,20 @@ def test_sphere_segment_derivatives_match_differentiation(theta):
     assert got[0] == pytest.approx(phi(s0), abs=1e-14)
     assert got[1] == pytest.approx(fd_g, abs=1e-6 * max(1, abs(fd_g)))
     assert got[2] == pytest.approx(fd_h, abs=1e-4 * max(1, abs(fd_h)))
+
+
+@pytest.mark.parametrize("z", [0.5, 1.0, 4.0])
+def test_sphere_segment_series_tables(z):
+    """The series of C(z) = cos√z, S(z) = sin√z/√z, S' and S'' behind the closed form, evaluated
+    well beyond their switch (z = 0.1), where their last coefficients count, against the closed
+    forms written with numpy's cos/sin. C and S (9 terms) are compared up to z = 1 (truncation
+    < 1e-16 there), S' (10 terms) and S'' (12 terms) up to z = 4 (truncation < 1e-15)."""
+    from cdsm_casadi._ops import polyval
+    from cdsm_casadi.manifolds import sphere as sp
+    q = np.sqrt(z)
+    C, S = np.cos(q), np.sin(q) / q
+    d1 = (C - S) / (2 * z)
+    d2 = -(0.5 * S + 3 * d1) / (2 * z)
+    tables = [(sp._DSINC_Z, d1), (sp._DDSINC_Z, d2)] + ([(sp._COS_Z, C), (sp._SINC_Z, S)] if z <= 1 else [])
+    for coef, want in tables:
+        assert polyval(coef, z) == pytest.approx(want, rel=1e-12, abs=1e-15)

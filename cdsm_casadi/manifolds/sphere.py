@@ -4,6 +4,7 @@ Tangent vectors at ``x`` are ambient ``(n+1,)`` vectors orthogonal to ``x``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -18,12 +19,11 @@ _COS = [1.0, -1 / 2, 1 / 24, -1 / 720, 1 / 40320, -1 / 3628800, 1 / 479001600]
 _SINC = [1.0, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800, 1 / 6227020800]
 # C(z) = cos√z, S(z) = sin√z/√z = Σ (−z)^k/(2k+1)! and S', S'' as Taylor series in z, used by
 # projection_segment_derivatives where z = θ² < _EPS_SEG (first dropped terms < 1e-18 there)
-_FACT = [float(np.prod(np.arange(1, k + 1))) for k in range(40)]
 _EPS_SEG = 1e-1
-_COS_Z = [(-1) ** k / _FACT[2 * k] for k in range(9)]
-_SINC_Z = [(-1) ** k / _FACT[2 * k + 1] for k in range(9)]
-_DSINC_Z = [(-1) ** k * k / _FACT[2 * k + 1] for k in range(1, 11)]
-_DDSINC_Z = [(-1) ** k * k * (k - 1) / _FACT[2 * k + 1] for k in range(2, 14)]
+_COS_Z = [(-1) ** k / math.factorial(2 * k) for k in range(9)]
+_SINC_Z = [(-1) ** k / math.factorial(2 * k + 1) for k in range(9)]
+_DSINC_Z = [(-1) ** k * k / math.factorial(2 * k + 1) for k in range(1, 11)]
+_DDSINC_Z = [(-1) ** k * k * (k - 1) / math.factorial(2 * k + 1) for k in range(2, 14)]
 # Smallest squared chord |y - (x·y)x|² treated as non-zero at the antipode (cut locus).
 _TINY = 1e-300
 
