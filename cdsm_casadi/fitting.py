@@ -272,7 +272,10 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
         x_loc.append(x_all[sel])
         start += counts[j]
 
-    (nlp, solver), t_build = _get_problem(M, J, counts, x_end is not None, x_start is not None, c1,
+    # slots rounded up (weight-0 padding in pack): similar data sets share one compiled NLP
+    from problems.curve_fit import sample_capacity
+    slots = [sample_capacity(c) for c in counts]
+    (nlp, solver), t_build = _get_problem(M, J, slots, x_end is not None, x_start is not None, c1,
                                           hessian, compile, ipopt_options)
     p0, frame0, z0 = initial_guess(M, X, S, J, x_end, x_start)
     P = nlp.pack(p0, frame0, x_end, t_loc, x_loc)

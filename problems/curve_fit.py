@@ -17,8 +17,12 @@ parallel transport on spheres.
 Speed: samples are grouped by segment; a per-sample SX function returns the residual's
 squared norm, its gradient and Gauss–Newton Hessian block in the segment's local parameters,
 mapped over the samples with reduction, then pushed through the (small) Jacobian of the
-chain. The data are NLP parameters, so one compiled problem serves every data set with the
-same per-segment sample counts (all 26 LASA shapes).
+chain. The data are NLP parameters, so one compiled problem serves every data set that fits
+its per-segment capacities: each sample carries a weight (1 for data), and :meth:`CurveFitNLP.pack`
+fills a segment's unused slots with weight-0 copies of a valid sample, which add exact zeros to
+the objective, gradient and Hessian (the same iterates as an unpadded problem). ``fit_curve``
+rounds the counts up to a coarse ladder (:func:`sample_capacity`), so the 26 LASA shapes share a
+few compiled problems instead of one each.
 """
 from __future__ import annotations
 
@@ -57,14 +61,28 @@ class CurveFitNLP:
     # -- parameters ----------------------------------------------------------------------
     def pack(self, p0: np.ndarray, frame0: np.ndarray, x_end, t_local: list, x_data: list) -> np.ndarray:
         """Parameter vector from the nominal start, its frame (d, *tangent_shape), the fixed
-        end point (or None), and per-segment local phases (n_j,) and data (n_j, *point_shape)."""
+        end point (or None), and per-segment local phases (n_j,) and data (n_j, *point_shape),
+        n_j ≤ ``counts[j]``; the remaining slots of a segment get weight 0 (a copy of its last
+        sample, or of p0 for an empty segment, so every term stays finite)."""
         M = self.manifold
+        if len(t_local) != self.n_segments or len(x_data) != self.n_segments:
+            raise ValueError(f"pack: {len(t_local)} phase and {len(x_data)} data blocks for "
+                             f"{self.n_segments} segments")
         parts = [_to_cols(p0, M.point_shape), _frame_flat(frame0, M).ravel(order="F")]
         if self.end_fixed:
             parts.append(_to_cols(x_end, M.point_shape))
-        for t, x in zip(t_local, x_data):
-            parts.append(np.asarray(t, dtype=float).ravel())
-            parts.append(_to_cols(x, M.point_shape).T.ravel(order="F"))
+        for j, (t, x, cap) in enumerate(zip(t_local, x_data, self.counts)):
+            t = np.asarray(t, dtype=float).ravel()
+            n = t.size
+            npt = parts[0].size                       # rows of xc: samples, flattened
+            xc = _to_cols(x, M.point_shape).reshape(-1, npt) if np.size(x) else np.zeros((0, npt))
+            if n > cap or xc.shape[0] != n:
+                raise ValueError(f"pack: segment {j} has {n} phases and {xc.shape[0]} samples for "
+                                 f"{cap} slots")
+            pad_x = xc[-1] if n else parts[0]
+            parts.append(np.concatenate([t, np.full(cap - n, t[-1] if n else 0.0)]))
+            parts.append(np.concatenate([np.ones(n), np.zeros(cap - n)]))
+            parts.append(np.vstack([xc, np.tile(pad_x, (cap - n, 1))]).ravel())
         out = np.concatenate(parts)
         if out.size != self.n_p:
             raise ValueError(f"parameter vector has {out.size} entries, NLP expects {self.n_p}")
@@ -81,15 +99,26 @@ def _frame_flat(frame, M):
     return _to_cols(frame, M.tangent_shape).T
 
 
+def sample_capacity(n: int) -> int:
+    """The slots of a segment with n samples: n rounded up to a multiple of max(8, 2^⌊log₂ n⌋/16),
+    at most 1/16 more than n (8 for small n), so data sets of similar sizes share one NLP."""
+    n = int(n)
+    if n <= 0:
+        return 0
+    step = max(8, (1 << (n.bit_length() - 1)) // 16)
+    return -(-n // step) * step
+
+
 def _sample_terms(M: Manifold) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """Per-sample (r·r), (r·r, 2 Jᵀr) and (r·r, 2 Jᵀr, 2 JᵀJ) in θ = (p, w₂, w₃).
+    """Per-sample w·(r·r), w·(r·r, 2 Jᵀr) and w·(r·r, 2 Jᵀr, 2 JᵀJ) in θ = (p, w₂, w₃), with the
+    sample's weight w (1 for data, 0 for the padding of :meth:`CurveFitNLP.pack`).
 
     r depends on w₂ and w₃ only through u = a w₂ + b w₃ (a = 2(1 − t)t, b = t²), so AD runs
     over (p, u) and J_θ = [J_p, a J_u, b J_u]: a third fewer directions than over θ.
     """
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
     th = ca.SX.sym("theta", npt + 2 * ntg)
-    t = ca.SX.sym("t")
+    t, w = ca.SX.sym("t"), ca.SX.sym("w")
     x = ca.SX.sym("x", npt)
     p, u = ca.SX.sym("p", npt), ca.SX.sym("u", ntg)
     y = M.exp(_shape(p, M.point_shape), _shape(u, M.tangent_shape))
@@ -102,15 +131,16 @@ def _sample_terms(M: Manifold) -> tuple[ca.Function, ca.Function, ca.Function]:
     Jr = ca.horzcat(Jpu[:, :npt], a * Jpu[:, npt:], b * Jpu[:, npt:])
     rr = ca.dot(r, r)
     g = 2 * ca.mtimes(Jr.T, r)
-    f1 = ca.Function("cf_rr", [th, t, x], [ca.sumsqr(residual(th[:npt], u_t, x))])
-    f2 = ca.Function("cf_rr_g", [th, t, x], [rr, g])
-    f3 = ca.Function("cf_rr_g_h", [th, t, x], [rr, g, 2 * ca.mtimes(Jr.T, Jr)])
+    f1 = ca.Function("cf_rr", [th, t, w, x], [w * ca.sumsqr(residual(th[:npt], u_t, x))])
+    f2 = ca.Function("cf_rr_g", [th, t, w, x], [w * rr, w * g])
+    f3 = ca.Function("cf_rr_g_h", [th, t, w, x], [w * rr, w * g, w * (2 * ca.mtimes(Jr.T, Jr))])
     return f1, f2, f3
 
 
 def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: bool = False,
                         c1: str = "dexp", start_fixed: bool = False) -> CurveFitNLP:
-    """Build the fitting NLP for J = ``n_segments`` with ``counts[j]`` samples in segment j."""
+    """Build the fitting NLP for J = ``n_segments`` with ``counts[j]`` sample slots in segment j
+    (each a phase, a weight and a point; :meth:`CurveFitNLP.pack` pads to them)."""
     M, J = manifold, int(n_segments)
     counts = tuple(int(c) for c in counts)
     if len(counts) != J:
@@ -129,7 +159,7 @@ def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: 
     # -- MX problem: per-segment reductions over samples ---------------------------------
     f1, f2, f3 = _sample_terms(M)
     z = ca.MX.sym("z", n_z)
-    n_p = n_nom + sum(c * (1 + npt) for c in counts)
+    n_p = n_nom + sum(c * (2 + npt) for c in counts)
     p = ca.MX.sym("p", n_p)
     theta_f = chain_theta(z, p[:n_nom])          # objective only: no chain Jacobian
     theta_mx, G = chain_jac(z, p[:n_nom])
@@ -141,6 +171,8 @@ def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: 
     for j, n in enumerate(counts):
         t = ca.reshape(p[off:off + n], 1, n)
         off += n
+        wt = ca.reshape(p[off:off + n], 1, n)
+        off += n
         X = ca.reshape(p[off:off + n * npt], npt, n)
         off += n * npt
         if n == 0:
@@ -150,10 +182,10 @@ def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: 
         m1 = f1.map(f"cf_rr_map{j}", "serial", n, [0], [0])
         m2 = f2.map(f"cf_rg_map{j}", "serial", n, [0], [0, 1])
         m3 = f3.map(f"cf_rgh_map{j}", "serial", n, [0], [0, 1, 2])
-        f_val = f_val + m1(theta_f[idx], t, X)
-        _, g_only = m2(th_j, t, X)
+        f_val = f_val + m1(theta_f[idx], t, wt, X)
+        _, g_only = m2(th_j, t, wt, X)
         f_grad_only = f_grad_only + ca.mtimes(G_j.T, g_only)
-        rr, g, H = m3(th_j, t, X)
+        rr, g, H = m3(th_j, t, wt, X)
         f_grad = f_grad + ca.mtimes(G_j.T, g)
         f_hess = f_hess + ca.mtimes(G_j.T, ca.mtimes(H, G_j))
     fval = ca.Function("cf_f", [z, p], [f_val])

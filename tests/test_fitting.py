@@ -8,7 +8,7 @@
   CasADi virtual machine; quaternion sign flips; variable demo lengths and custom phases.
 * Bad input: ``ValueError`` naming demo and sample; IPOPT failure: ``FitError``.
 
-The NLP is built (and compiled) once per (manifold, J, per-segment sample counts, end mode) and
+The NLP is built (and compiled) once per (manifold, J, per-segment sample slots, end mode) and
 process, so the tests share one layout per manifold: K = 8 demos of N = 100 samples at uniform
 phases (``time_warp=0``), J = 6, free end.  Tests that need another layout use
 ``compile=False``, which skips the C compiler (the VM is fast enough at these sizes).
@@ -364,3 +364,60 @@ def test_variable_lengths_and_custom_phases():
     # ignoring the time warp puts the curve elsewhere at a given phase
     err_uniform = np.asarray(m.dist(uniform(PHASES), truth(PHASES)))
     assert err_uniform.max() > 3 * err.max()
+
+
+# -- sample slots: weight-0 padding shares one NLP between data sets of similar sizes ---------------
+def test_sample_capacity_ladder():
+    from problems.curve_fit import sample_capacity
+    assert sample_capacity(0) == 0
+    for n in range(1, 5000):
+        cap = sample_capacity(n)
+        step = max(8, (1 << (n.bit_length() - 1)) // 16)
+        assert n <= cap < n + step and cap % step == 0, (n, cap)
+        assert cap - n <= max(7, n // 16), (n, cap)
+
+
+@pytest.mark.parametrize("m", [Sphere(), SO3(), SPD(2)], ids=manifold_id)
+def test_padded_slots_add_exact_zeros(m):
+    """An NLP with more slots than samples (weight-0 padding) gives the unpadded NLP's objective,
+    gradient and Gauss–Newton Hessian to the last bit, at random parameters; an empty segment
+    and too many samples for the slots are handled."""
+    from cdsm_casadi.fitting import initial_guess
+    from problems.curve_fit import build_curve_fit_nlp
+    rng = np.random.default_rng(3)
+    demos, _ = D.synthetic_demos(m, 2, 20, noise=0.01, rng=rng, time_warp=0.0)
+    X, S = validate_demos(m, demos, None)
+    s, x = np.concatenate(S), np.concatenate(X)
+    J = 4
+    seg = np.minimum(np.floor(s * J).astype(int), J - 1)
+    seg[seg == 2] = 1                                   # segment 2 holds no sample
+    t = s * J - seg
+    t_loc = [t[seg == j] for j in range(J)]
+    x_loc = [x[seg == j] for j in range(J)]
+    counts = [len(v) for v in t_loc]
+    assert counts[2] == 0
+    p0, frame0, z0 = initial_guess(m, X, S, J)
+    exact = build_curve_fit_nlp(m, J, counts)
+    padded = build_curve_fit_nlp(m, J, [c + k for c, k in zip(counts, (5, 1, 8, 13))])
+    Pe, Pp = exact.pack(p0, frame0, None, t_loc, x_loc), padded.pack(p0, frame0, None, t_loc, x_loc)
+    assert Pp.size > Pe.size
+    for z in [z0] + [z0 + 0.1 * rng.standard_normal(z0.shape) for _ in range(3)]:
+        for a, b in zip(exact.hess_gn(z, Pe), padded.hess_gn(z, Pp)):
+            a, b = np.array(a), np.array(b)
+            assert np.all(np.isfinite(b)) and np.array_equal(a, b)
+        assert float(exact.fval(z, Pe)) == float(padded.fval(z, Pp))
+    with pytest.raises(ValueError, match="segment 0 has"):
+        exact.pack(p0, frame0, None, [np.r_[t_loc[0], 0.5]] + t_loc[1:],
+                   [np.concatenate([x_loc[0], x_loc[0][:1]])] + x_loc[1:])
+
+
+def test_similar_data_sets_share_one_compiled_nlp():
+    """Two LASA shapes with different per-segment sample counts fit with one NLP (no second build)."""
+    try:
+        a, b = D.lasa_s2("Khamesh"), D.lasa_s2("Spoon")
+    except ImportError as exc:
+        pytest.skip(str(exc))
+    first = fit_curve(Sphere(), a, J_FIT, end="mean", trim_rest=0.01)
+    second = fit_curve(Sphere(), b, J_FIT, end="mean", trim_rest=0.01)
+    assert first.info["n_samples"] != second.info["n_samples"]
+    assert second.info["time_build"] == 0.0 and second.info["status"] in SUCCESS
