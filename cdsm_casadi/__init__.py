@@ -14,6 +14,10 @@ Manifolds (``exp``, ``log``, ``dist``, ``sq_dist``, ``transport``, ``inner``, ``
 Curves:
     ``BezierCurve`` (composite quadratic Bézier on a manifold; ``curve(s)``, ``curve.velocity(s)``,
     ``save``/``load``), ``fit_curve(manifold, demos, n_segments, ...)``, ``FitError``
+Files:
+    every ``save`` is atomic (temporary file in the same folder, then a rename); every ``load``
+    raises ``CurveFileError`` (a ``ValueError``; ``MissingFileError`` for a missing file, also a
+    ``FileNotFoundError``) naming the file, the key or line, and what was expected
 Dynamical system:
     ``CurveDS(curve, k_tc, k_nc, k_g, projection_manifold=None)``: ``ds(x)``, ``ds.phase(x)``,
     ``ds.project(x)``, ``ds.rollout(x0, dt, n_steps)`` (warm-started projections, checked
@@ -44,6 +48,7 @@ _NAMES = {
     "Manifold": "manifolds", "LieGroup": "manifolds", "Euclidean": "manifolds", "Sphere": "manifolds",
     "SO3": "manifolds", "SE3": "manifolds", "SPD": "manifolds",
     "BezierCurve": "curve", "fit_curve": "fitting", "FitError": "fitting",
+    "CurveFileError": "_io", "MissingFileError": "_io",
     "CurveDS": "ds", "ProjectionSettings": "ds",
     "load_evaluator": "evaluator", "EvaluatorMismatch": "evaluator",
     "PhaseCurve": "phase", "fit_phase": "phase", "PhaseInfeasible": "phase",

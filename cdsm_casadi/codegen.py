@@ -23,7 +23,6 @@ in a ``NAME_workspace``; the hot path allocates nothing. One workspace per threa
 """
 from __future__ import annotations
 
-import json
 import warnings
 from pathlib import Path
 
@@ -263,7 +262,8 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
                 "extension": ds._extension, "params": ds._params.tolist(),
                 "curve": ds.curve.to_dict(), "library": f"lib{name}.so", "flags": list(flags),
                 **spec.get("manifest", {})}
-    (out / f"{name}.json").write_text(json.dumps(manifest))
+    from ._io import atomic_write_json   # no half-written manifest after a crash
+    atomic_write_json(out / f"{name}.json", manifest)
     if not compile:
         return out
     cc = find_compiler()

@@ -21,13 +21,15 @@ column-major (CasADi ``vec``) within a point.
 from __future__ import annotations
 
 import dataclasses
-import json
+import numbers
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from ._io import CurveFileError, atomic_write_json, check_format, get_int, get_key, get_numbers, load_json
 from ._layout import from_cols as _from_cols
 from ._layout import to_cols as _to_cols
 from ._ops import is_casadi
@@ -50,12 +52,56 @@ def manifold_to_dict(m: Manifold) -> dict:
     return d
 
 
-def manifold_from_dict(d: dict) -> Manifold:
-    d = dict(d)
-    kind = d.pop("type")
+def manifold_from_dict(d: dict, src=None, prefix: str = "manifold") -> Manifold:
+    """The manifold of :func:`manifold_to_dict`'s ``d``. ``src`` (a file name) makes the errors
+    :class:`CurveFileError` naming it and the key ``prefix``; without it they are ``ValueError``."""
+    if src is None:
+        if not isinstance(d, dict) or "type" not in d:
+            raise ValueError(f"manifold must be a dict with a 'type' key, got {d!r}")
+        d = dict(d)
+        kind = d.pop("type")
+        if kind not in _MANIFOLDS:
+            raise ValueError(f"unknown manifold type {kind!r} (known: {sorted(_MANIFOLDS)})")
+        return _MANIFOLDS[kind](**d)
+    what = f"a manifold, one of {sorted(_MANIFOLDS)}"
+    kind = get_key(d, "type", src, what, str, "a manifold name", prefix)
     if kind not in _MANIFOLDS:
-        raise ValueError(f"unknown manifold type {kind!r} (known: {sorted(_MANIFOLDS)})")
-    return _MANIFOLDS[kind](**d)
+        raise CurveFileError(f"{src}: '{prefix}.type' is {kind!r}, an unknown manifold (expected one of "
+                             f"{sorted(_MANIFOLDS)})", src)
+    names = [f.name for f in dataclasses.fields(_MANIFOLDS[kind])]
+    extra = sorted(set(d) - {"type", *names})
+    if extra:
+        raise CurveFileError(f"{src}: '{prefix}' has key(s) {extra} that {kind} does not take "
+                             f"(expected {['type', *names]})", src)
+    kw = {k: v for k, v in d.items() if k != "type"}
+    for k, v in kw.items():
+        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            raise CurveFileError(f"{src}: '{prefix}.{k}' is {v!r}, expected a number", src)
+    try:
+        return _MANIFOLDS[kind](**kw)
+    except (TypeError, ValueError) as exc:
+        raise CurveFileError(f"{src}: '{prefix}' {kw} is not a valid {kind} ({exc})", src) from None
+
+
+def curve_from_file_dict(d, src, prefix: str = "") -> "BezierCurve":
+    """A :class:`BezierCurve` from a dict read from the file ``src``, every key checked:
+    errors are :class:`CurveFileError` naming ``src`` and the key (under ``prefix``, for a curve
+    nested in another document)."""
+    what = "a cdsm-bezier-curve file" if not prefix else f"a cdsm-bezier-curve under '{prefix}'"
+    key = lambda k: f"{prefix}.{k}" if prefix else k  # noqa: E731
+    check_format(d, src, "cdsm-bezier-curve", prefix=prefix)
+    version = d.get("version", 1)
+    if version != 1 or isinstance(version, bool):
+        raise CurveFileError(f"{src}: '{key('version')}' is {version!r}, expected 1 (the version this "
+                             f"library reads)", src)
+    M = manifold_from_dict(get_key(d, "manifold", src, what, dict, "an object", prefix), src, key("manifold"))
+    J = get_int(d, "n_segments", src, what, minimum=1, prefix=prefix)
+    n = BezierCurve.param_size(M, J)
+    params = get_numbers(d, "params", src, what, n, f"for {M.name} with {J} segments", prefix=prefix)
+    try:
+        return BezierCurve.from_vector(M, J, params)
+    except ValueError as exc:
+        raise CurveFileError(f"{src}: '{key('params')}' are not a curve on {M.name} ({exc})", src) from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -186,20 +232,24 @@ class BezierCurve:
                 "params": self.to_vector().tolist()}
 
     def save(self, path) -> Path:
-        """Write JSON (floats round-trip exactly through ``repr``)."""
+        """Write JSON (floats round-trip exactly through ``repr``), atomically: a temporary file
+        in the same folder renamed over ``path``, so a failed save leaves the old file intact."""
         path = Path(path)
-        path.write_text(json.dumps(self.to_dict()))
+        atomic_write_json(path, self.to_dict(), allow_nan=False)
         return path
 
     @classmethod
     def from_dict(cls, d: dict) -> "BezierCurve":
-        if d.get("format") != "cdsm-bezier-curve":
-            raise ValueError("not a cdsm-bezier-curve file (missing 'format' marker)")
-        return cls.from_vector(manifold_from_dict(d["manifold"]), int(d["n_segments"]), d["params"])
+        """The curve of :meth:`to_dict`; raises ``ValueError`` (:class:`CurveFileError`) naming
+        the bad or missing key."""
+        return curve_from_file_dict(d, "BezierCurve.from_dict")
 
     @classmethod
     def load(cls, path) -> "BezierCurve":
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Read a file written by :meth:`save`. Raises :class:`CurveFileError` (a ``ValueError``;
+        ``MissingFileError``, also a ``FileNotFoundError``, for a missing file) naming the file and
+        the key or line that is wrong, and what was expected."""
+        return curve_from_file_dict(load_json(path, "a cdsm-bezier-curve file"), os.fspath(path))
 
 
 def next_segment(manifold: Manifold, p, w2, w3, c1: str = "dexp"):

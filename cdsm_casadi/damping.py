@@ -34,7 +34,6 @@ so D gives it the gain 1/d, and D f is projected back onto T_x).
 from __future__ import annotations
 
 import functools
-import json
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -365,13 +364,27 @@ class LogEuclideanSPDCurve:
         return cls(int(d["n"]), BezierCurve.from_dict(d["log_curve"]))
 
     def save(self, path) -> Path:
+        """Write JSON atomically (a temporary file in the same folder, renamed over ``path``)."""
+        from ._io import atomic_write_json
         path = Path(path)
-        path.write_text(json.dumps(self.to_dict()))
+        atomic_write_json(path, self.to_dict(), allow_nan=False)
         return path
 
     @classmethod
     def load(cls, path) -> "LogEuclideanSPDCurve":
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Read a file of :meth:`save`; raises ``CurveFileError`` (a ``ValueError``) naming the
+        file and the bad or missing key."""
+        from ._io import CurveFileError, check_format, get_int, get_key, load_json
+        from .curve import curve_from_file_dict
+        src, what = str(path), "a log-euclidean damping curve file"
+        d = load_json(path, what)
+        check_format(d, src, cls.kind, key="kind")
+        n = get_int(d, "n", src, what, minimum=1)
+        curve = curve_from_file_dict(get_key(d, "log_curve", src, what, dict, "an object"), src, "log_curve")
+        try:
+            return cls(n, curve)
+        except ValueError as exc:
+            raise CurveFileError(f"{src}: 'log_curve' is not a damping curve for n = {n} ({exc})", src) from None
 
 
 @dataclass(frozen=True, eq=False)

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -39,6 +38,7 @@ from typing import Callable
 
 import numpy as np
 
+from ._io import CurveFileError, atomic_write_json, load_json
 from .manifolds import SE3, SO3, Sphere
 from .manifolds.base import Manifold
 
@@ -212,15 +212,22 @@ def load_s2_txt(path, atol: float = 1e-6) -> S2TextData:
     """Read an S² demo file of PUMA / LieFlows (JSON with ``xyz``, ``d_xyz``, ``x``, ``dx``).
 
     ``xyz`` and ``d_xyz`` are required; ``x`` / ``dx`` (the planar data) are kept when present.
-    Raises ``ValueError`` for a missing key, a malformed demo, a non-finite sample (naming the
-    demo and the sample) or a point whose norm differs from 1 by more than ``atol``.
+    Raises :class:`~cdsm_casadi.CurveFileError` (a ``ValueError``; ``MissingFileError``, also a
+    ``FileNotFoundError``, for a missing file) naming the file and: the line and column of bad or
+    truncated JSON, a missing key, a malformed demo, a non-finite sample (naming the demo and the
+    sample) or a point whose norm differs from 1 by more than ``atol``.
     """
     src = os.fspath(path)
-    with open(src, encoding="utf-8") as fh:
-        try:
-            data = json.load(fh)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{src}: not a JSON document ({exc})") from None
+    data = load_json(src, "an S² demo file (JSON with 'xyz' and 'd_xyz')")
+    try:
+        return _s2_from_json(data, src, atol)
+    except CurveFileError:
+        raise
+    except ValueError as exc:   # the checks shared with save_s2_txt: messages start with src
+        raise CurveFileError(str(exc), src) from None
+
+
+def _s2_from_json(data, src: str, atol: float) -> S2TextData:
     if not isinstance(data, dict):
         raise ValueError(f"{src}: expected a JSON object with keys {', '.join(_REQUIRED_KEYS)}, "
                          f"got {type(data).__name__}")
@@ -264,7 +271,8 @@ def save_s2_txt(path, demos, velocities=None, dt: float = 0.01, atol: float = 1e
     and planar data are then written unless given).  ``velocities`` default to finite
     differences with step ``dt`` projected onto the tangent planes.  The planar ``x`` are the
     first two coordinates of ``log_n(x)`` at ``n = (0, 0, 1)`` (the inverse of the LASA map)
-    and ``dx`` their finite differences, unless ``demos`` carries them.
+    and ``dx`` their finite differences, unless ``demos`` carries them. The file is written
+    atomically (a temporary file in the same folder, renamed over ``path``).
     """
     src = os.fspath(path)
     tangent_x = tangent_dx = None
@@ -296,8 +304,7 @@ def save_s2_txt(path, demos, velocities=None, dt: float = 0.01, atol: float = 1e
         "x": [np.asarray(u, dtype=float).tolist() for u in tangent_x],
         "dx": [np.asarray(u, dtype=float).tolist() for u in (tangent_dx or [])],
     }
-    with open(src, "w", encoding="utf-8") as fh:
-        json.dump(data, fh)
+    atomic_write_json(src, data)
 
 
 # ========================================================================== synthetic demos ==

@@ -12,7 +12,6 @@ threads (for parallel evaluation give each thread its own instance).
 from __future__ import annotations
 
 import ctypes as C
-import json
 import math
 import os
 import threading
@@ -39,21 +38,52 @@ class _Workspace(C.Structure):
 
 
 def _manifest(directory: Path) -> dict:
-    files = sorted(directory.glob("*.json"))
-    for f in files:
+    """The cdsm-evaluator manifest among ``directory``'s *.json files, its keys checked: a
+    truncated or corrupt manifest raises CurveFileError naming the file and the key or line."""
+    from ._io import CurveFileError, load_json
+    if not directory.is_dir():
+        raise FileNotFoundError(f"load_evaluator: {directory} is not a folder (expected the folder "
+                                f"written by generate, with a cdsm-evaluator manifest *.json)")
+    unreadable, others = [], []
+    for f in sorted(directory.glob("*.json")):
         try:
-            d = json.loads(f.read_text())
-        except (OSError, ValueError):
+            d = load_json(f, "a cdsm-evaluator manifest")
+        except CurveFileError as exc:
+            unreadable.append(str(exc))
             continue
         if isinstance(d, dict) and d.get("format") == "cdsm-evaluator":
-            return d
-    raise FileNotFoundError(f"load_evaluator: no cdsm-evaluator manifest (*.json) in {directory}")
+            return _check_manifest(d, str(f))
+        others.append(f.name)
+    if unreadable:
+        raise CurveFileError(f"load_evaluator: no readable cdsm-evaluator manifest in {directory}: "
+                             + "; ".join(unreadable), directory)
+    raise FileNotFoundError(f"load_evaluator: no cdsm-evaluator manifest (*.json) in {directory}"
+                            + (f" ({', '.join(others)}: no 'format': 'cdsm-evaluator')" if others else ""))
+
+
+def _check_manifest(m: dict, src: str) -> dict:
+    from ._io import CurveFileError, get_int, get_key, get_numbers
+    what = "a cdsm-evaluator manifest"
+    for k in ("name", "manifold_name", "library"):
+        get_key(m, k, src, what, str, "a string")
+    for k in ("manifold", "gains", "curve"):
+        get_key(m, k, src, what, dict, "an object")
+    for k in ("point_shape", "tangent_shape"):
+        if not all(isinstance(n, int) and not isinstance(n, bool) and n > 0
+                   for n in get_key(m, k, src, what, list, "a list of sizes")):
+            raise CurveFileError(f"{src}: '{k}' is {m[k]!r}, expected a list of positive integers", src)
+    for k in ("n_segments", "param_size", "curve_size"):
+        get_int(m, k, src, what, minimum=1)
+    get_numbers(m, "params", src, what, m["param_size"], "(its 'param_size')")
+    return m
 
 
 def _check_curve(manifest: dict, curve) -> np.ndarray:
     """Curve vector from a BezierCurve, its dict, a JSON path or a flat vector; checked."""
+    src = None
     if isinstance(curve, (str, Path)):
-        curve = json.loads(Path(curve).read_text())
+        from ._io import load_json
+        src, curve = str(curve), load_json(curve, "a cdsm-bezier-curve file")
     if hasattr(curve, "to_dict"):
         curve = curve.to_dict()
     if isinstance(curve, dict):
@@ -63,6 +93,9 @@ def _check_curve(manifest: dict, curve) -> np.ndarray:
         if int(curve.get("n_segments", -1)) != manifest["n_segments"]:
             raise EvaluatorMismatch(f"curve has {curve.get('n_segments')} segments, the evaluator was "
                                     f"built for {manifest['n_segments']}")
+        if src is not None:
+            from ._io import get_numbers
+            get_numbers(curve, "params", src, "a cdsm-bezier-curve file")
         curve = curve["params"]
     vec = np.asarray(curve, dtype=float).ravel()
     if vec.size != manifest["curve_size"]:

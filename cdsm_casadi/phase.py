@@ -10,7 +10,6 @@ inverts σ in closed form (one quadratic per segment).
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,17 +87,27 @@ class PhaseCurve:
         return np.concatenate([self.knots, self.w2, self.w3, [self.T]])
 
     def save(self, path) -> Path:
+        """Write JSON atomically (a temporary file in the same folder, renamed over ``path``)."""
+        from ._io import atomic_write_json
         path = Path(path)
-        path.write_text(json.dumps({"format": "cdsm-phase-curve", "w2": self.w2.tolist(),
-                                    "w3": self.w3.tolist(), "T": self.T}))
+        atomic_write_json(path, {"format": "cdsm-phase-curve", "w2": self.w2.tolist(),
+                                 "w3": self.w3.tolist(), "T": self.T}, allow_nan=False)
         return path
 
     @classmethod
     def load(cls, path) -> "PhaseCurve":
-        d = json.loads(Path(path).read_text())
-        if d.get("format") != "cdsm-phase-curve":
-            raise ValueError("not a cdsm-phase-curve file")
-        return cls(d["w2"], d["w3"], d["T"])
+        """Read a file of :meth:`save`; raises ``CurveFileError`` (a ``ValueError``) naming the
+        file and the bad or missing key."""
+        from ._io import CurveFileError, check_format, get_number, get_numbers, load_json
+        src, what = str(path), "a cdsm-phase-curve file"
+        d = load_json(path, what)
+        check_format(d, src, "cdsm-phase-curve")
+        w2 = get_numbers(d, "w2", src, what)
+        w3 = get_numbers(d, "w3", src, what, len(w2), "(one per segment, as in 'w2')")
+        T = get_number(d, "T", src, what, positive=True)
+        if not w2:
+            raise CurveFileError(f"{src}: 'w2' is empty, expected at least one segment", src)
+        return cls(w2, w3, T)
 
 
 def _solve_local(ds, w2, w3, xp=np):

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cdsm_casadi._io import atomic_write_text
+
 CASES = ("i", "ii", "iii", "iv", "v")
 
 
@@ -118,11 +120,11 @@ def run(args) -> int:
                 files.append(str(viz.export_html(out / f"{stem}.html", panda.model, panda.visual_model,
                                                  **_viz_inputs(res))))
         m["files"] = files
-        (out / f"{stem}.json").write_text(json.dumps(m, indent=1))
+        atomic_write_text(out / f"{stem}.json", json.dumps(m, indent=1))
         summary[name] = m
         _print(m)
     if len(names) > 1:
-        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+        atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
         print(f"wrote {out / 'summary.json'}")
     return 0
 

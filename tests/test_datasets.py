@@ -215,7 +215,7 @@ def test_s2_txt_errors(tmp_path):
         D.load_s2_txt(_write(tmp_path, {"XYZ": good["xyz"], "d_xyz": good["d_xyz"]}))
     with pytest.raises(ValueError, match="JSON object"):
         D.load_s2_txt(_write(tmp_path, [1, 2, 3]))
-    with pytest.raises(ValueError, match="not a JSON"):
+    with pytest.raises(ValueError, match="line 1 col 1: bad JSON"):
         D.load_s2_txt(_write(tmp_path, "xyz = [[0, 0, 1]]"))
 
     bad = json.loads(json.dumps(good))

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_write_text
 from .._layout import ROLLOUT_COUNTERS as COUNTERS
 
 _ROLL_DRIVER = r"""
@@ -273,6 +274,6 @@ def run(args) -> int:
             "python": sys.version.split()[0], "flags": list(flags), "load": os.getloadavg()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    atomic_write_text(out, json.dumps({"meta": meta, "rows": rows}, indent=2))
     print(f"wrote {out}")
     return 0

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_write_text
 from .maps import _best
 
 
@@ -109,6 +110,6 @@ def run(args) -> int:
               "latency": rows, "target_c_us": 10.0}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
+    atomic_write_text(out, json.dumps(result, indent=1))
     print(f"wrote {out}")
     return 0

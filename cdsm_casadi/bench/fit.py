@@ -44,6 +44,7 @@ import casadi as ca
 import numpy as np
 
 from cdsm_casadi import FitError, Sphere, fit_curve
+from cdsm_casadi._io import atomic_write_text
 from cdsm_casadi.datasets import lasa_s2, lasa_s2_names
 
 TARGET_MEDIAN_S = 0.1
@@ -305,7 +306,7 @@ def run(args) -> int:
            "reference": reference}
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2, default=_json_default) + "\n")
+    atomic_write_text(path, json.dumps(out, indent=2, default=_json_default) + "\n")
     print(f"\nwrote {path}")
     return 0 if summary["n_ok"] == summary["n_shapes"] else 1
 

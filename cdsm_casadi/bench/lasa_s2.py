@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_write_text
 from .fit import _cpu_model
 
 PAPER = {  # Table I of the paper (mean ± std over shapes)
@@ -380,11 +381,11 @@ def run(args) -> int:
         per_shape.append(f"| {r['shape']} | {r['fit_time']:.3f} | {r['ipopt_iterations']} | {r['fit_residual_mean']:.4f} | "
                          f"{r['traj_spatial']:.4f} | {r['traj_time_aligned']:.4f} | {r['path_distance']:.4f} | "
                          f"{r['success']:.2f} | {r['traj_comp_time'] * 1e3:.2f} | {r['query_latency'] * 1e6:.1f} |")
-    (out / "table.md").write_text("# LASA on S²\n\n" + table + "\n\n## Per shape\n\n" + "\n".join(per_shape) + "\n")
+    atomic_write_text(out / "table.md", "# LASA on S²\n\n" + table + "\n\n## Per shape\n\n" + "\n".join(per_shape) + "\n")
     meta = {"platform": platform.platform(), "cpu": _cpu_model(), "python": sys.version.split()[0],
             "cpus": os.cpu_count(),
             "casadi": casadi.__version__, "command": " ".join(sys.argv), "segments": args.segments, "seed": args.seed}
-    (out / "results.json").write_text(json.dumps({"meta": meta, "summary": summary, "paper": PAPER,
-                                                   "per_shape": rows}, indent=2))
+    atomic_write_text(out / "results.json", json.dumps({"meta": meta, "summary": summary, "paper": PAPER,
+                                                        "per_shape": rows}, indent=2))
     print(f"wrote {out / 'results.json'}, {out / 'table.md'}" + ("" if plots is None else " and PNGs"))
     return 0

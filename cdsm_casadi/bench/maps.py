@@ -35,6 +35,7 @@ import numpy as np
 
 import cdsm_casadi
 from cdsm_casadi import SE3, SO3, Euclidean, Sphere
+from cdsm_casadi._io import atomic_write_text
 from cdsm_casadi.codegen_util import (batch_from_casadi, batch_to_casadi, compile_function,
                                       load_external)
 
@@ -259,7 +260,7 @@ def run(args) -> int:
             print_table(m.name, r, args.batch)
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2) + "\n")
+    atomic_write_text(path, json.dumps(out, indent=2) + "\n")
     print(f"\nwrote {path}")
     return 0
 

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_write_text
+
 
 def add_arguments(p):
     p.add_argument("--vmax", type=float, default=3.0)
@@ -97,6 +99,6 @@ def run(args) -> int:
             "load": os.getloadavg(), "vmax": args.vmax, "segments": args.segments}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=2))
+    atomic_write_text(out, json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=2))
     print(f"wrote {out}")
     return 0

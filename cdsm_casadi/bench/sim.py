@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_write_text
+
 
 def add_arguments(p):
     p.add_argument("--case", default="iii", choices=("i", "ii", "iii", "iv", "v"))
@@ -101,6 +103,6 @@ def run(args) -> int:
           f"machine load {out['machine']['load_1min']:.1f}")
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1))
+    atomic_write_text(path, json.dumps(out, indent=1))
     print(f"wrote {path}")
     return 0
