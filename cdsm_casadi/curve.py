@@ -29,11 +29,13 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ._io import CurveFileError, atomic_write_json, check_format, get_int, get_key, get_numbers, load_json
+from ._io import (CurveFileError, atomic_write_json, check_format, get_int, get_key, get_number,
+                  get_numbers, load_json)
 from ._layout import from_cols as _from_cols
 from ._layout import to_cols as _to_cols
 from ._ops import is_casadi
 from .manifolds import SE3, SO3, SPD, Euclidean, Manifold, Sphere
+from .phase import PhaseCurve
 
 _MANIFOLDS = {"Euclidean": Euclidean, "Sphere": Sphere, "SO3": SO3, "SE3": SE3, "SPD": SPD}
 
@@ -99,9 +101,20 @@ def curve_from_file_dict(d, src, prefix: str = "") -> "BezierCurve":
     n = BezierCurve.param_size(M, J)
     params = get_numbers(d, "params", src, what, n, f"for {M.name} with {J} segments", prefix=prefix)
     try:
-        return BezierCurve.from_vector(M, J, params)
+        curve = BezierCurve.from_vector(M, J, params)
     except ValueError as exc:
         raise CurveFileError(f"{src}: '{key('params')}' are not a curve on {M.name} ({exc})", src) from None
+    if d.get("timing") is None:
+        return curve
+    t = get_key(d, "timing", src, what, dict, "an object {w2, w3, T}", prefix)
+    tk = key("timing")
+    w2 = get_numbers(t, "w2", src, what, prefix=tk)
+    w3 = get_numbers(t, "w3", src, what, len(w2), "(as many as 'w2')", prefix=tk)
+    T = get_number(t, "T", src, what, positive=True, prefix=tk)
+    try:
+        return curve.with_timing(PhaseCurve(w2, w3, T))
+    except ValueError as exc:
+        raise CurveFileError(f"{src}: '{tk}' is not a phase curve ({exc})", src) from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,6 +126,9 @@ class BezierCurve:
     base_points : (J, *point_shape) array, the p_j
     w2, w3 : (J, *tangent_shape) arrays, control points in T_{p_j}
     info : fit diagnostics (not part of the curve's identity)
+    timing : optional :class:`~cdsm_casadi.phase.PhaseCurve`, the demos' own timing along the
+        curve (set by ``fit_curve`` when it trims the demos' rest at the start); ``CurveDS``
+        uses it as its phase layer by default. Saved with the curve.
     """
 
     manifold: Manifold
@@ -120,9 +136,12 @@ class BezierCurve:
     w2: np.ndarray
     w3: np.ndarray
     info: dict = field(default_factory=dict, compare=False, repr=False)
+    timing: PhaseCurve | None = field(default=None, repr=False)
 
     def __post_init__(self):
         M = self.manifold
+        if self.timing is not None and not isinstance(self.timing, PhaseCurve):
+            raise ValueError(f"BezierCurve: timing must be a PhaseCurve or None, got {type(self.timing).__name__}")
         bp = np.asarray(self.base_points, dtype=float)
         w2 = np.asarray(self.w2, dtype=float)
         w3 = np.asarray(self.w3, dtype=float)
@@ -140,6 +159,10 @@ class BezierCurve:
         object.__setattr__(self, "base_points", bp)
         object.__setattr__(self, "w2", w2)
         object.__setattr__(self, "w3", w3)
+
+    def with_timing(self, timing: PhaseCurve | None) -> "BezierCurve":
+        """The same curve with another timing (None: uniform phase)."""
+        return dataclasses.replace(self, timing=timing, info=dict(self.info))
 
     # -- structure -------------------------------------------------------------------------
     @property
@@ -229,7 +252,9 @@ class BezierCurve:
     def to_dict(self) -> dict:
         return {"format": "cdsm-bezier-curve", "version": 1,
                 "manifold": manifold_to_dict(self.manifold), "n_segments": self.n_segments,
-                "params": self.to_vector().tolist()}
+                "params": self.to_vector().tolist(),
+                "timing": None if self.timing is None else {
+                    "w2": self.timing.w2.tolist(), "w3": self.timing.w3.tolist(), "T": self.timing.T}}
 
     def save(self, path) -> Path:
         """Write JSON (floats round-trip exactly through ``repr``), atomically: a temporary file

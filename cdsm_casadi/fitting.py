@@ -15,6 +15,7 @@ import numpy as np
 
 from .curve import BezierCurve
 from .manifolds import Manifold
+from .phase import PhaseCurve
 
 
 class FitError(RuntimeError):
@@ -168,6 +169,76 @@ def trim_leading_rest(manifold: Manifold, demos, phases, fraction: float):
     return out_x, out_s
 
 
+#: floor of the timing curve's phase rate, relative to the mean rate 1/T (see fit_timing)
+TIMING_MIN_RATE = 0.35
+#: timings closer than this to uniform phase (max |σ(τ) − τ|) are dropped: no phase layer
+TIMING_UNIFORM_TOL = 0.01
+#: segments of the timing curve
+TIMING_SEGMENTS = 10
+
+
+def _timing_design(tau, J):
+    """Rows giving σ(τ) as a linear map of the node rates r_0..r_J of a C¹ composite quadratic
+    phase curve on J equal segments (σ' is continuous and linear on each segment)."""
+    j = np.minimum(np.floor(tau * J).astype(int), J - 1)
+    u = tau * J - j
+    A = np.zeros((tau.size, J + 1))
+    full = (j[:, None] > np.arange(J)[None, :]).astype(float) / (2 * J)   # whole segments before
+    A[:, :J] += full
+    A[:, 1:] += full
+    rows = np.arange(tau.size)
+    A[rows, j] += (2 * (1 - u) * u + u * u) / (2 * J)
+    A[rows, j + 1] += u * u / (2 * J)
+    return A
+
+
+def fit_timing(tau, s, n_segments: int = 10, min_rate: float = TIMING_MIN_RATE, T: float = 1.0):
+    """The demos' timing as a :class:`~cdsm_casadi.phase.PhaseCurve`: s = σ(t/T) fitted by
+    bounded linear least squares to pairs (τ_i normalised time, s_i phase on the curve).
+
+    σ is parameterised by its rates at the J + 1 knots (σ' linear per segment, C¹), each at
+    least ``min_rate`` (a strictly increasing phase: the DS never stops on the curve), with
+    σ(1) = 1. The rates and (w₂, w₃) of the phase curve are exact linear maps of each other.
+    """
+    from scipy.optimize import lsq_linear
+    tau = np.asarray(tau, dtype=float).ravel()
+    s = np.asarray(s, dtype=float).ravel()
+    J = int(n_segments)
+    if tau.shape != s.shape or tau.size < 2 or J < 1:
+        raise ValueError("fit_timing: need matching (τ, s) arrays of at least 2 samples and n_segments ≥ 1")
+    if not (np.all(np.isfinite(tau)) and np.all(np.isfinite(s))) or tau.min() < 0 or tau.max() > 1:
+        raise ValueError("fit_timing: τ must be finite and within [0, 1], s finite")
+    if not (0 < min_rate < 1):
+        raise ValueError(f"fit_timing: min_rate must be in (0, 1), got {min_rate!r}")
+    A = _timing_design(tau, J)
+    e = np.full(J + 1, 1.0 / J)          # σ(1) = Σ of the segments' mean rates / J
+    e[0] = e[-1] = 0.5 / J
+    W = 1e3 * np.sqrt(tau.size)          # σ(1) = 1 as a heavily weighted row (met to ~1e-6, then scaled)
+    res = lsq_linear(np.vstack([A, W * e]), np.concatenate([s, [W]]), bounds=(min_rate, np.inf))
+    r = res.x / float(e @ res.x)
+    return PhaseCurve(r[:-1] / (2 * J), (r[:-1] + r[1:]) / (2 * J), float(T),
+                      info={"source": "demos", "min_rate": float(min_rate),
+                            "residual_rms": float(np.sqrt(np.mean((A @ r - s) ** 2)))})
+
+
+def _demo_timing(X_full, S_full, X_kept, S_kept, n_segments):
+    """The timing curve of trimmed demos (None when it is uniform to TIMING_UNIFORM_TOL): each
+    sample's original phase τ against its phase on the trimmed curve (0 for the rest samples)."""
+    tau, s = [], []
+    for xf, sf, xk, sk in zip(X_full, S_full, X_kept, S_kept):
+        n_rest = xf.shape[0] - xk.shape[0]
+        tau.append(sf)
+        s.append(np.concatenate([np.zeros(n_rest), sk]))
+    tau, s = np.concatenate(tau), np.concatenate(s)
+    if np.max(np.abs(s - tau)) <= TIMING_UNIFORM_TOL:
+        return None
+    ph = fit_timing(tau, s, n_segments)
+    grid = np.linspace(0.0, 1.0, 201)
+    if np.max(np.abs(ph(grid) - grid)) <= TIMING_UNIFORM_TOL:
+        return None
+    return ph
+
+
 def _fixed_point(M, spec, candidates, what, atol):
     """None, a point, or "mean" (Karcher mean of the candidates) → point or None."""
     if spec is None:
@@ -217,7 +288,8 @@ def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compi
 
 
 def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int = 6, phases=None,
-              end=None, start=None, trim_rest: float = 0.0, c1: str = "dexp", hessian: str = "gauss-newton", compile: bool = True,
+              end=None, start=None, trim_rest: float = 0.01, timing: bool = True, c1: str = "dexp",
+              hessian: str = "gauss-newton", compile: bool = True,
               ipopt_options: dict | None = None, atol: float = 1e-6) -> BezierCurve:
     """Fit a composite quadratic Bézier curve with J = ``n_segments`` segments to demos.
 
@@ -231,10 +303,20 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
     start : the same for γ(0) (``"mean"``: Karcher mean of the demos' first samples). Fixing
         the start keeps a demo that begins at rest from folding the first segment into a hook
     trim_rest : drop each demo's leading samples until it has covered this fraction of its
-        path length (e.g. 0.01). Demos that start at rest pile many samples on one spot; a
-        time-parameterised quadratic segment then bends into a tiny hook there, and points on
-        its convex side project onto the hook for a long time (the DS stalls). Phases are
-        re-normalised over the kept samples. Default 0 (the paper: all samples).
+        path length (default 0.01; 0: every sample, the paper's fit). Why on by default:
+        recorded demos start at rest and pile many samples on one spot; a time-parameterised
+        quadratic segment then bends into a tiny hook there (its speed passes near zero), and
+        points on the hook's convex side project onto its tip for a long time: the DS stalls
+        (LASA JShape, all samples: 2 of 7 random starts end ≥ 0.2 rad from the goal). The
+        trim only drops what a demo does before it has moved 1 % of its path, so demos that
+        start moving keep (almost) every sample. Phases are re-normalised over the kept samples.
+    timing : keep the demos' own timing, which the trim removes from the curve's phase
+        (default True): the curve's ``timing`` becomes a :class:`~cdsm_casadi.phase.PhaseCurve`
+        σ(t) fitted to each sample's time against its phase on the trimmed curve (the rest
+        samples at phase 0; :func:`fit_timing`), with a rate floor of ``TIMING_MIN_RATE`` × the
+        mean rate, so the DS starts slowly from a demo's start as the demo does but never stops
+        on the curve. ``CurveDS`` uses it as its phase layer by default. None when the timing is
+        uniform to 1 % of the phase (no trim, or demos that never rest).
     c1 : ``"dexp"`` (exact C¹, default) or ``"transport"`` (the paper's form)
     hessian : ``"gauss-newton"`` (fast) or ``"exact"`` (reference)
     compile : compile the NLP functions to C (cached on disk) for speed
@@ -255,8 +337,12 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
     if J < 1:
         raise ValueError(f"fit_curve: n_segments must be ≥ 1, got {n_segments}")
     X, S = validate_demos(M, demos, phases, atol=atol)
+    demo_timing = None
     if trim_rest:
+        X_full, S_full = X, S
         X, S = trim_leading_rest(M, X, S, trim_rest)
+        if timing:
+            demo_timing = _demo_timing(X_full, S_full, X, S, TIMING_SEGMENTS)
     x_end = _fixed_point(M, end, [d[-1] for d in X], "end", atol)
     x_start = _fixed_point(M, start, [d[0] for d in X], "start", atol)
     s_all = np.concatenate(S)
@@ -293,6 +379,8 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
             "n_samples": int(s_all.size), "time_build": t_build, "time_solve": t_solve,
             "time_total": time.perf_counter() - t_start}
     curve.info.update(info)
+    if demo_timing is not None:
+        curve = curve.with_timing(demo_timing)
     ok = stats.get("success", False) or status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     if not ok or not np.all(np.isfinite(curve.to_vector())):
         raise FitError(f"fit_curve: IPOPT failed on {M.name} with status {status!r} after {iters} "

@@ -18,7 +18,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/examples/deploy")
     args = ap.parse_args(argv)
     M = cd.Sphere()
-    curve = cd.fit_curve(M, cd.datasets.lasa_s2("Angle"), 6, end="mean", trim_rest=0.01)
+    curve = cd.fit_curve(M, cd.datasets.lasa_s2("Angle"), 6, end="mean")
     ds = cd.CurveDS(curve)
     ev = ds.generate(args.out, name="angle")             # writes angle.h, angle.c, libangle.so, ...
     x = M.exp(curve.end_point, np.array([0.7, -0.4, 0.0]))
@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     for _ in range(10000):
         ev.f(x)
     print(f"generated C from Python: {(time.perf_counter() - t0) / 10000 * 1e6:.2f} µs per query")
-    refit = cd.fit_curve(M, cd.datasets.lasa_s2("Sine"), 6, end="mean", trim_rest=0.01)
+    refit = cd.fit_curve(M, cd.datasets.lasa_s2("Sine"), 6, end="mean")
     ev.set_curve(refit)                                   # same manifold and J: no recompile
     err = np.max(np.abs(ev.f(x) - cd.CurveDS(refit)(x)))
     print(f"re-targeted to another curve: max difference to the symbolic DS {err:.1e}")

@@ -18,7 +18,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2("Angle")
-    curve = cd.fit_curve(M, demos, n_segments=6, end="mean", trim_rest=0.01)
+    curve = cd.fit_curve(M, demos, n_segments=6, end="mean")
     print(f"fit: {curve.info['iterations']} IPOPT iterations, {curve.info['time_solve'] * 1e3:.1f} ms, "
           f"mean residual {curve.info['residual_mean']:.4f} rad")
     ds = cd.CurveDS(curve, k_tc=1.0, k_nc=3.0, k_g=8.0)

@@ -1,15 +1,16 @@
 """the paper's Table I on LASA S²: fit, DS accuracy, success, timings (the main job)
 
-For each of the 26 unimodal LASA shapes on S²: fit 6 segments (end at the demos' mean goal,
-leading rest samples trimmed until 1 % of each path is covered, see ``fit_curve(trim_rest=)``),
-build the DS (k_NC = 3, k_TC = 1, k_g = 8) and measure as the paper's section 6-A:
+For each of the 26 unimodal LASA shapes on S²: fit 6 segments with ``fit_curve``'s defaults
+(end at the demos' mean goal; the defaults trim each demo's rest at the start and keep its
+timing as the curve's ``timing``), build the DS with its defaults and the paper's gains
+(k_NC = 3, k_TC = 1, k_g = 8) and measure as the paper's section 6-A:
 
 * trajectory distance, from each demo's first point, 100 steps of dt = 1/(I−1):
   - spatial: mean over the 100 rollout points (k = 1..100) of the geodesic distance to the
     nearest sample of the closest demo (the paper's magnitude);
   - time-aligned: mean of d(x_k, demo_k) for the closest demo (LASA demos differ in timing, so
     no single DS gets this near zero); compared with the fit's own time-aligned residual
-    d(γ(k/(I−1)), demo_k) over the same samples;
+    d(γ(σ(k/(I−1))), demo_k) over the same samples (σ: the curve's timing, the identity without one);
 * path distance: from x₀ = exp_{x_g}(log_{x_g}(x₀ⁱ) + δ), δ ~ U[−1, 1)² in the goal's tangent
   plane (one per demo, fixed seed), 200 steps of dt = 0.01: mean over all trajectory points of
   the geodesic distance to the nearest demo sample;
@@ -20,7 +21,10 @@ build the DS (k_NC = 3, k_TC = 1, k_g = 8) and measure as the paper's section 6-
   ``TIMING_REPEATS`` runs, and their median): on one thread, and split over up to 4 threads
   (``rollout_threads``, POSIX threads in C), beside the same batch with the full projection at
   every step;
-* fit time (demos to DS ready) and query latency (one f(x) from Python).
+* fit time (demos to DS ready, per shape: the median and its spread over shapes) and query
+  latency (one f(x) from Python). One-time costs (building and compiling the fitting NLP,
+  loading IPOPT, compiling or loading the DS library) are measured by a warm-up fit before the
+  shapes and reported on their own line, with any NLP built later for another sample layout.
 
 Harder case (not in the paper): starts on a 35 × 35 (θ, φ) grid over the whole sphere (the
 PUMA stability protocol), convergence rate and time to converge, with starts on or within
@@ -50,8 +54,6 @@ PAPER = {  # Table I of the paper (mean ± std over shapes)
 }
 GOAL = np.array([0.0, 0.0, 1.0])
 SUCCESS_RADIUS = 0.2
-# LASA demos start at rest: trim until 1 % of each path is covered (fit_curve's trim_rest)
-TRIM_REST = 0.01
 CUT_BAND = 0.05
 TIMING_REPEATS = 100
 TARGET_TRAJ_TIME = 0.39e-3      # issue 4: 10× below the paper's 3.9 ms
@@ -114,12 +116,12 @@ def near_cut_locus(ds, X, band=CUT_BAND, n_dirs=6):
     return near
 
 
-def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None, draws=()):
+def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None, draws=(), timing_repeats=TIMING_REPEATS):
     import cdsm_casadi as cd
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2(name)
     t0 = time.perf_counter()
-    curve = cd.fit_curve(M, demos, n_segments=J, end="mean", trim_rest=TRIM_REST)
+    curve = cd.fit_curve(M, demos, n_segments=J, end="mean")
     ds = cd.CurveDS(curve, k_tc=1.0, k_nc=3.0, k_g=8.0)
     t_fit = time.perf_counter() - t0
     build = curve.info["time_build"]
@@ -136,7 +138,7 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None, draws=()):
         spatial.append(min(sp))
         aligned.append(min(al))
     s_k = np.arange(1, 101) / (I - 1)
-    g_k = curve(s_k)
+    g_k = curve(s_k if curve.timing is None else curve.timing(s_k))      # the curve at the demos' times
     fit_aligned = [np.mean(M.dist(g_k, d[1:101])) for d in demos]
 
     # path distance and success from randomised starts
@@ -147,7 +149,7 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None, draws=()):
     t_full = t_par = np.inf
     runs = []
     threads = min(4, os.cpu_count() or 1)
-    for _ in range(TIMING_REPEATS):
+    for _ in range(timing_repeats):
         ds.rollout_threads = 1
         t1 = time.perf_counter()
         Rr = ds.rollout(Xr, 0.01, 200)
@@ -253,7 +255,7 @@ def _vector_field_plot(out, name):
     import cdsm_casadi as cd
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2(name)
-    curve = cd.fit_curve(M, demos, 6, end="mean", trim_rest=TRIM_REST)
+    curve = cd.fit_curve(M, demos, 6, end="mean")
     ds = cd.CurveDS(curve)
     u = np.linspace(-1.3, 1.3, 27)
     U, V = np.meshgrid(u, u)
@@ -298,6 +300,16 @@ def run(args) -> int:
     rng = np.random.default_rng(args.seed)
     grid = sphere_grid(args.grid) if args.grid > 0 else None
     print(f"cdsm bench lasa-s2: {len(names)} shapes, {args.segments} segments, k_NC=3, k_TC=1, k_g=8")
+    # one-time costs, on their own: the first fit builds (or loads) the NLP and IPOPT, the first
+    # DS compiles (or loads) its library; the shapes below are then timed warm
+    t_w = time.perf_counter()
+    warm_curve = cd.fit_curve(cd.Sphere(), cd.datasets.lasa_s2(names[0]), n_segments=args.segments, end="mean")
+    t_w1 = time.perf_counter()
+    cd.CurveDS(warm_curve, k_tc=1.0, k_nc=3.0, k_g=8.0)
+    one_time = {"first_fit": t_w1 - t_w, "nlp_build": warm_curve.info["time_build"],
+                "ds_library": time.perf_counter() - t_w1}
+    print(f"  one-time: first fit {one_time['first_fit']:.2f} s (of it NLP build/compile "
+          f"{one_time['nlp_build']:.2f} s), DS library {one_time['ds_library']:.2f} s")
     t0 = time.perf_counter()
     rows = []
     for i, name in enumerate(names):
@@ -326,15 +338,21 @@ def run(args) -> int:
         "traj_comp_time_target_met_parallel": bool(np.mean(col("traj_comp_time_parallel")) <= TARGET_TRAJ_TIME),
         "traj_comp_time_median": _fmt(col("traj_comp_time_median")),
         "fit_time_median": float(np.median(col("fit_time"))),
-        "fit_build_time_once": float(max(col("fit_build_time"))),
+        "fit_time_q25": float(np.percentile(col("fit_time"), 25)),
+        "fit_time_q75": float(np.percentile(col("fit_time"), 75)),
+        "fit_time_max": float(np.max(col("fit_time"))),
+        "one_time": one_time, "fit_build_time_later": float(sum(col("fit_build_time"))),
         "query_latency_us": _fmt(np.array(col("query_latency")) * 1e6),
     }
-    lines = ["| method | trajectory distance | path distance | success | trajectory time [s] | fit time [s] |",
-             "|---|---|---|---|---|---|",
-             f"| cdsm-casadi (this run) | {summary['traj_spatial']} | {summary['path_distance']} | "
-             f"{summary['success']:.3f} | {summary['traj_comp_time']} | {summary['fit_time']} |"]
+    fit_cell = (f"{summary['fit_time_median']:.4f} (median; IQR {summary['fit_time_q25']:.4f}–"
+                f"{summary['fit_time_q75']:.4f}, max {summary['fit_time_max']:.4f})")
+    lines = ["| method | trajectory distance (spatial) | trajectory distance (time-aligned) | path distance | "
+             "success | trajectory time [s] | fit time [s] |",
+             "|---|---|---|---|---|---|---|",
+             f"| cdsm-casadi (this run) | {summary['traj_spatial']} | {summary['traj_time_aligned']} | "
+             f"{summary['path_distance']} | {summary['success']:.3f} | {summary['traj_comp_time']} | {fit_cell} |"]
     for k, v in PAPER.items():
-        lines.append(f"| {k} | {v['traj'][0]:.4f} ± {v['traj'][1]:.4f} | {v['path'][0]:.4f} ± {v['path'][1]:.4f} | "
+        lines.append(f"| {k} | {v['traj'][0]:.4f} ± {v['traj'][1]:.4f} | – | {v['path'][0]:.4f} ± {v['path'][1]:.4f} | "
                      f"{v['success']:.2f} | {v['traj_time'][0]:.4f} ± {v['traj_time'][1]:.4f} | "
                      f"{v['fit_time'][0]:.2f} ± {v['fit_time'][1]:.2f} |")
     extra = [
@@ -349,8 +367,12 @@ def run(args) -> int:
         f"{'met' if summary['traj_comp_time_target_met_parallel'] else 'NOT met'}; with the full projection at every "
         f"step {_fmt_ms(col('traj_comp_time_full_projection'))} ms (1 thread); on {_cpu_model()}, "
         f"{os.cpu_count()} CPUs (timings compare only on one machine)",
-        f"- median fit time {summary['fit_time_median']:.4f} s; one-time NLP build/compile "
-        f"{summary['fit_build_time_once']:.2f} s (not in the fit times)",
+        f"- one-time costs (not in the fit times): warm-up fit {one_time['first_fit']:.2f} s (of it NLP "
+        f"build/compile {one_time['nlp_build']:.2f} s), DS library compile/load {one_time['ds_library']:.2f} s; "
+        f"NLPs built later for other sample layouts {summary['fit_build_time_later']:.2f} s in all",
+        f"- fit time per shape (demos to DS ready): median {summary['fit_time_median']:.4f} s, IQR "
+        f"{summary['fit_time_q25']:.4f}–{summary['fit_time_q75']:.4f} s, max {summary['fit_time_max']:.4f} s "
+        f"(mean ± std {summary['fit_time']} s)",
         f"- shapes with success 1.0: {summary['shapes_all_success']}/{len(rows)}",
         f"- the random starts drawn {EXTRA_DRAWS} more times (other seeds): mean path distance per draw "
         f"{summary['path_distance_draws']} (min {summary['path_distance_draws_min']:.4f}, max "

@@ -1,0 +1,150 @@
+"""Issue 13: the defaults converge on demonstrations that start and end at rest.
+
+``fit_curve`` trims each demo's rest at the start (no hook in the first segment) and keeps the
+demos' timing as the curve's ``timing``; ``CurveDS`` runs that timing as its phase layer. The
+checks use only default arguments (``n_segments=6, end="mean"`` and the paper's gains), the
+benchmark's own protocol for LASA, and files in the PUMA / LieFlows S² text format.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cdsm_casadi as cd
+from cdsm_casadi.bench import lasa_s2 as bench
+from cdsm_casadi.fitting import fit_timing
+
+M = cd.Sphere()
+GAINS = dict(k_tc=1.0, k_nc=3.0, k_g=8.0)
+
+
+def test_fit_timing_recovers_a_known_phase_curve():
+    """Samples of a PhaseCurve with rates above the floor come back (least squares is exact)."""
+    J = 4
+    r = np.array([0.2, 1.2, 1.5, 0.9, 0.7])       # σ' at the knots; σ' linear per segment
+    r = r / (np.sum(r[:-1] + r[1:]) / (2 * J))    # σ(1) = 1
+    true = cd.PhaseCurve(r[:-1] / (2 * J), (r[:-1] + r[1:]) / (2 * J), 1.0)
+    assert true.knots[-1] == pytest.approx(1.0)
+    knots = np.arange(1, J) / J                   # C¹: the rate is continuous at the joints
+    np.testing.assert_allclose(true.rate(knots - 1e-12), true.rate(knots), atol=1e-9)
+    tau = np.linspace(0.0, 1.0, 400)
+    ph = fit_timing(tau, true(tau), n_segments=4, min_rate=0.1)
+    np.testing.assert_allclose(ph(tau), true(tau), atol=1e-6)
+    np.testing.assert_allclose(ph.rate(tau), true.rate(tau), atol=1e-4)
+
+
+def test_fit_timing_rate_floor_and_end():
+    """A timing that rests for a third of the time: σ(1) = 1, σ' ≥ the floor, monotone."""
+    tau = np.linspace(0.0, 1.0, 300)
+    s = np.clip((tau - 1 / 3) * 1.5, 0.0, 1.0)
+    ph = fit_timing(tau, s, n_segments=10, min_rate=0.3)
+    t = np.linspace(0.0, 1.0, 2001)
+    assert ph(1.0) == pytest.approx(1.0, abs=1e-12)
+    assert ph.rate(t).min() >= 0.3 - 1e-9
+    assert np.all(np.diff(ph(t)) > 0)
+    for bad in (dict(min_rate=0.0), dict(min_rate=1.0)):
+        with pytest.raises(ValueError, match="min_rate"):
+            fit_timing(tau, s, **bad)
+    with pytest.raises(ValueError, match="τ"):
+        fit_timing(tau * 2, s)
+
+
+def test_default_fit_keeps_timing_and_saves_it(tmp_path):
+    demos = cd.datasets.lasa_s2("JShape")
+    curve = cd.fit_curve(M, demos, 6, end="mean")
+    assert curve.timing is not None
+    # the demos rest at the start: the timing starts at its floor and averages 1
+    assert curve.timing.rate(0.0) == pytest.approx(0.35 * 1.0, rel=1e-6)
+    path = curve.save(tmp_path / "c.json")
+    back = cd.BezierCurve.load(path)
+    np.testing.assert_array_equal(back.timing.to_vector(), curve.timing.to_vector())
+    ds = cd.CurveDS(back, **GAINS)
+    assert ds.phase_curve is not None and ds.layout.phase_segments == curve.timing.n_segments
+    assert cd.CurveDS(back, phase=None, **GAINS).layout.phase_segments == 0
+    # duration stretches the demos' timing
+    slow = cd.CurveDS(back, duration=2.0, **GAINS)
+    assert slow.phase_curve.T == 2.0
+    # no trim: no timing (the paper's fit), so the paper's DS
+    assert cd.fit_curve(M, demos, 6, end="mean", trim_rest=0).timing is None
+    assert cd.fit_curve(M, demos, 6, end="mean", timing=False).timing is None
+
+
+def test_uniform_demos_get_no_timing():
+    """Demos that move from their first sample keep no phase layer (the DS is the paper's)."""
+    t = np.linspace(0.0, 1.0, 200)[:, None]
+    demos = [M.exp(np.array([0.0, 0.0, 1.0]), np.hstack([0.8 * (1 - t) + 0.01 * k, 0.3 * (1 - t), 0 * t]))
+             for k in range(3)]
+    curve = cd.fit_curve(M, demos, 4, end="mean")
+    assert curve.timing is None
+    assert cd.CurveDS(curve).layout.phase_segments == 0
+
+
+def test_phase_layer_continuous_at_the_start():
+    """The extension's rate ramp meets the timing's rate at s = 0: f is continuous there."""
+    curve = cd.fit_curve(M, cd.datasets.lasa_s2("Angle"), 6, end="mean")
+    ds = cd.CurveDS(curve, **GAINS)
+    p0, v0 = curve(0.0), curve.velocity(0.0)
+    # points along the geodesic through γ(0) in the direction of γ'(0), on both sides of s = 0
+    u = v0 / np.linalg.norm(v0)
+    eps = np.array([-1e-6, -1e-7, 1e-7, 1e-6])
+    X = M.exp(np.broadcast_to(p0, (4, 3)), eps[:, None] * u)
+    F = ds(X)
+    assert np.abs(F[1] - F[2]).max() < 1e-4 * np.abs(F).max()
+    assert ds.evaluate(X)["sigma"][0] < 0 < ds.evaluate(X)["sigma"][3]
+
+
+@pytest.mark.slow
+def test_lasa_all_shapes_converge_with_defaults():
+    """``cdsm bench lasa-s2``'s random starts and its 9 extra draws, on all 26 shapes, default
+    arguments only: success 1.0 everywhere; and the time-aligned trajectory distance no worse
+    than the untrimmed fit's (issue 13: ≤ 0.077 over the 26 shapes)."""
+    names = cd.datasets.lasa_s2_names()
+    assert len(names) == 26
+    rng = np.random.default_rng(0)           # the bench's default seed, drawn shape after shape
+    rows = []
+    for i, name in enumerate(names):
+        draws = [np.random.default_rng([0, 1 + k, i]) for k in range(bench.EXTRA_DRAWS)]
+        r = bench.run_shape(name, 6, rng, None, 0, None, draws, timing_repeats=1)
+        rows.append(r)
+        assert r["success"] == 1.0, (name, r["final_dist_max"])
+        assert min(r["success_draws"]) == 1.0, (name, r["success_draws"])
+    aligned = np.mean([r["traj_time_aligned"] for r in rows])
+    assert aligned <= 0.077, aligned
+
+
+def _unimodal_s2_files(folder, n_files=20, stride=5):
+    """Rest-started S² demos in the PUMA / LieFlows text format: 20 LASA shapes, each scaled to
+    its own extent (not the LASA map of :func:`cdsm_casadi.datasets.lasa_s2`), every 5th sample
+    (their files hold fewer samples than LASA's 1000), written by ``save_s2_txt``."""
+    paths = []
+    for name in cd.datasets.lasa_s2_names()[:n_files]:
+        pos, _ = cd.datasets.lasa_2d(name)
+        allp = np.concatenate(pos)
+        scale = 1.2 / np.abs(allp).max()
+        demos = []
+        for p in pos:
+            p = np.vstack([p[::stride], p[-1:]])     # keep the goal sample
+            v = np.hstack([scale * p, np.zeros((p.shape[0], 1))])
+            demos.append(M.exp(np.broadcast_to(np.array([0.0, 0.0, 1.0]), v.shape), v))
+        path = folder / f"{name}.txt"
+        cd.datasets.save_s2_txt(path, demos, dt=0.01 * stride)
+        paths.append(path)
+    return paths
+
+
+@pytest.mark.slow
+def test_s2_text_files_converge_with_defaults(tmp_path):
+    goal = np.array([0.0, 0.0, 1.0])
+    for path in _unimodal_s2_files(tmp_path):
+        demos = cd.datasets.load_s2_txt(path)
+        curve = cd.fit_curve(M, demos, 6, end="mean")
+        assert curve.timing is not None, path.name
+        ds = cd.CurveDS(curve, **GAINS)
+        X0 = np.stack([d[0] for d in demos])
+        for seed in range(10):
+            r = np.random.default_rng([seed, 7])
+            delta = r.uniform(-1.0, 1.0, size=(len(demos), 2))
+            Xr = M.exp(goal, M.log(goal, X0) + np.c_[delta, np.zeros(len(demos))])
+            R = ds.rollout(Xr, 0.01, 200)
+            final = M.dist(R[:, -1], curve.end_point)
+            assert final.max() <= 0.2, (path.name, seed, final.max())
