@@ -82,6 +82,12 @@ class PhaseCurve:
         """ds/dt at the time the phase reaches s."""
         return self.rate(self.time_of(s))
 
+    def stretched(self, T: float) -> "PhaseCurve":
+        """The same σ over another duration T (this curve itself when T is unchanged)."""
+        if not (np.isfinite(T) and T > 0):
+            raise ValueError(f"PhaseCurve.stretched: T must be positive and finite, got {T!r}")
+        return self if float(T) == self.T else PhaseCurve(self.w2, self.w3, float(T), dict(self.info))
+
     def to_vector(self) -> np.ndarray:
         """[knots (J+1), w2 (J), w3 (J), T]: the DS parameter block of the phase layer."""
         return np.concatenate([self.knots, self.w2, self.w3, [self.T]])
