@@ -184,6 +184,18 @@ def fit_phase(curve, v_max: float | None = None, n_segments: int = 10, T: float 
     sig_ref = ref(tau * ref.T)
     T0 = T if T is not None else (float(speed_dense.max()) / v_max if v_max else 1.0)
     x0 = np.concatenate([[0.5 / J], np.full(J, 1.0 / J), [] if T is not None else [T0]])
+    if T is None and a_max is not None and v_max is not None:
+        # start from the speed-limited timing, stretched until it meets the acceleration limit
+        # (the acceleration of a fixed σ scales with 1/T²): from the uniform timing IPOPT can
+        # cycle on the non-smooth limit (seen on AMD EPYC for LASA Sine, fine on Intel Xeon)
+        ph0 = fit_phase(curve, v_max=v_max, n_segments=J, eps=eps, collocation=collocation, check=check,
+                        ipopt_options=ipopt_options)
+        t_c = tau * ph0.T
+        h = 1e-5 * ph0.T
+        sp = lambda t: M.norm(curve(ph0(t)), curve.velocity(ph0(t))) * ph0.rate(t)  # noqa: E731
+        acc = float(np.max(np.abs(sp(t_c + h) - sp(t_c - h)) / (2 * h)))
+        stretch = max(1.0, np.sqrt(acc / a_max)) * 1.01
+        x0 = np.concatenate([[ph0.w2[0]], ph0.w3, [ph0.T * stretch]])
     xv, st, t_solve = solve(prob, solver, curve.to_vector(), v_max, a_max, T, sig_ref, x0)
     status = st.get("return_status", "unknown")
     if status in ("Infeasible_Problem_Detected", "Restoration_Failed", "Local_Infeasibility"):

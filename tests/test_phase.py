@@ -120,7 +120,7 @@ def test_ds_with_phase_layer_properties(lasa):
     ip = np.abs(np.sum(prop * conv, axis=1)) / (np.linalg.norm(prop, axis=1) * np.linalg.norm(conv, axis=1))
     assert ip.max() < 1e-7
     # propagation = plain DS's propagation × ds/dt of the phase curve
-    f_plain, f_phase = cd.CurveDS(curve)(x), ds(x)
+    f_plain, f_phase = cd.CurveDS(curve, phase=None)(x), ds(x)   # the uniform rate 1/T
     rate = ph.rate_at_phase(e["s"])
     np.testing.assert_allclose(f_phase - 3.0 * conv, rate[:, None] * (f_plain - 3.0 * conv), atol=1e-9)
     X = ds.rollout(M.random_point(rng, 6), 0.01, 1500)
