@@ -127,6 +127,10 @@ def _solve_local(ds, w2, w3, xp=np):
     return xp.fmin(xp.fmax(xp.if_else(den > 0, 2 * ds / xp.if_else(den > 0, den, 1.0), 0.0), 0.0), 1.0)
 
 
+#: durations (s) the phase NLP is posed for: outside, IPOPT's scaling breaks down (NaN steps)
+T_RANGE = (1e-6, 1e6)
+
+
 class PhaseInfeasible(ValueError):
     """The requested timing cannot be met (bad limit, or the path cannot satisfy it)."""
 
@@ -182,7 +186,13 @@ def fit_phase(curve, v_max: float | None = None, n_segments: int = 10, T: float 
     prob, solver = _SOLVERS[key]
     ref = reference or PhaseCurve.identity(J, T or 1.0)
     sig_ref = ref(tau * ref.T)
+    if T is not None and v_max is not None and v_max * T > 1e6 * float(speed_dense.max()):
+        v_max = None      # a limit a million times above the path's speed cannot bind (and breaks scaling)
     T0 = T if T is not None else (float(speed_dense.max()) / v_max if v_max else 1.0)
+    if not (T_RANGE[0] <= T0 <= T_RANGE[1]):
+        raise PhaseInfeasible(f"fit_phase: the timing's scale is {T0:.3g} s (v_max = {v_max!r}, T = {T!r}), "
+                              f"outside the range the phase NLP solves well ({T_RANGE[0]:g} to {T_RANGE[1]:g} s): "
+                              "express the limit in other units")
     x0 = np.concatenate([[0.5 / J], np.full(J, 1.0 / J), [] if T is not None else [T0]])
     if T is None and a_max is not None and v_max is not None:
         # start from the speed-limited timing, stretched until it meets the acceleration limit
@@ -196,7 +206,10 @@ def fit_phase(curve, v_max: float | None = None, n_segments: int = 10, T: float 
         acc = float(np.max(np.abs(sp(t_c + h) - sp(t_c - h)) / (2 * h)))
         stretch = max(1.0, np.sqrt(acc / a_max)) * 1.01
         x0 = np.concatenate([[ph0.w2[0]], ph0.w3, [ph0.T * stretch]])
-    xv, st, t_solve = solve(prob, solver, curve.to_vector(), v_max, a_max, T, sig_ref, x0)
+    # no speed limit: a finite one a thousand times above the path's speed (inactive; the NLP's
+    # default 1e300 made IPOPT's step computation fail)
+    v_arg = v_max if v_max is not None else 1e3 * float(speed_dense.max()) / T0
+    xv, st, t_solve = solve(prob, solver, curve.to_vector(), v_arg, a_max, T, sig_ref, x0)
     status = st.get("return_status", "unknown")
     if status in ("Infeasible_Problem_Detected", "Restoration_Failed", "Local_Infeasibility"):
         raise PhaseInfeasible(f"fit_phase: IPOPT reports {status}: the timing constraints cannot be met")
