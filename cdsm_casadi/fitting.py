@@ -147,11 +147,20 @@ def initial_guess(manifold: Manifold, demos, phases, n_segments: int, x_end=None
     return p0, frame0, z0
 
 
-def trim_leading_rest(manifold: Manifold, demos, phases, fraction: float):
-    """Drop leading samples until each demo has covered ``fraction`` of its path length.
+#: a demo rests at its start when covering the trim's fraction of its path (to the first sample
+#: past it) takes more than this many times that fraction of its phase (its mean speed there is
+#: below half its mean speed)
+REST_SLOWDOWN = 2.0
 
-    The last sample before that point is kept (the demo still starts where it rested), and
-    each demo's phases are re-normalised to [0, 1] over what is kept.
+
+def trim_leading_rest(manifold: Manifold, demos, phases, fraction: float):
+    """Drop leading samples until each demo that rests at its start has covered ``fraction``
+    of its path length.
+
+    A demo rests when reaching that fraction of its path takes more than ``REST_SLOWDOWN`` ×
+    ``fraction`` of its phase; a demo that starts moving is kept whole. The last sample before
+    that point is kept (the demo still starts where it rested), and each trimmed demo's phases
+    are re-normalised to [0, 1] over what is kept.
     """
     if not (0.0 <= fraction < 0.5):
         raise ValueError(f"fit_curve: trim_rest must be in [0, 0.5), got {fraction!r}")
@@ -159,6 +168,9 @@ def trim_leading_rest(manifold: Manifold, demos, phases, fraction: float):
     for d, s in zip(demos, phases):
         cum = np.concatenate([[0.0], np.cumsum(manifold.dist(d[:-1], d[1:]))])
         first = int(np.argmax(cum >= fraction * cum[-1])) if cum[-1] > 0 else 0
+        covered = cum[first] / cum[-1] if cum[-1] > 0 else 1.0      # ≥ fraction (sampling)
+        if s[first] - s[0] <= REST_SLOWDOWN * covered * (s[-1] - s[0]):
+            first = 0                         # moving from the start: nothing to trim
         first = max(first - 1, 0)
         if d.shape[0] - first < 3:
             first = max(d.shape[0] - 3, 0)
@@ -308,8 +320,9 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
         quadratic segment then bends into a tiny hook there (its speed passes near zero), and
         points on the hook's convex side project onto its tip for a long time: the DS stalls
         (LASA JShape, all samples: 2 of 7 random starts end ≥ 0.2 rad from the goal). The
-        trim only drops what a demo does before it has moved 1 % of its path, so demos that
-        start moving keep (almost) every sample. Phases are re-normalised over the kept samples.
+        trim only drops what a resting demo does before it has moved 1 % of its path; demos that
+        start moving (covering 1 % of the path in at most 2 % of the phase: ``REST_SLOWDOWN``)
+        keep every sample. Phases are re-normalised over the kept samples.
     timing : keep the demos' own timing, which the trim removes from the curve's phase
         (default True): the curve's ``timing`` becomes a :class:`~cdsm_casadi.phase.PhaseCurve`
         σ(t) fitted to each sample's time against its phase on the trimmed curve (the rest

@@ -96,7 +96,9 @@ def test_recovers_exact_composite_bezier(m):
     truth = random_bezier_curve(m, J_FIT, np.random.default_rng(seed_of("exact", m.name)), size=0.3)
     demos, _ = D.synthetic_demos(m, K_DEMOS, N_SAMPLES, noise=0.0, ground_truth=truth,
                                  time_warp=0.0, rng=0)
-    curve = fit_curve(m, demos, J_FIT)
+    # every sample (no rest trim): these random curves slow down to 0.4 × their mean speed near
+    # the start, which the default trim takes for a rest; exact recovery needs all the samples
+    curve = fit_curve(m, demos, J_FIT, trim_rest=0)
     assert curve.info["status"] in SUCCESS
     assert curve.info["residual_mean"] < FIT_TOL["exact_fit"], curve.info   # measured ≲ 1e-14
     err = np.asarray(m.dist(curve(PHASES), truth(PHASES)))

@@ -127,7 +127,7 @@ def test_bounded_check_decides_as_the_full_check(case):
         demos = cd.datasets.lasa_s2(case)
         curve = cd.fit_curve(cd.Sphere(), demos, 6, end="mean", trim_rest=0.01)
         X0 = lasa_starts(demos, np.random.default_rng(3))
-    exact = cd.BezierCurve.from_vector(SphereNoBound(), curve.n_segments, curve.to_vector())
+    exact = cd.BezierCurve.from_vector(SphereNoBound(), curve.n_segments, curve.to_vector()).with_timing(curve.timing)
     ds_b, ds_e = cd.CurveDS(curve, k_nc=1.0), cd.CurveDS(exact, k_nc=1.0)
     Xb, sb = ds_b.rollout(X0, DT, STEPS, return_stats=True)
     Xe, se = ds_e.rollout(X0, DT, STEPS, return_stats=True)
