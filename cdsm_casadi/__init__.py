@@ -54,9 +54,10 @@ _NAMES = {
     "PhaseCurve": "phase", "fit_phase": "phase", "PhaseInfeasible": "phase",
     "VariableDampingDS": "damping", "LinearDiagonalDamping": "damping", "LogEuclideanSPDCurve": "damping",
     "fit_damping_curve": "damping", "damping_matrices": "damping",
+    "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
 }
 _MODULES = ("datasets", "manifolds", "curve", "fitting", "ds", "codegen", "evaluator", "plotting", "linalg",
-            "phase", "damping")
+            "phase", "damping", "multi", "grouping")
 
 __all__ = sorted(_NAMES) + ["datasets"]
 

@@ -1,0 +1,420 @@
+"""Several curves, one goal: the multi-curve DS and the curves for groups of demonstrations.
+
+    f(x) = Σ_i w_i(x) f_i(x)
+
+f_i is the single-curve DS of curve i (:class:`~cdsm_casadi.ds.CurveDS`, through its public
+batched ``evaluate``), d_i = d(x, π_i(x)) the distance to curve i and σ_i its (extended) phase.
+The weights select by distance *ratios*, with a small phase term:
+
+    Ũ_i = log(d_i² + ε²) + λ (1 − σ_i)²                 (across bundles of curves)
+    U_i = log((d_i² + ε²) / (d_i² + ρ²)) + λ (1 − σ_i)²  (within a bundle)
+    w_i = P_b · softmax_{j∈b}(−β U_j)_i,   P_b = Σ_{j∈b} softmax(−β Ũ)_j   (i in bundle b)
+
+Why ratios. A neighbour's curve 0.02 rad from a demonstration's start, where the demo's own
+curve is 0.003 rad away, gets a relative weight ≈ 1e-6 (β = 4, ε = 1e-3, ρ = 0.03), and the
+transition between two curves is as wide as their gap. A fixed blend width on d² decided
+everything in the prototype: τ = 1e-3 let the neighbour take over, τ = 1e-5 made every
+boundary a near-jump.
+
+Why bundles and a reach. Curves of demos of one shape form a *bundle* (found by
+:func:`cdsm_casadi.grouping.group_demos` on the curves); beyond the reach ρ their weights tend
+to equal, so far from the demos the field is the bundle's mean field, which approaches the
+bundle as one mean curve would (choosing the nearest curve there follows the bundle's outermost
+curve: on LASA, path distances up to 20 % worse than one curve's). Distinct bundles (the modes
+of multimodal demos) are selected by distance ratios at every distance.
+
+``fit_curves`` fits one curve per group of demos, all ending exactly at one goal (the Karcher
+mean of every demo's last sample) and each starting where its demos started.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from .curve import BezierCurve
+from .ds import CurveDS
+from .fitting import fit_curve, karcher_mean, validate_demos
+from .manifolds import Manifold
+
+#: segment counts tried, in order, by ``fit_curves(..., n_segments="auto")``
+AUTO_SEGMENTS = (4, 6, 8, 12, 16, 20)
+
+
+def _positive(name, value, allow_zero=False):
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"MultiCurveDS: {name} must be a number, got {value!r}") from None
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise ValueError(f"MultiCurveDS: {name} must be {'non-negative' if allow_zero else 'positive'} "
+                         f"and finite, got {value!r}")
+    return v
+
+
+class MultiCurveDS:
+    """One dynamical system over several curves that share one goal.
+
+    Parameters
+    ----------
+    curves : sequence of N ≥ 1 :class:`BezierCurve` on one manifold whose end points (goals)
+        agree to ``goal_tol`` (geodesic distance); :func:`fit_curves` makes such curves
+    k_tc, k_nc, k_g : the single-curve gains, the same for every curve
+    sharpness : β > 0 of the weights (default 4: a curve twice as far as the nearest gets a
+        relative weight ≈ 2^(−2β) ≈ 0.004)
+    eps : ε > 0, the distance below which curves are not told apart (manifold distance units,
+        default 1e-3): where curves cross within ε they blend
+    reach : ρ > ε (default 0.03) or None: beyond ρ the curves of one bundle are not told apart
+        (their weights tend to equal); None: ratios at every distance, bundles irrelevant
+    bundles : ``"auto"`` (default: :func:`~cdsm_casadi.grouping.group_demos` on 200 samples
+        of each curve), ``"one"`` or a list of index lists covering the curves once
+    phase_weight : λ ≥ 0 of the phase term (default 0.05: breaks ties toward the curve further
+        along; small, so that phases do not outvote distances near a demo's start)
+    lyapunov_width : τ > 0 of the Lyapunov candidate (:meth:`lyapunov`, default 0.01)
+    goal_tol : largest accepted distance between the curves' goals (default 1e-6)
+    **options : passed to every :class:`CurveDS` (``duration``, ``projection``, ``extension``,
+        ``phase``, ``compile``, ``projection_manifold``)
+
+    Properties
+    ----------
+    (a) *Near its own curve it is that curve's DS*: f − f_i = Σ_{j≠i} w_j (f_j − f_i). On curve
+        i (d_i = 0), a curve j of another bundle has w_j/w_i ≤ (ε²/(d_j² + ε²))^β e^{βλ(1+s_ext)²},
+        one of the same bundle beyond the reach ≤ (ε/ρ)^{2β} e^{βλ(1+s_ext)²} ≈ 1e-12 (defaults).
+    (b) *Continuity*: the weights are smooth functions of the d_i, which are continuous
+        everywhere (also where a projection jumps), and of the σ_i, which are continuous
+        wherever f_i is. So f is as continuous as the f_i it weights: across a boundary between
+        curves the weights change by |∇w| ≲ β / (2 max(d, ε)) per unit length at distance d
+        (a transition as wide as the gap between the curves); the discontinuities left are
+        each single-curve DS's own, on its cut locus, scaled by its weight there.
+    (c) *Convergence to the shared goal.*
+        1. Where the projection onto curve i is unique with an interior foot point, the
+           propagation term is orthogonal to log_x π_i (first-order condition, carried by
+           parallel transport along the minimising geodesic) and the convergence term moves x
+           along that geodesic, whose points keep the foot point: ḋ_i = −k_NC d_i and σ̇_i ≥ 0
+           (> 0 before the goal). So every function increasing in d_i and decreasing in σ_i —
+           the paper's V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2, Ũ_i, U_i — decreases along f_i,
+           strictly except at the goal (for Ũ_i, U_i: λ > 0).
+        2. The hard limit β → ∞ follows the curve with the smallest Ũ_i (within a bundle U_i
+           orders the curves as Ũ_i does: log((u + ε²)/(u + ρ²)) is increasing). This
+           min-switching rule makes Ũ_min decrease along every Filippov solution: where curve
+           i is the minimiser, Ũ̇_min = Ũ̇_i < 0; on a sliding surface Ũ_i = Ũ_j the field is
+           μ f_i + (1 − μ) f_j, tangent to it, with f_j pointing into {Ũ_i < Ũ_j}, so
+           ∇Ũ_i·f_j < ∇Ũ_j·f_j < 0 and Ũ̇_min < 0 — no equilibrium but the goal (multiple
+           Lyapunov functions, Branicky 1998; Liberzon 2003 §3.4).
+        3. For the smooth field the Lyapunov candidate is the soft minimum of the single-curve
+           ones, V = −τ log Σ_i exp(−V_i/τ) + τ log N (≥ 0, zero only at the goal), with
+               V̇ = Σ_i ω_i Σ_j w_j ∇V_i·f_j,   ω = softmax(−V/τ).
+           The diagonal terms are < 0 by 1. A cross term ∇V_i·f_j is ≤ 0 where curve j's field
+           advances curve i's phase without pulling away from it (phase consistency of i and
+           j at x): near a bundle of curves of one shape, whose neighbouring curves advance
+           together and where the phase parts of the V_i dominate, and far from every curve,
+           where every f_j points into the bundle as f_i does. It is not guaranteed where
+           curves of different modes meet (one curling into the goal past another's end) or
+           cross at large angles. That is the numerical check (tests/test_multi.py): V
+           decreasing along rollouts from a whole-sphere grid, every start converging; and
+           what the LASA measurement reports (share of rollout steps where V rises).
+
+    Costs: a query evaluates all N single-curve DSs (batched); :meth:`rollout` is a Python
+    loop over the batched evaluation (no compiled multi-curve rollout or C generation yet).
+    """
+
+    def __init__(self, curves: Sequence[BezierCurve], k_tc: float = 1.0, k_nc: float = 3.0,
+                 k_g: float = 8.0, *, sharpness: float = 4.0, eps: float = 1e-3,
+                 reach: float | None = 0.03, bundles="auto", phase_weight: float = 0.05,
+                 lyapunov_width: float = 0.01, goal_tol: float = 1e-6, **options):
+        if isinstance(curves, BezierCurve):
+            curves = [curves]
+        try:
+            curves = list(curves)
+        except TypeError:
+            raise ValueError(f"MultiCurveDS: curves must be a sequence of BezierCurve, got "
+                             f"{type(curves).__name__}") from None
+        if not curves:
+            raise ValueError("MultiCurveDS: no curves given")
+        for i, c in enumerate(curves):
+            if not isinstance(c, BezierCurve):
+                raise ValueError(f"MultiCurveDS: curve {i} is a {type(c).__name__}, not a BezierCurve")
+        M = curves[0].manifold
+        for i, c in enumerate(curves[1:], 1):
+            if c.manifold != M:
+                raise ValueError(f"MultiCurveDS: curve {i} is on {c.manifold.name}, curve 0 on {M.name}")
+        self.sharpness = _positive("sharpness", sharpness)
+        self.eps = _positive("eps", eps)
+        self.reach = None if reach is None else _positive("reach", reach)
+        if self.reach is not None and not self.reach > self.eps:
+            raise ValueError(f"MultiCurveDS: reach ({reach!r}) must exceed eps ({eps!r})")
+        self.lyapunov_width = _positive("lyapunov_width", lyapunov_width)
+        self.phase_weight = _positive("phase_weight", phase_weight, allow_zero=True)
+        goal_tol = _positive("goal_tol", goal_tol, allow_zero=True)
+        goal = np.asarray(curves[0].end_point, dtype=float)
+        gaps = [float(M.dist(goal, c.end_point)) for c in curves]
+        bad = [i for i, g in enumerate(gaps) if not g <= goal_tol]
+        if bad:
+            i = bad[0]
+            raise ValueError(f"MultiCurveDS: the curves must share one goal: curve {i} ends "
+                             f"{gaps[i]:.3g} from curve 0's end (goal_tol {goal_tol:.3g}); fit them "
+                             f"with fit_curves (one end point for every curve)")
+        self.curves = curves
+        self.manifold: Manifold = M
+        self.goal = goal
+        self.k_tc, self.k_nc, self.k_g = float(k_tc), float(k_nc), float(k_g)
+        self.bundles = _resolve_bundles(M, curves, bundles)
+        self._bundle_index = [np.array(b) for b in self.bundles]
+        self.systems = [CurveDS(c, k_tc=k_tc, k_nc=k_nc, k_g=k_g, **options) for c in curves]
+
+    @property
+    def n_curves(self) -> int:
+        return len(self.curves)
+
+    def _check_points(self, x):
+        M = self.manifold
+        x = np.asarray(x, dtype=float)
+        k = len(M.point_shape)
+        single = x.shape == tuple(M.point_shape)
+        if not single and (x.ndim != k + 1 or x.shape[1:] != tuple(M.point_shape)):
+            raise ValueError(f"MultiCurveDS: x must have shape {tuple(M.point_shape)} or "
+                             f"(B, {', '.join(map(str, M.point_shape))}), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("MultiCurveDS: x has non-finite entries")
+        return (x[None] if single else x), single
+
+    def _weights(self, d2, sigma):
+        """(B, N) weights: bundles by the distance ratios, curves within a bundle by the
+        scores with the reach (see the class docstring)."""
+        beta = self.sharpness
+        phase = self.phase_weight * (1.0 - sigma) ** 2
+        flat = -beta * (np.log(d2 + self.eps ** 2) + phase)
+        p = _softmax(flat)
+        if self.reach is None:
+            return p
+        within = flat + beta * np.log(d2 + self.reach ** 2)
+        w = np.empty_like(p)
+        for idx in self._bundle_index:
+            w[:, idx] = p[:, idx].sum(axis=1, keepdims=True) * _softmax(within[:, idx])
+        return w
+
+    def _lyapunov_values(self, d2, sigma):
+        """V = softmin_τ of the single-curve V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2, 0 at the goal."""
+        Vi = 0.5 * self.k_nc * d2 + 0.5 * self.k_tc * (1.0 - sigma) ** 2
+        tau = self.lyapunov_width
+        z = -Vi / tau
+        zmax = z.max(axis=1, keepdims=True)
+        lse = (zmax + np.log(np.exp(z - zmax).sum(axis=1, keepdims=True)))[:, 0]
+        return -tau * lse + tau * np.log(self.n_curves)
+
+    def evaluate(self, x):
+        """The field and how it was combined, for x of shape point_shape or (B, *point_shape).
+
+        Returns dict with ``f`` (tangent vectors, shape of x's tangent), and per curve (last
+        axis N): ``weights`` w_i, ``s`` s̃_i ∈ [0, 1], ``sigma`` σ_i (extended phase), ``dist``
+        d_i = d(x, π_i(x)); ``V`` the Lyapunov candidate (see :meth:`lyapunov`).
+        """
+        M = self.manifold
+        xb, single = self._check_points(x)
+        B, N = xb.shape[0], self.n_curves
+        if single:    # each CurveDS's one-point path (its batch path pads to a block)
+            outs = [ds.evaluate(xb[0]) for ds in self.systems]
+            outs = [{"f": o["f"][None], "s": np.array([o["s"]]), "sigma": np.array([o["sigma"]]),
+                     "pi": o["pi"][None]} for o in outs]
+        else:
+            outs = [ds.evaluate(xb) for ds in self.systems]
+        F = np.stack([o["f"] for o in outs], axis=1)                  # (B, N, *tangent)
+        S = np.stack([o["s"] for o in outs], axis=1)                  # (B, N)
+        sig = np.stack([o["sigma"] for o in outs], axis=1)
+        Pi = np.stack([o["pi"] for o in outs], axis=1)                # (B, N, *point)
+        Xr = np.broadcast_to(xb[:, None], Pi.shape).reshape((B * N,) + tuple(M.point_shape))
+        d2 = np.asarray(M.sq_dist(Xr, Pi.reshape(Xr.shape)), dtype=float).reshape(B, N)
+        d2 = np.maximum(d2, 0.0)
+        w = self._weights(d2, sig)
+        f = np.einsum("bn,bn...->b...", w, F)
+        res = {"f": f, "weights": w, "s": S, "sigma": sig, "dist": np.sqrt(d2),
+               "V": self._lyapunov_values(d2, sig)}
+        if single:
+            res = {k: v[0] for k, v in res.items()}
+            res["V"] = float(res["V"])
+        return res
+
+    def __call__(self, x):
+        """f(x): tangent vector at x (Lie groups: body frame); batched over a leading axis."""
+        return self.evaluate(x)["f"]
+
+    def weights(self, x):
+        """w(x): (N,) or (B, N) weights of the curves, summing to 1."""
+        return self.evaluate(x)["weights"]
+
+    def lyapunov(self, x):
+        """V(x) = −τ log Σ_i exp(−V_i(x)/τ) + τ log N ≥ 0, zero only at the goal: the smooth
+        minimum of the single-curve Lyapunov functions V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2
+        (:meth:`CurveDS.lyapunov` of each curve), within τ log N of their minimum."""
+        return self.evaluate(x)["V"]
+
+    def rollout(self, x0, dt: float, n_steps: int):
+        """x_{k+1} = exp_{x_k}(dt f(x_k)): x0 (point_shape) → (n_steps + 1, *point_shape);
+        (B, *point_shape) → (B, n_steps + 1, *point_shape).
+
+        A Python loop over the batched :meth:`evaluate` (each step: one batched evaluation per
+        curve; every step a full projection, no warm start): N × ~60 µs per step for a small
+        batch, not the compiled single-curve rollout's µs.
+        """
+        try:
+            dt_f = float(dt)
+        except (TypeError, ValueError):
+            raise ValueError(f"MultiCurveDS.rollout: dt must be a number, got {dt!r}") from None
+        if not (np.isfinite(dt_f) and dt_f > 0):
+            raise ValueError(f"MultiCurveDS.rollout: dt must be positive and finite, got {dt!r}")
+        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
+            raise ValueError(f"MultiCurveDS.rollout: n_steps must be a non-negative integer, got {n_steps!r}")
+        M = self.manifold
+        xb, single = self._check_points(x0)
+        traj = np.empty((xb.shape[0], int(n_steps) + 1) + tuple(M.point_shape))
+        traj[:, 0] = xb
+        x = xb
+        for k in range(int(n_steps)):
+            x = np.asarray(M.exp(x, dt_f * self(x)), dtype=float)
+            if not np.all(np.isfinite(x)):
+                raise FloatingPointError(f"MultiCurveDS.rollout: non-finite state at step {k + 1}")
+            traj[:, k + 1] = x
+        return traj[0] if single else traj
+
+
+def _resolve_bundles(M, curves, bundles):
+    """Bundles of curve indices: "auto" (``group_demos`` on the curves' samples), "one" (all
+    in one) or an explicit list of index lists covering every curve once."""
+    N = len(curves)
+    if isinstance(bundles, str):
+        if bundles == "one":
+            return [list(range(N))]
+        if bundles == "auto":
+            if N == 1:
+                return [[0]]
+            from .grouping import group_demos
+            s = np.linspace(0.0, 1.0, 200)
+            return group_demos(M, [np.asarray(c(s), dtype=float) for c in curves])
+        raise ValueError(f"MultiCurveDS: bundles must be 'auto', 'one' or a list of index lists, got {bundles!r}")
+    try:
+        out = [[int(i) for i in b] for b in bundles]
+    except (TypeError, ValueError):
+        raise ValueError(f"MultiCurveDS: bundles must be 'auto', 'one' or a list of index lists, "
+                         f"got {bundles!r}") from None
+    flat = sorted(i for b in out for i in b)
+    if flat != list(range(N)) or any(not b for b in out):
+        raise ValueError(f"MultiCurveDS: bundles must cover the curves 0..{N - 1} once each in non-empty "
+                         f"lists, got {out}")
+    return out
+
+
+def _softmax(z):
+    """Softmax over the last axis of logits z (B, n)."""
+    e = np.exp(z - z.max(axis=1, keepdims=True))
+    return e / e.sum(axis=1, keepdims=True)
+
+
+# -- curves for groups of demonstrations ---------------------------------------------------------
+def _resolve_groups(manifold, demos, groups):
+    K = len(demos)
+    if isinstance(groups, str):
+        if groups == "each":
+            return [[k] for k in range(K)]
+        if groups == "auto":
+            from .grouping import group_demos
+            return group_demos(manifold, demos)
+        raise ValueError(f"fit_curves: groups must be 'each', 'auto' or a list of index lists, got {groups!r}")
+    try:
+        out = [[int(i) for i in g] for g in groups]
+    except (TypeError, ValueError):
+        raise ValueError(f"fit_curves: groups must be 'each', 'auto' or a list of index lists, got {groups!r}") from None
+    seen = {}
+    for gi, g in enumerate(out):
+        if not g:
+            raise ValueError(f"fit_curves: group {gi} is empty")
+        for i in g:
+            if not 0 <= i < K:
+                raise ValueError(f"fit_curves: group {gi} names demo {i}; there are {K} demos (0..{K - 1})")
+            if i in seen:
+                raise ValueError(f"fit_curves: demo {i} is in groups {seen[i]} and {gi}")
+            seen[i] = gi
+    missing = [i for i in range(K) if i not in seen]
+    if missing:
+        raise ValueError(f"fit_curves: demos {missing} are in no group (groups must cover every demo)")
+    return out
+
+
+def _fit_adaptive(manifold, demos, goal, tol, options):
+    """The first of AUTO_SEGMENTS whose fit's mean residual is ≤ tol (else the last)."""
+    curve = None
+    for J in AUTO_SEGMENTS:
+        curve = fit_curve(manifold, demos, J, end=goal, **options)
+        if curve.info["residual_mean"] <= tol:
+            break
+    return curve
+
+
+def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mean",
+               start="mean", segment_tol: float = 3e-3, **options) -> list[BezierCurve]:
+    """One curve per group of demos, every curve ending exactly at one shared goal.
+
+    Parameters
+    ----------
+    manifold, demos : as :func:`~cdsm_casadi.fitting.fit_curve` (K demos)
+    n_segments : segments per curve (default 12: one demonstration of a long S² shape needs
+        about that many), or ``"auto"``: per curve the fewest of ``AUTO_SEGMENTS`` whose mean
+        geodesic residual is ≤ ``segment_tol`` (each count tried is a fit, and a compile of its
+        NLP the first time it is seen)
+    groups : ``"each"`` (one curve per demo, default), ``"auto"``
+        (:func:`cdsm_casadi.grouping.group_demos` with its defaults) or a list of index lists
+        covering every demo once
+    end : ``"mean"`` (the Karcher mean of every demo's last sample) or a point: the goal of
+        every curve
+    start : ``"mean"`` (default): each curve starts at the Karcher mean of its group's first
+        *recorded* samples (before ``fit_curve`` trims the rest), so a DS started where a
+        demo started is on that demo's curve; None: a free start (``fit_curve``'s default;
+        its start then sits where the trimmed demo begins, up to ``trim_rest`` of the path
+        from the recorded start — measured on LASA JShape, 0.02 rad, which the DS takes
+        ~0.3 s to close). Measured on four LASA shapes (one curve per demo, 12 segments):
+        spatial trajectory distance 0.0034 with it, 0.0054 without, path distance the same
+    **options : passed to ``fit_curve`` (``trim_rest``, ``timing``, ``start``, ...)
+
+    Returns
+    -------
+    list of BezierCurve, one per group, in group order; ``curve.info["demos"]`` lists the demo
+    indices it was fitted to. Pass them to :class:`MultiCurveDS`.
+    """
+    M = manifold
+    X, _ = validate_demos(M, demos)
+    if "phases" in options:
+        raise ValueError("fit_curves: phases are not supported (each group's demos get uniform phases)")
+    if start is not None and not (isinstance(start, str) and start == "mean"):
+        raise ValueError(f"fit_curves: start must be 'mean' or None, got {start!r}")
+    if isinstance(end, str):
+        if end != "mean":
+            raise ValueError(f"fit_curves: end must be 'mean' or a point, got {end!r}")
+        goal = karcher_mean(M, np.stack([d[-1] for d in X]))
+    elif end is None:
+        raise ValueError("fit_curves: end must be 'mean' or a point (the curves share one goal)")
+    else:
+        try:
+            goal = M.check_point(end)
+        except ValueError as exc:
+            raise ValueError(f"fit_curves: end point is not on {M.name}: {exc}") from None
+    auto = isinstance(n_segments, str)
+    if auto and n_segments != "auto":
+        raise ValueError(f"fit_curves: n_segments must be a positive integer or 'auto', got {n_segments!r}")
+    if not auto and (isinstance(n_segments, bool) or not isinstance(n_segments, (int, np.integer))
+                     or n_segments < 1):
+        raise ValueError(f"fit_curves: n_segments must be a positive integer or 'auto', got {n_segments!r}")
+    if auto and not (np.isfinite(segment_tol) and segment_tol > 0):
+        raise ValueError(f"fit_curves: segment_tol must be positive, got {segment_tol!r}")
+    grp = _resolve_groups(M, X, groups)
+    curves = []
+    for g in grp:
+        sub = [X[i] for i in g]
+        opts = dict(options)
+        if start is not None:
+            opts["start"] = karcher_mean(M, np.stack([d[0] for d in sub]))
+        if auto:
+            c = _fit_adaptive(M, sub, goal, segment_tol, opts)
+        else:
+            c = fit_curve(M, sub, int(n_segments), end=goal, **opts)
+        c.info["demos"] = list(g)
+        curves.append(c)
+    return curves
