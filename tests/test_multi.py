@@ -1,0 +1,287 @@
+"""MultiCurveDS, fit_curves and group_demos (issue 14).
+
+Oracles: the single-curve CurveDS of each curve (for "reproduces its own curve"), a hard
+nearest-curve selection built here from those CurveDSs (for "continuous where the selection is
+not"), the synthetic ground truth (goal and group labels), and geometry (distances to the goal).
+Demos are small (3 per group, 60 samples) and the curves have 6 segments, so the compiled NLP
+and DS libraries are the ones other tests build.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cdsm_casadi as cd
+from cdsm_casadi import SE3, SO3, Sphere
+from cdsm_casadi.datasets import synthetic_demos
+
+S2 = Sphere()
+GOAL = np.array([0.0, 0.0, 1.0])
+J = 6
+N_DEMOS = 3
+N_SAMPLES = 60
+
+
+def _arc_truth(angle0: float, bend: float = 0.6, length: float = 1.2):
+    """A curved path on S² into the north pole: x(s) = exp_g(r(s) (cos a(s), sin a(s), 0)),
+    r = length (1 − s), a = angle0 + bend sin(πs)."""
+    def curve(s):
+        s = np.asarray(s, dtype=float)
+        flat = s.reshape(-1)
+        a = angle0 + bend * np.sin(np.pi * flat)
+        r = length * (1.0 - flat)
+        v = np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(r)], axis=-1)
+        x = S2.exp(np.broadcast_to(GOAL, v.shape), v)
+        return x.reshape(s.shape + (3,))
+    return curve
+
+
+def _two_groups(manifold=S2, seeds=(1, 2)):
+    """Two groups of N_DEMOS demos: on S², fans of paths into the pole from opposite sides
+    (neighbours ≥ 0.014 rad apart up to phase 0.9); elsewhere around the default synthetic
+    truth of two seeds (different random paths)."""
+    demos, labels = [], []
+    for g, seed in enumerate(seeds):
+        if manifold == S2:     # a fan of three paths 0.12 rad apart in direction at the pole
+            d = [synthetic_demos(S2, 1, N_SAMPLES, noise=0.005, rng=10 * seed + k,
+                                 ground_truth=_arc_truth((0.0 if g == 0 else 0.9 * np.pi) + 0.12 * (k - 1)))[0][0]
+                 for k in range(N_DEMOS)]
+        else:
+            d, _ = synthetic_demos(manifold, N_DEMOS, N_SAMPLES, noise=0.02, rng=seed, amplitude=0.8)
+        demos += d
+        labels += [g] * N_DEMOS
+    return demos, labels
+
+
+@pytest.fixture(scope="module")
+def s2_setup():
+    demos, labels = _two_groups()
+    curves = cd.fit_curves(S2, demos, J, groups="each")
+    mds = cd.MultiCurveDS(curves)
+    singles = [cd.CurveDS(c) for c in curves]
+    return demos, labels, curves, mds, singles
+
+
+def _ambient_f(ds, X):
+    return np.asarray(ds(X), dtype=float).reshape(X.shape[0], -1)
+
+
+# -- fit_curves ---------------------------------------------------------------------------------
+def test_fit_curves_share_the_goal_and_start_at_their_demos(s2_setup):
+    demos, _, curves, _, _ = s2_setup
+    assert len(curves) == len(demos)
+    for k, c in enumerate(curves):
+        assert c.info["demos"] == [k]
+        # every synthetic demo ends exactly at the pole: so does the Karcher mean of the ends
+        assert S2.dist(c.end_point, GOAL) < 1e-9
+        assert S2.dist(c(0.0), demos[k][0]) < 1e-9
+
+
+def test_fit_curves_groups_auto_and_explicit():
+    demos, labels = _two_groups()
+    auto = cd.fit_curves(S2, demos, J, groups="auto")
+    expect = [[k for k in range(len(demos)) if labels[k] == g] for g in (0, 1)]
+    assert [c.info["demos"] for c in auto] == expect
+    explicit = cd.fit_curves(S2, demos, J, groups=expect)
+    for a, b in zip(auto, explicit):
+        np.testing.assert_array_equal(a.to_vector(), b.to_vector())
+    for c in auto:
+        assert S2.dist(c.end_point, GOAL) < 1e-9
+
+
+# -- (a) near its own curve it is that curve's DS -----------------------------------------------
+def test_reproduces_each_single_curve_ds_near_its_curve(s2_setup):
+    _, _, curves, mds, singles = s2_setup
+    rng = np.random.default_rng(0)
+    s = np.linspace(0.05, 0.85, 12)
+    for c, single in zip(curves, singles):
+        on = c(s)
+        f_single = _ambient_f(single, on)
+        np.testing.assert_allclose(_ambient_f(mds, on), f_single, rtol=0, atol=1e-8)
+        # 1e-3 rad off the curve (the neighbours of the same group are ≥ 0.014 away)
+        u = S2.to_tangent(on, rng.normal(size=on.shape))
+        off = S2.exp(on, 1e-3 * u / np.linalg.norm(u, axis=1, keepdims=True))
+        f_single = _ambient_f(single, off)
+        err = np.linalg.norm(_ambient_f(mds, off) - f_single, axis=1)
+        assert np.all(err <= 1e-3 * np.maximum(1.0, np.linalg.norm(f_single, axis=1))), err.max()
+
+
+def test_far_groups_do_not_interfere(s2_setup):
+    """A curve of the other group (≥ 1 rad away) has no say near a curve: to rounding."""
+    _, labels, curves, mds, singles = s2_setup
+    i = 0
+    x = curves[i](np.linspace(0.1, 0.8, 8))
+    w = mds.weights(x)
+    other = [k for k in range(len(curves)) if labels[k] != labels[i]]
+    assert np.all(w[:, other] < 1e-12)
+
+
+# -- (b) continuity across the boundaries between curves ----------------------------------------
+def _segment(a, b, n):
+    t = np.linspace(0.0, 1.0, n + 1)[:, None]
+    return S2.exp(np.broadcast_to(a, (n + 1, 3)), t * S2.log(a, b)[None])
+
+
+def _largest_jumps(field, a, b, ns):
+    """max_k |f(x_{k+1}) − f(x_k)| along the geodesic a → b for n = ns steps each."""
+    return np.array([np.max(np.linalg.norm(np.diff(field(_segment(a, b, n)), axis=0), axis=1)) for n in ns])
+
+
+def test_velocity_continuous_across_curve_boundaries(s2_setup):
+    """Refining the grid 16× shrinks the largest step of f ~16× (Lipschitz across every
+    boundary); a hard nearest-curve selection built from the same single-curve DSs keeps
+    its jump (the test can tell a jump from a transition)."""
+    _, labels, curves, mds, singles = s2_setup
+    ns = (100, 400, 1600)
+
+    def hard(X):
+        d = np.stack([S2.dist(X, s.project(X)) for s in singles], axis=1)
+        F = np.stack([_ambient_f(s, X) for s in singles], axis=1)
+        return F[np.arange(X.shape[0]), d.argmin(axis=1)]
+
+    pairs = [(0, 1), (0, 2), (1, 2), (0, N_DEMOS)]        # within each group's bundle, and across groups
+    for i, j in pairs:
+        a, b = curves[i](0.4), curves[j](0.4)
+        # extend past both curves so that the segment crosses the whole band between them
+        v = S2.log(a, b)
+        a2, b2 = S2.exp(a, -0.3 * v), S2.exp(a, 1.3 * v)
+        jm = _largest_jumps(lambda X: _ambient_f(mds, X), a2, b2, ns)
+        h = 1.6 * S2.dist(a, b) / np.array(ns)
+        # the largest step shrinks with the grid like a Lipschitz function's
+        assert jm[-1] <= 0.15 * jm[0], (i, j, jm)
+        # and stays within the finite-difference bound of the finest grid (mean value theorem)
+        slope = jm[-1] / h[-1]
+        assert np.all(jm <= 1.5 * slope * h + 1e-12), (i, j, jm, slope * h)
+        if labels[i] != labels[j]:
+            continue
+        jh = _largest_jumps(hard, a2, b2, ns)
+        assert jh[-1] >= 0.5 * jh[0] > 0.01, (i, j, jh)
+
+
+# -- (c) convergence: V decreasing, every start converges ---------------------------------------
+def test_whole_sphere_converges_and_lyapunov_decreases(s2_setup):
+    _, _, curves, mds, _ = s2_setup
+    from cdsm_casadi.bench.lasa_s2 import sphere_grid
+    X0 = sphere_grid(10)
+    X = mds.rollout(X0, 0.01, 400)
+    assert np.all(np.isfinite(X))
+    d_end = S2.dist(X[:, -1], GOAL)
+    assert np.all(d_end < 1e-2), d_end.max()
+    V = mds.lyapunov(X.reshape(-1, 3)).reshape(X.shape[:2])
+    assert np.all(V >= 0)
+    assert mds.lyapunov(GOAL) == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_allclose(mds(GOAL), 0.0, atol=1e-9)
+    # non-increasing up to the discretisation of one step
+    inc = np.diff(V, axis=1)
+    assert np.all(inc <= 1e-6 * (1 + V[:, :-1])), inc.max()
+
+
+def test_lyapunov_is_the_soft_min_of_the_single_curve_ones(s2_setup):
+    """V(x) from each curve's own CurveDS.lyapunov (an independent evaluation)."""
+    _, _, curves, mds, singles = s2_setup
+    rng = np.random.default_rng(5)
+    X = S2.random_point(rng, 20)
+    Vi = np.stack([s.lyapunov(X) for s in singles], axis=1)
+    tau = mds.lyapunov_width
+    ref = -tau * np.log(np.sum(np.exp(-(Vi - Vi.min(1, keepdims=True)) / tau), axis=1)) + Vi.min(1) \
+        + tau * np.log(len(curves))
+    np.testing.assert_allclose(mds.lyapunov(X), ref, rtol=1e-10, atol=1e-12)
+    assert np.all(ref <= Vi.min(1) + tau * np.log(len(curves)) + 1e-12)
+
+
+def test_single_curve_multi_equals_curve_ds(s2_setup):
+    _, _, curves, _, singles = s2_setup
+    m1 = cd.MultiCurveDS([curves[0]])
+    rng = np.random.default_rng(2)
+    X = S2.random_point(rng, 6)
+    np.testing.assert_allclose(_ambient_f(m1, X), _ambient_f(singles[0], X), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(m1.lyapunov(X), singles[0].lyapunov(X), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(m1.rollout(X[0], 0.01, 30), singles[0].rollout(X[0], 0.01, 30, warm_start=False),
+                               rtol=0, atol=1e-9)
+
+
+def test_evaluate_shapes_and_single_point(s2_setup):
+    _, _, curves, mds, _ = s2_setup
+    x = curves[0](0.3)
+    e = mds.evaluate(x)
+    N = len(curves)
+    assert e["f"].shape == (3,) and e["weights"].shape == (N,) and e["sigma"].shape == (N,)
+    assert e["weights"].sum() == pytest.approx(1.0, abs=1e-12)
+    eb = mds.evaluate(np.stack([x, x]))
+    assert eb["f"].shape == (2, 3) and eb["weights"].shape == (2, N)
+    np.testing.assert_allclose(eb["f"][1], e["f"], rtol=0, atol=1e-14)
+    assert mds.rollout(x, 0.01, 5).shape == (6, 3)
+    assert mds.rollout(np.stack([x, x]), 0.01, 5).shape == (2, 6, 3)
+
+
+# -- grouping -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("manifold", [S2, SO3(), SE3(length_scale=0.5)], ids=lambda m: m.name)
+def test_group_demos_recovers_two_separated_groups(manifold):
+    demos, labels = _two_groups(manifold, seeds=(3, 4))
+    expect = [[k for k in range(len(demos)) if labels[k] == g] for g in (0, 1)]
+    assert cd.group_demos(manifold, demos) == expect
+    assert cd.group_demos(manifold, demos, n_groups=2) == expect
+    # deterministic and independent of the order of the demos
+    perm = np.random.default_rng(0).permutation(len(demos))
+    got = cd.group_demos(manifold, [demos[k] for k in perm])
+    back = sorted(sorted(int(perm[k]) for k in g) for g in got)
+    assert back == expect
+    # one group's demos stay one group
+    assert cd.group_demos(manifold, demos[:N_DEMOS]) == [list(range(N_DEMOS))]
+
+
+def test_frechet_distance_against_brute_force():
+    """The anti-diagonal programme against the recursive definition on small sequences."""
+    from functools import lru_cache
+    from cdsm_casadi.grouping import frechet_distance
+    rng = np.random.default_rng(1)
+    a, b = S2.random_point(rng, 5), S2.random_point(rng, 4)
+    D = np.array([[float(S2.dist(p, q)) for q in b] for p in a])
+
+    @lru_cache(maxsize=None)
+    def c(i, j):
+        if i == 0 and j == 0:
+            return D[0, 0]
+        prev = min(c(i2, j2) for i2, j2 in ((i - 1, j), (i, j - 1), (i - 1, j - 1)) if i2 >= 0 and j2 >= 0)
+        return max(D[i, j], prev)
+
+    assert frechet_distance(S2, a, b) == pytest.approx(c(4, 3), abs=1e-12)
+    assert frechet_distance(S2, a, a) == pytest.approx(0.0, abs=1e-12)
+
+
+# -- bad input ----------------------------------------------------------------------------------
+def test_bad_input_errors(s2_setup):
+    demos, _, curves, mds, _ = s2_setup
+    other_goal = cd.fit_curve(S2, [demos[0]], J, end=S2.exp(GOAL, np.array([0.01, 0.0, 0.0])))
+    cases = [
+        (lambda: cd.MultiCurveDS([]), "no curves"),
+        (lambda: cd.MultiCurveDS([curves[0], "x"]), "not a BezierCurve"),
+        (lambda: cd.MultiCurveDS([curves[0], other_goal]), "share one goal"),
+        (lambda: cd.MultiCurveDS(curves, sharpness=0), "sharpness"),
+        (lambda: cd.MultiCurveDS(curves, eps=-1), "eps"),
+        (lambda: cd.MultiCurveDS(curves, reach=1e-4), "reach"),
+        (lambda: cd.MultiCurveDS(curves, phase_weight=np.nan), "phase_weight"),
+        (lambda: cd.MultiCurveDS(curves, bundles=[[0], [1]]), "bundles"),
+        (lambda: cd.MultiCurveDS(curves, bundles="two"), "bundles"),
+        (lambda: mds(np.zeros(4)), "shape"),
+        (lambda: mds(np.array([np.nan, 0, 1.0])), "non-finite"),
+        (lambda: mds.rollout(GOAL, 0.0, 3), "dt"),
+        (lambda: mds.rollout(GOAL, 0.01, -1), "n_steps"),
+        (lambda: mds.rollout(GOAL, 0.01, 2.5), "n_steps"),
+        (lambda: cd.fit_curves(S2, demos, J, groups=[[0, 1], [1, 2, 3, 4, 5]]), "in groups 0 and 1"),
+        (lambda: cd.fit_curves(S2, demos, J, groups=[[0, 1, 2], []]), "empty"),
+        (lambda: cd.fit_curves(S2, demos, J, groups=[[0, 1, 2, 3, 4, 9]]), "there are 6 demos"),
+        (lambda: cd.fit_curves(S2, demos, J, groups=[[0, 1, 2]]), "in no group"),
+        (lambda: cd.fit_curves(S2, demos, J, groups="some"), "groups must be"),
+        (lambda: cd.fit_curves(S2, demos, J, end=None), "end"),
+        (lambda: cd.fit_curves(S2, demos, J, start="first"), "start"),
+        (lambda: cd.fit_curves(S2, demos, 0), "n_segments"),
+        (lambda: cd.fit_curves(S2, [], J), "no demonstrations"),
+        (lambda: cd.group_demos(S2, demos, n_groups=0), "n_groups"),
+        (lambda: cd.group_demos(S2, demos, n_groups=7), "n_groups"),
+        (lambda: cd.group_demos(S2, demos, min_gap=1.0), "min_gap"),
+        (lambda: cd.group_demos(S2, [demos[0][:, :2]]), "shape"),
+    ]
+    for fn, msg in cases:
+        with pytest.raises(ValueError, match=msg):
+            fn()
