@@ -10,9 +10,9 @@ The weights select by distance *ratios*, with a small phase term:
     U_i = log((d_i² + ε²) / (d_i² + ρ²)) + λ (1 − σ_i)²  (within a bundle)
     w_i = P_b · softmax_{j∈b}(−β U_j)_i,   P_b = Σ_{j∈b} softmax(−β Ũ)_j   (i in bundle b)
 
-Why ratios. A neighbour's curve 0.02 rad from a demonstration's start, where the demo's own
-curve is 0.003 rad away, gets a relative weight ≈ 1e-6 (β = 4, ε = 1e-3, ρ = 0.03), and the
-transition between two curves is as wide as their gap. A fixed blend width on d² decided
+Why ratios. A neighbour's curve 0.02 rad from a point 0.003 rad from its own curve gets a
+relative weight ≈ 2e-4 within a bundle (β = 4, ε = 1e-3, ρ = 0.01; 4e-7 across bundles), and
+the transition between two curves is as wide as their gap. A fixed blend width on d² decided
 everything in the prototype: τ = 1e-3 let the neighbour take over, τ = 1e-5 made every
 boundary a near-jump.
 
@@ -64,7 +64,7 @@ class MultiCurveDS:
         relative weight ≈ 2^(−2β) ≈ 0.004)
     eps : ε > 0, the distance below which curves are not told apart (manifold distance units,
         default 1e-3): where curves cross within ε they blend
-    reach : ρ > ε (default 0.03) or None: beyond ρ the curves of one bundle are not told apart
+    reach : ρ > ε (default 0.01) or None: beyond ρ the curves of one bundle are not told apart
         (their weights tend to equal); None: ratios at every distance, bundles irrelevant
     bundles : ``"auto"`` (default: :func:`~cdsm_casadi.grouping.group_demos` on 200 samples
         of each curve), ``"one"`` or a list of index lists covering the curves once
@@ -79,7 +79,8 @@ class MultiCurveDS:
     ----------
     (a) *Near its own curve it is that curve's DS*: f − f_i = Σ_{j≠i} w_j (f_j − f_i). On curve
         i (d_i = 0), a curve j of another bundle has w_j/w_i ≤ (ε²/(d_j² + ε²))^β e^{βλ(1+s_ext)²},
-        one of the same bundle beyond the reach ≤ (ε/ρ)^{2β} e^{βλ(1+s_ext)²} ≈ 1e-12 (defaults).
+        one of the same bundle beyond the reach (d_j ≥ ρ) ≤ (2ε²/ρ²)^β e^{βλ(1+s_ext)²} ≈ 2e-7
+        (defaults), tending to (ε/ρ)^{2β} ≈ 1e-8 far away.
     (b) *Continuity*: the weights are smooth functions of the d_i, which are continuous
         everywhere (also where a projection jumps), and of the σ_i, which are continuous
         wherever f_i is. So f is as continuous as the f_i it weights: across a boundary between
@@ -120,7 +121,7 @@ class MultiCurveDS:
 
     def __init__(self, curves: Sequence[BezierCurve], k_tc: float = 1.0, k_nc: float = 3.0,
                  k_g: float = 8.0, *, sharpness: float = 4.0, eps: float = 1e-3,
-                 reach: float | None = 0.03, bundles="auto", phase_weight: float = 0.05,
+                 reach: float | None = 0.01, bundles="auto", phase_weight: float = 0.05,
                  lyapunov_width: float = 0.01, goal_tol: float = 1e-6, **options):
         if isinstance(curves, BezierCurve):
             curves = [curves]
@@ -349,8 +350,26 @@ def _fit_adaptive(manifold, demos, goal, tol, options):
     return curve
 
 
+def trim_trailing_rest(manifold: Manifold, demo: np.ndarray, fraction: float) -> np.ndarray:
+    """Drop the samples of a demo that rests at its end: if its last ``fraction`` of path
+    length takes more than twice that share of its samples, the samples after it covered
+    (1 − fraction) of its path are dropped, all but the last (the demo still ends where it did)."""
+    n = demo.shape[0]
+    if fraction <= 0 or n < 4:
+        return demo
+    cum = np.concatenate([[0.0], np.cumsum(np.asarray(manifold.dist(demo[:-1], demo[1:]), dtype=float))])
+    if cum[-1] <= 0:
+        return demo
+    first = int(np.argmax(cum >= (1.0 - fraction) * cum[-1]))   # first sample within the last share
+    if n - first <= 2.0 * fraction * n:
+        return demo
+    keep = max(first + 1, 3)
+    return np.concatenate([demo[:keep - 1], demo[-1:]]) if keep < n else demo
+
+
 def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mean",
-               start="mean", segment_tol: float = 3e-3, **options) -> list[BezierCurve]:
+               start="mean", trim_end: float = 0.01, segment_tol: float = 3e-3,
+               **options) -> list[BezierCurve]:
     """One curve per group of demos, every curve ending exactly at one shared goal.
 
     Parameters
@@ -372,7 +391,13 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
         from the recorded start — measured on LASA JShape, 0.02 rad, which the DS takes
         ~0.3 s to close). Measured on four LASA shapes (one curve per demo, 12 segments):
         spatial trajectory distance 0.0034 with it, 0.0054 without, path distance the same
-    **options : passed to ``fit_curve`` (``trim_rest``, ``timing``, ``start``, ...)
+    trim_end : the end's counterpart of ``fit_curve``'s ``trim_rest`` (default 0.01; 0: off):
+        a demo that rests at its end (its last 1 % of path takes more than 2 % of its samples)
+        loses the samples of that last 1 % but its final one (:func:`trim_trailing_rest`).
+        Without it a 12-segment curve through one slowing demo can fold its last segment into
+        a hook past the goal, on which the DS stalls (LASA WShape, demo 5: every start of a
+        whole-sphere grid ends 0.016 rad from the goal)
+    **options : passed to ``fit_curve`` (``trim_rest``, ``timing``, ...)
 
     Returns
     -------
@@ -385,6 +410,8 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
         raise ValueError("fit_curves: phases are not supported (each group's demos get uniform phases)")
     if start is not None and not (isinstance(start, str) and start == "mean"):
         raise ValueError(f"fit_curves: start must be 'mean' or None, got {start!r}")
+    if not (np.isfinite(trim_end) and 0 <= trim_end < 0.5):
+        raise ValueError(f"fit_curves: trim_end must be in [0, 0.5), got {trim_end!r}")
     if isinstance(end, str):
         if end != "mean":
             raise ValueError(f"fit_curves: end must be 'mean' or a point, got {end!r}")
@@ -407,7 +434,7 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
     grp = _resolve_groups(M, X, groups)
     curves = []
     for g in grp:
-        sub = [X[i] for i in g]
+        sub = [trim_trailing_rest(M, X[i], trim_end) for i in g]
         opts = dict(options)
         if start is not None:
             opts["start"] = karcher_mean(M, np.stack([d[0] for d in sub]))

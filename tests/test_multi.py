@@ -89,15 +89,53 @@ def test_fit_curves_groups_auto_and_explicit():
         assert S2.dist(c.end_point, GOAL) < 1e-9
 
 
+def test_fit_curves_adaptive_segments_takes_the_fewest_that_fit():
+    """A gently bent path is fitted to the tolerance by the first count tried (4 segments)."""
+    d, _ = synthetic_demos(S2, 1, N_SAMPLES, noise=0.0, rng=7, ground_truth=_arc_truth(0.3, bend=0.2))
+    (c,) = cd.fit_curves(S2, d, "auto", segment_tol=5e-3)
+    from cdsm_casadi.multi import AUTO_SEGMENTS
+    assert c.n_segments == AUTO_SEGMENTS[0]
+    # independent residual: distance of every demo sample to a dense sampling of the curve
+    dense = c(np.linspace(0.0, 1.0, 4001))
+    res = np.arccos(np.clip(d[0] @ dense.T, -1.0, 1.0).max(axis=1))
+    assert res.mean() <= 5e-3
+    with pytest.raises(ValueError, match="n_segments"):
+        cd.fit_curves(S2, d, "many")
+
+
+def test_trim_trailing_rest_only_where_a_demo_rests():
+    from cdsm_casadi.multi import trim_trailing_rest
+    moving = _arc_truth(0.2)(np.linspace(0.0, 1.0, 100))
+    np.testing.assert_array_equal(trim_trailing_rest(S2, moving, 0.01), moving)
+    # the same path slowing down: its last 1 % of path over its last 30 samples
+    slow = np.concatenate([moving[:-1], _arc_truth(0.2)(1.0 - 0.0101 * np.linspace(1.0, 0.0, 30) ** 2)])
+    out = trim_trailing_rest(S2, slow, 0.01)
+    np.testing.assert_array_equal(out[-1], slow[-1])
+    assert out.shape[0] < slow.shape[0] - 20
+    cum = np.concatenate([[0.0], np.cumsum(S2.dist(slow[:-1], slow[1:]))])
+    # every dropped sample lies within the last 1 % of the path
+    assert cum[out.shape[0] - 1] >= 0.99 * cum[-1]       # the first dropped sample
+
+
 # -- (a) near its own curve it is that curve's DS -----------------------------------------------
 def test_reproduces_each_single_curve_ds_near_its_curve(s2_setup):
     _, _, curves, mds, singles = s2_setup
     rng = np.random.default_rng(0)
     s = np.linspace(0.05, 0.85, 12)
-    for c, single in zip(curves, singles):
+    for i, (c, single) in enumerate(zip(curves, singles)):
         on = c(s)
         f_single = _ambient_f(single, on)
-        np.testing.assert_allclose(_ambient_f(mds, on), f_single, rtol=0, atol=1e-8)
+        # the bound of the docstring, property (a): on curve i every other curve j at d_j ≥ ρ
+        # weighs ≤ (2ε²/ρ²)^β e^{βλ(1 + 1/J)²} relative to it
+        d_other = [S2.dist(on, o.project(on)) for k, o in enumerate(singles) if k != i]
+        assert np.min(d_other) >= mds.reach
+        all_f = np.stack([_ambient_f(o, on) for o in singles], axis=1)
+        spread = np.max(np.linalg.norm(all_f - f_single[:, None], axis=2))
+        bound = ((2 * mds.eps ** 2 / mds.reach ** 2) ** mds.sharpness
+                 * np.exp(mds.sharpness * mds.phase_weight * (1 + 1 / J) ** 2) * (len(curves) - 1) * spread)
+        assert bound < 1e-5
+        err = np.max(np.linalg.norm(_ambient_f(mds, on) - f_single, axis=1))
+        assert err <= bound, (i, err, bound)
         # 1e-3 rad off the curve (the neighbours of the same group are ≥ 0.014 away)
         u = S2.to_tangent(on, rng.normal(size=on.shape))
         off = S2.exp(on, 1e-3 * u / np.linalg.norm(u, axis=1, keepdims=True))
