@@ -225,8 +225,14 @@ def fit_timing(tau, s, n_segments: int = 10, min_rate: float = TIMING_MIN_RATE, 
     A = _timing_design(tau, J)
     e = np.full(J + 1, 1.0 / J)          # σ(1) = Σ of the segments' mean rates / J
     e[0] = e[-1] = 0.5 / J
+    # the same least squares on a (J + 1)-row factor of A: ‖A r − s‖² = ‖R r − R⁻ᵀAᵀs‖² + const
+    # with AᵀA = RᵀR (bounded least squares on 7000 rows: 0.1 s; on 12 rows: 1 ms; the normal
+    # equations of this well-conditioned design rather than a QR of A, which multithreaded
+    # BLAS makes 20 ms on a busy machine)
+    R = np.linalg.cholesky(A.T @ A + 1e-12 * np.eye(J + 1)).T
+    c = np.linalg.solve(R.T, A.T @ s)
     W = 1e3 * np.sqrt(tau.size)          # σ(1) = 1 as a heavily weighted row (met to ~1e-6, then scaled)
-    res = lsq_linear(np.vstack([A, W * e]), np.concatenate([s, [W]]), bounds=(min_rate, np.inf))
+    res = lsq_linear(np.vstack([R, W * e]), np.concatenate([c, [W]]), bounds=(min_rate, np.inf))
     r = res.x / float(e @ res.x)
     return PhaseCurve(r[:-1] / (2 * J), (r[:-1] + r[1:]) / (2 * J), float(T),
                       info={"source": "demos", "min_rate": float(min_rate),
