@@ -237,6 +237,9 @@ class MultiCurveDS:
 
     def __call__(self, x):
         """f(x): tangent vector at x (Lie groups: body frame); batched over a leading axis."""
+        if self.n_curves == 1:      # one curve: its weight is exactly 1
+            self._check_points(x)
+            return self.systems[0](x)
         return self.evaluate(x)["f"]
 
     def weights(self, x):
