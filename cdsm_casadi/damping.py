@@ -535,6 +535,9 @@ class VariableDampingDS:
     schedule : LinearDiagonalDamping, LogEuclideanSPDCurve (fit_damping_curve) or SPDBezierDamping
     threshold : distance (in ds.manifold's metric) beyond which the schedule applies fully
     compile : evaluate compiled C (default) or CasADi's VM
+
+    Query points are checked as by ``ds`` (its ``point_tol`` and ``canonicalize``); every call may
+    come from several threads at once.
     """
 
     def __init__(self, ds: CurveDS, schedule, threshold: float = 0.05, compile: bool = True):
@@ -553,8 +556,9 @@ class VariableDampingDS:
         self._key = _schedule_key(schedule)
         self._fun = _vds_function(ds.layout, self._key)
         self._compiled = _compiled_vds(ds.layout, self._key, compile)
-        self._single = _Buffered(self._compiled["single"])
         self._P = self.parameters()
+        self._single = _Buffered(self._compiled["single"], {1: self._P})    # one buffer set per thread
+        self._check = M.point_check("VariableDampingDS", ds.point_tol, ds.canonicalize)
 
     def parameters(self) -> np.ndarray:
         """P = [DS parameters; schedule parameters; threshold]."""
@@ -562,11 +566,13 @@ class VariableDampingDS:
 
     def evaluate(self, x):
         """dict(Df, f, D, s, sigma, pi, dist, alpha) for x of shape point_shape or (B, *point_shape)."""
+        return self._evaluate(*self.ds._as_points(x, self._check))
+
+    def _evaluate(self, xb, single):
         M = self.manifold
-        xb, single = self.ds._as_points(x)
         cols = to_cols(xb, M.point_shape)
         if cols.shape[0] == 1:                  # one point: the buffered single function, no padding
-            outs = [np.array(o, dtype=float).reshape(-1, 1) for o in self._single(cols[0], self._P)]
+            outs = [np.array(o, dtype=float).reshape(-1, 1) for o in self._single(cols[0])]
         else:
             outs = [np.asarray(o) for o in self._compiled["batch"](cols.T, self._P)]
         Df, s, sig, pi, D, dist, f = outs
@@ -597,12 +603,12 @@ class VariableDampingDS:
         """x_{k+1} = exp_{x_k}(dt D(x_k) f(x_k)); shapes as :meth:`CurveDS.rollout`."""
         dt, n, _ = rollout_args("VariableDampingDS.rollout", dt, n_steps)
         M = self.manifold
-        xb, single = self.ds._as_points(x0)
+        xb, single = self.ds._as_points(x0, self._check)
         out = np.empty((xb.shape[0], n + 1) + tuple(M.point_shape))
         out[:, 0] = xb
         x = xb
-        for k in range(n):
-            x = M.exp(x, dt * self.evaluate(x)["Df"].reshape((x.shape[0],) + tuple(M.tangent_shape)))
+        for k in range(n):       # the states are exp's: checked once, at the start
+            x = M.exp(x, dt * self._evaluate(x, False)["Df"].reshape((x.shape[0],) + tuple(M.tangent_shape)))
             out[:, k + 1] = x
         if not np.all(np.isfinite(out)):
             raise FloatingPointError("VariableDampingDS.rollout: non-finite state")

@@ -20,11 +20,19 @@ The whole evaluation is one fixed-operation-count CasADi graph. Its inputs are t
 and a flat parameter vector (curve, extension, grid, gains; see :meth:`CurveDS.parameters`),
 so one compiled function serves every curve with the same manifold and segment count: a
 re-fitted curve needs no recompilation. ``ds(x)`` evaluates that function (compiled C when a
-compiler is available, cached on disk; CasADi's VM otherwise) through preallocated buffers.
+compiler is available, cached on disk; CasADi's VM otherwise) through preallocated buffers, one
+set per thread: every call may come from several threads at once.
+
+Points are checked where they enter (``ds(x)``, ``evaluate``, ``phase``, ``project``,
+``lyapunov``, ``rollout``): a non-finite entry or a point more than ``point_tol`` off the manifold
+(:data:`cdsm_casadi._layout.POINT_TOL`: unit norm, symmetry and a Cholesky factorisation) raises
+``ValueError`` naming the manifold, the index in the batch and the defect, before any C runs;
+``canonicalize=True`` projects points off by at most ``CANONICALIZE_TOL`` instead.
 """
 from __future__ import annotations
 
 import functools
+import math
 import os
 import threading
 import warnings
@@ -33,6 +41,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ._layout import POINT_TOL
 from ._layout import from_cols as _from_cols
 from ._layout import rollout_args as _rollout_args
 from ._layout import to_cols as _to_cols
@@ -360,24 +369,45 @@ BLOCK = 25       # rollout steps per call of the rollout function
 
 
 class _Buffered:
-    """A CasADi Function called through preallocated numpy buffers (≈0.4 µs overhead)."""
+    """A CasADi Function called through preallocated numpy buffers (≈0.4 µs overhead), one set of
+    buffers (and CasADi memory) per calling thread, made on its first call.
 
-    def __init__(self, fun: ca.Function):
+    ``fixed`` ({input index: array}) fills inputs the callers leave out or pass as ``None`` (the
+    DS parameters). A call returns the calling thread's result buffers: read or copy them before
+    that thread calls again. Per-thread buffers (``threading.local``, ≈ 0.05 µs a call) rather than
+    a lock (≈ 0.2 µs) because they cost less on this path and let threads that release the GIL
+    run at once.
+    """
+
+    def __init__(self, fun: ca.Function, fixed: dict | None = None):
         self.fun = fun
-        self.buf, self.trigger = fun.buffer()
-        self.args = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
-        self.res = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
-        for i, a in enumerate(self.args):
-            self.buf.set_arg(i, memoryview(a))
-        for i, r in enumerate(self.res):
-            self.buf.set_res(i, memoryview(r))
+        self._fixed = {int(i): np.array(v, dtype=float).ravel() for i, v in (fixed or {}).items()}
+        self._local = threading.local()
+
+    def _new(self):
+        fun = self.fun
+        buf, trigger = fun.buffer()
+        args = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+        res = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+        for i, v in self._fixed.items():
+            args[i][:] = v
+        for i, a in enumerate(args):
+            buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(res):
+            buf.set_res(i, memoryview(r))
+        self._local.state = state = (buf, trigger, args, res)
+        return state
 
     def __call__(self, *args):
-        for a, v in zip(self.args, args):
+        try:
+            _, trigger, bufs, res = self._local.state
+        except AttributeError:
+            _, trigger, bufs, res = self._new()
+        for a, v in zip(bufs, args):
             if v is not None:
                 a[:] = v
-        self.trigger()
-        return self.res
+        trigger()
+        return res
 
 
 class _Driver:
@@ -522,12 +552,20 @@ class CurveDS:
         ``curve.manifold`` whose metric the closest-point projection uses (grid proximity and
         Newton objective), e.g. ``SE3(length_scale=0.01)`` for a curve on ``SE3(0.1)``; log,
         distance, transport and the Lyapunov function stay on ``curve.manifold``
+    point_tol : how far off the manifold a query point may be (default 1e-6: | ‖x‖ − 1 | for unit
+        vectors and quaternions, relative asymmetry for SPD; :data:`cdsm_casadi._layout.POINT_TOL`)
+    canonicalize : project query points that are more than ``point_tol`` but at most 1e-2 off
+        the manifold (re-normalise, symmetrise) instead of raising ``ValueError``
+
+    Every call may come from several threads at once (per-thread buffers; the compiled rollout
+    loop takes a lock).
     """
 
     def __init__(self, curve: BezierCurve, k_tc: float = 1.0, k_nc: float = 3.0, k_g: float = 8.0,
                  duration: float = 1.0, projection: ProjectionSettings = ProjectionSettings(),
                  extension: float | None = None, phase=None, compile: bool = True,
-                 projection_manifold: Manifold | None = None):
+                 projection_manifold: Manifold | None = None, point_tol: float = POINT_TOL,
+                 canonicalize: bool = False):
         for name, val in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"CurveDS: {name} must be positive and finite, got {val!r}")
@@ -544,14 +582,23 @@ class CurveDS:
         self.layout = _Layout(self.manifold, curve.n_segments, projection,
                               phase.n_segments if phase is not None else 0,
                               None if self.projection_manifold == self.manifold else self.projection_manifold)
+        self._check = self.manifold.point_check("CurveDS", point_tol, canonicalize)
+        self._pshape = tuple(self.manifold.point_shape)
+        self._vshape = self._pshape if len(self._pshape) == 1 else None   # ds(x)'s fast path
         self._params = self.parameters()
         self._funcs = _compiled(self.layout, compile)
         self._driver = _Driver(self._funcs["driver"], 1) if self._funcs["driver"] else None
-        self._single = _Buffered(self._funcs["single"])
-        self._batch = _Buffered(self._funcs["batch"])
-        self._block = _Buffered(self._funcs["step_block"])
-        for buf in (self._single, self._batch, self._block):   # P stays in the buffers
-            buf.args[1][:] = self._params
+        # P stays in the buffers (input 1 of each function)
+        self._single, self._batch, self._block = (_Buffered(self._funcs[k], {1: self._params})
+                                                  for k in ("single", "batch", "step_block"))
+
+    @property
+    def point_tol(self) -> float:
+        return self._check.tol
+
+    @property
+    def canonicalize(self) -> bool:
+        return self._check.canonicalize
 
     # -- parameters ---------------------------------------------------------------------
     def extension(self):
@@ -582,21 +629,25 @@ class CurveDS:
         return vec
 
     # -- evaluation ---------------------------------------------------------------------
-    def _as_points(self, x):
-        M = self.manifold
+    def _as_points(self, x, check=None):
+        """(checked (B, *point_shape) batch, whether x was one point); see :class:`CurveDS`.
+        ``check``: another PointCheck (a wrapper's, with its own name in the messages)."""
+        check = check or self._check
         x = np.asarray(x, dtype=float)
-        single = x.shape == tuple(M.point_shape)
+        sh = self._pshape
+        single = x.shape == sh
         xb = x[None] if single else x
-        if xb.ndim != 1 + len(M.point_shape) or xb.shape[1:] != tuple(M.point_shape):
-            raise ValueError(f"CurveDS: x must have shape {M.point_shape} or (B, {M.point_shape}), got {x.shape}")
-        if not np.all(np.isfinite(xb)):
-            raise ValueError("CurveDS: x has non-finite entries")
-        return xb, single
+        if xb.ndim != 1 + len(sh) or xb.shape[1:] != sh:
+            raise ValueError(f"{check.who}: x must have shape {sh} or (B, {sh}) for {self.manifold.name}, "
+                             f"got {x.shape}")
+        return check.check(xb, single), single
 
     def evaluate(self, x):
         """dict(f, s, sigma, pi) for x of shape point_shape or (B, *point_shape)."""
+        return self._evaluate(*self._as_points(x))
+
+    def _evaluate(self, xb, single):
         M = self.manifold
-        xb, single = self._as_points(x)
         B = xb.shape[0]
         cols = _to_cols(xb, M.point_shape)
         if single:
@@ -625,13 +676,11 @@ class CurveDS:
 
     def __call__(self, x):
         """f(x): tangent vector at x (Lie groups: body frame)."""
-        M = self.manifold
         x = np.asarray(x, dtype=float)
-        if x.shape == M.point_shape and len(M.point_shape) == 1:   # fast path: one vector point
-            if not np.isfinite(x).all():
-                raise ValueError("CurveDS: x has non-finite entries")
+        if x.shape == self._vshape:         # fast path: one point of a vector point shape
+            x = self._check.vector(x)
             f = self._single(x)[0]
-            if not np.isfinite(f).all():
+            if not math.isfinite(sum(f.tolist())) and not np.isfinite(f).all():   # (the sum may overflow)
                 raise FloatingPointError(f"CurveDS: non-finite velocity at {x}")
             return f.copy()
         return self.evaluate(x)["f"]
@@ -646,8 +695,9 @@ class CurveDS:
 
     def lyapunov(self, x):
         """V(x) = k_NC ½ d²(x, π(x)) + k_TC ½ (1 − s̃(x))² (the paper's Lyapunov candidate)."""
-        e = self.evaluate(x)
-        d2 = self.manifold.sq_dist(np.asarray(x, float), e["pi"])
+        xb, single = self._as_points(x)
+        e = self._evaluate(xb, single)
+        d2 = self.manifold.sq_dist(xb[0] if single else xb, e["pi"])
         return self.k_nc * 0.5 * d2 + self.k_tc * 0.5 * (1.0 - np.asarray(e["sigma"])) ** 2
 
     #: threads for batch rollouts in compiled C (each start is independent; one set of work

@@ -8,6 +8,12 @@
 
 Work arrays are allocated once per instance; a lock makes one instance safe to share between
 threads (for parallel evaluation give each thread its own instance).
+
+Points are checked before any C runs (numpy only, from the manifest's ``point_check``): a
+non-finite entry or a point more than the tolerance (1e-6) off the manifold raises ``ValueError``
+naming the manifold, the index in the batch and the defect; ``load_evaluator(...,
+canonicalize=True)`` projects nearly valid points instead. The C functions themselves do not
+check (``NAME_f_checked`` and ``NAME_check_point`` do).
 """
 from __future__ import annotations
 
@@ -20,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._layout import POINT_TOL, PointCheck
 from ._layout import from_cols as _unvec
 from ._layout import rollout_args
 from ._layout import ROLLOUT_COUNTERS as COUNTERS
@@ -78,6 +85,35 @@ def _check_manifest(m: dict, src: str) -> dict:
     return m
 
 
+def _legacy_constraint(d: dict) -> dict:
+    """The point constraint of a manifold dict (``manifold_to_dict``) for manifests of format
+    version ≤ 2, which do not store it (``Manifold.point_constraint``, written out)."""
+    kind = d.get("type")
+    if kind == "Sphere":
+        return {"kind": "unit", "start": 0, "stop": int(d.get("n", 2)) + 1, "what": "vector"}
+    if kind in ("SO3", "SE3"):
+        return {"kind": "unit", "start": 0, "stop": 4, "what": "quaternion"}
+    if kind == "SPD":
+        return {"kind": "spd", "n": int(d.get("n", 2))}
+    if kind == "Euclidean":
+        return {"kind": "none"}
+    raise EvaluatorMismatch(f"manifest: no point check known for manifold type {kind!r}")
+
+
+def point_check(manifest: dict, point_tol: float | None = None, canonicalize: bool = False) -> PointCheck:
+    """The numpy check of query points for an evaluator's manifest (tolerance: ``point_tol``, else
+    the manifest's, else :data:`cdsm_casadi._layout.POINT_TOL`)."""
+    pc = manifest.get("point_check") or {}
+    constraint = pc.get("constraint") or _legacy_constraint(manifest["manifold"])
+    need = {"none": (), "unit": ("start", "stop"), "spd": ("n",)}
+    if not isinstance(constraint, dict) or constraint.get("kind") not in need \
+            or any(not isinstance(constraint.get(k), int) for k in need[constraint["kind"]]):
+        raise EvaluatorMismatch(f"manifest: point_check constraint {constraint!r} is not one this version knows")
+    tol = point_tol if point_tol is not None else float(pc.get("tol", POINT_TOL))
+    return PointCheck("evaluator", manifest["manifold_name"], manifest["point_shape"], constraint, tol,
+                      canonicalize)
+
+
 def _check_curve(manifest: dict, curve) -> np.ndarray:
     """Curve vector from a BezierCurve, its dict, a JSON path or a flat vector; checked."""
     src = None
@@ -110,12 +146,14 @@ def _check_curve(manifest: dict, curve) -> np.ndarray:
 class Evaluator:
     """ctypes evaluator of a generated library (see :func:`load_evaluator`)."""
 
-    def __init__(self, directory, manifest: dict, lib: C.CDLL):
+    def __init__(self, directory, manifest: dict, lib: C.CDLL, canonicalize: bool = False,
+                 point_tol: float | None = None):
         self.directory = Path(directory)
         self.manifest = manifest
         self.name = n = manifest["name"]
         self.point_shape = tuple(manifest["point_shape"])
         self.tangent_shape = tuple(manifest["tangent_shape"])
+        self._check = point_check(manifest, point_tol, canonicalize)
         self._lib = lib
         self._lock = threading.Lock()
         get = lambda s, res, args: self._fn(f"{n}_{s}", res, args)  # noqa: E731
@@ -229,8 +267,8 @@ class Evaluator:
                 g[k] = float(v)
         gains = np.array([g["k_tc"], g["k_nc"], g["k_g"], g["duration"]])
         ext = extension if extension is not None else (self.manifest.get("extension") or -1.0)
-        out = self._P.copy()       # prepare writes the DS part; a damping tail stays as it is
         with self._lock:
+            out = self._P.copy()       # prepare writes the DS part; a damping tail stays as it is
             rc = self._prep(vec.ctypes.data_as(_DP), gains.ctypes.data_as(_DP), float(ext),
                             ph.ctypes.data_as(_DP), out.ctypes.data_as(_DP), self._wsp)
             if rc != 0 or not np.all(np.isfinite(out)):
@@ -242,30 +280,28 @@ class Evaluator:
 
     # -- queries ------------------------------------------------------------------------------
     def _point(self, x):
+        """One point: shape checked, then finiteness and the manifold (maybe projected)."""
         x = np.asarray(x, dtype=float)
         if x.shape != self.point_shape:
             raise ValueError(f"evaluator: x must have shape {self.point_shape}, got {x.shape}")
-        if not np.isfinite(x).all():
-            raise ValueError("evaluator: x has non-finite entries")
-        return x
+        if x.ndim == 1:
+            return self._check.vector(x)
+        return self._check.check(x[None], True)[0]
 
     def f(self, x):
-        """Tangent vector f(x) (Lie groups: body frame). The hot path: one copy in, one C call
-        with prebuilt pointers, one copy out, one finiteness test of input and output."""
-        x = np.asarray(x, dtype=float)
-        if x.shape != self.point_shape:
-            raise ValueError(f"evaluator: x must have shape {self.point_shape}, got {x.shape}")
+        """Tangent vector f(x) (Lie groups: body frame). The hot path: the point check (≈ 0.3 µs on
+        S²), one copy in, one C call with prebuilt pointers, one copy out, one finiteness test of
+        the output."""
+        x = self._point(x)
         xv = x if x.ndim == 1 else x.T.ravel()
         with self._lock:
             self._x[:] = xv
             rc = self._f_raw(*self._f_args)
             out = self._fo.copy()
-        if rc != 0 or not math.isfinite(float(np.dot(out, out)) + float(np.dot(xv, xv))):
-            self._point(x)                       # names a non-finite input
-            if rc != 0:
-                raise RuntimeError("evaluator: f failed")
-            if not np.isfinite(out).all():
-                raise FloatingPointError(f"evaluator: non-finite velocity at {x}")
+        if rc != 0:
+            raise RuntimeError("evaluator: f failed")
+        if not math.isfinite(sum(out.tolist())) and not np.isfinite(out).all():   # (the sum may overflow)
+            raise FloatingPointError(f"evaluator: non-finite velocity at {x}")
         return out if x.ndim == 1 else _unvec(out, self.tangent_shape)
 
     __call__ = f
@@ -296,9 +332,7 @@ class Evaluator:
         """dict(D (n, n), Df = D(x) f(x), f (nominal), dist = d(x, π(x)), s = s̃(x), pi = π(x)) for one
         point, from one C call (what a control tick needs)."""
         self._need_damping()
-        x = np.asarray(x, dtype=float)
-        if x.shape != self.point_shape or len(self.point_shape) != 1:
-            x = self._point(x)
+        x = self._point(x)
         n = int(self._damp["n"])
         with self._lock:
             self._x[:] = x.ravel(order="F")
@@ -306,8 +340,7 @@ class Evaluator:
             D = self._Do.reshape(n, n).T.copy()     # column-major in C
             Df, f, dist = self._fo.copy(), self._fno.copy(), float(self._do[0])
             s, pi = float(self._so[0]), self._po.copy()
-        if rc != 0 or not math.isfinite(float(np.dot(Df, Df)) + float(np.dot(self._x, self._x))):
-            self._point(x)                          # names a non-finite input
+        if rc != 0 or not np.isfinite(Df).all():
             raise FloatingPointError(f"evaluator: damping failed or non-finite at {x}")
         return {"D": D, "Df": _unvec(Df, self.tangent_shape), "f": _unvec(f, self.tangent_shape), "dist": dist,
                 "s": s, "pi": _unvec(pi, self.point_shape)}
@@ -318,7 +351,8 @@ class Evaluator:
         self._need_damping()
         n0 = int(self.manifest["ds_param_size"])
         ns = int(self._damp["schedule_size"])
-        tail = self._P[n0:].copy()
+        with self._lock:
+            tail = self._P[n0:].copy()
         if schedule is not None:
             if hasattr(schedule, "to_dict") and schedule.to_dict().get("kind") != self._damp["schedule"]["kind"]:
                 raise EvaluatorMismatch(f"schedule is {schedule.to_dict().get('kind')}, the library was built "
@@ -344,8 +378,7 @@ class Evaluator:
         X = np.asarray(X, dtype=float)
         if X.ndim != 1 + len(self.point_shape) or X.shape[1:] != self.point_shape:
             raise ValueError(f"evaluator: X must have shape (B, {self.point_shape}), got {X.shape}")
-        if not np.isfinite(X).all():
-            raise ValueError("evaluator: X has non-finite entries")
+        X = self._check.check(X)
         Xv = _vec(X, self.point_shape)
         F = np.zeros((X.shape[0], self._ntg))
         with self._lock:
@@ -369,12 +402,14 @@ class Evaluator:
         x0 = np.asarray(x0, dtype=float)
         single = x0.shape == self.point_shape
         xb = x0[None] if single else x0
-        if xb.shape[1:] != self.point_shape or not np.isfinite(xb).all():
-            raise ValueError(f"evaluator: x0 must be finite with shape {self.point_shape} or (B, ...)")
+        if xb.ndim != 1 + len(self.point_shape) or xb.shape[1:] != self.point_shape:
+            raise ValueError(f"evaluator: x0 must have shape {self.point_shape} or (B, ...), got {x0.shape}")
+        xb = self._check.check(xb, single)
         Xv = _vec(xb, self.point_shape)
         B = xb.shape[0]
         out = np.zeros((B, n + 1, self._npt))
-        P = self._P.copy()                      # a consistent snapshot for all workers
+        with self._lock:
+            P = self._P.copy()                  # a consistent snapshot for all workers
         Pp = P.ctypes.data_as(_DP)
 
         counters = np.zeros((B, len(COUNTERS)), dtype=np.int64)
@@ -430,10 +465,12 @@ def _phase_curve(vec):
 class CasadiEvaluator:
     """The same API on the in-process CasADi function (the no-compiler fallback)."""
 
-    def __init__(self, directory, manifest: dict):
+    def __init__(self, directory, manifest: dict, canonicalize: bool = False, point_tol: float | None = None):
         from .curve import BezierCurve
         from .ds import CurveDS, ProjectionSettings
         self.directory, self.manifest = Path(directory), manifest
+        self._point_kw = {"canonicalize": canonicalize,
+                          "point_tol": point_check(manifest, point_tol, canonicalize).tol}
         curve = BezierCurve.from_dict(manifest["curve"])
         g = manifest["gains"]
         ph = manifest.get("phase")
@@ -441,7 +478,7 @@ class CasadiEvaluator:
         self._ds = CurveDS(curve, g["k_tc"], g["k_nc"], g["k_g"], g["duration"],
                            ProjectionSettings(**manifest["projection"]),
                            extension=manifest.get("extension"), phase=phase, compile=False,
-                           projection_manifold=_projection_manifold(manifest))
+                           projection_manifold=_projection_manifold(manifest), **self._point_kw)
         self.point_shape = tuple(manifest["point_shape"])
         self.tangent_shape = tuple(manifest["tangent_shape"])
         self._vds = None
@@ -486,7 +523,7 @@ class CasadiEvaluator:
         if phase is not None and not hasattr(phase, "to_vector"):
             phase = _phase_curve(phase)
         self._ds = CurveDS(c, **g, projection=self._ds.layout.settings, compile=False, extension=ext,
-                           phase=phase, projection_manifold=self._ds.projection_manifold)
+                           phase=phase, projection_manifold=self._ds.projection_manifold, **self._point_kw)
         if self._vds is not None:
             from .damping import VariableDampingDS
             self._vds = VariableDampingDS(self._ds, self._vds.schedule, self._vds.threshold, compile=False)
@@ -517,23 +554,25 @@ class CasadiEvaluator:
         return self._ds._params.copy()
 
 
-def load_evaluator(directory, curve=None):
+def load_evaluator(directory, curve=None, canonicalize: bool = False, point_tol: float | None = None):
     """Load the evaluator written by :meth:`CurveDS.generate` / ``cdsm codegen``.
 
     Uses the compiled library through ctypes (numpy only). Without the library (no compiler
     when it was generated) it falls back to in-process CasADi with a warning. ``curve``
     (optional: BezierCurve, its dict or JSON file, or a flat vector) re-targets the evaluator;
     a curve on another manifold or with another number of segments raises EvaluatorMismatch.
+    Query points more than ``point_tol`` (default: the manifest's, 1e-6) off the manifold raise
+    ``ValueError``; ``canonicalize=True`` projects those off by at most 1e-2 instead.
     """
     directory = Path(directory)
     manifest = _manifest(directory)
     lib_path = directory / manifest["library"]
     if lib_path.exists():
-        ev = Evaluator(directory, manifest, C.CDLL(str(lib_path.resolve())))
+        ev = Evaluator(directory, manifest, C.CDLL(str(lib_path.resolve())), canonicalize, point_tol)
     else:
         warnings.warn(f"load_evaluator: {lib_path.name} not found (no compiler when it was generated?); "
                       "falling back to the in-process CasADi function, which is slower")
-        ev = CasadiEvaluator(directory, manifest)
+        ev = CasadiEvaluator(directory, manifest, canonicalize, point_tol)
     if curve is not None:
         ev.set_curve(curve)
     return ev

@@ -24,7 +24,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .._layout import from_cols, to_cols
+from .._layout import POINT_TOL, PointCheck, from_cols, point_defect, to_cols
 from .._ops import backend, is_casadi
 
 
@@ -197,18 +197,36 @@ class Manifold:
     def random_tangent(self, x, rng=None, scale: float = 1.0) -> np.ndarray:
         raise NotImplementedError
 
-    def check_point(self, x, atol: float = 1e-6) -> np.ndarray:
-        """Return ``x`` as a float array of shape ``(..., *point_shape)`` or raise ``ValueError``."""
+    @property
+    def point_constraint(self) -> dict:
+        """What makes an array of ``point_shape`` a point, beyond finiteness (JSON-able; the one
+        description behind :meth:`check_point`, the entry checks of the DS and the evaluators, and
+        the generated ``NAME_check_point``): ``{"kind": "none"}``, ``{"kind": "unit", "start": a,
+        "stop": b, "what": "vector" | "quaternion"}`` (entries a..b−1 have unit norm) or
+        ``{"kind": "spd", "n": n}`` (symmetric; the Cholesky factorisation of the symmetric part
+        succeeds)."""
+        return {"kind": "none"}
+
+    def check_point(self, x, atol: float = POINT_TOL) -> np.ndarray:
+        """Return ``x`` as a float array of shape ``(..., *point_shape)`` or raise ``ValueError``
+        (naming the point's index over the leading axes and its defect; ``atol``: see
+        :data:`cdsm_casadi._layout.POINT_TOL`)."""
         x = self._check_shape_finite(x, self.point_shape, "point")
         self._check_point_values(x, atol)
         return x
+
+    def point_check(self, who: str, tol: float = POINT_TOL, canonicalize: bool = False) -> PointCheck:
+        """The numpy check of points entering a call from Python (messages start with ``who``)."""
+        return PointCheck(who, self.name, self.point_shape, self.point_constraint, tol, canonicalize)
 
     def check_tangent(self, x, v, atol: float = 1e-6) -> np.ndarray:
         v = self._check_shape_finite(v, self.tangent_shape, "tangent vector")
         return v
 
     def _check_point_values(self, x: np.ndarray, atol: float) -> None:
-        pass
+        msg = point_defect(self.name, self.point_constraint, x, atol)
+        if msg is not None:
+            raise ValueError(msg)
 
     def _check_shape_finite(self, x, shape, what) -> np.ndarray:
         if is_casadi(x):

@@ -107,14 +107,6 @@ def _left_jacobian_inv_apply(ops, w, t):
     return t - 0.5 * wt + ops.scale(c, _cross(ops, w, wt))
 
 
-def _quat_check(name, q, atol):
-    err = np.abs(np.linalg.norm(q, axis=-1) - 1.0)
-    if np.any(err > atol):
-        idx = np.unravel_index(np.argmax(err), err.shape) if err.ndim else ()
-        raise ValueError(f"{name}: quaternion {tuple(idx)} is not unit "
-                         f"(| ‖q‖ − 1 | = {err[idx]:.3g} > {atol:g}); expected wxyz unit quaternion")
-
-
 def _sign_continuous(demo, qslice):
     """Flip quaternion signs along a (I, ...) sequence so consecutive quaternions have q·q' ≥ 0."""
     demo = np.array(demo, dtype=float, copy=True)
@@ -216,8 +208,9 @@ class SO3(LieGroup):
         x = np.asarray(x, dtype=float)
         return scale * _rng(rng).normal(size=x.shape[:-1] + (3,))
 
-    def _check_point_values(self, x, atol):
-        _quat_check(self.name, x, atol)
+    @property
+    def point_constraint(self):
+        return {"kind": "unit", "start": 0, "stop": 4, "what": "quaternion"}
 
 
 @dataclass(frozen=True)
@@ -347,5 +340,7 @@ class SE3(LieGroup):
         x = np.asarray(x, dtype=float)
         return scale * _rng(rng).normal(size=x.shape[:-1] + (6,))
 
-    def _check_point_values(self, x, atol):
-        _quat_check(self.name, x[..., :4], atol)
+    @property
+    def point_constraint(self):
+        """The wxyz quaternion (entries 0..3) has unit norm; the translation is free."""
+        return {"kind": "unit", "start": 0, "stop": 4, "what": "quaternion"}

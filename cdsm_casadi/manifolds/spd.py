@@ -92,11 +92,6 @@ def _eig_apply(S, fn):
     return _sym((U * fn(w)[..., None, :]) @ np.swapaxes(U, -1, -2))
 
 
-def _index(flat, shape) -> tuple:
-    """Batch index (plain ints) of a flat position; () for a single point."""
-    return tuple(int(i) for i in np.unravel_index(flat, shape)) if shape else ()
-
-
 def _congruence(G, X):
     return _sym(G @ X @ np.swapaxes(G, -1, -2))
 
@@ -317,19 +312,9 @@ class SPD(Manifold):
         A = _rng(rng).normal(size=x.shape)
         return scale * _congruence(self._np_chol(x), _sym(A))
 
-    def _check_point_values(self, x, atol):
-        asym = np.linalg.norm(x - np.swapaxes(x, -1, -2), axis=(-2, -1))
-        scale = np.maximum(1.0, np.linalg.norm(x, axis=(-2, -1)))
-        rel = asym / scale
-        if np.any(rel > atol):
-            idx = _index(np.argmax(rel), rel.shape)
-            raise ValueError(f"{self.name}: point {tuple(idx)} is not symmetric "
-                             f"(‖P − Pᵀ‖_F / max(1, ‖P‖_F) = {rel[idx]:.3g} > {atol:g})")
-        lam_min = np.linalg.eigvalsh(_sym(x))[..., 0]
-        if np.any(lam_min <= 0):
-            idx = _index(np.argmin(lam_min), lam_min.shape)
-            raise ValueError(f"{self.name}: point {tuple(idx)} is not positive definite "
-                             f"(smallest eigenvalue {lam_min[idx]:.3g} ≤ 0)")
+    @property
+    def point_constraint(self):
+        return {"kind": "spd", "n": self.n}
 
     def check_tangent(self, x, v, atol=1e-6):
         v = super().check_tangent(x, v, atol)

@@ -192,13 +192,9 @@ class Sphere(Manifold):
         v = v - np.sum(v * x, axis=-1, keepdims=True) * x
         return scale * v
 
-    def _check_point_values(self, x, atol):
-        err = np.abs(np.linalg.norm(x, axis=-1) - 1.0)
-        if np.any(err > atol):
-            idx = np.unravel_index(np.argmax(err), err.shape) if err.ndim else ()
-            raise ValueError(
-                f"{self.name}: point {tuple(idx)} is not a unit vector "
-                f"(| ‖x‖ − 1 | = {err[idx]:.3g} > {atol:g})")
+    @property
+    def point_constraint(self):
+        return {"kind": "unit", "start": 0, "stop": self.n + 1, "what": "vector"}
 
     def check_tangent(self, x, v, atol=1e-6):
         v = super().check_tangent(x, v, atol)
