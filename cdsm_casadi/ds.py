@@ -188,7 +188,18 @@ def _ds_field(layout: _Layout, X, parts, s, pi, vel):
     zeta = 1 - s_tilde ** k_g
     prop = M.transport(pi, X, vel)
     conv = M.log(X, pi)
-    rate = inv_T if not layout.phase_segments else _phase_rate(layout.phase_segments, parts["phase"], s_tilde)
+    if not layout.phase_segments:
+        rate = inv_T
+    else:
+        # phase layer: ds/dt at s̃; on the virtual extension (s < 0) the rate ramps linearly
+        # from its value at the start to max(that, 1/T) at the far end, so points behind the
+        # start are not held back by a slow start (a demo's timing from rest) and f stays
+        # continuous at s = 0
+        Js = layout.phase_segments
+        rate0 = _phase_rate(Js, parts["phase"], s_tilde)
+        far = ca.fmax(rate0, 1.0 / parts["phase"][3 * Js + 1])
+        behind = ca.fmin(ca.fmax(s / parts["knots"][0], 0.0), 1.0)     # knots[0] = −s_ext < 0
+        rate = rate0 + (far - rate0) * behind
     return k_tc * zeta * rate * prop + k_nc * conv
 
 
@@ -544,8 +555,13 @@ class CurveDS:
     k_tc, k_nc : propagation and convergence gains (> 0)
     k_g : goal exponent of ζ(s̃) = 1 − s̃^{k_g} (> 0)
     duration : time to traverse the curve on it (phase rate 1/T)
-    phase : optional PhaseCurve (:func:`cdsm_casadi.phase.fit_phase`): the propagation term is
-        scaled by its ds/dt at the current phase instead of 1/duration
+    phase : ``"auto"`` (default): the curve's own ``timing`` (the demos' timing that
+        :func:`~cdsm_casadi.fitting.fit_curve` keeps when it trims their rest at the start),
+        stretched to ``duration``; none when the curve has no timing. A PhaseCurve
+        (:func:`cdsm_casadi.phase.fit_phase`, e.g. a speed limit) replaces it; ``None`` gives the
+        paper's uniform rate 1/duration. With a phase layer the propagation term is scaled by
+        its ds/dt at the current phase (on the virtual extension: ramped from the rate at the
+        start up to at least 1/T, so a slow start never holds back points behind it)
     projection : ProjectionSettings
     compile : evaluate compiled C (default) or CasADi's VM
     projection_manifold : optional manifold of the same type and point shape as
@@ -563,7 +579,7 @@ class CurveDS:
 
     def __init__(self, curve: BezierCurve, k_tc: float = 1.0, k_nc: float = 3.0, k_g: float = 8.0,
                  duration: float = 1.0, projection: ProjectionSettings = ProjectionSettings(),
-                 extension: float | None = None, phase=None, compile: bool = True,
+                 extension: float | None = None, phase="auto", compile: bool = True,
                  projection_manifold: Manifold | None = None, point_tol: float = POINT_TOL,
                  canonicalize: bool = False):
         for name, val in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
@@ -575,9 +591,14 @@ class CurveDS:
         if extension is not None and not (np.isfinite(extension) and extension > 0):
             raise ValueError(f"CurveDS: extension must be a positive phase length, got {extension!r}")
         self._extension = extension
-        self.phase_curve = phase
-        if phase is not None and duration != 1.0:
+        if isinstance(phase, str):
+            if phase != "auto":
+                raise ValueError(f"CurveDS: phase must be 'auto', None or a PhaseCurve, got {phase!r}")
+            timing = getattr(curve, "timing", None)
+            phase = None if timing is None else timing.stretched(self.duration)
+        elif phase is not None and duration != 1.0:
             raise ValueError("CurveDS: give either duration or a phase curve (its T sets the timing)")
+        self.phase_curve = phase
         self.projection_manifold = _check_projection_manifold(self.manifold, projection_manifold)
         self.layout = _Layout(self.manifold, curve.n_segments, projection,
                               phase.n_segments if phase is not None else 0,
