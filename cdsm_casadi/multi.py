@@ -20,8 +20,9 @@ Why bundles and a reach. Curves of demos of one shape form a *bundle* (found by
 :func:`cdsm_casadi.grouping.group_demos` on the curves); beyond the reach ρ their weights tend
 to equal, so far from the demos the field is the bundle's mean field, which approaches the
 bundle as one mean curve would (choosing the nearest curve there follows the bundle's outermost
-curve: on LASA, path distances up to 20 % worse than one curve's). Distinct bundles (the modes
-of multimodal demos) are selected by distance ratios at every distance.
+curve; LASA Angle, GShape, JShape, WShape, one curve per demo: path distance from random starts
+0.057 without the reach, 0.050 with it, one mean curve 0.050). Distinct bundles (the modes of
+multimodal demos) are selected by distance ratios at every distance.
 
 ``fit_curves`` fits one curve per group of demos, all ending exactly at one goal (the Karcher
 mean of every demo's last sample) and each starting where its demos started.

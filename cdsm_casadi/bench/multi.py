@@ -43,6 +43,7 @@ def add_arguments(p):
     p.add_argument("--segments", type=int, default=12, help="segments per curve of each / groups")
     p.add_argument("--one-segments", type=int, default=6, help="segments of the one-curve variant")
     p.add_argument("--grid", type=int, default=20, help="(θ, φ) grid of the whole-sphere test (0: skip)")
+    p.add_argument("--draws", type=int, default=9, help="more draws of the random starts (path, success)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/lasa_s2_multi")
 
@@ -109,7 +110,7 @@ def _build(variant, demos, segments, one_segments):
     return curves, ds, time.perf_counter() - t0
 
 
-def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6):
+def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6, more_deltas=()):
     import cdsm_casadi as cd
     M = cd.Sphere()
     curves, ds, t_fit = _build(variant, demos, segments, one_segments)
@@ -123,6 +124,11 @@ def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6):
     t_roll = time.perf_counter() - t0
     path = float(np.mean(_nearest(Rr.reshape(-1, 3), np.concatenate(demos))))
     success = float(np.mean(M.dist(Rr[:, -1], GOAL) <= SUCCESS_RADIUS))
+    path_draws, success_draws = [], []
+    for d2 in more_deltas:
+        R2 = ds.rollout(M.exp(GOAL, M.log(GOAL, X0) + np.c_[d2, np.zeros(len(demos))]), 0.01, 200)
+        path_draws.append(float(np.mean(_nearest(R2.reshape(-1, 3), np.concatenate(demos)))))
+        success_draws.append(float(np.mean(M.dist(R2[:, -1], GOAL) <= SUCCESS_RADIUS)))
     x = X0[0]
     t_query = _best_time(lambda: ds(x), 300)
     one_curve = cd.CurveDS(curves[0], k_tc=1.0, k_nc=3.0, k_g=8.0)
@@ -131,7 +137,8 @@ def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6):
            "groups": [c.info.get("demos", list(range(len(demos)))) for c in curves],
            "fit_time": t_fit, "traj_spatial": spatial, "path_distance": path, "success": success,
            "query_latency": t_query, "query_latency_one_curve": t_query_one,
-           "query_ratio": t_query / t_query_one, "rollout_7x200_time": t_roll}
+           "query_ratio": t_query / t_query_one, "rollout_7x200_time": t_roll,
+           "path_distance_draws": path_draws, "success_draws": success_draws}
     if grid is not None:
         t0 = time.perf_counter()
         Rg = ds.rollout(grid, 0.01, 400)
@@ -156,6 +163,11 @@ def _summary(rows, variant, names):
            "path_distance": float(col("path_distance").mean()), "success": float(col("success").mean()),
            "query_us": float(1e6 * col("query_latency").mean()), "query_ratio": float(col("query_ratio").mean()),
            "n_curves": float(col("n_curves").mean()), "rollout_ms": float(1e3 * col("rollout_7x200_time").mean())}
+    if sel[0]["success_draws"]:
+        per_draw = np.mean([r["path_distance_draws"] for r in sel], axis=0)
+        out["path_distance_draws_mean"] = float(per_draw.mean())
+        out["path_distance_draws_max"] = float(per_draw.max())
+        out["success_draws_min"] = float(np.min([r["success_draws"] for r in sel]))
     if "grid_conv_rate" in sel[0]:
         out["grid_conv_rate"] = float(col("grid_conv_rate").mean())
         out["grid_V_rise_step_share"] = float(col("grid_V_rise_step_share").mean())
@@ -182,8 +194,10 @@ def run(args) -> int:
     for i, name in enumerate(names):
         demos = lasa_s2_any(name)
         delta = np.random.default_rng([args.seed, i]).uniform(-1.0, 1.0, size=(len(demos), 2))
+        more = [np.random.default_rng([args.seed, i, 1 + k]).uniform(-1.0, 1.0, size=(len(demos), 2))
+                for k in range(args.draws)]
         for v in variants:
-            r = run_variant(name, v, demos, delta, grid, args.segments, args.one_segments)
+            r = run_variant(name, v, demos, delta, grid, args.segments, args.one_segments, more)
             rows.append(r)
             extra = "" if grid is None else (f" | sphere {r['grid_conv_rate']:.3f} (max final distance "
                                              f"{r['grid_final_dist_max']:.1e}), V rises on "
@@ -208,6 +222,11 @@ def run(args) -> int:
                          f"{s['path_distance']:.4f} | {s['success']:.3f} | {s.get('grid_conv_rate', float('nan')):.3f} | "
                          f"{s.get('grid_V_rise_step_share', float('nan')):.4f} | {s['query_us']:.0f} | "
                          f"{s['query_ratio']:.1f} |")
+    for key, s in summary.items():
+        if "success_draws_min" in s:
+            lines.append(f"- {key}: {args.draws} more draws of the random starts: path distance per draw "
+                         f"{s['path_distance_draws_mean']:.4f} on average (worst draw {s['path_distance_draws_max']:.4f}), "
+                         f"success ≥ {s['success_draws_min']:.2f} on every shape and draw")
     table = "\n".join(lines)
     print(table)
     print(f"targets (issue 14, 26 shapes): spatial ≤ {TARGETS['traj_spatial']}, path ≤ {TARGETS['path_distance']}, "
