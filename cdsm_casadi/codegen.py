@@ -346,6 +346,7 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
                 "param_size": int(ds._params.size), "ds_param_size": L.size,
                 "curve_size": fields["ncurve"], "phase_size": L.sizes["phase"],
                 "phase": None if ds.phase_curve is None else ds.phase_curve.to_vector().tolist(),
+                "phase_source": ds.phase_source,
                 "projection": {"grid": L.settings.grid, "grid_extension": L.settings.grid_extension,
                                "newton": L.settings.newton},
                 "gains": {"k_tc": ds.k_tc, "k_nc": ds.k_nc, "k_g": ds.k_g, "duration": ds.duration},

@@ -591,13 +591,20 @@ class CurveDS:
         if extension is not None and not (np.isfinite(extension) and extension > 0):
             raise ValueError(f"CurveDS: extension must be a positive phase length, got {extension!r}")
         self._extension = extension
+        #: where the phase layer comes from: "timing" (the curve's own, phase="auto"), "given"
+        #: (a PhaseCurve passed in) or None (no phase layer); generated evaluators' set_curve
+        #: follows a new curve's timing only for "timing"
+        self.phase_source = None
         if isinstance(phase, str):
             if phase != "auto":
                 raise ValueError(f"CurveDS: phase must be 'auto', None or a PhaseCurve, got {phase!r}")
             timing = getattr(curve, "timing", None)
             phase = None if timing is None else timing.stretched(self.duration)
-        elif phase is not None and duration != 1.0:
-            raise ValueError("CurveDS: give either duration or a phase curve (its T sets the timing)")
+            self.phase_source = None if phase is None else "timing"
+        elif phase is not None:
+            if duration != 1.0:
+                raise ValueError("CurveDS: give either duration or a phase curve (its T sets the timing)")
+            self.phase_source = "given"
         self.phase_curve = phase
         self.projection_manifold = _check_projection_manifold(self.manifold, projection_manifold)
         self.layout = _Layout(self.manifold, curve.n_segments, projection,

@@ -143,6 +143,42 @@ def _check_curve(manifest: dict, curve) -> np.ndarray:
     return vec
 
 
+def _curve_timing(curve):
+    """(w2, w3) of the timing a curve carries (a BezierCurve, its dict or a JSON path), or None."""
+    if isinstance(curve, (str, Path)):
+        from ._io import load_json
+        curve = load_json(curve, "a cdsm-bezier-curve file")
+    if hasattr(curve, "to_dict"):
+        curve = curve.to_dict()
+    t = curve.get("timing") if isinstance(curve, dict) else None
+    if t is None:
+        return None
+    try:
+        return np.asarray(t["w2"], dtype=float).ravel(), np.asarray(t["w3"], dtype=float).ravel()
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"set_curve: the curve's timing is malformed ({exc})") from None
+
+
+def _next_phase(manifest: dict, curve, duration: float):
+    """The phase vector set_curve uses when none is given: the new curve's timing (uniform when
+    it has none) if the library's phase layer follows the curve's timing (``phase_source`` =
+    "timing"), else the phase the evaluator holds (e.g. a speed limit)."""
+    nph = int(manifest.get("phase_size", 0))
+    current = np.asarray(manifest.get("phase") or np.zeros(nph), dtype=float)
+    if not nph or manifest.get("phase_source") != "timing":
+        return current
+    Js = (nph - 2) // 3
+    timing = _curve_timing(curve)
+    if timing is None:
+        w2, w3 = np.full(Js, 0.5 / Js), np.full(Js, 1.0 / Js)
+    else:
+        w2, w3 = timing
+        if w2.size != Js or w3.size != Js:
+            raise EvaluatorMismatch(f"the curve's timing has {w2.size} segments, the evaluator's phase layer "
+                                    f"{Js}: pass phase= explicitly or regenerate")
+    return np.concatenate([[0.0], np.cumsum(w3), w2, w3, [float(duration)]])
+
+
 class Evaluator:
     """ctypes evaluator of a generated library (see :func:`load_evaluator`)."""
 
@@ -249,22 +285,25 @@ class Evaluator:
         """Re-target to another curve (same manifold and J) through the generated prepare.
 
         ``phase``: a PhaseCurve (or its to_vector()) for a library built with a phase layer of
-        the same number of segments; default: keep the current one."""
+        the same number of segments. Default: for a library generated from a DS that ran its
+        curve's own timing (``CurveDS(phase="auto")``, the default), the new curve's timing
+        (uniform if it has none), stretched to ``duration``; otherwise the phase the evaluator
+        holds (a speed limit stays)."""
         vec = np.ascontiguousarray(_check_curve(self.manifest, curve))
         nph = int(self.manifest.get("phase_size", 0))
-        if phase is None:
-            ph = np.asarray(self.manifest.get("phase") or np.zeros(nph), dtype=float)
-        else:
-            ph = np.asarray(phase.to_vector() if hasattr(phase, "to_vector") else phase, dtype=float).ravel()
-        if ph.size != nph:
-            raise EvaluatorMismatch(f"phase vector has {ph.size} entries, the evaluator expects {nph}")
-        ph = np.ascontiguousarray(ph) if nph else np.zeros(1)
         g = dict(self.manifest["gains"])
         for k, v in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
             if v is not None:
                 if not (np.isfinite(v) and v > 0):
                     raise ValueError(f"set_curve: {k} must be positive and finite, got {v!r}")
                 g[k] = float(v)
+        if phase is None:
+            ph = _next_phase(self.manifest, curve, g["duration"])
+        else:
+            ph = np.asarray(phase.to_vector() if hasattr(phase, "to_vector") else phase, dtype=float).ravel()
+        if ph.size != nph:
+            raise EvaluatorMismatch(f"phase vector has {ph.size} entries, the evaluator expects {nph}")
+        ph = np.ascontiguousarray(ph) if nph else np.zeros(1)
         gains = np.array([g["k_tc"], g["k_nc"], g["k_g"], g["duration"]])
         ext = extension if extension is not None else (self.manifest.get("extension") or -1.0)
         with self._lock:
@@ -475,7 +514,8 @@ class CasadiEvaluator:
         g = manifest["gains"]
         ph = manifest.get("phase")
         phase = _phase_curve(ph) if ph else None
-        self._ds = CurveDS(curve, g["k_tc"], g["k_nc"], g["k_g"], g["duration"],
+        # with a phase layer its T is the duration (CurveDS takes one or the other)
+        self._ds = CurveDS(curve, g["k_tc"], g["k_nc"], g["k_g"], g["duration"] if phase is None else 1.0,
                            ProjectionSettings(**manifest["projection"]),
                            extension=manifest.get("extension"), phase=phase, compile=False,
                            projection_manifold=_projection_manifold(manifest), **self._point_kw)
@@ -519,9 +559,16 @@ class CasadiEvaluator:
         c = BezierCurve.from_vector(self._ds.manifold, self.manifest["n_segments"], vec)
         g = {k: kw.get(k) or getattr(self._ds, k) for k in ("k_tc", "k_nc", "k_g", "duration")}
         ext = kw.get("extension") if kw.get("extension") is not None else self._ds._extension
-        phase = kw.get("phase") if kw.get("phase") is not None else self._ds.phase_curve
+        phase = kw.get("phase")
+        if phase is None and self._ds.phase_curve is not None:
+            if self.manifest.get("phase_source") == "timing":     # follow the new curve's timing
+                phase = _next_phase(self.manifest, curve, kw.get("duration") or self._ds.phase_curve.T)
+            else:
+                phase = self._ds.phase_curve
         if phase is not None and not hasattr(phase, "to_vector"):
             phase = _phase_curve(phase)
+        if phase is not None:
+            g["duration"] = 1.0     # the phase curve's T carries the duration
         self._ds = CurveDS(c, **g, projection=self._ds.layout.settings, compile=False, extension=ext,
                            phase=phase, projection_manifold=self._ds.projection_manifold, **self._point_kw)
         if self._vds is not None:

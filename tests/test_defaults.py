@@ -12,6 +12,7 @@ import pytest
 
 import cdsm_casadi as cd
 from cdsm_casadi.bench import lasa_s2 as bench
+from cdsm_casadi.evaluator import load_evaluator
 from cdsm_casadi.fitting import fit_timing
 
 M = cd.Sphere()
@@ -148,3 +149,45 @@ def test_s2_text_files_converge_with_defaults(tmp_path):
             R = ds.rollout(Xr, 0.01, 200)
             final = M.dist(R[:, -1], curve.end_point)
             assert final.max() <= 0.2, (path.name, seed, final.max())
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["ctypes", "fallback"])
+def test_generated_evaluator_follows_a_new_curves_timing(tmp_path, compiled):
+    """The README's flow: a default DS generated, then ``set_curve`` with another fitted curve:
+    the evaluator runs that curve's own timing (as ``CurveDS(new)`` does); a speed-limit phase
+    given explicitly is kept instead."""
+    import warnings
+
+    from cdsm_casadi import codegen
+    angle = cd.fit_curve(M, cd.datasets.lasa_s2("Angle"), 6, end="mean")
+    sine = cd.fit_curve(M, cd.datasets.lasa_s2("Sine"), 6, end="mean")
+    ds = cd.CurveDS(angle, duration=1.5, **GAINS)
+    codegen.generate(ds, tmp_path, name="timing_follow", flags=("-O1",), compile=compiled)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")          # the fallback warns that it falls back
+        ev = load_evaluator(tmp_path)
+    x = M.exp(np.broadcast_to(sine(0.3), (5, 3)), 0.05 * np.random.default_rng(0).normal(size=(5, 3)) *
+              np.array([1.0, 1.0, 0.0]))
+    x = x / np.linalg.norm(x, axis=1, keepdims=True)
+    np.testing.assert_allclose(ev.f_batch(x), ds(x), rtol=0, atol=1e-12)
+    ev.set_curve(sine)
+    np.testing.assert_allclose(ev.f_batch(x), cd.CurveDS(sine, duration=1.5, **GAINS)(x), rtol=0, atol=1e-12)
+    assert not np.allclose(ev.f_batch(x), cd.CurveDS(sine, phase=angle.timing.stretched(1.5), **GAINS)(x))
+    # a curve without timing: uniform phase over the same duration
+    plain = sine.with_timing(None)
+    ev.set_curve(plain)
+    uniform = cd.PhaseCurve.identity(sine.timing.n_segments, 1.5)
+    np.testing.assert_allclose(ev.f_batch(x), cd.CurveDS(plain, phase=uniform, **GAINS)(x), rtol=0, atol=1e-12)
+
+
+def test_set_curve_keeps_a_given_phase(tmp_path):
+    from cdsm_casadi import codegen
+    angle = cd.fit_curve(M, cd.datasets.lasa_s2("Angle"), 6, end="mean")
+    sine = cd.fit_curve(M, cd.datasets.lasa_s2("Sine"), 6, end="mean")
+    limit = cd.PhaseCurve.identity(angle.timing.n_segments, 2.0)      # "given": not the curve's own
+    ds = cd.CurveDS(angle, phase=limit, **GAINS)
+    codegen.generate(ds, tmp_path, name="timing_keep", flags=("-O1",))
+    ev = load_evaluator(tmp_path)
+    ev.set_curve(sine)
+    x = sine(np.array([0.2, 0.5, 0.8]))
+    np.testing.assert_allclose(ev.f_batch(x), cd.CurveDS(sine, phase=limit, **GAINS)(x), rtol=0, atol=1e-12)
