@@ -252,6 +252,28 @@ def test_evaluate_shapes_and_single_point(s2_setup):
     assert mds.rollout(np.stack([x, x]), 0.01, 5).shape == (2, 6, 3)
 
 
+def test_so3_two_groups_one_goal():
+    """On SO(3) (body-frame fields): each curve's DS on its curve, convergence and V
+    non-increasing from random orientations. 3 segments: the DS library test_ds compiles."""
+    M = SO3()
+    dA, truth = synthetic_demos(M, 2, N_SAMPLES, noise=0.02, rng=3, amplitude=0.8)
+    goal = truth(1.0)
+    dB, _ = synthetic_demos(M, 2, N_SAMPLES, noise=0.02, rng=4, amplitude=0.8)
+    g = M.compose(goal, M.inverse(dB[0][-1]))                  # move group B onto the same goal
+    dB = [M.compose(np.broadcast_to(g, d.shape), d) for d in dB]
+    curves = cd.fit_curves(M, dA + dB, 3, groups="auto")
+    assert [c.info["demos"] for c in curves] == [[0, 1], [2, 3]]
+    mds = cd.MultiCurveDS(curves)
+    for c in curves:
+        on = c(np.linspace(0.1, 0.8, 5))
+        np.testing.assert_allclose(mds(on), cd.CurveDS(c)(on), rtol=0, atol=1e-7)
+    x0 = M.random_point(np.random.default_rng(8), 6)
+    X = mds.rollout(x0, 0.01, 600)
+    assert np.all(M.dist(X[:, -1], goal) < 1e-3)
+    V = mds.lyapunov(X.reshape(-1, 4)).reshape(X.shape[:2])
+    assert np.all(np.diff(V, axis=1) <= 1e-6 * (1 + V[:, :-1]))
+
+
 # -- grouping -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("manifold", [S2, SO3(), SE3(length_scale=0.5)], ids=lambda m: m.name)
 def test_group_demos_recovers_two_separated_groups(manifold):
