@@ -622,6 +622,7 @@ class VariableDampingDS:
     # what cdsm_casadi.codegen.generate reads from the DS it generates
     layout = property(lambda self: self.ds.layout)
     phase_curve = property(lambda self: self.ds.phase_curve)
+    phase_source = property(lambda self: self.ds.phase_source)
     k_tc = property(lambda self: self.ds.k_tc)
     k_nc = property(lambda self: self.ds.k_nc)
     k_g = property(lambda self: self.ds.k_g)
