@@ -3,8 +3,9 @@
 LASA
 ----
 ``lasa_s2_names()`` lists the 26 unimodal shapes of the LASA handwriting data set (all 30 but
-``Multi_Models_1..4``), ``lasa_2d(name)`` returns the raw planar demos and ``lasa_s2(name)`` the
-same demos mapped onto S²: with ``p`` the 2-D positions (mm) and ``m``, ``M`` the global minimum
+``Multi_Models_1..4``, listed by ``lasa_s2_multimodal_names()``), ``lasa_2d(name)`` returns the
+raw planar demos of a unimodal shape and ``lasa_s2(name)`` the demos of any of the 30 (the four
+multimodal ones too) mapped onto S²: with ``p`` the 2-D positions (mm) and ``m``, ``M`` the global minimum
 and maximum over *both* coordinates of all 7 demos of the shape,
 
     u = 2 p / (M − m),        x = exp_n(u₁ e₁ + u₂ e₂),   n = (0, 0, 1),
@@ -43,7 +44,7 @@ from .manifolds import SE3, SO3, Sphere
 from .manifolds.base import Manifold
 
 __all__ = [
-    "lasa_s2_names", "lasa_s2", "lasa_2d",
+    "lasa_s2_names", "lasa_s2_multimodal_names", "lasa_s2", "lasa_2d",
     "S2TextData", "load_s2_txt", "save_s2_txt",
     "SyntheticTruth", "synthetic_demos", "so3_demos", "se3_demos", "spd_demos",
 ]
@@ -85,8 +86,15 @@ def lasa_s2_names() -> list[str]:
     return sorted(names, key=lambda s: (s.casefold(), s))
 
 
-def _check_name(name: str) -> None:
-    valid = lasa_s2_names()
+def lasa_s2_multimodal_names() -> list[str]:
+    """The 4 multimodal LASA shapes ``Multi_Models_1..4`` (demos of one shape in 2–3 modes),
+    sorted; ``lasa_s2`` maps them as it maps the 26 of :func:`lasa_s2_names`."""
+    lasa = _import_lasa()
+    return sorted(n for n in _all_lasa_names(lasa) if n.startswith(_MULTIMODAL_PREFIX))
+
+
+def _check_name(name: str, multimodal: bool = False) -> None:
+    valid = lasa_s2_names() + (lasa_s2_multimodal_names() if multimodal else [])
     if not isinstance(name, str) or name not in valid:
         raise ValueError(f"unknown LASA shape {name!r}; valid names: {', '.join(valid)}")
 
@@ -134,12 +142,14 @@ def lasa_2d(name: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
 
 
 def lasa_s2(name: str) -> list[np.ndarray]:
-    """The 7 demos of LASA shape ``name`` on S²: unit vectors ``(1000, 3)`` ending at (0, 0, 1).
+    """The demos of LASA shape ``name`` on S²: unit vectors ``(1000, 3)`` ending at (0, 0, 1).
 
+    ``name``: one of :func:`lasa_s2_names` (7 demos) or :func:`lasa_s2_multimodal_names`
+    (``Multi_Models_1..4``, the same mapping).
     ``u = 2 p / (M − m)`` (``m``, ``M``: global min and max over both coordinates of all demos),
     ``x = exp_n(u₁ e₁ + u₂ e₂)`` at ``n = (0, 0, 1)``.  Raises ``ValueError`` for unknown names.
     """
-    _check_name(name)
+    _check_name(name, multimodal=True)
     return [x.copy() for x in _lasa_s2_cached(name)]
 
 
