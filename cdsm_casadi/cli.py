@@ -3,6 +3,9 @@
     cdsm bench maps        per-manifold node counts and timings of exp/log/dist/transport
     cdsm bench fit         fit all 26 LASA S² shapes (curve-fitting NLP)
     cdsm bench lasa-s2     the paper's Table I on LASA S² (the main job)
+    cdsm bench lasa-s2 --curves one,each,groups [--multimodal]
+                           one curve vs several (MultiCurveDS) side by side, + Multi_Models_1..4
+    cdsm bench multi       the same comparison on 4 shapes by default (its own seeds)
     cdsm bench phase       phase modulation (speed limit) over the 26 LASA S² shapes
     cdsm bench codegen     latency of the generated C evaluator (C, ctypes, casadi.external, VM)
     cdsm bench damping     variable damping: covariance → SPD curve build time, D(x)f(x) latency
@@ -21,6 +24,7 @@ BENCHES = {
     "maps": "maps",
     "fit": "fit",
     "lasa-s2": "lasa_s2",
+    "multi": "multi",
     "codegen": "codegen",
     "phase": "phase",
     "damping": "damping",

@@ -29,6 +29,13 @@ timing as the curve's ``timing``), build the DS with its defaults and the paper'
 Harder case (not in the paper): starts on a 35 × 35 (θ, φ) grid over the whole sphere (the
 PUMA stability protocol), convergence rate and time to converge, with starts on or within
 0.05 rad of the cut locus of the curve's distance field reported separately.
+
+Several curves (issue 14): ``--curves one,each,groups`` (any of them, comma-separated; ``one``,
+the default, is this benchmark) and ``--multimodal`` (adds ``Multi_Models_1..4``) run
+:mod:`cdsm_casadi.bench.multi` instead, with these shapes, random starts, segments, grid and
+output folder (``results/lasa_s2_curves`` when ``--out`` is left at its default): the table for
+each variant side by side, with whole-sphere convergence, query latency and the 7 × 200 rollout
+time per variant, and PNGs per shape.
 """
 from __future__ import annotations
 
@@ -68,6 +75,14 @@ def add_arguments(p):
     p.add_argument("--grid", type=int, default=35, help="(θ, φ) grid size of the whole-sphere test (0: skip)")
     p.add_argument("--grid-steps", type=int, default=400, help="steps (dt = 0.01) of the whole-sphere test")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--curves", default="one",
+                   help="one (default: this table) or variants, comma-separated, side by side: one (one "
+                        "curve, CurveDS), each (a curve per demo), groups (a curve per group_demos group; "
+                        "MultiCurveDS)")
+    p.add_argument("--multimodal", action="store_true",
+                   help="add LASA Multi_Models_1..4 (runs the several-curves table, as --curves does)")
+    p.add_argument("--multi-segments", type=int, default=12,
+                   help="segments per curve of the each / groups variants")
 
 
 def _nearest_dist(points, samples):
@@ -291,6 +306,9 @@ def _fmt(vals):
 
 
 def run(args) -> int:
+    if str(getattr(args, "curves", "one")).strip() != "one" or getattr(args, "multimodal", False):
+        from .multi import run_lasa_s2
+        return run_lasa_s2(args)
     import casadi
     import cdsm_casadi as cd
     names = args.shapes or cd.datasets.lasa_s2_names()
