@@ -180,6 +180,12 @@ def _newton_by_segment(layout: _Layout, ssym, xs, curve, knots, Ps) -> ca.Functi
     return ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, c * g, c * c * h])
 
 
+#: share of the virtual extension (nearest the start) over which a phase layer's rate ramps up
+#: to 1/T (LASA S², 26 shapes: path distance 0.0453 with the ramp over the whole extension,
+#: 0.0441 over its last quarter, 0.0440 over its last eighth; a target above 1/T lost success)
+EXTENSION_RAMP = 0.25
+
+
 def _ds_field(layout: _Layout, X, parts, s, pi, vel):
     """f(x) from the extended phase s of x's projection π = γ(s) and the velocity γ'(s)."""
     M = layout.manifold
@@ -192,13 +198,13 @@ def _ds_field(layout: _Layout, X, parts, s, pi, vel):
         rate = inv_T
     else:
         # phase layer: ds/dt at s̃; on the virtual extension (s < 0) the rate ramps linearly
-        # from its value at the start to max(that, 1/T) at the far end, so points behind the
-        # start are not held back by a slow start (a demo's timing from rest) and f stays
-        # continuous at s = 0
+        # from its value at the start to max(that, 1/T) over the EXTENSION_RAMP share of the
+        # extension nearest the start, so points behind the start are not held back by a slow
+        # start (a demo's timing from rest) and f stays continuous at s = 0
         Js = layout.phase_segments
         rate0 = _phase_rate(Js, parts["phase"], s_tilde)
         far = ca.fmax(rate0, 1.0 / parts["phase"][3 * Js + 1])
-        behind = ca.fmin(ca.fmax(s / parts["knots"][0], 0.0), 1.0)     # knots[0] = −s_ext < 0
+        behind = ca.fmin(ca.fmax(s / (EXTENSION_RAMP * parts["knots"][0]), 0.0), 1.0)   # knots[0] = −s_ext
         rate = rate0 + (far - rate0) * behind
     return k_tc * zeta * rate * prop + k_nc * conv
 
@@ -561,7 +567,8 @@ class CurveDS:
         (:func:`cdsm_casadi.phase.fit_phase`, e.g. a speed limit) replaces it; ``None`` gives the
         paper's uniform rate 1/duration. With a phase layer the propagation term is scaled by
         its ds/dt at the current phase (on the virtual extension: ramped from the rate at the
-        start up to at least 1/T, so a slow start never holds back points behind it)
+        start up to at least 1/T over the quarter of the extension nearest the start, so a slow
+        start never holds back points behind it)
     projection : ProjectionSettings
     compile : evaluate compiled C (default) or CasADi's VM
     projection_manifold : optional manifold of the same type and point shape as
