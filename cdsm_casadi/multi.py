@@ -33,6 +33,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ._layout import from_cols, to_cols
 from .curve import BezierCurve
 from .ds import CurveDS
 from .fitting import fit_curve, karcher_mean, validate_demos
@@ -163,12 +164,34 @@ class MultiCurveDS:
         self.bundles = _resolve_bundles(M, curves, bundles)
         self._bundle_index = [np.array(b) for b in self.bundles]
         self.systems = [CurveDS(c, k_tc=k_tc, k_nc=k_nc, k_g=k_g, **options) for c in curves]
+        self.ds_options = dict(options)
+        self._setup_compiled(bool(options.get("compile", True)))
+
+    def _setup_compiled(self, compile_c: bool):
+        """The one-graph field of :mod:`cdsm_casadi.multi_codegen` (compiled once per manifold and
+        per-curve layouts, cached on disk) with this DS's stacked parameters, H and A as inputs."""
+        from . import multi_codegen as mc
+        #: per-curve DS parameters (``CurveDS.parameters()``), stacked as the graph's input P
+        self.parameter_list = [ds.parameters() for ds in self.systems]
+        self.hyper = mc.hyper_vector(self.sharpness, self.eps, self.reach, self.phase_weight,
+                                     self.lyapunov_width, self.k_nc, self.k_tc)
+        self.membership = mc.membership(self.bundles, self.n_curves, self.reach)
+        funcs = mc.compiled_functions(self.manifold, [ds.layout for ds in self.systems],
+                                      [ds.function() for ds in self.systems],
+                                      [p.size for p in self.parameter_list], compile_c)
+        fixed = {1: np.concatenate(self.parameter_list), 2: self.hyper, 3: self.membership}
+        self._cf, self._cbatch, self._cblock = (mc.PerThread(funcs[k], fixed)
+                                                for k in ("f", "batch", "rollout_block"))
+        self._pcheck = self.manifold.point_check("MultiCurveDS")
+        self._pshape = tuple(self.manifold.point_shape)
 
     @property
     def n_curves(self) -> int:
         return len(self.curves)
 
     def _check_points(self, x):
+        """(checked (B, *point_shape) batch, whether x was one point): shape, finiteness and
+        the manifold's point check (``Manifold.point_check``)."""
         M = self.manifold
         x = np.asarray(x, dtype=float)
         k = len(M.point_shape)
@@ -178,7 +201,8 @@ class MultiCurveDS:
                              f"(B, {', '.join(map(str, M.point_shape))}), got {x.shape}")
         if not np.all(np.isfinite(x)):
             raise ValueError("MultiCurveDS: x has non-finite entries")
-        return (x[None] if single else x), single
+        xb = x[None] if single else x
+        return self._pcheck.check(xb, single), single
 
     def _weights(self, d2, sigma):
         """(B, N) weights: bundles by the distance ratios, curves within a bundle by the
@@ -204,15 +228,20 @@ class MultiCurveDS:
         lse = (zmax + np.log(np.exp(z - zmax).sum(axis=1, keepdims=True)))[:, 0]
         return -tau * lse + tau * np.log(self.n_curves)
 
-    def evaluate(self, x):
+    def evaluate(self, x, reference: bool = False):
         """The field and how it was combined, for x of shape point_shape or (B, *point_shape).
 
         Returns dict with ``f`` (tangent vectors, shape of x's tangent), and per curve (last
         axis N): ``weights`` w_i, ``s`` s̃_i ∈ [0, 1], ``sigma`` σ_i (extended phase), ``dist``
         d_i = d(x, π_i(x)); ``V`` the Lyapunov candidate (see :meth:`lyapunov`).
+
+        The one compiled graph of every curve and the weights by default; ``reference=True``:
+        numpy on each CurveDS's batched ``evaluate`` (the same formulas; agree to rounding).
         """
-        M = self.manifold
         xb, single = self._check_points(x)
+        if not reference:
+            return self._evaluate_compiled(xb, single)
+        M = self.manifold
         B, N = xb.shape[0], self.n_curves
         if single:    # each CurveDS's one-point path (its batch path pads to a block)
             outs = [ds.evaluate(xb[0]) for ds in self.systems]
@@ -236,11 +265,42 @@ class MultiCurveDS:
             res["V"] = float(res["V"])
         return res
 
+    def _evaluate_compiled(self, xb, single):
+        M = self.manifold
+        B, N = xb.shape[0], self.n_curves
+        cols = to_cols(xb, M.point_shape)
+        keys = ("f", "weights", "s", "sigma", "dist", "V")
+        if single:
+            out = {k: r.copy()[None] for k, r in zip(keys, self._cf(cols[0]))}
+        else:
+            from .multi_codegen import BATCH
+            parts = {k: [] for k in keys}
+            pad = (-B) % BATCH
+            cols = np.concatenate([cols, np.repeat(cols[-1:], pad, axis=0)]) if pad else cols
+            for i in range(0, cols.shape[0], BATCH):
+                for k, r in zip(keys, self._cbatch(cols[i:i + BATCH].ravel())):
+                    parts[k].append(r.reshape(BATCH, -1).copy())
+            out = {k: np.concatenate(v)[:B] for k, v in parts.items()}
+        out["f"] = from_cols(out["f"], M.tangent_shape)
+        out["V"] = out["V"][:, 0]
+        if not np.all(np.isfinite(out["f"])):
+            raise FloatingPointError("MultiCurveDS: non-finite velocity")
+        if single:
+            out = {k: v[0] for k, v in out.items()}
+            out["V"] = float(out["V"])
+        return out
+
     def __call__(self, x):
         """f(x): tangent vector at x (Lie groups: body frame); batched over a leading axis."""
         if self.n_curves == 1:      # one curve: its weight is exactly 1
             self._check_points(x)
             return self.systems[0](x)
+        x = np.asarray(x, dtype=float)
+        if x.shape == self._pshape and len(self._pshape) == 1:     # one point: the fast path
+            f = self._cf(self._pcheck.vector(x))[0]
+            if not np.isfinite(f).all():
+                raise FloatingPointError(f"MultiCurveDS: non-finite velocity at {x}")
+            return f.copy()
         return self.evaluate(x)["f"]
 
     def weights(self, x):
@@ -257,10 +317,11 @@ class MultiCurveDS:
         """x_{k+1} = exp_{x_k}(dt f(x_k)): x0 (point_shape) → (n_steps + 1, *point_shape);
         (B, *point_shape) → (B, n_steps + 1, *point_shape).
 
-        A Python loop over the batched :meth:`evaluate` (each step: one batched evaluation per
-        curve; every step a full projection, no warm start): N × ~60 µs per step for a small
-        batch, not the compiled single-curve rollout's µs.
+        The compiled block of :data:`~cdsm_casadi.multi_codegen.BLOCK` steps of the one-graph
+        field, mapped over :data:`~cdsm_casadi.multi_codegen.BATCH` starts (padded): every step
+        runs the full projection onto every curve (no warm start).
         """
+        from .multi_codegen import _block_rollout
         try:
             dt_f = float(dt)
         except (TypeError, ValueError):
@@ -271,15 +332,21 @@ class MultiCurveDS:
             raise ValueError(f"MultiCurveDS.rollout: n_steps must be a non-negative integer, got {n_steps!r}")
         M = self.manifold
         xb, single = self._check_points(x0)
-        traj = np.empty((xb.shape[0], int(n_steps) + 1) + tuple(M.point_shape))
-        traj[:, 0] = xb
-        x = xb
-        for k in range(int(n_steps)):
-            x = np.asarray(M.exp(x, dt_f * self(x)), dtype=float)
-            if not np.all(np.isfinite(x)):
-                raise FloatingPointError(f"MultiCurveDS.rollout: non-finite state at step {k + 1}")
-            traj[:, k + 1] = x
-        return traj[0] if single else traj
+        dtv = np.array([dt_f])
+        traj = _block_rollout(lambda X: self._cblock(X, None, None, None, dtv)[0],
+                              to_cols(xb, M.point_shape), int(n_steps))
+        B = xb.shape[0]
+        out = from_cols(traj.reshape(B * (int(n_steps) + 1), -1), M.point_shape)
+        out = out.reshape((B, int(n_steps) + 1) + tuple(M.point_shape))
+        return out[0] if single else out
+
+    def generate(self, directory, name: str = "cdsm_multi", flags=("-O3",), werror: bool = False):
+        """Write and compile a C evaluator of this field (:func:`cdsm_casadi.multi_codegen.generate`:
+        ``name.c``, ``name.so``, the manifest ``name.json``) and return it loaded
+        (:class:`~cdsm_casadi.multi_codegen.MultiEvaluator`: ``f``, ``f_batch``, ``rollout``,
+        ``set_curves``)."""
+        from .multi_codegen import MultiEvaluator, generate
+        return MultiEvaluator(generate(self, directory, name=name, flags=flags, werror=werror))
 
 
 def _resolve_bundles(M, curves, bundles):

@@ -1,0 +1,455 @@
+"""The multi-curve field as one CasADi graph: compiled in process, generated as C.
+
+    F(x; P_1..P_K, H, A) = Σ_i w_i(x) f_i(x; P_i)
+
+Each f_i is a curve's single-curve DS, ``CurveDS.function()`` (x, P) → (f, s̃, σ, π), called
+on its slice of the stacked parameters [P_1..P_K]; the weights are :class:`MultiCurveDS`'s
+rule written symbolically (the same formulas, so the numpy reference and the graph agree to
+rounding). The curves' parameters, the weight rule's numbers ``H`` (:data:`HYPER`) and the
+bundle membership ``A`` (K × K, A_ij = 1 where curves i and j share a bundle; the identity for
+``reach=None``, which then reduces the rule to the flat softmax) are *inputs*: re-fitted
+curves, other bundles or other sharpness need no recompile. The graph depends only on the
+manifold and the per-curve layouts (segments and phase layer of each slot).
+
+The outer graph is MX with one call node per curve: curves of one layout share one SX
+Function, so generated C holds each distinct single-curve kernel once (a K-curve library
+compiles about as fast as one curve's). The rollout is a block of :data:`BLOCK` steps
+x_{k+1} = exp_x(dt F(x)) mapped over :data:`BATCH` starts, with the full projection of every
+curve at every step (no warm start).
+
+:func:`generate` writes that C, a JSON manifest and compiles a library; :class:`MultiEvaluator`
+(numpy + ctypes; casadi only for :meth:`MultiEvaluator.set_curves`) loads it.
+"""
+from __future__ import annotations
+
+import ctypes as C
+import json
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from ._layout import from_cols, to_cols
+
+#: the weight rule's numbers, in the order of the graph's input ``H``
+HYPER = ("sharpness", "eps", "reach", "phase_weight", "lyapunov_width", "k_nc", "k_tc")
+BATCH = 8         # points per call of the batch functions (inputs padded)
+BLOCK = 25        # rollout steps per call of the rollout block
+FORMAT = "cdsm-multi-evaluator/1"
+_NEG = -1e300     # "minus infinity" of the masked bundle maxima (finite: 0 · _NEG = 0)
+
+
+def _size(shape) -> int:
+    return int(np.prod(shape))
+
+
+def _shaped(v, shape):
+    """Column-major flat symbol → the manifold's point/tangent shape."""
+    return v if len(shape) == 1 else v.reshape((shape[0], shape[1]))
+
+
+def hyper_vector(sharpness, eps, reach, phase_weight, lyapunov_width, k_nc, k_tc) -> np.ndarray:
+    """H in :data:`HYPER` order; ``reach=None`` is stored as 1.0 (with identity bundles it
+    cancels in the rule)."""
+    return np.array([sharpness, eps, 1.0 if reach is None else reach, phase_weight,
+                     lyapunov_width, k_nc, k_tc], dtype=float)
+
+
+def membership(bundles, n: int, reach) -> np.ndarray:
+    """A (n × n): 1 where two curves share a bundle; the identity for ``reach=None``."""
+    A = np.eye(n)
+    if reach is not None:
+        for b in bundles:
+            for i in b:
+                A[i, b] = 1.0
+    return A
+
+
+def _combine_function(manifold, K: int):
+    """SX Function (x, F, S, SIG, PI, H, A) → (f, weights, s, sigma, dist, V): the weight rule
+    of :class:`cdsm_casadi.multi.MultiCurveDS` on the K single-curve outputs (columns)."""
+    import casadi as ca
+    M = manifold
+    npt, ntg = _size(M.point_shape), _size(M.tangent_shape)
+    x = ca.SX.sym("x", npt)
+    F, PI = ca.SX.sym("F", ntg, K), ca.SX.sym("PI", npt, K)
+    S, SIG = ca.SX.sym("S", 1, K), ca.SX.sym("SIG", 1, K)
+    H, A = ca.SX.sym("H", len(HYPER)), ca.SX.sym("A", K, K)
+    beta, eps, rho, lam, tau, k_nc, k_tc = (H[i] for i in range(len(HYPER)))
+    X = _shaped(x, M.point_shape)
+    d2 = ca.vertcat(*[ca.fmax(M.sq_dist(X, _shaped(PI[:, i], M.point_shape)), 0) for i in range(K)])
+    sig = SIG.T
+    flat = -beta * (ca.log(d2 + eps ** 2) + lam * (1 - sig) ** 2)
+    e = ca.exp(flat - ca.mmax(flat))
+    p = e / ca.sum1(e)
+    within = flat + beta * ca.log(d2 + rho ** 2)
+    w = []
+    for i in range(K):       # within bundle b(i): softmax with the bundle's own maximum
+        mb = ca.mmax(ca.vertcat(*[ca.if_else(A[i, j] > 0.5, within[j], _NEG) for j in range(K)]))
+        ei = [ca.exp(within[j] - mb) for j in range(K)]
+        den = sum(A[i, j] * ei[j] for j in range(K))
+        Pb = sum(A[i, j] * p[j] for j in range(K))
+        w.append(Pb * ei[i] / den)
+    w = ca.vertcat(*w)
+    Vi = 0.5 * k_nc * d2 + 0.5 * k_tc * (1 - sig) ** 2
+    z = -Vi / tau
+    zmax = ca.mmax(z)
+    V = -tau * (zmax + ca.log(ca.sum1(ca.exp(z - zmax)))) + tau * np.log(K)
+    f = ca.mtimes(F, w)
+    return ca.Function("cdsm_multi_combine", [x, F, S, SIG, PI, H, A],
+                       [f, w, S.T, sig, ca.sqrt(d2), V],
+                       ["x", "F", "S", "SIG", "PI", "H", "A"], ["f", "w", "s", "sigma", "dist", "V"])
+
+
+def _renamed(f, name):
+    import casadi as ca
+    if f.is_a("SXFunction"):
+        a = f.sx_in()
+        return ca.Function(name, a, f.call(a), f.name_in(), f.name_out())
+    a = f.mx_in()
+    return ca.Function(name, a, f.call(a, True, False), f.name_in(), f.name_out())
+
+
+def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
+    """The multi-curve Functions for per-curve kernels (``CurveDS.function()`` of each slot) and
+    parameter sizes: ``{"f", "batch", "rollout_block"}`` named ``<prefix>_f`` etc.
+
+    * ``f``: (x, P, H, A) → (f, w, s, sigma, dist, V), P the stacked [P_1..P_K]
+    * ``batch``: (X (npt × BATCH), P, H, A) → the same, one column per point
+    * ``rollout_block``: (X0 (npt × BATCH), P, H, A, dt) → X (npt·BLOCK × BATCH): BLOCK steps
+    """
+    import casadi as ca
+    M = manifold
+    K = len(kernels)
+    npt, ntg = _size(M.point_shape), _size(M.tangent_shape)
+    distinct = {}
+    for k in kernels:                    # one renamed Function per distinct kernel
+        if id(k) not in distinct:
+            distinct[id(k)] = _renamed(k, f"{prefix}_curve{len(distinct)}")
+    combine = _combine_function(M, K)
+    x, P = ca.MX.sym("x", npt), ca.MX.sym("P", int(sum(sizes)))
+    H, A = ca.MX.sym("H", len(HYPER)), ca.MX.sym("A", K, K)
+    outs, off = [], 0
+    for k, n in zip(kernels, sizes):
+        outs.append(distinct[id(k)](x, P[off:off + n]))
+        off += n
+    cols = [ca.horzcat(*[o[j] for o in outs]) for j in range(4)]
+    res = combine(x, cols[0], cols[1], cols[2], cols[3], H, A)
+    names_out = ["f", "w", "s", "sigma", "dist", "V"]
+    f = ca.Function(f"{prefix}_f", [x, P, H, A], res, ["x", "P", "H", "A"], names_out)
+    Xs = ca.MX.sym("X", npt, BATCH)
+    bres = f.map(f"{prefix}_map", "serial", BATCH, [1, 2, 3], []).call([Xs, P, H, A])
+    batch = ca.Function(f"{prefix}_batch", [Xs, P, H, A], bres, ["X", "P", "H", "A"], names_out)
+    xs, vs = ca.SX.sym("x", npt), ca.SX.sym("v", ntg)
+    expf = ca.Function(f"{prefix}_exp", [xs, vs],
+                       [ca.vec(M.exp(_shaped(xs, M.point_shape), _shaped(vs, M.tangent_shape)))])
+    dt = ca.MX.sym("dt")
+    step = ca.Function(f"{prefix}_step", [x, P, H, A, dt], [expf(x, dt * f(x, P, H, A)[0])])
+    x1 = ca.MX.sym("x0", npt)
+    traj, xk = [], x1
+    for _ in range(BLOCK):
+        xk = step(xk, P, H, A, dt)
+        traj.append(xk)
+    roll1 = ca.Function(f"{prefix}_roll1", [x1, P, H, A, dt], [ca.vertcat(*traj)])
+    rmap = roll1.map(f"{prefix}_roll_map", "serial", BATCH, [1, 2, 3, 4], [])
+    block = ca.Function(f"{prefix}_rollout_block", [Xs, P, H, A, dt], [rmap(Xs, P, H, A, dt)],
+                        ["X0", "P", "H", "A", "dt"], ["X"])
+    return {"f": f, "batch": batch, "rollout_block": block}
+
+
+class PerThread:
+    """A CasADi Function called through preallocated numpy buffers, one set (and CasADi memory)
+    per calling thread, made on its first call; ``fixed`` ({input index: array}) fills inputs
+    passed as None. A call returns the calling thread's result buffers (copy before that
+    thread's next call)."""
+
+    def __init__(self, fun, fixed: dict | None = None):
+        self.fun = fun
+        self._fixed = {int(i): np.array(v, dtype=float).ravel(order="F") for i, v in (fixed or {}).items()}
+        self._local = threading.local()
+
+    def _new(self):
+        fun = self.fun
+        buf, trigger = fun.buffer()
+        args = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+        res = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+        for i, v in self._fixed.items():
+            args[i][:] = v
+        for i, a in enumerate(args):
+            buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(res):
+            buf.set_res(i, memoryview(r))
+        self._local.state = state = (buf, trigger, args, res)
+        return state
+
+    def __call__(self, *args):
+        try:
+            _, trigger, bufs, res = self._local.state
+        except AttributeError:
+            _, trigger, bufs, res = self._new()
+        for a, v in zip(bufs, args):
+            if v is not None:
+                a[:] = v
+        trigger()
+        return res
+
+
+_CACHE: dict = {}
+_CACHE_LOCK = threading.Lock()
+
+
+def compiled_functions(manifold, layouts, kernels, sizes, compile_c: bool = True) -> dict:
+    """:func:`build_functions` compiled once per (manifold, per-curve layouts) and cached on disk
+    (``cdsm_casadi._build.compile_cached``); CasADi's VM where ``compile_c`` is False or no
+    compiler exists. ``layouts`` is the hashable key (``CurveDS.layout`` of each curve)."""
+    key = (manifold, tuple(layouts), bool(compile_c))
+    with _CACHE_LOCK:
+        hit = _CACHE.get(key)
+        if hit is not None:
+            return hit
+        funcs = build_functions(manifold, kernels, sizes)
+        out = dict(funcs)
+        if compile_c:
+            import warnings
+            from ._build import compile_cached
+            from .codegen_util import CompilerNotFoundError
+            try:
+                lib = compile_cached(list(funcs.values()),
+                                     f"cdsm_multi_{type(manifold).__name__}_K{len(kernels)}",
+                                     flags=("-O3", "-fno-math-errno"))
+                out = {k: lib[f.name()] for k, f in funcs.items()}
+            except CompilerNotFoundError:
+                warnings.warn("no C compiler found: the multi-curve DS runs in CasADi's virtual machine")
+        _CACHE[key] = out
+        return out
+
+
+# -- generated C ---------------------------------------------------------------------------------
+def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3",), werror: bool = False) -> Path:
+    """Write ``directory/name.c`` (the Functions of :func:`build_functions` with prefix ``name``),
+    compile ``directory/name.so`` and write ``directory/name.json`` (the manifest: manifold,
+    K, segments and parameter sizes per curve, the stacked parameters, H, A and the options
+    :meth:`MultiEvaluator.set_curves` needs). Returns the manifest's path."""
+    from .codegen_util import compile_c, generate_c
+    from .ds import ProjectionSettings
+    import dataclasses
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"MultiCurveDS.generate: name must be a C identifier, got {name!r}")
+    opts = dict(mds.ds_options)
+    for k in ("phase", "projection_manifold"):
+        if opts.get(k, "auto" if k == "phase" else None) not in ("auto", None):
+            raise ValueError(f"MultiCurveDS.generate: option {k}={opts[k]!r} is not supported by "
+                             f"generated evaluators (set_curves could not rebuild it)")
+    proj = opts.pop("projection", ProjectionSettings())
+    opts.pop("compile", None)
+    M = mds.manifold
+    kernels = [ds.function() for ds in mds.systems]
+    sizes = [int(p.size) for p in mds.parameter_list]
+    funcs = build_functions(M, kernels, sizes, prefix=name)
+    directory = Path(directory)
+    c_path = generate_c(list(funcs.values()), directory, name)
+    so_path = directory / f"{name}.so"
+    tmp = so_path.with_suffix(f".{os.getpid()}.tmp")
+    compile_c(c_path, tmp, flags=tuple(flags), werror=werror)
+    os.replace(tmp, so_path)
+    from ._io import atomic_write_json
+    manifest = {
+        "format": FORMAT, "name": name, "library": so_path.name,
+        "manifold": {"name": M.name, "type": type(M).__name__, "repr": repr(M),
+                     "point_shape": list(M.point_shape), "tangent_shape": list(M.tangent_shape),
+                     "point_constraint": M.point_constraint},
+        "n_curves": mds.n_curves, "batch": BATCH, "block": BLOCK, "hyper_names": list(HYPER),
+        "curves": [{"n_segments": int(ds.curve.n_segments), "phase_segments": int(ds.layout.phase_segments),
+                    "parameter_size": n} for ds, n in zip(mds.systems, sizes)],
+        "parameters": np.concatenate(mds.parameter_list).tolist(),
+        "H": mds.hyper.tolist(), "A": mds.membership.tolist(), "bundles": mds.bundles,
+        "multi_options": {"sharpness": mds.sharpness, "eps": mds.eps, "reach": mds.reach,
+                          "phase_weight": mds.phase_weight, "lyapunov_width": mds.lyapunov_width,
+                          "k_tc": mds.k_tc, "k_nc": mds.k_nc, "k_g": mds.k_g},
+        "ds_options": {**{k: v for k, v in opts.items() if k in ("duration", "extension", "point_tol")},
+                       "projection": dataclasses.asdict(proj)},
+    }
+    path = directory / f"{name}.json"
+    atomic_write_json(path, manifest, indent=1)
+    return path
+
+
+def _addr(a: np.ndarray) -> int:
+    return a.ctypes.data
+
+
+class _CFunction:
+    """One generated Function through ctypes: per-thread work arrays, dense column-major args."""
+
+    def __init__(self, lib, sym: str):
+        self._f = lib[sym]
+        self._f.restype = C.c_int
+        self._f.argtypes = [C.c_void_p] * 4 + [C.c_int]
+        work = lib[f"{sym}_work"]
+        work.restype = C.c_int
+        sz = [C.c_longlong() for _ in range(4)]
+        work(*[C.byref(v) for v in sz])
+        self._sizes = tuple(max(int(v.value), 1) for v in sz)
+        self._local = threading.local()
+
+    def _work(self):
+        try:
+            return self._local.w
+        except AttributeError:
+            n_arg, n_res, n_iw, n_w = self._sizes
+            w = ((C.c_void_p * n_arg)(), (C.c_void_p * n_res)(), np.zeros(n_iw, dtype=np.int64), np.zeros(n_w))
+            self._local.w = w
+            return w
+
+    def __call__(self, args, res):
+        arg, rs, iw, w = self._work()
+        for i, a in enumerate(args):
+            arg[i] = _addr(a)
+        for i, r in enumerate(res):
+            rs[i] = _addr(r)
+        if self._f(C.addressof(arg), C.addressof(rs), _addr(iw), _addr(w), 0) != 0:
+            raise RuntimeError("MultiEvaluator: the generated function failed")
+
+
+class MultiEvaluator:
+    """A generated multi-curve evaluator (numpy + ctypes): :meth:`f`, :meth:`f_batch`,
+    :meth:`rollout`, :meth:`set_curves`. Thread-safe (per-thread work arrays; set_curves swaps
+    the parameters in one assignment)."""
+
+    def __init__(self, manifest_path):
+        from ._layout import PointCheck
+        path = Path(manifest_path)
+        try:
+            man = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"MultiEvaluator: cannot read manifest {path}: {exc}") from None
+        if not isinstance(man, dict) or man.get("format") != FORMAT:
+            raise ValueError(f"MultiEvaluator: {path} is not a {FORMAT} manifest")
+        self.manifest, self.directory = man, path.parent
+        self.library_path = str((path.parent / man["library"]).resolve())
+        lib = C.CDLL(self.library_path)
+        self._lib = lib
+        n = man["name"]
+        self._f, self._batch, self._block = (_CFunction(lib, f"{n}_{k}") for k in ("f", "batch", "rollout_block"))
+        mf = man["manifold"]
+        self.point_shape, self.tangent_shape = tuple(mf["point_shape"]), tuple(mf["tangent_shape"])
+        self.n_curves = int(man["n_curves"])
+        self._check = PointCheck("MultiEvaluator", mf["name"], self.point_shape, mf["point_constraint"],
+                                 float(man["ds_options"].get("point_tol", 1e-6)))
+        self._state = (np.array(man["parameters"], dtype=float), np.array(man["H"], dtype=float),
+                       np.ascontiguousarray(np.array(man["A"], dtype=float).T).ravel())
+
+    def _points(self, x, who):
+        x = np.asarray(x, dtype=float)
+        sh = self.point_shape
+        single = x.shape == sh
+        xb = x[None] if single else x
+        if xb.ndim != 1 + len(sh) or xb.shape[1:] != sh:
+            raise ValueError(f"{who}: x must have shape {sh} or (B, {sh}), got {x.shape}")
+        return self._check.check(xb, single), single
+
+    def f(self, x) -> np.ndarray:
+        """F(x) for one point (point_shape) → tangent vector."""
+        xb, single = self._points(x, "MultiEvaluator.f")
+        if not single:
+            raise ValueError("MultiEvaluator.f: one point; use f_batch for a batch")
+        P, H, A = self._state
+        K, ntg = self.n_curves, _size(self.tangent_shape)
+        res = [np.empty(ntg), np.empty(K), np.empty(K), np.empty(K), np.empty(K), np.empty(1)]
+        self._f([to_cols(xb, self.point_shape)[0], P, H, A], res)
+        return from_cols(res[0], self.tangent_shape)
+
+    def f_batch(self, X) -> np.ndarray:
+        """F for a batch (B, *point_shape) → (B, *tangent_shape)."""
+        xb, _ = self._points(X, "MultiEvaluator.f_batch")
+        if xb.shape[0] != np.asarray(X).shape[0] or np.asarray(X).ndim == len(self.point_shape):
+            raise ValueError("MultiEvaluator.f_batch: a batch (B, *point_shape)")
+        P, H, A = self._state
+        K, ntg, B = self.n_curves, _size(self.tangent_shape), xb.shape[0]
+        cols = to_cols(xb, self.point_shape)
+        out = np.empty((B, ntg))
+        res = [np.empty(ntg * BATCH), np.empty(K * BATCH), np.empty(K * BATCH), np.empty(K * BATCH),
+               np.empty(K * BATCH), np.empty(BATCH)]
+        for i in range(0, B, BATCH):
+            chunk = cols[i:i + BATCH]
+            nb = chunk.shape[0]
+            if nb < BATCH:
+                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], BATCH - nb, 0)])
+            self._batch([np.ascontiguousarray(chunk), P, H, A], res)
+            out[i:i + nb] = res[0].reshape(BATCH, ntg)[:nb]
+        return from_cols(out, self.tangent_shape)
+
+    def rollout(self, x0, dt: float, n_steps: int) -> np.ndarray:
+        """x_{k+1} = exp_x(dt F(x)), full projections: x0 (point_shape) → (n_steps + 1, *shape),
+        (B, *shape) → (B, n_steps + 1, *shape)."""
+        from ._layout import rollout_args
+        dt, n_steps, _ = rollout_args("MultiEvaluator.rollout", dt, n_steps)
+        xb, single = self._points(x0, "MultiEvaluator.rollout")
+        P, H, A = self._state
+        res, dtv = np.empty(_size(self.point_shape) * BLOCK * BATCH), np.array([dt])
+
+        def block(X):
+            self._block([X, P, H, A, dtv], [res])
+            return res
+        traj = _block_rollout(block, to_cols(xb, self.point_shape), n_steps)
+        out = from_cols(traj, self.point_shape)
+        return out[0] if single else out
+
+    def set_curves(self, curves, bundles="auto"):
+        """Swap in new curves (as many as compiled, same segments and phase layers per slot):
+        their parameters are computed in Python (``CurveDS(curve, compile=False).parameters()``,
+        the CasADi prepare Function; needs casadi), the weight rule's numbers are kept, the
+        bundles recomputed (``bundles`` as for MultiCurveDS). No recompile: same library."""
+        from .ds import CurveDS, ProjectionSettings
+        from .multi import _resolve_bundles
+        curves = list(curves)
+        man = self.manifest
+        if len(curves) != self.n_curves:
+            raise ValueError(f"MultiEvaluator.set_curves: {len(curves)} curves given, compiled for {self.n_curves}")
+        dso = dict(man["ds_options"])
+        proj = ProjectionSettings(**dso.pop("projection"))
+        mo = man["multi_options"]
+        params = []
+        for i, (c, slot) in enumerate(zip(curves, man["curves"])):
+            if list(getattr(c, "manifold").point_shape) != list(self.point_shape) or \
+                    c.manifold.name != man["manifold"]["name"]:
+                raise ValueError(f"MultiEvaluator.set_curves: curve {i} is on {c.manifold.name}, "
+                                 f"compiled for {man['manifold']['name']}")
+            ds = CurveDS(c, k_tc=mo["k_tc"], k_nc=mo["k_nc"], k_g=mo["k_g"], projection=proj,
+                         compile=False, **dso)
+            if (c.n_segments, ds.layout.phase_segments) != (slot["n_segments"], slot["phase_segments"]):
+                raise ValueError(f"MultiEvaluator.set_curves: curve {i} has {c.n_segments} segments and a "
+                                 f"{ds.layout.phase_segments}-segment phase layer; slot {i} was compiled "
+                                 f"for {slot['n_segments']} and {slot['phase_segments']}")
+            params.append(ds.parameters())
+        goal = np.asarray(curves[0].end_point, dtype=float)
+        M = curves[0].manifold
+        for i, c in enumerate(curves):
+            if not float(M.dist(goal, c.end_point)) <= 1e-6:
+                raise ValueError(f"MultiEvaluator.set_curves: curve {i} does not end at curve 0's goal")
+        b = _resolve_bundles(M, curves, bundles)
+        A = membership(b, len(curves), mo["reach"])
+        self._state = (np.concatenate(params), self._state[1], np.ascontiguousarray(A.T).ravel())
+
+
+def _block_rollout(block, cols, n_steps):
+    """Run a rollout block function ``block(X (BATCH·npt,)) → (BATCH·BLOCK·npt,)`` over the starts
+    ``cols`` (B, npt) → (B, n_steps + 1, npt)."""
+    B, npt = cols.shape
+    traj = np.empty((B, n_steps + 1, npt))
+    traj[:, 0] = cols
+    for b0 in range(0, B, BATCH):
+        nb = min(BATCH, B - b0)
+        cur = np.ascontiguousarray(np.concatenate([cols[b0:b0 + nb],
+                                                   np.repeat(cols[b0 + nb - 1:b0 + nb], BATCH - nb, 0)]))
+        done = 0
+        while done < n_steps:
+            X = np.asarray(block(cur.ravel())).reshape(BATCH, BLOCK, npt)
+            take = min(BLOCK, n_steps - done)
+            traj[b0:b0 + nb, done + 1:done + 1 + take] = X[:nb, :take]
+            cur = np.ascontiguousarray(X[:, BLOCK - 1])
+            done += take
+    if not np.isfinite(traj.sum()):
+        raise FloatingPointError("multi-curve rollout: non-finite state")
+    return traj
