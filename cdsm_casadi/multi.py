@@ -117,8 +117,16 @@ class MultiCurveDS:
            decreasing along rollouts from a whole-sphere grid, every start converging; and
            what the LASA measurement reports (share of rollout steps where V rises).
 
-    Costs: a query evaluates all N single-curve DSs (batched); :meth:`rollout` is a Python
-    loop over the batched evaluation (no compiled multi-curve rollout or C generation yet).
+    Costs: one compiled graph (:mod:`cdsm_casadi.multi_codegen`) evaluates all N single-curve
+    DSs (``CurveDS.function()`` on the stacked parameters) and the weights; compiled once per
+    manifold and per-curve layouts (segments, phase layer), cached on disk; the parameters,
+    the weight rule's numbers and the bundles are inputs. Measured (LASA Angle on S², 7 curves
+    of 12 segments, 2-core machine, one run): a query 25 µs against one CurveDS's 4.9 µs
+    (5.1×); a 7 × 200 rollout 27 ms (every step projects onto every curve: no warm start;
+    one CurveDS: 0.59 ms warm, 2.8 ms cold). ``evaluate(x, reference=True)`` is the numpy
+    path over each CurveDS's ``evaluate`` (the same formulas, agreeing to rounding).
+    :meth:`generate` writes the same graph as C with a ctypes loader. Every call may come from
+    several threads at once (per-thread buffers).
     """
 
     def __init__(self, curves: Sequence[BezierCurve], k_tc: float = 1.0, k_nc: float = 3.0,
@@ -340,7 +348,8 @@ class MultiCurveDS:
         out = out.reshape((B, int(n_steps) + 1) + tuple(M.point_shape))
         return out[0] if single else out
 
-    def generate(self, directory, name: str = "cdsm_multi", flags=("-O3",), werror: bool = False):
+    def generate(self, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-errno"),
+                 werror: bool = False):
         """Write and compile a C evaluator of this field (:func:`cdsm_casadi.multi_codegen.generate`:
         ``name.c``, ``name.so``, the manifest ``name.json``) and return it loaded
         (:class:`~cdsm_casadi.multi_codegen.MultiEvaluator`: ``f``, ``f_batch``, ``rollout``,

@@ -226,7 +226,8 @@ def compiled_functions(manifold, layouts, kernels, sizes, compile_c: bool = True
 
 
 # -- generated C ---------------------------------------------------------------------------------
-def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3",), werror: bool = False) -> Path:
+def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-errno"),
+             werror: bool = False) -> Path:
     """Write ``directory/name.c`` (the Functions of :func:`build_functions` with prefix ``name``),
     compile ``directory/name.so`` and write ``directory/name.json`` (the manifest: manifold,
     K, segments and parameter sizes per curve, the stacked parameters, H, A and the options
@@ -276,13 +277,17 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3",), werror: b
 
 
 def _addr(a: np.ndarray) -> int:
-    return a.ctypes.data
+    """Data address of a writable C-contiguous array (``from_buffer``: cheaper than ``.ctypes``)."""
+    return C.addressof(C.c_char.from_buffer(a))
 
 
 class _CFunction:
-    """One generated Function through ctypes: per-thread work arrays, dense column-major args."""
+    """One generated Function through ctypes, per calling thread: its own work arrays, input
+    buffers for the per-call inputs (``copied``: {index: size}), result buffers and the
+    pointer arrays, all made once. The other inputs point at the arrays of the evaluator's
+    current state (P, H, A), re-bound when the state object changes (``set_curves``)."""
 
-    def __init__(self, lib, sym: str):
+    def __init__(self, lib, sym: str, copied: dict, n_out: list):
         self._f = lib[sym]
         self._f.restype = C.c_int
         self._f.argtypes = [C.c_void_p] * 4 + [C.c_int]
@@ -291,25 +296,41 @@ class _CFunction:
         sz = [C.c_longlong() for _ in range(4)]
         work(*[C.byref(v) for v in sz])
         self._sizes = tuple(max(int(v.value), 1) for v in sz)
+        self._copied, self._n_out = dict(copied), list(n_out)
         self._local = threading.local()
 
-    def _work(self):
-        try:
-            return self._local.w
-        except AttributeError:
-            n_arg, n_res, n_iw, n_w = self._sizes
-            w = ((C.c_void_p * n_arg)(), (C.c_void_p * n_res)(), np.zeros(n_iw, dtype=np.int64), np.zeros(n_w))
-            self._local.w = w
-            return w
-
-    def __call__(self, args, res):
-        arg, rs, iw, w = self._work()
-        for i, a in enumerate(args):
+    def _thread(self):
+        n_arg, n_res, n_iw, n_w = self._sizes
+        arg, res = (C.c_void_p * n_arg)(), (C.c_void_p * n_res)()
+        iw, w = np.zeros(n_iw, dtype=np.int64), np.zeros(n_w)
+        ins = {i: np.zeros(n) for i, n in self._copied.items()}
+        outs = [np.zeros(n) for n in self._n_out]
+        for i, a in ins.items():
             arg[i] = _addr(a)
-        for i, r in enumerate(res):
-            rs[i] = _addr(r)
-        if self._f(C.addressof(arg), C.addressof(rs), _addr(iw), _addr(w), 0) != 0:
+        for i, r in enumerate(outs):
+            res[i] = _addr(r)
+        t = self._local.t = [ins, outs, (C.addressof(arg), C.addressof(res), _addr(iw), _addr(w)),
+                             None, (arg, res, iw, w)]
+        return t
+
+    def __call__(self, state: dict, values: dict) -> list:
+        """Run with ``values`` copied into the per-call inputs and ``state`` ({index: array})
+        pointed at; returns the calling thread's result buffers (copy before its next call)."""
+        try:
+            t = self._local.t
+        except AttributeError:
+            t = self._thread()
+        ins, outs, addrs = t[0], t[1], t[2]
+        if t[3] is not state:
+            arg = t[4][0]
+            for i, a in state.items():
+                arg[i] = _addr(a)
+            t[3] = state          # (keeps the bound arrays alive)
+        for i, v in values.items():
+            ins[i][:] = v
+        if self._f(*addrs, 0) != 0:
             raise RuntimeError("MultiEvaluator: the generated function failed")
+        return outs
 
 
 class MultiEvaluator:
@@ -326,19 +347,30 @@ class MultiEvaluator:
             raise ValueError(f"MultiEvaluator: cannot read manifest {path}: {exc}") from None
         if not isinstance(man, dict) or man.get("format") != FORMAT:
             raise ValueError(f"MultiEvaluator: {path} is not a {FORMAT} manifest")
+        try:
+            self._load(path, man)
+        except (KeyError, TypeError, IndexError) as exc:
+            raise ValueError(f"MultiEvaluator: manifest {path} lacks or mis-types {exc}") from None
+
+    def _load(self, path, man):
+        from ._layout import PointCheck
         self.manifest, self.directory = man, path.parent
         self.library_path = str((path.parent / man["library"]).resolve())
         lib = C.CDLL(self.library_path)
         self._lib = lib
         n = man["name"]
-        self._f, self._batch, self._block = (_CFunction(lib, f"{n}_{k}") for k in ("f", "batch", "rollout_block"))
         mf = man["manifold"]
         self.point_shape, self.tangent_shape = tuple(mf["point_shape"]), tuple(mf["tangent_shape"])
-        self.n_curves = int(man["n_curves"])
+        self.n_curves = K = int(man["n_curves"])
+        npt, ntg = _size(self.point_shape), _size(self.tangent_shape)
+        outs = [ntg, K, K, K, K, 1]
+        self._f = _CFunction(lib, f"{n}_f", {0: npt}, outs)
+        self._batch = _CFunction(lib, f"{n}_batch", {0: npt * BATCH}, [k * BATCH for k in outs])
+        self._block = _CFunction(lib, f"{n}_rollout_block", {0: npt * BATCH, 4: 1}, [npt * BLOCK * BATCH])
         self._check = PointCheck("MultiEvaluator", mf["name"], self.point_shape, mf["point_constraint"],
                                  float(man["ds_options"].get("point_tol", 1e-6)))
-        self._state = (np.array(man["parameters"], dtype=float), np.array(man["H"], dtype=float),
-                       np.ascontiguousarray(np.array(man["A"], dtype=float).T).ravel())
+        self._state = {1: np.array(man["parameters"], dtype=float), 2: np.array(man["H"], dtype=float),
+                       3: np.ascontiguousarray(np.array(man["A"], dtype=float).T).ravel()}
 
     def _points(self, x, who):
         x = np.asarray(x, dtype=float)
@@ -351,32 +383,33 @@ class MultiEvaluator:
 
     def f(self, x) -> np.ndarray:
         """F(x) for one point (point_shape) → tangent vector."""
-        xb, single = self._points(x, "MultiEvaluator.f")
-        if not single:
-            raise ValueError("MultiEvaluator.f: one point; use f_batch for a batch")
-        P, H, A = self._state
-        K, ntg = self.n_curves, _size(self.tangent_shape)
-        res = [np.empty(ntg), np.empty(K), np.empty(K), np.empty(K), np.empty(K), np.empty(1)]
-        self._f([to_cols(xb, self.point_shape)[0], P, H, A], res)
-        return from_cols(res[0], self.tangent_shape)
+        x = np.asarray(x, dtype=float)
+        if x.shape == self.point_shape and len(self.point_shape) == 1:    # one vector point: fast path
+            res = self._f(self._state, {0: self._check.vector(x)})
+        else:
+            xb, single = self._points(x, "MultiEvaluator.f")
+            if not single:
+                raise ValueError("MultiEvaluator.f: one point; use f_batch for a batch")
+            res = self._f(self._state, {0: to_cols(xb, self.point_shape)[0]})
+        if not np.isfinite(res[0]).all():
+            raise FloatingPointError("MultiEvaluator.f: non-finite velocity")
+        return from_cols(res[0].copy(), self.tangent_shape)
 
     def f_batch(self, X) -> np.ndarray:
         """F for a batch (B, *point_shape) → (B, *tangent_shape)."""
         xb, _ = self._points(X, "MultiEvaluator.f_batch")
         if xb.shape[0] != np.asarray(X).shape[0] or np.asarray(X).ndim == len(self.point_shape):
             raise ValueError("MultiEvaluator.f_batch: a batch (B, *point_shape)")
-        P, H, A = self._state
-        K, ntg, B = self.n_curves, _size(self.tangent_shape), xb.shape[0]
+        ntg, B = _size(self.tangent_shape), xb.shape[0]
         cols = to_cols(xb, self.point_shape)
         out = np.empty((B, ntg))
-        res = [np.empty(ntg * BATCH), np.empty(K * BATCH), np.empty(K * BATCH), np.empty(K * BATCH),
-               np.empty(K * BATCH), np.empty(BATCH)]
+        state = self._state
         for i in range(0, B, BATCH):
             chunk = cols[i:i + BATCH]
             nb = chunk.shape[0]
             if nb < BATCH:
                 chunk = np.concatenate([chunk, np.repeat(chunk[-1:], BATCH - nb, 0)])
-            self._batch([np.ascontiguousarray(chunk), P, H, A], res)
+            res = self._batch(state, {0: chunk.ravel()})
             out[i:i + nb] = res[0].reshape(BATCH, ntg)[:nb]
         return from_cols(out, self.tangent_shape)
 
@@ -386,12 +419,10 @@ class MultiEvaluator:
         from ._layout import rollout_args
         dt, n_steps, _ = rollout_args("MultiEvaluator.rollout", dt, n_steps)
         xb, single = self._points(x0, "MultiEvaluator.rollout")
-        P, H, A = self._state
-        res, dtv = np.empty(_size(self.point_shape) * BLOCK * BATCH), np.array([dt])
+        state, dtv = self._state, np.array([dt])
 
         def block(X):
-            self._block([X, P, H, A, dtv], [res])
-            return res
+            return self._block(state, {0: X, 4: dtv})[0]
         traj = _block_rollout(block, to_cols(xb, self.point_shape), n_steps)
         out = from_cols(traj, self.point_shape)
         return out[0] if single else out
@@ -430,7 +461,8 @@ class MultiEvaluator:
                 raise ValueError(f"MultiEvaluator.set_curves: curve {i} does not end at curve 0's goal")
         b = _resolve_bundles(M, curves, bundles)
         A = membership(b, len(curves), mo["reach"])
-        self._state = (np.concatenate(params), self._state[1], np.ascontiguousarray(A.T).ravel())
+        # one assignment: a concurrent call sees the old state or the new one, whole
+        self._state = {1: np.concatenate(params), 2: self._state[2], 3: np.ascontiguousarray(A.T).ravel()}
 
 
 def _block_rollout(block, cols, n_steps):
