@@ -66,19 +66,28 @@ def membership(bundles, n: int, reach) -> np.ndarray:
     return A
 
 
-def _combine_function(manifold, K: int):
-    """SX Function (x, F, S, SIG, PI, H, A) → (f, weights, s, sigma, dist, V): the weight rule
-    of :class:`cdsm_casadi.multi.MultiCurveDS` on the K single-curve outputs (columns)."""
+def _sq_dist_function(manifold, prefix):
+    """SX Function (x, y) → max(d²(x, y), 0), one kernel called once per curve."""
     import casadi as ca
     M = manifold
-    npt, ntg = _size(M.point_shape), _size(M.tangent_shape)
-    x = ca.SX.sym("x", npt)
-    F, PI = ca.SX.sym("F", ntg, K), ca.SX.sym("PI", npt, K)
-    S, SIG = ca.SX.sym("S", 1, K), ca.SX.sym("SIG", 1, K)
+    npt = _size(M.point_shape)
+    x, y = ca.SX.sym("x", npt), ca.SX.sym("y", npt)
+    d2 = ca.fmax(M.sq_dist(_shaped(x, M.point_shape), _shaped(y, M.point_shape)), 0)
+    return ca.Function(f"{prefix}_sq_dist", [x, y], [d2])
+
+
+def _combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
+    """SX Function (F, S, SIG, D2, H, A) → (f, weights, s, sigma, dist, V): the weight rule
+    of :class:`cdsm_casadi.multi.MultiCurveDS` on the K single-curve outputs (columns) and the
+    squared distances d_i² = d²(x, π_i(x))."""
+    import casadi as ca
+    M = manifold
+    ntg = _size(M.tangent_shape)
+    F = ca.SX.sym("F", ntg, K)
+    S, SIG, D2 = ca.SX.sym("S", 1, K), ca.SX.sym("SIG", 1, K), ca.SX.sym("D2", 1, K)
     H, A = ca.SX.sym("H", len(HYPER)), ca.SX.sym("A", K, K)
     beta, eps, rho, lam, tau, k_nc, k_tc = (H[i] for i in range(len(HYPER)))
-    X = _shaped(x, M.point_shape)
-    d2 = ca.vertcat(*[ca.fmax(M.sq_dist(X, _shaped(PI[:, i], M.point_shape)), 0) for i in range(K)])
+    d2 = D2.T
     sig = SIG.T
     flat = -beta * (ca.log(d2 + eps ** 2) + lam * (1 - sig) ** 2)
     e = ca.exp(flat - ca.mmax(flat))
@@ -97,9 +106,9 @@ def _combine_function(manifold, K: int):
     zmax = ca.mmax(z)
     V = -tau * (zmax + ca.log(ca.sum1(ca.exp(z - zmax)))) + tau * np.log(K)
     f = ca.mtimes(F, w)
-    return ca.Function("cdsm_multi_combine", [x, F, S, SIG, PI, H, A],
+    return ca.Function(f"{prefix}_combine", [F, S, SIG, D2, H, A],
                        [f, w, S.T, sig, ca.sqrt(d2), V],
-                       ["x", "F", "S", "SIG", "PI", "H", "A"], ["f", "w", "s", "sigma", "dist", "V"])
+                       ["F", "S", "SIG", "D2", "H", "A"], ["f", "w", "s", "sigma", "dist", "V"])
 
 
 def _renamed(f, name):
@@ -127,15 +136,17 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     for k in kernels:                    # one renamed Function per distinct kernel
         if id(k) not in distinct:
             distinct[id(k)] = _renamed(k, f"{prefix}_curve{len(distinct)}")
-    combine = _combine_function(M, K)
+    combine = _combine_function(M, K, prefix)
+    sqd = _sq_dist_function(M, prefix)
     x, P = ca.MX.sym("x", npt), ca.MX.sym("P", int(sum(sizes)))
     H, A = ca.MX.sym("H", len(HYPER)), ca.MX.sym("A", K, K)
     outs, off = [], 0
     for k, n in zip(kernels, sizes):
         outs.append(distinct[id(k)](x, P[off:off + n]))
         off += n
-    cols = [ca.horzcat(*[o[j] for o in outs]) for j in range(4)]
-    res = combine(x, cols[0], cols[1], cols[2], cols[3], H, A)
+    cols = [ca.horzcat(*[o[j] for o in outs]) for j in range(3)]
+    d2 = ca.horzcat(*[sqd(x, o[3]) for o in outs])
+    res = combine(cols[0], cols[1], cols[2], d2, H, A)
     names_out = ["f", "w", "s", "sigma", "dist", "V"]
     f = ca.Function(f"{prefix}_f", [x, P, H, A], res, ["x", "P", "H", "A"], names_out)
     Xs = ca.MX.sym("X", npt, BATCH)

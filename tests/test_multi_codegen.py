@@ -106,6 +106,21 @@ def test_generate_load_set_curves_without_recompile(s2, tmp_path):
     np.testing.assert_allclose(ev.f(X[0]), mds(X[0]), rtol=0, atol=1e-12)
     np.testing.assert_allclose(ev.f_batch(X), mds(X), rtol=0, atol=1e-12)
     np.testing.assert_allclose(ev.rollout(X[:3], 0.01, 60), mds.rollout(X[:3], 0.01, 60), rtol=0, atol=1e-12)
+    # 4 threads of the generated evaluator, bit for bit against serial calls
+    pts = S2.random_point(rng, 4 * 9).reshape(4, 9, 3)
+    serial = [(ev.f_batch(c), [ev.f(p) for p in c]) for c in pts]
+    got = [None] * 4
+
+    def work(i):
+        got[i] = (ev.f_batch(pts[i]), [ev.f(p) for p in pts[i]])
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(np.array_equal(s[0], g[0]) and all(np.array_equal(a, b) for a, b in zip(s[1], g[1]))
+               for s, g in zip(serial, got))
     lib, mtime = ev.library_path, (tmp_path / "mds_s2.so").stat().st_mtime_ns
     # re-fitted curves (other demos, same segments and phase layers): new parameters, same library
     new = _s2_curves(seed=5, noise=0.01)
