@@ -190,7 +190,8 @@ class MultiCurveDS:
         fixed = {1: np.concatenate(self.parameter_list), 2: self.hyper, 3: self.membership}
         self._cf, self._cbatch, self._cblock = (mc.PerThread(funcs[k], fixed)
                                                 for k in ("f", "batch", "rollout_block"))
-        self._pcheck = self.manifold.point_check("MultiCurveDS")
+        chk = self.systems[0]
+        self._pcheck = self.manifold.point_check("MultiCurveDS", chk.point_tol, chk.canonicalize)
         self._pshape = tuple(self.manifold.point_shape)
 
     @property
