@@ -11,9 +11,9 @@ dt = 1/(I−1); mean distance to the nearest sample of the closest demo), the pa
 success from random starts x₀ = exp_g(log_g(x₀ⁱ) + δ), δ ~ U[−1, 1)² (200 steps of 0.01; the
 same δ for every variant), the whole-sphere convergence from a (θ, φ) grid with the share of
 rollout steps where the Lyapunov candidate rises, the query latency (one f(x) from Python, and
-the ratio to one curve's CurveDS query) and the 7 × 200 rollout time. ``MultiCurveDS.rollout``
-is a Python loop over batched evaluations (no compiled multi-curve rollout yet), so its rollout
-times are not comparable with the compiled single-curve rollout.
+the ratio to one curve's CurveDS query) and the 7 × 200 rollout time (best wall time of the
+batch, each variant's ``rollout`` as the library implements it: ``CurveDS.rollout`` is compiled
+C; see :class:`~cdsm_casadi.multi.MultiCurveDS` for its rollout).
 
 The multimodal shapes (``Multi_Models_1..4``) come from ``datasets.lasa_s2`` (the same mapping
 as the 26). ``cdsm bench lasa-s2 --curves one,each,groups [--multimodal]`` runs this benchmark
@@ -300,8 +300,8 @@ def bench(names, variants, starts, out, *, grid_n=20, grid_steps=400, segments=1
     if grid is not None:
         notes.append(f"- whole sphere: {grid.shape[0]} starts on a {grid_n} × {grid_n} (θ, φ) grid, {grid_steps} "
                      f"steps of 0.01 s, converged: d(x(T), goal) ≤ {SUCCESS_RADIUS}")
-    notes.append("- 7 × 200 rollout: best wall time of the batch (repeated for 0.5 s, at most 100 runs); "
-                 "CurveDS.rollout is compiled C, MultiCurveDS.rollout a Python loop over batched evaluations")
+    notes.append("- 7 × 200 rollout: best wall time of the batch by the DS's own rollout (repeated for 0.5 s, "
+                 "at most 100 runs): CurveDS.rollout for one, MultiCurveDS.rollout for each / groups")
     table = "\n\n".join("\n".join(t) for t in tables.values()) + "\n\n" + "\n".join(notes)
     print(table)
     print(f"targets (issue 14, 26 shapes): spatial ≤ {TARGETS['traj_spatial']}, path ≤ {TARGETS['path_distance']}, "
