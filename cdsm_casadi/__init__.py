@@ -23,6 +23,11 @@ Dynamical system:
     ``ds.project(x)``, ``ds.rollout(x0, dt, n_steps)`` (warm-started projections, checked
     against the grid at every step: :mod:`cdsm_casadi.rollout`), ``ds.lyapunov(x)``,
     ``ds.generate(directory, name)``
+Several curves (one goal; multimodal demos, each demo from its own start):
+    ``group_demos(manifold, demos, n_groups=None)`` (discrete Fréchet, average linkage),
+    ``fit_curves(manifold, demos, n_segments, groups="each" | list | "auto")``,
+    ``MultiCurveDS(curves, k_tc, k_nc, k_g)``: ``f``, ``evaluate`` (weights, phases),
+    ``rollout``, ``lyapunov``, ``generate`` (C + ``MultiEvaluator`` with ``set_curves``)
 Timing:
     ``fit_phase(curve, v_max=...)`` → ``PhaseCurve`` (re-time without changing the path);
     ``CurveDS(curve, phase=...)``

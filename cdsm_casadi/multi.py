@@ -169,7 +169,7 @@ class MultiCurveDS:
         self.manifold: Manifold = M
         self.goal = goal
         self.k_tc, self.k_nc, self.k_g = float(k_tc), float(k_nc), float(k_g)
-        self.bundles = _resolve_bundles(M, curves, bundles)
+        self.bundles = resolve_bundles(M, curves, bundles)
         self._bundle_index = [np.array(b) for b in self.bundles]
         self.systems = [CurveDS(c, k_tc=k_tc, k_nc=k_nc, k_g=k_g, **options) for c in curves]
         self.ds_options = dict(options)
@@ -330,7 +330,7 @@ class MultiCurveDS:
         field, mapped over :data:`~cdsm_casadi.multi_codegen.BATCH` starts (padded): every step
         runs the full projection onto every curve (no warm start).
         """
-        from .multi_codegen import _block_rollout
+        from .multi_codegen import block_rollout
         try:
             dt_f = float(dt)
         except (TypeError, ValueError):
@@ -342,7 +342,7 @@ class MultiCurveDS:
         M = self.manifold
         xb, single = self._check_points(x0)
         dtv = np.array([dt_f])
-        traj = _block_rollout(lambda X: self._cblock(X, None, None, None, dtv)[0],
+        traj = block_rollout(lambda X: self._cblock(X, None, None, None, dtv)[0],
                               to_cols(xb, M.point_shape), int(n_steps))
         B = xb.shape[0]
         out = from_cols(traj.reshape(B * (int(n_steps) + 1), -1), M.point_shape)
@@ -359,7 +359,7 @@ class MultiCurveDS:
         return MultiEvaluator(generate(self, directory, name=name, flags=flags, werror=werror))
 
 
-def _resolve_bundles(M, curves, bundles):
+def resolve_bundles(M, curves, bundles):
     """Bundles of curve indices: "auto" (``group_demos`` on the curves' samples), "one" (all
     in one) or an explicit list of index lists covering every curve once."""
     N = len(curves)

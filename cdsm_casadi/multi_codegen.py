@@ -434,7 +434,7 @@ class MultiEvaluator:
 
         def block(X):
             return self._block(state, {0: X, 4: dtv})[0]
-        traj = _block_rollout(block, to_cols(xb, self.point_shape), n_steps)
+        traj = block_rollout(block, to_cols(xb, self.point_shape), n_steps)
         out = from_cols(traj, self.point_shape)
         return out[0] if single else out
 
@@ -444,7 +444,7 @@ class MultiEvaluator:
         the CasADi prepare Function; needs casadi), the weight rule's numbers are kept, the
         bundles recomputed (``bundles`` as for MultiCurveDS). No recompile: same library."""
         from .ds import CurveDS, ProjectionSettings
-        from .multi import _resolve_bundles
+        from .multi import resolve_bundles
         curves = list(curves)
         man = self.manifest
         if len(curves) != self.n_curves:
@@ -470,13 +470,13 @@ class MultiEvaluator:
         for i, c in enumerate(curves):
             if not float(M.dist(goal, c.end_point)) <= 1e-6:
                 raise ValueError(f"MultiEvaluator.set_curves: curve {i} does not end at curve 0's goal")
-        b = _resolve_bundles(M, curves, bundles)
+        b = resolve_bundles(M, curves, bundles)
         A = membership(b, len(curves), mo["reach"])
         # one assignment: a concurrent call sees the old state or the new one, whole
         self._state = {1: np.concatenate(params), 2: self._state[2], 3: np.ascontiguousarray(A.T).ravel()}
 
 
-def _block_rollout(block, cols, n_steps):
+def block_rollout(block, cols, n_steps):
     """Run a rollout block function ``block(X (BATCH·npt,)) → (BATCH·BLOCK·npt,)`` over the starts
     ``cols`` (B, npt) → (B, n_steps + 1, npt)."""
     B, npt = cols.shape
