@@ -301,8 +301,7 @@ class MultiCurveDS:
 
     def __call__(self, x):
         """f(x): tangent vector at x (Lie groups: body frame); batched over a leading axis."""
-        if self.n_curves == 1:      # one curve: its weight is exactly 1
-            self._check_points(x)
+        if self.n_curves == 1:      # one curve: its weight is exactly 1 (its CurveDS checks x)
             return self.systems[0](x)
         x = np.asarray(x, dtype=float)
         if x.shape == self._pshape and len(self._pshape) == 1:     # one point: the fast path
@@ -328,7 +327,8 @@ class MultiCurveDS:
 
         The compiled block of :data:`~cdsm_casadi.multi_codegen.BLOCK` steps of the one-graph
         field, mapped over :data:`~cdsm_casadi.multi_codegen.BATCH` starts (padded): every step
-        runs the full projection onto every curve (no warm start).
+        runs the full projection onto every curve (no warm start). One curve: that curve's
+        ``CurveDS.rollout`` (warm-started projections, the same field).
         """
         from .multi_codegen import block_rollout
         try:
@@ -341,6 +341,8 @@ class MultiCurveDS:
             raise ValueError(f"MultiCurveDS.rollout: n_steps must be a non-negative integer, got {n_steps!r}")
         M = self.manifold
         xb, single = self._check_points(x0)
+        if self.n_curves == 1:      # one curve: its weight is exactly 1, so its own (warm) rollout
+            return self.systems[0].rollout(x0, dt_f, int(n_steps))
         dtv = np.array([dt_f])
         traj = block_rollout(lambda X: self._cblock(X, None, None, None, dtv)[0],
                               to_cols(xb, M.point_shape), int(n_steps))
