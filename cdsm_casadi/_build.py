@@ -9,10 +9,12 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+import threading
 from pathlib import Path
 from typing import Sequence
 
 import casadi as ca
+import numpy as np
 
 from .codegen_util import CompilerNotFoundError, compile_c, find_compiler
 
@@ -53,3 +55,45 @@ def compile_cached(functions: Sequence[ca.Function], name: str,
     out = {f.name(): ca.external(f.name(), str(lib)) for f in functions}
     out["_library"] = str(lib)
     return out
+
+
+class BufferedFunction:
+    """A CasADi Function called through preallocated numpy buffers (≈ 0.4 µs overhead), one set
+    of buffers (and CasADi memory) per calling thread, made on its first call.
+
+    ``fixed`` ({input index: array}) fills inputs the callers leave out or pass as ``None`` (e.g.
+    the DS parameters; matrices in CasADi's column-major order). A call returns the calling
+    thread's result buffers: read or copy them before that thread calls again. Per-thread
+    buffers (``threading.local``, ≈ 0.05 µs a call) rather than a lock (≈ 0.2 µs) because they
+    cost less on this path and let threads that release the GIL run at once.
+    """
+
+    def __init__(self, fun: ca.Function, fixed: dict | None = None):
+        self.fun = fun
+        self._fixed = {int(i): np.array(v, dtype=float).ravel(order="F") for i, v in (fixed or {}).items()}
+        self._local = threading.local()
+
+    def _new(self):
+        fun = self.fun
+        buf, trigger = fun.buffer()
+        args = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+        res = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+        for i, v in self._fixed.items():
+            args[i][:] = v
+        for i, a in enumerate(args):
+            buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(res):
+            buf.set_res(i, memoryview(r))
+        self._local.state = state = (buf, trigger, args, res)
+        return state
+
+    def __call__(self, *args):
+        try:
+            _, trigger, bufs, res = self._local.state
+        except AttributeError:
+            _, trigger, bufs, res = self._new()
+        for a, v in zip(bufs, args):
+            if v is not None:
+                a[:] = v
+        trigger()
+        return res

@@ -44,7 +44,8 @@ import numpy as np
 from . import linalg
 from ._layout import from_cols, rollout_args, to_cols
 from .curve import BezierCurve, _flat_size, symbolic_eval
-from .ds import CurveDS, _Buffered
+from ._build import BufferedFunction
+from .ds import CurveDS
 from .manifolds import SPD, Euclidean, Manifold
 
 __all__ = [
@@ -557,7 +558,7 @@ class VariableDampingDS:
         self._fun = _vds_function(ds.layout, self._key)
         self._compiled = _compiled_vds(ds.layout, self._key, compile)
         self._P = self.parameters()
-        self._single = _Buffered(self._compiled["single"], {1: self._P})    # one buffer set per thread
+        self._single = BufferedFunction(self._compiled["single"], {1: self._P})    # one buffer set per thread
         self._check = M.point_check("VariableDampingDS", ds.point_tol, ds.canonicalize)
 
     def parameters(self) -> np.ndarray:

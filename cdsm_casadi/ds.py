@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import threading
 import warnings
 from dataclasses import dataclass
@@ -42,6 +41,7 @@ import casadi as ca
 import numpy as np
 
 from ._layout import POINT_TOL
+from ._build import BufferedFunction
 from ._layout import from_cols as _from_cols
 from ._layout import rollout_args as _rollout_args
 from ._layout import to_cols as _to_cols
@@ -385,48 +385,6 @@ BATCH = 8        # points per call of the batch function (inputs are padded)
 BLOCK = 25       # rollout steps per call of the rollout function
 
 
-class _Buffered:
-    """A CasADi Function called through preallocated numpy buffers (≈0.4 µs overhead), one set of
-    buffers (and CasADi memory) per calling thread, made on its first call.
-
-    ``fixed`` ({input index: array}) fills inputs the callers leave out or pass as ``None`` (the
-    DS parameters). A call returns the calling thread's result buffers: read or copy them before
-    that thread calls again. Per-thread buffers (``threading.local``, ≈ 0.05 µs a call) rather than
-    a lock (≈ 0.2 µs) because they cost less on this path and let threads that release the GIL
-    run at once.
-    """
-
-    def __init__(self, fun: ca.Function, fixed: dict | None = None):
-        self.fun = fun
-        self._fixed = {int(i): np.array(v, dtype=float).ravel() for i, v in (fixed or {}).items()}
-        self._local = threading.local()
-
-    def _new(self):
-        fun = self.fun
-        buf, trigger = fun.buffer()
-        args = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
-        res = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
-        for i, v in self._fixed.items():
-            args[i][:] = v
-        for i, a in enumerate(args):
-            buf.set_arg(i, memoryview(a))
-        for i, r in enumerate(res):
-            buf.set_res(i, memoryview(r))
-        self._local.state = state = (buf, trigger, args, res)
-        return state
-
-    def __call__(self, *args):
-        try:
-            _, trigger, bufs, res = self._local.state
-        except AttributeError:
-            _, trigger, bufs, res = self._new()
-        for a, v in zip(bufs, args):
-            if v is not None:
-                a[:] = v
-        trigger()
-        return res
-
-
 class _Driver:
     """The compiled warm-started rollout loop (:mod:`cdsm_casadi.rollout`) through ctypes; a
     batch over several threads is split in C (POSIX threads), one set of work arrays each."""
@@ -624,7 +582,7 @@ class CurveDS:
         self._funcs = _compiled(self.layout, compile)
         self._driver = _Driver(self._funcs["driver"], 1) if self._funcs["driver"] else None
         # P stays in the buffers (input 1 of each function)
-        self._single, self._batch, self._block = (_Buffered(self._funcs[k], {1: self._params})
+        self._single, self._batch, self._block = (BufferedFunction(self._funcs[k], {1: self._params})
                                                   for k in ("single", "batch", "step_block"))
 
     @property

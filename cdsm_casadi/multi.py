@@ -33,6 +33,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ._build import BufferedFunction
 from ._layout import from_cols, to_cols
 from .curve import BezierCurve
 from .ds import CurveDS
@@ -188,7 +189,7 @@ class MultiCurveDS:
                                       [ds.function() for ds in self.systems],
                                       [p.size for p in self.parameter_list], compile_c)
         fixed = {1: np.concatenate(self.parameter_list), 2: self.hyper, 3: self.membership}
-        self._cf, self._cbatch, self._cblock = (mc.PerThread(funcs[k], fixed)
+        self._cf, self._cbatch, self._cblock = (BufferedFunction(funcs[k], fixed)
                                                 for k in ("f", "batch", "rollout_block"))
         chk = self.systems[0]
         self._pcheck = self.manifold.point_check("MultiCurveDS", chk.point_tol, chk.canonicalize)
@@ -276,7 +277,7 @@ class MultiCurveDS:
 
     def _evaluate_compiled(self, xb, single):
         M = self.manifold
-        B, N = xb.shape[0], self.n_curves
+        B = xb.shape[0]
         cols = to_cols(xb, M.point_shape)
         keys = ("f", "weights", "s", "sigma", "dist", "V")
         if single:

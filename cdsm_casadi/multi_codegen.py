@@ -169,43 +169,6 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     return {"f": f, "batch": batch, "rollout_block": block}
 
 
-class PerThread:
-    """A CasADi Function called through preallocated numpy buffers, one set (and CasADi memory)
-    per calling thread, made on its first call; ``fixed`` ({input index: array}) fills inputs
-    passed as None. A call returns the calling thread's result buffers (copy before that
-    thread's next call)."""
-
-    def __init__(self, fun, fixed: dict | None = None):
-        self.fun = fun
-        self._fixed = {int(i): np.array(v, dtype=float).ravel(order="F") for i, v in (fixed or {}).items()}
-        self._local = threading.local()
-
-    def _new(self):
-        fun = self.fun
-        buf, trigger = fun.buffer()
-        args = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
-        res = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
-        for i, v in self._fixed.items():
-            args[i][:] = v
-        for i, a in enumerate(args):
-            buf.set_arg(i, memoryview(a))
-        for i, r in enumerate(res):
-            buf.set_res(i, memoryview(r))
-        self._local.state = state = (buf, trigger, args, res)
-        return state
-
-    def __call__(self, *args):
-        try:
-            _, trigger, bufs, res = self._local.state
-        except AttributeError:
-            _, trigger, bufs, res = self._new()
-        for a, v in zip(bufs, args):
-            if v is not None:
-                a[:] = v
-        trigger()
-        return res
-
-
 _CACHE: dict = {}
 _CACHE_LOCK = threading.Lock()
 
@@ -350,7 +313,6 @@ class MultiEvaluator:
     the parameters in one assignment)."""
 
     def __init__(self, manifest_path):
-        from ._layout import PointCheck
         path = Path(manifest_path)
         try:
             man = json.loads(path.read_text())

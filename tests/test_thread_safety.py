@@ -4,7 +4,7 @@ Each check runs ``N_THREADS`` threads that call the same object on fixed points 
 orders, with the interpreter's thread switch interval shortened so that a thread is interrupted
 inside a call as often as possible, and compares every result with the same call made serially
 (``np.array_equal``: bit for bit). On shared buffers (before the per-thread buffers of
-``ds._Buffered``) the CurveDS checks saw hundreds of differing results per run.
+``ds._Buffered``, now ``_build.BufferedFunction``) the CurveDS checks saw hundreds of differing results per run.
 """
 from __future__ import annotations
 
