@@ -21,13 +21,13 @@ import platform
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from .._io import atomic_write_text
 from .._layout import ROLLOUT_COUNTERS as COUNTERS
+from .common import best_time
 
 _ROLL_DRIVER = r"""
 #include <stdio.h>
@@ -128,17 +128,6 @@ def add_arguments(p):
     p.add_argument("--flags", default="-O3")
 
 
-def _best(fn, n, repeat=3):
-    fn()
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
-
-
 def _c_loop(directory, name, ev, x, reps, flags):
     src = Path(directory) / f"{name}_driver.c"
     src.write_text(_DRIVER.replace("NAME", name))
@@ -189,22 +178,22 @@ def _measure(label, ds, x, X0, reps, flags, tmp):
     res["c_loop"] = _c_loop(d, name, ev, x, reps, flags)
     B = 1000
     Xb = np.repeat(np.asarray(x)[None], B, axis=0)
-    res["c_batch_per_query"] = _best(lambda: ev.f_batch(Xb), 5) / B
-    res["python_ctypes"] = _best(lambda: ev.f(x), reps // 4)
+    res["c_batch_per_query"] = best_time(lambda: ev.f_batch(Xb), 5) / B
+    res["python_ctypes"] = best_time(lambda: ev.f(x), reps // 4)
     ext = load_casadi_functions(d)["eval"]
     xv = ca.DM(np.asarray(x, float).T.ravel() if np.asarray(x).ndim == 2 else np.asarray(x, float))
     Pd = ca.DM(ev.params)
-    res["casadi_external"] = _best(lambda: ext(xv, Pd), 2000)
+    res["casadi_external"] = best_time(lambda: ext(xv, Pd), 2000)
     vm = ds.function()
-    res["casadi_vm"] = _best(lambda: vm(xv, Pd), 500)
+    res["casadi_vm"] = best_time(lambda: vm(xv, Pd), 500)
     workers = ev.parallel_workers
     ev.parallel_workers = 1
     # the minimum of single runs: robust to other load on a shared machine
-    res["rollout_7x200"] = _best(lambda: ev.rollout(X0, 0.01, 200), 1, repeat=30)
+    res["rollout_7x200"] = best_time(lambda: ev.rollout(X0, 0.01, 200), 1, repeats=30)
     res["rollout_per_step"] = res["rollout_7x200"] / (200 * len(X0))
     ev.parallel_workers = workers
     res["rollout_7x200_threads"] = workers
-    res["rollout_7x200_parallel"] = _best(lambda: ev.rollout(X0, 0.01, 200), 1, repeat=30)
+    res["rollout_7x200_parallel"] = best_time(lambda: ev.rollout(X0, 0.01, 200), 1, repeats=30)
     if ev.manifest.get("rollout") == "warm":
         res.update(_c_rollouts(d, name, ev, X0, flags))
     return res

@@ -49,6 +49,9 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_write_text
+from .common import EXTRA_DRAWS, GOAL, SUCCESS_RADIUS, best_time, sphere_grid
+from .common import nearest_dist as _nearest_dist
+from .common import tangent_xy as _tangent_xy
 from .fit import _cpu_model
 
 PAPER = {  # Table I of the paper (mean ± std over shapes)
@@ -59,12 +62,9 @@ PAPER = {  # Table I of the paper (mean ± std over shapes)
     "PUMA": {"traj": (0.0112, 0.0044), "path": (0.0982, 0.2092), "success": 1.0,
              "traj_time": (0.0562, 0.0111), "fit_time": (204.03, 10.63)},
 }
-GOAL = np.array([0.0, 0.0, 1.0])
-SUCCESS_RADIUS = 0.2
 CUT_BAND = 0.05
 TIMING_REPEATS = 100
 TARGET_TRAJ_TIME = 0.39e-3      # issue 4: 10× below the paper's 3.9 ms
-EXTRA_DRAWS = 9                 # more draws of the random starts, for the path distance's spread
 
 
 def add_arguments(p):
@@ -85,34 +85,10 @@ def add_arguments(p):
                    help="segments per curve of the each / groups variants")
 
 
-def _nearest_dist(points, samples):
-    """Geodesic distance from each of points (N, 3) to its nearest of samples (M, 3)."""
-    dots = np.clip(points @ samples.T, -1.0, 1.0)
-    return np.arccos(dots.max(axis=1))
-
-
 def _progress(i, n, name, t0):
     el = time.perf_counter() - t0
     sys.stdout.write(f"\r  [{i + 1:2d}/{n}] {name:<14s} {el:6.1f} s")
     sys.stdout.flush()
-
-
-def _time_query(ds, x, n=5000):
-    ds(x)
-    best = np.inf
-    for _ in range(3):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            ds(x)
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
-
-
-def sphere_grid(n):
-    th = np.linspace(0.0, np.pi, n + 2)[1:-1]
-    ph = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    T, P = np.meshgrid(th, ph, indexing="ij")
-    return np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
 
 
 def near_cut_locus(ds, X, band=CUT_BAND, n_dirs=6):
@@ -188,7 +164,7 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None, draws=(), timi
         R2 = ds.rollout(M.exp(GOAL, M.log(GOAL, X0) + np.c_[d2, np.zeros(len(demos))]), 0.01, 200)
         path_draws.append(float(np.mean(_nearest_dist(R2.reshape(-1, 3), all_samples))))
         success_draws.append(float(np.mean(M.dist(R2[:, -1], GOAL) <= SUCCESS_RADIUS)))
-    t_query = _time_query(ds, X0[0])
+    t_query = best_time(lambda: ds(X0[0]), 5000)
 
     res = {"shape": name, "fit_time": t_fit - build, "fit_build_time": build,
            "fit_solve_time": curve.info["time_solve"], "ipopt_iterations": curve.info["iterations"],
@@ -222,11 +198,6 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None, draws=(), timi
     if plots_dir is not None:
         _plots(plots_dir, name, curve, ds, demos, Xr, Rr)
     return res
-
-
-def _tangent_xy(P):
-    from ..manifolds import Sphere
-    return Sphere().log(GOAL, P)[..., :2]
 
 
 def _plots(out, name, curve, ds, demos, Xr, Rr):

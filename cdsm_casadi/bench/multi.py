@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_write_text
-
-GOAL = np.array([0.0, 0.0, 1.0])
-SUCCESS_RADIUS = 0.2
+from .common import EXTRA_DRAWS, GOAL, SUCCESS_RADIUS, best_time, sphere_grid
+from .common import nearest_dist as _nearest
+from .common import tangent_xy as _chart
 DEFAULT_SHAPES = ("Angle", "GShape", "JShape", "WShape")
 MULTIMODAL = tuple(f"Multi_Models_{k}" for k in range(1, 5))
 TARGETS = {"traj_spatial": 0.0042, "path_distance": 0.0437, "success": 1.0}
@@ -52,28 +52,6 @@ def add_arguments(p):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/lasa_s2_multi")
     p.add_argument("--no-plots", action="store_true", help="no PNGs (default: <out>/<shape>_curves.png)")
-
-
-def sphere_grid(n):
-    th = np.linspace(0.0, np.pi, n + 2)[1:-1]
-    ph = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    T, P = np.meshgrid(th, ph, indexing="ij")
-    return np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
-
-
-def _nearest(points, samples):
-    return np.arccos(np.clip(points @ samples.T, -1.0, 1.0).max(axis=1))
-
-
-def _best_time(fn, n, repeats=3):
-    fn()
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
 
 
 def _build(variant, demos, segments, one_segments):
@@ -121,9 +99,9 @@ def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6, 
         path_draws.append(float(np.mean(_nearest(R2.reshape(-1, 3), np.concatenate(demos)))))
         success_draws.append(float(np.mean(M.dist(R2[:, -1], GOAL) <= SUCCESS_RADIUS)))
     x = X0[0]
-    t_query = _best_time(lambda: ds(x), 300)
+    t_query = best_time(lambda: ds(x), 300)
     one_curve = cd.CurveDS(curves[0], k_tc=1.0, k_nc=3.0, k_g=8.0)
-    t_query_one = _best_time(lambda: one_curve(x), 300)
+    t_query_one = best_time(lambda: one_curve(x), 300)
     res = {"shape": name, "variant": variant, "n_curves": len(curves),
            "groups": [c.info.get("demos", list(range(len(demos)))) for c in curves],
            "fit_time": t_fit, "traj_spatial": spatial, "path_distance": path, "success": success,
@@ -148,12 +126,6 @@ def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6, 
 
 
 # -- figures --------------------------------------------------------------------------------------
-def _chart(P):
-    """The log map at the goal, (…, 3) → (…, 2): the chart of every figure."""
-    from ..manifolds import Sphere
-    return Sphere().log(GOAL, P)[..., :2]
-
-
 def plot_shape(out, name, demos, drawn, n_field=41):
     """``<out>/<name>_curves.png``: one panel per variant (``drawn``: variant → what
     :func:`run_variant` collected), in the log-map chart at the goal: the field (pushed forward
@@ -351,7 +323,6 @@ def run_lasa_s2(args) -> int:
     shape; further draws seeded (seed, 1 + k, i)), one-curve segments (``--segments``), whole-
     sphere grid (``--grid``, ``--grid-steps``) and output folder of ``bench lasa-s2``."""
     import cdsm_casadi as cd
-    from .lasa_s2 import EXTRA_DRAWS
     variants = _parse_variants(args.curves, "cdsm bench lasa-s2 --curves")
     names = list(args.shapes or cd.datasets.lasa_s2_names())
     if args.multimodal:
