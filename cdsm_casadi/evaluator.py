@@ -114,14 +114,22 @@ def point_check(manifest: dict, point_tol: float | None = None, canonicalize: bo
                       canonicalize)
 
 
-def _check_curve(manifest: dict, curve) -> np.ndarray:
-    """Curve vector from a BezierCurve, its dict, a JSON path or a flat vector; checked."""
-    src = None
+def _curve_document(curve):
+    """(source file or None, the curve as its dict — or a flat vector as given): a JSON path is
+    read once here, a BezierCurve turned into its dict."""
     if isinstance(curve, (str, Path)):
         from ._io import load_json
-        src, curve = str(curve), load_json(curve, "a cdsm-bezier-curve file")
+        return str(curve), load_json(curve, "a cdsm-bezier-curve file")
     if hasattr(curve, "to_dict"):
-        curve = curve.to_dict()
+        return None, curve.to_dict()
+    return None, curve
+
+
+def _check_curve(manifest: dict, curve, src=None) -> np.ndarray:
+    """Curve vector from a BezierCurve, its dict, a JSON path or a flat vector; checked. ``src``:
+    the file a dict was read from (:func:`_curve_document`), for the error messages."""
+    if src is None:
+        src, curve = _curve_document(curve)
     if isinstance(curve, dict):
         want = manifest["manifold"]
         if curve.get("manifold") != want:
@@ -143,14 +151,9 @@ def _check_curve(manifest: dict, curve) -> np.ndarray:
     return vec
 
 
-def _curve_timing(curve):
-    """(w2, w3) of the timing a curve carries (a BezierCurve, its dict or a JSON path), or None."""
-    if isinstance(curve, (str, Path)):
-        from ._io import load_json
-        curve = load_json(curve, "a cdsm-bezier-curve file")
-    if hasattr(curve, "to_dict"):
-        curve = curve.to_dict()
-    t = curve.get("timing") if isinstance(curve, dict) else None
+def _curve_timing(doc):
+    """(w2, w3) of the timing a curve document (:func:`_curve_document`) carries, or None."""
+    t = doc.get("timing") if isinstance(doc, dict) else None
     if t is None:
         return None
     try:
@@ -159,7 +162,7 @@ def _curve_timing(curve):
         raise ValueError(f"set_curve: the curve's timing is malformed ({exc})") from None
 
 
-def _next_phase(manifest: dict, curve, duration: float):
+def _next_phase(manifest: dict, doc, duration: float):
     """The phase vector set_curve uses when none is given: the new curve's timing (uniform when
     it has none) if the library's phase layer follows the curve's timing (``phase_source`` =
     "timing"), else the phase the evaluator holds (e.g. a speed limit)."""
@@ -168,7 +171,7 @@ def _next_phase(manifest: dict, curve, duration: float):
     if not nph or manifest.get("phase_source") != "timing":
         return current
     Js = (nph - 2) // 3
-    timing = _curve_timing(curve)
+    timing = _curve_timing(doc)
     if timing is None:
         w2, w3 = np.full(Js, 0.5 / Js), np.full(Js, 1.0 / Js)
     else:
@@ -289,7 +292,8 @@ class Evaluator:
         curve's own timing (``CurveDS(phase="auto")``, the default), the new curve's timing
         (uniform if it has none), stretched to ``duration``; otherwise the phase the evaluator
         holds (a speed limit stays)."""
-        vec = np.ascontiguousarray(_check_curve(self.manifest, curve))
+        src, doc = _curve_document(curve)
+        vec = np.ascontiguousarray(_check_curve(self.manifest, doc, src))
         nph = int(self.manifest.get("phase_size", 0))
         g = dict(self.manifest["gains"])
         for k, v in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
@@ -298,7 +302,7 @@ class Evaluator:
                     raise ValueError(f"set_curve: {k} must be positive and finite, got {v!r}")
                 g[k] = float(v)
         if phase is None:
-            ph = _next_phase(self.manifest, curve, g["duration"])
+            ph = _next_phase(self.manifest, doc, g["duration"])
         else:
             ph = np.asarray(phase.to_vector() if hasattr(phase, "to_vector") else phase, dtype=float).ravel()
         if ph.size != nph:
@@ -555,14 +559,15 @@ class CasadiEvaluator:
     def set_curve(self, curve, **kw):
         from .curve import BezierCurve
         from .ds import CurveDS
-        vec = _check_curve(self.manifest, curve)
+        src, doc = _curve_document(curve)
+        vec = _check_curve(self.manifest, doc, src)
         c = BezierCurve.from_vector(self._ds.manifold, self.manifest["n_segments"], vec)
         g = {k: kw.get(k) or getattr(self._ds, k) for k in ("k_tc", "k_nc", "k_g", "duration")}
         ext = kw.get("extension") if kw.get("extension") is not None else self._ds._extension
         phase = kw.get("phase")
         if phase is None and self._ds.phase_curve is not None:
             if self.manifest.get("phase_source") == "timing":     # follow the new curve's timing
-                phase = _next_phase(self.manifest, curve, kw.get("duration") or self._ds.phase_curve.T)
+                phase = _next_phase(self.manifest, doc, kw.get("duration") or self._ds.phase_curve.T)
             else:
                 phase = self._ds.phase_curve
         if phase is not None and not hasattr(phase, "to_vector"):
