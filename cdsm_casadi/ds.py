@@ -40,8 +40,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ._layout import POINT_TOL
 from ._build import BufferedFunction
+from ._layout import POINT_TOL
 from ._layout import from_cols as _from_cols
 from ._layout import rollout_args as _rollout_args
 from ._layout import to_cols as _to_cols

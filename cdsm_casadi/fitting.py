@@ -189,19 +189,17 @@ TIMING_UNIFORM_TOL = 0.01
 TIMING_SEGMENTS = 10
 
 
+def _phase_from_rates(r, T: float = 1.0) -> PhaseCurve:
+    """The C¹ composite quadratic phase curve on len(r) − 1 equal segments whose σ' takes the
+    values r at the knots (σ' is linear on each segment): w₂ⱼ = rⱼ / 2J, w₃ⱼ = (rⱼ + rⱼ₊₁) / 2J."""
+    J = r.size - 1
+    return PhaseCurve(r[:-1] / (2 * J), (r[:-1] + r[1:]) / (2 * J), float(T))
+
+
 def _timing_design(tau, J):
-    """Rows giving σ(τ) as a linear map of the node rates r_0..r_J of a C¹ composite quadratic
-    phase curve on J equal segments (σ' is continuous and linear on each segment)."""
-    j = np.minimum(np.floor(tau * J).astype(int), J - 1)
-    u = tau * J - j
-    A = np.zeros((tau.size, J + 1))
-    full = (j[:, None] > np.arange(J)[None, :]).astype(float) / (2 * J)   # whole segments before
-    A[:, :J] += full
-    A[:, 1:] += full
-    rows = np.arange(tau.size)
-    A[rows, j] += (2 * (1 - u) * u + u * u) / (2 * J)
-    A[rows, j + 1] += u * u / (2 * J)
-    return A
+    """Rows giving σ(τ) as a linear map of the knot rates r_0..r_J: σ is linear in r, so column
+    k is the phase curve of the k-th unit rate vector evaluated at τ."""
+    return np.stack([_phase_from_rates(np.eye(J + 1)[k])(tau) for k in range(J + 1)], axis=1)
 
 
 def fit_timing(tau, s, n_segments: int = 10, min_rate: float = TIMING_MIN_RATE, T: float = 1.0):
@@ -223,8 +221,7 @@ def fit_timing(tau, s, n_segments: int = 10, min_rate: float = TIMING_MIN_RATE, 
     if not (0 < min_rate < 1):
         raise ValueError(f"fit_timing: min_rate must be in (0, 1), got {min_rate!r}")
     A = _timing_design(tau, J)
-    e = np.full(J + 1, 1.0 / J)          # σ(1) = Σ of the segments' mean rates / J
-    e[0] = e[-1] = 0.5 / J
+    e = _timing_design(np.ones(1), J)[0]          # σ(1) as a linear map of the rates
     # the same least squares on a (J + 1)-row factor of A: ‖A r − s‖² = ‖R r − R⁻ᵀAᵀs‖² + const
     # with AᵀA = RᵀR (bounded least squares on 7000 rows: 0.1 s; on 12 rows: 1 ms; the normal
     # equations of this well-conditioned design rather than a QR of A, which multithreaded
@@ -234,9 +231,10 @@ def fit_timing(tau, s, n_segments: int = 10, min_rate: float = TIMING_MIN_RATE, 
     W = 1e3 * np.sqrt(tau.size)          # σ(1) = 1 as a heavily weighted row (met to ~1e-6, then scaled)
     res = lsq_linear(np.vstack([R, W * e]), np.concatenate([c, [W]]), bounds=(min_rate, np.inf))
     r = res.x / float(e @ res.x)
-    return PhaseCurve(r[:-1] / (2 * J), (r[:-1] + r[1:]) / (2 * J), float(T),
-                      info={"source": "demos", "min_rate": float(min_rate),
-                            "residual_rms": float(np.sqrt(np.mean((A @ r - s) ** 2)))})
+    ph = _phase_from_rates(r, T)
+    ph.info.update({"source": "demos", "min_rate": float(min_rate),
+                    "residual_rms": float(np.sqrt(np.mean((A @ r - s) ** 2)))})
+    return ph
 
 
 def _demo_timing(X_full, S_full, X_kept, S_kept, n_segments):
