@@ -154,3 +154,28 @@ def group_demos(manifold: Manifold, demos, n_groups: int | None = None, *, n_poi
     for k, lab in enumerate(labels):
         groups.setdefault(int(lab), []).append(k)
     return sorted(groups.values(), key=lambda g: g[0])
+
+
+def resolve_bundles(M, curves, bundles):
+    """Bundles of curve indices: "auto" (``group_demos`` on the curves' samples), "one" (all
+    in one) or an explicit list of index lists covering every curve once."""
+    N = len(curves)
+    if isinstance(bundles, str):
+        if bundles == "one":
+            return [list(range(N))]
+        if bundles == "auto":
+            if N == 1:
+                return [[0]]
+            s = np.linspace(0.0, 1.0, 200)
+            return group_demos(M, [np.asarray(c(s), dtype=float) for c in curves])
+        raise ValueError(f"MultiCurveDS: bundles must be 'auto', 'one' or a list of index lists, got {bundles!r}")
+    try:
+        out = [[int(i) for i in b] for b in bundles]
+    except (TypeError, ValueError):
+        raise ValueError(f"MultiCurveDS: bundles must be 'auto', 'one' or a list of index lists, "
+                         f"got {bundles!r}") from None
+    flat = sorted(i for b in out for i in b)
+    if flat != list(range(N)) or any(not b for b in out):
+        raise ValueError(f"MultiCurveDS: bundles must cover the curves 0..{N - 1} once each in non-empty "
+                         f"lists, got {out}")
+    return out

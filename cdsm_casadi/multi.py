@@ -37,7 +37,9 @@ from ._build import BufferedFunction
 from ._layout import from_cols, to_cols
 from .curve import BezierCurve
 from .ds import CurveDS
+from . import multi_codegen as mc
 from .fitting import fit_curve, karcher_mean, validate_demos
+from .grouping import group_demos, resolve_bundles
 from .manifolds import Manifold
 
 #: segment counts tried, in order, by ``fit_curves(..., n_segments="auto")``
@@ -179,7 +181,6 @@ class MultiCurveDS:
     def _setup_compiled(self, compile_c: bool):
         """The one-graph field of :mod:`cdsm_casadi.multi_codegen` (compiled once per manifold and
         per-curve layouts, cached on disk) with this DS's stacked parameters, H and A as inputs."""
-        from . import multi_codegen as mc
         #: per-curve DS parameters (``CurveDS.parameters()``), stacked as the graph's input P
         self.parameter_list = [ds.parameters() for ds in self.systems]
         self.hyper = mc.hyper_vector(self.sharpness, self.eps, self.reach, self.phase_weight,
@@ -283,13 +284,12 @@ class MultiCurveDS:
         if single:
             out = {k: r.copy()[None] for k, r in zip(keys, self._cf(cols[0]))}
         else:
-            from .multi_codegen import BATCH
             parts = {k: [] for k in keys}
-            pad = (-B) % BATCH
+            pad = (-B) % mc.BATCH
             cols = np.concatenate([cols, np.repeat(cols[-1:], pad, axis=0)]) if pad else cols
-            for i in range(0, cols.shape[0], BATCH):
-                for k, r in zip(keys, self._cbatch(cols[i:i + BATCH].ravel())):
-                    parts[k].append(r.reshape(BATCH, -1).copy())
+            for i in range(0, cols.shape[0], mc.BATCH):
+                for k, r in zip(keys, self._cbatch(cols[i:i + mc.BATCH].ravel())):
+                    parts[k].append(r.reshape(mc.BATCH, -1).copy())
             out = {k: np.concatenate(v)[:B] for k, v in parts.items()}
         out["f"] = from_cols(out["f"], M.tangent_shape)
         out["V"] = out["V"][:, 0]
@@ -331,7 +331,6 @@ class MultiCurveDS:
         runs the full projection onto every curve (no warm start). One curve: that curve's
         ``CurveDS.rollout`` (warm-started projections, the same field).
         """
-        from .multi_codegen import block_rollout
         try:
             dt_f = float(dt)
         except (TypeError, ValueError):
@@ -345,7 +344,7 @@ class MultiCurveDS:
         if self.n_curves == 1:      # one curve: its weight is exactly 1, so its own (warm) rollout
             return self.systems[0].rollout(x0, dt_f, int(n_steps))
         dtv = np.array([dt_f])
-        traj = block_rollout(lambda X: self._cblock(X, None, None, None, dtv)[0],
+        traj = mc.block_rollout(lambda X: self._cblock(X, None, None, None, dtv)[0],
                               to_cols(xb, M.point_shape), int(n_steps))
         B = xb.shape[0]
         out = from_cols(traj.reshape(B * (int(n_steps) + 1), -1), M.point_shape)
@@ -358,34 +357,7 @@ class MultiCurveDS:
         ``name.c``, ``name.so``, the manifest ``name.json``) and return it loaded
         (:class:`~cdsm_casadi.multi_codegen.MultiEvaluator`: ``f``, ``f_batch``, ``rollout``,
         ``set_curves``)."""
-        from .multi_codegen import MultiEvaluator, generate
-        return MultiEvaluator(generate(self, directory, name=name, flags=flags, werror=werror))
-
-
-def resolve_bundles(M, curves, bundles):
-    """Bundles of curve indices: "auto" (``group_demos`` on the curves' samples), "one" (all
-    in one) or an explicit list of index lists covering every curve once."""
-    N = len(curves)
-    if isinstance(bundles, str):
-        if bundles == "one":
-            return [list(range(N))]
-        if bundles == "auto":
-            if N == 1:
-                return [[0]]
-            from .grouping import group_demos
-            s = np.linspace(0.0, 1.0, 200)
-            return group_demos(M, [np.asarray(c(s), dtype=float) for c in curves])
-        raise ValueError(f"MultiCurveDS: bundles must be 'auto', 'one' or a list of index lists, got {bundles!r}")
-    try:
-        out = [[int(i) for i in b] for b in bundles]
-    except (TypeError, ValueError):
-        raise ValueError(f"MultiCurveDS: bundles must be 'auto', 'one' or a list of index lists, "
-                         f"got {bundles!r}") from None
-    flat = sorted(i for b in out for i in b)
-    if flat != list(range(N)) or any(not b for b in out):
-        raise ValueError(f"MultiCurveDS: bundles must cover the curves 0..{N - 1} once each in non-empty "
-                         f"lists, got {out}")
-    return out
+        return mc.MultiEvaluator(mc.generate(self, directory, name=name, flags=flags, werror=werror))
 
 
 def _softmax(z):
@@ -401,7 +373,6 @@ def _resolve_groups(manifold, demos, groups):
         if groups == "each":
             return [[k] for k in range(K)]
         if groups == "auto":
-            from .grouping import group_demos
             return group_demos(manifold, demos)
         raise ValueError(f"fit_curves: groups must be 'each', 'auto' or a list of index lists, got {groups!r}")
     try:

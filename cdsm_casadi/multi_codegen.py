@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ._layout import from_cols, to_cols
+from .grouping import resolve_bundles
 
 #: the weight rule's numbers, in the order of the graph's input ``H``
 HYPER = ("sharpness", "eps", "reach", "phase_weight", "lyapunov_width", "k_nc", "k_tc")
@@ -406,7 +407,6 @@ class MultiEvaluator:
         the CasADi prepare Function; needs casadi), the weight rule's numbers are kept, the
         bundles recomputed (``bundles`` as for MultiCurveDS). No recompile: same library."""
         from .ds import CurveDS, ProjectionSettings
-        from .multi import resolve_bundles
         curves = list(curves)
         man = self.manifest
         if len(curves) != self.n_curves:
