@@ -94,7 +94,7 @@ class Push:
                 "label": self.label}
 
 
-def _rot_about_shoulder(K, angle_z, lift):
+def rot_about_shoulder(K, angle_z, lift):
     """Keypoints K (3, 3) rotated about the vertical through the shoulder, elbow and wrist lifted."""
     c, s = np.cos(angle_z), np.sin(angle_z)
     R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -160,7 +160,7 @@ def cases(T: float = 10.0) -> dict[str, Case]:
            push(6.0, (0, 0, F, 0, 0, 0), "push up"),
            push(8.0, (0, 0, 0, 0, 0, M), "twist counter-clockwise"),
            push(10.0, (0, 0, 0, M, 0, 0), "tilt forward"))
-    moved = _rot_about_shoulder(ARM_NOMINAL, np.deg2rad(-12.0), 0.05)
+    moved = rot_about_shoulder(ARM_NOMINAL, np.deg2rad(-12.0), 0.05)
     iv = (push(5.5, (-F, 0, 0, 0, 0, 0), "push while the arm moves"),)
     end = 1.6 * T
     return {

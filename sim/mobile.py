@@ -1,0 +1,296 @@
+"""The mobile manipulator: the Kinova arm of ``example-robot-data`` on a holonomic planar base.
+
+The paper's platform is a Kinova Gen3 Lite on a Clearpath Dingo-O (omnidirectional). What
+``example-robot-data`` ships is the Kinova Jaco2 ``j2s6s200`` (6 DoF, joints 1, 4, 6
+continuous, 2, 3, 5 limited, 0.63–0.84 rad/s): that arm, on a planar root joint.
+
+Model (``load_mobile``), all numbers are this project's modelling choices after the Dingo-O
+data sheet (chassis about 0.68 × 0.52 m) and the Dinova platform (arm on the top plate, ahead
+of the centre):
+
+* root: ``pin.JointModelPlanar`` (x, y, yaw; q = (x, y, cos yaw, sin yaw), velocity
+  (v_x, v_y, ω_z) in the **base frame**, which is what an omnidirectional base accepts);
+* chassis: a box ``CHASSIS_SIZE`` = 0.68 × 0.52 × 0.20 m, its bottom on the floor (z = 0)
+  (wheels included), drawn in the scene and used for the self-collision distance;
+* arm mount: the arm's ``base`` frame at ``MOUNT_XYZ`` = (0.18, 0, 0.20) m in the base frame
+  (front half of the top plate), no rotation: the shoulder (joint 2) sits 0.48 m above the floor;
+* limits: arm velocity limits from the URDF; base |v_x|, |v_y| ≤ 0.3 m/s, |ω_z| ≤ 0.6 rad/s
+  (a speed for working next to a person; the Dingo-O itself does 1.3 m/s).
+
+The velocity vector u = (v_x, v_y, ω_z, q̇₁ … q̇₆) is Pinocchio's tangent of this model, so
+``pin.integrate(model, q, u dt)`` is the platform's motion. Self-collision: a few spheres on the
+arm against two bodies fixed to the base (the chassis box and a vertical capsule around the
+arm's own shoulder column), see :data:`COLLISION_SPHERES`, :data:`COLLISION_PAIRS`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+import coal  # Pinocchio's collision library (a dependency of pin): the chassis box geometry
+
+EE_FRAME = "j2s6s200_end_effector"
+ARM_JOINTS = tuple(f"j2s6s200_joint_{i}" for i in range(1, 7))
+CHASSIS_SIZE = (0.68, 0.52, 0.20)        # m, x (forward) × y × z (height, bottom on the floor)
+MOUNT_XYZ = (0.18, 0.0, 0.20)            # m, arm base frame in the base frame
+BASE_V_MAX = (0.3, 0.3, 0.6)             # m/s, m/s, rad/s
+#: self-collision spheres on the arm: (name, parent joint, offset as a fraction of the next joint's
+#: placement (0 = at this joint), radius [m])
+COLLISION_SPHERES = (("elbow", "j2s6s200_joint_3", 0.0, 0.06),
+                     ("forearm", "j2s6s200_joint_3", 0.5, 0.05),
+                     ("wrist", "j2s6s200_joint_5", 0.0, 0.06),
+                     ("hand", "j2s6s200_joint_6", 0.0, 0.07))
+#: the shoulder column: a vertical capsule in the base frame around joints 1–2 (axis through the
+#: mount point, from the top plate to 0.08 m above joint 2), radius [m]
+SHOULDER_COLUMN = (0.20, 0.56, 0.08)     # z_low, z_high, radius
+#: the pairs that can touch: every sphere against the chassis; the wrist and the hand against
+#: the shoulder column (the elbow and the forearm are the column's neighbours in the chain)
+COLLISION_PAIRS = (("elbow", "chassis"), ("forearm", "chassis"), ("wrist", "chassis"),
+                   ("hand", "chassis"), ("wrist", "column"), ("hand", "column"))
+
+
+@dataclass
+class MobileRobot:
+    """The planar base + Kinova model and what the controller and the simulator need.
+
+    Attributes
+    ----------
+    model : pinocchio Model, nq = 13 (planar 4 + arm 9), nv = 9 (base 3 + arm 6).
+    visual_model, collision_model : GeometryModels (the arm's meshes and the chassis box).
+    ee : int, frame id of ``j2s6s200_end_effector``.
+    v_max : (9,) velocity limits (base v_x, v_y, ω_z, then the six arm joints).
+    limited : (k,) tangent indices of the joints with position limits (arm joints 2, 3, 5).
+    q_idx : (k,) their configuration indices. q_min, q_max : (k,) their limits [rad].
+    sphere_frames : {name: frame id} of the collision spheres; sphere_radius: {name: radius}.
+    reach : float, the largest shoulder (joint 2) → end-effector distance [m] (sampled).
+    q_home : (13,) the arm's start posture (base at the origin), see :func:`home_posture`.
+    """
+
+    model: "pin.Model"
+    visual_model: "pin.GeometryModel"
+    collision_model: "pin.GeometryModel"
+    ee: int
+    shoulder: int
+    v_max: np.ndarray
+    limited: np.ndarray
+    q_idx: np.ndarray
+    q_min: np.ndarray
+    q_max: np.ndarray
+    sphere_frames: dict
+    sphere_radius: dict
+    reach: float
+    q_home: np.ndarray
+
+    @property
+    def nq(self) -> int:
+        return self.model.nq
+
+    @property
+    def nv(self) -> int:
+        return self.model.nv
+
+
+def base_pose(q: np.ndarray) -> np.ndarray:
+    """(x, y, yaw) of the base from a configuration (13,)."""
+    return np.array([q[0], q[1], np.arctan2(q[3], q[2])])
+
+
+def with_base(q: np.ndarray, pose) -> np.ndarray:
+    """Configuration q (13,) with the base moved to ``pose`` = (x, y, yaw)."""
+    out = np.array(q, dtype=float)
+    out[0], out[1] = pose[0], pose[1]
+    out[2], out[3] = np.cos(pose[2]), np.sin(pose[2])
+    return out
+
+
+def load_mobile() -> MobileRobot:
+    """The Kinova ``j2s6s200`` of ``example-robot-data`` on a planar base (see module doc)."""
+    try:
+        import example_robot_data as erd
+    except ImportError as exc:  # pragma: no cover
+        raise ImportError("sim needs example-robot-data: pip install -e '.[sim]'") from exc
+    arm = erd.load("kinova")
+    base = pin.Model()
+    jid = base.addJoint(0, pin.JointModelPlanar(), pin.SE3.Identity(), "base_planar")
+    lx, ly, lz = CHASSIS_SIZE
+    base.appendBodyToJoint(jid, pin.Inertia.FromBox(40.0, lx, ly, lz), pin.SE3.Identity())
+    fid = base.addFrame(pin.Frame("base_link", jid, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    geom = pin.GeometryModel()
+    box = pin.GeometryObject("chassis", jid, pin.SE3(np.eye(3), np.array([0.0, 0.0, lz / 2])),
+                             coal.Box(lx, ly, lz))
+    box.meshColor = np.array([0.25, 0.27, 0.30, 1.0])
+    geom.addGeometryObject(box)
+    mount = pin.SE3(np.eye(3), np.array(MOUNT_XYZ, dtype=float))
+    model, visual = pin.appendModel(base, arm.model, geom, arm.visual_model, fid, mount)
+    _, collision = pin.appendModel(base, arm.model, geom.copy(), arm.collision_model, fid, mount)
+    if model.nq != 13 or model.nv != 9:
+        raise RuntimeError(f"mobile model has nq={model.nq}, nv={model.nv}, expected 13, 9")
+    names = tuple(model.names[i] for i in range(2, model.njoints))
+    if names != ARM_JOINTS:
+        raise RuntimeError(f"unexpected joint order {names}")
+    v_max = np.concatenate([BASE_V_MAX, np.array(model.velocityLimit)[3:]])
+    model.velocityLimit = v_max.copy()
+    lim_v, lim_q, lo, hi = [], [], [], []
+    for j in range(2, model.njoints):
+        jm = model.joints[j]
+        if jm.nq == 1:     # revolute with limits (RZ); the continuous ones are RUBZ (nq 2)
+            lim_v.append(jm.idx_v)
+            lim_q.append(jm.idx_q)
+            lo.append(model.lowerPositionLimit[jm.idx_q])
+            hi.append(model.upperPositionLimit[jm.idx_q])
+    frames, radius = {}, {}
+    for name, joint, frac, r in COLLISION_SPHERES:
+        j = model.getJointId(joint)
+        child = [c for c in range(j + 1, model.njoints) if model.parents[c] == j]
+        off = frac * model.jointPlacements[child[0]].translation if (frac and child) else np.zeros(3)
+        frames[name] = model.addFrame(pin.Frame(f"sphere_{name}", j, pin.SE3(np.eye(3), off),
+                                                pin.FrameType.OP_FRAME))
+        radius[name] = r
+    if not model.existFrame(EE_FRAME):
+        raise RuntimeError(f"Kinova model has no frame {EE_FRAME!r}")
+    robot = MobileRobot(model=model, visual_model=visual, collision_model=collision,
+                        ee=model.getFrameId(EE_FRAME), shoulder=model.getJointId("j2s6s200_joint_2"),
+                        v_max=v_max, limited=np.array(lim_v), q_idx=np.array(lim_q),
+                        q_min=np.array(lo), q_max=np.array(hi), sphere_frames=frames,
+                        sphere_radius=radius, reach=0.0, q_home=pin.neutral(model))
+    robot.reach = _sampled_reach(robot)
+    q_start = pin.neutral(model)
+    q_start[4:] = arm.q0
+    robot.q_home = home_posture(robot, q_start)
+    return robot
+
+
+def _sampled_reach(robot: MobileRobot, n: int = 3000, seed: int = 0) -> float:
+    """Largest shoulder → end-effector distance over ``n`` random arm configurations."""
+    rng = np.random.default_rng(seed)
+    m, d = robot.model, robot.model.createData()
+    best = 0.0
+    for _ in range(n):
+        q = random_configuration(robot, rng)
+        pin.framesForwardKinematics(m, d, q)
+        best = max(best, float(np.linalg.norm(d.oMf[robot.ee].translation - d.oMi[robot.shoulder].translation)))
+    return best
+
+
+def random_configuration(robot: MobileRobot, rng, margin: float = 0.0, base_box: float = 0.0) -> np.ndarray:
+    """A configuration with the limited joints uniform within their limits (shrunk by ``margin``),
+    the continuous ones uniform on the circle, the base uniform in ±``base_box`` m, any yaw."""
+    m = robot.model
+    q = pin.neutral(m)
+    for j in range(2, m.njoints):
+        i = m.joints[j].idx_q
+        if m.joints[j].nq == 2:
+            a = rng.uniform(-np.pi, np.pi)
+            q[i], q[i + 1] = np.cos(a), np.sin(a)
+    q[robot.q_idx] = rng.uniform(robot.q_min + margin, robot.q_max - margin)
+    return with_base(q, (rng.uniform(-base_box, base_box), rng.uniform(-base_box, base_box),
+                         rng.uniform(-np.pi, np.pi)))
+
+
+def arm_ik(robot: MobileRobot, target, q0, iters: int = 300, tol: float = 1e-6,
+           position_only: bool = False) -> tuple[np.ndarray, float]:
+    """Arm-only inverse kinematics (the base stays where ``q0`` has it): damped Gauss–Newton on
+    Log(T_ee⁻¹ T_target), limited joints clamped 1e-3 inside their limits.
+
+    target : (7,) pose (q_wxyz, xyz), world. Returns (q, residual): the residual is the
+    position error [m] of the best iterate (for ``position_only``, or the full log-6 norm).
+    Used to start the arm in a posture and to tell whether a pose is within the arm's reach
+    from a base pose (residual > 0: it is not).
+    """
+    from .se3np import to_se3
+    m, d = robot.model, robot.model.createData()
+    q = np.array(q0, dtype=float)
+    T = to_se3(np.asarray(target, dtype=float))
+    best_q, best = q.copy(), np.inf
+    rows = slice(0, 3) if position_only else slice(0, 6)
+    for _ in range(iters):
+        pin.framesForwardKinematics(m, d, q)
+        M = d.oMf[robot.ee].actInv(T)
+        err = pin.log6(M).vector
+        res = float(np.linalg.norm(M.translation)) if position_only else float(np.linalg.norm(err))
+        if res < best:
+            best, best_q = res, q.copy()
+        if res < tol:
+            break
+        pin.computeJointJacobians(m, d, q)
+        J = (pin.Jlog6(M) @ pin.getFrameJacobian(m, d, robot.ee, pin.LOCAL))[rows, 3:]
+        e = err[rows]
+        dq = np.zeros(m.nv)
+        step = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(J.shape[0]), e)
+        dq[3:] = step * min(1.0, 0.5 / max(float(np.abs(step).max()), 1e-12))   # ≤ 0.5 rad
+        q = pin.integrate(m, q, dq)
+        q[robot.q_idx] = np.clip(q[robot.q_idx], robot.q_min + 1e-3, robot.q_max - 1e-3)
+    return best_q, best
+
+
+#: the start posture's end-effector pose in the base frame: 0.55 m ahead, 0.75 m above the
+#: floor, gripper pointing down, its x axis to the base's left (the curve's travel direction)
+HOME_EE = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.55, 0.0, 0.75])
+
+
+def home_posture(robot: MobileRobot, q0: np.ndarray) -> np.ndarray:
+    """The arm's start posture (base at the origin): IK to :data:`HOME_EE` from q0 (13,)."""
+    q, res = arm_ik(robot, HOME_EE, q0)
+    if res > 1e-5:
+        raise RuntimeError(f"home_posture: IK residual {res:.3g}")
+    return q
+
+
+# -- self-collision distances ---------------------------------------------------------------
+def _box_distance(p: np.ndarray, r: float):
+    """Signed distance of a sphere (centre p in the base frame, radius r) to the chassis box and
+    its gradient wrt p (unit outward normal at the closest point)."""
+    lx, ly, lz = CHASSIS_SIZE
+    c = np.array([0.0, 0.0, lz / 2])
+    h = np.array([lx / 2, ly / 2, lz / 2])
+    rel = p - c
+    cp = np.clip(rel, -h, h)
+    diff = rel - cp
+    nd = float(np.linalg.norm(diff))
+    if nd > 1e-12:
+        return nd - r, diff / nd
+    # inside the box: distance to the nearest face (negative)
+    k = int(np.argmin(h - np.abs(rel)))
+    n = np.zeros(3)
+    n[k] = np.sign(rel[k]) or 1.0
+    return -float(h[k] - abs(rel[k])) - r, n
+
+
+def _column_distance(p: np.ndarray, r: float):
+    """Distance of a sphere to the shoulder column (vertical capsule through the mount) and its
+    gradient wrt p."""
+    z0, z1, rc = SHOULDER_COLUMN
+    a = np.array([MOUNT_XYZ[0], MOUNT_XYZ[1], np.clip(p[2], z0, z1)])
+    diff = p - a
+    nd = float(np.linalg.norm(diff))
+    if nd < 1e-12:
+        return -(rc + r), np.array([1.0, 0.0, 0.0])
+    return nd - rc - r, diff / nd
+
+
+def collision_rows(robot: MobileRobot, data, R_base: np.ndarray, t_base: np.ndarray):
+    """Distances d (P,) of :data:`COLLISION_PAIRS` and their gradients G (P, nv) wrt the velocity
+    u: ḋ = G u. Needs ``data`` with frame placements and joint Jacobians of the current q.
+
+    The chassis and the column move with the base, so only the arm columns of G are non-zero:
+    the gradient is n_bᵀ R_baseᵀ J_p[:, arm], J_p the sphere centre's world-aligned Jacobian.
+    """
+    m = robot.model
+    P = len(COLLISION_PAIRS)
+    d = np.empty(P)
+    G = np.zeros((P, m.nv))
+    cache = {}
+    for k, (sphere, body) in enumerate(COLLISION_PAIRS):
+        if sphere not in cache:
+            fid = robot.sphere_frames[sphere]
+            p_b = R_base.T @ (data.oMf[fid].translation - t_base)
+            Jp = R_base.T @ pin.getFrameJacobian(m, data, fid, pin.LOCAL_WORLD_ALIGNED)[:3, 3:]
+            cache[sphere] = (p_b, Jp)
+        p_b, Jp = cache[sphere]
+        r = robot.sphere_radius[sphere]
+        dist, n = _box_distance(p_b, r) if body == "chassis" else _column_distance(p_b, r)
+        d[k] = dist
+        G[k, 3:] = n @ Jp
+    return d, G

@@ -1,0 +1,384 @@
+"""The dressing task on the mobile manipulator: a velocity-controlled platform, 40 Hz commands.
+
+The task is the Franka's (``sim.dressing``, ``sim.arm``): the same arm motions
+(:class:`sim.dressing.ArmMotion`), the same key poses and closed-form SE(3) curve, the same
+generated DS library (``sim.dsgen.dressing_evaluator``, re-targeted with ``set_curve``). The
+mannequin arm is the Franka's nominal arm moved into the room (:data:`MANNEQUIN`: shoulder
+0.80 m above the floor, the arm held out sideways); the world frame is the floor's.
+
+One run (:func:`run_mobile_case`), on a 200 Hz simulation clock (dt = 5 ms):
+
+1. tracker (50 Hz, a VICON-like motion capture): base pose (x, y, yaw) + noise, arm keypoints
+   + noise (``ArmTracker``); the curve is rebuilt from the latest keypoints when the DS runs
+   next (``key_poses``, ``curve_vector_from_poses``, ``set_curve``; 20 Hz: only the DS reads it);
+2. DS (20 Hz): end-effector pose from the *tracked* base pose and the arm's encoders (exact),
+   the DS body twist ξ = f(x) (the nominal DS twist; the variable damping of the Franka's
+   impedance law has no meaning for a velocity-controlled robot), held until the next update;
+3. controller (40 Hz): the velocity QP of :mod:`sim.mobile_control` → u (base v_x, v_y, ω_z in
+   the base frame, six joint velocities), held for 25 ms (zero-order hold);
+4. platform (200 Hz): per joint a first-order lag v̇ = (u − v)/τ (τ = 0.06 s arm, 0.2 s base),
+   saturated at the velocity limits, ``pin.integrate``; joint stops clamp the limited joints
+   (counted in ``stats["limit_hits"]``). No dynamics beyond that.
+
+Recorded at 40 Hz (control ticks), true state: the end-effector pose, the phase s̃ and the
+SE(3) distance to π(x) of the curve in force (one extra DS call on the true pose; recording,
+not control), base pose, commands and velocities, collision distances.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from . import se3np
+from .arm import ArmTracker, RingGeometry, curve_vector_from_poses, key_poses
+from .dressing import ARM_NOMINAL, ArmMotion, VariableDamping, rot_about_shoulder
+from .mobile import COLLISION_PAIRS, MobileRobot, arm_ik, base_pose, load_mobile, with_base
+from .mobile_control import QPGains, VelocityQP
+
+#: the mannequin arm in the world (floor) frame: shoulder, elbow, wrist [m] — the Franka's
+#: nominal arm (``sim.dressing.ARM_NOMINAL``) moved 0.55 m forward and 0.55 m up
+MANNEQUIN = ARM_NOMINAL + np.array([0.55, 0.0, 0.55])
+#: the elbow is γ(½); the reconfiguration window is the phase interval around it
+ELBOW_WINDOW = (0.35, 0.65)
+
+
+@dataclass(frozen=True)
+class MobileCase:
+    name: str
+    title: str
+    arm: ArmMotion
+    base_start: tuple               # (x, y, yaw) [m, m, rad], world
+    sim_time: float = 20.0
+    finish_bound: float = 18.0      # s: the case must finish (see ``metrics``) by then
+    pushes: tuple = ()              # none on this platform (kept for the shared plots/scene)
+
+
+def mobile_cases(T: float = 10.0) -> dict[str, MobileCase]:
+    """Static arm from three base starts (``far``: the shoulder is out of the arm's reach, the
+    base must drive), an arm moved to a new configuration mid-task, a continuously moving arm."""
+    k = T / 10.0
+    static = ArmMotion("static", base=MANNEQUIN.copy())
+    near = (0.40, -0.40, 0.0)
+    moved = rot_about_shoulder(MANNEQUIN, np.deg2rad(-15.0), 0.05)
+    return {
+        "near": MobileCase("near", "static arm, base started in front of it", static, near,
+                           2.0 * T, 1.8 * T),
+        "side": MobileCase("side", "static arm, base started to its side, turned", static,
+                           (0.25, -0.95, 0.7), 2.0 * T, 1.8 * T),
+        "far": MobileCase("far", "static arm, base started out of the arm's reach", static,
+                          (-0.30, -0.90, 0.5), 2.4 * T, 2.2 * T),
+        "move": MobileCase("move", "arm moved to a new configuration mid-task",
+                           ArmMotion("move", base=MANNEQUIN.copy(), target=moved, t0=5.0 * k, t1=7.0 * k),
+                           near, 2.0 * T, 1.8 * T),
+        "sway": MobileCase("sway", "continuously moving arm",
+                           ArmMotion("sway", base=MANNEQUIN.copy(), amplitude=0.04), near, 2.0 * T, 1.8 * T),
+    }
+
+
+@dataclass(frozen=True)
+class Platform:
+    """The simulated velocity-controlled platform and its clocks."""
+
+    dt: float = 0.005               # s, simulation step
+    control_rate: float = 40.0      # Hz, joint/base velocity commands (zero-order hold)
+    ds_rate: float = 20.0           # Hz, DS twist updates (held in between)
+    tau_arm: float = 0.06           # s, first-order lag of each arm joint
+    tau_base: float = 0.2           # s, of each base axis
+
+    def __post_init__(self):
+        for k in ("dt", "control_rate", "ds_rate", "tau_arm", "tau_base"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"Platform: {k} must be finite and > 0, got {v!r}")
+        for k in ("control_rate", "ds_rate"):
+            ratio = 1.0 / (getattr(self, k) * self.dt)
+            if abs(ratio - round(ratio)) > 1e-9:
+                raise ValueError(f"Platform: 1/({k} · dt) must be a whole number of steps, got {ratio}")
+
+
+@dataclass(frozen=True)
+class MotionCapture:
+    """The tracker of the base pose and the arm keypoints."""
+
+    rate: float = 50.0              # Hz (the paper: VICON; 20–100 Hz here)
+    base_noise: float = 0.002       # m, std of x and y
+    yaw_noise: float = 0.003        # rad
+    keypoint_noise: float = 0.002   # m, std of each coordinate
+
+    def __post_init__(self):
+        if not (20.0 <= self.rate <= 100.0):
+            raise ValueError(f"MotionCapture: rate must lie in [20, 100] Hz, got {self.rate!r}")
+        for k in ("base_noise", "yaw_noise", "keypoint_noise"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"MotionCapture: {k} must be finite and ≥ 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class MobileConfig:
+    T: float = 10.0
+    k_tc: float = 1.0
+    k_nc: float = 2.0
+    k_g: float = 8.0
+    length_scale: float = 0.1
+    damping: VariableDamping = VariableDamping()   # the shared evaluator's (not applied here)
+    gains: QPGains = QPGains()
+    platform: Platform = Platform()
+    capture: MotionCapture = MotionCapture()
+    ring: RingGeometry = RingGeometry()
+    solver: str = "daqp"
+    seed: int = 0
+    sim_time: float | None = None   # default: the case's
+    finish_phase: float = 0.97
+    finish_tol: float = 0.02        # m, position distance to γ(1)
+
+    @property
+    def dt(self) -> float:
+        """The recording interval (control ticks), as ``sim.cli`` reads it from a result."""
+        return 1.0 / self.platform.control_rate
+
+
+@dataclass
+class MobileResult:
+    case: MobileCase
+    config: MobileConfig
+    t: np.ndarray           # (n,) control tick times
+    q: np.ndarray           # (n, 13) true configuration
+    v: np.ndarray           # (n, 9) actual velocities
+    u: np.ndarray           # (n, 9) commands
+    x: np.ndarray           # (n, 7) true end-effector pose (world)
+    x_meas: np.ndarray      # (n, 7) the pose the controller saw (tracked base)
+    base: np.ndarray        # (n, 3) true base (x, y, yaw)
+    xi: np.ndarray          # (n, 6) DS twist held (ω, v)
+    s: np.ndarray           # phase s̃ at the true pose
+    dist: np.ndarray        # SE(3) distance to π(x) of the curve in force
+    dist_pos: np.ndarray
+    goal: np.ndarray        # (n, 7) γ(1) of the curve in force
+    collision: np.ndarray   # (n, P) self-collision distances
+    reach_ratio: np.ndarray
+    w_base: np.ndarray
+    qp_ok: np.ndarray
+    cam_t: np.ndarray       # tracker times
+    keypoints_true: np.ndarray
+    curve_t: np.ndarray
+    curve_vec: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+    def curve_at(self, t: float) -> np.ndarray:
+        i = max(int(np.searchsorted(self.curve_t, t, side="right")) - 1, 0)
+        return self.curve_vec[i]
+
+
+def lag_factors(robot: MobileRobot, platform: Platform) -> np.ndarray:
+    """Per-axis discrete first-order lag factor 1 − exp(−dt/τ) (9,)."""
+    tau = np.full(robot.nv, platform.tau_arm)
+    tau[:3] = platform.tau_base
+    return 1.0 - np.exp(-platform.dt / tau)
+
+
+def platform_step(robot: MobileRobot, q: np.ndarray, v: np.ndarray, u: np.ndarray, alpha: np.ndarray,
+                  dt: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """One step of the simulated platform: lag towards the command u, saturation at the velocity
+    limits, integration, joint stops. Returns (q, v, stop hits this step)."""
+    v = np.clip(v + alpha * (u - v), -robot.v_max, robot.v_max)
+    q = pin.integrate(robot.model, q, v * dt)
+    qi = q[robot.q_idx]
+    hit = (qi < robot.q_min) | (qi > robot.q_max)
+    if hit.any():
+        q[robot.q_idx] = np.clip(qi, robot.q_min, robot.q_max)
+        v[robot.limited[hit]] = 0.0
+    return q, v, int(hit.sum())
+
+
+def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), evaluator=None,
+                    robot: MobileRobot | None = None) -> MobileResult:
+    """Simulate one case (see module doc); ``stats`` holds the loop timings."""
+    from cdsm_casadi import SE3, BezierCurve
+    from .dsgen import dressing_evaluator
+    cfg = config
+    pf, cap, ring = cfg.platform, cfg.capture, cfg.ring
+    robot = robot or load_mobile()
+    model = robot.model
+    rng = np.random.default_rng(cfg.seed)
+    sim_time = cfg.sim_time if cfg.sim_time is not None else case.sim_time
+    n_steps = int(round(sim_time / pf.dt))
+    every_ctrl = int(round(1.0 / (pf.control_rate * pf.dt)))
+    every_ds = int(round(1.0 / (pf.ds_rate * pf.dt)))
+    every_cap = max(int(round(1.0 / (cap.rate * pf.dt))), 1)
+    if n_steps < every_ctrl:
+        raise ValueError("run_mobile_case: sim_time shorter than one control tick")
+
+    tracker = ArmTracker(case.arm(0.0), threshold=0.0, ring=ring)
+    P = key_poses(tracker.keypoints, ring)
+    vec = curve_vector_from_poses(P)
+    gains = dict(k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g, duration=cfg.T)
+    if evaluator is None:
+        curve0 = BezierCurve.from_vector(SE3(length_scale=cfg.length_scale), 2, vec)
+        evaluator = dressing_evaluator(curve0, **gains, damping=cfg.damping)
+    ev = evaluator
+    ev.set_curve(vec, **gains)
+    ev.set_damping(cfg.damping.schedule(), cfg.damping.threshold)
+
+    q = with_base(robot.q_home, case.base_start)
+    v = np.zeros(robot.nv)
+    u = np.zeros(robot.nv)
+    xi = np.zeros(6)
+    ctrl = VelocityQP(robot, cfg.gains, q_posture=robot.q_home, solver=cfg.solver)
+    alpha = lag_factors(robot, pf)
+    data, rdata = model.createData(), model.createData()
+    ee = robot.ee
+    LOCAL = pin.LOCAL
+
+    n = (n_steps + every_ctrl - 1) // every_ctrl
+    rec = {k: np.empty((n, w)) for k, w in (("q", robot.nq), ("v", robot.nv), ("u", robot.nv), ("x", 7),
+                                             ("x_meas", 7), ("base", 3), ("xi", 6), ("goal", 7),
+                                             ("collision", len(COLLISION_PAIRS)))}
+    s_rec, d_rec, dp_rec, rr_rec, wb_rec, ok_rec = (np.empty(n) for _ in range(6))
+    kp_rec = np.empty((n, 3, 3))
+    n_cap = (n_steps + every_cap - 1) // every_cap
+    cam_t, curve_t, curve_vec = np.empty(n_cap), [0.0], [vec.copy()]
+    base_meas = np.array(case.base_start, dtype=float)
+    clock = time.perf_counter
+    t_ds = t_qp = t_int = t_cap = t_rec = 0.0
+    hits = 0
+    ic = 0
+    ik = 0
+    fresh = False
+    wall0 = clock()
+    for k in range(n_steps):
+        t = k * pf.dt
+        if k % every_cap == 0:                                  # 1. motion capture
+            c0 = clock()
+            base_meas = base_pose(q) + rng.normal(size=3) * (cap.base_noise, cap.base_noise, cap.yaw_noise)
+            tracker.update(case.arm(t) + rng.normal(scale=cap.keypoint_noise, size=(3, 3)), 1.0)
+            cam_t[ic] = t
+            ic += 1
+            fresh = True
+            t_cap += clock() - c0
+        if k % every_ds == 0 and fresh:                         # the curve, when the DS needs it
+            c0 = clock()
+            P = key_poses(tracker.keypoints, ring)
+            vec = curve_vector_from_poses(P)
+            ev.set_curve(vec, **gains)
+            curve_t.append(t)
+            curve_vec.append(vec)
+            fresh = False
+            t_cap += clock() - c0
+        if k % every_ctrl == 0:
+            c0 = clock()                                        # kinematics at the tracked base
+            q_meas = with_base(q, base_meas)
+            pin.computeJointJacobians(model, data, q_meas)
+            pin.updateFramePlacements(model, data)
+            x_meas = se3np.from_se3(data.oMf[ee])
+            c1 = clock()
+            if k % every_ds == 0:                               # 2. DS (20 Hz), held
+                xi = ev.damping(x_meas)["f"]
+            c2 = clock()
+            J = pin.getFrameJacobian(model, data, ee, LOCAL)    # 3. QP (40 Hz), held
+            R_b = data.oMi[1].rotation
+            prob = ctrl.problem(q_meas, data, J, xi, R_b, data.oMi[1].translation)
+            u, ok = ctrl.solve(prob)
+            c3 = clock()
+            t_ds += c2 - c1
+            t_qp += (c1 - c0) + (c3 - c2)
+            # recording (true state)
+            pin.framesForwardKinematics(model, rdata, q)
+            x = se3np.from_se3(rdata.oMf[ee])
+            dm = ev.damping(x)
+            pi = dm["pi"]
+            rec["q"][ik], rec["v"][ik], rec["u"][ik], rec["x"][ik], rec["x_meas"][ik] = q, v, u, x, x_meas
+            rec["base"][ik], rec["xi"][ik], rec["goal"][ik] = base_pose(q), xi, P[2]
+            rec["collision"][ik] = prob.collision_distance
+            s_rec[ik], d_rec[ik] = dm["s"], dm["dist"]
+            dp_rec[ik] = np.linalg.norm(x[4:] - pi[4:])
+            rr_rec[ik], wb_rec[ik], ok_rec[ik] = prob.reach_ratio, prob.w_base, ok
+            kp_rec[ik] = case.arm(t)
+            ik += 1
+            t_rec += clock() - c3
+        c0 = clock()                                            # 4. platform
+        q, v, h = platform_step(robot, q, v, u, alpha, pf.dt)
+        hits += h
+        t_int += clock() - c0
+    wall = clock() - wall0
+    n_ctrl = ik
+    stats = {"wall_time": wall, "sim_time": n_steps * pf.dt, "real_time_factor": n_steps * pf.dt / wall,
+             "steps": n_steps, "control_ticks": n_ctrl, "ds_updates": (n_steps + every_ds - 1) // every_ds,
+             "per_control_tick": {"ds": t_ds / n_ctrl, "qp": t_qp / n_ctrl,
+                                  "integration": t_int / n_ctrl, "capture_and_refit": t_cap / n_ctrl,
+                                  "recording": t_rec / n_ctrl, "total": wall / n_ctrl},
+             "ds_per_call": t_ds / max((n_steps + every_ds - 1) // every_ds, 1),
+             "qp_solver": cfg.solver, "qp_failures": ctrl.failures, "qp_solves": ctrl.solves,
+             "limit_hits": hits, "rates_hz": {"control": pf.control_rate, "ds": pf.ds_rate,
+                                              "capture": cap.rate, "simulation": 1.0 / pf.dt}}
+    return MobileResult(case, cfg, np.arange(n_ctrl) * every_ctrl * pf.dt, rec["q"], rec["v"], rec["u"],
+                        rec["x"], rec["x_meas"], rec["base"], rec["xi"], s_rec, d_rec, dp_rec, rec["goal"],
+                        rec["collision"], rr_rec, wb_rec, ok_rec.astype(bool), cam_t[:ic], kp_rec,
+                        np.array(curve_t), np.array(curve_vec), stats)
+
+
+def arm_only_residual(robot: MobileRobot, case: MobileCase, config: MobileConfig = MobileConfig()) -> float:
+    """Position error [m] of the best arm-only IK to the curve's end γ(1) (the shoulder stop)
+    with the base held at the case's start pose: > 0 when the arm alone cannot reach it."""
+    P = key_poses(case.arm(0.0), config.ring)
+    _, res = arm_ik(robot, P[2], with_base(robot.q_home, case.base_start), iters=400, position_only=True)
+    return res
+
+
+def metrics(res: MobileResult, robot: MobileRobot | None = None) -> dict:
+    """Figures of one run: end pose error against γ(1) of the final curve, time to finish, the
+    distance to the curve (after it was first reached; in the elbow window), limit margins."""
+    cfg, t = res.config, res.t
+    x_end, goal = res.x[-1], res.goal[-1]
+    xi = se3np.log(x_end, goal)
+    goal_dist = np.linalg.norm(res.x[:, 4:] - res.goal[:, 4:], axis=1)
+    done = np.nonzero((res.s >= cfg.finish_phase) & (goal_dist <= cfg.finish_tol))[0]
+    finish = float(t[done[0]]) if done.size else None
+    on = np.nonzero(res.dist_pos < 0.01)[0]
+    i_on = int(on[0]) if on.size else len(t)
+    lo, hi = ELBOW_WINDOW
+    w = np.nonzero((res.s >= lo) & (res.s <= hi))[0]
+    w = w[w >= i_on] if w.size else w
+    elbow = None
+    if w.size:
+        bw = res.base[w]
+        elbow = {"t0": float(t[w[0]]), "t1": float(t[w[-1]]), "phase_window": [lo, hi],
+                 "dist_max": float(res.dist[w].max()), "dist_pos_max": float(res.dist_pos[w].max()),
+                 "base_travel": float(np.linalg.norm(np.diff(bw[:, :2], axis=0), axis=1).sum()),
+                 "base_turn_rad": float(np.abs(np.diff(np.unwrap(bw[:, 2]))).sum()),
+                 "base_speed_max": float(np.linalg.norm(res.v[w, :2], axis=1).max()),
+                 "arm_joint_travel_rad": float(np.abs(res.v[w, 3:]).sum() * cfg.dt)}
+    out = {"case": res.case.name, "title": res.case.title, "base_start": list(res.case.base_start),
+           "end_pose_error": {"position": float(np.linalg.norm(x_end[4:] - goal[4:])),
+                              "rotation_rad": float(np.linalg.norm(xi[:3])),
+                              "se3_dist": se3np.dist(x_end, goal, cfg.length_scale)},
+           "final_phase": float(res.s[-1]),
+           "time_to_finish": finish, "finish_bound": res.case.finish_bound,
+           "finished_within_bound": finish is not None and finish <= res.case.finish_bound,
+           "finish_rule": f"s̃ ≥ {cfg.finish_phase} and ‖p − γ(1)‖ ≤ {cfg.finish_tol} m",
+           "time_to_reach_curve": float(t[i_on]) if i_on < len(t) else None,
+           "max_dist_to_curve_after_reaching": (float(res.dist[i_on:].max()) if i_on < len(t) else None),
+           "max_dist_pos_after_reaching": (float(res.dist_pos[i_on:].max()) if i_on < len(t) else None),
+           "elbow_reconfiguration": elbow,
+           "base_travel": float(np.linalg.norm(np.diff(res.base[:, :2], axis=0), axis=1).sum()),
+           "limit_margins": limit_margins(res, robot),
+           "stats": res.stats}
+    return out
+
+
+def limit_margins(res: MobileResult, robot: MobileRobot | None = None) -> dict:
+    """Smallest distance to the joint position limits [rad], largest |velocity| / limit (actual
+    and commanded), smallest self-collision distance per pair [m]."""
+    robot = robot or load_mobile()
+    qi = res.q[:, robot.q_idx]
+    vmax = robot.v_max
+    return {"position_min_rad": float(np.min(np.minimum(qi - robot.q_min, robot.q_max - qi))),
+            "position_min_per_joint_rad": np.min(np.minimum(qi - robot.q_min, robot.q_max - qi), axis=0).tolist(),
+            "velocity_max_over_limit": float((np.abs(res.v) / vmax).max()),
+            "command_max_over_limit": float((np.abs(res.u) / vmax).max()),
+            "velocity_max_over_limit_per_axis": (np.abs(res.v) / vmax).max(axis=0).tolist(),
+            "collision_min_m": float(res.collision.min()),
+            "collision_min_per_pair_m": {f"{a}-{b}": float(d) for (a, b), d in
+                                         zip(COLLISION_PAIRS, res.collision.min(axis=0))}}
