@@ -4,10 +4,15 @@
     cdsm sim dressing --case all --out DIR       # all five, plus DIR/summary.json
     cdsm sim dressing --case v --view            # live meshcat server instead of files
     cdsm sim dressing --case iii --fixed-damping # apply fixed damping (variable = comparison)
+    cdsm sim dressing --robot mobile --case far  # the mobile manipulator → results/sim/mobile_far_*
+    cdsm sim dressing --robot mobile --case all  # near, side, far, move, sway + mobile_summary.json
 
 Per case: ``case_<c>.json`` (figures: distance after each push, time back within 1 cm, end
 pose error, peak torque, loop timings), ``case_<c>_{se3,twists,torques,distance}.png`` and
-``case_<c>.html`` (meshcat animation, self-contained; ``--no-html`` skips it).
+``case_<c>.html`` (meshcat animation, self-contained; ``--no-html`` skips it). The mobile
+manipulator (``--robot mobile``): ``mobile_<c>.json`` (end pose error, time to finish, distance to
+the curve, the elbow reconfiguration, limit margins, loop timings),
+``mobile_<c>_{path,velocities,distance}.png`` and ``mobile_<c>.html``.
 """
 from __future__ import annotations
 
@@ -22,18 +27,26 @@ import numpy as np
 from cdsm_casadi._io import atomic_write_text
 
 CASES = ("i", "ii", "iii", "iv", "v")
+MOBILE_CASES = ("near", "side", "far", "move", "sway")
 
 
 def add_arguments(parser) -> None:
     sub = parser.add_subparsers(dest="sim_command", required=True)
-    p = sub.add_parser("dressing", help="the Franka dressing cases (i)–(v) of the paper")
-    p.add_argument("--case", choices=CASES + ("all",), default="iii")
+    p = sub.add_parser("dressing", help="the dressing cases: Franka (i)–(v), or the mobile manipulator")
+    p.add_argument("--robot", choices=("franka", "mobile"), default="franka",
+                   help="franka (torque loop, default) or mobile (Kinova on a planar base, velocity QP)")
+    p.add_argument("--case", choices=CASES + MOBILE_CASES + ("all",), default=None,
+                   help=f"franka: {', '.join(CASES)} (default iii); mobile: {', '.join(MOBILE_CASES)} "
+                        "(default near); or all")
     p.add_argument("--out", default="results/sim/", help="output directory (default results/sim/)")
     p.add_argument("--view", action="store_true", help="open a live meshcat server instead of writing HTML")
     p.add_argument("--fixed-damping", action="store_true",
                    help="apply fixed damping (D = I); the variable damping is recorded for comparison")
     p.add_argument("--T", type=float, default=10.0, help="DS duration along the curve [s] (default 10)")
-    p.add_argument("--sim-time", type=float, default=None, help="simulated time [s] (default 1.6 T)")
+    p.add_argument("--sim-time", type=float, default=None,
+                   help="simulated time [s] (default: the case's, 1.6 T for the Franka)")
+    p.add_argument("--solver", default="daqp", choices=("daqp", "qpoases", "osqp", "proxqp"),
+                   help="mobile: the QP solver (CasADi conic plugin, default daqp)")
     p.add_argument("--threshold", type=float, default=0.05, help="variable damping blend distance (default 0.05)")
     p.add_argument("--noise", type=float, default=0.002, help="keypoint noise std [m] (default 0.002)")
     p.add_argument("--dropout-rate", type=float, default=0.4, help="tracking dropouts per second (default 0.4)")
@@ -70,6 +83,14 @@ def run(args) -> int:
     except ImportError as exc:
         raise SystemExit(f"cdsm sim: needs Pinocchio ({exc}); install the simulation extra with "
                          "pip install -e '.[sim]'") from None
+    valid = MOBILE_CASES if args.robot == "mobile" else CASES
+    if args.case is None:
+        args.case = valid[0] if args.robot == "mobile" else "iii"
+    if args.case != "all" and args.case not in valid:
+        raise SystemExit(f"cdsm sim dressing: --case {args.case} is not a case of --robot {args.robot} "
+                         f"(choose from {', '.join(valid)}, all)")
+    if args.robot == "mobile":
+        return run_mobile(args)
     from .dressing import Camera, DressingConfig, VariableDamping, cases, metrics, run_case
     from .dsgen import dressing_evaluator
     from .robot import load_panda
@@ -127,6 +148,91 @@ def run(args) -> int:
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
         print(f"wrote {out / 'summary.json'}")
     return 0
+
+
+def run_mobile(args) -> int:
+    """``cdsm sim dressing --robot mobile``: the mobile manipulator cases (see sim/mobile_dressing.py)."""
+    from cdsm_casadi import SE3, BezierCurve
+    from .arm import curve_vector_from_poses, key_poses
+    from .dressing import VariableDamping
+    from .dsgen import dressing_evaluator
+    from .mobile import load_mobile
+    from .mobile_dressing import MobileConfig, arm_only_residual, metrics, mobile_cases, run_mobile_case
+    if not (np.isfinite(args.T) and args.T > 0):
+        raise SystemExit("cdsm sim dressing: --T must be positive")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = MobileConfig(T=args.T, sim_time=args.sim_time, seed=args.seed, solver=args.solver,
+                       damping=VariableDamping(0.5, 2.0, args.threshold))
+    all_cases = mobile_cases(args.T)
+    names = MOBILE_CASES if args.case == "all" else (args.case,)
+    robot = load_mobile()
+    t0 = time.perf_counter()
+    vec = curve_vector_from_poses(key_poses(all_cases[names[0]].arm(0.0), cfg.ring))
+    ev = dressing_evaluator(BezierCurve.from_vector(SE3(cfg.length_scale), 2, vec), k_tc=cfg.k_tc,
+                            k_nc=cfg.k_nc, k_g=cfg.k_g, duration=cfg.T, damping=cfg.damping)
+    print(f"generated DS evaluator: {ev.directory} ({time.perf_counter() - t0:.1f} s)")
+    summary = {}
+    for name in names:
+        case = all_cases[name]
+        res = run_mobile_case(case, cfg, evaluator=ev, robot=robot)
+        m = metrics(res, robot)
+        m["arm_only_residual_to_goal_m"] = arm_only_residual(robot, case, cfg)
+        stem = f"mobile_{name}"
+        files = []
+        if not args.no_plots:
+            from .plots import save_mobile
+            files += [str(p) for p in save_mobile(res, out, stem)]
+        inputs = dict(_viz_inputs(res), floor_path=None)
+        idx = np.searchsorted(res.t, inputs["t"])
+        inputs["floor_path"] = res.base[np.minimum(idx, len(res.t) - 1), :2]
+        inputs["title"] = f"mobile manipulator: {case.title}"
+        if args.view:
+            from . import viz
+            live = viz.open_live(robot.model, robot.visual_model, **inputs)
+            print("meshcat live: press Enter for the next case (Ctrl-C to stop)")
+            try:
+                sys.stdin.readline()
+            finally:
+                live.close()
+        elif not args.no_html:
+            try:
+                from . import viz
+            except ImportError as exc:
+                print(f"  (meshcat HTML skipped: {exc})")
+            else:
+                files.append(str(viz.export_html(out / f"{stem}.html", robot.model, robot.visual_model, **inputs)))
+        m["files"] = files
+        atomic_write_text(out / f"{stem}.json", json.dumps(m, indent=1))
+        summary[name] = m
+        print_mobile(m)
+    if len(names) > 1:
+        atomic_write_text(out / "mobile_summary.json", json.dumps(summary, indent=1))
+        print(f"wrote {out / 'mobile_summary.json'}")
+    return 0
+
+
+def print_mobile(m: dict) -> None:
+    st, e, lm = m["stats"], m["end_pose_error"], m["limit_margins"]
+    fin = "never" if m["time_to_finish"] is None else f"{m['time_to_finish']:.2f} s"
+    print(f"mobile, {m['title']}: {st['sim_time']:.1f} s simulated in {st['wall_time']:.2f} s "
+          f"({st['real_time_factor']:.1f}× real time); finished after {fin} (bound {m['finish_bound']:.0f} s); "
+          f"arm-only IK residual to γ(1) from the start base pose {100 * m.get('arm_only_residual_to_goal_m', 0):.1f} cm")
+    print(f"  end pose error {1000 * e['position']:.1f} mm, {np.rad2deg(e['rotation_rad']):.2f}°; max distance to "
+          f"the curve after reaching it {100 * m['max_dist_pos_after_reaching']:.2f} cm (position); base travel "
+          f"{m['base_travel']:.2f} m")
+    el = m["elbow_reconfiguration"]
+    if el:
+        print(f"  elbow (s̃ ∈ {el['phase_window']}, t = {el['t0']:.1f}–{el['t1']:.1f} s): max distance "
+              f"{100 * el['dist_pos_max']:.2f} cm (position), {100 * el['dist_max']:.2f} cm (SE(3)); base moved "
+              f"{el['base_travel']:.2f} m, turned {np.rad2deg(el['base_turn_rad']):.1f}°")
+    pt = st["per_control_tick"]
+    print(f"  limits: joint position margin {lm['position_min_rad']:.2f} rad, velocity ≤ "
+          f"{100 * lm['velocity_max_over_limit']:.0f} % of its limit, self-collision distance ≥ "
+          f"{100 * lm['collision_min_m']:.1f} cm; {st['qp_failures']} QP failures, {st['limit_hits']} joint stops")
+    print(f"  per 40 Hz tick: DS {1e6 * pt['ds']:.0f} µs | QP {1e6 * pt['qp']:.0f} µs | integration "
+          f"{1e6 * pt['integration']:.0f} µs | capture + re-fit {1e6 * pt['capture_and_refit']:.0f} µs | total "
+          f"{1e6 * pt['total']:.0f} µs")
 
 
 def _print(m: dict) -> None:

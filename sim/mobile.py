@@ -239,35 +239,43 @@ def home_posture(robot: MobileRobot, q0: np.ndarray) -> np.ndarray:
 
 
 # -- self-collision distances ---------------------------------------------------------------
-def _box_distance(p: np.ndarray, r: float):
-    """Signed distance of a sphere (centre p in the base frame, radius r) to the chassis box and
-    its gradient wrt p (unit outward normal at the closest point)."""
+def _box_distance(p: np.ndarray, r: np.ndarray):
+    """Signed distances of spheres (centres p (k, 3) in the base frame, radii r (k,)) to the
+    chassis box and their gradients wrt p (k, 3) (unit outward normals at the closest points)."""
     lx, ly, lz = CHASSIS_SIZE
-    c = np.array([0.0, 0.0, lz / 2])
     h = np.array([lx / 2, ly / 2, lz / 2])
-    rel = p - c
-    cp = np.clip(rel, -h, h)
-    diff = rel - cp
-    nd = float(np.linalg.norm(diff))
-    if nd > 1e-12:
-        return nd - r, diff / nd
-    # inside the box: distance to the nearest face (negative)
-    k = int(np.argmin(h - np.abs(rel)))
-    n = np.zeros(3)
-    n[k] = np.sign(rel[k]) or 1.0
-    return -float(h[k] - abs(rel[k])) - r, n
+    rel = p - np.array([0.0, 0.0, lz / 2])
+    diff = rel - np.clip(rel, -h, h)
+    nd = np.sqrt((diff * diff).sum(axis=1))
+    out = nd > 1e-12
+    n = np.zeros_like(p)
+    n[out] = diff[out] / nd[out, None]
+    d = nd - r
+    for i in np.flatnonzero(~out):       # centre inside the box: the nearest face, negative
+        k = int(np.argmin(h - np.abs(rel[i])))
+        n[i, k] = np.sign(rel[i, k]) or 1.0
+        d[i] = -float(h[k] - abs(rel[i, k])) - r[i]
+    return d, n
 
 
-def _column_distance(p: np.ndarray, r: float):
-    """Distance of a sphere to the shoulder column (vertical capsule through the mount) and its
-    gradient wrt p."""
+def _column_distance(p: np.ndarray, r: np.ndarray):
+    """Distances of spheres (p (k, 3), r (k,)) to the shoulder column (a vertical capsule through
+    the mount) and their gradients wrt p."""
     z0, z1, rc = SHOULDER_COLUMN
-    a = np.array([MOUNT_XYZ[0], MOUNT_XYZ[1], np.clip(p[2], z0, z1)])
+    a = np.empty_like(p)
+    a[:, 0], a[:, 1] = MOUNT_XYZ[0], MOUNT_XYZ[1]
+    a[:, 2] = np.clip(p[:, 2], z0, z1)
     diff = p - a
-    nd = float(np.linalg.norm(diff))
-    if nd < 1e-12:
-        return -(rc + r), np.array([1.0, 0.0, 0.0])
-    return nd - rc - r, diff / nd
+    nd = np.sqrt((diff * diff).sum(axis=1))
+    n = np.tile([1.0, 0.0, 0.0], (len(p), 1))
+    ok = nd > 1e-12
+    n[ok] = diff[ok] / nd[ok, None]
+    return nd - rc - r, n
+
+
+_SPHERES = tuple(s[0] for s in COLLISION_SPHERES)
+_PAIR_SPHERE = np.array([_SPHERES.index(a) for a, _ in COLLISION_PAIRS])
+_PAIR_BOX = np.array([b == "chassis" for _, b in COLLISION_PAIRS])
 
 
 def collision_rows(robot: MobileRobot, data, R_base: np.ndarray, t_base: np.ndarray):
@@ -278,19 +286,16 @@ def collision_rows(robot: MobileRobot, data, R_base: np.ndarray, t_base: np.ndar
     the gradient is n_bᵀ R_baseᵀ J_p[:, arm], J_p the sphere centre's world-aligned Jacobian.
     """
     m = robot.model
-    P = len(COLLISION_PAIRS)
-    d = np.empty(P)
-    G = np.zeros((P, m.nv))
-    cache = {}
-    for k, (sphere, body) in enumerate(COLLISION_PAIRS):
-        if sphere not in cache:
-            fid = robot.sphere_frames[sphere]
-            p_b = R_base.T @ (data.oMf[fid].translation - t_base)
-            Jp = R_base.T @ pin.getFrameJacobian(m, data, fid, pin.LOCAL_WORLD_ALIGNED)[:3, 3:]
-            cache[sphere] = (p_b, Jp)
-        p_b, Jp = cache[sphere]
-        r = robot.sphere_radius[sphere]
-        dist, n = _box_distance(p_b, r) if body == "chassis" else _column_distance(p_b, r)
-        d[k] = dist
-        G[k, 3:] = n @ Jp
+    fids = [robot.sphere_frames[s] for s in _SPHERES]
+    r = np.array([robot.sphere_radius[s] for s in _SPHERES])
+    p_b = (np.array([data.oMf[f].translation for f in fids]) - t_base) @ R_base
+    J_b = np.stack([R_base.T @ pin.getFrameJacobian(m, data, f, pin.LOCAL_WORLD_ALIGNED)[:3, 3:]
+                    for f in fids])                                   # (4, 3, 6)
+    db, nb = _box_distance(p_b, r)
+    dc, nc = _column_distance(p_b, r)
+    i = _PAIR_SPHERE
+    d = np.where(_PAIR_BOX, db[i], dc[i])
+    n = np.where(_PAIR_BOX[:, None], nb[i], nc[i])
+    G = np.zeros((len(i), m.nv))
+    G[:, 3:] = np.einsum("kj,kjl->kl", n, J_b[i])
     return d, G

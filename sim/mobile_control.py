@@ -123,6 +123,16 @@ class VelocityQP:
         self._conic = ca.conic("mobile_qp", solver, {"h": ca.Sparsity.dense(nv, nv),
                                                      "a": ca.Sparsity.dense(nc, nv)},
                                {**SOLVER_OPTIONS[solver], "error_on_fail": False})
+        # called through preallocated buffers: converting seven numpy arrays to DM costs ≈ 150 µs
+        # a call, the solve itself ≈ 5–30 µs
+        self._buf, self._trigger = self._conic.buffer()
+        self._args = [np.zeros(self._conic.nnz_in(i)) for i in range(self._conic.n_in())]
+        self._res = [np.zeros(self._conic.nnz_out(i)) for i in range(self._conic.n_out())]
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r_ in enumerate(self._res):
+            self._buf.set_res(i, memoryview(r_))
+        self._slot = {name: i for i, name in enumerate(self._conic.name_in())}
         self.failures = 0
         self.solves = 0
 
@@ -164,9 +174,18 @@ class VelocityQP:
     def solve(self, p: QPProblem) -> tuple[np.ndarray, bool]:
         """(u, ok): the QP solution, or zeros when the solver reports a failure."""
         self.solves += 1
-        sol = self._conic(h=p.H, g=p.g, a=p.A, lba=p.lba, uba=p.uba, lbx=p.lbx, ubx=p.ubx)
-        ok = bool(self._conic.stats().get("success", False))
-        u = np.asarray(sol["x"], dtype=float).ravel()
+        a, k = self._args, self._slot
+        a[k["h"]][:] = p.H.ravel(order="F")
+        a[k["g"]][:] = p.g
+        a[k["a"]][:] = p.A.ravel(order="F")
+        a[k["lba"]][:], a[k["uba"]][:] = p.lba, p.uba
+        a[k["lbx"]][:], a[k["ubx"]][:] = p.lbx, p.ubx
+        try:
+            self._trigger()
+            ok = bool(self._buf.stats().get("success", False))
+        except RuntimeError:          # an ill-posed problem (CasADi's bound checks)
+            ok = False
+        u = self._res[0].copy()
         if not ok or not np.all(np.isfinite(u)):
             self.failures += 1
             return np.zeros(self.nv), False

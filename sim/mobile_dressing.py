@@ -162,7 +162,7 @@ class MobileResult:
     w_base: np.ndarray
     qp_ok: np.ndarray
     cam_t: np.ndarray       # tracker times
-    keypoints_true: np.ndarray
+    keypoints_true: np.ndarray   # (n_cap, 3, 3) true keypoints at the tracker times
     curve_t: np.ndarray
     curve_vec: np.ndarray
     stats: dict = field(default_factory=dict)
@@ -237,8 +237,8 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
                                              ("x_meas", 7), ("base", 3), ("xi", 6), ("goal", 7),
                                              ("collision", len(COLLISION_PAIRS)))}
     s_rec, d_rec, dp_rec, rr_rec, wb_rec, ok_rec = (np.empty(n) for _ in range(6))
-    kp_rec = np.empty((n, 3, 3))
     n_cap = (n_steps + every_cap - 1) // every_cap
+    kp_rec = np.empty((n_cap, 3, 3))
     cam_t, curve_t, curve_vec = np.empty(n_cap), [0.0], [vec.copy()]
     base_meas = np.array(case.base_start, dtype=float)
     clock = time.perf_counter
@@ -253,7 +253,8 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
         if k % every_cap == 0:                                  # 1. motion capture
             c0 = clock()
             base_meas = base_pose(q) + rng.normal(size=3) * (cap.base_noise, cap.base_noise, cap.yaw_noise)
-            tracker.update(case.arm(t) + rng.normal(scale=cap.keypoint_noise, size=(3, 3)), 1.0)
+            kp_rec[ic] = case.arm(t)
+            tracker.update(kp_rec[ic] + rng.normal(scale=cap.keypoint_noise, size=(3, 3)), 1.0)
             cam_t[ic] = t
             ic += 1
             fresh = True
@@ -295,7 +296,6 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             s_rec[ik], d_rec[ik] = dm["s"], dm["dist"]
             dp_rec[ik] = np.linalg.norm(x[4:] - pi[4:])
             rr_rec[ik], wb_rec[ik], ok_rec[ik] = prob.reach_ratio, prob.w_base, ok
-            kp_rec[ik] = case.arm(t)
             ik += 1
             t_rec += clock() - c3
         c0 = clock()                                            # 4. platform
@@ -311,11 +311,11 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
                                   "recording": t_rec / n_ctrl, "total": wall / n_ctrl},
              "ds_per_call": t_ds / max((n_steps + every_ds - 1) // every_ds, 1),
              "qp_solver": cfg.solver, "qp_failures": ctrl.failures, "qp_solves": ctrl.solves,
-             "limit_hits": hits, "rates_hz": {"control": pf.control_rate, "ds": pf.ds_rate,
+             "limit_hits": hits, "v_max": robot.v_max.tolist(), "rates_hz": {"control": pf.control_rate, "ds": pf.ds_rate,
                                               "capture": cap.rate, "simulation": 1.0 / pf.dt}}
     return MobileResult(case, cfg, np.arange(n_ctrl) * every_ctrl * pf.dt, rec["q"], rec["v"], rec["u"],
                         rec["x"], rec["x_meas"], rec["base"], rec["xi"], s_rec, d_rec, dp_rec, rec["goal"],
-                        rec["collision"], rr_rec, wb_rec, ok_rec.astype(bool), cam_t[:ic], kp_rec,
+                        rec["collision"], rr_rec, wb_rec, ok_rec.astype(bool), cam_t[:ic], kp_rec[:ic],
                         np.array(curve_t), np.array(curve_vec), stats)
 
 

@@ -162,3 +162,112 @@ def save_all(res, out_dir, stem):
     out.mkdir(parents=True, exist_ok=True)
     return [plot_se3(res, out / f"{stem}_se3.png"), plot_twists(res, out / f"{stem}_twists.png"),
             plot_torques(res, out / f"{stem}_torques.png"), plot_distance(res, out / f"{stem}_distance.png")]
+
+
+# -- the mobile manipulator (sim.mobile_dressing.MobileResult) --------------------------------
+def _elbow_shade(ax, res):
+    from .mobile_dressing import ELBOW_WINDOW
+    w = np.nonzero((res.s >= ELBOW_WINDOW[0]) & (res.s <= ELBOW_WINDOW[1]))[0]
+    if w.size:
+        ax.axvspan(res.t[w[0]], res.t[w[-1]], color=VIOLET, alpha=0.08, lw=0)
+
+
+def plot_mobile_path(res, path):
+    """3D: the final curve, the arm, the end-effector path (pink) and the base path on the floor
+    (blue, heading ticks every second), start and end poses of the base."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig = plt.figure(figsize=(7.5, 6.5))
+    ax = fig.add_subplot(projection="3d")
+    C = _curve_points(res.curve_vec[-1])
+    ax.plot(C[:, 4], C[:, 5], C[:, 6], color=VIOLET, lw=2.5, label="curve (final)")
+    C0 = _curve_points(res.curve_vec[0])
+    if np.abs(C0[:, 4:] - C[:, 4:]).max() > 0.01:
+        ax.plot(C0[:, 4], C0[:, 5], C0[:, 6], color=VIOLET, lw=1, ls="--", label="curve (start)")
+    K = res.keypoints_true[-1]
+    ax.plot(K[:, 0], K[:, 1], K[:, 2], "o-", color="#e8a87c", lw=6, alpha=0.8, label="arm (shoulder, elbow, wrist)")
+    X = res.x[:, 4:]
+    ax.plot(X[:, 0], X[:, 1], X[:, 2], color=PINK, lw=1.8, label="end effector")
+    B = res.base
+    ax.plot(B[:, 0], B[:, 1], np.zeros(len(B)), color=BLUE, lw=2, label="base (floor)")
+    step = max(int(round(1.0 / res.config.dt)), 1)
+    for b in B[::step]:
+        ax.plot([b[0], b[0] + 0.12 * np.cos(b[2])], [b[1], b[1] + 0.12 * np.sin(b[2])], [0, 0], color=BLUE, lw=0.8)
+    ax.scatter(*X[0], color="k", s=20, label="start")
+    ax.scatter(B[0, 0], B[0, 1], 0, color="k", s=20)
+    ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+    P = np.concatenate([X, C[:, 4:], np.column_stack([B[:, :2], np.zeros(len(B))])])
+    lo, hi = P.min(0), P.max(0)
+    c, r = (lo + hi) / 2, (hi - lo).max() / 2 + 0.05
+    ax.set_xlim(c[0] - r, c[0] + r), ax.set_ylim(c[1] - r, c[1] + r), ax.set_zlim(max(c[2] - r, -0.02), c[2] + r)
+    ax.set_title(f"mobile, {res.case.title}: end-effector path, curve, base path (world)", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_mobile_velocities(res, path):
+    """Commanded (40 Hz, held) and actual (lagged) velocities of the base axes and the six arm
+    joints against their limits; the elbow window shaded."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = ["base v_x [m/s]", "base v_y [m/s]", "base ω_z [rad/s]"] + [f"q̇{k} [rad/s]" for k in range(1, 7)]
+    vmax = np.asarray(res.stats["v_max"], dtype=float)
+    fig, axs = plt.subplots(9, 1, figsize=(8, 11), sharex=True)
+    for k, ax in enumerate(axs):
+        _elbow_shade(ax, res)
+        ax.step(res.t, res.u[:, k], where="post", color=BLUE, lw=0.9, label="command (40 Hz)")
+        ax.plot(res.t, res.v[:, k], color=PINK, lw=1, label="actual")
+        for sgn in (-1, 1):
+            ax.axhline(sgn * vmax[k], color="k", ls="--", lw=0.7)
+        ax.set_ylabel(names[k], fontsize=7)
+        ax.tick_params(labelsize=7)
+    axs[0].legend(fontsize=7, loc="upper right")
+    axs[0].set_title(f"mobile, {res.case.title}: velocities and limits (dashed); elbow window shaded", fontsize=8)
+    axs[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_mobile_distance(res, path):
+    """Distance to the curve (SE(3) and position) and the phase s̃ over time, the arm's reach
+    ratio and the base weight of the QP below."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax, axr) = plt.subplots(2, 1, figsize=(8, 5), sharex=True, height_ratios=(2, 1))
+    _elbow_shade(ax, res)
+    ax.semilogy(res.t, np.maximum(res.dist, 1e-5), color=PINK, lw=1, label="SE(3) distance to π(x) (L_c = 0.1)")
+    ax.semilogy(res.t, np.maximum(res.dist_pos, 1e-5), color=BLUE, lw=1, label="position distance")
+    ax.axhline(0.01, color="k", ls="--", lw=0.8, label="1 cm")
+    ax.set_ylabel("[m]")
+    ax2 = ax.twinx()
+    ax2.plot(res.t, res.s, color=GRAY, lw=1.2, label="phase s̃")
+    ax2.set_ylim(0, 1.05)
+    ax2.set_ylabel("s̃", color=GRAY)
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title(f"mobile, {res.case.title}: distance to the curve, phase (gray); elbow window shaded", fontsize=9)
+    _elbow_shade(axr, res)
+    axr.plot(res.t, res.reach_ratio, color=VIOLET, lw=1, label="reach ratio |p_ee − p_shoulder| / reach")
+    axr.plot(res.t, res.w_base / res.w_base.max(), color=BLUE, lw=1, ls="--", label="base weight (relative)")
+    axr.set_ylim(0, 1.05)
+    axr.legend(fontsize=7, loc="lower right")
+    axr.set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def save_mobile(res, out_dir, stem):
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return [plot_mobile_path(res, out / f"{stem}_path.png"),
+            plot_mobile_velocities(res, out / f"{stem}_velocities.png"),
+            plot_mobile_distance(res, out / f"{stem}_distance.png")]

@@ -21,6 +21,7 @@ Scene tree (paths under ``/meshcat/scene``)::
     floor                      grid lines on z = 0 (meshcat's own /Grid is hidden)
     ee/triad                   end-effector pose triad (animated)
     ee/trail                   end-effector path; ee/push_points: trail points while pushed
+    floor_path                 a path on the floor (the mobile base's), green
     push/arrow                 an arrow into the end effector while a push is active
     arm/{shoulder,elbow,wrist} spheres; arm/{upper,fore}: cylinders (animated)
     curve/<k>                  snapshot k of the SE(3) curve: magenta tube + pose triads,
@@ -65,9 +66,11 @@ COLORS = {
     "push": 0xFF7F0E,
     "arrow": 0xD62728,
     "floor": 0xB0B0B0,
+    "base_path": 0x2F9E44,
 }
 CURVE_TUBE_RADIUS = 0.01       # m
 TRAIL_TUBE_RADIUS = 0.003      # m
+FLOOR_PATH_RADIUS = 0.012      # m
 ARM_RADIUS = 0.04              # m, upper arm and forearm
 ARM_JOINT_RADIUS = 0.05        # m, shoulder, elbow, wrist spheres
 EE_TRIAD_SCALE = 0.12          # m
@@ -121,7 +124,8 @@ def _times(name, t) -> np.ndarray:
     return t
 
 
-def _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps) -> dict[str, Any]:
+def _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps,
+              floor_path=None) -> dict[str, Any]:
     if not isinstance(model, pin.Model):
         raise TypeError(f"model: expected a pinocchio.Model, got {type(model).__name__}")
     if not isinstance(visual_model, pin.GeometryModel):
@@ -150,6 +154,7 @@ def _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps) -> d
         out["curve"] = _unit_quaternions("curve", cp)[None]
     out["keypoints"] = None if keypoints is None else _array("keypoints", keypoints, (n, 3, 3))
     out["pushes"] = [_push(i, p) for i, p in enumerate(pushes)]
+    out["floor_path"] = None if floor_path is None else _array("floor_path", floor_path, (None, 2))
     if out["pushes"] and out["ee"] is None:
         raise ValueError("pushes: marking pushes needs the end-effector poses (ee)")
     if isinstance(fps, bool) or not (isinstance(fps, numbers.Real) and np.isfinite(fps)
@@ -326,7 +331,7 @@ def _fit_camera(pts: np.ndarray, direction: np.ndarray, fill: float = 0.6,
 
 
 def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoints=None,
-                pushes=(), fps=30, title="") -> dict[str, Any]:
+                pushes=(), fps=30, title="", floor_path=None) -> dict[str, Any]:
     """Draw the scene into the meshcat ``vis`` and set its animation; return a summary.
 
     Arguments as :func:`export_html`. The summary holds ``frames`` (animation frames), ``duration``
@@ -334,7 +339,7 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
     ``curve_snapshots`` (drawn).
     """
 
-    d = _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps)
+    d = _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps, floor_path)
     t, q, fps = d["t"], d["q"], d["fps"]
     duration = float(t[-1] - t[0])
     nf = int(np.floor(duration * fps + 1e-9)) + 1
@@ -351,6 +356,8 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
         pts.append(d["curve"][..., 4:].reshape(-1, 3))
     if d["keypoints"] is not None:
         pts.append(d["keypoints"].reshape(-1, 3))
+    if d["floor_path"] is not None:
+        pts.append(np.column_stack([d["floor_path"], np.zeros(len(d["floor_path"]))]))
     pts = np.concatenate(pts)
     lo, hi = pts.min(0), pts.max(0)
     center = 0.5 * (lo + hi)
@@ -375,6 +382,13 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
     seg = np.array(seg, dtype=np.float32).reshape(-1, 3)
     root["floor"].set_object(mg.LineSegments(mg.PointsGeometry(seg.T),
                                              mg.LineBasicMaterial(color=COLORS["floor"])))
+
+    # a path on the floor (the mobile base's), just above the grid
+    if d["floor_path"] is not None and len(d["floor_path"]) >= 2:
+        fp = d["floor_path"][:: max(1, len(d["floor_path"]) // MAX_TRAIL_POINTS) or 1]
+        fp = np.column_stack([fp, np.full(len(fp), 0.005)])
+        v, nrm, f = _tube(fp, FLOOR_PATH_RADIUS, sides=6)
+        root["floor_path"].set_object(mg.Mesh(_MeshGeometry(v, nrm, f), _phong(COLORS["base_path"])))
 
     # robot: pinocchio's meshcat loader (meshes, colours, scale), then keyframes of oMg
     viz = MeshcatVisualizer(model, None, visual_model)
@@ -668,7 +682,7 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
 
 # -- public entry points -------------------------------------------------------------------
 def export_html(path, model, visual_model, t, q, *, ee=None, curve=None, keypoints=None,
-                pushes=(), fps=30, title="") -> pathlib.Path:
+                pushes=(), fps=30, title="", floor_path=None) -> pathlib.Path:
     """Write the animated scene as one self-contained HTML file; return its path.
 
     model, visual_model : Pinocchio ``Model`` and ``GeometryModel`` of the robot.
@@ -680,20 +694,21 @@ def export_html(path, model, visual_model, t, q, *, ee=None, curve=None, keypoin
     pushes : dicts ``{"t0", "t1", "wrench" (6,) force xyz, torque xyz}``: an arrow into the end
         effector while active and orange points on the trail (needs ``ee``).
     fps : animation frame rate (the trajectory is resampled linearly). title : page title.
+    floor_path : (K, 2) points (x, y) drawn as a green path on the floor (the mobile base's).
 
     Raises ``ValueError``/``TypeError`` naming the offending input (shape, NaN, order).
     """
     path = pathlib.Path(path)
     vis = meshcat.Visualizer(window=SceneRecorder(title))
     build_scene(vis, model, visual_model, t, q, ee=ee, curve=curve, keypoints=keypoints,
-                pushes=pushes, fps=fps, title=title)
+                pushes=pushes, fps=fps, title=title, floor_path=floor_path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(vis.static_html(), encoding="utf-8")
     return path
 
 
 def open_live(model, visual_model, t, q, *, ee=None, curve=None, keypoints=None, pushes=(),
-              fps=30, title="", zmq_url: str | None = None) -> "LiveVisualizer":
+              fps=30, title="", zmq_url: str | None = None, floor_path=None) -> "LiveVisualizer":
     """Start a meshcat server, draw the scene, print its URL; the animation plays in every
     browser that opens it (use the viewer's Animations › play / reset to replay).
 
@@ -706,7 +721,7 @@ def open_live(model, visual_model, t, q, *, ee=None, curve=None, keypoints=None,
     vis = LiveVisualizer(window=window)
     try:
         build_scene(vis, model, visual_model, t, q, ee=ee, curve=curve, keypoints=keypoints,
-                    pushes=pushes, fps=fps, title=title)
+                    pushes=pushes, fps=fps, title=title, floor_path=floor_path)
     except BaseException:
         vis.close()
         raise
