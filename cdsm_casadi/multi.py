@@ -192,6 +192,8 @@ class MultiCurveDS:
         fixed = {1: np.concatenate(self.parameter_list), 2: self.hyper, 3: self.membership}
         self._cf, self._cbatch, self._cblock = (BufferedFunction(funcs[k], fixed)
                                                 for k in ("f", "batch", "rollout_block"))
+        self._driver = funcs["driver"]      # the warm-started loop (None in CasADi's VM)
+        self._P = fixed[1]
         chk = self.systems[0]
         self._pcheck = self.manifold.point_check("MultiCurveDS", chk.point_tol, chk.canonicalize)
         self._pshape = tuple(self.manifold.point_shape)
@@ -322,14 +324,18 @@ class MultiCurveDS:
         (:meth:`CurveDS.lyapunov` of each curve), within τ log N of their minimum."""
         return self.evaluate(x)["V"]
 
-    def rollout(self, x0, dt: float, n_steps: int):
+    def rollout(self, x0, dt: float, n_steps: int, warm_start: bool = True, stats=None):
         """x_{k+1} = exp_{x_k}(dt f(x_k)): x0 (point_shape) → (n_steps + 1, *point_shape);
         (B, *point_shape) → (B, n_steps + 1, *point_shape).
 
-        The compiled block of :data:`~cdsm_casadi.multi_codegen.BLOCK` steps of the one-graph
-        field, mapped over :data:`~cdsm_casadi.multi_codegen.BATCH` starts (padded): every step
-        runs the full projection onto every curve (no warm start). One curve: that curve's
-        ``CurveDS.rollout`` (warm-started projections, the same field).
+        ``warm_start`` (default): the C loop of :mod:`cdsm_casadi.multi_rollout`, every curve's
+        projection warm-started from its last phases and checked against its grid at every step
+        (the single-curve rollout's projection, curve by curve); ``stats``: an int64 array of
+        ``len(multi_rollout.COUNTERS)`` that receives its counters. ``warm_start=False`` (and in
+        CasADi's VM): the compiled block of :data:`~cdsm_casadi.multi_codegen.BLOCK` steps of the
+        one-graph field, the full projection onto every curve at every step. The two agree to
+        the projections' Newton tolerance (≈ 1e-5 over 200 steps on LASA Angle). One curve:
+        that curve's ``CurveDS.rollout``.
         """
         try:
             dt_f = float(dt)
@@ -343,6 +349,14 @@ class MultiCurveDS:
         xb, single = self._check_points(x0)
         if self.n_curves == 1:      # one curve: its weight is exactly 1, so its own (warm) rollout
             return self.systems[0].rollout(x0, dt_f, int(n_steps))
+        if self._driver is not None and warm_start:
+            X = self._driver.rollout(to_cols(xb, M.point_shape), self._P, self.hyper, self.membership.T.ravel(),
+                                     dt_f, int(n_steps), stats=stats)
+            out = from_cols(X.reshape(-1, X.shape[-1]), M.point_shape).reshape(
+                (xb.shape[0], int(n_steps) + 1) + tuple(M.point_shape))
+            if not np.all(np.isfinite(out)):
+                raise FloatingPointError("MultiCurveDS.rollout: non-finite state")
+            return out[0] if single else out
         dtv = np.array([dt_f])
         traj = mc.block_rollout(lambda X: self._cblock(X, None, None, None, dtv)[0],
                               to_cols(xb, M.point_shape), int(n_steps))
@@ -422,9 +436,25 @@ def trim_trailing_rest(manifold: Manifold, demo: np.ndarray, fraction: float) ->
     return np.concatenate([demo[:keep - 1], demo[-1:]]) if keep < n else demo
 
 
+def _check_goal_spread(manifold, demos, goal, spread):
+    """ValueError naming the demo that ends farthest from ``goal``, if farther than ``spread`` ×
+    the median demo path length."""
+    if not (np.isfinite(spread) and spread > 0):
+        raise ValueError(f"fit_curves: goal_spread must be positive, got {spread!r}")
+    lengths = [float(np.sum(manifold.dist(d[:-1], d[1:]))) for d in demos]
+    scale = float(np.median(lengths))
+    ends = np.array([float(manifold.dist(d[-1], goal)) for d in demos])
+    k = int(np.argmax(ends))
+    if scale > 0 and ends[k] > spread * scale:
+        raise ValueError(f"fit_curves: the demos do not end at one goal: demo {k} ends {ends[k]:.3g} from "
+                         f"the goal ({ends[k] / scale:.2f} of the median demo path length {scale:.3g}; "
+                         f"goal_spread {spread:g}). Demos with different goals are separate skills: "
+                         f"fit them separately, or pass end= and a larger goal_spread")
+
+
 def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mean",
                start="mean", trim_end: float = 0.01, segment_tol: float = 3e-3,
-               **options) -> list[BezierCurve]:
+               goal_spread: float = 0.1, **options) -> list[BezierCurve]:
     """One curve per group of demos, every curve ending exactly at one shared goal.
 
     Parameters
@@ -452,6 +482,14 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
         Without it a 12-segment curve through one slowing demo can fold its last segment into
         a hook past the goal, on which the DS stalls (LASA WShape, demo 5: every start of a
         whole-sphere grid ends 0.016 rad from the goal)
+    goal_spread : the demos must end at the goal: a demo whose last sample lies farther than
+        ``goal_spread`` × the median demo path length from it (default 0.1) is an error. Curves
+        forced onto a goal their demos never reached fold back on themselves near the end, and
+        the DS of such a curve (one curve alone, too) can circle at the fold instead of
+        converging (measured: two synthetic S² groups with goals 1.8 rad apart averaged into
+        one goal, curve speed falling to 0.1 of its mean at a hairpin, rollouts of CurveDS and
+        MultiCurveDS alike circling 0.9 rad from the goal); demos with different goals are
+        separate skills
     **options : passed to ``fit_curve`` (``trim_rest``, ``timing``, ...)
 
     Returns
@@ -486,6 +524,7 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
         raise ValueError(f"fit_curves: n_segments must be a positive integer or 'auto', got {n_segments!r}")
     if auto and not (np.isfinite(segment_tol) and segment_tol > 0):
         raise ValueError(f"fit_curves: segment_tol must be positive, got {segment_tol!r}")
+    _check_goal_spread(M, X, goal, goal_spread)
     grp = _resolve_groups(M, X, groups)
     curves = []
     for g in grp:

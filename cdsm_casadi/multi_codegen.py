@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import multi_rollout
 from ._layout import from_cols, to_cols
 from .grouping import resolve_bundles
 
@@ -37,7 +38,7 @@ from .grouping import resolve_bundles
 HYPER = ("sharpness", "eps", "reach", "phase_weight", "lyapunov_width", "k_nc", "k_tc")
 BATCH = 8         # points per call of the batch functions (inputs padded)
 BLOCK = 25        # rollout steps per call of the rollout block
-FORMAT = "cdsm-multi-evaluator/1"
+FORMAT = "cdsm-multi-evaluator/2"   # 2: the warm-started rollout loop NAME_rollout_batch
 _NEG = -1e300     # "minus infinity" of the masked bundle maxima (finite: 0 · _NEG = 0)
 
 
@@ -77,7 +78,7 @@ def _sq_dist_function(manifold, prefix):
     return ca.Function(f"{prefix}_sq_dist", [x, y], [d2])
 
 
-def _combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
+def combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
     """SX Function (F, S, SIG, D2, H, A) → (f, weights, s, sigma, dist, V): the weight rule
     of :class:`cdsm_casadi.multi.MultiCurveDS` on the K single-curve outputs (columns) and the
     squared distances d_i² = d²(x, π_i(x))."""
@@ -137,7 +138,7 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     for k in kernels:                    # one renamed Function per distinct kernel
         if id(k) not in distinct:
             distinct[id(k)] = _renamed(k, f"{prefix}_curve{len(distinct)}")
-    combine = _combine_function(M, K, prefix)
+    combine = combine_function(M, K, prefix)
     sqd = _sq_dist_function(M, prefix)
     x, P = ca.MX.sym("x", npt), ca.MX.sym("P", int(sum(sizes)))
     H, A = ca.MX.sym("H", len(HYPER)), ca.MX.sym("A", K, K)
@@ -184,16 +185,22 @@ def compiled_functions(manifold, layouts, kernels, sizes, compile_c: bool = True
         if hit is not None:
             return hit
         funcs = build_functions(manifold, kernels, sizes)
-        out = dict(funcs)
+        out = {**funcs, "driver": None}
         if compile_c:
             import warnings
             from ._build import compile_cached
             from .codegen_util import CompilerNotFoundError
+            warm, loop = multi_rollout.sources(manifold, layouts, kernels, sizes,
+                                               combine_function(manifold, len(kernels)), "cdsm_multi")
             try:
-                lib = compile_cached(list(funcs.values()),
+                # -Bsymbolic, -fno-semantic-interposition: the loop calls this library's
+                # functions directly, also where another library with the same names is loaded
+                lib = compile_cached(list(funcs.values()) + warm,
                                      f"cdsm_multi_{type(manifold).__name__}_K{len(kernels)}",
-                                     flags=("-O3", "-fno-math-errno"))
+                                     flags=("-O3", "-fno-math-errno", "-fno-semantic-interposition",
+                                            "-Wl,-Bsymbolic"), extra_source=loop)
                 out = {k: lib[f.name()] for k, f in funcs.items()}
+                out["driver"] = multi_rollout.MultiDriver(lib["_library"], "cdsm_multi")
             except CompilerNotFoundError:
                 warnings.warn("no C compiler found: the multi-curve DS runs in CasADi's virtual machine")
         _CACHE[key] = out
@@ -223,8 +230,12 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     kernels = [ds.function() for ds in mds.systems]
     sizes = [int(p.size) for p in mds.parameter_list]
     funcs = build_functions(M, kernels, sizes, prefix=name)
+    warm, loop = multi_rollout.sources(M, [ds.layout for ds in mds.systems], kernels, sizes,
+                                       combine_function(M, mds.n_curves, name), name)
     directory = Path(directory)
-    c_path = generate_c(list(funcs.values()), directory, name)
+    c_path = generate_c(list(funcs.values()) + warm, directory, name)
+    with open(c_path, "a") as fh:        # the warm-started loop, after the functions it calls
+        fh.write(loop)
     so_path = directory / f"{name}.so"
     tmp = so_path.with_suffix(f".{os.getpid()}.tmp")
     compile_c(c_path, tmp, flags=tuple(flags), werror=werror)
@@ -345,6 +356,7 @@ class MultiEvaluator:
                                  float(man["ds_options"].get("point_tol", 1e-6)))
         self._state = {1: np.array(man["parameters"], dtype=float), 2: np.array(man["H"], dtype=float),
                        3: np.ascontiguousarray(np.array(man["A"], dtype=float).T).ravel()}
+        self._driver = multi_rollout.MultiDriver(self.library_path, n)
 
     def _points(self, x, who):
         x = np.asarray(x, dtype=float)
@@ -387,13 +399,22 @@ class MultiEvaluator:
             out[i:i + nb] = res[0].reshape(BATCH, ntg)[:nb]
         return from_cols(out, self.tangent_shape)
 
-    def rollout(self, x0, dt: float, n_steps: int) -> np.ndarray:
-        """x_{k+1} = exp_x(dt F(x)), full projections: x0 (point_shape) → (n_steps + 1, *shape),
-        (B, *shape) → (B, n_steps + 1, *shape)."""
+    def rollout(self, x0, dt: float, n_steps: int, warm_start: bool = True) -> np.ndarray:
+        """x_{k+1} = exp_x(dt F(x)): x0 (point_shape) → (n_steps + 1, *shape), (B, *shape) →
+        (B, n_steps + 1, *shape). Warm-started projections (the C loop of
+        :mod:`cdsm_casadi.multi_rollout`, as ``MultiCurveDS.rollout``) by default;
+        ``warm_start=False``: the full projection of every curve at every step."""
         from ._layout import rollout_args
         dt, n_steps, _ = rollout_args("MultiEvaluator.rollout", dt, n_steps)
         xb, single = self._points(x0, "MultiEvaluator.rollout")
         state, dtv = self._state, np.array([dt])
+        if warm_start:
+            X = self._driver.rollout(to_cols(xb, self.point_shape), state[1], state[2], state[3], dt, n_steps)
+            if not np.isfinite(X).all():
+                raise FloatingPointError("MultiEvaluator.rollout: non-finite state")
+            out = from_cols(X.reshape(-1, X.shape[-1]), self.point_shape).reshape(
+                (xb.shape[0], n_steps + 1) + self.point_shape)
+            return out[0] if single else out
 
         def block(X):
             return self._block(state, {0: X, 4: dtv})[0]

@@ -168,6 +168,28 @@ def warm_functions(layout) -> dict:
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def phase_field(layout) -> ca.Function:
+    """(x, s, p, w2, w3, k0, k1, P) → (f, d²): the DS's field at x for a given extended phase s
+    of x's projection onto the segment (p, w2, w3, [k0, k1]) — the field :func:`warm_functions`'
+    ``final`` steps along — and d²(x, γ(s)). For callers that project themselves (the warm
+    multi-curve rollout, :mod:`cdsm_casadi.multi_rollout`); SX or MX as the DS's."""
+    from .ds import _ds_field, _sym
+    M = layout.manifold
+    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
+    sym = _sym(layout)
+    xs, s = sym.sym("x", npt), sym.sym("s")
+    p, w2, w3 = sym.sym("p", npt), sym.sym("w2", ntg), sym.sym("w3", ntg)
+    k0, k1 = sym.sym("k0"), sym.sym("k1")
+    Ps = sym.sym("P", layout.size)
+    X = _shape(xs, M.point_shape)
+    gam, vel = _segment_curve(M, p, w2, w3, k0, k1, s)
+    f = _ds_field(layout, X, layout.split(Ps), s, gam, vel)
+    d2 = ca.fmax(M.sq_dist(X, gam), 0)
+    return _cse_function("cdsm_phase_field", [xs, s, p, w2, w3, k0, k1, Ps], [ca.vec(f), d2],
+                         ["x", "s", "p", "w2", "w3", "k0", "k1", "P"], ["f", "d2"])
+
+
 #: names of :func:`warm_functions`' Functions, in the order the C driver declares them
 def warm_names(layout) -> tuple:
     return ("newton", "final", "prox") + (("proxwin", "bound") if bound_window(layout) else ())

@@ -310,6 +310,22 @@ def test_frechet_distance_against_brute_force():
 
 
 # -- bad input ----------------------------------------------------------------------------------
+def test_fit_curves_refuses_demos_that_do_not_share_a_goal():
+    """Two synthetic groups with their own goals (1.8 rad apart): averaged into one goal, the
+    curves fold back near the end, and the DS of such a curve circles there (found by a
+    whole-sphere test; CurveDS alone as well). fit_curves names the demo instead."""
+    dA, _ = synthetic_demos(S2, 2, N_SAMPLES, noise=0.02, rng=1, amplitude=0.8)
+    dB, _ = synthetic_demos(S2, 2, N_SAMPLES, noise=0.02, rng=2, amplitude=0.8)
+    ends = np.stack([d[-1] for d in dA + dB])
+    assert S2.dist(ends[0], ends[2]) > 1.0          # independent check: the goals differ
+    with pytest.raises(ValueError, match=r"do not end at one goal: demo \d ends"):
+        cd.fit_curves(S2, dA + dB, J, groups="each")
+    with pytest.raises(ValueError, match="do not end at one goal"):
+        cd.fit_curves(S2, dA + dB, J, groups="each", end=ends[0])
+    # one group with its own goal is fine
+    assert len(cd.fit_curves(S2, dA, 3, groups="each")) == 2
+
+
 def test_bad_input_errors(s2_setup):
     demos, _, curves, mds, _ = s2_setup
     other_goal = cd.fit_curve(S2, [demos[0]], J, end=S2.exp(GOAL, np.array([0.01, 0.0, 0.0])))
@@ -337,6 +353,7 @@ def test_bad_input_errors(s2_setup):
         (lambda: cd.fit_curves(S2, demos, J, start="first"), "start"),
         (lambda: cd.fit_curves(S2, demos, 0), "n_segments"),
         (lambda: cd.fit_curves(S2, [], J), "no demonstrations"),
+        (lambda: cd.fit_curves(S2, demos, J, goal_spread=0), "goal_spread"),
         (lambda: cd.group_demos(S2, demos, n_groups=0), "n_groups"),
         (lambda: cd.group_demos(S2, demos, n_groups=7), "n_groups"),
         (lambda: cd.group_demos(S2, demos, min_gap=1.0), "min_gap"),

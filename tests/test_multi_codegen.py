@@ -98,6 +98,25 @@ def test_compiled_rollout_is_the_reference_step_and_converges(s2):
     assert mds.rollout(x0[0], 0.01, 3).shape == (4, 3)
 
 
+@pytest.mark.parametrize("case", ["s2", "so3"])
+def test_warm_rollout_follows_the_full_projections(case, request):
+    """The warm-started loop against the block of full projections (an independent path: grid
+    scan + Newton on every curve at every step): the same trajectories to the Newton tolerance,
+    with most curve-steps warm."""
+    from cdsm_casadi.multi_rollout import COUNTERS
+    curves, mds = request.getfixturevalue(case)
+    M = mds.manifold
+    x0 = M.random_point(np.random.default_rng(11), 6)
+    st = np.zeros(len(COUNTERS), dtype=np.int64)
+    Xw = mds.rollout(x0, 0.01, 300, stats=st)
+    Xc = mds.rollout(x0, 0.01, 300, warm_start=False)
+    assert np.max(M.dist(Xw.reshape(-1, *M.point_shape), Xc.reshape(-1, *M.point_shape))) < 1e-6
+    counts = dict(zip(COUNTERS, st.tolist()))
+    total = 6 * 300 * mds.n_curves
+    assert counts["warm_steps"] + counts["full_projections"] == total, counts
+    assert counts["warm_steps"] > 0.9 * total, counts
+
+
 def test_generate_load_set_curves_without_recompile(s2, tmp_path):
     curves, mds = s2
     ev = mds.generate(tmp_path, "mds_s2")
