@@ -20,7 +20,8 @@ of the centre):
 The velocity vector u = (v_x, v_y, ω_z, q̇₁ … q̇₆) is Pinocchio's tangent of this model, so
 ``pin.integrate(model, q, u dt)`` is the platform's motion. Self-collision: a few spheres on the
 arm against two bodies fixed to the base (the chassis box and a vertical capsule around the
-arm's own shoulder column), see :data:`COLLISION_SPHERES`, :data:`COLLISION_PAIRS`.
+arm's own shoulder column), and the wrist and the hand against the floor, see
+:data:`COLLISION_SPHERES`, :data:`COLLISION_PAIRS`.
 """
 from __future__ import annotations
 
@@ -46,9 +47,11 @@ COLLISION_SPHERES = (("elbow", "j2s6s200_joint_3", 0.0, 0.06),
 #: mount point, from the top plate to 0.08 m above joint 2), radius [m]
 SHOULDER_COLUMN = (0.20, 0.56, 0.08)     # z_low, z_high, radius
 #: the pairs that can touch: every sphere against the chassis; the wrist and the hand against
-#: the shoulder column (the elbow and the forearm are the column's neighbours in the chain)
+#: the shoulder column (the elbow and the forearm are the column's neighbours in the chain) and
+#: against the floor (not a self-collision, but the same kind of row: the base stays on z = 0)
 COLLISION_PAIRS = (("elbow", "chassis"), ("forearm", "chassis"), ("wrist", "chassis"),
-                   ("hand", "chassis"), ("wrist", "column"), ("hand", "column"))
+                   ("hand", "chassis"), ("wrist", "column"), ("hand", "column"),
+                   ("wrist", "floor"), ("hand", "floor"))
 
 
 @dataclass
@@ -275,7 +278,7 @@ def _column_distance(p: np.ndarray, r: np.ndarray):
 
 _SPHERES = tuple(s[0] for s in COLLISION_SPHERES)
 _PAIR_SPHERE = np.array([_SPHERES.index(a) for a, _ in COLLISION_PAIRS])
-_PAIR_BOX = np.array([b == "chassis" for _, b in COLLISION_PAIRS])
+_PAIR_BODY = np.array([("chassis", "column", "floor").index(b) for _, b in COLLISION_PAIRS])
 
 
 def collision_rows(robot: MobileRobot, data, R_base: np.ndarray, t_base: np.ndarray):
@@ -293,9 +296,11 @@ def collision_rows(robot: MobileRobot, data, R_base: np.ndarray, t_base: np.ndar
                     for f in fids])                                   # (4, 3, 6)
     db, nb = _box_distance(p_b, r)
     dc, nc = _column_distance(p_b, r)
-    i = _PAIR_SPHERE
-    d = np.where(_PAIR_BOX, db[i], dc[i])
-    n = np.where(_PAIR_BOX[:, None], nb[i], nc[i])
+    df = p_b[:, 2] - r                    # the floor: z = 0 of the base frame (a planar base)
+    nf = np.tile([0.0, 0.0, 1.0], (len(r), 1))
+    i, b = _PAIR_SPHERE, _PAIR_BODY
+    d = np.choose(b, (db[i], dc[i], df[i]))
+    n = np.choose(b[:, None], (nb[i], nc[i], nf[i]))
     G = np.zeros((len(i), m.nv))
     G[:, 3:] = np.einsum("kj,kjl->kl", n, J_b[i])
     return d, G

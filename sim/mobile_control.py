@@ -24,11 +24,11 @@ is
 * joint position limits: a velocity damper, k_lim = 1/``limit_horizon``, margin m, for the
   three limited joints (2, 3, 5); the other three are continuous.
 * self-collision: the distances d and gradients G of ``sim.mobile.COLLISION_PAIRS`` (arm spheres
-  against the chassis box and the shoulder column), a velocity damper with k_col =
-  1/``collision_horizon`` towards d_min.
+  against the chassis box and the shoulder column; wrist and hand against the floor), a velocity
+  damper with k_col = 1/``collision_horizon`` towards d_min.
 
-Solved with CasADi's ``conic`` interface (dense, 9 variables, 6 general constraints), the
-DAQP plugin by default (the fastest of the shipped dense solvers in ``cdsm bench sim --robot
+Solved with CasADi's ``conic`` interface (dense: 9 variables, 18 bounds, 8 general constraints,
+the collision rows), through preallocated buffers, the DAQP plugin by default (the fastest of the shipped dense solvers in ``cdsm bench sim --robot
 mobile``; qpOASES and OSQP selectable). A failed solve returns u = 0 (a velocity-controlled
 platform stops) and is counted in ``failures``.
 """
@@ -42,13 +42,12 @@ import pinocchio as pin
 
 from .controller import twist_ds_to_local
 from .dressing import smoothstep
-from .mobile import COLLISION_PAIRS, MobileRobot, collision_rows
+from .mobile import COLLISION_PAIRS, MobileRobot, collision_rows, random_configuration
 
 SOLVER_OPTIONS = {
     "daqp": {},
     "qpoases": {"printLevel": "none"},
-    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000,
-                      "polish": True}},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000}},
     "proxqp": {},
 }
 
@@ -191,3 +190,23 @@ class VelocityQP:
             return np.zeros(self.nv), False
         # the active-set solution meets the bounds to rounding: clip that rounding away
         return np.clip(u, p.lbx, p.ubx), True
+
+
+def random_problem(qp: VelocityQP, rng, twist_scale: float = 1.0, margin: float = 0.0) -> tuple[QPProblem, np.ndarray]:
+    """A tick's QP at a random collision-free configuration (``sim.mobile.random_configuration``:
+    limited joints anywhere within their limits less ``margin``, so near the limits and near the
+    chassis too; configurations with a pair closer than d_min are drawn again) and a random DS
+    twist (each entry N(0, twist_scale²), rad/s and m/s). Returns (problem, q)."""
+    robot = qp.robot
+    data = robot.model.createData()
+    for _ in range(1000):
+        q = random_configuration(robot, rng, margin=margin, base_box=1.0)
+        pin.computeJointJacobians(robot.model, data, q)
+        pin.updateFramePlacements(robot.model, data)
+        if collision_rows(robot, data, data.oMi[1].rotation, data.oMi[1].translation)[0].min() >= qp.gains.d_min:
+            break
+    else:   # pragma: no cover - the arm is collision-free in most of its configurations
+        raise RuntimeError("random_problem: no collision-free configuration in 1000 draws")
+    J = pin.getFrameJacobian(robot.model, data, robot.ee, pin.LOCAL)
+    xi = rng.normal(scale=twist_scale, size=6)
+    return qp.problem(q, data, J, xi, data.oMi[1].rotation, data.oMi[1].translation), q

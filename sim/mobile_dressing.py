@@ -8,9 +8,10 @@ mannequin arm is the Franka's nominal arm moved into the room (:data:`MANNEQUIN`
 
 One run (:func:`run_mobile_case`), on a 200 Hz simulation clock (dt = 5 ms):
 
-1. tracker (50 Hz, a VICON-like motion capture): base pose (x, y, yaw) + noise, arm keypoints
-   + noise (``ArmTracker``); the curve is rebuilt from the latest keypoints when the DS runs
-   next (``key_poses``, ``curve_vector_from_poses``, ``set_curve``; 20 Hz: only the DS reads it);
+1. motion capture (50 Hz, like the paper's VICON): base pose (x, y, yaw) + noise, arm keypoints
+   + noise; the latest keypoint estimate goes to the ``ArmTracker`` and rebuilds the curve when
+   the DS runs next (``key_poses``, ``curve_vector_from_poses``, ``set_curve``: 20 Hz, as only the
+   DS reads the curve);
 2. DS (20 Hz): end-effector pose from the *tracked* base pose and the arm's encoders (exact),
    the DS body twist ξ = f(x) (the nominal DS twist; the variable damping of the Franka's
    impedance law has no meaning for a velocity-controlled robot), held until the next update;
@@ -194,8 +195,9 @@ def platform_step(robot: MobileRobot, q: np.ndarray, v: np.ndarray, u: np.ndarra
 
 
 def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), evaluator=None,
-                    robot: MobileRobot | None = None) -> MobileResult:
-    """Simulate one case (see module doc); ``stats`` holds the loop timings."""
+                    robot: MobileRobot | None = None, problems: list | None = None) -> MobileResult:
+    """Simulate one case (see module doc); ``stats`` holds the loop timings. ``problems``: a list
+    that receives every tick's :class:`sim.mobile_control.QPProblem` (for the solver bench)."""
     from cdsm_casadi import SE3, BezierCurve
     from .dsgen import dressing_evaluator
     cfg = config
@@ -247,6 +249,7 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     ic = 0
     ik = 0
     fresh = False
+    kp_est = tracker.keypoints
     wall0 = clock()
     for k in range(n_steps):
         t = k * pf.dt
@@ -254,13 +257,14 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             c0 = clock()
             base_meas = base_pose(q) + rng.normal(size=3) * (cap.base_noise, cap.base_noise, cap.yaw_noise)
             kp_rec[ic] = case.arm(t)
-            tracker.update(kp_rec[ic] + rng.normal(scale=cap.keypoint_noise, size=(3, 3)), 1.0)
+            kp_est = kp_rec[ic] + rng.normal(scale=cap.keypoint_noise, size=(3, 3))
             cam_t[ic] = t
             ic += 1
             fresh = True
             t_cap += clock() - c0
-        if k % every_ds == 0 and fresh:                         # the curve, when the DS needs it
-            c0 = clock()
+        if k % every_ds == 0 and fresh:                         # the latest keypoints, when the DS
+            c0 = clock()                                        # runs next: tracker, curve
+            tracker.update(kp_est, 1.0)
             P = key_poses(tracker.keypoints, ring)
             vec = curve_vector_from_poses(P)
             ev.set_curve(vec, **gains)
@@ -282,6 +286,8 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             R_b = data.oMi[1].rotation
             prob = ctrl.problem(q_meas, data, J, xi, R_b, data.oMi[1].translation)
             u, ok = ctrl.solve(prob)
+            if problems is not None:
+                problems.append(prob)
             c3 = clock()
             t_ds += c2 - c1
             t_qp += (c1 - c0) + (c3 - c2)
