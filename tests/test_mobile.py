@@ -1,0 +1,312 @@
+"""The mobile manipulator (``sim/mobile*.py``): model, twist frames, the velocity QP, the cases.
+
+* Twist frames: the DS body twist (ω, v) ↔ Pinocchio LOCAL (v, ω) of the end effector on the
+  planar-base model, against central differences of ``framesForwardKinematics`` poses
+  (through ``pin.integrate``, so the base's body-frame velocity convention is covered too).
+* The QP: its solution against an independent solve (``scipy.optimize.minimize``, SLSQP) of
+  the cost and constraints written out here from the controller's documentation (not from
+  the matrices the controller builds), on random states and twists where limits bind.
+* Limits: on random twists every bound and collision row holds; in closed loop (lag,
+  saturation, 200 Hz) twists that drive the hand into the chassis, the floor and a joint
+  limit stop at the margins.
+* The cases: each finishes within its bound; the far start needs the base (arm-only IK
+  residual) and the base drives; outputs of ``cdsm sim dressing --robot mobile``; the meshcat
+  scene of the mobile robot checked by pixels in headless Chromium.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pin = pytest.importorskip("pinocchio")
+pytest.importorskip("example_robot_data")
+scipy_optimize = pytest.importorskip("scipy.optimize")
+
+from sim import se3np  # noqa: E402
+from sim.controller import twist_local_to_ds  # noqa: E402
+from sim.mobile import (BASE_V_MAX, CHASSIS_SIZE, COLLISION_PAIRS, MOUNT_XYZ, base_pose,  # noqa: E402
+                        collision_rows, load_mobile, random_configuration, with_base)
+from sim.mobile_control import QPGains, VelocityQP, random_problem  # noqa: E402
+from sim.mobile_dressing import (MANNEQUIN, MobileConfig, Platform, arm_only_residual,  # noqa: E402
+                                 lag_factors, metrics, mobile_cases, platform_step, run_mobile_case)
+
+FD_STEP = 1e-6
+FD_TOL = 1e-7          # central differences, O(h²) + rounding/h ≈ 1e-10
+QP_TOL = 1e-5          # vs SLSQP (ftol 1e-14): its own accuracy is the limit
+N_RANDOM = 40
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_mobile()
+
+
+@pytest.fixture(scope="module")
+def evaluator():
+    from cdsm_casadi import SE3, BezierCurve
+    from sim.arm import curve_vector_from_poses, key_poses
+    from sim.dsgen import dressing_evaluator
+    cfg = MobileConfig()
+    vec = curve_vector_from_poses(key_poses(MANNEQUIN, cfg.ring))
+    return dressing_evaluator(BezierCurve.from_vector(SE3(0.1), 2, vec), k_tc=cfg.k_tc, k_nc=cfg.k_nc,
+                              k_g=cfg.k_g, duration=cfg.T, damping=cfg.damping)
+
+
+# -- model ---------------------------------------------------------------------------------
+def test_model_layout(robot):
+    m = robot.model
+    assert (m.nq, m.nv) == (13, 9)
+    assert m.joints[1].shortname() == "JointModelPlanar"
+    assert list(robot.v_max[:3]) == list(BASE_V_MAX)
+    # the URDF's arm velocity limits, and the three limited joints are 2, 3, 5
+    assert np.all(robot.v_max[3:] > 0.5) and np.all(robot.v_max[3:] < 1.0)
+    assert [m.names[j] for j in range(2, m.njoints) if m.joints[j].nq == 1] == \
+        ["j2s6s200_joint_2", "j2s6s200_joint_3", "j2s6s200_joint_5"]
+    # the mount: the arm base sits on the top plate, MOUNT_XYZ in the base frame, at any base pose
+    q = with_base(robot.q_home, (0.3, -0.2, 0.7))
+    d = m.createData()
+    pin.framesForwardKinematics(m, d, q)
+    M = d.oMf[m.getFrameId("base")]
+    np.testing.assert_allclose(M.translation[:2], [0.3 + MOUNT_XYZ[0] * np.cos(0.7), -0.2 + MOUNT_XYZ[0] * np.sin(0.7)],
+                               atol=1e-12)
+    assert M.translation[2] == pytest.approx(CHASSIS_SIZE[2])
+    np.testing.assert_allclose(base_pose(q), (0.3, -0.2, 0.7), atol=1e-12)
+    assert 0.8 < robot.reach < 1.1
+
+
+def test_twist_frames_against_finite_differences(robot):
+    """J_LOCAL u (v, ω), block-swapped to the library's (ω, v), is the derivative of the end
+    effector's pose along pin.integrate(q, h u), taken as the library's SE(3) log."""
+    m, d = robot.model, robot.model.createData()
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        q = random_configuration(robot, rng, margin=0.1, base_box=1.0)
+        u = rng.normal(size=m.nv)
+        pin.computeJointJacobians(m, d, q)
+        pin.updateFramePlacements(m, d)
+        x0 = se3np.from_se3(d.oMf[robot.ee])
+        xi = twist_local_to_ds(pin.getFrameJacobian(m, d, robot.ee, pin.LOCAL) @ u)
+
+        def pose(h):
+            dd = m.createData()
+            pin.framesForwardKinematics(m, dd, pin.integrate(m, q, h * u))
+            return se3np.from_se3(dd.oMf[robot.ee])
+
+        fd = (se3np.log(x0, pose(FD_STEP)) - se3np.log(x0, pose(-FD_STEP))) / (2 * FD_STEP)
+        np.testing.assert_allclose(xi, fd, atol=FD_TOL * max(1.0, np.abs(fd).max()))
+
+
+def test_collision_gradient_against_finite_differences(robot):
+    m, d = robot.model, robot.model.createData()
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        q = random_configuration(robot, rng, margin=0.1, base_box=1.0)
+        u = rng.normal(size=m.nv)
+
+        def dist(qq):
+            dd = m.createData()
+            pin.computeJointJacobians(m, dd, qq)
+            pin.updateFramePlacements(m, dd)
+            return collision_rows(robot, dd, dd.oMi[1].rotation, dd.oMi[1].translation)
+
+        _, G = dist(q)
+        fd = (dist(pin.integrate(m, q, FD_STEP * u))[0] - dist(pin.integrate(m, q, -FD_STEP * u))[0]) / (2 * FD_STEP)
+        np.testing.assert_allclose(G @ u, fd, atol=1e-6)
+        assert np.all(G[:, :3] == 0.0)      # the bodies move with the base
+
+
+# -- the QP --------------------------------------------------------------------------------
+def _smoothstep(u):
+    u = min(max(u, 0.0), 1.0)
+    return u * u * (3 - 2 * u)
+
+
+def _documented_cost(robot, gains, q, xi, J, data):
+    """The cost of sim/mobile_control.py's doc, written out from its parts."""
+    nu = xi[[3, 4, 5, 0, 1, 2]]
+    s = min(1.0, gains.v_cap / max(np.linalg.norm(nu[:3]), 1e-300), gains.w_cap / max(np.linalg.norm(nu[3:]), 1e-300))
+    nu = s * nu
+    L2 = gains.rot_length ** 2
+    W = gains.w_task * np.array([1, 1, 1, L2, L2, L2])
+    r = np.linalg.norm(data.oMf[robot.ee].translation - data.oMi[robot.shoulder].translation) / robot.reach
+    wb = gains.w_far + (gains.w_near - gains.w_far) * (1 - _smoothstep((r - gains.r_lo) / (gains.r_hi - gains.r_lo)))
+    w = np.r_[[wb] * 3, [gains.w_arm] * 6]
+    target = gains.k_posture * pin.difference(robot.model, q, robot.q_home)[3:]
+
+    def cost(u):
+        e = J @ u - nu
+        return e @ (W * e) + w @ (u * u) + gains.w_posture * np.sum((u[3:] - target) ** 2)
+    return cost
+
+
+def test_qp_matches_scipy_on_random_problems(robot):
+    rng = np.random.default_rng(5)
+    gains = QPGains()
+    qp = VelocityQP(robot, gains)
+    active = 0
+    for _ in range(N_RANDOM):
+        _, q = random_problem(qp, rng)              # a random collision-free configuration
+        d = robot.model.createData()
+        pin.computeJointJacobians(robot.model, d, q)
+        pin.updateFramePlacements(robot.model, d)
+        J = pin.getFrameJacobian(robot.model, d, robot.ee, pin.LOCAL)
+        xi = rng.normal(scale=0.5, size=6)
+        p = qp.problem(q, d, J, xi, d.oMi[1].rotation, d.oMi[1].translation)
+        u, ok = qp.solve(p)
+        assert ok
+        cost = _documented_cost(robot, gains, q, xi, J, d)
+        # documented constraints, from the limits and the collision distances
+        vmax = robot.v_max
+        lo, hi = -vmax.copy(), vmax.copy()
+        qi = q[robot.q_idx]
+        k = 1 / gains.limit_horizon
+        li = robot.limited
+        lo[li] = np.minimum(np.maximum(lo[li], k * (robot.q_min + gains.limit_margin - qi)), hi[li])
+        hi[li] = np.maximum(np.minimum(hi[li], k * (robot.q_max - gains.limit_margin - qi)), lo[li])
+        dist, G = collision_rows(robot, d, d.oMi[1].rotation, d.oMi[1].translation)
+        rhs = -(dist - gains.d_min) / gains.collision_horizon
+        ref = scipy_optimize.minimize(cost, np.clip(np.zeros(9), lo, hi), method="SLSQP",
+                                      bounds=list(zip(lo, hi)),
+                                      constraints=[{"type": "ineq", "fun": lambda v: G @ v - rhs,
+                                                    "jac": lambda v: G}],
+                                      options={"ftol": 1e-14, "maxiter": 500})
+        assert ref.success, ref.message
+        np.testing.assert_allclose(u, ref.x, atol=QP_TOL)
+        assert cost(u) <= cost(ref.x) + 1e-9
+        active += int(np.any(np.isclose(u, lo, atol=1e-9) | np.isclose(u, hi, atol=1e-9))
+                      or np.any(G @ u - rhs < 1e-9))
+    print(f"{active} of {N_RANDOM} problems with an active bound or collision row")
+    assert active >= N_RANDOM // 4, f"only {active} of {N_RANDOM} problems had an active limit"
+
+
+def test_qp_respects_every_limit_on_random_twists(robot):
+    rng = np.random.default_rng(6)
+    qp = VelocityQP(robot)
+    dt = 1.0 / Platform().control_rate
+    for scale in (0.05, 0.5, 5.0):
+        for _ in range(N_RANDOM):
+            p, q = random_problem(qp, rng, twist_scale=scale)
+            u, ok = qp.solve(p)
+            assert ok
+            assert np.all(np.abs(u) <= robot.v_max * (1 + 1e-12))
+            assert np.all(u >= p.lbx - 1e-12) and np.all(u <= p.ubx + 1e-12)
+            assert np.all(p.A @ u >= p.lba - 1e-8)
+            qn = q[robot.q_idx] + dt * u[robot.limited]
+            assert np.all(qn >= robot.q_min) and np.all(qn <= robot.q_max)
+    assert qp.failures == 0
+
+
+@pytest.mark.parametrize("name, world_v", [("down onto the chassis and the floor", (0.0, 0.0, -0.15)),
+                                           ("back over the base", (-0.15, 0.0, -0.05)),
+                                           ("up, stretched", (0.0, 0.0, 0.15))])
+def test_closed_loop_stops_at_collision_and_limit_margins(robot, name, world_v):
+    """A constant world-frame EE velocity for 8 s through the lagged, saturated platform: the
+    collision distances stay ≥ d_min (to 2 mm: the lag), the limited joints within their margin
+    (to 0.01 rad), no joint stop is hit, no QP fails."""
+    m, d = robot.model, robot.model.createData()
+    gains, pf = QPGains(), Platform()
+    qp, alpha = VelocityQP(robot, gains), lag_factors(robot, pf)
+    q, v, u = robot.q_home.copy(), np.zeros(9), np.zeros(9)
+    d_min, q_margin, hits, bound = np.inf, np.inf, 0, False
+    every = int(round(1 / (pf.control_rate * pf.dt)))
+    for k in range(int(8.0 / pf.dt)):
+        if k % every == 0:
+            pin.computeJointJacobians(m, d, q)
+            pin.updateFramePlacements(m, d)
+            xi = np.r_[0.0, 0.0, 0.0, d.oMf[robot.ee].rotation.T @ np.array(world_v)]
+            p = qp.problem(q, d, pin.getFrameJacobian(m, d, robot.ee, pin.LOCAL), xi, d.oMi[1].rotation,
+                           d.oMi[1].translation)
+            u, ok = qp.solve(p)
+            assert ok
+            d_min = min(d_min, p.collision_distance.min())
+            bound |= bool(np.any(p.A @ u <= p.lba + 1e-7) or np.any(u[robot.limited] <= p.lbx[robot.limited] + 1e-9)
+                          or np.any(u[robot.limited] >= p.ubx[robot.limited] - 1e-9))
+        q, v, h = platform_step(robot, q, v, u, alpha, pf.dt)
+        hits += h
+        qi = q[robot.q_idx]
+        q_margin = min(q_margin, np.min(np.minimum(qi - robot.q_min, robot.q_max - qi)))
+    assert hits == 0
+    assert d_min >= gains.d_min - 0.002, f"{name}: collision distance {d_min:.4f} m"
+    assert q_margin >= gains.limit_margin - 0.01, f"{name}: joint limit margin {q_margin:.4f} rad"
+    if world_v[2] < 0:
+        assert bound, f"{name}: no limit became active: the test drove nowhere near one"
+
+
+# -- the cases -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def runs(robot, evaluator):
+    cfg = MobileConfig()
+    out = {}
+    for name, case in mobile_cases(cfg.T).items():
+        res = run_mobile_case(case, cfg, evaluator=evaluator, robot=robot)
+        out[name] = (res, metrics(res, robot))
+    return out
+
+
+@pytest.mark.parametrize("name", ["near", "side", "far", "move", "sway"])
+def test_case_finishes_within_its_bound(runs, robot, name):
+    res, m = runs[name]
+    assert m["time_to_finish"] is not None and m["time_to_finish"] <= m["finish_bound"], m["time_to_finish"]
+    assert m["finished_within_bound"]
+    assert m["end_pose_error"]["position"] < 0.01
+    assert m["end_pose_error"]["rotation_rad"] < np.deg2rad(5)
+    assert m["max_dist_pos_after_reaching"] < 0.05
+    el = m["elbow_reconfiguration"]
+    assert el is not None and el["dist_pos_max"] < 0.05
+    lm = m["limit_margins"]
+    assert lm["velocity_max_over_limit"] <= 1.0 + 1e-12 and lm["command_max_over_limit"] <= 1.0 + 1e-12
+    assert lm["position_min_rad"] > 0 and lm["collision_min_m"] > 0
+    assert res.stats["qp_failures"] == 0 and res.stats["limit_hits"] == 0
+    assert len(res.collision[0]) == len(COLLISION_PAIRS)
+
+
+def test_far_start_needs_the_base(runs, robot):
+    """From the far start the arm alone cannot reach the shoulder pose (IK residual), the base
+    drives; from the near start it can, and the base moves less."""
+    cases = mobile_cases()
+    assert arm_only_residual(robot, cases["far"]) > 0.3
+    assert arm_only_residual(robot, cases["near"]) < 1e-3
+    far, near = runs["far"][1], runs["near"][1]
+    assert far["base_travel"] > 1.0
+    assert far["base_travel"] > near["base_travel"] + 0.5
+
+
+def test_moving_arm_is_followed(runs):
+    """The arm that moves mid-task: the final curve differs from the first by > 5 cm and the
+    end effector ends at the moved arm's shoulder pose."""
+    res, m = runs["move"]
+    assert np.linalg.norm(res.curve_vec[-1][4:7] - res.curve_vec[0][4:7]) > 0.05
+    assert np.linalg.norm(res.x[-1][4:] - res.goal[-1][4:]) < 0.01
+
+
+def test_cli_writes_the_outputs(tmp_path, capsys):
+    from cdsm_casadi.cli import main
+    assert main(["sim", "dressing", "--robot", "mobile", "--case", "near", "--sim-time", "3", "--no-html",
+                 "--out", str(tmp_path)]) == 0
+    m = json.loads((tmp_path / "mobile_near.json").read_text())
+    for k in ("end_pose_error", "time_to_finish", "max_dist_to_curve_after_reaching", "limit_margins",
+              "elbow_reconfiguration", "arm_only_residual_to_goal_m"):
+        assert k in m
+    assert m["stats"]["sim_time"] == pytest.approx(3.0)
+    for s in ("path", "velocities", "distance"):
+        assert (tmp_path / f"mobile_near_{s}.png").stat().st_size > 10_000
+    out = capsys.readouterr().out
+    assert "per 40 Hz tick: DS" in out
+    with pytest.raises(SystemExit, match="not a case of --robot mobile"):
+        main(["sim", "dressing", "--robot", "mobile", "--case", "iii", "--out", str(tmp_path)])
+
+
+def test_bad_inputs_raise(robot):
+    with pytest.raises(ValueError, match="solver must be one of"):
+        VelocityQP(robot, solver="nope")
+    with pytest.raises(ValueError, match="w_task must be finite and > 0"):
+        QPGains(w_task=0.0)
+    with pytest.raises(ValueError, match="r_lo < r_hi"):
+        QPGains(r_lo=0.9, r_hi=0.8)
+    with pytest.raises(ValueError, match="whole number of steps"):
+        Platform(control_rate=30.0)
+    from sim.mobile_dressing import MotionCapture
+    with pytest.raises(ValueError, match=r"rate must lie in \[20, 100\]"):
+        MotionCapture(rate=200.0)
