@@ -60,6 +60,7 @@ _NAMES = {
     "VariableDampingDS": "damping", "LinearDiagonalDamping": "damping", "LogEuclideanSPDCurve": "damping",
     "fit_damping_curve": "damping", "damping_matrices": "damping",
     "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
+    "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }
 _MODULES = ("datasets", "manifolds", "curve", "fitting", "ds", "codegen", "evaluator", "plotting", "linalg",
             "phase", "damping", "multi", "grouping")
