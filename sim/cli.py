@@ -55,7 +55,7 @@ def add_arguments(parser) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
 
 
-def _viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: int = 40) -> dict:
+def viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: int = 40) -> dict:
     """Decimate a run to ``fps`` frames and ≤ ``curve_rate`` curve snapshots per second."""
     from cdsm_casadi import SE3, BezierCurve
     step = max(int(round(1.0 / (fps * res.config.dt))), 1)
@@ -73,6 +73,15 @@ def _viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: 
     return dict(t=res.t[idx], q=res.q[idx], ee=res.x[idx],
                 curve=(np.array(snaps_t), np.array(snaps)), keypoints=res.keypoints_true[ic],
                 pushes=[p.as_dict() for p in res.case.pushes], fps=fps, title=res.case.title)
+
+
+def mobile_viz_inputs(res, fps: float = 30.0) -> dict:
+    """:func:`viz_inputs` of a mobile run, with the base path drawn on the floor."""
+    out = viz_inputs(res, fps=fps)
+    idx = np.minimum(np.searchsorted(res.t, out["t"]), len(res.t) - 1)
+    out["floor_path"] = res.base[idx, :2]
+    out["title"] = f"mobile manipulator: {res.case.title}"
+    return out
 
 
 def run(args) -> int:
@@ -126,7 +135,7 @@ def run(args) -> int:
             files += [str(p) for p in save_all(res, out, stem)]
         if args.view:
             from . import viz
-            live = viz.open_live(panda.model, panda.visual_model, **_viz_inputs(res))
+            live = viz.open_live(panda.model, panda.visual_model, **viz_inputs(res))
             print("meshcat live: press Enter for the next case (Ctrl-C to stop)")
             try:
                 sys.stdin.readline()
@@ -139,7 +148,7 @@ def run(args) -> int:
                 print(f"  (meshcat HTML skipped: {exc})")
             else:
                 files.append(str(viz.export_html(out / f"{stem}.html", panda.model, panda.visual_model,
-                                                 **_viz_inputs(res))))
+                                                 **viz_inputs(res))))
         m["files"] = files
         atomic_write_text(out / f"{stem}.json", json.dumps(m, indent=1))
         summary[name] = m
@@ -183,10 +192,7 @@ def run_mobile(args) -> int:
         if not args.no_plots:
             from .plots import save_mobile
             files += [str(p) for p in save_mobile(res, out, stem)]
-        inputs = dict(_viz_inputs(res), floor_path=None)
-        idx = np.searchsorted(res.t, inputs["t"])
-        inputs["floor_path"] = res.base[np.minimum(idx, len(res.t) - 1), :2]
-        inputs["title"] = f"mobile manipulator: {case.title}"
+        inputs = mobile_viz_inputs(res)
         if args.view:
             from . import viz
             live = viz.open_live(robot.model, robot.visual_model, **inputs)

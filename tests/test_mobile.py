@@ -310,3 +310,70 @@ def test_bad_inputs_raise(robot):
     from sim.mobile_dressing import MotionCapture
     with pytest.raises(ValueError, match=r"rate must lie in \[20, 100\]"):
         MotionCapture(rate=200.0)
+
+
+# -- the meshcat scene, by pixels ------------------------------------------------------------
+def _green(img):
+    """The base path's lit 0x2F9E44 (measured g 120–165), not the triads' bright greens (g ≥ 227)."""
+    r, g, b = (img[..., i].astype(int) for i in range(3))
+    return (g > 90) & (g < 215) & (r < 0.6 * g) & (b < 0.75 * g)
+
+
+def test_scene_shows_the_mobile_robot_its_base_path_and_the_curve(robot, evaluator, tmp_path):
+    """A 4 s run of case ``side`` (the base drives) rendered at its last frame in headless
+    Chromium: the robot's meshes and the chassis change ≥ 15k pixels, ≥ 97 % of them where its
+    joints and chassis corners project; magenta around the projected final curve; the green
+    base path on the floor around its projection (and hardly anywhere else)."""
+    import meshcat
+    from PIL import Image
+
+    from sim import viz
+    from sim.cli import mobile_viz_inputs
+    from test_sim_viz import CURVE_PIXELS_MIN, ROBOT_DIFF_MIN, ROBOT_IN_BOX_MIN, magenta, near_mask, project
+    try:
+        viz.find_chromium()
+    except viz.ChromiumNotFound as e:
+        pytest.skip(f"headless Chromium not installed: {e}")
+    res = run_mobile_case(mobile_cases()["side"], MobileConfig(sim_time=4.0), evaluator=evaluator, robot=robot)
+    inputs = mobile_viz_inputs(res)
+    summary = viz.build_scene(meshcat.Visualizer(window=viz.SceneRecorder()), robot.model, robot.visual_model,
+                              **inputs)
+    size = (1280, 800)
+    with_robot = viz.export_html(tmp_path / "robot.html", robot.model, robot.visual_model, **inputs)
+    bare = viz.export_html(tmp_path / "bare.html", robot.model, pin.GeometryModel(), **inputs)
+    a = np.asarray(Image.open(viz.screenshot(with_robot, tmp_path / "robot.png", size=size, at="end")).convert("RGB"))
+    b = np.asarray(Image.open(viz.screenshot(bare, tmp_path / "bare.png", size=size, at="end")).convert("RGB"))
+
+    # the robot at its last frame: joint origins and the chassis' top and bottom corners
+    d = robot.model.createData()
+    q_end = inputs["q"][-1]
+    pin.forwardKinematics(robot.model, d, q_end)
+    lx, ly, lz = CHASSIS_SIZE
+    corners = np.array([[sx * lx / 2, sy * ly / 2, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, lz)])
+    M = d.oMi[1]
+    pts = np.array([d.oMi[j].translation for j in range(1, robot.model.njoints)]
+                   + [M.act(c) for c in corners])
+    jp = project(summary, pts, size)
+    margin = 0.25 * (jp.max(0) - jp.min(0)) + 30
+    x0, y0 = jp.min(0) - margin
+    x1, y1 = jp.max(0) + margin
+    diff = np.abs(a.astype(int) - b.astype(int)).max(axis=2) > 40
+    yy, xx = np.mgrid[0:size[1], 0:size[0]]
+    box = (xx >= x0) & (xx <= x1) & (yy >= y0) & (yy <= y1)
+    n_diff, share = int(diff.sum()), float((diff & box).sum()) / max(int(diff.sum()), 1)
+    print(f"\nmobile robot: {n_diff} changed pixels, {share:.3f} inside its projected box")
+    assert n_diff >= ROBOT_DIFF_MIN and share >= ROBOT_IN_BOX_MIN
+
+    # the curve in force at the end, magenta (in the scene without the robot, nothing hides it)
+    curve_end = inputs["curve"][1][-1][:, 4:]
+    cur = near_mask(project(summary, curve_end, size), b.shape[:2], 14)
+    n_curve = int((magenta(b) & cur).sum())
+    # the base path, green, on the floor
+    fp = np.column_stack([inputs["floor_path"], np.zeros(len(inputs["floor_path"]))])
+    assert np.linalg.norm(fp[-1] - fp[0]) > 0.2, "the base did not drive: the check is void"
+    path = near_mask(project(summary, fp[:: max(1, len(fp) // 60)], size), b.shape[:2], 14)
+    g = _green(b)
+    n_path, n_stray = int((g & path).sum()), int((g & ~path).sum())
+    print(f"curve: {n_curve} magenta pixels; base path: {n_path} green pixels near it, {n_stray} elsewhere")
+    assert n_curve >= CURVE_PIXELS_MIN
+    assert n_path >= 300 and n_stray <= 0.1 * n_path
