@@ -324,13 +324,18 @@ class MultiCurveDS:
         (:meth:`CurveDS.lyapunov` of each curve), within τ log N of their minimum."""
         return self.evaluate(x)["V"]
 
+    #: threads for batch rollouts of the warm C loop (each start is independent; one set of work
+    #: arrays per thread) where the batch has at least 1000 steps in all; 1: the calling thread
+    rollout_threads: int = 1
+
     def rollout(self, x0, dt: float, n_steps: int, warm_start: bool = True, stats=None):
         """x_{k+1} = exp_{x_k}(dt f(x_k)): x0 (point_shape) → (n_steps + 1, *point_shape);
         (B, *point_shape) → (B, n_steps + 1, *point_shape).
 
         ``warm_start`` (default): the C loop of :mod:`cdsm_casadi.multi_rollout`, every curve's
         projection warm-started from its last phases and checked against its grid at every step
-        (the single-curve rollout's projection, curve by curve); ``stats``: an int64 array of
+        (the single-curve rollout's projection, curve by curve; a batch spread over
+        :attr:`rollout_threads` threads); ``stats``: an int64 array of
         ``len(multi_rollout.COUNTERS)`` that receives its counters. ``warm_start=False`` (and in
         CasADi's VM): the compiled block of :data:`~cdsm_casadi.multi_codegen.BLOCK` steps of the
         one-graph field, the full projection onto every curve at every step. The two agree to
@@ -350,8 +355,9 @@ class MultiCurveDS:
         if self.n_curves == 1:      # one curve: its weight is exactly 1, so its own (warm) rollout
             return self.systems[0].rollout(x0, dt_f, int(n_steps))
         if self._driver is not None and warm_start:
+            threads = self.rollout_threads if xb.shape[0] * int(n_steps) >= 1000 else 1
             X = self._driver.rollout(to_cols(xb, M.point_shape), self._P, self.hyper, self.membership.T.ravel(),
-                                     dt_f, int(n_steps), stats=stats)
+                                     dt_f, int(n_steps), stats=stats, threads=threads)
             out = from_cols(X.reshape(-1, X.shape[-1]), M.point_shape).reshape(
                 (xb.shape[0], int(n_steps) + 1) + tuple(M.point_shape))
             if not np.all(np.isfinite(out)):

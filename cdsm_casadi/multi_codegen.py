@@ -39,7 +39,6 @@ HYPER = ("sharpness", "eps", "reach", "phase_weight", "lyapunov_width", "k_nc", 
 BATCH = 8         # points per call of the batch functions (inputs padded)
 BLOCK = 25        # rollout steps per call of the rollout block
 FORMAT = "cdsm-multi-evaluator/2"   # 2: the warm-started rollout loop NAME_rollout_batch
-_NEG = -1e300     # "minus infinity" of the masked bundle maxima (finite: 0 · _NEG = 0)
 
 
 def _size(shape) -> int:
@@ -95,14 +94,13 @@ def combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
     e = ca.exp(flat - ca.mmax(flat))
     p = e / ca.sum1(e)
     within = flat + beta * ca.log(d2 + rho ** 2)
-    w = []
-    for i in range(K):       # within bundle b(i): softmax with the bundle's own maximum
-        mb = ca.mmax(ca.vertcat(*[ca.if_else(A[i, j] > 0.5, within[j], _NEG) for j in range(K)]))
-        ei = [ca.exp(within[j] - mb) for j in range(K)]
-        den = sum(A[i, j] * ei[j] for j in range(K))
-        Pb = sum(A[i, j] * p[j] for j in range(K))
-        w.append(Pb * ei[i] / den)
-    w = ca.vertcat(*w)
+    # within bundle b(i): softmax over the bundle's curves, as sums over A's rows (K exps, not
+    # K²). One shift, the largest score of all, for every bundle: the scores span at most
+    # β (log(ρ²/ε²) + λ (1 + s_ext)²) (≈ 19 with the defaults), so no bundle underflows unless
+    # that exceeds ≈ 700; there the floor makes such a bundle's weights equal (its share P_b is
+    # then below e^-700 as well)
+    ew = ca.fmax(ca.exp(within - ca.mmax(within)), 1e-300)
+    w = ca.mtimes(A, p) * ew / ca.mtimes(A, ew)
     Vi = 0.5 * k_nc * d2 + 0.5 * k_tc * (1 - sig) ** 2
     z = -Vi / tau
     zmax = ca.mmax(z)
@@ -191,14 +189,15 @@ def compiled_functions(manifold, layouts, kernels, sizes, compile_c: bool = True
             from ._build import compile_cached
             from .codegen_util import CompilerNotFoundError
             warm, loop = multi_rollout.sources(manifold, layouts, kernels, sizes,
-                                               combine_function(manifold, len(kernels)), "cdsm_multi")
+                                               combine_function(manifold, len(kernels)), "cdsm_multi",
+                                               threads=True)
             try:
                 # -Bsymbolic, -fno-semantic-interposition: the loop calls this library's
                 # functions directly, also where another library with the same names is loaded
                 lib = compile_cached(list(funcs.values()) + warm,
                                      f"cdsm_multi_{type(manifold).__name__}_K{len(kernels)}",
                                      flags=("-O3", "-fno-math-errno", "-fno-semantic-interposition",
-                                            "-Wl,-Bsymbolic"), extra_source=loop)
+                                            "-pthread", "-Wl,-Bsymbolic"), extra_source=loop)
                 out = {k: lib[f.name()] for k, f in funcs.items()}
                 out["driver"] = multi_rollout.MultiDriver(lib["_library"], "cdsm_multi")
             except CompilerNotFoundError:

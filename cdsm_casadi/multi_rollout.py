@@ -152,6 +152,54 @@ int {M}rollout_batch(int B, const double* X0, const double* P, const double* H, 
 }}
 """
 
+#: B starts over T POSIX threads (in-process library only; generated evaluators stay thread-free)
+_THREADS_C = r"""
+#include <pthread.h>
+
+typedef struct {{
+  int B, n, rc; const double *X0, *P, *H, *A; double dt, *X; long long st[5];
+  const double** arg; double** res; long long* iw; double* w;
+}} {M}part;
+
+static void* {M}run_part(void* q) {{
+  {M}part* t = ({M}part*)q;
+  t->rc = {M}rollout_batch(t->B, t->X0, t->P, t->H, t->A, t->dt, t->n, t->X, t->st, t->arg, t->res, t->iw, t->w);
+  return 0;
+}}
+
+/* start b to thread b * T / B; thread t uses the work arrays args[t], ress[t], iws[t], ws[t];
+ * counters summed into stats (5) */
+int {M}rollout_batch_threads(int T, int B, const double* X0, const double* P, const double* H, const double* A,
+                             double dt, int n, double* X, long long* stats, const double*** args, double*** ress,
+                             long long** iws, double** ws) {{
+  {M}part parts[64];
+  pthread_t tid[64];
+  int started[64], t, i, rc = 0;
+  if (T > B) T = B;
+  if (T > 64) T = 64;
+  if (T < 1) T = 1;
+  for (t = 0; t < T; ++t) {{
+    int a = (int)((long long)B * t / T), b = (int)((long long)B * (t + 1) / T);
+    {M}part* q = parts + t;
+    q->B = b - a; q->n = n; q->rc = 0; q->X0 = X0 + (long long)a * {M}NPT; q->P = P; q->H = H; q->A = A;
+    q->dt = dt; q->X = X + (long long)a * (n + 1) * {M}NPT;
+    for (i = 0; i < 5; ++i) q->st[i] = 0;
+    q->arg = args[t]; q->res = ress[t]; q->iw = iws[t]; q->w = ws[t];
+    started[t] = t > 0 && pthread_create(tid + t, 0, {M}run_part, q) == 0;
+  }}
+  {M}run_part(parts);
+  for (t = 1; t < T; ++t) {{
+    if (started[t]) pthread_join(tid[t], 0);
+    else {M}run_part(parts + t);             /* no thread to be had: run it here */
+  }}
+  for (t = 0; t < T; ++t) {{
+    if (parts[t].rc) rc = parts[t].rc;
+    if (stats) for (i = 0; i < 5; ++i) stats[i] += parts[t].st[i];
+  }}
+  return rc;
+}}
+"""
+
 _PROJ_C = r"""
 /* curve {j} (layout {l}): its warm projection, or the full one; then its segment's pointers */
 static int {M}proj{j}(const double* x, const double* P0, double* s, {M}state* st, double* scratch,
@@ -186,11 +234,12 @@ static int {M}proj{j}(const double* x, const double* P0, double* s, {M}state* st
 """
 
 
-def sources(manifold, layouts, kernels, sizes, combine, prefix):
+def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = False):
     """(CasADi Functions, C source) of the warm multi-curve loop with symbols ``<prefix>_...``:
     per distinct layout its warm routines (``rollout.warm_functions``), cold step and field at a
     phase; ``<prefix>_mstep``; the C loop ``<prefix>_rollout_batch(B, X0, P, H, A, dt, n, X,
-    stats, arg, res, iw, w)`` and ``<prefix>_work_sizes``."""
+    stats, arg, res, iw, w)`` and ``<prefix>_work_sizes``; with ``threads``, also
+    ``<prefix>_rollout_batch_threads`` (POSIX threads: link with -pthread)."""
     M = manifold
     distinct = {}
     for lay, ker, n in zip(layouts, kernels, sizes):
@@ -228,6 +277,8 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix):
     npt = int(np.prod(M.point_shape))
     loop = _LOOP_C.format(M=Mp, NC=len(layouts), NPT=npt, SCRATCH_SUM=total, FUN_W="".join(fun_w),
                           WORK="".join(work), PROJ="".join(proj), CALLS="".join(calls))
+    if threads:
+        loop += _THREADS_C.format(M=Mp)
     return funcs, "".join(drivers) + loop
 
 
@@ -241,26 +292,42 @@ class MultiDriver:
         self._fn.restype = C.c_int
         vp = C.c_void_p
         self._fn.argtypes = [C.c_int, vp, vp, vp, vp, C.c_double, C.c_int, vp, vp, vp, vp, vp, vp]
+        self._fn_threads = getattr(lib, f"{prefix}_rollout_batch_threads", None)
+        if self._fn_threads is not None:
+            self._fn_threads.restype = C.c_int
+            self._fn_threads.argtypes = [C.c_int] + self._fn.argtypes
         sizes = [C.c_longlong() for _ in range(4)]
         getattr(lib, f"{prefix}_work_sizes")(*[C.byref(v) for v in sizes])
         self._sizes = tuple(max(int(v.value), 1) for v in sizes)
         self._lib = lib
         self._local = threading.local()
 
-    def _work(self):
-        try:
-            return self._local.work
-        except AttributeError:
-            n_arg, n_res, n_iw, n_w = self._sizes
-            bufs = ((C.c_void_p * n_arg)(), (C.c_void_p * n_res)(), np.zeros(n_iw, dtype=np.int64),
-                    np.zeros(n_w))
-            self._local.work = w = ((C.addressof(bufs[0]), C.addressof(bufs[1]), bufs[2].ctypes.data,
-                                     bufs[3].ctypes.data), bufs)
-            return w
+    def _new_work(self):
+        n_arg, n_res, n_iw, n_w = self._sizes
+        bufs = ((C.c_void_p * n_arg)(), (C.c_void_p * n_res)(), np.zeros(n_iw, dtype=np.int64),
+                np.zeros(n_w))
+        return (C.addressof(bufs[0]), C.addressof(bufs[1]), bufs[2].ctypes.data, bufs[3].ctypes.data), bufs
 
-    def rollout(self, X0, P, H, A, dt: float, n: int, stats=None) -> np.ndarray:
+    def _work(self, threads: int):
+        """The calling thread's work arrays: ``threads`` sets, and their pointer tables."""
+        loc = self._local
+        if not hasattr(loc, "work"):
+            loc.work, loc.tables = [self._new_work()], {}
+        while len(loc.work) < threads:
+            loc.work.append(self._new_work())
+        if threads > 1 and threads not in loc.tables:
+            tabs = [(C.c_void_p * threads)(*[w[0][k] for w in loc.work[:threads]]) for k in range(4)]
+            loc.tables[threads] = (tabs, [C.addressof(t) for t in tabs])
+        return loc
+
+    @property
+    def has_threads(self) -> bool:
+        return self._fn_threads is not None
+
+    def rollout(self, X0, P, H, A, dt: float, n: int, stats=None, threads: int = 1) -> np.ndarray:
         """B starts X0 (B, npt) → X (B, n + 1, npt). P, H as the multi-curve graph's inputs, A
-        flattened column-major; ``stats``: an int64 array of len(COUNTERS), accumulated."""
+        flattened column-major; ``stats``: an int64 array of len(COUNTERS), accumulated;
+        ``threads``: the batch split over that many POSIX threads (where the library has them)."""
         X0 = np.ascontiguousarray(X0, dtype=float)
         B, npt = X0.shape
         X = np.empty((B, n + 1, npt))
@@ -268,9 +335,14 @@ class MultiDriver:
         H = np.ascontiguousarray(H, dtype=float)
         A = np.ascontiguousarray(A, dtype=float).ravel()
         st = np.zeros(len(COUNTERS), dtype=np.int64) if stats is None else stats
-        (arg, res, iw, w), _ = self._work()
-        rc = self._fn(B, X0.ctypes.data, P.ctypes.data, H.ctypes.data, A.ctypes.data, float(dt), int(n),
-                      X.ctypes.data, st.ctypes.data, arg, res, iw, w)
+        T = max(1, min(int(threads), B, 64)) if self._fn_threads is not None else 1
+        loc = self._work(T)
+        ptrs = (X0.ctypes.data, P.ctypes.data, H.ctypes.data, A.ctypes.data, float(dt), int(n),
+                X.ctypes.data, st.ctypes.data)
+        if T == 1:
+            rc = self._fn(B, *ptrs, *loc.work[0][0])
+        else:
+            rc = self._fn_threads(T, B, *ptrs, *loc.tables[T][1])
         if rc:
             raise FloatingPointError("MultiCurveDS.rollout: a generated function failed in the warm loop")
         return X

@@ -91,6 +91,9 @@ def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6, 
     spatial = float(np.mean([min(np.mean(_nearest(r, d)) for d in demos) for r in R]))
     Xr = M.exp(GOAL, M.log(GOAL, X0) + np.c_[delta, np.zeros(len(demos))])
     Rr, t_roll = _best_rollout(ds, Xr, 0.01, 200)
+    ds.rollout_threads = 2          # the batch over two threads (both DS types have the setting)
+    _, t_roll2 = _best_rollout(ds, Xr, 0.01, 200)
+    ds.rollout_threads = 1
     path = float(np.mean(_nearest(Rr.reshape(-1, 3), np.concatenate(demos))))
     success = float(np.mean(M.dist(Rr[:, -1], GOAL) <= SUCCESS_RADIUS))
     path_draws, success_draws = [], []
@@ -107,6 +110,7 @@ def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6, 
            "fit_time": t_fit, "traj_spatial": spatial, "path_distance": path, "success": success,
            "query_latency": t_query, "query_latency_one_curve": t_query_one,
            "query_ratio": t_query / t_query_one, "rollout_7x200_time": t_roll,
+           "rollout_7x200_time_2_threads": t_roll2,
            "path_distance_draws": path_draws, "success_draws": success_draws}
     if grid is not None:
         t0 = time.perf_counter()
@@ -187,6 +191,7 @@ def _summary(rows, variant, names):
            "path_distance": float(col("path_distance").mean()), "success": float(col("success").mean()),
            "query_us": float(1e6 * col("query_latency").mean()), "query_ratio": float(col("query_ratio").mean()),
            "n_curves": float(col("n_curves").mean()), "rollout_ms": float(1e3 * col("rollout_7x200_time").mean()),
+           "rollout_ms_2_threads": float(1e3 * col("rollout_7x200_time_2_threads").mean()),
            "fit_time": float(col("fit_time").mean())}
     if sel[0]["success_draws"]:
         per_draw = np.mean([r["path_distance_draws"] for r in sel], axis=0)
@@ -236,7 +241,8 @@ def bench(names, variants, starts, out, *, grid_n=20, grid_steps=400, segments=1
                                              f"{100 * r['grid_V_rise_step_share']:.2f} % of steps")
             print(f"  {name:15s} {v:6s} N={r['n_curves']} spatial {r['traj_spatial']:.4f} path "
                   f"{r['path_distance']:.4f} success {r['success']:.2f} query {1e6 * r['query_latency']:.0f} µs "
-                  f"({r['query_ratio']:.1f}× one curve's) 7×200 {1e3 * r['rollout_7x200_time']:.1f} ms{extra}",
+                  f"({r['query_ratio']:.1f}× one curve's) 7×200 {1e3 * r['rollout_7x200_time']:.1f} ms "
+                  f"(2 threads {1e3 * r['rollout_7x200_time_2_threads']:.1f}){extra}",
                   flush=True)
         if plots:
             plot_shape(out, name, demos, drawn)
@@ -247,10 +253,10 @@ def bench(names, variants, starts, out, *, grid_n=20, grid_steps=400, segments=1
     summary = {}
     header = ("| shapes | variant | curves | spatial traj. distance | path distance | success | success, "
               f"every draw (min, {draws} more) | whole sphere | V rises (share of steps) | query [µs] | "
-              "query / one curve's | 7 × 200 rollout [ms] | fit [s] |")
+              "query / one curve's | 7 × 200 rollout [ms] | same, 2 threads | fit [s] |")
     tables = {}
     for label, sel in (("unimodal", uni), ("multimodal", multi)):
-        lines = [header, "|---" * 13 + "|"]
+        lines = [header, "|---" * 14 + "|"]
         for v in variants:
             s = _summary(rows, v, sel)
             if s is None:
@@ -260,7 +266,8 @@ def bench(names, variants, starts, out, *, grid_n=20, grid_steps=400, segments=1
                          f"{s['path_distance']:.4f} | {s['success']:.3f} | {s.get('success_draws_min', float('nan')):.2f} | "
                          f"{s.get('grid_conv_rate', float('nan')):.3f} | "
                          f"{s.get('grid_V_rise_step_share', float('nan')):.4f} | {s['query_us']:.0f} | "
-                         f"{s['query_ratio']:.1f} | {s['rollout_ms']:.1f} | {s['fit_time']:.2f} |")
+                         f"{s['query_ratio']:.1f} | {s['rollout_ms']:.2f} | {s['rollout_ms_2_threads']:.2f} | "
+                         f"{s['fit_time']:.2f} |")
         if len(lines) > 2:
             tables[label] = lines
     notes = []
@@ -273,7 +280,8 @@ def bench(names, variants, starts, out, *, grid_n=20, grid_steps=400, segments=1
         notes.append(f"- whole sphere: {grid.shape[0]} starts on a {grid_n} × {grid_n} (θ, φ) grid, {grid_steps} "
                      f"steps of 0.01 s, converged: d(x(T), goal) ≤ {SUCCESS_RADIUS}")
     notes.append("- 7 × 200 rollout: best wall time of the batch by the DS's own rollout (repeated for 0.5 s, "
-                 "at most 100 runs): CurveDS.rollout for one, MultiCurveDS.rollout for each / groups")
+                 "at most 100 runs): CurveDS.rollout for one, MultiCurveDS.rollout (warm-started C loop) for "
+                 "each / groups; then the same with rollout_threads = 2")
     table = "\n\n".join("\n".join(t) for t in tables.values()) + "\n\n" + "\n".join(notes)
     print(table)
     print(f"targets (issue 14, 26 shapes): spatial ≤ {TARGETS['traj_spatial']}, path ≤ {TARGETS['path_distance']}, "
