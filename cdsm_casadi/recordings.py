@@ -12,7 +12,7 @@ may hold several). What a file's columns mean comes from its header:
 * positions ``x y z`` (also ``px``, ``pos_x``, ``position_x``, ``tx``), quaternions
   ``qw qx qy qz`` (also ``quat_w``, ``orientation_w``, ``ow``, ``rw``, ``q_w``), SPD(n) entries
   ``p11 p12 ... pnn`` (the upper triangle, or all n² entries, checked symmetric), S² ``x y z``.
-  Named quaternion columns say their order; otherwise (a header without such names, a file with
+  Named quaternion columns say their order (``quat`` is then not needed, and not used); otherwise (a header without such names, a file with
   no header, ``.npy``, ``columns=``) ``quat="xyzw"`` or ``"wxyz"`` is required and the columns
   are taken in the order ``[time], position, quaternion`` (SE(3)).
 
@@ -255,12 +255,11 @@ def read_recordings(paths, manifold: str, quat: str | None = None, columns: Sequ
     return Recordings(manifold, tuple(recs), conv, tuple(str(f) for f in files))
 
 
-def sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def example_recordings() -> Path:
+    """The folder of the shipped example: three SE(3) demos, ``t,x,y,z,qx,qy,qz,qw`` (xyzw), 50 Hz,
+    one quaternion sign flip (``cdsm fit $(python -c ...) --manifold SE3``; see its README.md)."""
+    from importlib.resources import files
+    return Path(str(files("cdsm_casadi") / "data" / "se3_reach"))
 
 
 # -- reading a table ----------------------------------------------------------------------------
@@ -401,11 +400,12 @@ def _resolve(src, manifold, header, width, quat, columns, time_column):
         found = _by_name(manifold, lower, exclude=t_idx)
         if found is not None:
             idx, rl, named_quat = found
-            if has_quat and quat is not None and named_quat != quat:
-                raise RecordingError(f"{src}: the header names the quaternion columns in {named_quat} order "
-                                     f"({', '.join(header[i] for i in idx if rl[idx.index(i)].startswith('q'))})"
-                                     f" but --quat {quat} was given", src)
+            # named columns say which is which: ``quat`` is for the files whose columns do not
             return _convention(manifold, header, idx, rl, t_idx, named_quat if has_quat else None), idx, t_idx
+    if lower is not None and _by_name(manifold, lower, exclude=t_idx, partial=True):
+        missing = _missing(manifold, lower, t_idx, quat)
+        raise RecordingError(f"{src}: no column for {', '.join(missing)} ({manifold} needs "
+                             f"{', '.join(roles(manifold, quat or 'xyzw'))}; header: {', '.join(header)})", src)
     # positional: [time], then the roles in order
     if has_quat and quat is None:
         what = "has no header" if lower is None else "does not name the quaternion columns (qx qy qz qw)"
@@ -417,10 +417,6 @@ def _resolve(src, manifold, header, width, quat, columns, time_column):
             width not in (len(want), len(want) + 1):
         want = tuple(f"p{i + 1}{j + 1}" for i in range(n_spd) for j in range(n_spd))
     n_val = len(want)
-    if lower is not None and _by_name(manifold, lower, exclude=t_idx, partial=True):
-        missing = _missing(manifold, lower, t_idx, quat)
-        raise RecordingError(f"{src}: no column for {', '.join(missing)} ({manifold} needs "
-                             f"{', '.join(roles(manifold, quat or 'xyzw'))}; header: {', '.join(header)})", src)
     if t_idx is None and width == n_val + 1:
         t_idx = 0
     rest = [i for i in range(width) if i != t_idx]
@@ -470,9 +466,9 @@ def _by_name(manifold, lower, exclude=None, partial=False):
         comps = [("q" + c, i) for c, i in zip("wxyz", qi)]
         pos = [(c, _find(lower, _POS_ALIASES, c, exclude)) for c in "xyz"] if manifold == "SE3" else []
         allc = pos + comps
-        if partial:
-            got = [i is not None for _, i in allc]
-            return any(got) and not all(got)
+        if partial:     # a group (position, quaternion) named in part: a column is missing
+            return any(any(i is not None for _, i in g) and not all(i is not None for _, i in g)
+                       for g in (pos, comps) if g)
         if not all(i is not None for _, i in allc):
             return None
         order = "".join(c for c, _ in sorted(zip("wxyz", qi), key=lambda p: p[1]))
@@ -550,6 +546,11 @@ def _validate(src, digest, manifold, conv, cells, lines, value_idx, time_idx, dr
             if np.any(p != points[k:k + 1]):
                 renorm += 1
                 points[k] = p[0]
+    con = M.point_constraint
+    if con["kind"] == "unit":    # every unit part exactly unit (those within 1e-6 too: the check keeps them)
+        a, b = con["start"], con["stop"]
+        nrm = np.linalg.norm(points[:, a:b], axis=1, keepdims=True)
+        points[:, a:b] /= np.where(nrm > 0, nrm, 1.0)      # (zero rows are bad rows, named above)
     n_spd = _spd_n(manifold)
     if n_spd and any(r.startswith("p") and r[1] > r[2] for r in conv.roles):   # all n² given
         for k in range(N):
@@ -657,5 +658,5 @@ def write_table(path, columns: ColumnConvention, points, times=None) -> Path:
     return atomic_write_text(path, buf.getvalue())
 
 
-__all__ = ["MANIFOLDS", "ColumnConvention", "Recording", "Recordings", "RecordingError", "expand_paths",
-           "manifold_for", "points_from_rows", "read_recordings", "roles", "sha256_file", "write_table"]
+__all__ = ["MANIFOLDS", "ColumnConvention", "example_recordings", "Recording", "Recordings", "RecordingError", "expand_paths",
+           "manifold_for", "points_from_rows", "read_recordings", "roles", "write_table"]

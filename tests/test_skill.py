@@ -1,0 +1,367 @@
+"""From recordings to a skill folder: ``cdsm fit`` / ``view`` / ``rollout``, ``load_skill``.
+
+* Reading: CSV in both quaternion orders (named and positional) gives the same points, which
+  agree with scipy's ``Rotation`` (an independent quaternion convention); sign flips are made
+  continuous and counted; a bad row names the file, the row, the column and the defect; a missing
+  column names itself; mixed demo lengths, a folder, ``.npy``/``.npz``, the S² JSON format.
+* The folder: both quaternion orders give the same curve; ``load_skill`` gives the DS and the
+  compiled evaluator, which agree; a failed fit leaves the previous skill as it was; a folder
+  that is not a skill is never replaced.
+* The report: self-contained (no network reference), and rendered in headless Chromium: the
+  meshcat scene's magenta curve and orange rollouts are on screen (skipped without Chromium).
+* The CLI end to end through ``main(argv)``: fit, rollout in the input's column convention, view.
+"""
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import cdsm_casadi as cd
+from cdsm_casadi.cli import main
+from cdsm_casadi.recordings import RecordingError, example_recordings, read_recordings
+from cdsm_casadi.skill import SkillError, fit_skill, read_skill
+
+SEG = 3          # few segments: small NLPs, quick C builds
+
+
+# -- synthetic recordings with a known truth -------------------------------------------------------
+def se3_truth(n: int, k: int = 0):
+    """(t (n,), positions (n, 3), scipy Rotations): a reach that starts and ends at rest."""
+    t = np.linspace(0.0, 1.5 + 0.1 * k, n)
+    tau = t / t[-1]
+    s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
+    p0 = np.array([0.3, -0.1 + 0.05 * k, 0.4])
+    p1 = np.array([0.5, 0.2, 0.2])
+    p = p0 + (p1 - p0) * s[:, None] + np.array([0, 0, 0.05]) * np.sin(np.pi * s)[:, None]
+    r0 = Rotation.from_rotvec([0.3 + 0.1 * k, -0.4, 0.2])
+    r = r0 * Rotation.from_rotvec(s[:, None] * np.array([0.0, 0.9, -0.5]))
+    return t, p, r
+
+
+def write_csv(path, header, rows, sep=","):
+    lines = [sep.join(header)] + [sep.join(repr(float(v)) if not isinstance(v, str) else v for v in r) for r in rows]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def se3_files(folder, order: str = "xyzw", named: bool = True, lengths=(40, 50, 60), flips=()):
+    """One CSV per demo; quaternion columns in ``order``; ``named``: qx.. names, else q0..q3.
+    ``flips``: (demo, row) pairs from which on the quaternion's sign is flipped."""
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k, n in enumerate(lengths):
+        t, p, r = se3_truth(n, k)
+        xyzw = r.as_quat()
+        for i in range(1, n):
+            if xyzw[i] @ xyzw[i - 1] < 0:
+                xyzw[i] *= -1
+        for d, row in flips:
+            if d == k:
+                xyzw[row:] *= -1
+        q = xyzw if order == "xyzw" else xyzw[:, [3, 0, 1, 2]]
+        names = [f"q{c}" for c in order] if named else ["q0", "q1", "q2", "q3"]
+        paths.append(write_csv(folder / f"demo_{k}.csv", ["t", "x", "y", "z", *names],
+                               np.column_stack([t, p, q])))
+    return paths
+
+
+def wxyz_from_scipy(r: Rotation) -> np.ndarray:
+    q = r.as_quat()
+    return q[:, [3, 0, 1, 2]]
+
+
+# -- reading -------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("order,named", [("xyzw", True), ("wxyz", True), ("xyzw", False), ("wxyz", False)])
+def test_quaternion_orders_read_the_same_poses(tmp_path, order, named):
+    se3_files(tmp_path / "d", order, named)
+    rec = read_recordings([tmp_path / "d"], "SE3", quat=None if named else order)
+    assert rec.columns.quat == order
+    for k, r in enumerate(rec.recordings):
+        t, p, rot = se3_truth(r.points.shape[0], k)
+        np.testing.assert_allclose(r.points[:, 4:], p, rtol=0, atol=1e-15)
+        # the rotation matrices against scipy's, not only the numbers (q and −q are the same rotation)
+        R_ours = cd.SO3().to_matrix(r.points[:, :4])
+        np.testing.assert_allclose(R_ours, rot.as_matrix(), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r.times, t, rtol=0, atol=0)
+        assert r.sign_flips == 0
+
+
+def test_named_columns_win_over_quat(tmp_path):
+    """Named quaternion columns say which is which; --quat (for files that do not) changes nothing."""
+    se3_files(tmp_path / "d", "wxyz", True)
+    a = read_recordings([tmp_path / "d"], "SE3", quat="xyzw")
+    b = read_recordings([tmp_path / "d"], "SE3")
+    assert a.columns.quat == "wxyz"
+    for ra, rb in zip(a.recordings, b.recordings):
+        np.testing.assert_array_equal(ra.points, rb.points)
+
+
+def test_positional_quaternions_need_quat(tmp_path):
+    se3_files(tmp_path / "d", "xyzw", named=False)
+    with pytest.raises(RecordingError, match=r"demo_0\.csv.*--quat xyzw or --quat wxyz"):
+        read_recordings([tmp_path / "d"], "SE3")
+
+
+def test_sign_flips_are_made_continuous(tmp_path):
+    se3_files(tmp_path / "ref", "xyzw", lengths=(40, 50))
+    se3_files(tmp_path / "flip", "xyzw", lengths=(40, 50), flips=[(0, 10), (0, 25), (1, 30)])
+    ref = read_recordings([tmp_path / "ref"], "SE3")
+    got = read_recordings([tmp_path / "flip"], "SE3")
+    assert [r.sign_flips for r in got.recordings] == [2, 1]
+    for a, b in zip(ref.recordings, got.recordings):
+        q = b.points[:, :4]
+        assert np.all(np.sum(q[1:] * q[:-1], axis=1) > 0)            # continuous
+        np.testing.assert_array_equal(b.points, a.points)              # and the same as never flipped
+
+
+def test_csv_round_trip_in_both_orders_gives_the_same_curve(tmp_path):
+    se3_files(tmp_path / "a", "xyzw", flips=[(1, 20)])
+    se3_files(tmp_path / "b", "wxyz", named=False)
+    sa = fit_skill([tmp_path / "a"], "SE3", tmp_path / "ska", segments=SEG, report=False, evaluator=False)
+    sb = fit_skill([tmp_path / "b"], "SE3", tmp_path / "skb", segments=SEG, report=False, evaluator=False,
+                   quat="wxyz")
+    assert sa.info["length_scale"] == sb.info["length_scale"]
+    np.testing.assert_allclose(sa.curve.to_vector(), sb.curve.to_vector(), rtol=0, atol=1e-12)
+    assert sa.info["quaternion"] == "xyzw" and sb.info["quaternion"] == "wxyz"
+    assert sa.info["data"][1]["sign_flips"] == 1
+
+
+@pytest.mark.parametrize("cell,column,defect", [
+    ("nan", "qy", "not a finite number"),
+    ("abc", "x", "'abc' is not a number"),
+    ("0.9", "qw", "quaternion not of norm 1"),
+])
+def test_a_bad_row_names_file_row_column_and_defect(tmp_path, cell, column, defect):
+    t, p, r = se3_truth(30)
+    rows = [[repr(float(v)) for v in (t[i], *p[i], *r.as_quat()[i])] for i in range(30)]
+    header = ["t", "x", "y", "z", "qx", "qy", "qz", "qw"]
+    rows[6][header.index(column)] = cell
+    f = write_csv(tmp_path / "rec.csv", header, rows)
+    with pytest.raises(RecordingError) as exc:
+        read_recordings([f], "SE3")
+    msg = str(exc.value)
+    assert "rec.csv row 7 (line 8)" in msg and column in msg and defect in msg, msg
+    # --drop-bad drops it, counted, and keeps every other row
+    rec = read_recordings([f], "SE3", drop_bad=True).recordings[0]
+    assert rec.points.shape[0] == 29 and len(rec.dropped) == 1 and rec.dropped[0][0] == 7
+    assert 7 not in rec.rows.tolist()
+
+
+def test_time_must_increase(tmp_path):
+    t, p, r = se3_truth(20)
+    t[9] = t[8]
+    f = write_csv(tmp_path / "rec.csv", ["t", "x", "y", "z", "qx", "qy", "qz", "qw"],
+                  np.column_stack([t, p, r.as_quat()]))
+    with pytest.raises(RecordingError, match=r"rec\.csv row 10 \(line 11\): column 't': time .* not after"):
+        read_recordings([f], "SE3")
+
+
+def test_a_missing_column_is_named(tmp_path):
+    t, p, r = se3_truth(20)
+    f = write_csv(tmp_path / "rec.csv", ["t", "x", "y", "z", "qx", "qy", "qz"],
+                  np.column_stack([t, p, r.as_quat()[:, :3]]))
+    with pytest.raises(RecordingError, match=r"rec\.csv: no column for qw .*header: t, x, y, z, qx, qy, qz"):
+        read_recordings([f], "SE3")
+    g = write_csv(tmp_path / "r2.csv", ["time", "x"], np.column_stack([t, p[:, 0]]))
+    with pytest.raises(RecordingError, match=r"r2\.csv: no column for y"):
+        read_recordings([g], "R2")
+
+
+def test_mixed_lengths_a_folder_and_other_formats(tmp_path):
+    folder = tmp_path / "demos"
+    se3_files(folder, "xyzw", lengths=(35, 48, 61))
+    (folder / "notes.md").write_text("not a recording")
+    rec = read_recordings([folder], "SE3")
+    assert [r.points.shape[0] for r in rec.recordings] == [35, 48, 61]
+    assert [r.label for r in rec.recordings] == ["demo_0.csv", "demo_1.csv", "demo_2.csv"]
+    # .npy (positional: time, position, quaternion in --quat order), .npz (named columns), TSV
+    t, p, r = se3_truth(25)
+    np.save(tmp_path / "a.npy", np.column_stack([t, p, r.as_quat()]))
+    np.savez(tmp_path / "b.npz", t=t, x=p[:, 0], y=p[:, 1], z=p[:, 2], qw=r.as_quat()[:, 3],
+             qx=r.as_quat()[:, 0], qy=r.as_quat()[:, 1], qz=r.as_quat()[:, 2])
+    write_csv(tmp_path / "c.tsv", ["time", "px", "py", "pz", "qx", "qy", "qz", "qw"],
+              np.column_stack([t, p, r.as_quat()]), sep="\t")
+    got = read_recordings([tmp_path / "a.npy", tmp_path / "b.npz", tmp_path / "c.tsv"], "SE3", quat="xyzw")
+    for g in got.recordings:
+        np.testing.assert_allclose(cd.SO3().to_matrix(g.points[:, :4]), r.as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(g.points[:, 4:], p, atol=1e-15)
+        np.testing.assert_allclose(g.times, t, atol=0)
+    with pytest.raises(RecordingError, match="no such file or folder"):
+        read_recordings([tmp_path / "missing.csv"], "SE3")
+
+
+def test_s2_json_and_unit_vectors(tmp_path):
+    demos = cd.datasets.synthetic_demos(cd.Sphere(), 2, 30, 0.01, rng=1)[0]
+    cd.datasets.save_s2_txt(tmp_path / "s2.json", demos)
+    rec = read_recordings([tmp_path / "s2.json"], "S2")
+    assert len(rec.recordings) == 2
+    np.testing.assert_allclose(rec.demos[0], demos[0], atol=1e-15)
+    # a CSV with 6 decimals is re-normalised; a vector far from unit is a bad row
+    x = np.round(demos[0], 6)
+    f = write_csv(tmp_path / "s2.csv", ["x", "y", "z"], x)
+    r = read_recordings([f], "S2").recordings[0]
+    np.testing.assert_allclose(np.linalg.norm(r.points, axis=1), 1.0, atol=1e-15)
+    x[4] *= 1.1
+    write_csv(f, ["x", "y", "z"], x)
+    with pytest.raises(RecordingError, match=r"s2\.csv row 5 \(line 6\): columns 'x, y, z': not a unit vector"):
+        read_recordings([f], "S2")
+
+
+def test_spd_entries(tmp_path):
+    demos = cd.datasets.spd_demos(2, 2, 30, 0.01, rng=2)[0]
+    d = demos[0]
+    f = write_csv(tmp_path / "spd.csv", ["p11", "p12", "p22"], np.column_stack([d[:, 0, 0], d[:, 0, 1], d[:, 1, 1]]))
+    np.testing.assert_allclose(read_recordings([f], "SPD2").demos[0], d, atol=1e-15)
+    bad = d.copy()
+    bad[3] = [[1.0, 2.0], [2.0, 1.0]]        # symmetric, not positive definite
+    write_csv(f, ["p11", "p12", "p22"], np.column_stack([bad[:, 0, 0], bad[:, 0, 1], bad[:, 1, 1]]))
+    with pytest.raises(RecordingError, match=r"row 4 .*not positive definite"):
+        read_recordings([f], "SPD2")
+
+
+# -- the skill folder -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def r2_skill(tmp_path_factory):
+    """An ℝ² skill with its compiled evaluator (a quick C build, cached by source hash)."""
+    tmp = tmp_path_factory.mktemp("r2")
+    rng = np.random.default_rng(3)
+    for k in range(3):
+        t = np.linspace(0, 2, 40 + 10 * k)
+        s = 10 * (t / 2) ** 3 - 15 * (t / 2) ** 4 + 6 * (t / 2) ** 5
+        p = np.column_stack([(1 - s) * (1.0 + 0.1 * k), (1 - s) * np.sin(2 * s + k * 0.2)])
+        write_csv(tmp / f"d{k}.csv", ["time", "px", "py"], np.column_stack([t, p + 1e-3 * rng.normal(size=p.shape)]))
+    out = tmp / "skill"
+    return fit_skill([tmp], "R2", out, segments=SEG, name="r2ds"), tmp
+
+
+def test_load_skill_round_trip(r2_skill):
+    skill, tmp = r2_skill
+    d = skill.directory
+    for f in ("curve.json", "skill.json", "r2ds.h", "r2ds.c", "libr2ds.so", "r2ds.json", "report.html"):
+        assert (d / f).is_file(), f
+    assert not list(d.parent.glob(".skill.*")), "no staging folder left behind"
+    info = read_skill(d)
+    assert info["gains"] == {"k_tc": 1.0, "k_nc": 3.0, "k_g": 8.0, "duration": pytest.approx(2.0)}
+    assert [x["file"] for x in info["data"]] == ["d0.csv", "d1.csv", "d2.csv"]
+    import hashlib
+    assert info["data"][0]["sha256"] == hashlib.sha256((tmp / "d0.csv").read_bytes()).hexdigest()
+    ds = cd.load_skill(d)
+    ev = cd.load_skill(d, evaluator=True)
+    np.testing.assert_array_equal(ds.curve.to_vector(), skill.curve.to_vector())
+    X = np.random.default_rng(0).normal(size=(20, 2))
+    np.testing.assert_allclose(ev.f_batch(X), ds.evaluate(X)["f"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ds.evaluate(X)["f"], skill.ds.evaluate(X)["f"], rtol=0, atol=0)
+    # the rollouts from perturbed starts reach the goal (they are in skill.json and the report)
+    assert max(info["rollouts"]["final_distance_to_goal"]) < 1e-2
+    # a curve.json changed after the fit is refused
+    c = json.loads((d / "curve.json").read_text())
+    c["params"][0] += 1e-3
+    (d / "curve.json").write_text(json.dumps(c))
+    try:
+        with pytest.raises(SkillError, match="changed since the fit"):
+            cd.load_skill(d)
+    finally:
+        skill.curve.save(d / "curve.json")
+
+
+def test_failed_fit_keeps_the_old_skill_and_other_folders_are_never_replaced(r2_skill, tmp_path):
+    skill, tmp = r2_skill
+    before = {p.name: p.read_bytes() for p in skill.directory.iterdir()}
+    bad = tmp_path / "bad.csv"
+    write_csv(bad, ["x", "y"], [[0, 0], [1, "nan"], [2, 2], [3, 3]])
+    with pytest.raises(RecordingError):
+        fit_skill([bad], "R2", skill.directory, segments=SEG)
+    assert {p.name: p.read_bytes() for p in skill.directory.iterdir()} == before
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "thesis.tex").write_text("keep me")
+    with pytest.raises(SkillError, match="not a skill folder"):
+        fit_skill([tmp], "R2", other, segments=SEG, evaluator=False, report=False)
+    assert (other / "thesis.tex").read_text() == "keep me"
+    with pytest.raises(ValueError, match="name must be a C identifier other than skill"):
+        fit_skill([tmp], "R2", tmp_path / "x", name="skill")
+
+
+# -- the CLI and the report ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def se3_cli_skill(tmp_path_factory):
+    """`cdsm fit` on the shipped example (SE(3), xyzw, one sign flip), without the C build."""
+    out = tmp_path_factory.mktemp("se3") / "reach"
+    assert main(["fit", str(example_recordings()), "--manifold", "SE3", "--out", str(out),
+                 "--segments", str(SEG), "--gains", "1,3,8", "--no-evaluator", "--quiet"]) == 0
+    return out
+
+
+def test_cli_fit_rollout_view(se3_cli_skill, tmp_path, capsys):
+    info = read_skill(se3_cli_skill)
+    assert info["quaternion"] == "xyzw" and info["manifold"] == "SE3" and info["segments"] == SEG
+    assert [d["sign_flips"] for d in info["data"]] == [0, 1, 0]
+    assert info["evaluator"] is None and info["length_scale"] > 0
+    start = "0.20,0.18,0.48,-0.517,-0.830,0.0,0.2088"          # x y z qx qy qz qw, as the demos
+    out = tmp_path / "roll.csv"
+    assert main(["rollout", str(se3_cli_skill), "--from", start, "--dt", "0.01", "--steps", "400",
+                 "--out", str(out), "--quiet"]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "t,x,y,z,qx,qy,qz,qw" and len(lines) == 402
+    last = np.array([float(v) for v in lines[-1].split(",")])
+    demo_end = np.loadtxt(example_recordings() / "demo_1.csv", delimiter=",", skiprows=1)[-1]
+    goal = cd.load_skill(se3_cli_skill).curve.end_point
+    # the goal in the file's convention (xyzw) against the rollout's end, by rotation matrices
+    R_end = Rotation.from_quat(last[4:8]).as_matrix()
+    np.testing.assert_allclose(R_end, cd.SO3().to_matrix(goal[:4]), atol=1e-2)
+    np.testing.assert_allclose(last[1:4], goal[4:], atol=1e-2)
+    assert np.linalg.norm(last[1:4] - demo_end[1:4]) < 0.02
+    assert main(["view", str(se3_cli_skill), "--no-browser"]) == 0
+    assert capsys.readouterr().out.strip().endswith("report.html")
+    with pytest.raises(SystemExit, match=r"--from must be 7 finite numbers"):
+        main(["rollout", str(se3_cli_skill), "--from", "1,2,3", "--out", str(out)])
+    with pytest.raises(SystemExit, match=r"cdsm fit: .*--quat"):
+        se3_files(tmp_path / "pos", named=False)
+        main(["fit", str(tmp_path / "pos"), "--manifold", "SE3", "--out", str(tmp_path / "o"), "--quiet"])
+
+
+def test_cli_progress_lines(tmp_path, capsys):
+    se3_files(tmp_path / "d", lengths=(30, 30))
+    assert main(["fit", str(tmp_path / "d"), "--manifold", "SE3", "--out", str(tmp_path / "s"),
+                 "--segments", str(SEG), "--no-evaluator", "--no-report"]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"cdsm fit: fitting 3 segments on SE3.*\n.*done in [0-9.]+ s", err), err
+    assert "read 2 demos (60 samples)" in err
+
+
+def test_report_is_self_contained(se3_cli_skill):
+    page = (se3_cli_skill / "report.html").read_text()
+    assert 0.3e6 < len(page) < 8e6
+    assert page.count("data:image/png;base64,") >= 4
+    assert not re.search(r"""(src|href)=["']?(https?:)?//""", page), "a network reference"
+    assert "<iframe" in page and "MeshCat" in page
+    for word in ("per-demo residuals", "Solve_Succeeded", "demo_2.csv", "xyzw", "speed", "phase"):
+        assert word.lower() in page.lower(), word
+
+
+def test_report_renders_in_chromium(se3_cli_skill, tmp_path):
+    pytest.importorskip("PIL")
+    from PIL import Image
+    from sim._chromium import ChromiumNotFound, find_chromium, screenshot
+    try:
+        find_chromium()
+    except ChromiumNotFound as exc:
+        pytest.skip(f"no Chromium: {exc}")
+    png = screenshot(se3_cli_skill / "report.html", tmp_path / "report.png", size=(1280, 1400), at="end")
+    im = np.asarray(Image.open(png).convert("RGB")).astype(int)
+
+    def near(rgb, tol=40):
+        return np.all(np.abs(im - np.array(rgb)) < tol, axis=-1)
+    magenta = near((0xd0, 0x1c, 0x8b))          # the scene's curve
+    orange = near((0xf1, 0x69, 0x13))           # rollouts and their traces
+    sky = near((0x80, 0xb0, 0xe8), 60)          # the viewer's background
+    assert sky.sum() > 50000, "no meshcat viewer on screen"
+    assert magenta.sum() > 300, f"curve pixels: {magenta.sum()}"
+    assert orange.sum() > 300, f"rollout pixels: {orange.sum()}"
+    rows = np.flatnonzero(magenta.any(axis=1))
+    sky_rows = np.flatnonzero(sky.any(axis=1))
+    assert sky_rows.min() <= rows.min() and rows.max() <= sky_rows.max(), "curve outside the viewer"
