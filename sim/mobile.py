@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-import coal  # Pinocchio's collision library (a dependency of pin): the chassis box geometry
+#: Pinocchio's collision library (coal since pin 3.3, hppfcl before): the chassis box geometry
+FCL = getattr(pin, "coal", None) or pin.hppfcl
 
 EE_FRAME = "j2s6s200_end_effector"
 ARM_JOINTS = tuple(f"j2s6s200_joint_{i}" for i in range(1, 7))
@@ -122,7 +123,7 @@ def load_mobile() -> MobileRobot:
     fid = base.addFrame(pin.Frame("base_link", jid, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
     geom = pin.GeometryModel()
     box = pin.GeometryObject("chassis", jid, pin.SE3(np.eye(3), np.array([0.0, 0.0, lz / 2])),
-                             coal.Box(lx, ly, lz))
+                             FCL.Box(lx, ly, lz))
     box.meshColor = np.array([0.25, 0.27, 0.30, 1.0])
     geom.addGeometryObject(box)
     mount = pin.SE3(np.eye(3), np.array(MOUNT_XYZ, dtype=float))
@@ -287,7 +288,48 @@ def collision_rows(robot: MobileRobot, data, R_base: np.ndarray, t_base: np.ndar
 
     The chassis and the column move with the base, so only the arm columns of G are non-zero:
     the gradient is n_bᵀ R_baseᵀ J_p[:, arm], J_p the sphere centre's world-aligned Jacobian.
+    (Per sphere in plain floats: for 4 spheres that is ~3× faster than the batched numpy of
+    :func:`_box_distance` / :func:`_column_distance`, which the tests compare it with.)
     """
+    m = robot.model
+    lx, ly, lz = CHASSIS_SIZE
+    hx, hy, hz = lx / 2, ly / 2, lz / 2
+    z0, z1, rc = SHOULDER_COLUMN
+    mx, my = MOUNT_XYZ[0], MOUNT_XYZ[1]
+    RT = R_base.T
+    d = np.empty(len(COLLISION_PAIRS))
+    N = np.zeros((len(COLLISION_PAIRS), 3))
+    Jb = {}
+    per = {}
+    for name in _SPHERES:
+        fid = robot.sphere_frames[name]
+        px, py, pz = RT @ (data.oMf[fid].translation - t_base)
+        r = robot.sphere_radius[name]
+        Jb[name] = RT @ pin.getFrameJacobian(m, data, fid, pin.LOCAL_WORLD_ALIGNED)[:3, 3:]
+        # chassis box (centre (0, 0, hz)): closest point by clamping
+        ex = px - min(max(px, -hx), hx)
+        ey = py - min(max(py, -hy), hy)
+        ez = (pz - hz) - min(max(pz - hz, -hz), hz)
+        nd = (ex * ex + ey * ey + ez * ez) ** 0.5
+        if nd > 1e-12:
+            box = (nd - r, (ex / nd, ey / nd, ez / nd))
+        else:                            # centre inside the box: the batched form handles it
+            db, nb = _box_distance(np.array([[px, py, pz]]), np.array([r]))
+            box = (float(db[0]), tuple(nb[0]))
+        cx, cy, cz = px - mx, py - my, pz - min(max(pz, z0), z1)
+        nc = (cx * cx + cy * cy + cz * cz) ** 0.5
+        col = (nc - rc - r, (cx / nc, cy / nc, cz / nc)) if nc > 1e-12 else (-(rc + r), (1.0, 0.0, 0.0))
+        per[name] = {"chassis": box, "column": col, "floor": (pz - r, (0.0, 0.0, 1.0))}
+    for k, (sphere, body) in enumerate(COLLISION_PAIRS):
+        d[k], N[k] = per[sphere][body]
+    G = np.zeros((len(COLLISION_PAIRS), m.nv))
+    for k, (sphere, _) in enumerate(COLLISION_PAIRS):
+        G[k, 3:] = N[k] @ Jb[sphere]
+    return d, G
+
+
+def collision_rows_batched(robot: MobileRobot, data, R_base: np.ndarray, t_base: np.ndarray):
+    """:func:`collision_rows` with the batched numpy distances (the reference the tests use)."""
     m = robot.model
     fids = [robot.sphere_frames[s] for s in _SPHERES]
     r = np.array([robot.sphere_radius[s] for s in _SPHERES])

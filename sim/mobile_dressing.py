@@ -9,9 +9,9 @@ mannequin arm is the Franka's nominal arm moved into the room (:data:`MANNEQUIN`
 One run (:func:`run_mobile_case`), on a 200 Hz simulation clock (dt = 5 ms):
 
 1. motion capture (50 Hz, like the paper's VICON): base pose (x, y, yaw) + noise, arm keypoints
-   + noise; the latest keypoint estimate goes to the ``ArmTracker`` and rebuilds the curve when
-   the DS runs next (``key_poses``, ``curve_vector_from_poses``, ``set_curve``: 20 Hz, as only the
-   DS reads the curve);
+   + noise (no dropouts: a marker system, unlike the Franka's camera, so no ``ArmTracker``
+   confidence gate); the latest keypoints rebuild the curve when the DS runs next
+   (``key_poses``, ``curve_vector_from_poses``, ``set_curve``: 20 Hz, as only the DS reads it);
 2. DS (20 Hz): end-effector pose from the *tracked* base pose and the arm's encoders (exact),
    the DS body twist ξ = f(x) (the nominal DS twist; the variable damping of the Franka's
    impedance law has no meaning for a velocity-controlled robot), held until the next update;
@@ -34,7 +34,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import se3np
-from .arm import ArmTracker, RingGeometry, curve_vector_from_poses, key_poses
+from .arm import RingGeometry, check_keypoints, curve_vector_from_poses, key_poses
 from .dressing import ARM_NOMINAL, ArmMotion, VariableDamping, rot_about_shoulder
 from .mobile import COLLISION_PAIRS, MobileRobot, arm_ik, base_pose, load_mobile, with_base
 from .mobile_control import QPGains, VelocityQP
@@ -213,8 +213,8 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     if n_steps < every_ctrl:
         raise ValueError("run_mobile_case: sim_time shorter than one control tick")
 
-    tracker = ArmTracker(case.arm(0.0), threshold=0.0, ring=ring)
-    P = key_poses(tracker.keypoints, ring)
+    kp_est = check_keypoints(case.arm(0.0))
+    P = key_poses(kp_est, ring)
     vec = curve_vector_from_poses(P)
     gains = dict(k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g, duration=cfg.T)
     if evaluator is None:
@@ -249,7 +249,6 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     ic = 0
     ik = 0
     fresh = False
-    kp_est = tracker.keypoints
     wall0 = clock()
     for k in range(n_steps):
         t = k * pf.dt
@@ -263,9 +262,8 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             fresh = True
             t_cap += clock() - c0
         if k % every_ds == 0 and fresh:                         # the latest keypoints, when the DS
-            c0 = clock()                                        # runs next: tracker, curve
-            tracker.update(kp_est, 1.0)
-            P = key_poses(tracker.keypoints, ring)
+            c0 = clock()                                        # runs next: the curve
+            P = key_poses(kp_est, ring)             # validates (raises on unusable keypoints)
             vec = curve_vector_from_poses(P)
             ev.set_curve(vec, **gains)
             curve_t.append(t)

@@ -27,7 +27,8 @@ scipy_optimize = pytest.importorskip("scipy.optimize")
 from sim import se3np  # noqa: E402
 from sim.controller import twist_local_to_ds  # noqa: E402
 from sim.mobile import (BASE_V_MAX, CHASSIS_SIZE, COLLISION_PAIRS, MOUNT_XYZ, base_pose,  # noqa: E402
-                        collision_rows, load_mobile, random_configuration, with_base)
+                        collision_rows, collision_rows_batched, load_mobile, random_configuration,
+                        with_base)
 from sim.mobile_control import QPGains, VelocityQP, random_problem  # noqa: E402
 from sim.mobile_dressing import (MANNEQUIN, MobileConfig, Platform, arm_only_residual,  # noqa: E402
                                  lag_factors, metrics, mobile_cases, platform_step, run_mobile_case)
@@ -98,8 +99,37 @@ def test_twist_frames_against_finite_differences(robot):
         np.testing.assert_allclose(xi, fd, atol=FD_TOL * max(1.0, np.abs(fd).max()))
 
 
+def _placed(robot, q):
+    d = robot.model.createData()
+    pin.computeJointJacobians(robot.model, d, q)
+    pin.updateFramePlacements(robot.model, d)
+    return d, d.oMi[1].rotation, d.oMi[1].translation
+
+
+def test_collision_distances_against_closed_forms(robot):
+    """The chassis, column and floor distances of known sphere placements, computed by hand."""
+    from sim.mobile import SHOULDER_COLUMN
+    q = robot.q_home.copy()
+    d, R, t = _placed(robot, q)
+    dist, _ = collision_rows(robot, d, R, t)
+    lx, ly, lz = CHASSIS_SIZE
+    for k, (sphere, body) in enumerate(COLLISION_PAIRS):
+        p = d.oMf[robot.sphere_frames[sphere]].translation     # base at the origin: world = base
+        r = robot.sphere_radius[sphere]
+        if body == "floor":
+            want = p[2] - r
+        elif body == "chassis":
+            gap = np.maximum(np.abs(p - [0, 0, lz / 2]) - [lx / 2, ly / 2, lz / 2], 0.0)
+            want = np.linalg.norm(gap) - r
+        else:
+            z0, z1, rc = SHOULDER_COLUMN
+            a = np.array([MOUNT_XYZ[0], MOUNT_XYZ[1], np.clip(p[2], z0, z1)])
+            want = np.linalg.norm(p - a) - rc - r
+        assert dist[k] == pytest.approx(want, abs=1e-12), (sphere, body)
+
+
 def test_collision_gradient_against_finite_differences(robot):
-    m, d = robot.model, robot.model.createData()
+    m = robot.model
     rng = np.random.default_rng(4)
     for _ in range(10):
         q = random_configuration(robot, rng, margin=0.1, base_box=1.0)
@@ -111,7 +141,10 @@ def test_collision_gradient_against_finite_differences(robot):
             pin.updateFramePlacements(m, dd)
             return collision_rows(robot, dd, dd.oMi[1].rotation, dd.oMi[1].translation)
 
-        _, G = dist(q)
+        d0, G = dist(q)
+        db, Gb = collision_rows_batched(robot, *_placed(robot, q))
+        np.testing.assert_allclose(d0, db, atol=1e-14)
+        np.testing.assert_allclose(G, Gb, atol=1e-14)
         fd = (dist(pin.integrate(m, q, FD_STEP * u))[0] - dist(pin.integrate(m, q, -FD_STEP * u))[0]) / (2 * FD_STEP)
         np.testing.assert_allclose(G @ u, fd, atol=1e-6)
         assert np.all(G[:, :3] == 0.0)      # the bodies move with the base
