@@ -48,7 +48,8 @@ SOLVER_OPTIONS = {
     "daqp": {},
     "qpoases": {"printLevel": "none"},
     "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000}},
-    "proxqp": {},
+    # PROXQP's default accuracy returned solutions 0.6 rad/s off DAQP's on random problems
+    "proxqp": {"proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "max_iter": 10000}},
 }
 
 
