@@ -12,6 +12,7 @@ The skill folder::
                     sign flips), the fit's figures, per-demo residuals, rollouts from perturbed starts
     NAME.h, NAME.c, NAME_casadi.{c,h}, libNAME.so, NAME.json   the generated C evaluator and its
                     manifest (cdsm_casadi.codegen; ``load_evaluator(folder)`` reads it)
+    NAME_params.txt the DS parameters P that every C call takes, one number per line
     report.html     one self-contained page (cdsm_casadi.report)
 
 The whole folder is built in a staging folder next to it and renamed into place, so a failed fit
@@ -39,7 +40,7 @@ import numpy as np
 
 from . import __version__
 from ._build import cache_dir
-from ._io import CurveFileError, atomic_write_json, check_format, get_key, load_json
+from ._io import CurveFileError, atomic_write_json, atomic_write_text, check_format, get_key, load_json
 from .codegen import generate
 from .codegen_util import compile_c, find_compiler
 from .curve import BezierCurve, manifold_to_dict
@@ -287,6 +288,8 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
         if evaluator:
             steps.run("generating the C evaluator", generate, ds, staging, name=name, flags=FLAGS, compile=False)
             built = _compile_cached(staging, name, steps)
+            # P for C programs: the manifest's "params", one number per line (NAME_param_size() of them)
+            atomic_write_text(staging / f"{name}_params.txt", "".join(f"{v!r}\n" for v in ds.parameters().tolist()))
         fit = {k: curve.info.get(k) for k in ("status", "iterations", "objective", "residual_mean",
                                               "residual_rms", "n_samples", "time_build", "time_solve",
                                               "time_total")}
@@ -308,6 +311,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
             "curve": {"file": "curve.json", "sha256": _sha256(staging / "curve.json")},
             "evaluator": None if not evaluator else {
                 "name": name, "manifest": f"{name}.json", "library": f"lib{name}.so", "build": built,
+                "params": f"{name}_params.txt",
                 "flags": list(FLAGS)},
         }
         if report:
@@ -320,7 +324,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
         shutil.rmtree(staging, ignore_errors=True)
         raise
     steps.say(f"wrote {out}/ (curve.json, skill.json"
-              + (f", {name}.h/.c, lib{name}.so, {name}.json" if evaluator else "")
+              + (f", {name}.h/.c, lib{name}.so, {name}.json, {name}_params.txt" if evaluator else "")
               + (", report.html" if report else "") + f") in {time.perf_counter() - t_all:.2f} s; "
               f"mean residual {fit['residual_mean']:.3g}, rollouts end {max(final):.2g} from the goal")
     return Skill(out, ds, curve, rec, info)

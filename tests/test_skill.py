@@ -365,3 +365,45 @@ def test_report_renders_in_chromium(se3_cli_skill, tmp_path):
     rows = np.flatnonzero(magenta.any(axis=1))
     sky_rows = np.flatnonzero(sky.any(axis=1))
     assert sky_rows.min() <= rows.min() and rows.max() <= sky_rows.max(), "curve outside the viewer"
+
+
+C_MAIN = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "r2ds.h"
+int main(int argc, char** argv) {
+  int np = r2ds_param_size();
+  double* P = malloc(np * sizeof(double));
+  FILE* fp = fopen(argv[1], "r");                      /* the skill's r2ds_params.txt */
+  for (int i = 0; i < np; i++) if (fscanf(fp, "%lf", &P[i]) != 1) return 2;
+  fclose(fp);
+  long long na, nr, ni, nw;
+  r2ds_work_sizes(&na, &nr, &ni, &nw);
+  r2ds_workspace ws = {malloc(na * sizeof(double*)), malloc(nr * sizeof(double*)),
+                       malloc(ni * sizeof(long long)), malloc(nw * sizeof(double))};
+  double x[2] = {atof(argv[2]), atof(argv[3])}, f[2], s, pi[2];
+  if (r2ds_f_checked(x, P, f, &s, pi, &ws) != 0) return 3;
+  printf("%.17g %.17g %.17g\n", f[0], f[1], s);
+  return 0;
+}
+"""
+
+
+def test_the_evaluator_from_c(r2_skill, tmp_path):
+    """The README's C path: the skill's header, library and params file, from a C program."""
+    import shutil
+    import subprocess
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        pytest.skip("no C compiler")
+    d = r2_skill[0].directory
+    (tmp_path / "main.c").write_text(C_MAIN)
+    exe = tmp_path / "main"
+    subprocess.run([cc, str(tmp_path / "main.c"), f"-I{d}", f"-L{d}", "-lr2ds", f"-Wl,-rpath,{d}", "-o", str(exe)],
+                   check=True, capture_output=True)
+    x = np.array([0.4, -0.3])
+    out = subprocess.run([str(exe), str(d / "r2ds_params.txt"), repr(float(x[0])), repr(float(x[1]))], check=True,
+                         capture_output=True, text=True).stdout.split()
+    ev = cd.load_skill(d).evaluate(x)
+    np.testing.assert_allclose([float(v) for v in out[:2]], ev["f"], rtol=0, atol=1e-12)
+    assert float(out[2]) == pytest.approx(ev["s"], abs=1e-12)
