@@ -9,7 +9,7 @@
     cdsm bench phase       phase modulation (speed limit) over the 26 LASA S² shapes
     cdsm bench codegen     latency of the generated C evaluator (C, ctypes, casadi.external, VM)
     cdsm bench damping     variable damping: covariance → SPD curve build time, D(x)f(x) latency
-    cdsm bench sim         real-time factor of the Franka dressing torque loop
+    cdsm bench sim         real-time factor of the Franka dressing torque loop (--robot mobile: the mobile manipulator's)
     cdsm codegen CURVE_FILE --out DIR   generate and compile a C evaluator of a curve's DS
     cdsm fit DEMOS... --manifold SE3 --out SKILL_DIR
                            your recordings (CSV/TSV, .npy/.npz, S² JSON; files or folders) → a
@@ -18,6 +18,7 @@
     cdsm rollout SKILL_DIR --from "x0..." --dt 0.01 --steps 500 --out path.csv
                            a rollout of the skill's DS, written in its demos' column convention
     cdsm sim dressing --case iii        the Franka dressing simulation (needs the ``sim`` extra)
+    cdsm sim dressing --robot mobile --case far   the mobile manipulator's
 """
 from __future__ import annotations
 
