@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from . import se3np
+
 #: Pinocchio's collision library (coal since pin 3.3, hppfcl before): the chassis box geometry
 FCL = getattr(pin, "coal", None) or pin.hppfcl
 
@@ -203,10 +205,9 @@ def arm_ik(robot: MobileRobot, target, q0, iters: int = 300, tol: float = 1e-6,
     Used to start the arm in a posture and to tell whether a pose is within the arm's reach
     from a base pose (residual > 0: it is not).
     """
-    from .se3np import to_se3
     m, d = robot.model, robot.model.createData()
     q = np.array(q0, dtype=float)
-    T = to_se3(np.asarray(target, dtype=float))
+    T = se3np.to_se3(np.asarray(target, dtype=float))
     best_q, best = q.copy(), np.inf
     rows = slice(0, 3) if position_only else slice(0, 6)
     for _ in range(iters):

@@ -33,9 +33,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from cdsm_casadi import SE3, BezierCurve
+
 from . import se3np
 from .arm import RingGeometry, check_keypoints, curve_vector_from_poses, key_poses
 from .dressing import ARM_NOMINAL, ArmMotion, VariableDamping, rot_about_shoulder
+from .dsgen import dressing_evaluator
 from .mobile import COLLISION_PAIRS, MobileRobot, arm_ik, base_pose, load_mobile, with_base
 from .mobile_control import QPGains, VelocityQP
 
@@ -198,8 +201,6 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
                     robot: MobileRobot | None = None, problems: list | None = None) -> MobileResult:
     """Simulate one case (see module doc); ``stats`` holds the loop timings. ``problems``: a list
     that receives every tick's :class:`sim.mobile_control.QPProblem` (for the solver bench)."""
-    from cdsm_casadi import SE3, BezierCurve
-    from .dsgen import dressing_evaluator
     cfg = config
     pf, cap, ring = cfg.platform, cfg.capture, cfg.ring
     robot = robot or load_mobile()
@@ -315,7 +316,7 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
                                   "recording": t_rec / n_ctrl, "total": wall / n_ctrl},
              "ds_per_call": t_ds / max((n_steps + every_ds - 1) // every_ds, 1),
              "qp_solver": cfg.solver, "qp_failures": ctrl.failures, "qp_solves": ctrl.solves,
-             "limit_hits": hits, "v_max": robot.v_max.tolist(), "rates_hz": {"control": pf.control_rate, "ds": pf.ds_rate,
+             "limit_hits": hits, "v_max": robot.v_max.tolist(), "elbow_window": list(ELBOW_WINDOW), "rates_hz": {"control": pf.control_rate, "ds": pf.ds_rate,
                                               "capture": cap.rate, "simulation": 1.0 / pf.dt}}
     return MobileResult(case, cfg, np.arange(n_ctrl) * every_ctrl * pf.dt, rec["q"], rec["v"], rec["u"],
                         rec["x"], rec["x_meas"], rec["base"], rec["xi"], s_rec, d_rec, dp_rec, rec["goal"],

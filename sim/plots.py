@@ -166,8 +166,8 @@ def save_all(res, out_dir, stem):
 
 # -- the mobile manipulator (sim.mobile_dressing.MobileResult) --------------------------------
 def _elbow_shade(ax, res):
-    from .mobile_dressing import ELBOW_WINDOW
-    w = np.nonzero((res.s >= ELBOW_WINDOW[0]) & (res.s <= ELBOW_WINDOW[1]))[0]
+    lo, hi = res.stats["elbow_window"]
+    w = np.nonzero((res.s >= lo) & (res.s <= hi))[0]
     if w.size:
         ax.axvspan(res.t[w[0]], res.t[w[-1]], color=VIOLET, alpha=0.08, lw=0)
 

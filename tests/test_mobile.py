@@ -410,3 +410,22 @@ def test_scene_shows_the_mobile_robot_its_base_path_and_the_curve(robot, evaluat
     print(f"curve: {n_curve} magenta pixels; base path: {n_path} green pixels near it, {n_stray} elsewhere")
     assert n_curve >= CURVE_PIXELS_MIN
     assert n_path >= 300 and n_stray <= 0.1 * n_path
+
+
+def test_bench_sim_mobile_writes_its_figures(tmp_path, capsys):
+    """``cdsm bench sim --robot mobile`` (short: T = 4 s, one run): the JSON holds the real-time
+    factor, the per-tick split and the solver comparison; the shipped solvers agree with DAQP and
+    none fails; the unconstrained step breaks limits on the random problems (the QP is needed)."""
+    from cdsm_casadi.cli import main
+    out = tmp_path / "bench.json"
+    assert main(["bench", "sim", "--robot", "mobile", "--T", "4", "--repeats", "1", "--out", str(out)]) == 0
+    b = json.loads(out.read_text())
+    assert b["robot"] == "mobile" and b["case"] == "far"
+    assert b["real_time_factor"] > 0
+    assert set(b["per_control_tick_s"]) >= {"ds", "qp", "integration", "capture_and_refit", "total"}
+    for name, sets in b["solvers"].items():
+        for set_name, s in sets.items():
+            assert s["failures"] == 0, (name, set_name)
+            assert s["max_diff_from_daqp"] < 1e-5, (name, set_name, s["max_diff_from_daqp"])
+    assert b["unconstrained_least_squares"]["random"]["problems_breaking_a_limit"] > 0
+    assert "× real time (target ≥ 20×)" in capsys.readouterr().out
