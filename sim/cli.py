@@ -220,9 +220,9 @@ def run_mobile(args) -> int:
 
 def print_mobile(m: dict) -> None:
     st, e, lm = m["stats"], m["end_pose_error"], m["limit_margins"]
-    fin = "never" if m["time_to_finish"] is None else f"{m['time_to_finish']:.2f} s"
+    fin = "never" if m["time_to_finish"] is None else f"after {m['time_to_finish']:.2f} s"
     print(f"mobile, {m['title']}: {st['sim_time']:.1f} s simulated in {st['wall_time']:.2f} s "
-          f"({st['real_time_factor']:.1f}× real time); finished after {fin} (bound {m['finish_bound']:.0f} s); "
+          f"({st['real_time_factor']:.1f}× real time); finished {fin} (bound {m['finish_bound']:.0f} s); "
           f"arm-only IK residual to γ(1) from the start base pose {100 * m.get('arm_only_residual_to_goal_m', 0):.1f} cm")
     print(f"  end pose error {1000 * e['position']:.1f} mm, {np.rad2deg(e['rotation_rad']):.2f}°; max distance to "
           f"the curve after reaching it {100 * m['max_dist_pos_after_reaching']:.2f} cm (position); base travel "
