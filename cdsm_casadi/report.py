@@ -74,10 +74,11 @@ def fig_fit(manifold: str, curve, ds, demos, rollouts):
     s = np.linspace(0, 1, 300)
     G = curve(s)
     if manifold == "S2":
-        fig, ax = plot_s2_fit(curve, demos, title="demos and fitted curve on S², rollouts (orange)")
+        fig = _new_figure((6.5, 6.5))
+        ax = fig.add_subplot(projection="3d", computed_zorder=False)
         for X in rollouts:
-            ax.plot(*(1.004 * X).T, color=ROLLOUT_COLOR, lw=1.2)
-        return fig
+            ax.plot(*(1.004 * X).T, color=ROLLOUT_COLOR, lw=1.2, zorder=3)
+        return plot_s2_fit(curve, demos, ax=ax, title="demos and fitted curve on S², rollouts (orange)")
     if manifold == "SPD2":
         return plot_spd2_ellipses(curve, demos, title="SPD(2): demos and curve as ellipses")
     if manifold == "SPD3":

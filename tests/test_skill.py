@@ -407,3 +407,45 @@ def test_the_evaluator_from_c(r2_skill, tmp_path):
     ev = cd.load_skill(d).evaluate(x)
     np.testing.assert_allclose([float(v) for v in out[:2]], ev["f"], rtol=0, atol=1e-12)
     assert float(out[2]) == pytest.approx(ev["s"], abs=1e-12)
+
+
+@pytest.mark.parametrize("manifold", ["S2", "SO3", "SPD2", "R3"])
+def test_every_manifold_fits_and_reports(manifold, tmp_path):
+    """Files in each manifold's columns → a skill with a report (figures drawn for its kind)."""
+    M = {"S2": cd.Sphere(), "SO3": cd.SO3(), "SPD2": cd.SPD(2), "R3": cd.Euclidean(3)}[manifold]
+    demos = cd.datasets.synthetic_demos(M, 2, 40, 0.01, rng=5)[0]
+    for k, d in enumerate(demos):
+        if manifold == "SO3":      # the file in xyzw, as scipy writes it
+            rows, head = d[:, [1, 2, 3, 0]], ["qx", "qy", "qz", "qw"]
+        elif manifold == "SPD2":
+            rows, head = np.column_stack([d[:, 0, 0], d[:, 0, 1], d[:, 1, 1]]), ["p11", "p12", "p22"]
+        else:
+            rows, head = d, ["x", "y", "z"]
+        write_csv(tmp_path / f"d{k}.csv", head, rows)
+    sk = fit_skill([tmp_path], manifold, tmp_path / "out", segments=SEG, evaluator=False)
+    for got, want in zip(sk.recordings.demos, demos):
+        np.testing.assert_allclose(got, M.canonicalize(want), atol=1e-12)
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert page.count("data:image/png;base64,") >= 4
+    assert ("<iframe" in page) == (manifold == "SO3")
+    assert max(sk.info["rollouts"]["final_distance_to_goal"]) < 0.05
+
+
+def test_columns_by_name(tmp_path):
+    """--columns picks and orders the value columns of a file whose names say nothing."""
+    t, p, r = se3_truth(30)
+    q = r.as_quat()
+    f = write_csv(tmp_path / "odd.csv", ["stamp_ns", "a", "b", "c", "d", "e", "f", "g", "junk"],
+                  np.column_stack([t, q[:, 3], p, q[:, :3], np.zeros(30)]))
+    rec = read_recordings([f], "SE3", quat="wxyz", columns=["b", "c", "d", "a", "e", "f", "g"],
+                          time_column="stamp_ns")
+    np.testing.assert_allclose(cd.SO3().to_matrix(rec.demos[0][:, :4]), r.as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(rec.demos[0][:, 4:], p, atol=1e-15)
+    assert rec.columns.header() == ["stamp_ns", "a", "b", "c", "d", "e", "f", "g"]
+    # written back in that convention: the file's own order
+    np.testing.assert_allclose(rec.columns.to_rows(rec.demos[0]), np.column_stack([q[:, 3], p, q[:, :3]]),
+                               atol=1e-12)
+    with pytest.raises(RecordingError, match="no column 'zz'"):
+        read_recordings([f], "SE3", quat="wxyz", columns=["b", "c", "d", "a", "e", "f", "zz"])
+    with pytest.raises(RecordingError, match="give --quat"):
+        read_recordings([f], "SE3", columns=["b", "c", "d", "a", "e", "f", "g"])
