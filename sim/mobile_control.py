@@ -62,7 +62,7 @@ class QPGains:
     v_cap: float = 0.15            # m/s, DS twist scaling
     w_cap: float = 0.6             # rad/s
     w_arm: float = 1e-2
-    w_near: float = 2.0            # base weight while the arm has reach left
+    w_near: float = 20.0           # base weight while the arm has reach left
     w_far: float = 1e-3            # base weight once it has not
     r_lo: float = 0.55
     r_hi: float = 0.80

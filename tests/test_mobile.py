@@ -429,3 +429,34 @@ def test_bench_sim_mobile_writes_its_figures(tmp_path, capsys):
             assert s["max_diff_from_daqp"] < 1e-5, (name, set_name, s["max_diff_from_daqp"])
     assert b["unconstrained_least_squares"]["random"]["problems_breaking_a_limit"] > 0
     assert "× real time (target ≥ 20×)" in capsys.readouterr().out
+
+
+def test_arm_moves_first_then_the_base(robot):
+    """The base/arm weighting: a 0.1 m/s world-frame end-effector velocity (x, y or z) is done by
+    the arm at the start posture (reach ratio < r_lo: base speed < 0.02 m/s) and by the base with
+    the arm stretched out (the URDF's q0, ratio > (r_lo + r_hi)/2: base speed > 0.1 m/s, the
+    posture term pulling the arm back in while the base carries the end effector)."""
+    import example_robot_data as erd
+    m = robot.model
+    qp = VelocityQP(robot)
+    g = qp.gains
+    d = m.createData()
+    q_far = pin.neutral(m)
+    q_far[4:] = erd.load("kinova").q0
+    for name, q in (("home", robot.q_home), ("stretched", q_far)):
+        pin.computeJointJacobians(m, d, q)
+        pin.updateFramePlacements(m, d)
+        R = d.oMf[robot.ee].rotation
+        for v_world in np.eye(3) * 0.1:
+            xi = np.r_[0.0, 0.0, 0.0, R.T @ v_world]
+            p = qp.problem(q, d, pin.getFrameJacobian(m, d, robot.ee, pin.LOCAL), xi, d.oMi[1].rotation,
+                           d.oMi[1].translation)
+            u, ok = qp.solve(p)
+            assert ok
+            v_base = float(np.linalg.norm(u[:2]))
+            if name == "home":
+                assert p.reach_ratio < g.r_lo and p.w_base == pytest.approx(g.w_near)
+                assert v_base < 0.02, (name, v_world, u[:3])
+            else:
+                assert p.reach_ratio > 0.5 * (g.r_lo + g.r_hi) and p.w_base < 0.1 * g.w_near
+                assert v_base > 0.1, (name, v_world, u[:3])
