@@ -135,7 +135,10 @@ def fig_fit(manifold: str, curve, ds, demos, rollouts):
         R = _rot(d[idx])
         for p, Rk in zip(pos, R):
             ax.plot(*np.stack([p, p + 0.9 * Rk[:, 0]]).T, color=DEMO_COLOR, lw=0.8)
-    _equal_3d(ax, np.concatenate([pos - 1, pos + 1]))
+    ax.set_xlim(-1, 11)
+    ax.set_ylim(-1.5, 1.5)
+    ax.set_zlim(-1.5, 1.5)
+    ax.set_box_aspect((12, 3, 3))
     ax.set_title("SO(3): the curve's frames at phases 0, 0.1, …, 1 (x red, y green, z blue); "
                  "demos' x axes light blue", fontsize=9)
     return fig
@@ -187,7 +190,7 @@ def fig_profiles(prof):
         axs[2].plot(td, v, color=DEMO_COLOR, lw=1)
     axs[0].set_title("distance to the goal", fontsize=9)
     axs[1].set_title("phase s̃(x(t))", fontsize=9)
-    axs[2].set_title("speed ‖f(x)‖: rollouts (orange), demos (light blue)", fontsize=9)
+    axs[2].set_title("speed ‖f(x)‖ (demos: light blue)", fontsize=9)
     for ax in axs:
         ax.set_xlabel("t [s]")
     return fig

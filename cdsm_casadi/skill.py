@@ -66,6 +66,9 @@ PERTURBATION = 0.15
 RESERVED_NAMES = ("skill", "curve", "report")
 
 _PUBLISH_LOCK = threading.Lock()
+#: fit_curve shares its cached IPOPT solvers between callers: fits from several threads take turns
+#: (a fit is 0.1–1 s; reading, compiling and the report run in parallel)
+_FIT_LOCK = threading.Lock()
 
 
 class SkillError(ValueError):
@@ -221,6 +224,9 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     the evaluator (not ``skill``, ``curve`` or ``report``: those files are the skill's). evaluator :
     write the generated C evaluator (default True). progress : called with a line before and after each slow step (None: quiet).
 
+    Safe to call from several threads (their fits take turns; two calls with the same ``out``
+    leave one complete skill there).
+
     Raises :class:`~cdsm_casadi.recordings.RecordingError` for a bad file or row,
     ``ValueError`` for bad settings, :class:`~cdsm_casadi.FitError` when IPOPT fails (nothing is
     written then), :class:`SkillError` when ``out`` exists and is not a skill folder.
@@ -265,9 +271,10 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     M = manifold_for(manifold, L if L is not None else 1.0)
     durs = [d for d in rec.durations if d is not None]
     T = float(duration) if duration is not None else (float(np.mean(durs)) if durs else 1.0)
-    curve = steps.run(f"fitting {int(segments)} segments on {M.name} to {n_rows} samples (IPOPT; the first "
-                      f"fit of a problem size also builds and compiles its NLP)",
-                      fit_curve, M, rec.demos, int(segments), phases=rec.phases, end="mean")
+    with _FIT_LOCK:
+        curve = steps.run(f"fitting {int(segments)} segments on {M.name} to {n_rows} samples (IPOPT; the first "
+                          f"fit of a problem size also builds and compiles its NLP)",
+                          fit_curve, M, rec.demos, int(segments), phases=rec.phases, end="mean")
     ds = CurveDS(curve, k_tc=gains[0], k_nc=gains[1], k_g=gains[2], duration=T)
     goal = curve.end_point
     starts = perturbed_starts(M, rec.demos, goal)

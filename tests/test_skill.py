@@ -336,7 +336,7 @@ def test_cli_progress_lines(tmp_path, capsys):
 def test_report_is_self_contained(se3_cli_skill):
     page = (se3_cli_skill / "report.html").read_text()
     assert 0.3e6 < len(page) < 8e6
-    assert page.count("data:image/png;base64,") >= 4
+    assert page.count('<img alt="') == 4 and page.count('src="data:image/png;base64,') == 4
     assert not re.search(r"""(src|href)=["']?(https?:)?//""", page), "a network reference"
     assert "<iframe" in page and "MeshCat" in page
     for word in ("per-demo residuals", "Solve_Succeeded", "demo_2.csv", "xyzw", "speed", "phase"):
@@ -426,7 +426,7 @@ def test_every_manifold_fits_and_reports(manifold, tmp_path):
     for got, want in zip(sk.recordings.demos, demos):
         np.testing.assert_allclose(got, M.canonicalize(want), atol=1e-12)
     page = (tmp_path / "out" / "report.html").read_text()
-    assert page.count("data:image/png;base64,") >= 4
+    assert page.count('<img alt="') == 4
     assert ("<iframe" in page) == (manifold == "SO3")
     assert max(sk.info["rollouts"]["final_distance_to_goal"]) < 0.05
 
@@ -449,3 +449,19 @@ def test_columns_by_name(tmp_path):
         read_recordings([f], "SE3", quat="wxyz", columns=["b", "c", "d", "a", "e", "f", "zz"])
     with pytest.raises(RecordingError, match="give --quat"):
         read_recordings([f], "SE3", columns=["b", "c", "d", "a", "e", "f", "g"])
+
+
+def test_concurrent_fits(r2_skill, tmp_path):
+    """Several threads: each gets its own complete skill; the same target ends as one complete skill."""
+    from concurrent.futures import ThreadPoolExecutor
+    src = r2_skill[1]
+    targets = [tmp_path / "a", tmp_path / "b", tmp_path / "same", tmp_path / "same"]
+    with ThreadPoolExecutor(4) as pool:
+        skills = list(pool.map(lambda out: fit_skill([src], "R2", out, segments=SEG, evaluator=False,
+                                                     report=False), targets))
+    ref = r2_skill[0].curve.to_vector()
+    for s in skills:
+        np.testing.assert_array_equal(s.curve.to_vector(), ref)
+    for out in set(targets):
+        np.testing.assert_array_equal(cd.load_skill(out).curve.to_vector(), ref)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "same"], "staging folders left"
