@@ -224,9 +224,10 @@ def print_mobile(m: dict) -> None:
     print(f"mobile, {m['title']}: {st['sim_time']:.1f} s simulated in {st['wall_time']:.2f} s "
           f"({st['real_time_factor']:.1f}× real time); finished {fin} (bound {m['finish_bound']:.0f} s); "
           f"arm-only IK residual to γ(1) from the start base pose {100 * m.get('arm_only_residual_to_goal_m', 0):.1f} cm")
-    print(f"  end pose error {1000 * e['position']:.1f} mm, {np.rad2deg(e['rotation_rad']):.2f}°; max distance to "
-          f"the curve after reaching it {100 * m['max_dist_pos_after_reaching']:.2f} cm (position); base travel "
-          f"{m['base_travel']:.2f} m")
+    after = m["max_dist_pos_after_reaching"]
+    after = "never reached" if after is None else f"max distance after reaching it {100 * after:.2f} cm (position)"
+    print(f"  end pose error {1000 * e['position']:.1f} mm, {np.rad2deg(e['rotation_rad']):.2f}°; the curve: {after}; "
+          f"base travel {m['base_travel']:.2f} m")
     el = m["elbow_reconfiguration"]
     if el:
         print(f"  elbow (s̃ ∈ {el['phase_window']}, t = {el['t0']:.1f}–{el['t1']:.1f} s): max distance "

@@ -59,6 +59,18 @@ class MobileCase:
     finish_bound: float = 18.0      # s: the case must finish (see ``metrics``) by then
     pushes: tuple = ()              # none on this platform (kept for the shared plots/scene)
 
+    def __post_init__(self):
+        b = np.asarray(self.base_start, dtype=float)
+        if b.shape != (3,) or not np.all(np.isfinite(b)):
+            raise ValueError(f"MobileCase {self.name!r}: base_start must be 3 finite numbers (x, y, yaw), "
+                             f"got {self.base_start!r}")
+        for k in ("sim_time", "finish_bound"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"MobileCase {self.name!r}: {k} must be positive, got {v!r}")
+        if self.pushes:
+            raise ValueError(f"MobileCase {self.name!r}: the mobile cases have no pushes")
+
 
 def mobile_cases(T: float = 10.0) -> dict[str, MobileCase]:
     """Static arm from three base starts (``far``: the shoulder is out of the arm's reach, the
@@ -138,6 +150,16 @@ class MobileConfig:
     sim_time: float | None = None   # default: the case's
     finish_phase: float = 0.97
     finish_tol: float = 0.02        # m, position distance to γ(1)
+
+    def __post_init__(self):
+        for k in ("T", "k_tc", "k_nc", "k_g", "length_scale", "finish_tol"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"MobileConfig: {k} must be finite and > 0, got {v!r}")
+        if not 0.0 < self.finish_phase <= 1.0:
+            raise ValueError(f"MobileConfig: finish_phase must lie in (0, 1], got {self.finish_phase!r}")
+        if self.sim_time is not None and not (np.isfinite(self.sim_time) and self.sim_time > 0):
+            raise ValueError(f"MobileConfig: sim_time must be positive, got {self.sim_time!r}")
 
     @property
     def dt(self) -> float:

@@ -327,6 +327,13 @@ def test_cli_writes_the_outputs(tmp_path, capsys):
         assert (tmp_path / f"mobile_near_{s}.png").stat().st_size > 10_000
     out = capsys.readouterr().out
     assert "per 40 Hz tick: DS" in out
+    # too short to reach the curve: the figures say so instead of failing
+    assert main(["sim", "dressing", "--robot", "mobile", "--case", "far", "--sim-time", "1", "--no-html",
+                 "--no-plots", "--out", str(tmp_path)]) == 0
+    m = json.loads((tmp_path / "mobile_far.json").read_text())
+    assert m["time_to_finish"] is None and m["max_dist_to_curve_after_reaching"] is None
+    assert m["elbow_reconfiguration"] is None and not m["finished_within_bound"]
+    assert "the curve: never reached" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="not a case of --robot mobile"):
         main(["sim", "dressing", "--robot", "mobile", "--case", "iii", "--out", str(tmp_path)])
 
@@ -340,9 +347,16 @@ def test_bad_inputs_raise(robot):
         QPGains(r_lo=0.9, r_hi=0.8)
     with pytest.raises(ValueError, match="whole number of steps"):
         Platform(control_rate=30.0)
-    from sim.mobile_dressing import MotionCapture
+    from sim.dressing import ArmMotion
+    from sim.mobile_dressing import MobileCase, MotionCapture
     with pytest.raises(ValueError, match=r"rate must lie in \[20, 100\]"):
         MotionCapture(rate=200.0)
+    with pytest.raises(ValueError, match="base_start must be 3 finite numbers"):
+        MobileCase("x", "x", ArmMotion("static"), (0.0, np.nan, 0.0))
+    with pytest.raises(ValueError, match="finish_phase must lie in"):
+        MobileConfig(finish_phase=1.5)
+    with pytest.raises(ValueError, match="sim_time must be positive"):
+        MobileConfig(sim_time=-1.0)
 
 
 # -- the meshcat scene, by pixels ------------------------------------------------------------
