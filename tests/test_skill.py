@@ -341,6 +341,25 @@ def test_report_is_self_contained(se3_cli_skill):
     assert "<iframe" in page and "MeshCat" in page
     for word in ("per-demo residuals", "Solve_Succeeded", "demo_2.csv", "xyzw", "speed", "phase"):
         assert word.lower() in page.lower(), word
+    # the figures decode, and show what they say: the curve (dark blue) over the demos (light blue)
+    # in the first, rollouts (orange) in the profiles
+    pytest.importorskip("PIL")
+    import base64
+    import io
+
+    from PIL import Image
+    from cdsm_casadi.plotting import CURVE_COLOR, DEMO_COLOR
+    from cdsm_casadi.report import ROLLOUT_COLOR
+    imgs = [np.asarray(Image.open(io.BytesIO(base64.b64decode(b))).convert("RGB")).astype(int)
+            for b in re.findall(r'<img alt="[^"]*" src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)]
+    assert len(imgs) == 4
+
+    def count(im, hexcolor, tol=30):
+        rgb = np.array([int(hexcolor[i:i + 2], 16) for i in (1, 3, 5)])
+        return int(np.all(np.abs(im - rgb) < tol, axis=-1).sum())
+    assert count(imgs[0], CURVE_COLOR) > 200 and count(imgs[0], DEMO_COLOR) > 200
+    assert count(imgs[0], ROLLOUT_COLOR) > 100
+    assert count(imgs[3], ROLLOUT_COLOR) > 500
 
 
 def test_report_renders_in_chromium(se3_cli_skill, tmp_path):
@@ -365,6 +384,12 @@ def test_report_renders_in_chromium(se3_cli_skill, tmp_path):
     rows = np.flatnonzero(magenta.any(axis=1))
     sky_rows = np.flatnonzero(sky.any(axis=1))
     assert sky_rows.min() <= rows.min() and rows.max() <= sky_rows.max(), "curve outside the viewer"
+    # the frames move: the scene held at the start differs from the scene at the end, in the viewer
+    first = np.asarray(Image.open(screenshot(se3_cli_skill / "report.html", tmp_path / "start.png",
+                                             size=(1280, 1400), at=0)).convert("RGB")).astype(int)
+    changed = np.any(np.abs(first - im) > 60, axis=-1)
+    assert changed.sum() > 300, f"changed pixels start → end: {changed.sum()}"
+    assert changed[:sky_rows.min()].sum() == 0, "pixels outside the viewer changed"
 
 
 C_MAIN = r"""
