@@ -191,6 +191,12 @@ def plot_mobile_path(res, path):
     ax.plot(X[:, 0], X[:, 1], X[:, 2], color=PINK, lw=1.8, label="end effector")
     B = res.base
     ax.plot(B[:, 0], B[:, 1], np.zeros(len(B)), color=BLUE, lw=2, label="base (floor)")
+    lo, hi = res.stats["elbow_window"]
+    el = (res.s >= lo) & (res.s <= hi)
+    if el.any():
+        Xe, Be = np.where(el[:, None], X, np.nan), np.where(el[:, None], B, np.nan)
+        ax.plot(Xe[:, 0], Xe[:, 1], Xe[:, 2], color=LIGHTBLUE, lw=3.5, label=f"elbow window (s̃ ∈ [{lo}, {hi}])")
+        ax.plot(Be[:, 0], Be[:, 1], np.zeros(len(B)), color=LIGHTBLUE, lw=3.5)
     step = max(int(round(1.0 / res.config.dt)), 1)
     for b in B[::step]:
         ax.plot([b[0], b[0] + 0.12 * np.cos(b[2])], [b[1], b[1] + 0.12 * np.sin(b[2])], [0, 0], color=BLUE, lw=0.8)
