@@ -172,7 +172,8 @@ def _rollout(args) -> int:
         raise SystemExit(f"cdsm rollout: {exc}") from None
     out = write_rollout(args.out, info, X, args.dt)
     if not args.quiet:
-        print(f"cdsm rollout: wrote {out} ({X.shape[0]} rows: {', '.join(conv.header() if conv.time else ['t', *conv.names])}; "
+        cols = ", ".join(conv.header() if conv.time else ["t", *conv.names])
+        print(f"cdsm rollout: wrote {out} ({X.shape[0]} rows: {cols}; "
               f"{'compiled evaluator' if use_ev else 'CurveDS'})", file=sys.stderr)
     return 0
 

@@ -12,8 +12,8 @@ may hold several). What a file's columns mean comes from its header:
 * positions ``x y z`` (also ``px``, ``pos_x``, ``position_x``, ``tx``), quaternions
   ``qw qx qy qz`` (also ``quat_w``, ``orientation_w``, ``ow``, ``rw``, ``q_w``), SPD(n) entries
   ``p11 p12 ... pnn`` (the upper triangle, or all n² entries, checked symmetric), S² ``x y z``.
-  Named quaternion columns say their order (``quat`` is then not needed, and not used); otherwise (a header without such names, a file with
-  no header, ``.npy``, ``columns=``) ``quat="xyzw"`` or ``"wxyz"`` is required and the columns
+  Named quaternion columns say their order (``quat`` is then not needed, and not used); otherwise
+  (a header without such names, a file with no header, ``.npy``, ``columns=``) ``quat="xyzw"`` or ``"wxyz"`` is required and the columns
   are taken in the order ``[time], position, quaternion`` (SE(3)).
 
 Every row is checked; a bad row raises :class:`RecordingError` naming the file, the row (1-based,
@@ -446,7 +446,6 @@ def _find(lower, aliases, comp, exclude):
 def _by_name(manifold, lower, exclude=None, partial=False):
     """Columns by name: (indices, roles, quaternion order in the file) or None (``partial``: True
     when some but not all are named)."""
-    idx, rl = [], []
     n = _spd_n(manifold)
     if n:
         full = all(f"p{i + 1}{j + 1}" in lower for i in range(n) for j in range(n))
@@ -558,7 +557,8 @@ def _validate(src, digest, manifold, conv, cells, lines, value_idx, time_idx, dr
                 asym = np.abs(points[k] - points[k].T).max()
                 if asym > 1e-6 * max(1.0, np.abs(points[k]).max()):
                     i, j = np.unravel_index(np.argmax(np.abs(points[k] - points[k].T)), points[k].shape)
-                    bad[k] = (f"columns '{_name_of(conv, f'p{i + 1}{j + 1}')}', '{_name_of(conv, f'p{j + 1}{i + 1}')}': "
+                    a, b = _name_of(conv, f"p{i + 1}{j + 1}"), _name_of(conv, f"p{j + 1}{i + 1}")
+                    bad[k] = (f"columns '{a}', '{b}': "
                               f"matrix not symmetric ({points[k][i, j]!r} vs {points[k][j, i]!r})")
         points = 0.5 * (points + np.swapaxes(points, -1, -2))
     if times is not None:
@@ -658,5 +658,6 @@ def write_table(path, columns: ColumnConvention, points, times=None) -> Path:
     return atomic_write_text(path, buf.getvalue())
 
 
-__all__ = ["MANIFOLDS", "ColumnConvention", "example_recordings", "Recording", "Recordings", "RecordingError", "expand_paths",
+__all__ = ["MANIFOLDS", "ColumnConvention", "example_recordings", "Recording", "Recordings", "RecordingError",
+           "expand_paths",
            "manifold_for", "points_from_rows", "read_recordings", "roles", "write_table"]

@@ -107,7 +107,8 @@ def fig_fit(manifold: str, curve, ds, demos, rollouts):
     fig = _new_figure((7.5, 6.5))
     ax = fig.add_subplot(projection="3d")
     if manifold == "R3":
-        paths = [(d, DEMO_COLOR, 2) for d in demos] + [(X, ROLLOUT_COLOR, 1.2) for X in rollouts] + [(G, CURVE_COLOR, 2.2)]
+        paths = ([(d, DEMO_COLOR, 2) for d in demos] + [(X, ROLLOUT_COLOR, 1.2) for X in rollouts]
+                 + [(G, CURVE_COLOR, 2.2)])
         for P, c, lw in paths:
             ax.plot(*P.T, color=c, lw=lw)
         _equal_3d(ax, np.concatenate([p for p, _, _ in paths]))
@@ -365,7 +366,8 @@ def scene_iframe(commands: list[bytes]) -> str:
     """The scene in an iframe of the report (its own page, so the viewer sizes to the frame);
     the report's URL fragment ``#t=end`` / ``#t=<seconds>`` holds the animation there."""
     page = json.dumps(scene_page(commands, "__CDSM_HOLD__")).replace("</", "<\\/")
-    return f"""<iframe id="scene" title="meshcat scene" style="width: 100%; height: {SCENE_HEIGHT_PX}px; border: 1px solid #ccc;"></iframe>
+    style = f"width: 100%; height: {SCENE_HEIGHT_PX}px; border: 1px solid #ccc;"
+    return f"""<iframe id="scene" title="meshcat scene" style="{style}"></iframe>
 <script>
 (function () {{
   var page = {page};
@@ -460,7 +462,8 @@ h1 {{ font-size: 20px; margin: 0 0 6px; }} h2 {{ font-size: 16px; margin: 18px 0
 .note {{ color: #a33; }}
 .cols {{ display: flex; gap: 24px; flex-wrap: wrap; }}
 </style></head><body>
-<h1>Skill <code>{name}</code> on {html.escape(info['manifold_name'])}: {len(demos)} demos, fitted {html.escape(info['created'])}</h1>
+<h1>Skill <code>{name}</code> on {html.escape(info['manifold_name'])}: {len(demos)} demos,
+fitted {html.escape(info['created'])}</h1>
 <div class="cols"><div>{summary}</div><div><b>Data</b>{data}</div></div>
 {scene}
 {''.join(body)}

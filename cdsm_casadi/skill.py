@@ -222,7 +222,8 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     :func:`cdsm_casadi.recordings.read_recordings`. duration : time to traverse the curve
     (default: the demos' mean duration from their time column, else 1). name : the C prefix of
     the evaluator (not ``skill``, ``curve`` or ``report``: those files are the skill's). evaluator :
-    write the generated C evaluator (default True). progress : called with a line before and after each slow step (None: quiet).
+    write the generated C evaluator (default True). progress : called with a line before and after
+    each slow step (None: quiet).
 
     Safe to call from several threads (their fits take turns; two calls with the same ``out``
     leave one complete skill there).
