@@ -113,6 +113,10 @@ class Platform:
             ratio = 1.0 / (getattr(self, k) * self.dt)
             if abs(ratio - round(ratio)) > 1e-9:
                 raise ValueError(f"Platform: 1/({k} · dt) must be a whole number of steps, got {ratio}")
+        per = self.control_rate / self.ds_rate
+        if per < 1 or abs(per - round(per)) > 1e-9:
+            raise ValueError(f"Platform: the DS must run every whole number of control ticks, got "
+                             f"control_rate/ds_rate = {per}")
 
 
 @dataclass(frozen=True)
@@ -232,7 +236,11 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     n_steps = int(round(sim_time / pf.dt))
     every_ctrl = int(round(1.0 / (pf.control_rate * pf.dt)))
     every_ds = int(round(1.0 / (pf.ds_rate * pf.dt)))
-    every_cap = max(int(round(1.0 / (cap.rate * pf.dt))), 1)
+    every_cap = 1.0 / (cap.rate * pf.dt)
+    if abs(every_cap - round(every_cap)) > 1e-9:
+        raise ValueError(f"run_mobile_case: the capture rate {cap.rate} Hz is not a whole number of "
+                         f"{pf.dt} s steps")
+    every_cap = int(round(every_cap))
     if n_steps < every_ctrl:
         raise ValueError("run_mobile_case: sim_time shorter than one control tick")
 

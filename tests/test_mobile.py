@@ -30,8 +30,10 @@ from sim.mobile import (BASE_V_MAX, CHASSIS_SIZE, COLLISION_PAIRS, MOUNT_XYZ, ba
                         collision_rows, collision_rows_batched, load_mobile, random_configuration,
                         with_base)
 from sim.mobile_control import QPGains, VelocityQP, random_problem  # noqa: E402
-from sim.mobile_dressing import (MANNEQUIN, MobileConfig, Platform, arm_only_residual,  # noqa: E402
-                                 lag_factors, metrics, mobile_cases, platform_step, run_mobile_case)
+from sim.dressing import ArmMotion  # noqa: E402
+from sim.mobile_dressing import (MANNEQUIN, MobileCase, MobileConfig, MotionCapture, Platform,  # noqa: E402
+                                 arm_only_residual, lag_factors, metrics, mobile_cases, platform_step,
+                                 run_mobile_case)
 
 FD_STEP = 1e-6
 FD_TOL = 1e-7          # central differences, O(h²) + rounding/h ≈ 1e-10
@@ -347,8 +349,11 @@ def test_bad_inputs_raise(robot):
         QPGains(r_lo=0.9, r_hi=0.8)
     with pytest.raises(ValueError, match="whole number of steps"):
         Platform(control_rate=30.0)
-    from sim.dressing import ArmMotion
-    from sim.mobile_dressing import MobileCase, MotionCapture
+    with pytest.raises(ValueError, match="every whole number of control ticks"):
+        Platform(ds_rate=50.0)
+    with pytest.raises(ValueError, match="not a whole number of"):
+        run_mobile_case(mobile_cases()["near"], MobileConfig(capture=MotionCapture(rate=30.0), sim_time=0.1),
+                        evaluator=object(), robot=robot)
     with pytest.raises(ValueError, match=r"rate must lie in \[20, 100\]"):
         MotionCapture(rate=200.0)
     with pytest.raises(ValueError, match="base_start must be 3 finite numbers"):
