@@ -65,7 +65,7 @@ class MobileRobot:
     ----------
     model : pinocchio Model, nq = 13 (planar 4 + arm 9), nv = 9 (base 3 + arm 6).
     visual_model, collision_model : GeometryModels (the arm's meshes and the chassis box).
-    ee : int, frame id of ``j2s6s200_end_effector``.
+    ee : int, frame id of ``j2s6s200_end_effector``. shoulder : int, joint id of joint 2.
     v_max : (9,) velocity limits (base v_x, v_y, ω_z, then the six arm joints).
     limited : (k,) tangent indices of the joints with position limits (arm joints 2, 3, 5).
     q_idx : (k,) their configuration indices. q_min, q_max : (k,) their limits [rad].
