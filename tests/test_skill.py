@@ -490,3 +490,31 @@ def test_concurrent_fits(r2_skill, tmp_path):
     for out in set(targets):
         np.testing.assert_array_equal(cd.load_skill(out).curve.to_vector(), ref)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "same"], "staging folders left"
+
+
+def test_view_live_serves_the_scene_and_stops(se3_cli_skill):
+    """`cdsm view --live`: a meshcat server serves the viewer while the command runs, and is gone after."""
+    pytest.importorskip("meshcat")
+    import subprocess
+    import sys
+    import urllib.request
+    proc = subprocess.Popen([sys.executable, "-m", "cdsm_casadi.cli", "view", str(se3_cli_skill), "--live",
+                             "--no-browser", "--seconds", "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        url = None
+        for line in proc.stdout:
+            m = re.search(r"cdsm view --live: (http://\S+)", line)
+            if m:
+                url = m.group(1)
+                break
+        assert url is not None, proc.stderr.read()
+        with urllib.request.urlopen(url, timeout=5) as r:
+            assert r.status == 200 and b"meshcat" in r.read().lower()
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    with pytest.raises(OSError):
+        urllib.request.urlopen(url, timeout=2)
