@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .fitting import FitError
 from .recordings import MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, points_from_rows
 from .report import scene_commands, send_commands
 from .skill import DEFAULT_GAINS, DEFAULT_SEGMENTS, SkillError, fit_skill, load_skill, read_skill, write_rollout
@@ -92,6 +93,8 @@ def _fit(args) -> int:
                           evaluator=not args.no_evaluator, progress=_progress(args))
     except (RecordingError, SkillError, ValueError) as exc:
         raise SystemExit(f"cdsm fit: {exc}") from None
+    except FitError as exc:     # IPOPT did not converge: nothing was written
+        raise SystemExit(f"cdsm fit: {exc}; nothing written (try other --segments)") from None
     if not args.quiet:
         print(skill.directory)
     return 0

@@ -325,12 +325,12 @@ def test_cli_fit_rollout_view(se3_cli_skill, tmp_path, capsys):
 
 
 def test_cli_progress_lines(tmp_path, capsys):
-    se3_files(tmp_path / "d", lengths=(30, 30))
+    se3_files(tmp_path / "d")      # the layout of the round-trip test's: its compiled NLP
     assert main(["fit", str(tmp_path / "d"), "--manifold", "SE3", "--out", str(tmp_path / "s"),
                  "--segments", str(SEG), "--no-evaluator", "--no-report"]) == 0
     err = capsys.readouterr().err
     assert re.search(r"cdsm fit: fitting 3 segments on SE3.*\n.*done in [0-9.]+ s", err), err
-    assert "read 2 demos (60 samples)" in err
+    assert "read 3 demos (150 samples)" in err
 
 
 def test_report_is_self_contained(se3_cli_skill):
@@ -434,16 +434,14 @@ def test_the_evaluator_from_c(r2_skill, tmp_path):
     assert float(out[2]) == pytest.approx(ev["s"], abs=1e-12)
 
 
-@pytest.mark.parametrize("manifold", ["S2", "SO3", "SPD2", "R3"])
+@pytest.mark.parametrize("manifold", ["S2", "SO3", "R3"])
 def test_every_manifold_fits_and_reports(manifold, tmp_path):
     """Files in each manifold's columns → a skill with a report (figures drawn for its kind)."""
-    M = {"S2": cd.Sphere(), "SO3": cd.SO3(), "SPD2": cd.SPD(2), "R3": cd.Euclidean(3)}[manifold]
+    M = {"S2": cd.Sphere(), "SO3": cd.SO3(), "R3": cd.Euclidean(3)}[manifold]
     demos = cd.datasets.synthetic_demos(M, 2, 40, 0.01, rng=5)[0]
     for k, d in enumerate(demos):
         if manifold == "SO3":      # the file in xyzw, as scipy writes it
             rows, head = d[:, [1, 2, 3, 0]], ["qx", "qy", "qz", "qw"]
-        elif manifold == "SPD2":
-            rows, head = np.column_stack([d[:, 0, 0], d[:, 0, 1], d[:, 1, 1]]), ["p11", "p12", "p22"]
         else:
             rows, head = d, ["x", "y", "z"]
         write_csv(tmp_path / f"d{k}.csv", head, rows)
@@ -454,6 +452,23 @@ def test_every_manifold_fits_and_reports(manifold, tmp_path):
     assert page.count('<img alt="') == 4
     assert ("<iframe" in page) == (manifold == "SO3")
     assert max(sk.info["rollouts"]["final_distance_to_goal"]) < 0.05
+
+
+def test_spd2_report_figures():
+    """SPD(2)'s figures: ellipses along the phase, the rollout profiles (CasADi's VM: the compiled
+    SPD graphs take a minute to build the first time, which the fit and report do not need here)."""
+    from cdsm_casadi.report import fig_fit, fig_profiles, profiles
+    M = cd.SPD(2)
+    demos = cd.datasets.synthetic_demos(M, 2, 40, 0.01, rng=5)[0]
+    curve = cd.fit_curve(M, demos, SEG, end="mean", compile=False)
+    ds = cd.CurveDS(curve, compile=False)
+    R = ds.rollout(np.stack([d[0] for d in demos]), 0.005, 400)      # twice the duration, as fit_skill
+    fig = fig_fit("SPD2", curve, ds, demos, R)
+    assert len(fig.axes) >= 2
+    prof = profiles("SPD2", ds, R, 0.005, demos, [None, None])
+    assert prof["dist"][:, -1].max() < 0.05 * prof["dist"][:, 0].min()
+    assert np.all(np.diff(prof["phase"], axis=1) > -1e-9)
+    fig_profiles(prof)
 
 
 def test_columns_by_name(tmp_path):
