@@ -479,3 +479,29 @@ def test_arm_moves_first_then_the_base(robot):
             else:
                 assert p.reach_ratio > 0.5 * (g.r_lo + g.r_hi) and p.w_base < 0.1 * g.w_near
                 assert v_base > 0.1, (name, v_world, u[:3])
+
+
+def test_platform_lag_saturation_and_holds(runs, robot):
+    """The platform: a step command answered as 1 − exp(−t/τ) per axis (closed form), saturated
+    at the limits; in a run the DS twist changes only every second control tick (20 Hz) and the
+    command is held for the 5 simulation steps of a control tick (the recorded velocities follow
+    the lag of one held command)."""
+    pf = Platform()
+    alpha = lag_factors(robot, pf)
+    q, v = robot.q_home.copy(), np.zeros(robot.nv)
+    u = 0.5 * robot.v_max
+    for _ in range(20):
+        q, v, _ = platform_step(robot, q, v, u, alpha, pf.dt)
+    tau = np.r_[[pf.tau_base] * 3, [pf.tau_arm] * 6]
+    np.testing.assert_allclose(v, u * (1 - np.exp(-20 * pf.dt / tau)), rtol=1e-12)
+    q, v = robot.q_home.copy(), np.zeros(robot.nv)
+    for _ in range(200):
+        q, v, _ = platform_step(robot, q, v, 3.0 * robot.v_max, alpha, pf.dt)
+    np.testing.assert_allclose(v, robot.v_max, rtol=1e-12)     # saturated, not 3 × the limit
+    res, _ = runs["near"]
+    assert np.array_equal(res.xi[0::2][:len(res.xi[1::2])], res.xi[1::2])
+    assert np.mean(np.any(res.xi[2::2] != res.xi[1:-1:2][:len(res.xi[2::2])], axis=1)) > 0.9
+    # one control tick later, each axis moved from v towards the held u by the 5-step lag
+    k5 = 1 - (1 - alpha) ** 5
+    pred = res.v[:-1] + k5 * (res.u[:-1] - res.v[:-1])
+    np.testing.assert_allclose(res.v[1:], np.clip(pred, -robot.v_max, robot.v_max), atol=1e-12)
