@@ -174,8 +174,9 @@ def profiles(manifold, ds, rollouts, dt: float, demos, times):
     demo_speed = []
     for k, d in enumerate(demos):
         t = times[k] if times[k] is not None else np.linspace(0, ds.duration, d.shape[0])
-        step = np.atleast_1d(M.dist(d[:-1], d[1:]))
-        demo_speed.append((t[1:], step / np.diff(t)))
+        h = max(1, d.shape[0] // 20)     # differences over h samples: sensor noise not amplified 1/dt
+        step = np.atleast_1d(M.dist(d[:-h], d[h:]))
+        demo_speed.append((0.5 * (t[:-h] + t[h:]), step / (t[h:] - t[:-h])))
     return {"t": np.arange(n1) * dt, "speed": speed, "phase": phase, "dist": dist, "demo_speed": demo_speed}
 
 
