@@ -15,9 +15,9 @@ The skill folder::
     NAME_params.txt the DS parameters P that every C call takes, one number per line
     report.html     one self-contained page (cdsm_casadi.report)
 
-The whole folder is built in a staging folder next to it and renamed into place, so a failed fit
-or an interrupted run leaves the previous skill as it was; a folder that is not a skill is never
-replaced. Each file is written with the atomic writes of :mod:`cdsm_casadi._io`.
+The whole folder is built in a staging folder next to it and renamed into place (over an old
+skill: swapped in one atomic step on Linux), so a failed fit or an interrupted run leaves the
+previous skill as it was; a folder that is not a skill is never replaced. Each file is written with the atomic writes of :mod:`cdsm_casadi._io`.
 
 Compiling the evaluator is the slow step (3–14 s with gcc -O3); the generated C depends only on
 the manifold and the number of segments (the curve is an input), so the library is cached by the
@@ -25,10 +25,12 @@ hash of its sources in the library's cache folder and a re-fit reuses it.
 """
 from __future__ import annotations
 
+import ctypes
 import datetime
 import hashlib
 import os
 import shutil
+import sys
 import threading
 import time
 import warnings
@@ -184,13 +186,32 @@ def _is_skill(folder: Path) -> bool:
     return (folder / "skill.json").is_file()
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one atomic step (Linux ``renameat2(RENAME_EXCHANGE)``); False where the
+    system or the file system cannot."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    AT_FDCWD, RENAME_EXCHANGE = -100, 2
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    return fn(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0
+
+
 def _publish(staging: Path, out: Path) -> None:
-    """Rename the staging folder to ``out``; an existing skill there is replaced (renamed away,
-    then deleted), anything else refused."""
+    """Rename the staging folder to ``out``. An existing skill there is replaced: swapped with the
+    staging folder in one atomic step where the system can (Linux), else renamed away first (a
+    moment without ``out``), then deleted. Anything else there is refused."""
     with _PUBLISH_LOCK:
         if out.exists():
             if not out.is_dir() or (any(out.iterdir()) and not _is_skill(out)):
                 raise SkillError(f"{out}: exists and is not a skill folder (no skill.json); not replacing it")
+            if _exchange(staging, out):
+                shutil.rmtree(staging, ignore_errors=True)      # now the old skill
+                return
             old = out.with_name(f".{out.name}.old-{os.getpid()}-{threading.get_ident()}")
             os.rename(out, old)
             try:
