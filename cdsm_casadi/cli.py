@@ -88,13 +88,18 @@ def _fit(args) -> int:
     try:
         skill = fit_skill(args.demos, args.manifold, args.out, segments=args.segments, gains=args.gains,
                           length_scale=args.length_scale, quat=args.quat, columns=columns,
-                          time_column=args.time_column, drop_bad=args.drop_bad, name=args.name,
+                          time_column=args.time_column, time_unit=args.time_unit, drop_bad=args.drop_bad,
+                          name=args.name,
                           duration=args.duration, report=not args.no_report,
                           evaluator=not args.no_evaluator, progress=_progress(args))
     except (RecordingError, SkillError, ValueError) as exc:
         raise SystemExit(f"cdsm fit: {exc}") from None
     except FitError as exc:     # IPOPT did not converge: nothing was written
         raise SystemExit(f"cdsm fit: {exc}; nothing written (try other --segments)") from None
+    dropped = sum(d["rows_dropped"] for d in skill.info["data"])
+    if dropped:     # never silent, --quiet or not
+        print(f"cdsm fit: dropped {dropped} bad row(s) in all (--drop-bad; listed in {skill.directory}/skill.json)",
+              file=sys.stderr)
     if not args.quiet:
         print(skill.directory)
     return 0
@@ -199,6 +204,8 @@ def _add_skill_commands(sub) -> None:
                    help="the files' value columns, comma-separated, in the order x,y,z then the quaternion "
                         "in --quat order (SE3), p11,p12,.. (SPD)")
     f.add_argument("--time-column", default=None, help="name of the time column ('none': ignore one)")
+    f.add_argument("--time-unit", default="s", choices=("s", "ms", "us", "ns"),
+                   help="unit of the time column (default s; ROS stamps: ns)")
     f.add_argument("--duration", type=float, default=None,
                    help="seconds to traverse the curve (default: the demos' mean duration, else 1)")
     f.add_argument("--drop-bad", action="store_true", help="drop bad rows (counted) instead of stopping")

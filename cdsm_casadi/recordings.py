@@ -27,6 +27,7 @@ continuous (``Manifold.canonicalize``) and counted (:attr:`Recording.sign_flips`
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import os
@@ -46,6 +47,10 @@ MANIFOLDS = ("R2", "R3", "S2", "SO3", "SE3", "SPD2", "SPD3")
 SUFFIXES = (".csv", ".tsv", ".npy", ".npz", ".json", ".txt")
 TIME_NAMES = ("t", "time", "timestamp", "stamp", "time_s", "t_s")
 QUAT_ORDERS = ("xyzw", "wxyz")
+#: units of a time column, in seconds
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+#: a demonstration longer than this (in seconds, after ``time_unit``) is taken for a unit mistake
+MAX_DURATION_S = 3600.0
 #: a unit part this far off norm 1 is re-normalised; farther off is a bad row
 #: (the library's CANONICALIZE_TOL: the point checks' canonicalize=True)
 UNIT_TOL = 1e-2
@@ -231,13 +236,16 @@ def expand_paths(paths: Sequence) -> list[Path]:
 
 
 def read_recordings(paths, manifold: str, quat: str | None = None, columns: Sequence[str] | None = None,
-                    time_column: str | None = None, drop_bad: bool = False) -> Recordings:
+                    time_column: str | None = None, drop_bad: bool = False,
+                    time_unit: str = "s") -> Recordings:
     """Read and validate demonstrations (see the module docstring).
 
     paths : files and/or folders. manifold : one of :data:`MANIFOLDS`. quat : ``"xyzw"`` or
     ``"wxyz"`` (required where the columns do not name the quaternion components).
     columns : the file's value columns in the order of :func:`roles` (``quat`` order for the
     quaternion). time_column : its name (``"none"``: no time column; default: by name).
+    time_unit : ``s`` (default), ``ms``, ``us`` or ``ns`` (ROS stamps); a demo longer than an hour
+    is refused as a likely unit mistake.
     drop_bad : drop bad rows (counted in each :class:`Recording`) instead of raising.
 
     Raises :class:`RecordingError` (a ``ValueError``) naming file, row, column and defect.
@@ -246,11 +254,20 @@ def read_recordings(paths, manifold: str, quat: str | None = None, columns: Sequ
         raise ValueError(f"unknown manifold {manifold!r}; expected one of {', '.join(MANIFOLDS)}")
     if quat is not None and quat not in QUAT_ORDERS:
         raise ValueError(f"quat must be one of {QUAT_ORDERS}, got {quat!r}")
+    if time_unit not in TIME_UNITS:
+        raise ValueError(f"time_unit must be one of {tuple(TIME_UNITS)}, got {time_unit!r}")
     files = expand_paths(paths)
     recs, conv = [], None
     for f in files:
         got, c = _read_file(f, manifold, quat, columns, time_column, drop_bad)
-        recs.extend(got)
+        for r in got:
+            if r.times is not None:
+                r = dataclasses.replace(r, times=r.times * TIME_UNITS[time_unit])
+                if r.duration > MAX_DURATION_S:
+                    raise RecordingError(
+                        f"{f}: the time column '{c.time}' spans {r.duration:.4g} s (from {r.times[0]:.6g} to "
+                        f"{r.times[-1]:.6g}); a unit mistake? give --time-unit ms, us or ns (ROS stamps are ns)", f)
+            recs.append(r)
         conv = conv or c
     return Recordings(manifold, tuple(recs), conv, tuple(str(f) for f in files))
 

@@ -50,7 +50,7 @@ from .ds import CurveDS
 from .evaluator import load_evaluator
 from .fitting import fit_curve
 from .manifolds import SO3
-from .recordings import MANIFOLDS, ColumnConvention, Recordings, manifold_for, read_recordings, write_table
+from .recordings import MANIFOLDS, TIME_UNITS, ColumnConvention, Recordings, manifold_for, read_recordings, write_table
 from .report import write_report
 
 SKILL_FORMAT = "cdsm-skill"
@@ -232,14 +232,15 @@ def _sha256(path: Path) -> str:
 def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
               gains: Sequence[float] = DEFAULT_GAINS, length_scale: float | None = None,
               quat: str | None = None, columns: Sequence[str] | None = None,
-              time_column: str | None = None, drop_bad: bool = False, name: str = "cdsm_ds",
+              time_column: str | None = None, time_unit: str = "s", drop_bad: bool = False,
+              name: str = "cdsm_ds",
               duration: float | None = None, report: bool = True, evaluator: bool = True,
               progress: Callable[[str], None] | None = None) -> Skill:
     """Read demos (files or folders), fit a curve, write the skill folder ``out``.
 
     manifold : ``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2``, ``SPD3``. segments : Bézier
     segments. gains : (k_tc, k_nc, k_g). length_scale : SE(3)'s L_c (default: from the demos,
-    :func:`auto_length_scale`). quat, columns, time_column, drop_bad : see
+    :func:`auto_length_scale`). quat, columns, time_column, time_unit, drop_bad : see
     :func:`cdsm_casadi.recordings.read_recordings`. duration : time to traverse the curve
     (default: the demos' mean duration from their time column, else 1). name : the C prefix of
     the evaluator (not ``skill``, ``curve`` or ``report``: those files are the skill's). evaluator :
@@ -273,8 +274,8 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
                          f"another --out or remove it")
     steps = _Steps(progress)
     t_all = time.perf_counter()
-    rec = read_recordings(inputs, manifold, quat=quat, columns=columns, time_column=time_column,
-                          drop_bad=drop_bad)
+    rec = steps.run("reading the recordings", read_recordings, inputs, manifold, quat=quat, columns=columns,
+                    time_column=time_column, drop_bad=drop_bad, time_unit=time_unit)
     n_rows = sum(r.points.shape[0] for r in rec.recordings)
     steps.say(f"read {len(rec.recordings)} demos ({n_rows} samples) from {len(rec.files)} file(s); "
               f"columns {', '.join(rec.columns.header())}"
@@ -329,7 +330,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
             "manifold": manifold, "manifold_spec": manifold_to_dict(M), "manifold_name": M.name,
             "segments": int(segments), "length_scale": L,
             "gains": {"k_tc": gains[0], "k_nc": gains[1], "k_g": gains[2], "duration": T},
-            "quaternion": rec.columns.quat, "columns": rec.columns.to_dict(),
+            "quaternion": rec.columns.quat, "columns": rec.columns.to_dict(), "time_unit": time_unit,
             "data": [{"file": Path(r.path).name, "path": r.path, "sha256": r.sha256, "demo": r.label,
                       "rows_used": int(r.points.shape[0]), "rows_dropped": len(r.dropped),
                       "dropped": [list(d) for d in r.dropped[:20]], "sign_flips": r.sign_flips,
@@ -403,8 +404,10 @@ def load_skill(directory, evaluator: bool = False, **evaluator_kw):
 
 
 def write_rollout(path, info: dict, X: np.ndarray, dt: float) -> Path:
-    """A rollout ``(n + 1, *point_shape)`` as CSV/TSV in the skill's column convention."""
-    return write_table(path, skill_columns(info), X, times=np.arange(X.shape[0]) * dt)
+    """A rollout ``(n + 1, *point_shape)`` with time step ``dt`` (s) as CSV/TSV in the skill's column
+    convention (its columns, quaternion order, time column and time unit)."""
+    unit = TIME_UNITS[info.get("time_unit", "s")]
+    return write_table(path, skill_columns(info), X, times=np.arange(X.shape[0]) * dt / unit)
 
 
 __all__ = ["DEFAULT_GAINS", "DEFAULT_SEGMENTS", "Skill", "SkillError", "auto_length_scale", "demo_residuals",

@@ -160,6 +160,18 @@ def test_time_must_increase(tmp_path):
         read_recordings([f], "SE3")
 
 
+def test_time_units(tmp_path):
+    """ROS stamps in ns: refused as seconds (a likely unit mistake), read with time_unit="ns"."""
+    t, p, r = se3_truth(20)
+    f = write_csv(tmp_path / "ros.csv", ["stamp", "x", "y", "z", "qx", "qy", "qz", "qw"],
+                  np.column_stack([1.7e18 + t * 1e9, p, r.as_quat()]))
+    with pytest.raises(RecordingError, match=r"ros\.csv: the time column 'stamp' spans 1\.5e\+09 s.*--time-unit"):
+        read_recordings([f], "SE3")
+    rec = read_recordings([f], "SE3", time_unit="ns").recordings[0]
+    assert rec.duration == pytest.approx(t[-1], abs=1e-6)
+    np.testing.assert_allclose(rec.phases, t / t[-1], atol=1e-6)
+
+
 def test_a_missing_column_is_named(tmp_path):
     t, p, r = se3_truth(20)
     f = write_csv(tmp_path / "rec.csv", ["t", "x", "y", "z", "qx", "qy", "qz"],
