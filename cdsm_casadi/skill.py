@@ -268,7 +268,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     if name in RESERVED_NAMES or not name.isidentifier() or not name.isascii():
         raise ValueError(f"fit_skill: name must be a C identifier other than {', '.join(RESERVED_NAMES)}, "
                          f"got {name!r}")
-    out = Path(out)
+    out = Path(os.path.abspath(out))      # a name to put the staging folder beside, even for "."
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not _is_skill(out))):
         raise SkillError(f"fit_skill: {out} exists and is not a skill folder (no skill.json); choose "
                          f"another --out or remove it")
@@ -298,7 +298,8 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
         curve = steps.run(f"fitting {int(segments)} segments on {M.name} to {n_rows} samples (IPOPT; the first "
                           f"fit of a problem size also builds and compiles its NLP)",
                           fit_curve, M, rec.demos, int(segments), phases=rec.phases, end="mean")
-    ds = CurveDS(curve, k_tc=gains[0], k_nc=gains[1], k_g=gains[2], duration=T)
+    ds = steps.run("building the DS (compiled C, cached per manifold and segment count)", CurveDS, curve,
+                   k_tc=gains[0], k_nc=gains[1], k_g=gains[2], duration=T)
     goal = curve.end_point
     starts = perturbed_starts(M, rec.demos, goal)
     dt = T / 200.0
@@ -306,6 +307,9 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     rollouts = ds.rollout(starts, dt, n_steps)
     final = [float(M.dist(X[-1], goal)) for X in rollouts]
     residuals = demo_residuals(M, ds, rec)
+    steps.say(f"fit: {curve.info['status']} in {curve.info['iterations']} iterations, mean residual "
+              f"{curve.info['residual_mean']:.3g}; {len(starts)} rollouts from perturbed starts end "
+              f"≤ {max(final):.2g} from the goal after {n_steps} steps of {dt:.3g} s")
 
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = out.with_name(f".{out.name}.staging-{os.getpid()}-{threading.get_ident()}")
