@@ -32,12 +32,13 @@ import hashlib
 import io
 import os
 from dataclasses import dataclass, field
+from importlib.resources import files
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from ._io import CurveFileError
+from ._io import CurveFileError, atomic_write_text
 from .datasets import load_s2_txt
 from .manifolds import SE3, SO3, SPD, Euclidean, Manifold, Sphere
 
@@ -275,7 +276,6 @@ def read_recordings(paths, manifold: str, quat: str | None = None, columns: Sequ
 def example_recordings() -> Path:
     """The folder of the shipped example: three SE(3) demos, ``t,x,y,z,qx,qy,qz,qw`` (xyzw), 50 Hz,
     one quaternion sign flip (``cdsm fit $(python -c ...) --manifold SE3``; see its README.md)."""
-    from importlib.resources import files
     return Path(str(files("cdsm_casadi") / "data" / "se3_reach"))
 
 
@@ -662,7 +662,6 @@ def points_from_rows(columns: ColumnConvention, rows) -> np.ndarray:
 def write_table(path, columns: ColumnConvention, points, times=None) -> Path:
     """Write points (library layout) as CSV/TSV (by suffix) in ``columns``' convention
     (the time column first when ``times`` is given), atomically."""
-    from ._io import atomic_write_text
     path = Path(path)
     rows = columns.to_rows(points)
     sep = "\t" if path.suffix.lower() == ".tsv" else ","

@@ -40,7 +40,7 @@ SCENE_FRAMES = 120
 
 # -- figures --------------------------------------------------------------------------------
 def _new_figure(figsize):
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure    # as in cdsm_casadi.plotting: `cdsm` starts without matplotlib
     return Figure(figsize=figsize, layout="constrained")
 
 
@@ -199,6 +199,18 @@ def fig_profiles(prof):
 
 
 # -- the meshcat scene ----------------------------------------------------------------------------
+def _meshcat():
+    """meshcat's modules, imported here only: meshcat is optional (the ``sim`` extra), and a report
+    without it has no 3-D scene (ImportError, which :func:`render` turns into a note)."""
+    import meshcat
+    import meshcat.animation
+    import meshcat.commands
+    import meshcat.geometry
+    import meshcat.path
+    import meshcat.transformations
+    import umsgpack     # meshcat's own dependency
+    return meshcat, umsgpack
+
 class _Recorder:
     """A meshcat window that keeps the packed commands in the order sent (no server)."""
 
@@ -206,8 +218,7 @@ class _Recorder:
         self.commands: list[bytes] = []
 
     def send(self, command):
-        import umsgpack     # meshcat's own dependency (the ``sim`` extra)
-        self.commands.append(umsgpack.packb(command.lower()))
+        self.commands.append(_meshcat()[1].packb(command.lower()))
 
 
 def _frame_matrix(pose, manifold: str, offset=None) -> np.ndarray:
@@ -223,15 +234,15 @@ def _frame_matrix(pose, manifold: str, offset=None) -> np.ndarray:
 
 
 def _points_object(pts, color: int, size: float):
-    import meshcat.geometry as mg
+    mg = _meshcat()[0].geometry
     c = np.array([(color >> 16) & 255, (color >> 8) & 255, color & 255], float) / 255.0
     cols = np.repeat(c[:, None], pts.shape[0], axis=1)
     return mg.Points(mg.PointsGeometry(np.asarray(pts, float).T, color=cols), mg.PointsMaterial(size=size))
 
 
 def _draw_triad(vis, length: float):
-    import meshcat.geometry as mg
-    import meshcat.transformations as tf
+    meshcat = _meshcat()[0]
+    mg, tf = meshcat.geometry, meshcat.transformations
     w = 0.12 * length
     for k, color in enumerate((0xd62728, 0x2ca02c, 0x1f77b4)):
         lengths = [w, w, w]
@@ -246,12 +257,9 @@ def _draw_triad(vis, length: float):
 def scene_commands(manifold: str, curve, rollouts, demos=()) -> list[bytes]:
     """The packed meshcat commands of the skill's scene (SO3/SE3): the curve (magenta points),
     demos (light blue), rollouts (orange) and frames animated along the curve and the rollouts."""
-    import meshcat
-    import meshcat.geometry as mg
-    from meshcat.animation import Animation
-    from meshcat.commands import SetProperty
-    from meshcat.path import Path as MPath
-
+    meshcat = _meshcat()[0]
+    mg, tf = meshcat.geometry, meshcat.transformations
+    Animation, SetProperty, MPath = meshcat.animation.Animation, meshcat.commands.SetProperty, meshcat.path.Path
     rec = _Recorder()
     vis = meshcat.Visualizer(window=rec)
     root = vis["skill"]
@@ -291,12 +299,7 @@ def scene_commands(manifold: str, curve, rollouts, demos=()) -> list[bytes]:
         triad_len = 0.9
     root["goal"].set_object(mg.Sphere(0.02 * unit if manifold == "SE3" else 0.08),
                             mg.MeshLambertMaterial(color=0x31a354))
-    if manifold == "SE3":
-        import meshcat.transformations as tf
-        root["goal"].set_transform(tf.translation_matrix(goal))
-    else:
-        import meshcat.transformations as tf
-        root["goal"].set_transform(tf.translation_matrix(goal + offsets[0]))
+    root["goal"].set_transform(tf.translation_matrix(goal if manifold == "SE3" else goal + offsets[0]))
     paths = [G[np.linspace(0, len(G) - 1, SCENE_FRAMES).round().astype(int)]] + \
         [X[np.linspace(0, len(X) - 1, SCENE_FRAMES).round().astype(int)] for X in R]
     anim = Animation(default_framerate=SCENE_FPS)
@@ -314,7 +317,7 @@ def scene_commands(manifold: str, curve, rollouts, demos=()) -> list[bytes]:
 
 def send_commands(vis, commands: list[bytes]) -> None:
     """Send packed scene commands (:func:`scene_commands`) to a live ``meshcat.Visualizer``."""
-    import umsgpack
+    umsgpack = _meshcat()[1]
 
     class _Raw:
         def __init__(self, data):
@@ -330,7 +333,7 @@ def send_commands(vis, commands: list[bytes]) -> None:
 def scene_page(commands: list[bytes], hold: str = "") -> str:
     """A whole page: meshcat's viewer (inline) and the commands, applied before the first frame.
     ``hold``: ``""`` (play), ``"end"`` or a time in seconds to hold the animation at."""
-    import meshcat
+    meshcat = _meshcat()[0]
     js = (Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js").read_text()
     blobs = ",\n".join(f'"{base64.b64encode(c).decode("ascii")}"' for c in commands)
     return f"""<!DOCTYPE html>

@@ -13,8 +13,16 @@
 """
 from __future__ import annotations
 
+import base64
+import hashlib
+import io
 import json
 import re
+import shutil
+import subprocess
+import sys
+import urllib.request
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -22,6 +30,8 @@ from scipy.spatial.transform import Rotation
 
 import cdsm_casadi as cd
 from cdsm_casadi.cli import main
+from cdsm_casadi.plotting import CURVE_COLOR, DEMO_COLOR
+from cdsm_casadi.report import ROLLOUT_COLOR, fig_fit, fig_profiles, profiles
 from cdsm_casadi.recordings import RecordingError, example_recordings, read_recordings
 from cdsm_casadi.skill import SkillError, fit_skill, read_skill
 
@@ -259,7 +269,6 @@ def test_load_skill_round_trip(r2_skill):
     info = read_skill(d)
     assert info["gains"] == {"k_tc": 1.0, "k_nc": 3.0, "k_g": 8.0, "duration": pytest.approx(2.0)}
     assert [x["file"] for x in info["data"]] == ["d0.csv", "d1.csv", "d2.csv"]
-    import hashlib
     assert info["data"][0]["sha256"] == hashlib.sha256((tmp / "d0.csv").read_bytes()).hexdigest()
     ds = cd.load_skill(d)
     ev = cd.load_skill(d, evaluator=True)
@@ -356,12 +365,7 @@ def test_report_is_self_contained(se3_cli_skill):
     # the figures decode, and show what they say: the curve (dark blue) over the demos (light blue)
     # in the first, rollouts (orange) in the profiles
     pytest.importorskip("PIL")
-    import base64
-    import io
-
     from PIL import Image
-    from cdsm_casadi.plotting import CURVE_COLOR, DEMO_COLOR
-    from cdsm_casadi.report import ROLLOUT_COLOR
     imgs = [np.asarray(Image.open(io.BytesIO(base64.b64decode(b))).convert("RGB")).astype(int)
             for b in re.findall(r'<img alt="[^"]*" src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)]
     assert len(imgs) == 4
@@ -375,7 +379,7 @@ def test_report_is_self_contained(se3_cli_skill):
 
 
 def test_report_renders_in_chromium(se3_cli_skill, tmp_path):
-    pytest.importorskip("PIL")
+    pytest.importorskip("PIL")      # optional: Pillow (with the sim extra), and Chromium below
     from PIL import Image
     from sim._chromium import ChromiumNotFound, find_chromium, screenshot
     try:
@@ -428,8 +432,6 @@ int main(int argc, char** argv) {
 
 def test_the_evaluator_from_c(r2_skill, tmp_path):
     """The README's C path: the skill's header, library and params file, from a C program."""
-    import shutil
-    import subprocess
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         pytest.skip("no C compiler")
@@ -469,7 +471,6 @@ def test_every_manifold_fits_and_reports(manifold, tmp_path):
 def test_spd2_report_figures():
     """SPD(2)'s figures: ellipses along the phase, the rollout profiles (CasADi's VM: the compiled
     SPD graphs take a minute to build the first time, which the fit and report do not need here)."""
-    from cdsm_casadi.report import fig_fit, fig_profiles, profiles
     M = cd.SPD(2)
     demos = cd.datasets.synthetic_demos(M, 2, 40, 0.01, rng=5)[0]
     curve = cd.fit_curve(M, demos, SEG, end="mean", compile=False)
@@ -505,7 +506,6 @@ def test_columns_by_name(tmp_path):
 
 def test_concurrent_fits(r2_skill, tmp_path):
     """Several threads: each gets its own complete skill; the same target ends as one complete skill."""
-    from concurrent.futures import ThreadPoolExecutor
     src = r2_skill[1]
     targets = [tmp_path / "a", tmp_path / "b", tmp_path / "same", tmp_path / "same"]
     with ThreadPoolExecutor(4) as pool:
@@ -522,9 +522,6 @@ def test_concurrent_fits(r2_skill, tmp_path):
 def test_view_live_serves_the_scene_and_stops(se3_cli_skill):
     """`cdsm view --live`: a meshcat server serves the viewer while the command runs, and is gone after."""
     pytest.importorskip("meshcat")
-    import subprocess
-    import sys
-    import urllib.request
     proc = subprocess.Popen([sys.executable, "-m", "cdsm_casadi.cli", "view", str(se3_cli_skill), "--live",
                              "--no-browser", "--seconds", "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
