@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import base64
 import hashlib
+import importlib.util
 import io
 import json
 import re
@@ -36,6 +37,8 @@ from cdsm_casadi.recordings import RecordingError, example_recordings, read_reco
 from cdsm_casadi.skill import SkillError, fit_skill, read_skill
 
 SEG = 3          # few segments: small NLPs, quick C builds
+#: the report's 3-D scene needs meshcat (the sim extra); without it the page says so
+HAS_MESHCAT = importlib.util.find_spec("meshcat") is not None
 
 
 # -- synthetic recordings with a known truth -------------------------------------------------------
@@ -359,7 +362,7 @@ def test_report_is_self_contained(se3_cli_skill):
     assert 0.3e6 < len(page) < 8e6
     assert page.count('<img alt="') == 4 and page.count('src="data:image/png;base64,') == 4
     assert not re.search(r"""(src|href)=["']?(https?:)?//""", page), "a network reference"
-    assert "<iframe" in page and "MeshCat" in page
+    assert ("<iframe" in page and "MeshCat" in page) if HAS_MESHCAT else "meshcat is not installed" in page
     for word in ("per-demo residuals", "Solve_Succeeded", "demo_2.csv", "xyzw", "speed", "phase"):
         assert word.lower() in page.lower(), word
     # the figures decode, and show what they say: the curve (dark blue) over the demos (light blue)
@@ -380,6 +383,7 @@ def test_report_is_self_contained(se3_cli_skill):
 
 def test_report_renders_in_chromium(se3_cli_skill, tmp_path):
     pytest.importorskip("PIL")      # optional: Pillow (with the sim extra), and Chromium below
+    pytest.importorskip("meshcat")
     from PIL import Image
     from sim._chromium import ChromiumNotFound, find_chromium, screenshot
     try:
@@ -464,7 +468,7 @@ def test_every_manifold_fits_and_reports(manifold, tmp_path):
         np.testing.assert_allclose(got, M.canonicalize(want), atol=1e-12)
     page = (tmp_path / "out" / "report.html").read_text()
     assert page.count('<img alt="') == 4
-    assert ("<iframe" in page) == (manifold == "SO3")
+    assert ("<iframe" in page) == (manifold == "SO3" and HAS_MESHCAT)
     assert max(sk.info["rollouts"]["final_distance_to_goal"]) < 0.05
 
 
