@@ -546,3 +546,13 @@ def test_view_live_serves_the_scene_and_stops(se3_cli_skill):
             proc.wait()
     with pytest.raises(OSError):
         urllib.request.urlopen(url, timeout=2)
+
+
+def test_report_without_meshcat(tmp_path, monkeypatch):
+    """Without meshcat (an optional dependency) the report has its figures and says why no scene."""
+    monkeypatch.setitem(sys.modules, "meshcat", None)      # `import meshcat` raises ImportError
+    se3_files(tmp_path / "d")
+    fit_skill([tmp_path / "d"], "SE3", tmp_path / "s", segments=SEG, evaluator=False)
+    page = (tmp_path / "s" / "report.html").read_text()
+    assert "No 3-D scene: meshcat is not installed" in page and "<iframe" not in page
+    assert page.count('<img alt="') == 4
