@@ -621,7 +621,7 @@ def _name_of(conv, role):
 
 
 def _defect(manifold, conv, value_idx, exc) -> str:
-    msg = str(exc)
+    msg = str(exc).replace(": too far off the manifold to canonicalize", "")
     if manifold in ("SO3", "SE3"):
         names = ", ".join(_name_of(conv, r) for r in ("qx", "qy", "qz", "qw"))
         tail = msg.split("quaternion", 1)[-1].split(";")[0].replace("is not unit", "").strip()
