@@ -1,28 +1,28 @@
 """Several curves, one goal: the multi-curve DS and the curves for groups of demonstrations.
 
-    f(x) = Σ_i w_i(x) f_i(x)
+    f(x) = Σ_i w_i(x) f_i(x),   w = softmax(−β U),   U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²
 
-f_i is the single-curve DS of curve i (:class:`~cdsm_casadi.ds.CurveDS`, through its public
-batched ``evaluate``), d_i = d(x, π_i(x)) the distance to curve i and σ_i its (extended) phase.
-The weights select by distance *ratios*, with a small phase term:
-
-    Ũ_i = log(d_i² + ε²) + λ (1 − σ_i)²                 (across bundles of curves)
-    U_i = log((d_i² + ε²) / (d_i² + ρ²)) + λ (1 − σ_i)²  (within a bundle)
-    w_i = P_b · softmax_{j∈b}(−β U_j)_i,   P_b = Σ_{j∈b} softmax(−β Ũ)_j   (i in bundle b)
+The slots i are the given curves and, for every *bundle* of several curves (curves of demos of
+one shape, found by :func:`cdsm_casadi.grouping.group_demos` on the curves), a *far curve*: one
+curve fitted to the bundle's curves as one mean curve would be fitted to their demos
+(:func:`cdsm_casadi.grouping.far_curves`). f_i is slot i's single-curve DS
+(:class:`~cdsm_casadi.ds.CurveDS`, through its public batched ``evaluate``), d_i = d(x, π_i(x))
+the distance to it, σ_i its (extended) phase. A curve scores with (a, c) = (ε², 1), a far curve
+with (ρ², κ): curves are chosen by *ratios* of distances, and a bundle's far curve takes over
+wherever x is farther from every curve of the bundle than max(ρ, √κ d_far).
 
 Why ratios. A neighbour's curve 0.02 rad from a point 0.003 rad from its own curve gets a
-relative weight ≈ 2e-4 within a bundle (β = 4, ε = 1e-3, ρ = 0.01; 4e-7 across bundles), and
-the transition between two curves is as wide as their gap. A fixed blend width on d² decided
-everything in the prototype: τ = 1e-3 let the neighbour take over, τ = 1e-5 made every
-boundary a near-jump.
+relative weight ≈ 2^(−2β)·… ≈ 1e-3 (β = 4, ε = 1e-3), and the transition between two curves is as
+wide as their gap. A fixed blend width on d² decided everything in a prototype: τ = 1e-3 let
+the neighbour take over, τ = 1e-5 made every boundary a near-jump.
 
-Why bundles and a reach. Curves of demos of one shape form a *bundle* (found by
-:func:`cdsm_casadi.grouping.group_demos` on the curves); beyond the reach ρ their weights tend
-to equal, so far from the demos the field is the bundle's mean field, which approaches the
-bundle as one mean curve would (choosing the nearest curve there follows the bundle's outermost
-curve; LASA Angle, GShape, JShape, WShape, one curve per demo: path distance from random starts
-0.057 without the reach, 0.050 with it, one mean curve 0.050). Distinct bundles (the modes of
-multimodal demos) are selected by distance ratios at every distance.
+Why far curves. Far from the demos, choosing the nearest curve follows a bundle's outermost
+curve (LASA, 26 shapes, one curve per demo: path distance from random starts 0.0515 against
+0.0441 for one mean curve). An earlier rule made the curves of a bundle weigh equally beyond a
+reach instead (their mean field; 0.0450), but a mean of fields can cancel: on LASA BendedLine a
+start of the whole-sphere grid came to rest 0.083 rad from the goal, where six curves' weak
+pulls near the goal balanced a seventh's strong propagation along its virtual extension
+(Multi_Models_3: 0.75 rad). A far curve is one DS of its own, which converges.
 
 ``fit_curves`` fits one curve per group of demos, all ending exactly at one goal (the Karcher
 mean of every demo's last sample) and each starting where its demos started.
@@ -39,6 +39,7 @@ from .curve import BezierCurve
 from .ds import CurveDS
 from . import multi_codegen as mc
 from .fitting import fit_curve, karcher_mean, validate_demos
+from .grouping import far_curves as fit_far_curves
 from .grouping import group_demos, resolve_bundles
 from .manifolds import Manifold
 
@@ -69,8 +70,23 @@ class MultiCurveDS:
         relative weight ≈ 2^(−2β) ≈ 0.004)
     eps : ε > 0, the distance below which curves are not told apart (manifold distance units,
         default 1e-3): where curves cross within ε they blend
-    reach : ρ > ε (default 0.01) or None: beyond ρ the curves of one bundle are not told apart
-        (their weights tend to equal); None: ratios at every distance, bundles irrelevant
+    reach : ρ > ε (default 0.01): within ρ of a curve of its bundle the far curve never takes
+        over from it
+    far_discount : κ ∈ (0, 1] (default 0.01): a far curve scores as if √κ = 0.1 times as far as
+        it is, so it takes over wherever the bundle's curves are farther than
+        max(ρ, √κ d_far) (measured on the 26 LASA shapes: see the README's table)
+    far_curves : ``"auto"`` (default: :func:`~cdsm_casadi.grouping.far_curves` with
+        ``far_segments`` segments for every bundle of two or more curves; an IPOPT fit each,
+        ≈ 0.1 s), ``None`` (no far curves: ratios of the curves' distances everywhere) or a list
+        of curves, one per bundle of two or more curves (in bundle order), ending at the goal
+    far_segments : segments of the fitted far curves (default 6, as one curve through all demos)
+    curve_extension : phase length of the virtual extension before the start of the far curves
+        and of every curve that has one (default 0.1; a curve alone in its bundle keeps the
+        ``extension`` option, by default 1/J). Points behind the starts are the far curve's; a
+        long extension (1/J) of a curve that sets off away from the goal runs back past the goal
+        and captures rollouts there (LASA DoubleBendedLine: 3 of 7 random starts ≥ 0.7 rad from
+        the goal after 2 s, 26 % of a whole-sphere grid unconverged after 4 s; 0.05 or 0.1: none;
+        26 shapes: path distance 0.0444 with 0.05, 0.0443 with 0.1)
     bundles : ``"auto"`` (default: :func:`~cdsm_casadi.grouping.group_demos` on 200 samples
         of each curve), ``"one"`` or a list of index lists covering the curves once
     phase_weight : λ ≥ 0 of the phase term (default 0.05: breaks ties toward the curve further
@@ -80,12 +96,15 @@ class MultiCurveDS:
     **options : passed to every :class:`CurveDS` (``duration``, ``projection``, ``extension``,
         ``phase``, ``compile``, ``projection_manifold``)
 
+    The *slots* are the curves, then the far curves (:attr:`slots`; ``evaluate``'s per-slot
+    outputs and :meth:`weights` have one entry each).
+
     Properties
     ----------
     (a) *Near its own curve it is that curve's DS*: f − f_i = Σ_{j≠i} w_j (f_j − f_i). On curve
-        i (d_i = 0), a curve j of another bundle has w_j/w_i ≤ (ε²/(d_j² + ε²))^β e^{βλ(1+s_ext)²},
-        one of the same bundle beyond the reach (d_j ≥ ρ) ≤ (2ε²/ρ²)^β e^{βλ(1+s_ext)²} ≈ 2e-7
-        (defaults), tending to (ε/ρ)^{2β} ≈ 1e-8 far away.
+        i (d_i = 0), another curve j has w_j/w_i ≤ (ε²/(d_j² + ε²))^β e^{βλ(1+s_ext)²} (a curve
+        0.02 away: ≤ 4e-11 · e^{βλ(1+s_ext)²}), a far curve ≤ (ε/ρ)^{2β} e^{βλ(1+s_ext)²} ≈ 1e-8
+        (defaults).
     (b) *Continuity*: the weights are smooth functions of the d_i, which are continuous
         everywhere (also where a projection jumps), and of the σ_i, which are continuous
         wherever f_i is. So f is as continuous as the f_i it weights: across a boundary between
@@ -93,48 +112,48 @@ class MultiCurveDS:
         (a transition as wide as the gap between the curves); the discontinuities left are
         each single-curve DS's own, on its cut locus, scaled by its weight there.
     (c) *Convergence to the shared goal.*
-        1. Where the projection onto curve i is unique with an interior foot point, the
+        1. Where the projection onto slot i is unique with an interior foot point, the
            propagation term is orthogonal to log_x π_i (first-order condition, carried by
            parallel transport along the minimising geodesic) and the convergence term moves x
            along that geodesic, whose points keep the foot point: ḋ_i = −k_NC d_i and σ̇_i ≥ 0
            (> 0 before the goal). So every function increasing in d_i and decreasing in σ_i —
-           the paper's V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2, Ũ_i, U_i — decreases along f_i,
-           strictly except at the goal (for Ũ_i, U_i: λ > 0).
-        2. The hard limit β → ∞ follows the curve with the smallest Ũ_i (within a bundle U_i
-           orders the curves as Ũ_i does: log((u + ε²)/(u + ρ²)) is increasing). This
-           min-switching rule makes Ũ_min decrease along every Filippov solution: where curve
-           i is the minimiser, Ũ̇_min = Ũ̇_i < 0; on a sliding surface Ũ_i = Ũ_j the field is
-           μ f_i + (1 − μ) f_j, tangent to it, with f_j pointing into {Ũ_i < Ũ_j}, so
-           ∇Ũ_i·f_j < ∇Ũ_j·f_j < 0 and Ũ̇_min < 0 — no equilibrium but the goal (multiple
-           Lyapunov functions, Branicky 1998; Liberzon 2003 §3.4).
+           the paper's V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2, and the score U_i — decreases
+           along f_i, strictly except at the goal (for U_i: λ > 0).
+        2. The hard limit β → ∞ follows the slot with the smallest U_i. This min-switching rule
+           makes U_min decrease along every Filippov solution: where slot i is the minimiser,
+           U̇_min = U̇_i < 0; on a sliding surface U_i = U_j the field is μ f_i + (1 − μ) f_j,
+           tangent to it, with f_j pointing into {U_i < U_j}, so ∇U_i·f_j < ∇U_j·f_j < 0 and
+           U̇_min < 0 — no equilibrium but the goal (multiple Lyapunov functions, Branicky
+           1998; Liberzon 2003 §3.4).
         3. For the smooth field the Lyapunov candidate is the soft minimum of the single-curve
            ones, V = −τ log Σ_i exp(−V_i/τ) + τ log N (≥ 0, zero only at the goal), with
                V̇ = Σ_i ω_i Σ_j w_j ∇V_i·f_j,   ω = softmax(−V/τ).
-           The diagonal terms are < 0 by 1. A cross term ∇V_i·f_j is ≤ 0 where curve j's field
-           advances curve i's phase without pulling away from it (phase consistency of i and
-           j at x): near a bundle of curves of one shape, whose neighbouring curves advance
-           together and where the phase parts of the V_i dominate, and far from every curve,
-           where every f_j points into the bundle as f_i does. It is not guaranteed where
-           curves of different modes meet (one curling into the goal past another's end) or
-           cross at large angles. That is the numerical check (tests/test_multi.py): V
-           decreasing along rollouts from a whole-sphere grid, every start converging; and
-           what the LASA measurement reports (share of rollout steps where V rises).
+           The diagonal terms are < 0 by 1. A cross term ∇V_i·f_j is ≤ 0 where slot j's field
+           advances slot i's phase without pulling away from it — near curves of one shape,
+           which advance together, and far from the curves, where one far curve per bundle
+           carries the weight. It is not guaranteed where the weight passes between slots whose
+           fields disagree (curves of different modes meeting, crossing at large angles), and
+           an average of disagreeing fields can vanish: that is how the bundle-mean rule this
+           one replaced had equilibria (module docstring). The numerical check
+           (tests/test_multi.py; ``cdsm bench lasa-s2 --curves``): every start of a
+           whole-sphere grid converges to the goal, and the share of rollout steps where V
+           rises is reported.
 
-    Costs: one compiled graph (:mod:`cdsm_casadi.multi_codegen`) evaluates all N single-curve
-    DSs (``CurveDS.function()`` on the stacked parameters) and the weights; compiled once per
-    manifold and per-curve layouts (segments, phase layer), cached on disk; the parameters,
-    the weight rule's numbers and the bundles are inputs. Measured (LASA Angle on S², 7 curves
-    of 12 segments, 2-core machine, one run): a query 25 µs against one CurveDS's 4.9 µs
-    (5.1×); a 7 × 200 rollout 27 ms (every step projects onto every curve: no warm start;
-    one CurveDS: 0.59 ms warm, 2.8 ms cold). ``evaluate(x, reference=True)`` is the numpy
-    path over each CurveDS's ``evaluate`` (the same formulas, agreeing to rounding).
-    :meth:`generate` writes the same graph as C with a ctypes loader. Every call may come from
-    several threads at once (per-thread buffers).
+    Costs: one compiled graph (:mod:`cdsm_casadi.multi_codegen`) evaluates all slots'
+    single-curve DSs (``CurveDS.function()`` on the stacked parameters) and the weights,
+    compiled once per manifold and per-slot layouts, cached on disk; the parameters and the
+    rule's numbers are inputs. Rollouts warm-start every slot's projection
+    (:mod:`cdsm_casadi.multi_rollout`). ``evaluate(x, reference=True)`` is the numpy path over
+    each CurveDS's ``evaluate`` (the same formulas, agreeing to rounding). :meth:`generate`
+    writes the same graph and loop as C with a ctypes loader. Every call may come from several
+    threads at once (per-thread buffers).
     """
 
     def __init__(self, curves: Sequence[BezierCurve], k_tc: float = 1.0, k_nc: float = 3.0,
                  k_g: float = 8.0, *, sharpness: float = 4.0, eps: float = 1e-3,
-                 reach: float | None = 0.01, bundles="auto", phase_weight: float = 0.05,
+                 reach: float = 0.01, far_discount: float = 0.01, far_curves="auto",
+                 far_segments: int = 6, curve_extension: float | None = 0.1, bundles="auto",
+                 phase_weight: float = 0.05,
                  lyapunov_width: float = 0.01, goal_tol: float = 1e-6, **options):
         if isinstance(curves, BezierCurve):
             curves = [curves]
@@ -154,42 +173,85 @@ class MultiCurveDS:
                 raise ValueError(f"MultiCurveDS: curve {i} is on {c.manifold.name}, curve 0 on {M.name}")
         self.sharpness = _positive("sharpness", sharpness)
         self.eps = _positive("eps", eps)
-        self.reach = None if reach is None else _positive("reach", reach)
-        if self.reach is not None and not self.reach > self.eps:
+        self.reach = _positive("reach", reach)
+        if not self.reach > self.eps:
             raise ValueError(f"MultiCurveDS: reach ({reach!r}) must exceed eps ({eps!r})")
+        self.far_discount = _positive("far_discount", far_discount)
+        if self.far_discount > 1:
+            raise ValueError(f"MultiCurveDS: far_discount must lie in (0, 1], got {far_discount!r}")
+        if isinstance(far_segments, bool) or not isinstance(far_segments, (int, np.integer)) or far_segments < 1:
+            raise ValueError(f"MultiCurveDS: far_segments must be a positive integer, got {far_segments!r}")
+        self.far_segments = int(far_segments)
         self.lyapunov_width = _positive("lyapunov_width", lyapunov_width)
         self.phase_weight = _positive("phase_weight", phase_weight, allow_zero=True)
         goal_tol = _positive("goal_tol", goal_tol, allow_zero=True)
         goal = np.asarray(curves[0].end_point, dtype=float)
-        gaps = [float(M.dist(goal, c.end_point)) for c in curves]
-        bad = [i for i, g in enumerate(gaps) if not g <= goal_tol]
-        if bad:
-            i = bad[0]
-            raise ValueError(f"MultiCurveDS: the curves must share one goal: curve {i} ends "
-                             f"{gaps[i]:.3g} from curve 0's end (goal_tol {goal_tol:.3g}); fit them "
-                             f"with fit_curves (one end point for every curve)")
+        self.goal_tol = goal_tol
+        self._check_goal(M, goal, curves, "curve")
         self.curves = curves
         self.manifold: Manifold = M
         self.goal = goal
         self.k_tc, self.k_nc, self.k_g = float(k_tc), float(k_nc), float(k_g)
         self.bundles = resolve_bundles(M, curves, bundles)
-        self._bundle_index = [np.array(b) for b in self.bundles]
-        self.systems = [CurveDS(c, k_tc=k_tc, k_nc=k_nc, k_g=k_g, **options) for c in curves]
+        #: the bundles that have a far curve (two or more curves), in bundle order
+        self.far_bundles = [list(b) for b in self.bundles if len(b) > 1]
+        if isinstance(far_curves, str):
+            if far_curves != "auto":
+                raise ValueError(f"MultiCurveDS: far_curves must be 'auto', None or a list of curves, "
+                                 f"got {far_curves!r}")
+            far = fit_far_curves(M, curves, self.far_bundles, self.far_segments) if self.far_bundles else []
+        elif far_curves is None:
+            far, self.far_bundles = [], []
+        else:
+            far = list(far_curves)
+            if len(far) != len(self.far_bundles) or not all(isinstance(c, BezierCurve) and c.manifold == M
+                                                           for c in far):
+                raise ValueError(f"MultiCurveDS: far_curves must be {len(self.far_bundles)} BezierCurve on "
+                                 f"{M.name}, one per bundle of several curves {self.far_bundles}")
+            self._check_goal(M, goal, far, "far curve")
+        self.far_curves = far
+        #: the slots: the curves, then the far curves
+        self.slots = curves + far
+        if curve_extension is not None:
+            self.curve_extension = _positive("curve_extension", curve_extension)
+        else:
+            self.curve_extension = None
+        with_far = {i for b in self.far_bundles for i in b} | set(range(len(curves), len(self.slots)))
+        self.systems = []
+        for i, c in enumerate(self.slots):
+            opts = dict(options)
+            if i in with_far and self.curve_extension is not None:
+                opts["extension"] = self.curve_extension
+            self.systems.append(CurveDS(c, k_tc=k_tc, k_nc=k_nc, k_g=k_g, **opts))
+        #: the ``extension`` option each slot's CurveDS was made with (None: its default)
+        self.slot_extensions = [self.curve_extension if (i in with_far and self.curve_extension is not None)
+                                else options.get("extension") for i in range(len(self.slots))]
         self.ds_options = dict(options)
         self._setup_compiled(bool(options.get("compile", True)))
 
+    def _check_goal(self, M, goal, curves, what):
+        gaps = [float(M.dist(goal, c.end_point)) for c in curves]
+        bad = [i for i, g in enumerate(gaps) if not g <= self.goal_tol]
+        if bad:
+            i = bad[0]
+            raise ValueError(f"MultiCurveDS: the curves must share one goal: {what} {i} ends "
+                             f"{gaps[i]:.3g} from curve 0's end (goal_tol {self.goal_tol:.3g}); fit them "
+                             f"with fit_curves (one end point for every curve)")
+
     def _setup_compiled(self, compile_c: bool):
         """The one-graph field of :mod:`cdsm_casadi.multi_codegen` (compiled once per manifold and
-        per-curve layouts, cached on disk) with this DS's stacked parameters, H and A as inputs."""
-        #: per-curve DS parameters (``CurveDS.parameters()``), stacked as the graph's input P
+        per-slot layouts, cached on disk) with this DS's stacked parameters, H and C as inputs."""
+        #: per-slot DS parameters (``CurveDS.parameters()``), stacked as the graph's input P
         self.parameter_list = [ds.parameters() for ds in self.systems]
-        self.hyper = mc.hyper_vector(self.sharpness, self.eps, self.reach, self.phase_weight,
-                                     self.lyapunov_width, self.k_nc, self.k_tc)
-        self.membership = mc.membership(self.bundles, self.n_curves, self.reach)
+        self.hyper = mc.hyper_vector(self.sharpness, self.phase_weight, self.lyapunov_width,
+                                     self.k_nc, self.k_tc)
+        #: (2, n_slots): a_i, c_i of the scores U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²
+        self.coefficients = mc.score_coefficients(self.n_curves, len(self.far_curves), self.eps,
+                                                  self.reach, self.far_discount)
         funcs = mc.compiled_functions(self.manifold, [ds.layout for ds in self.systems],
                                       [ds.function() for ds in self.systems],
                                       [p.size for p in self.parameter_list], compile_c)
-        fixed = {1: np.concatenate(self.parameter_list), 2: self.hyper, 3: self.membership}
+        fixed = {1: np.concatenate(self.parameter_list), 2: self.hyper, 3: self.coefficients}
         self._cf, self._cbatch, self._cblock = (BufferedFunction(funcs[k], fixed)
                                                 for k in ("f", "batch", "rollout_block"))
         self._driver = funcs["driver"]      # the warm-started loop (None in CasADi's VM)
@@ -200,7 +262,13 @@ class MultiCurveDS:
 
     @property
     def n_curves(self) -> int:
+        """The number of curves given (without the far curves)."""
         return len(self.curves)
+
+    @property
+    def n_slots(self) -> int:
+        """Curves and far curves."""
+        return len(self.slots)
 
     def _check_points(self, x):
         """(checked (B, *point_shape) batch, whether x was one point): shape, finiteness and
@@ -218,19 +286,10 @@ class MultiCurveDS:
         return self._pcheck.check(xb, single), single
 
     def _weights(self, d2, sigma):
-        """(B, N) weights: bundles by the distance ratios, curves within a bundle by the
-        scores with the reach (see the class docstring)."""
-        beta = self.sharpness
-        phase = self.phase_weight * (1.0 - sigma) ** 2
-        flat = -beta * (np.log(d2 + self.eps ** 2) + phase)
-        p = _softmax(flat)
-        if self.reach is None:
-            return p
-        within = flat + beta * np.log(d2 + self.reach ** 2)
-        w = np.empty_like(p)
-        for idx in self._bundle_index:
-            w[:, idx] = p[:, idx].sum(axis=1, keepdims=True) * _softmax(within[:, idx])
-        return w
+        """(B, N) weights: softmax(−β U), U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²."""
+        a, c = self.coefficients
+        U = np.log(a + c * d2) + self.phase_weight * (1.0 - sigma) ** 2
+        return _softmax(-self.sharpness * U)
 
     def _lyapunov_values(self, d2, sigma):
         """V = softmin_τ of the single-curve V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2, 0 at the goal."""
@@ -239,7 +298,7 @@ class MultiCurveDS:
         z = -Vi / tau
         zmax = z.max(axis=1, keepdims=True)
         lse = (zmax + np.log(np.exp(z - zmax).sum(axis=1, keepdims=True)))[:, 0]
-        return -tau * lse + tau * np.log(self.n_curves)
+        return -tau * lse + tau * np.log(self.n_slots)
 
     def evaluate(self, x, reference: bool = False):
         """The field and how it was combined, for x of shape point_shape or (B, *point_shape).
@@ -255,7 +314,7 @@ class MultiCurveDS:
         if not reference:
             return self._evaluate_compiled(xb, single)
         M = self.manifold
-        B, N = xb.shape[0], self.n_curves
+        B, N = xb.shape[0], self.n_slots
         if single:    # each CurveDS's one-point path (its batch path pads to a block)
             outs = [ds.evaluate(xb[0]) for ds in self.systems]
             outs = [{"f": o["f"][None], "s": np.array([o["s"]]), "sigma": np.array([o["sigma"]]),
@@ -304,7 +363,7 @@ class MultiCurveDS:
 
     def __call__(self, x):
         """f(x): tangent vector at x (Lie groups: body frame); batched over a leading axis."""
-        if self.n_curves == 1:      # one curve: its weight is exactly 1 (its CurveDS checks x)
+        if self.n_slots == 1:       # one curve: its weight is exactly 1 (its CurveDS checks x)
             return self.systems[0](x)
         x = np.asarray(x, dtype=float)
         if x.shape == self._pshape and len(self._pshape) == 1:     # one point: the fast path
@@ -352,11 +411,11 @@ class MultiCurveDS:
             raise ValueError(f"MultiCurveDS.rollout: n_steps must be a non-negative integer, got {n_steps!r}")
         M = self.manifold
         xb, single = self._check_points(x0)
-        if self.n_curves == 1:      # one curve: its weight is exactly 1, so its own (warm) rollout
+        if self.n_slots == 1:       # one curve: its weight is exactly 1, so its own (warm) rollout
             return self.systems[0].rollout(x0, dt_f, int(n_steps))
         if self._driver is not None and warm_start:
             threads = self.rollout_threads if xb.shape[0] * int(n_steps) >= 1000 else 1
-            X = self._driver.rollout(to_cols(xb, M.point_shape), self._P, self.hyper, self.membership.T.ravel(),
+            X = self._driver.rollout(to_cols(xb, M.point_shape), self._P, self.hyper, self.coefficients.T.ravel(),
                                      dt_f, int(n_steps), stats=stats, threads=threads)
             out = from_cols(X.reshape(-1, X.shape[-1]), M.point_shape).reshape(
                 (xb.shape[0], int(n_steps) + 1) + tuple(M.point_shape))

@@ -1,21 +1,22 @@
 """The multi-curve field as one CasADi graph: compiled in process, generated as C.
 
-    F(x; P_1..P_K, H, A) = Σ_i w_i(x) f_i(x; P_i)
+    F(x; P_1..P_K, H, C) = Σ_i w_i(x) f_i(x; P_i)
 
-Each f_i is a curve's single-curve DS, ``CurveDS.function()`` (x, P) → (f, s̃, σ, π), called
-on its slice of the stacked parameters [P_1..P_K]; the weights are :class:`MultiCurveDS`'s
-rule written symbolically (the same formulas, so the numpy reference and the graph agree to
-rounding). The curves' parameters, the weight rule's numbers ``H`` (:data:`HYPER`) and the
-bundle membership ``A`` (K × K, A_ij = 1 where curves i and j share a bundle; the identity for
-``reach=None``, which then reduces the rule to the flat softmax) are *inputs*: re-fitted
-curves, other bundles or other sharpness need no recompile. The graph depends only on the
-manifold and the per-curve layouts (segments and phase layer of each slot).
+Each f_i is a slot's single-curve DS, ``CurveDS.function()`` (x, P) → (f, s̃, σ, π), called on
+its slice of the stacked parameters [P_1..P_K]; the slots are the curves, then the bundles' far
+curves (:class:`~cdsm_casadi.multi.MultiCurveDS`). The weights are its rule written
+symbolically (the same formulas, so the numpy reference and the graph agree to rounding):
+w = softmax(−β U), U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)². The slots' parameters, the rule's
+numbers ``H`` (:data:`HYPER`) and the per-slot coefficients ``C`` (2 × K: a_i, c_i;
+:func:`score_coefficients`) are *inputs*: re-fitted curves, other bundles or other settings
+need no recompile. The graph depends only on the manifold and the per-slot layouts (segments
+and phase layer of each slot).
 
-The outer graph is MX with one call node per curve: curves of one layout share one SX
-Function, so generated C holds each distinct single-curve kernel once (a K-curve library
-compiles about as fast as one curve's). The rollout is a block of :data:`BLOCK` steps
-x_{k+1} = exp_x(dt F(x)) mapped over :data:`BATCH` starts, with the full projection of every
-curve at every step (no warm start).
+The outer graph is MX with one call node per slot: slots of one layout share one SX Function,
+so generated C holds each distinct single-curve kernel once (a K-slot library compiles about as
+fast as one curve's). ``rollout_block`` is a block of :data:`BLOCK` steps x_{k+1} =
+exp_x(dt F(x)) mapped over :data:`BATCH` starts with the full projection of every slot at
+every step (the reference); the warm-started loop is :mod:`cdsm_casadi.multi_rollout`.
 
 :func:`generate` writes that C, a JSON manifest and compiles a library; :class:`MultiEvaluator`
 (numpy + ctypes; casadi only for :meth:`MultiEvaluator.set_curves`) loads it.
@@ -32,10 +33,11 @@ import numpy as np
 
 from . import multi_rollout
 from ._layout import from_cols, to_cols
-from .grouping import resolve_bundles
+from .curve import BezierCurve
+from .grouping import far_curves, resolve_bundles
 
 #: the weight rule's numbers, in the order of the graph's input ``H``
-HYPER = ("sharpness", "eps", "reach", "phase_weight", "lyapunov_width", "k_nc", "k_tc")
+HYPER = ("sharpness", "phase_weight", "lyapunov_width", "k_nc", "k_tc")
 BATCH = 8         # points per call of the batch functions (inputs padded)
 BLOCK = 25        # rollout steps per call of the rollout block
 FORMAT = "cdsm-multi-evaluator/2"   # 2: the warm-started rollout loop NAME_rollout_batch
@@ -50,21 +52,17 @@ def _shaped(v, shape):
     return v if len(shape) == 1 else v.reshape((shape[0], shape[1]))
 
 
-def hyper_vector(sharpness, eps, reach, phase_weight, lyapunov_width, k_nc, k_tc) -> np.ndarray:
-    """H in :data:`HYPER` order; ``reach=None`` is stored as 1.0 (with identity bundles it
-    cancels in the rule)."""
-    return np.array([sharpness, eps, 1.0 if reach is None else reach, phase_weight,
-                     lyapunov_width, k_nc, k_tc], dtype=float)
+def hyper_vector(sharpness, phase_weight, lyapunov_width, k_nc, k_tc) -> np.ndarray:
+    """H in :data:`HYPER` order."""
+    return np.array([sharpness, phase_weight, lyapunov_width, k_nc, k_tc], dtype=float)
 
 
-def membership(bundles, n: int, reach) -> np.ndarray:
-    """A (n × n): 1 where two curves share a bundle; the identity for ``reach=None``."""
-    A = np.eye(n)
-    if reach is not None:
-        for b in bundles:
-            for i in b:
-                A[i, b] = 1.0
-    return A
+def score_coefficients(n_curves: int, n_far: int, eps: float, reach: float, discount: float) -> np.ndarray:
+    """C (2 × (n_curves + n_far)): the score U_i = log(a_i + c_i d_i²) + … of each slot: a curve
+    (a, c) = (ε², 1), a far curve (ρ², discount)."""
+    a = [eps ** 2] * n_curves + [reach ** 2] * n_far
+    c = [1.0] * n_curves + [discount] * n_far
+    return np.array([a, c], dtype=float)
 
 
 def _sq_dist_function(manifold, prefix):
@@ -78,37 +76,29 @@ def _sq_dist_function(manifold, prefix):
 
 
 def combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
-    """SX Function (F, S, SIG, D2, H, A) → (f, weights, s, sigma, dist, V): the weight rule
-    of :class:`cdsm_casadi.multi.MultiCurveDS` on the K single-curve outputs (columns) and the
+    """SX Function (F, S, SIG, D2, H, C) → (f, weights, s, sigma, dist, V): the weight rule of
+    :class:`cdsm_casadi.multi.MultiCurveDS` on the K single-curve outputs (columns) and the
     squared distances d_i² = d²(x, π_i(x))."""
     import casadi as ca
     M = manifold
     ntg = _size(M.tangent_shape)
     F = ca.SX.sym("F", ntg, K)
     S, SIG, D2 = ca.SX.sym("S", 1, K), ca.SX.sym("SIG", 1, K), ca.SX.sym("D2", 1, K)
-    H, A = ca.SX.sym("H", len(HYPER)), ca.SX.sym("A", K, K)
-    beta, eps, rho, lam, tau, k_nc, k_tc = (H[i] for i in range(len(HYPER)))
+    H, Cf = ca.SX.sym("H", len(HYPER)), ca.SX.sym("C", 2, K)
+    beta, lam, tau, k_nc, k_tc = (H[i] for i in range(len(HYPER)))
     d2 = D2.T
     sig = SIG.T
-    flat = -beta * (ca.log(d2 + eps ** 2) + lam * (1 - sig) ** 2)
-    e = ca.exp(flat - ca.mmax(flat))
-    p = e / ca.sum1(e)
-    within = flat + beta * ca.log(d2 + rho ** 2)
-    # within bundle b(i): softmax over the bundle's curves, as sums over A's rows (K exps, not
-    # K²). One shift, the largest score of all, for every bundle: the scores span at most
-    # β (log(ρ²/ε²) + λ (1 + s_ext)²) (≈ 19 with the defaults), so no bundle underflows unless
-    # that exceeds ≈ 700; there the floor makes such a bundle's weights equal (its share P_b is
-    # then below e^-700 as well)
-    ew = ca.fmax(ca.exp(within - ca.mmax(within)), 1e-300)
-    w = ca.mtimes(A, p) * ew / ca.mtimes(A, ew)
+    z = -beta * (ca.log(Cf[0, :].T + Cf[1, :].T * d2) + lam * (1 - sig) ** 2)
+    e = ca.exp(z - ca.mmax(z))
+    w = e / ca.sum1(e)
     Vi = 0.5 * k_nc * d2 + 0.5 * k_tc * (1 - sig) ** 2
-    z = -Vi / tau
-    zmax = ca.mmax(z)
-    V = -tau * (zmax + ca.log(ca.sum1(ca.exp(z - zmax)))) + tau * np.log(K)
+    zv = -Vi / tau
+    zmax = ca.mmax(zv)
+    V = -tau * (zmax + ca.log(ca.sum1(ca.exp(zv - zmax)))) + tau * np.log(K)
     f = ca.mtimes(F, w)
-    return ca.Function(f"{prefix}_combine", [F, S, SIG, D2, H, A],
+    return ca.Function(f"{prefix}_combine", [F, S, SIG, D2, H, Cf],
                        [f, w, S.T, sig, ca.sqrt(d2), V],
-                       ["F", "S", "SIG", "D2", "H", "A"], ["f", "w", "s", "sigma", "dist", "V"])
+                       ["F", "S", "SIG", "D2", "H", "C"], ["f", "w", "s", "sigma", "dist", "V"])
 
 
 def _renamed(f, name):
@@ -124,9 +114,9 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     """The multi-curve Functions for per-curve kernels (``CurveDS.function()`` of each slot) and
     parameter sizes: ``{"f", "batch", "rollout_block"}`` named ``<prefix>_f`` etc.
 
-    * ``f``: (x, P, H, A) → (f, w, s, sigma, dist, V), P the stacked [P_1..P_K]
-    * ``batch``: (X (npt × BATCH), P, H, A) → the same, one column per point
-    * ``rollout_block``: (X0 (npt × BATCH), P, H, A, dt) → X (npt·BLOCK × BATCH): BLOCK steps
+    * ``f``: (x, P, H, C) → (f, w, s, sigma, dist, V), P the stacked [P_1..P_K]
+    * ``batch``: (X (npt × BATCH), P, H, C) → the same, one column per point
+    * ``rollout_block``: (X0 (npt × BATCH), P, H, C, dt) → X (npt·BLOCK × BATCH): BLOCK steps
     """
     import casadi as ca
     M = manifold
@@ -139,7 +129,7 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     combine = combine_function(M, K, prefix)
     sqd = _sq_dist_function(M, prefix)
     x, P = ca.MX.sym("x", npt), ca.MX.sym("P", int(sum(sizes)))
-    H, A = ca.MX.sym("H", len(HYPER)), ca.MX.sym("A", K, K)
+    H, A = ca.MX.sym("H", len(HYPER)), ca.MX.sym("C", 2, K)
     outs, off = [], 0
     for k, n in zip(kernels, sizes):
         outs.append(distinct[id(k)](x, P[off:off + n]))
@@ -148,10 +138,10 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     d2 = ca.horzcat(*[sqd(x, o[3]) for o in outs])
     res = combine(cols[0], cols[1], cols[2], d2, H, A)
     names_out = ["f", "w", "s", "sigma", "dist", "V"]
-    f = ca.Function(f"{prefix}_f", [x, P, H, A], res, ["x", "P", "H", "A"], names_out)
+    f = ca.Function(f"{prefix}_f", [x, P, H, A], res, ["x", "P", "H", "C"], names_out)
     Xs = ca.MX.sym("X", npt, BATCH)
     bres = f.map(f"{prefix}_map", "serial", BATCH, [1, 2, 3], []).call([Xs, P, H, A])
-    batch = ca.Function(f"{prefix}_batch", [Xs, P, H, A], bres, ["X", "P", "H", "A"], names_out)
+    batch = ca.Function(f"{prefix}_batch", [Xs, P, H, A], bres, ["X", "P", "H", "C"], names_out)
     xs, vs = ca.SX.sym("x", npt), ca.SX.sym("v", ntg)
     expf = ca.Function(f"{prefix}_exp", [xs, vs],
                        [ca.vec(M.exp(_shaped(xs, M.point_shape), _shaped(vs, M.tangent_shape)))])
@@ -165,7 +155,7 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     roll1 = ca.Function(f"{prefix}_roll1", [x1, P, H, A, dt], [ca.vertcat(*traj)])
     rmap = roll1.map(f"{prefix}_roll_map", "serial", BATCH, [1, 2, 3, 4], [])
     block = ca.Function(f"{prefix}_rollout_block", [Xs, P, H, A, dt], [rmap(Xs, P, H, A, dt)],
-                        ["X0", "P", "H", "A", "dt"], ["X"])
+                        ["X0", "P", "H", "C", "dt"], ["X"])
     return {"f": f, "batch": batch, "rollout_block": block}
 
 
@@ -211,8 +201,9 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
              werror: bool = False) -> Path:
     """Write ``directory/name.c`` (the Functions of :func:`build_functions` with prefix ``name``),
     compile ``directory/name.so`` and write ``directory/name.json`` (the manifest: manifold,
-    K, segments and parameter sizes per curve, the stacked parameters, H, A and the options
-    :meth:`MultiEvaluator.set_curves` needs). Returns the manifest's path."""
+    the slots (curves, then far curves) with their segments and parameter sizes, the stacked
+    parameters, H, C and the options :meth:`MultiEvaluator.set_curves` needs). Returns the
+    manifest's path."""
     from .codegen_util import compile_c, generate_c
     from .ds import ProjectionSettings
     import dataclasses
@@ -230,7 +221,7 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     sizes = [int(p.size) for p in mds.parameter_list]
     funcs = build_functions(M, kernels, sizes, prefix=name)
     warm, loop = multi_rollout.sources(M, [ds.layout for ds in mds.systems], kernels, sizes,
-                                       combine_function(M, mds.n_curves, name), name)
+                                       combine_function(M, mds.n_slots, name), name)
     directory = Path(directory)
     c_path = generate_c(list(funcs.values()) + warm, directory, name)
     with open(c_path, "a") as fh:        # the warm-started loop, after the functions it calls
@@ -245,12 +236,17 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
         "manifold": {"name": M.name, "type": type(M).__name__, "repr": repr(M),
                      "point_shape": list(M.point_shape), "tangent_shape": list(M.tangent_shape),
                      "point_constraint": M.point_constraint},
-        "n_curves": mds.n_curves, "batch": BATCH, "block": BLOCK, "hyper_names": list(HYPER),
+        "n_curves": mds.n_curves, "n_far": mds.n_slots - mds.n_curves, "batch": BATCH, "block": BLOCK,
+        "hyper_names": list(HYPER),
         "curves": [{"n_segments": int(ds.curve.n_segments), "phase_segments": int(ds.layout.phase_segments),
-                    "parameter_size": n} for ds, n in zip(mds.systems, sizes)],
+                    "parameter_size": n, "extension": ext}
+                   for ds, n, ext in zip(mds.systems, sizes, mds.slot_extensions)],
         "parameters": np.concatenate(mds.parameter_list).tolist(),
-        "H": mds.hyper.tolist(), "A": mds.membership.tolist(), "bundles": mds.bundles,
+        "H": mds.hyper.tolist(), "C": mds.coefficients.tolist(), "bundles": mds.bundles,
+        "far_bundles": mds.far_bundles,
         "multi_options": {"sharpness": mds.sharpness, "eps": mds.eps, "reach": mds.reach,
+                          "far_discount": mds.far_discount, "far_segments": mds.far_segments,
+                          "curve_extension": mds.curve_extension,
                           "phase_weight": mds.phase_weight, "lyapunov_width": mds.lyapunov_width,
                           "k_tc": mds.k_tc, "k_nc": mds.k_nc, "k_g": mds.k_g},
         "ds_options": {**{k: v for k, v in opts.items() if k in ("duration", "extension", "point_tol")},
@@ -345,7 +341,8 @@ class MultiEvaluator:
         n = man["name"]
         mf = man["manifold"]
         self.point_shape, self.tangent_shape = tuple(mf["point_shape"]), tuple(mf["tangent_shape"])
-        self.n_curves = K = int(man["n_curves"])
+        self.n_curves = int(man["n_curves"])
+        self.n_slots = K = self.n_curves + int(man["n_far"])
         npt, ntg = _size(self.point_shape), _size(self.tangent_shape)
         outs = [ntg, K, K, K, K, 1]
         self._f = _CFunction(lib, f"{n}_f", {0: npt}, outs)
@@ -354,7 +351,7 @@ class MultiEvaluator:
         self._check = PointCheck("MultiEvaluator", mf["name"], self.point_shape, mf["point_constraint"],
                                  float(man["ds_options"].get("point_tol", 1e-6)))
         self._state = {1: np.array(man["parameters"], dtype=float), 2: np.array(man["H"], dtype=float),
-                       3: np.ascontiguousarray(np.array(man["A"], dtype=float).T).ravel()}
+                       3: np.ascontiguousarray(np.array(man["C"], dtype=float).T).ravel()}
         self._driver = multi_rollout.MultiDriver(self.library_path, n)
 
     def _points(self, x, who):
@@ -422,40 +419,51 @@ class MultiEvaluator:
         return out[0] if single else out
 
     def set_curves(self, curves, bundles="auto"):
-        """Swap in new curves (as many as compiled, same segments and phase layers per slot):
-        their parameters are computed in Python (``CurveDS(curve, compile=False).parameters()``,
-        the CasADi prepare Function; needs casadi), the weight rule's numbers are kept, the
-        bundles recomputed (``bundles`` as for MultiCurveDS). No recompile: same library."""
+        """Swap in new curves (as many as compiled, same segments and phase layers per slot).
+        The bundles are recomputed (``bundles`` as for MultiCurveDS) and, where the DS was made
+        with far curves fitted by it (``far_curves="auto"``), the far curves refitted
+        (:func:`cdsm_casadi.grouping.far_curves`; the new bundles must have as many far curves
+        as compiled); every slot's parameters come from ``CurveDS(curve, compile=False)
+        .parameters()`` (CasADi's prepare Function; needs casadi). The weight rule's numbers are
+        kept. No recompile: same library."""
         from .ds import CurveDS, ProjectionSettings
         curves = list(curves)
         man = self.manifest
         if len(curves) != self.n_curves:
             raise ValueError(f"MultiEvaluator.set_curves: {len(curves)} curves given, compiled for {self.n_curves}")
-        dso = dict(man["ds_options"])
-        proj = ProjectionSettings(**dso.pop("projection"))
         mo = man["multi_options"]
-        params = []
-        for i, (c, slot) in enumerate(zip(curves, man["curves"])):
-            if list(getattr(c, "manifold").point_shape) != list(self.point_shape) or \
-                    c.manifold.name != man["manifold"]["name"]:
-                raise ValueError(f"MultiEvaluator.set_curves: curve {i} is on {c.manifold.name}, "
-                                 f"compiled for {man['manifold']['name']}")
-            ds = CurveDS(c, k_tc=mo["k_tc"], k_nc=mo["k_nc"], k_g=mo["k_g"], projection=proj,
-                         compile=False, **dso)
-            if (c.n_segments, ds.layout.phase_segments) != (slot["n_segments"], slot["phase_segments"]):
-                raise ValueError(f"MultiEvaluator.set_curves: curve {i} has {c.n_segments} segments and a "
-                                 f"{ds.layout.phase_segments}-segment phase layer; slot {i} was compiled "
-                                 f"for {slot['n_segments']} and {slot['phase_segments']}")
-            params.append(ds.parameters())
+        for i, c in enumerate(curves):
+            if not isinstance(c, BezierCurve) or c.manifold.name != man["manifold"]["name"] or \
+                    list(c.manifold.point_shape) != list(self.point_shape):
+                raise ValueError(f"MultiEvaluator.set_curves: curve {i} is not a BezierCurve on "
+                                 f"{man['manifold']['name']}")
         goal = np.asarray(curves[0].end_point, dtype=float)
         M = curves[0].manifold
         for i, c in enumerate(curves):
             if not float(M.dist(goal, c.end_point)) <= 1e-6:
                 raise ValueError(f"MultiEvaluator.set_curves: curve {i} does not end at curve 0's goal")
         b = resolve_bundles(M, curves, bundles)
-        A = membership(b, len(curves), mo["reach"])
+        n_far = self.n_slots - self.n_curves
+        fb = [g for g in b if len(g) > 1] if n_far else []
+        if len(fb) != n_far:
+            raise ValueError(f"MultiEvaluator.set_curves: the new curves form {len(fb)} bundles of several "
+                             f"curves, compiled for {n_far} far curves")
+        slots = curves + far_curves(M, curves, fb, int(mo["far_segments"]))
+        dso = dict(man["ds_options"])
+        proj = ProjectionSettings(**dso.pop("projection"))
+        params = []
+        for i, (c, slot) in enumerate(zip(slots, man["curves"])):
+            opts = {**dso, "extension": slot["extension"]} if slot.get("extension") is not None else dso
+            ds = CurveDS(c, k_tc=mo["k_tc"], k_nc=mo["k_nc"], k_g=mo["k_g"], projection=proj,
+                         compile=False, **opts)
+            if (c.n_segments, ds.layout.phase_segments) != (slot["n_segments"], slot["phase_segments"]):
+                raise ValueError(f"MultiEvaluator.set_curves: slot {i} gets {c.n_segments} segments and a "
+                                 f"{ds.layout.phase_segments}-segment phase layer, compiled for "
+                                 f"{slot['n_segments']} and {slot['phase_segments']}")
+            params.append(ds.parameters())
+        Cf = score_coefficients(self.n_curves, n_far, mo["eps"], mo["reach"], mo["far_discount"])
         # one assignment: a concurrent call sees the old state or the new one, whole
-        self._state = {1: np.concatenate(params), 2: self._state[2], 3: np.ascontiguousarray(A.T).ravel()}
+        self._state = {1: np.concatenate(params), 2: self._state[2], 3: np.ascontiguousarray(Cf.T).ravel()}
 
 
 def block_rollout(block, cols, n_steps):

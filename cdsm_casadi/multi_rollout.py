@@ -6,7 +6,7 @@ A step of :class:`~cdsm_casadi.multi.MultiCurveDS`'s rollout is, in C:
    its C loop's own routines: predict σ_j from the last phases, Newton on the segment containing
    it, the global check against the curve's grid, the full projection where any of it fails),
    with curve j's own phase history and check state;
-2. one generated function ``mstep`` (x, σ_1, segment_1, …, σ_K, segment_K, P, H, A, dt) →
+2. one generated function ``mstep`` (x, σ_1, segment_1, …, σ_K, segment_K, P, H, C, dt) →
    x_next: each curve's field at its phase (:func:`cdsm_casadi.rollout.phase_field`), the weight
    rule of :func:`cdsm_casadi.multi_codegen.combine_function`, and the step exp_x(dt f).
 
@@ -57,7 +57,7 @@ def _cold_function(manifold, kernel, size, name):
 
 
 def _mstep_function(manifold, layouts, sizes, fields, combine, name):
-    """MX (x, s_1, p_1, w2_1, w3_1, k0_1, k1_1, …, P, H, A, dt) → x_next."""
+    """MX (x, s_1, p_1, w2_1, w3_1, k0_1, k1_1, …, P, H, C, dt) → x_next."""
     import casadi as ca
     M = manifold
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
@@ -65,7 +65,7 @@ def _mstep_function(manifold, layouts, sizes, fields, combine, name):
     x = ca.MX.sym("x", npt)
     P = ca.MX.sym("P", int(sum(sizes)))
     H = ca.MX.sym("H", combine.size1_in(4))
-    A = ca.MX.sym("A", K, K)
+    A = ca.MX.sym("C", 2, K)
     dt = ca.MX.sym("dt")
     ins, names, F, SIG, D2, off = [x], ["x"], [], [], [], 0
     for j, (lay, n) in enumerate(zip(layouts, sizes)):
@@ -84,7 +84,7 @@ def _mstep_function(manifold, layouts, sizes, fields, combine, name):
     X = xs if len(M.point_shape) == 1 else xs.reshape(tuple(M.point_shape))
     V = vs if len(M.tangent_shape) == 1 else vs.reshape(tuple(M.tangent_shape))
     expf = ca.Function(f"{name}_exp", [xs, vs], [ca.vec(M.exp(X, V))])
-    return ca.Function(name, ins + [P, H, A, dt], [expf(x, dt * f)], names + ["P", "H", "A", "dt"], ["x_next"])
+    return ca.Function(name, ins + [P, H, A, dt], [expf(x, dt * f)], names + ["P", "H", "C", "dt"], ["x_next"])
 
 
 _LOOP_C = r"""
@@ -325,8 +325,8 @@ class MultiDriver:
         return self._fn_threads is not None
 
     def rollout(self, X0, P, H, A, dt: float, n: int, stats=None, threads: int = 1) -> np.ndarray:
-        """B starts X0 (B, npt) → X (B, n + 1, npt). P, H as the multi-curve graph's inputs, A
-        flattened column-major; ``stats``: an int64 array of len(COUNTERS), accumulated;
+        """B starts X0 (B, npt) → X (B, n + 1, npt). P, H as the multi-curve graph's inputs, A (its
+        C) flattened column-major; ``stats``: an int64 array of len(COUNTERS), accumulated;
         ``threads``: the batch split over that many POSIX threads (where the library has them)."""
         X0 = np.ascontiguousarray(X0, dtype=float)
         B, npt = X0.shape

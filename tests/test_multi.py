@@ -58,7 +58,9 @@ def s2_setup():
     demos, labels = _two_groups()
     curves = cd.fit_curves(S2, demos, J, groups="each")
     mds = cd.MultiCurveDS(curves)
-    singles = [cd.CurveDS(c) for c in curves]
+    # the curves, then the bundles' far curves, each with its short extension (curve_extension)
+    assert mds.slot_extensions == [mds.curve_extension] * mds.n_slots
+    singles = [cd.CurveDS(c, extension=mds.curve_extension) for c in mds.slots]
     return demos, labels, curves, mds, singles
 
 
@@ -125,14 +127,14 @@ def test_reproduces_each_single_curve_ds_near_its_curve(s2_setup):
     for i, (c, single) in enumerate(zip(curves, singles)):
         on = c(s)
         f_single = _ambient_f(single, on)
-        # the bound of the docstring, property (a): on curve i every other curve j at d_j ≥ ρ
-        # weighs ≤ (2ε²/ρ²)^β e^{βλ(1 + 1/J)²} relative to it
-        d_other = [S2.dist(on, o.project(on)) for k, o in enumerate(singles) if k != i]
+        # the bound of the docstring, property (a): on curve i every other slot j (another
+        # curve at d_j ≥ ρ, or a far curve) weighs ≤ (ε²/ρ²)^β e^{βλ(1 + 1/J)²} relative to it
+        d_other = [S2.dist(on, o.project(on)) for k, o in enumerate(singles[:len(curves)]) if k != i]
         assert np.min(d_other) >= mds.reach
         all_f = np.stack([_ambient_f(o, on) for o in singles], axis=1)
         spread = np.max(np.linalg.norm(all_f - f_single[:, None], axis=2))
-        bound = ((2 * mds.eps ** 2 / mds.reach ** 2) ** mds.sharpness
-                 * np.exp(mds.sharpness * mds.phase_weight * (1 + 1 / J) ** 2) * (len(curves) - 1) * spread)
+        bound = ((mds.eps ** 2 / mds.reach ** 2) ** mds.sharpness
+                 * np.exp(mds.sharpness * mds.phase_weight * (1 + 1 / J) ** 2) * (len(singles) - 1) * spread)
         assert bound < 1e-5
         err = np.max(np.linalg.norm(_ambient_f(mds, on) - f_single, axis=1))
         assert err <= bound, (i, err, bound)
@@ -154,6 +156,51 @@ def test_far_groups_do_not_interfere(s2_setup):
     assert np.all(w[:, other] < 1e-12)
 
 
+def test_far_curve_takes_over_away_from_its_bundle(s2_setup):
+    """Each bundle's far curve (fitted to its curves) carries the weight where every curve of
+    the bundle is farther than 3 max(ρ, √κ d_far) (then each weighs ≤ 3^(−2β) of it), and none
+    on the curves."""
+    _, labels, curves, mds, singles = s2_setup
+    assert mds.far_bundles == [[0, 1, 2], [3, 4, 5]]
+    assert [c.info["far_of"] for c in mds.far_curves] == mds.far_bundles
+    for b, far in enumerate(mds.far_curves):
+        k = len(curves) + b
+        # 0.25 rad beside the far curve's middle, away from the other fan
+        on = far(np.linspace(0.2, 0.6, 5))
+        side = S2.exp(on, 0.25 * _unit_normal(far, np.linspace(0.2, 0.6, 5)))
+        ev = mds.evaluate(side)
+        d_curves = ev["dist"][:, mds.far_bundles[b]].min(axis=1)
+        sel = d_curves >= 3 * np.sqrt(mds.reach ** 2 + mds.far_discount * ev["dist"][:, k] ** 2)
+        assert sel.any()
+        assert np.all(ev["weights"][sel, k] > 0.99), ev["weights"][sel]
+        # on the curves of the bundle the far curve has no say (property (a)'s bound)
+        w_on = mds.weights(np.concatenate([curves[i](np.linspace(0.05, 0.85, 5)) for i in mds.far_bundles[b]]))
+        assert np.all(w_on[:, k] <= (mds.eps / mds.reach) ** (2 * mds.sharpness) * np.exp(
+            mds.sharpness * mds.phase_weight * (1 + 1 / J) ** 2))
+
+
+def _unit_normal(curve, s):
+    """Unit tangent vectors at γ(s) orthogonal to γ'(s) (S²: γ × γ')."""
+    x, v = curve(s), curve.velocity(s)
+    n = np.cross(x, v)
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def test_lasa_bendedline_whole_sphere_converges():
+    """The rule this one replaced (the curves of a bundle weighing equally beyond a reach) had
+    an equilibrium 0.083 rad from the goal on LASA BendedLine (a 35 × 35 grid start): six
+    curves' weak pulls near the goal balanced a seventh's propagation along its extension.
+    Every start of the grid converges now (to 1e-3 in 8 s)."""
+    from cdsm_casadi.bench.common import sphere_grid
+    demos = cd.datasets.lasa_s2("BendedLine")
+    curves = cd.fit_curves(S2, demos, 12, groups="each")
+    mds = cd.MultiCurveDS(curves)
+    X = mds.rollout(sphere_grid(35), 0.01, 800)
+    assert np.all(np.isfinite(X))
+    d = S2.dist(X[:, -1], GOAL)
+    assert d.max() < 1e-3, (int(d.argmax()), d.max())
+
+
 # -- (b) continuity across the boundaries between curves ----------------------------------------
 def _segment(a, b, n):
     t = np.linspace(0.0, 1.0, n + 1)[:, None]
@@ -170,11 +217,11 @@ def test_velocity_continuous_across_curve_boundaries(s2_setup):
     boundary); a hard nearest-curve selection built from the same single-curve DSs keeps
     its jump (the test can tell a jump from a transition)."""
     _, labels, curves, mds, singles = s2_setup
-    ns = (100, 400, 1600)
+    ns = (400, 1600, 6400)
 
     def hard(X):
-        d = np.stack([S2.dist(X, s.project(X)) for s in singles], axis=1)
-        F = np.stack([_ambient_f(s, X) for s in singles], axis=1)
+        d = np.stack([S2.dist(X, s.project(X)) for s in singles[:len(curves)]], axis=1)
+        F = np.stack([_ambient_f(s, X) for s in singles[:len(curves)]], axis=1)
         return F[np.arange(X.shape[0]), d.argmin(axis=1)]
 
     pairs = [(0, 1), (0, 2), (1, 2), (0, N_DEMOS)]        # within each group's bundle, and across groups
@@ -215,21 +262,24 @@ def test_whole_sphere_converges_and_lyapunov_decreases(s2_setup):
 
 
 def test_lyapunov_is_the_soft_min_of_the_single_curve_ones(s2_setup):
-    """V(x) from each curve's own CurveDS.lyapunov (an independent evaluation)."""
+    """V(x) from each slot's own CurveDS.lyapunov (an independent evaluation)."""
     _, _, curves, mds, singles = s2_setup
     rng = np.random.default_rng(5)
     X = S2.random_point(rng, 20)
     Vi = np.stack([s.lyapunov(X) for s in singles], axis=1)
-    tau = mds.lyapunov_width
+    tau, N = mds.lyapunov_width, len(singles)
     ref = -tau * np.log(np.sum(np.exp(-(Vi - Vi.min(1, keepdims=True)) / tau), axis=1)) + Vi.min(1) \
-        + tau * np.log(len(curves))
+        + tau * np.log(N)
     np.testing.assert_allclose(mds.lyapunov(X), ref, rtol=1e-10, atol=1e-12)
-    assert np.all(ref <= Vi.min(1) + tau * np.log(len(curves)) + 1e-12)
+    assert np.all(ref <= Vi.min(1) + tau * np.log(N) + 1e-12)
 
 
 def test_single_curve_multi_equals_curve_ds(s2_setup):
-    _, _, curves, _, singles = s2_setup
+    """One curve: no bundle of several, no far curve, the CurveDS with its own defaults."""
+    _, _, curves, _, _ = s2_setup
     m1 = cd.MultiCurveDS([curves[0]])
+    assert m1.n_slots == 1 and m1.far_curves == []
+    singles = [cd.CurveDS(curves[0])]
     rng = np.random.default_rng(2)
     X = S2.random_point(rng, 6)
     np.testing.assert_allclose(_ambient_f(m1, X), _ambient_f(singles[0], X), rtol=0, atol=1e-14)
@@ -242,7 +292,8 @@ def test_evaluate_shapes_and_single_point(s2_setup):
     _, _, curves, mds, _ = s2_setup
     x = curves[0](0.3)
     e = mds.evaluate(x)
-    N = len(curves)
+    N = mds.n_slots
+    assert N == len(curves) + len(mds.bundles)        # two bundles of three: a far curve each
     assert e["f"].shape == (3,) and e["weights"].shape == (N,) and e["sigma"].shape == (N,)
     assert e["weights"].sum() == pytest.approx(1.0, abs=1e-12)
     eb = mds.evaluate(np.stack([x, x]))
@@ -339,6 +390,11 @@ def test_bad_input_errors(s2_setup):
         (lambda: cd.MultiCurveDS(curves, phase_weight=np.nan), "phase_weight"),
         (lambda: cd.MultiCurveDS(curves, bundles=[[0], [1]]), "bundles"),
         (lambda: cd.MultiCurveDS(curves, bundles="two"), "bundles"),
+        (lambda: cd.MultiCurveDS(curves, far_curves="mean"), "far_curves"),
+        (lambda: cd.MultiCurveDS(curves, far_curves=[curves[0]]), "one per bundle"),
+        (lambda: cd.MultiCurveDS(curves, far_curves=[curves[0], other_goal]), "share one goal"),
+        (lambda: cd.MultiCurveDS(curves, far_discount=2.0), "far_discount"),
+        (lambda: cd.MultiCurveDS(curves, far_segments=0), "far_segments"),
         (lambda: mds(np.zeros(4)), "shape"),
         (lambda: mds(np.array([np.nan, 0, 1.0])), "non-finite"),
         (lambda: mds.rollout(GOAL, 0.0, 3), "dt"),

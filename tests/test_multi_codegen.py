@@ -77,8 +77,8 @@ def test_compiled_field_equals_numpy_reference(case, request):
     _compare(mds.evaluate(X), mds.evaluate(X, reference=True))
     _compare(mds.evaluate(X[0]), mds.evaluate(X[0], reference=True))
     np.testing.assert_allclose(mds(X[1]), mds.evaluate(X[1], reference=True)["f"], rtol=0, atol=TOL)
-    # reach=None (identity bundles: the flat softmax) and other bundles: the same graph
-    for kw in ({"reach": None}, {"bundles": "one", "sharpness": 6.0}):
+    # no far curves, and other bundles with other numbers: the same graph, other inputs
+    for kw in ({"far_curves": None}, {"bundles": "one", "sharpness": 6.0, "far_discount": 0.1}):
         other = cd.MultiCurveDS(curves, **kw)
         _compare(other.evaluate(X), other.evaluate(X, reference=True))
 
@@ -112,7 +112,7 @@ def test_warm_rollout_follows_the_full_projections(case, request):
     Xc = mds.rollout(x0, 0.01, 300, warm_start=False)
     assert np.max(M.dist(Xw.reshape(-1, *M.point_shape), Xc.reshape(-1, *M.point_shape))) < 1e-6
     counts = dict(zip(COUNTERS, st.tolist()))
-    total = 6 * 300 * mds.n_curves
+    total = 6 * 300 * mds.n_slots
     assert counts["warm_steps"] + counts["full_projections"] == total, counts
     assert counts["warm_steps"] > 0.9 * total, counts
 
