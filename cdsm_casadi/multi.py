@@ -12,17 +12,19 @@ with (ρ², κ): curves are chosen by *ratios* of distances, and a bundle's far 
 wherever x is farther from every curve of the bundle than max(ρ, √κ d_far).
 
 Why ratios. A neighbour's curve 0.02 rad from a point 0.003 rad from its own curve gets a
-relative weight ≈ 2^(−2β)·… ≈ 1e-3 (β = 4, ε = 1e-3), and the transition between two curves is as
-wide as their gap. A fixed blend width on d² decided everything in a prototype: τ = 1e-3 let
-the neighbour take over, τ = 1e-5 made every boundary a near-jump.
+relative weight ((0.003² + ε²)/(0.02² + ε²))^β ≈ 4e-7 (β = 4, ε = 1e-3), and the transition
+between two curves is as wide as their gap. A fixed blend width on d² decided everything in a
+prototype: τ = 1e-3 let the neighbour take over, τ = 1e-5 made every boundary a near-jump.
 
 Why far curves. Far from the demos, choosing the nearest curve follows a bundle's outermost
-curve (LASA, 26 shapes, one curve per demo: path distance from random starts 0.0515 against
-0.0441 for one mean curve). An earlier rule made the curves of a bundle weigh equally beyond a
-reach instead (their mean field; 0.0450), but a mean of fields can cancel: on LASA BendedLine a
-start of the whole-sphere grid came to rest 0.083 rad from the goal, where six curves' weak
-pulls near the goal balanced a seventh's strong propagation along its virtual extension
-(Multi_Models_3: 0.75 rad). A far curve is one DS of its own, which converges.
+curve (LASA, 26 shapes, one curve per demo, ratios only: path distance from random starts
+0.0515 against 0.0441 for one mean curve; with far curves 0.0443). An earlier rule made the
+curves of a bundle weigh equally beyond a reach instead (their mean field; 0.0450), but a mean
+of fields can cancel: on LASA BendedLine a start of the whole-sphere grid came to rest
+0.083 rad from the goal, where six curves' weak pulls near the goal balanced a seventh's strong
+propagation along its virtual extension (Multi_Models_3: 0.75 rad). A far curve is one DS of
+its own, which converges; and with ratio scores the weight passes between slots in transitions
+as narrow as the min-switching argument of property (c) needs.
 
 ``fit_curves`` fits one curve per group of demos, all ending exactly at one goal (the Karcher
 mean of every demo's last sample) and each starting where its demos started.

@@ -101,15 +101,6 @@ def combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
                        ["F", "S", "SIG", "D2", "H", "C"], ["f", "w", "s", "sigma", "dist", "V"])
 
 
-def _renamed(f, name):
-    import casadi as ca
-    if f.is_a("SXFunction"):
-        a = f.sx_in()
-        return ca.Function(name, a, f.call(a), f.name_in(), f.name_out())
-    a = f.mx_in()
-    return ca.Function(name, a, f.call(a, True, False), f.name_in(), f.name_out())
-
-
 def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     """The multi-curve Functions for per-curve kernels (``CurveDS.function()`` of each slot) and
     parameter sizes: ``{"f", "batch", "rollout_block"}`` named ``<prefix>_f`` etc.
@@ -125,7 +116,7 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     distinct = {}
     for k in kernels:                    # one renamed Function per distinct kernel
         if id(k) not in distinct:
-            distinct[id(k)] = _renamed(k, f"{prefix}_curve{len(distinct)}")
+            distinct[id(k)] = multi_rollout.renamed(k, f"{prefix}_curve{len(distinct)}")
     combine = combine_function(M, K, prefix)
     sqd = _sq_dist_function(M, prefix)
     x, P = ca.MX.sym("x", npt), ca.MX.sym("P", int(sum(sizes)))

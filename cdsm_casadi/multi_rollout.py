@@ -32,7 +32,7 @@ from .rollout import driver_constants, driver_source, phase_field, warm_function
 COUNTERS = ("full_projections", "warm_steps", "newton_evaluations", "warm_rejected", "full_checks")
 
 
-def _renamed(f, name):
+def renamed(f, name):
     """``f`` under another name (SX: its expressions copied; MX: its graph inlined one level)."""
     import casadi as ca
     if f.is_a("SXFunction"):
@@ -249,9 +249,9 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
     for lay, (l, ker, n) in distinct.items():
         F = f"{prefix}_l{l}_"
         warm = warm_functions(lay)
-        funcs += [_renamed(warm[k], F + k) for k in warm_names(lay)]
+        funcs += [renamed(warm[k], F + k) for k in warm_names(lay)]
         funcs.append(_cold_function(M, ker, n, F + "cold"))
-        fields[lay] = _renamed(phase_field(lay), F + "pfield")
+        fields[lay] = renamed(phase_field(lay), F + "pfield")
         drivers.append(driver_source(lay, f"{prefix}_d{l}_", F, cold_name=F + "cold"))
     mstep = _mstep_function(M, layouts, sizes, fields, combine, f"{prefix}_mstep")
     funcs.append(mstep)
