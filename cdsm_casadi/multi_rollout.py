@@ -115,8 +115,8 @@ typedef struct {{ double hist[3]; int nh, have_ref, cell; }} {M}state;
 
 {PROJ}
 /* one start: n steps from x0 into X ((n + 1) * NPT); stats (5 counters, may be NULL) accumulated */
-int {M}rollout(const double* x0, const double* P, const double* H, const double* A, double dt, int n,
-               double* X, long long* stats, const double** arg, double** res, long long* iw, double* w) {{
+static int {M}rollout_one(const double* x0, const double* P, const double* H, const double* A, double dt, int n,
+                         double* X, long long* stats, const double** arg, double** res, long long* iw, double* w) {{
   double* scratch = w + {M}fun_w();
   double* xtmp = scratch + {SCRATCH_SUM};
   double S[{M}NC];
@@ -146,7 +146,7 @@ int {M}rollout_batch(int B, const double* X0, const double* P, const double* H, 
                      double* w) {{
   int b;
   for (b = 0; b < B; ++b)
-    if ({M}rollout(X0 + (long long)b * {M}NPT, P, H, A, dt, n, X + (long long)b * (n + 1) * {M}NPT, stats,
+    if ({M}rollout_one(X0 + (long long)b * {M}NPT, P, H, A, dt, n, X + (long long)b * (n + 1) * {M}NPT, stats,
                    arg, res, iw, w)) return 1;
   return 0;
 }}

@@ -157,6 +157,51 @@ def test_generate_load_set_curves_without_recompile(s2, tmp_path):
         ev.set_curves(cd.fit_curves(S2, [c(np.linspace(0, 1, 60)) for c in new], 4, groups="each"))
 
 
+def test_c_api_program_against_python(s2, tmp_path):
+    """A C program against the generated header (name_query, name_rollout with the generated P,
+    H, C) gives MultiCurveDS's field and warm rollout."""
+    import shutil
+    import subprocess
+    if shutil.which("gcc") is None:
+        pytest.skip("no gcc")
+    curves, mds = s2
+    mds.generate(tmp_path, "mds_c")
+    x0 = curves[1](0.2) + np.array([0.0, 0.02, 0.0])
+    x0 /= np.linalg.norm(x0)
+    prog = tmp_path / "main.c"
+    prog.write_text("""
+#include <stdio.h>
+#include <stdlib.h>
+#include "mds_c.h"
+int main(void) {
+  long long na, nr, ni, nw; mds_c_workspace ws; int k, n = 40;
+  double x[3] = {%r, %r, %r}, f[3], w[16], X[41 * 3];
+  mds_c_api_work_sizes(&na, &nr, &ni, &nw);
+  ws.arg = malloc(sizeof(double*) * na); ws.res = malloc(sizeof(double*) * nr);
+  ws.iw = malloc(sizeof(long long) * (ni + 1)); ws.w = malloc(sizeof(double) * nw);
+  if (mds_c_n_slots() > 16) return 2;
+  if (mds_c_query(x, mds_c_default_P(), mds_c_default_H(), mds_c_default_C(), f, w, &ws)) return 1;
+  printf("%%.17g %%.17g %%.17g\\n", f[0], f[1], f[2]);
+  for (k = 0; k < mds_c_n_slots(); ++k) printf("%%.17g ", w[k]);
+  printf("\\n");
+  if (mds_c_rollout(x, mds_c_default_P(), mds_c_default_H(), mds_c_default_C(), 0.01, n, X, &ws)) return 1;
+  printf("%%.17g %%.17g %%.17g\\n", X[3 * n], X[3 * n + 1], X[3 * n + 2]);
+  return 0;
+}
+""" % tuple(float(v) for v in x0))
+    exe = tmp_path / "main"
+    subprocess.run(["gcc", "-O1", "-o", str(exe), str(prog), str(tmp_path / "mds_c.so"), "-lm",
+                    f"-Wl,-rpath,{tmp_path}"], check=True, capture_output=True, text=True)
+    out = subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout.split("\n")
+    f = np.array(out[0].split(), dtype=float)
+    w = np.array(out[1].split(), dtype=float)
+    xn = np.array(out[2].split(), dtype=float)
+    ev = mds.evaluate(x0)
+    np.testing.assert_allclose(f, ev["f"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(w, ev["weights"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(xn, mds.rollout(x0, 0.01, 40)[-1], rtol=0, atol=1e-12)
+
+
 def test_in_process_calls_are_thread_safe(s2):
     _, mds = s2
     rng = np.random.default_rng(8)
