@@ -18,7 +18,7 @@ prototype: τ = 1e-3 let the neighbour take over, τ = 1e-5 made every boundary 
 
 Why far curves. Far from the demos, choosing the nearest curve follows a bundle's outermost
 curve (LASA, 26 shapes, one curve per demo, ratios only: path distance from random starts
-0.0515 against 0.0441 for one mean curve; with far curves 0.0443). An earlier rule made the
+0.0515 against 0.0441 for one mean curve; with far curves 0.0435). An earlier rule made the
 curves of a bundle weigh equally beyond a reach instead (their mean field; 0.0450), but a mean
 of fields can cancel: on LASA BendedLine a start of the whole-sphere grid came to rest
 0.083 rad from the goal, where six curves' weak pulls near the goal balanced a seventh's strong
@@ -72,11 +72,13 @@ class MultiCurveDS:
         relative weight ≈ 2^(−2β) ≈ 0.004)
     eps : ε > 0, the distance below which curves are not told apart (manifold distance units,
         default 1e-3): where curves cross within ε they blend
-    reach : ρ > ε (default 0.01): within ρ of a curve of its bundle the far curve never takes
+    reach : ρ > ε (default 0.005): within ρ of a curve of its bundle the far curve never takes
         over from it
-    far_discount : κ ∈ (0, 1] (default 0.01): a far curve scores as if √κ = 0.1 times as far as
-        it is, so it takes over wherever the bundle's curves are farther than
-        max(ρ, √κ d_far) (measured on the 26 LASA shapes: see the README's table)
+    far_discount : κ ∈ (0, 1] (default 3e-4): a far curve scores as if √κ ≈ 0.017 times as far
+        as it is, so it takes over wherever the bundle's curves are farther than
+        max(ρ, √κ d_far). LASA, 26 shapes, path distance from random starts: (ρ, κ) = (0.01,
+        0.01) 0.0443, (0.01, 1e-3) 0.0442, (0.005, 1e-3) 0.0438, (0.005, 3e-4) 0.0435,
+        (0.005, 1e-4) 0.0436, (0.004, 1e-3) 0.0436; spatial distance 0.0034 for all
     far_curves : ``"auto"`` (default: :func:`~cdsm_casadi.grouping.far_curves` with
         ``far_segments`` segments for every bundle of two or more curves; an IPOPT fit each,
         ≈ 0.1 s), ``None`` (no far curves: ratios of the curves' distances everywhere) or a list
@@ -105,7 +107,7 @@ class MultiCurveDS:
     ----------
     (a) *Near its own curve it is that curve's DS*: f − f_i = Σ_{j≠i} w_j (f_j − f_i). On curve
         i (d_i = 0), another curve j has w_j/w_i ≤ (ε²/(d_j² + ε²))^β e^{βλ(1+s_ext)²} (a curve
-        0.02 away: ≤ 4e-11 · e^{βλ(1+s_ext)²}), a far curve ≤ (ε/ρ)^{2β} e^{βλ(1+s_ext)²} ≈ 1e-8
+        0.02 away: ≤ 4e-11 · e^{βλ(1+s_ext)²}), a far curve ≤ (ε/ρ)^{2β} e^{βλ(1+s_ext)²} ≈ 3e-6
         (defaults).
     (b) *Continuity*: the weights are smooth functions of the d_i, which are continuous
         everywhere (also where a projection jumps), and of the σ_i, which are continuous
@@ -153,7 +155,7 @@ class MultiCurveDS:
 
     def __init__(self, curves: Sequence[BezierCurve], k_tc: float = 1.0, k_nc: float = 3.0,
                  k_g: float = 8.0, *, sharpness: float = 4.0, eps: float = 1e-3,
-                 reach: float = 0.01, far_discount: float = 0.01, far_curves="auto",
+                 reach: float = 0.005, far_discount: float = 3e-4, far_curves="auto",
                  far_segments: int = 6, curve_extension: float | None = 0.1, bundles="auto",
                  phase_weight: float = 0.05,
                  lyapunov_width: float = 0.01, goal_tol: float = 1e-6, **options):

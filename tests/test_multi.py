@@ -135,7 +135,7 @@ def test_reproduces_each_single_curve_ds_near_its_curve(s2_setup):
         spread = np.max(np.linalg.norm(all_f - f_single[:, None], axis=2))
         bound = ((mds.eps ** 2 / mds.reach ** 2) ** mds.sharpness
                  * np.exp(mds.sharpness * mds.phase_weight * (1 + 1 / J) ** 2) * (len(singles) - 1) * spread)
-        assert bound < 1e-5
+        assert bound < 1e-4
         err = np.max(np.linalg.norm(_ambient_f(mds, on) - f_single, axis=1))
         assert err <= bound, (i, err, bound)
         # 1e-3 rad off the curve (the neighbours of the same group are ≥ 0.014 away)
@@ -157,9 +157,9 @@ def test_far_groups_do_not_interfere(s2_setup):
 
 
 def test_far_curve_takes_over_away_from_its_bundle(s2_setup):
-    """Each bundle's far curve (fitted to its curves) carries the weight where every curve of
-    the bundle is farther than 3 max(ρ, √κ d_far) (then each weighs ≤ 3^(−2β) of it), and none
-    on the curves."""
+    """Each bundle's far curve (fitted to its curves) carries its bundle's weight where every
+    curve of the bundle is farther than 3 √(ρ² + κ d_far²) (then each weighs ≤ 3^(−2β) of it),
+    and none on the curves."""
     _, labels, curves, mds, singles = s2_setup
     assert mds.far_bundles == [[0, 1, 2], [3, 4, 5]]
     assert [c.info["far_of"] for c in mds.far_curves] == mds.far_bundles
@@ -172,7 +172,10 @@ def test_far_curve_takes_over_away_from_its_bundle(s2_setup):
         d_curves = ev["dist"][:, mds.far_bundles[b]].min(axis=1)
         sel = d_curves >= 3 * np.sqrt(mds.reach ** 2 + mds.far_discount * ev["dist"][:, k] ** 2)
         assert sel.any()
-        assert np.all(ev["weights"][sel, k] > 0.99), ev["weights"][sel]
+        # of its bundle's share of the weight (the other bundle's far curve competes by ratio)
+        w = ev["weights"][sel]
+        share = w[:, k] / (w[:, k] + w[:, mds.far_bundles[b]].sum(axis=1))
+        assert np.all(share > 0.99), w
         # on the curves of the bundle the far curve has no say (property (a)'s bound)
         w_on = mds.weights(np.concatenate([curves[i](np.linspace(0.05, 0.85, 5)) for i in mds.far_bundles[b]]))
         assert np.all(w_on[:, k] <= (mds.eps / mds.reach) ** (2 * mds.sharpness) * np.exp(
