@@ -162,6 +162,9 @@ def plot_shape(out, name, demos, drawn, n_field=41):
             xy = _chart(v["curves"][gi](np.linspace(0.0, 1.0, 400)))
             ax.plot(xy[:, 0], xy[:, 1], color="k", lw=3.4)
             ax.plot(xy[:, 0], xy[:, 1], color=c, lw=2.0)
+        for j, far in enumerate(getattr(v["ds"], "far_curves", [])):
+            xy = _chart(far(np.linspace(0.0, 1.0, 400)))
+            ax.plot(xy[:, 0], xy[:, 1], color="k", lw=1.2, ls=":", label="far curve" if j == 0 else None)
         for r in v["rollouts"]:
             xy = _chart(r)
             ax.plot(xy[:, 0], xy[:, 1], color="tab:red", lw=1.0, ls="--")
