@@ -521,12 +521,11 @@ class MultiEvaluator:
 
     def set_curves(self, curves, bundles="auto"):
         """Swap in new curves (as many as compiled, same segments and phase layers per slot).
-        The bundles are recomputed (``bundles`` as for MultiCurveDS) and, where the DS was made
-        with far curves fitted by it (``far_curves="auto"``), the far curves refitted
-        (:func:`cdsm_casadi.grouping.far_curves`; the new bundles must have as many far curves
-        as compiled); every slot's parameters come from ``CurveDS(curve, compile=False)
-        .parameters()`` (CasADi's prepare Function; needs casadi). The weight rule's numbers are
-        kept. No recompile: same library."""
+        The bundles are recomputed (``bundles`` as for MultiCurveDS) and the far curves refitted
+        to them (:func:`cdsm_casadi.grouping.far_curves`, as ``far_curves="auto"`` does; the new
+        bundles must need as many far curves as compiled); every slot's parameters come from
+        ``CurveDS(curve, compile=False).parameters()`` (CasADi's prepare Function; needs casadi).
+        The weight rule's numbers are kept. No recompile: same library."""
         from .ds import CurveDS, ProjectionSettings
         curves = list(curves)
         man = self.manifest
