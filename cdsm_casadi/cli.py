@@ -236,7 +236,7 @@ def _add_sim(sub) -> None:
     """``cdsm sim ...`` lives in the top-level ``sim`` package (Pinocchio, meshcat: the ``sim`` extra)."""
     p = sub.add_parser("sim", help="robot simulations (Franka dressing); needs pip install -e '.[sim]'")
     try:
-        module = importlib.import_module("sim.cli")
+        module = importlib.import_module("cdsm_casadi.sim.cli")
     except ModuleNotFoundError as exc:
         missing = exc.name
 

@@ -274,7 +274,7 @@ _CACHE: dict = {}
 
 
 def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compile_c, ipopt_options):
-    from problems.curve_fit import build_curve_fit_nlp, make_solver
+    from cdsm_casadi.problems.curve_fit import build_curve_fit_nlp, make_solver
     key = (manifold, J, tuple(counts), end_fixed, start_fixed, c1, hessian, compile_c,
            tuple(sorted((ipopt_options or {}).items())))
     entry = _CACHE.get(key)
@@ -376,7 +376,7 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
         start += counts[j]
 
     # slots rounded up (weight-0 padding in pack): similar data sets share one compiled NLP
-    from problems.curve_fit import sample_capacity
+    from cdsm_casadi.problems.curve_fit import sample_capacity
     slots = [sample_capacity(c) for c in counts]
     (nlp, solver), t_build = _get_problem(M, J, slots, x_end is not None, x_start is not None, c1,
                                           hessian, compile, ipopt_options)

@@ -156,7 +156,7 @@ def fit_phase(curve, v_max: float | None = None, n_segments: int = 10, T: float 
     Raises PhaseInfeasible (v_max ≤ 0; a fixed T too short for the limit; IPOPT infeasible) and
     RuntimeError when IPOPT fails otherwise.
     """
-    from problems.phase_fit import build_phase_nlp, make_solver, solve
+    from cdsm_casadi.problems.phase_fit import build_phase_nlp, make_solver, solve
     if v_max is not None and not (np.isfinite(v_max) and v_max > 0):
         raise PhaseInfeasible(f"fit_phase: v_max must be positive and finite, got {v_max!r}")
     if a_max is not None and not (np.isfinite(a_max) and a_max > 0):
@@ -215,7 +215,7 @@ def fit_phase(curve, v_max: float | None = None, n_segments: int = 10, T: float 
         raise PhaseInfeasible(f"fit_phase: IPOPT reports {status}: the timing constraints cannot be met")
     if not st.get("success", False):
         raise RuntimeError(f"fit_phase: IPOPT failed with status {status!r}")
-    from problems.phase_fit import chain
+    from cdsm_casadi.problems.phase_fit import chain
     w3 = xv[1:J + 1]
     _, w2 = chain(J, xv[0], list(w3))
     T_opt = float(xv[J + 1]) if T is None else float(T)

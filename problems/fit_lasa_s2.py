@@ -21,7 +21,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figures never touch 
 from cdsm_casadi import Sphere, fit_curve  # noqa: E402
 from cdsm_casadi.datasets import lasa_s2  # noqa: E402
 from cdsm_casadi.plotting import plot_s2_fit, save_figure  # noqa: E402
-from problems._report import print_fit  # noqa: E402
+from cdsm_casadi.problems._report import print_fit  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:

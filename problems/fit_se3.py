@@ -21,7 +21,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figures never touch 
 from cdsm_casadi import SE3, fit_curve  # noqa: E402
 from cdsm_casadi.datasets import se3_demos  # noqa: E402
 from cdsm_casadi.plotting import plot_components, save_figure  # noqa: E402
-from problems._report import print_fit, synthetic_arguments, truth_gap  # noqa: E402
+from cdsm_casadi.problems._report import print_fit, synthetic_arguments, truth_gap  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -28,7 +28,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figures never touch 
 from cdsm_casadi import SPD, fit_curve  # noqa: E402
 from cdsm_casadi.datasets import spd_demos  # noqa: E402
 from cdsm_casadi.plotting import plot_components, plot_spd2_ellipses, save_figure  # noqa: E402
-from problems._report import print_fit, truth_gap  # noqa: E402
+from cdsm_casadi.problems._report import print_fit, truth_gap  # noqa: E402
 
 COMPILE_MAX_N = 3   # --compile auto: compile the NLP for n ≤ this, else the virtual machine
 

@@ -370,7 +370,7 @@ def test_variable_lengths_and_custom_phases():
 
 # -- sample slots: weight-0 padding shares one NLP between data sets of similar sizes ---------------
 def test_sample_capacity_ladder():
-    from problems.curve_fit import sample_capacity
+    from cdsm_casadi.problems.curve_fit import sample_capacity
     assert sample_capacity(0) == 0
     for n in range(1, 5000):
         cap = sample_capacity(n)
@@ -385,7 +385,7 @@ def test_padded_slots_add_exact_zeros(m):
     gradient and Gauss–Newton Hessian to the last bit, at random parameters; an empty segment
     and too many samples for the slots are handled."""
     from cdsm_casadi.fitting import initial_guess
-    from problems.curve_fit import build_curve_fit_nlp
+    from cdsm_casadi.problems.curve_fit import build_curve_fit_nlp
     rng = np.random.default_rng(3)
     demos, _ = D.synthetic_demos(m, 2, 20, noise=0.01, rng=rng, time_warp=0.0)
     X, S = validate_demos(m, demos, None)

@@ -24,14 +24,14 @@ pin = pytest.importorskip("pinocchio")
 pytest.importorskip("example_robot_data")
 scipy_optimize = pytest.importorskip("scipy.optimize")
 
-from sim import se3np  # noqa: E402
-from sim.controller import twist_local_to_ds  # noqa: E402
-from sim.mobile import (BASE_V_MAX, CHASSIS_SIZE, COLLISION_PAIRS, MOUNT_XYZ, base_pose,  # noqa: E402
+from cdsm_casadi.sim import se3np  # noqa: E402
+from cdsm_casadi.sim.controller import twist_local_to_ds  # noqa: E402
+from cdsm_casadi.sim.mobile import (BASE_V_MAX, CHASSIS_SIZE, COLLISION_PAIRS, MOUNT_XYZ, base_pose,  # noqa: E402
                         collision_rows, collision_rows_batched, load_mobile, random_configuration,
                         with_base)
-from sim.mobile_control import QPGains, VelocityQP, random_problem  # noqa: E402
-from sim.dressing import ArmMotion  # noqa: E402
-from sim.mobile_dressing import (MANNEQUIN, MobileCase, MobileConfig, MotionCapture, Platform,  # noqa: E402
+from cdsm_casadi.sim.mobile_control import QPGains, VelocityQP, random_problem  # noqa: E402
+from cdsm_casadi.sim.dressing import ArmMotion  # noqa: E402
+from cdsm_casadi.sim.mobile_dressing import (MANNEQUIN, MobileCase, MobileConfig, MotionCapture, Platform,  # noqa: E402
                                  arm_only_residual, lag_factors, metrics, mobile_cases, platform_step,
                                  run_mobile_case)
 
@@ -49,8 +49,8 @@ def robot():
 @pytest.fixture(scope="module")
 def evaluator():
     from cdsm_casadi import SE3, BezierCurve
-    from sim.arm import curve_vector_from_poses, key_poses
-    from sim.dsgen import dressing_evaluator
+    from cdsm_casadi.sim.arm import curve_vector_from_poses, key_poses
+    from cdsm_casadi.sim.dsgen import dressing_evaluator
     cfg = MobileConfig()
     vec = curve_vector_from_poses(key_poses(MANNEQUIN, cfg.ring))
     return dressing_evaluator(BezierCurve.from_vector(SE3(0.1), 2, vec), k_tc=cfg.k_tc, k_nc=cfg.k_nc,
@@ -110,7 +110,7 @@ def _placed(robot, q):
 
 def test_collision_distances_against_closed_forms(robot):
     """The chassis, column and floor distances of known sphere placements, computed by hand."""
-    from sim.mobile import SHOULDER_COLUMN
+    from cdsm_casadi.sim.mobile import SHOULDER_COLUMN
     q = robot.q_home.copy()
     d, R, t = _placed(robot, q)
     dist, _ = collision_rows(robot, d, R, t)
@@ -379,8 +379,8 @@ def test_scene_shows_the_mobile_robot_its_base_path_and_the_curve(robot, evaluat
     import meshcat
     from PIL import Image
 
-    from sim import viz
-    from sim.cli import mobile_viz_inputs
+    from cdsm_casadi.sim import viz
+    from cdsm_casadi.sim.cli import mobile_viz_inputs
     from test_sim_viz import CURVE_PIXELS_MIN, ROBOT_DIFF_MIN, ROBOT_IN_BOX_MIN, magenta, near_mask, project
     try:
         viz.find_chromium()

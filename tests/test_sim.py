@@ -13,12 +13,12 @@ pin = pytest.importorskip("pinocchio", reason="the sim extra (pin) is not instal
 pytest.importorskip("example_robot_data", reason="the sim extra (example-robot-data) is not installed")
 
 from cdsm_casadi import SE3, BezierCurve, CurveDS  # noqa: E402
-from sim import se3np  # noqa: E402
-from sim.arm import ArmTracker, RingGeometry, arm_curve, check_keypoints, key_poses  # noqa: E402
-from sim.controller import (ControllerGains, ImpedanceController, PandaSim, external_torque,  # noqa: E402
+from cdsm_casadi.sim import se3np  # noqa: E402
+from cdsm_casadi.sim.arm import ArmTracker, RingGeometry, arm_curve, check_keypoints, key_poses  # noqa: E402
+from cdsm_casadi.sim.controller import (ControllerGains, ImpedanceController, PandaSim, external_torque,  # noqa: E402
                             twist_ds_to_local, twist_local_to_ds)
-from sim.dressing import ARM_NOMINAL, DressingConfig, Push, VariableDamping, cases, metrics, run_case  # noqa: E402
-from sim.robot import load_panda  # noqa: E402
+from cdsm_casadi.sim.dressing import ARM_NOMINAL, DressingConfig, Push, VariableDamping, cases, metrics, run_case  # noqa: E402
+from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
 TOL = 1e-9
 M = SE3(length_scale=0.1)
@@ -34,7 +34,7 @@ DAMPING = VariableDamping(0.5, 2.0, 0.05)
 
 @pytest.fixture(scope="module")
 def evaluator():
-    from sim.dsgen import dressing_evaluator
+    from cdsm_casadi.sim.dsgen import dressing_evaluator
     curve = arm_curve(ARM_NOMINAL)
     return dressing_evaluator(curve, k_tc=1.0, k_nc=2.0, k_g=8.0, duration=4.0, damping=DAMPING)
 

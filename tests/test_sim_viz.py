@@ -32,7 +32,7 @@ import meshcat  # noqa: E402
 import umsgpack  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from sim import viz  # noqa: E402
+from cdsm_casadi.sim import viz  # noqa: E402
 
 # what the visual check asserts (measured values in the comments: Chromium 150, 1280x800)
 SIZE = (1280, 800)
@@ -53,7 +53,7 @@ BOX_MARGIN, BOX_MARGIN_PX = 0.25, 30   # the robot's meshes reach beyond its joi
 def panda():
     """(model, visual_model): sim.robot.load_panda() where it exists, else built here."""
     try:
-        from sim.robot import load_panda
+        from cdsm_casadi.sim.robot import load_panda
     except ImportError:
         load_panda = None
     if load_panda is not None:
@@ -478,7 +478,7 @@ def test_live_server_dies_with_a_killed_parent(tmp_path):
     script = textwrap.dedent("""
         import sys, time
         import numpy as np
-        from sim import viz
+        from cdsm_casadi.sim import viz
         import example_robot_data as erd, pinocchio as pin
         r = erd.load("panda")
         m, (v, _) = pin.buildReducedModel(r.model, [r.visual_model, r.collision_model],

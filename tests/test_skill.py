@@ -385,7 +385,7 @@ def test_report_renders_in_chromium(se3_cli_skill, tmp_path):
     pytest.importorskip("PIL")      # optional: Pillow (with the sim extra), and Chromium below
     pytest.importorskip("meshcat")
     from PIL import Image
-    from sim._chromium import ChromiumNotFound, find_chromium, screenshot
+    from cdsm_casadi.sim._chromium import ChromiumNotFound, find_chromium, screenshot
     try:
         find_chromium()
     except ChromiumNotFound as exc:

@@ -62,10 +62,10 @@ def run(args) -> int:
     if args.out is None:
         args.out = "results/bench_sim.json"
     from cdsm_casadi import SE3, BezierCurve
-    from sim.arm import curve_vector_from_poses, key_poses
-    from sim.dressing import ARM_NOMINAL, DressingConfig, cases, run_case
-    from sim.dsgen import dressing_evaluator
-    from sim.robot import load_panda
+    from cdsm_casadi.sim.arm import curve_vector_from_poses, key_poses
+    from cdsm_casadi.sim.dressing import ARM_NOMINAL, DressingConfig, cases, run_case
+    from cdsm_casadi.sim.dsgen import dressing_evaluator
+    from cdsm_casadi.sim.robot import load_panda
 
     cfg = DressingConfig(T=args.T)
     case = cases(args.T)[args.case]
@@ -135,11 +135,11 @@ def run(args) -> int:
 def run_mobile(args) -> int:
     """``cdsm bench sim --robot mobile`` (see the module doc)."""
     from cdsm_casadi import SE3, BezierCurve
-    from sim.arm import curve_vector_from_poses, key_poses
-    from sim.dsgen import dressing_evaluator
-    from sim.mobile import load_mobile
-    from sim.mobile_control import SOLVER_OPTIONS, VelocityQP, random_problem
-    from sim.mobile_dressing import MobileConfig, mobile_cases, run_mobile_case
+    from cdsm_casadi.sim.arm import curve_vector_from_poses, key_poses
+    from cdsm_casadi.sim.dsgen import dressing_evaluator
+    from cdsm_casadi.sim.mobile import load_mobile
+    from cdsm_casadi.sim.mobile_control import SOLVER_OPTIONS, VelocityQP, random_problem
+    from cdsm_casadi.sim.mobile_dressing import MobileConfig, mobile_cases, run_mobile_case
 
     case_name = args.case or "far"
     if case_name not in MOBILE_CASES:
