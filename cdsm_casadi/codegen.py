@@ -43,7 +43,8 @@ import numpy as np
 from ._layout import POINT_CODES, POINT_TOL  # noqa: F401 (POINT_CODES: the header's codes)
 from .codegen_util import compile_c, find_compiler
 from .curve import manifold_to_dict
-from .ds import CurveDS, _ds_function, _prepare_function, _renamed, _step_function
+from ._io import atomic_write_json
+from .ds_graph import ds_function, prepare_function, renamed, step_function
 from .rollout import driver_source, warm_functions, warm_names
 
 FORMAT = "cdsm-evaluator"
@@ -283,10 +284,16 @@ def _check_name(name: str) -> str:
     return name
 
 
-def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werror: bool = False,
+def generate(ds, directory, name: str = "cdsm_ds", flags=("-O3",), werror: bool = False,
              compile: bool = True) -> Path:
     """Write NAME.c/.h, NAME_casadi.c/.h, NAME.json (manifest with the current parameters) and,
     when a compiler exists, libNAME.so into ``directory``. Returns the directory.
+
+    ``ds``: a :class:`~cdsm_casadi.ds.CurveDS`, or a wrapper with the same generation interface
+    (``layout``, ``manifold``, ``curve``, ``phase_curve``, ``phase_source``, the gains,
+    ``param_vector``, ``extension_request`` and optionally ``codegen_spec(name)``:
+    :class:`~cdsm_casadi.damping.VariableDampingDS`). Only the DS graph's public factories
+    (:mod:`cdsm_casadi.ds_graph`, :mod:`cdsm_casadi.rollout`) are used.
 
     Without a compiler the sources and manifest are still written and a warning says that
     :func:`cdsm_casadi.load_evaluator` will fall back to in-process CasADi.
@@ -298,23 +305,23 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
     # a DS wrapper (VariableDampingDS) brings its own evaluation and step graphs (the first four
     # outputs f, s, σ, π as here), extra C API and manifest entries; prepare stays the DS's,
     # writing the first layout.size entries of P
-    spec = ds._codegen_spec(name) if hasattr(ds, "_codegen_spec") else {}
-    eval_fn = spec.get("eval", _ds_function(L))
-    funcs = [_renamed(eval_fn, f"{name}_eval"), _renamed(spec.get("step", _step_function(L)), f"{name}_step"),
-             _renamed(_prepare_function(L), f"{name}_prepare_casadi")]
+    spec = ds.codegen_spec(name) if hasattr(ds, "codegen_spec") else {}
+    eval_fn = spec.get("eval", ds_function(L))
+    funcs = [renamed(eval_fn, f"{name}_eval"), renamed(spec.get("step", step_function(L)), f"{name}_step"),
+             renamed(prepare_function(L), f"{name}_prepare_casadi")]
     # the plain DS's rollout warm-starts each projection (cdsm_casadi.rollout); a wrapper's own
     # step graph keeps the plain loop
     warm = "step" not in spec
     if warm:
         wf = warm_functions(L)
-        funcs += [_renamed(wf[k], f"{name}_{k}") for k in warm_names(L)]
+        funcs += [renamed(wf[k], f"{name}_{k}") for k in warm_names(L)]
     gen = ca.CodeGenerator(f"{name}_casadi.c", {"with_header": True})
     for f in funcs:
         gen.add(f)
     gen.generate(str(out) + "/")
     fields = dict(name=name, version=VERSION, manifold=M.name, J=L.n_segments,
                   npt=int(np.prod(M.point_shape)), ntg=int(np.prod(M.tangent_shape)),
-                  npar=ds._params.size, ncurve=ds.curve.to_vector().size, nphase=L.sizes["phase"],
+                  npar=ds.param_vector.size, ncurve=ds.curve.to_vector().size, nphase=L.sizes["phase"],
                   n_eval_out=eval_fn.n_out(), extra_header=spec.get("header", "").format(name=name),
                   extra_source=spec.get("source", "").format(name=name),
                   projection_manifold=L.projection_manifold.name,
@@ -343,19 +350,19 @@ def generate(ds: CurveDS, directory, name: str = "cdsm_ds", flags=("-O3",), werr
                 "projection_manifold_name": L.projection_manifold.name,
                 "rollout": "warm" if warm else "plain",
                 "point_shape": list(M.point_shape), "tangent_shape": list(M.tangent_shape),
-                "param_size": int(ds._params.size), "ds_param_size": L.size,
+                "param_size": int(ds.param_vector.size), "ds_param_size": L.size,
                 "curve_size": fields["ncurve"], "phase_size": L.sizes["phase"],
                 "phase": None if ds.phase_curve is None else ds.phase_curve.to_vector().tolist(),
                 "phase_source": ds.phase_source,
                 "projection": {"grid": L.settings.grid, "grid_extension": L.settings.grid_extension,
                                "newton": L.settings.newton},
                 "gains": {"k_tc": ds.k_tc, "k_nc": ds.k_nc, "k_g": ds.k_g, "duration": ds.duration},
-                "extension": ds._extension, "params": ds._params.tolist(),
+                "extension": ds.extension_request, "params": ds.param_vector.tolist(),
                 "point_check": {"constraint": M.point_constraint, "tol": float(POINT_TOL)},
                 "curve": ds.curve.to_dict(), "library": f"lib{name}.so", "flags": list(flags),
                 **spec.get("manifest", {})}
-    from ._io import atomic_write_json   # no half-written manifest after a crash
-    atomic_write_json(out / f"{name}.json", manifest)
+    atomic_write_json(   # no half-written manifest after a crash
+        out / f"{name}.json", manifest)
     if not compile:
         return out
     cc = find_compiler()

@@ -35,12 +35,12 @@ from ._layout import from_cols as _from_cols
 from ._layout import to_cols as _to_cols
 from ._ops import is_casadi
 from .manifolds import SE3, SO3, SPD, Euclidean, Manifold, Sphere
-from .phase import PhaseCurve
+from .phase_curve import PhaseCurve
 
 _MANIFOLDS = {"Euclidean": Euclidean, "Sphere": Sphere, "SO3": SO3, "SE3": SE3, "SPD": SPD}
 
 
-def _flat_size(shape) -> int:
+def flat_size(shape) -> int:
     return int(np.prod(shape))
 
 
@@ -185,7 +185,7 @@ class BezierCurve:
     # -- flat parameter vector ---------------------------------------------------------
     @staticmethod
     def param_size(manifold: Manifold, n_segments: int) -> int:
-        return n_segments * (_flat_size(manifold.point_shape) + 2 * _flat_size(manifold.tangent_shape))
+        return n_segments * (flat_size(manifold.point_shape) + 2 * flat_size(manifold.tangent_shape))
 
     def to_vector(self) -> np.ndarray:
         M = self.manifold
@@ -196,7 +196,7 @@ class BezierCurve:
     @classmethod
     def from_vector(cls, manifold: Manifold, n_segments: int, vec, info=None) -> "BezierCurve":
         vec = np.asarray(vec, dtype=float).ravel()
-        J, npt, ntg = n_segments, _flat_size(manifold.point_shape), _flat_size(manifold.tangent_shape)
+        J, npt, ntg = n_segments, flat_size(manifold.point_shape), flat_size(manifold.tangent_shape)
         if vec.size != cls.param_size(manifold, J):
             raise ValueError(f"BezierCurve.from_vector: expected {cls.param_size(manifold, J)} "
                              f"parameters for {J} segments on {manifold.name}, got {vec.size}")
@@ -304,7 +304,7 @@ def curve_blocks(manifold: Manifold, n_segments: int, params):
     """(P (npt, J), W2 (ntg, J), W3 (ntg, J)): the columns p_j, w₂ⱼ, w₃ⱼ of a flat CasADi curve
     vector (the :meth:`BezierCurve.to_vector` layout)."""
     J = n_segments
-    npt, ntg = _flat_size(manifold.point_shape), _flat_size(manifold.tangent_shape)
+    npt, ntg = flat_size(manifold.point_shape), flat_size(manifold.tangent_shape)
     a, b = J * npt, J * (npt + ntg)
     return (ca.reshape(params[:a], npt, J), ca.reshape(params[a:b], ntg, J),
             ca.reshape(params[b:], ntg, J))

@@ -41,11 +41,17 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from . import linalg
+from . import codegen, linalg
+from ._build import BufferedFunction, compile_cached
+from ._io import CurveFileError, atomic_write_json, check_format, get_int, get_key, load_json
 from ._layout import from_cols, rollout_args, to_cols
-from .curve import BezierCurve, _flat_size, symbolic_eval
-from ._build import BufferedFunction
+from ._ops import as_shape as _shape
+from .codegen_util import CompilerNotFoundError
+from .curve import BezierCurve, curve_from_file_dict, flat_size, symbolic_eval
 from .ds import CurveDS
+from .ds_graph import ds_function
+from .evaluator import load_evaluator
+from .fitting import fit_curve, validate_demos
 from .manifolds import SPD, Euclidean, Manifold
 
 __all__ = [
@@ -165,7 +171,6 @@ def phase_statistics(curve: BezierCurve, demos, n_phases: int = 50, phases=None,
     K = 1 or identical demos give Σ_s = 0 (and :func:`damping_from_covariance` then gives the
     largest gain 1/d in every direction) — defined, not an error.
     """
-    from .fitting import validate_demos
     M = curve.manifold
     if len(M.tangent_shape) != 1:
         raise ValueError(f"phase_statistics: needs a vector tangent space; {M.name} has tangent shape "
@@ -366,7 +371,6 @@ class LogEuclideanSPDCurve:
 
     def save(self, path) -> Path:
         """Write JSON atomically (a temporary file in the same folder, renamed over ``path``)."""
-        from ._io import atomic_write_json
         path = Path(path)
         atomic_write_json(path, self.to_dict(), allow_nan=False)
         return path
@@ -375,8 +379,6 @@ class LogEuclideanSPDCurve:
     def load(cls, path) -> "LogEuclideanSPDCurve":
         """Read a file of :meth:`save`; raises ``CurveFileError`` (a ``ValueError``) naming the
         file and the bad or missing key."""
-        from ._io import CurveFileError, check_format, get_int, get_key, load_json
-        from .curve import curve_from_file_dict
         src, what = str(path), "a log-euclidean damping curve file"
         d = load_json(path, what)
         check_format(d, src, cls.kind, key="kind")
@@ -453,7 +455,6 @@ def fit_damping_curve(phases, D, n_segments: int = 4, metric: str = "log-euclide
     paper's form; compile time grows steeply with n: practical for n ≤ 3).
     ``fit_kwargs`` go to :func:`cdsm_casadi.fit_curve` (e.g. ``ipopt_options``).
     """
-    from .fitting import fit_curve
     s = np.asarray(phases, dtype=float).ravel()
     D = np.asarray(D, dtype=float)
     if D.ndim != 3 or D.shape[1] != D.shape[2]:
@@ -497,13 +498,12 @@ def _vds_function(layout, schedule_key, threshold_in_P: bool = True):
     """SX Function (x, P) → (Df, s̃, σ, π, D, dist, f); P = [P_ds; schedule params; threshold]."""
     M = layout.manifold
     schedule = _SCHEDULE_REGISTRY[schedule_key]
-    from .ds import _ds_function, _shape
-    npt = _flat_size(M.point_shape)
+    npt = flat_size(M.point_shape)
     nsch = schedule.param_size
     xs = ca.SX.sym("x", npt)
     P = ca.SX.sym("P", layout.size + nsch + 1)
     Pds, Psch, thr = P[:layout.size], P[layout.size:layout.size + nsch], P[layout.size + nsch]
-    f, s, sig, pi = _ds_function(layout)(xs, Pds)
+    f, s, sig, pi = ds_function(layout)(xs, Pds)
     X, PI = _shape(xs, M.point_shape), _shape(pi, M.point_shape)
     dist = M.dist(X, PI)
     alpha = smoothstep(dist / thr)
@@ -563,7 +563,7 @@ class VariableDampingDS:
 
     def parameters(self) -> np.ndarray:
         """P = [DS parameters; schedule parameters; threshold]."""
-        return np.concatenate([self.ds._params, self.schedule.param_vector(), [self.threshold]])
+        return np.concatenate([self.ds.param_vector, self.schedule.param_vector(), [self.threshold]])
 
     def evaluate(self, x):
         """dict(Df, f, D, s, sigma, pi, dist, alpha) for x of shape point_shape or (B, *point_shape)."""
@@ -628,14 +628,14 @@ class VariableDampingDS:
     k_nc = property(lambda self: self.ds.k_nc)
     k_g = property(lambda self: self.ds.k_g)
     duration = property(lambda self: self.ds.duration)
-    _extension = property(lambda self: self.ds._extension)
-    _params = property(lambda self: self._P)
+    # the generation interface (cdsm_casadi.codegen.generate)
+    extension_request = property(lambda self: self.ds.extension_request)
+    param_vector = property(lambda self: self._P)
 
-    def _codegen_spec(self, name: str) -> dict:
+    def codegen_spec(self, name: str) -> dict:
         M = self.manifold
-        npt = _flat_size(M.point_shape)
+        npt = flat_size(M.point_shape)
         xs, Ps, dt = ca.SX.sym("x", npt), ca.SX.sym("P", self._P.size), ca.SX.sym("dt")
-        from .ds import _shape
         Df = self._fun(xs, Ps)[0]
         xn = M.exp(_shape(xs, M.point_shape), _shape(dt * Df, M.tangent_shape))
         step = ca.Function("cdsm_vds_step", [xs, Ps, dt], [ca.vec(xn)], ["x", "P", "dt"], ["x_next"])
@@ -652,9 +652,7 @@ class VariableDampingDS:
     def generate(self, directory, name: str = "cdsm_vds", flags=("-O3",), werror: bool = False):
         """Write and compile a C evaluator of D(x) f(x) (same API as :meth:`CurveDS.generate`,
         plus ``NAME_damping`` / ``Evaluator.damping``); returns the loaded evaluator."""
-        from .codegen import generate
-        from .evaluator import load_evaluator
-        return load_evaluator(generate(self, directory, name=name, flags=flags, werror=werror))
+        return load_evaluator(codegen.generate(self, directory, name=name, flags=flags, werror=werror))
 
 
 _DAMPING_HEADER = """
@@ -684,15 +682,13 @@ BATCH = 64
 @functools.lru_cache(maxsize=None)
 def _compiled_vds(layout, key, compile_c: bool):
     fun = _vds_function(layout, key)
-    npt = _flat_size(layout.manifold.point_shape)
+    npt = flat_size(layout.manifold.point_shape)
     X = ca.MX.sym("X", npt, BATCH)
     P = ca.MX.sym("P", fun.nnz_in(1))
     outs = fun.map("cdsm_vds_map", "serial", BATCH, [1], []).call([X, P])
     batch = ca.Function("cdsm_vds_batch", [X, P], outs)
     funcs = {"single": fun, "batch": batch}
     if compile_c:
-        from ._build import compile_cached
-        from .codegen_util import CompilerNotFoundError
         try:
             lib = compile_cached(list(funcs.values()), f"cdsm_vds_{type(layout.manifold).__name__}",
                                  flags=("-O2",) if fun.n_nodes() < 50_000 else ("-O1",))

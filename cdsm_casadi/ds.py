@@ -31,470 +31,24 @@ Points are checked where they enter (``ds(x)``, ``evaluate``, ``phase``, ``proje
 """
 from __future__ import annotations
 
-import functools
 import math
-import threading
-import warnings
-from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
+from . import codegen
 from ._build import BufferedFunction
-from ._layout import POINT_TOL
+from ._layout import POINT_TOL  # noqa: F401 (documented here)
+from ._layout import ROLLOUT_COUNTERS as COUNTERS
 from ._layout import from_cols as _from_cols
 from ._layout import rollout_args as _rollout_args
 from ._layout import to_cols as _to_cols
-from ._ops import as_shape as _shape
-from .curve import BezierCurve, _flat_size, curve_blocks
+from .curve import BezierCurve, flat_size
+# the symbolic DS (layer 3) and its in-process execution (layer 4), re-exported where they were
+from .ds_graph import EXTENSION_RAMP, DSLayout, ProjectionSettings, ds_function, prepare_function  # noqa: F401
+from .evaluator import load_evaluator
 from .manifolds import Manifold
-from ._layout import ROLLOUT_COUNTERS as COUNTERS
-
-
-@dataclass(frozen=True)
-class ProjectionSettings:
-    """Grid density and Newton steps of the closest-point projection."""
-
-    grid: int = 16          # samples per segment
-    grid_extension: int = 8  # samples on the virtual extension before the start
-    newton: int = 4         # clamped Newton steps after the grid
-    #: "exact" second derivative of ½d² (forward-over-forward AD), "gauss-newton" (first step
-    #: with ‖dr/ds‖² of the distance residual, then secant steps from the last two gradients:
-    #: ~4× smaller graphs, superlinear), or "auto": Gauss–Newton/secant with two more steps on
-    #: SPD(n), whose matrix logarithm makes exact second derivatives large, exact elsewhere.
-    hessian: str = "auto"
-
-    def __post_init__(self):
-        if self.grid < 2 or self.grid_extension < 1 or self.newton < 0:
-            raise ValueError(f"invalid projection settings {self}")
-        if self.hessian not in ("auto", "exact", "gauss-newton"):
-            raise ValueError(f"hessian must be 'auto', 'exact' or 'gauss-newton', got {self.hessian!r}")
-
-    def resolved(self, manifold) -> tuple[str, int]:
-        """(hessian mode, number of steps) for a manifold."""
-        if self.hessian != "auto":
-            return self.hessian, self.newton
-        if not manifold.exact_projection_hessian:
-            return "gauss-newton", self.newton + 2
-        return "exact", self.newton
-
-
-@dataclass(frozen=True)
-class _Layout:
-    """Sizes of the DS parameter vector for (manifold, J, settings)."""
-
-    manifold: Manifold
-    n_segments: int
-    settings: ProjectionSettings
-    phase_segments: int = 0    # > 0: a phase layer (PhaseCurve with that many segments)
-    projection: Manifold | None = None   # metric of the projection (None: the curve's)
-
-    @property
-    def projection_manifold(self) -> Manifold:
-        """The manifold whose proximity and objective the closest-point projection uses."""
-        return self.manifold if self.projection is None else self.projection
-
-    @property
-    def n_ext_segments(self):
-        return self.n_segments + 1
-
-    @property
-    def grid_phases_count(self):
-        return self.settings.grid_extension + self.settings.grid * self.n_segments + 1
-
-    @property
-    def sizes(self):
-        M, K = self.manifold, self.n_ext_segments
-        npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
-        G = self.grid_phases_count
-        Js = self.phase_segments
-        return {"curve": K * (npt + 2 * ntg), "knots": K + 1, "grid_s": G,
-                "grid_feat": G * self.n_features, "gains": 4,
-                "phase": (3 * Js + 2) if Js else 0}
-
-    @property
-    def n_features(self):
-        M = self.projection_manifold
-        x = np.eye(M.point_shape[0]) if len(M.point_shape) == 2 else _unit(M)
-        return int(np.asarray(M.proximity_features(x)).size)
-
-    @property
-    def size(self):
-        return sum(self.sizes.values())
-
-    def split(self, P):
-        out, off = {}, 0
-        for k, n in self.sizes.items():
-            out[k] = P[off:off + n]
-            off += n
-        return out
-
-
-def _unit(M):
-    """A valid point of M for size queries."""
-    x = np.zeros(M.point_shape)
-    x.flat[0] = 1.0
-    return x
-
-
-def _segment_onehot(s, knots, K):
-    """(K, 1) indicator of the segment k with knots[k] <= s < knots[k+1] (the last includes its end)."""
-    ge = [s >= knots[k] for k in range(1, K)]
-    return ca.vertcat(*[(1 if k == 0 else ge[k - 1]) * (1 if k == K - 1 else 1 - ge[k]) for k in range(K)])
-
-
-def _eval_extended(M, K, params, knots, s):
-    """(γ(s), dγ/ds) on the extended curve: K segments with knots (K+1,), s scalar (SX)."""
-    Pm, W2, W3 = curve_blocks(M, K, params)
-    s = ca.fmin(ca.fmax(s, knots[0]), knots[K])
-    # segment k is active when knots[k] <= s < knots[k+1] (the last one includes its end)
-    onehot = _segment_onehot(s, knots, K)
-    k0 = ca.dot(onehot, knots[:K])
-    length = ca.dot(onehot, knots[1:] - knots[:K])
-    p, w2, w3 = ca.mtimes(Pm, onehot), ca.mtimes(W2, onehot), ca.mtimes(W3, onehot)
-    t = (s - k0) / length
-    u = 2 * (1 - t) * t * w2 + t * t * w3
-    du = (2 * (1 - 2 * t) * w2 + 2 * t * w3) / length
-    P = _shape(p, M.point_shape)
-    x = M.exp(P, _shape(u, M.tangent_shape))
-    v = M.dexp(P, _shape(u, M.tangent_shape), _shape(du, M.tangent_shape))
-    return x, v
-
-
-def _newton_by_segment(layout: _Layout, ssym, xs, curve, knots, Ps) -> ca.Function:
-    """MX (s, x, P) → (φ, dφ/ds, d²φ/ds²) on the extended curve, the SX graph's Newton function
-    (equal to rounding, ~1e-15): the segment containing s is selected in MX and the derivatives come from one SX
-    Function on that segment (:func:`cdsm_casadi.rollout.segment_newton`, also the warm
-    rollout's), so generated C holds one inlined kernel with exact s-derivatives instead of
-    generic forward derivatives of the matrix maps.  The clamp of s to the knots is applied
-    here, with CasADi's derivative of it (½ where s is exactly at a bound)."""
-    from .rollout import segment_newton
-    M, K = layout.manifold, layout.n_ext_segments
-    Pm, W2, W3 = curve_blocks(M, K, curve)
-    sc = ca.fmin(ca.fmax(ssym, knots[0]), knots[K])
-    c = ca.jtimes(sc, ssym, ca.DM(1.0))
-    onehot = _segment_onehot(sc, knots, K)
-    k0, k1 = ca.dot(onehot, knots[:K]), ca.dot(onehot, knots[1:])
-    phi, g, h = segment_newton(layout)(xs, sc, ca.mtimes(Pm, onehot), ca.mtimes(W2, onehot),
-                                       ca.mtimes(W3, onehot), k0, k1)
-    return ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, c * g, c * c * h])
-
-
-#: share of the virtual extension (nearest the start) over which a phase layer's rate ramps up
-#: to 1/T (LASA S², 26 shapes: path distance 0.0453 with the ramp over the whole extension,
-#: 0.0441 over its last quarter, 0.0440 over its last eighth; a target above 1/T lost success)
-EXTENSION_RAMP = 0.25
-
-
-def _ds_field(layout: _Layout, X, parts, s, pi, vel):
-    """f(x) from the extended phase s of x's projection π = γ(s) and the velocity γ'(s)."""
-    M = layout.manifold
-    k_tc, k_nc, k_g, inv_T = (parts["gains"][i] for i in range(4))
-    s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
-    zeta = 1 - s_tilde ** k_g
-    prop = M.transport(pi, X, vel)
-    conv = M.log(X, pi)
-    if not layout.phase_segments:
-        rate = inv_T
-    else:
-        # phase layer: ds/dt at s̃; on the virtual extension (s < 0) the rate ramps linearly
-        # from its value at the start to max(that, 1/T) over the EXTENSION_RAMP share of the
-        # extension nearest the start, so points behind the start are not held back by a slow
-        # start (a demo's timing from rest) and f stays continuous at s = 0
-        Js = layout.phase_segments
-        rate0 = _phase_rate(Js, parts["phase"], s_tilde)
-        far = ca.fmax(rate0, 1.0 / parts["phase"][3 * Js + 1])
-        behind = ca.fmin(ca.fmax(s / (EXTENSION_RAMP * parts["knots"][0]), 0.0), 1.0)   # knots[0] = −s_ext
-        rate = rate0 + (far - rate0) * behind
-    return k_tc * zeta * rate * prop + k_nc * conv
-
-
-def _sym(layout: _Layout):
-    """The symbol type of a layout's DS functions.
-
-    ``ca.SX`` (every kernel inlined: the fastest code) by default; ``ca.MX`` where the manifold
-    says its inlined graph is too large to compile (``Manifold.symbolic_call_nodes``: SPD(n ≥ 4)).
-    In an MX graph every matrix kernel (the SX Functions behind the SPD maps: exp, log,
-    transport, log-det; dexp) and the per-step Newton function are call nodes, and generated C
-    contains each of them once. No derivative of a call node is taken: the Newton derivatives
-    come from one SX Function on a segment (:func:`_newton_by_segment`), since CasADi's generic
-    forward derivative of the matrix logarithm alone would be ≈ 70k lines of C (gcc -O1 on
-    SPD(6): 53 s with it, 18 s without). The algorithm is the SX graph's; values agree to
-    rounding (≤ 2e-14 on SPD(6) test points) except where rounding decides between two
-    near-equal Newton iterates (seen once: 1e-9 near the start).
-    """
-    M, Mp = layout.manifold, layout.projection_manifold
-    return ca.MX if (M.symbolic_call_nodes or Mp.symbolic_call_nodes) else ca.SX
-
-
-def _renamed(f: ca.Function, name: str) -> ca.Function:
-    """``f`` under another name (SX: a copy of its expressions; MX: its graph inlined one level)."""
-    if f.is_a("SXFunction"):
-        args = f.sx_in()
-        return ca.Function(name, args, f.call(args), f.name_in(), f.name_out())
-    args = f.mx_in()
-    return ca.Function(name, args, f.call(args, True, False), f.name_in(), f.name_out())
-
-
-@functools.lru_cache(maxsize=None)
-def _ds_function(layout: _Layout) -> ca.Function:
-    """Function (x, P) → (f(x), s̃(x), σ(x), π(x)); σ is the extended phase in [−s_ext, 1].
-
-    SX, or MX with the matrix kernels as call nodes for large manifolds (:func:`_sym`)."""
-    from .rollout import newton_derivatives
-    M, K, st = layout.manifold, layout.n_ext_segments, layout.settings
-    Mp = layout.projection_manifold
-    npt = _flat_size(M.point_shape)
-    sym = _sym(layout)
-    xs = sym.sym("x", npt)
-    Ps = sym.sym("P", layout.size)
-    parts = layout.split(Ps)
-    X = _shape(xs, M.point_shape)
-    curve, knots = parts["curve"], parts["knots"]
-    G = layout.grid_phases_count
-    gs = parts["grid_s"]
-    nf = layout.n_features
-    gf = ca.reshape(parts["grid_feat"], nf, G)
-    fx = Mp.proximity_features(X)
-
-    # 1. grid: nearest sample, ties → largest phase (scan with <=)
-    best = Mp.proximity_from_features(fx, gf[:, 0])
-    s0 = gs[0]
-    for k in range(1, G):
-        dk = Mp.proximity_from_features(fx, gf[:, k])
-        take = dk <= best
-        best = ca.if_else(take, dk, best)
-        s0 = ca.if_else(take, gs[k], s0)
-    # the bracket between the neighbouring samples, from the grid's two spacings (uniform on
-    # the curve, uniform on the extension) rather than two more selects per sample
-    spacing, h_ext = 1.0 / (st.grid * layout.n_segments), gs[1] - gs[0]
-    lo = ca.if_else(s0 > 0, s0 - spacing, ca.fmax(s0 - h_ext, gs[0]))
-    hi = ca.if_else(s0 >= 0, ca.fmin(s0 + spacing, 1.0), s0 + h_ext)
-
-    # 2. clamped Newton on φ(s) = ½ d²(x, γ(s)) (or a cheaper function with the same minimisers)
-    ssym = sym.sym("s")
-    mode, n_steps = st.resolved(Mp)
-    if sym is ca.SX:
-        gam, _ = _eval_extended(M, K, curve, knots, ssym)
-        newton = ca.Function("cdsm_newton", [ssym, xs, Ps], list(newton_derivatives(layout, X, gam, ssym)))
-    else:
-        newton = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
-    s = s0
-    s_best, phi_best = s0, None
-    s_prev = g_prev = None
-    for _ in range(n_steps):
-        ph, g, h = newton(s, xs, Ps)
-        if phi_best is None:
-            phi_best = ph
-        else:   # keep the best iterate: a Newton step in a non-convex bracket may overshoot
-            better = ph < phi_best
-            s_best = ca.if_else(better, s, s_best)
-            phi_best = ca.if_else(better, ph, phi_best)
-        if mode != "exact" and s_prev is not None:
-            # secant curvature from the last two gradients (superlinear), Gauss–Newton's when
-            # the secant is degenerate or not positive
-            ds_ = s - s_prev
-            ok = ca.fabs(ds_) > 1e-13
-            sec = (g - g_prev) / ca.if_else(ok, ds_, 1.0)
-            h = ca.if_else(ok * (sec > 0), sec, h)
-        s_prev, g_prev = s, g
-        # positive curvature floor: the step goes downhill and is clamped to the bracket
-        h_safe = ca.fmax(h, 1e-9 + 0 * h)
-        s = ca.fmin(ca.fmax(s - g / h_safe, lo), hi)
-    if n_steps > 0:
-        ph = newton(s, xs, Ps)[0]
-        s = ca.if_else(ph <= phi_best, s, s_best)
-
-    pi, vel = _eval_extended(M, K, curve, knots, s)
-    s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
-    f = _ds_field(layout, X, parts, s, pi, vel)
-    # common-subexpression elimination: the unrolled Newton steps and the double-where
-    # branches repeat many subexpressions (≈ 16 % fewer nodes on S²)
-    outs = ca.vertsplit(ca.cse(ca.vertcat(ca.vec(f), s_tilde, s, ca.vec(pi))),
-                        np.cumsum([0, f.numel(), 1, 1, pi.numel()]).tolist())
-    return ca.Function("cdsm_ds", [xs, Ps], outs, ["x", "P"], ["f", "s", "sigma", "pi"])
-
-
-def _phase_rate(Js, ph, s):
-    """ds/dt of the phase layer at phase s: σ'(τ(s))/T with τ(s) the closed-form inverse."""
-    from .phase import _solve_local
-    knots, w2, w3, T = ph[:Js + 1], ph[Js + 1:2 * Js + 1], ph[2 * Js + 1:3 * Js + 1], ph[3 * Js + 1]
-    onehot = _segment_onehot(s, knots, Js)
-    k0, a, b = ca.dot(onehot, knots[:Js]), ca.dot(onehot, w2), ca.dot(onehot, w3)
-    u = _solve_local(s - k0, a, b, xp=ca)
-    return Js * (2 * (1 - 2 * u) * a + 2 * u * b) / T
-
-
-@functools.lru_cache(maxsize=None)
-def _prepare_function(layout: _Layout) -> ca.Function:
-    """SX Function (curve vector, gains (k_tc, k_nc, k_g, T), extension) → DS parameters P.
-
-    Builds the extended curve (a geodesic segment tangent to γ'(0) before the start, of phase
-    length ``extension`` — default 1/J when ≤ 0 — capped at half the injectivity radius), the
-    grid phases and the grid samples' proximity features.
-    """
-    M, J, st = layout.manifold, layout.n_segments, layout.settings
-    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
-    sym = _sym(layout)
-    theta = sym.sym("curve", BezierCurve.param_size(M, J))
-    gains = sym.sym("gains", 4)
-    ext_req = sym.sym("extension")
-    phase = sym.sym("phase", layout.sizes["phase"])
-    a, b = J * npt, J * (npt + ntg)
-    Pm, W2, _ = curve_blocks(M, J, theta)
-    p0 = _shape(Pm[:, 0], M.point_shape)
-    v0 = _shape(2.0 * J * W2[:, 0], M.tangent_shape)      # γ'(0): d exp at 0 is the identity
-    s_ext = ca.if_else(ext_req > 0, ext_req, 1.0 / J)
-    if np.isfinite(M.injectivity_radius):
-        speed = M.norm(p0, v0)
-        s_ext = ca.fmin(s_ext, 0.5 * M.injectivity_radius / ca.fmax(speed, 1e-12))
-    p_ext = M.exp(p0, -s_ext * v0)
-    w3_ext = ca.vec(M.log(p_ext, p0))
-    curve = ca.vertcat(ca.vec(p_ext), theta[:a], 0.5 * w3_ext, theta[a:b], w3_ext, theta[b:])
-    knots = ca.vertcat(-s_ext, ca.DM(np.arange(J + 1) / J))
-    gs = ca.vertcat(-s_ext + s_ext * ca.DM(np.arange(st.grid_extension) / st.grid_extension),
-                    ca.DM(np.linspace(0.0, 1.0, st.grid * J + 1)))
-    K = J + 1
-    Mp = layout.projection_manifold
-    feats = [ca.vec(Mp.proximity_features(_eval_extended(M, K, curve, knots, gs[k])[0]))
-             for k in range(gs.numel())]
-    k_tc, k_nc, k_g, T = (gains[i] for i in range(4))
-    P = ca.vertcat(curve, knots, gs, *feats, k_tc, k_nc, k_g, 1.0 / T, phase)
-    if P.numel() != layout.size:
-        raise RuntimeError("DS parameter layout mismatch")
-    return ca.Function("cdsm_prepare", [theta, gains, ext_req, phase], [P],
-                       ["curve", "gains", "extension", "phase"], ["P"])
-
-
-@functools.lru_cache(maxsize=None)
-def _step_function(layout: _Layout) -> ca.Function:
-    """(x, P, dt) → (exp_x(dt f(x)), σ(x)) (Lie groups: x · Exp(dt ξ)); σ: the extended phase
-    of the projection used (a rollout warm-starts the next step's projection from it)."""
-    M = layout.manifold
-    npt = _flat_size(M.point_shape)
-    sym = _sym(layout)
-    xs, Ps, dt = sym.sym("x", npt), sym.sym("P", layout.size), sym.sym("dt")
-    f, _, sigma, _ = _ds_function(layout)(xs, Ps)
-    X = _shape(xs, M.point_shape)
-    xn = M.exp(X, _shape(dt * f, M.tangent_shape))
-    return ca.Function("cdsm_step", [xs, Ps, dt], [ca.vec(xn), sigma], ["x", "P", "dt"], ["x_next", "sigma"])
-
-
-# -- compiled evaluators ------------------------------------------------------------------
-BATCH = 8        # points per call of the batch function (inputs are padded)
-BLOCK = 25       # rollout steps per call of the rollout function
-
-
-class _Driver:
-    """The compiled warm-started rollout loop (:mod:`cdsm_casadi.rollout`) through ctypes; a
-    batch over several threads is split in C (POSIX threads), one set of work arrays each."""
-
-    def __init__(self, lib_path: str, threads: int):
-        import ctypes as C
-        self._C = C
-        lib = C.CDLL(lib_path)
-        self._batch = lib.cdsm_drv_rollout_batch
-        self._batch.restype = C.c_int
-        vp = C.c_void_p      # every pointer goes in as an address (int): the cheapest ctypes call
-        self._batch.argtypes = [C.c_int, vp, vp, C.c_double, C.c_int, C.c_int, vp, vp, vp, vp, vp, vp]
-        self._batch_threads = lib.cdsm_drv_rollout_batch_threads
-        self._batch_threads.restype = C.c_int
-        self._batch_threads.argtypes = [C.c_int] + self._batch.argtypes
-        sizes = [C.c_longlong() for _ in range(4)]
-        lib.cdsm_drv_work_sizes(*[C.byref(v) for v in sizes])
-        self._sizes = tuple(max(int(v.value), 1) for v in sizes)
-        self._lib = lib        # keep the library loaded with the handles
-        self._work = [self._new_work() for _ in range(max(1, threads))]
-        self._tables = {}
-        self._lock = threading.Lock()    # one call at a time: the work arrays are shared
-
-    def _new_work(self):
-        """(addresses of arg, res, iw, w; the buffers themselves, kept alive with them)"""
-        C = self._C
-        n_arg, n_res, n_iw, n_w = self._sizes
-        bufs = (C.c_void_p * n_arg)(), (C.c_void_p * n_res)(), np.zeros(n_iw, dtype=np.int64), np.zeros(n_w)
-        return (C.addressof(bufs[0]), C.addressof(bufs[1]), bufs[2].ctypes.data, bufs[3].ctypes.data), bufs
-
-    def _addr(self, a):
-        """Data address of a C-contiguous array (``from_buffer`` is ~3× cheaper than ``.ctypes``,
-        for writable, non-empty arrays)."""
-        if a.flags.writeable and a.nbytes:
-            return self._C.addressof(self._C.c_char.from_buffer(a))
-        return a.ctypes.data
-
-    def _run(self, work, X0, P, dt, n, check_every, X, stats):
-        (arg, res, iw, w), _ = work
-        A = self._addr
-        return self._batch(X0.shape[0], A(X0), A(P), dt, n, check_every, A(X), A(stats), arg, res, iw, w)
-
-    def rollout(self, X0, P, dt, n, check_every, X, stats, threads=1):
-        """B starts X0 (B, npt) into X (B, n + 1, npt); stats (len(COUNTERS),) accumulated. 0 on success."""
-        with self._lock:
-            return self._rollout(X0, P, dt, n, check_every, X, stats, threads)
-
-    def _rollout(self, X0, P, dt, n, check_every, X, stats, threads):
-        B = X0.shape[0]
-        threads = max(1, min(int(threads), B, 64))
-        if threads == 1:
-            return self._run(self._work[0], X0, P, dt, n, check_every, X, stats)
-        while len(self._work) < threads:
-            self._work.append(self._new_work())
-        if threads not in self._tables:     # arg, res, iw, w of each thread: four C arrays of pointers
-            C = self._C
-            tabs = [(C.c_void_p * threads)(*[w[0][k] for w in self._work[:threads]]) for k in range(4)]
-            self._tables[threads] = (tabs, [C.addressof(t) for t in tabs])
-        A = self._addr
-        return self._batch_threads(threads, B, A(X0), A(P), dt, n, check_every, A(X), A(stats),
-                                   *self._tables[threads][1])
-
-
-@functools.lru_cache(maxsize=None)
-def _compiled(layout: _Layout, compile_c: bool):
-    """{'single', 'batch', 'step_block'} Functions for a layout (compiled and cached on disk),
-    plus 'driver': the path of the library with the warm-started rollout loop (None in the VM)."""
-    from .rollout import driver_source, threads_source, warm_functions, warm_names
-    ds = _ds_function(layout)
-    step = _step_function(layout)
-    npt = _flat_size(layout.manifold.point_shape)
-    xs = ca.MX.sym("X", npt, BATCH)
-    Ps = ca.MX.sym("P", layout.size)
-    outs = ds.map("cdsm_ds_map", "serial", BATCH, [1], []).call([xs, Ps])
-    batch = ca.Function("cdsm_ds_batch", [xs, Ps], outs, ["X", "P"], ["F", "S", "SIGMA", "PI"])
-    dt = ca.MX.sym("dt")
-    x1 = ca.MX.sym("x0", npt)
-    traj, xk = [], x1
-    for _ in range(BLOCK):          # BLOCK call nodes of one step function: P and dt shared
-        xk = step(xk, Ps, dt)[0]
-        traj.append(xk)
-    roll1 = ca.Function("cdsm_roll1", [x1, Ps, dt], [ca.horzcat(*traj)])
-    blocks = roll1.map("cdsm_roll_map", "serial", BATCH, [1, 2], [])
-    step_block = ca.Function("cdsm_rollout_block", [xs, Ps, dt], [blocks(xs, Ps, dt)],
-                             ["X0", "P", "dt"], ["X"])
-    funcs = {"single": ds, "batch": batch, "step_block": step_block}
-    if not compile_c:
-        return {**funcs, "driver": None}
-    from ._build import compile_cached
-    from .codegen_util import CompilerNotFoundError
-    warm = warm_functions(layout)
-    drv = [_renamed(step, "cdsm_drv_cold")] + [_renamed(warm[k], f"cdsm_drv_{k}") for k in warm_names(layout)]
-    try:
-        # gcc -O2 on the largest graphs (SPD) costs minutes for little gain: -O1 there;
-        # -Bsymbolic: the loop calls this library's functions even where another DS library
-        # with the same symbol names is loaded
-        # (MX graphs of SPD(n ≥ 4): ≈ 130k lines of kernels, gcc -O1 18 s, -O3 30 s for SPD(6));
-        # -fno-semantic-interposition: the loop's calls of the step kernels in the same file
-        # are direct (S² 7 × 200 rollout 0.39 → 0.35 ms, same code otherwise)
-        flags = ("-O3", "-fno-semantic-interposition", "-fno-math-errno") if ds.is_a("SXFunction") and ds.n_nodes() < 50_000 else ("-O1",)
-        lib = compile_cached(list(funcs.values()) + drv, f"cdsm_ds_{type(layout.manifold).__name__}",
-                             flags=flags + ("-pthread", "-Wl,-Bsymbolic"),
-                             extra_source=driver_source(layout, "cdsm_drv_", "cdsm_drv_")
-                             + threads_source(layout, "cdsm_drv_"))
-    except CompilerNotFoundError:
-        warnings.warn("no C compiler found: the DS is evaluated by CasADi's virtual machine "
-                      "(slower); install gcc for compiled evaluation")
-        return {**funcs, "driver": None}
-    path = lib.pop("_library")
-    return {**{k: lib[f.name()] for k, f in funcs.items()}, "driver": path}
+from .runtime import BATCH, BLOCK, Driver, compiled  # noqa: F401
 
 
 def _check_projection_manifold(M: Manifold, Mp) -> Manifold:
@@ -572,15 +126,15 @@ class CurveDS:
             self.phase_source = "given"
         self.phase_curve = phase
         self.projection_manifold = _check_projection_manifold(self.manifold, projection_manifold)
-        self.layout = _Layout(self.manifold, curve.n_segments, projection,
+        self.layout = DSLayout(self.manifold, curve.n_segments, projection,
                               phase.n_segments if phase is not None else 0,
                               None if self.projection_manifold == self.manifold else self.projection_manifold)
         self._check = self.manifold.point_check("CurveDS", point_tol, canonicalize)
         self._pshape = tuple(self.manifold.point_shape)
         self._vshape = self._pshape if len(self._pshape) == 1 else None   # ds(x)'s fast path
         self._params = self.parameters()
-        self._funcs = _compiled(self.layout, compile)
-        self._driver = _Driver(self._funcs["driver"], 1) if self._funcs["driver"] else None
+        self._funcs = compiled(self.layout, compile)
+        self._driver = Driver(self._funcs["driver"], 1) if self._funcs["driver"] else None
         # P stays in the buffers (input 1 of each function)
         self._single, self._batch, self._block = (BufferedFunction(self._funcs[k], {1: self._params})
                                                   for k in ("single", "batch", "step_block"))
@@ -588,6 +142,18 @@ class CurveDS:
     @property
     def point_tol(self) -> float:
         return self._check.tol
+
+    @property
+    def param_vector(self) -> np.ndarray:
+        """The current DS parameter vector P (read-only view; :meth:`parameters` recomputes it)."""
+        v = self._params.view()
+        v.flags.writeable = False
+        return v
+
+    @property
+    def extension_request(self) -> float | None:
+        """The ``extension`` asked for at construction (None: the default, one segment)."""
+        return self._extension
 
     @property
     def canonicalize(self) -> bool:
@@ -601,7 +167,7 @@ class CurveDS:
         radius. Points behind it project onto its first point; a longer extension would make
         them ride it at the curve's initial phase rate before reaching the curve.
         """
-        M, npt = self.manifold, _flat_size(self.manifold.point_shape)
+        M, npt = self.manifold, flat_size(self.manifold.point_shape)
         parts = self.layout.split(self._params)
         p_ext = _from_cols(parts["curve"][:npt][None], M.point_shape)[0]
         return p_ext, float(-parts["knots"][0])
@@ -612,7 +178,7 @@ class CurveDS:
         Computed by the same CasADi function that generated code exports as ``prepare``, so a
         curve re-fitted elsewhere gives bit-identical parameters in C.
         """
-        prep = _prepare_function(self.layout)
+        prep = prepare_function(self.layout)
         gains = [self.k_tc, self.k_nc, self.k_g, self.duration]
         ext = -1.0 if self._extension is None else self._extension
         ph = self.phase_curve.to_vector() if self.phase_curve is not None else np.zeros(0)
@@ -720,7 +286,7 @@ class CurveDS:
         M = self.manifold
         xb, single = self._as_points(x0)
         B = xb.shape[0]
-        npt = _flat_size(M.point_shape)
+        npt = flat_size(M.point_shape)
         traj = np.empty((B, n_steps + 1, npt))
         cols = _to_cols(xb, M.point_shape)
         counters = np.zeros(len(COUNTERS), dtype=np.int64)
@@ -762,12 +328,10 @@ class CurveDS:
     def generate(self, directory, name: str = "cdsm_ds", flags=("-O3",), werror: bool = False):
         """Write and compile a C evaluator of this DS (see :mod:`cdsm_casadi.codegen`); returns
         an evaluator loaded from it (ctypes; the CasADi fallback when there is no compiler)."""
-        from .codegen import generate
-        from .evaluator import load_evaluator
-        out = generate(self, directory, name=name, flags=flags, werror=werror)
+        out = codegen.generate(self, directory, name=name, flags=flags, werror=werror)
         return load_evaluator(out)
 
     # -- symbolic ---------------------------------------------------------------------------
     def function(self) -> ca.Function:
         """The SX Function (x, P) → (f, s̃, σ, π); pass :meth:`parameters` as P."""
-        return _ds_function(self.layout)
+        return ds_function(self.layout)

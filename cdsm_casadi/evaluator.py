@@ -18,14 +18,17 @@ check (``NAME_f_checked`` and ``NAME_check_point`` do).
 from __future__ import annotations
 
 import ctypes as C
+import importlib
 import math
 import os
 import threading
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from ._io import CurveFileError, get_int, get_key, get_numbers, load_json
 from ._layout import POINT_TOL, PointCheck
 from ._layout import from_cols as _unvec
 from ._layout import rollout_args
@@ -47,7 +50,6 @@ class _Workspace(C.Structure):
 def _manifest(directory: Path) -> dict:
     """The cdsm-evaluator manifest among ``directory``'s *.json files, its keys checked: a
     truncated or corrupt manifest raises CurveFileError naming the file and the key or line."""
-    from ._io import CurveFileError, load_json
     if not directory.is_dir():
         raise FileNotFoundError(f"load_evaluator: {directory} is not a folder (expected the folder "
                                 f"written by generate, with a cdsm-evaluator manifest *.json)")
@@ -69,7 +71,6 @@ def _manifest(directory: Path) -> dict:
 
 
 def _check_manifest(m: dict, src: str) -> dict:
-    from ._io import CurveFileError, get_int, get_key, get_numbers
     what = "a cdsm-evaluator manifest"
     for k in ("name", "manifold_name", "library"):
         get_key(m, k, src, what, str, "a string")
@@ -114,22 +115,21 @@ def point_check(manifest: dict, point_tol: float | None = None, canonicalize: bo
                       canonicalize)
 
 
-def _curve_document(curve):
+def curve_document(curve):
     """(source file or None, the curve as its dict — or a flat vector as given): a JSON path is
     read once here, a BezierCurve turned into its dict."""
     if isinstance(curve, (str, Path)):
-        from ._io import load_json
         return str(curve), load_json(curve, "a cdsm-bezier-curve file")
     if hasattr(curve, "to_dict"):
         return None, curve.to_dict()
     return None, curve
 
 
-def _check_curve(manifest: dict, curve, src=None) -> np.ndarray:
+def check_curve(manifest: dict, curve, src=None) -> np.ndarray:
     """Curve vector from a BezierCurve, its dict, a JSON path or a flat vector; checked. ``src``:
-    the file a dict was read from (:func:`_curve_document`), for the error messages."""
+    the file a dict was read from (:func:`curve_document`), for the error messages."""
     if src is None:
-        src, curve = _curve_document(curve)
+        src, curve = curve_document(curve)
     if isinstance(curve, dict):
         want = manifest["manifold"]
         if curve.get("manifold") != want:
@@ -138,7 +138,6 @@ def _check_curve(manifest: dict, curve, src=None) -> np.ndarray:
             raise EvaluatorMismatch(f"curve has {curve.get('n_segments')} segments, the evaluator was "
                                     f"built for {manifest['n_segments']}")
         if src is not None:
-            from ._io import get_numbers
             get_numbers(curve, "params", src, "a cdsm-bezier-curve file")
         curve = curve["params"]
     vec = np.asarray(curve, dtype=float).ravel()
@@ -152,7 +151,7 @@ def _check_curve(manifest: dict, curve, src=None) -> np.ndarray:
 
 
 def _curve_timing(doc):
-    """(w2, w3) of the timing a curve document (:func:`_curve_document`) carries, or None."""
+    """(w2, w3) of the timing a curve document (:func:`curve_document`) carries, or None."""
     t = doc.get("timing") if isinstance(doc, dict) else None
     if t is None:
         return None
@@ -162,7 +161,7 @@ def _curve_timing(doc):
         raise ValueError(f"set_curve: the curve's timing is malformed ({exc})") from None
 
 
-def _next_phase(manifest: dict, doc, duration: float):
+def next_phase(manifest: dict, doc, duration: float):
     """The phase vector set_curve uses when none is given: the new curve's timing (uniform when
     it has none) if the library's phase layer follows the curve's timing (``phase_source`` =
     "timing"), else the phase the evaluator holds (e.g. a speed limit)."""
@@ -292,8 +291,8 @@ class Evaluator:
         curve's own timing (``CurveDS(phase="auto")``, the default), the new curve's timing
         (uniform if it has none), stretched to ``duration``; otherwise the phase the evaluator
         holds (a speed limit stays)."""
-        src, doc = _curve_document(curve)
-        vec = np.ascontiguousarray(_check_curve(self.manifest, doc, src))
+        src, doc = curve_document(curve)
+        vec = np.ascontiguousarray(check_curve(self.manifest, doc, src))
         nph = int(self.manifest.get("phase_size", 0))
         g = dict(self.manifest["gains"])
         for k, v in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
@@ -302,7 +301,7 @@ class Evaluator:
                     raise ValueError(f"set_curve: {k} must be positive and finite, got {v!r}")
                 g[k] = float(v)
         if phase is None:
-            ph = _next_phase(self.manifest, doc, g["duration"])
+            ph = next_phase(self.manifest, doc, g["duration"])
         else:
             ph = np.asarray(phase.to_vector() if hasattr(phase, "to_vector") else phase, dtype=float).ravel()
         if ph.size != nph:
@@ -475,7 +474,6 @@ class Evaluator:
             # ctypes releases the GIL during the C call: starts run in parallel, one workspace each
             with self._lock:
                 if self._pool is None:
-                    from concurrent.futures import ThreadPoolExecutor
                     self._pool = ThreadPoolExecutor(self.parallel_workers)
                 while len(self._pool_ws) < workers:
                     self._pool_ws.append(self._new_workspace())
@@ -491,119 +489,38 @@ class Evaluator:
         return res
 
 
-def _projection_manifold(manifest: dict):
-    from .curve import manifold_from_dict
-    d = manifest.get("projection_manifold")
-    return None if d is None else manifold_from_dict(d)
+# -- the fallback without a compiled library --------------------------------------------
+#: where the no-library fallback lives, as an entry point "module:attribute": a factory
+#: (directory, manifest, canonicalize, point_tol) → an evaluator with this module's API. The
+#: default is the in-process CasADi evaluator (:class:`cdsm_casadi.fallback.CasadiEvaluator`,
+#: which needs CasADi and the DS); it is resolved on first use, so this module imports neither.
+FALLBACK_ENTRY_POINT = "cdsm_casadi.fallback:CasadiEvaluator"
+_fallback_lock = threading.Lock()
+_fallback_registry: dict = {}
 
 
-def _phase_curve(vec):
-    """PhaseCurve from its to_vector() (the fallback's copy of what prepare reads)."""
-    from .phase import PhaseCurve
-    ph = np.asarray(vec, dtype=float).ravel()
-    Js = (len(ph) - 2) // 3
-    return PhaseCurve(ph[Js + 1:2 * Js + 1], ph[2 * Js + 1:3 * Js + 1], ph[-1])
+def register_fallback(factory) -> None:
+    """Use ``factory`` (directory, manifest, canonicalize, point_tol) → evaluator wherever a
+    library is missing (instead of :data:`FALLBACK_ENTRY_POINT`)."""
+    if not callable(factory):
+        raise TypeError(f"register_fallback: expected a callable, got {type(factory).__name__}")
+    with _fallback_lock:
+        _fallback_registry["factory"] = factory
 
 
-class CasadiEvaluator:
-    """The same API on the in-process CasADi function (the no-compiler fallback)."""
+def fallback():
+    """The registered fallback factory, else :data:`FALLBACK_ENTRY_POINT` (imported once)."""
+    with _fallback_lock:
+        if "factory" not in _fallback_registry:
+            module, _, attr = FALLBACK_ENTRY_POINT.partition(":")
+            _fallback_registry["factory"] = getattr(importlib.import_module(module), attr)
+        return _fallback_registry["factory"]
 
-    def __init__(self, directory, manifest: dict, canonicalize: bool = False, point_tol: float | None = None):
-        from .curve import BezierCurve
-        from .ds import CurveDS, ProjectionSettings
-        self.directory, self.manifest = Path(directory), manifest
-        self._point_kw = {"canonicalize": canonicalize,
-                          "point_tol": point_check(manifest, point_tol, canonicalize).tol}
-        curve = BezierCurve.from_dict(manifest["curve"])
-        g = manifest["gains"]
-        ph = manifest.get("phase")
-        phase = _phase_curve(ph) if ph else None
-        # with a phase layer its T is the duration (CurveDS takes one or the other)
-        self._ds = CurveDS(curve, g["k_tc"], g["k_nc"], g["k_g"], g["duration"] if phase is None else 1.0,
-                           ProjectionSettings(**manifest["projection"]),
-                           extension=manifest.get("extension"), phase=phase, compile=False,
-                           projection_manifold=_projection_manifold(manifest), **self._point_kw)
-        self.point_shape = tuple(manifest["point_shape"])
-        self.tangent_shape = tuple(manifest["tangent_shape"])
-        self._vds = None
-        if manifest.get("damping"):
-            from .damping import VariableDampingDS, schedule_from_dict
-            d = manifest["damping"]
-            self._vds = VariableDampingDS(self._ds, schedule_from_dict(d["schedule"]), d["threshold"], compile=False)
 
-    @property
-    def _top(self):
-        return self._vds if self._vds is not None else self._ds
-
-    def set_damping(self, schedule=None, threshold=None):
-        if self._vds is None:
-            raise AttributeError("evaluator: this library has no variable damping")
-        from .damping import VariableDampingDS, schedule_from_dict
-        sch = self._vds.schedule
-        if schedule is not None:
-            if not hasattr(schedule, "to_dict"):
-                raise EvaluatorMismatch("the CasADi fallback needs a schedule object, not a parameter vector")
-            if schedule.to_dict().get("kind") != sch.to_dict().get("kind"):
-                raise EvaluatorMismatch(f"schedule is {schedule.to_dict().get('kind')}, the library was built "
-                                        f"for {sch.to_dict().get('kind')}")
-            sch = schedule_from_dict(schedule.to_dict())
-        thr = self._vds.threshold if threshold is None else threshold
-        self._vds = VariableDampingDS(self._ds, sch, thr, compile=False)
-
-    def damping(self, x):
-        if self._vds is None:
-            raise AttributeError("evaluator: this library has no variable damping")
-        e = self._vds.evaluate(x)
-        return {k: e[k] for k in ("D", "Df", "f", "dist", "s", "pi")}
-
-    def set_curve(self, curve, **kw):
-        from .curve import BezierCurve
-        from .ds import CurveDS
-        src, doc = _curve_document(curve)
-        vec = _check_curve(self.manifest, doc, src)
-        c = BezierCurve.from_vector(self._ds.manifold, self.manifest["n_segments"], vec)
-        g = {k: kw.get(k) or getattr(self._ds, k) for k in ("k_tc", "k_nc", "k_g", "duration")}
-        ext = kw.get("extension") if kw.get("extension") is not None else self._ds._extension
-        phase = kw.get("phase")
-        if phase is None and self._ds.phase_curve is not None:
-            if self.manifest.get("phase_source") == "timing":     # follow the new curve's timing
-                phase = _next_phase(self.manifest, doc, kw.get("duration") or self._ds.phase_curve.T)
-            else:
-                phase = self._ds.phase_curve
-        if phase is not None and not hasattr(phase, "to_vector"):
-            phase = _phase_curve(phase)
-        if phase is not None:
-            g["duration"] = 1.0     # the phase curve's T carries the duration
-        self._ds = CurveDS(c, **g, projection=self._ds.layout.settings, compile=False, extension=ext,
-                           phase=phase, projection_manifold=self._ds.projection_manifold, **self._point_kw)
-        if self._vds is not None:
-            from .damping import VariableDampingDS
-            self._vds = VariableDampingDS(self._ds, self._vds.schedule, self._vds.threshold, compile=False)
-
-    def f(self, x):
-        return self._top(x)
-
-    __call__ = f
-
-    def evaluate(self, x):
-        e = self._top.evaluate(x)
-        return {"f": e["Df"] if self._vds is not None else e["f"], "s": e["s"], "pi": e["pi"]}
-
-    def phase(self, x):
-        return self._ds.phase(x)
-
-    def project(self, x):
-        return self._ds.project(x)
-
-    def f_batch(self, X):
-        return self._top(np.asarray(X, dtype=float))
-
-    def rollout(self, x0, dt, n_steps, **kw):
-        return self._top.rollout(x0, dt, n_steps, **kw) if self._vds is None else self._top.rollout(x0, dt, n_steps)
-
-    @property
-    def params(self):
-        return self._ds._params.copy()
+def __getattr__(name):
+    if name == "CasadiEvaluator":     # where it was before it moved to cdsm_casadi.fallback
+        return getattr(importlib.import_module("cdsm_casadi.fallback"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def load_evaluator(directory, curve=None, canonicalize: bool = False, point_tol: float | None = None):
@@ -624,7 +541,7 @@ def load_evaluator(directory, curve=None, canonicalize: bool = False, point_tol:
     else:
         warnings.warn(f"load_evaluator: {lib_path.name} not found (no compiler when it was generated?); "
                       "falling back to the in-process CasADi function, which is slower")
-        ev = CasadiEvaluator(directory, manifest, canonicalize, point_tol)
+        ev = fallback()(directory, manifest, canonicalize, point_tol)
     if curve is not None:
         ev.set_curve(curve)
     return ev
@@ -632,7 +549,7 @@ def load_evaluator(directory, curve=None, canonicalize: bool = False, point_tol:
 
 def load_casadi_functions(directory) -> dict:
     """The generated CasADi functions (NAME_eval, NAME_step, NAME_prepare_casadi) via casadi.external."""
-    import casadi as ca
+    import casadi as ca   # optional here: the ctypes evaluator runs without CasADi
     directory = Path(directory)
     m = _manifest(directory)
     lib = str((directory / m["library"]).resolve())

@@ -1,21 +1,27 @@
 """Fit a composite Bézier curve to demonstrations on a manifold with IPOPT.
 
 ``fit_curve`` validates the demos, makes an initial guess by linear least squares in one
-tangent space (as the paper), then solves the manifold NLP of :mod:`problems.curve_fit`.
+tangent space (as the paper), then solves the manifold NLP of :mod:`cdsm_casadi.problems.curve_fit` (its factory).
 Solvers are cached per problem structure, so the second shape with the same sample layout
 costs only the solve.
 """
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Sequence
 
 import casadi as ca
 import numpy as np
+from scipy.optimize import lsq_linear
 
+from ._build import compile_cached
+from .codegen_util import CompilerNotFoundError
 from .curve import BezierCurve
 from .manifolds import Manifold
-from .phase import PhaseCurve
+from .phase_curve import PhaseCurve
+# the fitting NLP's factory (rockit's split: the problem there, its solution here)
+from .problems.curve_fit import build_curve_fit_nlp, make_solver, sample_capacity
 
 
 class FitError(RuntimeError):
@@ -210,7 +216,6 @@ def fit_timing(tau, s, n_segments: int = 10, min_rate: float = TIMING_MIN_RATE, 
     least ``min_rate`` (a strictly increasing phase: the DS never stops on the curve), with
     σ(1) = 1. The rates and (w₂, w₃) of the phase curve are exact linear maps of each other.
     """
-    from scipy.optimize import lsq_linear
     tau = np.asarray(tau, dtype=float).ravel()
     s = np.asarray(s, dtype=float).ravel()
     J = int(n_segments)
@@ -274,7 +279,6 @@ _CACHE: dict = {}
 
 
 def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compile_c, ipopt_options):
-    from cdsm_casadi.problems.curve_fit import build_curve_fit_nlp, make_solver
     key = (manifold, J, tuple(counts), end_fixed, start_fixed, c1, hessian, compile_c,
            tuple(sorted((ipopt_options or {}).items())))
     entry = _CACHE.get(key)
@@ -284,8 +288,6 @@ def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compi
     nlp = build_curve_fit_nlp(manifold, J, counts, end_fixed=end_fixed, c1=c1, start_fixed=start_fixed)
     compiled = None
     if compile_c and hessian == "gauss-newton":
-        from ._build import compile_cached
-        from .codegen_util import CompilerNotFoundError
         try:
             # nlpsol sets up (and, with calc_lam_p off, never calls) a gradient of f; casadi.external
             # finds the reverse derivative by its name adj1_cf_f in the same library.
@@ -295,7 +297,6 @@ def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compi
             compiled = compile_cached([nlp.fval, adj, nlp.grad, nlp.hess_gn], "curve_fit")
             compiled.pop("_library")
         except CompilerNotFoundError:
-            import warnings
             warnings.warn("no C compiler: the fitting NLP runs in CasADi's virtual machine (slower)")
     solver = make_solver(nlp, hessian=hessian, options=ipopt_options, compiled=compiled)
     entry = (nlp, solver)
@@ -376,7 +377,6 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
         start += counts[j]
 
     # slots rounded up (weight-0 padding in pack): similar data sets share one compiled NLP
-    from cdsm_casadi.problems.curve_fit import sample_capacity
     slots = [sample_capacity(c) for c in counts]
     (nlp, solver), t_build = _get_problem(M, J, slots, x_end is not None, x_start is not None, c1,
                                           hessian, compile, ipopt_options)

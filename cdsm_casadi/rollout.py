@@ -44,12 +44,14 @@ and :data:`DRIVER_C` is the C loop that strings them together. The same loop ser
 from __future__ import annotations
 
 import functools
-import itertools
 
 import casadi as ca
 
 from ._ops import as_shape as _shape
-from .curve import _flat_size
+from .curve import flat_size
+# the projection on one segment is the DS graph's (re-exported here, where it was first)
+from .ds_graph import (cse_function, ds_field, has_proximity_metric, newton_derivatives,  # noqa: F401
+                       segment_curve, segment_derivatives, segment_newton, symbol_type)
 
 #: Newton converged when a step moves the phase by at most this: exact steps converge
 #: quadratically (phase error ≈ C · step²), Gauss–Newton steps (SPD) only linearly
@@ -58,77 +60,13 @@ NEWTON_TOL = {"exact": 3e-5, "gauss-newton": 1e-9}
 NEWTON_MAX = {"exact": 4, "gauss-newton": 8}
 
 
-def _segment_curve(M, p, w2, w3, k0, k1, s):
-    """(γ(s), dγ/ds) on one segment with base point p, controls w2, w3 and knots [k0, k1]."""
-    length = k1 - k0
-    t = (s - k0) / length
-    u = 2 * (1 - t) * t * w2 + t * t * w3
-    du = (2 * (1 - 2 * t) * w2 + 2 * t * w3) / length
-    P = _shape(p, M.point_shape)
-    return M.exp(P, _shape(u, M.tangent_shape)), M.dexp(P, _shape(u, M.tangent_shape), _shape(du, M.tangent_shape))
-
-
-def newton_derivatives(layout, X, gam, s):
-    """(φ, dφ/ds, d²φ/ds²) of the projection objective (or its Gauss–Newton model) at γ(s)."""
-    Mp = layout.projection_manifold
-    mode, _ = layout.settings.resolved(Mp)
-    if mode == "exact":
-        phi = Mp.projection_objective(X, gam)
-        dphi = ca.jtimes(phi, s, ca.DM(1.0))
-        return phi, dphi, ca.jtimes(dphi, s, ca.DM(1.0))
-    r = ca.vec(Mp.dist_residual(X, gam))
-    rd = ca.jtimes(r, s, ca.DM(1.0))
-    return 0.5 * ca.dot(r, r), ca.dot(r, rd), ca.dot(rd, rd)
-
-
-def segment_derivatives(layout, X, p, w2, w3, k0, k1, s):
-    """(φ, dφ/ds, d²φ/ds²) of the projection objective on one segment at phase s.
-
-    The manifold's closed form where it has one (``projection_segment_derivatives``: the
-    sphere's, about half the operations of forward differentiation) and the projection uses
-    the exact Hessian on the DS's own manifold; :func:`newton_derivatives` of the segment
-    otherwise. The two agree to rounding (tests/test_rollout.py)."""
-    M, Mp = layout.manifold, layout.projection_manifold
-    mode, _ = layout.settings.resolved(Mp)
-    if mode == "exact" and Mp == M and _owns(M, "projection_segment_derivatives",
-                                               ("projection_objective", "exp")):
-        closed = M.projection_segment_derivatives
-        inv_len = 1 / (k1 - k0)
-        return closed(ca.vec(X), p, w2, w3, (s - k0) * inv_len, inv_len)
-    gam, _ = _segment_curve(M, p, w2, w3, k0, k1, s)
-    return newton_derivatives(layout, X, gam, s)
-
-
-def _cse_function(name, ins, outs, names_in, names_out):
-    outs = ca.vertsplit(ca.cse(ca.vertcat(*[ca.vec(o) for o in outs])),
-                        [0] + list(itertools.accumulate(o.numel() for o in outs)))
-    return ca.Function(name, ins, outs, names_in, names_out)
-
-
-@functools.lru_cache(maxsize=None)
-def segment_newton(layout) -> ca.Function:
-    """SX (x, s, p, w2, w3, k0, k1) → (φ, dφ/ds, d²φ/ds²) on one segment (no clamping of s).
-
-    The MX graphs of large manifolds (:func:`cdsm_casadi.ds._sym`) call it for every Newton
-    step, of the full projection and of the warm start."""
-    M = layout.manifold
-    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
-    xs, s = ca.SX.sym("x", npt), ca.SX.sym("s")
-    p, w2, w3 = ca.SX.sym("p", npt), ca.SX.sym("w2", ntg), ca.SX.sym("w3", ntg)
-    k0, k1 = ca.SX.sym("k0"), ca.SX.sym("k1")
-    out = segment_derivatives(layout, _shape(xs, M.point_shape), p, w2, w3, k0, k1, s)
-    return _cse_function("cdsm_segment_newton", [xs, s, p, w2, w3, k0, k1], list(out),
-                         ["x", "s", "p", "w2", "w3", "k0", "k1"], ["phi", "g", "h"])
-
-
 @functools.lru_cache(maxsize=None)
 def warm_functions(layout) -> dict:
     """{'newton', 'final', 'prox'} Functions of a DS layout (see the module docstring; SX or MX
-    as the DS's, :func:`cdsm_casadi.ds._sym`)."""
-    from .ds import _ds_field, _sym
+    as the DS's, :func:`cdsm_casadi.ds_graph.symbol_type`)."""
     M, Mp = layout.manifold, layout.projection_manifold
-    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
-    sym = _sym(layout)          # SX, or MX with the matrix kernels as call nodes (SPD(n ≥ 4))
+    npt, ntg = flat_size(M.point_shape), flat_size(M.tangent_shape)
+    sym = symbol_type(layout)          # SX, or MX with the matrix kernels as call nodes (SPD(n ≥ 4))
     xs, s = sym.sym("x", npt), sym.sym("s")
     p, w2, w3 = sym.sym("p", npt), sym.sym("w2", ntg), sym.sym("w3", ntg)
     k0, k1 = sym.sym("k0"), sym.sym("k1")
@@ -136,34 +74,34 @@ def warm_functions(layout) -> dict:
     X = _shape(xs, M.point_shape)
     seg_in, seg_names = [xs, s, p, w2, w3, k0, k1], ["x", "s", "p", "w2", "w3", "k0", "k1"]
 
-    gam, vel = _segment_curve(M, p, w2, w3, k0, k1, s)
+    gam, vel = segment_curve(M, p, w2, w3, k0, k1, s)
     if sym is ca.SX:
         _, dphi, ddphi = segment_derivatives(layout, X, p, w2, w3, k0, k1, s)
-        newton = _cse_function("cdsm_warm_newton", seg_in, [dphi, ddphi], seg_names, ["g", "h"])
+        newton = cse_function("cdsm_warm_newton", seg_in, [dphi, ddphi], seg_names, ["g", "h"])
     else:   # the full projection's kernel, shared in generated C
         newton = ca.Function("cdsm_warm_newton", seg_in, segment_newton(layout)(*seg_in)[1:], seg_names, ["g", "h"])
 
-    f = _ds_field(layout, X, layout.split(Ps), s, gam, vel)
+    f = ds_field(layout, X, layout.split(Ps), s, gam, vel)
     xn = M.exp(X, _shape(dt * f, M.tangent_shape))
-    final = _cse_function("cdsm_warm_final", seg_in + [Ps, dt], [xn], seg_names + ["P", "dt"], ["x_next"])
+    final = cse_function("cdsm_warm_final", seg_in + [Ps, dt], [xn], seg_names + ["P", "dt"], ["x_next"])
 
     parts = layout.split(Ps)
     G, nf = layout.grid_phases_count, layout.n_features
     gf = ca.reshape(parts["grid_feat"], nf, G)
     fx = Mp.proximity_features(X)
     prox = ca.vertcat(*[Mp.proximity_from_features(fx, gf[:, k]) for k in range(G)])
-    prox = _cse_function("cdsm_warm_prox", [xs, Ps], [prox], ["x", "P"], ["prox"])
+    prox = cse_function("cdsm_warm_prox", [xs, Ps], [prox], ["x", "P"], ["prox"])
     out = {"newton": newton, "final": final, "prox": prox}
     W = bound_window(layout)
     if W:       # the bounded check's kernels (see DRIVER_C's global_check)
         gw = sym.sym("GF", nf * W)
         gwm = ca.reshape(gw, nf, W)
         pw = ca.vertcat(*[Mp.proximity_from_features(fx, gwm[:, k]) for k in range(W)])
-        out["proxwin"] = _cse_function("cdsm_warm_proxwin", [xs, gw], [pw], ["x", "GF"], ["prox"])
+        out["proxwin"] = cse_function("cdsm_warm_proxwin", [xs, gw], [pw], ["x", "GF"], ["prox"])
         ys, pm, pf = sym.sym("y", npt), sym.sym("m"), sym.sym("pfar")
         r = Mp.proximity_metric(Mp.proximity_from_features(fx, Mp.proximity_features(_shape(ys, M.point_shape))))
         margin = Mp.proximity_metric(pf) - r - Mp.proximity_metric(pm)
-        out["bound"] = _cse_function("cdsm_warm_bound", [xs, ys, pm, pf], [margin],
+        out["bound"] = cse_function("cdsm_warm_bound", [xs, ys, pm, pf], [margin],
                                      ["x", "xref", "m", "pfar"], ["margin"])
     return out
 
@@ -174,19 +112,18 @@ def phase_field(layout) -> ca.Function:
     of x's projection onto the segment (p, w2, w3, [k0, k1]) — the field :func:`warm_functions`'
     ``final`` steps along — and d²(x, γ(s)). For callers that project themselves (the warm
     multi-curve rollout, :mod:`cdsm_casadi.multi_rollout`); SX or MX as the DS's."""
-    from .ds import _ds_field, _sym
     M = layout.manifold
-    npt, ntg = _flat_size(M.point_shape), _flat_size(M.tangent_shape)
-    sym = _sym(layout)
+    npt, ntg = flat_size(M.point_shape), flat_size(M.tangent_shape)
+    sym = symbol_type(layout)
     xs, s = sym.sym("x", npt), sym.sym("s")
     p, w2, w3 = sym.sym("p", npt), sym.sym("w2", ntg), sym.sym("w3", ntg)
     k0, k1 = sym.sym("k0"), sym.sym("k1")
     Ps = sym.sym("P", layout.size)
     X = _shape(xs, M.point_shape)
-    gam, vel = _segment_curve(M, p, w2, w3, k0, k1, s)
-    f = _ds_field(layout, X, layout.split(Ps), s, gam, vel)
+    gam, vel = segment_curve(M, p, w2, w3, k0, k1, s)
+    f = ds_field(layout, X, layout.split(Ps), s, gam, vel)
     d2 = ca.fmax(M.sq_dist(X, gam), 0)
-    return _cse_function("cdsm_phase_field", [xs, s, p, w2, w3, k0, k1, Ps], [ca.vec(f), d2],
+    return cse_function("cdsm_phase_field", [xs, s, p, w2, w3, k0, k1, Ps], [ca.vec(f), d2],
                          ["x", "s", "p", "w2", "w3", "k0", "k1", "P"], ["f", "d2"])
 
 
@@ -212,34 +149,10 @@ def bound_window(layout) -> int:
     return BOUND_WINDOW if has_proximity_metric(Mp) else 0
 
 
-def _home(M, name):
-    """The class in M's MRO that defines ``name`` (None if none does)."""
-    return next((c for c in type(M).__mro__ if name in c.__dict__), None)
-
-
-def _owns(M, name, depends_on) -> bool:
-    """Whether M defines ``name`` and no class below the one defining it redefines any of
-    ``depends_on`` (so a closed form still describes the functions it was derived from)."""
-    h = _home(M, name)
-    return h is not None and all(issubclass(h, _home(M, d)) for d in depends_on)
-
-
-def has_proximity_metric(M) -> bool:
-    """Whether ``M.proximity_metric`` is known to belong to M's proximity: it returns something,
-    and no class below the one that defines it redefines the proximity (a subclass of Sphere
-    with its own proximity inherits a metric of another function)."""
-    if not _owns(M, "proximity_metric", ("proximity", "proximity_from_features")):
-        return False
-    try:
-        return M.proximity_metric(ca.SX.sym("p")) is not None
-    except NotImplementedError:
-        return False
-
-
 def driver_constants(layout) -> dict:
     """Sizes and offsets into P that the C driver is specialised for."""
     M = layout.manifold
-    npt, ntg, K = _flat_size(M.point_shape), _flat_size(M.tangent_shape), layout.n_ext_segments
+    npt, ntg, K = flat_size(M.point_shape), flat_size(M.tangent_shape), layout.n_ext_segments
     off_knots = K * (npt + 2 * ntg)
     mode, _ = layout.settings.resolved(layout.projection_manifold)
     G = layout.grid_phases_count

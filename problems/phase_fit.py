@@ -18,7 +18,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from cdsm_casadi.curve import symbolic_eval
+from cdsm_casadi.curve import BezierCurve, symbolic_eval
 
 
 def chain(J, w2_0, w3):
@@ -33,7 +33,6 @@ def chain(J, w2_0, w3):
 
 def build_phase_nlp(manifold, curve_segments, J, tau, fixed_T: bool, with_acc: bool, eps=1e-3):
     """NLP dict with parameters p = [curve vector, v̄, ā, T (fixed-T only), σ_ref(τ_k)...]."""
-    from cdsm_casadi.curve import BezierCurve
     M = manifold
     n_curve = BezierCurve.param_size(M, curve_segments)
     N = len(tau)
