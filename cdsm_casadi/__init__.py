@@ -42,6 +42,17 @@ Data:
     ``cdsm_casadi.datasets`` (LASA on S², the PUMA/LieFlows S² text format, synthetic demos)
 
 Names are imported on first use, so ``load_evaluator`` works without CasADi installed.
+
+Layers (each imports only from those below it; README "What is where", tests/test_layers.py)::
+
+    7 front ends   cli, skill, recordings, report, plotting, datasets, bench, sim, problems' scripts
+    6 extensions   ds (CurveDS), damping, fallback, grouping, multi, multi_codegen
+    5 evaluator    evaluator (ctypes + numpy)
+    4 execution    runtime (in-process)  |  codegen (C)      — neither imports the other
+    3 symbolic DS  ds_graph, rollout, multi_rollout          — CasADi Function factories
+    2 curves       phase_curve, curve, problems.curve_fit / phase_fit, fitting, phase
+    1 geometry     manifolds, linalg
+    0 foundation   _ops, _layout, _io, codegen_util, _build
 """
 from __future__ import annotations
 
@@ -63,7 +74,7 @@ _NAMES = {
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }
 _MODULES = ("datasets", "manifolds", "curve", "fitting", "ds", "codegen", "evaluator", "plotting", "linalg",
-            "phase", "damping", "multi", "grouping")
+            "phase", "damping", "multi", "grouping", "phase_curve", "ds_graph", "rollout", "runtime", "fallback")
 
 __all__ = sorted(_NAMES) + ["datasets"]
 

@@ -3,6 +3,8 @@
 The cache key is the SHA-256 of the generated C source and the compiler flags, so a rebuilt
 NLP with the same structure reuses the library across processes.  Directory:
 ``$CDSM_CACHE_DIR`` or ``~/.cache/cdsm_casadi``.
+
+Layer 0 (foundation): compiles any CasADi Functions; used by the fitting NLP (layer 2) and the DS runtime (layer 4) alike.
 """
 from __future__ import annotations
 

@@ -10,6 +10,8 @@ column, and what was expected::
     curve.json: key 'manifold' missing (expected a cdsm-bezier-curve file)
     curve.json line 1 col 812: truncated JSON (Expecting ',' delimiter); expected a cdsm-bezier-curve file
     curve.json: 'params' has 40 numbers, expected 45 for SO3 with 5 segments
+
+Layer 0 (foundation): the standard library only.
 """
 from __future__ import annotations
 

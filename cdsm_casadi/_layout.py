@@ -3,6 +3,8 @@ points entering from Python (numpy only: the ctypes evaluator imports it).
 
 CasADi flattens matrices column-major (``vec``); these helpers do the same for batches of
 numpy points ``(B, *shape)`` so arrays can be handed to generated code and back.
+
+Layer 0 (foundation): numpy only; the ctypes evaluator relies on that.
 """
 from __future__ import annotations
 

@@ -10,6 +10,8 @@ The Taylor-safe helper :func:`even_fn` is the *only* place where a removable sin
 θ² is handled: it uses the double-where pattern, so the exact branch never sees a singular
 argument and the value, gradient and Hessian stay finite at θ = 0 (CasADi ``if_else`` evaluates
 both branches, casadi#1805).
+
+Layer 0 (foundation): imports nothing of the package.
 """
 from __future__ import annotations
 

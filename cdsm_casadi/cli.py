@@ -19,6 +19,8 @@
                            a rollout of the skill's DS, written in its demos' column convention
     cdsm sim dressing --case iii        the Franka dressing simulation (needs the ``sim`` extra)
     cdsm sim dressing --robot mobile --case far   the mobile manipulator's
+
+Layer 7 (front ends).
 """
 from __future__ import annotations
 
@@ -35,6 +37,10 @@ from .fitting import FitError
 from .recordings import MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, points_from_rows
 from .report import scene_commands, send_commands
 from .skill import DEFAULT_GAINS, DEFAULT_SEGMENTS, SkillError, fit_skill, load_skill, read_skill, write_rollout
+from .curve import BezierCurve
+from .ds import CurveDS
+from .evaluator import load_evaluator
+from .codegen import generate
 
 # bench name -> module in cdsm_casadi.bench exposing ``add_arguments(parser)`` and ``run(args)``
 BENCHES = {
@@ -50,15 +56,11 @@ BENCHES = {
 
 
 def _codegen(args) -> int:
-    from .curve import BezierCurve
-    from .ds import CurveDS
-    from .evaluator import load_evaluator
     curve = BezierCurve.load(args.curve_file)
     if args.manifold and args.manifold not in (curve.manifold.name, type(curve.manifold).__name__):
         raise SystemExit(f"cdsm codegen: {args.curve_file} holds a curve on {curve.manifold.name}, "
                          f"not {args.manifold}")
     ds = CurveDS(curve, k_tc=args.k_tc, k_nc=args.k_nc, k_g=args.k_g, duration=args.duration)
-    from .codegen import generate
     out = generate(ds, args.out, name=args.name, flags=tuple(args.flags.split()))
     ev = load_evaluator(out)
     x = curve(0.5)

@@ -31,6 +31,8 @@ Cholesky factorisation for SPD(n); tolerance ``NAME_POINT_TOL`` = ``_layout.POIN
 ``_layout.spd_code``'s arithmetic, so C and Python decide every matrix alike (singular ones
 included; flags that fuse multiply-adds, e.g. ``-march=native``, may change the last bit); unit
 norms can be decided differently only within rounding of the tolerance.
+
+Layer 4 (execution, C generation): consumes the DS graph's public factories (:mod:`cdsm_casadi.ds_graph`, :mod:`cdsm_casadi.rollout`); its sibling :mod:`cdsm_casadi.runtime` (in-process execution) and it do not import each other, and neither imports :class:`~cdsm_casadi.ds.CurveDS`.
 """
 from __future__ import annotations
 

@@ -15,6 +15,8 @@ Generated SX code links only libc/libm. The compiler is always called with
 
 :func:`batch_to_casadi` and :func:`batch_from_casadi` convert numpy batches
 ``(B, *shape)`` to and from the horizontally concatenated layout of ``Function.map(B)``.
+
+Layer 0 (foundation): compiler tooling, no knowledge of curves or the DS.
 """
 from __future__ import annotations
 

@@ -17,6 +17,8 @@ the PT form leaves a kink of order ‖w₃‖·‖w₃ − w₂‖ on S², SO(3)
 The flat parameter vector (see :meth:`BezierCurve.to_vector`) is the layout shared by the
 fitting NLP and generated code: base points, then w₂, then w₃, each segment-major and
 column-major (CasADi ``vec``) within a point.
+
+Layer 2 (curves): imports geometry and :mod:`cdsm_casadi.phase_curve` only.
 """
 from __future__ import annotations
 

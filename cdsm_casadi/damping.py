@@ -30,6 +30,8 @@ and C¹ in between.
 Tangent coordinates: Lie groups use the body-frame algebra (SE(3): (ω, v), so D is 6 × 6), ℝⁿ its
 own coordinates, S² the ambient ℝ³ (T_x ⊂ ℝ³; Σ has the normal direction as a null direction,
 so D gives it the gain 1/d, and D f is projected back onto T_x).
+
+Layer 6 (extensions): built on the public interfaces of the DS graph, CurveDS, codegen and the evaluator.
 """
 from __future__ import annotations
 

@@ -28,6 +28,8 @@ Points are checked where they enter (``ds(x)``, ``evaluate``, ``phase``, ``proje
 (:data:`cdsm_casadi._layout.POINT_TOL`: unit norm, symmetry and a Cholesky factorisation) raises
 ``ValueError`` naming the manifold, the index in the batch and the defect, before any C runs;
 ``canonicalize=True`` projects points off by at most ``CANONICALIZE_TOL`` instead.
+
+Layer 6 (extensions): :class:`CurveDS` is the user object over the symbolic DS (:mod:`cdsm_casadi.ds_graph`), its in-process execution (:mod:`cdsm_casadi.runtime`), C generation (:mod:`cdsm_casadi.codegen`) and the evaluator. The names that lived here before the split (``ProjectionSettings``, ``EXTENSION_RAMP``, ``BATCH``, ``BLOCK``) are re-exported.
 """
 from __future__ import annotations
 

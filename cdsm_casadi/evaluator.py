@@ -14,6 +14,8 @@ non-finite entry or a point more than the tolerance (1e-6) off the manifold rais
 naming the manifold, the index in the batch and the defect; ``load_evaluator(...,
 canonicalize=True)`` projects nearly valid points instead. The C functions themselves do not
 check (``NAME_f_checked`` and ``NAME_check_point`` do).
+
+Layer 5 (evaluator): depends on the foundation only (numpy, ctypes, the manifest format); where the library is missing its CasADi fallback is reached through :func:`fallback` (a registry with an entry-point default), not an import.
 """
 from __future__ import annotations
 

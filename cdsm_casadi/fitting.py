@@ -4,6 +4,8 @@
 tangent space (as the paper), then solves the manifold NLP of :mod:`cdsm_casadi.problems.curve_fit` (its factory).
 Solvers are cached per problem structure, so the second shape with the same sample layout
 costs only the solve.
+
+Layer 2 (curves): the NLP comes from its factory, :mod:`cdsm_casadi.problems.curve_fit`; this module validates, initialises, solves and checks.
 """
 from __future__ import annotations
 

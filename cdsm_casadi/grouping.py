@@ -17,6 +17,8 @@ h_{K−g+1} / h_{K−g} (how much farther apart the groups are than the demos wi
 * else the g ∈ [2, K − 1] with the largest gap among those with gap ≥ ``min_gap`` (2.5) and
   separation ≥ h_min;
 * else one group.
+
+Layer 6 (extensions): on :func:`cdsm_casadi.fitting.fit_curve`.
 """
 from __future__ import annotations
 
@@ -24,6 +26,8 @@ import numpy as np
 
 from .fitting import fit_curve, validate_demos
 from .manifolds import Manifold
+from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.spatial.distance import squareform
 
 #: samples of each curve a far curve is fitted to (:func:`far_curves`)
 FAR_SAMPLES = 100
@@ -128,8 +132,6 @@ def group_demos(manifold: Manifold, demos, n_groups: int | None = None, *, n_poi
     list of groups, each a sorted list of indices; groups ordered by their smallest index.
     Deterministic: the same demos give the same groups.
     """
-    from scipy.cluster.hierarchy import fcluster, linkage
-    from scipy.spatial.distance import squareform
     if not (np.isfinite(min_gap) and min_gap > 1):
         raise ValueError(f"group_demos: min_gap must be > 1, got {min_gap!r}")
     if not (np.isfinite(min_separation) and min_separation >= 0):

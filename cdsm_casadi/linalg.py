@@ -44,6 +44,8 @@ arithmetic (Cholesky with √ of positive pivots, log/exp of scalars, rational i
 No eigen-decomposition is used symbolically: Jacobi sweeps give wrong automatic derivatives at
 repeated eigenvalues.  Symmetric inputs are symmetrised ``(A + Aᵀ)/2`` first in the symbolic
 path, so derivatives with respect to a full ``n × n`` symbol are symmetric.
+
+Layer 1 (geometry).
 """
 from __future__ import annotations
 

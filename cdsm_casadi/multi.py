@@ -28,6 +28,8 @@ as narrow as the min-switching argument of property (c) needs.
 
 ``fit_curves`` fits one curve per group of demos, all ending exactly at one goal (the Karcher
 mean of every demo's last sample) and each starting where its demos started.
+
+Layer 6 (extensions): several CurveDS graphs blended, on the public interfaces below.
 """
 from __future__ import annotations
 

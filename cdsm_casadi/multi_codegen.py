@@ -20,6 +20,8 @@ every step (the reference); the warm-started loop is :mod:`cdsm_casadi.multi_rol
 
 :func:`generate` writes that C, a JSON manifest and compiles a library; :class:`MultiEvaluator`
 (numpy + ctypes; casadi only for :meth:`MultiEvaluator.set_curves`) loads it.
+
+Layer 6 (extensions): C for several curves, on :mod:`cdsm_casadi.multi_rollout` and the DS graph's public factories.
 """
 from __future__ import annotations
 
@@ -35,6 +37,16 @@ from . import multi_rollout
 from ._layout import from_cols, to_cols
 from .curve import BezierCurve
 from .grouping import far_curves, resolve_bundles
+import casadi as ca
+from .codegen_util import compile_c, generate_c
+import dataclasses
+from ._io import atomic_write_json
+from ._layout import PointCheck
+from ._layout import rollout_args
+from .ds import CurveDS, ProjectionSettings
+import warnings
+from ._build import compile_cached
+from .codegen_util import CompilerNotFoundError
 
 #: the weight rule's numbers, in the order of the graph's input ``H``
 HYPER = ("sharpness", "phase_weight", "lyapunov_width", "k_nc", "k_tc")
@@ -67,7 +79,6 @@ def score_coefficients(n_curves: int, n_far: int, eps: float, reach: float, disc
 
 def _sq_dist_function(manifold, prefix):
     """SX Function (x, y) → max(d²(x, y), 0), one kernel called once per curve."""
-    import casadi as ca
     M = manifold
     npt = _size(M.point_shape)
     x, y = ca.SX.sym("x", npt), ca.SX.sym("y", npt)
@@ -79,7 +90,6 @@ def combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
     """SX Function (F, S, SIG, D2, H, C) → (f, weights, s, sigma, dist, V): the weight rule of
     :class:`cdsm_casadi.multi.MultiCurveDS` on the K single-curve outputs (columns) and the
     squared distances d_i² = d²(x, π_i(x))."""
-    import casadi as ca
     M = manifold
     ntg = _size(M.tangent_shape)
     F = ca.SX.sym("F", ntg, K)
@@ -109,7 +119,6 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     * ``batch``: (X (npt × BATCH), P, H, C) → the same, one column per point
     * ``rollout_block``: (X0 (npt × BATCH), P, H, C, dt) → X (npt·BLOCK × BATCH): BLOCK steps
     """
-    import casadi as ca
     M = manifold
     K = len(kernels)
     npt, ntg = _size(M.point_shape), _size(M.tangent_shape)
@@ -166,9 +175,6 @@ def compiled_functions(manifold, layouts, kernels, sizes, compile_c: bool = True
         funcs = build_functions(manifold, kernels, sizes)
         out = {**funcs, "driver": None}
         if compile_c:
-            import warnings
-            from ._build import compile_cached
-            from .codegen_util import CompilerNotFoundError
             warm, loop = multi_rollout.sources(manifold, layouts, kernels, sizes,
                                                combine_function(manifold, len(kernels)), "cdsm_multi",
                                                threads=True)
@@ -296,9 +302,6 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     the slots (curves, then far curves) with their segments and parameter sizes, the stacked
     parameters, H, C and the options :meth:`MultiEvaluator.set_curves` needs). Returns the
     manifest's path."""
-    from .codegen_util import compile_c, generate_c
-    from .ds import ProjectionSettings
-    import dataclasses
     if not isinstance(name, str) or not name.isidentifier():
         raise ValueError(f"MultiCurveDS.generate: name must be a C identifier, got {name!r}")
     opts = dict(mds.ds_options)
@@ -331,7 +334,6 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     tmp = so_path.with_suffix(f".{os.getpid()}.tmp")
     compile_c(c_path, tmp, flags=tuple(flags), werror=werror)
     os.replace(tmp, so_path)
-    from ._io import atomic_write_json
     manifest = {
         "format": FORMAT, "name": name, "library": so_path.name,
         "manifold": {"name": M.name, "type": type(M).__name__, "repr": repr(M),
@@ -434,7 +436,6 @@ class MultiEvaluator:
             raise ValueError(f"MultiEvaluator: manifest {path} lacks or mis-types {exc}") from None
 
     def _load(self, path, man):
-        from ._layout import PointCheck
         self.manifest, self.directory = man, path.parent
         self.library_path = str((path.parent / man["library"]).resolve())
         lib = C.CDLL(self.library_path)
@@ -501,7 +502,6 @@ class MultiEvaluator:
         (B, n_steps + 1, *shape). Warm-started projections (the C loop of
         :mod:`cdsm_casadi.multi_rollout`, as ``MultiCurveDS.rollout``) by default;
         ``warm_start=False``: the full projection of every curve at every step."""
-        from ._layout import rollout_args
         dt, n_steps, _ = rollout_args("MultiEvaluator.rollout", dt, n_steps)
         xb, single = self._points(x0, "MultiEvaluator.rollout")
         state, dtv = self._state, np.array([dt])
@@ -526,7 +526,6 @@ class MultiEvaluator:
         bundles must need as many far curves as compiled); every slot's parameters come from
         ``CurveDS(curve, compile=False).parameters()`` (CasADi's prepare Function; needs casadi).
         The weight rule's numbers are kept. No recompile: same library."""
-        from .ds import CurveDS, ProjectionSettings
         curves = list(curves)
         man = self.manifest
         if len(curves) != self.n_curves:

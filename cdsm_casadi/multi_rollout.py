@@ -18,6 +18,8 @@ Newton tolerance (the single-curve warm rollout's: the same basins, phases withi
 in-process library (:func:`compiled`) and the generated evaluator
 (:func:`cdsm_casadi.multi_codegen.generate`) both compile it. :class:`MultiDriver` calls the loop
 through ctypes with one set of work arrays per calling thread.
+
+Layer 3 (symbolic DS) for several curves, on :mod:`cdsm_casadi.rollout`'s public factories.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ import threading
 import numpy as np
 
 from .rollout import driver_constants, driver_source, phase_field, warm_functions, warm_names
+import casadi as ca
 
 #: counters of a rollout (stats), accumulated over curves and steps
 COUNTERS = ("full_projections", "warm_steps", "newton_evaluations", "warm_rejected", "full_checks")
@@ -34,7 +37,6 @@ COUNTERS = ("full_projections", "warm_steps", "newton_evaluations", "warm_reject
 
 def renamed(f, name):
     """``f`` under another name (SX: its expressions copied; MX: its graph inlined one level)."""
-    import casadi as ca
     if f.is_a("SXFunction"):
         a = f.sx_in()
         return ca.Function(name, a, f.call(a), f.name_in(), f.name_out())
@@ -45,7 +47,6 @@ def renamed(f, name):
 def _cold_function(manifold, kernel, size, name):
     """(x, P, dt) → (x_next, σ): curve's full projection and its single-curve step (the loop's
     fallback; only σ is used), from the public kernel ``CurveDS.function()``."""
-    import casadi as ca
     M = manifold
     npt = int(np.prod(M.point_shape))
     sym = ca.SX if kernel.is_a("SXFunction") else ca.MX
@@ -58,7 +59,6 @@ def _cold_function(manifold, kernel, size, name):
 
 def _mstep_function(manifold, layouts, sizes, fields, combine, name):
     """MX (x, s_1, p_1, w2_1, w3_1, k0_1, k1_1, …, P, H, C, dt) → x_next."""
-    import casadi as ca
     M = manifold
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
     K = len(layouts)

@@ -15,10 +15,13 @@ with ``fig.savefig(path)``. matplotlib is imported inside the functions only, so
   entries over the phase
 
 Colours: demos in light blue (as the paper), the curve in dark blue, base points in orange.
+
+Layer 7 (front ends).
 """
 from __future__ import annotations
 
 import numpy as np
+from pathlib import Path
 
 DEMO_COLOR = "#9ecae1"      # light blue: reference data
 CURVE_COLOR = "#08306b"     # dark blue: the fitted curve
@@ -30,6 +33,7 @@ ENTRY_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"
 
 # -- helpers ----------------------------------------------------------------------------------
 def _new_figure(figsize):
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     from matplotlib.figure import Figure
     return Figure(figsize=figsize, layout="constrained")
 
@@ -65,6 +69,7 @@ def _entry_colors(m: int) -> list:
     """m distinct colours (tab10-like for m ≤ 10, tab20 beyond)."""
     if m <= len(ENTRY_COLORS):
         return list(ENTRY_COLORS[:m])
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     from matplotlib import colormaps
     cmap = colormaps["tab20"]
     return [cmap(i % 20) for i in range(m)]
@@ -135,6 +140,7 @@ def plot_s2_fit(curve, demos, ax=None, n_eval: int = 400, view: tuple | None = N
     -------
     matplotlib.figure.Figure
     """
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import mpl_toolkits.mplot3d  # noqa: F401  (registers the 3-D projection)
 
     demos = _as_demo_list(demos, 1)
@@ -177,6 +183,7 @@ def plot_s2_fit(curve, demos, ax=None, n_eval: int = 400, view: tuple | None = N
 
 def _draw_tangent_spaces(ax, curve, size):
     """Tangent planes at the p_j with control points and the tangent-space segments u_j."""
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     M = curve.manifold
@@ -311,6 +318,7 @@ def _interp_rows(sq, s, g):
 
 # -- SPD(2) -----------------------------------------------------------------------------------
 def _ellipse(ax, A, center, scale, **kw):
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     from matplotlib.patches import Ellipse
 
     lam, V = np.linalg.eigh(0.5 * (A + A.T))
@@ -389,7 +397,6 @@ def plot_spd2_ellipses(curve, data, phases=None, n_ellipses: int = 11, n_eval: i
 
 def save_figure(fig, path, dpi: int = 130):
     """``fig.savefig(path)`` after creating the parent folder; returns the path."""
-    from pathlib import Path
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

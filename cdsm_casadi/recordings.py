@@ -23,6 +23,8 @@ as CSV files with 6 decimals need), a matrix not symmetric or not positive defin
 after the previous one. ``drop_bad=True`` drops such rows instead and counts them
 (:attr:`Recording.dropped`). Quaternion sign flips between consecutive samples are made
 continuous (``Manifold.canonicalize``) and counted (:attr:`Recording.sign_flips`).
+
+Layer 7 (front ends).
 """
 from __future__ import annotations
 

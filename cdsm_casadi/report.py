@@ -11,6 +11,8 @@ Figures are matplotlib PNGs inlined as base64 (Figure objects, never pyplot). Th
 viewer (``meshcat``, the ``sim`` extra) is imported only when a scene is drawn; without it the
 page says so and shows the figures. Opened as ``report.html#t=end`` (or ``#t=1.5``) the scene's
 animation is held at that time (for screenshots).
+
+Layer 7 (front ends).
 """
 from __future__ import annotations
 
@@ -40,6 +42,7 @@ SCENE_FRAMES = 120
 
 # -- figures --------------------------------------------------------------------------------
 def _new_figure(figsize):
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     from matplotlib.figure import Figure    # as in cdsm_casadi.plotting: `cdsm` starts without matplotlib
     return Figure(figsize=figsize, layout="constrained")
 
@@ -202,6 +205,7 @@ def fig_profiles(prof):
 def _meshcat():
     """meshcat's modules, imported here only: meshcat is optional (the ``sim`` extra), and a report
     without it has no 3-D scene (ImportError, which :func:`render` turns into a note)."""
+    # optional: the sim extra (meshcat)
     import meshcat
     import meshcat.animation
     import meshcat.commands

@@ -40,6 +40,8 @@ The per-step CasADi functions (built here, code-generated with the DS) are
 and :data:`DRIVER_C` is the C loop that strings them together. The same loop serves
 ``CurveDS.rollout`` (compiled into the DS's cached library) and the generated evaluator's
 ``NAME_rollout``.
+
+Layer 3 (symbolic DS): Function factories and C source text only; compiled in-process by :mod:`cdsm_casadi.runtime` and written out by :mod:`cdsm_casadi.codegen`.
 """
 from __future__ import annotations
 

@@ -22,6 +22,8 @@ previous skill as it was; a folder that is not a skill is never replaced. Each f
 Compiling the evaluator is the slow step (3–14 s with gcc -O3); the generated C depends only on
 the manifold and the number of segments (the curve is an input), so the library is cached by the
 hash of its sources in the library's cache folder and a re-fit reuses it.
+
+Layer 7 (front ends).
 """
 from __future__ import annotations
 

@@ -66,6 +66,7 @@ def _residual(M, curve, demos, n_eval=2000):
 
 
 def plot(path, name, M, demos, groups, curves, one):
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     from matplotlib.figure import Figure
     fig = Figure(figsize=(6.2, 5.8), layout="constrained")
     ax = fig.add_subplot(1, 1, 1)

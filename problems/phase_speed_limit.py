@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+import cdsm_casadi as cd
+from cdsm_casadi.phase import fit_phase
 
 
 def main(argv=None) -> int:
@@ -22,11 +24,11 @@ def main(argv=None) -> int:
     ap.add_argument("--segments", type=int, default=10, help="phase segments")
     ap.add_argument("--out", default="results/problems")
     args = ap.parse_args(argv)
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
-    import cdsm_casadi as cd
-    from cdsm_casadi.phase import fit_phase
 
     M = cd.Sphere()
     goal = np.array([0.0, 0.0, 1.0])

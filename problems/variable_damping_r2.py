@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+import cdsm_casadi as cd
+from cdsm_casadi import damping as dm
 
 
 def main(argv=None) -> int:
@@ -34,11 +36,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-compile", action="store_true", help="CasADi VM instead of compiled C")
     ap.add_argument("--out", default="results/problems")
     args = ap.parse_args(argv)
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
-    import cdsm_casadi as cd
-    from cdsm_casadi import damping as dm
 
     compile_c = not args.no_compile
     M = cd.Euclidean(2)

@@ -2,4 +2,6 @@
 mobile manipulator (Kinova on a planar base, velocity QP: ``sim/mobile*.py``).
 
 Needs the ``sim`` extra: ``pip install -e ".[sim]"``.
+
+Layer 7 (front ends), installed as ``cdsm_casadi.sim``.
 """

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from cdsm_casadi._io import atomic_write_text
+from cdsm_casadi import SE3, BezierCurve
 
 CASES = ("i", "ii", "iii", "iv", "v")
 MOBILE_CASES = ("near", "side", "far", "move", "sway")
@@ -57,7 +58,6 @@ def add_arguments(parser) -> None:
 
 def viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: int = 40) -> dict:
     """Decimate a run to ``fps`` frames and ≤ ``curve_rate`` curve snapshots per second."""
-    from cdsm_casadi import SE3, BezierCurve
     step = max(int(round(1.0 / (fps * res.config.dt))), 1)
     idx = np.arange(0, res.t.size, step)
     ic = np.clip(np.searchsorted(res.cam_t, res.t[idx], side="right") - 1, 0, None)
@@ -88,6 +88,7 @@ def run(args) -> int:
     if args.sim_command != "dressing":
         raise SystemExit(f"cdsm sim: unknown command {args.sim_command!r}")
     try:
+        # optional: the sim extra (Pinocchio)
         import pinocchio  # noqa: F401
     except ImportError as exc:
         raise SystemExit(f"cdsm sim: needs Pinocchio ({exc}); install the simulation extra with "
@@ -100,6 +101,7 @@ def run(args) -> int:
                          f"(choose from {', '.join(valid)}, all)")
     if args.robot == "mobile":
         return run_mobile(args)
+    # optional: the sim extra (Pinocchio, meshcat)
     from .dressing import Camera, DressingConfig, VariableDamping, cases, metrics, run_case
     from .dsgen import dressing_evaluator
     from .robot import load_panda
@@ -118,7 +120,7 @@ def run(args) -> int:
     for name in names:
         case = all_cases[name]
         if ev is None:
-            from cdsm_casadi import SE3, BezierCurve
+            # optional: the sim extra (Pinocchio, meshcat)
             from .arm import curve_vector_from_poses, key_poses
             t0 = time.perf_counter()
             vec = curve_vector_from_poses(key_poses(case.arm(0.0), cfg.ring))
@@ -131,9 +133,11 @@ def run(args) -> int:
         stem = f"case_{name}"
         files = []
         if not args.no_plots:
+            # lazy: matplotlib only for plots
             from .plots import save_all
             files += [str(p) for p in save_all(res, out, stem)]
         if args.view:
+            # optional: the sim extra (meshcat)
             from . import viz
             live = viz.open_live(panda.model, panda.visual_model, **viz_inputs(res))
             print("meshcat live: press Enter for the next case (Ctrl-C to stop)")
@@ -143,6 +147,7 @@ def run(args) -> int:
                 live.close()
         elif not args.no_html:
             try:
+                # optional: the sim extra (meshcat)
                 from . import viz
             except ImportError as exc:
                 print(f"  (meshcat HTML skipped: {exc})")
@@ -161,7 +166,7 @@ def run(args) -> int:
 
 def run_mobile(args) -> int:
     """``cdsm sim dressing --robot mobile``: the mobile manipulator cases (see sim/mobile_dressing.py)."""
-    from cdsm_casadi import SE3, BezierCurve
+    # optional: the sim extra (Pinocchio, meshcat)
     from .arm import curve_vector_from_poses, key_poses
     from .dressing import VariableDamping
     from .dsgen import dressing_evaluator
@@ -190,10 +195,12 @@ def run_mobile(args) -> int:
         stem = f"mobile_{name}"
         files = []
         if not args.no_plots:
+            # lazy: matplotlib only for plots
             from .plots import save_mobile
             files += [str(p) for p in save_mobile(res, out, stem)]
         inputs = mobile_viz_inputs(res)
         if args.view:
+            # optional: the sim extra (meshcat)
             from . import viz
             live = viz.open_live(robot.model, robot.visual_model, **inputs)
             print("meshcat live: press Enter for the next case (Ctrl-C to stop)")
@@ -203,6 +210,7 @@ def run_mobile(args) -> int:
                 live.close()
         elif not args.no_html:
             try:
+                # optional: the sim extra (meshcat)
                 from . import viz
             except ImportError as exc:
                 print(f"  (meshcat HTML skipped: {exc})")

@@ -36,7 +36,7 @@ import numpy as np
 import pinocchio as pin
 
 from .robot import Panda
-from .se3np import SWAP
+from .se3np import SWAP, to_se3
 
 
 def twist_ds_to_local(xi: np.ndarray) -> np.ndarray:
@@ -157,7 +157,6 @@ def solve_ik(panda: Panda, target_pose: np.ndarray, q0=None, iters: int = 500, t
 
     Raises RuntimeError when it does not converge (unreachable pose).
     """
-    from .se3np import to_se3
     m, d = panda.model, panda.model.createData()
     q = (panda.q_neutral if q0 is None else np.asarray(q0, dtype=float)).copy()
     q_ref = q.copy()

@@ -31,9 +31,11 @@ import pinocchio as pin
 from . import se3np
 from .arm import ArmTracker, RingGeometry, curve_vector_from_poses, key_poses
 from .controller import ControllerGains, ImpedanceController, PandaSim, external_torque, solve_ik
-from .dsgen import PROJECTION_LENGTH_SCALE
+from .dsgen import PROJECTION_LENGTH_SCALE, dressing_evaluator
 from .robot import Panda, load_panda
 from .se3np import SWAP
+from cdsm_casadi import SE3, BezierCurve
+from cdsm_casadi.damping import LinearDiagonalDamping
 
 #: nominal arm in the robot base frame: shoulder, elbow, wrist [m] (arm held out sideways in
 #: front of the robot, forearm slightly raised)
@@ -68,7 +70,6 @@ class VariableDamping:
             raise ValueError(f"VariableDamping: threshold must be positive, got {self.threshold!r}")
 
     def schedule(self):
-        from cdsm_casadi.damping import LinearDiagonalDamping
         return LinearDiagonalDamping(6, self.start, self.end)
 
 
@@ -263,7 +264,6 @@ def start_posture(panda: Panda, curve_start: np.ndarray, offset) -> np.ndarray:
 def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=None, panda=None,
              timers: bool = False) -> Result:
     """Simulate one case; returns the recorded :class:`Result` (``stats`` has loop timings)."""
-    from .dsgen import dressing_evaluator
     cfg = config
     panda = panda or load_panda()
     rng = np.random.default_rng(cfg.seed)
@@ -274,7 +274,6 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
     cam, ring = cfg.camera, cfg.ring
     tracker = ArmTracker(case.arm(0.0), threshold=cam.threshold, ring=ring)
     vec = curve_vector_from_poses(key_poses(tracker.keypoints, ring))
-    from cdsm_casadi import SE3, BezierCurve
     M = SE3(length_scale=cfg.length_scale)
     curve0 = BezierCurve.from_vector(M, 2, vec)
     gains = dict(k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g, duration=cfg.T)

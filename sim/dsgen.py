@@ -19,6 +19,12 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from cdsm_casadi import CurveDS
+from cdsm_casadi import SE3
+from cdsm_casadi.codegen import generate
+from cdsm_casadi.codegen_util import compile_c
+from cdsm_casadi.evaluator import load_evaluator
+from cdsm_casadi.damping import VariableDampingDS
 
 NAME = "dress_ds"
 
@@ -35,7 +41,6 @@ PROJECTION_LENGTH_SCALE = 0.01
 
 
 def _ds(curve, k_tc, k_nc, k_g, duration):
-    from cdsm_casadi import CurveDS
     # compile=False: no in-process library; the generated C is what the loop calls
     return CurveDS(curve, k_tc=k_tc, k_nc=k_nc, k_g=k_g, duration=duration, compile=False,
                    projection_manifold=projection_manifold(curve.manifold))
@@ -43,7 +48,6 @@ def _ds(curve, k_tc, k_nc, k_g, duration):
 
 def projection_manifold(manifold):
     """The projection metric of the dressing DS: ``SE3(length_scale=0.01)``."""
-    from cdsm_casadi import SE3
     if not isinstance(manifold, SE3):
         raise TypeError(f"the dressing DS lives on SE3, got {manifold.name}")
     return SE3(length_scale=PROJECTION_LENGTH_SCALE)
@@ -57,15 +61,11 @@ def dressing_evaluator(curve, k_tc: float = 1.0, k_nc: float = 2.0, k_g: float =
     ``threshold``): the evaluator is then the generated ``VariableDampingDS`` (``f`` returns
     D(x) f(x), ``damping(x)`` gives D, the nominal f and dist(x, π(x))).
     """
-    from cdsm_casadi.codegen import generate
-    from cdsm_casadi.codegen_util import compile_c
-    from cdsm_casadi.evaluator import load_evaluator
     root = Path(cache) if cache is not None else cache_root()
     root.mkdir(parents=True, exist_ok=True)
     ds = _ds(curve, k_tc, k_nc, k_g, duration)
     obj = ds
     if damping is not None:
-        from cdsm_casadi.damping import VariableDampingDS
         obj = VariableDampingDS(ds, damping.schedule(), threshold=damping.threshold, compile=False)
     with tempfile.TemporaryDirectory(dir=root) as tmp:
         generate(obj, tmp, name=NAME, flags=flags, compile=False)

@@ -114,6 +114,7 @@ def with_base(q: np.ndarray, pose) -> np.ndarray:
 def load_mobile() -> MobileRobot:
     """The Kinova ``j2s6s200`` of ``example-robot-data`` on a planar base (see module doc)."""
     try:
+        # optional: the sim extra
         import example_robot_data as erd
     except ImportError as exc:  # pragma: no cover
         raise ImportError("sim needs example-robot-data: pip install -e '.[sim]'") from exc

@@ -5,12 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from cdsm_casadi import SE3, BezierCurve
+from cdsm_casadi import SE3
 
 PINK, BLUE, GRAY, LIGHTBLUE, VIOLET = "#d6336c", "#1c7ed6", "#868e96", "#74c0fc", "#5f3dc4"
 
 
 def _curve_points(vec, n=120):
-    from cdsm_casadi import SE3, BezierCurve
     c = BezierCurve.from_vector(SE3(length_scale=0.1), 2, vec)
     return c(np.linspace(0.0, 1.0, n))
 
@@ -35,10 +36,11 @@ def _shade(ax, res):
 def plot_se3(res, path):
     """3D: the curve (at the first push, or the final one) with its key-pose frames, the arm,
     the TCP path: unperturbed (pink), pushed (gray), recovering until within 1 cm (light blue)."""
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
-    from cdsm_casadi import SE3
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
     t_snap = res.case.pushes[0].t0 if res.case.pushes else res.t[-1]
@@ -88,8 +90,10 @@ def _pair(res):
 
 
 def plot_twists(res, path):
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
     (xv, _), (xf, _) = _pair(res)
     names = ["ω_x", "ω_y", "ω_z", "v_x", "v_y", "v_z"]
@@ -115,8 +119,10 @@ def plot_twists(res, path):
 
 
 def plot_torques(res, path):
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
     (_, tv), (_, tf) = _pair(res)
     fig, axs = plt.subplots(7, 1, figsize=(8, 10), sharex=True)
@@ -140,8 +146,10 @@ def plot_torques(res, path):
 
 
 def plot_distance(res, path):
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(8, 3))
     _shade(ax, res)
@@ -175,8 +183,10 @@ def _elbow_shade(ax, res):
 def plot_mobile_path(res, path):
     """3D: the final curve, the arm, the end-effector path (pink) and the base path on the floor
     (blue, heading ticks every second), start and end poses of the base."""
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
     fig = plt.figure(figsize=(7.5, 6.5))
     ax = fig.add_subplot(projection="3d")
@@ -218,8 +228,10 @@ def plot_mobile_path(res, path):
 def plot_mobile_velocities(res, path):
     """Commanded (40 Hz, held) and actual (lagged) velocities of the base axes and the six arm
     joints against their limits; the elbow window shaded."""
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
     names = ["base v_x [m/s]", "base v_y [m/s]", "base ω_z [rad/s]"] + [f"q̇{k} [rad/s]" for k in range(1, 7)]
     vmax = np.asarray(res.stats["v_max"], dtype=float)
@@ -244,8 +256,10 @@ def plot_mobile_velocities(res, path):
 def plot_mobile_distance(res, path):
     """Distance to the curve (SE(3) and position) and the phase s̃ over time, the arm's reach
     ratio and the base weight of the QP below."""
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
     fig, (ax, axr) = plt.subplots(2, 1, figsize=(8, 5), sharex=True, height_ratios=(2, 1))
     _elbow_shade(ax, res)

@@ -93,6 +93,7 @@ def load_panda(finger_opening: float = 0.0) -> Panda:
     finger_opening : float, the (locked) finger joint position in [0, 0.04] m.
     """
     try:
+        # optional: the sim extra
         import example_robot_data as erd
     except ImportError as exc:  # pragma: no cover
         raise ImportError("sim needs example-robot-data and example-robot-data-loaders: "

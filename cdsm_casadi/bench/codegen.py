@@ -28,6 +28,12 @@ import numpy as np
 from .._io import atomic_write_text
 from .._layout import ROLLOUT_COUNTERS as COUNTERS
 from .common import best_time
+import casadi as ca
+from cdsm_casadi.evaluator import load_casadi_functions
+import re
+import casadi
+import cdsm_casadi as cd
+from cdsm_casadi.ds import ProjectionSettings
 
 _ROLL_DRIVER = r"""
 #include <stdio.h>
@@ -167,9 +173,6 @@ def _c_rollouts(directory, name, ev, X0, flags, n=200, reps=20):
 
 
 def _measure(label, ds, x, X0, reps, flags, tmp):
-    import casadi as ca
-    from cdsm_casadi.evaluator import load_casadi_functions
-    import re
     name = "b_" + re.sub(r"[^0-9a-z]+", "_", label.lower())
     d = Path(tmp) / name
     ev = ds.generate(d, name=name, flags=flags)
@@ -200,9 +203,6 @@ def _measure(label, ds, x, X0, reps, flags, tmp):
 
 
 def run(args) -> int:
-    import casadi
-    import cdsm_casadi as cd
-    from cdsm_casadi.ds import ProjectionSettings
     flags = tuple(args.flags.split())
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2(args.shape)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from ..manifolds import Sphere
 
 GOAL = np.array([0.0, 0.0, 1.0])
 SUCCESS_RADIUS = 0.2
@@ -27,7 +28,6 @@ def sphere_grid(n):
 
 def tangent_xy(P):
     """The log map at the goal, (…, 3) → (…, 2): the chart of every figure."""
-    from ..manifolds import Sphere
     return Sphere().log(GOAL, P)[..., :2]
 
 

@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_write_text
-from .maps import _best
+from .maps import best_of
+import cdsm_casadi as cd
+from cdsm_casadi import damping as dm
 
 
 def add_arguments(p):
@@ -41,8 +43,6 @@ def _median(fn, repeats):
 
 
 def run(args) -> int:
-    import cdsm_casadi as cd
-    from cdsm_casadi import damping as dm
     M = cd.SE3(length_scale=0.1)
     demos, _ = cd.datasets.se3_demos(n_demos=5, rng=0, length_scale=0.1, noise=0.05)
     curve = cd.fit_curve(M, demos, n_segments=4, end="mean")
@@ -82,12 +82,12 @@ def run(args) -> int:
         err = float(np.max(np.abs(ev.f_batch(X[:50]) - obj(X[:50]))))
         if err > 1e-10:
             raise RuntimeError(f"{label}: generated C disagrees with Python by {err:.3g}")
-        c_query = _best(lambda: ev.f_batch(X), 5) / X.shape[0]
+        c_query = best_of(lambda: ev.f_batch(X), 5) / X.shape[0]
         x = X[0]
-        ct = _best(lambda: [ev.f(x) for _ in range(2000)], 3) / 2000
+        ct = best_of(lambda: [ev.f(x) for _ in range(2000)], 3) / 2000
         dm_call = None
         if hasattr(obj, "schedule"):
-            dm_call = _best(lambda: [ev.damping(x) for _ in range(2000)], 3) / 2000
+            dm_call = best_of(lambda: [ev.damping(x) for _ in range(2000)], 3) / 2000
         rows[label] = {"c_query_us": 1e6 * c_query, "ctypes_f_us": 1e6 * ct,
                        "ctypes_damping_us": None if dm_call is None else 1e6 * dm_call,
                        "sx_nodes": int(obj.function().n_nodes()), "generate_s": t_gen, "max_abs_err": err}

@@ -46,6 +46,7 @@ import numpy as np
 from cdsm_casadi import FitError, Sphere, fit_curve
 from cdsm_casadi._io import atomic_write_text
 from cdsm_casadi.datasets import lasa_s2, lasa_s2_names
+from cdsm_casadi._build import cache_dir
 
 TARGET_MEDIAN_S = 0.1
 PAPER = {"mean_s": 1.26, "std_s": 0.16, "solver": "SLSQP", "machine": "i7 laptop"}
@@ -71,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # -- machine ----------------------------------------------------------------------------------
-def _cpu_model() -> str:
+def cpu_model() -> str:
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as fh:
             for line in fh:
@@ -91,7 +92,7 @@ def machine_info() -> dict:
         load = os.getloadavg()
     except (AttributeError, OSError):
         load = None
-    return {"platform": platform.platform(), "cpu": _cpu_model(), "cpu_count": os.cpu_count(),
+    return {"platform": platform.platform(), "cpu": cpu_model(), "cpu_count": os.cpu_count(),
             "cpu_affinity": affinity, "load_avg_1_5_15": load, "python": platform.python_version(),
             "casadi": ca.__version__, "numpy": np.__version__}
 
@@ -140,7 +141,6 @@ def _library_files(cache: Path) -> set:
 
 # -- the benchmark ----------------------------------------------------------------------------
 def bench_shapes(names, demos_by_name, J, end, repeat) -> tuple[dict, list[dict]]:
-    from cdsm_casadi._build import cache_dir
 
     cache = cache_dir()
     before = _library_files(cache)

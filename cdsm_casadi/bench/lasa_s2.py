@@ -52,7 +52,11 @@ from .._io import atomic_write_text
 from .common import EXTRA_DRAWS, GOAL, SUCCESS_RADIUS, best_time, sphere_grid
 from .common import nearest_dist as _nearest_dist
 from .common import tangent_xy as _tangent_xy
-from .fit import _cpu_model
+from .fit import cpu_model
+from ..manifolds import Sphere
+import cdsm_casadi as cd
+import casadi
+from .multi import run_lasa_s2
 
 PAPER = {  # Table I of the paper (mean ± std over shapes)
     "CDSM (paper)": {"traj": (0.0042, 0.0087), "path": (0.0339, 0.1292), "success": 1.0,
@@ -93,7 +97,6 @@ def _progress(i, n, name, t0):
 
 def near_cut_locus(ds, X, band=CUT_BAND, n_dirs=6):
     """Starts whose projection jumps within ``band`` rad: on or near the cut locus."""
-    from ..manifolds import Sphere
     M = Sphere()
     e0 = ds.evaluate(X)["pi"]
     near = np.zeros(X.shape[0], dtype=bool)
@@ -108,7 +111,6 @@ def near_cut_locus(ds, X, band=CUT_BAND, n_dirs=6):
 
 
 def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None, draws=(), timing_repeats=TIMING_REPEATS):
-    import cdsm_casadi as cd
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2(name)
     t0 = time.perf_counter()
@@ -201,8 +203,10 @@ def run_shape(name, J, rng, grid_pts, grid_steps, plots_dir=None, draws=(), timi
 
 
 def _plots(out, name, curve, ds, demos, Xr, Rr):
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 2, figsize=(11, 5))
     ax = axes[0]
@@ -235,10 +239,11 @@ def _plots(out, name, curve, ds, demos, Xr, Rr):
 
 
 def _vector_field_plot(out, name):
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
-    import cdsm_casadi as cd
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2(name)
     curve = cd.fit_curve(M, demos, 6, end="mean")
@@ -278,10 +283,7 @@ def _fmt(vals):
 
 def run(args) -> int:
     if str(getattr(args, "curves", "one")).strip() != "one" or getattr(args, "multimodal", False):
-        from .multi import run_lasa_s2
         return run_lasa_s2(args)
-    import casadi
-    import cdsm_casadi as cd
     names = args.shapes or cd.datasets.lasa_s2_names()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -354,7 +356,7 @@ def run(args) -> int:
         f"target ≤ {TARGET_TRAJ_TIME * 1e3:.2f} ms (mean over shapes): 1 thread "
         f"{'met' if summary['traj_comp_time_target_met'] else 'NOT met'}, {rows[0]['traj_comp_time_threads']} threads "
         f"{'met' if summary['traj_comp_time_target_met_parallel'] else 'NOT met'}; with the full projection at every "
-        f"step {_fmt_ms(col('traj_comp_time_full_projection'))} ms (1 thread); on {_cpu_model()}, "
+        f"step {_fmt_ms(col('traj_comp_time_full_projection'))} ms (1 thread); on {cpu_model()}, "
         f"{os.cpu_count()} CPUs (timings compare only on one machine)",
         f"- one-time costs (not in the fit times): warm-up fit {one_time['first_fit']:.2f} s (of it NLP "
         f"build/compile {one_time['nlp_build']:.2f} s), DS library compile/load {one_time['ds_library']:.2f} s; "
@@ -393,7 +395,7 @@ def run(args) -> int:
                          f"{r['traj_spatial']:.4f} | {r['traj_time_aligned']:.4f} | {r['path_distance']:.4f} | "
                          f"{r['success']:.2f} | {r['traj_comp_time'] * 1e3:.2f} | {r['query_latency'] * 1e6:.1f} |")
     atomic_write_text(out / "table.md", "# LASA on S²\n\n" + table + "\n\n## Per shape\n\n" + "\n".join(per_shape) + "\n")
-    meta = {"platform": platform.platform(), "cpu": _cpu_model(), "python": sys.version.split()[0],
+    meta = {"platform": platform.platform(), "cpu": cpu_model(), "python": sys.version.split()[0],
             "cpus": os.cpu_count(),
             "casadi": casadi.__version__, "command": " ".join(sys.argv), "segments": args.segments, "seed": args.seed}
     atomic_write_text(out / "results.json", json.dumps({"meta": meta, "summary": summary, "paper": PAPER,

@@ -38,6 +38,7 @@ from cdsm_casadi import SE3, SO3, Euclidean, Sphere
 from cdsm_casadi._io import atomic_write_text
 from cdsm_casadi.codegen_util import (batch_from_casadi, batch_to_casadi, compile_function,
                                       load_external)
+import scipy.linalg as sl
 
 MAPS = ("exp", "log", "dist", "transport")
 # argument kinds, base point first
@@ -85,7 +86,7 @@ def sx_function(m, name: str) -> ca.Function:
     return ca.Function(f"{_c_name(m)}_{name}", syms, [getattr(m, name)(*syms)])
 
 
-def _best(fn, repeat: int) -> float:
+def best_of(fn, repeat: int) -> float:
     best = np.inf
     for _ in range(repeat):
         t0 = time.perf_counter()
@@ -151,12 +152,12 @@ def bench_manifold(m, args, build_root: Path) -> dict:
         arrays = _args_for(name, data)
         fnp = getattr(m, name)
         want = np.asarray(fnp(*arrays))
-        t_np = _best(lambda: fnp(*arrays), rep) / b
+        t_np = best_of(lambda: fnp(*arrays), rep) / b
         ext = load_external(mapped[name].name(), so)
         dm_batch = [ca.DM(batch_to_casadi(a, s)) for a, s in zip(arrays, shapes)]
         got = batch_from_casadi(ext(*dm_batch), _out_shape(f), b)
         err = float(np.max(np.abs(got - want)))
-        t_c = _best(lambda: ext(*dm_batch), rep) / b
+        t_c = best_of(lambda: ext(*dm_batch), rep) / b
         dm_one = [_to_dm(a[0], s) for a, s in zip(arrays, shapes)]
         k = args.vm_calls
 
@@ -164,10 +165,10 @@ def bench_manifold(m, args, build_root: Path) -> dict:
             for _ in range(k):
                 f(*dm_one)
 
-        t_vm = _best(vm_loop, rep) / k
+        t_vm = best_of(vm_loop, rep) / k
         fvm = f.map(n_vm_map)
         dm_sub = [ca.DM(batch_to_casadi(a[:n_vm_map], s)) for a, s in zip(arrays, shapes)]
-        t_vm_map = _best(lambda: fvm(*dm_sub), rep) / n_vm_map
+        t_vm_map = best_of(lambda: fvm(*dm_sub), rep) / n_vm_map
         res["maps"][name] = {"sx_nodes": int(f.n_nodes()), "numpy_s_per_point": t_np,
                              "c_s_per_point": t_c, "sx_vm_s_per_call": t_vm,
                              "sx_vm_map_s_per_point": t_vm_map, "c_vs_numpy_max_abs_err": err}
@@ -178,7 +179,6 @@ def bench_manifold(m, args, build_root: Path) -> dict:
 
 def _bench_scipy_logm(m, data, args, c_log: dict) -> dict:
     """SPD log with scipy on the same matrices: L logm(L⁻¹ Q L⁻ᵀ) Lᵀ, and bare logm(S)."""
-    import scipy.linalg as sl
 
     k = min(args.logm_points, args.batch)
     X, Y = data["point"][0][:k], data["point"][1][:k]

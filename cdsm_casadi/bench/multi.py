@@ -35,6 +35,9 @@ from .._io import atomic_write_text
 from .common import EXTRA_DRAWS, GOAL, SUCCESS_RADIUS, best_time, sphere_grid
 from .common import nearest_dist as _nearest
 from .common import tangent_xy as _chart
+import cdsm_casadi as cd
+from ..manifolds import Sphere
+import argparse
 DEFAULT_SHAPES = ("Angle", "GShape", "JShape", "WShape")
 MULTIMODAL = tuple(f"Multi_Models_{k}" for k in range(1, 5))
 TARGETS = {"traj_spatial": 0.0042, "path_distance": 0.0437, "success": 1.0}
@@ -55,7 +58,6 @@ def add_arguments(p):
 
 
 def _build(variant, demos, segments, one_segments):
-    import cdsm_casadi as cd
     M = cd.Sphere()
     t0 = time.perf_counter()
     if variant == "one":
@@ -82,7 +84,6 @@ def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6, 
                 grid_steps=400, plots=None):
     """One shape, one variant: the figures of the module docstring (a dict). ``plots``: a dict
     that receives what :func:`plot_shape` draws (curves, DS, random starts and their rollouts)."""
-    import cdsm_casadi as cd
     M = cd.Sphere()
     curves, ds, t_fit = _build(variant, demos, segments, one_segments)
     I = demos[0].shape[0]
@@ -135,10 +136,11 @@ def plot_shape(out, name, demos, drawn, n_field=41):
     :func:`run_variant` collected), in the log-map chart at the goal: the field (pushed forward
     to the chart, streamlines shaded by log speed), the demos coloured by their group, each group's
     curve, the random starts and their rollouts (200 × 0.01 s)."""
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib
     matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
     import matplotlib.pyplot as plt
-    from ..manifolds import Sphere
     M = Sphere()
     xy_demos = [_chart(d) for d in demos]
     lim = 1.12 * max(max(np.abs(xy).max() for xy in xy_demos),
@@ -226,7 +228,6 @@ def bench(names, variants, starts, out, *, grid_n=20, grid_steps=400, segments=1
     ``starts(i, name, K)`` → (δ (K, 2), [δ of each further draw]): the random starts of shape i
     (the same for every variant). Returns the summary (``"unimodal/one"``, … → figures).
     """
-    import cdsm_casadi as cd
     grid = sphere_grid(grid_n) if grid_n > 0 else None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -302,7 +303,6 @@ def bench(names, variants, starts, out, *, grid_n=20, grid_steps=400, segments=1
 
 def run(args) -> int:
     """``python -m cdsm_casadi.bench.multi``: random starts drawn per shape from seeds (seed, i)."""
-    import cdsm_casadi as cd
     if args.shapes == ["all"]:
         names = cd.datasets.lasa_s2_names()
     else:
@@ -333,7 +333,6 @@ def run_lasa_s2(args) -> int:
     shapes (default: the 26), random starts (one generator seeded ``seed`` drawn shape after
     shape; further draws seeded (seed, 1 + k, i)), one-curve segments (``--segments``), whole-
     sphere grid (``--grid``, ``--grid-steps``) and output folder of ``bench lasa-s2``."""
-    import cdsm_casadi as cd
     variants = _parse_variants(args.curves, "cdsm bench lasa-s2 --curves")
     names = list(args.shapes or cd.datasets.lasa_s2_names())
     if args.multimodal:
@@ -356,7 +355,6 @@ def run_lasa_s2(args) -> int:
 
 
 def main(argv=None) -> int:
-    import argparse
     p = argparse.ArgumentParser(prog="python -m cdsm_casadi.bench.multi", description=__doc__.splitlines()[0])
     add_arguments(p)
     return run(p.parse_args(argv))

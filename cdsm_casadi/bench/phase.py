@@ -20,6 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_write_text
+import casadi
+import cdsm_casadi as cd
+from cdsm_casadi.phase import fit_phase
 
 
 def add_arguments(p):
@@ -39,9 +42,6 @@ def _fd_violation(M, curve, ph, v_max, n=20001):
 
 
 def run(args) -> int:
-    import casadi
-    import cdsm_casadi as cd
-    from cdsm_casadi.phase import fit_phase
     M = cd.Sphere()
     names = args.shapes or cd.datasets.lasa_s2_names()
     rows, ev = [], None

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_write_text
+from cdsm_casadi import SE3, BezierCurve
 
 
 MOBILE_CASES = ("near", "side", "far", "move", "sway")
@@ -49,6 +50,7 @@ def add_arguments(p):
 
 def run(args) -> int:
     try:
+        # optional: the sim extra (Pinocchio)
         import pinocchio  # noqa: F401
     except ImportError:
         raise SystemExit("cdsm bench sim: needs Pinocchio; install the simulation extra with "
@@ -61,7 +63,7 @@ def run(args) -> int:
         raise SystemExit(f"cdsm bench sim: --case {args.case} is a mobile case (add --robot mobile)")
     if args.out is None:
         args.out = "results/bench_sim.json"
-    from cdsm_casadi import SE3, BezierCurve
+    # optional: the sim extra (Pinocchio, meshcat)
     from cdsm_casadi.sim.arm import curve_vector_from_poses, key_poses
     from cdsm_casadi.sim.dressing import ARM_NOMINAL, DressingConfig, cases, run_case
     from cdsm_casadi.sim.dsgen import dressing_evaluator
@@ -134,7 +136,7 @@ def run(args) -> int:
 
 def run_mobile(args) -> int:
     """``cdsm bench sim --robot mobile`` (see the module doc)."""
-    from cdsm_casadi import SE3, BezierCurve
+    # optional: the sim extra (Pinocchio, meshcat)
     from cdsm_casadi.sim.arm import curve_vector_from_poses, key_poses
     from cdsm_casadi.sim.dsgen import dressing_evaluator
     from cdsm_casadi.sim.mobile import load_mobile

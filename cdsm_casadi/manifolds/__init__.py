@@ -1,4 +1,7 @@
-"""Manifolds and Lie groups: symbolic and numeric maps with one argument order."""
+"""Manifolds and Lie groups: symbolic and numeric maps with one argument order.
+
+Layer 1 (geometry): the maps, and the projection protocol the DS layer (:mod:`cdsm_casadi.ds_graph`) calls.
+"""
 from .base import LieGroup, Manifold
 from .euclidean import Euclidean
 from .lie import SE3, SO3

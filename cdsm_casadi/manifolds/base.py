@@ -26,9 +26,10 @@ import numpy as np
 
 from .._layout import POINT_TOL, PointCheck, from_cols, point_defect, to_cols
 from .._ops import backend, is_casadi
+import casadi as ca
 
 
-def _rng(rng) -> np.random.Generator:
+def as_rng(rng) -> np.random.Generator:
     if isinstance(rng, np.random.Generator):
         return rng
     return np.random.default_rng(rng)
@@ -116,7 +117,6 @@ class Manifold:
         own once, then :meth:`proximity_from_features` compares it with every sample."""
         ops, (x,) = backend(x)
         if ops.name == "casadi":
-            import casadi as ca
             return ca.vec(x)
         k = len(self.point_shape)
         return x.reshape(x.shape[:x.ndim - k] + (-1,)) if k == 1 else \
@@ -142,7 +142,6 @@ class Manifold:
         """Default: :meth:`proximity` of the points the features are."""
         ops, (fx, fy) = backend(fx, fy)
         if len(self.point_shape) == 2 and ops.name == "casadi":
-            import casadi as ca
             fx, fy = ca.reshape(fx, *self.point_shape), ca.reshape(fy, *self.point_shape)
         elif len(self.point_shape) == 2:
             sh = self.point_shape
@@ -258,7 +257,6 @@ _DEXP_CACHE: dict = {}
 def _dexp_function(manifold):
     fun = _DEXP_CACHE.get(manifold)
     if fun is None:
-        import casadi as ca
         x = ca.SX.sym("x", int(np.prod(manifold.point_shape)))
         v = ca.SX.sym("v", int(np.prod(manifold.tangent_shape)))
         w = ca.SX.sym("w", v.numel())
@@ -290,7 +288,6 @@ def _mapped(fun, B):
 
 def _call(fun, manifold, args, shapes, out_shape):
     """Evaluate a flat-vector CasADi function on manifold-shaped arguments of any backend."""
-    import casadi as ca
     if any(is_casadi(a) for a in args):
         flat = [ca.vec(a) if is_casadi(a) else ca.DM(np.asarray(a, float).reshape(-1, order="F"))
                 for a in args]

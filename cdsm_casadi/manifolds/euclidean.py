@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._ops import backend
-from .base import Manifold, _rng
+from .base import Manifold, as_rng
 
 
 @dataclass(frozen=True)
@@ -53,8 +53,8 @@ class Euclidean(Manifold):
 
     def random_point(self, rng=None, size=None):
         shape = () if size is None else ((size,) if np.isscalar(size) else tuple(size))
-        return _rng(rng).normal(size=shape + (self.n,))
+        return as_rng(rng).normal(size=shape + (self.n,))
 
     def random_tangent(self, x, rng=None, scale=1.0):
         x = np.asarray(x, dtype=float)
-        return scale * _rng(rng).normal(size=x.shape)
+        return scale * as_rng(rng).normal(size=x.shape)

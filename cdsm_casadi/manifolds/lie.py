@@ -15,10 +15,13 @@ from typing import ClassVar
 import numpy as np
 
 from .._ops import backend, even_fn
-from .base import LieGroup, _rng
-from .sphere import _EPS, atan2_over_r, cos_sqrt, sinc_sqrt
+from .base import LieGroup, as_rng
+from .sphere import EPS, atan2_over_r, cos_sqrt, sinc_sqrt
+import casadi as ca
+from .._ops import NP
+from scipy.spatial.transform import Rotation
 
-# Taylor coefficients in θ² (θ² < _EPS).
+# Taylor coefficients in θ² (θ² < EPS).
 # B(θ) = (θ - sin θ)/θ³
 _B = [1 / 6, -1 / 120, 1 / 5040, -1 / 362880, 1 / 39916800, -1 / 6227020800]
 # C(θ) = (1 - (θ/2) cot(θ/2)) / θ²   (the [ω]ײ coefficient of V⁻¹)
@@ -80,7 +83,6 @@ def quat_to_matrix(ops, q):
             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
     if ops.name == "numpy":
         return np.stack([np.stack(np.broadcast_arrays(*r), axis=-1) for r in rows], axis=-2)
-    import casadi as ca
     return ca.vertcat(*[ca.horzcat(*r) for r in rows])
 
 
@@ -89,7 +91,7 @@ def _left_jacobian_apply(ops, w, v):
     t2 = ops.dot(w, w)
     a = 0.5 * sinc_sqrt(ops, t2 / 4.0) ** 2
     b = even_fn(ops, t2, lambda t: (ops.sqrt(t) - ops.sin(ops.sqrt(t))) / (t * ops.sqrt(t)),
-                _B, _EPS)
+                _B, EPS)
     wv = _cross(ops, w, v)
     return v + ops.scale(a, wv) + ops.scale(b, _cross(ops, w, wv))
 
@@ -102,7 +104,7 @@ def _left_jacobian_inv_apply(ops, w, t):
         h = 0.5 * ops.sqrt(tt)
         return (1.0 - h * ops.cos(h) / ops.sin(h)) / tt
 
-    c = even_fn(ops, t2, exact, _C, _EPS)
+    c = even_fn(ops, t2, exact, _C, EPS)
     wt = _cross(ops, w, t)
     return t - 0.5 * wt + ops.scale(c, _cross(ops, w, wt))
 
@@ -202,11 +204,11 @@ class SO3(LieGroup):
         return quat_to_matrix(ops, g)
 
     def random_point(self, rng=None, size=None):
-        return _random_quat(_rng(rng), _shape(size))
+        return _random_quat(as_rng(rng), _shape(size))
 
     def random_tangent(self, x, rng=None, scale=1.0):
         x = np.asarray(x, dtype=float)
-        return scale * _rng(rng).normal(size=x.shape[:-1] + (3,))
+        return scale * as_rng(rng).normal(size=x.shape[:-1] + (3,))
 
     @property
     def point_constraint(self):
@@ -315,7 +317,6 @@ class SE3(LieGroup):
         """Homogeneous transform (numpy, (..., 4, 4))."""
         g = np.asarray(g, dtype=float)
         T = np.zeros(g.shape[:-1] + (4, 4))
-        from .._ops import NP
         T[..., :3, :3] = quat_to_matrix(NP, g[..., :4])
         T[..., :3, 3] = g[..., 4:]
         T[..., 3, 3] = 1.0
@@ -323,7 +324,6 @@ class SE3(LieGroup):
 
     def from_matrix(self, T):
         """Pose ``(7,)`` (w ≥ 0) from a homogeneous transform (numpy, (..., 4, 4))."""
-        from scipy.spatial.transform import Rotation
         T = np.asarray(T, dtype=float)
         lead = T.shape[:-2]
         xyzw = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat()
@@ -332,13 +332,13 @@ class SE3(LieGroup):
         return np.concatenate([q.reshape(lead + (4,)), T[..., :3, 3]], axis=-1)
 
     def random_point(self, rng=None, size=None):
-        rng = _rng(rng)
+        rng = as_rng(rng)
         shape = _shape(size)
         return np.concatenate([_random_quat(rng, shape), rng.normal(size=shape + (3,))], axis=-1)
 
     def random_tangent(self, x, rng=None, scale=1.0):
         x = np.asarray(x, dtype=float)
-        return scale * _rng(rng).normal(size=x.shape[:-1] + (6,))
+        return scale * as_rng(rng).normal(size=x.shape[:-1] + (6,))
 
     @property
     def point_constraint(self):

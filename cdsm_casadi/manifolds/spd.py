@@ -35,7 +35,7 @@ import numpy as np
 
 from .. import linalg as la
 from .._ops import backend
-from .base import Manifold, _rng
+from .base import Manifold, as_rng
 
 MAX_N = la.MAX_N
 
@@ -293,7 +293,7 @@ class SPD(Manifold):
     # -- sampling and validation ---------------------------------------------------------------
     def random_point(self, rng=None, size=None):
         """Random SPD matrices ``U diag(e^u) Uᵀ``, U Haar-orthogonal, u ~ U(−1, 1): κ ≤ e² ≈ 7.4."""
-        rng = _rng(rng)
+        rng = as_rng(rng)
         shape = () if size is None else ((size,) if np.isscalar(size) else tuple(size))
         G = rng.normal(size=shape + (self.n, self.n))
         U, R = np.linalg.qr(G)
@@ -309,7 +309,7 @@ class SPD(Manifold):
         """
         x = np.asarray(x, dtype=float)
         self._np_args(x)
-        A = _rng(rng).normal(size=x.shape)
+        A = as_rng(rng).normal(size=x.shape)
         return scale * _congruence(self._np_chol(x), _sym(A))
 
     @property

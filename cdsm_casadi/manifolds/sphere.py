@@ -11,10 +11,10 @@ from typing import ClassVar
 import numpy as np
 
 from .._ops import backend, even_fn, polyval
-from .base import Manifold, _rng
+from .base import Manifold, as_rng
 
-# Taylor coefficients in θ², used where θ² < _EPS (first dropped term < 1e-17).
-_EPS = 1e-2
+# Taylor coefficients in θ², used where θ² < EPS (first dropped term < 1e-17).
+EPS = 1e-2
 _COS = [1.0, -1 / 2, 1 / 24, -1 / 720, 1 / 40320, -1 / 3628800, 1 / 479001600]
 _SINC = [1.0, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800, 1 / 6227020800]
 # C(z) = cos√z, S(z) = sin√z/√z = Σ (−z)^k/(2k+1)! and S', S'' as Taylor series in z, used by
@@ -30,12 +30,12 @@ _TINY = 1e-300
 
 def cos_sqrt(ops, t2):
     """cos(θ) from θ²."""
-    return even_fn(ops, t2, lambda t: ops.cos(ops.sqrt(t)), _COS, _EPS)
+    return even_fn(ops, t2, lambda t: ops.cos(ops.sqrt(t)), _COS, EPS)
 
 
 def sinc_sqrt(ops, t2):
     """sin(θ)/θ from θ²."""
-    return even_fn(ops, t2, lambda t: ops.sin(ops.sqrt(t)) / ops.sqrt(t), _SINC, _EPS)
+    return even_fn(ops, t2, lambda t: ops.sin(ops.sqrt(t)) / ops.sqrt(t), _SINC, EPS)
 
 
 def atan2_over_r(ops, r2, c):
@@ -45,7 +45,7 @@ def atan2_over_r(ops, r2, c):
     r → 0 (the antipode of a sphere, or a rotation by π) the value is large but finite.
     """
     q = r2 / (c * c + _TINY)
-    small = (q < _EPS) * (c > 0)
+    small = (q < EPS) * (c > 0)
     r2_safe = ops.where(small, 1.0 + 0 * r2, ops.fmax(r2, _TINY))
     c_safe = ops.where(small, 1.0 + 0 * c, c)
     q_safe = ops.where(small, q, 0 * q)
@@ -183,12 +183,12 @@ class Sphere(Manifold):
 
     def random_point(self, rng=None, size=None):
         shape = () if size is None else ((size,) if np.isscalar(size) else tuple(size))
-        p = _rng(rng).normal(size=shape + (self.n + 1,))
+        p = as_rng(rng).normal(size=shape + (self.n + 1,))
         return p / np.linalg.norm(p, axis=-1, keepdims=True)
 
     def random_tangent(self, x, rng=None, scale=1.0):
         x = np.asarray(x, dtype=float)
-        v = _rng(rng).normal(size=x.shape)
+        v = as_rng(rng).normal(size=x.shape)
         v = v - np.sum(v * x, axis=-1, keepdims=True) * x
         return scale * v
 
