@@ -16,11 +16,12 @@ Public interface (every factory is cached per layout and returns a ``casadi.Func
 * :func:`symbol_type` (SX or MX), :func:`renamed`, :func:`cse_function`,
   :func:`has_proximity_metric`.
 
-What the projection needs of a manifold is the projection protocol of
-:class:`cdsm_casadi.manifolds.Manifold` (``proximity``, ``proximity_features``,
-``proximity_from_features``, ``proximity_metric``, ``projection_objective``,
-``projection_segment_derivatives``, ``exact_projection_hessian``, ``dist_residual``,
-``symbolic_call_nodes``); nothing else above geometry is used here but the curve's blocks.
+What the projection needs of a manifold beyond its maps is named here, as this layer's own
+protocol: :class:`ProjectionManifold` (``proximity_features``, ``proximity_from_features``,
+``proximity_metric``, ``projection_objective``, ``dist_residual``, ``exact_projection_hessian``,
+``symbolic_call_nodes``, ``injectivity_radius``; and, where a manifold has it, the closed form
+``projection_segment_derivatives``). :class:`cdsm_casadi.manifolds.Manifold` implements it;
+the hooks still live on the manifold classes (moving them out is a follow-up).
 
 The layers above consume these factories: :mod:`cdsm_casadi.runtime` compiles them in-process,
 :mod:`cdsm_casadi.codegen` writes them out as C, :mod:`cdsm_casadi.ds` wraps them in
@@ -31,6 +32,7 @@ from __future__ import annotations
 import functools
 import itertools
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import casadi as ca
 import numpy as np
@@ -39,6 +41,39 @@ from ._ops import as_shape as _shape
 from .curve import BezierCurve, curve_blocks, flat_size
 from .manifolds import Manifold
 from .phase_curve import solve_local
+
+
+# -- what the projection needs of a manifold ----------------------------------------------
+@runtime_checkable
+class ProjectionManifold(Protocol):
+    """The projection protocol: what this layer asks of a manifold beyond its maps
+    (``exp``, ``log``, ``dexp``, ``transport``, ``norm``, ``sq_dist``, the shapes).
+
+    Every :class:`~cdsm_casadi.manifolds.Manifold` implements it (defaults from the distance in
+    the base class, cheaper closed forms in the subclasses); this is the DS layer's own,
+    named statement of it, so that a new manifold knows what the projection will call.
+    """
+
+    #: exact second derivatives of the objective are affordable (else Gauss–Newton/secant steps)
+    exact_projection_hessian: bool
+    #: the inlined graph is too large to compile: build the DS in MX with call nodes
+    symbolic_call_nodes: bool
+    injectivity_radius: float
+
+    def proximity_features(self, x):
+        """Features of a point from which :meth:`proximity_from_features` compares two points."""
+
+    def proximity_from_features(self, fx, fy):
+        """A cheap function of d(x, y), increasing in it (the grid scan's comparison)."""
+
+    def proximity_metric(self, p):
+        """The distance as a function of a proximity value, or None (the bounded warm check)."""
+
+    def projection_objective(self, x, y):
+        """A function of d(x, y) with the same minimisers as ½ d² (the Newton objective)."""
+
+    def dist_residual(self, x, y):
+        """r with ‖r‖ = d(x, y) (the Gauss–Newton model)."""
 
 
 @dataclass(frozen=True)

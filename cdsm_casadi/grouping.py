@@ -23,11 +23,11 @@ Layer 6 (extensions): on :func:`cdsm_casadi.fitting.fit_curve`.
 from __future__ import annotations
 
 import numpy as np
+from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.spatial.distance import squareform
 
 from .fitting import fit_curve, validate_demos
 from .manifolds import Manifold
-from scipy.cluster.hierarchy import fcluster, linkage
-from scipy.spatial.distance import squareform
 
 #: samples of each curve a far curve is fitted to (:func:`far_curves`)
 FAR_SAMPLES = 100

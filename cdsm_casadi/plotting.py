@@ -20,8 +20,9 @@ Layer 7 (front ends).
 """
 from __future__ import annotations
 
-import numpy as np
 from pathlib import Path
+
+import numpy as np
 
 DEMO_COLOR = "#9ecae1"      # light blue: reference data
 CURVE_COLOR = "#08306b"     # dark blue: the fitted curve

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 import cdsm_casadi as cd
 from cdsm_casadi.phase import fit_phase
 

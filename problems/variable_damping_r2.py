@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 import cdsm_casadi as cd
 from cdsm_casadi import damping as dm
 

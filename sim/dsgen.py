@@ -19,6 +19,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+
 from cdsm_casadi import CurveDS
 from cdsm_casadi import SE3
 from cdsm_casadi.codegen import generate

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from cdsm_casadi import SE3, BezierCurve
 from cdsm_casadi import SE3
 

@@ -248,3 +248,11 @@ def test_library_does_not_import_top_level_problems(module):
     bad = [imp.where() for imp in ALL if imp.module == f"{PKG}.{module}"
            and imp.target.split(".")[0] in ("problems", "sim")]
     assert not bad, "\n".join(bad)
+
+
+def test_every_manifold_implements_the_projection_protocol():
+    """The DS layer's statement of what it asks of a manifold (ds_graph.ProjectionManifold)."""
+    from cdsm_casadi import SE3, SO3, SPD, Euclidean, Sphere
+    from cdsm_casadi.ds_graph import ProjectionManifold
+    for M in (Euclidean(3), Sphere(), SO3(), SE3(0.1), SPD(2)):
+        assert isinstance(M, ProjectionManifold), M

@@ -22,16 +22,16 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+import re
 
 import numpy as np
+import casadi as ca
+import casadi
 
 from .._io import atomic_write_text
 from .._layout import ROLLOUT_COUNTERS as COUNTERS
 from .common import best_time
-import casadi as ca
 from cdsm_casadi.evaluator import load_casadi_functions
-import re
-import casadi
 import cdsm_casadi as cd
 from cdsm_casadi.ds import ProjectionSettings
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+
 from ..manifolds import Sphere
 
 GOAL = np.array([0.0, 0.0, 1.0])

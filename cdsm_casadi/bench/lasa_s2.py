@@ -47,6 +47,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import casadi
 
 from .._io import atomic_write_text
 from .common import EXTRA_DRAWS, GOAL, SUCCESS_RADIUS, best_time, sphere_grid
@@ -55,7 +56,6 @@ from .common import tangent_xy as _tangent_xy
 from .fit import cpu_model
 from ..manifolds import Sphere
 import cdsm_casadi as cd
-import casadi
 from .multi import run_lasa_s2
 
 PAPER = {  # Table I of the paper (mean ± std over shapes)

@@ -32,13 +32,13 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+import scipy.linalg as sl
 
 import cdsm_casadi
 from cdsm_casadi import SE3, SO3, Euclidean, Sphere
 from cdsm_casadi._io import atomic_write_text
 from cdsm_casadi.codegen_util import (batch_from_casadi, batch_to_casadi, compile_function,
                                       load_external)
-import scipy.linalg as sl
 
 MAPS = ("exp", "log", "dist", "transport")
 # argument kinds, base point first

@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+import casadi
 
 from .._io import atomic_write_text
-import casadi
 import cdsm_casadi as cd
 from cdsm_casadi.phase import fit_phase
 

@@ -23,10 +23,10 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
+import casadi as ca
 
 from .._layout import POINT_TOL, PointCheck, from_cols, point_defect, to_cols
 from .._ops import backend, is_casadi
-import casadi as ca
 
 
 def as_rng(rng) -> np.random.Generator:

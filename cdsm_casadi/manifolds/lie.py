@@ -13,13 +13,13 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
+import casadi as ca
+from scipy.spatial.transform import Rotation
 
 from .._ops import backend, even_fn
 from .base import LieGroup, as_rng
 from .sphere import EPS, atan2_over_r, cos_sqrt, sinc_sqrt
-import casadi as ca
 from .._ops import NP
-from scipy.spatial.transform import Rotation
 
 # Taylor coefficients in θ² (θ² < EPS).
 # B(θ) = (θ - sin θ)/θ³
