@@ -30,21 +30,21 @@ import json
 import os
 import threading
 from pathlib import Path
+import dataclasses
+import warnings
 
 import numpy as np
+import casadi as ca
 
 from . import multi_rollout
 from ._layout import from_cols, to_cols
 from .curve import BezierCurve
 from .grouping import far_curves, resolve_bundles
-import casadi as ca
 from .codegen_util import compile_c, generate_c
-import dataclasses
 from ._io import atomic_write_json
 from ._layout import PointCheck
 from ._layout import rollout_args
 from .ds import CurveDS, ProjectionSettings
-import warnings
 from ._build import compile_cached
 from .codegen_util import CompilerNotFoundError
 

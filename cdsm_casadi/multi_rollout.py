@@ -27,9 +27,9 @@ import ctypes as C
 import threading
 
 import numpy as np
+import casadi as ca
 
 from .rollout import driver_constants, driver_source, phase_field, warm_functions, warm_names
-import casadi as ca
 
 #: counters of a rollout (stats), accumulated over curves and steps
 COUNTERS = ("full_projections", "warm_steps", "newton_evaluations", "warm_rejected", "full_checks")

@@ -28,6 +28,7 @@ import json
 import sys
 import time
 from pathlib import Path
+import argparse
 
 import numpy as np
 
@@ -37,7 +38,6 @@ from .common import nearest_dist as _nearest
 from .common import tangent_xy as _chart
 import cdsm_casadi as cd
 from ..manifolds import Sphere
-import argparse
 DEFAULT_SHAPES = ("Angle", "GShape", "JShape", "WShape")
 MULTIMODAL = tuple(f"Multi_Models_{k}" for k in range(1, 5))
 TARGETS = {"traj_spatial": 0.0042, "path_distance": 0.0437, "success": 1.0}
