@@ -57,23 +57,22 @@ class Import:
     text: str
     in_function: bool
     commented: bool
+    root: Path
 
     def where(self) -> str:
-        return f"{self.path.relative_to(ROOT)}:{self.line}: {self.text.strip()}"
+        return f"{self.path.relative_to(self.root)}:{self.line}: {self.text.strip()}"
 
 
-def module_files() -> dict[str, Path]:
+def module_files(root: Path = ROOT, folders: dict = FOLDERS) -> dict[str, Path]:
+    """{dotted module name: file} for every .py under the folders (mapped to their prefixes)."""
     out = {}
-    for folder, prefix in FOLDERS.items():
-        for path in sorted((ROOT / folder).rglob("*.py")):
-            parts = path.relative_to(ROOT / folder).with_suffix("").parts
+    for folder, prefix in folders.items():
+        for path in sorted((root / folder).rglob("*.py")):
+            parts = path.relative_to(root / folder).with_suffix("").parts
             if parts[-1] == "__init__":
                 parts = parts[:-1]
             out[".".join((prefix,) + parts)] = path
     return out
-
-
-MODULES = module_files()
 
 
 def _function_lines(tree) -> set:
@@ -86,7 +85,7 @@ def _function_lines(tree) -> set:
     return lines
 
 
-def imports_of(module: str, path: Path) -> list[Import]:
+def imports_of(module: str, path: Path, modules: dict, root: Path = ROOT) -> list[Import]:
     src = path.read_text()
     lines = src.splitlines()
     tree = ast.parse(src, str(path))
@@ -109,7 +108,7 @@ def imports_of(module: str, path: Path) -> list[Import]:
         text = lines[node.lineno - 1]
         commented = any(w in c for c in (text.partition("#")[2], comment_above(node.lineno))
                         for w in ("optional", "lazy"))
-        out.append(Import(module, target, tuple(names), path, node.lineno, text, id(node) in in_fn, commented))
+        out.append(Import(module, target, tuple(names), path, node.lineno, text, id(node) in in_fn, commented, root))
 
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -123,7 +122,7 @@ def imports_of(module: str, path: Path) -> list[Import]:
             else:
                 target = node.module
             names = [a.name for a in node.names]
-            subs = [f"{target}.{n}" for n in names if f"{target}.{n}" in MODULES]
+            subs = [f"{target}.{n}" for n in names if f"{target}.{n}" in modules]
             if subs and len(subs) == len(names):     # `from pkg import submodule`
                 for s, n in zip(subs, names):
                     add(s, [], node)
@@ -132,19 +131,19 @@ def imports_of(module: str, path: Path) -> list[Import]:
     return out
 
 
-ALL = [imp for m, p in MODULES.items() for imp in imports_of(m, p)]
-INTERNAL = [imp for imp in ALL if imp.target == PKG or imp.target.startswith(PKG + ".")]
+def internal(imports: list[Import], pkg: str = PKG) -> list[Import]:
+    return [imp for imp in imports if imp.target == pkg or imp.target.startswith(pkg + ".")]
 
 
-def _resolve(target: str) -> str:
+def _resolve(target: str, modules: dict) -> str:
     """The module a dotted import target names (a name imported from a module: that module)."""
-    while target not in MODULES and "." in target:
+    while target not in modules and "." in target:
         target = target.rsplit(".", 1)[0]
     return target
 
 
-def layer_of(module: str) -> int:
-    rel = module[len(PKG) + 1:] if module != PKG else ""
+def layer_of(module: str, pkg: str = PKG) -> int:
+    rel = module[len(pkg) + 1:] if module != pkg else ""
     best, best_len = None, -1
     for i, (_, names) in enumerate(LAYERS):
         for n in names:
@@ -155,28 +154,17 @@ def layer_of(module: str) -> int:
     return best
 
 
-def test_every_module_has_a_layer():
-    missing = []
-    for m in MODULES:
-        try:
-            layer_of(m)
-        except LookupError as e:
-            missing.append(str(e))
-    assert not missing, "\n".join(missing)
+def private_name_errors(imports: list[Import], pkg: str = PKG) -> list[str]:
+    return [f"{imp.where()}  ← imports private {n!r} from {imp.target}"
+            for imp in internal(imports, pkg) for n in imp.names
+            if n.startswith("_") and not (n.startswith("__") and n.endswith("__"))]
 
 
-def test_no_private_names_across_modules():
-    bad = [f"{imp.where()}  ← imports private {n!r} from {imp.target}"
-           for imp in INTERNAL for n in imp.names
-           if n.startswith("_") and not (n.startswith("__") and n.endswith("__"))]
-    assert not bad, "private names imported from another module:\n" + "\n".join(bad)
-
-
-def test_no_import_cycles():
-    graph: dict[str, dict[str, Import]] = {m: {} for m in MODULES}
-    for imp in INTERNAL:
-        dst = _resolve(imp.target)
-        if dst != imp.module and dst in MODULES:
+def cycle_errors(modules: dict, imports: list[Import], pkg: str = PKG) -> list[str]:
+    graph: dict[str, dict[str, Import]] = {m: {} for m in modules}
+    for imp in internal(imports, pkg):
+        dst = _resolve(imp.target, modules)
+        if dst != imp.module and dst in modules:
             graph[imp.module].setdefault(dst, imp)
     # Tarjan's strongly connected components
     index, low, stack, on, sccs = {}, {}, [], set(), []
@@ -209,22 +197,22 @@ def test_no_import_cycles():
     for comp in sccs:
         msgs.append("cycle among " + ", ".join(comp) + ":")
         msgs += ["  " + graph[a][b].where() for a in comp for b in graph[a] if b in comp]
-    assert not msgs, "\n".join(msgs)
+    return msgs
 
 
-def test_imports_go_down_the_layers():
+def layer_errors(modules: dict, imports: list[Import]) -> list[str]:
     bad = []
-    for imp in INTERNAL:
-        dst = _resolve(imp.target)
-        if dst in MODULES and layer_of(dst) > layer_of(imp.module):
+    for imp in internal(imports):
+        dst = _resolve(imp.target, modules)
+        if dst in modules and layer_of(dst) > layer_of(imp.module):
             bad.append(f"{imp.where()}  ← {LAYERS[layer_of(imp.module)][0]} imports "
                        f"{LAYERS[layer_of(dst)][0]} ({dst})")
-    assert not bad, "imports up the layers:\n" + "\n".join(bad)
+    return bad
 
 
-def test_function_level_imports_only_for_optional_dependencies():
+def function_level_errors(imports: list[Import]) -> list[str]:
     bad = []
-    for imp in ALL:
+    for imp in imports:
         if not imp.in_function:
             continue
         top = imp.target.split(".")[0]
@@ -235,12 +223,65 @@ def test_function_level_imports_only_for_optional_dependencies():
         elif not imp.commented:
             bad.append(f"{imp.where()}  ← lazy import of an optional dependency without a comment "
                        "(# optional: ... or # lazy: ...)")
+    return bad
+
+
+MODULES = module_files()
+ALL = [imp for m, p in MODULES.items() for imp in imports_of(m, p, MODULES)]
+INTERNAL = internal(ALL)
+
+
+def test_every_module_has_a_layer():
+    missing = []
+    for m in MODULES:
+        try:
+            layer_of(m)
+        except LookupError as e:
+            missing.append(str(e))
+    assert not missing, "\n".join(missing)
+
+
+def test_no_private_names_across_modules():
+    bad = private_name_errors(ALL)
+    assert not bad, "private names imported from another module:\n" + "\n".join(bad)
+
+
+def test_no_import_cycles():
+    msgs = cycle_errors(MODULES, ALL)
+    assert not msgs, "\n".join(msgs)
+
+
+def test_imports_go_down_the_layers():
+    bad = layer_errors(MODULES, ALL)
+    assert not bad, "imports up the layers:\n" + "\n".join(bad)
+
+
+def test_function_level_imports_only_for_optional_dependencies():
+    bad = function_level_errors(ALL)
     assert not bad, "function-level imports:\n" + "\n".join(bad)
 
 
 def test_the_checks_see_the_package():
     assert len(MODULES) > 50 and len(INTERNAL) > 100
     assert f"{PKG}.sim.dressing" in MODULES and f"{PKG}.problems.curve_fit" in MODULES
+
+
+def test_the_checks_name_the_offending_line(tmp_path):
+    """Each check fails on a package built to break it, naming the file and line."""
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from .b import _hidden\n")
+    (pkg / "b.py").write_text("import os\n\n\ndef f():\n    from . import a\n    import json\n    return a, json\n\n\n"
+                              "def g():\n    import matplotlib  # lazy: plots only\n    return matplotlib\n\n\n_hidden = 1\n")
+    mods = module_files(tmp_path, {"pkg": "pkg"})
+    imps = [imp for m, p in mods.items() for imp in imports_of(m, p, mods, tmp_path)]
+    assert private_name_errors(imps, "pkg") == ["pkg/a.py:1: from .b import _hidden  ← imports private '_hidden' from pkg.b"]
+    cyc = cycle_errors(mods, imps, "pkg")
+    assert cyc[0] == "cycle among pkg.a, pkg.b:" and "  pkg/b.py:5: from . import a" in cyc
+    fl = function_level_errors(imps)
+    assert len(fl) == 2 and fl[0].startswith("pkg/b.py:5: from . import a  ← not an optional")
+    assert fl[1].startswith("pkg/b.py:6: import json  ← not an optional")
 
 
 @pytest.mark.parametrize("module", ["fitting", "phase", "curve"])
