@@ -62,7 +62,7 @@ def screenshot(html_path, png_path, *, size=(1280, 800), budget_ms=15000,
     (meshcat animations advance in virtual time, so a non-looping animation shorter than the
     budget is shown at its last frame; how far a shorter budget gets is not reproducible: page
     loading runs in real time). at : seconds into the animation, or ``"end"``, to hold it at
-    (pages from ``sim.viz`` read it from the URL fragment ``#t=...``); None lets it play.
+    (pages from ``cdsm_casadi.sim.viz`` read it from the URL fragment ``#t=...``); None lets it play.
     timeout_s : wall-clock limit (default budget + 90 s).
 
     Raises :class:`ChromiumNotFound` if there is no Chromium, ``FileNotFoundError`` if the page

@@ -4,13 +4,13 @@ One run (:func:`run_case`) wires the pieces together, tick by tick (dt = 1 ms):
 
 1. camera (30 Hz): true keypoints (static, moving to a new configuration, or moving
    continuously) + Gaussian noise, a confidence, occasional dropouts (confidence < 0.9 and a
-   wrong estimate: a jump); :class:`sim.arm.ArmTracker` keeps the last good estimate; when it
+   wrong estimate: a jump); :class:`cdsm_casadi.sim.arm.ArmTracker` keeps the last good estimate; when it
    changes, the arm curve is rebuilt in closed form and the generated evaluator re-targeted
    with ``set_curve`` (no recompilation);
 2. kinematics: TCP pose x (SE(3), base frame) and LOCAL twist ẋ = J q̇;
 3. DS: D(x) f(x) and f(x) (body twists (ω, v)), phase s̃, closest point π(x) and the distance
    to it, all from the generated C evaluator of ``VariableDampingDS`` (:class:`VariableDamping`);
-4. controller: τ of :mod:`sim.controller` (applied), and the same law with the *other* damping
+4. controller: τ of :mod:`cdsm_casadi.sim.controller` (applied), and the same law with the *other* damping
    choice (fixed if variable is applied, and vice versa) for the paper's comparison plots;
 5. dynamics: external push wrench at the TCP, ``pin.aba``, semi-implicit Euler, joint stops.
 
@@ -56,7 +56,7 @@ class VariableDamping:
     applied as D(x) = D(s̃)^α, α = smoothstep(dist(x, π(x))/threshold) (identity on the curve).
 
     Evaluated by the generated C library of ``cdsm_casadi.damping.VariableDampingDS`` with
-    ``LinearDiagonalDamping`` (see :func:`sim.dsgen.dressing_evaluator`).
+    ``LinearDiagonalDamping`` (see :func:`cdsm_casadi.sim.dsgen.dressing_evaluator`).
     """
 
     start: float = 0.5

@@ -58,7 +58,7 @@ def dressing_evaluator(curve, k_tc: float = 1.0, k_nc: float = 2.0, k_g: float =
                        duration: float = 10.0, damping=None, flags=("-O2",), cache: Path | None = None):
     """A generated, compiled evaluator of the dressing DS for ``curve``, re-targeted to it.
 
-    ``damping``: a :class:`sim.dressing.VariableDamping` (or anything with ``schedule()`` and
+    ``damping``: a :class:`cdsm_casadi.sim.dressing.VariableDamping` (or anything with ``schedule()`` and
     ``threshold``): the evaluator is then the generated ``VariableDampingDS`` (``f`` returns
     D(x) f(x), ``damping(x)`` gives D, the nominal f and dist(x, π(x))).
     """

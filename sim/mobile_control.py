@@ -23,7 +23,7 @@ is
   configurations, which lets the base take over the reach.
 * joint position limits: a velocity damper, k_lim = 1/``limit_horizon``, margin m, for the
   three limited joints (2, 3, 5); the other three are continuous.
-* self-collision: the distances d and gradients G of ``sim.mobile.COLLISION_PAIRS`` (arm spheres
+* self-collision: the distances d and gradients G of ``cdsm_casadi.sim.mobile.COLLISION_PAIRS`` (arm spheres
   against the chassis box and the shoulder column; wrist and hand against the floor), a velocity
   damper with k_col = 1/``collision_horizon`` towards d_min.
 
@@ -194,7 +194,7 @@ class VelocityQP:
 
 
 def random_problem(qp: VelocityQP, rng, twist_scale: float = 1.0, margin: float = 0.0) -> tuple[QPProblem, np.ndarray]:
-    """A tick's QP at a random collision-free configuration (``sim.mobile.random_configuration``:
+    """A tick's QP at a random collision-free configuration (``cdsm_casadi.sim.mobile.random_configuration``:
     limited joints anywhere within their limits less ``margin``, so near the limits and near the
     chassis too; configurations with a pair closer than d_min are drawn again) and a random DS
     twist (each entry N(0, twist_scale²), rad/s and m/s). Returns (problem, q)."""

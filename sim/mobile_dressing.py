@@ -1,8 +1,8 @@
 """The dressing task on the mobile manipulator: a velocity-controlled platform, 40 Hz commands.
 
-The task is the Franka's (``sim.dressing``, ``sim.arm``): the same arm motions
-(:class:`sim.dressing.ArmMotion`), the same key poses and closed-form SE(3) curve, the same
-generated DS library (``sim.dsgen.dressing_evaluator``, re-targeted with ``set_curve``). The
+The task is the Franka's (``cdsm_casadi.sim.dressing``, ``cdsm_casadi.sim.arm``): the same arm motions
+(:class:`cdsm_casadi.sim.dressing.ArmMotion`), the same key poses and closed-form SE(3) curve, the same
+generated DS library (``cdsm_casadi.sim.dsgen.dressing_evaluator``, re-targeted with ``set_curve``). The
 mannequin arm is the Franka's nominal arm moved into the room (:data:`MANNEQUIN`: shoulder
 0.80 m above the floor, the arm held out sideways); the world frame is the floor's.
 
@@ -15,7 +15,7 @@ One run (:func:`run_mobile_case`), on a 200 Hz simulation clock (dt = 5 ms):
 2. DS (20 Hz): end-effector pose from the *tracked* base pose and the arm's encoders (exact),
    the DS body twist ξ = f(x) (the nominal DS twist; the variable damping of the Franka's
    impedance law has no meaning for a velocity-controlled robot), held until the next update;
-3. controller (40 Hz): the velocity QP of :mod:`sim.mobile_control` → u (base v_x, v_y, ω_z in
+3. controller (40 Hz): the velocity QP of :mod:`cdsm_casadi.sim.mobile_control` → u (base v_x, v_y, ω_z in
    the base frame, six joint velocities), held for 25 ms (zero-order hold);
 4. platform (200 Hz): per joint a first-order lag v̇ = (u − v)/τ (τ = 0.06 s arm, 0.2 s base),
    saturated at the velocity limits, ``pin.integrate``; joint stops clamp the limited joints
@@ -43,7 +43,7 @@ from .mobile import COLLISION_PAIRS, MobileRobot, arm_ik, base_pose, load_mobile
 from .mobile_control import QPGains, VelocityQP
 
 #: the mannequin arm in the world (floor) frame: shoulder, elbow, wrist [m] — the Franka's
-#: nominal arm (``sim.dressing.ARM_NOMINAL``) moved 0.55 m forward and 0.55 m up
+#: nominal arm (``cdsm_casadi.sim.dressing.ARM_NOMINAL``) moved 0.55 m forward and 0.55 m up
 MANNEQUIN = ARM_NOMINAL + np.array([0.55, 0.0, 0.55])
 #: the elbow is γ(½); the reconfiguration window is the phase interval around it
 ELBOW_WINDOW = (0.35, 0.65)
@@ -167,7 +167,7 @@ class MobileConfig:
 
     @property
     def dt(self) -> float:
-        """The recording interval (control ticks), as ``sim.cli`` reads it from a result."""
+        """The recording interval (control ticks), as ``cdsm_casadi.sim.cli`` reads it from a result."""
         return 1.0 / self.platform.control_rate
 
 
@@ -226,7 +226,7 @@ def platform_step(robot: MobileRobot, q: np.ndarray, v: np.ndarray, u: np.ndarra
 def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), evaluator=None,
                     robot: MobileRobot | None = None, problems: list | None = None) -> MobileResult:
     """Simulate one case (see module doc); ``stats`` holds the loop timings. ``problems``: a list
-    that receives every tick's :class:`sim.mobile_control.QPProblem` (for the solver bench)."""
+    that receives every tick's :class:`cdsm_casadi.sim.mobile_control.QPProblem` (for the solver bench)."""
     cfg = config
     pf, cap, ring = cfg.platform, cfg.capture, cfg.ring
     robot = robot or load_mobile()

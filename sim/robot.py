@@ -1,7 +1,7 @@
 """The Franka Panda from ``example-robot-data``: 7 DoF (fingers locked), TCP frame, limits.
 
-``load_panda()`` is the one place that loads the robot; the torque loop (``sim.controller``)
-and the meshcat scene (``sim.viz``) both take its :class:`Panda`.
+``load_panda()`` is the one place that loads the robot; the torque loop (``cdsm_casadi.sim.controller``)
+and the meshcat scene (``cdsm_casadi.sim.viz``) both take its :class:`Panda`.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """real-time factor of the Franka dressing torque loop (DS + damping + controller + dynamics)
 
-Runs the dressing loop of ``sim.dressing`` (case iii by default: pushes, keypoint noise,
+Runs the dressing loop of ``cdsm_casadi.sim.dressing`` (case iii by default: pushes, keypoint noise,
 dropouts, the arm curve rebuilt at 30 Hz) ``--repeats`` times and reports the best real-time
 factor (simulated time / wall time of the whole loop, recording included), the time per
 1 ms tick split into DS (generated C evaluator + variable damping), controller (kinematics,
@@ -10,7 +10,7 @@ key poses from the keypoints, closed-form Bézier, and ``set_curve`` (the genera
 timed separately over ``--refits`` noisy keypoint sets. Targets (issue 8): ≥ 5× real time,
 re-fit ≤ 1 ms. Needs the ``sim`` extra (Pinocchio).
 
-``--robot mobile``: the mobile manipulator's loop (``sim.mobile_dressing``, case ``far`` by
+``--robot mobile``: the mobile manipulator's loop (``cdsm_casadi.sim.mobile_dressing``, case ``far`` by
 default): the best real-time factor of ``--repeats`` runs (target ≥ 20×), the time per 40 Hz
 control tick split into DS (the generated evaluator, 20 Hz, averaged over the control ticks),
 QP (kinematics at the tracked base, building the QP, the solve), integration (the platform's
