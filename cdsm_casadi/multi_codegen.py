@@ -45,6 +45,7 @@ from ._io import atomic_write_json
 from ._layout import PointCheck
 from ._layout import rollout_args
 from .ds import CurveDS, ProjectionSettings
+from .ds_graph import renamed
 from ._build import compile_cached
 from .codegen_util import CompilerNotFoundError
 
@@ -125,7 +126,7 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     distinct = {}
     for k in kernels:                    # one renamed Function per distinct kernel
         if id(k) not in distinct:
-            distinct[id(k)] = multi_rollout.renamed(k, f"{prefix}_curve{len(distinct)}")
+            distinct[id(k)] = renamed(k, f"{prefix}_curve{len(distinct)}")
     combine = combine_function(M, K, prefix)
     sqd = _sq_dist_function(M, prefix)
     x, P = ca.MX.sym("x", npt), ca.MX.sym("P", int(sum(sizes)))

@@ -29,19 +29,11 @@ import threading
 import numpy as np
 import casadi as ca
 
+from .ds_graph import renamed
 from .rollout import driver_constants, driver_source, phase_field, warm_functions, warm_names
 
 #: counters of a rollout (stats), accumulated over curves and steps
 COUNTERS = ("full_projections", "warm_steps", "newton_evaluations", "warm_rejected", "full_checks")
-
-
-def renamed(f, name):
-    """``f`` under another name (SX: its expressions copied; MX: its graph inlined one level)."""
-    if f.is_a("SXFunction"):
-        a = f.sx_in()
-        return ca.Function(name, a, f.call(a), f.name_in(), f.name_out())
-    a = f.mx_in()
-    return ca.Function(name, a, f.call(a, True, False), f.name_in(), f.name_out())
 
 
 def _cold_function(manifold, kernel, size, name):
