@@ -84,6 +84,29 @@ def mobile_viz_inputs(res, fps: float = 30.0) -> dict:
     return out
 
 
+def _scene(args, out, stem, model, visual_model, inputs) -> list:
+    """A case's meshcat scene: served live (``--view``, until Enter) or written as
+    ``<out>/<stem>.html`` (unless ``--no-html``); returns the files written."""
+    if args.view:
+        # optional: the sim extra (meshcat)
+        from . import viz
+        live = viz.open_live(model, visual_model, **inputs)
+        print("meshcat live: press Enter for the next case (Ctrl-C to stop)")
+        try:
+            sys.stdin.readline()
+        finally:
+            live.close()
+    elif not args.no_html:
+        try:
+            # optional: the sim extra (meshcat)
+            from . import viz
+        except ImportError as exc:
+            print(f"  (meshcat HTML skipped: {exc})")
+        else:
+            return [str(viz.export_html(out / f"{stem}.html", model, visual_model, **inputs))]
+    return []
+
+
 def run(args) -> int:
     if args.sim_command != "dressing":
         raise SystemExit(f"cdsm sim: unknown command {args.sim_command!r}")
@@ -136,24 +159,7 @@ def run(args) -> int:
             # lazy: matplotlib only for plots
             from .plots import save_all
             files += [str(p) for p in save_all(res, out, stem)]
-        if args.view:
-            # optional: the sim extra (meshcat)
-            from . import viz
-            live = viz.open_live(panda.model, panda.visual_model, **viz_inputs(res))
-            print("meshcat live: press Enter for the next case (Ctrl-C to stop)")
-            try:
-                sys.stdin.readline()
-            finally:
-                live.close()
-        elif not args.no_html:
-            try:
-                # optional: the sim extra (meshcat)
-                from . import viz
-            except ImportError as exc:
-                print(f"  (meshcat HTML skipped: {exc})")
-            else:
-                files.append(str(viz.export_html(out / f"{stem}.html", panda.model, panda.visual_model,
-                                                 **viz_inputs(res))))
+        files += _scene(args, out, stem, panda.model, panda.visual_model, viz_inputs(res))
         m["files"] = files
         atomic_write_text(out / f"{stem}.json", json.dumps(m, indent=1))
         summary[name] = m
@@ -199,23 +205,7 @@ def run_mobile(args) -> int:
             from .plots import save_mobile
             files += [str(p) for p in save_mobile(res, out, stem)]
         inputs = mobile_viz_inputs(res)
-        if args.view:
-            # optional: the sim extra (meshcat)
-            from . import viz
-            live = viz.open_live(robot.model, robot.visual_model, **inputs)
-            print("meshcat live: press Enter for the next case (Ctrl-C to stop)")
-            try:
-                sys.stdin.readline()
-            finally:
-                live.close()
-        elif not args.no_html:
-            try:
-                # optional: the sim extra (meshcat)
-                from . import viz
-            except ImportError as exc:
-                print(f"  (meshcat HTML skipped: {exc})")
-            else:
-                files.append(str(viz.export_html(out / f"{stem}.html", robot.model, robot.visual_model, **inputs)))
+        files += _scene(args, out, stem, robot.model, robot.visual_model, inputs)
         m["files"] = files
         atomic_write_text(out / f"{stem}.json", json.dumps(m, indent=1))
         summary[name] = m
