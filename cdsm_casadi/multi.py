@@ -42,6 +42,7 @@ from ._layout import from_cols, to_cols
 from .curve import BezierCurve
 from .ds import CurveDS
 from . import multi_codegen as mc
+from . import multi_rollout
 from .fitting import fit_curve, karcher_mean, validate_demos
 from .grouping import far_curves as fit_far_curves
 from .grouping import group_demos, resolve_bundles
@@ -392,6 +393,17 @@ class MultiCurveDS:
     #: threads for batch rollouts of the warm C loop (each start is independent; one set of work
     #: arrays per thread) where the batch has at least 1000 steps in all; 1: the calling thread
     rollout_threads: int = 1
+    #: warm rollouts leave out a slot while its weight is proven below this fraction of the
+    #: heaviest slot's (the slot's distance can shrink by at most the path length since it was
+    #: left out); 0: every slot at every step. Only where the manifold's distance is a metric
+    #: (ℝⁿ, S², SO(3), SPD; not SE(3)'s screw distance): see :attr:`effective_prune`
+    rollout_prune: float = multi_rollout.PRUNE
+
+    @property
+    def effective_prune(self) -> float:
+        """The pruning threshold rollouts use: :attr:`rollout_prune`, or 0 where the manifold's
+        distance has no triangle inequality (the bound would not hold)."""
+        return float(self.rollout_prune) if multi_rollout.prunable(self.manifold) else 0.0
 
     def rollout(self, x0, dt: float, n_steps: int, warm_start: bool = True, stats=None):
         """x_{k+1} = exp_{x_k}(dt f(x_k)): x0 (point_shape) → (n_steps + 1, *point_shape);
@@ -422,7 +434,8 @@ class MultiCurveDS:
         if self._driver is not None and warm_start:
             threads = self.rollout_threads if xb.shape[0] * int(n_steps) >= 1000 else 1
             X = self._driver.rollout(to_cols(xb, M.point_shape), self._P, self.hyper, self.coefficients.T.ravel(),
-                                     dt_f, int(n_steps), stats=stats, threads=threads)
+                                     dt_f, int(n_steps), stats=stats, threads=threads,
+                                     prune=self.effective_prune)
             out = from_cols(X.reshape(-1, X.shape[-1]), M.point_shape).reshape(
                 (xb.shape[0], int(n_steps) + 1) + tuple(M.point_shape))
             if not np.all(np.isfinite(out)):

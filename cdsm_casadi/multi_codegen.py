@@ -243,7 +243,8 @@ int {name}_query(const double* x, const double* P, const double* H, const double
 
 /* n explicit steps x_{{k+1}} = exp_{{x_k}}(dt f(x_k)), X receives n + 1 points (X[0] = x0); every
  * slot's projection warm-started from its last phases and checked against its grid at every
- * step (cdsm_casadi.multi_rollout). */
+ * step; a slot proven to weigh less than {prune} times the heaviest is left out of a step
+ * (cdsm_casadi.multi_rollout). */
 int {name}_rollout(const double* x0, const double* P, const double* H, const double* C, double dt,
                    int n, double* X, {name}_workspace* ws);
 
@@ -285,7 +286,7 @@ int {name}_query(const double* x, const double* P, const double* H, const double
 
 int {name}_rollout(const double* x0, const double* P, const double* H, const double* C, double dt,
                    int n, double* X, {name}_workspace* ws) {{
-  return {name}_rollout_batch(1, x0, P, H, C, dt, n, X, 0, ws->arg, ws->res, ws->iw, ws->w);
+  return {name}_rollout_batch(1, x0, P, H, C, dt, n, {prune}, X, 0, ws->arg, ws->res, ws->iw, ws->w);
 }}
 """
 
@@ -325,7 +326,8 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     info = dict(name=name, manifold=M.name, n_curves=mds.n_curves, n_far=mds.n_slots - mds.n_curves,
                 n_slots=mds.n_slots, npt=npt, ntg=ntg, point_shape=tuple(M.point_shape),
                 tangent_shape=tuple(M.tangent_shape), npar=P.size, nh=mds.hyper.size,
-                nc=mds.coefficients.size, hyper=", ".join(HYPER), guard=f"{name.upper()}_H")
+                nc=mds.coefficients.size, hyper=", ".join(HYPER), guard=f"{name.upper()}_H",
+                prune=repr(mds.effective_prune))
     (directory / f"{name}.h").write_text(_HEADER.format(**info))
     with open(c_path, "a") as fh:        # the warm-started loop and the API, after the functions they call
         fh.write(loop)
@@ -341,7 +343,7 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
                      "point_shape": list(M.point_shape), "tangent_shape": list(M.tangent_shape),
                      "point_constraint": M.point_constraint},
         "n_curves": mds.n_curves, "n_far": mds.n_slots - mds.n_curves, "batch": BATCH, "block": BLOCK,
-        "hyper_names": list(HYPER),
+        "hyper_names": list(HYPER), "rollout_prune": mds.effective_prune,
         "curves": [{"n_segments": int(ds.curve.n_segments), "phase_segments": int(ds.layout.phase_segments),
                     "parameter_size": n, "extension": ext}
                    for ds, n, ext in zip(mds.systems, sizes, mds.slot_extensions)],
@@ -456,6 +458,8 @@ class MultiEvaluator:
         self._state = {1: np.array(man["parameters"], dtype=float), 2: np.array(man["H"], dtype=float),
                        3: np.ascontiguousarray(np.array(man["C"], dtype=float).T).ravel()}
         self._driver = multi_rollout.MultiDriver(self.library_path, n)
+        #: the rollout's pruning threshold (the generated DS's; 0 in manifests before it existed)
+        self.rollout_prune = float(man.get("rollout_prune", 0.0))
 
     def _points(self, x, who):
         x = np.asarray(x, dtype=float)
@@ -507,7 +511,8 @@ class MultiEvaluator:
         xb, single = self._points(x0, "MultiEvaluator.rollout")
         state, dtv = self._state, np.array([dt])
         if warm_start:
-            X = self._driver.rollout(to_cols(xb, self.point_shape), state[1], state[2], state[3], dt, n_steps)
+            X = self._driver.rollout(to_cols(xb, self.point_shape), state[1], state[2], state[3], dt, n_steps,
+                                     prune=self.rollout_prune)
             if not np.isfinite(X).all():
                 raise FloatingPointError("MultiEvaluator.rollout: non-finite state")
             out = from_cols(X.reshape(-1, X.shape[-1]), self.point_shape).reshape(

@@ -296,7 +296,10 @@ static double {D}min_of(const double* p, int n) {{
  * x_ref (whole blocks from pre / suf, the partial blocks at the window's edges from prox), so when that clears
  * metric(m) by SLACK no far sample can be as close as the bracket and the answer is the full
  * check's. Otherwise (or with no x_ref yet) the full check runs and x_ref becomes x. A window
- * sample closer than the bracket is a failure either way. *n_full counts the full checks. */
+ * sample closer than the bracket is a failure either way. *n_full counts the full checks. With
+ * mu (may be NULL; BOUND only, else left as it is), a passed check also returns by how much (metric) every
+ * sample outside the bracket is farther than the bracket's nearest, bounded from below: while x
+ * moves by less than mu / 2 and s stays in its grid cell the check's answer cannot change. */
 static int {D}in_bracket(const double* gs, double s, const double* prox, int off, int n, int a,
                          double* m, int* i0, int* i1) {{
   int i;
@@ -336,10 +339,22 @@ static double {D}far_min(const double* prox, const double* pre, const double* su
   }}
   return m;
 }}
+
+/* metric(pout) - metric(m): how much nearer than every sample outside the bracket x is to the
+ * bracket's nearest (the bound kernel with x_ref = x; HUGE_VAL without such a sample) */
+static double {D}metric_gap(const double* x, double m, double pout, const double** arg, double** res, long long* iw,
+                            double* w) {{
+  double g;
+  if (pout == HUGE_VAL) return HUGE_VAL;
+  arg[0] = x; arg[1] = x; arg[2] = &m; arg[3] = &pout; res[0] = &g;
+  if ({F}bound(arg, res, iw, w, 0)) return 0.0;
+  return g == g ? g : 0.0;
+}}
 #endif
 
 static int {D}global_check(const double* x, const double* P, double s, double* scratch, int* have_ref,
-                           int* cell, long long* n_full, const double** arg, double** res, long long* iw, double* w) {{
+                           int* cell, long long* n_full, double* mu, const double** arg, double** res, long long* iw,
+                           double* w) {{
   const double* gs = P + {OFF_GS};
   double* prox = scratch;
   double m = 0.0, below, above;
@@ -357,12 +372,20 @@ static int {D}global_check(const double* x, const double* P, double s, double* s
     arg[0] = x; arg[1] = P + {OFF_GF} + (long long)w0 * {NF}; res[0] = pw;
     if ({F}proxwin(arg, res, iw, w, 0)) return 0;
     if ({D}in_bracket(gs, s, pw, w0, {D}W, a, &m, &i0, &i1)) {{
-      if ({D}min_of(pw, i0 - w0) < m || {D}min_of(pw + (i1 - w0) + 1, w0 + {D}W - i1 - 1) <= m) return 0;
+      below = {D}min_of(pw, i0 - w0);
+      above = {D}min_of(pw + (i1 - w0) + 1, w0 + {D}W - i1 - 1);
+      if (below < m || above <= m) return 0;
       pfar = {D}far_min(prox, pre, suf, w0, w0 + {D}W);
-      if (pfar == HUGE_VAL) return 1;            /* the window is the whole grid */
-      arg[0] = x; arg[1] = xref; arg[2] = &m; arg[3] = &pfar; res[0] = &margin;
-      if ({F}bound(arg, res, iw, w, 0)) return 0;
-      if (margin > {SLACK}) return 1;            /* NaN: not proven, the full check runs */
+      margin = HUGE_VAL;                         /* the window is the whole grid */
+      if (pfar != HUGE_VAL) {{
+        arg[0] = x; arg[1] = xref; arg[2] = &m; arg[3] = &pfar; res[0] = &margin;
+        if ({F}bound(arg, res, iw, w, 0)) return 0;
+      }}
+      if (margin > {SLACK}) {{                   /* NaN: not proven, the full check runs */
+        if (mu) {{ *mu = {D}metric_gap(x, m, below < above ? below : above, arg, res, iw, w);
+                  if (margin < *mu) *mu = margin; }}
+        return 1;
+      }}
     }}
   }}
 #endif
@@ -374,6 +397,9 @@ static int {D}global_check(const double* x, const double* P, double s, double* s
     below = {D}min_of(prox, i0);
     above = {D}min_of(prox + i1 + 1, {D}G - i1 - 1);
     ok = !(below < m) && !(above <= m);
+#if {D}BOUND
+    if (ok && mu) *mu = {D}metric_gap(x, m, below < above ? below : above, arg, res, iw, w);
+#endif
   }}
 #if {D}BOUND
   for (i = 0; i < {D}NB; ++i) {{
@@ -414,7 +440,8 @@ int {D}rollout(const double* x0, const double* P, double dt, int n, int check_ev
       s = nh >= 3 ? 3.0 * hist[0] - 3.0 * hist[1] + hist[2] : nh == 2 ? 2.0 * hist[0] - hist[1] : hist[0];
       ok = {D}warm_newton(xk, P, &s, win, gh, arg, res, iw, w, stats ? stats + 2 : 0);
       if (ok && check_every > 0 && k % check_every == 0)
-        ok = {D}global_check(xk, P, s, scratch, &have_ref, &cell, stats ? stats + 4 : 0, arg, res, iw, w);
+        ok = {D}global_check(xk, P, s, scratch, &have_ref, &cell, stats ? stats + 4 : 0, 0, arg, res,
+                               iw, w);
       if (ok) {{
         arg[0] = xk; arg[1] = &s; {D}seg_args(arg, P, {D}segment(P + {OFF_KNOTS}, s)); arg[7] = P; arg[8] = &dt;
         res[0] = xn;

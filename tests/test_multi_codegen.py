@@ -113,13 +113,70 @@ def test_warm_rollout_follows_the_full_projections(case, request):
     assert np.max(M.dist(Xw.reshape(-1, *M.point_shape), Xc.reshape(-1, *M.point_shape))) < 1e-6
     counts = dict(zip(COUNTERS, st.tolist()))
     total = 6 * 300 * mds.n_slots
-    assert counts["warm_steps"] + counts["full_projections"] == total, counts
-    assert counts["warm_steps"] > 0.9 * total, counts
+    # every slot-step: warm, restarted from the nearest grid sample, fully projected, or pruned
+    done = counts["warm_steps"] + counts["grid_restarts"] + counts["full_projections"]
+    assert done + counts["pruned"] == total, counts
+    assert counts["warm_steps"] > 0.9 * done, counts
+
+
+@pytest.mark.parametrize("case", ["s2", "so3"])
+def test_pruned_rollout_matches_the_unpruned_one(case, request):
+    """Pruning leaves out only slots proven to weigh < 1e-9 of the heaviest: against the same
+    loop with every slot at every step (prune = 0), the trajectories agree to 1e-8, and slots
+    were in fact left out (random starts on the whole manifold, far from most curves)."""
+    from cdsm_casadi.multi_rollout import COUNTERS
+    curves, mds = request.getfixturevalue(case)
+    M = mds.manifold
+    x0 = M.random_point(np.random.default_rng(12), 6)
+    assert mds.effective_prune == 1e-9
+    st = np.zeros(len(COUNTERS), dtype=np.int64)
+    Xp = mds.rollout(x0, 0.01, 300, stats=st)
+    st0 = np.zeros(len(COUNTERS), dtype=np.int64)
+    try:
+        mds.rollout_prune = 0.0
+        X0 = mds.rollout(x0, 0.01, 300, stats=st0)
+    finally:
+        del mds.rollout_prune
+    pruned = dict(zip(COUNTERS, st.tolist()))["pruned"]
+    assert pruned > 0.05 * 6 * 300 * mds.n_slots, dict(zip(COUNTERS, st.tolist()))
+    assert dict(zip(COUNTERS, st0.tolist()))["pruned"] == 0
+    assert np.max(M.dist(Xp.reshape(-1, *M.point_shape), X0.reshape(-1, *M.point_shape))) < 1e-8
+
+
+def test_pruning_needs_a_metric_distance():
+    """The bound is the triangle inequality: on for ℝⁿ, S², SO(3), SPD; off for SE(3)'s screw
+    distance and for a subclass that redefines the distance."""
+    from cdsm_casadi.multi_rollout import prunable
+
+    class Squashed(Sphere):
+        def sq_dist(self, x, y):
+            return 0.5 * super().sq_dist(x, y)
+
+    assert all(prunable(M) for M in (cd.Euclidean(2), S2, SO3(), cd.SPD(2)))
+    assert not prunable(cd.SE3())
+    assert not prunable(Squashed())
+
+
+def test_rollout_counters_and_prune_are_checked(s2):
+    from cdsm_casadi.multi_rollout import COUNTERS
+    _, mds = s2
+    x0 = S2.random_point(np.random.default_rng(3), 2)
+    with pytest.raises(ValueError, match="int64 array of 7 counters"):
+        mds.rollout(x0, 0.01, 5, stats=np.zeros(5, dtype=np.int64))
+    with pytest.raises(ValueError, match="int64 array"):
+        mds.rollout(x0, 0.01, 5, stats=np.zeros(len(COUNTERS)))
+    try:
+        mds.rollout_prune = 1.5
+        with pytest.raises(ValueError, match="prune must lie in"):
+            mds.rollout(x0, 0.01, 5)
+    finally:
+        del mds.rollout_prune
 
 
 def test_generate_load_set_curves_without_recompile(s2, tmp_path):
     curves, mds = s2
     ev = mds.generate(tmp_path, "mds_s2")
+    assert ev.rollout_prune == mds.effective_prune == 1e-9      # the same loop, the same pruning
     rng = np.random.default_rng(7)
     X = S2.random_point(rng, 11)
     np.testing.assert_allclose(ev.f(X[0]), mds(X[0]), rtol=0, atol=1e-12)
