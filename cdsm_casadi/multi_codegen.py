@@ -53,7 +53,7 @@ from .codegen_util import CompilerNotFoundError
 HYPER = ("sharpness", "phase_weight", "lyapunov_width", "k_nc", "k_tc")
 BATCH = 8         # points per call of the batch functions (inputs padded)
 BLOCK = 25        # rollout steps per call of the rollout block
-FORMAT = "cdsm-multi-evaluator/2"   # 2: the warm-started rollout loop NAME_rollout_batch
+FORMAT = "cdsm-multi-evaluator/3"   # 2: the warm-started rollout loop; 3: its pruning threshold
 
 
 def _size(shape) -> int:
@@ -432,7 +432,9 @@ class MultiEvaluator:
         except (OSError, ValueError) as exc:
             raise ValueError(f"MultiEvaluator: cannot read manifest {path}: {exc}") from None
         if not isinstance(man, dict) or man.get("format") != FORMAT:
-            raise ValueError(f"MultiEvaluator: {path} is not a {FORMAT} manifest")
+            raise ValueError(f"MultiEvaluator: {path} is not a {FORMAT} manifest (found "
+                             f"{man.get('format') if isinstance(man, dict) else type(man).__name__!r}: "
+                             f"generate it again with this version)")
         try:
             self._load(path, man)
         except (KeyError, TypeError, IndexError) as exc:
@@ -458,8 +460,8 @@ class MultiEvaluator:
         self._state = {1: np.array(man["parameters"], dtype=float), 2: np.array(man["H"], dtype=float),
                        3: np.ascontiguousarray(np.array(man["C"], dtype=float).T).ravel()}
         self._driver = multi_rollout.MultiDriver(self.library_path, n)
-        #: the rollout's pruning threshold (the generated DS's; 0 in manifests before it existed)
-        self.rollout_prune = float(man.get("rollout_prune", 0.0))
+        #: the rollout's pruning threshold (the generated DS's effective_prune; 0: every slot)
+        self.rollout_prune = float(man["rollout_prune"])
 
     def _points(self, x, who):
         x = np.asarray(x, dtype=float)
