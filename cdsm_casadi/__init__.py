@@ -22,7 +22,9 @@ Dynamical system:
     ``CurveDS(curve, k_tc, k_nc, k_g, projection_manifold=None)``: ``ds(x)``, ``ds.phase(x)``,
     ``ds.project(x)``, ``ds.rollout(x0, dt, n_steps)`` (warm-started projections, checked
     against the grid at every step: :mod:`cdsm_casadi.rollout`), ``ds.lyapunov(x)``,
-    ``ds.generate(directory, name)``
+    ``ds.generate(directory, name)``; ``register_projection(manifold_cls, adapter_cls)``: what
+    the projection needs of a manifold of yours (default: from its ``sq_dist``;
+    :mod:`cdsm_casadi.projection`)
 Several curves (one goal; multimodal demos, each demo from its own start):
     ``group_demos(manifold, demos, n_groups=None)`` (discrete Fréchet, average linkage),
     ``fit_curves(manifold, demos, n_segments, groups="each" | list | "auto")``,
@@ -49,7 +51,7 @@ Layers (each imports only from those below it; README "What is where", tests/tes
     6 extensions   ds (CurveDS), damping, fallback, grouping, multi, multi_codegen
     5 evaluator    evaluator (ctypes + numpy)
     4 execution    runtime (in-process)  |  codegen (C)      — neither imports the other
-    3 symbolic DS  ds_graph, rollout, multi_rollout          — CasADi Function factories
+    3 symbolic DS  projection, ds_graph, rollout, multi_rollout — CasADi Function factories
     2 curves       phase_curve, curve, problems.curve_fit / phase_fit, fitting, phase
     1 geometry     manifolds, linalg
     0 foundation   _ops, _layout, _io, codegen_util, _build
@@ -65,7 +67,7 @@ _NAMES = {
     "SO3": "manifolds", "SE3": "manifolds", "SPD": "manifolds",
     "BezierCurve": "curve", "fit_curve": "fitting", "FitError": "fitting",
     "CurveFileError": "_io", "MissingFileError": "_io",
-    "CurveDS": "ds", "ProjectionSettings": "ds",
+    "CurveDS": "ds", "ProjectionSettings": "ds", "register_projection": "projection",
     "load_evaluator": "evaluator", "EvaluatorMismatch": "evaluator",
     "PhaseCurve": "phase", "fit_phase": "phase", "PhaseInfeasible": "phase",
     "VariableDampingDS": "damping", "LinearDiagonalDamping": "damping", "LogEuclideanSPDCurve": "damping",
@@ -74,7 +76,8 @@ _NAMES = {
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }
 _MODULES = ("datasets", "manifolds", "curve", "fitting", "ds", "codegen", "evaluator", "plotting", "linalg",
-            "phase", "damping", "multi", "grouping", "phase_curve", "ds_graph", "rollout", "runtime", "fallback")
+            "phase", "damping", "multi", "grouping", "phase_curve", "ds_graph", "rollout", "runtime", "fallback",
+            "projection")
 
 __all__ = sorted(_NAMES) + ["datasets"]
 

@@ -10,9 +10,10 @@ Projection. Before its start the curve is extended virtually by the geodesic tan
 γ'(0) (the paper's stability analysis), over a phase interval [−s_ext, 0). s̃(x) is found by
 
 1. a grid: the nearest of ``grid`` samples per segment (and on the extension), compared with
-   the manifold's cheap ``proximity`` (ordered like the distance); ties go to the largest phase;
+   the manifold's cheap ``proximity`` (ordered like the distance; the manifold's projection
+   adapter, :mod:`cdsm_casadi.projection`); ties go to the largest phase;
 2. ``newton`` Newton steps on φ(s) = ½ d²(x, γ(s)) — or a cheaper function of the distance with
-   the same minimisers (``Manifold.projection_objective``: −x·γ on spheres, −(q·q_γ)² on SO(3))
+   the same minimisers (the adapter's ``projection_objective``: −x·γ on spheres, −(q·q_γ)² on SO(3))
    — with exact derivatives (CasADi AD), each clamped to the bracket between the neighbouring
    grid samples, keeping the best iterate.
 

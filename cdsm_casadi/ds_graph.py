@@ -16,12 +16,10 @@ Public interface (every factory is cached per layout and returns a ``casadi.Func
 * :func:`symbol_type` (SX or MX), :func:`renamed`, :func:`cse_function`,
   :func:`has_proximity_metric`.
 
-What the projection needs of a manifold beyond its maps is named here, as this layer's own
-protocol: :class:`ProjectionManifold` (``proximity_features``, ``proximity_from_features``,
-``proximity_metric``, ``projection_objective``, ``dist_residual``, ``exact_projection_hessian``,
-``symbolic_call_nodes``, ``injectivity_radius``; and, where a manifold has it, the closed form
-``projection_segment_derivatives``). :class:`cdsm_casadi.manifolds.Manifold` implements it;
-the hooks still live on the manifold classes (moving them out is a follow-up).
+What the projection needs of a manifold beyond its maps is this layer's own protocol,
+:class:`~cdsm_casadi.projection.ProjectionManifold`, met by the adapters of
+:mod:`cdsm_casadi.projection` (``DSLayout.projection_adapter``: the projection manifold's,
+from :func:`~cdsm_casadi.projection.projection_for`); the manifolds themselves carry maps only.
 
 The layers above consume these factories: :mod:`cdsm_casadi.runtime` compiles them in-process,
 :mod:`cdsm_casadi.codegen` writes them out as C, :mod:`cdsm_casadi.ds` wraps them in
@@ -32,7 +30,6 @@ from __future__ import annotations
 import functools
 import itertools
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
 
 import casadi as ca
 import numpy as np
@@ -41,39 +38,9 @@ from ._ops import as_shape as _shape
 from .curve import BezierCurve, curve_blocks, flat_size
 from .manifolds import Manifold
 from .phase_curve import solve_local
-
-
-# -- what the projection needs of a manifold ----------------------------------------------
-@runtime_checkable
-class ProjectionManifold(Protocol):
-    """The projection protocol: what this layer asks of a manifold beyond its maps
-    (``exp``, ``log``, ``dexp``, ``transport``, ``norm``, ``sq_dist``, the shapes).
-
-    Every :class:`~cdsm_casadi.manifolds.Manifold` implements it (defaults from the distance in
-    the base class, cheaper closed forms in the subclasses); this is the DS layer's own,
-    named statement of it, so that a new manifold knows what the projection will call.
-    """
-
-    #: exact second derivatives of the objective are affordable (else Gauss–Newton/secant steps)
-    exact_projection_hessian: bool
-    #: the inlined graph is too large to compile: build the DS in MX with call nodes
-    symbolic_call_nodes: bool
-    injectivity_radius: float
-
-    def proximity_features(self, x):
-        """Features of a point from which :meth:`proximity_from_features` compares two points."""
-
-    def proximity_from_features(self, fx, fy):
-        """A cheap function of d(x, y), increasing in it (the grid scan's comparison)."""
-
-    def proximity_metric(self, p):
-        """The distance as a function of a proximity value, or None (the bounded warm check)."""
-
-    def projection_objective(self, x, y):
-        """A function of d(x, y) with the same minimisers as ½ d² (the Newton objective)."""
-
-    def dist_residual(self, x, y):
-        """r with ‖r‖ = d(x, y) (the Gauss–Newton model)."""
+# ProjectionManifold and has_proximity_metric: re-exported, where they were first
+from .projection import (ManifoldProjection, ProjectionManifold, closed_segment_derivatives,  # noqa: F401
+                         has_proximity_metric, projection_for)
 
 
 @dataclass(frozen=True)
@@ -99,7 +66,7 @@ class ProjectionSettings:
         """(hessian mode, number of steps) for a manifold."""
         if self.hessian != "auto":
             return self.hessian, self.newton
-        if not manifold.exact_projection_hessian:
+        if not projection_for(manifold).exact_projection_hessian:
             return "gauss-newton", self.newton + 2
         return "exact", self.newton
 
@@ -116,8 +83,13 @@ class DSLayout:
 
     @property
     def projection_manifold(self) -> Manifold:
-        """The manifold whose proximity and objective the closest-point projection uses."""
+        """The manifold whose metric the closest-point projection uses."""
         return self.manifold if self.projection is None else self.projection
+
+    @property
+    def projection_adapter(self) -> ManifoldProjection:
+        """The projection manifold's adapter: its proximity, features and objective."""
+        return projection_for(self.projection_manifold)
 
     @property
     def n_ext_segments(self):
@@ -141,7 +113,7 @@ class DSLayout:
     def n_features(self):
         M = self.projection_manifold
         x = np.eye(M.point_shape[0]) if len(M.point_shape) == 2 else _unit(M)
-        return int(np.asarray(M.proximity_features(x)).size)
+        return int(np.asarray(self.projection_adapter.proximity_features(x)).size)
 
     @property
     def size(self):
@@ -266,7 +238,7 @@ def ds_function(layout: DSLayout) -> ca.Function:
 
     SX, or MX with the matrix kernels as call nodes for large manifolds (:func:`symbol_type`)."""
     M, K, st = layout.manifold, layout.n_ext_segments, layout.settings
-    Mp = layout.projection_manifold
+    Mp, proj = layout.projection_manifold, layout.projection_adapter
     npt = flat_size(M.point_shape)
     sym = symbol_type(layout)
     xs = sym.sym("x", npt)
@@ -278,13 +250,13 @@ def ds_function(layout: DSLayout) -> ca.Function:
     gs = parts["grid_s"]
     nf = layout.n_features
     gf = ca.reshape(parts["grid_feat"], nf, G)
-    fx = Mp.proximity_features(X)
+    fx = proj.proximity_features(X)
 
     # 1. grid: nearest sample, ties → largest phase (scan with <=)
-    best = Mp.proximity_from_features(fx, gf[:, 0])
+    best = proj.proximity_from_features(fx, gf[:, 0])
     s0 = gs[0]
     for k in range(1, G):
-        dk = Mp.proximity_from_features(fx, gf[:, k])
+        dk = proj.proximity_from_features(fx, gf[:, k])
         take = dk <= best
         best = ca.if_else(take, dk, best)
         s0 = ca.if_else(take, gs[k], s0)
@@ -377,8 +349,8 @@ def prepare_function(layout: DSLayout) -> ca.Function:
     gs = ca.vertcat(-s_ext + s_ext * ca.DM(np.arange(st.grid_extension) / st.grid_extension),
                     ca.DM(np.linspace(0.0, 1.0, st.grid * J + 1)))
     K = J + 1
-    Mp = layout.projection_manifold
-    feats = [ca.vec(Mp.proximity_features(eval_extended(M, K, curve, knots, gs[k])[0]))
+    proj = layout.projection_adapter
+    feats = [ca.vec(proj.proximity_features(eval_extended(M, K, curve, knots, gs[k])[0]))
              for k in range(gs.numel())]
     k_tc, k_nc, k_g, T = (gains[i] for i in range(4))
     P = ca.vertcat(curve, knots, gs, *feats, k_tc, k_nc, k_g, 1.0 / T, phase)
@@ -418,7 +390,7 @@ def newton_derivatives(layout, X, gam, s):
     Mp = layout.projection_manifold
     mode, _ = layout.settings.resolved(Mp)
     if mode == "exact":
-        phi = Mp.projection_objective(X, gam)
+        phi = layout.projection_adapter.projection_objective(X, gam)
         dphi = ca.jtimes(phi, s, ca.DM(1.0))
         return phi, dphi, ca.jtimes(dphi, s, ca.DM(1.0))
     r = ca.vec(Mp.dist_residual(X, gam))
@@ -429,15 +401,15 @@ def newton_derivatives(layout, X, gam, s):
 def segment_derivatives(layout, X, p, w2, w3, k0, k1, s):
     """(φ, dφ/ds, d²φ/ds²) of the projection objective on one segment at phase s.
 
-    The manifold's closed form where it has one (``projection_segment_derivatives``: the
-    sphere's, about half the operations of forward differentiation) and the projection uses
-    the exact Hessian on the DS's own manifold; :func:`newton_derivatives` of the segment
-    otherwise. The two agree to rounding (tests/test_rollout.py)."""
+    The adapter's closed form where it has one
+    (:func:`~cdsm_casadi.projection.closed_segment_derivatives`: the sphere's, about half the
+    operations of forward differentiation) and the projection uses the exact Hessian on the
+    DS's own manifold; :func:`newton_derivatives` of the segment otherwise. The two agree to
+    rounding (tests/test_rollout.py)."""
     M, Mp = layout.manifold, layout.projection_manifold
     mode, _ = layout.settings.resolved(Mp)
-    if mode == "exact" and Mp == M and _owns(M, "projection_segment_derivatives",
-                                               ("projection_objective", "exp")):
-        closed = M.projection_segment_derivatives
+    closed = closed_segment_derivatives(M) if mode == "exact" and Mp == M else None
+    if closed is not None:
         inv_len = 1 / (k1 - k0)
         return closed(ca.vec(X), p, w2, w3, (s - k0) * inv_len, inv_len)
     gam, _ = segment_curve(M, p, w2, w3, k0, k1, s)
@@ -464,27 +436,3 @@ def segment_newton(layout) -> ca.Function:
     out = segment_derivatives(layout, _shape(xs, M.point_shape), p, w2, w3, k0, k1, s)
     return cse_function("cdsm_segment_newton", [xs, s, p, w2, w3, k0, k1], list(out),
                          ["x", "s", "p", "w2", "w3", "k0", "k1"], ["phi", "g", "h"])
-
-
-def _home(M, name):
-    """The class in M's MRO that defines ``name`` (None if none does)."""
-    return next((c for c in type(M).__mro__ if name in c.__dict__), None)
-
-
-def _owns(M, name, depends_on) -> bool:
-    """Whether M defines ``name`` and no class below the one defining it redefines any of
-    ``depends_on`` (so a closed form still describes the functions it was derived from)."""
-    h = _home(M, name)
-    return h is not None and all(issubclass(h, _home(M, d)) for d in depends_on)
-
-
-def has_proximity_metric(M) -> bool:
-    """Whether ``M.proximity_metric`` is known to belong to M's proximity: it returns something,
-    and no class below the one that defines it redefines the proximity (a subclass of Sphere
-    with its own proximity inherits a metric of another function)."""
-    if not _owns(M, "proximity_metric", ("proximity", "proximity_from_features")):
-        return False
-    try:
-        return M.proximity_metric(ca.SX.sym("p")) is not None
-    except NotImplementedError:
-        return False

@@ -18,7 +18,8 @@ here is, in C:
    would refine (ties → largest phase, as there). The warm result is then the one the full
    projection finds, and where the nearest basin jumps (a curve that comes back near itself)
    the check fails and the step is redone by the full projection. Where the projection
-   manifold's proximity is a function of a metric (:meth:`Manifold.proximity_metric`: S², SO(3),
+   manifold's proximity is a function of a metric (its adapter's ``proximity_metric``,
+   :mod:`cdsm_casadi.projection`: S², SO(3),
    SE(3), ℝⁿ, SPD), only a window of ``BOUND_WINDOW`` samples around σ is recomputed; the
    others are bounded from below by the triangle inequality from the last point x_ref where
    all were computed, d(x, g) ≥ d(x_ref, g) − d(x, x_ref), and all are recomputed (x_ref := x)
@@ -66,7 +67,7 @@ NEWTON_MAX = {"exact": 4, "gauss-newton": 8}
 def warm_functions(layout) -> dict:
     """{'newton', 'final', 'prox'} Functions of a DS layout (see the module docstring; SX or MX
     as the DS's, :func:`cdsm_casadi.ds_graph.symbol_type`)."""
-    M, Mp = layout.manifold, layout.projection_manifold
+    M, Mp = layout.manifold, layout.projection_adapter
     npt, ntg = flat_size(M.point_shape), flat_size(M.tangent_shape)
     sym = symbol_type(layout)          # SX, or MX with the matrix kernels as call nodes (SPD(n ≥ 4))
     xs, s = sym.sym("x", npt), sym.sym("s")

@@ -29,7 +29,7 @@ LAYERS = [
     ("foundation", ["_ops", "_io", "_layout", "codegen_util", "_build"]),
     ("geometry", ["linalg", "manifolds"]),
     ("curves", ["phase_curve", "curve", "problems.curve_fit", "problems.phase_fit", "fitting", "phase"]),
-    ("symbolic DS", ["ds_graph", "rollout", "multi_rollout"]),
+    ("symbolic DS", ["projection", "ds_graph", "rollout", "multi_rollout"]),
     ("execution", ["runtime", "codegen"]),
     ("evaluator", ["evaluator"]),
     ("extensions", ["ds", "damping", "fallback", "grouping", "multi_codegen", "multi"]),
@@ -292,8 +292,31 @@ def test_library_does_not_import_top_level_problems(module):
 
 
 def test_every_manifold_implements_the_projection_protocol():
-    """The DS layer's statement of what it asks of a manifold (ds_graph.ProjectionManifold)."""
+    """The DS layer's statement of what it asks of a manifold (projection.ProjectionManifold),
+    met by each manifold's adapter."""
     from cdsm_casadi import SE3, SO3, SPD, Euclidean, Sphere
-    from cdsm_casadi.ds_graph import ProjectionManifold
+    from cdsm_casadi.projection import ProjectionManifold, projection_for
     for M in (Euclidean(3), Sphere(), SO3(), SE3(0.1), SPD(2)):
-        assert isinstance(M, ProjectionManifold), M
+        assert isinstance(projection_for(M), ProjectionManifold), M
+        assert projection_for(M).manifold == M
+
+
+def test_manifolds_define_no_projection_hooks():
+    """Manifolds are maps only: the projection's hooks live in the DS layer's adapters."""
+    from cdsm_casadi.projection import HOOKS
+    bad = []
+    for m, path in MODULES.items():
+        if not (m == f"{PKG}.manifolds" or m.startswith(f"{PKG}.manifolds.")):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                names = [node.name]
+            elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+                names = [node.target.id]
+            elif isinstance(node, ast.Assign):
+                names = [t.id for t in node.targets if isinstance(t, ast.Name)]
+            else:
+                continue
+            bad += [f"{path.relative_to(ROOT)}:{node.lineno}: {n}" for n in names if n in HOOKS]
+    assert len(HOOKS) == 7
+    assert not bad, "projection hooks in the geometry layer:\n" + "\n".join(bad)

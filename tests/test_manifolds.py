@@ -17,6 +17,7 @@ import scipy.linalg
 from scipy.spatial.transform import Rotation
 
 from cdsm_casadi import SE3, SO3, Euclidean, Sphere
+from cdsm_casadi.projection import ManifoldProjection, SphereProjection, projection_for, register_projection
 
 from conftest import (CODEGEN_MAPS, KINDS, MAP_ARGS, TOL, Evaluator, arg_shape, assert_close,
                       has_cut_locus, sample, seed_of, special_point,
@@ -466,6 +467,8 @@ def test_proximity_metric_is_the_named_metric(case):
     # include near-coincident points, where √ of a rounded difference is most fragile
     pts += [m.exp(p, m.random_tangent(p, rng, 1e-7)) for p in pts[:4]]
 
+    m = projection_for(m)
+
     def d(x, y):
         fx, fy = m.proximity_features(x), m.proximity_features(y)
         return float(m.proximity_metric(m.proximity_from_features(fx, fy)))
@@ -488,11 +491,11 @@ def test_proximity_metric_is_the_named_metric(case):
 
 
 def test_proximity_metric_unknown_for_a_redefined_proximity():
-    class Odd(Euclidean):
+    class Odd(ManifoldProjection):
         def proximity(self, x, y):       # not a function of a metric that we know
             return float(np.sum(np.abs(x - y) ** 3))
-    assert Odd(2).proximity_metric(1.0) is None
-    assert Euclidean(2).proximity_metric(4.0) == pytest.approx(2.0)
+    assert Odd(Euclidean(2)).proximity_metric(1.0) is None
+    assert projection_for(Euclidean(2)).proximity_metric(4.0) == pytest.approx(2.0)
 
 
 def test_bounded_check_only_where_the_metric_belongs_to_the_proximity():
@@ -500,7 +503,11 @@ def test_bounded_check_only_where_the_metric_belongs_to_the_proximity():
     from cdsm_casadi.rollout import has_proximity_metric
 
     class Squashed(Sphere):
+        pass
+
+    class SquashedProjection(SphereProjection):
         def proximity(self, x, y):       # a different function: Sphere's metric no longer fits
             return -np.tanh(3 * (x @ y)) if isinstance(x, np.ndarray) else -ca.tanh(3 * ca.dot(x, y))
+    register_projection(Squashed, SquashedProjection)
     assert all(has_proximity_metric(m) for m in (Sphere(), SO3(), SE3(0.1), Euclidean(2), SPD(3)))
     assert not has_proximity_metric(Squashed())

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import cdsm_casadi as cd
+from cdsm_casadi.projection import SphereProjection, projection_for, register_projection
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_ds import random_curve  # noqa: E402
@@ -110,8 +111,13 @@ def test_basin_jump_takes_the_global_projection():
 class SphereNoBound(cd.Sphere):
     """S² without a known proximity metric: every global check recomputes every grid sample."""
 
+
+class NoBoundProjection(SphereProjection):
     def proximity_metric(self, p):
         return None
+
+
+register_projection(SphereNoBound, NoBoundProjection)
 
 
 @pytest.mark.parametrize("case", ["loop", "Sharpc", "Spoon"])
@@ -162,7 +168,7 @@ def test_threaded_batch_equals_one_thread(threads):
 # -- the sphere's closed-form Newton derivatives -----------------------------------------------
 @pytest.mark.parametrize("theta", [0.0, 1e-6, 0.05, 0.3, 0.316, 0.32, 1.0, 2.5, 3.1])
 def test_sphere_segment_derivatives_match_differentiation(theta):
-    """Sphere.projection_segment_derivatives (the warm Newton step's kernel) against forward
+    """SphereProjection.projection_segment_derivatives (the warm Newton step's kernel) against forward
     differentiation of −x·exp_p(u(s)) and against central differences, on both sides of its
     series switch (θ² = 0.1) and up to θ near π."""
     import casadi as ca
@@ -182,7 +188,7 @@ def test_sphere_segment_derivatives_match_differentiation(theta):
     g_ad = ca.jacobian(phi_ad, s)
     ad = ca.Function("ad", [s], [phi_ad, g_ad, ca.jacobian(g_ad, s)])
     inv = 1 / (k1 - k0)
-    closed = ca.Function("closed", [s], list(M.projection_segment_derivatives(
+    closed = ca.Function("closed", [s], list(projection_for(M).projection_segment_derivatives(
         ca.DM(x), ca.DM(p), ca.DM(w2), ca.DM(w3), (s - k0) * inv, inv)))
     want, got = [float(v) for v in ad(s0)], [float(v) for v in closed(s0)]
     np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-13)
@@ -208,7 +214,7 @@ def test_sphere_segment_series_tables(z):
     forms written with numpy's cos/sin. C and S (9 terms) are compared up to z = 1 (truncation
     < 1e-16 there), S' (10 terms) and S'' (12 terms) up to z = 4 (truncation < 1e-15)."""
     from cdsm_casadi._ops import polyval
-    from cdsm_casadi.manifolds import sphere as sp
+    from cdsm_casadi import projection as sp
     q = np.sqrt(z)
     C, S = np.cos(q), np.sin(q) / q
     d1 = (C - S) / (2 * z)

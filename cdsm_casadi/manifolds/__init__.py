@@ -1,6 +1,7 @@
 """Manifolds and Lie groups: symbolic and numeric maps with one argument order.
 
-Layer 1 (geometry): the maps, and the projection protocol the DS layer (:mod:`cdsm_casadi.ds_graph`) calls.
+Layer 1 (geometry): the maps only. What the DS's closest-point projection needs of a manifold
+beyond them is the DS layer's own protocol, met by adapters in :mod:`cdsm_casadi.projection`.
 """
 from .base import LieGroup, Manifold
 from .euclidean import Euclidean

@@ -43,9 +43,6 @@ class Manifold:
     #: True where one numeric tangent basis is valid at every point (ℝⁿ, Lie algebras, Sym(n)).
     #: Embedded manifolds (spheres) set False and carry frames along curves by transport.
     constant_tangent_frame: ClassVar[bool] = True
-    #: False where exact second derivatives of the distance are very large graphs (SPD's matrix
-    #: logarithm): the DS projection then takes Gauss–Newton/secant steps instead.
-    exact_projection_hessian: ClassVar[bool] = True
     #: Distance below which exp/log are one-to-one (π on the unit sphere and for rotations).
     injectivity_radius: ClassVar[float] = float("inf")
     #: True where the inlined (SX) DS graph is too large to compile in practical time (SPD(n),
@@ -97,57 +94,6 @@ class Manifold:
         """Geodesic distance. Its derivative is undefined at ``x == y``: optimise ``sq_dist``."""
         ops, (x, y) = backend(x, y)
         return ops.sqrt(ops.fmax(self.sq_dist(x, y), 0.0))
-
-    def proximity(self, x, y):
-        """A cheap quantity ordered like ``dist(x, y)`` (smaller is closer).
-
-        Used to pick the nearest of many curve samples; default ``sq_dist``.
-        """
-        return self.sq_dist(x, y)
-
-    def projection_objective(self, x, y):
-        """A smooth function of y, strictly increasing in dist(x, y), minimised by the projection's
-        Newton steps (same minimisers as ½ d², cheaper where one exists). Default ½ sq_dist."""
-        ops, (x, y) = backend(x, y)
-        return 0.5 * self.sq_dist(x, y)
-
-    def proximity_features(self, x):
-        """Features of a point for the nearest-sample search: a flat vector (numpy ``(..., m)``,
-        CasADi ``(m, 1)``). Curve samples' features are precomputed once; a query computes its
-        own once, then :meth:`proximity_from_features` compares it with every sample."""
-        ops, (x,) = backend(x)
-        if ops.name == "casadi":
-            return ca.vec(x)
-        k = len(self.point_shape)
-        return x.reshape(x.shape[:x.ndim - k] + (-1,)) if k == 1 else \
-            np.swapaxes(x, -1, -2).reshape(x.shape[:x.ndim - k] + (-1,))
-
-    def proximity_metric(self, p):
-        """A function of :meth:`proximity_from_features`' value that is a metric (it obeys the
-        triangle inequality) and grows with it, or ``None`` when none is known.
-
-        Warm-started rollouts use it to bound the proximities of far curve samples from an
-        earlier query point instead of recomputing them (:mod:`cdsm_casadi.rollout`); ``None``
-        makes them recompute every sample at every check. Default: √(sq_dist), the geodesic
-        distance, where the proximity is the default one (``sq_dist``); ``None`` for a subclass
-        that redefines the proximity without redefining this.
-        """
-        if type(self).proximity is Manifold.proximity and \
-                type(self).proximity_from_features is Manifold.proximity_from_features:
-            ops, (p,) = backend(p)
-            return ops.sqrt(ops.fabs(p))
-        return None
-
-    def proximity_from_features(self, fx, fy):
-        """Default: :meth:`proximity` of the points the features are."""
-        ops, (fx, fy) = backend(fx, fy)
-        if len(self.point_shape) == 2 and ops.name == "casadi":
-            fx, fy = ca.reshape(fx, *self.point_shape), ca.reshape(fy, *self.point_shape)
-        elif len(self.point_shape) == 2:
-            sh = self.point_shape
-            fx = np.swapaxes(fx.reshape(fx.shape[:-1] + sh[::-1]), -1, -2)
-            fy = np.swapaxes(fy.reshape(fy.shape[:-1] + sh[::-1]), -1, -2)
-        return self.proximity(fx, fy)
 
     def dist_residual(self, x, y):
         """A flat vector r (numpy ``(..., m)``, CasADi ``(m, 1)``) with ‖r‖² = sq_dist(x, y).

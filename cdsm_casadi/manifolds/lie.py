@@ -169,23 +169,6 @@ class SO3(LieGroup):
         ops, (u, v) = backend(u, v)
         return ops.dot(u, v)
 
-    def projection_objective(self, x, y):
-        """−(q·q')² = −cos²(θ/2): smooth, sign-invariant, same minimisers as the rotation angle."""
-        ops, (x, y) = backend(x, y)
-        d = ops.dot(x, y)
-        return -d * d
-
-    def proximity(self, x, y):
-        """−|q·q'|: ordered like the rotation angle 2 arccos|q·q'|."""
-        ops, (x, y) = backend(x, y)
-        return -ops.fabs(ops.dot(x, y))
-
-    def proximity_metric(self, p):
-        """min(‖q − q'‖, ‖q + q'‖) = √(2 + 2p) for p = −|q·q'|: the chordal distance of
-        rotations (a metric: ±q is a quotient by an isometry)."""
-        ops, (p,) = backend(p)
-        return ops.sqrt(ops.fabs(2.0 + 2.0 * p))
-
     def ambient_to_tangent(self, x, xdot):
         """Body angular velocity ω = 2 vec(q* q̇)."""
         ops, (x, xdot) = backend(x, xdot)
@@ -290,23 +273,6 @@ class SE3(LieGroup):
         ops, (x, y) = backend(x, y)
         xi = self.log(x, y)
         return ops.concat([self.length_scale * ops.segment(xi, 0, 3), ops.segment(xi, 3, 6)])
-
-    def proximity(self, x, y):
-        """8 L_c² (1 − |q·q'|) + ‖t − t'‖²: ≈ the squared screw distance for nearby poses.
-
-        A product-metric stand-in (no log, no V⁻¹) that picks the nearest curve sample's basin;
-        the DS's Newton steps then minimise the exact screw distance.
-        """
-        ops, (x, y) = backend(x, y)
-        qd = ops.fabs(ops.dot(ops.segment(x, 0, 4), ops.segment(y, 0, 4)))
-        dt = ops.segment(x, 4, 7) - ops.segment(y, 4, 7)
-        return 8.0 * self.length_scale ** 2 * (1.0 - qd) + ops.dot(dt, dt)
-
-    def proximity_metric(self, p):
-        """√p = ‖(2 L_c c_q, t − t')‖ with c_q the chordal distance of the rotations: the ℓ²
-        product of two metrics, itself a metric."""
-        ops, (p,) = backend(p)
-        return ops.sqrt(ops.fabs(p))
 
     def act(self, g, p):
         """Transform the point(s) ``p``: R(q) p + t."""

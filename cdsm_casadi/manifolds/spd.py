@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import ClassVar
 
 import casadi as ca
 import numpy as np
@@ -99,8 +98,6 @@ def _congruence(G, X):
 @dataclass(frozen=True)
 class SPD(Manifold):
     """Symmetric positive definite ``n × n`` matrices, affine-invariant metric (default n = 2)."""
-
-    exact_projection_hessian: ClassVar[bool] = False
 
     n: int = 2
 
@@ -241,35 +238,6 @@ class SPD(Manifold):
         """Symmetric part (V + Vᵀ)/2 (the orthogonal projection onto symmetric matrices)."""
         ops, (x, v) = backend(x, v)
         return 0.5 * (v + ops.T(v))
-
-    # -- nearest-sample search: Stein (Jensen–Bregman log-det) divergence -------------------
-    # S(X, Y) = log det((X + Y)/2) − ½ log det X − ½ log det Y ≈ d²(X, Y)/8 for nearby X, Y.
-    # One Cholesky per comparison instead of a matrix logarithm; it orders curve samples like
-    # the affine-invariant distance closely enough to pick the basin, and the DS's Newton steps
-    # then minimise the exact distance.
-    def proximity_features(self, x):
-        """(vec(X), log det X): features for :meth:`proximity_from_features`."""
-        ops, (x,) = backend(x)
-        if ops.name == "casadi":
-            return ca.vertcat(ca.vec(x), la.logdet_spd(x))
-        flat = np.swapaxes(x, -1, -2).reshape(x.shape[:-2] + (-1,))
-        return np.concatenate([flat, la.logdet_spd(x)[..., None]], axis=-1)
-
-    def proximity_from_features(self, fx, fy):
-        """Stein divergence of the matrices behind two feature vectors."""
-        ops, (fx, fy) = backend(fx, fy)
-        n, m = self.n, self.n * self.n
-        if ops.name == "casadi":
-            mid = ca.reshape(0.5 * (fx[:m] + fy[:m]), n, n)
-            return la.logdet_spd(mid) - 0.5 * (fx[m] + fy[m])
-        mid = np.swapaxes((0.5 * (fx[..., :m] + fy[..., :m])).reshape(fx.shape[:-1] + (n, n)), -1, -2)
-        return la.logdet_spd(mid) - 0.5 * (fx[..., m] + fy[..., m])
-
-    def proximity_metric(self, p):
-        """√S: the square root of the Stein divergence is a metric (S. Sra, "Positive definite
-        matrices and the S-divergence", Proc. AMS 2016)."""
-        ops, (p,) = backend(p)
-        return ops.sqrt(ops.fabs(p))
 
     def tangent_basis(self, x=None) -> np.ndarray:
         """Basis ``(dim, n, n)`` of symmetric matrices: E_ii, then (E_ij + E_ji)/√2 for i < j.

@@ -4,26 +4,18 @@ Tangent vectors at ``x`` are ambient ``(n+1,)`` vectors orthogonal to ``x``.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
 
-from .._ops import backend, even_fn, polyval
+from .._ops import backend, even_fn
 from .base import Manifold, as_rng
 
 # Taylor coefficients in θ², used where θ² < EPS (first dropped term < 1e-17).
 EPS = 1e-2
 _COS = [1.0, -1 / 2, 1 / 24, -1 / 720, 1 / 40320, -1 / 3628800, 1 / 479001600]
 _SINC = [1.0, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800, 1 / 6227020800]
-# C(z) = cos√z, S(z) = sin√z/√z = Σ (−z)^k/(2k+1)! and S', S'' as Taylor series in z, used by
-# projection_segment_derivatives where z = θ² < _EPS_SEG (first dropped terms < 1e-18 there)
-_EPS_SEG = 1e-1
-_COS_Z = [(-1) ** k / math.factorial(2 * k) for k in range(9)]
-_SINC_Z = [(-1) ** k / math.factorial(2 * k + 1) for k in range(9)]
-_DSINC_Z = [(-1) ** k * k / math.factorial(2 * k + 1) for k in range(1, 11)]
-_DDSINC_Z = [(-1) ** k * k * (k - 1) / math.factorial(2 * k + 1) for k in range(2, 14)]
 # Smallest squared chord |y - (x·y)x|² treated as non-zero at the antipode (cut locus).
 _TINY = 1e-300
 
@@ -123,50 +115,6 @@ class Sphere(Manifold):
         r2 = ops.dot(u, u)
         # θ² = r² (atan2(r, c)/r)²: smooth at r = 0 (c > 0), unlike atan2(r, c)² with r = √r².
         return r2 * atan2_over_r(ops, r2, c) ** 2
-
-    def projection_objective(self, x, y):
-        """−x·y = −cos d(x, y): smooth, same minimisers as d², no arccos/log (short of the antipode)."""
-        ops, (x, y) = backend(x, y)
-        return -ops.dot(x, y)
-
-    def projection_segment_derivatives(self, x, p, w2, w3, t, inv_len):
-        """(φ, dφ/ds, d²φ/ds²) of φ = −x·exp_p(u), u = 2(1−t)t w2 + t² w3, t = (s − k0) · inv_len,
-        in closed form: with z = u·u, C = cos√z, S = sin√z/√z, φ = −(x·p) C(z) − (x·u) S(z),
-        and C' = −S/2, S' = (C − S)/2z, S'' = −(S/2 + 3S')/2z (Taylor series at small z).
-        The same values as forward differentiation of :meth:`projection_objective` through
-        :meth:`exp`, at about half the operations (the warm rollout's Newton step)."""
-        ops, (x, p, w2, w3, t) = backend(x, p, w2, w3, t)
-        u = 2 * (1 - t) * t * w2 + t * t * w3
-        ut = 2 * (1 - 2 * t) * w2 + 2 * t * w3
-        utt = 2 * w3 - 4 * w2
-        z = ops.dot(u, u)
-        zt, ztt = 2 * ops.dot(u, ut), 2 * (ops.dot(ut, ut) + ops.dot(u, utt))
-        a, b, bt, btt = ops.dot(x, p), ops.dot(x, u), ops.dot(x, ut), ops.dot(x, utt)
-        # one safe argument for the four closed forms: one sqrt, sin and cos
-        small = z < _EPS_SEG
-        zs = ops.where(small, 1.0 + 0 * z, z)
-        q = ops.sqrt(zs)
-        cq, sq = ops.cos(q), ops.sin(q) / q
-        dq = (cq - sq) / (2 * zs)
-        C = ops.where(small, polyval(_COS_Z, z), cq)
-        S = ops.where(small, polyval(_SINC_Z, z), sq)
-        d1 = ops.where(small, polyval(_DSINC_Z, z), dq)                                # S'
-        d2 = ops.where(small, polyval(_DDSINC_Z, z), -(0.5 * sq + 3 * dq) / (2 * zs))  # S''
-        c1, c2 = -0.5 * S, -0.5 * d1                # C', C''
-        phi = -(a * C + b * S)
-        phi_t = -(a * c1 * zt + bt * S + b * d1 * zt)
-        phi_tt = -(a * (c2 * zt * zt + c1 * ztt) + btt * S + 2 * bt * d1 * zt + b * (d2 * zt * zt + d1 * ztt))
-        return phi, phi_t * inv_len, phi_tt * inv_len * inv_len
-
-    def proximity(self, x, y):
-        """−x·y: ordered like the geodesic distance arccos(x·y)."""
-        ops, (x, y) = backend(x, y)
-        return -ops.dot(x, y)
-
-    def proximity_metric(self, p):
-        """‖x − y‖ = √(2 + 2p) for p = −x·y: the chordal distance."""
-        ops, (p,) = backend(p)
-        return ops.sqrt(ops.fabs(2.0 + 2.0 * p))
 
     def to_tangent(self, x, v):
         """Orthogonal projection of an ambient vector onto T_x."""
