@@ -48,10 +48,12 @@ Names are imported on first use, so ``load_evaluator`` works without CasADi inst
 Layers (each imports only from those below it; README "What is where", tests/test_layers.py)::
 
     7 front ends   cli, skill, recordings, report, plotting, datasets, bench, sim, problems' scripts
-    6 extensions   ds (CurveDS), damping, fallback, grouping, multi, multi_codegen
-    5 evaluator    evaluator (ctypes + numpy)
-    4 execution    runtime (in-process)  |  codegen (C)      — neither imports the other
-    3 symbolic DS  projection, ds_graph, rollout, multi_rollout — CasADi Function factories
+    6 extensions   ds (CurveDS), damping, fallback, grouping, multi
+    5 evaluator    evaluator, multi_evaluator (ctypes + numpy)
+    4 execution    runtime, multi_runtime (in-process)  |  codegen, multi_codegen (C)
+                                                          — neither side imports the other
+    3 symbolic DS  projection, ds_graph, rollout, multi_graph, multi_rollout
+                                                          — CasADi Function factories
     2 curves       phase_curve, curve, problems.curve_fit / phase_fit, fitting, phase
     1 geometry     manifolds, linalg
     0 foundation   _ops, _layout, _io, codegen_util, _build

@@ -15,6 +15,10 @@ import numpy as np
 #: the warm-started rollout loop's counters, in the order of its C ``stats`` array
 #: (:mod:`cdsm_casadi.rollout`)
 ROLLOUT_COUNTERS = ("cold", "warm", "newton", "rejected", "full_checks")
+#: the manifest format of generated multi-curve evaluators (written by
+#: :func:`cdsm_casadi.multi_codegen.generate`, read by :class:`cdsm_casadi.multi_evaluator.MultiEvaluator`;
+#: 2: the warm-started rollout loop NAME_rollout_batch; 3: its pruning threshold)
+MULTI_FORMAT = "cdsm-multi-evaluator/3"
 
 
 def to_cols(a, shape) -> np.ndarray:

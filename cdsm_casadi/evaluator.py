@@ -491,32 +491,47 @@ class Evaluator:
         return res
 
 
-# -- the fallback without a compiled library --------------------------------------------
-#: where the no-library fallback lives, as an entry point "module:attribute": a factory
-#: (directory, manifest, canonicalize, point_tol) → an evaluator with this module's API. The
-#: default is the in-process CasADi evaluator (:class:`cdsm_casadi.fallback.CasadiEvaluator`,
-#: which needs CasADi and the DS); it is resolved on first use, so this module imports neither.
-FALLBACK_ENTRY_POINT = "cdsm_casadi.fallback:CasadiEvaluator"
+# -- what needs CasADi, reached through a registry ---------------------------------------
+#: where each CasADi-side function of the evaluators lives, as an entry point
+#: "module:attribute", resolved on first use (so this module imports neither CasADi nor the DS):
+#:
+#: * ``"evaluator"``: the no-library fallback, a factory (directory, manifest, canonicalize,
+#:   point_tol) → an evaluator with this module's API; default the in-process CasADi evaluator
+#:   (:class:`cdsm_casadi.fallback.CasadiEvaluator`, which needs CasADi and the DS);
+#: * ``"multi_parameters"``: (manifest, curves, bundles) → (P, C) of a generated multi-curve
+#:   evaluator for new curves (:meth:`cdsm_casadi.multi_evaluator.MultiEvaluator.set_curves`;
+#:   default :func:`cdsm_casadi.fallback.multi_parameters`).
+FALLBACK_ENTRY_POINTS = {"evaluator": "cdsm_casadi.fallback:CasadiEvaluator",
+                         "multi_parameters": "cdsm_casadi.fallback:multi_parameters"}
+#: the no-library fallback's entry point (``FALLBACK_ENTRY_POINTS["evaluator"]``)
+FALLBACK_ENTRY_POINT = FALLBACK_ENTRY_POINTS["evaluator"]
 _fallback_lock = threading.Lock()
 _fallback_registry: dict = {}
 
 
-def register_fallback(factory) -> None:
-    """Use ``factory`` (directory, manifest, canonicalize, point_tol) → evaluator wherever a
-    library is missing (instead of :data:`FALLBACK_ENTRY_POINT`)."""
+def _fallback_kind(kind: str, who: str) -> str:
+    if kind not in FALLBACK_ENTRY_POINTS:
+        raise ValueError(f"{who}: unknown kind {kind!r} (one of {', '.join(FALLBACK_ENTRY_POINTS)})")
+    return kind
+
+
+def register_fallback(factory, kind: str = "evaluator") -> None:
+    """Use ``factory`` for ``kind`` (see :data:`FALLBACK_ENTRY_POINTS`; default: the evaluator
+    wherever a library is missing) instead of its entry point."""
     if not callable(factory):
         raise TypeError(f"register_fallback: expected a callable, got {type(factory).__name__}")
     with _fallback_lock:
-        _fallback_registry["factory"] = factory
+        _fallback_registry[_fallback_kind(kind, "register_fallback")] = factory
 
 
-def fallback():
-    """The registered fallback factory, else :data:`FALLBACK_ENTRY_POINT` (imported once)."""
+def fallback(kind: str = "evaluator"):
+    """The function registered for ``kind``, else its entry point in
+    :data:`FALLBACK_ENTRY_POINTS` (imported once)."""
     with _fallback_lock:
-        if "factory" not in _fallback_registry:
-            module, _, attr = FALLBACK_ENTRY_POINT.partition(":")
-            _fallback_registry["factory"] = getattr(importlib.import_module(module), attr)
-        return _fallback_registry["factory"]
+        if _fallback_kind(kind, "fallback") not in _fallback_registry:
+            module, _, attr = FALLBACK_ENTRY_POINTS[kind].partition(":")
+            _fallback_registry[kind] = getattr(importlib.import_module(module), attr)
+        return _fallback_registry[kind]
 
 
 def __getattr__(name):

@@ -1,11 +1,14 @@
-"""The in-process CasADi evaluator: the API of :mod:`cdsm_casadi.evaluator` where a generated
-library is missing (no compiler when it was generated).
+"""What the ctypes evaluators need of CasADi: the in-process CasADi evaluator, the API of
+:mod:`cdsm_casadi.evaluator` where a generated library is missing (no compiler when it was
+generated), and the parameters of new curves for a generated multi-curve evaluator.
 
-Layer: extensions. It rebuilds the DS (:class:`~cdsm_casadi.ds.CurveDS`, and
-:class:`~cdsm_casadi.damping.VariableDampingDS` for a library with variable damping) from the
-manifest and evaluates it in CasADi's virtual machine. The ctypes evaluator reaches it through
-its registry (:data:`cdsm_casadi.evaluator.FALLBACK_ENTRY_POINT`, :func:`~cdsm_casadi.evaluator.register_fallback`),
-not by importing it.
+Layer: extensions. :class:`CasadiEvaluator` rebuilds the DS (:class:`~cdsm_casadi.ds.CurveDS`,
+and :class:`~cdsm_casadi.damping.VariableDampingDS` for a library with variable damping) from
+the manifest and evaluates it in CasADi's virtual machine; :func:`multi_parameters` is the
+CasADi part of :meth:`cdsm_casadi.multi_evaluator.MultiEvaluator.set_curves` (bundles, far
+curves, every slot's DS parameters). The ctypes evaluators reach both through their registry
+(:data:`cdsm_casadi.evaluator.FALLBACK_ENTRY_POINTS`, :func:`~cdsm_casadi.evaluator.register_fallback`),
+not by importing them.
 """
 from __future__ import annotations
 
@@ -17,6 +20,8 @@ from .curve import BezierCurve, manifold_from_dict
 from .damping import VariableDampingDS, schedule_from_dict
 from .ds import CurveDS, ProjectionSettings
 from .evaluator import EvaluatorMismatch, check_curve, curve_document, next_phase, point_check
+from .grouping import far_curves, resolve_bundles
+from .multi_graph import score_coefficients
 from .phase_curve import PhaseCurve
 
 
@@ -124,3 +129,45 @@ class CasadiEvaluator:
     @property
     def params(self):
         return self._ds.param_vector.copy()
+
+
+def multi_parameters(manifest: dict, curves: list, bundles="auto") -> tuple[np.ndarray, np.ndarray]:
+    """(P, C) of a generated multi-curve evaluator (its manifest) for new curves (as many as it
+    has; the evaluator checks that): the stacked DS parameters of the curves and of the far
+    curves refitted to their bundles, and the score coefficients (2 × slots). Raises
+    ``ValueError`` where the curves do not fit the library (manifold, goal, the number of
+    bundles of several curves, segments and phase layers)."""
+    man = manifest
+    n_curves, n_far = int(man["n_curves"]), int(man["n_far"])
+    point_shape = list(man["manifold"]["point_shape"])
+    mo = man["multi_options"]
+    for i, c in enumerate(curves):
+        if not isinstance(c, BezierCurve) or c.manifold.name != man["manifold"]["name"] or \
+                list(c.manifold.point_shape) != point_shape:
+            raise ValueError(f"MultiEvaluator.set_curves: curve {i} is not a BezierCurve on "
+                             f"{man['manifold']['name']}")
+    goal = np.asarray(curves[0].end_point, dtype=float)
+    M = curves[0].manifold
+    for i, c in enumerate(curves):
+        if not float(M.dist(goal, c.end_point)) <= 1e-6:
+            raise ValueError(f"MultiEvaluator.set_curves: curve {i} does not end at curve 0's goal")
+    b = resolve_bundles(M, curves, bundles)
+    fb = [g for g in b if len(g) > 1] if n_far else []
+    if len(fb) != n_far:
+        raise ValueError(f"MultiEvaluator.set_curves: the new curves form {len(fb)} bundles of several "
+                         f"curves, compiled for {n_far} far curves")
+    slots = list(curves) + far_curves(M, curves, fb, int(mo["far_segments"]))
+    dso = dict(man["ds_options"])
+    proj = ProjectionSettings(**dso.pop("projection"))
+    params = []
+    for i, (c, slot) in enumerate(zip(slots, man["curves"])):
+        opts = {**dso, "extension": slot["extension"]} if slot.get("extension") is not None else dso
+        ds = CurveDS(c, k_tc=mo["k_tc"], k_nc=mo["k_nc"], k_g=mo["k_g"], projection=proj,
+                     compile=False, **opts)
+        if (c.n_segments, ds.layout.phase_segments) != (slot["n_segments"], slot["phase_segments"]):
+            raise ValueError(f"MultiEvaluator.set_curves: slot {i} gets {c.n_segments} segments and a "
+                             f"{ds.layout.phase_segments}-segment phase layer, compiled for "
+                             f"{slot['n_segments']} and {slot['phase_segments']}")
+        params.append(ds.parameters())
+    Cf = score_coefficients(n_curves, n_far, mo["eps"], mo["reach"], mo["far_discount"])
+    return np.concatenate(params), Cf

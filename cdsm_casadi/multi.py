@@ -41,12 +41,15 @@ from ._build import BufferedFunction
 from ._layout import from_cols, to_cols
 from .curve import BezierCurve
 from .ds import CurveDS
-from . import multi_codegen as mc
 from . import multi_rollout
 from .fitting import fit_curve, karcher_mean, validate_demos
 from .grouping import far_curves as fit_far_curves
 from .grouping import group_demos, resolve_bundles
 from .manifolds import Manifold
+from .multi_codegen import generate as generate_multi
+from .multi_evaluator import MultiEvaluator, block_rollout
+from .multi_graph import BATCH, BLOCK, hyper_vector, score_coefficients
+from .multi_runtime import compiled_functions
 
 #: segment counts tried, in order, by ``fit_curves(..., n_segments="auto")``
 AUTO_SEGMENTS = (4, 6, 8, 12, 16, 20)
@@ -146,7 +149,7 @@ class MultiCurveDS:
            whole-sphere grid converges to the goal, and the share of rollout steps where V
            rises is reported.
 
-    Costs: one compiled graph (:mod:`cdsm_casadi.multi_codegen`) evaluates all slots'
+    Costs: one compiled graph (:mod:`cdsm_casadi.multi_graph`) evaluates all slots'
     single-curve DSs (``CurveDS.function()`` on the stacked parameters) and the weights,
     compiled once per manifold and per-slot layouts, cached on disk; the parameters and the
     rule's numbers are inputs. Rollouts warm-start every slot's projection
@@ -246,16 +249,16 @@ class MultiCurveDS:
                              f"with fit_curves (one end point for every curve)")
 
     def _setup_compiled(self, compile_c: bool):
-        """The one-graph field of :mod:`cdsm_casadi.multi_codegen` (compiled once per manifold and
+        """The one-graph field of :mod:`cdsm_casadi.multi_graph` (compiled once per manifold and
         per-slot layouts, cached on disk) with this DS's stacked parameters, H and C as inputs."""
         #: per-slot DS parameters (``CurveDS.parameters()``), stacked as the graph's input P
         self.parameter_list = [ds.parameters() for ds in self.systems]
-        self.hyper = mc.hyper_vector(self.sharpness, self.phase_weight, self.lyapunov_width,
+        self.hyper = hyper_vector(self.sharpness, self.phase_weight, self.lyapunov_width,
                                      self.k_nc, self.k_tc)
         #: (2, n_slots): a_i, c_i of the scores U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²
-        self.coefficients = mc.score_coefficients(self.n_curves, len(self.far_curves), self.eps,
+        self.coefficients = score_coefficients(self.n_curves, len(self.far_curves), self.eps,
                                                   self.reach, self.far_discount)
-        funcs = mc.compiled_functions(self.manifold, [ds.layout for ds in self.systems],
+        funcs = compiled_functions(self.manifold, [ds.layout for ds in self.systems],
                                       [ds.function() for ds in self.systems],
                                       [p.size for p in self.parameter_list], compile_c)
         fixed = {1: np.concatenate(self.parameter_list), 2: self.hyper, 3: self.coefficients}
@@ -353,11 +356,11 @@ class MultiCurveDS:
             out = {k: r.copy()[None] for k, r in zip(keys, self._cf(cols[0]))}
         else:
             parts = {k: [] for k in keys}
-            pad = (-B) % mc.BATCH
+            pad = (-B) % BATCH
             cols = np.concatenate([cols, np.repeat(cols[-1:], pad, axis=0)]) if pad else cols
-            for i in range(0, cols.shape[0], mc.BATCH):
-                for k, r in zip(keys, self._cbatch(cols[i:i + mc.BATCH].ravel())):
-                    parts[k].append(r.reshape(mc.BATCH, -1).copy())
+            for i in range(0, cols.shape[0], BATCH):
+                for k, r in zip(keys, self._cbatch(cols[i:i + BATCH].ravel())):
+                    parts[k].append(r.reshape(BATCH, -1).copy())
             out = {k: np.concatenate(v)[:B] for k, v in parts.items()}
         out["f"] = from_cols(out["f"], M.tangent_shape)
         out["V"] = out["V"][:, 0]
@@ -414,7 +417,7 @@ class MultiCurveDS:
         (the single-curve rollout's projection, curve by curve; a batch spread over
         :attr:`rollout_threads` threads); ``stats``: an int64 array of
         ``len(multi_rollout.COUNTERS)`` that receives its counters. ``warm_start=False`` (and in
-        CasADi's VM): the compiled block of :data:`~cdsm_casadi.multi_codegen.BLOCK` steps of the
+        CasADi's VM): the compiled block of :data:`~cdsm_casadi.multi_graph.BLOCK` steps of the
         one-graph field, the full projection onto every curve at every step. The two agree to
         the projections' Newton tolerance (≈ 1e-5 over 200 steps on LASA Angle). One curve:
         that curve's ``CurveDS.rollout``.
@@ -442,8 +445,8 @@ class MultiCurveDS:
                 raise FloatingPointError("MultiCurveDS.rollout: non-finite state")
             return out[0] if single else out
         dtv = np.array([dt_f])
-        traj = mc.block_rollout(lambda X: self._cblock(X, None, None, None, dtv)[0],
-                              to_cols(xb, M.point_shape), int(n_steps))
+        traj = block_rollout(lambda X: self._cblock(X, None, None, None, dtv)[0],
+                             to_cols(xb, M.point_shape), int(n_steps), BATCH, BLOCK)
         B = xb.shape[0]
         out = from_cols(traj.reshape(B * (int(n_steps) + 1), -1), M.point_shape)
         out = out.reshape((B, int(n_steps) + 1) + tuple(M.point_shape))
@@ -453,9 +456,9 @@ class MultiCurveDS:
                  werror: bool = False):
         """Write and compile a C evaluator of this field (:func:`cdsm_casadi.multi_codegen.generate`:
         ``name.c``, ``name.so``, the manifest ``name.json``) and return it loaded
-        (:class:`~cdsm_casadi.multi_codegen.MultiEvaluator`: ``f``, ``f_batch``, ``rollout``,
+        (:class:`~cdsm_casadi.multi_evaluator.MultiEvaluator`: ``f``, ``f_batch``, ``rollout``,
         ``set_curves``)."""
-        return mc.MultiEvaluator(mc.generate(self, directory, name=name, flags=flags, werror=werror))
+        return MultiEvaluator(generate_multi(self, directory, name=name, flags=flags, werror=werror))
 
 
 def _softmax(z):

@@ -29,10 +29,10 @@ LAYERS = [
     ("foundation", ["_ops", "_io", "_layout", "codegen_util", "_build"]),
     ("geometry", ["linalg", "manifolds"]),
     ("curves", ["phase_curve", "curve", "problems.curve_fit", "problems.phase_fit", "fitting", "phase"]),
-    ("symbolic DS", ["projection", "ds_graph", "rollout", "multi_rollout"]),
-    ("execution", ["runtime", "codegen"]),
-    ("evaluator", ["evaluator"]),
-    ("extensions", ["ds", "damping", "fallback", "grouping", "multi_codegen", "multi"]),
+    ("symbolic DS", ["projection", "ds_graph", "rollout", "multi_graph", "multi_rollout"]),
+    ("execution", ["runtime", "codegen", "multi_runtime", "multi_codegen"]),
+    ("evaluator", ["evaluator", "multi_evaluator"]),
+    ("extensions", ["ds", "damping", "fallback", "grouping", "multi"]),
     ("front ends", ["", "datasets", "plotting", "recordings", "report", "skill", "cli", "bench",
                     "problems", "sim"]),
 ]
@@ -44,7 +44,7 @@ OPTIONAL = {"pinocchio", "meshcat", "umsgpack", "example_robot_data", "pyLasaDat
 #: package modules whose import pulls an optional dependency (Pinocchio, meshcat)
 OPTIONAL_MODULES = (f"{PKG}.sim.",)
 #: modules that must import without CasADi (ctypes + numpy), so import it lazily
-NO_CASADI = {f"{PKG}.evaluator"}
+NO_CASADI = {f"{PKG}.evaluator", f"{PKG}.multi_evaluator"}
 
 
 @dataclass(frozen=True)
