@@ -15,6 +15,10 @@ import numpy as np
 #: the warm-started rollout loop's counters, in the order of its C ``stats`` array
 #: (:mod:`cdsm_casadi.rollout`)
 ROLLOUT_COUNTERS = ("cold", "warm", "newton", "rejected", "full_checks")
+#: the warm-started multi-curve rollout loop's counters, accumulated over curves and steps
+#: (:mod:`cdsm_casadi.multi_rollout`)
+MULTI_ROLLOUT_COUNTERS = ("full_projections", "warm_steps", "newton_evaluations", "warm_rejected", "full_checks",
+                          "grid_restarts", "pruned")
 #: the manifest format of generated multi-curve evaluators (written by
 #: :func:`cdsm_casadi.multi_codegen.generate`, read by :class:`cdsm_casadi.multi_evaluator.MultiEvaluator`;
 #: 2: the warm-started rollout loop NAME_rollout_batch; 3: its pruning threshold)

@@ -47,7 +47,7 @@ from .grouping import far_curves as fit_far_curves
 from .grouping import group_demos, resolve_bundles
 from .manifolds import Manifold
 from .multi_codegen import generate as generate_multi
-from .multi_evaluator import MultiEvaluator, block_rollout
+from .multi_evaluator import MultiDriver, MultiEvaluator, block_rollout
 from .multi_graph import BATCH, BLOCK, hyper_vector, score_coefficients
 from .multi_runtime import compiled_functions
 
@@ -264,7 +264,8 @@ class MultiCurveDS:
         fixed = {1: np.concatenate(self.parameter_list), 2: self.hyper, 3: self.coefficients}
         self._cf, self._cbatch, self._cblock = (BufferedFunction(funcs[k], fixed)
                                                 for k in ("f", "batch", "rollout_block"))
-        self._driver = funcs["driver"]      # the warm-started loop (None in CasADi's VM)
+        # the warm-started loop (None in CasADi's VM)
+        self._driver = None if funcs["driver"] is None else MultiDriver(funcs["driver"], "cdsm_multi")
         self._P = fixed[1]
         chk = self.systems[0]
         self._pcheck = self.manifold.point_check("MultiCurveDS", chk.point_tol, chk.canonicalize)

@@ -29,27 +29,25 @@ Newton tolerance (the single-curve warm rollout's: the same basins, phases withi
 kernels in C.
 
 :func:`sources` returns the CasADi Functions and the C loop for a library with a prefix; the
-in-process library (:func:`cdsm_casadi.multi_codegen.compiled_functions`) and the generated evaluator
-(:func:`cdsm_casadi.multi_codegen.generate`) both compile it. :class:`MultiDriver` calls the loop
-through ctypes with one set of work arrays per calling thread.
+in-process library (:func:`cdsm_casadi.multi_runtime.compiled_functions`) and the generated evaluator
+(:func:`cdsm_casadi.multi_codegen.generate`) both compile it.
+:class:`cdsm_casadi.multi_evaluator.MultiDriver` calls the loop through ctypes with one set of
+work arrays per calling thread.
 
 Layer 3 (symbolic DS) for several curves, on :mod:`cdsm_casadi.rollout`'s public factories.
 """
 from __future__ import annotations
 
-import ctypes as C
-import threading
-
 import numpy as np
 import casadi as ca
 
+from ._layout import MULTI_ROLLOUT_COUNTERS
 from .ds_graph import renamed
 from .manifolds import SO3, SPD, Euclidean, Sphere
 from .rollout import driver_constants, driver_source, phase_field, warm_functions, warm_names
 
 #: counters of a rollout (stats), accumulated over curves and steps
-COUNTERS = ("full_projections", "warm_steps", "newton_evaluations", "warm_rejected", "full_checks",
-            "grid_restarts", "pruned")
+COUNTERS = MULTI_ROLLOUT_COUNTERS
 #: the warm Newton's window, in grid spacings around the predicted phase (the global check at
 #: every step decides whether the phase it finds is the full projection's)
 WARM_WINDOW = 4.0
@@ -385,82 +383,3 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
     if threads:
         loop += _THREADS_C.format(M=Mp)
     return funcs, "".join(drivers) + "".join(decls) + loop
-
-
-class MultiDriver:
-    """``<prefix>_rollout_batch`` of a compiled library through ctypes; one set of work arrays
-    per calling thread (several threads may roll out at once)."""
-
-    def __init__(self, lib_path: str, prefix: str):
-        lib = C.CDLL(str(lib_path))
-        self._fn = getattr(lib, f"{prefix}_rollout_batch")
-        self._fn.restype = C.c_int
-        vp = C.c_void_p
-        self._fn.argtypes = [C.c_int, vp, vp, vp, vp, C.c_double, C.c_int, C.c_double, vp, vp, vp, vp, vp, vp]
-        self._fn_threads = getattr(lib, f"{prefix}_rollout_batch_threads", None)
-        if self._fn_threads is not None:
-            self._fn_threads.restype = C.c_int
-            self._fn_threads.argtypes = [C.c_int] + self._fn.argtypes
-        sizes = [C.c_longlong() for _ in range(4)]
-        getattr(lib, f"{prefix}_work_sizes")(*[C.byref(v) for v in sizes])
-        self._sizes = tuple(max(int(v.value), 1) for v in sizes)
-        self._lib = lib
-        self._local = threading.local()
-
-    def _new_work(self):
-        n_arg, n_res, n_iw, n_w = self._sizes
-        bufs = ((C.c_void_p * n_arg)(), (C.c_void_p * n_res)(), np.zeros(n_iw, dtype=np.int64),
-                np.zeros(n_w))
-        return (C.addressof(bufs[0]), C.addressof(bufs[1]), bufs[2].ctypes.data, bufs[3].ctypes.data), bufs
-
-    def _work(self, threads: int):
-        """The calling thread's work arrays: ``threads`` sets, and their pointer tables."""
-        loc = self._local
-        if not hasattr(loc, "work"):
-            loc.work, loc.tables = [self._new_work()], {}
-        while len(loc.work) < threads:
-            loc.work.append(self._new_work())
-        if threads > 1 and threads not in loc.tables:
-            tabs = [(C.c_void_p * threads)(*[w[0][k] for w in loc.work[:threads]]) for k in range(4)]
-            loc.tables[threads] = (tabs, [C.addressof(t) for t in tabs])
-        return loc
-
-    @property
-    def has_threads(self) -> bool:
-        return self._fn_threads is not None
-
-    def rollout(self, X0, P, H, A, dt: float, n: int, stats=None, threads: int = 1,
-                prune: float = PRUNE) -> np.ndarray:
-        """B starts X0 (B, npt) → X (B, n + 1, npt). P, H as the multi-curve graph's inputs, A (its
-        C) flattened column-major; ``stats``: an int64 array of len(COUNTERS), accumulated;
-        ``threads``: the batch split over that many POSIX threads (where the library has them);
-        ``prune``: the loop's pruning threshold (0: off; see the C loop)."""
-        X0 = np.ascontiguousarray(X0, dtype=float)
-        B, npt = X0.shape
-        X = np.empty((B, n + 1, npt))
-        P = np.ascontiguousarray(P, dtype=float)
-        H = np.ascontiguousarray(H, dtype=float)
-        A = np.ascontiguousarray(A, dtype=float).ravel()
-        if stats is None:
-            st = np.zeros(len(COUNTERS), dtype=np.int64)
-        else:
-            st = stats
-            if not (isinstance(st, np.ndarray) and st.dtype == np.int64 and st.ndim == 1
-                    and st.size >= len(COUNTERS) and st.flags.c_contiguous and st.flags.writeable):
-                raise ValueError(f"rollout: stats must be a writeable int64 array of {len(COUNTERS)} "
-                                 f"counters {COUNTERS}, got {type(st).__name__} "
-                                 f"{getattr(st, 'dtype', '')} {getattr(st, 'shape', '')}")
-        prune = float(prune)
-        if not (0.0 <= prune < 1.0):
-            raise ValueError(f"rollout: prune must lie in [0, 1), got {prune!r}")
-        T = max(1, min(int(threads), B, 64)) if self._fn_threads is not None else 1
-        loc = self._work(T)
-        ptrs = (X0.ctypes.data, P.ctypes.data, H.ctypes.data, A.ctypes.data, float(dt), int(n), prune,
-                X.ctypes.data, st.ctypes.data)
-        if T == 1:
-            rc = self._fn(B, *ptrs, *loc.work[0][0])
-        else:
-            rc = self._fn_threads(T, B, *ptrs, *loc.tables[T][1])
-        if rc:
-            raise FloatingPointError("MultiCurveDS.rollout: a generated function failed in the warm loop")
-        return X

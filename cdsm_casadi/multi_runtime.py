@@ -24,7 +24,9 @@ _CACHE_LOCK = threading.Lock()
 def compiled_functions(manifold, layouts, kernels, sizes, compile_c: bool = True) -> dict:
     """:func:`build_functions` compiled once per (manifold, per-curve layouts) and cached on disk
     (``cdsm_casadi._build.compile_cached``); CasADi's VM where ``compile_c`` is False or no
-    compiler exists. ``layouts`` is the hashable key (``CurveDS.layout`` of each curve)."""
+    compiler exists. ``layouts`` is the hashable key (``CurveDS.layout`` of each curve);
+    ``"driver"``: the path of the library with the warm-started loop (for
+    :class:`cdsm_casadi.multi_evaluator.MultiDriver`), None in the VM."""
     key = (manifold, tuple(layouts), bool(compile_c))
     with _CACHE_LOCK:
         hit = _CACHE.get(key)
@@ -44,7 +46,7 @@ def compiled_functions(manifold, layouts, kernels, sizes, compile_c: bool = True
                                      flags=("-O3", "-fno-math-errno", "-fno-semantic-interposition",
                                             "-pthread", "-Wl,-Bsymbolic"), extra_source=loop)
                 out = {k: lib[f.name()] for k, f in funcs.items()}
-                out["driver"] = multi_rollout.MultiDriver(lib["_library"], "cdsm_multi")
+                out["driver"] = lib["_library"]
             except CompilerNotFoundError:
                 warnings.warn("no C compiler found: the multi-curve DS runs in CasADi's virtual machine")
         _CACHE[key] = out

@@ -13,6 +13,9 @@ Every failure names the file, the line and the import.
 from __future__ import annotations
 
 import ast
+import os
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -320,3 +323,12 @@ def test_manifolds_define_no_projection_hooks():
             bad += [f"{path.relative_to(ROOT)}:{node.lineno}: {n}" for n in names if n in HOOKS]
     assert len(HOOKS) == 7
     assert not bad, "projection hooks in the geometry layer:\n" + "\n".join(bad)
+
+
+@pytest.mark.parametrize("module", sorted(NO_CASADI))
+def test_evaluators_import_without_casadi(module):
+    """The ctypes evaluators import with CasADi unimportable (what needs it: through a registry)."""
+    code = f"import sys; sys.modules['casadi'] = None; import {module}; print('ok')"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
