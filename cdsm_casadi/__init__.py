@@ -21,10 +21,10 @@ Files:
 Dynamical system:
     ``CurveDS(curve, k_tc, k_nc, k_g, projection_manifold=None)``: ``ds(x)``, ``ds.phase(x)``,
     ``ds.project(x)``, ``ds.rollout(x0, dt, n_steps)`` (warm-started projections, checked
-    against the grid at every step: :mod:`cdsm_casadi.rollout`), ``ds.lyapunov(x)``,
+    against the grid at every step: :mod:`cdsm_casadi.symbolic.rollout`), ``ds.lyapunov(x)``,
     ``ds.generate(directory, name)``; ``register_projection(manifold_cls, adapter_cls)``: what
     the projection needs of a manifold of yours (default: from its ``sq_dist``;
-    :mod:`cdsm_casadi.projection`)
+    :mod:`cdsm_casadi.symbolic.projection`)
 Several curves (one goal; multimodal demos, each demo from its own start):
     ``group_demos(manifold, demos, n_groups=None)`` (discrete Fréchet, average linkage),
     ``fit_curves(manifold, demos, n_segments, groups="each" | list | "auto")``,
@@ -33,7 +33,7 @@ Several curves (one goal; multimodal demos, each demo from its own start):
 Timing:
     ``fit_phase(curve, v_max=...)`` → ``PhaseCurve`` (re-time without changing the path);
     ``CurveDS(curve, phase=...)``
-Variable damping (``cdsm_casadi.damping``):
+Variable damping (``cdsm_casadi.extensions.damping``):
     ``damping_matrices(curve, demos, d)`` (phase-indexed D_s from the demos' covariance),
     ``fit_damping_curve(s, D)`` → ``LogEuclideanSPDCurve``, ``LinearDiagonalDamping(n, 0.5, 2)``,
     ``VariableDampingDS(ds, schedule, threshold)``: x ↦ D(x) f(x), D = I on the curve
@@ -41,28 +41,93 @@ Deployment:
     ``load_evaluator(directory)`` (ctypes + numpy only: ``f``, ``f_batch``, ``rollout``,
     ``set_curve``)
 Data:
-    ``cdsm_casadi.datasets`` (LASA on S², the PUMA/LieFlows S² text format, synthetic demos)
+    ``cdsm_casadi.frontends.datasets`` (LASA on S², the PUMA/LieFlows S² text format, synthetic demos)
 
 Names are imported on first use, so ``load_evaluator`` works without CasADi installed.
 
-Layers (each imports only from those below it; README "What is where", tests/test_layers.py)::
+Layers, one folder each (each imports only from those below it; README "What is where",
+tests/test_layers.py)::
 
-    7 front ends   cli, skill, recordings, report, plotting, datasets, bench, sim, problems' scripts
-    6 extensions   ds (CurveDS), damping, fallback, grouping, multi
-    5 evaluator    evaluator, multi_evaluator (ctypes + numpy)
-    4 execution    runtime, multi_runtime (in-process)  |  codegen, multi_codegen (C)
+    7 frontends/   cli, skill, recordings, report, plotting, datasets, bench/; and sim, problems' scripts
+    6 extensions/  ds (CurveDS), damping, fallback, grouping, multi
+    5 evaluators/  evaluator, multi_evaluator (ctypes + numpy)
+    4 execution/   runtime, multi_runtime (in-process)  |  codegen, multi_codegen (C)
                                                           — neither side imports the other
-    3 symbolic DS  projection, ds_graph, rollout, multi_graph, multi_rollout
+    3 symbolic/    projection, ds_graph, rollout, multi_graph, multi_rollout
                                                           — CasADi Function factories
-    2 curves       phase_curve, curve, problems.curve_fit / phase_fit, fitting, phase
-    1 geometry     manifolds, linalg
-    0 foundation   _ops, _layout, _io, codegen_util, _build
+    2 curves/      phase_curve, curve, fitting, phase; problems.curve_fit / phase_fit
+    1 geometry/    manifolds/, linalg
+    0 core/        _ops, _layout, _io, codegen_util, _build
+
+The flat paths of before the folders (``cdsm_casadi.extensions.ds``, ``cdsm_casadi.geometry.manifolds.sphere``,
+``from cdsm_casadi.rollout import X``, ``python -m cdsm_casadi.cli``) still import: each is an
+alias of the module in its layer's folder (:data:`MOVED`, served by a finder on
+``sys.meta_path``: the same module object, not a copy).
 """
 from __future__ import annotations
 
 import importlib
+import importlib.abc
+import importlib.util
+import sys
 
 __version__ = "0.1.0"
+
+#: module → its folder (layer), lowest layer first; ``cdsm_casadi.<module>`` is an alias of
+#: ``cdsm_casadi.<folder>.<module>`` (and so are the modules under a package: ``manifolds.*``,
+#: ``bench.*``)
+LAYOUT = {
+    "core": ("_ops", "_io", "_layout", "codegen_util", "_build"),
+    "geometry": ("linalg", "manifolds"),
+    "curves": ("phase_curve", "curve", "fitting", "phase"),
+    "symbolic": ("projection", "ds_graph", "rollout", "multi_graph", "multi_rollout"),
+    "execution": ("runtime", "codegen", "multi_runtime", "multi_codegen"),
+    "evaluators": ("evaluator", "multi_evaluator"),
+    "extensions": ("ds", "damping", "fallback", "grouping", "multi"),
+    "frontends": ("datasets", "plotting", "recordings", "report", "skill", "cli", "bench"),
+}
+#: the old flat module name → its module path under the package
+MOVED = {m: f"{folder}.{m}" for folder, mods in LAYOUT.items() for m in mods}
+
+
+class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """``cdsm_casadi.<old>[.<sub>]`` → the module ``cdsm_casadi.<folder>.<old>[.<sub>]`` itself
+    (imported on first use, registered under both names; its own ``__spec__`` kept)."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        head, _, tail = fullname.partition(".")
+        if head != __name__ or not tail:
+            return None
+        old, _, sub = tail.partition(".")
+        if old not in MOVED:
+            return None
+        real = f"{__name__}.{MOVED[old]}" + (f".{sub}" if sub else "")
+        spec = importlib.util.find_spec(real)
+        if spec is None:
+            return None
+        alias = importlib.util.spec_from_loader(fullname, self, is_package=spec.submodule_search_locations is not None)
+        alias.loader_state = {"real": real}
+        return alias
+
+    def create_module(self, spec):
+        module = importlib.import_module(spec.loader_state["real"])
+        spec.loader_state["spec"] = module.__spec__
+        return module
+
+    def exec_module(self, module):
+        # importlib has set the alias' spec on the module: give it back its own
+        module.__spec__ = module.__spec__.loader_state["spec"]
+
+    def get_code(self, fullname):
+        """``python -m cdsm_casadi.<old>``: run the real module as ``__main__`` (its relative
+        imports need its own package)."""
+        real = self.find_spec(fullname).loader_state["real"]
+        return compile(f"import runpy\nrunpy.run_module({real!r}, run_name='__main__', alter_sys=True)\n",
+                       fullname, "exec")
+
+
+if not any(isinstance(f, _Alias) for f in sys.meta_path):
+    sys.meta_path.insert(0, _Alias())
 
 _NAMES = {
     "Manifold": "manifolds", "LieGroup": "manifolds", "Euclidean": "manifolds", "Sphere": "manifolds",
@@ -77,16 +142,14 @@ _NAMES = {
     "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }
-_MODULES = ("datasets", "manifolds", "curve", "fitting", "ds", "codegen", "evaluator", "plotting", "linalg",
-            "phase", "damping", "multi", "grouping", "phase_curve", "ds_graph", "rollout", "runtime", "fallback",
-            "projection")
+_MODULES = tuple(m for m in MOVED if not m.startswith("_"))
 
 __all__ = sorted(_NAMES) + ["datasets"]
 
 
 def __getattr__(name):
     if name in _NAMES:
-        value = getattr(importlib.import_module(f".{_NAMES[name]}", __name__), name)
+        value = getattr(importlib.import_module(f".{MOVED[_NAMES[name]]}", __name__), name)
         globals()[name] = value
         return value
     if name in _MODULES:

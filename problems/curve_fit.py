@@ -9,7 +9,7 @@ Decision variables ``z`` live in tangent spaces around a nominal curve (the init
 * c₃ⱼ ∈ ℝᵈ      w₃ⱼ = Bⱼ c₃ⱼ  (j = 0..J−1, or J−2 when the end point is fixed)
 
 C⁰ and C¹ are imposed by construction through exp and its differential
-(:func:`cdsm_casadi.curve.chain_segments`), so they hold to machine precision and the NLP has
+(:func:`cdsm_casadi.curves.curve.chain_segments`), so they hold to machine precision and the NLP has
 no equality constraints; a fixed end point x* is imposed the same way (w₃,J−1 = log_{p_{J−1}} x*).
 The frames Bⱼ are constant on ℝⁿ, Lie algebras and Sym(n), and carried along the chain by
 parallel transport on spheres.
@@ -31,10 +31,10 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from cdsm_casadi._layout import to_cols as _to_cols
-from cdsm_casadi._ops import as_shape as _shape
-from cdsm_casadi.curve import BezierCurve, next_segment
-from cdsm_casadi.manifolds import Manifold
+from cdsm_casadi.core._layout import to_cols as _to_cols
+from cdsm_casadi.core._ops import as_shape as _shape
+from cdsm_casadi.curves.curve import BezierCurve, next_segment
+from cdsm_casadi.geometry.manifolds import Manifold
 
 
 @dataclass
@@ -314,7 +314,7 @@ def make_solver(nlp: CurveFitNLP, hessian: str = "gauss-newton", options: dict |
     hessian : "gauss-newton" (2 JᵀJ through the chain; the fast default) or "exact" (CasADi's
         exact Hessian of the objective; the slow reference).
     compiled : optional ``{name: Function}`` replacing ``cf_f``, ``cf_grad``, ``cf_hess`` with
-        compiled versions (see :func:`cdsm_casadi._build.compile_cached`).
+        compiled versions (see :func:`cdsm_casadi.core._build.compile_cached`).
     """
     opts = default_solver_options()
     opts.update(options or {})

@@ -19,8 +19,8 @@ from pathlib import Path
 os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figures never touch pyplot anyway
 
 from cdsm_casadi import Sphere, fit_curve  # noqa: E402
-from cdsm_casadi.datasets import lasa_s2  # noqa: E402
-from cdsm_casadi.plotting import plot_s2_fit, save_figure  # noqa: E402
+from cdsm_casadi.frontends.datasets import lasa_s2  # noqa: E402
+from cdsm_casadi.frontends.plotting import plot_s2_fit, save_figure  # noqa: E402
 from cdsm_casadi.problems._report import print_fit  # noqa: E402
 
 

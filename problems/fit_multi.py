@@ -25,7 +25,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figure never touches
 import numpy as np  # noqa: E402
 
 import cdsm_casadi as cd  # noqa: E402
-from cdsm_casadi.plotting import ENTRY_COLORS, save_figure  # noqa: E402
+from cdsm_casadi.frontends.plotting import ENTRY_COLORS, save_figure  # noqa: E402
 from cdsm_casadi.problems._report import print_fit  # noqa: E402
 
 GOAL = np.array([0.0, 0.0, 1.0])     # where lasa_s2 puts every shape's goal

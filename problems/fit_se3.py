@@ -2,7 +2,7 @@
 
     python problems/fit_se3.py [--segments 6] [--demos 5] [--samples 200] [--out results/problems]
 
-The demos are :func:`cdsm_casadi.datasets.se3_demos`: noisy, time-warped samples of a known smooth
+The demos are :func:`cdsm_casadi.frontends.datasets.se3_demos`: noisy, time-warped samples of a known smooth
 pose curve (``(7,)`` = quaternion ``wxyz``, translation). Distances are the screw distance
 √(L_c² θ² + ‖v‖²) of ``SE3(length_scale=L_c)``. Prints the mean residual, the IPOPT
 iterations, the fit time (demos in hand → curve, NLP already built) and, separately, the
@@ -19,8 +19,8 @@ from pathlib import Path
 os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figures never touch pyplot anyway
 
 from cdsm_casadi import SE3, fit_curve  # noqa: E402
-from cdsm_casadi.datasets import se3_demos  # noqa: E402
-from cdsm_casadi.plotting import plot_components, save_figure  # noqa: E402
+from cdsm_casadi.frontends.datasets import se3_demos  # noqa: E402
+from cdsm_casadi.frontends.plotting import plot_components, save_figure  # noqa: E402
 from cdsm_casadi.problems._report import print_fit, synthetic_arguments, truth_gap  # noqa: E402
 
 

@@ -2,7 +2,7 @@
 
     python problems/fit_so3.py [--segments 6] [--demos 5] [--samples 200] [--out results/problems]
 
-The demos are :func:`cdsm_casadi.datasets.so3_demos`: noisy, time-warped samples of a known smooth
+The demos are :func:`cdsm_casadi.frontends.datasets.so3_demos`: noisy, time-warped samples of a known smooth
 rotation curve (unit quaternions ``wxyz``). Prints the mean geodesic residual (rad), the IPOPT
 iterations, the fit time (demos in hand → curve, NLP already built) and, separately, the
 one-time build time (NLP construction plus C compilation or disk-cache load), and the distance
@@ -18,8 +18,8 @@ from pathlib import Path
 os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figures never touch pyplot anyway
 
 from cdsm_casadi import SO3, fit_curve  # noqa: E402
-from cdsm_casadi.datasets import so3_demos  # noqa: E402
-from cdsm_casadi.plotting import plot_components, save_figure  # noqa: E402
+from cdsm_casadi.frontends.datasets import so3_demos  # noqa: E402
+from cdsm_casadi.frontends.plotting import plot_components, save_figure  # noqa: E402
 from cdsm_casadi.problems._report import print_fit, synthetic_arguments, truth_gap  # noqa: E402
 
 

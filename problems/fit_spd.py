@@ -2,7 +2,7 @@
 
     python problems/fit_spd.py [--sizes 2 6] [--segments 6] [--out results/problems]
 
-The sequences are :func:`cdsm_casadi.datasets.spd_demos` (noisy, time-warped samples of a known
+The sequences are :func:`cdsm_casadi.frontends.datasets.spd_demos` (noisy, time-warped samples of a known
 smooth curve of SPD matrices, affine-invariant metric). For each size n this prints the mean
 geodesic residual, the IPOPT iterations, the fit time (demos in hand → curve, NLP already
 built), the one-time build time (NLP construction plus C compilation or disk-cache load) and
@@ -26,8 +26,8 @@ from pathlib import Path
 os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figures never touch pyplot anyway
 
 from cdsm_casadi import SPD, fit_curve  # noqa: E402
-from cdsm_casadi.datasets import spd_demos  # noqa: E402
-from cdsm_casadi.plotting import plot_components, plot_spd2_ellipses, save_figure  # noqa: E402
+from cdsm_casadi.frontends.datasets import spd_demos  # noqa: E402
+from cdsm_casadi.frontends.plotting import plot_components, plot_spd2_ellipses, save_figure  # noqa: E402
 from cdsm_casadi.problems._report import print_fit, truth_gap  # noqa: E402
 
 COMPILE_MAX_N = 3   # --compile auto: compile the NLP for n ≤ this, else the virtual machine

@@ -18,7 +18,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from cdsm_casadi.curve import BezierCurve, symbolic_eval
+from cdsm_casadi.curves.curve import BezierCurve, symbolic_eval
 
 
 def chain(J, w2_0, w3):

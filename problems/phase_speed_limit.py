@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 import cdsm_casadi as cd
-from cdsm_casadi.phase import fit_phase
+from cdsm_casadi.curves.phase import fit_phase
 
 
 def main(argv=None) -> int:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 import cdsm_casadi as cd
-from cdsm_casadi import damping as dm
+from cdsm_casadi.extensions import damping as dm
 
 
 def main(argv=None) -> int:

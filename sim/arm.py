@@ -17,7 +17,7 @@ quadratic Bézier on SE(3) in closed form (no fit), in the library's parametrisa
 γ_j(t) = p_j Exp(2(1 − t)t w₂ⱼ + t² w₃ⱼ):
 
     p₀ = P₀,  w₃₀ = Log(P₀⁻¹ P₁),  w₂₀ = w₃₀ − ¼ Log(P₀⁻¹ P₂)
-    (p₁, w₂₁) from the C⁰/C¹ conditions (``cdsm_casadi.curve.next_segment``, d exp form)
+    (p₁, w₂₁) from the C⁰/C¹ conditions (``cdsm_casadi.curves.curve.next_segment``, d exp form)
     w₃₁ = Log(p₁⁻¹ P₂)
 
 so γ(0) = P₀, γ(½) = P₁, γ(1) = P₂ (to rounding) and dγ/ds is continuous at the elbow by
@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdsm_casadi.curve import BezierCurve
-from cdsm_casadi.manifolds import SE3
+from cdsm_casadi.curves.curve import BezierCurve
+from cdsm_casadi.geometry.manifolds import SE3
 
 from . import se3np
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cdsm_casadi._io import atomic_write_text
+from cdsm_casadi.core._io import atomic_write_text
 from cdsm_casadi import SE3, BezierCurve
 
 CASES = ("i", "ii", "iii", "iv", "v")

@@ -35,7 +35,7 @@ from .dsgen import PROJECTION_LENGTH_SCALE, dressing_evaluator
 from .robot import Panda, load_panda
 from .se3np import SWAP
 from cdsm_casadi import SE3, BezierCurve
-from cdsm_casadi.damping import LinearDiagonalDamping
+from cdsm_casadi.extensions.damping import LinearDiagonalDamping
 
 #: nominal arm in the robot base frame: shoulder, elbow, wrist [m] (arm held out sideways in
 #: front of the robot, forearm slightly raised)
@@ -55,7 +55,7 @@ class VariableDamping:
     """The paper's damping schedule: D(s) = (start + (end − start) s) I₆ along the phase,
     applied as D(x) = D(s̃)^α, α = smoothstep(dist(x, π(x))/threshold) (identity on the curve).
 
-    Evaluated by the generated C library of ``cdsm_casadi.damping.VariableDampingDS`` with
+    Evaluated by the generated C library of ``cdsm_casadi.extensions.damping.VariableDampingDS`` with
     ``LinearDiagonalDamping`` (see :func:`cdsm_casadi.sim.dsgen.dressing_evaluator`).
     """
 

@@ -22,10 +22,10 @@ from pathlib import Path
 
 from cdsm_casadi import CurveDS
 from cdsm_casadi import SE3
-from cdsm_casadi.codegen import generate
-from cdsm_casadi.codegen_util import compile_c
-from cdsm_casadi.evaluator import load_evaluator
-from cdsm_casadi.damping import VariableDampingDS
+from cdsm_casadi.execution.codegen import generate
+from cdsm_casadi.core.codegen_util import compile_c
+from cdsm_casadi.evaluators.evaluator import load_evaluator
+from cdsm_casadi.extensions.damping import VariableDampingDS
 
 NAME = "dress_ds"
 

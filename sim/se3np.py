@@ -1,7 +1,7 @@
 """Single-pose SE(3) maps for the loop, in the layout of ``cdsm_casadi.SE3`` (fast, via Pinocchio).
 
 Poses are (7,) = (q_wxyz, xyz) and twists (6,) = (ω, v) in the body frame, as in
-``cdsm_casadi.manifolds.SE3``; Pinocchio orders twists (v, ω) and quaternions xyzw, and these
+``cdsm_casadi.geometry.manifolds.SE3``; Pinocchio orders twists (v, ω) and quaternions xyzw, and these
 helpers do the reordering in one place. The library's batched numpy maps cost ~0.1–0.2 ms per
 call on one pose; Pinocchio's C++ maps ~2 µs, which is what keeps the online re-fit of the arm
 curve and the per-tick distance well under budget. Tests check these against the library.

@@ -3,8 +3,10 @@
 * no import cycle among the package's modules (``cdsm_casadi``, with ``problems/`` and ``sim/``
   as ``cdsm_casadi.problems`` and ``cdsm_casadi.sim``);
 * no private name (one leading underscore) imported from another module of the package;
-* each module imports only from its own layer or the layers below it (:data:`LAYERS`; the
-  README's "What is where" draws them);
+* each module imports only from its own layer or the layers below it; a module's layer is its
+  folder (:data:`LAYERS`, lowest first; the README's "What is where" draws them), and no module
+  lies outside the layer folders (the package's ``__init__`` and the top-level folders
+  ``problems/`` and ``sim/`` aside: :data:`OUTSIDE`);
 * a function-level import only for an optional dependency imported lazily, with a comment
   (``# optional: ...`` or ``# lazy: ...``) on its line or the line above its group of imports.
 
@@ -26,19 +28,23 @@ PKG = "cdsm_casadi"
 #: folder → its module prefix (pyproject.toml's package-dir mapping)
 FOLDERS = {"cdsm_casadi": PKG, "problems": f"{PKG}.problems", "sim": f"{PKG}.sim"}
 
-#: the layers, lowest first: a module imports from its own layer and those below only
-#: (a name matches a module and every module under it)
+#: the layers, lowest first, each a folder of cdsm_casadi/: a module imports from its own layer and
+#: those below only
 LAYERS = [
-    ("foundation", ["_ops", "_io", "_layout", "codegen_util", "_build"]),
-    ("geometry", ["linalg", "manifolds"]),
-    ("curves", ["phase_curve", "curve", "problems.curve_fit", "problems.phase_fit", "fitting", "phase"]),
-    ("symbolic DS", ["projection", "ds_graph", "rollout", "multi_graph", "multi_rollout"]),
-    ("execution", ["runtime", "codegen", "multi_runtime", "multi_codegen"]),
-    ("evaluator", ["evaluator", "multi_evaluator"]),
-    ("extensions", ["ds", "damping", "fallback", "grouping", "multi"]),
-    ("front ends", ["", "datasets", "plotting", "recordings", "report", "skill", "cli", "bench",
-                    "problems", "sim"]),
+    ("foundation", "core"),
+    ("geometry", "geometry"),
+    ("curves", "curves"),
+    ("symbolic DS", "symbolic"),
+    ("execution", "execution"),
+    ("evaluator", "evaluators"),
+    ("extensions", "extensions"),
+    ("front ends", "frontends"),
 ]
+#: the modules outside the layer folders and their layers (a name matches a module and every
+#: module under it; the longest match wins): the package's __init__, the NLP factories of
+#: problems/ (curves) and its scripts, sim/
+OUTSIDE = {"": "front ends", "problems.curve_fit": "curves", "problems.phase_fit": "curves",
+           "problems": "front ends", "sim": "front ends"}
 
 #: third-party packages that are optional (extras) or only needed for plots: the only
 #: function-level imports allowed, besides the package's own modules that pull one of them
@@ -47,7 +53,7 @@ OPTIONAL = {"pinocchio", "meshcat", "umsgpack", "example_robot_data", "pyLasaDat
 #: package modules whose import pulls an optional dependency (Pinocchio, meshcat)
 OPTIONAL_MODULES = (f"{PKG}.sim.",)
 #: modules that must import without CasADi (ctypes + numpy), so import it lazily
-NO_CASADI = {f"{PKG}.evaluator", f"{PKG}.multi_evaluator"}
+NO_CASADI = {f"{PKG}.evaluators.evaluator", f"{PKG}.evaluators.multi_evaluator"}
 
 
 @dataclass(frozen=True)
@@ -146,14 +152,20 @@ def _resolve(target: str, modules: dict) -> str:
 
 
 def layer_of(module: str, pkg: str = PKG) -> int:
+    """The index in :data:`LAYERS` of a module: its folder's, or its entry in :data:`OUTSIDE`."""
     rel = module[len(pkg) + 1:] if module != pkg else ""
+    folders = [folder for _, folder in LAYERS]
+    head = rel.split(".")[0]
+    if "." in rel and head in folders:
+        return folders.index(head)
+    if rel in folders:                  # a layer's own __init__
+        return folders.index(rel)
     best, best_len = None, -1
-    for i, (_, names) in enumerate(LAYERS):
-        for n in names:
-            if (rel == n or (n and rel.startswith(n + "."))) and len(n) > best_len:
-                best, best_len = i, len(n)
+    for n, layer in OUTSIDE.items():
+        if (rel == n or (n and rel.startswith(n + "."))) and len(n) > best_len:
+            best, best_len = [name for name, _ in LAYERS].index(layer), len(n)
     if best is None:
-        raise LookupError(f"{module} is in no layer of tests/test_layers.py's LAYERS")
+        raise LookupError(f"{module} is in no layer folder of cdsm_casadi/ (tests/test_layers.py's LAYERS)")
     return best
 
 
@@ -266,6 +278,7 @@ def test_function_level_imports_only_for_optional_dependencies():
 
 def test_the_checks_see_the_package():
     assert len(MODULES) > 50 and len(INTERNAL) > 100
+    assert len({layer_of(m) for m in MODULES}) == len(LAYERS)
     assert f"{PKG}.sim.dressing" in MODULES and f"{PKG}.problems.curve_fit" in MODULES
 
 
@@ -287,7 +300,7 @@ def test_the_checks_name_the_offending_line(tmp_path):
     assert fl[1].startswith("pkg/b.py:6: import json  ← not an optional")
 
 
-@pytest.mark.parametrize("module", ["fitting", "phase", "curve"])
+@pytest.mark.parametrize("module", ["curves.fitting", "curves.phase", "curves.curve"])
 def test_library_does_not_import_top_level_problems(module):
     bad = [imp.where() for imp in ALL if imp.module == f"{PKG}.{module}"
            and imp.target.split(".")[0] in ("problems", "sim")]
@@ -309,7 +322,7 @@ def test_manifolds_define_no_projection_hooks():
     from cdsm_casadi.projection import HOOKS
     bad = []
     for m, path in MODULES.items():
-        if not (m == f"{PKG}.manifolds" or m.startswith(f"{PKG}.manifolds.")):
+        if not (m == f"{PKG}.geometry.manifolds" or m.startswith(f"{PKG}.geometry.manifolds.")):
             continue
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
@@ -332,3 +345,25 @@ def test_evaluators_import_without_casadi(module):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_the_layers_are_the_package_folders():
+    """cdsm_casadi/ holds the layer folders and no module of its own besides __init__."""
+    pkg = ROOT / PKG
+    assert sorted(p.stem for p in pkg.glob("*.py")) == ["__init__"]
+    folders = {p.name for p in pkg.iterdir() if (p / "__init__.py").exists()}
+    assert folders == {folder for _, folder in LAYERS}
+
+
+def test_old_flat_paths_are_aliases():
+    """``cdsm_casadi.<module>`` of the flat layout is the module in its layer folder (the same
+    object), for every module that moved and the modules under a moved package."""
+    import importlib
+
+    import cdsm_casadi
+    for old, new in cdsm_casadi.MOVED.items():
+        assert importlib.import_module(f"{PKG}.{old}") is importlib.import_module(f"{PKG}.{new}"), old
+    for old, new in (("manifolds.sphere", "geometry.manifolds.sphere"), ("bench.lasa_s2", "frontends.bench.lasa_s2")):
+        mod = importlib.import_module(f"{PKG}.{old}")
+        assert mod is importlib.import_module(f"{PKG}.{new}") and mod.__spec__.name == f"{PKG}.{new}"
+    assert [folder for _, folder in LAYERS] == list(cdsm_casadi.LAYOUT)

@@ -1,0 +1,629 @@
+"""Several curves, one goal: the multi-curve DS and the curves for groups of demonstrations.
+
+    f(x) = Σ_i w_i(x) f_i(x),   w = softmax(−β U),   U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²
+
+The slots i are the given curves and, for every *bundle* of several curves (curves of demos of
+one shape, found by :func:`cdsm_casadi.extensions.grouping.group_demos` on the curves), a *far curve*: one
+curve fitted to the bundle's curves as one mean curve would be fitted to their demos
+(:func:`cdsm_casadi.extensions.grouping.far_curves`). f_i is slot i's single-curve DS
+(:class:`~cdsm_casadi.extensions.ds.CurveDS`, through its public batched ``evaluate``), d_i = d(x, π_i(x))
+the distance to it, σ_i its (extended) phase. A curve scores with (a, c) = (ε², 1), a far curve
+with (ρ², κ): curves are chosen by *ratios* of distances, and a bundle's far curve takes over
+wherever x is farther from every curve of the bundle than max(ρ, √κ d_far).
+
+Why ratios. A neighbour's curve 0.02 rad from a point 0.003 rad from its own curve gets a
+relative weight ((0.003² + ε²)/(0.02² + ε²))^β ≈ 4e-7 (β = 4, ε = 1e-3), and the transition
+between two curves is as wide as their gap. A fixed blend width on d² decided everything in a
+prototype: τ = 1e-3 let the neighbour take over, τ = 1e-5 made every boundary a near-jump.
+
+Why far curves. Far from the demos, choosing the nearest curve follows a bundle's outermost
+curve (LASA, 26 shapes, one curve per demo, ratios only: path distance from random starts
+0.0515 against 0.0441 for one mean curve; with far curves 0.0435). An earlier rule made the
+curves of a bundle weigh equally beyond a reach instead (their mean field; 0.0450), but a mean
+of fields can cancel: on LASA BendedLine a start of the whole-sphere grid came to rest
+0.083 rad from the goal, where six curves' weak pulls near the goal balanced a seventh's strong
+propagation along its virtual extension (Multi_Models_3: 0.75 rad). A far curve is one DS of
+its own, which converges; and with ratio scores the weight passes between slots in transitions
+as narrow as the min-switching argument of property (c) needs.
+
+``fit_curves`` fits one curve per group of demos, all ending exactly at one goal (the Karcher
+mean of every demo's last sample) and each starting where its demos started.
+
+Layer 6 (extensions): several CurveDS graphs blended, on the public interfaces below.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ..core._build import BufferedFunction
+from ..core._layout import from_cols, to_cols
+from ..curves.curve import BezierCurve
+from .ds import CurveDS
+from ..symbolic import multi_rollout
+from ..curves.fitting import fit_curve, karcher_mean, validate_demos
+from .grouping import far_curves as fit_far_curves
+from .grouping import group_demos, resolve_bundles
+from ..geometry.manifolds import Manifold
+from ..execution.multi_codegen import generate as generate_multi
+from ..evaluators.multi_evaluator import MultiDriver, MultiEvaluator, block_rollout
+from ..symbolic.multi_graph import BATCH, BLOCK, hyper_vector, score_coefficients
+from ..execution.multi_runtime import compiled_functions
+
+#: segment counts tried, in order, by ``fit_curves(..., n_segments="auto")``
+AUTO_SEGMENTS = (4, 6, 8, 12, 16, 20)
+
+
+def _positive(name, value, allow_zero=False):
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"MultiCurveDS: {name} must be a number, got {value!r}") from None
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise ValueError(f"MultiCurveDS: {name} must be {'non-negative' if allow_zero else 'positive'} "
+                         f"and finite, got {value!r}")
+    return v
+
+
+class MultiCurveDS:
+    """One dynamical system over several curves that share one goal.
+
+    Parameters
+    ----------
+    curves : sequence of N ≥ 1 :class:`BezierCurve` on one manifold whose end points (goals)
+        agree to ``goal_tol`` (geodesic distance); :func:`fit_curves` makes such curves
+    k_tc, k_nc, k_g : the single-curve gains, the same for every curve
+    sharpness : β > 0 of the weights (default 4: a curve twice as far as the nearest gets a
+        relative weight ≈ 2^(−2β) ≈ 0.004)
+    eps : ε > 0, the distance below which curves are not told apart (manifold distance units,
+        default 1e-3): where curves cross within ε they blend
+    reach : ρ > ε (default 0.005): within ρ of a curve of its bundle the far curve never takes
+        over from it
+    far_discount : κ ∈ (0, 1] (default 3e-4): a far curve scores as if √κ ≈ 0.017 times as far
+        as it is, so it takes over wherever the bundle's curves are farther than
+        max(ρ, √κ d_far). LASA, 26 shapes, path distance from random starts: (ρ, κ) = (0.01,
+        0.01) 0.0443, (0.01, 1e-3) 0.0442, (0.005, 1e-3) 0.0438, (0.005, 3e-4) 0.0435,
+        (0.005, 1e-4) 0.0436, (0.004, 1e-3) 0.0436; spatial distance 0.0034 for all
+    far_curves : ``"auto"`` (default: :func:`~cdsm_casadi.extensions.grouping.far_curves` with
+        ``far_segments`` segments for every bundle of two or more curves; an IPOPT fit each,
+        ≈ 0.1 s), ``None`` (no far curves: ratios of the curves' distances everywhere) or a list
+        of curves, one per bundle of two or more curves (in bundle order), ending at the goal
+    far_segments : segments of the fitted far curves (default 6, as one curve through all demos)
+    curve_extension : phase length of the virtual extension before the start of the far curves
+        and of every curve that has one (default 0.1; a curve alone in its bundle keeps the
+        ``extension`` option, by default 1/J). Points behind the starts are the far curve's; a
+        long extension (1/J) of a curve that sets off away from the goal runs back past the goal
+        and captures rollouts there (LASA DoubleBendedLine: 3 of 7 random starts ≥ 0.7 rad from
+        the goal after 2 s, 26 % of a whole-sphere grid unconverged after 4 s; 0.05 or 0.1: none;
+        26 shapes: path distance 0.0444 with 0.05, 0.0443 with 0.1)
+    bundles : ``"auto"`` (default: :func:`~cdsm_casadi.extensions.grouping.group_demos` on 200 samples
+        of each curve), ``"one"`` or a list of index lists covering the curves once
+    phase_weight : λ ≥ 0 of the phase term (default 0.05: breaks ties toward the curve further
+        along; small, so that phases do not outvote distances near a demo's start)
+    lyapunov_width : τ > 0 of the Lyapunov candidate (:meth:`lyapunov`, default 0.01)
+    goal_tol : largest accepted distance between the curves' goals (default 1e-6)
+    **options : passed to every :class:`CurveDS` (``duration``, ``projection``, ``extension``,
+        ``phase``, ``compile``, ``projection_manifold``)
+
+    The *slots* are the curves, then the far curves (:attr:`slots`; ``evaluate``'s per-slot
+    outputs and :meth:`weights` have one entry each).
+
+    Properties
+    ----------
+    (a) *Near its own curve it is that curve's DS*: f − f_i = Σ_{j≠i} w_j (f_j − f_i). On curve
+        i (d_i = 0), another curve j has w_j/w_i ≤ (ε²/(d_j² + ε²))^β e^{βλ(1+s_ext)²} (a curve
+        0.02 away: ≤ 4e-11 · e^{βλ(1+s_ext)²}), a far curve ≤ (ε/ρ)^{2β} e^{βλ(1+s_ext)²} ≈ 3e-6
+        (defaults).
+    (b) *Continuity*: the weights are smooth functions of the d_i, which are continuous
+        everywhere (also where a projection jumps), and of the σ_i, which are continuous
+        wherever f_i is. So f is as continuous as the f_i it weights: across a boundary between
+        curves the weights change by |∇w| ≲ β / (2 max(d, ε)) per unit length at distance d
+        (a transition as wide as the gap between the curves); the discontinuities left are
+        each single-curve DS's own, on its cut locus, scaled by its weight there.
+    (c) *Convergence to the shared goal.*
+        1. Where the projection onto slot i is unique with an interior foot point, the
+           propagation term is orthogonal to log_x π_i (first-order condition, carried by
+           parallel transport along the minimising geodesic) and the convergence term moves x
+           along that geodesic, whose points keep the foot point: ḋ_i = −k_NC d_i and σ̇_i ≥ 0
+           (> 0 before the goal). So every function increasing in d_i and decreasing in σ_i —
+           the paper's V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2, and the score U_i — decreases
+           along f_i, strictly except at the goal (for U_i: λ > 0).
+        2. The hard limit β → ∞ follows the slot with the smallest U_i. This min-switching rule
+           makes U_min decrease along every Filippov solution: where slot i is the minimiser,
+           U̇_min = U̇_i < 0; on a sliding surface U_i = U_j the field is μ f_i + (1 − μ) f_j,
+           tangent to it, with f_j pointing into {U_i < U_j}, so ∇U_i·f_j < ∇U_j·f_j < 0 and
+           U̇_min < 0 — no equilibrium but the goal (multiple Lyapunov functions, Branicky
+           1998; Liberzon 2003 §3.4).
+        3. For the smooth field the Lyapunov candidate is the soft minimum of the single-curve
+           ones, V = −τ log Σ_i exp(−V_i/τ) + τ log N (≥ 0, zero only at the goal), with
+               V̇ = Σ_i ω_i Σ_j w_j ∇V_i·f_j,   ω = softmax(−V/τ).
+           The diagonal terms are < 0 by 1. A cross term ∇V_i·f_j is ≤ 0 where slot j's field
+           advances slot i's phase without pulling away from it — near curves of one shape,
+           which advance together, and far from the curves, where one far curve per bundle
+           carries the weight. It is not guaranteed where the weight passes between slots whose
+           fields disagree (curves of different modes meeting, crossing at large angles), and
+           an average of disagreeing fields can vanish: that is how the bundle-mean rule this
+           one replaced had equilibria (module docstring). The numerical check
+           (tests/test_multi.py; ``cdsm bench lasa-s2 --curves``): every start of a
+           whole-sphere grid converges to the goal, and the share of rollout steps where V
+           rises is reported.
+
+    Costs: one compiled graph (:mod:`cdsm_casadi.symbolic.multi_graph`) evaluates all slots'
+    single-curve DSs (``CurveDS.function()`` on the stacked parameters) and the weights,
+    compiled once per manifold and per-slot layouts, cached on disk; the parameters and the
+    rule's numbers are inputs. Rollouts warm-start every slot's projection
+    (:mod:`cdsm_casadi.symbolic.multi_rollout`). ``evaluate(x, reference=True)`` is the numpy path over
+    each CurveDS's ``evaluate`` (the same formulas, agreeing to rounding). :meth:`generate`
+    writes the same graph and loop as C with a ctypes loader. Every call may come from several
+    threads at once (per-thread buffers).
+    """
+
+    def __init__(self, curves: Sequence[BezierCurve], k_tc: float = 1.0, k_nc: float = 3.0,
+                 k_g: float = 8.0, *, sharpness: float = 4.0, eps: float = 1e-3,
+                 reach: float = 0.005, far_discount: float = 3e-4, far_curves="auto",
+                 far_segments: int = 6, curve_extension: float | None = 0.1, bundles="auto",
+                 phase_weight: float = 0.05,
+                 lyapunov_width: float = 0.01, goal_tol: float = 1e-6, **options):
+        if isinstance(curves, BezierCurve):
+            curves = [curves]
+        try:
+            curves = list(curves)
+        except TypeError:
+            raise ValueError(f"MultiCurveDS: curves must be a sequence of BezierCurve, got "
+                             f"{type(curves).__name__}") from None
+        if not curves:
+            raise ValueError("MultiCurveDS: no curves given")
+        for i, c in enumerate(curves):
+            if not isinstance(c, BezierCurve):
+                raise ValueError(f"MultiCurveDS: curve {i} is a {type(c).__name__}, not a BezierCurve")
+        M = curves[0].manifold
+        for i, c in enumerate(curves[1:], 1):
+            if c.manifold != M:
+                raise ValueError(f"MultiCurveDS: curve {i} is on {c.manifold.name}, curve 0 on {M.name}")
+        self.sharpness = _positive("sharpness", sharpness)
+        self.eps = _positive("eps", eps)
+        self.reach = _positive("reach", reach)
+        if not self.reach > self.eps:
+            raise ValueError(f"MultiCurveDS: reach ({reach!r}) must exceed eps ({eps!r})")
+        self.far_discount = _positive("far_discount", far_discount)
+        if self.far_discount > 1:
+            raise ValueError(f"MultiCurveDS: far_discount must lie in (0, 1], got {far_discount!r}")
+        if isinstance(far_segments, bool) or not isinstance(far_segments, (int, np.integer)) or far_segments < 1:
+            raise ValueError(f"MultiCurveDS: far_segments must be a positive integer, got {far_segments!r}")
+        self.far_segments = int(far_segments)
+        self.lyapunov_width = _positive("lyapunov_width", lyapunov_width)
+        self.phase_weight = _positive("phase_weight", phase_weight, allow_zero=True)
+        goal_tol = _positive("goal_tol", goal_tol, allow_zero=True)
+        goal = np.asarray(curves[0].end_point, dtype=float)
+        self.goal_tol = goal_tol
+        self._check_goal(M, goal, curves, "curve")
+        self.curves = curves
+        self.manifold: Manifold = M
+        self.goal = goal
+        self.k_tc, self.k_nc, self.k_g = float(k_tc), float(k_nc), float(k_g)
+        self.bundles = resolve_bundles(M, curves, bundles)
+        #: the bundles that have a far curve (two or more curves), in bundle order
+        self.far_bundles = [list(b) for b in self.bundles if len(b) > 1]
+        if isinstance(far_curves, str):
+            if far_curves != "auto":
+                raise ValueError(f"MultiCurveDS: far_curves must be 'auto', None or a list of curves, "
+                                 f"got {far_curves!r}")
+            far = fit_far_curves(M, curves, self.far_bundles, self.far_segments) if self.far_bundles else []
+        elif far_curves is None:
+            far, self.far_bundles = [], []
+        else:
+            far = list(far_curves)
+            if len(far) != len(self.far_bundles) or not all(isinstance(c, BezierCurve) and c.manifold == M
+                                                           for c in far):
+                raise ValueError(f"MultiCurveDS: far_curves must be {len(self.far_bundles)} BezierCurve on "
+                                 f"{M.name}, one per bundle of several curves {self.far_bundles}")
+            self._check_goal(M, goal, far, "far curve")
+        self.far_curves = far
+        #: the slots: the curves, then the far curves
+        self.slots = curves + far
+        if curve_extension is not None:
+            self.curve_extension = _positive("curve_extension", curve_extension)
+        else:
+            self.curve_extension = None
+        with_far = {i for b in self.far_bundles for i in b} | set(range(len(curves), len(self.slots)))
+        self.systems = []
+        for i, c in enumerate(self.slots):
+            opts = dict(options)
+            if i in with_far and self.curve_extension is not None:
+                opts["extension"] = self.curve_extension
+            self.systems.append(CurveDS(c, k_tc=k_tc, k_nc=k_nc, k_g=k_g, **opts))
+        #: the ``extension`` option each slot's CurveDS was made with (None: its default)
+        self.slot_extensions = [self.curve_extension if (i in with_far and self.curve_extension is not None)
+                                else options.get("extension") for i in range(len(self.slots))]
+        self.ds_options = dict(options)
+        self._setup_compiled(bool(options.get("compile", True)))
+
+    def _check_goal(self, M, goal, curves, what):
+        gaps = [float(M.dist(goal, c.end_point)) for c in curves]
+        bad = [i for i, g in enumerate(gaps) if not g <= self.goal_tol]
+        if bad:
+            i = bad[0]
+            raise ValueError(f"MultiCurveDS: the curves must share one goal: {what} {i} ends "
+                             f"{gaps[i]:.3g} from curve 0's end (goal_tol {self.goal_tol:.3g}); fit them "
+                             f"with fit_curves (one end point for every curve)")
+
+    def _setup_compiled(self, compile_c: bool):
+        """The one-graph field of :mod:`cdsm_casadi.symbolic.multi_graph` (compiled once per manifold and
+        per-slot layouts, cached on disk) with this DS's stacked parameters, H and C as inputs."""
+        #: per-slot DS parameters (``CurveDS.parameters()``), stacked as the graph's input P
+        self.parameter_list = [ds.parameters() for ds in self.systems]
+        self.hyper = hyper_vector(self.sharpness, self.phase_weight, self.lyapunov_width,
+                                     self.k_nc, self.k_tc)
+        #: (2, n_slots): a_i, c_i of the scores U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²
+        self.coefficients = score_coefficients(self.n_curves, len(self.far_curves), self.eps,
+                                                  self.reach, self.far_discount)
+        funcs = compiled_functions(self.manifold, [ds.layout for ds in self.systems],
+                                      [ds.function() for ds in self.systems],
+                                      [p.size for p in self.parameter_list], compile_c)
+        fixed = {1: np.concatenate(self.parameter_list), 2: self.hyper, 3: self.coefficients}
+        self._cf, self._cbatch, self._cblock = (BufferedFunction(funcs[k], fixed)
+                                                for k in ("f", "batch", "rollout_block"))
+        # the warm-started loop (None in CasADi's VM)
+        self._driver = None if funcs["driver"] is None else MultiDriver(funcs["driver"], "cdsm_multi")
+        self._P = fixed[1]
+        chk = self.systems[0]
+        self._pcheck = self.manifold.point_check("MultiCurveDS", chk.point_tol, chk.canonicalize)
+        self._pshape = tuple(self.manifold.point_shape)
+
+    @property
+    def n_curves(self) -> int:
+        """The number of curves given (without the far curves)."""
+        return len(self.curves)
+
+    @property
+    def n_slots(self) -> int:
+        """Curves and far curves."""
+        return len(self.slots)
+
+    def _check_points(self, x):
+        """(checked (B, *point_shape) batch, whether x was one point): shape, finiteness and
+        the manifold's point check (``Manifold.point_check``)."""
+        M = self.manifold
+        x = np.asarray(x, dtype=float)
+        k = len(M.point_shape)
+        single = x.shape == tuple(M.point_shape)
+        if not single and (x.ndim != k + 1 or x.shape[1:] != tuple(M.point_shape)):
+            raise ValueError(f"MultiCurveDS: x must have shape {tuple(M.point_shape)} or "
+                             f"(B, {', '.join(map(str, M.point_shape))}), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("MultiCurveDS: x has non-finite entries")
+        xb = x[None] if single else x
+        return self._pcheck.check(xb, single), single
+
+    def _weights(self, d2, sigma):
+        """(B, N) weights: softmax(−β U), U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²."""
+        a, c = self.coefficients
+        U = np.log(a + c * d2) + self.phase_weight * (1.0 - sigma) ** 2
+        return _softmax(-self.sharpness * U)
+
+    def _lyapunov_values(self, d2, sigma):
+        """V = softmin_τ of the single-curve V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2, 0 at the goal."""
+        Vi = 0.5 * self.k_nc * d2 + 0.5 * self.k_tc * (1.0 - sigma) ** 2
+        tau = self.lyapunov_width
+        z = -Vi / tau
+        zmax = z.max(axis=1, keepdims=True)
+        lse = (zmax + np.log(np.exp(z - zmax).sum(axis=1, keepdims=True)))[:, 0]
+        return -tau * lse + tau * np.log(self.n_slots)
+
+    def evaluate(self, x, reference: bool = False):
+        """The field and how it was combined, for x of shape point_shape or (B, *point_shape).
+
+        Returns dict with ``f`` (tangent vectors, shape of x's tangent), and per curve (last
+        axis N): ``weights`` w_i, ``s`` s̃_i ∈ [0, 1], ``sigma`` σ_i (extended phase), ``dist``
+        d_i = d(x, π_i(x)); ``V`` the Lyapunov candidate (see :meth:`lyapunov`).
+
+        The one compiled graph of every curve and the weights by default; ``reference=True``:
+        numpy on each CurveDS's batched ``evaluate`` (the same formulas; agree to rounding).
+        """
+        xb, single = self._check_points(x)
+        if not reference:
+            return self._evaluate_compiled(xb, single)
+        M = self.manifold
+        B, N = xb.shape[0], self.n_slots
+        if single:    # each CurveDS's one-point path (its batch path pads to a block)
+            outs = [ds.evaluate(xb[0]) for ds in self.systems]
+            outs = [{"f": o["f"][None], "s": np.array([o["s"]]), "sigma": np.array([o["sigma"]]),
+                     "pi": o["pi"][None]} for o in outs]
+        else:
+            outs = [ds.evaluate(xb) for ds in self.systems]
+        F = np.stack([o["f"] for o in outs], axis=1)                  # (B, N, *tangent)
+        S = np.stack([o["s"] for o in outs], axis=1)                  # (B, N)
+        sig = np.stack([o["sigma"] for o in outs], axis=1)
+        Pi = np.stack([o["pi"] for o in outs], axis=1)                # (B, N, *point)
+        Xr = np.broadcast_to(xb[:, None], Pi.shape).reshape((B * N,) + tuple(M.point_shape))
+        d2 = np.asarray(M.sq_dist(Xr, Pi.reshape(Xr.shape)), dtype=float).reshape(B, N)
+        d2 = np.maximum(d2, 0.0)
+        w = self._weights(d2, sig)
+        f = np.einsum("bn,bn...->b...", w, F)
+        res = {"f": f, "weights": w, "s": S, "sigma": sig, "dist": np.sqrt(d2),
+               "V": self._lyapunov_values(d2, sig)}
+        if single:
+            res = {k: v[0] for k, v in res.items()}
+            res["V"] = float(res["V"])
+        return res
+
+    def _evaluate_compiled(self, xb, single):
+        M = self.manifold
+        B = xb.shape[0]
+        cols = to_cols(xb, M.point_shape)
+        keys = ("f", "weights", "s", "sigma", "dist", "V")
+        if single:
+            out = {k: r.copy()[None] for k, r in zip(keys, self._cf(cols[0]))}
+        else:
+            parts = {k: [] for k in keys}
+            pad = (-B) % BATCH
+            cols = np.concatenate([cols, np.repeat(cols[-1:], pad, axis=0)]) if pad else cols
+            for i in range(0, cols.shape[0], BATCH):
+                for k, r in zip(keys, self._cbatch(cols[i:i + BATCH].ravel())):
+                    parts[k].append(r.reshape(BATCH, -1).copy())
+            out = {k: np.concatenate(v)[:B] for k, v in parts.items()}
+        out["f"] = from_cols(out["f"], M.tangent_shape)
+        out["V"] = out["V"][:, 0]
+        if not np.all(np.isfinite(out["f"])):
+            raise FloatingPointError("MultiCurveDS: non-finite velocity")
+        if single:
+            out = {k: v[0] for k, v in out.items()}
+            out["V"] = float(out["V"])
+        return out
+
+    def __call__(self, x):
+        """f(x): tangent vector at x (Lie groups: body frame); batched over a leading axis."""
+        if self.n_slots == 1:       # one curve: its weight is exactly 1 (its CurveDS checks x)
+            return self.systems[0](x)
+        x = np.asarray(x, dtype=float)
+        if x.shape == self._pshape and len(self._pshape) == 1:     # one point: the fast path
+            f = self._cf(self._pcheck.vector(x))[0]
+            if not np.isfinite(f).all():
+                raise FloatingPointError(f"MultiCurveDS: non-finite velocity at {x}")
+            return f.copy()
+        return self.evaluate(x)["f"]
+
+    def weights(self, x):
+        """w(x): (N,) or (B, N) weights of the curves, summing to 1."""
+        return self.evaluate(x)["weights"]
+
+    def lyapunov(self, x):
+        """V(x) = −τ log Σ_i exp(−V_i(x)/τ) + τ log N ≥ 0, zero only at the goal: the smooth
+        minimum of the single-curve Lyapunov functions V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2
+        (:meth:`CurveDS.lyapunov` of each curve), within τ log N of their minimum."""
+        return self.evaluate(x)["V"]
+
+    #: threads for batch rollouts of the warm C loop (each start is independent; one set of work
+    #: arrays per thread) where the batch has at least 1000 steps in all; 1: the calling thread
+    rollout_threads: int = 1
+    #: warm rollouts leave out a slot while its weight is proven below this fraction of the
+    #: heaviest slot's (the slot's distance can shrink by at most the path length since it was
+    #: left out); 0: every slot at every step. Only where the manifold's distance is a metric
+    #: (ℝⁿ, S², SO(3), SPD; not SE(3)'s screw distance): see :attr:`effective_prune`
+    rollout_prune: float = multi_rollout.PRUNE
+
+    @property
+    def effective_prune(self) -> float:
+        """The pruning threshold rollouts use: :attr:`rollout_prune`, or 0 where the manifold's
+        distance has no triangle inequality (the bound would not hold)."""
+        return float(self.rollout_prune) if multi_rollout.prunable(self.manifold) else 0.0
+
+    def rollout(self, x0, dt: float, n_steps: int, warm_start: bool = True, stats=None):
+        """x_{k+1} = exp_{x_k}(dt f(x_k)): x0 (point_shape) → (n_steps + 1, *point_shape);
+        (B, *point_shape) → (B, n_steps + 1, *point_shape).
+
+        ``warm_start`` (default): the C loop of :mod:`cdsm_casadi.symbolic.multi_rollout`, every curve's
+        projection warm-started from its last phases and checked against its grid at every step
+        (the single-curve rollout's projection, curve by curve; a batch spread over
+        :attr:`rollout_threads` threads); ``stats``: an int64 array of
+        ``len(multi_rollout.COUNTERS)`` that receives its counters. ``warm_start=False`` (and in
+        CasADi's VM): the compiled block of :data:`~cdsm_casadi.symbolic.multi_graph.BLOCK` steps of the
+        one-graph field, the full projection onto every curve at every step. The two agree to
+        the projections' Newton tolerance (≈ 1e-5 over 200 steps on LASA Angle). One curve:
+        that curve's ``CurveDS.rollout``.
+        """
+        try:
+            dt_f = float(dt)
+        except (TypeError, ValueError):
+            raise ValueError(f"MultiCurveDS.rollout: dt must be a number, got {dt!r}") from None
+        if not (np.isfinite(dt_f) and dt_f > 0):
+            raise ValueError(f"MultiCurveDS.rollout: dt must be positive and finite, got {dt!r}")
+        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
+            raise ValueError(f"MultiCurveDS.rollout: n_steps must be a non-negative integer, got {n_steps!r}")
+        M = self.manifold
+        xb, single = self._check_points(x0)
+        if self.n_slots == 1:       # one curve: its weight is exactly 1, so its own (warm) rollout
+            return self.systems[0].rollout(x0, dt_f, int(n_steps))
+        if self._driver is not None and warm_start:
+            threads = self.rollout_threads if xb.shape[0] * int(n_steps) >= 1000 else 1
+            X = self._driver.rollout(to_cols(xb, M.point_shape), self._P, self.hyper, self.coefficients.T.ravel(),
+                                     dt_f, int(n_steps), stats=stats, threads=threads,
+                                     prune=self.effective_prune)
+            out = from_cols(X.reshape(-1, X.shape[-1]), M.point_shape).reshape(
+                (xb.shape[0], int(n_steps) + 1) + tuple(M.point_shape))
+            if not np.all(np.isfinite(out)):
+                raise FloatingPointError("MultiCurveDS.rollout: non-finite state")
+            return out[0] if single else out
+        dtv = np.array([dt_f])
+        traj = block_rollout(lambda X: self._cblock(X, None, None, None, dtv)[0],
+                             to_cols(xb, M.point_shape), int(n_steps), BATCH, BLOCK)
+        B = xb.shape[0]
+        out = from_cols(traj.reshape(B * (int(n_steps) + 1), -1), M.point_shape)
+        out = out.reshape((B, int(n_steps) + 1) + tuple(M.point_shape))
+        return out[0] if single else out
+
+    def generate(self, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-errno"),
+                 werror: bool = False):
+        """Write and compile a C evaluator of this field (:func:`cdsm_casadi.execution.multi_codegen.generate`:
+        ``name.c``, ``name.so``, the manifest ``name.json``) and return it loaded
+        (:class:`~cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator`: ``f``, ``f_batch``, ``rollout``,
+        ``set_curves``)."""
+        return MultiEvaluator(generate_multi(self, directory, name=name, flags=flags, werror=werror))
+
+
+def _softmax(z):
+    """Softmax over the last axis of logits z (B, n)."""
+    e = np.exp(z - z.max(axis=1, keepdims=True))
+    return e / e.sum(axis=1, keepdims=True)
+
+
+# -- curves for groups of demonstrations ---------------------------------------------------------
+def _resolve_groups(manifold, demos, groups):
+    K = len(demos)
+    if isinstance(groups, str):
+        if groups == "each":
+            return [[k] for k in range(K)]
+        if groups == "auto":
+            return group_demos(manifold, demos)
+        raise ValueError(f"fit_curves: groups must be 'each', 'auto' or a list of index lists, got {groups!r}")
+    try:
+        out = [[int(i) for i in g] for g in groups]
+    except (TypeError, ValueError):
+        raise ValueError(f"fit_curves: groups must be 'each', 'auto' or a list of index lists, got {groups!r}") from None
+    seen = {}
+    for gi, g in enumerate(out):
+        if not g:
+            raise ValueError(f"fit_curves: group {gi} is empty")
+        for i in g:
+            if not 0 <= i < K:
+                raise ValueError(f"fit_curves: group {gi} names demo {i}; there are {K} demos (0..{K - 1})")
+            if i in seen:
+                raise ValueError(f"fit_curves: demo {i} is in groups {seen[i]} and {gi}")
+            seen[i] = gi
+    missing = [i for i in range(K) if i not in seen]
+    if missing:
+        raise ValueError(f"fit_curves: demos {missing} are in no group (groups must cover every demo)")
+    return out
+
+
+def _fit_adaptive(manifold, demos, goal, tol, options):
+    """The first of AUTO_SEGMENTS whose fit's mean residual is ≤ tol (else the last)."""
+    curve = None
+    for J in AUTO_SEGMENTS:
+        curve = fit_curve(manifold, demos, J, end=goal, **options)
+        if curve.info["residual_mean"] <= tol:
+            break
+    return curve
+
+
+def trim_trailing_rest(manifold: Manifold, demo: np.ndarray, fraction: float) -> np.ndarray:
+    """Drop the samples of a demo that rests at its end: if its last ``fraction`` of path
+    length takes more than twice that share of its samples, the samples after it covered
+    (1 − fraction) of its path are dropped, all but the last (the demo still ends where it did)."""
+    n = demo.shape[0]
+    if fraction <= 0 or n < 4:
+        return demo
+    cum = np.concatenate([[0.0], np.cumsum(np.asarray(manifold.dist(demo[:-1], demo[1:]), dtype=float))])
+    if cum[-1] <= 0:
+        return demo
+    first = int(np.argmax(cum >= (1.0 - fraction) * cum[-1]))   # first sample within the last share
+    if n - first <= 2.0 * fraction * n:
+        return demo
+    keep = max(first + 1, 3)
+    return np.concatenate([demo[:keep - 1], demo[-1:]]) if keep < n else demo
+
+
+def _check_goal_spread(manifold, demos, goal, spread):
+    """ValueError naming the demo that ends farthest from ``goal``, if farther than ``spread`` ×
+    the median demo path length."""
+    if not (np.isfinite(spread) and spread > 0):
+        raise ValueError(f"fit_curves: goal_spread must be positive, got {spread!r}")
+    lengths = [float(np.sum(manifold.dist(d[:-1], d[1:]))) for d in demos]
+    scale = float(np.median(lengths))
+    ends = np.array([float(manifold.dist(d[-1], goal)) for d in demos])
+    k = int(np.argmax(ends))
+    if scale > 0 and ends[k] > spread * scale:
+        raise ValueError(f"fit_curves: the demos do not end at one goal: demo {k} ends {ends[k]:.3g} from "
+                         f"the goal ({ends[k] / scale:.2f} of the median demo path length {scale:.3g}; "
+                         f"goal_spread {spread:g}). Demos with different goals are separate skills: "
+                         f"fit them separately, or pass end= and a larger goal_spread")
+
+
+def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mean",
+               start="mean", trim_end: float = 0.01, segment_tol: float = 3e-3,
+               goal_spread: float = 0.1, **options) -> list[BezierCurve]:
+    """One curve per group of demos, every curve ending exactly at one shared goal.
+
+    Parameters
+    ----------
+    manifold, demos : as :func:`~cdsm_casadi.curves.fitting.fit_curve` (K demos)
+    n_segments : segments per curve (default 12: one demonstration of a long S² shape needs
+        about that many), or ``"auto"``: per curve the fewest of ``AUTO_SEGMENTS`` whose mean
+        geodesic residual is ≤ ``segment_tol`` (each count tried is a fit, and a compile of its
+        NLP the first time it is seen)
+    groups : ``"each"`` (one curve per demo, default), ``"auto"``
+        (:func:`cdsm_casadi.extensions.grouping.group_demos` with its defaults) or a list of index lists
+        covering every demo once
+    end : ``"mean"`` (the Karcher mean of every demo's last sample) or a point: the goal of
+        every curve
+    start : ``"mean"`` (default): each curve starts at the Karcher mean of its group's first
+        *recorded* samples (before ``fit_curve`` trims the rest), so a DS started where a
+        demo started is on that demo's curve; None: a free start (``fit_curve``'s default;
+        its start then sits where the trimmed demo begins, up to ``trim_rest`` of the path
+        from the recorded start — measured on LASA JShape, 0.02 rad, which the DS takes
+        ~0.3 s to close). Measured on four LASA shapes (one curve per demo, 12 segments):
+        spatial trajectory distance 0.0034 with it, 0.0054 without, path distance the same
+    trim_end : the end's counterpart of ``fit_curve``'s ``trim_rest`` (default 0.01; 0: off):
+        a demo that rests at its end (its last 1 % of path takes more than 2 % of its samples)
+        loses the samples of that last 1 % but its final one (:func:`trim_trailing_rest`).
+        Without it a 12-segment curve through one slowing demo can fold its last segment into
+        a hook past the goal, on which the DS stalls (LASA WShape, demo 5: every start of a
+        whole-sphere grid ends 0.016 rad from the goal)
+    goal_spread : the demos must end at the goal: a demo whose last sample lies farther than
+        ``goal_spread`` × the median demo path length from it (default 0.1) is an error. Curves
+        forced onto a goal their demos never reached fold back on themselves near the end, and
+        the DS of such a curve (one curve alone, too) can circle at the fold instead of
+        converging (measured: two synthetic S² groups with goals 1.8 rad apart averaged into
+        one goal, curve speed falling to 0.1 of its mean at a hairpin, rollouts of CurveDS and
+        MultiCurveDS alike circling 0.9 rad from the goal); demos with different goals are
+        separate skills
+    **options : passed to ``fit_curve`` (``trim_rest``, ``timing``, ...)
+
+    Returns
+    -------
+    list of BezierCurve, one per group, in group order; ``curve.info["demos"]`` lists the demo
+    indices it was fitted to. Pass them to :class:`MultiCurveDS`.
+    """
+    M = manifold
+    X, _ = validate_demos(M, demos)
+    if "phases" in options:
+        raise ValueError("fit_curves: phases are not supported (each group's demos get uniform phases)")
+    if start is not None and not (isinstance(start, str) and start == "mean"):
+        raise ValueError(f"fit_curves: start must be 'mean' or None, got {start!r}")
+    if not (np.isfinite(trim_end) and 0 <= trim_end < 0.5):
+        raise ValueError(f"fit_curves: trim_end must be in [0, 0.5), got {trim_end!r}")
+    if isinstance(end, str):
+        if end != "mean":
+            raise ValueError(f"fit_curves: end must be 'mean' or a point, got {end!r}")
+        goal = karcher_mean(M, np.stack([d[-1] for d in X]))
+    elif end is None:
+        raise ValueError("fit_curves: end must be 'mean' or a point (the curves share one goal)")
+    else:
+        try:
+            goal = M.check_point(end)
+        except ValueError as exc:
+            raise ValueError(f"fit_curves: end point is not on {M.name}: {exc}") from None
+    auto = isinstance(n_segments, str)
+    if auto and n_segments != "auto":
+        raise ValueError(f"fit_curves: n_segments must be a positive integer or 'auto', got {n_segments!r}")
+    if not auto and (isinstance(n_segments, bool) or not isinstance(n_segments, (int, np.integer))
+                     or n_segments < 1):
+        raise ValueError(f"fit_curves: n_segments must be a positive integer or 'auto', got {n_segments!r}")
+    if auto and not (np.isfinite(segment_tol) and segment_tol > 0):
+        raise ValueError(f"fit_curves: segment_tol must be positive, got {segment_tol!r}")
+    _check_goal_spread(M, X, goal, goal_spread)
+    grp = _resolve_groups(M, X, groups)
+    curves = []
+    for g in grp:
+        sub = [trim_trailing_rest(M, X[i], trim_end) for i in g]
+        opts = dict(options)
+        if start is not None:
+            opts["start"] = karcher_mean(M, np.stack([d[0] for d in sub]))
+        if auto:
+            c = _fit_adaptive(M, sub, goal, segment_tol, opts)
+        else:
+            c = fit_curve(M, sub, int(n_segments), end=goal, **opts)
+        c.info["demos"] = list(g)
+        curves.append(c)
+    return curves

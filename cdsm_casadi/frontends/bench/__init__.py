@@ -1,0 +1,1 @@
+"""The benchmarks behind ``cdsm bench`` (layer 7, front ends)."""

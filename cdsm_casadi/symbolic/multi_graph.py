@@ -1,0 +1,136 @@
+"""The multi-curve field as one symbolic CasADi graph (layer 3, the symbolic DS, several curves).
+
+    F(x; P_1..P_K, H, C) = Σ_i w_i(x) f_i(x; P_i)
+
+Each f_i is a slot's single-curve DS, ``CurveDS.function()`` (x, P) → (f, s̃, σ, π), called on
+its slice of the stacked parameters [P_1..P_K]; the slots are the curves, then the bundles' far
+curves (:class:`~cdsm_casadi.extensions.multi.MultiCurveDS`). The weights are its rule written
+symbolically (the same formulas, so the numpy reference and the graph agree to rounding):
+w = softmax(−β U), U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)². The slots' parameters, the rule's
+numbers ``H`` (:data:`HYPER`) and the per-slot coefficients ``C`` (2 × K: a_i, c_i;
+:func:`score_coefficients`) are *inputs*: re-fitted curves, other bundles or other settings
+need no recompile. The graph depends only on the manifold and the per-slot layouts (segments
+and phase layer of each slot).
+
+The outer graph is MX with one call node per slot: slots of one layout share one SX Function,
+so generated C holds each distinct single-curve kernel once (a K-slot library compiles about as
+fast as one curve's). ``rollout_block`` is a block of :data:`BLOCK` steps x_{k+1} =
+exp_x(dt F(x)) mapped over :data:`BATCH` starts with the full projection of every slot at
+every step (the reference); the warm-started loop is :mod:`cdsm_casadi.symbolic.multi_rollout`.
+
+Factories only, no compiling: :mod:`cdsm_casadi.execution.multi_runtime` compiles them in process,
+:mod:`cdsm_casadi.execution.multi_codegen` writes them out as C, :mod:`cdsm_casadi.evaluators.multi_evaluator` loads
+that C (ctypes + numpy).
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from ..curves.curve import flat_size
+from .ds_graph import renamed
+
+#: the weight rule's numbers, in the order of the graph's input ``H``
+HYPER = ("sharpness", "phase_weight", "lyapunov_width", "k_nc", "k_tc")
+BATCH = 8         # points per call of the batch functions (inputs padded)
+BLOCK = 25        # rollout steps per call of the rollout block
+
+
+def _shaped(v, shape):
+    """Column-major flat symbol → the manifold's point/tangent shape."""
+    return v if len(shape) == 1 else v.reshape((shape[0], shape[1]))
+
+
+def hyper_vector(sharpness, phase_weight, lyapunov_width, k_nc, k_tc) -> np.ndarray:
+    """H in :data:`HYPER` order."""
+    return np.array([sharpness, phase_weight, lyapunov_width, k_nc, k_tc], dtype=float)
+
+
+def score_coefficients(n_curves: int, n_far: int, eps: float, reach: float, discount: float) -> np.ndarray:
+    """C (2 × (n_curves + n_far)): the score U_i = log(a_i + c_i d_i²) + … of each slot: a curve
+    (a, c) = (ε², 1), a far curve (ρ², discount)."""
+    a = [eps ** 2] * n_curves + [reach ** 2] * n_far
+    c = [1.0] * n_curves + [discount] * n_far
+    return np.array([a, c], dtype=float)
+
+
+def _sq_dist_function(manifold, prefix):
+    """SX Function (x, y) → max(d²(x, y), 0), one kernel called once per curve."""
+    M = manifold
+    npt = flat_size(M.point_shape)
+    x, y = ca.SX.sym("x", npt), ca.SX.sym("y", npt)
+    d2 = ca.fmax(M.sq_dist(_shaped(x, M.point_shape), _shaped(y, M.point_shape)), 0)
+    return ca.Function(f"{prefix}_sq_dist", [x, y], [d2])
+
+
+def combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
+    """SX Function (F, S, SIG, D2, H, C) → (f, weights, s, sigma, dist, V): the weight rule of
+    :class:`cdsm_casadi.extensions.multi.MultiCurveDS` on the K single-curve outputs (columns) and the
+    squared distances d_i² = d²(x, π_i(x))."""
+    M = manifold
+    ntg = flat_size(M.tangent_shape)
+    F = ca.SX.sym("F", ntg, K)
+    S, SIG, D2 = ca.SX.sym("S", 1, K), ca.SX.sym("SIG", 1, K), ca.SX.sym("D2", 1, K)
+    H, Cf = ca.SX.sym("H", len(HYPER)), ca.SX.sym("C", 2, K)
+    beta, lam, tau, k_nc, k_tc = (H[i] for i in range(len(HYPER)))
+    d2 = D2.T
+    sig = SIG.T
+    z = -beta * (ca.log(Cf[0, :].T + Cf[1, :].T * d2) + lam * (1 - sig) ** 2)
+    e = ca.exp(z - ca.mmax(z))
+    w = e / ca.sum1(e)
+    Vi = 0.5 * k_nc * d2 + 0.5 * k_tc * (1 - sig) ** 2
+    zv = -Vi / tau
+    zmax = ca.mmax(zv)
+    V = -tau * (zmax + ca.log(ca.sum1(ca.exp(zv - zmax)))) + tau * np.log(K)
+    f = ca.mtimes(F, w)
+    return ca.Function(f"{prefix}_combine", [F, S, SIG, D2, H, Cf],
+                       [f, w, S.T, sig, ca.sqrt(d2), V],
+                       ["F", "S", "SIG", "D2", "H", "C"], ["f", "w", "s", "sigma", "dist", "V"])
+
+
+def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
+    """The multi-curve Functions for per-curve kernels (``CurveDS.function()`` of each slot) and
+    parameter sizes: ``{"f", "batch", "rollout_block"}`` named ``<prefix>_f`` etc.
+
+    * ``f``: (x, P, H, C) → (f, w, s, sigma, dist, V), P the stacked [P_1..P_K]
+    * ``batch``: (X (npt × BATCH), P, H, C) → the same, one column per point
+    * ``rollout_block``: (X0 (npt × BATCH), P, H, C, dt) → X (npt·BLOCK × BATCH): BLOCK steps
+    """
+    M = manifold
+    K = len(kernels)
+    npt, ntg = flat_size(M.point_shape), flat_size(M.tangent_shape)
+    distinct = {}
+    for k in kernels:                    # one renamed Function per distinct kernel
+        if id(k) not in distinct:
+            distinct[id(k)] = renamed(k, f"{prefix}_curve{len(distinct)}")
+    combine = combine_function(M, K, prefix)
+    sqd = _sq_dist_function(M, prefix)
+    x, P = ca.MX.sym("x", npt), ca.MX.sym("P", int(sum(sizes)))
+    H, A = ca.MX.sym("H", len(HYPER)), ca.MX.sym("C", 2, K)
+    outs, off = [], 0
+    for k, n in zip(kernels, sizes):
+        outs.append(distinct[id(k)](x, P[off:off + n]))
+        off += n
+    cols = [ca.horzcat(*[o[j] for o in outs]) for j in range(3)]
+    d2 = ca.horzcat(*[sqd(x, o[3]) for o in outs])
+    res = combine(cols[0], cols[1], cols[2], d2, H, A)
+    names_out = ["f", "w", "s", "sigma", "dist", "V"]
+    f = ca.Function(f"{prefix}_f", [x, P, H, A], res, ["x", "P", "H", "C"], names_out)
+    Xs = ca.MX.sym("X", npt, BATCH)
+    bres = f.map(f"{prefix}_map", "serial", BATCH, [1, 2, 3], []).call([Xs, P, H, A])
+    batch = ca.Function(f"{prefix}_batch", [Xs, P, H, A], bres, ["X", "P", "H", "C"], names_out)
+    xs, vs = ca.SX.sym("x", npt), ca.SX.sym("v", ntg)
+    expf = ca.Function(f"{prefix}_exp", [xs, vs],
+                       [ca.vec(M.exp(_shaped(xs, M.point_shape), _shaped(vs, M.tangent_shape)))])
+    dt = ca.MX.sym("dt")
+    step = ca.Function(f"{prefix}_step", [x, P, H, A, dt], [expf(x, dt * f(x, P, H, A)[0])])
+    x1 = ca.MX.sym("x0", npt)
+    traj, xk = [], x1
+    for _ in range(BLOCK):
+        xk = step(xk, P, H, A, dt)
+        traj.append(xk)
+    roll1 = ca.Function(f"{prefix}_roll1", [x1, P, H, A, dt], [ca.vertcat(*traj)])
+    rmap = roll1.map(f"{prefix}_roll_map", "serial", BATCH, [1, 2, 3, 4], [])
+    block = ca.Function(f"{prefix}_rollout_block", [Xs, P, H, A, dt], [rmap(Xs, P, H, A, dt)],
+                        ["X0", "P", "H", "C", "dt"], ["X"])
+    return {"f": f, "batch": batch, "rollout_block": block}

@@ -1,0 +1,385 @@
+"""Warm-started rollouts of the multi-curve field: every slot's projection starts from its last phase.
+
+A step of :class:`~cdsm_casadi.extensions.multi.MultiCurveDS`'s rollout is, in C:
+
+1. for each slot j (a curve or a far curve) that is not left out (3.), its projection: the warm
+   projection of the single-curve rollout (:mod:`cdsm_casadi.symbolic.rollout`, its C loop's own routines:
+   predict σ_j from the last phases, Newton on the segment containing it within ``WARM_WINDOW``
+   grid spacings, the global check against the slot's grid), with slot j's own phase history and
+   check state. The check is skipped while the last passed check's certificate holds (σ_j in the
+   same grid cell and x within half its margin of where it ran: no grid sample's distance can
+   have changed the answer). Where the warm projection fails, the full projection's own way at
+   warm cost (the nearest grid sample, ties to the largest phase, Newton in its bracket, the full
+   check); the full ("cold") projection only where that fails too;
+2. slot j's field and d_j² at its phase (:func:`cdsm_casadi.symbolic.rollout.phase_field`), and its score
+   U_j = log(a_j + c_j d_j²) + λ (1 − σ_j)²;
+3. *pruning* (``prune`` > 0, where the manifold's distance is a metric: :func:`prunable`): a slot
+   whose score exceeds the best by more than −log(prune)/β weighs less than ``prune`` times the
+   heaviest slot; from the next step it is left out (weight exactly 0, no projection, no field)
+   while that stays proven: its distance can have shrunk by at most the length of the path since
+   (triangle inequality), so U_j ≥ log(a_j + c_j (d_ref − moved)²); it is back in (projected from
+   its last phase, or restarted) as soon as the bound no longer excludes it. With the default
+   1e-9 the trajectories move by ≈ 1e-9 (LASA: ≤ 2.5e-9 over 200 steps);
+4. one generated function ``mcomb`` (x, F, SIG, D2, H, C, dt) → (x_next, step length): the weight
+   rule of :func:`cdsm_casadi.execution.multi_codegen.combine_function` and the step exp_x(dt f).
+
+The field is the one-graph field of :mod:`cdsm_casadi.execution.multi_codegen` up to the projections'
+Newton tolerance (the single-curve warm rollout's: the same basins, phases within
+``rollout.NEWTON_TOL``) and the pruning threshold. Curves of one layout share their routines and
+kernels in C.
+
+:func:`sources` returns the CasADi Functions and the C loop for a library with a prefix; the
+in-process library (:func:`cdsm_casadi.execution.multi_runtime.compiled_functions`) and the generated evaluator
+(:func:`cdsm_casadi.execution.multi_codegen.generate`) both compile it.
+:class:`cdsm_casadi.evaluators.multi_evaluator.MultiDriver` calls the loop through ctypes with one set of
+work arrays per calling thread.
+
+Layer 3 (symbolic DS) for several curves, on :mod:`cdsm_casadi.symbolic.rollout`'s public factories.
+"""
+from __future__ import annotations
+
+import numpy as np
+import casadi as ca
+
+from ..core._layout import MULTI_ROLLOUT_COUNTERS
+from .ds_graph import renamed
+from ..geometry.manifolds import SO3, SPD, Euclidean, Sphere
+from .rollout import driver_constants, driver_source, phase_field, warm_functions, warm_names
+
+#: counters of a rollout (stats), accumulated over curves and steps
+COUNTERS = MULTI_ROLLOUT_COUNTERS
+#: the warm Newton's window, in grid spacings around the predicted phase (the global check at
+#: every step decides whether the phase it finds is the full projection's)
+WARM_WINDOW = 4.0
+#: default pruning threshold of rollouts: a slot proven to weigh less than this times the
+#: heaviest slot is left out of the step (0: every slot at every step)
+PRUNE = 1e-9
+
+
+def prunable(manifold) -> bool:
+    """Whether the manifold's distance is a metric (triangle inequality), which the pruning bound
+    needs: ℝⁿ, S², SO(3) and SPD as defined here (a subclass that redefines ``sq_dist`` or ``exp``
+    is not trusted); not SE(3), whose screw distance has none."""
+    for cls in (Euclidean, Sphere, SO3, SPD):
+        if isinstance(manifold, cls):
+            return type(manifold).sq_dist is cls.sq_dist and type(manifold).exp is cls.exp
+    return False
+
+
+def _cold_function(manifold, kernel, size, name):
+    """(x, P, dt) → (x_next, σ): curve's full projection and its single-curve step (the loop's
+    fallback; only σ is used), from the public kernel ``CurveDS.function()``."""
+    M = manifold
+    npt = int(np.prod(M.point_shape))
+    sym = ca.SX if kernel.is_a("SXFunction") else ca.MX
+    x, P, dt = sym.sym("x", npt), sym.sym("P", size), sym.sym("dt")
+    f, _, sigma, _ = kernel.call([x, P])
+    X = x if len(M.point_shape) == 1 else x.reshape(tuple(M.point_shape))
+    v = dt * f if len(M.tangent_shape) == 1 else (dt * f).reshape(tuple(M.tangent_shape))
+    return ca.Function(name, [x, P, dt], [ca.vec(M.exp(X, v)), sigma], ["x", "P", "dt"], ["x_next", "sigma"])
+
+
+def _mcomb_function(manifold, K, combine, name):
+    """(x, F (ntg × K), SIG (1 × K), D2 (1 × K), H, C, dt) → (x_next, step): the weight rule of
+    :func:`cdsm_casadi.execution.multi_codegen.combine_function` on the slots' fields at their phases, the
+    step exp_x(dt f) and its length d(x, x_next) (what the pruning bound of the loop adds up)."""
+    M = manifold
+    npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
+    x, F = ca.SX.sym("x", npt), ca.SX.sym("F", ntg, K)
+    sig, D2 = ca.SX.sym("SIG", 1, K), ca.SX.sym("D2", 1, K)
+    H, A, dt = ca.SX.sym("H", combine.size1_in(4)), ca.SX.sym("C", 2, K), ca.SX.sym("dt")
+    f = combine(F, ca.fmin(ca.fmax(sig, 0), 1), sig, D2, H, A)[0]
+    X = x if len(M.point_shape) == 1 else x.reshape(tuple(M.point_shape))
+    v = dt * f if len(M.tangent_shape) == 1 else (dt * f).reshape(tuple(M.tangent_shape))
+    xn = M.exp(X, v)
+    step = ca.sqrt(ca.fmax(M.sq_dist(X, xn), 0))
+    return ca.Function(name, [x, F, sig, D2, H, A, dt], [ca.vec(xn), step],
+                       ["x", "F", "SIG", "D2", "H", "C", "dt"], ["x_next", "step"])
+
+
+_LOOP_C = r"""
+/* warm-started multi-curve rollout loop (cdsm_casadi.multi_rollout) */
+int {M}mcomb(const double** arg, double** res, long long* iw, double* w, int mem);
+int {M}mcomb_work(long long* a, long long* r, long long* i, long long* w);
+
+#define {M}NC {NC}
+#define {M}NPT {NPT}
+#define {M}NTG {NTG}
+/* scratch after the functions' w: per slot its check state, then x_tmp[NPT] */
+#define {M}SCRATCH ({SCRATCH_SUM} + {M}NPT)
+
+static long long {M}fun_w(void) {{
+  long long a, r, i, w, m = 0;
+{FUN_W}  {M}mcomb_work(&a, &r, &i, &w); if (w > m) m = w;
+  return m;
+}}
+
+/* sizes of the work arrays for {M}rollout_batch */
+void {M}work_sizes(long long* n_arg, long long* n_res, long long* n_iw, long long* n_w) {{
+  long long a = 9, r = 2, i = 0, w, sa, sr, si, sw;
+{WORK}  {M}mcomb_work(&sa, &sr, &si, &sw); if (sa > a) a = sa; if (sr > r) r = sr; if (si > i) i = si;
+  w = {M}fun_w() + {M}SCRATCH;
+  *n_arg = a; *n_res = r; *n_iw = i; *n_w = w;
+}}
+
+/* a slot's projection history and check state; active: evaluated at this step, else left out
+ * while its weight is proven below the pruning threshold (dref: its distance when it was left
+ * out, moved: the length of the path since) */
+typedef struct {{ double hist[3], dref, moved, cert, xc[{M}NPT]; int nh, have_ref, cell, active, cert_cell; }} {M}state;
+typedef int (*{M}evalfn)(const double*, const double*, double*, {M}state*, double*, double*, double, double*,
+                         double*, long long*, const double**, double**, long long*, double*);
+
+{PROJ}
+static const {M}evalfn {M}evals[{M}NC] = {{{EVALS}}};
+
+/* one start: n steps from x0 into X ((n + 1) * NPT); stats (7 counters, may be NULL) accumulated.
+ * Pruning (prune > 0): a slot whose score U_j = log(a_j + c_j d_j^2) + lambda (1 - s_j)^2 exceeds
+ * the best slot's by more than -log(prune) / beta weighs less than prune times the best one; it is
+ * left out of the next steps while that stays proven from below: its distance can have shrunk by at
+ * most the length of the path since (triangle inequality), U_j >= log(a_j + c_j (dref - moved)^2). */
+static int {M}rollout_one(const double* x0, const double* P, const double* H, const double* A, double dt, int n,
+                         double prune, double* X, long long* stats, const double** arg, double** res, long long* iw,
+                         double* w) {{
+  double* scratch = w + {M}fun_w();
+  double* xtmp = scratch + {SCRATCH_SUM};
+  double S[{M}NC], F[{M}NC * {M}NTG], D2[{M}NC], U[{M}NC], Al[2 * {M}NC], step, ubest, r, ulb;
+  double beta = H[0], lam = H[1], cut = prune > 0.0 && beta > 0.0 ? -log(prune) / beta : HUGE_VAL;
+  {M}state st[{M}NC];
+  int k, j, i;
+  for (j = 0; j < {M}NC; ++j) {{
+    st[j].nh = 0; st[j].have_ref = 0; st[j].cell = 0; st[j].active = 1; st[j].dref = 0.0; st[j].moved = 0.0;
+    st[j].cert = -1.0; st[j].cert_cell = -1;
+  }}
+  memcpy(X, x0, sizeof(double) * {M}NPT);
+  for (k = 0; k < n; ++k) {{
+    const double* xk = X + (long long)k * {M}NPT;
+    ubest = HUGE_VAL;
+    for (j = 0; j < {M}NC; ++j) {{
+      if (!st[j].active) continue;
+      if ({M}evals[j](xk, P, S + j, st + j, scratch, xtmp, dt, F + {M}NTG * j, D2 + j, stats, arg, res, iw, w))
+        return 1;
+      U[j] = log(A[2 * j] + A[2 * j + 1] * D2[j]) + lam * (1.0 - S[j]) * (1.0 - S[j]);
+      if (U[j] < ubest) ubest = U[j];
+    }}
+    for (j = 0; j < {M}NC; ++j) {{          /* left-out slots: back in where no longer proven light */
+      if (st[j].active) continue;
+      r = st[j].dref - st[j].moved;
+      if (r < 0.0) r = 0.0;
+      ulb = log(A[2 * j] + A[2 * j + 1] * r * r);
+      if (ulb - ubest > cut) continue;
+      st[j].active = 1;
+      if (st[j].nh > 1) st[j].nh = 1;            /* stale history: predict from the last phase only */
+      if ({M}evals[j](xk, P, S + j, st + j, scratch, xtmp, dt, F + {M}NTG * j, D2 + j, stats, arg, res, iw, w))
+        return 1;
+      U[j] = log(A[2 * j] + A[2 * j + 1] * D2[j]) + lam * (1.0 - S[j]) * (1.0 - S[j]);
+      if (U[j] < ubest) ubest = U[j];
+    }}
+    for (j = 0; j < {M}NC; ++j) {{
+      Al[2 * j] = A[2 * j]; Al[2 * j + 1] = A[2 * j + 1];
+      if (!st[j].active) {{                       /* weight exactly 0: a_j = inf, c_j d_j^2 = 0 */
+        Al[2 * j] = HUGE_VAL; Al[2 * j + 1] = 0.0; D2[j] = 0.0; S[j] = 1.0;
+        for (i = 0; i < {M}NTG; ++i) F[{M}NTG * j + i] = 0.0;
+        if (stats) ++stats[6];
+      }} else if (U[j] - ubest > cut) {{           /* in this step, left out from the next */
+        st[j].active = 0; st[j].dref = sqrt(D2[j]); st[j].moved = 0.0;
+      }}
+    }}
+    arg[0] = xk; arg[1] = F; arg[2] = S; arg[3] = D2; arg[4] = H; arg[5] = Al; arg[6] = &dt;
+    res[0] = X + (long long)(k + 1) * {M}NPT; res[1] = &step;
+    if ({M}mcomb(arg, res, iw, w, 0)) return 1;
+    for (j = 0; j < {M}NC; ++j) if (!st[j].active) st[j].moved += step;
+  }}
+  return 0;
+}}
+
+/* B starts (X0: B * NPT) into X (B * (n + 1) * NPT), one after the other */
+int {M}rollout_batch(int B, const double* X0, const double* P, const double* H, const double* A, double dt,
+                     int n, double prune, double* X, long long* stats, const double** arg, double** res,
+                     long long* iw, double* w) {{
+  int b;
+  for (b = 0; b < B; ++b)
+    if ({M}rollout_one(X0 + (long long)b * {M}NPT, P, H, A, dt, n, prune, X + (long long)b * (n + 1) * {M}NPT,
+                       stats, arg, res, iw, w)) return 1;
+  return 0;
+}}
+"""
+
+#: B starts over T POSIX threads (in-process library only; generated evaluators stay thread-free)
+_THREADS_C = r"""
+#include <pthread.h>
+
+typedef struct {{
+  int B, n, rc; const double *X0, *P, *H, *A; double dt, prune, *X; long long st[7];
+  const double** arg; double** res; long long* iw; double* w;
+}} {M}part;
+
+static void* {M}run_part(void* q) {{
+  {M}part* t = ({M}part*)q;
+  t->rc = {M}rollout_batch(t->B, t->X0, t->P, t->H, t->A, t->dt, t->n, t->prune, t->X, t->st, t->arg, t->res,
+                           t->iw, t->w);
+  return 0;
+}}
+
+/* start b to thread b * T / B; thread t uses the work arrays args[t], ress[t], iws[t], ws[t];
+ * counters summed into stats (7) */
+int {M}rollout_batch_threads(int T, int B, const double* X0, const double* P, const double* H, const double* A,
+                             double dt, int n, double prune, double* X, long long* stats, const double*** args,
+                             double*** ress, long long** iws, double** ws) {{
+  {M}part parts[64];
+  pthread_t tid[64];
+  int started[64], t, i, rc = 0;
+  if (T > B) T = B;
+  if (T > 64) T = 64;
+  if (T < 1) T = 1;
+  for (t = 0; t < T; ++t) {{
+    int a = (int)((long long)B * t / T), b = (int)((long long)B * (t + 1) / T);
+    {M}part* q = parts + t;
+    q->B = b - a; q->n = n; q->rc = 0; q->X0 = X0 + (long long)a * {M}NPT; q->P = P; q->H = H; q->A = A;
+    q->dt = dt; q->prune = prune; q->X = X + (long long)a * (n + 1) * {M}NPT;
+    for (i = 0; i < 7; ++i) q->st[i] = 0;
+    q->arg = args[t]; q->res = ress[t]; q->iw = iws[t]; q->w = ws[t];
+    started[t] = t > 0 && pthread_create(tid + t, 0, {M}run_part, q) == 0;
+  }}
+  {M}run_part(parts);
+  for (t = 1; t < T; ++t) {{
+    if (started[t]) pthread_join(tid[t], 0);
+    else {M}run_part(parts + t);             /* no thread to be had: run it here */
+  }}
+  for (t = 0; t < T; ++t) {{
+    if (parts[t].rc) rc = parts[t].rc;
+    if (stats) for (i = 0; i < 7; ++i) stats[i] += parts[t].st[i];
+  }}
+  return rc;
+}}
+"""
+
+_PROJ_C = r"""
+/* slot {j}: the global check of a warm phase s (rollout.DRIVER_C's), skipped while the last passed
+ * check's certificate holds: s in the same grid cell, strictly inside, and x nearer than mu / 2
+ * (less the slack) to the point xc where that check ran, in the proximity's metric (the bound
+ * kernel with pfar = m is -d(x, xc)): every sample's distance has moved by less than mu / 2. */
+static int {M}check{j}(const double* x, const double* P, double s, {M}state* st, double* scratch,
+                       long long* stats, const double** arg, double** res, long long* iw, double* w) {{
+  const double* gs = P + {OFF_GS};
+  double mu = 0.0, zero = 0.0, nd;
+  int a = {D}grid_cell(gs, s, &st->cell), ok;
+  int inside = gs[a] < s && s < gs[a + 1];
+#if {BOUND}
+  if (inside && st->cert > 0.0 && a == st->cert_cell) {{
+    arg[0] = x; arg[1] = st->xc; arg[2] = &zero; arg[3] = &zero; res[0] = &nd;
+    if (!{F}bound(arg, res, iw, w, 0) && -nd < st->cert) return 1;   /* NaN: not proven */
+  }}
+#endif
+  ok = {D}global_check(x, P, s, scratch, &st->have_ref, &st->cell, stats ? stats + 4 : 0, &mu, arg, res, iw, w);
+  st->cert = -1.0;
+  if (ok && inside && mu > 0.0) {{
+    st->cert = 0.5 * mu - {SLACK}; st->cert_cell = a; memcpy(st->xc, x, sizeof(double) * {NPT});
+  }}
+  (void)zero; (void)nd;
+  return ok;
+}}
+
+/* curve {j} (layout {l}): its warm projection, or the full one; then its segment's pointers */
+static int {M}proj{j}(const double* x, const double* P0, double* s, {M}state* st, double* scratch,
+                      double* xtmp, double dt, const double** seg, long long* stats,
+                      const double** arg, double** res, long long* iw, double* w) {{
+  const double* P = P0 + {POFF};
+  const double* gs = P + {OFF_GS};
+  double win = gs[1] - gs[0], h = gs[{G} - 1] - gs[{G} - 2], sp;
+  int ok = 0, kk;
+  if (h > win) win = h;
+  win *= {WIN};                                  /* the check at every step decides the basin */
+  if (st->nh > 0) {{
+    sp = st->nh >= 3 ? 3.0 * st->hist[0] - 3.0 * st->hist[1] + st->hist[2]
+       : st->nh == 2 ? 2.0 * st->hist[0] - st->hist[1] : st->hist[0];
+    ok = {D}warm_newton(x, P, &sp, win, scratch + {G}, arg, res, iw, w, stats ? stats + 2 : 0);
+    if (ok) ok = {M}check{j}(x, P, sp, st, scratch, stats, arg, res, iw, w);
+    if (ok) {{ *s = sp; if (stats) ++stats[1]; }} else if (stats) ++stats[3];
+  }}
+  if (!ok) {{                                    /* the full projection's way: the nearest grid */
+    double best = HUGE_VAL;                       /* sample (ties: the largest phase), Newton in its */
+    int i, is = 0;                                /* bracket, the full check; else the full one */
+    st->nh = 0;                                   /* a new basin: the history is void */
+    st->have_ref = 0; st->cert = -1.0;
+    arg[0] = x; arg[1] = P; res[0] = scratch;
+    if ({F}prox(arg, res, iw, w, 0)) return 1;
+    for (i = 0; i < {G}; ++i) if (scratch[i] <= best) {{ best = scratch[i]; is = i; }}
+    sp = gs[is];
+    win = is < {G} - 1 ? gs[is + 1] - gs[is] : 0.0;
+    if (is > 0 && gs[is] - gs[is - 1] > win) win = gs[is] - gs[is - 1];
+    ok = best < HUGE_VAL && {D}warm_newton(x, P, &sp, win, scratch + {G}, arg, res, iw, w, stats ? stats + 2 : 0);
+    if (ok) ok = {M}check{j}(x, P, sp, st, scratch, stats, arg, res, iw, w);
+    if (ok) {{ *s = sp; if (stats) ++stats[5]; }}
+  }}
+  if (!ok) {{
+    arg[0] = x; arg[1] = P; arg[2] = &dt; res[0] = xtmp; res[1] = s;
+    if ({COLD}(arg, res, iw, w, 0)) return 1;
+    if (stats) ++stats[0];
+  }}
+  st->hist[2] = st->hist[1]; st->hist[1] = st->hist[0]; st->hist[0] = *s;
+  if (st->nh < 3) ++st->nh;
+  kk = {D}segment(P + {OFF_KNOTS}, *s);
+  seg[0] = P + (long long)kk * {NPT}; seg[1] = P + {OFF_W2} + (long long)kk * {NTG};
+  seg[2] = P + {OFF_W3} + (long long)kk * {NTG}; seg[3] = P + {OFF_KNOTS} + kk; seg[4] = seg[3] + 1;
+  return 0;
+}}
+
+/* slot {j}: its projection, then its field f and d^2(x, gamma(s)) at that phase */
+static int {M}eval{j}(const double* x, const double* P0, double* s, {M}state* st, double* scratch0,
+                      double* xtmp, double dt, double* f, double* d2, long long* stats,
+                      const double** arg, double** res, long long* iw, double* w) {{
+  const double* seg[5];
+  if ({M}proj{j}(x, P0, s, st, scratch0 + {SOFF}, xtmp, dt, seg, stats, arg, res, iw, w)) return 1;
+  arg[0] = x; arg[1] = s; arg[2] = seg[0]; arg[3] = seg[1]; arg[4] = seg[2]; arg[5] = seg[3]; arg[6] = seg[4];
+  arg[7] = P0 + {POFF}; res[0] = f; res[1] = d2;
+  return {FIELD}(arg, res, iw, w, 0);
+}}
+"""
+
+
+def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = False):
+    """(CasADi Functions, C source) of the warm multi-curve loop with symbols ``<prefix>_...``:
+    per distinct layout its warm routines (``rollout.warm_functions``), cold step and field at a
+    phase (``<prefix>_l<l>_pfield``); ``<prefix>_mcomb``; the C loop ``<prefix>_rollout_batch(B,
+    X0, P, H, A, dt, n, prune, X, stats, arg, res, iw, w)`` and ``<prefix>_work_sizes``; with
+    ``threads``, also ``<prefix>_rollout_batch_threads`` (POSIX threads: link with -pthread)."""
+    M = manifold
+    distinct = {}
+    for lay, ker, n in zip(layouts, kernels, sizes):
+        if lay not in distinct:
+            distinct[lay] = (len(distinct), ker, n)
+    funcs, drivers, decls = [], [], []
+    for lay, (l, ker, n) in distinct.items():
+        F = f"{prefix}_l{l}_"
+        warm = warm_functions(lay)
+        funcs += [renamed(warm[k], F + k) for k in warm_names(lay)]
+        funcs.append(_cold_function(M, ker, n, F + "cold"))
+        funcs.append(renamed(phase_field(lay), F + "pfield"))
+        drivers.append(driver_source(lay, f"{prefix}_d{l}_", F, cold_name=F + "cold"))
+        decls.append(f"int {F}pfield(const double** arg, double** res, long long* iw, double* w, int mem);\n"
+                     f"int {F}pfield_work(long long* a, long long* r, long long* i, long long* w);\n")
+    funcs.append(_mcomb_function(M, len(layouts), combine, f"{prefix}_mcomb"))
+    Mp = f"{prefix}_"
+    proj, fun_w, work = [], [], []
+    poff = total = 0
+    for j, (lay, n) in enumerate(zip(layouts, sizes)):
+        l = distinct[lay][0]
+        c = driver_constants(lay)
+        proj.append(_PROJ_C.format(M=Mp, j=j, l=l, D=f"{prefix}_d{l}_", COLD=f"{prefix}_l{l}_cold", F=f"{prefix}_l{l}_",
+                                   FIELD=f"{prefix}_l{l}_pfield", POFF=poff, SOFF=total, WIN=repr(WARM_WINDOW), **c))
+        total += c["G"] + 2 + 2 * ((c["G"] + 7) // 8) + c["NPT"] + c["W"]
+        poff += int(n)
+    for lay, (l, _, _) in distinct.items():
+        D, F = f"{prefix}_d{l}_", f"{prefix}_l{l}_"
+        fun_w.append(f"  w = {D}fun_w(); if (w > m) m = w;\n"
+                     f"  {F}pfield_work(&a, &r, &i, &w); if (w > m) m = w;\n")
+        for fn in (f"{D}work_sizes", f"{F}pfield_work"):
+            work.append(f"  {fn}(&sa, &sr, &si, &sw); if (sa > a) a = sa; if (sr > r) r = sr; "
+                        f"if (si > i) i = si;\n")
+    npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
+    loop = _LOOP_C.format(M=Mp, NC=len(layouts), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
+                          WORK="".join(work), PROJ="".join(proj),
+                          EVALS=", ".join(f"{Mp}eval{j}" for j in range(len(layouts))))
+    if threads:
+        loop += _THREADS_C.format(M=Mp)
+    return funcs, "".join(drivers) + "".join(decls) + loop
