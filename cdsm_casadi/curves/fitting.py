@@ -19,8 +19,8 @@ from scipy.optimize import lsq_linear
 
 from ..core._build import compile_cached
 from ..core.codegen_util import CompilerNotFoundError
-from .curve import BezierCurve
 from ..geometry.manifolds import Manifold
+from .curve import BezierCurve
 from .phase_curve import PhaseCurve
 # the fitting NLP's factory (rockit's split: the problem there, its solution here)
 from ..problems.curve_fit import build_curve_fit_nlp, make_solver, sample_capacity

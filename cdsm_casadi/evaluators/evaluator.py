@@ -32,9 +32,9 @@ import numpy as np
 
 from ..core._io import CurveFileError, get_int, get_key, get_numbers, load_json
 from ..core._layout import POINT_TOL, PointCheck
+from ..core._layout import ROLLOUT_COUNTERS as COUNTERS
 from ..core._layout import from_cols as _unvec
 from ..core._layout import rollout_args
-from ..core._layout import ROLLOUT_COUNTERS as COUNTERS
 from ..core._layout import to_cols as _vec
 
 _DP = C.POINTER(C.c_double)

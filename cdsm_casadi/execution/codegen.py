@@ -43,9 +43,9 @@ import casadi as ca
 import numpy as np
 
 from ..core._layout import POINT_CODES, POINT_TOL  # noqa: F401 (POINT_CODES: the header's codes)
+from ..core._io import atomic_write_json
 from ..core.codegen_util import compile_c, find_compiler
 from ..curves.curve import manifold_to_dict
-from ..core._io import atomic_write_json
 from ..symbolic.ds_graph import ds_function, prepare_function, renamed, step_function
 from ..symbolic.rollout import driver_source, warm_functions, warm_names
 

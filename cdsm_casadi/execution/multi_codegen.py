@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..symbolic import multi_rollout
 from ..core._io import atomic_write_json
 from ..core._layout import MULTI_FORMAT as FORMAT
 from ..core.codegen_util import compile_c, generate_c
 from ..curves.curve import flat_size
+from ..symbolic import multi_rollout
 from ..symbolic.ds_graph import ProjectionSettings
 from ..symbolic.multi_graph import BATCH, BLOCK, HYPER, build_functions, combine_function
 

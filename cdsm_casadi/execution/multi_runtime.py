@@ -12,9 +12,9 @@ from __future__ import annotations
 import threading
 import warnings
 
-from ..symbolic import multi_rollout
 from ..core._build import compile_cached
 from ..core.codegen_util import CompilerNotFoundError
+from ..symbolic import multi_rollout
 from ..symbolic.multi_graph import build_functions, combine_function
 
 _CACHE: dict = {}

@@ -43,19 +43,19 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ..execution import codegen
-from ..geometry import linalg
 from ..core._build import BufferedFunction, compile_cached
 from ..core._io import CurveFileError, atomic_write_json, check_format, get_int, get_key, load_json
 from ..core._layout import from_cols, rollout_args, to_cols
 from ..core._ops import as_shape as _shape
 from ..core.codegen_util import CompilerNotFoundError
 from ..curves.curve import BezierCurve, curve_from_file_dict, flat_size, symbolic_eval
-from .ds import CurveDS
-from ..symbolic.ds_graph import ds_function
-from ..evaluators.evaluator import load_evaluator
 from ..curves.fitting import fit_curve, validate_demos
+from ..evaluators.evaluator import load_evaluator
+from ..execution import codegen
+from ..geometry import linalg
 from ..geometry.manifolds import SPD, Euclidean, Manifold
+from ..symbolic.ds_graph import ds_function
+from .ds import CurveDS
 
 __all__ = [
     "PhaseStatistics", "phase_statistics", "damping_from_covariance", "damping_matrices",

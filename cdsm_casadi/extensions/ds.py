@@ -39,8 +39,8 @@ import math
 import casadi as ca
 import numpy as np
 
-from ..execution import codegen
 from ..core._build import BufferedFunction
+from ..execution import codegen
 from ..core._layout import POINT_TOL  # noqa: F401 (documented here)
 from ..core._layout import ROLLOUT_COUNTERS as COUNTERS
 from ..core._layout import from_cols as _from_cols
@@ -48,10 +48,10 @@ from ..core._layout import rollout_args as _rollout_args
 from ..core._layout import to_cols as _to_cols
 from ..curves.curve import BezierCurve, flat_size
 # the symbolic DS (layer 3) and its in-process execution (layer 4), re-exported where they were
-from ..symbolic.ds_graph import EXTENSION_RAMP, DSLayout, ProjectionSettings, ds_function, prepare_function  # noqa: F401
 from ..evaluators.evaluator import load_evaluator
-from ..geometry.manifolds import Manifold
 from ..execution.runtime import BATCH, BLOCK, Driver, compiled  # noqa: F401
+from ..geometry.manifolds import Manifold
+from ..symbolic.ds_graph import EXTENSION_RAMP, DSLayout, ProjectionSettings, ds_function, prepare_function  # noqa: F401
 
 
 def _check_projection_manifold(M: Manifold, Mp) -> Manifold:

@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 
 from ..curves.curve import BezierCurve, manifold_from_dict
+from ..curves.phase_curve import PhaseCurve
+from ..evaluators.evaluator import EvaluatorMismatch, check_curve, curve_document, next_phase, point_check
+from ..symbolic.multi_graph import score_coefficients
 from .damping import VariableDampingDS, schedule_from_dict
 from .ds import CurveDS, ProjectionSettings
-from ..evaluators.evaluator import EvaluatorMismatch, check_curve, curve_document, next_phase, point_check
 from .grouping import far_curves, resolve_bundles
-from ..symbolic.multi_graph import score_coefficients
-from ..curves.phase_curve import PhaseCurve
 
 
 def _projection_manifold(manifest: dict):

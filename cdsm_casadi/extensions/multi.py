@@ -40,16 +40,16 @@ import numpy as np
 from ..core._build import BufferedFunction
 from ..core._layout import from_cols, to_cols
 from ..curves.curve import BezierCurve
-from .ds import CurveDS
-from ..symbolic import multi_rollout
 from ..curves.fitting import fit_curve, karcher_mean, validate_demos
+from ..evaluators.multi_evaluator import MultiDriver, MultiEvaluator, block_rollout
+from ..execution.multi_codegen import generate as generate_multi
+from ..execution.multi_runtime import compiled_functions
+from ..geometry.manifolds import Manifold
+from ..symbolic import multi_rollout
+from ..symbolic.multi_graph import BATCH, BLOCK, hyper_vector, score_coefficients
+from .ds import CurveDS
 from .grouping import far_curves as fit_far_curves
 from .grouping import group_demos, resolve_bundles
-from ..geometry.manifolds import Manifold
-from ..execution.multi_codegen import generate as generate_multi
-from ..evaluators.multi_evaluator import MultiDriver, MultiEvaluator, block_rollout
-from ..symbolic.multi_graph import BATCH, BLOCK, hyper_vector, score_coefficients
-from ..execution.multi_runtime import compiled_functions
 
 #: segment counts tried, in order, by ``fit_curves(..., n_segments="auto")``
 AUTO_SEGMENTS = (4, 6, 8, 12, 16, 20)

@@ -33,14 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..curves.curve import BezierCurve
 from ..curves.fitting import FitError
+from ..evaluators.evaluator import load_evaluator
+from ..execution.codegen import generate
+from ..extensions.ds import CurveDS
 from .recordings import MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, points_from_rows
 from .report import scene_commands, send_commands
 from .skill import DEFAULT_GAINS, DEFAULT_SEGMENTS, SkillError, fit_skill, load_skill, read_skill, write_rollout
-from ..curves.curve import BezierCurve
-from ..extensions.ds import CurveDS
-from ..evaluators.evaluator import load_evaluator
-from ..execution.codegen import generate
 
 # bench name -> module in cdsm_casadi.frontends.bench exposing ``add_arguments(parser)`` and ``run(args)``
 BENCHES = {

@@ -41,8 +41,8 @@ from typing import Sequence
 import numpy as np
 
 from ..core._io import CurveFileError, atomic_write_text
-from .datasets import load_s2_txt
 from ..geometry.manifolds import SE3, SO3, SPD, Euclidean, Manifold, Sphere
+from .datasets import load_s2_txt
 
 #: the ``--manifold`` names and the manifolds they stand for (SE3's length scale set later)
 MANIFOLDS = ("R2", "R3", "S2", "SO3", "SE3", "SPD2", "SPD3")

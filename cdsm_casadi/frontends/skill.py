@@ -45,12 +45,12 @@ import numpy as np
 from .. import __version__
 from ..core._build import cache_dir
 from ..core._io import CurveFileError, atomic_write_json, atomic_write_text, check_format, get_key, load_json
-from ..execution.codegen import generate
 from ..core.codegen_util import compile_c, find_compiler
 from ..curves.curve import BezierCurve, manifold_to_dict
-from ..extensions.ds import CurveDS
-from ..evaluators.evaluator import load_evaluator
 from ..curves.fitting import fit_curve
+from ..evaluators.evaluator import load_evaluator
+from ..execution.codegen import generate
+from ..extensions.ds import CurveDS
 from ..geometry.manifolds import SO3
 from .recordings import MANIFOLDS, TIME_UNITS, ColumnConvention, Recordings, manifold_for, read_recordings, write_table
 from .report import write_report

@@ -36,8 +36,8 @@ import numpy as np
 
 from ..core._ops import as_shape as _shape
 from ..curves.curve import BezierCurve, curve_blocks, flat_size
-from ..geometry.manifolds import Manifold
 from ..curves.phase_curve import solve_local
+from ..geometry.manifolds import Manifold
 # ProjectionManifold and has_proximity_metric: re-exported, where they were first
 from .projection import (ManifoldProjection, ProjectionManifold, closed_segment_derivatives,  # noqa: F401
                          has_proximity_metric, projection_for)

@@ -42,8 +42,8 @@ import numpy as np
 import casadi as ca
 
 from ..core._layout import MULTI_ROLLOUT_COUNTERS
-from .ds_graph import renamed
 from ..geometry.manifolds import SO3, SPD, Euclidean, Sphere
+from .ds_graph import renamed
 from .rollout import driver_constants, driver_source, phase_field, warm_functions, warm_names
 
 #: counters of a rollout (stats), accumulated over curves and steps

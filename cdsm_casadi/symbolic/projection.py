@@ -30,8 +30,8 @@ from typing import Protocol, runtime_checkable
 import casadi as ca
 import numpy as np
 
-from ..geometry import linalg as la
 from ..core._ops import backend, polyval
+from ..geometry import linalg as la
 from ..geometry.manifolds import SE3, SO3, SPD, Manifold, Sphere
 
 #: the hooks a :class:`ProjectionManifold` has beyond the manifold's maps (none of them is

@@ -50,11 +50,11 @@ import numpy as np
 import casadi
 
 from ...core._io import atomic_write_text
+from ...geometry.manifolds import Sphere
 from .common import EXTRA_DRAWS, GOAL, SUCCESS_RADIUS, best_time, sphere_grid
 from .common import nearest_dist as _nearest_dist
 from .common import tangent_xy as _tangent_xy
 from .fit import cpu_model
-from ...geometry.manifolds import Sphere
 import cdsm_casadi as cd
 from .multi import run_lasa_s2
 

@@ -16,10 +16,10 @@ import numpy as np
 import casadi as ca
 from scipy.spatial.transform import Rotation
 
+from ...core._ops import NP
 from ...core._ops import backend, even_fn
 from .base import LieGroup, as_rng
 from .sphere import EPS, atan2_over_r, cos_sqrt, sinc_sqrt
-from ...core._ops import NP
 
 # Taylor coefficients in θ² (θ² < EPS).
 # B(θ) = (θ - sin θ)/θ³

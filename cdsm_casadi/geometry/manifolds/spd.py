@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .. import linalg as la
 from ...core._ops import backend
+from .. import linalg as la
 from .base import Manifold, as_rng
 
 MAX_N = la.MAX_N
