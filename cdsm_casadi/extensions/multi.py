@@ -152,8 +152,8 @@ class MultiCurveDS:
     Costs: one compiled graph (:mod:`cdsm_casadi.symbolic.multi_graph`) evaluates all slots'
     single-curve DSs (``CurveDS.function()`` on the stacked parameters) and the weights,
     compiled once per manifold and per-slot layouts, cached on disk; the parameters and the
-    rule's numbers are inputs. Rollouts warm-start every slot's projection
-    (:mod:`cdsm_casadi.symbolic.multi_rollout`). ``evaluate(x, reference=True)`` is the numpy path over
+    rule's numbers are inputs. Rollouts warm-start every slot's projection and leave out the
+    slots proven negligible (:mod:`cdsm_casadi.symbolic.multi_rollout`). ``evaluate(x, reference=True)`` is the numpy path over
     each CurveDS's ``evaluate`` (the same formulas, agreeing to rounding). :meth:`generate`
     writes the same graph and loop as C with a ctypes loader. Every call may come from several
     threads at once (per-thread buffers).
@@ -413,10 +413,11 @@ class MultiCurveDS:
         """x_{k+1} = exp_{x_k}(dt f(x_k)): x0 (point_shape) → (n_steps + 1, *point_shape);
         (B, *point_shape) → (B, n_steps + 1, *point_shape).
 
-        ``warm_start`` (default): the C loop of :mod:`cdsm_casadi.symbolic.multi_rollout`, every curve's
+        ``warm_start`` (default): the C loop of :mod:`cdsm_casadi.symbolic.multi_rollout`, every slot's
         projection warm-started from its last phases and checked against its grid at every step
-        (the single-curve rollout's projection, curve by curve; a batch spread over
-        :attr:`rollout_threads` threads); ``stats``: an int64 array of
+        (the single-curve rollout's projection, slot by slot), slots proven lighter than
+        :attr:`effective_prune` times the heaviest left out, a batch spread over
+        :attr:`rollout_threads` threads; ``stats``: an int64 array of
         ``len(multi_rollout.COUNTERS)`` that receives its counters. ``warm_start=False`` (and in
         CasADi's VM): the compiled block of :data:`~cdsm_casadi.symbolic.multi_graph.BLOCK` steps of the
         one-graph field, the full projection onto every curve at every step. The two agree to
