@@ -143,6 +143,23 @@ def test_pruned_rollout_matches_the_unpruned_one(case, request):
     assert np.max(M.dist(Xp.reshape(-1, *M.point_shape), X0.reshape(-1, *M.point_shape))) < 1e-8
 
 
+def test_threaded_rollout_is_the_serial_one(s2):
+    """The batch split over two POSIX threads (one set of work arrays each): the same
+    trajectories bit for bit, the counters summed over the threads."""
+    from cdsm_casadi.multi_rollout import COUNTERS
+    _, mds = s2
+    x0 = S2.random_point(np.random.default_rng(5), 9)
+    st1, st2 = np.zeros(len(COUNTERS), dtype=np.int64), np.zeros(len(COUNTERS), dtype=np.int64)
+    X1 = mds.rollout(x0, 0.01, 150, stats=st1)
+    try:
+        mds.rollout_threads = 2
+        X2 = mds.rollout(x0, 0.01, 150, stats=st2)
+    finally:
+        del mds.rollout_threads
+    assert np.array_equal(X1, X2)
+    assert np.array_equal(st1, st2)
+
+
 def test_pruning_needs_a_metric_distance():
     """The bound is the triangle inequality: on for ℝⁿ, S², SO(3), SPD; off for SE(3)'s screw
     distance and for a subclass that redefines the distance."""

@@ -44,7 +44,8 @@ import casadi as ca
 from ..core._layout import MULTI_ROLLOUT_COUNTERS
 from ..geometry.manifolds import SO3, SPD, Euclidean, Sphere
 from .ds_graph import renamed
-from .rollout import driver_constants, driver_source, phase_field, warm_functions, warm_names
+from .rollout import (batch_threads_source, driver_constants, driver_source, phase_field, warm_functions,
+                      warm_names)
 
 #: counters of a rollout (stats), accumulated over curves and steps
 COUNTERS = MULTI_ROLLOUT_COUNTERS
@@ -204,55 +205,6 @@ int {M}rollout_batch(int B, const double* X0, const double* P, const double* H, 
 }}
 """
 
-#: B starts over T POSIX threads (in-process library only; generated evaluators stay thread-free)
-_THREADS_C = r"""
-#include <pthread.h>
-
-typedef struct {{
-  int B, n, rc; const double *X0, *P, *H, *A; double dt, prune, *X; long long st[7];
-  const double** arg; double** res; long long* iw; double* w;
-}} {M}part;
-
-static void* {M}run_part(void* q) {{
-  {M}part* t = ({M}part*)q;
-  t->rc = {M}rollout_batch(t->B, t->X0, t->P, t->H, t->A, t->dt, t->n, t->prune, t->X, t->st, t->arg, t->res,
-                           t->iw, t->w);
-  return 0;
-}}
-
-/* start b to thread b * T / B; thread t uses the work arrays args[t], ress[t], iws[t], ws[t];
- * counters summed into stats (7) */
-int {M}rollout_batch_threads(int T, int B, const double* X0, const double* P, const double* H, const double* A,
-                             double dt, int n, double prune, double* X, long long* stats, const double*** args,
-                             double*** ress, long long** iws, double** ws) {{
-  {M}part parts[64];
-  pthread_t tid[64];
-  int started[64], t, i, rc = 0;
-  if (T > B) T = B;
-  if (T > 64) T = 64;
-  if (T < 1) T = 1;
-  for (t = 0; t < T; ++t) {{
-    int a = (int)((long long)B * t / T), b = (int)((long long)B * (t + 1) / T);
-    {M}part* q = parts + t;
-    q->B = b - a; q->n = n; q->rc = 0; q->X0 = X0 + (long long)a * {M}NPT; q->P = P; q->H = H; q->A = A;
-    q->dt = dt; q->prune = prune; q->X = X + (long long)a * (n + 1) * {M}NPT;
-    for (i = 0; i < 7; ++i) q->st[i] = 0;
-    q->arg = args[t]; q->res = ress[t]; q->iw = iws[t]; q->w = ws[t];
-    started[t] = t > 0 && pthread_create(tid + t, 0, {M}run_part, q) == 0;
-  }}
-  {M}run_part(parts);
-  for (t = 1; t < T; ++t) {{
-    if (started[t]) pthread_join(tid[t], 0);
-    else {M}run_part(parts + t);             /* no thread to be had: run it here */
-  }}
-  for (t = 0; t < T; ++t) {{
-    if (parts[t].rc) rc = parts[t].rc;
-    if (stats) for (i = 0; i < 7; ++i) stats[i] += parts[t].st[i];
-  }}
-  return rc;
-}}
-"""
-
 _PROJ_C = r"""
 /* slot {j}: the global check of a warm phase s (rollout.DRIVER_C's), skipped while the last passed
  * check's certificate holds: s in the same grid cell, strictly inside, and x nearer than mu / 2
@@ -381,5 +333,6 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
                           WORK="".join(work), PROJ="".join(proj),
                           EVALS=", ".join(f"{Mp}eval{j}" for j in range(len(layouts))))
     if threads:
-        loop += _THREADS_C.format(M=Mp)
+        loop += batch_threads_source(Mp, npt, [("const double*", "P"), ("const double*", "H"), ("const double*", "A"),
+                                                ("double", "dt"), ("int", "n"), ("double", "prune")], len(COUNTERS))
     return funcs, "".join(drivers) + "".join(decls) + loop

@@ -475,27 +475,27 @@ int {D}rollout_batch(int B, const double* X0, const double* P, double dt, int n,
 """
 
 
-#: C source of a threaded batch over :data:`DRIVER_C`'s ``rollout_batch`` (POSIX threads; only the
-#: in-process DS library has it, a generated evaluator stays free of threads). ``{D}``: as there.
+#: C source of a threaded batch over a loop's ``{D}rollout_batch(B, X0, <params>, X, stats, arg, res,
+#: iw, w)`` (POSIX threads; only the in-process libraries have it, a generated evaluator stays
+#: free of threads); filled in by :func:`batch_threads_source`
 THREADS_C = r"""
 /* B starts over T threads (this one and T - 1 POSIX threads), start b to thread b * T / B; thread
- * t uses the work arrays args[t], ress[t], iws[t], ws[t]. Counters are summed into stats (5). */
+ * t uses the work arrays args[t], ress[t], iws[t], ws[t]. Counters are summed into stats ({NST}). */
 #include <pthread.h>
 
 typedef struct {{
-  int B, n, check_every, rc; const double *X0, *P; double dt, *X; long long st[5];
+  int B, rc; const double* X0; {FIELDS} double* X; long long st[{NST}];
   const double** arg; double** res; long long* iw; double* w;
 }} {D}part;
 
 static void* {D}run_part(void* q) {{
   {D}part* t = ({D}part*)q;
-  t->rc = {D}rollout_batch(t->B, t->X0, t->P, t->dt, t->n, t->check_every, t->X, t->st, t->arg, t->res, t->iw, t->w);
+  t->rc = {D}rollout_batch(t->B, t->X0, {CALL}, t->X, t->st, t->arg, t->res, t->iw, t->w);
   return 0;
 }}
 
-int {D}rollout_batch_threads(int T, int B, const double* X0, const double* P, double dt, int n, int check_every,
-                             double* X, long long* stats, const double*** args, double*** ress, long long** iws,
-                             double** ws) {{
+int {D}rollout_batch_threads(int T, int B, const double* X0, {PARAMS}, double* X, long long* stats,
+                             const double*** args, double*** ress, long long** iws, double** ws) {{
   {D}part parts[64];
   pthread_t tid[64];
   int started[64], t, i, rc = 0;
@@ -505,9 +505,9 @@ int {D}rollout_batch_threads(int T, int B, const double* X0, const double* P, do
   for (t = 0; t < T; ++t) {{
     int a = (int)((long long)B * t / T), b = (int)((long long)B * (t + 1) / T);
     {D}part* q = parts + t;
-    q->B = b - a; q->n = n; q->check_every = check_every; q->rc = 0;
-    q->X0 = X0 + (long long)a * {NPT}; q->P = P; q->dt = dt; q->X = X + (long long)a * (n + 1) * {NPT};
-    for (i = 0; i < 5; ++i) q->st[i] = 0;
+    q->B = b - a; q->rc = 0; {COPY}
+    q->X0 = X0 + (long long)a * {NPT}; q->X = X + (long long)a * (n + 1) * {NPT};
+    for (i = 0; i < {NST}; ++i) q->st[i] = 0;
     q->arg = args[t]; q->res = ress[t]; q->iw = iws[t]; q->w = ws[t];
     started[t] = t > 0 && pthread_create(tid + t, 0, {D}run_part, q) == 0;
   }}
@@ -518,16 +518,32 @@ int {D}rollout_batch_threads(int T, int B, const double* X0, const double* P, do
   }}
   for (t = 0; t < T; ++t) {{
     if (parts[t].rc) rc = parts[t].rc;
-    if (stats) for (i = 0; i < 5; ++i) stats[i] += parts[t].st[i];
+    if (stats) for (i = 0; i < {NST}; ++i) stats[i] += parts[t].st[i];
   }}
   return rc;
 }}
 """
 
 
+def batch_threads_source(prefix: str, npt: int, params, n_counters: int) -> str:
+    """:data:`THREADS_C` for a loop ``<prefix>rollout_batch(B, X0, <params>, X, stats, …)``:
+    ``params`` the (C type, name) pairs between X0 and X, in order (one of them ``int n``, the
+    steps), ``n_counters`` the length of its stats."""
+    if ("int", "n") not in params:
+        raise ValueError("batch_threads_source: the loop's parameters must include (int, n)")
+    return THREADS_C.format(D=prefix, NPT=int(npt), NST=int(n_counters),
+                            FIELDS=" ".join(f"{t} {n};" for t, n in params),
+                            CALL=", ".join(f"t->{n}" for _, n in params),
+                            PARAMS=", ".join(f"{t} {n}" for t, n in params),
+                            COPY=" ".join(f"q->{n} = {n};" for _, n in params))
+
+
 def threads_source(layout, driver_prefix: str) -> str:
-    """:data:`THREADS_C` for a layout (after :func:`driver_source` with the same prefix)."""
-    return THREADS_C.format(D=driver_prefix, NPT=driver_constants(layout)["NPT"])
+    """The threaded batch over :data:`DRIVER_C`'s loop for a layout (after :func:`driver_source`
+    with the same prefix): ``rollout_batch_threads(T, B, X0, P, dt, n, check_every, X, stats,
+    args, ress, iws, ws)``."""
+    return batch_threads_source(driver_prefix, driver_constants(layout)["NPT"],
+                                [("const double*", "P"), ("double", "dt"), ("int", "n"), ("int", "check_every")], 5)
 
 
 def driver_source(layout, driver_prefix: str, function_prefix: str, cold_name: str | None = None) -> str:
