@@ -176,6 +176,25 @@ def _newton_by_segment(layout: DSLayout, ssym, xs, curve, knots, Ps) -> ca.Funct
     return ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, c * g, c * c * h])
 
 
+#: Two projection iterates whose objectives differ by less than this many ulps of the larger
+#: |φ| tie, and the later one is kept. The objectives (−cos d on Sⁿ, −cos²(θ/2) on SO(3), ½d²
+#: elsewhere) are computed to a few ulps of |φ|; near the minimum φ(s) − φ(s*) = ½φ''(s − s*)²,
+#: so a strict comparison of rounded values resolves the phase only to ≈ √(2·ulps·ε|φ|/φ'')
+#: (≈ 1e-8 on the LASA S² curves: the old rule). Newton's later iterate is the more accurate
+#: one where it converges, and an overshoot in a non-convex bracket raises φ by far more than
+#: this, so with the tie rule the phase is Newton's fourth iterate: |s − s*| ≤ 2e-11 at 2,400
+#: points 0.05 rad around 8 LASA S² curves (s* by brentq on the first-order condition), where
+#: the strict rule gave up to 7e-9. Not guaranteed: where the nearest grid sample has φ'' < 0
+#: (the curve's end, where it comes to rest), the first step only reaches the bracket's edge and
+#: the fourth iterate is ≈ 1e-7 off (seen once in 200 points near LASA Angle's end).
+PHI_TIE_ULPS = 64
+
+
+def phi_tie(a, b):
+    """Rounding slack of a comparison between two projection objectives ``a``, ``b``."""
+    return PHI_TIE_ULPS * np.finfo(float).eps * ca.fmax(ca.fabs(a), ca.fabs(b))
+
+
 #: share of the virtual extension (nearest the start) over which a phase layer's rate ramps up
 #: to 1/T (LASA S², 26 shapes: path distance 0.0453 with the ramp over the whole extension,
 #: 0.0441 over its last quarter, 0.0440 over its last eighth; a target above 1/T lost success)
@@ -281,8 +300,9 @@ def ds_function(layout: DSLayout) -> ca.Function:
         ph, g, h = newton(s, xs, Ps)
         if phi_best is None:
             phi_best = ph
-        else:   # keep the best iterate: a Newton step in a non-convex bracket may overshoot
-            better = ph < phi_best
+        else:   # keep the best iterate: a Newton step in a non-convex bracket may overshoot;
+            # a later iterate that ties with the best to rounding wins (see PHI_TIE_ULPS)
+            better = ph <= phi_best + phi_tie(ph, phi_best)
             s_best = ca.if_else(better, s, s_best)
             phi_best = ca.if_else(better, ph, phi_best)
         if mode != "exact" and s_prev is not None:
@@ -298,7 +318,7 @@ def ds_function(layout: DSLayout) -> ca.Function:
         s = ca.fmin(ca.fmax(s - g / h_safe, lo), hi)
     if n_steps > 0:
         ph = newton(s, xs, Ps)[0]
-        s = ca.if_else(ph <= phi_best, s, s_best)
+        s = ca.if_else(ph <= phi_best + phi_tie(ph, phi_best), s, s_best)
 
     pi, vel = eval_extended(M, K, curve, knots, s)
     s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
