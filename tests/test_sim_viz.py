@@ -7,13 +7,16 @@
   change when the same scene is rendered without its meshes, inside the image box where its
   joints project at the last frame; the curve as magenta pixels around the projection of the
   curve snapshot current at the last frame, and none around the earlier snapshot (so the
-  animation really ran and switched snapshots). Skipped only when no Chromium is installed.
+  animation really ran and switched snapshots). Skipped only when no Chromium is installed; a
+  browser that hangs after writing its screenshot is stopped, not waited for (a fake browser
+  checks it).
 * The live viewer: its server serves the scene, and stops on ``close()`` and when its parent
   process is killed.
 """
 from __future__ import annotations
 
 import os
+import pathlib
 import re
 import signal
 import subprocess
@@ -326,18 +329,6 @@ def _chromium_or_skip():
         pytest.skip(f"headless Chromium not installed: {e}")
 
 
-def _shot_or_skip(html, png):
-    """viz.screenshot, or a skip where headless Chromium stalls to its timeout: on this CI machine
-    it intermittently does inside the full suite (2026-12-17; the same page renders in 7-10 s from a
-    plain process), an environment fault, not a scene one."""
-    try:
-        return viz.screenshot(html, png, size=SIZE)
-    except RuntimeError as e:
-        if "chromium did not finish" in str(e):
-            pytest.skip(f"headless Chromium stalled: {str(e).splitlines()[0]}")
-        raise
-
-
 def test_screenshot_shows_robot_and_curve(panda, scene, tmp_path):
     _chromium_or_skip()
     model, visual = panda
@@ -346,9 +337,9 @@ def test_screenshot_shows_robot_and_curve(panda, scene, tmp_path):
     with_robot = viz.export_html(tmp_path / "robot.html", model, visual, **scene)
     without = viz.export_html(tmp_path / "bare.html", model, pin.GeometryModel(), **scene)
     t0 = time.perf_counter()
-    a = load_png(_shot_or_skip(with_robot, tmp_path / "robot.png"))
+    a = load_png(viz.screenshot(with_robot, tmp_path / "robot.png", size=SIZE))
     t_shot = time.perf_counter() - t0
-    b = load_png(_shot_or_skip(without, tmp_path / "bare.png"))
+    b = load_png(viz.screenshot(without, tmp_path / "bare.png", size=SIZE))
     assert a.shape == b.shape == (SIZE[1], SIZE[0], 3)
     mb = with_robot.stat().st_size / 1e6
     print(f"\nscreenshot with the robot: {t_shot:.1f} s; HTML {mb:.1f} MB")
@@ -419,6 +410,58 @@ def test_screenshot_errors(tmp_path, monkeypatch):
     monkeypatch.setenv("PATH", str(tmp_path))
     with pytest.raises(viz.ChromiumNotFound, match="install Debian's `chromium`"):
         viz.screenshot(page, tmp_path / "x.png")
+
+
+FAKE_CHROMIUM = """#!{python}
+# a browser that writes its screenshot, says so as Chromium does, and then {after}
+import pathlib, sys, time
+png = next(a.split("=", 1)[1] for a in sys.argv if a.startswith("--screenshot="))
+data = {data!r}
+pathlib.Path(png).write_bytes(data)
+sys.stderr.write(f"{{len(data)}} bytes written to file {{png}}\\n")
+sys.stderr.flush()
+{tail}
+"""
+
+
+@pytest.mark.parametrize("after", ["hangs", "exits", "silent", "crashes"])
+def test_screenshot_returns_when_written_even_if_the_browser_hangs(after, tmp_path, monkeypatch):
+    """Headless Chromium may hang in its shutdown after writing the screenshot (the full-suite
+    stall): the call returns once the file is reported written and has its size, and stops the
+    browser. A browser that writes nothing still fails, naming the page."""
+    data = (pathlib.Path(__file__).parent / "test_sim_viz.py").read_bytes()[:5000]
+    tails = {"hangs": "time.sleep(600)", "exits": "sys.exit(0)",
+             "silent": "time.sleep(600)", "crashes": "sys.exit(3)"}
+    src = FAKE_CHROMIUM.format(python=sys.executable, after=after, data=data, tail=tails[after])
+    if after in ("silent", "crashes"):     # never reports the file: the write is not trusted
+        src = src.replace("sys.stderr.write(", "0 and sys.stderr.write(")
+    fake = tmp_path / "fake-chromium"
+    fake.write_text(src)
+    fake.chmod(0o755)
+    page = tmp_path / "p.html"
+    page.write_text("<html></html>")
+    monkeypatch.setenv("CDSM_CHROMIUM", str(fake))
+    t0 = time.perf_counter()
+    if after in ("hangs", "exits"):
+        png = viz.screenshot(page, tmp_path / "x.png", timeout_s=60)
+        assert png.read_bytes() == data
+        assert time.perf_counter() - t0 < 30, "waited for a browser that had finished"
+    else:
+        with pytest.raises(RuntimeError, match="wrote no screenshot|did not finish") as e:
+            viz.screenshot(page, tmp_path / "x.png", timeout_s=8)
+        assert str(page) in str(e.value)
+    # the browser's process group is gone either way
+    left = [pid for pid in os.listdir("/proc") if pid.isdigit() and _alive(int(pid))
+            and str(fake).encode() in _cmdline(pid)]
+    assert not left, f"browser left running: pids {left}"
+
+
+def _cmdline(pid: str) -> bytes:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read()
+    except OSError:
+        return b""
 
 
 # -- the live viewer -----------------------------------------------------------------------
