@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core._io import CurveFileError, get_int, get_key, get_numbers, load_json
+from ..core.checksum import params_crc32, params_crc32_hex
 from ..core._layout import POINT_TOL, PointCheck
 from ..core._layout import ROLLOUT_COUNTERS as COUNTERS
 from ..core._layout import from_cols as _unvec
@@ -85,6 +86,13 @@ def _check_manifest(m: dict, src: str) -> dict:
     for k in ("n_segments", "param_size", "curve_size"):
         get_int(m, k, src, what, minimum=1)
     get_numbers(m, "params", src, what, m["param_size"], "(its 'param_size')")
+    if "params_crc32" in m:      # format version ≥ 4
+        want = get_key(m, "params_crc32", src, what, str, "a string '0x' + 8 hex digits")
+        got = params_crc32_hex(m["params"])
+        if got != want:
+            raise CurveFileError(f"{src}: 'params' has CRC-32 {got}, its 'params_crc32' says {want}: the "
+                                 f"manifest was changed after it was generated; regenerate it (cdsm fit / "
+                                 f"cdsm codegen)", src)
     return m
 
 
@@ -225,6 +233,7 @@ class Evaluator:
         self._P = np.array(manifest["params"], dtype=float)
         if self._P.size != manifest["param_size"]:
             raise EvaluatorMismatch("manifest parameters do not match its param_size")
+        self._check_checksum()
         self._xp, self._fp, self._sp, self._pp = (a.ctypes.data_as(_DP) for a in (self._x, self._fo, self._so, self._po))
         self._Pp = self._P.ctypes.data_as(_DP)
         # the hot path calls the raw symbol without argtypes conversion, with prebuilt pointers
@@ -280,6 +289,21 @@ class Evaluator:
             if got != want:
                 raise EvaluatorMismatch(f"library {self.directory}: {what} is {got}, its manifest says {want}")
 
+    def _check_checksum(self):
+        """The library's NAME_params_checksum of the manifest's P equals Python's (libraries of
+        format version ≥ 4; their manifests carry ``params_crc32``)."""
+        sym = getattr(self._lib, f"{self.name}_params_checksum", None)
+        if sym is None:
+            if "params_crc32" in self.manifest:
+                raise EvaluatorMismatch(f"library {self.directory} has no {self.name}_params_checksum but its "
+                                        f"manifest has 'params_crc32': built by another version?")
+            return
+        sym.restype, sym.argtypes = C.c_uint32, [_DP]
+        got, want = int(sym(self._P.ctypes.data_as(_DP))), params_crc32(self._P)
+        if got != want:
+            raise EvaluatorMismatch(f"library {self.directory}: {self.name}_params_checksum gives 0x{got:08x}, "
+                                    f"Python's CRC-32 of the same P 0x{want:08x}")
+
     # -- parameters -------------------------------------------------------------------------
     @property
     def params(self) -> np.ndarray:
@@ -293,6 +317,22 @@ class Evaluator:
         curve's own timing (``CurveDS(phase="auto")``, the default), the new curve's timing
         (uniform if it has none), stretched to ``duration``; otherwise the phase the evaluator
         holds (a speed limit stays)."""
+        with self._lock:
+            out, g, ph = self._prepared(curve, k_tc, k_nc, k_g, duration, extension, phase)
+            self._P[:] = out
+            self.manifest["gains"] = g
+            if ph is not None:
+                self.manifest["phase"] = ph.tolist()
+
+    def params_for(self, curve, k_tc=None, k_nc=None, k_g=None, duration=None, extension=None,
+                   phase=None) -> np.ndarray:
+        """The parameter vector P that :meth:`set_curve` with these arguments would set (the
+        evaluator is left as it is): e.g. to check a stored P against the curve it came from."""
+        with self._lock:
+            return self._prepared(curve, k_tc, k_nc, k_g, duration, extension, phase)[0]
+
+    def _prepared(self, curve, k_tc, k_nc, k_g, duration, extension, phase):
+        """(P, gains, phase vector or None) from the generated prepare; call with the lock held."""
         src, doc = curve_document(curve)
         vec = np.ascontiguousarray(check_curve(self.manifest, doc, src))
         nph = int(self.manifest.get("phase_size", 0))
@@ -311,16 +351,12 @@ class Evaluator:
         ph = np.ascontiguousarray(ph) if nph else np.zeros(1)
         gains = np.array([g["k_tc"], g["k_nc"], g["k_g"], g["duration"]])
         ext = extension if extension is not None else (self.manifest.get("extension") or -1.0)
-        with self._lock:
-            out = self._P.copy()       # prepare writes the DS part; a damping tail stays as it is
-            rc = self._prep(vec.ctypes.data_as(_DP), gains.ctypes.data_as(_DP), float(ext),
-                            ph.ctypes.data_as(_DP), out.ctypes.data_as(_DP), self._wsp)
-            if rc != 0 or not np.all(np.isfinite(out)):
-                raise ValueError("set_curve: the curve gives non-finite DS parameters")
-            self._P[:] = out
-            self.manifest["gains"] = g
-            if nph:
-                self.manifest["phase"] = ph.tolist()
+        out = self._P.copy()       # prepare writes the DS part; a damping tail stays as it is
+        rc = self._prep(vec.ctypes.data_as(_DP), gains.ctypes.data_as(_DP), float(ext),
+                        ph.ctypes.data_as(_DP), out.ctypes.data_as(_DP), self._wsp)
+        if rc != 0 or not np.all(np.isfinite(out)):
+            raise ValueError("set_curve: the curve gives non-finite DS parameters")
+        return out, g, (ph if nph else None)
 
     # -- queries ------------------------------------------------------------------------------
     def _point(self, x):
@@ -540,7 +576,8 @@ def __getattr__(name):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def load_evaluator(directory, curve=None, canonicalize: bool = False, point_tol: float | None = None):
+def load_evaluator(directory, curve=None, canonicalize: bool = False, point_tol: float | None = None,
+                   manifest: dict | None = None, manifest_file=None):
     """Load the evaluator written by :meth:`CurveDS.generate` / ``cdsm codegen``.
 
     Uses the compiled library through ctypes (numpy only). Without the library (no compiler
@@ -549,9 +586,18 @@ def load_evaluator(directory, curve=None, canonicalize: bool = False, point_tol:
     a curve on another manifold or with another number of segments raises EvaluatorMismatch.
     Query points more than ``point_tol`` (default: the manifest's, 1e-6) off the manifold raise
     ``ValueError``; ``canonicalize=True`` projects those off by at most 1e-2 instead.
+
+    The manifest is the cdsm-evaluator ``*.json`` in ``directory``, or ``manifest`` (its dict,
+    already read, e.g. by :func:`cdsm_casadi.load_skill` after comparing the file's sha256;
+    ``manifest_file`` names it in messages). Its ``params`` must match its ``params_crc32``
+    (``CurveFileError`` otherwise) and the library's ``NAME_params_checksum`` must agree with
+    Python's (:func:`cdsm_casadi.core.checksum.params_crc32`; ``EvaluatorMismatch``).
     """
     directory = Path(directory)
-    manifest = _manifest(directory)
+    if manifest is None:
+        manifest = _manifest(directory)
+    else:
+        manifest = _check_manifest(manifest, str(manifest_file or directory / f"{manifest.get('name')}.json"))
     lib_path = directory / manifest["library"]
     if lib_path.exists():
         ev = Evaluator(directory, manifest, C.CDLL(str(lib_path.resolve())), canonicalize, point_tol)
