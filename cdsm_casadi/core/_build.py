@@ -2,7 +2,9 @@
 
 The cache key is the SHA-256 of the generated C source and the compiler flags, so a rebuilt
 NLP with the same structure reuses the library across processes.  Directory:
-``$CDSM_CACHE_DIR`` or ``~/.cache/cdsm_casadi``.
+``$CDSM_CACHE_DIR`` or ``~/.cache/cdsm_casadi``. A library is compiled to
+``.NAME_KEY.so.<owner tag>.tmp`` and renamed into place; one that a killed run left is removed by
+the next process that uses the cache (:mod:`cdsm_casadi.core.debris`).
 
 Layer 0 (foundation): compiles any CasADi Functions; used by the fitting NLP (layer 2) and the DS runtime (layer 4) alike.
 """
@@ -18,7 +20,12 @@ from typing import Sequence
 import casadi as ca
 import numpy as np
 
+from ._io import atomic_write_bytes
 from .codegen_util import CompilerNotFoundError, compile_c, find_compiler
+from .debris import TAG_PATTERN, owner_tag, remove_stale_once
+
+#: the temporary libraries of :func:`compile_cached` (the owner tag as the group ``tag``)
+TEMP_PATTERN = rf"\.[A-Za-z0-9_]+_[0-9a-f]{{20}}\.so\.(?P<tag>{TAG_PATTERN})\.tmp"
 
 
 def cache_dir() -> Path:
@@ -47,13 +54,18 @@ def compile_cached(functions: Sequence[ca.Function], name: str,
         src_path = Path(gen.generate(tmp + os.sep))
         src = src_path.read_bytes() + extra_source.encode()
     key = hashlib.sha256(src + " ".join(flags).encode()).hexdigest()[:20]
-    lib = cache_dir() / f"{name}_{key}.so"
+    folder = cache_dir()
+    remove_stale_once(folder, TEMP_PATTERN)      # what killed builds left
+    lib = folder / f"{name}_{key}.so"
     if not lib.exists():
-        work = cache_dir() / f"{name}_{key}.c"
-        work.write_bytes(src)
-        tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
-        compile_c(work, tmp_lib, flags=flags)
-        os.replace(tmp_lib, lib)  # atomic: concurrent builders never see a partial file
+        work = folder / f"{name}_{key}.c"
+        atomic_write_bytes(work, src)     # a concurrent builder never compiles a half-written file
+        tmp_lib = folder / f".{lib.name}.{owner_tag()}.tmp"
+        try:
+            compile_c(work, tmp_lib, flags=flags)
+            os.replace(tmp_lib, lib)  # atomic: concurrent builders never see a partial file
+        finally:
+            tmp_lib.unlink(missing_ok=True)
     out = {f.name(): ca.external(f.name(), str(lib)) for f in functions}
     out["_library"] = str(lib)
     return out

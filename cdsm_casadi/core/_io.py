@@ -2,7 +2,10 @@
 
 Writes are atomic: the bytes go to a temporary file in the target's folder, are flushed to disk
 and renamed over the target (``os.replace``, atomic on POSIX), so a crash or an error part-way
-leaves the previous file as it was and no temporary file behind.
+leaves the previous file as it was and no temporary file behind. The temporary file is named
+``.NAME.<owner tag>.<random>.tmp`` (:func:`cdsm_casadi.core.debris.owner_tag`): one that a killed
+process left (``kill -9`` between create and rename) is removed by the next write of the same
+file in that folder, once its maker is gone (:func:`cdsm_casadi.core.debris.remove_stale`).
 
 Reads raise :class:`CurveFileError` (a ``ValueError``) naming the file, the key or the line and
 column, and what was expected::
@@ -22,6 +25,8 @@ import numbers
 import os
 import re
 from pathlib import Path
+
+from .debris import TAG_PATTERN, owner_tag, remove_stale
 
 __all__ = ["CurveFileError", "MissingFileError", "atomic_write_bytes", "atomic_write_text",
            "atomic_write_json", "load_json", "check_format", "get_key", "get_int", "get_number", "get_numbers"]
@@ -65,6 +70,7 @@ def atomic_write_bytes(path, data: bytes) -> Path:
         mode = os.stat(path).st_mode & 0o7777
     except OSError:
         mode = None
+    remove_stale(folder, _temp_pattern(path.name))     # what a killed writer of this file left
     fd, tmp = _create_temp(folder, path.name)
     try:
         with os.fdopen(fd, "wb") as fh:
@@ -95,10 +101,16 @@ def atomic_write_json(path, obj, **dumps_kwargs) -> Path:
     return atomic_write_text(path, json.dumps(obj, **dumps_kwargs))
 
 
+def _temp_pattern(name: str) -> str:
+    """The names of :func:`_create_temp`'s files for the target ``name``, the owner tag as group."""
+    return rf"\.{re.escape(name)}\.(?P<tag>{TAG_PATTERN})\.[0-9a-f]{{8}}\.tmp"
+
+
 def _create_temp(folder: Path, name: str):
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0) | getattr(os, "O_CLOEXEC", 0)
+    tag = owner_tag()
     for _ in range(100):
-        tmp = folder / f".{name}.{os.urandom(4).hex()}.tmp"
+        tmp = folder / f".{name}.{tag}.{os.urandom(4).hex()}.tmp"
         try:
             return os.open(tmp, flags, 0o666), tmp
         except FileExistsError:
