@@ -24,6 +24,7 @@ import subprocess
 import sys
 import urllib.request
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,6 +35,8 @@ from cdsm_casadi.cli import main
 from cdsm_casadi.plotting import CURVE_COLOR, DEMO_COLOR
 from cdsm_casadi.report import ROLLOUT_COLOR, fig_fit, fig_profiles, profiles
 from cdsm_casadi.recordings import RecordingError, example_recordings, read_recordings
+from cdsm_casadi import CurveFileError
+from cdsm_casadi.core.checksum import params_crc32, params_crc32_hex, params_h_text, params_text, parse_params_text
 from cdsm_casadi.skill import SkillError, fit_skill, read_skill
 
 SEG = 3          # few segments: small NLPs, quick C builds
@@ -266,7 +269,7 @@ def r2_skill(tmp_path_factory):
 def test_load_skill_round_trip(r2_skill):
     skill, tmp = r2_skill
     d = skill.directory
-    for f in ("curve.json", "skill.json", "r2ds.h", "r2ds.c", "libr2ds.so", "r2ds.json", "report.html"):
+    for f in ("skill.json",) + R2_FILES:
         assert (d / f).is_file(), f
     assert not list(d.parent.glob(".skill.*")), "no staging folder left behind"
     info = read_skill(d)
@@ -290,6 +293,156 @@ def test_load_skill_round_trip(r2_skill):
             cd.load_skill(d)
     finally:
         skill.curve.save(d / "curve.json")
+
+
+#: every file of the r2 skill that skill.json lists (all but skill.json)
+R2_FILES = ("curve.json", "r2ds.json", "r2ds_params.txt", "r2ds_params.h", "r2ds.h", "r2ds.c", "r2ds_casadi.c",
+            "r2ds_casadi.h", "libr2ds.so", "report.html")
+
+
+def _copy(skill_dir, tmp_path, name="sk"):
+    d = tmp_path / name
+    shutil.copytree(skill_dir, d)
+    return d
+
+
+def _self_sha256(info: dict) -> str:
+    """skill.json's own sha256, as the README defines it: of the canonical JSON of its dict
+    without the key "sha256" (keys sorted, no spaces)."""
+    rest = {k: v for k, v in info.items() if k != "sha256"}
+    return hashlib.sha256(json.dumps(rest, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _rehash(d, *names, edit=None):
+    """skill.json with the sha256 of ``names`` (and its own) brought up to date, after ``edit(info)``:
+    a folder whose hashes match but whose files disagree (what only the cross-checks catch)."""
+    info = json.loads((d / "skill.json").read_text())
+    if edit is not None:
+        edit(info)
+    for n in names:
+        info["files"][n] = hashlib.sha256((d / n).read_bytes()).hexdigest()
+    info["sha256"] = _self_sha256(info)
+    (d / "skill.json").write_text(json.dumps(info))
+
+
+def _loaders(d):
+    """Every public way in: both load_skill calls, read_skill, cdsm rollout (both paths), cdsm view."""
+    out = d.parent / f"{d.name}_roll.csv"
+    return {"load_skill": lambda: cd.load_skill(d), "load_skill(evaluator=True)": lambda: cd.load_skill(d, evaluator=True),
+            "read_skill": lambda: read_skill(d),
+            "cdsm rollout": lambda: main(["rollout", str(d), "--from", "0.4,-0.3", "--out", str(out), "--quiet"]),
+            "cdsm rollout --python": lambda: main(["rollout", str(d), "--from", "0.4,-0.3", "--out", str(out),
+                                                   "--python", "--quiet"]),
+            "cdsm view": lambda: main(["view", str(d), "--no-browser"])}
+
+
+def test_skill_json_lists_every_file_with_its_sha256(r2_skill):
+    d = r2_skill[0].directory
+    info = read_skill(d)
+    assert sorted(info["files"]) == sorted(R2_FILES) == sorted(p.name for p in d.iterdir() if p.name != "skill.json")
+    for name, h in info["files"].items():
+        assert h == hashlib.sha256((d / name).read_bytes()).hexdigest(), name
+    for name, load in _loaders(d).items():       # the untouched skill passes every loader
+        load()
+
+
+@pytest.mark.parametrize("name", R2_FILES)
+def test_a_changed_file_is_refused_by_every_loader(r2_skill, tmp_path, name):
+    """One byte of any file of the skill changed (or the file removed): every loader refuses,
+    naming the file and saying to re-run cdsm fit."""
+    d = _copy(r2_skill[0].directory, tmp_path)
+    data = bytearray((d / name).read_bytes())
+    data[len(data) // 2] ^= 0x01
+    (d / name).write_bytes(bytes(data))
+    for how, load in _loaders(d).items():
+        with pytest.raises((SkillError, SystemExit), match=rf"{re.escape(name)}: changed since the fit.*re-run cdsm fit"):
+            load()
+    (d / name).unlink()
+    with pytest.raises(SkillError, match=rf"{re.escape(name)}: missing"):
+        cd.load_skill(d, evaluator=True)
+
+
+def test_the_cross_checks_catch_what_the_hashes_let_through(r2_skill, tmp_path):
+    """skill.json's hashes brought up to date after an edit (a tool that rewrote the folder): the
+    files are checked against each other. And the guard is needed: the same edited manifest,
+    its checksum removed, loads and gives another f (the failure the hashes and checks prevent)."""
+    src = r2_skill[0].directory
+    x = np.array([0.4, -0.3])
+    f_ref = cd.load_skill(src, evaluator=True).f(x)
+    m0 = json.loads((src / "r2ds.json").read_text())
+    i = int(np.argmax(np.abs(np.array(m0["params"]))))     # a number that matters
+
+    # 1. an edited manifest number: its params_crc32 disagrees
+    d = _copy(src, tmp_path, "a")
+    m = json.loads((d / "r2ds.json").read_text())
+    m["params"][i] += 0.25
+    (d / "r2ds.json").write_text(json.dumps(m))
+    _rehash(d, "r2ds.json")
+    for load in (lambda: cd.load_skill(d, evaluator=True), lambda: cd.load_skill(d)):
+        with pytest.raises((SkillError, CurveFileError), match=r"r2ds(_params\.txt|\.json)"):
+            load()
+    with pytest.raises(CurveFileError, match=r"r2ds\.json: 'params' has CRC-32 .* 'params_crc32' says"):
+        cd.load_evaluator(d)
+    # the unguarded load: accepted, and f is wrong
+    del m["params_crc32"]
+    ev = cd.load_evaluator(d, manifest=m)
+    assert np.max(np.abs(ev.f(x) - f_ref)) > 1e-3
+
+    # 2. the manifest with a matching params_crc32: the params file disagrees
+    m["params_crc32"] = params_crc32_hex(m["params"])
+    (d / "r2ds.json").write_text(json.dumps(m))
+    _rehash(d, "r2ds.json")
+    with pytest.raises(SkillError, match=rf"r2ds_params\.txt: line {i + 1} is"):
+        cd.load_skill(d, evaluator=True)
+
+    # 3. manifest, params file and header all agree: P is not what curve.json gives
+    (d / "r2ds_params.txt").write_text(params_text(m["params"]))
+    (d / "r2ds_params.h").write_text(params_h_text("r2ds", m["params"]))
+    _rehash(d, "r2ds_params.txt", "r2ds_params.h")
+    for load in (lambda: cd.load_skill(d, evaluator=True), lambda: cd.load_skill(d)):
+        with pytest.raises(SkillError, match=r"r2ds\.json: its params are not what curve\.json gives"):
+            load()
+
+    # 4. curve.json edited and re-hashed: it is no longer the manifest's curve
+    d = _copy(src, tmp_path, "b")
+    c = json.loads((d / "curve.json").read_text())
+    c["params"][0] += 1e-3
+    (d / "curve.json").write_text(json.dumps(c))
+    _rehash(d, "curve.json")
+    with pytest.raises(SkillError, match=r"r2ds\.json: its curve is not .*curve\.json's"):
+        cd.load_skill(d)
+
+    # 5. r2ds_params.h from another fit
+    d = _copy(src, tmp_path, "c")
+    (d / "r2ds_params.h").write_text(params_h_text("r2ds", np.array(m0["params"]) * 2))
+    _rehash(d, "r2ds_params.h")
+    with pytest.raises(SkillError, match=r"r2ds_params\.h: its CRC-32 0x[0-9a-f]{8} is not r2ds\.json's"):
+        cd.load_skill(d, evaluator=True)
+
+    # 6. the gains in skill.json edited: its own sha256 differs; brought up to date: not the manifest's
+    d = _copy(src, tmp_path, "e")
+    info = json.loads((d / "skill.json").read_text())
+    assert info["sha256"] == _self_sha256(info)
+    info["gains"]["k_g"] = 4.0
+    (d / "skill.json").write_text(json.dumps(info))
+    with pytest.raises(SkillError, match=r"skill\.json: changed since the fit"):
+        cd.load_skill(d)
+    _rehash(d)
+    with pytest.raises(SkillError, match=r"r2ds\.json: its gains"):
+        cd.load_skill(d)
+
+
+def test_old_skill_json_is_refused_by_name(r2_skill, tmp_path):
+    """A skill.json of version 1 (no sha256 of the files) cannot be checked: refused, saying why
+    and what to do."""
+    d = _copy(r2_skill[0].directory, tmp_path)
+    info = json.loads((d / "skill.json").read_text())
+    info["version"] = 1
+    del info["files"]
+    (d / "skill.json").write_text(json.dumps(info))
+    for how, load in _loaders(d).items():
+        with pytest.raises((SkillError, SystemExit), match=r"skill\.json: version 1, .*sha256.*re-run cdsm fit"):
+            load()
 
 
 def test_failed_fit_keeps_the_old_skill_and_other_folders_are_never_replaced(r2_skill, tmp_path):
@@ -417,11 +570,9 @@ C_MAIN = r"""
 #include <stdlib.h>
 #include "r2ds.h"
 int main(int argc, char** argv) {
-  int np = r2ds_param_size();
-  double* P = malloc(np * sizeof(double));
-  FILE* fp = fopen(argv[1], "r");                      /* the skill's r2ds_params.txt */
-  for (int i = 0; i < np; i++) if (fscanf(fp, "%lf", &P[i]) != 1) return 2;
-  fclose(fp);
+  double* P = malloc(r2ds_param_size() * sizeof(double));
+  int rc = r2ds_read_params(argv[1], P);              /* the skill's r2ds_params.txt, checked */
+  if (rc) { fprintf(stderr, "%s: rc %d\n", argv[1], rc); return rc; }
   long long na, nr, ni, nw;
   r2ds_work_sizes(&na, &nr, &ni, &nw);
   r2ds_workspace ws = {malloc(na * sizeof(double*)), malloc(nr * sizeof(double*)),
@@ -433,23 +584,138 @@ int main(int argc, char** argv) {
 }
 """
 
+#: a program that pins one fit at compile time: r2ds_params.h's CRC-32 against the P it read
+C_PINNED = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "r2ds.h"
+#include "r2ds_params.h"
+int main(int argc, char** argv) {
+  double P[R2DS_PARAMS_SIZE];
+  FILE* fp = fopen(argv[1], "r");
+  if (!fp) return 2;
+  for (int i = 0; i < R2DS_PARAMS_SIZE; i++) if (fscanf(fp, "%lf", &P[i]) != 1) return 2;
+  fclose(fp);
+  printf("%u\n", (unsigned)r2ds_params_checksum(P));
+  return r2ds_check_params(P, R2DS_PARAMS_CRC32);
+}
+"""
+
+
+def _compile(cc, src, d, lib, exe):
+    subprocess.run([cc, "-Wall", "-Werror", str(src), f"-I{d}", f"-L{d}", f"-l{lib}", f"-Wl,-rpath,{d}", "-o",
+                    str(exe)], check=True, capture_output=True)
+
+
+def _edit_line(text: str, i: int, new: str) -> str:
+    lines = text.split("\n")
+    lines[i] = new
+    return "\n".join(lines)
+
 
 def test_the_evaluator_from_c(r2_skill, tmp_path):
-    """The README's C path: the skill's header, library and params file, from a C program."""
+    """The README's C path: the skill's header, library and params file, from a C program; the
+    parameter file checked by r2ds_read_params (count and CRC-32): a corrupted one is refused
+    with its code, and never evaluated."""
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         pytest.skip("no C compiler")
     d = r2_skill[0].directory
     (tmp_path / "main.c").write_text(C_MAIN)
     exe = tmp_path / "main"
-    subprocess.run([cc, str(tmp_path / "main.c"), f"-I{d}", f"-L{d}", "-lr2ds", f"-Wl,-rpath,{d}", "-o", str(exe)],
-                   check=True, capture_output=True)
+    _compile(cc, tmp_path / "main.c", d, "r2ds", exe)
     x = np.array([0.4, -0.3])
-    out = subprocess.run([str(exe), str(d / "r2ds_params.txt"), repr(float(x[0])), repr(float(x[1]))], check=True,
-                         capture_output=True, text=True).stdout.split()
+
+    def run(params):
+        return subprocess.run([str(exe), str(params), repr(float(x[0])), repr(float(x[1]))], capture_output=True,
+                              text=True)
+    r = run(d / "r2ds_params.txt")
+    assert r.returncode == 0, r.stderr
+    out = r.stdout.split()
     ev = cd.load_skill(d).evaluate(x)
     np.testing.assert_allclose([float(v) for v in out[:2]], ev["f"], rtol=0, atol=1e-12)
     assert float(out[2]) == pytest.approx(ev["s"], abs=1e-12)
+    # corrupted copies: each refused with its code (the header's macros, parsed: not assumed)
+    header = (d / "r2ds.h").read_text()
+    code = {k: int(re.search(rf"#define R2DS_PARAMS_{k} (\d+)", header).group(1))
+            for k in ("UNREADABLE", "MALFORMED", "MISMATCH")}
+    assert len(set(code.values())) == 3 and 0 not in code.values()
+    good = (d / "r2ds_params.txt").read_text()
+    lines = good.split("\n")
+    n = len(lines) - 2                       # the numbers; then the trailer and the final ""
+    v3 = float(lines[3])
+    bad = {
+        "abc": (_edit_line(good, 3, "abc"), "MALFORMED"),
+        "an edited number": (_edit_line(good, 3, repr(v3 + 0.25)), "MISMATCH"),
+        "the last bit of a number": (_edit_line(good, 3, repr(float(np.nextafter(v3, np.inf)))), "MISMATCH"),
+        "a line lost": ("\n".join(lines[:3] + lines[4:]), "MALFORMED"),
+        "a line added": ("\n".join(lines[:3] + ["0.5"] + lines[3:]), "MALFORMED"),
+        "no trailer (older file)": ("\n".join(lines[:n]) + "\n", "MALFORMED"),
+        "a trailer from another fit": (_edit_line(good, n, "# cdsm-params n=%d crc32=0x%08x" % (n, 12345)), "MISMATCH"),
+        "the wrong count": (_edit_line(good, n, lines[n].replace(f"n={n}", f"n={n + 1}")), "MALFORMED"),
+        "junk after the trailer": (good + "1.0\n", "MALFORMED"),
+        "nan with its CRC-32": (None, "MALFORMED"),
+    }
+    for what, (text, want) in bad.items():
+        if text is None:       # a non-finite number whose trailer matches: refused for being non-finite
+            P = np.array([float(v) for v in lines[:n]])
+            P[3] = np.nan
+            text = "".join(f"{v!r}\n" for v in P.tolist()) + f"# cdsm-params n={n} crc32={params_crc32_hex(P)}\n"
+        f = tmp_path / "bad_params.txt"
+        f.write_text(text)
+        r = run(f)
+        assert r.returncode == code[want], (what, r.returncode, r.stdout, r.stderr)
+        assert r.stdout == "" and "bad_params.txt: rc" in r.stderr, what
+        with pytest.raises(CurveFileError, match="bad_params.txt"):      # Python reads it as strictly
+            parse_params_text(text, str(f), size=n)
+    assert run(tmp_path / "missing.txt").returncode == code["UNREADABLE"]
+    parse_params_text(good, "good", size=n)      # (and the good one passes both)
+
+
+def test_params_checksum_c_python_and_zlib(r2_skill, tmp_path):
+    """One checksum everywhere: the library's r2ds_params_checksum of P equals zlib.crc32 of P
+    packed by struct (little-endian doubles: an independent packing), params_crc32, the manifest's
+    params_crc32, the params file's trailer and r2ds_params.h's macro; and for random vectors
+    (signed zeros, subnormals, huge values) C equals zlib."""
+    import ctypes
+    import struct
+    import zlib
+    d = r2_skill[0].directory
+    m = json.loads((d / "r2ds.json").read_text())
+    P = np.array(m["params"])
+    want = zlib.crc32(struct.pack(f"<{P.size}d", *P.tolist()))
+    assert params_crc32(P) == want and m["params_crc32"] == f"0x{want:08x}"
+    assert (d / "r2ds_params.txt").read_text().splitlines()[-1] == f"# cdsm-params n={P.size} crc32=0x{want:08x}"
+    assert f"#define R2DS_PARAMS_CRC32 0x{want:08x}u" in (d / "r2ds_params.h").read_text()
+    lib = ctypes.CDLL(str(d / "libr2ds.so"))
+    fn = lib.r2ds_params_checksum
+    fn.restype, fn.argtypes = ctypes.c_uint32, [ctypes.POINTER(ctypes.c_double)]
+    chk = lib.r2ds_check_params
+    chk.restype, chk.argtypes = ctypes.c_int, [ctypes.POINTER(ctypes.c_double), ctypes.c_uint32]
+    rng = np.random.default_rng(7)
+    for k in range(20):
+        Q = P.copy() if k == 0 else rng.normal(size=P.size) * 10.0 ** rng.integers(-300, 300, P.size)
+        if k == 1:
+            Q[:4] = [0.0, -0.0, 5e-324, -1.7976931348623157e308]
+        Q = np.ascontiguousarray(Q)
+        ptr = Q.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        c = zlib.crc32(struct.pack(f"<{Q.size}d", *Q.tolist()))
+        assert fn(ptr) == c == params_crc32(Q), k
+        assert chk(ptr, c) == 0 and chk(ptr, c ^ 1) != 0
+    # -0.0 and 0.0 are different bytes, so different checksums (documented)
+    assert params_crc32([0.0]) != params_crc32([-0.0])
+    # the pinned program: P from the file, checked against the macro of r2ds_params.h
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        pytest.skip("no C compiler")
+    (tmp_path / "pinned.c").write_text(C_PINNED)
+    _compile(cc, tmp_path / "pinned.c", d, "r2ds", tmp_path / "pinned")
+    r = subprocess.run([str(tmp_path / "pinned"), str(d / "r2ds_params.txt")], capture_output=True, text=True)
+    assert r.returncode == 0 and int(r.stdout) == want, (r.returncode, r.stdout, r.stderr)
+    text = (d / "r2ds_params.txt").read_text()
+    (tmp_path / "edited.txt").write_text(_edit_line(text, 0, repr(float(text.split()[0]) + 0.25)))
+    r = subprocess.run([str(tmp_path / "pinned"), str(tmp_path / "edited.txt")], capture_output=True, text=True)
+    assert r.returncode != 0 and int(r.stdout) != want
 
 
 @pytest.mark.parametrize("manifold", ["S2", "SO3", "R3"])
@@ -556,3 +822,142 @@ def test_report_without_meshcat(tmp_path, monkeypatch):
     page = (tmp_path / "s" / "report.html").read_text()
     assert "No 3-D scene: meshcat is not installed" in page and "<iframe" not in page
     assert page.count('<img alt="') == 4
+
+
+# -- what a killed run leaves ---------------------------------------------------------------------
+FIT_SCRIPT = """
+import sys
+from cdsm_casadi.skill import fit_skill
+fit_skill([sys.argv[1]], "R2", sys.argv[2], segments=3, name=sys.argv[3], report=False,
+          progress=lambda line: print(line, flush=True))
+"""
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                stat = (p / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat[stat.rfind(")") + 2:].split()[1]) == pid:
+                out.append(int(p.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
+def test_kill_9_during_the_compile_leaves_debris_the_next_fit_removes(r2_skill, tmp_path):
+    """A fit killed with SIGKILL while gcc compiles its evaluator leaves its staging folder (and the
+    compile cache its temporary library); the next fit removes exactly those, and nothing of a
+    process that still runs, of this process's other threads, of another host (unless a day old),
+    or with a name that only looks alike."""
+    import os
+    import secrets
+    import signal
+    import time
+    from cdsm_casadi.core._build import cache_dir
+    from cdsm_casadi.core.debris import owner_tag, process_start
+    if (shutil.which("gcc") or shutil.which("cc")) is None:
+        pytest.skip("no C compiler")
+    src = r2_skill[1]
+    out = tmp_path / "skill"
+    name = f"kill{secrets.token_hex(4)}"          # sources of their own: the compile cache misses
+    cache = cache_dir() / "skills"
+    script = tmp_path / "fit.py"
+    script.write_text(FIT_SCRIPT)
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(300)"])
+    try:
+        proc = subprocess.Popen([sys.executable, str(script), str(src), str(out), name], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        for line in proc.stdout:
+            if line.startswith("compiling the C evaluator"):
+                break
+        else:
+            pytest.fail(f"the fit never reached the compile: {proc.stderr.read()}")
+        t_end = time.monotonic() + 30
+        while not (gcc := _children(proc.pid)) and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert gcc, "no compiler process seen"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        assert proc.returncode == -signal.SIGKILL
+        t_end = time.monotonic() + 120            # the orphaned gcc finishes (or fails) on its own
+        while any(Path(f"/proc/{g}").exists() for g in gcc) and time.monotonic() < t_end:
+            time.sleep(0.05)
+        staged = list(tmp_path.glob(".skill.staging-*"))
+        assert len(staged) == 1 and (staged[0] / "curve.json").is_file() and not out.exists()
+        dead = staged[0].name.split(".staging-", 1)[1]
+        host, pid = dead.split("-")[:2]
+        assert int(pid) == proc.pid
+        tmps = list(cache.glob(f".lib{name}_*.so.{dead}.tmp"))
+        if not tmps:     # gcc died with its parent's pipes before writing: the same debris, made by hand
+            tmps = [cache / f".lib{name}_{'0' * 24}.so.{dead}.tmp"]
+            tmps[0].write_bytes(b"\x7fELF half")
+
+        live = f"{host}-{sleeper.pid}-{process_start(sleeper.pid)}-7"
+        reused = f"{host}-{sleeper.pid}-{process_start(sleeper.pid) + 1}-7"     # that PID, another start
+        mine = owner_tag().rsplit("-", 1)[0] + "-12345"                          # this process, another thread
+        keep = [f".skill.staging-{live}", f".skill.staging-{mine}", ".skill.staging-otherhost9-1-1-1",
+                f".skill.staging-{dead}x", f".skill2.staging-{dead}", f".skill.staging-{dead}.bak",
+                f"skill.staging-{dead}"]
+        gone = [f".skill.staging-{reused}", ".skill.old-otherhost9-2-2-2"]
+        for n in keep + gone:
+            (tmp_path / n).mkdir()
+            (tmp_path / n / "x").write_text("x")
+        old = time.time() - 2 * 24 * 3600
+        os.utime(tmp_path / ".skill.old-otherhost9-2-2-2", (old, old))
+        live_tmp = cache / f".lib{name}_{'1' * 24}.so.{live}.tmp"
+        live_tmp.write_bytes(b"in use")
+
+        # the next run: a new process, to the end
+        r = subprocess.run([sys.executable, str(script), str(src), str(out), name], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        assert f"removed .skill.staging-{dead}/" in r.stdout
+        assert not staged[0].exists() and not any(t.exists() for t in tmps)
+        for n in gone:
+            assert not (tmp_path / n).exists(), n
+        for n in keep:
+            assert (tmp_path / n / "x").read_text() == "x", n
+        assert live_tmp.read_bytes() == b"in use"
+        assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".skill.")) == \
+            sorted(n for n in keep if n.startswith(".skill."))
+        cd.load_skill(out, evaluator=True)        # and the skill is whole
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+        for f in cache.glob(f"*lib{name}_*"):
+            f.unlink()
+
+
+def test_readme_c_example(tmp_path):
+    """The README's C program, as printed (its own file names: a skill ``reach`` fitted to the
+    shipped SE(3) recordings), compiled with the README's command line: it prints rc 0 and Python's
+    velocity; with one number of reach_params.txt edited it refuses, with the checksum's code."""
+    cc = shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no gcc (the README's command line)")
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    prog = re.search(r"and from C.*?```c\n(.*?)```", readme, re.S).group(1)
+    cmd = re.search(r"\n    (gcc main\.c .*)\n", readme).group(1)
+    assert "reach_read_params" in prog
+    fit_skill([example_recordings()], "SE3", tmp_path / "reach", segments=SEG, name="reach", report=False)
+    (tmp_path / "main.c").write_text(prog)
+    build = cmd.split(" && ")[0]
+    subprocess.run(build, shell=True, cwd=tmp_path, check=True, capture_output=True)
+    r = subprocess.run(["./main"], cwd=tmp_path, capture_output=True, text=True)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    m = re.fullmatch(r"rc 0  f = \((\S+) (\S+) (\S+) \| (\S+) (\S+) (\S+)\)  s = (\S+)\n", r.stdout)
+    assert m, r.stdout
+    x = np.array([float(v) for v in re.search(r"double x\[7\] = \{([^}]*)\}", prog).group(1).split(",")])
+    x[:4] /= np.linalg.norm(x[:4])
+    e = cd.load_skill(tmp_path / "reach", evaluator=True).evaluate(x)
+    np.testing.assert_allclose([float(v) for v in m.groups()[:6]], e["f"], rtol=0, atol=5e-4)   # printed %.3f
+    assert float(m.group(7)) == pytest.approx(e["s"], abs=5e-4)
+    header = (tmp_path / "reach" / "reach.h").read_text()
+    mismatch = int(re.search(r"#define REACH_PARAMS_MISMATCH (\d+)", header).group(1))
+    p = tmp_path / "reach" / "reach_params.txt"
+    text = p.read_text()
+    p.write_text(_edit_line(text, 2, repr(float(text.split()[2]) + 0.25)))
+    r = subprocess.run(["./main"], cwd=tmp_path, capture_output=True, text=True)
+    assert r.returncode == mismatch and r.stdout == "" and "reach_params.txt" in r.stderr, (r.returncode, r.stderr)

@@ -30,7 +30,9 @@ from __future__ import annotations
 import ctypes
 import datetime
 import hashlib
+import json
 import os
+import re
 import shutil
 import sys
 import threading
@@ -45,8 +47,10 @@ import numpy as np
 from .. import __version__
 from ..core._build import cache_dir
 from ..core._io import CurveFileError, atomic_write_json, atomic_write_text, check_format, get_key, load_json
+from ..core.checksum import file_sha256, params_h_text, params_text, parse_params_text
 from ..core.codegen_util import compile_c, find_compiler
-from ..curves.curve import BezierCurve, manifold_to_dict
+from ..core.debris import TAG_PATTERN, owner_tag, remove_stale, remove_stale_once
+from ..curves.curve import BezierCurve, curve_from_file_dict, manifold_to_dict
 from ..curves.fitting import fit_curve
 from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
@@ -56,7 +60,7 @@ from .recordings import MANIFOLDS, TIME_UNITS, ColumnConvention, Recordings, man
 from .report import write_report
 
 SKILL_FORMAT = "cdsm-skill"
-SKILL_VERSION = 1
+SKILL_VERSION = 2     # 2: "files" (the sha256 of every file), NAME_params.txt's trailer, NAME_params.h
 #: (k_tc, k_nc, k_g): the library's CurveDS defaults
 DEFAULT_GAINS = (1.0, 3.0, 8.0)
 DEFAULT_SEGMENTS = 6
@@ -159,26 +163,32 @@ def _compile_cached(folder: Path, name: str, steps: _Steps) -> str:
     """Compile ``folder``'s generated sources into ``lib<name>.so`` through the cache; returns
     "cached", "compiled" or "no compiler"."""
     sources = [folder / f"{name}.c", folder / f"{name}_casadi.c"]
+    headers = [folder / f"{name}.h", folder / f"{name}_casadi.h"]     # NAME.c includes them
     cc = find_compiler()
     if cc is None:
         warnings.warn("fit_skill: no C compiler found; the skill has the C sources only and "
                       "load_skill(..., evaluator=True) falls back to CasADi")
         return "no compiler"
     h = hashlib.sha256()
-    for s in sources:
+    for s in sources + headers:
         h.update(s.read_bytes())
     h.update(" ".join(FLAGS).encode() + b"\0" + cc.encode())
-    cached = cache_dir() / "skills" / f"lib{name}_{h.hexdigest()[:24]}.so"
+    cache = cache_dir() / "skills"
+    remove_stale_once(cache, _LIB_TEMP)       # libraries a killed compile left half-made
+    cached = cache / f"lib{name}_{h.hexdigest()[:24]}.so"
     target = folder / f"lib{name}.so"
     if cached.is_file():
         shutil.copyfile(cached, target)
         steps.say(f"compiled evaluator found in the cache ({cached.parent})")
         return "cached"
     cached.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cached.with_name(f".{cached.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    steps.run(f"compiling the C evaluator (gcc {' '.join(FLAGS)}, first time for this manifold and "
-              f"segment count)", compile_c, sources, tmp, flags=FLAGS, compiler=cc)
-    os.replace(tmp, cached)       # atomic: a concurrent fit sees the whole library or none
+    tmp = cached.with_name(f".{cached.name}.{owner_tag()}.tmp")
+    try:
+        steps.run(f"compiling the C evaluator (gcc {' '.join(FLAGS)}, first time for this manifold and "
+                  f"segment count)", compile_c, sources, tmp, flags=FLAGS, compiler=cc)
+        os.replace(tmp, cached)       # atomic: a concurrent fit sees the whole library or none
+    finally:
+        tmp.unlink(missing_ok=True)
     shutil.copyfile(cached, target)
     return "compiled"
 
@@ -214,7 +224,7 @@ def _publish(staging: Path, out: Path) -> None:
             if _exchange(staging, out):
                 shutil.rmtree(staging, ignore_errors=True)      # now the old skill
                 return
-            old = out.with_name(f".{out.name}.old-{os.getpid()}-{threading.get_ident()}")
+            old = out.with_name(f".{out.name}.old-{owner_tag()}")
             os.rename(out, old)
             try:
                 os.rename(staging, out)
@@ -226,8 +236,13 @@ def _publish(staging: Path, out: Path) -> None:
             os.rename(staging, out)
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+def _debris_pattern(out_name: str) -> str:
+    """The staging and old folders of fits to ``out_name`` (the owner tag as the group ``tag``)."""
+    return rf"\.{re.escape(out_name)}\.(?:staging|old)-(?P<tag>{TAG_PATTERN})"
+
+
+#: the compile cache's temporary libraries (``_compile_cached``)
+_LIB_TEMP = rf"\.lib[A-Za-z_][A-Za-z0-9_]*_[0-9a-f]{{24}}\.so\.(?P<tag>{TAG_PATTERN})\.tmp"
 
 
 # -- fit ----------------------------------------------------------------------------------------
@@ -314,7 +329,9 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
               f"≤ {max(final):.2g} from the goal after {n_steps} steps of {dt:.3g} s")
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = out.with_name(f".{out.name}.staging-{os.getpid()}-{threading.get_ident()}")
+    for gone in remove_stale(out.parent, _debris_pattern(out.name)):    # what killed fits left
+        steps.say(f"removed {gone.name}/, left by a fit that did not finish (its process has ended)")
+    staging = out.with_name(f".{out.name}.staging-{owner_tag()}")
     if staging.exists():
         shutil.rmtree(staging)
     staging.mkdir()
@@ -324,8 +341,12 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
         if evaluator:
             steps.run("generating the C evaluator", generate, ds, staging, name=name, flags=FLAGS, compile=False)
             built = _compile_cached(staging, name, steps)
-            # P for C programs: the manifest's "params", one number per line (NAME_param_size() of them)
-            atomic_write_text(staging / f"{name}_params.txt", "".join(f"{v!r}\n" for v in ds.parameters().tolist()))
+            # P for C programs: the manifest's "params", one number per line (NAME_param_size() of
+            # them), then the trailer with their count and CRC-32 (NAME_read_params checks it);
+            # NAME_params.h: the same CRC-32 as a macro, for a program that pins this fit
+            P = ds.parameters()
+            atomic_write_text(staging / f"{name}_params.txt", params_text(P))
+            atomic_write_text(staging / f"{name}_params.h", params_h_text(name, P))
         fit = {k: curve.info.get(k) for k in ("status", "iterations", "objective", "residual_mean",
                                               "residual_rms", "n_samples", "time_build", "time_solve",
                                               "time_total")}
@@ -344,43 +365,159 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
             "fit": fit, "residuals": residuals,
             "rollouts": {"dt": dt, "steps": n_steps, "starts": starts.reshape(len(starts), -1).tolist(),
                          "final_distance_to_goal": final, "perturbation": PERTURBATION},
-            "curve": {"file": "curve.json", "sha256": _sha256(staging / "curve.json")},
+            "curve": {"file": "curve.json", "sha256": file_sha256(staging / "curve.json")},
             "evaluator": None if not evaluator else {
                 "name": name, "manifest": f"{name}.json", "library": f"lib{name}.so", "build": built,
-                "params": f"{name}_params.txt",
+                "params": f"{name}_params.txt", "params_header": f"{name}_params.h",
                 "flags": list(FLAGS)},
         }
         if report:
             steps.run("writing report.html", write_report, staging / "report.html", info, curve, ds, rec,
                       rollouts)
         info["time_total"] = time.perf_counter() - t_all
+        # every file but skill.json itself, by name: what every load compares
+        info["files"] = {f.name: file_sha256(f) for f in sorted(staging.iterdir())
+                         if f.is_file() and f.name != "skill.json"}
+        info["sha256"] = skill_sha256(info)      # and its own (the gains, the settings)
         atomic_write_json(staging / "skill.json", info, indent=1, allow_nan=False)
         _publish(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     steps.say(f"wrote {out}/ (curve.json, skill.json"
-              + (f", {name}.h/.c, lib{name}.so, {name}.json, {name}_params.txt" if evaluator else "")
+              + (f", {name}.h/.c, lib{name}.so, {name}.json, {name}_params.txt/.h" if evaluator else "")
               + (", report.html" if report else "") + f") in {time.perf_counter() - t_all:.2f} s; "
               f"mean residual {fit['residual_mean']:.3g}, rollouts end {max(final):.2g} from the goal")
     return Skill(out, ds, curve, rec, info)
 
 
 # -- load ---------------------------------------------------------------------------------------
-def read_skill(directory) -> dict:
-    """skill.json of a skill folder, checked (format, version, the keys the loaders use)."""
+#: |P(curve.json) − P(manifest)|∞ ≤ P_TOL · max(1, |P|∞): the same SX graph evaluated by two builds
+#: (the fit's CurveDS, the evaluator's gcc -O3 library) rounds differently by a few ulp per
+#: operation (e.g. fused multiply-adds where the target has them); an edited number is far above
+P_TOL = 1e-9
+_RERUN = "re-run cdsm fit (the recordings are listed in skill.json under 'data')"
+
+
+def skill_sha256(info: dict) -> str:
+    """skill.json's own sha256: of the canonical JSON of its dict without the key ``"sha256"``
+    (``json.dumps(..., sort_keys=True, separators=(",", ":"))``, UTF-8)."""
+    rest = {k: v for k, v in info.items() if k != "sha256"}
+    return hashlib.sha256(json.dumps(rest, sort_keys=True, separators=(",", ":"), allow_nan=False)
+                          .encode("utf-8")).hexdigest()
+
+
+def read_skill(directory, verify: bool = True) -> dict:
+    """skill.json of a skill folder, checked (format, version, the keys the loaders use); with
+    ``verify`` (the default) also every file of the folder (:func:`verify_skill`)."""
     d = Path(directory)
     src = d / "skill.json"
     if not d.is_dir():
         raise SkillError(f"load_skill: {d} is not a folder (expected a skill folder written by cdsm fit)")
     info = load_json(src, "a cdsm-skill file (skill.json)")
     check_format(info, str(src), SKILL_FORMAT)
+    if info.get("version") == 1:
+        raise SkillError(f"{src}: version 1, written before skill.json listed the sha256 of every file of the "
+                         f"skill: its evaluator and parameter files cannot be checked; {_RERUN}")
     if info.get("version") != SKILL_VERSION:
         raise CurveFileError(f"{src}: 'version' is {info.get('version')!r}, expected {SKILL_VERSION}", str(src))
+    want = get_key(info, "sha256", str(src), "a cdsm-skill file", str, "a string")
+    try:
+        got = skill_sha256(info)
+    except ValueError:        # NaN or Infinity: not what fit_skill wrote
+        got = None
+    if got != want:
+        raise SkillError(f"{src}: changed since the fit (its own sha256 differs from the one it holds); {_RERUN}")
     g = get_key(info, "gains", str(src), "a cdsm-skill file", dict, "an object")
     for k in ("k_tc", "k_nc", "k_g", "duration"):
         get_key(g, k, str(src), "a cdsm-skill file", (int, float), "a number", prefix="gains")
     get_key(info, "columns", str(src), "a cdsm-skill file", dict, "an object")
+    files = get_key(info, "files", str(src), "a cdsm-skill file", dict, "an object")
+    for name, h in files.items():
+        if not isinstance(name, str) or Path(name).name != name or name in ("", ".", "..", "skill.json") \
+                or not (isinstance(h, str) and re.fullmatch(r"[0-9a-f]{64}", h)):
+            raise CurveFileError(f"{src}: 'files' entry {name!r}: {h!r} is not a file name of the folder with "
+                                 f"its sha256 (64 hex digits)", str(src))
+    if verify:
+        verify_skill(d, info)
+    return info
+
+
+def _verified_bytes(d: Path, info: dict, name: str) -> bytes:
+    """The bytes of the skill's file ``name``, read once and compared with skill.json's sha256."""
+    want = info["files"].get(name)
+    path = d / name
+    if want is None:
+        raise SkillError(f"{d / 'skill.json'}: lists no sha256 for {name}: the folder is not as cdsm fit "
+                         f"wrote it; {_RERUN}")
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise SkillError(f"{path}: missing (skill.json lists it); {_RERUN}") from None
+    except OSError as exc:
+        raise SkillError(f"{path}: cannot be read ({exc.strerror or exc}); {_RERUN}") from None
+    if hashlib.sha256(data).hexdigest() != want:
+        raise SkillError(f"{path}: changed since the fit (its sha256 differs from skill.json's); {_RERUN}")
+    return data
+
+
+def _json(d: Path, info: dict, name: str, what: str):
+    try:
+        return json.loads(_verified_bytes(d, info, name).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:     # unchanged, but not JSON: as written
+        raise CurveFileError(f"{d / name}: not {what} ({exc})", str(d / name)) from None
+
+
+def verify_skill(directory, info: dict | None = None) -> dict:
+    """Compare every file skill.json lists with its sha256, then check what the files say of each
+    other: curve.json's curve and the gains are the evaluator manifest's; NAME_params.txt holds the
+    manifest's ``params`` exactly, with its own count and CRC-32 right; NAME_params.h's CRC-32 is
+    the manifest's ``params_crc32``. Returns skill.json's dict. Raises :class:`SkillError` naming
+    the first file that differs (or ``CurveFileError`` for one that cannot be parsed), and saying
+    what to do: re-run cdsm fit."""
+    d = Path(directory)
+    if info is None:
+        return read_skill(d, verify=True)
+    for name in sorted(info["files"]):
+        _verified_bytes(d, info, name)
+    ev = info.get("evaluator")
+    curve_file = info.get("curve", {}).get("file", "curve.json")
+    if curve_file not in info["files"]:
+        raise SkillError(f"{d / 'skill.json'}: lists no sha256 for {curve_file}; {_RERUN}")
+    if ev is None:
+        return info
+    for k in ("manifest", "params", "params_header"):
+        if not isinstance(ev.get(k), str):
+            raise CurveFileError(f"{d / 'skill.json'}: 'evaluator.{k}' is {ev.get(k)!r}, expected a file name",
+                                 str(d / "skill.json"))
+    mpath = d / ev["manifest"]
+    manifest = _json(d, info, ev["manifest"], "a cdsm-evaluator manifest")
+    curve = _json(d, info, curve_file, "a cdsm-bezier-curve file")
+    try:
+        P = np.asarray(get_key(manifest, "params", str(mpath), "a cdsm-evaluator manifest", list, "a list"),
+                       dtype=float)
+        mc = get_key(manifest, "curve", str(mpath), "a cdsm-evaluator manifest", dict, "an object")
+        crc = get_key(manifest, "params_crc32", str(mpath), "a cdsm-evaluator manifest", str, "a string")
+        same_curve = (mc.get("manifold") == curve.get("manifold") and mc.get("params") == curve.get("params")
+                      and mc.get("n_segments") == curve.get("n_segments"))
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise CurveFileError(f"{mpath}: {exc}", str(mpath)) from None
+    if not same_curve:
+        raise SkillError(f"{mpath}: its curve is not {d / curve_file}'s; {_RERUN}")
+    if manifest.get("gains") != info["gains"]:
+        raise SkillError(f"{mpath}: its gains {manifest.get('gains')} are not skill.json's {info['gains']}; {_RERUN}")
+    ppath = d / ev["params"]
+    text = _verified_bytes(d, info, ev["params"]).decode("utf-8", "replace")
+    Pt = parse_params_text(text, str(ppath), size=P.size)
+    if not np.array_equal(Pt, P) or np.any(np.signbit(Pt) != np.signbit(P)):
+        i = int(np.flatnonzero((Pt != P) | (np.signbit(Pt) != np.signbit(P)))[0])
+        raise SkillError(f"{ppath}: line {i + 1} is {Pt[i]!r}, {mpath.name}'s params[{i}] {P[i]!r}; {_RERUN}")
+    hpath = d / ev["params_header"]
+    m = re.search(r"#define \w+_PARAMS_CRC32 (0x[0-9a-f]{8})u",
+                  _verified_bytes(d, info, ev["params_header"]).decode("utf-8", "replace"))
+    if m is None or m.group(1) != crc:
+        raise SkillError(f"{hpath}: its CRC-32 {m.group(1) if m else '(none)'} is not {mpath.name}'s "
+                         f"params_crc32 {crc}; {_RERUN}")
     return info
 
 
@@ -388,25 +525,52 @@ def skill_columns(info: dict) -> ColumnConvention:
     return ColumnConvention.from_dict(info["columns"])
 
 
+def _check_params(what: str, got: np.ndarray, want: np.ndarray, src: Path) -> None:
+    """P recomputed from curve.json (``got``) against the stored one, within :data:`P_TOL`."""
+    got, want = np.asarray(got, dtype=float), np.asarray(want, dtype=float)
+    scale = max(1.0, float(np.max(np.abs(want)))) if want.size else 1.0
+    err = float(np.max(np.abs(got - want))) if got.shape == want.shape else np.inf
+    if not err <= P_TOL * scale:
+        raise SkillError(f"{src}: its params are not what curve.json gives ({what}: max difference {err:.3g}); "
+                         f"{_RERUN}")
+
+
 def load_skill(directory, evaluator: bool = False, **evaluator_kw):
     """The DS of a skill folder (a :class:`~cdsm_casadi.CurveDS` with the skill's gains and
     duration), or with ``evaluator=True`` its compiled evaluator (``load_evaluator``; keyword
-    arguments go to it). Raises :class:`SkillError` / ``CurveFileError`` naming the file: no
-    skill.json, a curve.json changed since the fit (its sha256 is in skill.json)."""
+    arguments go to it; ``curve=`` re-targets it after the checks).
+
+    Both ways every file skill.json lists is compared with its sha256 first, and the files with
+    each other (:func:`verify_skill`); then the DS parameters P are recomputed from curve.json
+    (through the evaluator's own prepare, or the DS) and compared with the manifest's. Raises
+    :class:`SkillError` naming the file that differs (re-run cdsm fit), ``CurveFileError`` for a
+    file that cannot be read, ``EvaluatorMismatch`` for a library that disagrees with its manifest.
+    Thread-safe (reads only)."""
     d = Path(directory)
-    info = read_skill(d)
+    info = read_skill(d, verify=True)
+    curve_file = info.get("curve", {}).get("file", "curve.json")
+    curve_doc = _json(d, info, curve_file, "a cdsm-bezier-curve file")
+    ev_info = info.get("evaluator")
     if evaluator:
-        if info.get("evaluator") is None:
+        if ev_info is None:
             raise SkillError(f"load_skill: {d} has no evaluator (fitted with --no-evaluator)")
-        return load_evaluator(d, **evaluator_kw)
-    cpath = d / info.get("curve", {}).get("file", "curve.json")
-    want = info.get("curve", {}).get("sha256")
-    if cpath.is_file() and want is not None and _sha256(cpath) != want:
-        raise SkillError(f"load_skill: {cpath} changed since the fit (sha256 differs from skill.json's); "
-                         f"re-run cdsm fit")
-    curve = BezierCurve.load(cpath)
+        mpath = d / ev_info["manifest"]
+        manifest = _json(d, info, ev_info["manifest"], "a cdsm-evaluator manifest")
+        retarget = evaluator_kw.pop("curve", None)
+        ev = load_evaluator(d, manifest=manifest, manifest_file=mpath, **evaluator_kw)
+        if hasattr(ev, "params_for"):          # the compiled library (the CasADi fallback rebuilds P itself)
+            _check_params("the library's prepare", ev.params_for(curve_doc), ev.params, mpath)
+        if retarget is not None:
+            ev.set_curve(retarget)
+        return ev
+    curve = curve_from_file_dict(curve_doc, str(d / curve_file))
     g = info["gains"]
-    return CurveDS(curve, k_tc=g["k_tc"], k_nc=g["k_nc"], k_g=g["k_g"], duration=g["duration"])
+    ds = CurveDS(curve, k_tc=g["k_tc"], k_nc=g["k_nc"], k_g=g["k_g"], duration=g["duration"])
+    if ev_info is not None:
+        mpath = d / ev_info["manifest"]
+        _check_params("the CurveDS", ds.parameters(), _json(d, info, ev_info["manifest"], "a manifest")["params"],
+                      mpath)
+    return ds
 
 
 def write_rollout(path, info: dict, X: np.ndarray, dt: float) -> Path:
@@ -416,5 +580,6 @@ def write_rollout(path, info: dict, X: np.ndarray, dt: float) -> Path:
     return write_table(path, skill_columns(info), X, times=np.arange(X.shape[0]) * dt / unit)
 
 
-__all__ = ["DEFAULT_GAINS", "DEFAULT_SEGMENTS", "Skill", "SkillError", "auto_length_scale", "demo_residuals",
-           "fit_skill", "load_skill", "perturbed_starts", "read_skill", "skill_columns", "write_rollout"]
+__all__ = ["DEFAULT_GAINS", "DEFAULT_SEGMENTS", "P_TOL", "Skill", "SkillError", "auto_length_scale",
+           "demo_residuals", "fit_skill", "load_skill", "perturbed_starts", "read_skill", "skill_columns",
+           "skill_sha256", "verify_skill", "write_rollout"]
