@@ -344,13 +344,13 @@ def test_manifest_carries_the_check_and_old_manifests_still_load(built, tmp_path
     ds, ev, out, name = built
     M = ds.manifold
     m = json.loads((out / f"{name}.json").read_text())
-    assert m["version"] == codegen.VERSION == 3
+    assert m["version"] == codegen.VERSION == 4
     assert m["point_check"] == {"constraint": M.point_constraint, "tol": POINT_TOL}
     # a version-2 manifest (no point_check): the check comes from the manifold's type
     old = tmp_path / "v2"
     old.mkdir()
     shutil.copy(out / f"lib{name}.so", old / f"lib{name}.so")
-    del m["point_check"]
+    del m["point_check"], m["params_crc32"]
     m["version"] = 2
     (old / f"{name}.json").write_text(json.dumps(m))
     ev2 = load_evaluator(old)

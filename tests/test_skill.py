@@ -325,9 +325,9 @@ def _rehash(d, *names, edit=None):
     (d / "skill.json").write_text(json.dumps(info))
 
 
-def _loaders(d):
-    """Every public way in: both load_skill calls, read_skill, cdsm rollout (both paths), cdsm view."""
-    out = d.parent / f"{d.name}_roll.csv"
+def _loaders(d, out):
+    """Every public way in: both load_skill calls, read_skill, cdsm rollout (both paths, writing
+    ``out``), cdsm view."""
     return {"load_skill": lambda: cd.load_skill(d), "load_skill(evaluator=True)": lambda: cd.load_skill(d, evaluator=True),
             "read_skill": lambda: read_skill(d),
             "cdsm rollout": lambda: main(["rollout", str(d), "--from", "0.4,-0.3", "--out", str(out), "--quiet"]),
@@ -336,14 +336,15 @@ def _loaders(d):
             "cdsm view": lambda: main(["view", str(d), "--no-browser"])}
 
 
-def test_skill_json_lists_every_file_with_its_sha256(r2_skill):
+def test_skill_json_lists_every_file_with_its_sha256(r2_skill, tmp_path):
     d = r2_skill[0].directory
     info = read_skill(d)
     assert sorted(info["files"]) == sorted(R2_FILES) == sorted(p.name for p in d.iterdir() if p.name != "skill.json")
     for name, h in info["files"].items():
         assert h == hashlib.sha256((d / name).read_bytes()).hexdigest(), name
-    for name, load in _loaders(d).items():       # the untouched skill passes every loader
+    for name, load in _loaders(d, tmp_path / "roll.csv").items():       # the untouched skill passes every loader
         load()
+    assert (tmp_path / "roll.csv").is_file()
 
 
 @pytest.mark.parametrize("name", R2_FILES)
@@ -354,7 +355,7 @@ def test_a_changed_file_is_refused_by_every_loader(r2_skill, tmp_path, name):
     data = bytearray((d / name).read_bytes())
     data[len(data) // 2] ^= 0x01
     (d / name).write_bytes(bytes(data))
-    for how, load in _loaders(d).items():
+    for how, load in _loaders(d, tmp_path / "roll.csv").items():
         with pytest.raises((SkillError, SystemExit), match=rf"{re.escape(name)}: changed since the fit.*re-run cdsm fit"):
             load()
     (d / name).unlink()
@@ -440,7 +441,7 @@ def test_old_skill_json_is_refused_by_name(r2_skill, tmp_path):
     info["version"] = 1
     del info["files"]
     (d / "skill.json").write_text(json.dumps(info))
-    for how, load in _loaders(d).items():
+    for how, load in _loaders(d, tmp_path / "roll.csv").items():
         with pytest.raises((SkillError, SystemExit), match=r"skill\.json: version 1, .*sha256.*re-run cdsm fit"):
             load()
 

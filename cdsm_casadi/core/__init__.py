@@ -5,5 +5,9 @@
   facts (numpy only: the ctypes evaluators import it);
 * ``_io`` — atomic files and checked loads (standard library only);
 * ``codegen_util`` — find and run the C compiler;
-* ``_build`` — compile CasADi Functions once, cache them on disk, buffered calls.
+* ``_build`` — compile CasADi Functions once, cache them on disk, buffered calls;
+* ``checksum`` — sha256 of files, the CRC-32 of a parameter vector P, the parameter file format,
+  and the C functions that check P (``NAME_params_checksum``, ``NAME_check_params``,
+  ``NAME_read_params``);
+* ``debris`` — owner tags in temporary names, and removing what a dead run left.
 """

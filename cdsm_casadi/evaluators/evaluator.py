@@ -15,6 +15,10 @@ naming the manifold, the index in the batch and the defect; ``load_evaluator(...
 canonicalize=True)`` projects nearly valid points instead. The C functions themselves do not
 check (``NAME_f_checked`` and ``NAME_check_point`` do).
 
+The parameters are checked at load: the manifest's ``params`` against its ``params_crc32``
+(format ≥ 4; :func:`cdsm_casadi.core.checksum.params_crc32`), and the library's own
+``NAME_params_checksum`` of them against Python's.
+
 Layer 5 (evaluator): depends on the foundation only (numpy, ctypes, the manifest format); where the library is missing its CasADi fallback is reached through :func:`fallback` (a registry with an entry-point default), not an import.
 """
 from __future__ import annotations

@@ -8,20 +8,36 @@ The skill folder::
 
     curve.json      the fitted curve (BezierCurve.save)
     skill.json      manifold, gains, length scale, the files' column convention (quaternion order,
-                    time column), provenance (file names and sha256 hashes, rows used and dropped,
-                    sign flips), the fit's figures, per-demo residuals, rollouts from perturbed starts
+                    time column), provenance (recordings' names and sha256 hashes, rows used and
+                    dropped, sign flips), the fit's figures, per-demo residuals, rollouts from
+                    perturbed starts; "files": the sha256 of every other file of the folder;
+                    "sha256": its own (:func:`skill_sha256`)
     NAME.h, NAME.c, NAME_casadi.{c,h}, libNAME.so, NAME.json   the generated C evaluator and its
                     manifest (cdsm_casadi.execution.codegen; ``load_evaluator(folder)`` reads it)
-    NAME_params.txt the DS parameters P that every C call takes, one number per line
+    NAME_params.txt the DS parameters P that every C call takes, one number per line, then the
+                    trailer ``# cdsm-params n=<count> crc32=0x<8 hex>`` (cdsm_casadi.core.checksum;
+                    ``NAME_read_params`` reads and checks it)
+    NAME_params.h   NAME_PARAMS_SIZE, NAME_PARAMS_CRC32: this fit's P, for a program that pins it
     report.html     one self-contained page (cdsm_casadi.frontends.report)
+
+Every read (:func:`read_skill`, so :func:`load_skill` both ways, ``cdsm rollout``, ``cdsm view``)
+verifies the folder first (:func:`verify_skill`): each listed file against its sha256, skill.json
+against its own, and the files against each other (curve and gains vs the manifest, the params
+file and header vs the manifest's ``params`` and ``params_crc32``); :func:`load_skill` then
+recomputes P from curve.json and compares. A mismatch raises :class:`SkillError` naming the file
+(re-run cdsm fit). skill.json of version 1 (no hashes) is refused.
 
 The whole folder is built in a staging folder next to it and renamed into place (over an old
 skill: swapped in one atomic step on Linux), so a failed fit or an interrupted run leaves the
-previous skill as it was; a folder that is not a skill is never replaced. Each file is written with the atomic writes of :mod:`cdsm_casadi.core._io`.
+previous skill as it was; a folder that is not a skill is never replaced. Each file is written
+with the atomic writes of :mod:`cdsm_casadi.core._io`. The staging folder
+(``.OUT.staging-<owner tag>``) of a run killed part-way stays; the next fit to ``OUT`` removes it
+once its process has ended (:mod:`cdsm_casadi.core.debris`), and the compile cache does the same
+with a killed compile's temporary library.
 
 Compiling the evaluator is the slow step (3–14 s with gcc -O3); the generated C depends only on
 the manifold and the number of segments (the curve is an input), so the library is cached by the
-hash of its sources in the library's cache folder and a re-fit reuses it.
+hash of its sources (and headers) in the library's cache folder and a re-fit reuses it.
 
 Layer 7 (front ends).
 """
