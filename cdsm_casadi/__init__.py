@@ -71,6 +71,8 @@ import importlib.abc
 import importlib.util
 import sys
 
+from .core.messages import show
+
 __version__ = "0.1.0"
 
 #: module → its folder (layer), lowest layer first; ``cdsm_casadi.<module>`` is an alias of
@@ -154,7 +156,7 @@ def __getattr__(name):
         return value
     if name in _MODULES:
         return importlib.import_module(f".{name}", __name__)
-    raise AttributeError(f"module 'cdsm_casadi' has no attribute {name!r}")
+    raise AttributeError(f"module 'cdsm_casadi' has no attribute {show(name)}")
 
 
 def __dir__():

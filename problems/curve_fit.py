@@ -33,6 +33,7 @@ import numpy as np
 
 from cdsm_casadi.core._layout import to_cols as _to_cols
 from cdsm_casadi.core._ops import as_shape as _shape
+from cdsm_casadi.core.messages import show
 from cdsm_casadi.curves.curve import BezierCurve, next_segment
 from cdsm_casadi.geometry.manifolds import Manifold
 
@@ -326,7 +327,7 @@ def make_solver(nlp: CurveFitNLP, hessian: str = "gauss-newton", options: dict |
         f = nlp.fval(z, p)
         return ca.nlpsol("curve_fit_exact", "ipopt", {"x": z, "p": p, "f": f}, opts)
     if hessian != "gauss-newton":
-        raise ValueError(f"hessian must be 'gauss-newton' or 'exact', got {hessian!r}")
+        raise ValueError(f"hessian must be 'gauss-newton' or 'exact', got {show(hessian)}")
     f = funcs["cf_f"](z, p)
     fg = funcs["cf_grad"](z, p)
     lam_f = ca.MX.sym("lam_f")

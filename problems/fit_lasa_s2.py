@@ -19,6 +19,7 @@ from pathlib import Path
 os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figures never touch pyplot anyway
 
 from cdsm_casadi import Sphere, fit_curve  # noqa: E402
+from cdsm_casadi.core.messages import show  # noqa: E402
 from cdsm_casadi.frontends.datasets import lasa_s2  # noqa: E402
 from cdsm_casadi.frontends.plotting import plot_s2_fit, save_figure  # noqa: E402
 from cdsm_casadi.problems._report import print_fit  # noqa: E402
@@ -47,7 +48,7 @@ def main(argv=None) -> int:
     curve = fit_curve(Sphere(), demos, n_segments=args.segments, end=end,
                       compile=not args.no_compile)
     info = curve.info
-    print(f"LASA S² {args.shape!r}: {len(demos)} demos × {demos[0].shape[0]} samples, "
+    print(f"LASA S² {show(args.shape)}: {len(demos)} demos × {demos[0].shape[0]} samples, "
           f"J = {args.segments}, end = {args.end}")
     print_fit(info, unit="rad")
     fig = plot_s2_fit(curve, demos, show_tangent_spaces=args.tangent_spaces,

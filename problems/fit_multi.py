@@ -25,6 +25,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")  # headless; the figure never touches
 import numpy as np  # noqa: E402
 
 import cdsm_casadi as cd  # noqa: E402
+from cdsm_casadi.core.messages import show  # noqa: E402
 from cdsm_casadi.frontends.plotting import ENTRY_COLORS, save_figure  # noqa: E402
 from cdsm_casadi.problems._report import print_fit  # noqa: E402
 
@@ -53,9 +54,9 @@ def _segments(text: str):
     try:
         n = int(text)
     except ValueError:
-        raise SystemExit(f"fit_multi: --segments must be a positive integer or 'auto', got {text!r}") from None
+        raise SystemExit(f"fit_multi: --segments must be a positive integer or 'auto', got {show(text)}") from None
     if n < 1:
-        raise SystemExit(f"fit_multi: --segments must be a positive integer or 'auto', got {text!r}")
+        raise SystemExit(f"fit_multi: --segments must be a positive integer or 'auto', got {show(text)}")
     return n
 
 
@@ -96,7 +97,7 @@ def main(argv=None) -> int:
     demos = [d[::args.stride] for d in cd.datasets.lasa_s2(args.shape)]
     n_seg = _segments(args.segments)
     groups = cd.group_demos(M, demos) if args.groups == "auto" else [[k] for k in range(len(demos))]
-    print(f"LASA S² {args.shape!r}: {len(demos)} demos × {demos[0].shape[0]} samples; "
+    print(f"LASA S² {show(args.shape)}: {len(demos)} demos × {demos[0].shape[0]} samples; "
           f"{len(groups)} groups ({args.groups}): {groups}")
     curves = cd.fit_curves(M, demos, n_seg, groups=groups, compile=not args.no_compile)
     for gi, c in enumerate(curves):

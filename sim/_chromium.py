@@ -15,6 +15,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from cdsm_casadi.core.messages import show
+
 #: executables tried in order when ``CDSM_CHROMIUM`` is not set
 CANDIDATES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable", "chrome")
 
@@ -43,7 +45,7 @@ def find_chromium() -> str:
     if env:
         path = shutil.which(env)
         if path is None:
-            raise ChromiumNotFound(f"CDSM_CHROMIUM={env!r} is not an executable")
+            raise ChromiumNotFound(f"CDSM_CHROMIUM={show(env)} is not an executable")
         return path
     for name in CANDIDATES:
         path = shutil.which(name)
@@ -74,13 +76,13 @@ def screenshot(html_path, png_path, *, size=(1280, 800), budget_ms=15000,
         raise FileNotFoundError(f"no such HTML file: {html_path}")
     w, h = (int(v) for v in size)
     if w <= 0 or h <= 0:
-        raise ValueError(f"size must be positive, got {size!r}")
+        raise ValueError(f"size must be positive, got {show(size)}")
     if budget_ms <= 0:
-        raise ValueError(f"budget_ms must be positive, got {budget_ms!r}")
+        raise ValueError(f"budget_ms must be positive, got {show(budget_ms)}")
     url = html_path.as_uri()
     if at is not None:
         if at != "end" and not (isinstance(at, (int, float)) and at >= 0):
-            raise ValueError(f"at must be a time >= 0 or 'end', got {at!r}")
+            raise ValueError(f"at must be a time >= 0 or 'end', got {show(at)}")
         url += f"#t={at}"
     exe = find_chromium()
     png_path.parent.mkdir(parents=True, exist_ok=True)

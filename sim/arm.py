@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cdsm_casadi.core.messages import show
 from cdsm_casadi.curves.curve import BezierCurve
 from cdsm_casadi.geometry.manifolds import SE3
 
@@ -49,7 +50,7 @@ class RingGeometry:
         for k in ("ring_radius", "approach", "shoulder_stop"):
             v = getattr(self, k)
             if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"RingGeometry: {k} must be finite and ≥ 0, got {v!r}")
+                raise ValueError(f"RingGeometry: {k} must be finite and ≥ 0, got {show(v)}")
 
 
 def check_keypoints(keypoints, min_segment: float = 0.05) -> np.ndarray:
@@ -126,7 +127,7 @@ def arm_curve(keypoints, ring: RingGeometry = RingGeometry(),
               manifold: SE3 = SE3(length_scale=0.1)) -> BezierCurve:
     """The 2-segment SE(3) dressing curve along the arm (a ``BezierCurve``; see module doc)."""
     if not isinstance(manifold, SE3):
-        raise TypeError(f"arm_curve: manifold must be SE3, got {manifold!r}")
+        raise TypeError(f"arm_curve: manifold must be SE3, got {show(manifold)}")
     return BezierCurve.from_vector(manifold, 2, curve_vector_from_poses(key_poses(keypoints, ring)))
 
 
@@ -140,7 +141,7 @@ class ArmTracker:
 
     def __init__(self, keypoints, threshold: float = 0.9, ring: RingGeometry = RingGeometry()):
         if not 0.0 <= threshold <= 1.0:
-            raise ValueError(f"ArmTracker: threshold must lie in [0, 1], got {threshold!r}")
+            raise ValueError(f"ArmTracker: threshold must lie in [0, 1], got {show(threshold)}")
         self.threshold = float(threshold)
         self.ring = ring
         self.keypoints = check_keypoints(keypoints).copy()
@@ -157,7 +158,7 @@ class ArmTracker:
         """
         c = float(confidence)
         if not np.isfinite(c):
-            raise ValueError(f"ArmTracker: confidence must be finite, got {confidence!r}")
+            raise ValueError(f"ArmTracker: confidence must be finite, got {show(confidence)}")
         if c < self.threshold:
             self.rejected += 1
             return False

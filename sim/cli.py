@@ -26,6 +26,7 @@ import numpy as np
 
 from cdsm_casadi.core._io import atomic_write_text
 from cdsm_casadi import SE3, BezierCurve
+from cdsm_casadi.core.messages import show
 
 CASES = ("i", "ii", "iii", "iv", "v")
 MOBILE_CASES = ("near", "side", "far", "move", "sway")
@@ -109,7 +110,7 @@ def _scene(args, out, stem, model, visual_model, inputs) -> list:
 
 def run(args) -> int:
     if args.sim_command != "dressing":
-        raise SystemExit(f"cdsm sim: unknown command {args.sim_command!r}")
+        raise SystemExit(f"cdsm sim: unknown command {show(args.sim_command)}")
     try:
         # optional: the sim extra (Pinocchio)
         import pinocchio  # noqa: F401

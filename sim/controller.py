@@ -37,6 +37,7 @@ import pinocchio as pin
 
 from .robot import Panda
 from .se3np import SWAP, to_se3
+from cdsm_casadi.core.messages import show
 
 
 def twist_ds_to_local(xi: np.ndarray) -> np.ndarray:
@@ -63,11 +64,11 @@ class ControllerGains:
 
     def __post_init__(self):
         if len(self.D_c) != 6 or not all(np.isfinite(d) and d > 0 for d in self.D_c):
-            raise ValueError(f"ControllerGains: D_c must be 6 positive numbers, got {self.D_c!r}")
+            raise ValueError(f"ControllerGains: D_c must be 6 positive numbers, got {show(self.D_c)}")
         for k in ("k_ns", "d_ns", "ns_reg", "limit_margin", "k_limit", "d_limit"):
             v = getattr(self, k)
             if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"ControllerGains: {k} must be finite and ≥ 0, got {v!r}")
+                raise ValueError(f"ControllerGains: {k} must be finite and ≥ 0, got {show(v)}")
 
 
 class ImpedanceController:
@@ -123,7 +124,7 @@ class PandaSim:
         if self.q.shape != (7,) or self.v.shape != (7,) or not (np.isfinite(self.q).all() and np.isfinite(self.v).all()):
             raise ValueError("PandaSim: q and v must be finite (7,) arrays")
         if not (np.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"PandaSim: dt must be positive, got {self.dt!r}")
+            raise ValueError(f"PandaSim: dt must be positive, got {show(self.dt)}")
         if np.any(self.q < self.panda.q_min) or np.any(self.q > self.panda.q_max):
             raise ValueError("PandaSim: initial q outside the joint limits")
         self.data = self.panda.model.createData()

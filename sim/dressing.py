@@ -35,6 +35,7 @@ from .dsgen import PROJECTION_LENGTH_SCALE, dressing_evaluator
 from .robot import Panda, load_panda
 from .se3np import SWAP
 from cdsm_casadi import SE3, BezierCurve
+from cdsm_casadi.core.messages import show
 from cdsm_casadi.extensions.damping import LinearDiagonalDamping
 
 #: nominal arm in the robot base frame: shoulder, elbow, wrist [m] (arm held out sideways in
@@ -67,7 +68,7 @@ class VariableDamping:
         if not (self.start > 0 and self.end > 0 and np.isfinite(self.start) and np.isfinite(self.end)):
             raise ValueError(f"VariableDamping: start and end must be positive, got {self.start}, {self.end}")
         if not (np.isfinite(self.threshold) and self.threshold > 0):
-            raise ValueError(f"VariableDamping: threshold must be positive, got {self.threshold!r}")
+            raise ValueError(f"VariableDamping: threshold must be positive, got {show(self.threshold)}")
 
     def schedule(self):
         return LinearDiagonalDamping(6, self.start, self.end)
@@ -86,7 +87,7 @@ class Push:
     def __post_init__(self):
         w = np.asarray(self.wrench, dtype=float)
         if w.shape != (6,) or not np.all(np.isfinite(w)):
-            raise ValueError(f"Push: wrench must be 6 finite numbers, got {self.wrench!r}")
+            raise ValueError(f"Push: wrench must be 6 finite numbers, got {show(self.wrench)}")
         if not (np.isfinite(self.t0) and np.isfinite(self.t1) and 0 <= self.t0 < self.t1):
             raise ValueError(f"Push: need 0 ≤ t0 < t1, got {self.t0}, {self.t1}")
 
@@ -117,7 +118,7 @@ class ArmMotion:
 
     def __post_init__(self):
         if self.kind not in ("static", "move", "sway"):
-            raise ValueError(f"ArmMotion: unknown kind {self.kind!r}")
+            raise ValueError(f"ArmMotion: unknown kind {show(self.kind)}")
         if self.kind == "move" and (self.target is None or not self.t1 > self.t0):
             raise ValueError("ArmMotion 'move' needs a target and t1 > t0")
 

@@ -31,6 +31,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import se3np
+from cdsm_casadi.core.messages import show
 
 #: Pinocchio's collision library (coal since pin 3.3, hppfcl before): the chassis box geometry
 FCL = getattr(pin, "coal", None) or pin.hppfcl
@@ -156,7 +157,7 @@ def load_mobile() -> MobileRobot:
                                                 pin.FrameType.OP_FRAME))
         radius[name] = r
     if not model.existFrame(EE_FRAME):
-        raise RuntimeError(f"Kinova model has no frame {EE_FRAME!r}")
+        raise RuntimeError(f"Kinova model has no frame {show(EE_FRAME)}")
     robot = MobileRobot(model=model, visual_model=visual, collision_model=collision,
                         ee=model.getFrameId(EE_FRAME), shoulder=model.getJointId("j2s6s200_joint_2"),
                         v_max=v_max, limited=np.array(lim_v), q_idx=np.array(lim_q),

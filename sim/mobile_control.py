@@ -43,6 +43,7 @@ import pinocchio as pin
 from .controller import twist_ds_to_local
 from .dressing import smoothstep
 from .mobile import COLLISION_PAIRS, MobileRobot, collision_rows, random_configuration
+from cdsm_casadi.core.messages import show
 
 SOLVER_OPTIONS = {
     "daqp": {},
@@ -76,7 +77,7 @@ class QPGains:
     def __post_init__(self):
         for k, v in self.__dict__.items():
             if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"QPGains: {k} must be finite and > 0, got {v!r}")
+                raise ValueError(f"QPGains: {k} must be finite and > 0, got {show(v)}")
         if not self.r_lo < self.r_hi:
             raise ValueError(f"QPGains: need r_lo < r_hi, got {self.r_lo}, {self.r_hi}")
 
@@ -111,7 +112,7 @@ class VelocityQP:
     def __init__(self, robot: MobileRobot, gains: QPGains = QPGains(), q_posture=None,
                  solver: str = "daqp"):
         if solver not in SOLVER_OPTIONS:
-            raise ValueError(f"VelocityQP: solver must be one of {sorted(SOLVER_OPTIONS)}, got {solver!r}")
+            raise ValueError(f"VelocityQP: solver must be one of {sorted(SOLVER_OPTIONS)}, got {show(solver)}")
         self.robot, self.gains, self.solver = robot, gains, solver
         self.q_posture = robot.q_home.copy() if q_posture is None else np.array(q_posture, dtype=float)
         if self.q_posture.shape != (robot.nq,):

@@ -41,6 +41,7 @@ from .dressing import ARM_NOMINAL, ArmMotion, VariableDamping, rot_about_shoulde
 from .dsgen import dressing_evaluator
 from .mobile import COLLISION_PAIRS, MobileRobot, arm_ik, base_pose, load_mobile, with_base
 from .mobile_control import QPGains, VelocityQP
+from cdsm_casadi.core.messages import show
 
 #: the mannequin arm in the world (floor) frame: shoulder, elbow, wrist [m] — the Franka's
 #: nominal arm (``cdsm_casadi.sim.dressing.ARM_NOMINAL``) moved 0.55 m forward and 0.55 m up
@@ -62,14 +63,14 @@ class MobileCase:
     def __post_init__(self):
         b = np.asarray(self.base_start, dtype=float)
         if b.shape != (3,) or not np.all(np.isfinite(b)):
-            raise ValueError(f"MobileCase {self.name!r}: base_start must be 3 finite numbers (x, y, yaw), "
-                             f"got {self.base_start!r}")
+            raise ValueError(f"MobileCase {show(self.name)}: base_start must be 3 finite numbers (x, y, yaw), "
+                             f"got {show(self.base_start)}")
         for k in ("sim_time", "finish_bound"):
             v = getattr(self, k)
             if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"MobileCase {self.name!r}: {k} must be positive, got {v!r}")
+                raise ValueError(f"MobileCase {show(self.name)}: {k} must be positive, got {show(v)}")
         if self.pushes:
-            raise ValueError(f"MobileCase {self.name!r}: the mobile cases have no pushes")
+            raise ValueError(f"MobileCase {show(self.name)}: the mobile cases have no pushes")
 
 
 def mobile_cases(T: float = 10.0) -> dict[str, MobileCase]:
@@ -108,7 +109,7 @@ class Platform:
         for k in ("dt", "control_rate", "ds_rate", "tau_arm", "tau_base"):
             v = getattr(self, k)
             if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"Platform: {k} must be finite and > 0, got {v!r}")
+                raise ValueError(f"Platform: {k} must be finite and > 0, got {show(v)}")
         for k in ("control_rate", "ds_rate"):
             ratio = 1.0 / (getattr(self, k) * self.dt)
             if abs(ratio - round(ratio)) > 1e-9:
@@ -130,11 +131,11 @@ class MotionCapture:
 
     def __post_init__(self):
         if not (20.0 <= self.rate <= 100.0):
-            raise ValueError(f"MotionCapture: rate must lie in [20, 100] Hz, got {self.rate!r}")
+            raise ValueError(f"MotionCapture: rate must lie in [20, 100] Hz, got {show(self.rate)}")
         for k in ("base_noise", "yaw_noise", "keypoint_noise"):
             v = getattr(self, k)
             if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"MotionCapture: {k} must be finite and ≥ 0, got {v!r}")
+                raise ValueError(f"MotionCapture: {k} must be finite and ≥ 0, got {show(v)}")
 
 
 @dataclass(frozen=True)
@@ -159,11 +160,11 @@ class MobileConfig:
         for k in ("T", "k_tc", "k_nc", "k_g", "length_scale", "finish_tol"):
             v = getattr(self, k)
             if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"MobileConfig: {k} must be finite and > 0, got {v!r}")
+                raise ValueError(f"MobileConfig: {k} must be finite and > 0, got {show(v)}")
         if not 0.0 < self.finish_phase <= 1.0:
-            raise ValueError(f"MobileConfig: finish_phase must lie in (0, 1], got {self.finish_phase!r}")
+            raise ValueError(f"MobileConfig: finish_phase must lie in (0, 1], got {show(self.finish_phase)}")
         if self.sim_time is not None and not (np.isfinite(self.sim_time) and self.sim_time > 0):
-            raise ValueError(f"MobileConfig: sim_time must be positive, got {self.sim_time!r}")
+            raise ValueError(f"MobileConfig: sim_time must be positive, got {show(self.sim_time)}")
 
     @property
     def dt(self) -> float:

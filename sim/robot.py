@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cdsm_casadi.core.messages import show
+
 try:
     import pinocchio as pin
 except ImportError as exc:  # pragma: no cover - depends on the environment
@@ -107,7 +109,7 @@ def load_panda(finger_opening: float = 0.0) -> Panda:
     for name in FINGER_JOINTS:
         jid = full.getJointId(name)
         if jid >= full.njoints:
-            raise RuntimeError(f"Panda URDF has no joint {name!r}")
+            raise RuntimeError(f"Panda URDF has no joint {show(name)}")
         lock.append(jid)
         q_ref[full.joints[jid].idx_q] = finger_opening
     model, (visual, collision) = pin.buildReducedModel(
@@ -118,7 +120,7 @@ def load_panda(finger_opening: float = 0.0) -> Panda:
     if tuple(names) != ARM_JOINTS:
         raise RuntimeError(f"unexpected Panda joint order {names}")
     if not model.existFrame(TCP_FRAME):
-        raise RuntimeError(f"Panda model has no frame {TCP_FRAME!r}")
+        raise RuntimeError(f"Panda model has no frame {show(TCP_FRAME)}")
     tcp = model.getFrameId(TCP_FRAME)
     q_neutral = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
     return Panda(model=model, data=model.createData(), visual_model=visual,

@@ -53,6 +53,7 @@ from meshcat.visualizer import ViewerWindow
 from pinocchio.visualize import MeshcatVisualizer
 
 from ._chromium import ChromiumNotFound, find_chromium, screenshot  # noqa: F401 (re-exported)
+from cdsm_casadi.core.messages import show
 
 __all__ = ["export_html", "open_live", "screenshot", "build_scene", "scene_html",
            "SceneRecorder", "LiveVisualizer", "ChromiumNotFound", "COLORS"]
@@ -159,7 +160,7 @@ def _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps,
         raise ValueError("pushes: marking pushes needs the end-effector poses (ee)")
     if isinstance(fps, bool) or not (isinstance(fps, numbers.Real) and np.isfinite(fps)
                                      and fps > 0):
-        raise ValueError(f"fps: expected a positive number, got {fps!r}")
+        raise ValueError(f"fps: expected a positive number, got {show(fps)}")
     out["fps"] = float(fps)   # a plain float: it goes into the msgpack'd animation clip
     return out
 
@@ -601,7 +602,7 @@ class SceneRecorder:
             else:
                 self.tree = SceneTree()
         else:
-            raise ValueError(f"SceneRecorder: unsupported meshcat command {cmd!r}")
+            raise ValueError(f"SceneRecorder: unsupported meshcat command {show(cmd)}")
 
     def commands(self) -> list[bytes]:
         """The packed commands in the server's order (tree walk: object, properties, transform,

@@ -4,6 +4,7 @@
 * ``_layout`` — flat column layouts, point checks, rollout arguments, the manifests' shared
   facts (numpy only: the ctypes evaluators import it);
 * ``_io`` — atomic files and checked loads (standard library only);
+* ``messages`` — values in messages as plain numbers (``show``; standard library only);
 * ``codegen_util`` — find and run the C compiler;
 * ``_build`` — compile CasADi Functions once, cache them on disk, buffered calls.
 """

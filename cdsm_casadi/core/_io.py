@@ -23,6 +23,8 @@ import os
 import re
 from pathlib import Path
 
+from .messages import show
+
 __all__ = ["CurveFileError", "MissingFileError", "atomic_write_bytes", "atomic_write_text",
            "atomic_write_json", "load_json", "check_format", "get_key", "get_int", "get_number", "get_numbers"]
 
@@ -195,7 +197,7 @@ def check_format(d, src, expected: str, key: str = "format", prefix: str = "") -
     """Raise unless ``d[key] == expected`` (the marker that says what a file holds)."""
     v = get_key(d, key, src, f"a {expected} file", prefix=prefix)
     if v != expected:
-        raise CurveFileError(f"{src}: '{_key_name(prefix, key)}' is {_short(v)[1:-1]}, expected {expected!r}", src)
+        raise CurveFileError(f"{src}: '{_key_name(prefix, key)}' is {_short(v)[1:-1]}, expected {show(expected)}", src)
 
 
 def get_int(d, key: str, src, what: str, minimum: int | None = None, prefix: str = "") -> int:
@@ -212,9 +214,9 @@ def get_number(d, key: str, src, what: str, positive: bool = False, prefix: str 
     v = get_key(d, key, src, what, numbers.Real, "a number", prefix)
     name = _key_name(prefix, key)
     if not math.isfinite(float(v)):
-        raise CurveFileError(f"{src}: '{name}' is {v!r}, expected a finite number", src)
+        raise CurveFileError(f"{src}: '{name}' is {show(v)}, expected a finite number", src)
     if positive and not v > 0:
-        raise CurveFileError(f"{src}: '{name}' is {v!r}, expected a positive number", src)
+        raise CurveFileError(f"{src}: '{name}' is {show(v)}, expected a positive number", src)
     return float(v)
 
 
@@ -236,9 +238,9 @@ def get_numbers(d, key: str, src, what: str, size: int | None = None, size_note:
         if isinstance(x, bool) or not isinstance(x, numbers.Real):
             raise CurveFileError(f"{src}: '{name}'[{i}] is {_type_name(x)} {_short(x)}, expected a number", src)
         if not math.isfinite(float(x)):
-            raise CurveFileError(f"{src}: '{name}'[{i}] is {x!r}, expected a finite number", src)
+            raise CurveFileError(f"{src}: '{name}'[{i}] is {show(x)}, expected a finite number", src)
         if positive and not x > 0:
-            raise CurveFileError(f"{src}: '{name}'[{i}] is {x!r}, expected a positive number", src)
+            raise CurveFileError(f"{src}: '{name}'[{i}] is {show(x)}, expected a positive number", src)
     return v
 
 

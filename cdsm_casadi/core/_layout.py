@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 
+from .messages import show
+
 #: the warm-started rollout loop's counters, in the order of its C ``stats`` array
 #: (:mod:`cdsm_casadi.symbolic.rollout`)
 ROLLOUT_COUNTERS = ("cold", "warm", "newton", "rejected", "full_checks")
@@ -46,7 +48,7 @@ def from_cols(c, shape) -> np.ndarray:
 def rollout_args(who: str, dt, n_steps, check_every=1) -> tuple[float, int, int]:
     """(dt, n_steps, check_every) of a rollout, checked: dt > 0 finite, n_steps ≥ 0, check_every ≥ 0."""
     if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"{who}: dt must be positive, got {dt!r}")
+        raise ValueError(f"{who}: dt must be positive, got {show(dt)}")
     n = int(n_steps)
     if n < 0:
         raise ValueError(f"{who}: n_steps must be ≥ 0")
@@ -173,7 +175,7 @@ def point_defect(name: str, constraint: dict, x: np.ndarray, tol: float, where=N
         lam = float(np.linalg.eigvalsh(0.5 * (x[idx] + x[idx].T))[0])
         return (f"{name}: point{where(idx)} is not positive definite "
                 f"(smallest eigenvalue {lam:.3g}; no Cholesky factor)")
-    raise ValueError(f"unknown point constraint {constraint!r}")
+    raise ValueError(f"unknown point constraint {show(constraint)}")
 
 
 def project_points(constraint: dict, x: np.ndarray) -> np.ndarray:
@@ -202,7 +204,7 @@ class PointCheck:
     def __init__(self, who: str, name: str, shape, constraint: dict, tol: float = POINT_TOL,
                  canonicalize: bool = False):
         if not (np.isfinite(tol) and tol > 0):
-            raise ValueError(f"{who}: point_tol must be positive and finite, got {tol!r}")
+            raise ValueError(f"{who}: point_tol must be positive and finite, got {show(tol)}")
         self.who, self.name, self.shape = who, name, tuple(shape)
         self.constraint, self.tol, self.canonicalize = dict(constraint), float(tol), bool(canonicalize)
         self._kind = self.constraint["kind"]

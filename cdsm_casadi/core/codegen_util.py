@@ -30,6 +30,8 @@ from typing import Sequence, Union
 import casadi as ca
 import numpy as np
 
+from .messages import show
+
 __all__ = [
     "CompilerNotFoundError",
     "CompilationError",
@@ -71,7 +73,7 @@ def _as_list(fun: FunctionOrList) -> list[ca.Function]:
         n = f.name()
         if not _C_IDENT.match(n) or n in _RESERVED:
             raise ValueError(
-                f"Function name {n!r} cannot be a C symbol of generated code "
+                f"Function name {show(n)} cannot be a C symbol of generated code "
                 f"(needs a C identifier that is not a libc/libm name); rename the Function")
     names = [f.name() for f in funs]
     if len(set(names)) != len(names):
@@ -92,7 +94,7 @@ def generate_c(fun: FunctionOrList, directory, name: str | None = None,
             raise ValueError("generate_c: give a name for a C file holding several Functions")
         name = funs[0].name()
     if not _C_IDENT.match(name):
-        raise ValueError(f"C file name {name!r} must be a C identifier")
+        raise ValueError(f"C file name {show(name)} must be a C identifier")
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     cg = ca.CodeGenerator(f"{name}.c", {"with_header": False, **(opts or {})})
@@ -122,7 +124,7 @@ def compile_c(c_path, so_path=None, flags: Sequence[str] = ("-O2",), werror: boo
     exe = find_compiler(compiler)
     if exe is None:
         raise CompilerNotFoundError(
-            f"C compiler {compiler or os.environ.get('CC') or 'gcc'!r} not found on PATH; it is needed "
+            f"C compiler {show(compiler or os.environ.get('CC') or 'gcc')} not found on PATH; it is needed "
             f"to compile generated CasADi code (Debian/Ubuntu: apt-get install gcc)")
     cmd = [exe, *flags]
     if werror:

@@ -36,6 +36,7 @@ from ..core._io import (CurveFileError, atomic_write_json, check_format, get_int
 from ..core._layout import from_cols as _from_cols
 from ..core._layout import to_cols as _to_cols
 from ..core._ops import is_casadi
+from ..core.messages import show
 from ..geometry.manifolds import SE3, SO3, SPD, Euclidean, Manifold, Sphere
 from .phase_curve import PhaseCurve
 
@@ -61,16 +62,16 @@ def manifold_from_dict(d: dict, src=None, prefix: str = "manifold") -> Manifold:
     :class:`CurveFileError` naming it and the key ``prefix``; without it they are ``ValueError``."""
     if src is None:
         if not isinstance(d, dict) or "type" not in d:
-            raise ValueError(f"manifold must be a dict with a 'type' key, got {d!r}")
+            raise ValueError(f"manifold must be a dict with a 'type' key, got {show(d)}")
         d = dict(d)
         kind = d.pop("type")
         if kind not in _MANIFOLDS:
-            raise ValueError(f"unknown manifold type {kind!r} (known: {sorted(_MANIFOLDS)})")
+            raise ValueError(f"unknown manifold type {show(kind)} (known: {sorted(_MANIFOLDS)})")
         return _MANIFOLDS[kind](**d)
     what = f"a manifold, one of {sorted(_MANIFOLDS)}"
     kind = get_key(d, "type", src, what, str, "a manifold name", prefix)
     if kind not in _MANIFOLDS:
-        raise CurveFileError(f"{src}: '{prefix}.type' is {kind!r}, an unknown manifold (expected one of "
+        raise CurveFileError(f"{src}: '{prefix}.type' is {show(kind)}, an unknown manifold (expected one of "
                              f"{sorted(_MANIFOLDS)})", src)
     names = [f.name for f in dataclasses.fields(_MANIFOLDS[kind])]
     extra = sorted(set(d) - {"type", *names})
@@ -80,7 +81,7 @@ def manifold_from_dict(d: dict, src=None, prefix: str = "manifold") -> Manifold:
     kw = {k: v for k, v in d.items() if k != "type"}
     for k, v in kw.items():
         if isinstance(v, bool) or not isinstance(v, numbers.Real):
-            raise CurveFileError(f"{src}: '{prefix}.{k}' is {v!r}, expected a number", src)
+            raise CurveFileError(f"{src}: '{prefix}.{k}' is {show(v)}, expected a number", src)
     try:
         return _MANIFOLDS[kind](**kw)
     except (TypeError, ValueError) as exc:
@@ -96,7 +97,7 @@ def curve_from_file_dict(d, src, prefix: str = "") -> "BezierCurve":
     check_format(d, src, "cdsm-bezier-curve", prefix=prefix)
     version = d.get("version", 1)
     if version != 1 or isinstance(version, bool):
-        raise CurveFileError(f"{src}: '{key('version')}' is {version!r}, expected 1 (the version this "
+        raise CurveFileError(f"{src}: '{key('version')}' is {show(version)}, expected 1 (the version this "
                              f"library reads)", src)
     M = manifold_from_dict(get_key(d, "manifold", src, what, dict, "an object", prefix), src, key("manifold"))
     J = get_int(d, "n_segments", src, what, minimum=1, prefix=prefix)
@@ -286,7 +287,7 @@ def next_segment(manifold: Manifold, p, w2, w3, c1: str = "dexp"):
         return pn, manifold.dexp(p, w3, w3 - w2)
     if c1 == "transport":
         return pn, manifold.transport(p, pn, w3 - w2)
-    raise ValueError(f"c1 must be 'dexp' or 'transport', got {c1!r}")
+    raise ValueError(f"c1 must be 'dexp' or 'transport', got {show(c1)}")
 
 
 def chain_segments(manifold: Manifold, p0, w2_0, w3s, c1: str = "dexp"):

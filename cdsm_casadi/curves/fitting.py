@@ -19,6 +19,7 @@ from scipy.optimize import lsq_linear
 
 from ..core._build import compile_cached
 from ..core.codegen_util import CompilerNotFoundError
+from ..core.messages import show
 from ..geometry.manifolds import Manifold
 from .curve import BezierCurve
 from .phase_curve import PhaseCurve
@@ -171,7 +172,7 @@ def trim_leading_rest(manifold: Manifold, demos, phases, fraction: float):
     are re-normalised to [0, 1] over what is kept.
     """
     if not (0.0 <= fraction < 0.5):
-        raise ValueError(f"fit_curve: trim_rest must be in [0, 0.5), got {fraction!r}")
+        raise ValueError(f"fit_curve: trim_rest must be in [0, 0.5), got {show(fraction)}")
     out_x, out_s = [], []
     for d, s in zip(demos, phases):
         cum = np.concatenate([[0.0], np.cumsum(manifold.dist(d[:-1], d[1:]))])
@@ -226,7 +227,7 @@ def fit_timing(tau, s, n_segments: int = 10, min_rate: float = TIMING_MIN_RATE, 
     if not (np.all(np.isfinite(tau)) and np.all(np.isfinite(s))) or tau.min() < 0 or tau.max() > 1:
         raise ValueError("fit_timing: τ must be finite and within [0, 1], s finite")
     if not (0 < min_rate < 1):
-        raise ValueError(f"fit_timing: min_rate must be in (0, 1), got {min_rate!r}")
+        raise ValueError(f"fit_timing: min_rate must be in (0, 1), got {show(min_rate)}")
     A = _timing_design(tau, J)
     e = _timing_design(np.ones(1), J)[0]          # σ(1) as a linear map of the rates
     # the same least squares on a (J + 1)-row factor of A: ‖A r − s‖² = ‖R r − R⁻ᵀAᵀs‖² + const
@@ -268,7 +269,7 @@ def _fixed_point(M, spec, candidates, what, atol):
         return None
     if isinstance(spec, str):
         if spec != "mean":
-            raise ValueError(f"fit_curve: {what} must be None, a point or 'mean', got {spec!r}")
+            raise ValueError(f"fit_curve: {what} must be None, a point or 'mean', got {show(spec)}")
         return karcher_mean(M, np.stack(candidates))
     try:
         return M.check_point(spec, atol=atol)
@@ -402,7 +403,7 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
         curve = curve.with_timing(demo_timing)
     ok = stats.get("success", False) or status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     if not ok or not np.all(np.isfinite(curve.to_vector())):
-        raise FitError(f"fit_curve: IPOPT failed on {M.name} with status {status!r} after {iters} "
+        raise FitError(f"fit_curve: IPOPT failed on {M.name} with status {show(status)} after {iters} "
                        f"iterations (mean residual {info['residual_mean']:.3g})",
                        status=status, residual=info["residual_mean"], iterations=iters, curve=curve)
     return curve

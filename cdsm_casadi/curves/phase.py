@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from ..core.messages import show
 from .phase_curve import PhaseCurve, solve_local  # noqa: F401 (re-exported: the timing's home is phase_curve)
 from ..problems.phase_fit import build_phase_nlp, chain, make_solver, solve
 
@@ -52,13 +53,13 @@ def fit_phase(curve, v_max: float | None = None, n_segments: int = 10, T: float 
     RuntimeError when IPOPT fails otherwise.
     """
     if v_max is not None and not (np.isfinite(v_max) and v_max > 0):
-        raise PhaseInfeasible(f"fit_phase: v_max must be positive and finite, got {v_max!r}")
+        raise PhaseInfeasible(f"fit_phase: v_max must be positive and finite, got {show(v_max)}")
     if a_max is not None and not (np.isfinite(a_max) and a_max > 0):
-        raise PhaseInfeasible(f"fit_phase: a_max must be positive and finite, got {a_max!r}")
+        raise PhaseInfeasible(f"fit_phase: a_max must be positive and finite, got {show(a_max)}")
     if T is None and v_max is None:
         raise ValueError("fit_phase: give a speed limit (minimum time) or a duration T")
     if T is not None and not (np.isfinite(T) and T > 0):
-        raise ValueError(f"fit_phase: T must be positive, got {T!r}")
+        raise ValueError(f"fit_phase: T must be positive, got {show(T)}")
     t_start = time.perf_counter()
     M, J = curve.manifold, int(n_segments)
     s_dense = np.linspace(0.0, 1.0, 4001)
@@ -84,7 +85,7 @@ def fit_phase(curve, v_max: float | None = None, n_segments: int = 10, T: float 
         v_max = None      # a limit a million times above the path's speed cannot bind (and breaks scaling)
     T0 = T if T is not None else (float(speed_dense.max()) / v_max if v_max else 1.0)
     if not (T_RANGE[0] <= T0 <= T_RANGE[1]):
-        raise PhaseInfeasible(f"fit_phase: the timing's scale is {T0:.3g} s (v_max = {v_max!r}, T = {T!r}), "
+        raise PhaseInfeasible(f"fit_phase: the timing's scale is {T0:.3g} s (v_max = {show(v_max)}, T = {show(T)}), "
                               f"outside the range the phase NLP solves well ({T_RANGE[0]:g} to {T_RANGE[1]:g} s): "
                               "express the limit in other units")
     x0 = np.concatenate([[0.5 / J], np.full(J, 1.0 / J), [] if T is not None else [T0]])
@@ -108,7 +109,7 @@ def fit_phase(curve, v_max: float | None = None, n_segments: int = 10, T: float 
     if status in ("Infeasible_Problem_Detected", "Restoration_Failed", "Local_Infeasibility"):
         raise PhaseInfeasible(f"fit_phase: IPOPT reports {status}: the timing constraints cannot be met")
     if not st.get("success", False):
-        raise RuntimeError(f"fit_phase: IPOPT failed with status {status!r}")
+        raise RuntimeError(f"fit_phase: IPOPT failed with status {show(status)}")
     w3 = xv[1:J + 1]
     _, w2 = chain(J, xv[0], list(w3))
     T_opt = float(xv[J + 1]) if T is None else float(T)

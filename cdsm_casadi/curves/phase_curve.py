@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core._io import CurveFileError, atomic_write_json, check_format, get_number, get_numbers, load_json
+from ..core.messages import show
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,7 +84,7 @@ class PhaseCurve:
     def stretched(self, T: float) -> "PhaseCurve":
         """The same σ over another duration T (this curve itself when T is unchanged)."""
         if not (np.isfinite(T) and T > 0):
-            raise ValueError(f"PhaseCurve.stretched: T must be positive and finite, got {T!r}")
+            raise ValueError(f"PhaseCurve.stretched: T must be positive and finite, got {show(T)}")
         return self if float(T) == self.T else PhaseCurve(self.w2, self.w3, float(T), dict(self.info))
 
     def to_vector(self) -> np.ndarray:

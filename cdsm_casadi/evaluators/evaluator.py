@@ -36,6 +36,7 @@ from ..core._layout import ROLLOUT_COUNTERS as COUNTERS
 from ..core._layout import from_cols as _unvec
 from ..core._layout import rollout_args
 from ..core._layout import to_cols as _vec
+from ..core.messages import show
 
 _DP = C.POINTER(C.c_double)
 
@@ -81,7 +82,7 @@ def _check_manifest(m: dict, src: str) -> dict:
     for k in ("point_shape", "tangent_shape"):
         if not all(isinstance(n, int) and not isinstance(n, bool) and n > 0
                    for n in get_key(m, k, src, what, list, "a list of sizes")):
-            raise CurveFileError(f"{src}: '{k}' is {m[k]!r}, expected a list of positive integers", src)
+            raise CurveFileError(f"{src}: '{k}' is {show(m[k])}, expected a list of positive integers", src)
     for k in ("n_segments", "param_size", "curve_size"):
         get_int(m, k, src, what, minimum=1)
     get_numbers(m, "params", src, what, m["param_size"], "(its 'param_size')")
@@ -100,7 +101,7 @@ def _legacy_constraint(d: dict) -> dict:
         return {"kind": "spd", "n": int(d.get("n", 2))}
     if kind == "Euclidean":
         return {"kind": "none"}
-    raise EvaluatorMismatch(f"manifest: no point check known for manifold type {kind!r}")
+    raise EvaluatorMismatch(f"manifest: no point check known for manifold type {show(kind)}")
 
 
 def point_check(manifest: dict, point_tol: float | None = None, canonicalize: bool = False) -> PointCheck:
@@ -111,7 +112,7 @@ def point_check(manifest: dict, point_tol: float | None = None, canonicalize: bo
     need = {"none": (), "unit": ("start", "stop"), "spd": ("n",)}
     if not isinstance(constraint, dict) or constraint.get("kind") not in need \
             or any(not isinstance(constraint.get(k), int) for k in need[constraint["kind"]]):
-        raise EvaluatorMismatch(f"manifest: point_check constraint {constraint!r} is not one this version knows")
+        raise EvaluatorMismatch(f"manifest: point_check constraint {show(constraint)} is not one this version knows")
     tol = point_tol if point_tol is not None else float(pc.get("tol", POINT_TOL))
     return PointCheck("evaluator", manifest["manifold_name"], manifest["point_shape"], constraint, tol,
                       canonicalize)
@@ -300,7 +301,7 @@ class Evaluator:
         for k, v in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
             if v is not None:
                 if not (np.isfinite(v) and v > 0):
-                    raise ValueError(f"set_curve: {k} must be positive and finite, got {v!r}")
+                    raise ValueError(f"set_curve: {k} must be positive and finite, got {show(v)}")
                 g[k] = float(v)
         if phase is None:
             ph = next_phase(self.manifest, doc, g["duration"])
@@ -408,7 +409,7 @@ class Evaluator:
             tail[:ns] = v
         if threshold is not None:
             if not (np.isfinite(threshold) and threshold > 0):
-                raise ValueError(f"set_damping: threshold must be a positive distance, got {threshold!r}")
+                raise ValueError(f"set_damping: threshold must be a positive distance, got {show(threshold)}")
             tail[ns] = float(threshold)
         with self._lock:
             self._P[n0:] = tail
@@ -511,7 +512,7 @@ _fallback_registry: dict = {}
 
 def _fallback_kind(kind: str, who: str) -> str:
     if kind not in FALLBACK_ENTRY_POINTS:
-        raise ValueError(f"{who}: unknown kind {kind!r} (one of {', '.join(FALLBACK_ENTRY_POINTS)})")
+        raise ValueError(f"{who}: unknown kind {show(kind)} (one of {', '.join(FALLBACK_ENTRY_POINTS)})")
     return kind
 
 
@@ -537,7 +538,7 @@ def fallback(kind: str = "evaluator"):
 def __getattr__(name):
     if name == "CasadiEvaluator":     # where it was before it moved to cdsm_casadi.fallback
         return getattr(importlib.import_module("cdsm_casadi.extensions.fallback"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    raise AttributeError(f"module {show(__name__)} has no attribute {show(name)}")
 
 
 def load_evaluator(directory, curve=None, canonicalize: bool = False, point_tol: float | None = None):

@@ -22,6 +22,7 @@ import numpy as np
 from ..core._layout import MULTI_FORMAT as FORMAT
 from ..core._layout import MULTI_ROLLOUT_COUNTERS as COUNTERS
 from ..core._layout import PointCheck, from_cols, rollout_args, to_cols
+from ..core.messages import show
 from .evaluator import fallback
 
 
@@ -95,7 +96,7 @@ class MultiDriver:
                                  f"{getattr(st, 'dtype', '')} {getattr(st, 'shape', '')}")
         prune = float(prune)
         if not (0.0 <= prune < 1.0):
-            raise ValueError(f"rollout: prune must lie in [0, 1), got {prune!r}")
+            raise ValueError(f"rollout: prune must lie in [0, 1), got {show(prune)}")
         T = max(1, min(int(threads), B, 64)) if self._fn_threads is not None else 1
         loc = self._work(T)
         ptrs = (X0.ctypes.data, P.ctypes.data, H.ctypes.data, A.ctypes.data, float(dt), int(n), prune,
@@ -179,7 +180,7 @@ class MultiEvaluator:
             raise ValueError(f"MultiEvaluator: cannot read manifest {path}: {exc}") from None
         if not isinstance(man, dict) or man.get("format") != FORMAT:
             raise ValueError(f"MultiEvaluator: {path} is not a {FORMAT} manifest (found "
-                             f"{man.get('format') if isinstance(man, dict) else type(man).__name__!r}: "
+                             f"{show(man.get('format') if isinstance(man, dict) else type(man).__name__)}: "
                              f"generate it again with this version)")
         try:
             self._load(path, man)

@@ -45,6 +45,7 @@ import numpy as np
 from ..core._layout import POINT_CODES, POINT_TOL  # noqa: F401 (POINT_CODES: the header's codes)
 from ..core._io import atomic_write_json
 from ..core.codegen_util import compile_c, find_compiler
+from ..core.messages import show
 from ..curves.curve import manifold_to_dict
 from ..symbolic.ds_graph import ds_function, prepare_function, renamed, step_function
 from ..symbolic.rollout import driver_source, warm_functions, warm_names
@@ -275,14 +276,14 @@ def _check_point_source(name: str, constraint: dict, npt: int) -> str:
                   f"        for (k = 0; k < j; ++k) t -= L[i + {n} * k] * L[j + {n} * k];",
                   f"        L[i + {n} * j] = t / L[j + {n} * j];", "      }", "    }", "  }"]
     elif kind != "none":
-        raise ValueError(f"generate: no C point check for the constraint {constraint!r}")
+        raise ValueError(f"generate: no C point check for the constraint {show(constraint)}")
     lines += [f"  return {N}_OK;", "}"]
     return "\n".join(lines) + "\n"
 
 
 def _check_name(name: str) -> str:
     if not name.isidentifier() or not name.isascii():
-        raise ValueError(f"generate: name must be a C identifier, got {name!r}")
+        raise ValueError(f"generate: name must be a C identifier, got {show(name)}")
     return name
 
 

@@ -24,6 +24,7 @@ import numpy as np
 from ..core._io import atomic_write_json
 from ..core._layout import MULTI_FORMAT as FORMAT
 from ..core.codegen_util import compile_c, generate_c
+from ..core.messages import show
 from ..curves.curve import flat_size
 from ..symbolic import multi_rollout
 from ..symbolic.ds_graph import ProjectionSettings
@@ -40,7 +41,7 @@ _MOVED = {"MultiEvaluator": "evaluators.multi_evaluator", "block_rollout": "eval
 def __getattr__(name):
     if name in _MOVED:
         return getattr(importlib.import_module(f"cdsm_casadi.{_MOVED[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    raise AttributeError(f"module {show(__name__)} has no attribute {show(name)}")
 
 
 # -- generated C ---------------------------------------------------------------------------------
@@ -154,11 +155,11 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     parameters, H, C and the options :meth:`MultiEvaluator.set_curves` needs). Returns the
     manifest's path."""
     if not isinstance(name, str) or not name.isidentifier():
-        raise ValueError(f"MultiCurveDS.generate: name must be a C identifier, got {name!r}")
+        raise ValueError(f"MultiCurveDS.generate: name must be a C identifier, got {show(name)}")
     opts = dict(mds.ds_options)
     for k in ("phase", "projection_manifold"):
         if opts.get(k, "auto" if k == "phase" else None) not in ("auto", None):
-            raise ValueError(f"MultiCurveDS.generate: option {k}={opts[k]!r} is not supported by "
+            raise ValueError(f"MultiCurveDS.generate: option {k}={show(opts[k])} is not supported by "
                              f"generated evaluators (set_curves could not rebuild it)")
     proj = opts.pop("projection", ProjectionSettings())
     opts.pop("compile", None)

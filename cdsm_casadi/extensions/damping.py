@@ -48,6 +48,7 @@ from ..core._io import CurveFileError, atomic_write_json, check_format, get_int,
 from ..core._layout import from_cols, rollout_args, to_cols
 from ..core._ops import as_shape as _shape
 from ..core.codegen_util import CompilerNotFoundError
+from ..core.messages import show
 from ..curves.curve import BezierCurve, curve_from_file_dict, flat_size, symbolic_eval
 from ..curves.fitting import fit_curve, validate_demos
 from ..evaluators.evaluator import load_evaluator
@@ -191,7 +192,7 @@ def phase_statistics(curve: BezierCurve, demos, n_phases: int = 50, phases=None,
         ds = CurveDS(curve, k_g=1.0)
         ph = [np.asarray(ds.phase(x), dtype=float) for x in X]
     elif align != "time":
-        raise ValueError(f"phase_statistics: align must be 'time' or 'projection', got {align!r}")
+        raise ValueError(f"phase_statistics: align must be 'time' or 'projection', got {show(align)}")
     s = np.linspace(0.0, 1.0, S)
     g = curve(s)
     d = int(M.tangent_shape[0])
@@ -216,9 +217,9 @@ def damping_from_covariance(cov, d: float, scale: float = 1.0) -> np.ndarray:
     negative is not a covariance and raises.
     """
     if not (np.isfinite(d) and d > 0):
-        raise ValueError(f"damping_from_covariance: the damping gain d must be positive and finite, got {d!r}")
+        raise ValueError(f"damping_from_covariance: the damping gain d must be positive and finite, got {show(d)}")
     if not (np.isfinite(scale) and scale > 0):
-        raise ValueError(f"damping_from_covariance: scale must be positive and finite, got {scale!r}")
+        raise ValueError(f"damping_from_covariance: scale must be positive and finite, got {show(scale)}")
     cov = np.asarray(cov, dtype=float)
     if cov.ndim < 2 or cov.shape[-1] != cov.shape[-2]:
         raise ValueError(f"damping_from_covariance: need (..., n, n) matrices, got {cov.shape}")
@@ -279,7 +280,7 @@ class LinearDiagonalDamping:
             raise ValueError(f"LinearDiagonalDamping: n must be ≥ 1, got {self.n}")
         for name, v in (("start", self.start), ("end", self.end)):
             if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"LinearDiagonalDamping: {name} must be a positive gain, got {v!r}")
+                raise ValueError(f"LinearDiagonalDamping: {name} must be a positive gain, got {show(v)}")
 
     def param_vector(self) -> np.ndarray:
         return np.array([float(self.start), float(self.end)])
@@ -446,7 +447,7 @@ def schedule_from_dict(d: dict):
         return LogEuclideanSPDCurve.from_dict(d)
     if kind == SPDBezierDamping.kind:
         return SPDBezierDamping(BezierCurve.from_dict(d["curve"]))
-    raise ValueError(f"unknown damping schedule kind {kind!r}")
+    raise ValueError(f"unknown damping schedule kind {show(kind)}")
 
 
 def fit_damping_curve(phases, D, n_segments: int = 4, metric: str = "log-euclidean", **fit_kwargs):
@@ -482,7 +483,7 @@ def fit_damping_curve(phases, D, n_segments: int = 4, metric: str = "log-euclide
         return LogEuclideanSPDCurve(n, log_curve, info=dict(log_curve.info))
     if metric == "affine-invariant":
         return SPDBezierDamping(fit_curve(M, [D], n_segments=n_segments, phases=[s], **fit_kwargs))
-    raise ValueError(f"fit_damping_curve: metric must be 'log-euclidean' or 'affine-invariant', got {metric!r}")
+    raise ValueError(f"fit_damping_curve: metric must be 'log-euclidean' or 'affine-invariant', got {show(metric)}")
 
 
 def _is_spd(A) -> bool:
@@ -554,7 +555,7 @@ class VariableDampingDS:
             raise ValueError(f"VariableDampingDS: the schedule is {schedule.n}×{schedule.n} but {M.name} "
                              f"velocities have {M.tangent_shape[0]} coordinates")
         if not (np.isfinite(threshold) and threshold > 0):
-            raise ValueError(f"VariableDampingDS: threshold must be a positive distance, got {threshold!r}")
+            raise ValueError(f"VariableDampingDS: threshold must be a positive distance, got {show(threshold)}")
         self.ds, self.schedule, self.threshold = ds, schedule, float(threshold)
         self.manifold, self.curve = M, ds.curve
         self._key = _schedule_key(schedule)

@@ -40,6 +40,7 @@ import casadi as ca
 import numpy as np
 
 from ..core._build import BufferedFunction
+from ..core.messages import show
 from ..execution import codegen
 from ..core._layout import POINT_TOL  # noqa: F401 (documented here)
 from ..core._layout import ROLLOUT_COUNTERS as COUNTERS
@@ -106,12 +107,12 @@ class CurveDS:
                  canonicalize: bool = False):
         for name, val in (("k_tc", k_tc), ("k_nc", k_nc), ("k_g", k_g), ("duration", duration)):
             if not (np.isfinite(val) and val > 0):
-                raise ValueError(f"CurveDS: {name} must be positive and finite, got {val!r}")
+                raise ValueError(f"CurveDS: {name} must be positive and finite, got {show(val)}")
         self.curve = curve
         self.manifold = curve.manifold
         self.k_tc, self.k_nc, self.k_g, self.duration = float(k_tc), float(k_nc), float(k_g), float(duration)
         if extension is not None and not (np.isfinite(extension) and extension > 0):
-            raise ValueError(f"CurveDS: extension must be a positive phase length, got {extension!r}")
+            raise ValueError(f"CurveDS: extension must be a positive phase length, got {show(extension)}")
         self._extension = extension
         #: where the phase layer comes from: "timing" (the curve's own, phase="auto"), "given"
         #: (a PhaseCurve passed in) or None (no phase layer); generated evaluators' set_curve
@@ -119,7 +120,7 @@ class CurveDS:
         self.phase_source = None
         if isinstance(phase, str):
             if phase != "auto":
-                raise ValueError(f"CurveDS: phase must be 'auto', None or a PhaseCurve, got {phase!r}")
+                raise ValueError(f"CurveDS: phase must be 'auto', None or a PhaseCurve, got {show(phase)}")
             timing = getattr(curve, "timing", None)
             phase = None if timing is None else timing.stretched(self.duration)
             self.phase_source = None if phase is None else "timing"

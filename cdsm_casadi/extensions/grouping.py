@@ -26,6 +26,7 @@ import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.spatial.distance import squareform
 
+from ..core.messages import show
 from ..curves.fitting import fit_curve, validate_demos
 from ..geometry.manifolds import Manifold
 
@@ -85,7 +86,7 @@ def demo_distances(manifold: Manifold, demos, n_points: int = 40) -> np.ndarray:
     """(K, K) symmetric matrix of discrete Fréchet distances between the demos, each resampled
     to ``n_points`` samples at equal arc-length spacing."""
     if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 2:
-        raise ValueError(f"demo_distances: n_points must be an integer ≥ 2, got {n_points!r}")
+        raise ValueError(f"demo_distances: n_points must be an integer ≥ 2, got {show(n_points)}")
     X, _ = validate_demos(manifold, demos)
     R = [resample_arclength(manifold, d, int(n_points)) for d in X]
     K = len(R)
@@ -133,16 +134,16 @@ def group_demos(manifold: Manifold, demos, n_groups: int | None = None, *, n_poi
     Deterministic: the same demos give the same groups.
     """
     if not (np.isfinite(min_gap) and min_gap > 1):
-        raise ValueError(f"group_demos: min_gap must be > 1, got {min_gap!r}")
+        raise ValueError(f"group_demos: min_gap must be > 1, got {show(min_gap)}")
     if not (np.isfinite(min_separation) and min_separation >= 0):
-        raise ValueError(f"group_demos: min_separation must be ≥ 0, got {min_separation!r}")
+        raise ValueError(f"group_demos: min_separation must be ≥ 0, got {show(min_separation)}")
     X, _ = validate_demos(manifold, demos)
     D = demo_distances(manifold, X, n_points)
     K = D.shape[0]
     if n_groups is not None:
         if isinstance(n_groups, bool) or not isinstance(n_groups, (int, np.integer)) or not 1 <= n_groups <= K:
             raise ValueError(f"group_demos: n_groups must be an integer in [1, {K}] (the number of demos), "
-                             f"got {n_groups!r}")
+                             f"got {show(n_groups)}")
         n_groups = int(n_groups)
     if K == 1:
         return [[0]]
@@ -173,12 +174,12 @@ def resolve_bundles(M, curves, bundles):
                 return [[0]]
             s = np.linspace(0.0, 1.0, 200)
             return group_demos(M, [np.asarray(c(s), dtype=float) for c in curves])
-        raise ValueError(f"MultiCurveDS: bundles must be 'auto', 'one' or a list of index lists, got {bundles!r}")
+        raise ValueError(f"MultiCurveDS: bundles must be 'auto', 'one' or a list of index lists, got {show(bundles)}")
     try:
         out = [[int(i) for i in b] for b in bundles]
     except (TypeError, ValueError):
         raise ValueError(f"MultiCurveDS: bundles must be 'auto', 'one' or a list of index lists, "
-                         f"got {bundles!r}") from None
+                         f"got {show(bundles)}") from None
     flat = sorted(i for b in out for i in b)
     if flat != list(range(N)) or any(not b for b in out):
         raise ValueError(f"MultiCurveDS: bundles must cover the curves 0..{N - 1} once each in non-empty "

@@ -39,6 +39,7 @@ import numpy as np
 
 from ..core._build import BufferedFunction
 from ..core._layout import from_cols, to_cols
+from ..core.messages import show
 from ..curves.curve import BezierCurve
 from ..curves.fitting import fit_curve, karcher_mean, validate_demos
 from ..evaluators.multi_evaluator import MultiDriver, MultiEvaluator, block_rollout
@@ -59,10 +60,10 @@ def _positive(name, value, allow_zero=False):
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"MultiCurveDS: {name} must be a number, got {value!r}") from None
+        raise ValueError(f"MultiCurveDS: {name} must be a number, got {show(value)}") from None
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         raise ValueError(f"MultiCurveDS: {name} must be {'non-negative' if allow_zero else 'positive'} "
-                         f"and finite, got {value!r}")
+                         f"and finite, got {show(value)}")
     return v
 
 
@@ -185,12 +186,12 @@ class MultiCurveDS:
         self.eps = _positive("eps", eps)
         self.reach = _positive("reach", reach)
         if not self.reach > self.eps:
-            raise ValueError(f"MultiCurveDS: reach ({reach!r}) must exceed eps ({eps!r})")
+            raise ValueError(f"MultiCurveDS: reach ({show(reach)}) must exceed eps ({show(eps)})")
         self.far_discount = _positive("far_discount", far_discount)
         if self.far_discount > 1:
-            raise ValueError(f"MultiCurveDS: far_discount must lie in (0, 1], got {far_discount!r}")
+            raise ValueError(f"MultiCurveDS: far_discount must lie in (0, 1], got {show(far_discount)}")
         if isinstance(far_segments, bool) or not isinstance(far_segments, (int, np.integer)) or far_segments < 1:
-            raise ValueError(f"MultiCurveDS: far_segments must be a positive integer, got {far_segments!r}")
+            raise ValueError(f"MultiCurveDS: far_segments must be a positive integer, got {show(far_segments)}")
         self.far_segments = int(far_segments)
         self.lyapunov_width = _positive("lyapunov_width", lyapunov_width)
         self.phase_weight = _positive("phase_weight", phase_weight, allow_zero=True)
@@ -208,7 +209,7 @@ class MultiCurveDS:
         if isinstance(far_curves, str):
             if far_curves != "auto":
                 raise ValueError(f"MultiCurveDS: far_curves must be 'auto', None or a list of curves, "
-                                 f"got {far_curves!r}")
+                                 f"got {show(far_curves)}")
             far = fit_far_curves(M, curves, self.far_bundles, self.far_segments) if self.far_bundles else []
         elif far_curves is None:
             far, self.far_bundles = [], []
@@ -427,11 +428,11 @@ class MultiCurveDS:
         try:
             dt_f = float(dt)
         except (TypeError, ValueError):
-            raise ValueError(f"MultiCurveDS.rollout: dt must be a number, got {dt!r}") from None
+            raise ValueError(f"MultiCurveDS.rollout: dt must be a number, got {show(dt)}") from None
         if not (np.isfinite(dt_f) and dt_f > 0):
-            raise ValueError(f"MultiCurveDS.rollout: dt must be positive and finite, got {dt!r}")
+            raise ValueError(f"MultiCurveDS.rollout: dt must be positive and finite, got {show(dt)}")
         if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
-            raise ValueError(f"MultiCurveDS.rollout: n_steps must be a non-negative integer, got {n_steps!r}")
+            raise ValueError(f"MultiCurveDS.rollout: n_steps must be a non-negative integer, got {show(n_steps)}")
         M = self.manifold
         xb, single = self._check_points(x0)
         if self.n_slots == 1:       # one curve: its weight is exactly 1, so its own (warm) rollout
@@ -477,11 +478,11 @@ def _resolve_groups(manifold, demos, groups):
             return [[k] for k in range(K)]
         if groups == "auto":
             return group_demos(manifold, demos)
-        raise ValueError(f"fit_curves: groups must be 'each', 'auto' or a list of index lists, got {groups!r}")
+        raise ValueError(f"fit_curves: groups must be 'each', 'auto' or a list of index lists, got {show(groups)}")
     try:
         out = [[int(i) for i in g] for g in groups]
     except (TypeError, ValueError):
-        raise ValueError(f"fit_curves: groups must be 'each', 'auto' or a list of index lists, got {groups!r}") from None
+        raise ValueError(f"fit_curves: groups must be 'each', 'auto' or a list of index lists, got {show(groups)}") from None
     seen = {}
     for gi, g in enumerate(out):
         if not g:
@@ -529,7 +530,7 @@ def _check_goal_spread(manifold, demos, goal, spread):
     """ValueError naming the demo that ends farthest from ``goal``, if farther than ``spread`` ×
     the median demo path length."""
     if not (np.isfinite(spread) and spread > 0):
-        raise ValueError(f"fit_curves: goal_spread must be positive, got {spread!r}")
+        raise ValueError(f"fit_curves: goal_spread must be positive, got {show(spread)}")
     lengths = [float(np.sum(manifold.dist(d[:-1], d[1:]))) for d in demos]
     scale = float(np.median(lengths))
     ends = np.array([float(manifold.dist(d[-1], goal)) for d in demos])
@@ -591,12 +592,12 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
     if "phases" in options:
         raise ValueError("fit_curves: phases are not supported (each group's demos get uniform phases)")
     if start is not None and not (isinstance(start, str) and start == "mean"):
-        raise ValueError(f"fit_curves: start must be 'mean' or None, got {start!r}")
+        raise ValueError(f"fit_curves: start must be 'mean' or None, got {show(start)}")
     if not (np.isfinite(trim_end) and 0 <= trim_end < 0.5):
-        raise ValueError(f"fit_curves: trim_end must be in [0, 0.5), got {trim_end!r}")
+        raise ValueError(f"fit_curves: trim_end must be in [0, 0.5), got {show(trim_end)}")
     if isinstance(end, str):
         if end != "mean":
-            raise ValueError(f"fit_curves: end must be 'mean' or a point, got {end!r}")
+            raise ValueError(f"fit_curves: end must be 'mean' or a point, got {show(end)}")
         goal = karcher_mean(M, np.stack([d[-1] for d in X]))
     elif end is None:
         raise ValueError("fit_curves: end must be 'mean' or a point (the curves share one goal)")
@@ -607,12 +608,12 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
             raise ValueError(f"fit_curves: end point is not on {M.name}: {exc}") from None
     auto = isinstance(n_segments, str)
     if auto and n_segments != "auto":
-        raise ValueError(f"fit_curves: n_segments must be a positive integer or 'auto', got {n_segments!r}")
+        raise ValueError(f"fit_curves: n_segments must be a positive integer or 'auto', got {show(n_segments)}")
     if not auto and (isinstance(n_segments, bool) or not isinstance(n_segments, (int, np.integer))
                      or n_segments < 1):
-        raise ValueError(f"fit_curves: n_segments must be a positive integer or 'auto', got {n_segments!r}")
+        raise ValueError(f"fit_curves: n_segments must be a positive integer or 'auto', got {show(n_segments)}")
     if auto and not (np.isfinite(segment_tol) and segment_tol > 0):
-        raise ValueError(f"fit_curves: segment_tol must be positive, got {segment_tol!r}")
+        raise ValueError(f"fit_curves: segment_tol must be positive, got {show(segment_tol)}")
     _check_goal_spread(M, X, goal, goal_spread)
     grp = _resolve_groups(M, X, groups)
     curves = []

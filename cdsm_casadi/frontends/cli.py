@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.messages import show
 from ..curves.curve import BezierCurve
 from ..curves.fitting import FitError
 from ..evaluators.evaluator import load_evaluator
@@ -73,9 +74,9 @@ def _gains(text: str) -> tuple[float, float, float]:
     try:
         g = tuple(float(v) for v in text.replace(" ", "").split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--gains must be three numbers k_tc,k_nc,k_g, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"--gains must be three numbers k_tc,k_nc,k_g, got {show(text)}") from None
     if len(g) != 3 or not all(np.isfinite(v) and v > 0 for v in g):
-        raise argparse.ArgumentTypeError(f"--gains must be three positive numbers k_tc,k_nc,k_g, got {text!r}")
+        raise argparse.ArgumentTypeError(f"--gains must be three positive numbers k_tc,k_nc,k_g, got {show(text)}")
     return g
 
 
@@ -161,9 +162,9 @@ def _parse_point(text: str, n: int) -> np.ndarray:
     try:
         vals = np.array([float(p) for p in parts])
     except ValueError:
-        raise SystemExit(f"cdsm rollout: --from must be {n} numbers, got {text!r}") from None
+        raise SystemExit(f"cdsm rollout: --from must be {n} numbers, got {show(text)}") from None
     if vals.size != n or not np.all(np.isfinite(vals)):
-        raise SystemExit(f"cdsm rollout: --from must be {n} finite numbers, got {vals.size} ({text!r})")
+        raise SystemExit(f"cdsm rollout: --from must be {n} finite numbers, got {vals.size} ({show(text)})")
     return vals
 
 
@@ -243,7 +244,7 @@ def _add_sim(sub) -> None:
         missing = exc.name
 
         def unavailable(args):
-            raise SystemExit(f"cdsm sim: cannot import {missing!r}; install the simulation extra with "
+            raise SystemExit(f"cdsm sim: cannot import {show(missing)}; install the simulation extra with "
                              f"pip install -e '.[sim]'")
         p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(func=unavailable)

@@ -42,6 +42,7 @@ from typing import Callable
 import numpy as np
 
 from ..core._io import CurveFileError, atomic_write_json, load_json
+from ..core.messages import show
 from ..geometry.manifolds import SE3, SO3, Sphere
 from ..geometry.manifolds.base import Manifold
 import cdsm_casadi
@@ -101,7 +102,7 @@ def lasa_s2_multimodal_names() -> list[str]:
 def _check_name(name: str, multimodal: bool = False) -> None:
     valid = lasa_s2_names() + (lasa_s2_multimodal_names() if multimodal else [])
     if not isinstance(name, str) or name not in valid:
-        raise ValueError(f"unknown LASA shape {name!r}; valid names: {', '.join(valid)}")
+        raise ValueError(f"unknown LASA shape {show(name)}; valid names: {', '.join(valid)}")
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -199,7 +200,7 @@ def _demo_array(raw, where: str, width: int) -> np.ndarray:
     bad = np.argwhere(~np.isfinite(a))
     if bad.size:
         j, k = bad[0]
-        raise ValueError(f"{where}, sample {j}: non-finite value {a[j, k]!r} (component {k})")
+        raise ValueError(f"{where}, sample {j}: non-finite value {show(a[j, k])} (component {k})")
     return a
 
 

@@ -41,6 +41,7 @@ from typing import Sequence
 import numpy as np
 
 from ..core._io import CurveFileError, atomic_write_text
+from ..core.messages import show
 from ..geometry.manifolds import SE3, SO3, SPD, Euclidean, Manifold, Sphere
 from .datasets import load_s2_txt
 
@@ -75,7 +76,7 @@ def manifold_for(name: str, length_scale: float = 1.0) -> Manifold:
              "SO3": lambda: SO3(), "SE3": lambda: SE3(length_scale=length_scale),
              "SPD2": lambda: SPD(2), "SPD3": lambda: SPD(3)}
     if name not in table:
-        raise ValueError(f"unknown manifold {name!r}; expected one of {', '.join(MANIFOLDS)}")
+        raise ValueError(f"unknown manifold {show(name)}; expected one of {', '.join(MANIFOLDS)}")
     return table[name]()
 
 
@@ -254,11 +255,11 @@ def read_recordings(paths, manifold: str, quat: str | None = None, columns: Sequ
     Raises :class:`RecordingError` (a ``ValueError``) naming file, row, column and defect.
     """
     if manifold not in MANIFOLDS:
-        raise ValueError(f"unknown manifold {manifold!r}; expected one of {', '.join(MANIFOLDS)}")
+        raise ValueError(f"unknown manifold {show(manifold)}; expected one of {', '.join(MANIFOLDS)}")
     if quat is not None and quat not in QUAT_ORDERS:
-        raise ValueError(f"quat must be one of {QUAT_ORDERS}, got {quat!r}")
+        raise ValueError(f"quat must be one of {QUAT_ORDERS}, got {show(quat)}")
     if time_unit not in TIME_UNITS:
-        raise ValueError(f"time_unit must be one of {tuple(TIME_UNITS)}, got {time_unit!r}")
+        raise ValueError(f"time_unit must be one of {tuple(TIME_UNITS)}, got {show(time_unit)}")
     files = expand_paths(paths)
     recs, conv = [], None
     for f in files:
@@ -392,7 +393,7 @@ def _resolve(src, manifold, header, width, quat, columns, time_column):
     t_idx = None
     if time_column is not None and time_column.lower() != "none":
         if lower is None or time_column.lower() not in lower:
-            raise RecordingError(f"{src}: no time column {time_column!r} (header: "
+            raise RecordingError(f"{src}: no time column {show(time_column)} (header: "
                                  f"{', '.join(header) if header else 'none'})", src)
         t_idx = lower.index(time_column.lower())
     elif time_column is None and lower is not None:
@@ -412,7 +413,7 @@ def _resolve(src, manifold, header, width, quat, columns, time_column):
         idx = []
         for c in columns:
             if c.lower() not in lower:
-                raise RecordingError(f"{src}: no column {c!r} (header: {', '.join(header)})", src)
+                raise RecordingError(f"{src}: no column {show(c)} (header: {', '.join(header)})", src)
             idx.append(lower.index(c.lower()))
         return _convention(manifold, header, idx, want, t_idx, quat), idx, t_idx
     if lower is not None:
@@ -529,12 +530,12 @@ def _validate(src, digest, manifold, conv, cells, lines, value_idx, time_idx, dr
             try:
                 x = float(v)
             except ValueError:
-                bad.setdefault(k, f"column '{col_name(i)}': {v!r} is not a number")
+                bad.setdefault(k, f"column '{col_name(i)}': {show(v)} is not a number")
                 return np.nan
         else:
             x = float(v)
         if not np.isfinite(x):
-            bad.setdefault(k, f"column '{col_name(i)}': {v!r} is not a finite number")
+            bad.setdefault(k, f"column '{col_name(i)}': {show(v)} is not a finite number")
         return x
 
     cols = {}
@@ -578,7 +579,7 @@ def _validate(src, digest, manifold, conv, cells, lines, value_idx, time_idx, dr
                     i, j = np.unravel_index(np.argmax(np.abs(points[k] - points[k].T)), points[k].shape)
                     a, b = _name_of(conv, f"p{i + 1}{j + 1}"), _name_of(conv, f"p{j + 1}{i + 1}")
                     bad[k] = (f"columns '{a}', '{b}': "
-                              f"matrix not symmetric ({points[k][i, j]!r} vs {points[k][j, i]!r})")
+                              f"matrix not symmetric ({show(points[k][i, j])} vs {show(points[k][j, i])})")
         points = 0.5 * (points + np.swapaxes(points, -1, -2))
     if times is not None:
         last = None
@@ -586,7 +587,7 @@ def _validate(src, digest, manifold, conv, cells, lines, value_idx, time_idx, dr
             if k in bad:
                 continue
             if last is not None and not times[k] > last:
-                bad[k] = f"column '{conv.time}': time {times[k]!r} is not after the previous row's {last!r}"
+                bad[k] = f"column '{conv.time}': time {show(times[k])} is not after the previous row's {show(last)}"
                 continue
             last = times[k]
     if bad and not drop_bad:

@@ -46,6 +46,7 @@ from .. import __version__
 from ..core._build import cache_dir
 from ..core._io import CurveFileError, atomic_write_json, atomic_write_text, check_format, get_key, load_json
 from ..core.codegen_util import compile_c, find_compiler
+from ..core.messages import show
 from ..curves.curve import BezierCurve, manifold_to_dict
 from ..curves.fitting import fit_curve
 from ..evaluators.evaluator import load_evaluator
@@ -257,7 +258,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     written then), :class:`SkillError` when ``out`` exists and is not a skill folder.
     """
     if manifold not in MANIFOLDS:
-        raise ValueError(f"fit_skill: unknown manifold {manifold!r}; expected one of {', '.join(MANIFOLDS)}")
+        raise ValueError(f"fit_skill: unknown manifold {show(manifold)}; expected one of {', '.join(MANIFOLDS)}")
     gains = tuple(float(g) for g in gains)
     if len(gains) != 3 or not all(np.isfinite(g) and g > 0 for g in gains):
         raise ValueError(f"fit_skill: gains must be three positive numbers k_tc, k_nc, k_g, got {gains}")
@@ -266,10 +267,10 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     if length_scale is not None and manifold != "SE3":
         raise ValueError(f"fit_skill: length_scale is for SE3 only (manifold {manifold})")
     if length_scale is not None and not (np.isfinite(length_scale) and length_scale > 0):
-        raise ValueError(f"fit_skill: length_scale must be positive, got {length_scale!r}")
+        raise ValueError(f"fit_skill: length_scale must be positive, got {show(length_scale)}")
     if name in RESERVED_NAMES or not name.isidentifier() or not name.isascii():
         raise ValueError(f"fit_skill: name must be a C identifier other than {', '.join(RESERVED_NAMES)}, "
-                         f"got {name!r}")
+                         f"got {show(name)}")
     out = Path(os.path.abspath(out))      # a name to put the staging folder beside, even for "."
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not _is_skill(out))):
         raise SkillError(f"fit_skill: {out} exists and is not a skill folder (no skill.json); choose "
@@ -376,7 +377,7 @@ def read_skill(directory) -> dict:
     info = load_json(src, "a cdsm-skill file (skill.json)")
     check_format(info, str(src), SKILL_FORMAT)
     if info.get("version") != SKILL_VERSION:
-        raise CurveFileError(f"{src}: 'version' is {info.get('version')!r}, expected {SKILL_VERSION}", str(src))
+        raise CurveFileError(f"{src}: 'version' is {show(info.get('version'))}, expected {SKILL_VERSION}", str(src))
     g = get_key(info, "gains", str(src), "a cdsm-skill file", dict, "an object")
     for k in ("k_tc", "k_nc", "k_g", "duration"):
         get_key(g, k, str(src), "a cdsm-skill file", (int, float), "a number", prefix="gains")

@@ -35,6 +35,7 @@ import casadi as ca
 import numpy as np
 
 from ..core._ops import as_shape as _shape
+from ..core.messages import show
 from ..curves.curve import BezierCurve, curve_blocks, flat_size
 from ..curves.phase_curve import solve_local
 from ..geometry.manifolds import Manifold
@@ -60,7 +61,7 @@ class ProjectionSettings:
         if self.grid < 2 or self.grid_extension < 1 or self.newton < 0:
             raise ValueError(f"invalid projection settings {self}")
         if self.hessian not in ("auto", "exact", "gauss-newton"):
-            raise ValueError(f"hessian must be 'auto', 'exact' or 'gauss-newton', got {self.hessian!r}")
+            raise ValueError(f"hessian must be 'auto', 'exact' or 'gauss-newton', got {show(self.hessian)}")
 
     def resolved(self, manifold) -> tuple[str, int]:
         """(hessian mode, number of steps) for a manifold."""

@@ -31,6 +31,7 @@ import casadi as ca
 import numpy as np
 
 from ..core._ops import backend, polyval
+from ..core.messages import show
 from ..geometry import linalg as la
 from ..geometry.manifolds import SE3, SO3, SPD, Manifold, Sphere
 
@@ -286,9 +287,9 @@ def register_projection(manifold_cls: type, adapter_cls: type) -> None:
     """Use ``adapter_cls`` (a :class:`ManifoldProjection` subclass) for the manifolds of
     ``manifold_cls`` and of its subclasses that have no adapter of their own."""
     if not (isinstance(manifold_cls, type) and issubclass(manifold_cls, Manifold)):
-        raise TypeError(f"register_projection: {manifold_cls!r} is not a Manifold class")
+        raise TypeError(f"register_projection: {show(manifold_cls)} is not a Manifold class")
     if not (isinstance(adapter_cls, type) and issubclass(adapter_cls, ManifoldProjection)):
-        raise TypeError(f"register_projection: {adapter_cls!r} is not a ManifoldProjection class")
+        raise TypeError(f"register_projection: {show(adapter_cls)} is not a ManifoldProjection class")
     _ADAPTERS[manifold_cls] = adapter_cls
     projection_for.cache_clear()
 

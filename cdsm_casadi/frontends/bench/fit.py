@@ -45,6 +45,7 @@ import numpy as np
 
 from cdsm_casadi import FitError, Sphere, fit_curve
 from cdsm_casadi.core._io import atomic_write_text
+from cdsm_casadi.core.messages import show
 from cdsm_casadi.frontends.datasets import lasa_s2, lasa_s2_names
 from cdsm_casadi.core._build import cache_dir
 
@@ -150,7 +151,7 @@ def bench_shapes(names, demos_by_name, J, end, repeat) -> tuple[dict, list[dict]
              "time_build_s": float(warm.get("time_build", float("nan"))),
              "compiled_now": bool(new_libs), "new_libraries": new_libs, "cache_dir": str(cache)}
     how = "gcc ran" if new_libs else "library loaded from the disk cache (or already built)"
-    print(f"one-time build (warm-up fit on {names[0]!r}): {build['time_build_s']:.3f} s "
+    print(f"one-time build (warm-up fit on {show(names[0])}): {build['time_build_s']:.3f} s "
           f"[{how}]; that first fit took {warm_wall:.3f} s in all\n", flush=True)
 
     head = (f"{'':>7} {'shape':<17}{'fit [s]':>9}{'cpu [s]':>9}{'ipopt [s]':>10}{'iter':>6}"

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...core._ops import backend
+from ...core.messages import show
 from .base import Manifold, as_rng
 
 
@@ -17,7 +18,7 @@ class Euclidean(Manifold):
 
     def __post_init__(self):
         if not isinstance(self.n, (int, np.integer)) or self.n < 1:
-            raise ValueError(f"Euclidean(n): n must be a positive integer, got {self.n!r}")
+            raise ValueError(f"Euclidean(n): n must be a positive integer, got {show(self.n)}")
 
     @property
     def point_shape(self):

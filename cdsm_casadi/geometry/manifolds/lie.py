@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from ...core._ops import NP
 from ...core._ops import backend, even_fn
+from ...core.messages import show
 from .base import LieGroup, as_rng
 from .sphere import EPS, atan2_over_r, cos_sqrt, sinc_sqrt
 
@@ -209,7 +210,7 @@ class SE3(LieGroup):
 
     def __post_init__(self):
         if not (np.isfinite(self.length_scale) and self.length_scale > 0):
-            raise ValueError(f"SE3: length_scale must be positive and finite, got {self.length_scale!r}")
+            raise ValueError(f"SE3: length_scale must be positive and finite, got {show(self.length_scale)}")
 
     @property
     def point_shape(self):

@@ -33,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from ...core._ops import backend
+from ...core.messages import show
 from .. import linalg as la
 from .base import Manifold, as_rng
 
@@ -104,7 +105,7 @@ class SPD(Manifold):
     def __post_init__(self):
         if (not isinstance(self.n, (int, np.integer)) or isinstance(self.n, bool)
                 or not 1 <= self.n <= MAX_N):
-            raise ValueError(f"SPD(n): n must be an integer in 1..{MAX_N}, got {self.n!r}")
+            raise ValueError(f"SPD(n): n must be an integer in 1..{MAX_N}, got {show(self.n)}")
 
     @property
     def symbolic_call_nodes(self):

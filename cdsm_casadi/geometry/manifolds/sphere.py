@@ -10,6 +10,7 @@ from typing import ClassVar
 import numpy as np
 
 from ...core._ops import backend, even_fn
+from ...core.messages import show
 from .base import Manifold, as_rng
 
 # Taylor coefficients in θ², used where θ² < EPS (first dropped term < 1e-17).
@@ -60,7 +61,7 @@ class Sphere(Manifold):
 
     def __post_init__(self):
         if not isinstance(self.n, (int, np.integer)) or self.n < 1:
-            raise ValueError(f"Sphere(n): n must be a positive integer, got {self.n!r}")
+            raise ValueError(f"Sphere(n): n must be a positive integer, got {show(self.n)}")
 
     @property
     def point_shape(self):
