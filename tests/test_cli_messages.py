@@ -3,17 +3,25 @@
 * Values in messages are plain numbers: no ``np.float64(0.18)`` (numpy 2's repr), however the
   value arrived. A scan of the source finds no ``!r`` in an f-string (messages go through
   :func:`cdsm_casadi.core.messages.show`), and errors triggered with numpy scalars say ``-0.18``.
+* ``cdsm fit``: a file of another manifold is named by its width (and the manifold's) before any
+  ``--quat`` question or row; a ``--quat`` that contradicts a header naming the quaternion
+  columns is refused, one beside files that need it is warned about; pose files for a point
+  manifold are refused.
 """
 from __future__ import annotations
 
 import ast
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import cdsm_casadi as cd
+from cdsm_casadi.cli import main
 from cdsm_casadi.core.messages import plain, show
+from cdsm_casadi.recordings import RecordingError, example_recordings, read_recordings
+from cdsm_casadi.skill import read_skill
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the f-strings that write code or data, not messages: ``repr`` is what they need there
@@ -86,3 +94,98 @@ def test_errors_show_numpy_scalars_as_plain_numbers(s2_curve, what, call, number
         call(s2_curve)
     msg = str(info.value)
     assert "np." not in msg and number in msg, msg
+
+
+# -- cdsm fit: which files, which columns ----------------------------------------------------------
+def _example_folder(tmp_path) -> Path:
+    """The shipped SE(3) demos (header t,x,y,z,qx,qy,qz,qw) copied, without their README."""
+    folder = tmp_path / "demos"
+    folder.mkdir()
+    for f in sorted(example_recordings().glob("*.csv")):
+        shutil.copy(f, folder / f.name)
+    return folder
+
+
+def _s2_points(n: int = 40) -> np.ndarray:
+    x = np.random.default_rng(0).normal(size=(n, 3))
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def _fit_error(argv) -> str:
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    return str(info.value.code)
+
+
+@pytest.mark.parametrize("quat", [None, "xyzw"])
+def test_a_file_of_another_manifold_is_named_by_its_width_first(tmp_path, quat):
+    """An S² .npy among SE(3) CSVs: the file, its width and the manifold's, before any --quat
+    question and before any row (demo_1.csv has a bad row here: the width is reported first)."""
+    folder = _example_folder(tmp_path)
+    lines = (folder / "demo_1.csv").read_text().splitlines()
+    lines[5] = lines[5].replace(lines[5].split(",")[4], "nan", 1)
+    (folder / "demo_1.csv").write_text("\n".join(lines) + "\n")
+    np.save(folder / "s2.npy", _s2_points())
+    out = tmp_path / "skill"
+    msg = _fit_error(["fit", str(folder), "--manifold", "SE3", "--out", str(out), "--quiet"]
+                     + ([] if quat is None else ["--quat", quat]))
+    assert f"{folder / 's2.npy'}: 3 columns, but SE3 needs 7 columns (x, y, z and a quaternion), or 8 " \
+           "with a time column first; 3 columns fit R3, S2, SPD2 (or R2 with a time column): a file of " \
+           "another manifold?" in msg, msg
+    assert "--quat" not in msg and "row" not in msg
+    assert not out.exists()
+
+
+def test_width_with_a_named_time_column(tmp_path):
+    (tmp_path / "t.csv").write_text("t,a,b\n0,1,2\n1,2,3\n2,3,4\n")
+    msg = _fit_error(["fit", str(tmp_path / "t.csv"), "--manifold", "SE3", "--out", str(tmp_path / "s")])
+    assert "t.csv: 3 columns, one of them time, but SE3 needs 7 value columns (x, y, z and a quaternion) " \
+           "besides the time column 't'; 2 value columns fit R2" in msg, msg
+
+
+def test_pose_files_for_a_point_manifold(tmp_path):
+    """SE(3) CSVs read as S² (their x, y, z named): refused, naming the quaternion columns."""
+    folder = _example_folder(tmp_path)
+    msg = _fit_error(["fit", str(folder), "--manifold", "S2", "--out", str(tmp_path / "s")])
+    assert "demo_1.csv: the header names a quaternion (qx, qy, qz, qw) besides the positions: a pose " \
+           "recording (--manifold SE3 or SO3), not S2 points; to fit S2 to its positions alone give " \
+           "--columns x,y,z" in msg, msg
+
+
+def test_quat_that_contradicts_the_header_is_refused(tmp_path):
+    folder = _example_folder(tmp_path)
+    msg = _fit_error(["fit", str(folder), "--manifold", "SE3", "--quat", "wxyz", "--out", str(tmp_path / "s")])
+    assert f"{folder / 'demo_1.csv'}: --quat wxyz contradicts the header, which names the quaternion " \
+           "columns qx, qy, qz, qw (xyzw) (3 files in all); the header decides: drop --quat (or give " \
+           "--quat xyzw)" in msg, msg
+    # one that agrees is fine, and reads what no --quat reads
+    a = read_recordings([folder], "SE3", quat="xyzw")
+    b = read_recordings([folder], "SE3")
+    assert a.columns.quat == "xyzw"
+    for ra, rb in zip(a.recordings, b.recordings):
+        np.testing.assert_array_equal(ra.points, rb.points)
+
+
+def test_quaternion_columns_named_in_another_order(tmp_path):
+    (tmp_path / "odd.csv").write_text("t,x,y,z,qw,qz,qy,qx\n" + "".join(
+        f"{k},0,0,{k},1,0,0,0\n" for k in range(5)))
+    with pytest.raises(RecordingError, match=r"odd\.csv: the header names the quaternion columns in the "
+                                             r"order qw, qz, qy, qx \(wzyx\), neither xyzw nor wxyz"):
+        read_recordings([tmp_path / "odd.csv"], "SE3", quat="xyzw")
+
+
+def test_quat_for_unnamed_files_beside_named_ones_warns(tmp_path, capsys):
+    """--quat wxyz for a positional .npy beside a CSV that names xyzw: each read its own way, and
+    cdsm fit says so (--quiet or not)."""
+    folder = tmp_path / "d"
+    folder.mkdir()
+    shutil.copy(example_recordings() / "demo_1.csv", folder / "a.csv")
+    rows = np.loadtxt(example_recordings() / "demo_3.csv", delimiter=",", skiprows=1)
+    np.save(folder / "b.npy", rows[:, [0, 1, 2, 3, 7, 4, 5, 6]])       # t, x, y, z, qw, qx, qy, qz
+    assert main(["fit", str(folder), "--manifold", "SE3", "--quat", "wxyz", "--out", str(tmp_path / "s"),
+                 "--segments", "3", "--no-evaluator", "--no-report", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert f"cdsm fit: warning: {folder / 'a.csv'}: the header names the quaternion columns qx, qy, qz, qw " \
+           "(xyzw): read by those names, not by --quat wxyz (which the files without names use: b.npy)" in err, err
+    rec = read_skill(tmp_path / "s")
+    assert [d["file"] for d in rec["data"]] == ["a.csv", "b.npy"]

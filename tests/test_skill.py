@@ -33,7 +33,7 @@ import cdsm_casadi as cd
 from cdsm_casadi.cli import main
 from cdsm_casadi.plotting import CURVE_COLOR, DEMO_COLOR
 from cdsm_casadi.report import ROLLOUT_COLOR, fig_fit, fig_profiles, profiles
-from cdsm_casadi.recordings import RecordingError, example_recordings, read_recordings
+from cdsm_casadi.recordings import RecordingError, RecordingWarning, example_recordings, read_recordings
 from cdsm_casadi.skill import SkillError, fit_skill, read_skill
 
 SEG = 3          # few segments: small NLPs, quick C builds
@@ -103,14 +103,17 @@ def test_quaternion_orders_read_the_same_poses(tmp_path, order, named):
         assert r.sign_flips == 0
 
 
-def test_named_columns_win_over_quat(tmp_path):
-    """Named quaternion columns say which is which; --quat (for files that do not) changes nothing."""
+def test_named_columns_decide_the_quaternion_order(tmp_path):
+    """Named quaternion columns say which is which: a --quat that agrees changes nothing, one that
+    contradicts them is refused (tests/test_cli_messages.py: the message)."""
     se3_files(tmp_path / "d", "wxyz", True)
-    a = read_recordings([tmp_path / "d"], "SE3", quat="xyzw")
+    a = read_recordings([tmp_path / "d"], "SE3", quat="wxyz")
     b = read_recordings([tmp_path / "d"], "SE3")
     assert a.columns.quat == "wxyz"
     for ra, rb in zip(a.recordings, b.recordings):
         np.testing.assert_array_equal(ra.points, rb.points)
+    with pytest.raises(RecordingError, match=r"demo_0\.csv: --quat xyzw contradicts the header"):
+        read_recordings([tmp_path / "d"], "SE3", quat="xyzw")
 
 
 def test_positional_quaternions_need_quat(tmp_path):
@@ -210,7 +213,10 @@ def test_mixed_lengths_a_folder_and_other_formats(tmp_path):
              qx=r.as_quat()[:, 0], qy=r.as_quat()[:, 1], qz=r.as_quat()[:, 2])
     write_csv(tmp_path / "c.tsv", ["time", "px", "py", "pz", "qx", "qy", "qz", "qw"],
               np.column_stack([t, p, r.as_quat()]), sep="\t")
-    got = read_recordings([tmp_path / "a.npy", tmp_path / "b.npz", tmp_path / "c.tsv"], "SE3", quat="xyzw")
+    # b.npz names its quaternion columns in wxyz order: read by the names, and said so
+    with pytest.warns(RecordingWarning, match=r"b\.npz: the header names the quaternion columns qw, qx, qy, qz "
+                                              r"\(wxyz\): read by those names, not by --quat xyzw"):
+        got = read_recordings([tmp_path / "a.npy", tmp_path / "b.npz", tmp_path / "c.tsv"], "SE3", quat="xyzw")
     for g in got.recordings:
         np.testing.assert_allclose(cd.SO3().to_matrix(g.points[:, :4]), r.as_matrix(), atol=1e-12)
         np.testing.assert_allclose(g.points[:, 4:], p, atol=1e-15)

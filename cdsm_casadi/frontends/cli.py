@@ -28,6 +28,7 @@ import argparse
 import importlib
 import sys
 import time
+import warnings
 import webbrowser
 from pathlib import Path
 
@@ -39,7 +40,8 @@ from ..curves.fitting import FitError
 from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
 from ..extensions.ds import CurveDS
-from .recordings import MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, points_from_rows
+from .recordings import (MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, RecordingWarning,
+                         points_from_rows)
 from .report import scene_commands, send_commands
 from .skill import DEFAULT_GAINS, DEFAULT_SEGMENTS, SkillError, fit_skill, load_skill, read_skill, write_rollout
 
@@ -88,6 +90,16 @@ def _progress(args):
 
 def _fit(args) -> int:
     columns = None if args.columns is None else [c.strip() for c in args.columns.split(",") if c.strip()]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RecordingWarning)
+        try:
+            return _fit_skill(args, columns)
+        finally:
+            for w in caught:      # never silent, --quiet or not
+                print(f"cdsm fit: warning: {w.message}", file=sys.stderr)
+
+
+def _fit_skill(args, columns) -> int:
     try:
         skill = fit_skill(args.demos, args.manifold, args.out, segments=args.segments, gains=args.gains,
                           length_scale=args.length_scale, quat=args.quat, columns=columns,

@@ -12,9 +12,13 @@ may hold several). What a file's columns mean comes from its header:
 * positions ``x y z`` (also ``px``, ``pos_x``, ``position_x``, ``tx``), quaternions
   ``qw qx qy qz`` (also ``quat_w``, ``orientation_w``, ``ow``, ``rw``, ``q_w``), SPD(n) entries
   ``p11 p12 ... pnn`` (the upper triangle, or all n² entries, checked symmetric), S² ``x y z``.
-  Named quaternion columns say their order (``quat`` is then not needed, and not used); otherwise
-  (a header without such names, a file with no header, ``.npy``, ``columns=``) ``quat="xyzw"`` or ``"wxyz"`` is required and the columns
-  are taken in the order ``[time], position, quaternion`` (SE(3)).
+  Named quaternion columns say their order (xyzw or wxyz; ``quat`` is then not needed, and one
+  that contradicts the names is an error: the header decides); otherwise (a header without such
+  names, a file with no header, ``.npy``, ``columns=``) ``quat="xyzw"`` or ``"wxyz"`` is required
+  and the columns are taken in the order ``[time], position, quaternion`` (SE(3)).
+
+Every file's columns are matched to the manifold before any row is read: a file of the wrong
+width (say an S² ``.npy`` among SE(3) CSVs) is named with its width and the manifold's.
 
 Every row is checked; a bad row raises :class:`RecordingError` naming the file, the row (1-based,
 the header not counted, and the file's line), the column and the defect: not a number, not
@@ -33,6 +37,7 @@ import dataclasses
 import hashlib
 import io
 import os
+import warnings
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
@@ -68,6 +73,10 @@ _QUAT_ALIASES = ("q{c}", "q_{c}", "quat_{c}", "quaternion_{c}", "orientation_{c}
 class RecordingError(CurveFileError):
     """A recording cannot be read or has a bad row; the message names the file, the row, the
     column and the defect (a ``ValueError``)."""
+
+
+class RecordingWarning(UserWarning):
+    """Something read differently than asked, named (``cdsm fit`` prints it, ``--quiet`` or not)."""
 
 
 def manifold_for(name: str, length_scale: float = 1.0) -> Manifold:
@@ -245,7 +254,9 @@ def read_recordings(paths, manifold: str, quat: str | None = None, columns: Sequ
     """Read and validate demonstrations (see the module docstring).
 
     paths : files and/or folders. manifold : one of :data:`MANIFOLDS`. quat : ``"xyzw"`` or
-    ``"wxyz"`` (required where the columns do not name the quaternion components).
+    ``"wxyz"`` (required where the columns do not name the quaternion components; where a header
+    names them, the names decide: a ``quat`` that contradicts them raises, or, when other files
+    need it, warns with :class:`RecordingWarning`).
     columns : the file's value columns in the order of :func:`roles` (``quat`` order for the
     quaternion). time_column : its name (``"none"``: no time column; default: by name).
     time_unit : ``s`` (default), ``ms``, ``us`` or ``ns`` (ROS stamps); a demo longer than an hour
@@ -261,9 +272,13 @@ def read_recordings(paths, manifold: str, quat: str | None = None, columns: Sequ
     if time_unit not in TIME_UNITS:
         raise ValueError(f"time_unit must be one of {tuple(TIME_UNITS)}, got {show(time_unit)}")
     files = expand_paths(paths)
+    # every file's columns against the manifold first (a file of another manifold in the folder
+    # is named before any row is read), then the rows
+    tables = [_table(f, manifold, quat, columns, time_column) for f in files]
+    _check_quat_flag(files, tables, quat)
     recs, conv = [], None
-    for f in files:
-        got, c = _read_file(f, manifold, quat, columns, time_column, drop_bad)
+    for f, table in zip(files, tables):
+        got, c = _rows(f, manifold, table, drop_bad)
         for r in got:
             if r.times is not None:
                 r = dataclasses.replace(r, times=r.times * TIME_UNITS[time_unit])
@@ -283,7 +298,8 @@ def example_recordings() -> Path:
 
 
 # -- reading a table ----------------------------------------------------------------------------
-def _read_file(path: Path, manifold, quat, columns, time_column, drop_bad):
+def _table(path: Path, manifold, quat, columns, time_column) -> dict:
+    """A file's bytes parsed and its columns resolved against ``manifold`` (no row checked yet)."""
     src = str(path)
     try:
         raw = path.read_bytes()
@@ -292,8 +308,10 @@ def _read_file(path: Path, manifold, quat, columns, time_column, drop_bad):
     digest = hashlib.sha256(raw).hexdigest()
     suffix = path.suffix.lower()
     if suffix in (".json", ".txt") and raw.lstrip()[:1] in (b"{", b"["):
-        return _read_s2_json(path, manifold, digest), ColumnConvention(manifold, ("x", "y", "z"),
-                                                                          ("x", "y", "z"))
+        if manifold != "S2":
+            raise RecordingError(f"{path}: a JSON demo file (the S² text format) holds S² demos; "
+                                 f"--manifold is {manifold}", path)
+        return {"digest": digest, "s2_json": True}
     if suffix == ".npy":
         arr = _load_npy(path, raw)
         header, cells, lines = None, arr, list(range(1, arr.shape[0] + 1))
@@ -302,8 +320,20 @@ def _read_file(path: Path, manifold, quat, columns, time_column, drop_bad):
     else:
         header, cells, lines = _parse_text(path, raw, "\t" if suffix == ".tsv" else None)
     conv, value_idx, time_idx = _resolve(src, manifold, header, _width(cells), quat, columns, time_column)
-    rec = _validate(src, digest, manifold, conv, cells, lines, value_idx, time_idx, drop_bad)
-    return [rec], conv
+    named = bool(conv.quat) and header is not None and columns is None and (
+        _by_name(manifold, [h.lower() for h in header], exclude=time_idx) is not None)
+    return {"digest": digest, "s2_json": False, "conv": conv, "cells": cells, "lines": lines,
+            "value_idx": value_idx, "time_idx": time_idx, "named_quat": named}
+
+
+def _rows(path: Path, manifold, t: dict, drop_bad: bool):
+    """(the file's recordings, its column convention): its rows checked (see the module docstring)."""
+    if t["s2_json"]:
+        return _read_s2_json(path, manifold, t["digest"]), ColumnConvention(manifold, ("x", "y", "z"),
+                                                                               ("x", "y", "z"))
+    rec = _validate(str(path), t["digest"], manifold, t["conv"], t["cells"], t["lines"], t["value_idx"],
+                    t["time_idx"], drop_bad)
+    return [rec], t["conv"]
 
 
 def _width(cells) -> int:
@@ -420,18 +450,20 @@ def _resolve(src, manifold, header, width, quat, columns, time_column):
         found = _by_name(manifold, lower, exclude=t_idx)
         if found is not None:
             idx, rl, named_quat = found
-            # named columns say which is which: ``quat`` is for the files whose columns do not
+            # named columns say which is which: ``quat`` is for the files whose columns do not, and
+            # one that contradicts the names is refused (a wrong order would silently change the skill)
+            if has_quat:
+                _check_quat_order(src, header, idx, rl, named_quat)
+            elif manifold in ("R2", "R3", "S2"):
+                _check_no_quat(src, manifold, header, lower, t_idx)
             return _convention(manifold, header, idx, rl, t_idx, named_quat if has_quat else None), idx, t_idx
     if lower is not None and _by_name(manifold, lower, exclude=t_idx, partial=True):
         missing = _missing(manifold, lower, t_idx, quat)
         raise RecordingError(f"{src}: no column for {', '.join(missing)} ({manifold} needs "
                              f"{', '.join(roles(manifold, quat or 'xyzw'))}; header: {', '.join(header)})", src)
-    # positional: [time], then the roles in order
-    if has_quat and quat is None:
-        what = "has no header" if lower is None else "does not name the quaternion columns (qx qy qz qw)"
-        raise RecordingError(f"{src}: the file {what}; give --quat xyzw or --quat wxyz (and --columns "
-                             f"if the order is not [time,] {', '.join(roles(manifold, 'xyzw'))})", src)
-    want = roles(manifold, quat)
+    # positional: [time], then the roles in order; the width first (a file of another manifold),
+    # then the quaternion order
+    want = roles(manifold, quat or "xyzw")
     n_spd = _spd_n(manifold)
     if n_spd and width - (0 if t_idx is None else 1) in (n_spd * n_spd, n_spd * n_spd + 1) and \
             width not in (len(want), len(want) + 1):
@@ -441,12 +473,107 @@ def _resolve(src, manifold, header, width, quat, columns, time_column):
         t_idx = 0
     rest = [i for i in range(width) if i != t_idx]
     if len(rest) != n_val:
-        raise RecordingError(f"{src}: {width} columns{' (one of them time)' if t_idx is not None else ''}, "
-                             f"{manifold} needs {n_val} ({', '.join(want)}) plus an optional time column"
-                             + (f"; header: {', '.join(header)}" if header else ""), src)
+        raise RecordingError(_width_message(src, manifold, header, width, t_idx, want), src)
+    if has_quat and quat is None:
+        what = "has no header" if lower is None else "does not name the quaternion columns (qx qy qz qw)"
+        raise RecordingError(f"{src}: the file {what}; give --quat xyzw or --quat wxyz (and --columns "
+                             f"if the order is not [time,] {', '.join(roles(manifold, 'xyzw'))})", src)
     names = tuple(header[i] for i in rest) if header else want
     tname = (header[t_idx] if header else "t") if t_idx is not None else None
     return ColumnConvention(manifold, names, want, tname, quat if has_quat else None), rest, t_idx
+
+
+def _width_message(src, manifold, header, width, t_idx, want) -> str:
+    """A file whose width is not the manifold's: its width, the manifold's, and the manifolds whose
+    points are that wide (a folder that mixes files of two manifolds)."""
+    n_val = len(want)
+    what = _role_list(manifold, want)
+    if t_idx is not None:
+        need = f"{n_val} value columns ({what}) besides the time column '{header[t_idx] if header else 't'}'"
+        fits = _manifolds_of_width(width - 1)
+        have = f"{width} columns, one of them time"
+    else:
+        need = f"{n_val} columns ({what}), or {n_val + 1} with a time column first"
+        fits = _manifolds_of_width(width, with_time=True)
+        have = f"{width} column{'s' if width != 1 else ''}"
+    msg = f"{src}: {have}, but {manifold} needs {need}"
+    if fits:
+        n = width - (t_idx is not None)
+        msg += f"; {n} {'value ' if t_idx is not None else ''}column{'s' if n != 1 else ''} fit {fits}: " \
+               f"a file of another manifold?"
+    return msg + (f" (header: {', '.join(header)})" if header else "")
+
+
+def _role_list(manifold, want) -> str:
+    if manifold == "SE3":
+        return "x, y, z and a quaternion"
+    if manifold == "SO3":
+        return "a quaternion"
+    return ", ".join(want)
+
+
+def _manifolds_of_width(n: int, with_time: bool = False) -> str:
+    """The ``--manifold`` names whose points take ``n`` value columns (``with_time``: or n − 1 and
+    a time column)."""
+    def widths(m):
+        k = _spd_n(m)
+        return (k * (k + 1) // 2, k * k) if k else (len(roles(m)),)
+    exact = [m for m in MANIFOLDS if n in widths(m)]
+    timed = [m for m in MANIFOLDS if with_time and n - 1 in widths(m) and m not in exact]
+    return ", ".join(exact) + (f" (or {', '.join(timed)} with a time column)" if timed else "")
+
+
+def _check_no_quat(src, manifold, header, lower, t_idx) -> None:
+    """A header that names a whole quaternion besides the positions is a pose recording, not one of
+    ``manifold`` (``--columns`` takes the position columns alone, where that is meant)."""
+    qi = [_find(lower, _QUAT_ALIASES, c, t_idx) for c in "xyzw"]
+    if all(i is not None for i in qi):
+        names = ", ".join(header[i] for i in sorted(qi))
+        raise RecordingError(f"{src}: the header names a quaternion ({names}) besides the positions: "
+                             f"a pose recording (--manifold SE3 or SO3), not {manifold} points; to fit "
+                             f"{manifold} to its positions alone give --columns "
+                             f"{','.join(header[i] for i in _by_name(manifold, lower, t_idx)[0])}", src)
+
+
+def _quat_names(conv: ColumnConvention) -> str:
+    """The quaternion columns as the file names them, in the file's order."""
+    return ", ".join(n for n, r in zip(conv.names, conv.roles) if r.startswith("q"))
+
+
+def _check_quat_order(src, header, idx, rl, named_quat) -> None:
+    """Quaternion columns named in the header: in the order xyzw or wxyz (the orders a column
+    convention, and a rollout written in it, can hold)."""
+    if named_quat not in QUAT_ORDERS:
+        names = ", ".join(header[i] for i, r in sorted(zip(idx, rl)) if r.startswith("q"))
+        raise RecordingError(f"{src}: the header names the quaternion columns in the order {names} "
+                             f"({named_quat}), neither xyzw nor wxyz; reorder the columns, or give "
+                             f"--columns x,y,z,qx,qy,qz,qw --quat xyzw by name", src)
+
+
+def _check_quat_flag(files, tables, quat) -> None:
+    """An explicit ``quat`` against the files whose header names the quaternion columns: the names
+    decide. Where no file needs ``quat`` (all name their columns), one that contradicts a header is
+    an error; where some file needs it (no names), a named file that disagrees is read by its names
+    and a :class:`RecordingWarning` says so (never silently)."""
+    if quat is None:
+        return
+    named = [(f, t["conv"]) for f, t in zip(files, tables) if not t["s2_json"] and t["named_quat"]]
+    clash = [(f, c) for f, c in named if c.quat != quat]
+    if not clash:
+        return
+    users = [f for f, t in zip(files, tables) if not t["s2_json"] and not t["named_quat"]]
+    f, c = clash[0]
+    if not users:
+        more = f" ({len(clash)} files in all)" if len(clash) > 1 else ""
+        raise RecordingError(f"{f}: --quat {quat} contradicts the header, which names the quaternion "
+                             f"columns {_quat_names(c)} ({c.quat}){more}; the header decides: drop --quat "
+                             f"(or give --quat {c.quat}), or, if the header is wrong, give --columns "
+                             f"x,y,z,... in --quat order", f)
+    for f, c in clash:
+        warnings.warn(RecordingWarning(
+            f"{f}: the header names the quaternion columns {_quat_names(c)} ({c.quat}): read by those "
+            f"names, not by --quat {quat} (which the files without names use: {Path(users[0]).name}"
+            f"{f' and {len(users) - 1} more' if len(users) > 1 else ''})"), stacklevel=3)
 
 
 def _convention(manifold, header, idx, rl, t_idx, quat):
@@ -491,10 +618,7 @@ def _by_name(manifold, lower, exclude=None, partial=False):
         if not all(i is not None for _, i in allc):
             return None
         order = "".join(c for c, _ in sorted(zip("wxyz", qi), key=lambda p: p[1]))
-        quat = order if order in QUAT_ORDERS else None
-        if quat is None:
-            return None
-        return [i for _, i in allc], [r for r, _ in allc], quat
+        return [i for _, i in allc], [r for r, _ in allc], order     # not xyzw or wxyz: refused
     comps = [(c, _find(lower, _POS_ALIASES, c, exclude)) for c in roles(manifold)]
     if partial:
         got = [i is not None for _, i in comps]
@@ -639,9 +763,6 @@ def _defect(manifold, conv, value_idx, exc) -> str:
 
 
 def _read_s2_json(path, manifold, digest) -> list[Recording]:
-    if manifold != "S2":
-        raise RecordingError(f"{path}: a JSON demo file (the S² text format) holds S² demos; "
-                             f"--manifold is {manifold}", path)
     data = load_s2_txt(path, atol=UNIT_TOL)
     M = Sphere()
     out = []
@@ -678,5 +799,6 @@ def write_table(path, columns: ColumnConvention, points, times=None) -> Path:
 
 
 __all__ = ["MANIFOLDS", "ColumnConvention", "example_recordings", "Recording", "Recordings", "RecordingError",
+           "RecordingWarning",
            "expand_paths",
            "manifold_for", "points_from_rows", "read_recordings", "roles", "write_table"]
