@@ -7,6 +7,8 @@
   ``--quat`` question or row; a ``--quat`` that contradicts a header naming the quaternion
   columns is refused, one beside files that need it is warned about; pose files for a point
   manifold are refused.
+* ``cdsm rollout --from``: a non-unit quaternion is named in the skill's column order (the order
+  the user typed), with the values as typed.
 """
 from __future__ import annotations
 
@@ -20,7 +22,8 @@ import pytest
 import cdsm_casadi as cd
 from cdsm_casadi.cli import main
 from cdsm_casadi.core.messages import plain, show
-from cdsm_casadi.recordings import RecordingError, example_recordings, read_recordings
+from cdsm_casadi.recordings import (ColumnConvention, RecordingError, example_recordings, point_from_row,
+                                   read_recordings)
 from cdsm_casadi.skill import read_skill
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -189,3 +192,49 @@ def test_quat_for_unnamed_files_beside_named_ones_warns(tmp_path, capsys):
            "(xyzw): read by those names, not by --quat wxyz (which the files without names use: b.npy)" in err, err
     rec = read_skill(tmp_path / "s")
     assert [d["file"] for d in rec["data"]] == ["a.csv", "b.npy"]
+
+
+# -- cdsm rollout --from: in the skill's columns --------------------------------------------------
+@pytest.fixture(scope="module")
+def wxyz_skill(tmp_path_factory):
+    """A skill fitted to files whose header names wxyz (so --from is typed in wxyz) and one in
+    xyzw, without the C build."""
+    base = tmp_path_factory.mktemp("skills")
+    out = {}
+    for order in ("xyzw", "wxyz"):
+        folder = base / f"demos_{order}"
+        folder.mkdir()
+        for f in sorted(example_recordings().glob("*.csv")):
+            rows = np.loadtxt(f, delimiter=",", skiprows=1)
+            cols = [0, 1, 2, 3, 4, 5, 6, 7] if order == "xyzw" else [0, 1, 2, 3, 7, 4, 5, 6]
+            names = ["t", "x", "y", "z"] + [f"q{c}" for c in order]
+            np.savetxt(folder / f.name, rows[:, cols], delimiter=",", header=",".join(names), comments="")
+        out[order] = base / f"skill_{order}"
+        assert main(["fit", str(folder), "--manifold", "SE3", "--out", str(out[order]), "--segments", "3",
+                     "--no-evaluator", "--no-report", "--quiet"]) == 0
+    return out
+
+
+@pytest.mark.parametrize("order", ["xyzw", "wxyz"])
+def test_rollout_from_names_the_quaternion_as_typed(wxyz_skill, tmp_path, order):
+    q_typed = {"xyzw": "-0.517,-0.830,0.0,0.5", "wxyz": "0.5,-0.517,-0.830,0.0"}[order]
+    names = ", ".join(f"q{c}" for c in order)
+    msg = _fit_error(["rollout", str(wxyz_skill[order]), "--from", f"0.20,0.18,0.48,{q_typed}",
+                      "--out", str(tmp_path / "r.csv")])
+    assert msg == (f"cdsm rollout: --from: the quaternion {names} = {q_typed.replace(',', ', ')} ({order}, "
+                   f"the skill's column order) has norm 1.09827, not 1 (off by 0.0983 > 0.01); give a unit "
+                   f"quaternion"), msg
+    assert not (tmp_path / "r.csv").exists()
+    # within 1e-2 of unit (typed decimals): re-normalised, the rollout written
+    q_ok = {"xyzw": "-0.517,-0.830,0.0,0.21", "wxyz": "0.21,-0.517,-0.830,0.0"}[order]
+    assert main(["rollout", str(wxyz_skill[order]), "--from", f"0.20,0.18,0.48,{q_ok}", "--steps", "5",
+                 "--out", str(tmp_path / "r.csv"), "--quiet"]) == 0
+    assert (tmp_path / "r.csv").read_text().splitlines()[0] == "t,x,y,z," + names.replace(", ", ",")
+
+
+def test_point_from_row_unit_vector():
+    conv = ColumnConvention("S2", ("dx", "dy", "dz"), ("x", "y", "z"))
+    with pytest.raises(ValueError, match=r"^start: the unit vector dx, dy, dz = 0.5, 0.5, 0.0 has norm "
+                                         r"0.707107, not 1 \(off by 0.293 > 0.01\); give a unit vector$"):
+        point_from_row(conv, np.array([0.5, 0.5, np.float64(0.0)]), who="start")
+    np.testing.assert_allclose(point_from_row(conv, [0.0, 0.0, 1.005]), [0.0, 0.0, 1.0], rtol=0, atol=1e-15)

@@ -41,7 +41,7 @@ from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
 from ..extensions.ds import CurveDS
 from .recordings import (MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, RecordingWarning,
-                         points_from_rows)
+                         point_from_row)
 from .report import scene_commands, send_commands
 from .skill import DEFAULT_GAINS, DEFAULT_SEGMENTS, SkillError, fit_skill, load_skill, read_skill, write_rollout
 
@@ -169,7 +169,8 @@ def _view_live(args, info) -> int:
     return 0
 
 
-def _parse_point(text: str, n: int) -> np.ndarray:
+def _parse_point(text: str, n: int) -> tuple[np.ndarray, list[str]]:
+    """(the values, the texts as typed) of ``--from``."""
     parts = [p for p in text.replace(",", " ").split() if p]
     try:
         vals = np.array([float(p) for p in parts])
@@ -177,19 +178,21 @@ def _parse_point(text: str, n: int) -> np.ndarray:
         raise SystemExit(f"cdsm rollout: --from must be {n} numbers, got {show(text)}") from None
     if vals.size != n or not np.all(np.isfinite(vals)):
         raise SystemExit(f"cdsm rollout: --from must be {n} finite numbers, got {vals.size} ({show(text)})")
-    return vals
+    return vals, parts
 
 
 def _rollout(args) -> int:
     try:
         info = read_skill(args.skill_dir)
         conv = ColumnConvention.from_dict(info["columns"])
-        x0 = points_from_rows(conv, _parse_point(args.x0, len(conv.names))[None])[0]
+        # in the skill's columns and order, checked there (the message names them as typed)
+        vals, typed = _parse_point(args.x0, len(conv.names))
+        x0 = point_from_row(conv, vals, who="--from", typed=typed)
         use_ev = info.get("evaluator") is not None and not args.python
         model = load_skill(args.skill_dir, evaluator=use_ev, canonicalize=True) if use_ev else \
             load_skill(args.skill_dir)
         if not use_ev:
-            x0 = model.manifold.point_check("cdsm rollout --from", canonicalize=True).check(x0[None], True)[0]
+            x0 = model.manifold.point_check("--from", canonicalize=True).check(x0[None], True)[0]
         X = model.rollout(x0, args.dt, args.steps)
     except (SkillError, ValueError, FileNotFoundError) as exc:
         raise SystemExit(f"cdsm rollout: {exc}") from None

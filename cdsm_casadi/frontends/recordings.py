@@ -783,6 +783,32 @@ def points_from_rows(columns: ColumnConvention, rows) -> np.ndarray:
     return _points_from_roles(columns.manifold, dict(zip(columns.roles, rows.T)))
 
 
+def point_from_row(columns: ColumnConvention, row, who: str = "row", typed: Sequence[str] | None = None) -> np.ndarray:
+    """One point (library layout) from one row ``(len(names),)`` in ``columns``' convention, its
+    unit part (quaternion, unit vector) checked in that convention: off norm 1 by more than
+    :data:`UNIT_TOL` raises ``ValueError`` naming the columns in the row's order and the values as
+    given (``typed``: the texts they were parsed from); within it, re-normalised. Other
+    constraints (SPD) are the manifold's point check's."""
+    row = np.asarray(row, dtype=float)
+    point = points_from_rows(columns, row[None])[0]
+    con = manifold_for(columns.manifold).point_constraint
+    if con["kind"] != "unit":
+        return point
+    a, b = con["start"], con["stop"]
+    n = float(np.linalg.norm(point[a:b]))
+    if abs(n - 1.0) <= UNIT_TOL:
+        point[a:b] /= n
+        return point
+    quat = columns.manifold in ("SO3", "SE3")
+    k = [i for i, r in enumerate(columns.roles) if r.startswith("q") or not quat]   # the row's order
+    texts = [typed[i] if typed is not None else show(float(row[i])) for i in k]
+    order = f" ({columns.quat}, the skill's column order)" if quat else ""
+    raise ValueError(f"{who}: the {'quaternion' if quat else 'unit vector'} "
+                     f"{', '.join(columns.names[i] for i in k)} = {', '.join(texts)}{order} has norm {n:.6g}, "
+                     f"not 1 (off by {abs(n - 1.0):.3g} > {UNIT_TOL:g}); give a unit "
+                     f"{'quaternion' if quat else 'vector'}")
+
+
 def write_table(path, columns: ColumnConvention, points, times=None) -> Path:
     """Write points (library layout) as CSV/TSV (by suffix) in ``columns``' convention
     (the time column first when ``times`` is given), atomically."""
@@ -801,4 +827,4 @@ def write_table(path, columns: ColumnConvention, points, times=None) -> Path:
 __all__ = ["MANIFOLDS", "ColumnConvention", "example_recordings", "Recording", "Recordings", "RecordingError",
            "RecordingWarning",
            "expand_paths",
-           "manifold_for", "points_from_rows", "read_recordings", "roles", "write_table"]
+           "manifold_for", "point_from_row", "points_from_rows", "read_recordings", "roles", "write_table"]
