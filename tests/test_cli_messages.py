@@ -9,10 +9,12 @@
   manifold are refused.
 * ``cdsm rollout --from``: a non-unit quaternion is named in the skill's column order (the order
   the user typed), with the values as typed.
+* ``--help``: plain text for ``cdsm`` and every subcommand (no reStructuredText markup).
 """
 from __future__ import annotations
 
 import ast
+import re
 import shutil
 from pathlib import Path
 
@@ -20,7 +22,7 @@ import numpy as np
 import pytest
 
 import cdsm_casadi as cd
-from cdsm_casadi.cli import main
+from cdsm_casadi.cli import main, plain_text
 from cdsm_casadi.core.messages import plain, show
 from cdsm_casadi.recordings import (ColumnConvention, RecordingError, example_recordings, point_from_row,
                                    read_recordings)
@@ -238,3 +240,45 @@ def test_point_from_row_unit_vector():
                                          r"0.707107, not 1 \(off by 0.293 > 0.01\); give a unit vector$"):
         point_from_row(conv, np.array([0.5, 0.5, np.float64(0.0)]), who="start")
     np.testing.assert_allclose(point_from_row(conv, [0.0, 0.0, 1.005]), [0.0, 0.0, 1.0], rtol=0, atol=1e-15)
+
+
+# -- --help is plain text ------------------------------------------------------------------------
+RST = re.compile(r"``|:(func|class|meth|mod|attr|data|exc|obj):`|`[^`\n]+`_?|^\s*Layer \d+ \(", re.M)
+
+
+def _help(argv, capsys) -> str:
+    with pytest.raises(SystemExit) as info:
+        main([*argv, "--help"])
+    assert info.value.code == 0
+    return capsys.readouterr().out
+
+
+def _commands(argv, capsys, depth=0):
+    """Every command under ``argv`` (read from the usage line's ``{a,b,...}``), with its help."""
+    text = _help(argv, capsys)
+    yield argv, text
+    m = re.search(r"\{([a-z0-9,-]+)\}", text.split("\n\n")[0])
+    if m and depth < 3:
+        for name in m.group(1).split(","):
+            yield from _commands([*argv, name], capsys, depth + 1)
+
+
+def test_help_is_plain_text(capsys):
+    """``cdsm --help`` and every subcommand's: no reStructuredText (````x````, ``:func:``, ```x```)
+    and no "Layer 7" line (the module docstrings are the source of some of it)."""
+    seen = {}
+    for argv, text in _commands([], capsys):
+        seen[" ".join(["cdsm", *argv])] = text
+        bad = [ln for ln in text.splitlines() if RST.search(ln)]
+        assert not bad, f"cdsm {' '.join(argv)} --help:\n" + "\n".join(bad)
+    for cmd in ("cdsm", "cdsm fit", "cdsm rollout", "cdsm view", "cdsm codegen", "cdsm bench",
+                "cdsm bench lasa-s2", "cdsm bench multi", "cdsm sim"):
+        assert cmd in seen, sorted(seen)
+    assert "the Franka dressing simulation (needs the sim extra)" in seen["cdsm"]
+    assert "latency of the generated C evaluator" in seen["cdsm bench codegen"]     # a description
+
+
+def test_plain_text():
+    doc = "See :func:`~cdsm_casadi.recordings.read_recordings`, :class:`cd.Sphere` and ``cdsm fit``::\n\n" \
+          "    cdsm fit X\n\nLayer 7 (front ends).\n"
+    assert plain_text(doc) == "See read_recordings, cd.Sphere and cdsm fit:\n\n    cdsm fit X\n"

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 import time
 import warnings
@@ -56,6 +57,18 @@ BENCHES = {
     "damping": "damping",
     "sim": "sim",
 }
+
+
+def plain_text(doc: str) -> str:
+    """A docstring as ``--help`` prints it: reStructuredText markup gone (````x```` → x,
+    ``:func:`~a.b`` → b, ```x``` → x, a closing ``::`` → ``:``) and the "Layer N (...)." line dropped."""
+    text = re.sub(r":[a-z]+:`(~?)([^`]*)`", lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2),
+                  doc)
+    text = re.sub(r"``([^`]+)``", r"\1", text)
+    text = re.sub(r"`([^`]+)`_?", r"\1", text)
+    text = re.sub(r"::$", ":", text, flags=re.M)
+    text = re.sub(r"^\s*Layer \d+ \([^)]*\)\.\s*$", "", text, flags=re.M)
+    return re.sub(r"\n{3,}", "\n\n", text).strip() + "\n"
 
 
 def _codegen(args) -> int:
@@ -269,7 +282,7 @@ def _add_sim(sub) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="cdsm", description=__doc__,
+    parser = argparse.ArgumentParser(prog="cdsm", description=plain_text(__doc__),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     bench = sub.add_parser("bench", help="run a benchmark (prints figures, writes JSON)")
@@ -281,7 +294,8 @@ def main(argv=None) -> int:
             if exc.name and exc.name.startswith("cdsm_casadi.frontends.bench"):
                 continue
             raise
-        p = bench_sub.add_parser(name, help=(module.__doc__ or "").strip().splitlines()[0])
+        summary = plain_text((module.__doc__ or "").strip().splitlines()[0]).strip()
+        p = bench_sub.add_parser(name, help=summary, description=summary)
         module.add_arguments(p)
         p.set_defaults(func=module.run)
     cg = sub.add_parser("codegen", help="generate and compile a C evaluator of a curve's DS")
