@@ -24,6 +24,7 @@ import pytest
 import cdsm_casadi as cd
 from cdsm_casadi.cli import main, plain_text
 from cdsm_casadi.core.messages import plain, show
+from cdsm_casadi.extensions.damping import damping_from_covariance
 from cdsm_casadi.recordings import (ColumnConvention, RecordingError, example_recordings, point_from_row,
                                    read_recordings)
 from cdsm_casadi.skill import read_skill
@@ -90,7 +91,34 @@ NUMPY_ERRORS = [
                                                    trim_rest=F(0.7)), "0.7"),
     ("fit_phase v_max", lambda c: cd.fit_phase(c, v_max=F(-0.18)), "-0.18"),
     ("PointCheck tol", lambda c: cd.Sphere().point_check("who", tol=F(-0.18)), "-0.18"),
+    ("check_point index", lambda c: cd.Sphere().check_point(np.array([[0.0, 0.0, 1.0], [np.nan, 0.0, 0.0]])),
+     "index (1, 0)"),
+    ("covariance index", lambda c: damping_from_covariance(np.array([np.eye(2), -np.eye(2)]), 1.0),
+     "covariance (1,)"),
 ]
+
+
+def _npy_recording(tmp_path, rows, name="demo.npy"):
+    np.save(tmp_path / name, np.asarray(rows, dtype=float))
+    return tmp_path / name
+
+
+#: recordings from .npy: the cells arrive as numpy scalars (t, then the values)
+NPY_ERRORS = [
+    ("a NaN cell", "R2", [[0, 0.1, 0.2], [1, np.nan, 0.3], [2, 0.2, 0.2], [3, 0.3, 0.1]],
+     "demo.npy row 2 (line 2): column 'x': nan is not a finite number"),
+    ("time not increasing", "R2", [[0, 0.1, 0.2], [0.18, 0.2, 0.3], [0.18, 0.2, 0.2], [1, 0.3, 0.1]],
+     "demo.npy row 3 (line 3): column 't': time 0.18 is not after the previous row's 0.18"),
+]
+
+
+@pytest.mark.parametrize("what,manifold,rows,text", NPY_ERRORS, ids=[w for w, *_ in NPY_ERRORS])
+def test_recording_errors_show_plain_numbers(tmp_path, what, manifold, rows, text):
+    path = _npy_recording(tmp_path, rows)
+    with pytest.raises(RecordingError) as info:
+        read_recordings([path], manifold)
+    msg = str(info.value)
+    assert "np." not in msg and text in msg, msg
 
 
 @pytest.mark.parametrize("what,call,number", NUMPY_ERRORS, ids=[w for w, _, _ in NUMPY_ERRORS])

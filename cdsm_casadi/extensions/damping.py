@@ -234,7 +234,7 @@ def damping_from_covariance(cov, d: float, scale: float = 1.0) -> np.ndarray:
     hi = np.abs(lam).max(axis=-1)
     if np.any(lo < -1e-9 * np.maximum(hi, 1e-300) - 1e-300):
         idx = np.unravel_index(int(np.argmin(lo)), lo.shape) if lo.ndim else ()
-        raise ValueError(f"damping_from_covariance: covariance {idx} has a negative eigenvalue "
+        raise ValueError(f"damping_from_covariance: covariance {show(idx)} has a negative eigenvalue "
                          f"{float(np.min(lo)):.3g}: not positive semi-definite")
     g = scale / (np.maximum(lam, 0.0) + d)
     D = np.einsum("...ik,...k,...jk->...ij", V, g, V)

@@ -27,6 +27,7 @@ import casadi as ca
 
 from ...core._layout import POINT_TOL, PointCheck, from_cols, point_defect, to_cols
 from ...core._ops import backend, is_casadi
+from ...core.messages import show
 
 
 def as_rng(rng) -> np.random.Generator:
@@ -186,7 +187,7 @@ class Manifold:
                 f"{self.name}: {what} must have trailing shape {tuple(shape)}, got {arr.shape}")
         if not np.all(np.isfinite(arr)):
             bad = np.argwhere(~np.isfinite(arr))[0]
-            raise ValueError(f"{self.name}: {what} has a non-finite entry at index {tuple(bad)}")
+            raise ValueError(f"{self.name}: {what} has a non-finite entry at index {show(tuple(bad))}")
         return arr
 
     # -- helpers ---------------------------------------------------------------------------
