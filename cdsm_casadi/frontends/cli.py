@@ -230,7 +230,9 @@ def _add_skill_commands(sub) -> None:
     f.add_argument("--length-scale", type=float, default=None,
                    help="SE(3): metres per radian of the screw metric (default: from the demos)")
     f.add_argument("--quat", choices=QUAT_ORDERS, default=None,
-                   help="quaternion order in the files; required when the columns do not say (no qx.. names)")
+                   help="quaternion order in the files; required when the columns do not say (no qx.. "
+                        "names); where a header names them, the names decide: a --quat that "
+                        "contradicts them is an error (a warning where other files need --quat)")
     f.add_argument("--columns", default=None,
                    help="the files' value columns, comma-separated, in the order x,y,z then the quaternion "
                         "in --quat order (SE3), p11,p12,.. (SPD)")
