@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from ._io import CurveFileError
+from .messages import show
 
 __all__ = ["PARAMS_CODES", "file_sha256", "params_crc32", "params_crc32_hex", "params_text", "parse_params_text",
            "params_h_text", "params_c_header", "params_c_source"]
@@ -102,18 +103,18 @@ def parse_params_text(text: str, src, size: int | None = None) -> np.ndarray:
                              f"(truncated, or written by an older version)", src)
     m = _TRAILER.fullmatch(lines[-1].rstrip("\r"))
     if m is None:
-        raise CurveFileError(f"{src} line {len(lines)}: {lines[-1][:60]!r} is not the trailer "
+        raise CurveFileError(f"{src} line {len(lines)}: {show(lines[-1][:60])} is not the trailer "
                              f"'# cdsm-params n=<count> crc32=0x<8 hex digits>'", src)
     vals = []
     for i, line in enumerate(lines[:-1]):
         s = line.strip()
         if not _NUMBER.fullmatch(s):
-            raise CurveFileError(f"{src} line {i + 1}: {s[:40]!r} is not a number", src)
+            raise CurveFileError(f"{src} line {i + 1}: {show(s[:40])} is not a number", src)
         vals.append(float(s))
     v = np.array(vals, dtype=float)
     if not np.all(np.isfinite(v)):
         bad = int(np.flatnonzero(~np.isfinite(v))[0])
-        raise CurveFileError(f"{src} line {bad + 1}: {lines[bad].strip()[:40]!r} is not a finite double", src)
+        raise CurveFileError(f"{src} line {bad + 1}: {show(lines[bad].strip()[:40])} is not a finite double", src)
     n = int(m.group(1))
     if n != v.size:
         raise CurveFileError(f"{src}: {v.size} numbers, its trailer says n={n}", src)

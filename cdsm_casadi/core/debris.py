@@ -31,6 +31,8 @@ import time
 import warnings
 from pathlib import Path
 
+from .messages import show
+
 __all__ = ["OTHER_HOST_AGE", "TAG_PATTERN", "owner_tag", "parse_tag", "process_start", "owner_alive",
            "remove_stale", "remove_stale_once"]
 
@@ -138,7 +140,7 @@ def remove_stale(folder, pattern: str | re.Pattern, *, now: float | None = None)
     same time is no error; one that cannot be removed (permissions) gives a warning."""
     rx = re.compile(pattern) if isinstance(pattern, str) else pattern
     if "tag" not in rx.groupindex:
-        raise ValueError(f"remove_stale: the pattern {rx.pattern!r} has no group named 'tag'")
+        raise ValueError(f"remove_stale: the pattern {show(rx.pattern)} has no group named 'tag'")
     folder = Path(folder)
     try:
         entries = list(os.scandir(folder))

@@ -12,9 +12,13 @@ may hold several). What a file's columns mean comes from its header:
 * positions ``x y z`` (also ``px``, ``pos_x``, ``position_x``, ``tx``), quaternions
   ``qw qx qy qz`` (also ``quat_w``, ``orientation_w``, ``ow``, ``rw``, ``q_w``), SPD(n) entries
   ``p11 p12 ... pnn`` (the upper triangle, or all n² entries, checked symmetric), S² ``x y z``.
-  Named quaternion columns say their order (``quat`` is then not needed, and not used); otherwise
-  (a header without such names, a file with no header, ``.npy``, ``columns=``) ``quat="xyzw"`` or ``"wxyz"`` is required and the columns
-  are taken in the order ``[time], position, quaternion`` (SE(3)).
+  Named quaternion columns say their order (xyzw or wxyz; ``quat`` is then not needed, and one
+  that contradicts the names is an error: the header decides); otherwise (a header without such
+  names, a file with no header, ``.npy``, ``columns=``) ``quat="xyzw"`` or ``"wxyz"`` is required
+  and the columns are taken in the order ``[time], position, quaternion`` (SE(3)).
+
+Every file's columns are matched to the manifold before any row is read: a file of the wrong
+width (say an S² ``.npy`` among SE(3) CSVs) is named with its width and the manifold's.
 
 Every row is checked; a bad row raises :class:`RecordingError` naming the file, the row (1-based,
 the header not counted, and the file's line), the column and the defect: not a number, not
@@ -33,6 +37,7 @@ import dataclasses
 import hashlib
 import io
 import os
+import warnings
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
@@ -41,6 +46,7 @@ from typing import Sequence
 import numpy as np
 
 from ..core._io import CurveFileError, atomic_write_text
+from ..core.messages import show
 from ..geometry.manifolds import SE3, SO3, SPD, Euclidean, Manifold, Sphere
 from .datasets import load_s2_txt
 
@@ -69,13 +75,17 @@ class RecordingError(CurveFileError):
     column and the defect (a ``ValueError``)."""
 
 
+class RecordingWarning(UserWarning):
+    """Something read differently than asked, named (``cdsm fit`` prints it, ``--quiet`` or not)."""
+
+
 def manifold_for(name: str, length_scale: float = 1.0) -> Manifold:
     """The manifold of a ``--manifold`` name (``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2``, ``SPD3``)."""
     table = {"R2": lambda: Euclidean(2), "R3": lambda: Euclidean(3), "S2": lambda: Sphere(),
              "SO3": lambda: SO3(), "SE3": lambda: SE3(length_scale=length_scale),
              "SPD2": lambda: SPD(2), "SPD3": lambda: SPD(3)}
     if name not in table:
-        raise ValueError(f"unknown manifold {name!r}; expected one of {', '.join(MANIFOLDS)}")
+        raise ValueError(f"unknown manifold {show(name)}; expected one of {', '.join(MANIFOLDS)}")
     return table[name]()
 
 
@@ -244,7 +254,9 @@ def read_recordings(paths, manifold: str, quat: str | None = None, columns: Sequ
     """Read and validate demonstrations (see the module docstring).
 
     paths : files and/or folders. manifold : one of :data:`MANIFOLDS`. quat : ``"xyzw"`` or
-    ``"wxyz"`` (required where the columns do not name the quaternion components).
+    ``"wxyz"`` (required where the columns do not name the quaternion components; where a header
+    names them, the names decide: a ``quat`` that contradicts them raises, or, when other files
+    need it, warns with :class:`RecordingWarning`).
     columns : the file's value columns in the order of :func:`roles` (``quat`` order for the
     quaternion). time_column : its name (``"none"``: no time column; default: by name).
     time_unit : ``s`` (default), ``ms``, ``us`` or ``ns`` (ROS stamps); a demo longer than an hour
@@ -254,15 +266,19 @@ def read_recordings(paths, manifold: str, quat: str | None = None, columns: Sequ
     Raises :class:`RecordingError` (a ``ValueError``) naming file, row, column and defect.
     """
     if manifold not in MANIFOLDS:
-        raise ValueError(f"unknown manifold {manifold!r}; expected one of {', '.join(MANIFOLDS)}")
+        raise ValueError(f"unknown manifold {show(manifold)}; expected one of {', '.join(MANIFOLDS)}")
     if quat is not None and quat not in QUAT_ORDERS:
-        raise ValueError(f"quat must be one of {QUAT_ORDERS}, got {quat!r}")
+        raise ValueError(f"quat must be one of {QUAT_ORDERS}, got {show(quat)}")
     if time_unit not in TIME_UNITS:
-        raise ValueError(f"time_unit must be one of {tuple(TIME_UNITS)}, got {time_unit!r}")
+        raise ValueError(f"time_unit must be one of {tuple(TIME_UNITS)}, got {show(time_unit)}")
     files = expand_paths(paths)
+    # every file's columns against the manifold first (a file of another manifold in the folder
+    # is named before any row is read), then the rows
+    tables = [_table(f, manifold, quat, columns, time_column) for f in files]
+    _check_quat_flag(files, tables, quat)
     recs, conv = [], None
-    for f in files:
-        got, c = _read_file(f, manifold, quat, columns, time_column, drop_bad)
+    for f, table in zip(files, tables):
+        got, c = _rows(f, manifold, table, drop_bad)
         for r in got:
             if r.times is not None:
                 r = dataclasses.replace(r, times=r.times * TIME_UNITS[time_unit])
@@ -282,7 +298,8 @@ def example_recordings() -> Path:
 
 
 # -- reading a table ----------------------------------------------------------------------------
-def _read_file(path: Path, manifold, quat, columns, time_column, drop_bad):
+def _table(path: Path, manifold, quat, columns, time_column) -> dict:
+    """A file's bytes parsed and its columns resolved against ``manifold`` (no row checked yet)."""
     src = str(path)
     try:
         raw = path.read_bytes()
@@ -291,8 +308,10 @@ def _read_file(path: Path, manifold, quat, columns, time_column, drop_bad):
     digest = hashlib.sha256(raw).hexdigest()
     suffix = path.suffix.lower()
     if suffix in (".json", ".txt") and raw.lstrip()[:1] in (b"{", b"["):
-        return _read_s2_json(path, manifold, digest), ColumnConvention(manifold, ("x", "y", "z"),
-                                                                          ("x", "y", "z"))
+        if manifold != "S2":
+            raise RecordingError(f"{path}: a JSON demo file (the S² text format) holds S² demos; "
+                                 f"--manifold is {manifold}", path)
+        return {"digest": digest, "s2_json": True}
     if suffix == ".npy":
         arr = _load_npy(path, raw)
         header, cells, lines = None, arr, list(range(1, arr.shape[0] + 1))
@@ -301,8 +320,20 @@ def _read_file(path: Path, manifold, quat, columns, time_column, drop_bad):
     else:
         header, cells, lines = _parse_text(path, raw, "\t" if suffix == ".tsv" else None)
     conv, value_idx, time_idx = _resolve(src, manifold, header, _width(cells), quat, columns, time_column)
-    rec = _validate(src, digest, manifold, conv, cells, lines, value_idx, time_idx, drop_bad)
-    return [rec], conv
+    named = bool(conv.quat) and header is not None and columns is None and (
+        _by_name(manifold, [h.lower() for h in header], exclude=time_idx) is not None)
+    return {"digest": digest, "s2_json": False, "conv": conv, "cells": cells, "lines": lines,
+            "value_idx": value_idx, "time_idx": time_idx, "named_quat": named}
+
+
+def _rows(path: Path, manifold, t: dict, drop_bad: bool):
+    """(the file's recordings, its column convention): its rows checked (see the module docstring)."""
+    if t["s2_json"]:
+        return _read_s2_json(path, manifold, t["digest"]), ColumnConvention(manifold, ("x", "y", "z"),
+                                                                               ("x", "y", "z"))
+    rec = _validate(str(path), t["digest"], manifold, t["conv"], t["cells"], t["lines"], t["value_idx"],
+                    t["time_idx"], drop_bad)
+    return [rec], t["conv"]
 
 
 def _width(cells) -> int:
@@ -392,7 +423,7 @@ def _resolve(src, manifold, header, width, quat, columns, time_column):
     t_idx = None
     if time_column is not None and time_column.lower() != "none":
         if lower is None or time_column.lower() not in lower:
-            raise RecordingError(f"{src}: no time column {time_column!r} (header: "
+            raise RecordingError(f"{src}: no time column {show(time_column)} (header: "
                                  f"{', '.join(header) if header else 'none'})", src)
         t_idx = lower.index(time_column.lower())
     elif time_column is None and lower is not None:
@@ -412,25 +443,27 @@ def _resolve(src, manifold, header, width, quat, columns, time_column):
         idx = []
         for c in columns:
             if c.lower() not in lower:
-                raise RecordingError(f"{src}: no column {c!r} (header: {', '.join(header)})", src)
+                raise RecordingError(f"{src}: no column {show(c)} (header: {', '.join(header)})", src)
             idx.append(lower.index(c.lower()))
         return _convention(manifold, header, idx, want, t_idx, quat), idx, t_idx
     if lower is not None:
         found = _by_name(manifold, lower, exclude=t_idx)
         if found is not None:
             idx, rl, named_quat = found
-            # named columns say which is which: ``quat`` is for the files whose columns do not
+            # named columns say which is which: ``quat`` is for the files whose columns do not, and
+            # one that contradicts the names is refused (a wrong order would silently change the skill)
+            if has_quat:
+                _check_quat_order(src, header, idx, rl, named_quat)
+            elif manifold in ("R2", "R3", "S2"):
+                _check_no_quat(src, manifold, header, lower, t_idx)
             return _convention(manifold, header, idx, rl, t_idx, named_quat if has_quat else None), idx, t_idx
     if lower is not None and _by_name(manifold, lower, exclude=t_idx, partial=True):
         missing = _missing(manifold, lower, t_idx, quat)
         raise RecordingError(f"{src}: no column for {', '.join(missing)} ({manifold} needs "
                              f"{', '.join(roles(manifold, quat or 'xyzw'))}; header: {', '.join(header)})", src)
-    # positional: [time], then the roles in order
-    if has_quat and quat is None:
-        what = "has no header" if lower is None else "does not name the quaternion columns (qx qy qz qw)"
-        raise RecordingError(f"{src}: the file {what}; give --quat xyzw or --quat wxyz (and --columns "
-                             f"if the order is not [time,] {', '.join(roles(manifold, 'xyzw'))})", src)
-    want = roles(manifold, quat)
+    # positional: [time], then the roles in order; the width first (a file of another manifold),
+    # then the quaternion order
+    want = roles(manifold, quat or "xyzw")
     n_spd = _spd_n(manifold)
     if n_spd and width - (0 if t_idx is None else 1) in (n_spd * n_spd, n_spd * n_spd + 1) and \
             width not in (len(want), len(want) + 1):
@@ -440,12 +473,107 @@ def _resolve(src, manifold, header, width, quat, columns, time_column):
         t_idx = 0
     rest = [i for i in range(width) if i != t_idx]
     if len(rest) != n_val:
-        raise RecordingError(f"{src}: {width} columns{' (one of them time)' if t_idx is not None else ''}, "
-                             f"{manifold} needs {n_val} ({', '.join(want)}) plus an optional time column"
-                             + (f"; header: {', '.join(header)}" if header else ""), src)
+        raise RecordingError(_width_message(src, manifold, header, width, t_idx, want), src)
+    if has_quat and quat is None:
+        what = "has no header" if lower is None else "does not name the quaternion columns (qx qy qz qw)"
+        raise RecordingError(f"{src}: the file {what}; give --quat xyzw or --quat wxyz (and --columns "
+                             f"if the order is not [time,] {', '.join(roles(manifold, 'xyzw'))})", src)
     names = tuple(header[i] for i in rest) if header else want
     tname = (header[t_idx] if header else "t") if t_idx is not None else None
     return ColumnConvention(manifold, names, want, tname, quat if has_quat else None), rest, t_idx
+
+
+def _width_message(src, manifold, header, width, t_idx, want) -> str:
+    """A file whose width is not the manifold's: its width, the manifold's, and the manifolds whose
+    points are that wide (a folder that mixes files of two manifolds)."""
+    n_val = len(want)
+    what = _role_list(manifold, want)
+    if t_idx is not None:
+        need = f"{n_val} value columns ({what}) besides the time column '{header[t_idx] if header else 't'}'"
+        fits = _manifolds_of_width(width - 1)
+        have = f"{width} columns, one of them time"
+    else:
+        need = f"{n_val} columns ({what}), or {n_val + 1} with a time column first"
+        fits = _manifolds_of_width(width, with_time=True)
+        have = f"{width} column{'s' if width != 1 else ''}"
+    msg = f"{src}: {have}, but {manifold} needs {need}"
+    if fits:
+        n = width - (t_idx is not None)
+        msg += f"; {n} {'value ' if t_idx is not None else ''}column{'s' if n != 1 else ''} fit {fits}: " \
+               f"a file of another manifold?"
+    return msg + (f" (header: {', '.join(header)})" if header else "")
+
+
+def _role_list(manifold, want) -> str:
+    if manifold == "SE3":
+        return "x, y, z and a quaternion"
+    if manifold == "SO3":
+        return "a quaternion"
+    return ", ".join(want)
+
+
+def _manifolds_of_width(n: int, with_time: bool = False) -> str:
+    """The ``--manifold`` names whose points take ``n`` value columns (``with_time``: or n − 1 and
+    a time column)."""
+    def widths(m):
+        k = _spd_n(m)
+        return (k * (k + 1) // 2, k * k) if k else (len(roles(m)),)
+    exact = [m for m in MANIFOLDS if n in widths(m)]
+    timed = [m for m in MANIFOLDS if with_time and n - 1 in widths(m) and m not in exact]
+    return ", ".join(exact) + (f" (or {', '.join(timed)} with a time column)" if timed else "")
+
+
+def _check_no_quat(src, manifold, header, lower, t_idx) -> None:
+    """A header that names a whole quaternion besides the positions is a pose recording, not one of
+    ``manifold`` (``--columns`` takes the position columns alone, where that is meant)."""
+    qi = [_find(lower, _QUAT_ALIASES, c, t_idx) for c in "xyzw"]
+    if all(i is not None for i in qi):
+        names = ", ".join(header[i] for i in sorted(qi))
+        raise RecordingError(f"{src}: the header names a quaternion ({names}) besides the positions: "
+                             f"a pose recording (--manifold SE3 or SO3), not {manifold} points; to fit "
+                             f"{manifold} to its positions alone give --columns "
+                             f"{','.join(header[i] for i in _by_name(manifold, lower, t_idx)[0])}", src)
+
+
+def _quat_names(conv: ColumnConvention) -> str:
+    """The quaternion columns as the file names them, in the file's order."""
+    return ", ".join(n for n, r in zip(conv.names, conv.roles) if r.startswith("q"))
+
+
+def _check_quat_order(src, header, idx, rl, named_quat) -> None:
+    """Quaternion columns named in the header: in the order xyzw or wxyz (the orders a column
+    convention, and a rollout written in it, can hold)."""
+    if named_quat not in QUAT_ORDERS:
+        names = ", ".join(header[i] for i, r in sorted(zip(idx, rl)) if r.startswith("q"))
+        raise RecordingError(f"{src}: the header names the quaternion columns in the order {names} "
+                             f"({named_quat}), neither xyzw nor wxyz; reorder the columns, or give "
+                             f"--columns x,y,z,qx,qy,qz,qw --quat xyzw by name", src)
+
+
+def _check_quat_flag(files, tables, quat) -> None:
+    """An explicit ``quat`` against the files whose header names the quaternion columns: the names
+    decide. Where no file needs ``quat`` (all name their columns), one that contradicts a header is
+    an error; where some file needs it (no names), a named file that disagrees is read by its names
+    and a :class:`RecordingWarning` says so (never silently)."""
+    if quat is None:
+        return
+    named = [(f, t["conv"]) for f, t in zip(files, tables) if not t["s2_json"] and t["named_quat"]]
+    clash = [(f, c) for f, c in named if c.quat != quat]
+    if not clash:
+        return
+    users = [f for f, t in zip(files, tables) if not t["s2_json"] and not t["named_quat"]]
+    f, c = clash[0]
+    if not users:
+        more = f" ({len(clash)} files in all)" if len(clash) > 1 else ""
+        raise RecordingError(f"{f}: --quat {quat} contradicts the header, which names the quaternion "
+                             f"columns {_quat_names(c)} ({c.quat}){more}; the header decides: drop --quat "
+                             f"(or give --quat {c.quat}), or, if the header is wrong, give --columns "
+                             f"x,y,z,... in --quat order", f)
+    for f, c in clash:
+        warnings.warn(RecordingWarning(
+            f"{f}: the header names the quaternion columns {_quat_names(c)} ({c.quat}): read by those "
+            f"names, not by --quat {quat} (which the files without names use: {Path(users[0]).name}"
+            f"{f' and {len(users) - 1} more' if len(users) > 1 else ''})"), stacklevel=3)
 
 
 def _convention(manifold, header, idx, rl, t_idx, quat):
@@ -490,10 +618,7 @@ def _by_name(manifold, lower, exclude=None, partial=False):
         if not all(i is not None for _, i in allc):
             return None
         order = "".join(c for c, _ in sorted(zip("wxyz", qi), key=lambda p: p[1]))
-        quat = order if order in QUAT_ORDERS else None
-        if quat is None:
-            return None
-        return [i for _, i in allc], [r for r, _ in allc], quat
+        return [i for _, i in allc], [r for r, _ in allc], order     # not xyzw or wxyz: refused
     comps = [(c, _find(lower, _POS_ALIASES, c, exclude)) for c in roles(manifold)]
     if partial:
         got = [i is not None for _, i in comps]
@@ -529,12 +654,12 @@ def _validate(src, digest, manifold, conv, cells, lines, value_idx, time_idx, dr
             try:
                 x = float(v)
             except ValueError:
-                bad.setdefault(k, f"column '{col_name(i)}': {v!r} is not a number")
+                bad.setdefault(k, f"column '{col_name(i)}': {show(v)} is not a number")
                 return np.nan
         else:
             x = float(v)
         if not np.isfinite(x):
-            bad.setdefault(k, f"column '{col_name(i)}': {v!r} is not a finite number")
+            bad.setdefault(k, f"column '{col_name(i)}': {show(v)} is not a finite number")
         return x
 
     cols = {}
@@ -578,7 +703,7 @@ def _validate(src, digest, manifold, conv, cells, lines, value_idx, time_idx, dr
                     i, j = np.unravel_index(np.argmax(np.abs(points[k] - points[k].T)), points[k].shape)
                     a, b = _name_of(conv, f"p{i + 1}{j + 1}"), _name_of(conv, f"p{j + 1}{i + 1}")
                     bad[k] = (f"columns '{a}', '{b}': "
-                              f"matrix not symmetric ({points[k][i, j]!r} vs {points[k][j, i]!r})")
+                              f"matrix not symmetric ({show(points[k][i, j])} vs {show(points[k][j, i])})")
         points = 0.5 * (points + np.swapaxes(points, -1, -2))
     if times is not None:
         last = None
@@ -586,7 +711,7 @@ def _validate(src, digest, manifold, conv, cells, lines, value_idx, time_idx, dr
             if k in bad:
                 continue
             if last is not None and not times[k] > last:
-                bad[k] = f"column '{conv.time}': time {times[k]!r} is not after the previous row's {last!r}"
+                bad[k] = f"column '{conv.time}': time {show(times[k])} is not after the previous row's {show(last)}"
                 continue
             last = times[k]
     if bad and not drop_bad:
@@ -638,9 +763,6 @@ def _defect(manifold, conv, value_idx, exc) -> str:
 
 
 def _read_s2_json(path, manifold, digest) -> list[Recording]:
-    if manifold != "S2":
-        raise RecordingError(f"{path}: a JSON demo file (the S² text format) holds S² demos; "
-                             f"--manifold is {manifold}", path)
     data = load_s2_txt(path, atol=UNIT_TOL)
     M = Sphere()
     out = []
@@ -661,6 +783,32 @@ def points_from_rows(columns: ColumnConvention, rows) -> np.ndarray:
     return _points_from_roles(columns.manifold, dict(zip(columns.roles, rows.T)))
 
 
+def point_from_row(columns: ColumnConvention, row, who: str = "row", typed: Sequence[str] | None = None) -> np.ndarray:
+    """One point (library layout) from one row ``(len(names),)`` in ``columns``' convention, its
+    unit part (quaternion, unit vector) checked in that convention: off norm 1 by more than
+    :data:`UNIT_TOL` raises ``ValueError`` naming the columns in the row's order and the values as
+    given (``typed``: the texts they were parsed from); within it, re-normalised. Other
+    constraints (SPD) are the manifold's point check's."""
+    row = np.asarray(row, dtype=float)
+    point = points_from_rows(columns, row[None])[0]
+    con = manifold_for(columns.manifold).point_constraint
+    if con["kind"] != "unit":
+        return point
+    a, b = con["start"], con["stop"]
+    n = float(np.linalg.norm(point[a:b]))
+    if abs(n - 1.0) <= UNIT_TOL:
+        point[a:b] /= n
+        return point
+    quat = columns.manifold in ("SO3", "SE3")
+    k = [i for i, r in enumerate(columns.roles) if r.startswith("q") or not quat]   # the row's order
+    texts = [typed[i] if typed is not None else show(float(row[i])) for i in k]
+    order = f" ({columns.quat}, the skill's column order)" if quat else ""
+    raise ValueError(f"{who}: the {'quaternion' if quat else 'unit vector'} "
+                     f"{', '.join(columns.names[i] for i in k)} = {', '.join(texts)}{order} has norm {n:.6g}, "
+                     f"not 1 (off by {abs(n - 1.0):.3g} > {UNIT_TOL:g}); give a unit "
+                     f"{'quaternion' if quat else 'vector'}")
+
+
 def write_table(path, columns: ColumnConvention, points, times=None) -> Path:
     """Write points (library layout) as CSV/TSV (by suffix) in ``columns``' convention
     (the time column first when ``times`` is given), atomically."""
@@ -677,5 +825,6 @@ def write_table(path, columns: ColumnConvention, points, times=None) -> Path:
 
 
 __all__ = ["MANIFOLDS", "ColumnConvention", "example_recordings", "Recording", "Recordings", "RecordingError",
+           "RecordingWarning",
            "expand_paths",
-           "manifold_for", "points_from_rows", "read_recordings", "roles", "write_table"]
+           "manifold_for", "point_from_row", "points_from_rows", "read_recordings", "roles", "write_table"]

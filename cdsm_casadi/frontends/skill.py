@@ -66,6 +66,7 @@ from ..core._io import CurveFileError, atomic_write_json, atomic_write_text, che
 from ..core.checksum import file_sha256, params_h_text, params_text, parse_params_text
 from ..core.codegen_util import compile_c, find_compiler
 from ..core.debris import TAG_PATTERN, owner_tag, remove_stale, remove_stale_once
+from ..core.messages import show
 from ..curves.curve import BezierCurve, curve_from_file_dict, manifold_to_dict
 from ..curves.fitting import fit_curve
 from ..evaluators.evaluator import load_evaluator
@@ -288,7 +289,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     written then), :class:`SkillError` when ``out`` exists and is not a skill folder.
     """
     if manifold not in MANIFOLDS:
-        raise ValueError(f"fit_skill: unknown manifold {manifold!r}; expected one of {', '.join(MANIFOLDS)}")
+        raise ValueError(f"fit_skill: unknown manifold {show(manifold)}; expected one of {', '.join(MANIFOLDS)}")
     gains = tuple(float(g) for g in gains)
     if len(gains) != 3 or not all(np.isfinite(g) and g > 0 for g in gains):
         raise ValueError(f"fit_skill: gains must be three positive numbers k_tc, k_nc, k_g, got {gains}")
@@ -297,10 +298,10 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     if length_scale is not None and manifold != "SE3":
         raise ValueError(f"fit_skill: length_scale is for SE3 only (manifold {manifold})")
     if length_scale is not None and not (np.isfinite(length_scale) and length_scale > 0):
-        raise ValueError(f"fit_skill: length_scale must be positive, got {length_scale!r}")
+        raise ValueError(f"fit_skill: length_scale must be positive, got {show(length_scale)}")
     if name in RESERVED_NAMES or not name.isidentifier() or not name.isascii():
         raise ValueError(f"fit_skill: name must be a C identifier other than {', '.join(RESERVED_NAMES)}, "
-                         f"got {name!r}")
+                         f"got {show(name)}")
     out = Path(os.path.abspath(out))      # a name to put the staging folder beside, even for "."
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not _is_skill(out))):
         raise SkillError(f"fit_skill: {out} exists and is not a skill folder (no skill.json); choose "
@@ -436,7 +437,7 @@ def read_skill(directory, verify: bool = True) -> dict:
         raise SkillError(f"{src}: version 1, written before skill.json listed the sha256 of every file of the "
                          f"skill: its evaluator and parameter files cannot be checked; {_RERUN}")
     if info.get("version") != SKILL_VERSION:
-        raise CurveFileError(f"{src}: 'version' is {info.get('version')!r}, expected {SKILL_VERSION}", str(src))
+        raise CurveFileError(f"{src}: 'version' is {show(info.get('version'))}, expected {SKILL_VERSION}", str(src))
     want = get_key(info, "sha256", str(src), "a cdsm-skill file", str, "a string")
     try:
         got = skill_sha256(info)
@@ -452,7 +453,7 @@ def read_skill(directory, verify: bool = True) -> dict:
     for name, h in files.items():
         if not isinstance(name, str) or Path(name).name != name or name in ("", ".", "..", "skill.json") \
                 or not (isinstance(h, str) and re.fullmatch(r"[0-9a-f]{64}", h)):
-            raise CurveFileError(f"{src}: 'files' entry {name!r}: {h!r} is not a file name of the folder with "
+            raise CurveFileError(f"{src}: 'files' entry {show(name)}: {show(h)} is not a file name of the folder with "
                                  f"its sha256 (64 hex digits)", str(src))
     if verify:
         verify_skill(d, info)
@@ -504,7 +505,7 @@ def verify_skill(directory, info: dict | None = None) -> dict:
         return info
     for k in ("manifest", "params", "params_header"):
         if not isinstance(ev.get(k), str):
-            raise CurveFileError(f"{d / 'skill.json'}: 'evaluator.{k}' is {ev.get(k)!r}, expected a file name",
+            raise CurveFileError(f"{d / 'skill.json'}: 'evaluator.{k}' is {show(ev.get(k))}, expected a file name",
                                  str(d / "skill.json"))
     mpath = d / ev["manifest"]
     manifest = _json(d, info, ev["manifest"], "a cdsm-evaluator manifest")
@@ -527,7 +528,7 @@ def verify_skill(directory, info: dict | None = None) -> dict:
     Pt = parse_params_text(text, str(ppath), size=P.size)
     if not np.array_equal(Pt, P) or np.any(np.signbit(Pt) != np.signbit(P)):
         i = int(np.flatnonzero((Pt != P) | (np.signbit(Pt) != np.signbit(P)))[0])
-        raise SkillError(f"{ppath}: line {i + 1} is {Pt[i]!r}, {mpath.name}'s params[{i}] {P[i]!r}; {_RERUN}")
+        raise SkillError(f"{ppath}: line {i + 1} is {show(Pt[i])}, {mpath.name}'s params[{i}] {show(P[i])}; {_RERUN}")
     hpath = d / ev["params_header"]
     m = re.search(r"#define \w+_PARAMS_CRC32 (0x[0-9a-f]{8})u",
                   _verified_bytes(d, info, ev["params_header"]).decode("utf-8", "replace"))
