@@ -40,6 +40,47 @@ NEAR_ZERO = 1e-9           # tangent norm of the "near zero" samples
 FAR = 5.0                  # tangent norm of the "cut" samples where there is no cut locus
 KINDS = ("generic", "small", "near", "equal", "cut")
 
+# -- the closest-point projection (tests/test_phase.py, test_rollout.py, test_ds.py) -----------
+# The projection (cdsm_casadi.symbolic.ds_graph.ds_function) keeps, of its Newton iterates, the
+# one with the smallest *computed* objective φ. φ is computed to a few ulps of its size, and near
+# its minimiser s* it rises only by ½ φ''(s*) δs²: an iterate δs away from s* ties to rounding
+# with a converged one while ½ φ'' δs² ≤ 2 · (rounding of one φ), so the phase is resolved to
+#     δs ≤ 2 √(PROJ_TOL["phi_ulps"] · ε · |φ| / φ'')          (≈ 1e-8 for |φ| ≈ 1, φ'' ≈ 10)
+# (README "Warm-started rollouts": "its own ~1e-8 phase resolution"), whichever iterate the
+# projection prefers among those that tie. This is a bound on the phase, not on any measurement:
+# it holds for every BLAS kernel (the fitted curve changes in its last digits, the bound is
+# computed from the curve at hand) and for a projection that resolves the phase better.
+PROJ_TOL = {
+    "phi_ulps": 4,         # rounding of one evaluation of φ (−x·γ on S²: exp_p and a dot
+                           # product), in units of ε·|φ|; measured ≤ 1.2 on the LASA Sine curve
+    "reference": 1e-13,    # brentq on the first-order condition (well conditioned: its error
+                           # is ≈ ε·|γ'|/φ'', ~1e-16), plus the FD of φ'' used in the bounds
+    "rounding": 1e-12,     # floor of derived bounds on O(1) quantities computed from the phase
+}
+EPS = float(np.finfo(float).eps)
+
+
+def phase_resolution(phi, phi_dd):
+    """Per-sample phase resolution of the projection: 2 √(phi_ulps · ε · |φ| / φ'')."""
+    return 2.0 * np.sqrt(PROJ_TOL["phi_ulps"] * EPS * np.abs(phi) / np.asarray(phi_dd))
+
+
+def reference_phase(curve, x, s_near, half_width=2e-3):
+    """An independent high-accuracy projection: the root of the first-order condition
+    ⟨log_γ(s) x, γ'(s)⟩ = 0 (scipy's brentq) in [s_near ∓ half_width] for each point."""
+    from scipy.optimize import brentq
+    M = curve.manifold
+
+    def g(s, xi):
+        p = curve(s)
+        return float(M.inner(p, M.log(p, xi), curve.velocity(s)))
+
+    out = []
+    for xi, si in zip(np.asarray(x), np.atleast_1d(s_near)):
+        lo, hi = max(si - half_width, 0.0), min(si + half_width, 1.0)
+        out.append(brentq(g, lo, hi, args=(xi,), xtol=1e-16, rtol=4 * EPS, maxiter=200))
+    return np.array(out)
+
 
 def manifolds():
     """Every manifold the property tests run over (SPD when it exists)."""
