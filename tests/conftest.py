@@ -33,6 +33,9 @@ TOL = {
     "fd_step": 1e-6,       # central difference step for first derivatives
     "fd2_step": 1e-4,      # step for second differences (Hessians)
     "codegen": 1e-12,      # generated C vs symbolic evaluation
+    "equal_dist": 2e-14,   # dist(x, x): exact 0 on most manifolds; SPD(n): ‖log(x^-½ x x^-½)‖
+                           # with the congruence I + O(ε·κ(x)) per entry, ≲ 2·n·ε·κ for n ≤ 3,
+                           # κ ≤ e² (random_point): 2e-14 (measured ≤ 5e-16; was 1e-15 ≈ 4.5 ε)
 }
 N_SAMPLES = 8
 CUT_GAP = 1e-3             # distance of the "near cut locus" samples from the cut locus
@@ -40,19 +43,24 @@ NEAR_ZERO = 1e-9           # tangent norm of the "near zero" samples
 FAR = 5.0                  # tangent norm of the "cut" samples where there is no cut locus
 KINDS = ("generic", "small", "near", "equal", "cut")
 
-# -- the closest-point projection (tests/test_phase.py, test_rollout.py, test_ds.py) -----------
+# -- the closest-point projection (tests/test_phase.py) ----------------------------------------
 # The projection (cdsm_casadi.symbolic.ds_graph.ds_function) keeps, of its Newton iterates, the
-# one with the smallest *computed* objective φ. φ is computed to a few ulps of its size, and near
-# its minimiser s* it rises only by ½ φ''(s*) δs²: an iterate δs away from s* ties to rounding
-# with a converged one while ½ φ'' δs² ≤ 2 · (rounding of one φ), so the phase is resolved to
-#     δs ≤ 2 √(PROJ_TOL["phi_ulps"] · ε · |φ| / φ'')          (≈ 1e-8 for |φ| ≈ 1, φ'' ≈ 10)
-# (README "Warm-started rollouts": "its own ~1e-8 phase resolution"), whichever iterate the
-# projection prefers among those that tie. This is a bound on the phase, not on any measurement:
-# it holds for every BLAS kernel (the fitted curve changes in its last digits, the bound is
-# computed from the curve at hand) and for a projection that resolves the phase better.
+# one with the smallest *computed* objective φ. One evaluation of φ is exact to
+# PROJ_TOL["phi_ulps"]·ε·σ_φ, σ_φ the size of φ's rounding (S²: φ = −x·γ, σ_φ = 1; SO(3):
+# −(q·q_γ)², σ_φ = 1; ½ d² (Euclidean, SE(3)): the residual's rounding ε·|x| times d, so
+# σ_φ = d·|x|, |x| the norm of the point's coordinates). Near its minimiser s*, φ rises only by ½ φ'' δs²: an
+# iterate δs away ties to rounding with a converged one while ½ φ'' δs² ≤ 2·phi_ulps·ε·σ_φ, so
+# the phase is resolved to
+#     δs ≤ 2 √(phi_ulps · ε · σ_φ / φ'')          (≈ 1e-8 on S² for φ'' ≈ 10)
+# (README "Warm-started rollouts": "its own ~1e-8 phase resolution"), whichever of the tying
+# iterates the projection keeps (assumed: one of the Newton iterates converged, as 4 exact steps
+# from the grid's bracket do on these curves). A bound on the phase, computed from the curve at
+# hand, not a measurement: it holds under every BLAS kernel (the fitted curve changes in its
+# last digits) and for a projection that resolves the phase better.
 PROJ_TOL = {
-    "phi_ulps": 4,         # rounding of one evaluation of φ (−x·γ on S²: exp_p and a dot
-                           # product), in units of ε·|φ|; measured ≤ 1.2 on the LASA Sine curve
+    "phi_ulps": 4,         # rounding of one evaluation of φ (S²: exp_p and a 3-term dot product),
+                           # in units of ε·σ_φ; the tie seen under OPENBLAS_CORETYPE=Haswell on
+                           # the LASA Sine curve is 1.2 ulps (0.18 of the bound there)
     "reference": 1e-13,    # brentq on the first-order condition (well conditioned: its error
                            # is ≈ ε·|γ'|/φ'', ~1e-16), plus the FD of φ'' used in the bounds
     "rounding": 1e-12,     # floor of derived bounds on O(1) quantities computed from the phase
@@ -60,9 +68,9 @@ PROJ_TOL = {
 EPS = float(np.finfo(float).eps)
 
 
-def phase_resolution(phi, phi_dd):
-    """Per-sample phase resolution of the projection: 2 √(phi_ulps · ε · |φ| / φ'')."""
-    return 2.0 * np.sqrt(PROJ_TOL["phi_ulps"] * EPS * np.abs(phi) / np.asarray(phi_dd))
+def phase_resolution(phi_scale, phi_dd):
+    """Phase resolution of the projection: 2 √(phi_ulps · ε · σ_φ / φ''), per sample."""
+    return 2.0 * np.sqrt(PROJ_TOL["phi_ulps"] * EPS * np.asarray(phi_scale) / np.asarray(phi_dd))
 
 
 def reference_phase(curve, x, s_near, half_width=2e-3):
@@ -80,6 +88,7 @@ def reference_phase(curve, x, s_near, half_width=2e-3):
         lo, hi = max(si - half_width, 0.0), min(si + half_width, 1.0)
         out.append(brentq(g, lo, hi, args=(xi,), xtol=1e-16, rtol=4 * EPS, maxiter=200))
     return np.array(out)
+
 
 
 def manifolds():

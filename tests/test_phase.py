@@ -136,7 +136,7 @@ def test_ds_with_phase_layer_properties(lasa):
     h = 1e-5
     phi = -np.sum(x * curve(s_ref), axis=1)                # S²: φ = −x·γ(s)
     phi_dd = -np.sum(x * (curve.velocity(s_ref + h) - curve.velocity(s_ref - h)), axis=1) / (2 * h)
-    res = phase_resolution(phi, phi_dd) + PROJ_TOL["reference"]
+    res = phase_resolution(np.abs(phi), phi_dd) + PROJ_TOL["reference"]   # σ_φ = |φ| ≈ 1
     for name, got in (("phase layer", e["s"]), ("plain", ep["s"])):
         err = np.abs(got - s_ref)
         assert np.all(err <= res), f"{name}: phase error / resolution {np.max(err / res):.3g} at {np.argmax(err / res)}"
