@@ -66,7 +66,7 @@ def test_dist_is_norm_of_log(ev, kind):
     assert_close(ev.sq_dist(s.x, s.y), d ** 2, tol_for(kind), f"{ev} sq_dist vs dist²")
     assert np.all(d >= 0)
     if kind == "equal":
-        assert_close(d, np.zeros_like(d), 1e-15, f"{ev} dist(x, x)", rel=False)
+        assert_close(d, np.zeros_like(d), TOL["equal_dist"], f"{ev} dist(x, x)", rel=False)
 
 
 @kinds

@@ -744,7 +744,9 @@ def test_sampling_and_tangent_basis(n):
     m.check_tangent(P, V)
     B = m.tangent_basis(P[0])
     assert B.shape == (m.dim, n, n) and m.dim == n * (n + 1) // 2
-    np.testing.assert_allclose(np.einsum("aij,bij->ab", B, B), np.eye(m.dim), atol=1e-15)
+    # Gram matrix of the basis: each entry a sum of n² products of O(1) entries, ≤ n²·ε each way
+    # (rtol=0: the default rtol of 1e-7 would loosen the diagonal)
+    np.testing.assert_allclose(np.einsum("aij,bij->ab", B, B), np.eye(m.dim), rtol=0, atol=4 * n * n * 2.3e-16)
     np.testing.assert_array_equal(B, np.swapaxes(B, -1, -2))
     # isotropic in the metric: E‖v‖² = scale² · dim
     Vs = m.random_tangent(np.broadcast_to(P[0], (4000, n, n)), rng)
