@@ -14,11 +14,17 @@ from cdsm_casadi.projection import SphereProjection, projection_for, register_pr
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_ds import random_curve  # noqa: E402
 
-#: warm-started vs full-projection rollouts. The full projection keeps the best of its Newton
-#: iterates by the objective φ, which near its minimum is flat to rounding over a phase interval
-#: of ≈ √ε: it resolves the phase to ~1e-8, the warm start (converged on dφ/ds) better; measured
-#: ≤ 4e-8 over 200 steps on the LASA shapes.
-TOL_WARM = 2e-7
+#: warm-started vs full-projection rollouts (max |ΔX| over 200 steps). Not derived: a measured
+#: number with margin. The full projection keeps the best of its Newton iterates by φ, flat to
+#: rounding over ≈ √ε (conftest.phase_resolution: ~1e-8 where φ'' ≈ 10); the warm Newton stops
+#: after a step ≤ NEWTON_TOL = 3e-5, leaving ≈ C·(3e-5)², C = |φ'''|/(2φ''). Near the slow end of
+#: a LASA curve (s ≈ 0.996, |γ'| ≈ 0.4–1.3) both are worse: the full projection's phase was
+#: measured 2e-7 – 5.4e-7 off a brentq reference (Sshape, Spoon), ≈ 4× its rounding resolution,
+#: and a step's f moves by |∂f/∂s| ≈ 2–7 per unit phase. A per-step bound DT·|∂f/∂s|·(δs_full
+#: + δs_warm) summed over the steps is ~1e-6 – 1e-2 (vacuous where φ'' ≤ 0), so the trajectories
+#: are compared at a fixed level: largest seen 1.3e-7 (Sshape, OPENBLAS_CORETYPE=Haswell; unset
+#: 2e-8), 1e-6 leaves 7×. Was 2e-7 ("measured ≤ 4e-8"), 1.5× above the Haswell run.
+TOL_WARM = 1e-6
 DT, STEPS = 0.01, 200
 GOAL = np.array([0.0, 0.0, 1.0])
 
@@ -191,6 +197,9 @@ def test_sphere_segment_derivatives_match_differentiation(theta):
     closed = ca.Function("closed", [s], list(projection_for(M).projection_segment_derivatives(
         ca.DM(x), ca.DM(p), ca.DM(w2), ca.DM(w3), (s - k0) * inv, inv)))
     want, got = [float(v) for v in ad(s0)], [float(v) for v in closed(s0)]
+    # closed form vs AD of the same φ: different formulas, both backward stable; the series
+    # branch (θ² < 0.1) truncates below 1e-16 (test_sphere_segment_series_tables); the
+    # derivatives carry 1/(k1 − k0)² ≈ 11 and θ-cancellations of a few ulps
     np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-13)
 
     def phi(sv):           # numpy oracle: the sphere's exp written out, no CasADi
@@ -202,7 +211,7 @@ def test_sphere_segment_derivatives_match_differentiation(theta):
     fd_g = (phi(s0 + h) - phi(s0 - h)) / (2 * h)
     h = 1e-4
     fd_h = (phi(s0 + h) - 2 * phi(s0) + phi(s0 - h)) / h ** 2
-    assert got[0] == pytest.approx(phi(s0), abs=1e-14)
+    assert got[0] == pytest.approx(phi(s0), abs=1e-14)     # same formula, |φ| ≤ 1: a few ulps
     assert got[1] == pytest.approx(fd_g, abs=1e-6 * max(1, abs(fd_g)))
     assert got[2] == pytest.approx(fd_h, abs=1e-4 * max(1, abs(fd_h)))
 
