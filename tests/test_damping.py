@@ -204,6 +204,8 @@ def test_blend_is_identity_on_the_curve(se3_vds):
     vds, ds = se3_vds
     X = vds.curve(np.linspace(0.02, 0.98, 15))
     e = vds.evaluate(X)
+    # SE(3): φ = ½ d², rounded to ε·d·|x|, so on the curve a tie among Newton iterates leaves
+    # d ≤ 4·phi_ulps·ε·|x| ~ 1e-14 (conftest.PROJ_TOL; S²'s −x·γ would leave ~1e-8)
     assert np.all(e["dist"] < 1e-9)
     assert np.all(e["alpha"] < 1e-20)            # smoothstep of a round-off distance
     np.testing.assert_allclose(e["D"], np.broadcast_to(np.eye(6), e["D"].shape), atol=1e-14)
@@ -287,6 +289,8 @@ def test_generated_damping_matches_python(se3_vds_c):
         np.testing.assert_allclose(c["Df"], e["Df"], atol=1e-12)
         np.testing.assert_allclose(ev.f(x), e["Df"], atol=1e-12)
         np.testing.assert_allclose(c["f"], e["f"], atol=1e-12)
+        # the generated C and the in-process graph: the same SX graph, the same operations in
+        # the same order, so even the projection's choice among tying iterates is the same
         assert abs(c["dist"] - e["dist"]) < 1e-12 and abs(c["s"] - e["s"]) < 1e-12
         np.testing.assert_allclose(c["pi"], e["pi"], atol=1e-12)
     X = np.stack(_points_near(vds.curve, M, np.random.default_rng(12), 10))

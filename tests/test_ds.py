@@ -108,6 +108,8 @@ def test_goal_is_equilibrium(case):
     name, curve, ds = case
     f = ds(curve.end_point)
     assert np.all(np.isfinite(f))
+    # the grid holds s = 1, where d = 0: the Newton steps start at the minimiser and move by
+    # ≈ ε·|γ'|/φ'', clamped at 1; ζ(1) = 0 and log_x x = 0, so f and 1 − s are rounding
     assert np.max(np.abs(f)) < 1e-9
     assert ds.phase(curve.end_point) == pytest.approx(1.0, abs=1e-9)
 
