@@ -138,7 +138,10 @@ def test_canonicalize_projects_nearly_valid_points(case):
         near = _scaled_quat(good, 1 + 1e-4) if not isinstance(M, cd.Sphere) else good * (1 + 1e-4)
         k = 3 if isinstance(M, cd.Sphere) else 4
         proj = np.array(near)
-        proj[:k] /= np.linalg.norm(near[:k])          # as project_points: valid points stay as they are
+        # as project_points (valid points stay as they are), with its arithmetic: numpy's own sum
+        # of squares along the axis. np.linalg.norm of a 1-D vector is BLAS ddot, whose last bit
+        # depends on the kernel (OPENBLAS_CORETYPE=Prescott: 1 ulp off, and this compares bits)
+        proj[:k] /= np.sqrt(np.add.reduce(near[None, :k] * near[None, :k], axis=-1))[0]
         far = _scaled_quat(good, 1.5) if not isinstance(M, cd.Sphere) else good * 1.5
     np.testing.assert_array_equal(dsc(near), ds(proj))
     np.testing.assert_array_equal(dsc(np.stack([good, near])), ds(np.stack([good, proj])))
