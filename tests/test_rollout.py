@@ -22,8 +22,8 @@ from test_ds import random_curve  # noqa: E402
 #: measured 2e-7 – 5.4e-7 off a brentq reference (Sshape, Spoon), ≈ 4× its rounding resolution,
 #: and a step's f moves by |∂f/∂s| ≈ 2–7 per unit phase. A per-step bound DT·|∂f/∂s|·(δs_full
 #: + δs_warm) summed over the steps is ~1e-6 – 1e-2 (vacuous where φ'' ≤ 0), so the trajectories
-#: are compared at a fixed level: largest seen 1.3e-7 (Sshape, OPENBLAS_CORETYPE=Haswell; unset
-#: 2e-8), 1e-6 leaves 7×. Was 2e-7 ("measured ≤ 4e-8"), 1.5× above the Haswell run.
+#: are compared at a fixed level: largest seen 1.4e-7 (Sshape; OPENBLAS_CORETYPE unset, Haswell
+#: and Prescott alike), 1e-6 leaves 7×. Was 2e-7 ("measured ≤ 4e-8"), 1.4× above that.
 TOL_WARM = 1e-6
 DT, STEPS = 0.01, 200
 GOAL = np.array([0.0, 0.0, 1.0])
