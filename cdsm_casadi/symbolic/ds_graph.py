@@ -185,9 +185,11 @@ def _newton_by_segment(layout: DSLayout, ssym, xs, curve, knots, Ps) -> ca.Funct
 #: one where it converges, and an overshoot in a non-convex bracket raises φ by far more than
 #: this, so with the tie rule the phase is Newton's fourth iterate: |s − s*| ≤ 2e-11 at 2,400
 #: points 0.05 rad around 8 LASA S² curves (s* by brentq on the first-order condition), where
-#: the strict rule gave up to 7e-9. Not guaranteed: where the nearest grid sample has φ'' < 0
-#: (the curve's end, where it comes to rest), the first step only reaches the bracket's edge and
-#: the fourth iterate is ≈ 1e-7 off (seen once in 200 points near LASA Angle's end).
+#: the strict rule gave up to 7e-9. Not guaranteed near the curve's end, where it comes to
+#: rest: there φ'' ∝ |γ'|² is small and φ''' is not, Newton's constant |φ'''/2φ''| reaches ≈ 50
+#: and four steps from the grid leave ≈ 1e-7 (LASA Angle at s ≈ 0.996: errors 3.6e-3, 9.9e-4,
+#: 4.4e-5, 9.4e-8, then 4e-13 after a fifth step; up to 5e-7 on Sshape and Spoon). A fifth step
+#: would cost ≈ 11 % more operations per query (4951 → 5480 on S²): not the default.
 PHI_TIE_ULPS = 64
 
 
