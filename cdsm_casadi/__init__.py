@@ -57,7 +57,7 @@ tests/test_layers.py)::
                                                           — CasADi Function factories
     2 curves/      phase_curve, curve, fitting, phase; problems.curve_fit / phase_fit
     1 geometry/    manifolds/, linalg
-    0 core/        _ops, _layout, _io, codegen_util, _build
+    0 core/        _ops, _layout, _io, checksum, progress, codegen_util, _build
 
 The flat paths of before the folders (``cdsm_casadi.extensions.ds``, ``cdsm_casadi.geometry.manifolds.sphere``,
 ``from cdsm_casadi.rollout import X``, ``python -m cdsm_casadi.cli``) still import: each is an
@@ -77,7 +77,7 @@ __version__ = "0.1.0"
 #: ``cdsm_casadi.<folder>.<module>`` (and so are the modules under a package: ``manifolds.*``,
 #: ``bench.*``)
 LAYOUT = {
-    "core": ("_ops", "_io", "_layout", "codegen_util", "_build"),
+    "core": ("_ops", "_io", "_layout", "checksum", "progress", "codegen_util", "_build"),
     "geometry": ("linalg", "manifolds"),
     "curves": ("phase_curve", "curve", "fitting", "phase"),
     "symbolic": ("projection", "ds_graph", "rollout", "multi_graph", "multi_rollout"),
@@ -135,7 +135,7 @@ _NAMES = {
     "BezierCurve": "curve", "fit_curve": "fitting", "FitError": "fitting",
     "CurveFileError": "_io", "MissingFileError": "_io",
     "CurveDS": "ds", "ProjectionSettings": "ds", "register_projection": "projection",
-    "load_evaluator": "evaluator", "EvaluatorMismatch": "evaluator",
+    "load_evaluator": "evaluator", "EvaluatorMismatch": "evaluator", "params_checksum": "checksum",
     "PhaseCurve": "phase", "fit_phase": "phase", "PhaseInfeasible": "phase",
     "VariableDampingDS": "damping", "LinearDiagonalDamping": "damping", "LogEuclideanSPDCurve": "damping",
     "fit_damping_curve": "damping", "damping_matrices": "damping",

@@ -46,6 +46,7 @@ from .. import __version__
 from ..core._build import cache_dir
 from ..core._io import CurveFileError, atomic_write_json, atomic_write_text, check_format, get_key, load_json
 from ..core.codegen_util import compile_c, find_compiler
+from ..core.progress import Steps
 from ..curves.curve import BezierCurve, manifold_to_dict
 from ..curves.fitting import fit_curve
 from ..evaluators.evaluator import load_evaluator
@@ -90,27 +91,6 @@ class Skill:
     info: dict
 
 
-class _Steps:
-    """Progress lines for the slow steps: ``what … 1.23 s`` (``progress=None``: silent)."""
-
-    def __init__(self, progress: Callable[[str], None] | None):
-        self.progress = progress
-
-    def run(self, what: str, fn, *args, **kw):
-        if self.progress is not None:
-            self.progress(f"{what} …")
-        t0 = time.perf_counter()
-        out = fn(*args, **kw)
-        if self.progress is not None:
-            self.progress(f"  done in {time.perf_counter() - t0:.2f} s")
-        return out
-
-    def say(self, line: str):
-        if self.progress is not None:
-            self.progress(line)
-
-
-# -- the length scale and the rollouts ---------------------------------------------------------
 def auto_length_scale(demos) -> float:
     """L_c for SE(3) demos: their translation path length over their rotation path length (m per
     rad: a rotation of 1 rad then weighs as much as the translation that accompanies it); 1.0 when
@@ -155,7 +135,7 @@ def demo_residuals(manifold, ds: CurveDS, recordings: Recordings) -> list[dict]:
 
 
 # -- the evaluator, compiled once per source ----------------------------------------------------
-def _compile_cached(folder: Path, name: str, steps: _Steps) -> str:
+def _compile_cached(folder: Path, name: str, steps: Steps) -> str:
     """Compile ``folder``'s generated sources into ``lib<name>.so`` through the cache; returns
     "cached", "compiled" or "no compiler"."""
     sources = [folder / f"{name}.c", folder / f"{name}_casadi.c"]
@@ -274,7 +254,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not _is_skill(out))):
         raise SkillError(f"fit_skill: {out} exists and is not a skill folder (no skill.json); choose "
                          f"another --out or remove it")
-    steps = _Steps(progress)
+    steps = Steps(progress)
     t_all = time.perf_counter()
     rec = steps.run("reading the recordings", read_recordings, inputs, manifold, quat=quat, columns=columns,
                     time_column=time_column, drop_bad=drop_bad, time_unit=time_unit)
