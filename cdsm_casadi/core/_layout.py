@@ -4,6 +4,9 @@ points entering from Python (numpy only: the ctypes evaluator imports it).
 CasADi flattens matrices column-major (``vec``); these helpers do the same for batches of
 numpy points ``(B, *shape)`` so arrays can be handed to generated code and back.
 
+The point check also exists as generated C (:func:`point_check_c_source`, for the evaluators'
+``NAME_check_point``), with the return codes of :data:`RETURN_CODES`.
+
 Layer 0 (foundation): numpy only; the ctypes evaluator relies on that.
 """
 from __future__ import annotations
@@ -71,6 +74,12 @@ CANONICALIZE_TOL = 1e-2
 #: in its header); the SPD check here returns the same codes, by the same arithmetic.
 POINT_CODES = {"OK": 0, "EVAL_FAILED": 1, "POINT_NONFINITE": 2, "POINT_NOT_UNIT": 3,
                "POINT_NOT_SYMMETRIC": 4, "POINT_NOT_POSITIVE_DEFINITE": 5}
+#: Every return code of the generated C APIs' checked entry points (macros ``NAME_<KEY>``): one
+#: table, :data:`POINT_CODES` first, then the codes of checked calls that take more than a point
+#: (the multi-curve ``NAME_query_checked`` / ``NAME_rollout_checked``): an invalid argument (a NULL
+#: pointer, n ≤ 0, dt ≤ 0 or not finite), a non-finite output, a rollout step whose new state
+#: fails the point check.
+RETURN_CODES = {**POINT_CODES, "BAD_ARGUMENT": 6, "OUTPUT_NONFINITE": 7, "STEP_OFF_MANIFOLD": 8}
 
 
 def _unit_error(c, x):
@@ -290,3 +299,54 @@ class PointCheck:
         out = np.array(xb, dtype=float)
         out[off] = project_points(self.constraint, xb[off])
         return out
+
+
+# -- the same point check, as generated C --------------------------------------------------------
+def point_rule(constraint: dict) -> tuple[str, str]:
+    """(what a point must satisfy, the unit part) in words, for generated headers."""
+    kind = constraint["kind"]
+    if kind == "unit":
+        a, b = constraint["start"], constraint["stop"]
+        part = "x" if a == 0 and constraint.get("what") != "quaternion" else f"x[{a}..{b - 1}] (wxyz)"
+        return f"finite, unit norm of {part}", part
+    if kind == "spd":
+        return "finite, symmetric, positive definite", "(no unit part on this manifold)"
+    return "finite entries", "(no unit part on this manifold)"
+
+
+def point_check_c_source(name: str, constraint: dict, npt: int) -> str:
+    """C of ``int name_check_point(const double* x)`` for a point constraint
+    (``Manifold.point_constraint``): 0, or the code of the first defect, in the order of
+    :data:`POINT_CODES` (macros ``NAME_POINT_*``, ``NAME_OK`` and the tolerance ``NAME_POINT_TOL``
+    from the generated header; ``<math.h>`` for ``isfinite``, ``sqrt``, ``fabs``, ``fmax``). The
+    SPD check is :func:`spd_code`'s arithmetic; a unit norm is decided as :class:`PointCheck`
+    decides it, up to rounding at the tolerance."""
+    N = name.upper()
+    lines = [f"int {name}_check_point(const double* x) {{", "  int i;",
+             f"  for (i = 0; i < {npt}; ++i) if (!isfinite(x[i])) return {N}_POINT_NONFINITE;"]
+    kind = constraint["kind"]
+    if kind == "unit":
+        a, b = int(constraint["start"]), int(constraint["stop"])
+        lines += ["  {", "    double n2 = 0;", f"    for (i = {a}; i < {b}; ++i) n2 += x[i] * x[i];",
+                  f"    if (!(fabs(sqrt(n2) - 1.0) <= {N}_POINT_TOL)) return {N}_POINT_NOT_UNIT;", "  }"]
+    elif kind == "spd":
+        n = int(constraint["n"])
+        # column-major P(i, j) = x[i + n j]; spd_code does the same arithmetic
+        lines += ["  {", f"    double asym = 0, nrm = 0, L[{n * n}];", "    int j, k;",
+                  f"    for (j = 0; j < {n}; ++j) for (i = 0; i < {n}; ++i) {{",
+                  f"      double d = x[i + {n} * j] - x[j + {n} * i];",
+                  f"      asym += d * d; nrm += x[i + {n} * j] * x[i + {n} * j];", "    }",
+                  f"    if (!(sqrt(asym) <= {N}_POINT_TOL * fmax(1.0, sqrt(nrm)))) return {N}_POINT_NOT_SYMMETRIC;",
+                  f"    for (j = 0; j < {n}; ++j) {{   /* Cholesky of (P + P^T)/2, L column-major */",
+                  f"      double d = x[j + {n} * j];",
+                  f"      for (k = 0; k < j; ++k) d -= L[j + {n} * k] * L[j + {n} * k];",
+                  f"      if (!(d > 0)) return {N}_POINT_NOT_POSITIVE_DEFINITE;",
+                  f"      L[j + {n} * j] = sqrt(d);",
+                  f"      for (i = j + 1; i < {n}; ++i) {{",
+                  f"        double t = 0.5 * (x[i + {n} * j] + x[j + {n} * i]);",
+                  f"        for (k = 0; k < j; ++k) t -= L[i + {n} * k] * L[j + {n} * k];",
+                  f"        L[i + {n} * j] = t / L[j + {n} * j];", "      }", "    }", "  }"]
+    elif kind != "none":
+        raise ValueError(f"generate: no C point check for the constraint {constraint!r}")
+    lines += [f"  return {N}_OK;", "}"]
+    return "\n".join(lines) + "\n"

@@ -43,6 +43,7 @@ import casadi as ca
 import numpy as np
 
 from ..core._layout import POINT_CODES, POINT_TOL  # noqa: F401 (POINT_CODES: the header's codes)
+from ..core._layout import point_check_c_source, point_rule
 from ..core._io import atomic_write_json
 from ..core.codegen_util import compile_c, find_compiler
 from ..curves.curve import manifold_to_dict
@@ -235,51 +236,6 @@ int {name}_rollout(const double* x0, const double* P, double dt, int n, double* 
 """
 
 
-def _point_rule(constraint: dict) -> tuple[str, str]:
-    """(what a point must satisfy, the unit part) in words, for the header."""
-    kind = constraint["kind"]
-    if kind == "unit":
-        a, b = constraint["start"], constraint["stop"]
-        part = "x" if a == 0 and constraint.get("what") != "quaternion" else f"x[{a}..{b - 1}] (wxyz)"
-        return f"finite, unit norm of {part}", part
-    if kind == "spd":
-        return "finite, symmetric, positive definite", "(no unit part on this manifold)"
-    return "finite entries", "(no unit part on this manifold)"
-
-
-def _check_point_source(name: str, constraint: dict, npt: int) -> str:
-    """C of NAME_check_point for a point constraint (Manifold.point_constraint)."""
-    N = name.upper()
-    lines = [f"int {name}_check_point(const double* x) {{", "  int i;",
-             f"  for (i = 0; i < {npt}; ++i) if (!isfinite(x[i])) return {N}_POINT_NONFINITE;"]
-    kind = constraint["kind"]
-    if kind == "unit":
-        a, b = int(constraint["start"]), int(constraint["stop"])
-        lines += ["  {", "    double n2 = 0;", f"    for (i = {a}; i < {b}; ++i) n2 += x[i] * x[i];",
-                  f"    if (!(fabs(sqrt(n2) - 1.0) <= {N}_POINT_TOL)) return {N}_POINT_NOT_UNIT;", "  }"]
-    elif kind == "spd":
-        n = int(constraint["n"])
-        # column-major P(i, j) = x[i + n j]; cdsm_casadi._layout.spd_code does the same arithmetic
-        lines += ["  {", f"    double asym = 0, nrm = 0, L[{n * n}];", "    int j, k;",
-                  f"    for (j = 0; j < {n}; ++j) for (i = 0; i < {n}; ++i) {{",
-                  f"      double d = x[i + {n} * j] - x[j + {n} * i];",
-                  f"      asym += d * d; nrm += x[i + {n} * j] * x[i + {n} * j];", "    }",
-                  f"    if (!(sqrt(asym) <= {N}_POINT_TOL * fmax(1.0, sqrt(nrm)))) return {N}_POINT_NOT_SYMMETRIC;",
-                  f"    for (j = 0; j < {n}; ++j) {{   /* Cholesky of (P + P^T)/2, L column-major */",
-                  f"      double d = x[j + {n} * j];",
-                  f"      for (k = 0; k < j; ++k) d -= L[j + {n} * k] * L[j + {n} * k];",
-                  f"      if (!(d > 0)) return {N}_POINT_NOT_POSITIVE_DEFINITE;",
-                  f"      L[j + {n} * j] = sqrt(d);",
-                  f"      for (i = j + 1; i < {n}; ++i) {{",
-                  f"        double t = 0.5 * (x[i + {n} * j] + x[j + {n} * i]);",
-                  f"        for (k = 0; k < j; ++k) t -= L[i + {n} * k] * L[j + {n} * k];",
-                  f"        L[i + {n} * j] = t / L[j + {n} * j];", "      }", "    }", "  }"]
-    elif kind != "none":
-        raise ValueError(f"generate: no C point check for the constraint {constraint!r}")
-    lines += [f"  return {N}_OK;", "}"]
-    return "\n".join(lines) + "\n"
-
-
 def _check_name(name: str) -> str:
     if not name.isidentifier() or not name.isascii():
         raise ValueError(f"generate: name must be a C identifier, got {name!r}")
@@ -337,8 +293,8 @@ def generate(ds, directory, name: str = "cdsm_ds", flags=("-O3",), werror: bool 
                   point_shape=str(tuple(M.point_shape)), tangent_shape=str(tuple(M.tangent_shape)),
                   guard=f"{name.upper()}_H", NAME=name.upper(), point_tol=float(POINT_TOL),
                   **{f"c_{k}": v for k, v in POINT_CODES.items()},
-                  point_rule=_point_rule(M.point_constraint)[0], unit_part=_point_rule(M.point_constraint)[1],
-                  check_source=_check_point_source(name, M.point_constraint, int(np.prod(M.point_shape))))
+                  point_rule=point_rule(M.point_constraint)[0], unit_part=point_rule(M.point_constraint)[1],
+                  check_source=point_check_c_source(name, M.point_constraint, int(np.prod(M.point_shape))))
     (out / f"{name}.h").write_text(_HEADER.format(**fields))
     source = _SOURCE.format(**fields)
     if warm:   # the loop goes before the wrappers that call it
