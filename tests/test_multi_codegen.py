@@ -214,12 +214,12 @@ def test_generate_load_set_curves_without_recompile(s2, tmp_path):
         t.join()
     assert all(np.array_equal(s[0], g[0]) and all(np.array_equal(a, b) for a, b in zip(s[1], g[1]))
                for s, g in zip(serial, got))
-    lib, mtime = ev.library_path, (tmp_path / "mds_s2.so").stat().st_mtime_ns
+    lib, mtime = ev.library_path, (tmp_path / "libmds_s2.so").stat().st_mtime_ns
     # re-fitted curves (other demos, same segments and phase layers): new parameters, same library
     new = _s2_curves(seed=5, noise=0.01)
     ev.set_curves(new)
     want = cd.MultiCurveDS(new)
-    assert ev.library_path == lib and (tmp_path / "mds_s2.so").stat().st_mtime_ns == mtime
+    assert ev.library_path == lib and (tmp_path / "libmds_s2.so").stat().st_mtime_ns == mtime
     np.testing.assert_allclose(ev.f_batch(X), want(X), rtol=0, atol=1e-12)
     np.testing.assert_allclose(ev.rollout(X[0], 0.01, 30), want.rollout(X[0], 0.01, 30), rtol=0, atol=1e-12)
     # a second loader of the same manifest starts from the generated curves
@@ -231,11 +231,24 @@ def test_generate_load_set_curves_without_recompile(s2, tmp_path):
         ev.set_curves(cd.fit_curves(S2, [c(np.linspace(0, 1, 60)) for c in new], 4, groups="each"))
 
 
+def _run_c(prog, directory, name):
+    """Compile ``prog`` against ``directory/name.h`` and ``libname.so`` with the README's link line
+    (``-I<dir> -L<dir> -lname -lm -Wl,-rpath,<dir>``, -Wall -Werror), run it, return its stdout."""
+    import subprocess
+    exe = directory / f"{prog.stem}_exe"
+    cc = subprocess.run(["gcc", "-O1", "-Wall", "-Werror", str(prog), f"-I{directory}", f"-L{directory}",
+                         f"-l{name}", "-lm", f"-Wl,-rpath,{directory}", "-o", str(exe)],
+                        capture_output=True, text=True)
+    assert cc.returncode == 0, cc.stderr
+    run = subprocess.run([str(exe)], capture_output=True, text=True)
+    assert run.returncode == 0, (run.returncode, run.stdout, run.stderr)
+    return run.stdout
+
+
 def test_c_api_program_against_python(s2, tmp_path):
     """A C program against the generated header (name_query, name_rollout with the generated P,
     H, C) gives MultiCurveDS's field and warm rollout."""
     import shutil
-    import subprocess
     if shutil.which("gcc") is None:
         pytest.skip("no gcc")
     curves, mds = s2
@@ -263,10 +276,7 @@ int main(void) {
   return 0;
 }
 """ % tuple(float(v) for v in x0))
-    exe = tmp_path / "main"
-    subprocess.run(["gcc", "-O1", "-o", str(exe), str(prog), str(tmp_path / "mds_c.so"), "-lm",
-                    f"-Wl,-rpath,{tmp_path}"], check=True, capture_output=True, text=True)
-    out = subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout.split("\n")
+    out = _run_c(prog, tmp_path, "mds_c").split("\n")
     f = np.array(out[0].split(), dtype=float)
     w = np.array(out[1].split(), dtype=float)
     xn = np.array(out[2].split(), dtype=float)
@@ -319,3 +329,268 @@ def test_bad_input_errors(s2, tmp_path):
     for fn, msg in cases:
         with pytest.raises(ValueError, match=msg):
             fn()
+
+
+# -- the checked C API (issue 22): return codes, from C and from Python --------------------------
+_CHECKED_C = r"""
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include "NAME.h"
+#define N 40
+static int calls = 0, refuse_at = 0;
+/* a point check that refuses the refuse_at-th state it sees (the loop's stop and n_done) */
+static int refuse(const double* x) { (void)x; return ++calls == refuse_at; }
+int NAME_rollout_checked_loop(const double* x0, const double* P, const double* H, const double* A, double dt,
+                              int n, double prune, double* X, long long* stats, int (*check)(const double*),
+                              int* done, const double** arg, double** res, long long* iw, double* w);
+int main(void) {
+  long long na, nr, ni, nw;
+  NAME_workspace ws, bad;
+  const double *P = NAME_default_P(), *H = NAME_default_H(), *C = NAME_default_C();
+  double good[3] = {GOOD}, two[3] = {0.0, 0.0, 2.0}, zero[3] = {0.0, 0.0, 0.0};
+  double nan3[3] = {NAN, 0.0, 1.0}, inf3[3] = {0.0, INFINITY, 0.0};
+  double f[3], f2[3], w[16], w2[16], X[(N + 1) * 3], X2[(N + 1) * 3], H2[8];
+  int done = -1, rc;
+  NAME_api_work_sizes(&na, &nr, &ni, &nw);
+  ws.arg = malloc(sizeof(double*) * na); ws.res = malloc(sizeof(double*) * nr);
+  ws.iw = malloc(sizeof(long long) * (ni + 1)); ws.w = malloc(sizeof(double) * nw);
+  if (NAME_n_slots() > 16 || NAME_param_size() < 1) return 2;
+  /* good inputs: the checked calls are the unchecked ones, bit for bit */
+  printf("query_ok %d\n", NAME_query_checked(good, P, H, C, f, w, &ws));
+  if (NAME_query(good, P, H, C, f2, w2, &ws)) return 3;
+  printf("query_same %d\n", !memcmp(f, f2, sizeof f) && !memcmp(w, w2, sizeof(double) * NAME_n_slots()));
+  printf("query_noweights %d\n", NAME_query_checked(good, P, H, C, f2, 0, &ws));
+  rc = NAME_rollout_checked(good, P, H, C, 0.01, N, X, &done, &ws);
+  if (NAME_rollout(good, P, H, C, 0.01, N, X2, &ws)) return 4;
+  printf("rollout_ok %d %d %d\n", rc, done, !memcmp(X, X2, sizeof X));
+  printf("rollout_nodone %d\n", NAME_rollout_checked(good, P, H, C, 0.01, N, X, 0, &ws));
+  /* bad points: the point codes, outputs untouched */
+  f[0] = 12345.0;
+  printf("query_two %d\n", NAME_query_checked(two, P, H, C, f, w, &ws));
+  printf("query_zero %d\n", NAME_query_checked(zero, P, H, C, f, w, &ws));
+  printf("query_nan %d\n", NAME_query_checked(nan3, P, H, C, f, w, &ws));
+  printf("query_inf %d\n", NAME_query_checked(inf3, P, H, C, f, w, &ws));
+  printf("f_untouched %d\n", f[0] == 12345.0);
+  X[0] = 12345.0; done = -1;
+  rc = NAME_rollout_checked(two, P, H, C, 0.01, N, X, &done, &ws);
+  printf("rollout_two %d %d\n", rc, done);
+  printf("rollout_zero %d\n", NAME_rollout_checked(zero, P, H, C, 0.01, N, X, &done, &ws));
+  printf("rollout_nan %d\n", NAME_rollout_checked(nan3, P, H, C, 0.01, N, X, &done, &ws));
+  printf("X_untouched %d\n", X[0] == 12345.0);
+  printf("check_point %d %d %d %d\n", NAME_check_point(good), NAME_check_point(two), NAME_check_point(zero),
+         NAME_check_point(nan3));
+  /* bad arguments */
+  done = -1;
+  rc = NAME_rollout_checked(good, P, H, C, 0.0, N, X, &done, &ws);
+  printf("dt_zero %d %d\n", rc, done);
+  printf("dt_neg %d\n", NAME_rollout_checked(good, P, H, C, -0.01, N, X, &done, &ws));
+  printf("dt_nan %d\n", NAME_rollout_checked(good, P, H, C, NAN, N, X, &done, &ws));
+  printf("dt_inf %d\n", NAME_rollout_checked(good, P, H, C, INFINITY, N, X, &done, &ws));
+  printf("n_zero %d\n", NAME_rollout_checked(good, P, H, C, 0.01, 0, X, &done, &ws));
+  printf("n_neg %d\n", NAME_rollout_checked(good, P, H, C, 0.01, -3, X, &done, &ws));
+  printf("null_x0 %d\n", NAME_rollout_checked(0, P, H, C, 0.01, N, X, &done, &ws));
+  printf("null_X %d\n", NAME_rollout_checked(good, P, H, C, 0.01, N, 0, &done, &ws));
+  printf("null_P %d %d\n", NAME_rollout_checked(good, 0, H, C, 0.01, N, X, &done, &ws),
+         NAME_query_checked(good, 0, H, C, f, w, &ws));
+  printf("null_x %d\n", NAME_query_checked(0, P, H, C, f, w, &ws));
+  printf("null_f %d\n", NAME_query_checked(good, P, H, C, 0, w, &ws));
+  printf("null_ws %d %d\n", NAME_query_checked(good, P, H, C, f, w, 0),
+         NAME_rollout_checked(good, P, H, C, 0.01, N, X, &done, 0));
+  bad = ws; bad.arg = 0;
+  printf("null_arg %d\n", NAME_query_checked(good, P, H, C, f, w, &bad));
+  bad = ws; bad.w = 0;
+  printf("null_w %d\n", NAME_rollout_checked(good, P, H, C, 0.01, N, X, &done, &bad));
+  memcpy(H2, H, sizeof(double) * 5); H2[0] = NAN;
+  printf("H_nan %d %d\n", NAME_query_checked(good, P, H2, C, f, w, &ws),
+         NAME_rollout_checked(good, P, H2, C, 0.01, N, X, &done, &ws));
+  /* a step that overflows: dt * f is infinite, the new state NaN; stopped at step 1 */
+  done = -1;
+  rc = NAME_rollout_checked(good, P, H, C, 1e308, N, X, &done, &ws);
+  printf("overflow %d %d %d\n", rc, done, !isfinite(X[3]) || !isfinite(X[4]) || !isfinite(X[5]));
+  /* the loop stops where its check refuses a state (here the 4th), reporting 3 steps completed;
+   * the states before it are the unchecked rollout's */
+  calls = 0; refuse_at = 4; done = -1;
+  rc = NAME_rollout_checked_loop(good, P, H, C, 0.01, N, PRUNE, X, 0, refuse, &done, ws.arg, ws.res, ws.iw, ws.w);
+  printf("refused %d %d %d\n", rc, done, !memcmp(X, X2, sizeof(double) * 3 * (done + 2)));
+  printf("checksum %d\n", NAME_checksum(P, NAME_param_size()) == UNAME_P_CHECKSUM
+                          && NAME_checksum(H, 5) == UNAME_H_CHECKSUM
+                          && NAME_checksum(C, 2 * NAME_n_slots()) == UNAME_C_CHECKSUM);
+  return 0;
+}
+"""
+
+
+def test_checked_c_api_return_codes(s2, tmp_path):
+    """A C program linked as the README says (-lNAME): NAME_query_checked / NAME_rollout_checked
+    give the unchecked results bit for bit on good inputs and the documented codes for a norm-2
+    point, the zero vector, NaN, inf, bad dt and n, NULL pointers and non-finite H; a rollout
+    whose state goes non-finite, or that its check refuses, stops and says how many steps it
+    completed."""
+    import shutil
+    from cdsm_casadi.core._layout import RETURN_CODES as RC
+    if shutil.which("gcc") is None:
+        pytest.skip("no gcc")
+    curves, mds = s2
+    ev = mds.generate(tmp_path, "mck", werror=True)
+    assert (tmp_path / "libmck.so").is_file() and not (tmp_path / "mck.so").exists()
+    assert ev.manifest["library"] == "libmck.so"
+    x0 = curves[1](0.2) + np.array([0.0, 0.02, 0.0])
+    x0 /= np.linalg.norm(x0)
+    prog = tmp_path / "checked.c"
+    prog.write_text(_CHECKED_C.replace("UNAME", "MCK").replace("NAME", "mck").replace("GOOD", ", ".join(repr(float(v)) for v in x0))
+                    .replace("PRUNE", repr(mds.effective_prune)))
+    out = dict(line.split(" ", 1) for line in _run_c(prog, tmp_path, "mck").strip().split("\n"))
+    got = {k: [int(v) for v in vals.split()] for k, vals in out.items()}
+    ok, bad = RC["OK"], RC["BAD_ARGUMENT"]
+    want = {
+        "query_ok": [ok], "query_same": [1], "query_noweights": [ok], "rollout_ok": [ok, 40, 1],
+        "rollout_nodone": [ok],
+        "query_two": [RC["POINT_NOT_UNIT"]], "query_zero": [RC["POINT_NOT_UNIT"]],
+        "query_nan": [RC["POINT_NONFINITE"]], "query_inf": [RC["POINT_NONFINITE"]], "f_untouched": [1],
+        "rollout_two": [RC["POINT_NOT_UNIT"], 0], "rollout_zero": [RC["POINT_NOT_UNIT"]],
+        "rollout_nan": [RC["POINT_NONFINITE"]], "X_untouched": [1],
+        "check_point": [ok, RC["POINT_NOT_UNIT"], RC["POINT_NOT_UNIT"], RC["POINT_NONFINITE"]],
+        "dt_zero": [bad, 0], "dt_neg": [bad], "dt_nan": [bad], "dt_inf": [bad], "n_zero": [bad], "n_neg": [bad],
+        "null_x0": [bad], "null_X": [bad], "null_P": [bad, bad], "null_x": [bad], "null_f": [bad],
+        "null_ws": [bad, bad], "null_arg": [bad], "null_w": [bad], "H_nan": [bad, bad],
+        "overflow": [RC["OUTPUT_NONFINITE"], 0, 1],
+        "refused": [RC["STEP_OFF_MANIFOLD"], 3, 1],
+        "checksum": [1],
+    }
+    assert got == want
+    # the header documents every code with the values of the one table
+    header = (tmp_path / "mck.h").read_text()
+    for k, v in RC.items():
+        assert f"#define MCK_{k} {v}" in header
+    assert "mck_query_checked" in header and "int* n_done" in header
+
+
+def test_checked_python_calls_raise_and_match(s2, tmp_path):
+    """MultiEvaluator.f / query / rollout go through the checked C: good inputs give the
+    unchecked C's results bit for bit (NAME_rollout_batch through MultiDriver), bad ones a
+    ValueError or FloatingPointError naming the defect."""
+    from cdsm_casadi.evaluators.multi_evaluator import MultiDriver
+    curves, mds = s2
+    ev = mds.generate(tmp_path, "mpy")
+    rng = np.random.default_rng(21)
+    X0 = S2.random_point(rng, 3)
+    Xc = ev.rollout(X0, 0.01, 50)
+    st = ev._state
+    Xu = MultiDriver(ev.library_path, "mpy").rollout(X0, st[1], st[2], st[3], 0.01, 50, prune=ev.rollout_prune)
+    assert np.array_equal(Xc, Xu)
+    assert np.array_equal(ev.rollout(X0[0], 0.01, 50), Xu[0])
+    np.testing.assert_array_equal(ev.rollout(X0[1], 0.01, 0), X0[1][None])
+    q = ev.query(X0[0])
+    assert np.array_equal(q["f"], ev.f(X0[0])) and q["weights"].shape == (mds.n_slots,)
+    np.testing.assert_allclose(q["weights"].sum(), 1.0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(q["f"], mds(X0[0]), rtol=0, atol=1e-12)
+    assert ev.check_point(X0[0]) == ev.codes["OK"] == 0
+    assert ev.check_point(np.array([0.0, 0.0, 2.0])) == ev.codes["POINT_NOT_UNIT"]
+    assert ev.check_point(np.array([np.nan, 0.0, 1.0])) == ev.codes["POINT_NONFINITE"]
+    cases = [
+        (lambda: ev.f(np.array([0.0, 0.0, 2.0])), ValueError, r"x is not a unit vector: \|x\| = 2 "),
+        (lambda: ev.query(np.zeros(3)), ValueError, r"x is not a unit vector: \|x\| = 0 "),
+        (lambda: ev.f(np.array([np.nan, 0.0, 1.0])), ValueError, "x has non-finite entries .entry 0 is nan"),
+        (lambda: ev.f(np.array([0.0, np.inf, 0.0])), ValueError, "x has non-finite entries .entry 1 is inf"),
+        (lambda: ev.rollout(np.array([0.0, 0.0, 2.0]), 0.01, 5), ValueError, r"x0 is not a unit vector: \|x\| = 2"),
+        (lambda: ev.rollout(np.stack([X0[0], [0.0, 0.0, 0.0]]), 0.01, 5), ValueError, r"x0\[1\] is not a unit"),
+        (lambda: ev.rollout(np.array([np.nan, 0.0, 1.0]), 0.01, 0), ValueError, "x0 has non-finite"),
+        (lambda: ev.rollout(X0[0], 0.0, 5), ValueError, "dt must be positive"),
+        (lambda: ev.rollout(X0[0], np.nan, 5), ValueError, "dt must be positive"),
+        (lambda: ev.rollout(X0[0], 0.01, -1), ValueError, "n_steps"),
+        (lambda: ev.rollout(X0[0], 1e308, 5), FloatingPointError,
+         r"the state after step 1 of 5 is not finite \(0 steps completed\)"),
+    ]
+    for fn, exc, msg in cases:
+        with pytest.raises(exc, match=msg):
+            fn()
+    # a non-finite H reaches the C check (Python does not look at it): the code becomes an error
+    ev._set_state({1: st[1], 2: np.full_like(st[2], np.nan), 3: st[3]})
+    with pytest.raises(ValueError, match="refused its arguments"):
+        ev.f(X0[0])
+    with pytest.raises(ValueError, match="refused its arguments"):
+        ev.rollout(X0[0], 0.01, 3)
+
+
+def test_manifest_format_and_checksums_are_checked(s2, tmp_path):
+    """An older manifest (format 3: library NAME.so, no checked calls) is refused by name; so is
+    a manifest whose parameters do not have the checksum it records, and one beside a library
+    generated with other parameters."""
+    import json
+    from cdsm_casadi.core.checksum import checksum_hex, params_checksum
+    _, mds = s2
+    ev = mds.generate(tmp_path, "msum")
+    path = tmp_path / "msum.json"
+    man = json.loads(path.read_text())
+    assert man["format"] == "cdsm-multi-evaluator/4"
+    assert man["checksums"]["P"] == checksum_hex(params_checksum(man["parameters"])) == checksum_hex(
+        ev.params_checksum())
+    assert man["point_check"] == {"constraint": S2.point_constraint, "tol": 1e-6}
+    assert man["return_codes"] == ev.codes
+
+    def write(m):
+        path.write_text(json.dumps(m))
+
+    write({**man, "format": "cdsm-multi-evaluator/3", "library": "msum.so"})
+    with pytest.raises(ValueError, match=r"'cdsm-multi-evaluator/3', an older format .*NAME\.so.*generate it again"):
+        MultiEvaluator(path)
+    P = list(man["parameters"])
+    P[0] += 1e-9
+    write({**man, "parameters": P})
+    with pytest.raises(ValueError, match="does not have the checksum it records"):
+        MultiEvaluator(path)
+    write({**man, "parameters": P, "checksums": {**man["checksums"], "P": checksum_hex(params_checksum(P))}})
+    with pytest.raises(ValueError, match="generated with another P .*different generations"):
+        MultiEvaluator(path)
+    write(man)
+    assert MultiEvaluator(path).params_checksum() == params_checksum(man["parameters"])
+
+
+def test_checked_rollout_thread_safe(s2, tmp_path):
+    """Four threads of the generated evaluator's checked f and rollout (one workspace each):
+    bit for bit the serial calls."""
+    _, mds = s2
+    ev = mds.generate(tmp_path, "mthr")
+    pts = S2.random_point(np.random.default_rng(9), 4 * 3).reshape(4, 3, 3)
+    serial = [(ev.rollout(c, 0.01, 40), [ev.f(p) for p in c]) for c in pts]
+    got = [None] * 4
+    barrier = threading.Barrier(4)
+
+    def work(i):
+        barrier.wait()
+        got[i] = (ev.rollout(pts[i], 0.01, 40), [ev.f(p) for p in pts[i]])
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for s, g in zip(serial, got):
+        assert np.array_equal(s[0], g[0]) and all(np.array_equal(a, b) for a, b in zip(s[1], g[1]))
+
+
+def test_generate_progress_lines_only_when_asked(s2, tmp_path, capsys):
+    """MultiCurveDS.generate says what it does when asked (the compile is most of its time):
+    progress=True → stderr, prefixed; a callable → its lines; quiet by default."""
+    import re
+    _, mds = s2
+    mds.generate(tmp_path / "quiet", "mq")
+    assert capsys.readouterr() == ("", "")
+    lines = []
+    mds.generate(tmp_path / "cb", "mcb", progress=lines.append)
+    assert capsys.readouterr() == ("", "")
+    starts = [ln for ln in lines if ln.endswith("…")]
+    assert [ln.split(" ")[0] for ln in starts] == ["building", "writing", "compiling"]
+    assert "libmcb.so (gcc -O3 -fno-math-errno)" in starts[2]
+    assert sum(re.fullmatch(r"  done in \d+\.\d\d s", ln) is not None for ln in lines) == 3
+    assert re.fullmatch(rf"wrote {re.escape(str(tmp_path / 'cb'))}/: mcb\.h, mcb\.c, libmcb\.so, mcb\.json in "
+                        r"\d+\.\d\d s", lines[-1])
+    mds.generate(tmp_path / "err", "merr", progress=True)
+    cap = capsys.readouterr()
+    assert cap.out == ""
+    err = cap.err.strip().split("\n")
+    assert len(err) == 7 and all(ln.startswith("MultiCurveDS.generate: ") for ln in err)
+    with pytest.raises(ValueError, match="progress must be"):
+        mds.generate(tmp_path / "bad", "mbad", progress=1)

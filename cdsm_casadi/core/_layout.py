@@ -24,8 +24,10 @@ MULTI_ROLLOUT_COUNTERS = ("full_projections", "warm_steps", "newton_evaluations"
                           "grid_restarts", "pruned")
 #: the manifest format of generated multi-curve evaluators (written by
 #: :func:`cdsm_casadi.execution.multi_codegen.generate`, read by :class:`cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator`;
-#: 2: the warm-started rollout loop NAME_rollout_batch; 3: its pruning threshold)
-MULTI_FORMAT = "cdsm-multi-evaluator/3"
+#: 2: the warm-started rollout loop NAME_rollout_batch; 3: its pruning threshold; 4: the library
+#: is libNAME.so, the checked entry points NAME_query_checked / NAME_rollout_checked with
+#: "point_check" and "return_codes", the checksums of P, H and C)
+MULTI_FORMAT = "cdsm-multi-evaluator/4"
 
 
 def to_cols(a, shape) -> np.ndarray:

@@ -21,7 +21,8 @@ import numpy as np
 
 from ..core._layout import MULTI_FORMAT as FORMAT
 from ..core._layout import MULTI_ROLLOUT_COUNTERS as COUNTERS
-from ..core._layout import PointCheck, from_cols, rollout_args, to_cols
+from ..core._layout import RETURN_CODES, PointCheck, from_cols, rollout_args, spd_code, to_cols
+from ..core.checksum import checksum_hex, params_checksum
 from .evaluator import fallback
 
 
@@ -166,10 +167,41 @@ class _CFunction:
         return outs
 
 
+class _Workspace(C.Structure):
+    _fields_ = [("arg", C.c_void_p), ("res", C.c_void_p), ("iw", C.c_void_p), ("w", C.c_void_p)]
+
+
+def _old_format(found) -> str:
+    """What a manifest of another format is, in words, for the refusal."""
+    prefix = FORMAT.rsplit("/", 1)[0] + "/"
+    if isinstance(found, str) and found.startswith(prefix):
+        v = found[len(prefix):]
+        if v.isdigit() and int(v) < int(FORMAT.rsplit("/", 1)[1]):
+            return (f"{found!r}, an older format (its library is NAME.so, without the checked entry points "
+                    f"NAME_query_checked / NAME_rollout_checked and the parameter checksums)")
+    return repr(found)
+
+
 class MultiEvaluator:
-    """A generated multi-curve evaluator (numpy + ctypes): :meth:`f`, :meth:`f_batch`,
-    :meth:`rollout`, :meth:`set_curves`. Thread-safe (per-thread work arrays; set_curves swaps
-    the parameters in one assignment)."""
+    """A generated multi-curve evaluator (numpy + ctypes): :meth:`f`, :meth:`query`,
+    :meth:`f_batch`, :meth:`rollout`, :meth:`check_point`, :meth:`set_curves`. Thread-safe
+    (per-thread work arrays; set_curves swaps the parameters in one assignment).
+
+    ``f``, ``query`` and the warm ``rollout`` call the library's checked entry points
+    (``NAME_query_checked``, ``NAME_rollout_checked``): the C code checks the point (the
+    manifest's ``point_check``), the arguments, the output and, in a rollout, every new state,
+    and a return code other than ``NAME_OK`` becomes a ``ValueError`` (a bad point or argument)
+    or ``FloatingPointError`` (a non-finite result, a step off the manifold) naming the defect.
+    ``f_batch`` and ``rollout(warm_start=False)`` check their points in numpy first
+    (:class:`~cdsm_casadi.core._layout.PointCheck`, the same rule) and their output after.
+
+    Loading checks that the manifest's parameters, H and C have the checksums it records and
+    that the library was generated with them (its ``NAME_checksum`` of its defaults): a manifest
+    beside another generation's library is refused.
+    """
+
+    #: the return codes of the library's checked calls (``NAME_<KEY>`` in its header)
+    codes = dict(RETURN_CODES)
 
     def __init__(self, manifest_path):
         path = Path(manifest_path)
@@ -178,9 +210,9 @@ class MultiEvaluator:
         except (OSError, ValueError) as exc:
             raise ValueError(f"MultiEvaluator: cannot read manifest {path}: {exc}") from None
         if not isinstance(man, dict) or man.get("format") != FORMAT:
+            found = man.get("format") if isinstance(man, dict) else type(man).__name__
             raise ValueError(f"MultiEvaluator: {path} is not a {FORMAT} manifest (found "
-                             f"{man.get('format') if isinstance(man, dict) else type(man).__name__!r}: "
-                             f"generate it again with this version)")
+                             f"{_old_format(found)}: generate it again with this version)")
         try:
             self._load(path, man)
         except (KeyError, TypeError, IndexError) as exc:
@@ -191,7 +223,7 @@ class MultiEvaluator:
         self.library_path = str((path.parent / man["library"]).resolve())
         lib = C.CDLL(self.library_path)
         self._lib = lib
-        n = man["name"]
+        self.name = n = man["name"]
         mf = man["manifold"]
         self.point_shape, self.tangent_shape = tuple(mf["point_shape"]), tuple(mf["tangent_shape"])
         self.n_curves = int(man["n_curves"])
@@ -200,18 +232,169 @@ class MultiEvaluator:
         #: the library's batch of points per call and steps per rollout block (the manifest's)
         self.batch, self.block = B, S = int(man["batch"]), int(man["block"])
         outs = [ntg, K, K, K, K, 1]
-        self._f = _CFunction(lib, f"{n}_f", {0: npt}, outs)
         self._batch = _CFunction(lib, f"{n}_batch", {0: npt * B}, [k * B for k in outs])
         self._block = _CFunction(lib, f"{n}_rollout_block", {0: npt * B, 4: 1}, [npt * S * B])
-        self._check = PointCheck("MultiEvaluator", mf["name"], self.point_shape, mf["point_constraint"],
-                                 float(man["ds_options"].get("point_tol", 1e-6)))
-        self._state = {1: np.array(man["parameters"], dtype=float), 2: np.array(man["H"], dtype=float),
-                       3: np.ascontiguousarray(np.array(man["C"], dtype=float).T).ravel()}
-        self._driver = MultiDriver(self.library_path, n)
+        pc = man["point_check"]
+        #: the point check's tolerance (the library's NAME_POINT_TOL)
+        self.point_tol = float(pc["tol"])
+        self._constraint = dict(pc["constraint"])
+        self._check = PointCheck("MultiEvaluator", mf["name"], self.point_shape, self._constraint, self.point_tol)
+        vp = C.c_void_p
+        self._query = lib[f"{n}_query_checked"]
+        self._query.restype, self._query.argtypes = C.c_int, [vp] * 7
+        self._roll = lib[f"{n}_rollout_checked"]
+        self._roll.restype = C.c_int
+        self._roll.argtypes = [vp, vp, vp, vp, C.c_double, C.c_int, vp, vp, vp]
+        self._check_c = lib[f"{n}_check_point"]
+        self._check_c.restype, self._check_c.argtypes = C.c_int, [vp]
+        self._checksum_c = lib[f"{n}_checksum"]
+        self._checksum_c.restype, self._checksum_c.argtypes = C.c_ulonglong, [vp, C.c_longlong]
+        sizes = [C.c_longlong() for _ in range(4)]
+        lib[f"{n}_api_work_sizes"](*[C.byref(v) for v in sizes])
+        self._sizes = tuple(max(int(v.value), 1) for v in sizes)
+        self._local = threading.local()
+        P = np.array(man["parameters"], dtype=float)
+        H = np.array(man["H"], dtype=float)
+        A = np.ascontiguousarray(np.array(man["C"], dtype=float).T).ravel()
+        self._verify_checksums(path, man, lib, {"P": P, "H": H, "C": A})
+        self._set_state({1: P, 2: H, 3: A})
         #: the rollout's pruning threshold (the generated DS's effective_prune; 0: every slot)
         self.rollout_prune = float(man["rollout_prune"])
 
+    def _verify_checksums(self, path, man, lib, arrays):
+        sums = man["checksums"]
+        n = man["name"]
+        defaults = {"P": lib[f"{n}_default_P"], "H": lib[f"{n}_default_H"], "C": lib[f"{n}_default_C"]}
+        for key, a in arrays.items():
+            want = str(sums[key])
+            if checksum_hex(params_checksum(a)) != want:
+                raise ValueError(f"MultiEvaluator: {path}: its {key} ({a.size} numbers) does not have the checksum "
+                                 f"it records ({want}): the manifest was edited or damaged; generate it again")
+            fn = defaults[key]
+            fn.restype = C.c_void_p
+            got = checksum_hex(self._checksum_c(fn(), a.size))
+            if got != want:
+                raise ValueError(f"MultiEvaluator: {self.library_path} was generated with another {key} than "
+                                 f"{path} describes (checksum {got}, manifest {want}): the library and the "
+                                 f"manifest come from different generations; generate them again together")
+
+    def _set_state(self, state):
+        """Swap in P, H, C: the numpy arrays (f_batch, the blocks) and their addresses (the checked
+        C calls), each one assignment, so a concurrent call sees the old or the new set whole."""
+        self._state = state
+        self._cstate = (state, tuple(_addr(state[i]) for i in (1, 2, 3)))
+
+    def params_checksum(self) -> int:
+        """:func:`cdsm_casadi.core.checksum.params_checksum` of the current P (the manifest's, or
+        the one :meth:`set_curves` computed): what ``NAME_checksum(P, n)`` gives for that P in C."""
+        return params_checksum(self._state[1])
+
+    # -- the checked C calls ------------------------------------------------------------------
+    def _thread(self):
+        """The calling thread's workspace and buffers for the checked calls (made once)."""
+        try:
+            return self._local.t
+        except AttributeError:
+            pass
+        n_arg, n_res, n_iw, n_w = self._sizes
+        arg, res = (C.c_void_p * n_arg)(), (C.c_void_p * n_res)()
+        iw, w = np.zeros(n_iw, dtype=np.int64), np.zeros(n_w)
+        ws = _Workspace(C.addressof(arg), C.addressof(res), _addr(iw), _addr(w))
+        x, f, wt = np.zeros(_size(self.point_shape)), np.zeros(_size(self.tangent_shape)), np.zeros(self.n_slots)
+        done = C.c_int(0)
+        t = self._local.t = (x, f, wt, _addr(x), _addr(f), _addr(wt), C.addressof(ws), done, C.addressof(done),
+                             (arg, res, iw, w, ws))
+        return t
+
+    def _raise(self, who: str, rc: int, x=None, what: str = "x"):
+        """The exception for a return code of a checked call (``x``: the flat point it was given)."""
+        name = self.manifest["manifold"]["name"]
+        if rc == RETURN_CODES["BAD_ARGUMENT"]:
+            raise ValueError(f"{who}: the library refused its arguments (a non-finite entry of P, H or C, "
+                             f"or a bad dt or step count)")
+        if rc in (RETURN_CODES["POINT_NONFINITE"], RETURN_CODES["POINT_NOT_UNIT"],
+                  RETURN_CODES["POINT_NOT_SYMMETRIC"], RETURN_CODES["POINT_NOT_POSITIVE_DEFINITE"]):
+            raise ValueError(f"{who}: {what} {self.describe_point(x, rc)} on {name}")
+        if rc == RETURN_CODES["EVAL_FAILED"]:
+            raise FloatingPointError(f"{who}: a generated function failed")
+        if rc == RETURN_CODES["OUTPUT_NONFINITE"]:
+            raise FloatingPointError(f"{who}: non-finite velocity or weights at {what} = {from_cols(x, self.point_shape)}")
+        raise RuntimeError(f"{who}: the library returned the unknown code {rc}")
+
+    def describe_point(self, x, rc: int | None = None) -> str:
+        """What is wrong with the point ``x`` (flat, column-major, or point_shape) in words, e.g.
+        ``is not a unit vector: |x| = 2 (| |x| - 1 | = 1 > 1e-06)``; ``rc``: the library's code for
+        it (default: :meth:`check_point`'s)."""
+        x = np.asarray(x, dtype=float)
+        npt = _size(self.point_shape)
+        if x.shape == self.point_shape:
+            x = to_cols(x[None], self.point_shape)[0]
+        elif x.shape != (npt,):
+            raise ValueError(f"MultiEvaluator.describe_point: x must have shape {self.point_shape} or ({npt},), "
+                             f"got {x.shape}")
+        rc = self.check_point(from_cols(x, self.point_shape)) if rc is None else rc
+        c, tol = self._constraint, self.point_tol
+        if rc == RETURN_CODES["OK"]:
+            return "is a point of the manifold"
+        if rc == RETURN_CODES["POINT_NONFINITE"]:
+            i = int(np.argmax(~np.isfinite(x)))
+            return f"has non-finite entries (entry {i} is {float(x[i])!r})"
+        if rc == RETURN_CODES["POINT_NOT_UNIT"]:
+            q = x[c["start"]:c["stop"]]
+            nq = float(np.sqrt(q @ q))
+            if c.get("what") == "quaternion" or (c["start"], c["stop"]) != (0, x.size):
+                return (f"has a quaternion x[{c['start']}:{c['stop']}] (wxyz) that is not unit: |q| = {nq:.17g} "
+                        f"(| |q| - 1 | = {abs(nq - 1.0):.3g} > {tol:g})")
+            return f"is not a unit vector: |x| = {nq:.17g} (| |x| - 1 | = {abs(nq - 1.0):.3g} > {tol:g})"
+        if rc == RETURN_CODES["POINT_NOT_SYMMETRIC"]:
+            Pm = from_cols(x, self.point_shape)
+            rel = spd_code(Pm.tolist(), tol)[1]
+            return f"is not symmetric (|P - P^T|_F / max(1, |P|_F) = {rel:.3g} > {tol:g})"
+        if rc == RETURN_CODES["POINT_NOT_POSITIVE_DEFINITE"]:
+            Pm = from_cols(x, self.point_shape)
+            lam = float(np.linalg.eigvalsh(0.5 * (Pm + Pm.T))[0])
+            return f"is not positive definite (smallest eigenvalue {lam:.3g}; no Cholesky factor)"
+        return f"is refused with code {rc}"
+
+    def check_point(self, x) -> int:
+        """The library's ``NAME_check_point`` of one point (point_shape): ``codes["OK"]`` (0) or the
+        code of its first defect."""
+        x = np.asarray(x, dtype=float)
+        if x.shape != self.point_shape:
+            raise ValueError(f"MultiEvaluator.check_point: x must have shape {self.point_shape}, got {x.shape}")
+        xc = np.ascontiguousarray(to_cols(x[None], self.point_shape)[0])
+        return int(self._check_c(xc.ctypes.data))
+
+    def _query_one(self, x, who):
+        """(f, weights) buffers of the calling thread after ``NAME_query_checked`` at x."""
+        x = np.asarray(x, dtype=float)
+        if x.shape != self.point_shape:
+            if x.ndim == len(self.point_shape) + 1 and x.shape[1:] == self.point_shape:
+                raise ValueError(f"{who}: one point; use f_batch for a batch")
+            raise ValueError(f"{who}: x must have shape {self.point_shape} or (B, {self.point_shape}), got {x.shape}")
+        t = self._thread()
+        if len(self.point_shape) == 1:
+            t[0][:] = x
+        else:
+            t[0][:] = x.T.ravel()
+        _, (pa, ha, ca) = self._cstate
+        rc = self._query(t[3], pa, ha, ca, t[4], t[5], t[6])
+        if rc:
+            self._raise(who, rc, t[0].copy())
+        return t[1], t[2]
+
+    def f(self, x) -> np.ndarray:
+        """F(x) for one point (point_shape) → tangent vector, through ``NAME_query_checked``."""
+        f, _ = self._query_one(x, "MultiEvaluator.f")
+        return from_cols(f.copy(), self.tangent_shape)
+
+    def query(self, x) -> dict:
+        """``NAME_query_checked`` at one point: ``{"f": tangent vector, "weights": (n_slots,)}``."""
+        f, w = self._query_one(x, "MultiEvaluator.query")
+        return {"f": from_cols(f.copy(), self.tangent_shape), "weights": w.copy()}
+
     def _points(self, x, who):
+        """(the batch (B, *point_shape) checked in numpy, whether x was one point)."""
         x = np.asarray(x, dtype=float)
         sh = self.point_shape
         single = x.shape == sh
@@ -219,20 +402,6 @@ class MultiEvaluator:
         if xb.ndim != 1 + len(sh) or xb.shape[1:] != sh:
             raise ValueError(f"{who}: x must have shape {sh} or (B, {sh}), got {x.shape}")
         return self._check.check(xb, single), single
-
-    def f(self, x) -> np.ndarray:
-        """F(x) for one point (point_shape) → tangent vector."""
-        x = np.asarray(x, dtype=float)
-        if x.shape == self.point_shape and len(self.point_shape) == 1:    # one vector point: fast path
-            res = self._f(self._state, {0: self._check.vector(x)})
-        else:
-            xb, single = self._points(x, "MultiEvaluator.f")
-            if not single:
-                raise ValueError("MultiEvaluator.f: one point; use f_batch for a batch")
-            res = self._f(self._state, {0: to_cols(xb, self.point_shape)[0]})
-        if not np.isfinite(res[0]).all():
-            raise FloatingPointError("MultiEvaluator.f: non-finite velocity")
-        return from_cols(res[0].copy(), self.tangent_shape)
 
     def f_batch(self, X) -> np.ndarray:
         """F for a batch (B, *point_shape) → (B, *tangent_shape)."""
@@ -250,29 +419,65 @@ class MultiEvaluator:
                 chunk = np.concatenate([chunk, np.repeat(chunk[-1:], self.batch - nb, 0)])
             res = self._batch(state, {0: chunk.ravel()})
             out[i:i + nb] = res[0].reshape(self.batch, ntg)[:nb]
+        if not np.isfinite(out).all():
+            raise FloatingPointError(f"MultiEvaluator.f_batch: non-finite velocity at point "
+                                     f"{int(np.argmax(~np.isfinite(out).all(axis=1)))} of the batch")
         return from_cols(out, self.tangent_shape)
 
     def rollout(self, x0, dt: float, n_steps: int, warm_start: bool = True) -> np.ndarray:
         """x_{k+1} = exp_x(dt F(x)): x0 (point_shape) → (n_steps + 1, *shape), (B, *shape) →
         (B, n_steps + 1, *shape). Warm-started projections (the C loop of
-        :mod:`cdsm_casadi.symbolic.multi_rollout`, as ``MultiCurveDS.rollout``) by default;
-        ``warm_start=False``: the full projection of every curve at every step."""
+        :mod:`cdsm_casadi.symbolic.multi_rollout`, as ``MultiCurveDS.rollout``) by default, one
+        ``NAME_rollout_checked`` per start: a bad start raises ``ValueError`` naming it, a step
+        whose new state is not finite or off the manifold ``FloatingPointError`` naming the start,
+        the step and the steps completed. ``warm_start=False``: the full projection of every curve
+        at every step (blocks of the one-graph field; points checked in numpy)."""
         dt, n_steps, _ = rollout_args("MultiEvaluator.rollout", dt, n_steps)
-        xb, single = self._points(x0, "MultiEvaluator.rollout")
-        state, dtv = self._state, np.array([dt])
-        if warm_start:
-            X = self._driver.rollout(to_cols(xb, self.point_shape), state[1], state[2], state[3], dt, n_steps,
-                                     prune=self.rollout_prune)
-            if not np.isfinite(X).all():
-                raise FloatingPointError("MultiEvaluator.rollout: non-finite state")
-            out = from_cols(X.reshape(-1, X.shape[-1]), self.point_shape).reshape(
-                (xb.shape[0], n_steps + 1) + self.point_shape)
-            return out[0] if single else out
+        if not warm_start:
+            xb, single = self._points(x0, "MultiEvaluator.rollout")
+            state, dtv = self._state, np.array([dt])
 
-        def block(X):
-            return self._block(state, {0: X, 4: dtv})[0]
-        traj = block_rollout(block, to_cols(xb, self.point_shape), n_steps, self.batch, self.block)
-        out = from_cols(traj, self.point_shape)
+            def block(X):
+                return self._block(state, {0: X, 4: dtv})[0]
+            traj = block_rollout(block, to_cols(xb, self.point_shape), n_steps, self.batch, self.block)
+            out = from_cols(traj, self.point_shape)
+            return out[0] if single else out
+        x0 = np.asarray(x0, dtype=float)
+        sh = self.point_shape
+        single = x0.shape == sh
+        xb = x0[None] if single else x0
+        if xb.ndim != 1 + len(sh) or xb.shape[1:] != sh:
+            raise ValueError(f"MultiEvaluator.rollout: x must have shape {sh} or (B, {sh}), got {x0.shape}")
+        cols = to_cols(xb, sh)
+        B, npt = cols.shape
+        X = np.empty((B, n_steps + 1, npt))
+        t = self._thread()
+        _, (pa, ha, ca) = self._cstate
+        for b in range(B):
+            where = "x0" if single else f"x0[{b}]"
+            if n_steps == 0:            # the C call takes n ≥ 1: the start alone, checked
+                xc = np.ascontiguousarray(cols[b])
+                rc = int(self._check_c(xc.ctypes.data))
+                if rc:
+                    self._raise("MultiEvaluator.rollout", rc, xc, where)
+                X[b, 0] = xc
+                continue
+            xc = np.ascontiguousarray(cols[b])
+            rc = self._roll(xc.ctypes.data, pa, ha, ca, dt, n_steps, X[b].ctypes.data, t[8], t[6])
+            if rc == 0:
+                continue
+            done = int(t[7].value)
+            if rc in (RETURN_CODES["OUTPUT_NONFINITE"], RETURN_CODES["STEP_OFF_MANIFOLD"]):
+                bad = X[b, done + 1].copy()
+                defect = ("is not finite" if rc == RETURN_CODES["OUTPUT_NONFINITE"]
+                          else f"left the manifold: it {self.describe_point(bad)}")
+                raise FloatingPointError(f"MultiEvaluator.rollout: from {where}, the state after step {done + 1} "
+                                         f"of {n_steps} {defect} ({done} steps completed)")
+            if rc == RETURN_CODES["EVAL_FAILED"]:
+                raise FloatingPointError(f"MultiEvaluator.rollout: from {where}, a generated function failed in "
+                                         f"step {done + 1} of {n_steps} ({done} steps completed)")
+            self._raise("MultiEvaluator.rollout", rc, xc, where)
+        out = from_cols(X.reshape(-1, npt), sh).reshape((B, n_steps + 1) + sh)
         return out[0] if single else out
 
     def set_curves(self, curves, bundles="auto"):
@@ -288,7 +493,7 @@ class MultiEvaluator:
             raise ValueError(f"MultiEvaluator.set_curves: {len(curves)} curves given, compiled for {self.n_curves}")
         P, Cf = fallback("multi_parameters")(self.manifest, curves, bundles)
         # one assignment: a concurrent call sees the old state or the new one, whole
-        self._state = {1: P, 2: self._state[2], 3: np.ascontiguousarray(Cf.T).ravel()}
+        self._set_state({1: P, 2: self._state[2], 3: np.ascontiguousarray(Cf.T).ravel()})
 
 
 def block_rollout(block, cols, n_steps, batch: int, steps: int):

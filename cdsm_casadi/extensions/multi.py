@@ -33,12 +33,14 @@ Layer 6 (extensions): several CurveDS graphs blended, on the public interfaces b
 """
 from __future__ import annotations
 
+import time
 from typing import Sequence
 
 import numpy as np
 
 from ..core._build import BufferedFunction
 from ..core._layout import from_cols, to_cols
+from ..core.progress import Progress, Steps, progress_sink
 from ..curves.curve import BezierCurve
 from ..curves.fitting import fit_curve, karcher_mean, validate_demos
 from ..evaluators.multi_evaluator import MultiDriver, MultiEvaluator, block_rollout
@@ -455,12 +457,17 @@ class MultiCurveDS:
         return out[0] if single else out
 
     def generate(self, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-errno"),
-                 werror: bool = False):
+                 werror: bool = False, progress: Progress = None):
         """Write and compile a C evaluator of this field (:func:`cdsm_casadi.execution.multi_codegen.generate`:
-        ``name.c``, ``name.so``, the manifest ``name.json``) and return it loaded
-        (:class:`~cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator`: ``f``, ``f_batch``, ``rollout``,
-        ``set_curves``)."""
-        return MultiEvaluator(generate_multi(self, directory, name=name, flags=flags, werror=werror))
+        ``name.c``, ``name.h``, ``libname.so``, the manifest ``name.json``) and return it loaded
+        (:class:`~cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator`: ``f``, ``query``,
+        ``f_batch``, ``rollout``, ``check_point``, ``set_curves``). The C API has unchecked calls
+        (``name_query``, ``name_rollout``) and checked ones with return codes
+        (``name_query_checked``, ``name_rollout_checked``; see the header). ``progress``: None
+        (quiet, default), True (a line before and after each slow step, to stderr) or a callable
+        taking one line; the compile takes most of the ≈ 10 s."""
+        return MultiEvaluator(generate_multi(self, directory, name=name, flags=flags, werror=werror,
+                                             progress=progress))
 
 
 def _softmax(z):

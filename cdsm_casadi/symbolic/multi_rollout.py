@@ -41,7 +41,7 @@ from __future__ import annotations
 import numpy as np
 import casadi as ca
 
-from ..core._layout import MULTI_ROLLOUT_COUNTERS
+from ..core._layout import MULTI_ROLLOUT_COUNTERS, RETURN_CODES
 from ..geometry.manifolds import SO3, SPD, Euclidean, Sphere
 from .ds_graph import renamed
 from .rollout import (batch_threads_source, driver_constants, driver_source, phase_field, warm_functions,
@@ -137,10 +137,13 @@ static const {M}evalfn {M}evals[{M}NC] = {{{EVALS}}};
  * Pruning (prune > 0): a slot whose score U_j = log(a_j + c_j d_j^2) + lambda (1 - s_j)^2 exceeds
  * the best slot's by more than -log(prune) / beta weighs less than prune times the best one; it is
  * left out of the next steps while that stays proven from below: its distance can have shrunk by at
- * most the length of the path since (triangle inequality), U_j >= log(a_j + c_j (dref - moved)^2). */
-static int {M}rollout_one(const double* x0, const double* P, const double* H, const double* A, double dt, int n,
-                         double prune, double* X, long long* stats, const double** arg, double** res, long long* iw,
-                         double* w) {{
+ * most the length of the path since (triangle inequality), U_j >= log(a_j + c_j (dref - moved)^2).
+ * check: NULL, or a point check (0: on the manifold) of every new state: a non-finite one stops the
+ * loop with {OUTPUT_NONFINITE}, one the check refuses with {STEP_OFF_MANIFOLD} (before it is used);
+ * a failed function returns {EVAL_FAILED}. done (may be NULL): the steps completed, X[0..done] */
+static int {M}rollout_run(const double* x0, const double* P, const double* H, const double* A, double dt, int n,
+                         double prune, double* X, long long* stats, int (*check)(const double*), int* done,
+                         const double** arg, double** res, long long* iw, double* w) {{
   double* scratch = w + {M}fun_w();
   double* xtmp = scratch + {SCRATCH_SUM};
   double S[{M}NC], F[{M}NC * {M}NTG], D2[{M}NC], U[{M}NC], Al[2 * {M}NC], step, ubest, r, ulb;
@@ -152,13 +155,14 @@ static int {M}rollout_one(const double* x0, const double* P, const double* H, co
     st[j].cert = -1.0; st[j].cert_cell = -1;
   }}
   memcpy(X, x0, sizeof(double) * {M}NPT);
+  if (done) *done = 0;
   for (k = 0; k < n; ++k) {{
     const double* xk = X + (long long)k * {M}NPT;
     ubest = HUGE_VAL;
     for (j = 0; j < {M}NC; ++j) {{
       if (!st[j].active) continue;
       if ({M}evals[j](xk, P, S + j, st + j, scratch, xtmp, dt, F + {M}NTG * j, D2 + j, stats, arg, res, iw, w))
-        return 1;
+        return {EVAL_FAILED};
       U[j] = log(A[2 * j] + A[2 * j + 1] * D2[j]) + lam * (1.0 - S[j]) * (1.0 - S[j]);
       if (U[j] < ubest) ubest = U[j];
     }}
@@ -171,7 +175,7 @@ static int {M}rollout_one(const double* x0, const double* P, const double* H, co
       st[j].active = 1;
       if (st[j].nh > 1) st[j].nh = 1;            /* stale history: predict from the last phase only */
       if ({M}evals[j](xk, P, S + j, st + j, scratch, xtmp, dt, F + {M}NTG * j, D2 + j, stats, arg, res, iw, w))
-        return 1;
+        return {EVAL_FAILED};
       U[j] = log(A[2 * j] + A[2 * j + 1] * D2[j]) + lam * (1.0 - S[j]) * (1.0 - S[j]);
       if (U[j] < ubest) ubest = U[j];
     }}
@@ -187,10 +191,29 @@ static int {M}rollout_one(const double* x0, const double* P, const double* H, co
     }}
     arg[0] = xk; arg[1] = F; arg[2] = S; arg[3] = D2; arg[4] = H; arg[5] = Al; arg[6] = &dt;
     res[0] = X + (long long)(k + 1) * {M}NPT; res[1] = &step;
-    if ({M}mcomb(arg, res, iw, w, 0)) return 1;
+    if ({M}mcomb(arg, res, iw, w, 0)) return {EVAL_FAILED};
+    if (check) {{
+      const double* xn = X + (long long)(k + 1) * {M}NPT;
+      for (i = 0; i < {M}NPT; ++i) if (!isfinite(xn[i])) return {OUTPUT_NONFINITE};
+      if (check(xn)) return {STEP_OFF_MANIFOLD};
+    }}
+    if (done) *done = k + 1;
     for (j = 0; j < {M}NC; ++j) if (!st[j].active) st[j].moved += step;
   }}
   return 0;
+}}
+
+static int {M}rollout_one(const double* x0, const double* P, const double* H, const double* A, double dt, int n,
+                         double prune, double* X, long long* stats, const double** arg, double** res, long long* iw,
+                         double* w) {{
+  return {M}rollout_run(x0, P, H, A, dt, n, prune, X, stats, 0, 0, arg, res, iw, w);
+}}
+
+/* one start with every new state checked (rollout_run with check; arguments not checked here) */
+int {M}rollout_checked_loop(const double* x0, const double* P, const double* H, const double* A, double dt, int n,
+                            double prune, double* X, long long* stats, int (*check)(const double*), int* done,
+                            const double** arg, double** res, long long* iw, double* w) {{
+  return {M}rollout_run(x0, P, H, A, dt, n, prune, X, stats, check, done, arg, res, iw, w);
 }}
 
 /* B starts (X0: B * NPT) into X (B * (n + 1) * NPT), one after the other */
@@ -293,7 +316,11 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
     """(CasADi Functions, C source) of the warm multi-curve loop with symbols ``<prefix>_...``:
     per distinct layout its warm routines (``rollout.warm_functions``), cold step and field at a
     phase (``<prefix>_l<l>_pfield``); ``<prefix>_mcomb``; the C loop ``<prefix>_rollout_batch(B,
-    X0, P, H, A, dt, n, prune, X, stats, arg, res, iw, w)`` and ``<prefix>_work_sizes``; with
+    X0, P, H, A, dt, n, prune, X, stats, arg, res, iw, w)``, its one-start checked form
+    ``<prefix>_rollout_checked_loop(x0, P, H, A, dt, n, prune, X, stats, check, done, arg, res, iw,
+    w)``
+    (every new state through ``check``, a point check, before it is used; the codes of
+    ``_layout.RETURN_CODES``; ``done``: the steps completed) and ``<prefix>_work_sizes``; with
     ``threads``, also ``<prefix>_rollout_batch_threads`` (POSIX threads: link with -pthread)."""
     M = manifold
     distinct = {}
@@ -329,7 +356,8 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
             work.append(f"  {fn}(&sa, &sr, &si, &sw); if (sa > a) a = sa; if (sr > r) r = sr; "
                         f"if (si > i) i = si;\n")
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
-    loop = _LOOP_C.format(M=Mp, NC=len(layouts), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
+    codes = {k: RETURN_CODES[k] for k in ("EVAL_FAILED", "OUTPUT_NONFINITE", "STEP_OFF_MANIFOLD")}
+    loop = _LOOP_C.format(M=Mp, **codes, NC=len(layouts), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
                           WORK="".join(work), PROJ="".join(proj),
                           EVALS=", ".join(f"{Mp}eval{j}" for j in range(len(layouts))))
     if threads:
