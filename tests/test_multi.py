@@ -8,6 +8,8 @@ and DS libraries are the ones other tests build.
 """
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -103,6 +105,32 @@ def test_fit_curves_adaptive_segments_takes_the_fewest_that_fit():
     assert res.mean() <= 5e-3
     with pytest.raises(ValueError, match="n_segments"):
         cd.fit_curves(S2, d, "many")
+
+
+def test_fit_curves_progress_lines_only_when_asked(s2_setup, capsys):
+    """fit_curves says what it fits and how long each fit took when asked: progress=True →
+    stderr (nothing on stdout), a callable → its lines; quiet by default. The same curves."""
+    demos = s2_setup[0][:2]
+    quiet = cd.fit_curves(S2, demos, J, groups="each")
+    cap = capsys.readouterr()
+    assert cap.out == "" and cap.err == ""
+    lines = []
+    logged = cd.fit_curves(S2, demos, J, groups="each", progress=lines.append)
+    assert capsys.readouterr() == ("", "")
+    assert [ln.split(" on ")[0] for ln in lines if ln.endswith("…")] == ["fitting curve 1 of 2", "fitting curve 2 of 2"]
+    assert sum(re.fullmatch(r"  done in \d+\.\d\d s", ln) is not None for ln in lines) == 2
+    assert re.fullmatch(r"fitted 2 curve\(s\) in \d+\.\d\d s", lines[-1])
+    assert lines[0].endswith(": 6 segments …") and re.search(r"to 1 demo\(s\), \d+ samples", lines[0])
+    cd.fit_curves(S2, demos[:1], J, groups="each", progress=True)
+    cap = capsys.readouterr()
+    assert cap.out == ""
+    err = cap.err.strip().split("\n")
+    assert err[0].startswith("fit_curves: fitting curve 1 of 1 on Sphere(2)") and err[0].endswith("…")
+    assert re.fullmatch(r"fit_curves:   done in \d+\.\d\d s", err[1]) and len(err) == 3
+    for a, b in zip(quiet, logged):
+        np.testing.assert_array_equal(a.to_vector(), b.to_vector())
+    with pytest.raises(ValueError, match="progress must be"):
+        cd.fit_curves(S2, demos, J, progress="loud")
 
 
 def test_trim_trailing_rest_only_where_a_demo_rests():

@@ -505,11 +505,13 @@ def _resolve_groups(manifold, demos, groups):
     return out
 
 
-def _fit_adaptive(manifold, demos, goal, tol, options):
+def _fit_adaptive(manifold, demos, goal, tol, options, steps, what):
     """The first of AUTO_SEGMENTS whose fit's mean residual is ≤ tol (else the last)."""
     curve = None
     for J in AUTO_SEGMENTS:
-        curve = fit_curve(manifold, demos, J, end=goal, **options)
+        curve = steps.run(f"{what}: {J} segments", fit_curve, manifold, demos, J, end=goal, **options)
+        steps.say(f"  mean residual {curve.info['residual_mean']:.3g}"
+                  + (" ≤" if curve.info["residual_mean"] <= tol else " >") + f" segment_tol {tol:g}")
         if curve.info["residual_mean"] <= tol:
             break
     return curve
@@ -550,7 +552,7 @@ def _check_goal_spread(manifold, demos, goal, spread):
 
 def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mean",
                start="mean", trim_end: float = 0.01, segment_tol: float = 3e-3,
-               goal_spread: float = 0.1, **options) -> list[BezierCurve]:
+               goal_spread: float = 0.1, progress: Progress = None, **options) -> list[BezierCurve]:
     """One curve per group of demos, every curve ending exactly at one shared goal.
 
     Parameters
@@ -586,6 +588,9 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
         one goal, curve speed falling to 0.1 of its mean at a hairpin, rollouts of CurveDS and
         MultiCurveDS alike circling 0.9 rad from the goal); demos with different goals are
         separate skills
+    progress : None (quiet, default), True (a line before and after each fit, to stderr:
+        ``fit_curves: fitting curve 1 of 7 …`` / ``fit_curves:   done in 3.12 s``; the first fit of
+        an NLP size compiles it, ≈ 20 s) or a callable taking one line (``cdsm_casadi.core.progress``)
     **options : passed to ``fit_curve`` (``trim_rest``, ``timing``, ...)
 
     Returns
@@ -620,18 +625,25 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
         raise ValueError(f"fit_curves: n_segments must be a positive integer or 'auto', got {n_segments!r}")
     if auto and not (np.isfinite(segment_tol) and segment_tol > 0):
         raise ValueError(f"fit_curves: segment_tol must be positive, got {segment_tol!r}")
+    steps = Steps(progress_sink(progress, "fit_curves"))
+    t_all = time.perf_counter()
     _check_goal_spread(M, X, goal, goal_spread)
     grp = _resolve_groups(M, X, groups)
     curves = []
-    for g in grp:
+    for gi, g in enumerate(grp):
         sub = [trim_trailing_rest(M, X[i], trim_end) for i in g]
         opts = dict(options)
         if start is not None:
             opts["start"] = karcher_mean(M, np.stack([d[0] for d in sub]))
+        n_samples = sum(d.shape[0] for d in sub)
+        what = (f"fitting curve {gi + 1} of {len(grp)} on {M.name} to {len(g)} demo(s), {n_samples} samples "
+                f"(IPOPT; the first fit of an NLP size compiles it)")
         if auto:
-            c = _fit_adaptive(M, sub, goal, segment_tol, opts)
+            c = _fit_adaptive(M, sub, goal, segment_tol, opts, steps, what)
         else:
-            c = fit_curve(M, sub, int(n_segments), end=goal, **opts)
+            c = steps.run(f"{what}: {int(n_segments)} segments", fit_curve, M, sub, int(n_segments), end=goal,
+                          **opts)
         c.info["demos"] = list(g)
         curves.append(c)
+    steps.say(f"fitted {len(curves)} curve(s) in {time.perf_counter() - t_all:.2f} s")
     return curves
