@@ -544,6 +544,12 @@ def test_manifest_format_and_checksums_are_checked(s2, tmp_path):
     write({**man, "parameters": P, "checksums": {**man["checksums"], "P": checksum_hex(params_checksum(P))}})
     with pytest.raises(ValueError, match="generated with another P .*different generations"):
         MultiEvaluator(path)
+    write({**man, "library": "libnone.so"})
+    with pytest.raises(ValueError, match="cannot load the library .*libnone.so"):
+        MultiEvaluator(path)
+    write({**man, "name": "other"})      # its symbols are msum_*: none is other_*
+    with pytest.raises(ValueError, match="does not match"):
+        MultiEvaluator(path)
     write(man)
     assert MultiEvaluator(path).params_checksum() == params_checksum(man["parameters"])
 

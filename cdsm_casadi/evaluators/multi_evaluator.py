@@ -217,11 +217,18 @@ class MultiEvaluator:
             self._load(path, man)
         except (KeyError, TypeError, IndexError) as exc:
             raise ValueError(f"MultiEvaluator: manifest {path} lacks or mis-types {exc}") from None
+        except AttributeError as exc:       # a symbol missing from the library (ctypes)
+            raise ValueError(f"MultiEvaluator: the library {self.library_path} does not match {path}: {exc}; "
+                             f"generate them again together") from None
 
     def _load(self, path, man):
         self.manifest, self.directory = man, path.parent
         self.library_path = str((path.parent / man["library"]).resolve())
-        lib = C.CDLL(self.library_path)
+        try:
+            lib = C.CDLL(self.library_path)
+        except OSError as exc:
+            raise ValueError(f"MultiEvaluator: cannot load the library {self.library_path} that {path} names "
+                             f"({exc})") from None
         self._lib = lib
         self.name = n = man["name"]
         mf = man["manifold"]
