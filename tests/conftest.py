@@ -10,6 +10,9 @@
 """
 from __future__ import annotations
 
+import itertools
+import os
+import random
 import zlib
 from dataclasses import dataclass
 
@@ -20,6 +23,45 @@ import pytest
 import cdsm_casadi
 from cdsm_casadi import SE3, SO3, Euclidean, Sphere
 from cdsm_casadi.codegen_util import batch_from_casadi, batch_to_casadi
+
+# -- randomness: every test seeded, its seed printed on failure ------------------------------
+#: ``CDSM_TEST_SEED=N`` runs the suite under other seeds (to hunt a flaky test); default 0
+SEED_ENV = "CDSM_TEST_SEED"
+
+
+def seed_for_test(nodeid: str) -> int:
+    """The seed of one test: crc32 of its id, xor the run's ``$CDSM_TEST_SEED``."""
+    return zlib.crc32(nodeid.encode()) ^ int(os.environ.get(SEED_ENV, "0") or 0)
+
+
+@pytest.fixture(autouse=True)
+def seeded_randomness(request, monkeypatch):
+    """Seeds Python's and numpy's global generators with the test's seed, and gives every
+    ``np.random.default_rng()`` called without a seed (the library's ``rng=None`` defaults
+    included) a stream of ``SeedSequence([seed, k])`` for its k-th such call in the test, so
+    a test draws the same numbers on every run and machine. The seed is printed on failure."""
+    seed = seed_for_test(request.node.nodeid)
+    random.seed(seed)
+    np.random.seed(seed % 2 ** 32)
+    real = np.random.default_rng
+    calls = itertools.count()
+
+    def default_rng(seed_arg=None):
+        return real(np.random.SeedSequence([seed, next(calls)]) if seed_arg is None else seed_arg)
+
+    monkeypatch.setattr(np.random, "default_rng", default_rng)
+    request.node.user_properties.append(("seed", seed))
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if report.failed:
+        seed = dict(item.user_properties).get("seed", seed_for_test(item.nodeid))
+        report.sections.append(("random seed", f"{seed} (crc32 of the test id xor ${SEED_ENV}="
+                                               f"{os.environ.get(SEED_ENV, '0') or '0'})"))
+
 
 # -- tolerances: the only place they are set ------------------------------------------------
 TOL = {

@@ -414,9 +414,24 @@ int main(void) {
   calls = 0; refuse_at = 4; done = -1;
   rc = NAME_rollout_checked_loop(good, P, H, C, 0.01, N, PRUNE, X, 0, refuse, &done, ws.arg, ws.res, ws.iw, ws.w);
   printf("refused %d %d %d\n", rc, done, !memcmp(X, X2, sizeof(double) * 3 * (done + 2)));
-  printf("checksum %d\n", NAME_checksum(P, NAME_param_size()) == UNAME_P_CHECKSUM
-                          && NAME_checksum(H, 5) == UNAME_H_CHECKSUM
-                          && NAME_checksum(C, 2 * NAME_n_slots()) == UNAME_C_CHECKSUM);
+  /* the checksums: the single curve's CRC-32 functions, the header's pinned values */
+  printf("checksum %d %d %d\n", NAME_params_checksum(P) == UNAME_PARAMS_CRC32
+                          && NAME_crc32(P, NAME_param_size()) == UNAME_PARAMS_CRC32
+                          && NAME_crc32(H, 5) == UNAME_H_CRC32
+                          && NAME_crc32(C, 2 * NAME_n_slots()) == UNAME_C_CRC32
+                          && UNAME_PARAMS_SIZE == NAME_param_size(),
+         NAME_check_params(P, UNAME_PARAMS_CRC32), NAME_check_params(P, UNAME_PARAMS_CRC32 ^ 1u));
+  {
+    double* Q = malloc(sizeof(double) * NAME_param_size());
+    memcpy(Q, P, sizeof(double) * NAME_param_size());
+    Q[0] = NAN;
+    printf("check_params_nan %d\n", NAME_check_params(Q, UNAME_PARAMS_CRC32));
+    rc = NAME_read_params("PFILE", Q);
+    printf("read_params %d %d", rc, !memcmp(Q, P, sizeof(double) * NAME_param_size()));
+    printf(" %d", NAME_read_params("PFILE.changed", Q));
+    printf(" %d\n", NAME_read_params("PFILE.none", Q));
+    free(Q);
+  }
   return 0;
 }
 """
@@ -439,8 +454,14 @@ def test_checked_c_api_return_codes(s2, tmp_path):
     x0 = curves[1](0.2) + np.array([0.0, 0.02, 0.0])
     x0 /= np.linalg.norm(x0)
     prog = tmp_path / "checked.c"
+    from cdsm_casadi.core.checksum import params_text
+    pfile = tmp_path / "mck_params.txt"
+    pfile.write_text(params_text(ev.manifest["parameters"]))
+    lines = pfile.read_text().split("\n")
+    lines[0] = repr(float(lines[0]) + 1.0)                # a number changed: the trailer's CRC-32 differs
+    (tmp_path / "mck_params.txt.changed").write_text("\n".join(lines))
     prog.write_text(_CHECKED_C.replace("UNAME", "MCK").replace("NAME", "mck").replace("GOOD", ", ".join(repr(float(v)) for v in x0))
-                    .replace("PRUNE", repr(mds.effective_prune)))
+                    .replace("PRUNE", repr(mds.effective_prune)).replace("PFILE", str(pfile)))
     out = dict(line.split(" ", 1) for line in _run_c(prog, tmp_path, "mck").strip().split("\n"))
     got = {k: [int(v) for v in vals.split()] for k, vals in out.items()}
     ok, bad = RC["OK"], RC["BAD_ARGUMENT"]
@@ -457,7 +478,9 @@ def test_checked_c_api_return_codes(s2, tmp_path):
         "null_ws": [bad, bad], "null_arg": [bad], "null_w": [bad], "H_nan": [bad, bad],
         "overflow": [RC["OUTPUT_NONFINITE"], 0, 1],
         "refused": [RC["STEP_OFF_MANIFOLD"], 3, 1],
-        "checksum": [1],
+        "checksum": [1, ok, RC["PARAMS_MISMATCH"]],
+        "check_params_nan": [RC["PARAMS_MALFORMED"]],
+        "read_params": [ok, 1, RC["PARAMS_MISMATCH"], RC["PARAMS_UNREADABLE"]],
     }
     assert got == want
     # the header documents every code with the values of the one table
@@ -516,17 +539,22 @@ def test_checked_python_calls_raise_and_match(s2, tmp_path):
 
 def test_manifest_format_and_checksums_are_checked(s2, tmp_path):
     """An older manifest (format 3: library NAME.so, no checked calls) is refused by name; so is
-    a manifest whose parameters do not have the checksum it records, and one beside a library
-    generated with other parameters."""
+    a manifest whose parameters (H, C) do not have the CRC-32 it records, and one beside a library
+    generated with other parameters. The checksums are the single curve's (params_crc32_hex)."""
     import json
-    from cdsm_casadi.core.checksum import checksum_hex, params_checksum
+    from cdsm_casadi.core.checksum import params_crc32, params_crc32_hex
     _, mds = s2
     ev = mds.generate(tmp_path, "msum")
     path = tmp_path / "msum.json"
     man = json.loads(path.read_text())
     assert man["format"] == "cdsm-multi-evaluator/4"
-    assert man["checksums"]["P"] == checksum_hex(params_checksum(man["parameters"])) == checksum_hex(
-        ev.params_checksum())
+    assert man["params_crc32"] == params_crc32_hex(man["parameters"]) == f"0x{ev.params_crc32():08x}"
+    assert man["h_crc32"] == params_crc32_hex(man["H"])
+    assert man["c_crc32"] == params_crc32_hex(np.asarray(man["C"], dtype=float).T.ravel())   # as the C API takes it
+    assert "checksums" not in man
+    header = (tmp_path / "msum.h").read_text()
+    assert f"#define MSUM_PARAMS_CRC32 {man['params_crc32']}u" in header
+    assert f"#define MSUM_H_CRC32 {man['h_crc32']}u" in header and f"#define MSUM_C_CRC32 {man['c_crc32']}u" in header
     assert man["point_check"] == {"constraint": S2.point_constraint, "tol": 1e-6}
     assert man["return_codes"] == ev.codes
 
@@ -539,10 +567,22 @@ def test_manifest_format_and_checksums_are_checked(s2, tmp_path):
     P = list(man["parameters"])
     P[0] += 1e-9
     write({**man, "parameters": P})
-    with pytest.raises(ValueError, match="does not have the checksum it records"):
+    with pytest.raises(ValueError, match=r"its 'parameters' \(\d+ numbers\) have CRC-32 0x[0-9a-f]{8}, its "
+                                          r"'params_crc32' says"):
         MultiEvaluator(path)
-    write({**man, "parameters": P, "checksums": {**man["checksums"], "P": checksum_hex(params_checksum(P))}})
+    write({**man, "parameters": P, "params_crc32": params_crc32_hex(P)})
     with pytest.raises(ValueError, match="generated with another P .*different generations"):
+        MultiEvaluator(path)
+    H = list(man["H"])
+    H[-1] += 0.5
+    write({**man, "H": H})
+    with pytest.raises(ValueError, match="its 'H' .*'h_crc32' says"):
+        MultiEvaluator(path)
+    write({**man, "H": H, "h_crc32": params_crc32_hex(H)})
+    with pytest.raises(ValueError, match="generated with another H "):
+        MultiEvaluator(path)
+    write({k: v for k, v in man.items() if k != "c_crc32"})
+    with pytest.raises(ValueError, match="lacks or mis-types 'c_crc32'"):
         MultiEvaluator(path)
     write({**man, "library": "libnone.so"})
     with pytest.raises(ValueError, match="cannot load the library .*libnone.so"):
@@ -551,7 +591,7 @@ def test_manifest_format_and_checksums_are_checked(s2, tmp_path):
     with pytest.raises(ValueError, match="does not match"):
         MultiEvaluator(path)
     write(man)
-    assert MultiEvaluator(path).params_checksum() == params_checksum(man["parameters"])
+    assert MultiEvaluator(path).params_crc32() == params_crc32(man["parameters"])
 
 
 def test_checked_rollout_thread_safe(s2, tmp_path):

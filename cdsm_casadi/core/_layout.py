@@ -5,7 +5,8 @@ CasADi flattens matrices column-major (``vec``); these helpers do the same for b
 numpy points ``(B, *shape)`` so arrays can be handed to generated code and back.
 
 The point check also exists as generated C (:func:`point_check_c_source`, for the evaluators'
-``NAME_check_point``), with the return codes of :data:`RETURN_CODES`.
+``NAME_check_point``). Every return code of the generated C (the point check's, the
+multi-curve checked calls', the parameter checks') is in one table, :data:`RETURN_CODES`.
 
 Layer 0 (foundation): numpy only; the ctypes evaluator relies on that.
 """
@@ -14,6 +15,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from .messages import show
 
 #: the warm-started rollout loop's counters, in the order of its C ``stats`` array
 #: (:mod:`cdsm_casadi.symbolic.rollout`)
@@ -26,7 +29,7 @@ MULTI_ROLLOUT_COUNTERS = ("full_projections", "warm_steps", "newton_evaluations"
 #: :func:`cdsm_casadi.execution.multi_codegen.generate`, read by :class:`cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator`;
 #: 2: the warm-started rollout loop NAME_rollout_batch; 3: its pruning threshold; 4: the library
 #: is libNAME.so, the checked entry points NAME_query_checked / NAME_rollout_checked with
-#: "point_check" and "return_codes", the checksums of P, H and C)
+#: "point_check" and "return_codes", the CRC-32 of P, H and C: "params_crc32", "h_crc32", "c_crc32")
 MULTI_FORMAT = "cdsm-multi-evaluator/4"
 
 
@@ -51,7 +54,7 @@ def from_cols(c, shape) -> np.ndarray:
 def rollout_args(who: str, dt, n_steps, check_every=1) -> tuple[float, int, int]:
     """(dt, n_steps, check_every) of a rollout, checked: dt > 0 finite, n_steps ≥ 0, check_every ≥ 0."""
     if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"{who}: dt must be positive, got {dt!r}")
+        raise ValueError(f"{who}: dt must be positive, got {show(dt)}")
     n = int(n_steps)
     if n < 0:
         raise ValueError(f"{who}: n_steps must be ≥ 0")
@@ -72,16 +75,31 @@ POINT_TOL = 1e-6
 #: With canonicalize=True, points off the manifold by more than the tolerance but at most this
 #: much are projected onto it (unit part re-normalised, matrix symmetrised) instead of refused.
 CANONICALIZE_TOL = 1e-2
-#: Return codes of the generated ``NAME_check_point`` / ``NAME_f_checked`` (macros ``NAME_<KEY>``
-#: in its header); the SPD check here returns the same codes, by the same arithmetic.
+# -- return codes ---------------------------------------------------------------------------------
+# Every return code of the generated C APIs, in one table (:data:`RETURN_CODES`; macros
+# ``NAME_<KEY>`` in each generated header, which defines the codes its library can return):
+#
+#   0–5    POINT_CODES   NAME_check_point, NAME_f_checked (single curve), the multi-curve checked
+#                        calls: NAME_OK, a generated function failed, a point's defect
+#   6–8    CALL_CODES    the multi-curve NAME_query_checked / NAME_rollout_checked: an invalid
+#                        argument (a NULL pointer, n <= 0, dt <= 0 or not finite, a non-finite
+#                        entry of P, H or C), a non-finite output, a rollout step whose new state
+#                        fails the point check
+#   16–18  PARAMS_CODES  NAME_check_params / NAME_read_params (cdsm_casadi.core.checksum; both
+#                        libraries): the parameter file unreadable, malformed, its CRC-32 wrong
+#
+# The ranges never overlap, so a code names its defect whichever call returned it.
+
+#: the point check's codes (the SPD check here returns the same codes, by the same arithmetic)
 POINT_CODES = {"OK": 0, "EVAL_FAILED": 1, "POINT_NONFINITE": 2, "POINT_NOT_UNIT": 3,
                "POINT_NOT_SYMMETRIC": 4, "POINT_NOT_POSITIVE_DEFINITE": 5}
-#: Every return code of the generated C APIs' checked entry points (macros ``NAME_<KEY>``): one
-#: table, :data:`POINT_CODES` first, then the codes of checked calls that take more than a point
-#: (the multi-curve ``NAME_query_checked`` / ``NAME_rollout_checked``): an invalid argument (a NULL
-#: pointer, n ≤ 0, dt ≤ 0 or not finite), a non-finite output, a rollout step whose new state
-#: fails the point check.
-RETURN_CODES = {**POINT_CODES, "BAD_ARGUMENT": 6, "OUTPUT_NONFINITE": 7, "STEP_OFF_MANIFOLD": 8}
+#: the codes of checked calls that take more than a point (multi-curve)
+CALL_CODES = {"BAD_ARGUMENT": 6, "OUTPUT_NONFINITE": 7, "STEP_OFF_MANIFOLD": 8}
+#: the parameter vector's checks (``NAME_check_params``, ``NAME_read_params``)
+PARAMS_CODES = {"PARAMS_UNREADABLE": 16, "PARAMS_MALFORMED": 17, "PARAMS_MISMATCH": 18}
+#: every return code of the generated C, one table (see above)
+RETURN_CODES = {**POINT_CODES, **CALL_CODES, **PARAMS_CODES}
+assert len(set(RETURN_CODES.values())) == len(RETURN_CODES) == len(POINT_CODES) + len(CALL_CODES) + len(PARAMS_CODES)
 
 
 def _unit_error(c, x):
@@ -184,7 +202,7 @@ def point_defect(name: str, constraint: dict, x: np.ndarray, tol: float, where=N
         lam = float(np.linalg.eigvalsh(0.5 * (x[idx] + x[idx].T))[0])
         return (f"{name}: point{where(idx)} is not positive definite "
                 f"(smallest eigenvalue {lam:.3g}; no Cholesky factor)")
-    raise ValueError(f"unknown point constraint {constraint!r}")
+    raise ValueError(f"unknown point constraint {show(constraint)}")
 
 
 def project_points(constraint: dict, x: np.ndarray) -> np.ndarray:
@@ -213,7 +231,7 @@ class PointCheck:
     def __init__(self, who: str, name: str, shape, constraint: dict, tol: float = POINT_TOL,
                  canonicalize: bool = False):
         if not (np.isfinite(tol) and tol > 0):
-            raise ValueError(f"{who}: point_tol must be positive and finite, got {tol!r}")
+            raise ValueError(f"{who}: point_tol must be positive and finite, got {show(tol)}")
         self.who, self.name, self.shape = who, name, tuple(shape)
         self.constraint, self.tol, self.canonicalize = dict(constraint), float(tol), bool(canonicalize)
         self._kind = self.constraint["kind"]
@@ -349,6 +367,6 @@ def point_check_c_source(name: str, constraint: dict, npt: int) -> str:
                   f"        for (k = 0; k < j; ++k) t -= L[i + {n} * k] * L[j + {n} * k];",
                   f"        L[i + {n} * j] = t / L[j + {n} * j];", "      }", "    }", "  }"]
     elif kind != "none":
-        raise ValueError(f"generate: no C point check for the constraint {constraint!r}")
+        raise ValueError(f"generate: no C point check for the constraint {show(constraint)}")
     lines += [f"  return {N}_OK;", "}"]
     return "\n".join(lines) + "\n"

@@ -22,7 +22,8 @@ import numpy as np
 from ..core._layout import MULTI_FORMAT as FORMAT
 from ..core._layout import MULTI_ROLLOUT_COUNTERS as COUNTERS
 from ..core._layout import RETURN_CODES, PointCheck, from_cols, rollout_args, spd_code, to_cols
-from ..core.checksum import checksum_hex, params_checksum
+from ..core.checksum import params_crc32, params_crc32_hex
+from ..core.messages import show
 from .evaluator import fallback
 
 
@@ -96,7 +97,7 @@ class MultiDriver:
                                  f"{getattr(st, 'dtype', '')} {getattr(st, 'shape', '')}")
         prune = float(prune)
         if not (0.0 <= prune < 1.0):
-            raise ValueError(f"rollout: prune must lie in [0, 1), got {prune!r}")
+            raise ValueError(f"rollout: prune must lie in [0, 1), got {show(prune)}")
         T = max(1, min(int(threads), B, 64)) if self._fn_threads is not None else 1
         loc = self._work(T)
         ptrs = (X0.ctypes.data, P.ctypes.data, H.ctypes.data, A.ctypes.data, float(dt), int(n), prune,
@@ -177,9 +178,9 @@ def _old_format(found) -> str:
     if isinstance(found, str) and found.startswith(prefix):
         v = found[len(prefix):]
         if v.isdigit() and int(v) < int(FORMAT.rsplit("/", 1)[1]):
-            return (f"{found!r}, an older format (its library is NAME.so, without the checked entry points "
+            return (f"{show(found)}, an older format (its library is NAME.so, without the checked entry points "
                     f"NAME_query_checked / NAME_rollout_checked and the parameter checksums)")
-    return repr(found)
+    return show(found)
 
 
 class MultiEvaluator:
@@ -195,9 +196,10 @@ class MultiEvaluator:
     ``f_batch`` and ``rollout(warm_start=False)`` check their points in numpy first
     (:class:`~cdsm_casadi.core._layout.PointCheck`, the same rule) and their output after.
 
-    Loading checks that the manifest's parameters, H and C have the checksums it records and
-    that the library was generated with them (its ``NAME_checksum`` of its defaults): a manifest
-    beside another generation's library is refused.
+    Loading checks that the manifest's parameters, H and C have the CRC-32 it records
+    (``params_crc32``, ``h_crc32``, ``c_crc32``: :func:`cdsm_casadi.core.checksum.params_crc32_hex`,
+    the single curve's checksum) and that the library was generated with them (its ``NAME_crc32``
+    of its defaults): a manifest beside another generation's library is refused.
     """
 
     #: the return codes of the library's checked calls (``NAME_<KEY>`` in its header)
@@ -254,8 +256,8 @@ class MultiEvaluator:
         self._roll.argtypes = [vp, vp, vp, vp, C.c_double, C.c_int, vp, vp, vp]
         self._check_c = lib[f"{n}_check_point"]
         self._check_c.restype, self._check_c.argtypes = C.c_int, [vp]
-        self._checksum_c = lib[f"{n}_checksum"]
-        self._checksum_c.restype, self._checksum_c.argtypes = C.c_ulonglong, [vp, C.c_longlong]
+        self._crc32_c = lib[f"{n}_crc32"]
+        self._crc32_c.restype, self._crc32_c.argtypes = C.c_uint32, [vp, C.c_longlong]
         sizes = [C.c_longlong() for _ in range(4)]
         lib[f"{n}_api_work_sizes"](*[C.byref(v) for v in sizes])
         self._sizes = tuple(max(int(v.value), 1) for v in sizes)
@@ -263,26 +265,29 @@ class MultiEvaluator:
         P = np.array(man["parameters"], dtype=float)
         H = np.array(man["H"], dtype=float)
         A = np.ascontiguousarray(np.array(man["C"], dtype=float).T).ravel()
-        self._verify_checksums(path, man, lib, {"P": P, "H": H, "C": A})
+        self._verify_checksums(path, man, lib, {"params_crc32": P, "h_crc32": H, "c_crc32": A})
         self._set_state({1: P, 2: H, 3: A})
         #: the rollout's pruning threshold (the generated DS's effective_prune; 0: every slot)
         self.rollout_prune = float(man["rollout_prune"])
 
     def _verify_checksums(self, path, man, lib, arrays):
-        sums = man["checksums"]
         n = man["name"]
-        defaults = {"P": lib[f"{n}_default_P"], "H": lib[f"{n}_default_H"], "C": lib[f"{n}_default_C"]}
+        what = {"params_crc32": ("parameters", "P"), "h_crc32": ("H", "H"), "c_crc32": ("C", "C")}
         for key, a in arrays.items():
-            want = str(sums[key])
-            if checksum_hex(params_checksum(a)) != want:
-                raise ValueError(f"MultiEvaluator: {path}: its {key} ({a.size} numbers) does not have the checksum "
-                                 f"it records ({want}): the manifest was edited or damaged; generate it again")
-            fn = defaults[key]
+            want = man[key]
+            field, x = what[key]
+            if not isinstance(want, str):
+                raise TypeError(f"{key} (a string '0x' + 8 hex digits)")
+            if params_crc32_hex(a) != want:
+                raise ValueError(f"MultiEvaluator: {path}: its {show(field)} ({a.size} numbers) have CRC-32 "
+                                 f"{params_crc32_hex(a)}, its {show(key)} says {want}: the manifest was edited or "
+                                 f"damaged; generate it again")
+            fn = lib[f"{n}_default_{x}"]
             fn.restype = C.c_void_p
-            got = checksum_hex(self._checksum_c(fn(), a.size))
+            got = f"0x{int(self._crc32_c(fn(), a.size)):08x}"
             if got != want:
-                raise ValueError(f"MultiEvaluator: {self.library_path} was generated with another {key} than "
-                                 f"{path} describes (checksum {got}, manifest {want}): the library and the "
+                raise ValueError(f"MultiEvaluator: {self.library_path} was generated with another {x} than "
+                                 f"{path} describes (CRC-32 {got}, manifest {want}): the library and the "
                                  f"manifest come from different generations; generate them again together")
 
     def _set_state(self, state):
@@ -291,10 +296,11 @@ class MultiEvaluator:
         self._state = state
         self._cstate = (state, tuple(_addr(state[i]) for i in (1, 2, 3)))
 
-    def params_checksum(self) -> int:
-        """:func:`cdsm_casadi.core.checksum.params_checksum` of the current P (the manifest's, or
-        the one :meth:`set_curves` computed): what ``NAME_checksum(P, n)`` gives for that P in C."""
-        return params_checksum(self._state[1])
+    def params_crc32(self) -> int:
+        """:func:`cdsm_casadi.core.checksum.params_crc32` of the current P (the manifest's, or
+        the one :meth:`set_curves` computed): what ``NAME_params_checksum(P)`` gives for that P in C
+        (``params_crc32_hex`` writes it as the manifest does)."""
+        return params_crc32(self._state[1])
 
     # -- the checked C calls ------------------------------------------------------------------
     def _thread(self):
@@ -345,7 +351,7 @@ class MultiEvaluator:
             return "is a point of the manifold"
         if rc == RETURN_CODES["POINT_NONFINITE"]:
             i = int(np.argmax(~np.isfinite(x)))
-            return f"has non-finite entries (entry {i} is {float(x[i])!r})"
+            return f"has non-finite entries (entry {i} is {show(float(x[i]))})"
         if rc == RETURN_CODES["POINT_NOT_UNIT"]:
             q = x[c["start"]:c["stop"]]
             nq = float(np.sqrt(q @ q))

@@ -3,7 +3,8 @@
 :func:`generate` writes the Functions of :func:`cdsm_casadi.symbolic.multi_graph.build_functions` with the
 library's prefix, the warm-started loop of :mod:`cdsm_casadi.symbolic.multi_rollout` and a C API
 (``name.h``: ``name_query``, ``name_rollout``, their checked forms ``name_query_checked``,
-``name_rollout_checked`` with return codes, ``name_checksum``, the generated P, H, C), compiles
+``name_rollout_checked`` with return codes, the CRC-32 checks of :mod:`cdsm_casadi.core.checksum`
+(``name_crc32``, ``name_check_params``, ``name_read_params``), the generated P, H, C), compiles
 the library ``libname.so`` and writes its JSON manifest; :class:`cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator` (ctypes + numpy)
 loads it. It consumes the graph through its public interface only; the in-process compile
 (:mod:`cdsm_casadi.execution.multi_runtime`) is its sibling and neither imports the other.
@@ -26,8 +27,9 @@ import numpy as np
 from ..core._io import atomic_write_json
 from ..core._layout import MULTI_FORMAT as FORMAT
 from ..core._layout import POINT_TOL, RETURN_CODES, point_check_c_source, point_rule
-from ..core.checksum import CHECKSUM_ALGORITHM, checksum_c_source, checksum_hex, params_checksum
+from ..core.checksum import params_c_header, params_c_source, params_crc32_hex
 from ..core.codegen_util import compile_c, generate_c
+from ..core.messages import show
 from ..core.progress import Progress, Steps, progress_sink
 from ..curves.curve import flat_size
 from ..symbolic import multi_rollout
@@ -45,7 +47,7 @@ _MOVED = {"MultiEvaluator": "evaluators.multi_evaluator", "block_rollout": "eval
 def __getattr__(name):
     if name in _MOVED:
         return getattr(importlib.import_module(f"cdsm_casadi.{_MOVED[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    raise AttributeError(f"module {show(__name__)} has no attribute {show(name)}")
 
 
 # -- generated C ---------------------------------------------------------------------------------
@@ -74,6 +76,7 @@ _HEADER = """\
  */
 #ifndef {guard}
 #define {guard}
+#include <stdint.h>
 #ifdef __cplusplus
 extern "C" {{
 #endif
@@ -97,7 +100,8 @@ const double* {name}_default_P(void);   /* {npar} doubles */
 const double* {name}_default_H(void);   /* {nh} doubles */
 const double* {name}_default_C(void);   /* {nc} doubles */
 
-/* Return codes of the checked calls (the single-curve evaluator's codes, cdsm_casadi._layout.RETURN_CODES). */
+/* Return codes of the checked calls (cdsm_casadi.core._layout.RETURN_CODES: one table for the single-
+ * and the multi-curve libraries; the parameter checks' {NAME}_PARAMS_* (16-18) are with the checksums below). */
 #define {NAME}_OK {c_OK}
 #define {NAME}_EVAL_FAILED {c_EVAL_FAILED}                /* a generated function failed */
 #define {NAME}_POINT_NONFINITE {c_POINT_NONFINITE}            /* an entry of x (x0) is NaN or infinite */
@@ -146,13 +150,17 @@ int {name}_rollout(const double* x0, const double* P, const double* H, const dou
 int {name}_rollout_checked(const double* x0, const double* P, const double* H, const double* C, double dt,
                            int n, double* X, int* n_done, {name}_workspace* ws);
 
-/* The checksum of n doubles (FNV-1a 64-bit over their little-endian IEEE-754 bytes, in order;
- * cdsm_casadi.core.checksum.params_checksum): compare a P, H or C you load with the manifest's
- * "checksums" (or the macros below, for the generated ones) before trusting it. */
-unsigned long long {name}_checksum(const double* v, long long n);
-#define {NAME}_P_CHECKSUM 0x{P_sum}ULL   /* of {name}_default_P(), {npar} doubles */
-#define {NAME}_H_CHECKSUM 0x{H_sum}ULL   /* of {name}_default_H(), {nh} doubles */
-#define {NAME}_C_CHECKSUM 0x{C_sum}ULL   /* of {name}_default_C(), {nc} doubles */
+/* Checksums: the single-curve evaluator's CRC-32 (cdsm_casadi.core.checksum.params_crc32), here of
+ * P, H and C. Compare a P, H or C you load with the manifest's "params_crc32", "h_crc32", "c_crc32"
+ * (or the macros below, for the generated ones) before trusting it:
+ *   {name}_check_params(P, {NAME}_PARAMS_CRC32) == {NAME}_OK, {name}_crc32(H, {nh}) == {NAME}_H_CRC32,
+ *   {name}_crc32(C, {nc}) == {NAME}_C_CRC32; {name}_read_params reads a P written by
+ *   cdsm_casadi.core.checksum.params_text (one number a line, its '# cdsm-params' trailer). */
+{params_header}
+#define {NAME}_PARAMS_SIZE {npar}
+#define {NAME}_PARAMS_CRC32 {P_crc}u   /* of {name}_default_P(), {npar} doubles */
+#define {NAME}_H_CRC32 {H_crc}u   /* of {name}_default_H(), {nh} doubles */
+#define {NAME}_C_CRC32 {C_crc}u   /* of {name}_default_C(), {nc} doubles */
 
 #ifdef __cplusplus
 }}
@@ -163,6 +171,8 @@ unsigned long long {name}_checksum(const double* v, long long n);
 _API_C = """
 /* the C API of {name}.h */
 #include <math.h>
+#include <stdint.h>
+#include <stdio.h>
 #include <string.h>
 #include "{name}.h"
 static const double {name}_P_data[{npar}] = {{{P}}};
@@ -201,7 +211,7 @@ int {name}_rollout(const double* x0, const double* P, const double* H, const dou
 }}
 
 {check_source}
-{checksum_source}
+{params_source}
 /* the arguments every checked call needs: a workspace with its arrays, finite P, H, C */
 static int {name}_inputs_ok(const double* P, const double* H, const double* C, const {name}_workspace* ws) {{
   long long a, r, i, w;
@@ -250,23 +260,25 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     the warm-started loop and the C API of ``directory/name.h``: ``name_query``,
     ``name_rollout``, their checked forms ``name_query_checked``, ``name_rollout_checked`` with
     ``name_check_point`` and the return codes of :data:`cdsm_casadi.core._layout.RETURN_CODES`,
-    ``name_checksum``, the generated P, H, C), compile ``directory/libname.so`` (link with
+    the parameter checks of :mod:`cdsm_casadi.core.checksum` (``name_crc32``, ``name_check_params``,
+    ``name_read_params``), the generated P, H, C), compile ``directory/libname.so`` (link with
     ``-lname``) and write ``directory/name.json`` (the manifest, format :data:`FORMAT`: manifold
     and point check, the slots (curves, then far curves) with their segments and parameter sizes,
-    the stacked parameters, H, C, their checksums (:func:`cdsm_casadi.core.checksum.params_checksum`)
+    the stacked parameters, H, C, their CRC-32 ``params_crc32``, ``h_crc32``, ``c_crc32``
+    (:func:`cdsm_casadi.core.checksum.params_crc32_hex`)
     and the options :meth:`MultiEvaluator.set_curves` needs). Returns the manifest's path.
 
     ``progress``: None (quiet, default), True (lines to stderr) or a callable taking one line
     (:mod:`cdsm_casadi.core.progress`): a line before and after building the graph, writing C and
     compiling (most of the ≈ 10 s)."""
     if not isinstance(name, str) or not name.isidentifier() or not name.isascii():
-        raise ValueError(f"MultiCurveDS.generate: name must be a C identifier, got {name!r}")
+        raise ValueError(f"MultiCurveDS.generate: name must be a C identifier, got {show(name)}")
     steps = Steps(progress_sink(progress, "MultiCurveDS.generate"))
     t_all = time.perf_counter()
     opts = dict(mds.ds_options)
     for k in ("phase", "projection_manifold"):
         if opts.get(k, "auto" if k == "phase" else None) not in ("auto", None):
-            raise ValueError(f"MultiCurveDS.generate: option {k}={opts[k]!r} is not supported by "
+            raise ValueError(f"MultiCurveDS.generate: option {k}={show(opts[k])} is not supported by "
                              f"generated evaluators (set_curves could not rebuild it)")
     proj = opts.pop("projection", ProjectionSettings())
     opts.pop("compile", None)
@@ -287,8 +299,8 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     npt, ntg = flat_size(M.point_shape), flat_size(M.tangent_shape)
     P = np.concatenate(mds.parameter_list)
     Cc = np.asarray(mds.coefficients, dtype=float).T.ravel()    # column-major, as the C API takes it
-    sums = {"P": checksum_hex(params_checksum(P)), "H": checksum_hex(params_checksum(mds.hyper)),
-            "C": checksum_hex(params_checksum(Cc))}
+    sums = {"params_crc32": params_crc32_hex(P), "h_crc32": params_crc32_hex(mds.hyper),
+            "c_crc32": params_crc32_hex(Cc)}
     rule, unit_part = point_rule(M.point_constraint)
     info = dict(name=name, NAME=name.upper(), manifold=M.name, n_curves=mds.n_curves,
                 n_far=mds.n_slots - mds.n_curves,
@@ -296,14 +308,15 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
                 tangent_shape=tuple(M.tangent_shape), npar=P.size, nh=mds.hyper.size,
                 nc=mds.coefficients.size, hyper=", ".join(HYPER), guard=f"{name.upper()}_H",
                 prune=repr(mds.effective_prune), point_rule=rule, unit_part=unit_part, point_tol=point_tol,
-                P_sum=sums["P"], H_sum=sums["H"], C_sum=sums["C"],
+                P_crc=sums["params_crc32"], H_crc=sums["h_crc32"], C_crc=sums["c_crc32"],
+                params_header=params_c_header(name),
                 **{f"c_{k}": v for k, v in RETURN_CODES.items()})
     (directory / f"{name}.h").write_text(_HEADER.format(**info))
     with open(c_path, "a") as fh:        # the warm-started loop and the API, after the functions they call
         fh.write(loop)
         fh.write(_API_C.format(**info, P=_c_doubles(P), H=_c_doubles(mds.hyper), C=_c_doubles(Cc),
                                check_source=point_check_c_source(name, M.point_constraint, npt),
-                               checksum_source=checksum_c_source(f"{name}_checksum")))
+                               params_source=params_c_source(name, f"{name}_param_size()")))
     so_path = directory / f"lib{name}.so"
     tmp = so_path.with_suffix(f".{os.getpid()}.tmp")
     steps.run(f"compiling {so_path.name} (gcc {' '.join(flags)})", compile_c, c_path, tmp, flags=tuple(flags),
@@ -323,7 +336,7 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
                    for ds, n, ext in zip(mds.systems, sizes, mds.slot_extensions)],
         "parameters": P.tolist(),
         "H": mds.hyper.tolist(), "C": mds.coefficients.tolist(),
-        "checksums": {"algorithm": CHECKSUM_ALGORITHM, **sums}, "bundles": mds.bundles,
+        **sums, "bundles": mds.bundles,
         "far_bundles": mds.far_bundles,
         "multi_options": {"sharpness": mds.sharpness, "eps": mds.eps, "reach": mds.reach,
                           "far_discount": mds.far_discount, "far_segments": mds.far_segments,

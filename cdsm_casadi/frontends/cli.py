@@ -26,19 +26,23 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 import time
+import warnings
 import webbrowser
 from pathlib import Path
 
 import numpy as np
 
+from ..core.messages import show
 from ..curves.curve import BezierCurve
 from ..curves.fitting import FitError
 from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
 from ..extensions.ds import CurveDS
-from .recordings import MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, points_from_rows
+from .recordings import (MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, RecordingWarning,
+                         point_from_row)
 from .report import scene_commands, send_commands
 from .skill import DEFAULT_GAINS, DEFAULT_SEGMENTS, SkillError, fit_skill, load_skill, read_skill, write_rollout
 
@@ -53,6 +57,18 @@ BENCHES = {
     "damping": "damping",
     "sim": "sim",
 }
+
+
+def plain_text(doc: str) -> str:
+    """A docstring as ``--help`` prints it: reStructuredText markup gone (````x```` → x,
+    ``:func:`~a.b`` → b, ```x``` → x, a closing ``::`` → ``:``) and the "Layer N (...)." line dropped."""
+    text = re.sub(r":[a-z]+:`(~?)([^`]*)`", lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2),
+                  doc)
+    text = re.sub(r"``([^`]+)``", r"\1", text)
+    text = re.sub(r"`([^`]+)`_?", r"\1", text)
+    text = re.sub(r"::$", ":", text, flags=re.M)
+    text = re.sub(r"^\s*Layer \d+ \([^)]*\)\.\s*$", "", text, flags=re.M)
+    return re.sub(r"\n{3,}", "\n\n", text).strip() + "\n"
 
 
 def _codegen(args) -> int:
@@ -73,9 +89,9 @@ def _gains(text: str) -> tuple[float, float, float]:
     try:
         g = tuple(float(v) for v in text.replace(" ", "").split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--gains must be three numbers k_tc,k_nc,k_g, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"--gains must be three numbers k_tc,k_nc,k_g, got {show(text)}") from None
     if len(g) != 3 or not all(np.isfinite(v) and v > 0 for v in g):
-        raise argparse.ArgumentTypeError(f"--gains must be three positive numbers k_tc,k_nc,k_g, got {text!r}")
+        raise argparse.ArgumentTypeError(f"--gains must be three positive numbers k_tc,k_nc,k_g, got {show(text)}")
     return g
 
 
@@ -87,6 +103,16 @@ def _progress(args):
 
 def _fit(args) -> int:
     columns = None if args.columns is None else [c.strip() for c in args.columns.split(",") if c.strip()]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RecordingWarning)
+        try:
+            return _fit_skill(args, columns)
+        finally:
+            for w in caught:      # never silent, --quiet or not
+                print(f"cdsm fit: warning: {w.message}", file=sys.stderr)
+
+
+def _fit_skill(args, columns) -> int:
     try:
         skill = fit_skill(args.demos, args.manifold, args.out, segments=args.segments, gains=args.gains,
                           length_scale=args.length_scale, quat=args.quat, columns=columns,
@@ -156,27 +182,30 @@ def _view_live(args, info) -> int:
     return 0
 
 
-def _parse_point(text: str, n: int) -> np.ndarray:
+def _parse_point(text: str, n: int) -> tuple[np.ndarray, list[str]]:
+    """(the values, the texts as typed) of ``--from``."""
     parts = [p for p in text.replace(",", " ").split() if p]
     try:
         vals = np.array([float(p) for p in parts])
     except ValueError:
-        raise SystemExit(f"cdsm rollout: --from must be {n} numbers, got {text!r}") from None
+        raise SystemExit(f"cdsm rollout: --from must be {n} numbers, got {show(text)}") from None
     if vals.size != n or not np.all(np.isfinite(vals)):
-        raise SystemExit(f"cdsm rollout: --from must be {n} finite numbers, got {vals.size} ({text!r})")
-    return vals
+        raise SystemExit(f"cdsm rollout: --from must be {n} finite numbers, got {vals.size} ({show(text)})")
+    return vals, parts
 
 
 def _rollout(args) -> int:
     try:
         info = read_skill(args.skill_dir)
         conv = ColumnConvention.from_dict(info["columns"])
-        x0 = points_from_rows(conv, _parse_point(args.x0, len(conv.names))[None])[0]
+        # in the skill's columns and order, checked there (the message names them as typed)
+        vals, typed = _parse_point(args.x0, len(conv.names))
+        x0 = point_from_row(conv, vals, who="--from", typed=typed)
         use_ev = info.get("evaluator") is not None and not args.python
         model = load_skill(args.skill_dir, evaluator=use_ev, canonicalize=True) if use_ev else \
             load_skill(args.skill_dir)
         if not use_ev:
-            x0 = model.manifold.point_check("cdsm rollout --from", canonicalize=True).check(x0[None], True)[0]
+            x0 = model.manifold.point_check("--from", canonicalize=True).check(x0[None], True)[0]
         X = model.rollout(x0, args.dt, args.steps)
     except (SkillError, ValueError, FileNotFoundError) as exc:
         raise SystemExit(f"cdsm rollout: {exc}") from None
@@ -201,7 +230,9 @@ def _add_skill_commands(sub) -> None:
     f.add_argument("--length-scale", type=float, default=None,
                    help="SE(3): metres per radian of the screw metric (default: from the demos)")
     f.add_argument("--quat", choices=QUAT_ORDERS, default=None,
-                   help="quaternion order in the files; required when the columns do not say (no qx.. names)")
+                   help="quaternion order in the files; required when the columns do not say (no qx.. "
+                        "names); where a header names them, the names decide: a --quat that "
+                        "contradicts them is an error (a warning where other files need --quat)")
     f.add_argument("--columns", default=None,
                    help="the files' value columns, comma-separated, in the order x,y,z then the quaternion "
                         "in --quat order (SE3), p11,p12,.. (SPD)")
@@ -243,7 +274,7 @@ def _add_sim(sub) -> None:
         missing = exc.name
 
         def unavailable(args):
-            raise SystemExit(f"cdsm sim: cannot import {missing!r}; install the simulation extra with "
+            raise SystemExit(f"cdsm sim: cannot import {show(missing)}; install the simulation extra with "
                              f"pip install -e '.[sim]'")
         p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(func=unavailable)
@@ -253,7 +284,7 @@ def _add_sim(sub) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="cdsm", description=__doc__,
+    parser = argparse.ArgumentParser(prog="cdsm", description=plain_text(__doc__),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     bench = sub.add_parser("bench", help="run a benchmark (prints figures, writes JSON)")
@@ -265,7 +296,8 @@ def main(argv=None) -> int:
             if exc.name and exc.name.startswith("cdsm_casadi.frontends.bench"):
                 continue
             raise
-        p = bench_sub.add_parser(name, help=(module.__doc__ or "").strip().splitlines()[0])
+        summary = plain_text((module.__doc__ or "").strip().splitlines()[0]).strip()
+        p = bench_sub.add_parser(name, help=summary, description=summary)
         module.add_arguments(p)
         p.set_defaults(func=module.run)
     cg = sub.add_parser("codegen", help="generate and compile a C evaluator of a curve's DS")
