@@ -4,6 +4,10 @@ points entering from Python (numpy only: the ctypes evaluator imports it).
 CasADi flattens matrices column-major (``vec``); these helpers do the same for batches of
 numpy points ``(B, *shape)`` so arrays can be handed to generated code and back.
 
+The point check also exists as generated C (:func:`point_check_c_source`, for the evaluators'
+``NAME_check_point``). Every return code of the generated C (the point check's, the
+multi-curve checked calls', the parameter checks') is in one table, :data:`RETURN_CODES`.
+
 Layer 0 (foundation): numpy only; the ctypes evaluator relies on that.
 """
 from __future__ import annotations
@@ -23,8 +27,10 @@ MULTI_ROLLOUT_COUNTERS = ("full_projections", "warm_steps", "newton_evaluations"
                           "grid_restarts", "pruned")
 #: the manifest format of generated multi-curve evaluators (written by
 #: :func:`cdsm_casadi.execution.multi_codegen.generate`, read by :class:`cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator`;
-#: 2: the warm-started rollout loop NAME_rollout_batch; 3: its pruning threshold)
-MULTI_FORMAT = "cdsm-multi-evaluator/3"
+#: 2: the warm-started rollout loop NAME_rollout_batch; 3: its pruning threshold; 4: the library
+#: is libNAME.so, the checked entry points NAME_query_checked / NAME_rollout_checked with
+#: "point_check" and "return_codes", the CRC-32 of P, H and C: "params_crc32", "h_crc32", "c_crc32")
+MULTI_FORMAT = "cdsm-multi-evaluator/4"
 
 
 def to_cols(a, shape) -> np.ndarray:
@@ -69,10 +75,31 @@ POINT_TOL = 1e-6
 #: With canonicalize=True, points off the manifold by more than the tolerance but at most this
 #: much are projected onto it (unit part re-normalised, matrix symmetrised) instead of refused.
 CANONICALIZE_TOL = 1e-2
-#: Return codes of the generated ``NAME_check_point`` / ``NAME_f_checked`` (macros ``NAME_<KEY>``
-#: in its header); the SPD check here returns the same codes, by the same arithmetic.
+# -- return codes ---------------------------------------------------------------------------------
+# Every return code of the generated C APIs, in one table (:data:`RETURN_CODES`; macros
+# ``NAME_<KEY>`` in each generated header, which defines the codes its library can return):
+#
+#   0–5    POINT_CODES   NAME_check_point, NAME_f_checked (single curve), the multi-curve checked
+#                        calls: NAME_OK, a generated function failed, a point's defect
+#   6–8    CALL_CODES    the multi-curve NAME_query_checked / NAME_rollout_checked: an invalid
+#                        argument (a NULL pointer, n <= 0, dt <= 0 or not finite, a non-finite
+#                        entry of P, H or C), a non-finite output, a rollout step whose new state
+#                        fails the point check
+#   16–18  PARAMS_CODES  NAME_check_params / NAME_read_params (cdsm_casadi.core.checksum; both
+#                        libraries): the parameter file unreadable, malformed, its CRC-32 wrong
+#
+# The ranges never overlap, so a code names its defect whichever call returned it.
+
+#: the point check's codes (the SPD check here returns the same codes, by the same arithmetic)
 POINT_CODES = {"OK": 0, "EVAL_FAILED": 1, "POINT_NONFINITE": 2, "POINT_NOT_UNIT": 3,
                "POINT_NOT_SYMMETRIC": 4, "POINT_NOT_POSITIVE_DEFINITE": 5}
+#: the codes of checked calls that take more than a point (multi-curve)
+CALL_CODES = {"BAD_ARGUMENT": 6, "OUTPUT_NONFINITE": 7, "STEP_OFF_MANIFOLD": 8}
+#: the parameter vector's checks (``NAME_check_params``, ``NAME_read_params``)
+PARAMS_CODES = {"PARAMS_UNREADABLE": 16, "PARAMS_MALFORMED": 17, "PARAMS_MISMATCH": 18}
+#: every return code of the generated C, one table (see above)
+RETURN_CODES = {**POINT_CODES, **CALL_CODES, **PARAMS_CODES}
+assert len(set(RETURN_CODES.values())) == len(RETURN_CODES) == len(POINT_CODES) + len(CALL_CODES) + len(PARAMS_CODES)
 
 
 def _unit_error(c, x):
@@ -292,3 +319,54 @@ class PointCheck:
         out = np.array(xb, dtype=float)
         out[off] = project_points(self.constraint, xb[off])
         return out
+
+
+# -- the same point check, as generated C --------------------------------------------------------
+def point_rule(constraint: dict) -> tuple[str, str]:
+    """(what a point must satisfy, the unit part) in words, for generated headers."""
+    kind = constraint["kind"]
+    if kind == "unit":
+        a, b = constraint["start"], constraint["stop"]
+        part = "x" if a == 0 and constraint.get("what") != "quaternion" else f"x[{a}..{b - 1}] (wxyz)"
+        return f"finite, unit norm of {part}", part
+    if kind == "spd":
+        return "finite, symmetric, positive definite", "(no unit part on this manifold)"
+    return "finite entries", "(no unit part on this manifold)"
+
+
+def point_check_c_source(name: str, constraint: dict, npt: int) -> str:
+    """C of ``int name_check_point(const double* x)`` for a point constraint
+    (``Manifold.point_constraint``): 0, or the code of the first defect, in the order of
+    :data:`POINT_CODES` (macros ``NAME_POINT_*``, ``NAME_OK`` and the tolerance ``NAME_POINT_TOL``
+    from the generated header; ``<math.h>`` for ``isfinite``, ``sqrt``, ``fabs``, ``fmax``). The
+    SPD check is :func:`spd_code`'s arithmetic; a unit norm is decided as :class:`PointCheck`
+    decides it, up to rounding at the tolerance."""
+    N = name.upper()
+    lines = [f"int {name}_check_point(const double* x) {{", "  int i;",
+             f"  for (i = 0; i < {npt}; ++i) if (!isfinite(x[i])) return {N}_POINT_NONFINITE;"]
+    kind = constraint["kind"]
+    if kind == "unit":
+        a, b = int(constraint["start"]), int(constraint["stop"])
+        lines += ["  {", "    double n2 = 0;", f"    for (i = {a}; i < {b}; ++i) n2 += x[i] * x[i];",
+                  f"    if (!(fabs(sqrt(n2) - 1.0) <= {N}_POINT_TOL)) return {N}_POINT_NOT_UNIT;", "  }"]
+    elif kind == "spd":
+        n = int(constraint["n"])
+        # column-major P(i, j) = x[i + n j]; spd_code does the same arithmetic
+        lines += ["  {", f"    double asym = 0, nrm = 0, L[{n * n}];", "    int j, k;",
+                  f"    for (j = 0; j < {n}; ++j) for (i = 0; i < {n}; ++i) {{",
+                  f"      double d = x[i + {n} * j] - x[j + {n} * i];",
+                  f"      asym += d * d; nrm += x[i + {n} * j] * x[i + {n} * j];", "    }",
+                  f"    if (!(sqrt(asym) <= {N}_POINT_TOL * fmax(1.0, sqrt(nrm)))) return {N}_POINT_NOT_SYMMETRIC;",
+                  f"    for (j = 0; j < {n}; ++j) {{   /* Cholesky of (P + P^T)/2, L column-major */",
+                  f"      double d = x[j + {n} * j];",
+                  f"      for (k = 0; k < j; ++k) d -= L[j + {n} * k] * L[j + {n} * k];",
+                  f"      if (!(d > 0)) return {N}_POINT_NOT_POSITIVE_DEFINITE;",
+                  f"      L[j + {n} * j] = sqrt(d);",
+                  f"      for (i = j + 1; i < {n}; ++i) {{",
+                  f"        double t = 0.5 * (x[i + {n} * j] + x[j + {n} * i]);",
+                  f"        for (k = 0; k < j; ++k) t -= L[i + {n} * k] * L[j + {n} * k];",
+                  f"        L[i + {n} * j] = t / L[j + {n} * j];", "      }", "    }", "  }"]
+    elif kind != "none":
+        raise ValueError(f"generate: no C point check for the constraint {show(constraint)}")
+    lines += [f"  return {N}_OK;", "}"]
+    return "\n".join(lines) + "\n"

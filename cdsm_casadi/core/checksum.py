@@ -24,14 +24,18 @@ The parameter file (``NAME_params.txt`` of a skill, :func:`params_text`): one nu
 A reader that reads exactly n numbers and stops (the README's C loop before this line existed)
 is unaffected; ``numpy.loadtxt`` skips the line as a comment.
 
-C: :func:`params_c_header` and :func:`params_c_source` give a generated library the functions
-``NAME_params_checksum``, ``NAME_check_params`` and ``NAME_read_params`` and their return codes
-(:data:`PARAMS_CODES`), all independent of P itself, so a library compiled once serves every
-curve (the compile cache keys on the sources); the expected value travels with the data (the
-trailer line, the manifest's ``params_crc32``) or, for a program that pins one fit at compile
-time, in a per-fit header (:func:`params_h_text`).
+C: :func:`params_c_header` and :func:`params_c_source` give a generated library (the single
+curve's and the multi-curve's alike) the functions ``NAME_crc32`` (the same CRC-32 of any n
+doubles: the multi-curve library checks its H and C with it), ``NAME_params_checksum``,
+``NAME_check_params`` and ``NAME_read_params`` and their return codes (:data:`PARAMS_CODES`, in
+the one table of :data:`cdsm_casadi.core._layout.RETURN_CODES`), all independent of P itself, so
+a single-curve library compiled once serves every curve (the compile cache keys on the
+sources); the expected value travels with the data (the trailer line, the manifest's
+``params_crc32``) or, for a program that pins one fit at compile time, in a macro
+``NAME_PARAMS_CRC32`` (the single curve's per-fit header :func:`params_h_text`; the multi-curve
+library's own header, beside ``NAME_H_CRC32`` and ``NAME_C_CRC32``).
 
-Layer 0 (foundation): the standard library and numpy only.
+Layer 0 (foundation): the standard library and numpy only (and ``_io``, ``_layout``, ``messages``).
 """
 from __future__ import annotations
 
@@ -43,15 +47,16 @@ from pathlib import Path
 import numpy as np
 
 from ._io import CurveFileError
+from ._layout import PARAMS_CODES
 from .messages import show
 
-__all__ = ["PARAMS_CODES", "file_sha256", "params_crc32", "params_crc32_hex", "params_text", "parse_params_text",
-           "params_h_text", "params_c_header", "params_c_source"]
+__all__ = ["CHECKSUM_ALGORITHM", "PARAMS_CODES", "file_sha256", "params_crc32", "params_crc32_hex", "params_text",
+           "parse_params_text", "params_h_text", "params_c_header", "params_c_source"]
 
-#: return codes of the generated NAME_check_params / NAME_read_params (besides NAME_OK = 0);
-#: above the point codes of :data:`cdsm_casadi.core._layout.POINT_CODES` (1–5), so one library's
-#: codes never collide
-PARAMS_CODES = {"PARAMS_UNREADABLE": 16, "PARAMS_MALFORMED": 17, "PARAMS_MISMATCH": 18}
+#: the name manifests may give the algorithm of their ``*_crc32`` fields
+CHECKSUM_ALGORITHM = "crc32"
+# PARAMS_CODES (the return codes of NAME_check_params / NAME_read_params): defined in
+# cdsm_casadi.core._layout beside every other return code of the generated C (RETURN_CODES)
 
 _TRAILER = re.compile(r"# cdsm-params n=(\d+) crc32=0x([0-9a-f]{8})")
 #: one decimal number as C's strtod reads it and Python's float writes it (no '_', no nan/inf)
@@ -155,6 +160,8 @@ def params_c_header(name: str) -> str:
 #define {N}_PARAMS_UNREADABLE {c["PARAMS_UNREADABLE"]}   /* the file cannot be opened */
 #define {N}_PARAMS_MALFORMED {c["PARAMS_MALFORMED"]}    /* not {name}_param_size() finite numbers, then '# cdsm-params n=.. crc32=0x..' */
 #define {N}_PARAMS_MISMATCH {c["PARAMS_MISMATCH"]}     /* the numbers' CRC-32 differs from the expected one */
+/* The same CRC-32 of the n doubles at v (v may be NULL only for n = 0). */
+uint32_t {name}_crc32(const double* v, long long n);
 uint32_t {name}_params_checksum(const double* P);
 /* {N}_OK (0) if P is finite and its checksum is `expected`, else {N}_PARAMS_MALFORMED or {N}_PARAMS_MISMATCH. */
 int {name}_check_params(const double* P, uint32_t expected);
@@ -165,13 +172,14 @@ int {name}_read_params(const char* path, double* P);
 
 
 def params_c_source(name: str, size_expr: str) -> str:
-    """C definitions of ``NAME_params_checksum``, ``NAME_check_params`` and ``NAME_read_params``
-    (needs ``<math.h>``, ``<stdio.h>``, ``<stdint.h>``, ``<string.h>`` and ``NAME_OK``).
+    """C definitions of ``NAME_crc32``, ``NAME_params_checksum``, ``NAME_check_params`` and
+    ``NAME_read_params`` (needs ``<math.h>``, ``<stdio.h>``, ``<stdint.h>``, ``<string.h>`` and
+    ``NAME_OK``; the declarations are :func:`params_c_header`'s).
     ``size_expr``: a C expression for the number of doubles in P (e.g. ``NAME_param_size()``).
     Nothing in it depends on P's values."""
     N = name.upper()
     return f"""
-static uint32_t {name}_crc32_le(const double* v, long long n) {{
+uint32_t {name}_crc32(const double* v, long long n) {{
   uint32_t c = 0xFFFFFFFFu;
   long long i;
   int k, b;
@@ -186,12 +194,12 @@ static uint32_t {name}_crc32_le(const double* v, long long n) {{
   return c ^ 0xFFFFFFFFu;
 }}
 
-uint32_t {name}_params_checksum(const double* P) {{ return {name}_crc32_le(P, (long long)({size_expr})); }}
+uint32_t {name}_params_checksum(const double* P) {{ return {name}_crc32(P, (long long)({size_expr})); }}
 
 int {name}_check_params(const double* P, uint32_t expected) {{
   long long i, n = (long long)({size_expr});
   for (i = 0; i < n; ++i) if (!isfinite(P[i])) return {N}_PARAMS_MALFORMED;
-  return {name}_crc32_le(P, n) == expected ? {N}_OK : {N}_PARAMS_MISMATCH;
+  return {name}_crc32(P, n) == expected ? {N}_OK : {N}_PARAMS_MISMATCH;
 }}
 
 int {name}_read_params(const char* path, double* P) {{

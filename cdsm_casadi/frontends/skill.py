@@ -67,6 +67,7 @@ from ..core.checksum import file_sha256, params_h_text, params_text, parse_param
 from ..core.codegen_util import compile_c, find_compiler
 from ..core.debris import TAG_PATTERN, owner_tag, remove_stale, remove_stale_once
 from ..core.messages import show
+from ..core.progress import Steps
 from ..curves.curve import BezierCurve, curve_from_file_dict, manifold_to_dict
 from ..curves.fitting import fit_curve
 from ..evaluators.evaluator import load_evaluator
@@ -109,26 +110,6 @@ class Skill:
     curve: BezierCurve
     recordings: Recordings
     info: dict
-
-
-class _Steps:
-    """Progress lines for the slow steps: ``what … 1.23 s`` (``progress=None``: silent)."""
-
-    def __init__(self, progress: Callable[[str], None] | None):
-        self.progress = progress
-
-    def run(self, what: str, fn, *args, **kw):
-        if self.progress is not None:
-            self.progress(f"{what} …")
-        t0 = time.perf_counter()
-        out = fn(*args, **kw)
-        if self.progress is not None:
-            self.progress(f"  done in {time.perf_counter() - t0:.2f} s")
-        return out
-
-    def say(self, line: str):
-        if self.progress is not None:
-            self.progress(line)
 
 
 # -- the length scale and the rollouts ---------------------------------------------------------
@@ -176,7 +157,7 @@ def demo_residuals(manifold, ds: CurveDS, recordings: Recordings) -> list[dict]:
 
 
 # -- the evaluator, compiled once per source ----------------------------------------------------
-def _compile_cached(folder: Path, name: str, steps: _Steps) -> str:
+def _compile_cached(folder: Path, name: str, steps: Steps) -> str:
     """Compile ``folder``'s generated sources into ``lib<name>.so`` through the cache; returns
     "cached", "compiled" or "no compiler"."""
     sources = [folder / f"{name}.c", folder / f"{name}_casadi.c"]
@@ -306,7 +287,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not _is_skill(out))):
         raise SkillError(f"fit_skill: {out} exists and is not a skill folder (no skill.json); choose "
                          f"another --out or remove it")
-    steps = _Steps(progress)
+    steps = Steps(progress)
     t_all = time.perf_counter()
     rec = steps.run("reading the recordings", read_recordings, inputs, manifold, quat=quat, columns=columns,
                     time_column=time_column, drop_bad=drop_bad, time_unit=time_unit)
