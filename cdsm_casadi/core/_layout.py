@@ -99,7 +99,8 @@ CALL_CODES = {"BAD_ARGUMENT": 6, "OUTPUT_NONFINITE": 7, "STEP_OFF_MANIFOLD": 8}
 PARAMS_CODES = {"PARAMS_UNREADABLE": 16, "PARAMS_MALFORMED": 17, "PARAMS_MISMATCH": 18}
 #: every return code of the generated C, one table (see above)
 RETURN_CODES = {**POINT_CODES, **CALL_CODES, **PARAMS_CODES}
-assert len(set(RETURN_CODES.values())) == len(RETURN_CODES) == len(POINT_CODES) + len(CALL_CODES) + len(PARAMS_CODES)
+if not len(set(RETURN_CODES.values())) == len(RETURN_CODES) == len(POINT_CODES) + len(CALL_CODES) + len(PARAMS_CODES):
+    raise RuntimeError("cdsm_casadi.core._layout: two return codes share a name or a value")   # a bug here
 
 
 def _unit_error(c, x):

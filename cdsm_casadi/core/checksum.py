@@ -42,7 +42,6 @@ from __future__ import annotations
 import hashlib
 import re
 import zlib
-from pathlib import Path
 
 import numpy as np
 
