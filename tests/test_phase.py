@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.integrate import trapezoid   # numpy's own is np.trapz before 2.0, np.trapezoid after
 
 import cdsm_casadi as cd
 from cdsm_casadi.phase import PhaseCurve, PhaseInfeasible, fit_phase
@@ -63,7 +64,7 @@ def test_speed_limit_holds_densely_and_path_is_unchanged(lasa):
     assert v.max() <= V_MAX * (1 + TOL_SPEED), v.max()
     assert v.max() >= V_MAX * (1 - 1e-3)             # the limit is actually used (minimum time)
     assert ph.rate(np.linspace(0, ph.T, 5001)).min() > 0
-    length = np.trapezoid(M.norm(curve(np.linspace(0, 1, 4001)), curve.velocity(np.linspace(0, 1, 4001))),
+    length = trapezoid(M.norm(curve(np.linspace(0, 1, 4001)), curve.velocity(np.linspace(0, 1, 4001))),
                           np.linspace(0, 1, 4001))
     # no path is faster than the limit all along (the margin is ≈ 13 % on this curve; 1e-9
     # only absorbs the trapezoid's O(h²) error on the length)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from scipy.integrate import trapezoid   # numpy's own is np.trapz before 2.0, np.trapezoid after
 
 from ..core.messages import show
 from .phase_curve import PhaseCurve, solve_local  # noqa: F401 (re-exported: the timing's home is phase_curve)
@@ -65,7 +66,7 @@ def fit_phase(curve, v_max: float | None = None, n_segments: int = 10, T: float 
     s_dense = np.linspace(0.0, 1.0, 4001)
     speed_dense = M.norm(curve(s_dense), curve.velocity(s_dense))
     if v_max is not None and T is not None:
-        t_min = np.trapezoid(speed_dense, s_dense) / v_max      # traversal at the limit all along
+        t_min = trapezoid(speed_dense, s_dense) / v_max      # traversal at the limit all along
         if t_min > T * (1 + 1e-9):
             raise PhaseInfeasible(f"fit_phase: the path is {t_min * v_max:.4g} long; at v_max = {v_max:g} it "
                                   f"needs at least {t_min:.4g} s, more than T = {T:g} s")
