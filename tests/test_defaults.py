@@ -13,10 +13,12 @@ import pytest
 import cdsm_casadi as cd
 from cdsm_casadi.bench import lasa_s2 as bench
 from cdsm_casadi.evaluator import load_evaluator
+from cdsm_casadi.curves.fitting import _timing_design
 from cdsm_casadi.fitting import fit_timing
 
 M = cd.Sphere()
 GAINS = dict(k_tc=1.0, k_nc=3.0, k_g=8.0)
+EPS = float(np.finfo(float).eps)
 
 
 def test_fit_timing_recovers_a_known_phase_curve():
@@ -27,11 +29,27 @@ def test_fit_timing_recovers_a_known_phase_curve():
     true = cd.PhaseCurve(r[:-1] / (2 * J), (r[:-1] + r[1:]) / (2 * J), 1.0)
     assert true.knots[-1] == pytest.approx(1.0)
     knots = np.arange(1, J) / J                   # C¹: the rate is continuous at the joints
-    np.testing.assert_allclose(true.rate(knots - 1e-12), true.rate(knots), atol=1e-9)
+    # σ' is linear per segment with slope J·Δr: 1e-12 before a knot it differs by ≤ 1e-12·J·max|Δr|
+    # (the ratio to it is ≈ 1 by design; 2×: knots − 1e-12 is 1e-12 only to an ulp of the knot),
+    # plus the rounding of J(2(1 − 2u)w₂ + 2u w₃) (cancels at u = 1: ≈ 8 ε · max r). A jump, i.e.
+    # a C¹ break, would be of the size of the rates' differences, 1e-12 times more
+    step = 2e-12 * J * np.abs(np.diff(r)).max() + 8 * EPS * r.max()
+    np.testing.assert_allclose(true.rate(knots - 1e-12), true.rate(knots), rtol=0, atol=step)
     tau = np.linspace(0.0, 1.0, 400)
     ph = fit_timing(tau, true(tau), n_segments=4, min_rate=0.1)
-    np.testing.assert_allclose(ph(tau), true(tau), atol=1e-6)
-    np.testing.assert_allclose(ph.rate(tau), true.rate(tau), atol=1e-4)
+    # data from the model class with every rate above the floor: fit_timing's least squares has
+    # the true rates as its exact solution, perturbed only by its 1e-12·I ridge on AᵀA (≤ 1e-12·
+    # ‖r‖/λ_min(AᵀA)) and by the backward-stable solve of [R; W e] (≈ κ·ε·‖r‖, κ ≈ 7e4 from the
+    # σ(1) row of weight W = 1e3 √n; 8× for the Cholesky and normal equations). The rates and σ
+    # (a combination of the rates with non-negative weights summing to τ ≤ 1) are both within it.
+    A = _timing_design(tau, J)
+    R = np.linalg.cholesky(A.T @ A + 1e-12 * np.eye(J + 1)).T
+    W = 1e3 * np.sqrt(tau.size)
+    kappa = np.linalg.cond(np.vstack([R, W * _timing_design(np.ones(1), J)]))
+    lam = np.linalg.eigvalsh(A.T @ A).min()
+    bound_r = (1e-12 / lam + 8 * kappa * EPS) * np.linalg.norm(r)     # ≈ 3e-10
+    np.testing.assert_allclose(ph(tau), true(tau), rtol=0, atol=bound_r)
+    np.testing.assert_allclose(ph.rate(tau), true.rate(tau), rtol=0, atol=bound_r)
 
 
 def test_fit_timing_rate_floor_and_end():
@@ -40,9 +58,24 @@ def test_fit_timing_rate_floor_and_end():
     s = np.clip((tau - 1 / 3) * 1.5, 0.0, 1.0)
     ph = fit_timing(tau, s, n_segments=10, min_rate=0.3)
     t = np.linspace(0.0, 1.0, 2001)
-    assert ph(1.0) == pytest.approx(1.0, abs=1e-12)
-    assert ph.rate(t).min() >= 0.3 - 1e-9
+    # σ(1) = e·r = 1 by construction (fit_timing rescales the rates' excess over the floor), to
+    # the rounding of that J + 1 term dot product and of the knots' cumulative sum of J = 10
+    # terms ≤ 1 (w₃ⱼ = (rⱼ + rⱼ₊₁)/2J): ≤ 4(J + 1) ε
+    assert ph(1.0) == pytest.approx(1.0, abs=4 * (10 + 1) * EPS)
+    # every knot rate ≥ min_rate exactly (min_rate + a non-negative excess); between and at the
+    # knots σ' = J(2(1 − 2u)w₂ + 2u w₃) is evaluated with a cancellation at u = 1: ≈ 8 ε · max σ'
+    rate = ph.rate(t)
+    assert rate.min() >= 0.3 - 8 * EPS * rate.max(), rate.min() - 0.3
     assert np.all(np.diff(ph(t)) > 0)
+    # timings whose least squares puts rates on the floor: dividing the rates by e·x (= 1 to
+    # ~1e-6) left them up to 1.7e-9 below min_rate; the floor now holds to rounding
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        tk = np.r_[0.0, np.sort(rng.uniform(0, 1, 198)), 1.0]
+        pk = fit_timing(tk, np.clip((tk - 0.4) * 2, 0, 1) ** 2, n_segments=8, min_rate=0.3)
+        rate = pk.rate(t)
+        assert rate.min() >= 0.3 - 8 * EPS * rate.max(), rate.min() - 0.3
+        assert pk(1.0) == pytest.approx(1.0, abs=4 * (8 + 1) * EPS)
     for bad in (dict(min_rate=0.0), dict(min_rate=1.0)):
         with pytest.raises(ValueError, match="min_rate"):
             fit_timing(tau, s, **bad)

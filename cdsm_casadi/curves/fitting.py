@@ -238,7 +238,14 @@ def fit_timing(tau, s, n_segments: int = 10, min_rate: float = TIMING_MIN_RATE, 
     c = np.linalg.solve(R.T, A.T @ s)
     W = 1e3 * np.sqrt(tau.size)          # σ(1) = 1 as a heavily weighted row (met to ~1e-6, then scaled)
     res = lsq_linear(np.vstack([R, W * e]), np.concatenate([c, [W]]), bounds=(min_rate, np.inf))
-    r = res.x / float(e @ res.x)
+    # σ(1) = 1 exactly without giving up the floor: dividing by e·x (= 1 only to ~1e-6) would
+    # scale a rate at its floor to min_rate·(1 ∓ 1e-6), 1e-9 below min_rate (seen). Instead the
+    # excess over the floor is scaled: e·r = min_rate·(e·1) + (1 − min_rate·(e·1)) = 1, with e·1 =
+    # σ(1) at unit rates = 1 (so the factor is > 0), and min_rate + a non-negative number is ≥
+    # min_rate in floating point
+    x = np.maximum(res.x, min_rate)
+    excess = x - min_rate
+    r = min_rate + excess * ((1.0 - min_rate * float(e.sum())) / float(e @ excess))
     ph = _phase_from_rates(r, T)
     ph.info.update({"source": "demos", "min_rate": float(min_rate),
                     "residual_rms": float(np.sqrt(np.mean((A @ r - s) ** 2)))})
