@@ -15,10 +15,24 @@ from cdsm_casadi import codegen
 from cdsm_casadi.evaluator import EvaluatorMismatch, load_casadi_functions, load_evaluator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from conftest import TOL as TOLS  # noqa: E402
 from test_ds import random_curve  # noqa: E402
+from test_rollout import TOL_WARM  # noqa: E402,F401  (warm vs full projection: its reason there)
 
-TOL = 1e-12
-TOL_WARM = 2e-7       # warm-started vs full-projection rollouts (test_rollout.TOL_WARM)
+#: generated C vs CasADi's VM of the same SX/MX graph: the same operations in the same order
+#: (CasADi writes one C statement per node; gcc without -ffast-math keeps IEEE semantics, and its
+#: default -ffp-contract=fast has nothing to contract on baseline x86-64: no FMA without -march /
+#: -mfma, checked with gcc 12 -Q --help=target), and the same libm, so the projection's choice
+#: among iterates that tie to rounding is made alike and f, s, π agree bit for bit (measured:
+#: 0 under all three OPENBLAS_CORETYPE settings; BLAS is not involved). 1e-12 (TOL['codegen'])
+#: leaves room for a libm or a compiler that rounds a transcendental differently.
+TOL = TOLS["codegen"]
+#: full-projection rollouts, generated C (one ``cold`` call per step) vs the VM's block-step
+#: Function: the same per-step operations in another graph, bit for bit here; 1e-10 allows a
+#: last-bit difference per step carried through 50 steps of a flow whose step map has
+#: |∂x_{k+1}/∂x_k| ≤ 1 + dt·L (L ≈ k_nc + k_tc·|∂f/∂s| ≲ 10): ≤ 50·(1.1)^50 ε·|x| ≈ 1e-12,
+#: with 100× to spare for a libm difference
+TOL_ROLLOUT_VM = 1e-10
 FLAGS = ("-O1",)      # compile time matters more than speed here; -Wall -Werror is on
 
 
@@ -72,11 +86,12 @@ def test_generated_matches_symbolic(built):
     X0 = x[:3]
     # the full projection at every step: the same steps as the VM
     np.testing.assert_allclose(ev.rollout(X0, 0.01, 50, warm_start=False), ds_vm.rollout(X0, 0.01, 50),
-                               rtol=0, atol=1e-10)
-    # warm-started: the same loop as CurveDS.rollout's, and within the full projection's phase
-    # resolution of the reference (see test_rollout.py)
+                               rtol=0, atol=TOL_ROLLOUT_VM)
+    # warm-started: the same C loop and generated functions as CurveDS.rollout's (other -O flags
+    # only): bit for bit (TOL, measured 0); vs the VM's full projection within TOL_WARM
+    # (test_rollout.py: a measured level, the warm Newton stopping at a step ≤ NEWTON_TOL)
     Xw, stats = ev.rollout(X0, 0.01, 50, return_stats=True)
-    np.testing.assert_allclose(Xw, ds.rollout(X0, 0.01, 50), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Xw, ds.rollout(X0, 0.01, 50), rtol=0, atol=TOL)
     np.testing.assert_allclose(Xw, ds_vm.rollout(X0, 0.01, 50), rtol=0, atol=TOL_WARM)
     assert stats["warm"] > stats["cold"], stats
 
@@ -229,21 +244,24 @@ def test_spd6_generated_evaluator_end_to_end(tmp_path):
         ek = ev.evaluate(x[k])
         assert abs(ek["s"] - e["s"][k]) <= TOL
         np.testing.assert_allclose(ek["pi"], e["pi"][k], rtol=0, atol=TOL)
-    # an independent reference for the field: the numpy (LAPACK) maps at the projection
+    # an independent reference for the field: the numpy (LAPACK) maps at the graph's own phase
+    # and projection (so no projection error enters): two implementations of the SPD(6) matrix
+    # functions, each accurate to ≈ n·ε·κ(x)·|f|; TOL['oracle'] = 1e-10 as for every numpy-vs-
+    # formula check (measured 3.3e-13, the same under all three OPENBLAS_CORETYPE settings)
     M = curve.manifold
     for k in range(x.shape[0]):
         if not 0.0 < e["sigma"][k] < 1.0:       # on the curve itself (not its extension)
             continue
         v = curve.velocity(e["sigma"][k])
         want = (1.0 - e["s"][k] ** 8) * M.transport(e["pi"][k], x[k], v) + 3.0 * M.log(x[k], e["pi"][k])
-        np.testing.assert_allclose(ref[k], want, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(ref[k], want, rtol=0, atol=TOLS["oracle"])
     X0 = x[:2]
     ds = cd.CurveDS(curve, k_tc=1.0, k_nc=3.0, k_g=8.0)        # compiled in-process (MX graphs)
     np.testing.assert_allclose(ds(x), ref, rtol=0, atol=TOL)
     np.testing.assert_allclose(ev.rollout(X0, 0.01, 20, warm_start=False), ds_vm.rollout(X0, 0.01, 20),
-                               rtol=0, atol=1e-10)
+                               rtol=0, atol=TOL_ROLLOUT_VM)
     Xw, stats = ev.rollout(X0, 0.01, 20, return_stats=True)
-    np.testing.assert_allclose(Xw, ds.rollout(X0, 0.01, 20), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Xw, ds.rollout(X0, 0.01, 20), rtol=0, atol=TOL)
     np.testing.assert_allclose(Xw, ds_vm.rollout(X0, 0.01, 20), rtol=0, atol=TOL_WARM)
     assert stats["warm"] > stats["cold"], stats
     other = random_curve(M, scale=0.3, seed=60)

@@ -15,11 +15,25 @@ from cdsm_casadi import codegen
 from cdsm_casadi.evaluator import EvaluatorMismatch, load_evaluator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from conftest import EPS, TOL as TOLS  # noqa: E402
 from test_ds import random_curve  # noqa: E402
+from test_rollout import TOL_WARM  # noqa: E402  (warm vs full projection: its reason there)
+
+from cdsm_casadi.symbolic.ds_graph import PHI_TIE_ULPS  # noqa: E402
 
 BRUTE = 20001
-TOL_PROJ = 1e-9
-TOL = 1e-12
+#: generated C and the fallback vs the in-process DS: the same graph, bit for bit (see
+#: test_codegen_ds.TOL; measured 0 under all three OPENBLAS_CORETYPE settings)
+TOL = TOLS["codegen"]
+
+
+def proj_slack(x, d):
+    """How much farther than the metric's minimum the projection may land, per sample: it keeps
+    a later Newton iterate whose φ = ½d² ties with the best within PHI_TIE_ULPS·ε·φ (at most 4
+    such replacements), so d exceeds the minimum by ≤ 4·PHI_TIE_ULPS·ε·½d²/d; and each distance
+    is rounded to a few ε of the coordinates it is computed from (16 ε (|x| + d), both sides).
+    The dense search, whose samples are never nearer than the minimum, needs no slack."""
+    return 2 * PHI_TIE_ULPS * EPS * d + 16 * EPS * (np.abs(x).max(axis=1) + d)
 FLAGS = ("-O1",)
 M, MP = cd.SE3(length_scale=0.1), cd.SE3(length_scale=0.01)
 
@@ -53,11 +67,15 @@ def test_projection_uses_its_own_metric(setup):
     assert inside.sum() >= 20
     d_bf, s_bf = brute_force(MP, curve, x)
     # never worse than the dense search under the projection metric
-    assert np.all(MP.dist(x, e["pi"])[inside] <= d_bf[inside] + TOL_PROJ)
+    d = MP.dist(x, e["pi"])
+    assert np.all(d[inside] <= d_bf[inside] + proj_slack(x, d)[inside])
     # ... and the curve's own metric projects elsewhere: the option changes the answer
     assert np.max(np.abs(e["s"] - e_m["s"])[inside]) > 1e-2
-    assert np.all(MP.dist(x, e["pi"])[inside] <= MP.dist(x, e_m["pi"])[inside] + TOL_PROJ)
-    assert np.all(M.dist(x, e_m["pi"])[inside] <= M.dist(x, e["pi"])[inside] + TOL_PROJ)
+    # each projection is the nearest under its own metric (measured margins ≥ 4e-6: the slack
+    # only covers the two projections agreeing where the metrics do)
+    assert np.all(d[inside] <= MP.dist(x, e_m["pi"])[inside] + proj_slack(x, d)[inside])
+    d_m = M.dist(x, e_m["pi"])
+    assert np.all(d_m[inside] <= M.dist(x, e["pi"])[inside] + proj_slack(x, d_m)[inside])
 
 
 def test_field_and_lyapunov_stay_on_the_curve_manifold(setup):
@@ -68,9 +86,13 @@ def test_field_and_lyapunov_stay_on_the_curve_manifold(setup):
     s, pi = e["s"][inside], e["pi"][inside]
     xi = x[inside]
     f_ref = ds.k_tc * (1 - s ** ds.k_g)[:, None] * M.transport(pi, xi, curve.velocity(s)) + ds.k_nc * M.log(xi, pi)
-    np.testing.assert_allclose(e["f"][inside], f_ref, rtol=0, atol=1e-9)
+    # the same formulas in numpy at the DS's own phase and projection (no projection error
+    # enters): numpy path vs SX path, TOL['backend'] relative to |f| (measured 1.3e-15)
+    np.testing.assert_allclose(e["f"][inside], f_ref, rtol=0,
+                               atol=TOLS["backend"] * max(1.0, np.abs(f_ref).max()))
     V_ref = ds.k_nc * 0.5 * M.sq_dist(xi, pi) + ds.k_tc * 0.5 * (1 - e["sigma"][inside]) ** 2
-    np.testing.assert_allclose(ds.lyapunov(xi), V_ref, rtol=1e-12, atol=1e-14)
+    # the Lyapunov function: the same sum of squares, a few roundings apart (measured 0)
+    np.testing.assert_allclose(ds.lyapunov(xi), V_ref, rtol=TOLS["backend"], atol=1e-14)
 
 
 def test_warm_rollout_with_projection_metric(setup):
@@ -78,7 +100,7 @@ def test_warm_rollout_with_projection_metric(setup):
     x0 = query_points(curve, 4, np.random.default_rng(2))
     Xw, st = ds.rollout(x0, 0.01, 150, return_stats=True)
     assert st["warm"] > st["cold"]
-    np.testing.assert_allclose(Xw, ds.rollout(x0, 0.01, 150, warm_start=False), rtol=0, atol=2e-7)
+    np.testing.assert_allclose(Xw, ds.rollout(x0, 0.01, 150, warm_start=False), rtol=0, atol=TOL_WARM)
 
 
 @pytest.mark.parametrize("bad", [cd.SO3(), cd.Euclidean(7), cd.Sphere(6), "SE3(0.01)"])
@@ -97,7 +119,7 @@ def test_generated_library_records_and_checks_it(setup, tmp_path):
     assert man["projection_manifold_name"] == MP.name
     x = query_points(curve, 8, np.random.default_rng(3))
     np.testing.assert_allclose(ev.f_batch(x), ds(x), rtol=0, atol=TOL)
-    np.testing.assert_allclose(ev.rollout(x[:2], 0.01, 40), ds.rollout(x[:2], 0.01, 40), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ev.rollout(x[:2], 0.01, 40), ds.rollout(x[:2], 0.01, 40), rtol=0, atol=TOL)
     # re-targeting keeps the projection metric
     other = random_curve(M, J=3, seed=8)
     ev.set_curve(other)
