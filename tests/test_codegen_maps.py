@@ -99,7 +99,8 @@ def test_compile_single_function_and_load(tmp_path):
     so = compile_function(f, tmp_path / "sub", werror=True)
     assert so == tmp_path / "sub" / "square.so"
     g = load_external("square", so)
-    np.testing.assert_allclose(np.array(g(ca.DM([3.0, -2.0]))).ravel(), [9.0, 4.0])
+    # squares of small integers are exact in floating point: bit for bit (rtol=0, atol=0)
+    np.testing.assert_allclose(np.array(g(ca.DM([3.0, -2.0]))).ravel(), [9.0, 4.0], rtol=0, atol=0)
 
 
 def test_compile_error_carries_gcc_stderr(tmp_path):
@@ -162,4 +163,6 @@ def test_bench_maps_smoke(tmp_path):
         assert set(r["maps"]) == {"exp", "log", "dist", "transport"}
         for d in r["maps"].values():
             assert d["sx_nodes"] > 0 and d["c_s_per_point"] > 0
-            assert d["c_vs_numpy_max_abs_err"] < 1e-12
+            # generated C vs the numpy maps: the same formulas, different rounding (TOL['backend'];
+            # the maps' own test measures ≤ 1.5e-14 against this bound, all three BLAS kernels)
+            assert d["c_vs_numpy_max_abs_err"] < TOL["backend"]
