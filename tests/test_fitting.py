@@ -23,7 +23,7 @@ from cdsm_casadi.curve import BezierCurve
 from cdsm_casadi.fitting import FitError, fit_curve, validate_demos
 from cdsm_casadi.manifolds import SE3, SO3, SPD, Euclidean, Sphere
 
-from conftest import FIT_TOL, manifold_id, random_bezier_curve, seed_of
+from conftest import EPS, FIT_TOL, manifold_id, random_bezier_curve, seed_of
 
 J_FIT = 6
 K_DEMOS, N_SAMPLES = 8, 100
@@ -36,7 +36,9 @@ fit_manifolds = pytest.mark.parametrize("m", FIT_MANIFOLDS, ids=manifold_id)
 
 
 def _assert_chain_continuous(curve, tol=1e-12):
-    """The fitted parameters satisfy C⁰ exactly (the NLP imposes it by construction)."""
+    """The fitted parameters satisfy C⁰ exactly (the NLP imposes it by construction: p_{j+1} is
+    the graph's exp_{p_j}(w₃ⱼ)); recomputed here with the numpy exp, so the gap is the rounding
+    between the two paths (TOL['backend'] = 1e-12)."""
     M = curve.manifold
     for j in range(curve.n_segments - 1):
         gap = float(M.dist(M.exp(curve.base_points[j], curve.w3[j]), curve.base_points[j + 1]))
@@ -87,7 +89,8 @@ def test_recovers_noisy_synthetic_curve(m, noisy):
     _assert_chain_continuous(curve)
     # the reported residual is the mean geodesic distance of the samples to the fit
     d = [m.dist(curve(np.linspace(0, 1, N_SAMPLES)), x) for x in demos]
-    assert abs(np.mean(d) - info["residual_mean"]) < 1e-12
+    # the same distances averaged in another grouping: summation rounding ≤ n·ε·max d
+    assert abs(np.mean(d) - info["residual_mean"]) <= info["n_samples"] * EPS * np.max(d)
 
 
 @fit_manifolds
@@ -120,6 +123,8 @@ def test_end_mean_on_lasa(lasa_angle):
     np.testing.assert_allclose(curve(1.0), D.NORTH_POLE, rtol=0, atol=FIT_TOL["end"])
     # the Karcher mean is a stationary point of Σ d(·, x_k)²: Σ log_{γ(1)} x_k = 0
     last = np.stack([d[-1] for d in demos])
+    # karcher_mean stops once its mean step is < 1e-12: Σ over the K = 7 demos ≤ 7e-12 plus one
+    # more contraction of the fixed-point iteration; FIT_TOL['end'] = 1e-10
     grad = sphere.log(np.broadcast_to(curve.end_point, last.shape), last).sum(axis=0)
     assert np.linalg.norm(grad) < FIT_TOL["end"]
 
@@ -187,7 +192,11 @@ def _assert_same_optimum(gn, ex):
     f_gn, f_ex = gn.info["objective"], ex.info["objective"]
     assert abs(f_gn - f_ex) <= FIT_TOL["hessian_rel"] * abs(f_ex), (f_gn, f_ex)
     M = gn.manifold
-    assert float(np.max(M.dist(gn(PHASES), ex(PHASES)))) < 1e-5     # measured ≈ 1e-13
+    # Not derived: IPOPT stops at a scaled ‖∇f‖∞ ≤ tol = 1e-10 (problems/curve_fit.py; 1e-8 at
+    # "Solved_To_Acceptable_Level"), which bounds the parameters only through the smallest
+    # eigenvalue of the objective's Hessian, not computed here. A sanity level: measured ≈ 1e-13
+    # (the objectives agree to FIT_TOL['hessian_rel'] above, the derived check)
+    assert float(np.max(M.dist(gn(PHASES), ex(PHASES)))) < 1e-5
 
 
 def test_gauss_newton_matches_exact_hessian_lasa(lasa_angle):
