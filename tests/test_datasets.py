@@ -58,7 +58,7 @@ def test_all_shapes_shape_unit_goal():
         assert len(demos) == 7, name
         for x in demos:
             assert x.shape == (1000, 3), name
-            np.testing.assert_allclose(np.linalg.norm(x, axis=1), 1.0, atol=1e-12, err_msg=name)
+            np.testing.assert_allclose(np.linalg.norm(x, axis=1), 1.0, rtol=0, atol=1e-12, err_msg=name)
             np.testing.assert_allclose(x[-1], NORTH, atol=1e-3, err_msg=name)
             Sphere().check_point(x)
 
@@ -87,7 +87,7 @@ def test_lasa_mapping_matches_definition(name):
         np.testing.assert_allclose(p[-1], 0.0, atol=1e-6)  # goal at the origin
     ref, m, M = _reference_map(pos)
     for x, xr in zip(D.lasa_s2(name), ref):
-        np.testing.assert_allclose(x, xr, atol=1e-12)
+        np.testing.assert_allclose(x, xr, rtol=0, atol=1e-12)
 
     # Invert the map: θ = angle from the pole, u = θ (x, y)/|(x, y)|.
     x = np.concatenate(D.lasa_s2(name))
@@ -96,7 +96,7 @@ def test_lasa_mapping_matches_definition(name):
     with np.errstate(invalid="ignore", divide="ignore"):
         f = np.where(rxy > 0, theta / np.where(rxy > 0, rxy, 1.0), 1.0)
     u = x[:, :2] * f[:, None]
-    np.testing.assert_allclose(u, 2.0 * np.concatenate(pos) / (M - m), atol=1e-9)
+    np.testing.assert_allclose(u, 2.0 * np.concatenate(pos) / (M - m), rtol=0, atol=1e-9)
     # Scaling: both coordinates together span [2m/(M−m), 2M/(M−m)], an interval of length 2.
     assert u.min() == pytest.approx(2 * m / (M - m), abs=1e-9)
     assert u.max() == pytest.approx(2 * M / (M - m), abs=1e-9)
@@ -142,7 +142,7 @@ def test_lasa_cache_returns_copies():
     a.append(None)
     b = D.lasa_s2("Angle")
     assert len(b) == 7
-    np.testing.assert_allclose(np.linalg.norm(b[0], axis=1), 1.0)
+    np.testing.assert_allclose(np.linalg.norm(b[0], axis=1), 1.0, rtol=0, atol=1e-12)  # unit vectors: a few ε
     assert b[0].flags.writeable
     p, t = D.lasa_2d("Angle")
     p[0][:] = 1e9
@@ -175,13 +175,13 @@ def test_s2_txt_round_trip(tmp_path):
     for x, y, v in zip(demos, data, data.dx):
         np.testing.assert_array_equal(x, y)  # JSON floats round-trip exactly
         assert v.shape == x.shape
-        np.testing.assert_allclose(np.sum(v * y, axis=1), 0.0, atol=1e-12)  # tangent
+        np.testing.assert_allclose(np.sum(v * y, axis=1), 0.0, rtol=0, atol=1e-12)  # tangent
     assert data[0] is data.x[0]
     # planar coordinates: log at the north pole, i.e. the LASA u
     u = data.tangent_x[0]
     np.testing.assert_allclose(Sphere().exp(np.broadcast_to(NORTH, demos[0].shape),
                                               np.column_stack([u, np.zeros(len(u))])),
-                               demos[0], atol=1e-12)
+                               demos[0], rtol=0, atol=1e-12)
     # Second round trip of the loaded object keeps velocities and planar data.
     path2 = tmp_path / "again.txt"
     D.save_s2_txt(path2, data)

@@ -88,8 +88,8 @@ def test_twist_frame_ds_to_pinocchio_local(panda):
             pin.framesForwardKinematics(m, d, pin.integrate(m, q, sgn * h * v))
             poses.append(se3np.from_se3(d.oMf[panda.tcp]))
         xi_fd = M.log(poses[0], poses[1]) / (2 * h)                      # library body twist (ω, v)
-        np.testing.assert_allclose(twist_local_to_ds(nu), xi_fd, atol=1e-6)
-        np.testing.assert_allclose(twist_ds_to_local(xi_fd), nu, atol=1e-6)
+        np.testing.assert_allclose(twist_local_to_ds(nu), xi_fd, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(twist_ds_to_local(xi_fd), nu, rtol=0, atol=1e-6)
 
 
 def test_external_wrench_torque_matches_world_aligned_jacobian(panda):
@@ -190,7 +190,7 @@ def test_arm_curve_is_c1_by_finite_differences():
     for s in (0.2, 0.8):
         h = 1e-6
         fd = M.log(curve(s - h), curve(s + h)) / (2 * h)
-        np.testing.assert_allclose(curve.velocity(s), fd, atol=1e-6)
+        np.testing.assert_allclose(curve.velocity(s), fd, rtol=0, atol=1e-6)
 
 
 def test_generated_evaluator_follows_curve_updates(evaluator):
