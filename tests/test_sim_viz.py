@@ -448,7 +448,7 @@ def test_screenshot_returns_when_written_even_if_the_browser_hangs(after, tmp_pa
         assert time.perf_counter() - t0 < 30, "waited for a browser that had finished"
     else:
         with pytest.raises(RuntimeError, match="wrote no screenshot|did not finish") as e:
-            viz.screenshot(page, tmp_path / "x.png", timeout_s=8)
+            viz.screenshot(page, tmp_path / "x.png", timeout_s=3)
         assert str(page) in str(e.value)
     # the browser's process group is gone either way
     left = [pid for pid in os.listdir("/proc") if pid.isdigit() and _alive(int(pid))
