@@ -7,6 +7,7 @@ tests compile.
 """
 from __future__ import annotations
 
+import sys
 import threading
 
 import numpy as np
@@ -615,6 +616,26 @@ def test_checked_rollout_thread_safe(s2, tmp_path):
         t.join()
     for s, g in zip(serial, got):
         assert np.array_equal(s[0], g[0]) and all(np.array_equal(a, b) for a, b in zip(s[1], g[1]))
+
+
+def test_auto_progress_speaks_only_to_a_terminal(monkeypatch):
+    """progress="auto" (the default of fit_curves and MultiCurveDS.generate): lines to stderr
+    where stderr is a terminal, nothing in a pipe or a file."""
+    import io
+    from cdsm_casadi.core.progress import progress_sink
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty, pipe = Tty(), io.StringIO()
+    monkeypatch.setattr(sys, "stderr", tty)
+    progress_sink("auto", "fit_curves")("fitting curve 1 of 2 …")
+    assert tty.getvalue() == "fit_curves: fitting curve 1 of 2 …\n"
+    monkeypatch.setattr(sys, "stderr", pipe)
+    assert progress_sink("auto", "fit_curves") is None
+    with pytest.raises(ValueError, match="progress must be 'auto'"):
+        progress_sink("yes", "fit_curves")
 
 
 def test_generate_progress_lines_only_when_asked(s2, tmp_path, capsys):

@@ -255,7 +255,7 @@ def _c_doubles(v) -> str:
 
 
 def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-errno"),
-             werror: bool = False, progress: Progress = None) -> Path:
+             werror: bool = False, progress: Progress = "auto") -> Path:
     """Write ``directory/name.c`` (the Functions of :func:`build_functions` with prefix ``name``,
     the warm-started loop and the C API of ``directory/name.h``: ``name_query``,
     ``name_rollout``, their checked forms ``name_query_checked``, ``name_rollout_checked`` with
@@ -268,7 +268,8 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     (:func:`cdsm_casadi.core.checksum.params_crc32_hex`)
     and the options :meth:`MultiEvaluator.set_curves` needs). Returns the manifest's path.
 
-    ``progress``: None (quiet, default), True (lines to stderr) or a callable taking one line
+    ``progress``: "auto" (default: lines to stderr when it is a terminal), True (to stderr
+    always), None (quiet) or a callable taking one line
     (:mod:`cdsm_casadi.core.progress`): a line before and after building the graph, writing C and
     compiling (most of the ≈ 10 s)."""
     if not isinstance(name, str) or not name.isidentifier() or not name.isascii():

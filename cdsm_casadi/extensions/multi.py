@@ -458,15 +458,16 @@ class MultiCurveDS:
         return out[0] if single else out
 
     def generate(self, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-errno"),
-                 werror: bool = False, progress: Progress = None):
+                 werror: bool = False, progress: Progress = "auto"):
         """Write and compile a C evaluator of this field (:func:`cdsm_casadi.execution.multi_codegen.generate`:
         ``name.c``, ``name.h``, ``libname.so``, the manifest ``name.json``) and return it loaded
         (:class:`~cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator`: ``f``, ``query``,
         ``f_batch``, ``rollout``, ``check_point``, ``set_curves``). The C API has unchecked calls
         (``name_query``, ``name_rollout``) and checked ones with return codes
-        (``name_query_checked``, ``name_rollout_checked``; see the header). ``progress``: None
-        (quiet, default), True (a line before and after each slow step, to stderr) or a callable
-        taking one line; the compile takes most of the ≈ 10 s."""
+        (``name_query_checked``, ``name_rollout_checked``; see the header). ``progress``: "auto"
+        (default: a line before and after each slow step, to stderr when it is a terminal), True
+        (to stderr always), None (quiet) or a callable taking one line; the compile takes most of
+        the ≈ 10 s."""
         return MultiEvaluator(generate_multi(self, directory, name=name, flags=flags, werror=werror,
                                              progress=progress))
 
@@ -553,7 +554,7 @@ def _check_goal_spread(manifold, demos, goal, spread):
 
 def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mean",
                start="mean", trim_end: float = 0.01, segment_tol: float = 3e-3,
-               goal_spread: float = 0.1, progress: Progress = None, **options) -> list[BezierCurve]:
+               goal_spread: float = 0.1, progress: Progress = "auto", **options) -> list[BezierCurve]:
     """One curve per group of demos, every curve ending exactly at one shared goal.
 
     Parameters
@@ -589,7 +590,8 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
         one goal, curve speed falling to 0.1 of its mean at a hairpin, rollouts of CurveDS and
         MultiCurveDS alike circling 0.9 rad from the goal); demos with different goals are
         separate skills
-    progress : None (quiet, default), True (a line before and after each fit, to stderr:
+    progress : "auto" (default: True where stderr is a terminal, quiet elsewhere), None (quiet),
+        True (a line before and after each fit, to stderr:
         ``fit_curves: fitting curve 1 of 7 …`` / ``fit_curves:   done in 3.12 s``; the first fit of
         an NLP size compiles it, ≈ 20 s) or a callable taking one line (``cdsm_casadi.core.progress``)
     **options : passed to ``fit_curve`` (``trim_rest``, ``timing``, ...)
