@@ -38,6 +38,9 @@ def test_one_rows_are_bench_lasa_s2_figures():
     demos = cd.datasets.lasa_s2("Angle")
     delta = np.random.default_rng(0).uniform(-1.0, 1.0, size=(len(demos), 2))
     row = multi.run_variant("Angle", "one", demos, delta, None)
+    # the same fit_curve and CurveDS calls on the same demos and starts, so the same numbers bit for
+    # bit (measured 0 under the default and Prescott kernels: BLAS enters both fits alike); rel 1e-9
+    # / abs 1e-12 is margin (a Newton tie resolved differently would show as ~1e-8 in a rollout)
     for key in ("traj_spatial", "path_distance", "success"):
         assert row[key] == pytest.approx(ref[key], rel=1e-9, abs=1e-12), key
 

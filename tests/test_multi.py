@@ -9,6 +9,7 @@ and DS libraries are the ones other tests build.
 from __future__ import annotations
 
 import re
+import sys
 
 import numpy as np
 import pytest
@@ -17,7 +18,18 @@ import cdsm_casadi as cd
 from cdsm_casadi import SE3, SO3, Sphere
 from cdsm_casadi.datasets import synthetic_demos
 
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from test_rollout import TOL_WARM  # noqa: E402  (warm vs full projection: its reason there)
+
 S2 = Sphere()
+#: the curves' end and start against the goal and the demos' first samples: fit_curves imposes
+#: both by the parametrisation, not as constraints (problems/curve_fit.py: p₀ = p̄₀ the Karcher mean
+#: of the group's first samples, here one sample; w₃,J−1 = log_{p_{J−1}} x*, so γ(1) = exp_p(log_p x*)
+#: with x* the Karcher mean of ends that are all exactly GOAL), so IPOPT's tolerance does not enter:
+#: the gap is the rounding of exp∘log and of de Casteljau's evaluation, bounded like every
+#: exp∘log identity by TOL['identity'] = 1e-9 (measured ≤ 4.5e-16 under the default and Prescott
+#: OpenBLAS kernels)
+END_TOL = 1e-9
 GOAL = np.array([0.0, 0.0, 1.0])
 J = 6
 N_DEMOS = 3
@@ -77,8 +89,8 @@ def test_fit_curves_share_the_goal_and_start_at_their_demos(s2_setup):
     for k, c in enumerate(curves):
         assert c.info["demos"] == [k]
         # every synthetic demo ends exactly at the pole: so does the Karcher mean of the ends
-        assert S2.dist(c.end_point, GOAL) < 1e-9
-        assert S2.dist(c(0.0), demos[k][0]) < 1e-9
+        assert S2.dist(c.end_point, GOAL) < END_TOL
+        assert S2.dist(c(0.0), demos[k][0]) < END_TOL
 
 
 def test_fit_curves_groups_auto_and_explicit():
@@ -90,7 +102,7 @@ def test_fit_curves_groups_auto_and_explicit():
     for a, b in zip(auto, explicit):
         np.testing.assert_array_equal(a.to_vector(), b.to_vector())
     for c in auto:
-        assert S2.dist(c.end_point, GOAL) < 1e-9
+        assert S2.dist(c.end_point, GOAL) < END_TOL
 
 
 def test_fit_curves_adaptive_segments_takes_the_fewest_that_fit():
@@ -181,6 +193,9 @@ def test_far_groups_do_not_interfere(s2_setup):
     x = curves[i](np.linspace(0.1, 0.8, 8))
     w = mds.weights(x)
     other = [k for k in range(len(curves)) if labels[k] != labels[i]]
+    # property (a): the other fan's curves are ≥ 0.19 rad away here (phases ≤ 0.8, where the fans
+    # close in on the pole), so they weigh ≤ (ε/d)^{2β} e^{βλ(1+1/J)²} ≈ 7e-19 (measured 5.5e-19);
+    # 1e-12 says "no say to rounding" (a weight that moves f by ≤ 1e-12·|f_j − f_i|)
     assert np.all(w[:, other] < 1e-12)
 
 
@@ -267,6 +282,9 @@ def test_velocity_continuous_across_curve_boundaries(s2_setup):
         assert jm[-1] <= 0.15 * jm[0], (i, j, jm)
         # and stays within the finite-difference bound of the finest grid (mean value theorem)
         slope = jm[-1] / h[-1]
+        # + 1e-12: the rounding of a difference of two O(1) values of f (≈ 10 ε |f|); the phase
+        # resolution's noise (~1e-8·|∂f/∂s|) is in every jm alike, far below the grid's steps
+        # (h ≥ 1.6·0.1/6400 rad times a slope of order 1)
         assert np.all(jm <= 1.5 * slope * h + 1e-12), (i, j, jm, slope * h)
         if labels[i] != labels[j]:
             continue
@@ -285,8 +303,12 @@ def test_whole_sphere_converges_and_lyapunov_decreases(s2_setup):
     assert np.all(d_end < 1e-2), d_end.max()
     V = mds.lyapunov(X.reshape(-1, 3)).reshape(X.shape[:2])
     assert np.all(V >= 0)
+    # at the goal every slot's γ_i(1) is GOAL to exp∘log rounding (END_TOL; measured d_i ≤ 3.5e-15)
+    # and its phase is 1: each V_i = 0, and V = −τ log Σ e^0 + τ log N = rounding of τ log N
+    # (≈ ε·τ log N ≈ 5e-18; measured 0); f = Σ w_i f_i with each f_i ≈ (k_g + k_nc)·d_i ≤ 1e-13
+    # (the tangential term vanishes at phase 1): measured ≤ 2.8e-15; 1e-9 the goal's END_TOL
     assert mds.lyapunov(GOAL) == pytest.approx(0.0, abs=1e-12)
-    np.testing.assert_allclose(mds(GOAL), 0.0, atol=1e-9)
+    np.testing.assert_allclose(mds(GOAL), 0.0, rtol=0, atol=END_TOL)
     # non-increasing up to the discretisation of one step
     inc = np.diff(V, axis=1)
     assert np.all(inc <= 1e-6 * (1 + V[:, :-1])), inc.max()
@@ -301,7 +323,14 @@ def test_lyapunov_is_the_soft_min_of_the_single_curve_ones(s2_setup):
     tau, N = mds.lyapunov_width, len(singles)
     ref = -tau * np.log(np.sum(np.exp(-(Vi - Vi.min(1, keepdims=True)) / tau), axis=1)) + Vi.min(1) \
         + tau * np.log(N)
+    # the multi graph runs each slot's own projection subgraph, so the phases are the CurveDS's bit
+    # for bit (measured: s, σ identical; BLAS is not involved, the curve is the same for both):
+    # V_i differ by the rounding of d² and λ(1 − σ)², the soft-min adds a few ε·|V| (|V| ≤ 5.5):
+    # ≈ 1e-15, measured 8.9e-16 (default and Prescott kernels); rtol 1e-10 / atol 1e-12 are margin
+    # (the same subgraph on the same x resolves ties between Newton iterates alike)
     np.testing.assert_allclose(mds.lyapunov(X), ref, rtol=1e-10, atol=1e-12)
+    # exact inequality (the sum has the term e⁰ = 1, so its log is ≥ 0); 1e-12: the rounding of
+    # min V_i + τ log N (ε·|V| ≈ 1e-15; measured slack 0)
     assert np.all(ref <= Vi.min(1) + tau * np.log(N) + 1e-12)
 
 
@@ -313,10 +342,16 @@ def test_single_curve_multi_equals_curve_ds(s2_setup):
     singles = [cd.CurveDS(curves[0])]
     rng = np.random.default_rng(2)
     X = S2.random_point(rng, 6)
+    # one slot: MultiCurveDS's field, V and rollout are its CurveDS's own calls (weight exactly 1),
+    # so bit for bit (measured 0); 1e-14 is rounding margin only
     np.testing.assert_allclose(_ambient_f(m1, X), _ambient_f(singles[0], X), rtol=0, atol=1e-14)
     np.testing.assert_allclose(m1.lyapunov(X), singles[0].lyapunov(X), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(m1.rollout(X[0], 0.01, 30), singles[0].rollout(X[0], 0.01, 30), rtol=0, atol=1e-14)
+    # against the full projection at every step: the warm Newton vs the full projection, each
+    # resolving the phase to ~1e-8 (≈ 4e-8 summed over 30 steps of dt·|∂f/∂s|·2δs): the warm
+    # rollout's bound TOL_WARM, with its reason in test_rollout.py (was 1e-9; measured 0 here)
     np.testing.assert_allclose(m1.rollout(X[0], 0.01, 30), singles[0].rollout(X[0], 0.01, 30, warm_start=False),
-                               rtol=0, atol=1e-9)
+                               rtol=0, atol=TOL_WARM)
 
 
 def test_evaluate_shapes_and_single_point(s2_setup):
@@ -326,9 +361,11 @@ def test_evaluate_shapes_and_single_point(s2_setup):
     N = mds.n_slots
     assert N == len(curves) + len(mds.bundles)        # two bundles of three: a far curve each
     assert e["f"].shape == (3,) and e["weights"].shape == (N,) and e["sigma"].shape == (N,)
-    assert e["weights"].sum() == pytest.approx(1.0, abs=1e-12)
+    assert e["weights"].sum() == pytest.approx(1.0, abs=1e-12)    # normalised: N·ε ≈ 2e-15 (measured 2.2e-16)
     eb = mds.evaluate(np.stack([x, x]))
     assert eb["f"].shape == (2, 3) and eb["weights"].shape == (2, N)
+    # the batch Function is a map of the one-point graph: the same operations per point, bit for bit
+    # (measured 0); 1e-14 rounding margin
     np.testing.assert_allclose(eb["f"][1], e["f"], rtol=0, atol=1e-14)
     assert mds.rollout(x, 0.01, 5).shape == (6, 3)
     assert mds.rollout(np.stack([x, x]), 0.01, 5).shape == (2, 6, 3)
@@ -346,9 +383,21 @@ def test_so3_two_groups_one_goal():
     curves = cd.fit_curves(M, dA + dB, 3, groups="auto")
     assert [c.info["demos"] for c in curves] == [[0, 1], [2, 3]]
     mds = cd.MultiCurveDS(curves)
-    for c in curves:
+    systems = [cd.CurveDS(c, extension=mds.curve_extension) for c in mds.slots]
+    for i, c in enumerate(curves):
         on = c(np.linspace(0.1, 0.8, 5))
-        np.testing.assert_allclose(mds(on), cd.CurveDS(c)(on), rtol=0, atol=1e-7)
+        f_i = np.asarray(cd.CurveDS(c)(on)).reshape(on.shape[0], -1)
+        # property (a) at the separation found here (was a fixed 1e-7): the other slots, at
+        # d_j ≥ d_min (0.34 rad measured), weigh ≤ (ε/d_min)^{2β} e^{βλ(1+s_ext)²} of curve i,
+        # moving f by at most that times (N − 1)·max|f_j − f_i| (≈ 1e-20 here); plus the rounding of
+        # Σ_j w_j f_j (≈ N ε |f|). Measured: 0 (w_i rounds to 1)
+        d_min = min(float(np.min(M.dist(on, o.project(on)))) for k, o in enumerate(systems) if k != i)
+        F = np.stack([np.asarray(o(on)).reshape(on.shape[0], -1) for o in systems], axis=1)
+        spread = np.max(np.linalg.norm(F - f_i[:, None], axis=2))
+        bound = ((mds.eps / d_min) ** (2 * mds.sharpness) * np.exp(
+            mds.sharpness * mds.phase_weight * (1 + mds.curve_extension) ** 2) * (mds.n_slots - 1) * spread
+            + 4 * mds.n_slots * np.finfo(float).eps * np.max(np.abs(f_i)))
+        np.testing.assert_allclose(np.asarray(mds(on)).reshape(f_i.shape), f_i, rtol=0, atol=bound)
     x0 = M.random_point(np.random.default_rng(8), 6)
     X = mds.rollout(x0, 0.01, 600)
     assert np.all(M.dist(X[:, -1], goal) < 1e-3)
@@ -387,6 +436,8 @@ def test_frechet_distance_against_brute_force():
         prev = min(c(i2, j2) for i2, j2 in ((i - 1, j), (i, j - 1), (i - 1, j - 1)) if i2 >= 0 and j2 >= 0)
         return max(D[i, j], prev)
 
+    # the programme takes max / min of the same distances, no arithmetic: equal up to how a batched
+    # dist rounds (≈ ε·π); dist(p, p) = ‖log_p p‖ is rounding, ≈ ε (measured ≤ 3.6e-16)
     assert frechet_distance(S2, a, b) == pytest.approx(c(4, 3), abs=1e-12)
     assert frechet_distance(S2, a, a) == pytest.approx(0.0, abs=1e-12)
 

@@ -18,8 +18,23 @@ from cdsm_casadi import SO3, Sphere
 from cdsm_casadi.datasets import synthetic_demos
 from cdsm_casadi.multi_codegen import MultiEvaluator
 
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from conftest import TOL as TOLS  # noqa: E402
+from test_rollout import TOL_WARM  # noqa: E402  (warm vs full projection: its reason there)
+
 S2 = Sphere()
-TOL = 1e-10          # compiled graph vs numpy reference, generated C vs in-process
+#: the one compiled graph vs the numpy reference over each CurveDS's evaluate: the graph runs each
+#: slot's own projection subgraph, so s and σ agree bit for bit (measured; BLAS is not involved)
+#: and f, weights, dist, V differ by the rounding of the weight rule's formulas in numpy vs SX
+#: (≈ N ε |f|: measured ≤ 1.3e-15 under the default and Prescott kernels); 1e-10 is margin, and
+#: far below what a projection that resolved a tie between Newton iterates otherwise would show
+#: (δs ~ 1e-8 → |∂f/∂s|·δs ~ 1e-8 in f)
+TOL = 1e-10
+#: generated C vs the in-process CasADi Function of the same SX graph: the same operations in the
+#: same order (one C statement per node, no FMA on baseline x86-64 gcc flags, the same libm), so bit
+#: for bit (measured 0, both kernels); 1e-12 (conftest TOL['codegen']) is rounding margin only,
+#: also for the rollouts (both run multi_rollout's C loop over the same graph's kernels)
+TOL_C = TOLS["codegen"]
 KEYS = ("f", "weights", "s", "sigma", "dist", "V")
 
 
@@ -92,7 +107,11 @@ def test_compiled_rollout_is_the_reference_step_and_converges(s2):
     ref = [x0]
     for _ in range(30):
         ref.append(M.exp(ref[-1], 0.01 * mds.evaluate(ref[-1], reference=True)["f"]))
-    np.testing.assert_allclose(X, np.stack(ref, axis=1), rtol=0, atol=1e-9)
+    # the warm C loop vs a full projection per step (the reference's): each resolves the phase to
+    # ~1e-8 only (conftest.phase_resolution; the warm Newton stops at a step ≤ NEWTON_TOL), a tie
+    # resolved differently moves a step by dt·|∂f/∂s|·δs ≲ 1e-9, ≲ 4e-8 over 30 steps: the warm
+    # rollout's level TOL_WARM, its reason in test_rollout.py (was 1e-9; measured 9e-11)
+    np.testing.assert_allclose(X, np.stack(ref, axis=1), rtol=0, atol=TOL_WARM)
     X = mds.rollout(x0, 0.01, 600)
     assert np.all(np.isfinite(X))
     assert np.all(M.dist(X[:, -1], mds.goal) < 1e-3)
@@ -111,7 +130,8 @@ def test_warm_rollout_follows_the_full_projections(case, request):
     st = np.zeros(len(COUNTERS), dtype=np.int64)
     Xw = mds.rollout(x0, 0.01, 300, stats=st)
     Xc = mds.rollout(x0, 0.01, 300, warm_start=False)
-    assert np.max(M.dist(Xw.reshape(-1, *M.point_shape), Xc.reshape(-1, *M.point_shape))) < 1e-6
+    # TOL_WARM (test_rollout.py): measured ≤ 3e-9 (SO(3)), 1.1e-10 (S²)
+    assert np.max(M.dist(Xw.reshape(-1, *M.point_shape), Xc.reshape(-1, *M.point_shape))) < TOL_WARM
     counts = dict(zip(COUNTERS, st.tolist()))
     total = 6 * 300 * mds.n_slots
     # every slot-step: warm, restarted from the nearest grid sample, fully projected, or pruned
@@ -141,6 +161,11 @@ def test_pruned_rollout_matches_the_unpruned_one(case, request):
     pruned = dict(zip(COUNTERS, st.tolist()))["pruned"]
     assert pruned > 0.05 * 6 * 300 * mds.n_slots, dict(zip(COUNTERS, st.tolist()))
     assert dict(zip(COUNTERS, st0.tolist()))["pruned"] == 0
+    # a left-out slot weighs < prune·w_max while it stays out, so it moves f by < prune·|f_j − f|: a
+    # step moves by ≤ dt·(N − 1)·prune·max_j |f_j − f|, which summed over the 300 steps along these
+    # trajectories is ≤ 9.9e-9 (the flow's growth of earlier deviations left out: it contracts
+    # towards the goal): 1e-8 is that worst case. The weight actually left out is far below prune
+    # (moving the trajectories by ≤ 7.7e-11 summed); measured gap ≤ 5.1e-11, both kernels
     assert np.max(M.dist(Xp.reshape(-1, *M.point_shape), X0.reshape(-1, *M.point_shape))) < 1e-8
 
 
@@ -197,9 +222,9 @@ def test_generate_load_set_curves_without_recompile(s2, tmp_path):
     assert ev.rollout_prune == mds.effective_prune == 1e-9      # the same loop, the same pruning
     rng = np.random.default_rng(7)
     X = S2.random_point(rng, 11)
-    np.testing.assert_allclose(ev.f(X[0]), mds(X[0]), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(ev.f_batch(X), mds(X), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(ev.rollout(X[:3], 0.01, 60), mds.rollout(X[:3], 0.01, 60), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ev.f(X[0]), mds(X[0]), rtol=0, atol=TOL_C)
+    np.testing.assert_allclose(ev.f_batch(X), mds(X), rtol=0, atol=TOL_C)
+    np.testing.assert_allclose(ev.rollout(X[:3], 0.01, 60), mds.rollout(X[:3], 0.01, 60), rtol=0, atol=TOL_C)
     # 4 threads of the generated evaluator, bit for bit against serial calls
     pts = S2.random_point(rng, 4 * 9).reshape(4, 9, 3)
     serial = [(ev.f_batch(c), [ev.f(p) for p in c]) for c in pts]
@@ -221,11 +246,11 @@ def test_generate_load_set_curves_without_recompile(s2, tmp_path):
     ev.set_curves(new)
     want = cd.MultiCurveDS(new)
     assert ev.library_path == lib and (tmp_path / "libmds_s2.so").stat().st_mtime_ns == mtime
-    np.testing.assert_allclose(ev.f_batch(X), want(X), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(ev.rollout(X[0], 0.01, 30), want.rollout(X[0], 0.01, 30), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ev.f_batch(X), want(X), rtol=0, atol=TOL_C)
+    np.testing.assert_allclose(ev.rollout(X[0], 0.01, 30), want.rollout(X[0], 0.01, 30), rtol=0, atol=TOL_C)
     # a second loader of the same manifest starts from the generated curves
     ev2 = MultiEvaluator(tmp_path / "mds_s2.json")
-    np.testing.assert_allclose(ev2.f(X[0]), mds(X[0]), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ev2.f(X[0]), mds(X[0]), rtol=0, atol=TOL_C)
     with pytest.raises(ValueError, match="compiled for"):
         ev.set_curves(new[:3])
     with pytest.raises(ValueError, match="segments"):
@@ -277,14 +302,14 @@ int main(void) {
   return 0;
 }
 """ % tuple(float(v) for v in x0))
-    out = _run_c(prog, tmp_path, "mds_c").split("\n")
+    out = _run_c(prog, tmp_path, "mds_c").split("\n")   # %.17g: the doubles exactly
     f = np.array(out[0].split(), dtype=float)
     w = np.array(out[1].split(), dtype=float)
     xn = np.array(out[2].split(), dtype=float)
     ev = mds.evaluate(x0)
-    np.testing.assert_allclose(f, ev["f"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(w, ev["weights"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(xn, mds.rollout(x0, 0.01, 40)[-1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(f, ev["f"], rtol=0, atol=TOL_C)
+    np.testing.assert_allclose(w, ev["weights"], rtol=0, atol=TOL_C)
+    np.testing.assert_allclose(xn, mds.rollout(x0, 0.01, 40)[-1], rtol=0, atol=TOL_C)
 
 
 def test_in_process_calls_are_thread_safe(s2):
@@ -508,8 +533,8 @@ def test_checked_python_calls_raise_and_match(s2, tmp_path):
     np.testing.assert_array_equal(ev.rollout(X0[1], 0.01, 0), X0[1][None])
     q = ev.query(X0[0])
     assert np.array_equal(q["f"], ev.f(X0[0])) and q["weights"].shape == (mds.n_slots,)
-    np.testing.assert_allclose(q["weights"].sum(), 1.0, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(q["f"], mds(X0[0]), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(q["weights"].sum(), 1.0, rtol=0, atol=1e-12)    # normalised: N·ε ≈ 1e-15
+    np.testing.assert_allclose(q["f"], mds(X0[0]), rtol=0, atol=TOL_C)
     assert ev.check_point(X0[0]) == ev.codes["OK"] == 0
     assert ev.check_point(np.array([0.0, 0.0, 2.0])) == ev.codes["POINT_NOT_UNIT"]
     assert ev.check_point(np.array([np.nan, 0.0, 1.0])) == ev.codes["POINT_NONFINITE"]
@@ -566,7 +591,7 @@ def test_manifest_format_and_checksums_are_checked(s2, tmp_path):
     with pytest.raises(ValueError, match=r"'cdsm-multi-evaluator/3', an older format .*NAME\.so.*generate it again"):
         MultiEvaluator(path)
     P = list(man["parameters"])
-    P[0] += 1e-9
+    P[0] += 1e-9        # a perturbation (not a tolerance): any change alters the CRC-32
     write({**man, "parameters": P})
     with pytest.raises(ValueError, match=r"its 'parameters' \(\d+ numbers\) have CRC-32 0x[0-9a-f]{8}, its "
                                           r"'params_crc32' says"):

@@ -98,8 +98,11 @@ def test_quaternion_orders_read_the_same_poses(tmp_path, order, named):
     assert rec.columns.quat == order
     for k, r in enumerate(rec.recordings):
         t, p, rot = se3_truth(r.points.shape[0], k)
+        # write_csv writes repr(float): read back exactly (measured 0); 1e-15 margin
         np.testing.assert_allclose(r.points[:, 4:], p, rtol=0, atol=1e-15)
-        # the rotation matrices against scipy's, not only the numbers (q and −q are the same rotation)
+        # the rotation matrices against scipy's, not only the numbers (q and −q are the same rotation):
+        # two quaternion-to-matrix formulas on a re-normalised q, a few ε each (measured 3.3e-16);
+        # 1e-12 as TOL['oracle']-style margin
         R_ours = cd.SO3().to_matrix(r.points[:, :4])
         np.testing.assert_allclose(R_ours, rot.as_matrix(), rtol=0, atol=1e-12)
         np.testing.assert_allclose(r.times, t, rtol=0, atol=0)
@@ -144,6 +147,10 @@ def test_csv_round_trip_in_both_orders_gives_the_same_curve(tmp_path):
     sb = fit_skill([tmp_path / "b"], "SE3", tmp_path / "skb", segments=SEG, report=False, evaluator=False,
                    quat="wxyz")
     assert sa.info["length_scale"] == sb.info["length_scale"]
+    # both orders (and the undone sign flip: a negation) read the same points bit for bit, so the
+    # same NLP data and the same IPOPT iterates: the same parameters (measured 0, both kernels);
+    # 1e-12 margin (data that differed in its last bits would move the optimum by the NLP's
+    # conditioning times that: FIT_TOL['compiled'] = 1e-10 is the level for that case)
     np.testing.assert_allclose(sa.curve.to_vector(), sb.curve.to_vector(), rtol=0, atol=1e-12)
     assert sa.info["quaternion"] == "xyzw" and sb.info["quaternion"] == "wxyz"
     assert sa.info["data"][1]["sign_flips"] == 1
@@ -187,8 +194,12 @@ def test_time_units(tmp_path):
     with pytest.raises(RecordingError, match=r"ros\.csv: the time column 'stamp' spans 1\.5e\+09 s.*--time-unit"):
         read_recordings([f], "SE3")
     rec = read_recordings([f], "SE3", time_unit="ns").recordings[0]
+    # a stamp 1.7e18 + t·1e9 is rounded to its ulp (256 ns: ≤ 128 ns off), × 1e-9 rounds again at
+    # 1.7e9 s (ulp 2.4e-7 s: ≤ 1.2e-7 s off; 1.7e18 itself is exact, its product not): each time
+    # difference is ≤ 1.28e-7 + 2·1.19e-7 ≈ 3.7e-7 s off, the phase t/T ≤ 2·3.7e-7/1.5 ≈ 4.9e-7
+    # (measured: duration 0, phases 2.2e-7 under the default and Prescott kernels); 1e-6 above both
     assert rec.duration == pytest.approx(t[-1], abs=1e-6)
-    np.testing.assert_allclose(rec.phases, t / t[-1], atol=1e-6)
+    np.testing.assert_allclose(rec.phases, t / t[-1], rtol=0, atol=1e-6)
 
 
 def test_a_missing_column_is_named(tmp_path):
@@ -220,10 +231,10 @@ def test_mixed_lengths_a_folder_and_other_formats(tmp_path):
     with pytest.warns(RecordingWarning, match=r"b\.npz: the header names the quaternion columns qw, qx, qy, qz "
                                               r"\(wxyz\): read by those names, not by --quat xyzw"):
         got = read_recordings([tmp_path / "a.npy", tmp_path / "b.npz", tmp_path / "c.tsv"], "SE3", quat="xyzw")
-    for g in got.recordings:
-        np.testing.assert_allclose(cd.SO3().to_matrix(g.points[:, :4]), r.as_matrix(), atol=1e-12)
-        np.testing.assert_allclose(g.points[:, 4:], p, atol=1e-15)
-        np.testing.assert_allclose(g.times, t, atol=0)
+    for g in got.recordings:      # .npy / .npz exact, .tsv by repr exact: as in the CSV test above
+        np.testing.assert_allclose(cd.SO3().to_matrix(g.points[:, :4]), r.as_matrix(), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(g.points[:, 4:], p, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(g.times, t, rtol=0, atol=0)
     with pytest.raises(RecordingError, match="no such file or folder"):
         read_recordings([tmp_path / "missing.csv"], "SE3")
 
@@ -233,12 +244,16 @@ def test_s2_json_and_unit_vectors(tmp_path):
     cd.datasets.save_s2_txt(tmp_path / "s2.json", demos)
     rec = read_recordings([tmp_path / "s2.json"], "S2")
     assert len(rec.recordings) == 2
-    np.testing.assert_allclose(rec.demos[0], demos[0], atol=1e-15)
+    # re-normalised on reading: x/‖x‖ moves a unit vector's entries by ≲ 2 ε ≈ 4.4e-16 (its norm's
+    # 1.5 ε and the division's ε/2; measured 1.1e-16)
+    np.testing.assert_allclose(rec.demos[0], demos[0], rtol=0, atol=1e-15)
     # a CSV with 6 decimals is re-normalised; a vector far from unit is a bad row
     x = np.round(demos[0], 6)
     f = write_csv(tmp_path / "s2.csv", ["x", "y", "z"], x)
     r = read_recordings([f], "S2").recordings[0]
-    np.testing.assert_allclose(np.linalg.norm(r.points, axis=1), 1.0, atol=1e-15)
+    # ‖x/‖x‖‖ = 1 to the rounding of two 3-term norms (≲ 1.5 ε each) and the divisions (ε/2):
+    # ≲ 3.5 ε ≈ 7.8e-16 (measured 2.2e-16)
+    np.testing.assert_allclose(np.linalg.norm(r.points, axis=1), 1.0, rtol=0, atol=1e-15)
     x[4] *= 1.1
     write_csv(f, ["x", "y", "z"], x)
     with pytest.raises(RecordingError, match=r"s2\.csv row 5 \(line 6\): columns 'x, y, z': not a unit vector"):
@@ -249,7 +264,7 @@ def test_spd_entries(tmp_path):
     demos = cd.datasets.spd_demos(2, 2, 30, 0.01, rng=2)[0]
     d = demos[0]
     f = write_csv(tmp_path / "spd.csv", ["p11", "p12", "p22"], np.column_stack([d[:, 0, 0], d[:, 0, 1], d[:, 1, 1]]))
-    np.testing.assert_allclose(read_recordings([f], "SPD2").demos[0], d, atol=1e-15)
+    np.testing.assert_allclose(read_recordings([f], "SPD2").demos[0], d, rtol=0, atol=1e-15)   # repr: exact
     bad = d.copy()
     bad[3] = [[1.0, 2.0], [2.0, 1.0]]        # symmetric, not positive definite
     write_csv(f, ["p11", "p12", "p22"], np.column_stack([bad[:, 0, 0], bad[:, 0, 1], bad[:, 1, 1]]))
@@ -286,7 +301,10 @@ def test_load_skill_round_trip(r2_skill):
     ev = cd.load_skill(d, evaluator=True)
     np.testing.assert_array_equal(ds.curve.to_vector(), skill.curve.to_vector())
     X = np.random.default_rng(0).normal(size=(20, 2))
+    # generated C vs CasADi's VM of the same graph: same operations, same order, no FMA, same libm:
+    # bit for bit (measured 0); 1e-12 = TOL['codegen'] (test_codegen_ds.py), rounding margin only
     np.testing.assert_allclose(ev.f_batch(X), ds.evaluate(X)["f"], rtol=0, atol=1e-12)
+    # the same curve vector in the same Function: the same numbers
     np.testing.assert_allclose(ds.evaluate(X)["f"], skill.ds.evaluate(X)["f"], rtol=0, atol=0)
     # the rollouts from perturbed starts reach the goal (they are in skill.json and the report)
     assert max(info["rollouts"]["final_distance_to_goal"]) < 1e-2
@@ -640,6 +658,7 @@ def test_the_evaluator_from_c(r2_skill, tmp_path):
     assert r.returncode == 0, r.stderr
     out = r.stdout.split()
     ev = cd.load_skill(d).evaluate(x)
+    # printed with %.17g (exact), generated C vs the VM of the same graph: TOL['codegen'] (measured 0)
     np.testing.assert_allclose([float(v) for v in out[:2]], ev["f"], rtol=0, atol=1e-12)
     assert float(out[2]) == pytest.approx(ev["s"], abs=1e-12)
     # corrupted copies: each refused with its code (the header's macros, parsed: not assumed)
@@ -738,7 +757,9 @@ def test_every_manifold_fits_and_reports(manifold, tmp_path):
         write_csv(tmp_path / f"d{k}.csv", head, rows)
     sk = fit_skill([tmp_path], manifold, tmp_path / "out", segments=SEG, evaluator=False)
     for got, want in zip(sk.recordings.demos, demos):
-        np.testing.assert_allclose(got, M.canonicalize(want), atol=1e-12)
+        # the reader re-normalises (and fixes the quaternion's sign): a few ε against canonicalize's own
+        # normalisation (measured 8.9e-16); 1e-12 margin
+        np.testing.assert_allclose(got, M.canonicalize(want), rtol=0, atol=1e-12)
     page = (tmp_path / "out" / "report.html").read_text()
     assert page.count('<img alt="') == 4
     assert ("<iframe" in page) == (manifold == "SO3" and HAS_MESHCAT)
@@ -757,6 +778,8 @@ def test_spd2_report_figures():
     assert len(fig.axes) >= 2
     prof = profiles("SPD2", ds, R, 0.005, demos, [None, None])
     assert prof["dist"][:, -1].max() < 0.05 * prof["dist"][:, 0].min()
+    # the phase increments are ≥ 1.5e-6 here (measured; the last step's), ≫ the projection's phase
+    # resolution (≈ 1e-8; up to 5e-7 only at an end at rest): −1e-9 allows rounding, no noise
     assert np.all(np.diff(prof["phase"], axis=1) > -1e-9)
     fig_profiles(prof)
 
@@ -769,12 +792,13 @@ def test_columns_by_name(tmp_path):
                   np.column_stack([t, q[:, 3], p, q[:, :3], np.zeros(30)]))
     rec = read_recordings([f], "SE3", quat="wxyz", columns=["b", "c", "d", "a", "e", "f", "g"],
                           time_column="stamp_ns")
-    np.testing.assert_allclose(cd.SO3().to_matrix(rec.demos[0][:, :4]), r.as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(rec.demos[0][:, 4:], p, atol=1e-15)
+    # as in test_quaternion_orders_read_the_same_poses: a few ε (measured 3.3e-16), repr exact (0)
+    np.testing.assert_allclose(cd.SO3().to_matrix(rec.demos[0][:, :4]), r.as_matrix(), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(rec.demos[0][:, 4:], p, rtol=0, atol=1e-15)
     assert rec.columns.header() == ["stamp_ns", "a", "b", "c", "d", "e", "f", "g"]
     # written back in that convention: the file's own order
     np.testing.assert_allclose(rec.columns.to_rows(rec.demos[0]), np.column_stack([q[:, 3], p, q[:, :3]]),
-                               atol=1e-12)
+                               rtol=0, atol=1e-12)       # re-normalised q: a few ε (measured 0)
     with pytest.raises(RecordingError, match="no column 'zz'"):
         read_recordings([f], "SE3", quat="wxyz", columns=["b", "c", "d", "a", "e", "f", "zz"])
     with pytest.raises(RecordingError, match="give --quat"):
@@ -959,8 +983,10 @@ def test_readme_c_example(tmp_path):
     x = np.array([float(v) for v in re.search(r"double x\[7\] = \{([^}]*)\}", prog).group(1).split(",")])
     x[:4] /= np.linalg.norm(x[:4])
     e = cd.load_skill(tmp_path / "reach", evaluator=True).evaluate(x)
-    np.testing.assert_allclose([float(v) for v in m.groups()[:6]], e["f"], rtol=0, atol=5e-4)   # printed %.3f
-    assert float(m.group(7)) == pytest.approx(e["s"], abs=5e-4)
+    # printed %.3f: half a unit of the last digit, 5e-4 (measured 4e-4, 4.2e-4: uniform rounding error,
+    # not a drift), plus C vs Python of the same graph (TOL['codegen'] = 1e-12) for a value on a tie
+    np.testing.assert_allclose([float(v) for v in m.groups()[:6]], e["f"], rtol=0, atol=5e-4 + 1e-12)
+    assert float(m.group(7)) == pytest.approx(e["s"], abs=5e-4 + 1e-12)
     header = (tmp_path / "reach" / "reach.h").read_text()
     mismatch = int(re.search(r"#define REACH_PARAMS_MISMATCH (\d+)", header).group(1))
     p = tmp_path / "reach" / "reach_params.txt"
