@@ -663,6 +663,21 @@ def test_auto_progress_speaks_only_to_a_terminal(monkeypatch):
         progress_sink("yes", "fit_curves")
 
 
+def test_constructor_progress_lines(s2, capsys):
+    """MultiCurveDS(...) says what its slow steps are when asked (far-curve fits, the compile),
+    nothing by default outside a terminal."""
+    _, mds = s2
+    lines = []
+    cd.MultiCurveDS(mds.curves, progress=lines.append)
+    starts = [ln for ln in lines if ln.endswith("…")]
+    assert starts and starts[-1].startswith("compiling the field of"), lines
+    assert len([ln for ln in lines if ln.startswith("  done in ")]) == len(starts)
+    if mds.far_bundles:
+        assert starts[0].startswith("fitting ") and "far curve" in starts[0]
+    cd.MultiCurveDS(mds.curves)
+    assert capsys.readouterr() == ("", "")
+
+
 def test_generate_progress_lines_only_when_asked(s2, tmp_path, capsys):
     """MultiCurveDS.generate says what it does when asked (the compile is most of its time):
     progress=True → stderr, prefixed; a callable → its lines; quiet by default."""

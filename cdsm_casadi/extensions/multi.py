@@ -106,6 +106,10 @@ class MultiCurveDS:
         along; small, so that phases do not outvote distances near a demo's start)
     lyapunov_width : τ > 0 of the Lyapunov candidate (:meth:`lyapunov`, default 0.01)
     goal_tol : largest accepted distance between the curves' goals (default 1e-6)
+    progress : ``"auto"`` (default: a line before and after each slow step — the far curves' fits,
+        the compile of the one-graph field, ≈ 20 s the first time — to stderr where it is a
+        terminal), True (to stderr always), None (quiet) or a callable taking one line
+        (:mod:`cdsm_casadi.core.progress`)
     **options : passed to every :class:`CurveDS` (``duration``, ``projection``, ``extension``,
         ``phase``, ``compile``, ``projection_manifold``)
 
@@ -167,7 +171,9 @@ class MultiCurveDS:
                  reach: float = 0.005, far_discount: float = 3e-4, far_curves="auto",
                  far_segments: int = 6, curve_extension: float | None = 0.1, bundles="auto",
                  phase_weight: float = 0.05,
-                 lyapunov_width: float = 0.01, goal_tol: float = 1e-6, **options):
+                 lyapunov_width: float = 0.01, goal_tol: float = 1e-6, progress: Progress = "auto",
+                 **options):
+        steps = Steps(progress_sink(progress, "MultiCurveDS"))
         if isinstance(curves, BezierCurve):
             curves = [curves]
         try:
@@ -212,7 +218,9 @@ class MultiCurveDS:
             if far_curves != "auto":
                 raise ValueError(f"MultiCurveDS: far_curves must be 'auto', None or a list of curves, "
                                  f"got {show(far_curves)}")
-            far = fit_far_curves(M, curves, self.far_bundles, self.far_segments) if self.far_bundles else []
+            far = (steps.run(f"fitting {len(self.far_bundles)} far curve(s) (one per bundle of several curves)",
+                             fit_far_curves, M, curves, self.far_bundles, self.far_segments)
+                   if self.far_bundles else [])
         elif far_curves is None:
             far, self.far_bundles = [], []
         else:
@@ -240,7 +248,12 @@ class MultiCurveDS:
         self.slot_extensions = [self.curve_extension if (i in with_far and self.curve_extension is not None)
                                 else options.get("extension") for i in range(len(self.slots))]
         self.ds_options = dict(options)
-        self._setup_compiled(bool(options.get("compile", True)))
+        compile_c = bool(options.get("compile", True))
+        if compile_c:
+            steps.run(f"compiling the field of {len(self.slots)} slots on {M.name} (cached on disk by layout)",
+                      self._setup_compiled, compile_c)
+        else:
+            self._setup_compiled(compile_c)
 
     def _check_goal(self, M, goal, curves, what):
         gaps = [float(M.dist(goal, c.end_point)) for c in curves]

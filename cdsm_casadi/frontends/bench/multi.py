@@ -64,8 +64,9 @@ def _build(variant, demos, segments, one_segments):
         curves = [cd.fit_curve(M, demos, one_segments, end="mean")]
         ds = cd.CurveDS(curves[0], k_tc=1.0, k_nc=3.0, k_g=8.0)
     else:
-        curves = cd.fit_curves(M, demos, segments, groups="each" if variant == "each" else "auto")
-        ds = cd.MultiCurveDS(curves, k_tc=1.0, k_nc=3.0, k_g=8.0)
+        # quiet: the bench prints its own progress line per shape
+        curves = cd.fit_curves(M, demos, segments, groups="each" if variant == "each" else "auto", progress=None)
+        ds = cd.MultiCurveDS(curves, k_tc=1.0, k_nc=3.0, k_g=8.0, progress=None)
     return curves, ds, time.perf_counter() - t0
 
 
