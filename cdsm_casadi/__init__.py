@@ -37,6 +37,11 @@ Variable damping (``cdsm_casadi.extensions.damping``):
     ``damping_matrices(curve, demos, d)`` (phase-indexed D_s from the demos' covariance),
     ``fit_damping_curve(s, D)`` → ``LogEuclideanSPDCurve``, ``LinearDiagonalDamping(n, 0.5, 2)``,
     ``VariableDampingDS(ds, schedule, threshold)``: x ↦ D(x) f(x), D = I on the curve
+Passive control (``cdsm_casadi.extensions.passive``):
+    ``PassiveController(ds, lambda1, lambda2, tank_max, tank_init)``: ``step(x, xdot, dt, tank)``
+    → (wrench, tank', info); an energy tank (passivity of F_ext ↦ ẋ) and an energy budget
+    (default ``ISO_UPPER_ARM_ENERGY`` = 1.5 J, ISO/TS 15066 upper arm); ``passive_step_function``,
+    ``compiled_step`` (the tick in C)
 Deployment:
     ``load_evaluator(directory)`` (ctypes + numpy only: ``f``, ``f_batch``, ``rollout``,
     ``set_curve``)
@@ -49,7 +54,7 @@ Layers, one folder each (each imports only from those below it; README "What is 
 tests/test_layers.py)::
 
     7 frontends/   cli, skill, recordings, report, plotting, datasets, bench/; and sim, problems' scripts
-    6 extensions/  ds (CurveDS), damping, fallback, grouping, multi
+    6 extensions/  ds (CurveDS), damping, passive, fallback, grouping, multi
     5 evaluators/  evaluator, multi_evaluator (ctypes + numpy)
     4 execution/   runtime, multi_runtime (in-process)  |  codegen, multi_codegen (C)
                                                           — neither side imports the other
@@ -85,7 +90,7 @@ LAYOUT = {
     "symbolic": ("projection", "ds_graph", "rollout", "multi_graph", "multi_rollout"),
     "execution": ("runtime", "codegen", "multi_runtime", "multi_codegen"),
     "evaluators": ("evaluator", "multi_evaluator"),
-    "extensions": ("ds", "damping", "fallback", "grouping", "multi"),
+    "extensions": ("ds", "damping", "passive", "fallback", "grouping", "multi"),
     "frontends": ("datasets", "plotting", "recordings", "report", "skill", "cli", "bench"),
 }
 #: the old flat module name → its module path under the package
@@ -141,6 +146,7 @@ _NAMES = {
     "PhaseCurve": "phase", "fit_phase": "phase", "PhaseInfeasible": "phase",
     "VariableDampingDS": "damping", "LinearDiagonalDamping": "damping", "LogEuclideanSPDCurve": "damping",
     "fit_damping_curve": "damping", "damping_matrices": "damping",
+    "PassiveController": "passive", "ISO_UPPER_ARM_ENERGY": "passive",
     "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }

@@ -1,0 +1,334 @@
+"""A passive impedance law around a :class:`~cdsm_casadi.extensions.ds.CurveDS`: an energy tank
+(Kronander & Billard, RA-L 2016; Ferraguti, Secchi & Fantuzzi's tanks) and an energy budget.
+
+The law (one tick of a 1 kHz loop, :meth:`PassiveController.step`)
+--------------------------------------------------------------------
+Tangent coordinates ξ of the DS (ℝⁿ: the vector itself; Lie groups: the body algebra, SE(3)
+(ω, v)), with the manifold's constant metric G (⟨ξ, ξ'⟩ = ξᵀ G ξ'; ℝⁿ: I, SE(3): diag(L_c² I, I)).
+The DS output is split into
+
+* f_c = k_NC log_x π(x): conservative. For a fixed curve, G f_c = −∇V with
+  V(x) = ½ k_NC d²(x, γ) (envelope theorem, where the closest point is unique; V is
+  semiconcave everywhere: V(y) ≤ V(x) − (G f_c)ᵀ(y − x) + ½ k_NC |y − x|²_G, which is what the
+  discrete-time bound below uses);
+* f_r = f − f_c = k_TC ζ(s̃) PT(γ')/T: the non-conservative remainder (no potential).
+
+Wrench (a covector, paired with the twist ẋ as power Fᵀẋ)::
+
+    F = −D ẋ + λ1 G f_c + ρ β λ1 G f_r,
+    D = λ2 G + (λ1 − λ2) (G w)(G w)ᵀ,   w = f_d / sqrt(|f_d|²_G + ε²),  f_d = f_c + ρ f_r
+
+D is λ1 along the desired velocity and λ2 across it (Kronander–Billard's Q diag(λ1, λ2, …) Qᵀ,
+here in closed form); as |f_d| → 0 it goes smoothly to λ2 G (no direction needed). With β = ρ = 1
+and |f_d| ≫ ε this is the paper's F = −D (ẋ − f).
+
+Energy tank s ≥ 0::
+
+    ṡ = α P_D − ρ β λ1 z,   P_D = ẋᵀ D ẋ ≥ 0 (dissipated),  z = ẋᵀ G f_r (drawn when z > 0)
+
+with C¹ switches h(u) = smoothstep(clamp(u, 0, 1)) = 3u² − 2u³:
+
+* α = h((s_max − s)/δ) · h((E_max − E)/ΔE): a full tank (or a full energy budget) stops storing;
+* β = 1 − g(z) (1 − h(s/δ)), g(z) = h((z + δ_z)/δ_z): β = h(s/δ) whenever z ≥ 0 (drawing),
+  so an empty tank (s = 0) draws nothing; β = 1 when z ≤ −δ_z (f_r then *fills* the tank);
+* ρ = h((E_max − E)/ΔE), E = ½ ẋᵀ Λ ẋ + λ1 V + s: the energy budget (below).
+
+Discrete time: the tick applies s' = s + dt (α P_D − ρ β λ1 z) and, should that go below 0
+(a draw faster than δ allows), lowers β for this tick to what the tank holds (``info["guard"]``),
+so s' ≥ 0 exactly and the wrench uses the same β as the tank.
+
+The claim: passivity of F_ext ↦ ẋ
+---------------------------------
+Storage W = ½ ẋᵀ Λ ẋ + λ1 V(x) + s ≥ 0. Assumptions:
+
+1. the robot model Λ ẍ = F + F_ext (Cartesian; for a manipulator Λ(q) ẍ + μ ẋ = … with
+   Λ̇ − 2μ skew, which gives the same power balance), the wrench F applied exactly;
+2. the curve is fixed and λ1 (and k_NC) constant over the interval: V is then a function of x
+   alone. A re-fit of the curve changes V by ΔV at the instant of the re-fit: that is a port
+   of its own (energy λ1 ΔV, charged to the tank or to a bound by a later layer, not here);
+3. the projection π(x) is the closest point (CurveDS: grid + Newton; its error enters V);
+4. variable damping D(x) of the paper (VariableDampingDS) and the null-space / joint-limit
+   torques are ports of their own: this module accounts for its own damping D's dissipation only.
+
+Continuous time: Ẇ = ẋᵀ F_ext − (1 − α) ẋᵀ D ẋ ≤ ẋᵀ F_ext, hence for every t
+
+    ∫₀ᵗ F_extᵀ ẋ dτ ≥ W(t) − W(0) ≥ −W(0):
+
+the environment can never receive more than the energy stored at the start (kinetic, spring
+and tank), whatever F_ext does. Discrete time (the wrench held over [t_k, t_k + dt], exact
+dynamics in between): W_{k+1} − W_k ≤ F_extᵀ Δx_k − (1 − α) dt P_D + e_k with the hold error
+
+    e_k ≤ ½ dt² |a_k| (|D ẋ_k| + ρ β λ1 |G f_r|) + ½ λ1 k_NC |Δx_k|²_G,   a_k = Λ⁻¹ (F + F_ext):
+
+O(dt²) a tick, O(dt) over a fixed time (the tests check the bound with Σ e_k as tolerance).
+
+Energy budget
+-------------
+E = W (kinetic + spring + tank). Without external work E never increases (above). The budget
+E_max caps what the controller banks and what the DS drive converts to motion: as E approaches
+E_max, α → 0 (dissipation then leaves the system instead of filling the tank, so E decreases)
+and ρ → 0 (the drive along the path, f_r, fades; the path is kept: f_c and the damping stay).
+With E(0) ≤ E_max, E(t) ≤ E_max + ∫₀ᵗ F_extᵀ ẋ, and what any contact receives is at most E(0).
+Λ is the robot's Cartesian inertia (``inertia``, per tick if it varies with the configuration).
+
+Defaults from ISO/TS 15066:2016, Annex A, body model for the upper arm and elbow joint
+(Table A.2): maximum permissible quasi-static force 150 N, transient contact ×2 → 300 N,
+effective spring constant K = 30 N/mm. Energy to reach the transient force on that spring:
+E = F²/(2K) = 300² / (2 · 30 000) J = 1.5 J (:data:`ISO_UPPER_ARM_ENERGY`; the same 1.5 J is
+the standard's tabulated transfer-energy limit for that region). These numbers are from memory
+of the standard's tables and secondary references; check them against your copy before
+relying on them.
+
+Validation: gains λ1, λ2, tank and budget sizes must be positive and finite (``ValueError``),
+states finite (``ValueError`` naming the input), dt > 0; the wrench is finite by construction
+(``FloatingPointError`` otherwise). Thread-safe: the controller holds no mutable state; the
+tank level is passed in and returned.
+
+Generated C: :func:`passive_step_function` is the same law as a CasADi Function (inputs
+ẋ, f, f_c, V, s, dt, Λ, params; :func:`compiled_step` compiles it with the project's cache).
+
+Layer 6 (extensions): beside ds (CurveDS) and damping.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ..core._build import compile_cached
+from ..core._ops import backend
+from ..core.messages import show
+from ..geometry.manifolds import Euclidean, LieGroup
+from .ds import CurveDS
+
+__all__ = ["ISO_UPPER_ARM_FORCE", "ISO_UPPER_ARM_STIFFNESS", "ISO_UPPER_ARM_ENERGY",
+           "PassiveController", "passive_step_function", "compiled_step", "smoothstep"]
+
+#: ISO/TS 15066:2016 Table A.2, upper arm and elbow joint: transient contact force (2 × 150 N), N
+ISO_UPPER_ARM_FORCE = 300.0
+#: ISO/TS 15066:2016 Table A.2, upper arm and elbow joint: effective spring constant, N/m (30 N/mm)
+ISO_UPPER_ARM_STIFFNESS = 30_000.0
+#: E = F² / (2 K) = 1.5 J: the default energy budget E_max
+ISO_UPPER_ARM_ENERGY = ISO_UPPER_ARM_FORCE ** 2 / (2.0 * ISO_UPPER_ARM_STIFFNESS)
+
+#: order of the parameter vector of the law (:meth:`PassiveController.params`)
+PARAMS = ("lambda1", "lambda2", "tank_max", "tank_band", "z_band", "energy_max", "energy_band",
+          "speed_eps", "k_nc")
+#: order of the info vector of the generated step
+INFO = ("dissipated", "drawn", "alpha", "beta", "rho", "energy", "guard")
+
+
+def smoothstep(ops, u):
+    """h(u) = 3u² − 2u³ on u clamped to [0, 1]: C¹, 0 at u ≤ 0, 1 at u ≥ 1."""
+    u = ops.fmin(ops.fmax(u, 0.0), 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def _law(ops, v, f, fc, V, s, dt, G, Lam, p):
+    """The tick, written once for numpy (1-D vectors) and CasADi (columns); see the module."""
+    lam1, lam2, smax, dlt, dz, emax, de, eps, knc = (p[i] for i in range(len(PARAMS)))
+    fr = f - fc
+    Gv, Gfc, Gfr = ops.matvec(G, v), ops.matvec(G, fc), ops.matvec(G, fr)
+    energy = 0.5 * ops.dot(v, ops.matvec(Lam, v)) + lam1 * V + s
+    rho = smoothstep(ops, (emax - energy) / de)
+    fd = fc + rho * fr
+    Gfd = ops.matvec(G, fd)
+    w_scale = 1.0 / ops.sqrt(ops.dot(fd, Gfd) + eps * eps)
+    Gw = w_scale * Gfd
+    gwv = ops.dot(Gw, v)
+    Dv = lam2 * Gv + (lam1 - lam2) * gwv * Gw
+    p_d = ops.dot(v, Dv)                                    # ẋᵀ D ẋ ≥ 0
+    z = ops.dot(v, Gfr)
+    alpha = smoothstep(ops, (smax - s) / dlt) * smoothstep(ops, (emax - energy) / de)
+    g = smoothstep(ops, (z + dz) / dz)
+    beta = 1.0 - g * (1.0 - smoothstep(ops, s / dlt))
+    # the discrete guard: never draw more than the tank holds after this tick's refill
+    avail = s + dt * alpha * p_d
+    want = dt * rho * lam1 * z
+    over = want > ops.fmax(avail, 0.0)
+    beta_ok = ops.where(over, ops.fmax(avail, 0.0) / ops.fmax(want, 1e-300), 1.0)
+    beta = ops.fmin(beta, ops.fmax(beta_ok, 0.0))
+    wrench = -Dv + lam1 * Gfc + rho * beta * lam1 * Gfr
+    drawn = rho * beta * lam1 * z
+    s_new = ops.fmax(s + dt * (alpha * p_d - drawn), 0.0)
+    return wrench, s_new, (p_d, drawn, alpha, beta, rho, energy, ops.where(over, 1.0, 0.0))
+
+
+def _positive(who, name, val):
+    if not (isinstance(val, (int, float, np.floating, np.integer)) and math.isfinite(val) and val > 0):
+        raise ValueError(f"{who}: {name} must be positive and finite, got {show(val)}")
+    return float(val)
+
+
+def _finite_vector(who, name, val, n):
+    a = np.asarray(val, dtype=float)
+    if a.shape != (n,):
+        raise ValueError(f"{who}: {name} must have shape ({n},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{who}: {name} must be finite, got {show(a)}")
+    return a
+
+
+def _spd(who, name, m, n):
+    m = np.asarray(m, dtype=float)
+    if m.shape != (n, n) or not np.all(np.isfinite(m)):
+        raise ValueError(f"{who}: {name} must be a finite ({n}, {n}) matrix, got shape {m.shape}")
+    if not np.allclose(m, m.T, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(m).max())):
+        raise ValueError(f"{who}: {name} must be symmetric")
+    if np.linalg.eigvalsh(m).min() <= 0:
+        raise ValueError(f"{who}: {name} must be positive definite")
+    return m
+
+
+def tangent_metric(manifold) -> np.ndarray:
+    """G with ⟨ξ, ξ'⟩ = ξᵀ G ξ' in the DS's tangent coordinates, for manifolds whose metric is
+    constant in them (ℝⁿ, left-invariant Lie groups); ``ValueError`` for the others."""
+    if not isinstance(manifold, (Euclidean, LieGroup)):
+        raise ValueError(f"PassiveController: {manifold.name} has no constant tangent metric; "
+                         "pass metric= (an SPD matrix) if the DS's log is the gradient in it")
+    n = int(np.prod(manifold.tangent_shape))
+    base = manifold.identity() if isinstance(manifold, LieGroup) else np.zeros(n)
+    E = np.eye(n)
+    return np.array([[float(manifold.inner(base, E[i], E[j])) for j in range(n)] for i in range(n)])
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """The power flows of one tick (W) and the switches: ``dissipated`` = ẋᵀ D ẋ, ``drawn`` =
+    ρ β λ1 ẋᵀ G f_r (> 0: taken from the tank), ``alpha``, ``beta``, ``rho`` ∈ [0, 1],
+    ``energy`` = E = ½ ẋᵀ Λ ẋ + λ1 V + s before the tick, ``potential`` = V (m² units of d²),
+    ``guard`` (the discrete guard lowered β this tick), ``f``, ``f_c`` (DS output, its conservative part)."""
+
+    dissipated: float
+    drawn: float
+    alpha: float
+    beta: float
+    rho: float
+    energy: float
+    potential: float
+    guard: bool
+    f: np.ndarray
+    f_c: np.ndarray
+
+
+class PassiveController:
+    """The passive DS impedance law with an energy tank and an energy budget (see the module).
+
+    Parameters
+    ----------
+    ds : CurveDS (its ``k_nc`` defines f_c and V)
+    lambda1, lambda2 : damping along and across the desired velocity (N s/m in SI units; > 0)
+    tank_max : s_max, the tank's capacity (J); tank_init : the initial level (0 ≤ · ≤ tank_max),
+        kept as :attr:`tank_init` for the caller's loop
+    tank_band : δ, width of the tank's smooth switches (J; default tank_max / 10)
+    z_band : δ_z, width of β's switch in z = ẋᵀ G f_r (default 1e-4, (m/s)²)
+    energy_max : E_max (J; default :data:`ISO_UPPER_ARM_ENERGY`, 1.5 J);
+        energy_band : ΔE, where ρ and α fade (default energy_max / 5)
+    inertia : Λ, (n, n) SPD (kg; default I); :meth:`step` takes a per-tick one
+    metric : G, (n, n) SPD (default: the manifold's, :func:`tangent_metric`)
+    speed_eps : ε of D's smooth fallback as |f| → 0 (default 1e-3, m/s)
+
+    ``tank_max`` must leave room in the budget (tank_max < energy_max), else ``ValueError``.
+    """
+
+    def __init__(self, ds: CurveDS, lambda1: float, lambda2: float, tank_max: float, tank_init: float,
+                 *, tank_band: float | None = None, z_band: float = 1e-4,
+                 energy_max: float = ISO_UPPER_ARM_ENERGY, energy_band: float | None = None,
+                 inertia=None, metric=None, speed_eps: float = 1e-3):
+        who = "PassiveController"
+        if not isinstance(ds, CurveDS):
+            raise ValueError(f"{who}: ds must be a CurveDS, got {type(ds).__name__}")
+        self.ds = ds
+        self.manifold = ds.manifold
+        self.n = n = int(np.prod(self.manifold.tangent_shape))
+        self.lambda1 = _positive(who, "lambda1", lambda1)
+        self.lambda2 = _positive(who, "lambda2", lambda2)
+        self.tank_max = _positive(who, "tank_max", tank_max)
+        if not (isinstance(tank_init, (int, float, np.floating, np.integer)) and math.isfinite(tank_init)
+                and 0 <= tank_init <= self.tank_max):
+            raise ValueError(f"{who}: tank_init must lie in [0, tank_max = {show(self.tank_max)}], "
+                             f"got {show(tank_init)}")
+        self.tank_init = float(tank_init)
+        self.tank_band = _positive(who, "tank_band", self.tank_max / 10 if tank_band is None else tank_band)
+        self.z_band = _positive(who, "z_band", z_band)
+        self.energy_max = _positive(who, "energy_max", energy_max)
+        self.energy_band = _positive(who, "energy_band",
+                                     self.energy_max / 5 if energy_band is None else energy_band)
+        if self.tank_max >= self.energy_max:
+            raise ValueError(f"{who}: tank_max ({show(self.tank_max)}) must be below energy_max "
+                             f"({show(self.energy_max)})")
+        self.speed_eps = _positive(who, "speed_eps", speed_eps)
+        self.inertia = np.eye(n) if inertia is None else _spd(who, "inertia", inertia, n)
+        self.metric = tangent_metric(self.manifold) if metric is None else _spd(who, "metric", metric, n)
+        self.inertia.flags.writeable = False
+        self.metric.flags.writeable = False
+
+    @property
+    def params(self) -> np.ndarray:
+        """The law's parameter vector, in the order of :data:`PARAMS`."""
+        return np.array([self.lambda1, self.lambda2, self.tank_max, self.tank_band, self.z_band,
+                         self.energy_max, self.energy_band, self.speed_eps, self.ds.k_nc])
+
+    def split(self, x):
+        """(f, f_c, V) at x: the DS output, its conservative part k_NC log_x π(x) and
+        V = ½ k_NC d²(x, π(x))."""
+        e = self.ds.evaluate(x)
+        M = self.manifold
+        fc = self.ds.k_nc * np.asarray(M.log(x, e["pi"]), dtype=float).reshape(self.n)
+        V = 0.5 * self.ds.k_nc * float(M.sq_dist(x, e["pi"]))
+        return np.asarray(e["f"], dtype=float).reshape(self.n), fc, V
+
+    def energy(self, x, xdot, tank, inertia=None) -> float:
+        """E = W = ½ ẋᵀ Λ ẋ + λ1 V(x) + s (J)."""
+        v = _finite_vector("PassiveController.energy", "xdot", xdot, self.n)
+        Lam = self.inertia if inertia is None else inertia
+        return 0.5 * float(v @ Lam @ v) + self.lambda1 * self.split(x)[2] + float(tank)
+
+    def step(self, x, xdot, dt: float, tank: float, inertia=None):
+        """One tick: (wrench (n,), new tank level, :class:`StepInfo`).
+
+        x : point of the DS's manifold; xdot : (n,) twist in the DS's tangent coordinates
+        (SE(3): body (ω, v)); dt : the tick (s, > 0); tank : s ≥ 0 (J); inertia : Λ of this
+        tick (default the constructor's). The wrench pairs with xdot as power (wrenchᵀ xdot).
+        """
+        who = "PassiveController.step"
+        xa = np.asarray(x, dtype=float)
+        if not np.all(np.isfinite(xa)):
+            raise ValueError(f"{who}: x must be finite, got {show(xa)}")
+        v = _finite_vector(who, "xdot", xdot, self.n)
+        if not (isinstance(dt, (int, float, np.floating, np.integer)) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"{who}: dt must be positive and finite, got {show(dt)}")
+        if not (isinstance(tank, (int, float, np.floating, np.integer)) and math.isfinite(tank) and tank >= 0):
+            raise ValueError(f"{who}: tank must be finite and ≥ 0, got {show(tank)}")
+        Lam = self.inertia if inertia is None else _spd(who, "inertia", inertia, self.n)
+        f, fc, V = self.split(xa)
+        wrench, s_new, flows = _law(backend(v)[0], v, f, fc, V, float(tank), float(dt), self.metric, Lam,
+                                    self.params)
+        if not (np.all(np.isfinite(wrench)) and math.isfinite(s_new)):
+            raise FloatingPointError(f"{who}: non-finite wrench at x = {show(xa)} (please report)")
+        p_d, drawn, alpha, beta, rho, energy, guard = (float(q) for q in flows)
+        return wrench, float(s_new), StepInfo(p_d, drawn, alpha, beta, rho, energy, V, guard > 0.5, f, fc)
+
+
+def passive_step_function(n: int, name: str = "cdsm_passive_step") -> ca.Function:
+    """The tick as a CasADi Function (for generated C):
+    (xdot[n], f[n], f_c[n], V, tank, dt, G[n×n], Lambda[n×n], params[len(PARAMS)])
+    → (wrench[n], tank', info[len(INFO)]) in the order of :data:`INFO`."""
+    v, f, fc = (ca.SX.sym(k, n) for k in ("xdot", "f", "f_c"))
+    V, s, dt = (ca.SX.sym(k) for k in ("V", "tank", "dt"))
+    G, Lam = ca.SX.sym("G", n, n), ca.SX.sym("Lambda", n, n)
+    p = ca.SX.sym("params", len(PARAMS))
+    ops = backend(v)[0]
+    wrench, s_new, flows = _law(ops, v, f, fc, V, s, dt, G, Lam, [p[i] for i in range(len(PARAMS))])
+    return ca.Function(name, [v, f, fc, V, s, dt, G, Lam, p], [wrench, s_new, ca.vertcat(*flows)],
+                       ["xdot", "f", "f_c", "V", "tank", "dt", "G", "Lambda", "params"],
+                       ["wrench", "tank_next", "info"])
+
+
+def compiled_step(n: int) -> ca.Function:
+    """:func:`passive_step_function` compiled to C (cached on disk; ``CompilerNotFoundError``
+    without a compiler)."""
+    fun = passive_step_function(n, f"cdsm_passive_step_{n}")
+    return compile_cached([fun], f"cdsm_passive_{n}", flags=("-O2",))[fun.name()]
