@@ -39,7 +39,7 @@ Variable damping (``cdsm_casadi.extensions.damping``):
     ``VariableDampingDS(ds, schedule, threshold)``: x ↦ D(x) f(x), D = I on the curve
 Passive control (``cdsm_casadi.extensions.passive``):
     ``PassiveController(ds, lambda1, lambda2, tank_max, tank_init)``: ``step(x, xdot, dt, tank)``
-    → (wrench, tank', info); an energy tank (passivity of F_ext ↦ ẋ) and an energy budget
+    → (wrench, ``TankState``, info); an energy tank (passivity of F_ext ↦ ẋ) and an energy budget
     (default ``ISO_UPPER_ARM_ENERGY`` = 1.5 J, ISO/TS 15066 upper arm); ``passive_step_function``,
     ``compiled_step`` (the tick in C)
 Deployment:
@@ -146,7 +146,7 @@ _NAMES = {
     "PhaseCurve": "phase", "fit_phase": "phase", "PhaseInfeasible": "phase",
     "VariableDampingDS": "damping", "LinearDiagonalDamping": "damping", "LogEuclideanSPDCurve": "damping",
     "fit_damping_curve": "damping", "damping_matrices": "damping",
-    "PassiveController": "passive", "ISO_UPPER_ARM_ENERGY": "passive",
+    "PassiveController": "passive", "TankState": "passive", "ISO_UPPER_ARM_ENERGY": "passive",
     "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }

@@ -8,9 +8,8 @@ Tangent coordinates ξ of the DS (ℝⁿ: the vector itself; Lie groups: the bod
 The DS output is split into
 
 * f_c = k_NC log_x π(x): conservative. For a fixed curve, G f_c = −∇V with
-  V(x) = ½ k_NC d²(x, γ) (envelope theorem, where the closest point is unique; V is
-  semiconcave everywhere: V(y) ≤ V(x) − (G f_c)ᵀ(y − x) + ½ k_NC |y − x|²_G, which is what the
-  discrete-time bound below uses);
+  V(x) = ½ k_NC d²(x, γ) (envelope theorem, where the closest point is unique; the discrete
+  balance below settles the exact ΔV and needs no smoothness of V);
 * f_r = f − f_c = k_TC ζ(s̃) PT(γ')/T: the non-conservative remainder (no potential).
 
 Wrench (a covector, paired with the twist ẋ as power Fᵀẋ)::
@@ -22,7 +21,7 @@ D is λ1 along the desired velocity and λ2 across it (Kronander–Billard's Q d
 here in closed form); as |f_d| → 0 it goes smoothly to λ2 G (no direction needed). With β = ρ = 1
 and |f_d| ≫ ε this is the paper's F = −D (ẋ − f).
 
-Energy tank s ≥ 0::
+Energy tank s (≥ 0 up to the discrete-time debt below)::
 
     ṡ = α P_D − ρ β λ1 z,   P_D = ẋᵀ D ẋ ≥ 0 (dissipated),  z = ẋᵀ G f_r (drawn when z > 0)
 
@@ -33,9 +32,22 @@ with C¹ switches h(u) = smoothstep(clamp(u, 0, 1)) = 3u² − 2u³:
   so an empty tank (s = 0) draws nothing; β = 1 when z ≤ −δ_z (f_r then *fills* the tank);
 * ρ = h((E_max − E)/ΔE), E = ½ ẋᵀ Λ ẋ + λ1 V + s: the energy budget (below).
 
-Discrete time: the tick applies s' = s + dt (α P_D − ρ β λ1 z) and, should that go below 0
-(a draw faster than δ allows), lowers β for this tick to what the tank holds (``info["guard"]``),
-so s' ≥ 0 exactly and the wrench uses the same β as the tank.
+Discrete time (the tick; the state in between is a :class:`TankState`): the wrench is held
+until the next tick, which first *settles* what it really exchanged over the displacement Δ
+since (ℝⁿ: x_k − x_{k−1}; Lie groups: log(x_{k−1}⁻¹ x_k)):
+
+    s_k = s_{k−1} + α_{k−1} max(q, 0) + min(q, 0) − drive_{k−1}ᵀ Δ − (λ1 (V_k − V_{k−1}) + cons_{k−1}ᵀ Δ)
+
+q = (D ẋ)_{k−1}ᵀ Δ the damping's dissipation, drive = ρβλ1 G f_r, cons = λ1 G f_c: the tank pays
+exactly the energy the held drive delivered, and also the zero-order-hold error of the
+conservative part and of the damping (a damping that injected energy within a tick, q < 0, is
+charged in full). Then β, α, ρ are computed from s_k, and the guard lowers β for this tick so
+that the planned draw dt ρβλ1 z does not exceed s_k + dt α P_D (``info.guard``). What the guard
+predicts and what the next tick settles differ by O(dt²) (the acceleration within the tick):
+the level can then dip below 0 by that much, and it goes further into debt only where the held
+damping injects energy, i.e. where the velocity reverses within one tick (an external force
+whose gain c dt / Λ ≳ 1, outside the sampling assumption below); a debt is kept, never hidden
+(β = 0 while s ≤ 0; the dissipation repays it).
 
 The claim: passivity of F_ext ↦ ẋ
 ---------------------------------
@@ -44,23 +56,30 @@ Storage W = ½ ẋᵀ Λ ẋ + λ1 V(x) + s ≥ 0. Assumptions:
 1. the robot model Λ ẍ = F + F_ext (Cartesian; for a manipulator Λ(q) ẍ + μ ẋ = … with
    Λ̇ − 2μ skew, which gives the same power balance), the wrench F applied exactly;
 2. the curve is fixed and λ1 (and k_NC) constant over the interval: V is then a function of x
-   alone. A re-fit of the curve changes V by ΔV at the instant of the re-fit: that is a port
-   of its own (energy λ1 ΔV, charged to the tank or to a bound by a later layer, not here);
+   alone. A re-fit of the curve changes V by ΔV at the instant of the re-fit: a port of its
+   own. The settling below charges it to the tank as it happens (V_k is evaluated on the curve
+   of tick k), so the balance stays exact, but a re-fit that moves the curve away by more than
+   the tank holds leaves a debt: bounding the re-fit's rate is the tracker guard's job (later);
 3. the projection π(x) is the closest point (CurveDS: grid + Newton; its error enters V);
 4. variable damping D(x) of the paper (VariableDampingDS) and the null-space / joint-limit
-   torques are ports of their own: this module accounts for its own damping D's dissipation only.
+   torques are ports of their own: this module accounts for its own damping D's dissipation only;
+5. sampling: the wrench is held over each tick (zero-order hold) and F_ext varies slowly
+   against the tick (no velocity reversal within one tick); the kinetic energy changes by the
+   work of the held wrenches, (F + F_ext)ᵀ Δ (exact for a rigid body in ℝⁿ and for SE(3)
+   translations; O(dt²) a tick for rotations, where Δ is the log of the tick's motion).
 
 Continuous time: Ẇ = ẋᵀ F_ext − (1 − α) ẋᵀ D ẋ ≤ ẋᵀ F_ext, hence for every t
 
     ∫₀ᵗ F_extᵀ ẋ dτ ≥ W(t) − W(0) ≥ −W(0):
 
 the environment can never receive more than the energy stored at the start (kinetic, spring
-and tank), whatever F_ext does. Discrete time (the wrench held over [t_k, t_k + dt], exact
-dynamics in between): W_{k+1} − W_k ≤ F_extᵀ Δx_k − (1 − α) dt P_D + e_k with the hold error
+and tank), whatever F_ext does. Discrete time, with W_k = ½ ẋ_kᵀ Λ ẋ_k + λ1 V(x_k) + s_k (s_k
+settled through tick k − 1), the settling makes the balance exact:
 
-    e_k ≤ ½ dt² |a_k| (|D ẋ_k| + ρ β λ1 |G f_r|) + ½ λ1 k_NC |Δx_k|²_G,   a_k = Λ⁻¹ (F + F_ext):
+    W_k − W_0 = Σ_{j<k} F_ext,jᵀ Δ_j − Σ_{j<k} (1 − α_j) max(q_j, 0)  ≤  Σ_{j<k} F_ext,jᵀ Δ_j,
 
-O(dt²) a tick, O(dt) over a fixed time (the tests check the bound with Σ e_k as tolerance).
+so −Σ F_extᵀ Δ ≤ W_0 − W_k ≤ W_0 + max(0, −s_k): the bound up to rounding, and up to a debt of
+the tank (O(dt²), or what a tick-rate reversal injected; :attr:`TankState.level` shows it).
 
 Energy budget
 -------------
@@ -85,7 +104,8 @@ states finite (``ValueError`` naming the input), dt > 0; the wrench is finite by
 tank level is passed in and returned.
 
 Generated C: :func:`passive_step_function` is the same law as a CasADi Function (inputs
-ẋ, f, f_c, V, s, dt, Λ, params; :func:`compiled_step` compiles it with the project's cache).
+ẋ, f, f_c, V, the tank vector, Δ, dt, G, Λ, params; :func:`compiled_step` compiles it with the
+project's cache). The DS evaluation (f, π) stays the DS's own generated code.
 
 Layer 6 (extensions): beside ds (CurveDS) and damping.
 """
@@ -104,7 +124,7 @@ from ..geometry.manifolds import Euclidean, LieGroup
 from .ds import CurveDS
 
 __all__ = ["ISO_UPPER_ARM_FORCE", "ISO_UPPER_ARM_STIFFNESS", "ISO_UPPER_ARM_ENERGY",
-           "PassiveController", "passive_step_function", "compiled_step", "smoothstep"]
+           "PassiveController", "TankState", "StepInfo", "passive_step_function", "compiled_step", "smoothstep"]
 
 #: ISO/TS 15066:2016 Table A.2, upper arm and elbow joint: transient contact force (2 × 150 N), N
 ISO_UPPER_ARM_FORCE = 300.0
@@ -117,7 +137,7 @@ ISO_UPPER_ARM_ENERGY = ISO_UPPER_ARM_FORCE ** 2 / (2.0 * ISO_UPPER_ARM_STIFFNESS
 PARAMS = ("lambda1", "lambda2", "tank_max", "tank_band", "z_band", "energy_max", "energy_band",
           "speed_eps", "k_nc")
 #: order of the info vector of the generated step
-INFO = ("dissipated", "drawn", "alpha", "beta", "rho", "energy", "guard")
+INFO = ("dissipated", "drawn", "alpha", "beta", "rho", "energy", "guard", "settled")
 
 
 def smoothstep(ops, u):
@@ -126,34 +146,41 @@ def smoothstep(ops, u):
     return u * u * (3.0 - 2.0 * u)
 
 
-def _law(ops, v, f, fc, V, s, dt, G, Lam, p):
-    """The tick, written once for numpy (1-D vectors) and CasADi (columns); see the module."""
+def _law(ops, v, f, fc, V, T, delta, dt, G, Lam, p, n):
+    """The tick, written once for numpy (1-D vectors) and CasADi (columns); see the module.
+    T = (level, has_prev, V_prev, alpha_prev, D ẋ, drive, conservative) of the last tick (3n + 4)."""
     lam1, lam2, smax, dlt, dz, emax, de, eps, knc = (p[i] for i in range(len(PARAMS)))
+    level, has, v_prev, a_prev = T[0], T[1], T[2], T[3]
+    dmp, drv, cns = (ops.segment(T, 4 + i * n, 4 + (i + 1) * n) for i in range(3))
+    # settle the last tick with the energy its held wrench really exchanged over delta
+    q = ops.dot(dmp, delta)                                 # what the damping dissipated
+    settle = has * (a_prev * ops.fmax(q, 0.0) + ops.fmin(q, 0.0) - ops.dot(drv, delta)
+                    - (lam1 * (V - v_prev) + ops.dot(cns, delta)))
+    s = level + settle
     fr = f - fc
     Gv, Gfc, Gfr = ops.matvec(G, v), ops.matvec(G, fc), ops.matvec(G, fr)
     energy = 0.5 * ops.dot(v, ops.matvec(Lam, v)) + lam1 * V + s
     rho = smoothstep(ops, (emax - energy) / de)
     fd = fc + rho * fr
     Gfd = ops.matvec(G, fd)
-    w_scale = 1.0 / ops.sqrt(ops.dot(fd, Gfd) + eps * eps)
-    Gw = w_scale * Gfd
-    gwv = ops.dot(Gw, v)
-    Dv = lam2 * Gv + (lam1 - lam2) * gwv * Gw
+    Gw = Gfd / ops.sqrt(ops.dot(fd, Gfd) + eps * eps)
+    Dv = lam2 * Gv + (lam1 - lam2) * ops.dot(Gw, v) * Gw
     p_d = ops.dot(v, Dv)                                    # ẋᵀ D ẋ ≥ 0
     z = ops.dot(v, Gfr)
     alpha = smoothstep(ops, (smax - s) / dlt) * smoothstep(ops, (emax - energy) / de)
     g = smoothstep(ops, (z + dz) / dz)
     beta = 1.0 - g * (1.0 - smoothstep(ops, s / dlt))
-    # the discrete guard: never draw more than the tank holds after this tick's refill
-    avail = s + dt * alpha * p_d
+    # the guard: never plan to draw more over this tick than the tank holds after its refill
+    avail = ops.fmax(s, 0.0) + dt * alpha * p_d
     want = dt * rho * lam1 * z
-    over = want > ops.fmax(avail, 0.0)
-    beta_ok = ops.where(over, ops.fmax(avail, 0.0) / ops.fmax(want, 1e-300), 1.0)
-    beta = ops.fmin(beta, ops.fmax(beta_ok, 0.0))
-    wrench = -Dv + lam1 * Gfc + rho * beta * lam1 * Gfr
-    drawn = rho * beta * lam1 * z
-    s_new = ops.fmax(s + dt * (alpha * p_d - drawn), 0.0)
-    return wrench, s_new, (p_d, drawn, alpha, beta, rho, energy, ops.where(over, 1.0, 0.0))
+    over = want > avail
+    beta = ops.where(over, ops.fmin(beta, avail / ops.fmax(want, 1e-300)), beta)
+    drive = rho * beta * lam1 * Gfr
+    cons = lam1 * Gfc
+    wrench = -Dv + cons + drive
+    T_new = ops.concat([ops.stack([s, 1.0 + 0.0 * s, V, alpha]), Dv, drive, cons])
+    flows = (p_d, rho * beta * lam1 * z, alpha, beta, rho, energy, ops.where(over, 1.0, 0.0), settle)
+    return wrench, T_new, flows
 
 
 def _positive(who, name, val):
@@ -195,11 +222,31 @@ def tangent_metric(manifold) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class TankState:
+    """The tank between two ticks (immutable; :meth:`PassiveController.step` returns a new one).
+
+    ``level``: s (J), settled through the previous tick; ``x_prev``: the previous tick's point
+    (None before the first); ``vector``: the C layout (3n + 4,) = (s, has_prev, V_prev, α_prev,
+    D ẋ, drive ρβλ1 G f_r, conservative λ1 G f_c) of the previous tick's held wrench."""
+
+    level: float
+    x_prev: np.ndarray | None
+    vector: np.ndarray
+
+    @classmethod
+    def fresh(cls, level: float, n: int) -> "TankState":
+        vec = np.zeros(3 * n + 4)
+        vec[0] = level
+        return cls(float(level), None, vec)
+
+
+@dataclass(frozen=True)
 class StepInfo:
     """The power flows of one tick (W) and the switches: ``dissipated`` = ẋᵀ D ẋ, ``drawn`` =
     ρ β λ1 ẋᵀ G f_r (> 0: taken from the tank), ``alpha``, ``beta``, ``rho`` ∈ [0, 1],
     ``energy`` = E = ½ ẋᵀ Λ ẋ + λ1 V + s before the tick, ``potential`` = V (m² units of d²),
-    ``guard`` (the discrete guard lowered β this tick), ``f``, ``f_c`` (DS output, its conservative part)."""
+    ``guard`` (the guard lowered β this tick), ``settled`` (J: what settling the last tick's
+    exchange moved into (> 0) or out of the tank), ``f``, ``f_c`` (DS output, its conservative part)."""
 
     dissipated: float
     drawn: float
@@ -209,6 +256,7 @@ class StepInfo:
     energy: float
     potential: float
     guard: bool
+    settled: float
     f: np.ndarray
     f_c: np.ndarray
 
@@ -223,7 +271,7 @@ class PassiveController:
     tank_max : s_max, the tank's capacity (J); tank_init : the initial level (0 ≤ · ≤ tank_max),
         kept as :attr:`tank_init` for the caller's loop
     tank_band : δ, width of the tank's smooth switches (J; default tank_max / 10)
-    z_band : δ_z, width of β's switch in z = ẋᵀ G f_r (default 1e-4, (m/s)²)
+    z_band : δ_z, width of β's switch in z = ẋᵀ G f_r (default 1e-2, (m/s)²)
     energy_max : E_max (J; default :data:`ISO_UPPER_ARM_ENERGY`, 1.5 J);
         energy_band : ΔE, where ρ and α fade (default energy_max / 5)
     inertia : Λ, (n, n) SPD (kg; default I); :meth:`step` takes a per-tick one
@@ -234,7 +282,7 @@ class PassiveController:
     """
 
     def __init__(self, ds: CurveDS, lambda1: float, lambda2: float, tank_max: float, tank_init: float,
-                 *, tank_band: float | None = None, z_band: float = 1e-4,
+                 *, tank_band: float | None = None, z_band: float = 1e-2,
                  energy_max: float = ISO_UPPER_ARM_ENERGY, energy_band: float | None = None,
                  inertia=None, metric=None, speed_eps: float = 1e-3):
         who = "PassiveController"
@@ -281,17 +329,20 @@ class PassiveController:
         return np.asarray(e["f"], dtype=float).reshape(self.n), fc, V
 
     def energy(self, x, xdot, tank, inertia=None) -> float:
-        """E = W = ½ ẋᵀ Λ ẋ + λ1 V(x) + s (J)."""
+        """E = W = ½ ẋᵀ Λ ẋ + λ1 V(x) + s (J); tank: a level or a :class:`TankState` (its level)."""
+        tank = tank.level if isinstance(tank, TankState) else tank
         v = _finite_vector("PassiveController.energy", "xdot", xdot, self.n)
         Lam = self.inertia if inertia is None else inertia
         return 0.5 * float(v @ Lam @ v) + self.lambda1 * self.split(x)[2] + float(tank)
 
-    def step(self, x, xdot, dt: float, tank: float, inertia=None):
-        """One tick: (wrench (n,), new tank level, :class:`StepInfo`).
+    def step(self, x, xdot, dt: float, tank, inertia=None):
+        """One tick: (wrench (n,), :class:`TankState`, :class:`StepInfo`).
 
         x : point of the DS's manifold; xdot : (n,) twist in the DS's tangent coordinates
-        (SE(3): body (ω, v)); dt : the tick (s, > 0); tank : s ≥ 0 (J); inertia : Λ of this
-        tick (default the constructor's). The wrench pairs with xdot as power (wrenchᵀ xdot).
+        (SE(3): body (ω, v)); dt : the tick (s, > 0); tank : the :class:`TankState` the previous
+        tick returned, or a level s ≥ 0 (J) for the first tick; inertia : Λ of this tick
+        (default the constructor's). The wrench pairs with xdot as power (wrenchᵀ xdot) and is
+        to be held until the next tick, which settles the energy it really exchanged.
         """
         who = "PassiveController.step"
         xa = np.asarray(x, dtype=float)
@@ -300,30 +351,46 @@ class PassiveController:
         v = _finite_vector(who, "xdot", xdot, self.n)
         if not (isinstance(dt, (int, float, np.floating, np.integer)) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"{who}: dt must be positive and finite, got {show(dt)}")
-        if not (isinstance(tank, (int, float, np.floating, np.integer)) and math.isfinite(tank) and tank >= 0):
-            raise ValueError(f"{who}: tank must be finite and ≥ 0, got {show(tank)}")
+        if not isinstance(tank, TankState) and not (isinstance(tank, (int, float, np.floating, np.integer))
+                                                     and math.isfinite(tank) and tank >= 0):
+            raise ValueError(f"{who}: tank must be a TankState or a level finite and ≥ 0, got {show(tank)}")
         Lam = self.inertia if inertia is None else _spd(who, "inertia", inertia, self.n)
+        if not isinstance(tank, TankState):
+            tank = TankState.fresh(tank, self.n)
         f, fc, V = self.split(xa)
-        wrench, s_new, flows = _law(backend(v)[0], v, f, fc, V, float(tank), float(dt), self.metric, Lam,
-                                    self.params)
-        if not (np.all(np.isfinite(wrench)) and math.isfinite(s_new)):
+        if tank.x_prev is None:
+            delta = np.zeros(self.n)
+        else:
+            delta = np.asarray(self.manifold.log(tank.x_prev, xa), dtype=float).reshape(self.n)
+        wrench, T_new, flows = _law(backend(v)[0], v, f, fc, V, tank.vector, delta, float(dt), self.metric,
+                                    Lam, self.params, self.n)
+        if not (np.all(np.isfinite(wrench)) and np.all(np.isfinite(T_new))):
             raise FloatingPointError(f"{who}: non-finite wrench at x = {show(xa)} (please report)")
-        p_d, drawn, alpha, beta, rho, energy, guard = (float(q) for q in flows)
-        return wrench, float(s_new), StepInfo(p_d, drawn, alpha, beta, rho, energy, V, guard > 0.5, f, fc)
+        p_d, drawn, alpha, beta, rho, energy, guard, settled = (float(q) for q in flows)
+        T_new.flags.writeable = False
+        xa = xa.copy()
+        xa.flags.writeable = False
+        return wrench, TankState(float(T_new[0]), xa, T_new), StepInfo(
+            p_d, drawn, alpha, beta, rho, energy, V, guard > 0.5, settled, f, fc)
 
 
 def passive_step_function(n: int, name: str = "cdsm_passive_step") -> ca.Function:
     """The tick as a CasADi Function (for generated C):
-    (xdot[n], f[n], f_c[n], V, tank, dt, G[n×n], Lambda[n×n], params[len(PARAMS)])
-    → (wrench[n], tank', info[len(INFO)]) in the order of :data:`INFO`."""
-    v, f, fc = (ca.SX.sym(k, n) for k in ("xdot", "f", "f_c"))
-    V, s, dt = (ca.SX.sym(k) for k in ("V", "tank", "dt"))
+    (xdot[n], f[n], f_c[n], V, tank[3n+4], delta[n], dt, G[n×n], Lambda[n×n], params[len(PARAMS)])
+    → (wrench[n], tank_next[3n+4], info[len(INFO)]) in the order of :data:`INFO`.
+
+    ``tank``: :attr:`TankState.vector` (first tick: (s, 0, …, 0)); ``delta``: the displacement
+    since the previous tick in tangent coordinates (ℝⁿ: x − x_prev; Lie groups: log(x_prev⁻¹ x));
+    f, f_c = k_NC log_x π, V = ½ k_NC d²(x, π) from the DS (:meth:`PassiveController.split`)."""
+    v, f, fc, delta = (ca.SX.sym(k, n) for k in ("xdot", "f", "f_c", "delta"))
+    V, dt = ca.SX.sym("V"), ca.SX.sym("dt")
+    T = ca.SX.sym("tank", 3 * n + 4)
     G, Lam = ca.SX.sym("G", n, n), ca.SX.sym("Lambda", n, n)
     p = ca.SX.sym("params", len(PARAMS))
     ops = backend(v)[0]
-    wrench, s_new, flows = _law(ops, v, f, fc, V, s, dt, G, Lam, [p[i] for i in range(len(PARAMS))])
-    return ca.Function(name, [v, f, fc, V, s, dt, G, Lam, p], [wrench, s_new, ca.vertcat(*flows)],
-                       ["xdot", "f", "f_c", "V", "tank", "dt", "G", "Lambda", "params"],
+    wrench, T_new, flows = _law(ops, v, f, fc, V, T, delta, dt, G, Lam, [p[i] for i in range(len(PARAMS))], n)
+    return ca.Function(name, [v, f, fc, V, T, delta, dt, G, Lam, p], [wrench, T_new, ca.vertcat(*flows)],
+                       ["xdot", "f", "f_c", "V", "tank", "delta", "dt", "G", "Lambda", "params"],
                        ["wrench", "tank_next", "info"])
 
 
