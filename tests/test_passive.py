@@ -12,7 +12,9 @@ W_k = ½ m |v_k|² + λ1 V(x_k) + s_k, s_k the tank settled through tick k − 1
 controller settles each tick's exact exchange (the hold error of the zero-order hold goes into
 the tank), so no integrator error is left; 1e-9 J covers the rounding of ≈ 10⁴ sums of terms
 ≤ 0.1 J (10⁴ · 0.1 · 2.2e-16 ≈ 2e-13). The paper's law F = λ1 (f − ẋ) (no tank) breaks the
-same bound in the opposing-force run, so the test can fail.
+same bound in the opposing-force run, so the test can fail. A tank that starts empty can dip
+below 0 by what the hold creates (O(dt²) a tick); that test bounds the dip by the a-priori
+hold error Σ ½ λ1 k_NC |Δx|² + ½ dt² |a| (|D ẋ| + |drive|).
 
 Environments stay within the loop's sampling assumption: each F_ext varies slowly against
 1 kHz (the opposing force −F0 v / √(|v|² + v0²) has a low-speed gain F0/v0 with
@@ -112,15 +114,17 @@ def simulate(ds, env, T=5.0, law="passive", ctl=None, seed=0):
     v = np.zeros(3)
     tank = TANK_INIT
     n = int(round(T / DT))
-    R, W, level = np.zeros(n + 1), np.zeros(n + 1), np.zeros(n + 1)
+    R, W, level, hold = np.zeros(n + 1), np.zeros(n + 1), np.zeros(n + 1), np.zeros(n + 1)
     wrench, xs = np.zeros((n + 1, 3)), np.zeros((n + 1, 3))
     for k in range(n + 1):
         if law == "passive":
             F, tank, info = ctl.step(x, v, DT, tank)
             V, s = info.potential, tank.level
+            held = np.linalg.norm(tank.vector[4:7]) + np.linalg.norm(tank.vector[7:10])   # |D ẋ|, |drive|
         else:                                          # the paper's F = D_c (f − ẋ), no tank
             f, fc, V = ctl.split(x)
             F, s = LAM1 * (f - v), TANK_INIT
+            held = LAM1 * (np.linalg.norm(v) + np.linalg.norm(f - fc))
         W[k] = 0.5 * MASS * v @ v + LAM1 * V + s
         level[k], wrench[k], xs[k] = s, F, x
         if k == n:
@@ -129,8 +133,11 @@ def simulate(ds, env, T=5.0, law="passive", ctl=None, seed=0):
         a = (F + Fe) / MASS
         dx = DT * v + 0.5 * DT * DT * a               # exact for the held forces
         R[k + 1] = R[k] - Fe @ dx                      # exact work of the held F_ext
+        # what the hold can create in a tick, a priori (module docstring): the spring's
+        # ½ λ1 k_NC |Δx|² (semiconcavity of d²) and ½ dt² |a| (|D ẋ| + |drive|)
+        hold[k + 1] = hold[k] + 0.5 * LAM1 * ds.k_nc * dx @ dx + 0.5 * DT * DT * np.linalg.norm(a) * held
         x, v = x + dx, v + DT * a
-    return {"R": R, "W": W, "tank": level, "wrench": wrench, "x": xs, "W0": W[0]}
+    return {"R": R, "W": W, "tank": level, "wrench": wrench, "x": xs, "W0": W[0], "hold": hold}
 
 
 @pytest.mark.parametrize("env", ["opposing", "resonant", "random", "stuck"])
@@ -286,3 +293,74 @@ def test_generated_c_matches_python(ds_r3, ctl):
         np.testing.assert_allclose(ic, [info.dissipated, info.drawn, info.alpha, info.beta, info.rho,
                                         info.energy, float(info.guard), info.settled], rtol=1e-12, atol=1e-12)
         tank = tank_new
+
+
+def test_tick_rate_chatter_debt_is_reported(ds_r3, ctl):
+    """Outside the sampling assumption: a Coulomb-like force that reverses the velocity within a
+    tick (gain F0/v0 · dt / m = 10) makes the held damping inject energy. The balance stays
+    exact, the injection shows as a tank debt, and the documented bound R ≤ W0 + debt holds."""
+    r = simulate(ds_r3, _opposing(V0=1e-3), ctl=ctl, T=3.0)
+    excess = r["R"] + r["W"] - r["W0"]
+    assert excess.max() <= 1e-9
+    debt = np.maximum(0.0, -np.minimum.accumulate(r["tank"]))
+    assert np.all(r["R"] <= r["W0"] + debt + 1e-9)
+
+
+@pytest.mark.parametrize("tank0", [0.0, TANK_MAX])
+def test_tank_at_its_edges(ds_r3, tank0):
+    """Start empty (β's switch from the first tick) or full (α's): bound and tank ≥ 0 hold."""
+    ctl0 = cd.PassiveController(ds_r3, LAM1, LAM2, TANK_MAX, tank0, inertia=MASS * np.eye(3))
+    global TANK_INIT
+    saved, TANK_INIT = TANK_INIT, tank0
+    try:
+        for env in ("opposing", "random"):
+            r = simulate(ds_r3, ENVS[env], ctl=ctl0, T=3.0, seed=5)
+            assert (r["R"] + r["W"] - r["W0"]).max() <= 1e-9
+            # an empty tank can dip by what the hold creates (O(dt²) a tick), never more
+            assert np.all(r["tank"] >= -r["hold"] - 1e-12), (tank0, env, r["tank"].min())   # + rounding
+            assert r["tank"].min() >= -1e-6
+    finally:
+        TANK_INIT = saved
+
+
+def test_budget_active_run(ds_r3):
+    """A budget the pushes exceed: ρ and α work during the run, the bound holds, and the
+    energy never exceeds max(W0, E_max) plus the work the environment put in."""
+    ctlb = cd.PassiveController(ds_r3, LAM1, LAM2, 0.4, 0.3, inertia=MASS * np.eye(3), energy_max=0.6,
+                                energy_band=0.2)
+    global TANK_INIT
+    saved, TANK_INIT = TANK_INIT, 0.3
+    try:
+        r = simulate(ds_r3, _random(scale=20.0), ctl=ctlb, T=4.0, seed=11)
+    finally:
+        TANK_INIT = saved
+    assert (r["R"] + r["W"] - r["W0"]).max() <= 1e-9
+    assert r["tank"].min() >= 0.0
+    work_in = np.maximum.accumulate(np.maximum(0.0, -r["R"]))
+    assert np.all(r["W"] <= max(r["W0"], 0.6) + work_in + 1e-9)
+    assert r["W"].max() > 0.4, "the budget's band was reached (the test exercised ρ, α)"
+
+
+def test_threads_share_nothing(ds_r3, ctl):
+    """Two threads stepping their own tanks get what one thread gets (no shared mutable state)."""
+    import threading            # lazy: only this test
+
+    rng = np.random.default_rng(2)
+    xs = ds_r3.curve(rng.uniform(0, 1, 200)) + rng.normal(size=(200, 3)) * 0.03
+    vs = rng.normal(size=(200, 3)) * 0.3
+
+    def run(out):
+        tank = 0.2
+        for x, v in zip(xs, vs):
+            F, tank, _ = ctl.step(x, v, DT, tank)
+            out.append(np.concatenate([F, [tank.level]]))
+
+    ref, outs = [], [[], []]
+    run(ref)
+    th = [threading.Thread(target=run, args=(o,)) for o in outs]
+    for t in th:
+        t.start()
+    for t in th:
+        t.join()
+    for o in outs:
+        np.testing.assert_array_equal(np.array(o), np.array(ref))
