@@ -6,7 +6,14 @@ One run (:func:`run_case`) wires the pieces together, tick by tick (dt = 1 ms):
    continuously) + Gaussian noise, a confidence, occasional dropouts (confidence < 0.9 and a
    wrong estimate: a jump); :class:`cdsm_casadi.sim.arm.ArmTracker` keeps the last good estimate; when it
    changes, the arm curve is rebuilt in closed form and the generated evaluator re-targeted
-   with ``set_curve`` (no recompilation);
+   with ``set_curve`` (no recompilation). With ``DressingConfig.guard`` (a
+   :class:`cdsm_casadi.extensions.tracking.TrackerSettings`; default None: the tracker above,
+   unchanged) the frames go through a :class:`~cdsm_casadi.extensions.tracking.TrackerGuard`
+   instead (confidence ≥ the camera's threshold as the validity mask); its speed scale ρ(t)
+   multiplies the propagation part f − f_N of the DS (f_N = k_NC log_x π(x), the convergence
+   term, kept: at ρ = 0 the robot holds on the curve; ``guard_hold="damping"``: ρ f, a damper at
+   ρ = 0), and a :class:`~cdsm_casadi.extensions.tracking.TwistBlend` makes the applied twist
+   continuous across the curve switches; ``DressingConfig.faults`` (:class:`TrackerFault`) injects the issue's faults;
 2. kinematics: TCP pose x (SE(3), base frame) and LOCAL twist ẋ = J q̇;
 3. DS: D(x) f(x) and f(x) (body twists (ω, v)), phase s̃, closest point π(x) and the distance
    to it, all from the generated C evaluator of ``VariableDampingDS`` (:class:`VariableDamping`);
@@ -37,6 +44,7 @@ from .se3np import SWAP
 from cdsm_casadi import SE3, BezierCurve
 from cdsm_casadi.core.messages import show
 from cdsm_casadi.extensions.damping import LinearDiagonalDamping
+from cdsm_casadi.extensions.tracking import TrackerGuard, TrackerSettings, TwistBlend
 
 #: nominal arm in the robot base frame: shoulder, elbow, wrist [m] (arm held out sideways in
 #: front of the robot, forearm slightly raised)
@@ -200,6 +208,32 @@ class Camera:
 
 
 @dataclass(frozen=True)
+class TrackerFault:
+    """A camera fault for t0 ≤ t < t1 (frames stamped in that window):
+
+    * ``"dropout"``: the frames carry no keypoints (NaN, confidence 0);
+    * ``"jump"``: the estimates of ``keypoints`` are offset by ``size`` metres along a fixed
+      random direction, with a high confidence (a confident wrong estimate, the worst case).
+    """
+
+    kind: str
+    t0: float
+    t1: float
+    size: float = 0.15
+    keypoints: tuple = (0, 1, 2)
+
+    def __post_init__(self):
+        if self.kind not in ("dropout", "jump"):
+            raise ValueError(f"TrackerFault: unknown kind {show(self.kind)} (dropout | jump)")
+        if not (np.isfinite(self.t0) and np.isfinite(self.t1) and 0 <= self.t0 < self.t1):
+            raise ValueError(f"TrackerFault: need 0 ≤ t0 < t1, got {show(self.t0)}, {show(self.t1)}")
+        if not (np.isfinite(self.size) and self.size >= 0):
+            raise ValueError(f"TrackerFault: size must be ≥ 0, got {show(self.size)}")
+        if not set(self.keypoints) <= {0, 1, 2} or not self.keypoints:
+            raise ValueError(f"TrackerFault: keypoints must be indices in 0..2, got {show(self.keypoints)}")
+
+
+@dataclass(frozen=True)
 class DressingConfig:
     T: float = 10.0                  # DS duration (phase rate 1/T on the curve)
     k_tc: float = 1.0
@@ -217,6 +251,11 @@ class DressingConfig:
     #                                                   TCP frame [m], then a yaw [rad] about its z
     seed: int = 0
     sim_time: float | None = None    # default: the case's
+    guard: TrackerSettings | None = None     # None: ArmTracker as before (issue 23: the guard)
+    blend_window: float = 0.03       # TwistBlend's window with the guard [s]
+    guard_hold: str = "convergence"  # ρ scales the propagation f − f_N (f_N = k_nc log_x π(x):
+    #                                  the robot holds on the curve) | "damping": ρ f (a damper)
+    faults: tuple = ()               # TrackerFault, each injected after the camera's own draws
 
 
 @dataclass
@@ -245,6 +284,7 @@ class Result:
     curve_vec: np.ndarray   # (K, 38) curve vectors (BezierCurve.to_vector layout)
     goal: np.ndarray        # γ(1) of the final curve
     stats: dict = field(default_factory=dict)
+    rho: np.ndarray | None = None      # the guard's speed scale per tick (None without the guard)
 
     def curve_at(self, t: float) -> np.ndarray:
         """The curve vector in force at time t."""
@@ -274,6 +314,16 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         raise ValueError("run_case: sim_time shorter than one tick")
     cam, ring = cfg.camera, cfg.ring
     tracker = ArmTracker(case.arm(0.0), threshold=cam.threshold, ring=ring)
+    guard = None if cfg.guard is None else TrackerGuard(cfg.guard, initial=tracker.keypoints, t0=0.0)
+    if cfg.guard_hold not in ("convergence", "damping"):
+        raise ValueError(f"run_case: guard_hold must be 'convergence' or 'damping', got {show(cfg.guard_hold)}")
+    blends = (TwistBlend(cfg.blend_window), TwistBlend(cfg.blend_window)) if guard else None
+    fault_dirs = []
+    for fault in cfg.faults:                 # own generator: the camera's draws stay as without
+        d = np.random.default_rng([cfg.seed, len(fault_dirs)]).normal(size=3)
+        fault_dirs.append(fault.size * d / np.linalg.norm(d))
+    rho_rec = np.ones(n) if guard else None
+    switched = False
     vec = curve_vector_from_poses(key_poses(tracker.keypoints, ring))
     M = SE3(length_scale=cfg.length_scale)
     curve0 = BezierCurve.from_vector(M, 2, vec)
@@ -323,15 +373,29 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
             if di < len(drop) and drop[di][0] <= t:
                 c = rng.uniform(0.3, 0.85)
                 est = true + cam.jump * rng.normal(size=3) / np.sqrt(3)
+            for fault, d in zip(cfg.faults, fault_dirs):
+                if fault.t0 <= t < fault.t1:
+                    if fault.kind == "dropout":
+                        est, c = np.full((3, 3), np.nan), 0.0
+                    else:
+                        est = est.copy()
+                        est[list(fault.keypoints)] += d
+                        c = max(c, 0.95)
             cam_t[ic], kp_true[ic], kp_est[ic], conf[ic] = t, true, est, c
             ic += 1
-            if tracker.update(est, c):
+            if guard is not None:
+                gf = guard.update(t, est, confidence=c >= cam.threshold)
+                new_keypoints = gf.keypoints if gf.changed else None
+            else:
+                new_keypoints = tracker.keypoints if tracker.update(est, c) else None
+            if new_keypoints is not None:
                 r0 = clock()
-                vec = curve_vector_from_poses(key_poses(tracker.keypoints, ring))
+                vec = curve_vector_from_poses(key_poses(new_keypoints, ring))
                 ev.set_curve(vec, **gains)
                 refit_times.append(clock() - r0)
                 curve_t.append(t)
                 curve_vec.append(vec)
+                switched = True
             t_cam += clock() - c0
         # 2. kinematics
         c0 = clock()
@@ -350,6 +414,17 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         c2 = clock()
         # 4. controller
         app, cmp_ = (f, Df) if cfg.fixed_damping else (Df, f)
+        if guard is not None:
+            rho = guard.speed_scale(t)
+            if cfg.guard_hold == "convergence":      # ρ on the propagation only: f_N + ρ (f − f_N)
+                f_t = (1.0 - rho) * (f - cfg.k_nc * se3np.log(x, pi))
+                slow = (f - f_t, dm["D"] @ (f - f_t))
+                app, cmp_ = (slow[0], slow[1]) if cfg.fixed_damping else (slow[1], slow[0])
+            else:                                    # ρ f: the path kept, a damper at ρ = 0
+                app, cmp_ = rho * app, rho * cmp_
+            app = blends[0](t, app, switched)
+            cmp_ = blends[1](t, cmp_, switched)
+            rho_rec[k], switched = rho, False
         g = pin.computeGeneralizedGravity(model, data, q)
         tau_sec = ctrl.secondary_torque(J, q, v) + g
         tau = np.clip(J.T @ (Dc * (app[SWAP] - nu)) + tau_sec, -ctrl.tau_max, ctrl.tau_max)
@@ -389,10 +464,14 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
              "dropouts": len(drop), "limit_hits": sim.limit_hits, "tau_max": panda.tau_max.tolist(),
              "projection": f"SE3({PROJECTION_LENGTH_SCALE:g})",
              "damping_impl": "generated C (cdsm_casadi.damping.VariableDampingDS, LinearDiagonalDamping)"}
+    if guard is not None:
+        stats["guard"] = {**guard.counts, "status": guard.status(n * cfg.dt), "rho_min": float(rho_rec.min()),
+                          "xd_step_max": float(np.linalg.norm(np.diff(rec["xd"], axis=0), axis=1).max())
+                          if n > 1 else 0.0}
     return Result(case, cfg, np.arange(n) * cfg.dt, rec["q"], rec["x"], rec["f"], rec["xd"], rec["xd_cmp"],
                   rec["twist"], s_rec, d_rec, dp_rec, rec["pi"], rec["tau"], rec["tau_cmp"], D_rec,
                   cam_t[:ic], kp_true[:ic], kp_est[:ic], conf[:ic], np.array(curve_t), np.array(curve_vec),
-                  goal, stats)
+                  goal, stats, rho_rec)
 
 
 
