@@ -4,5 +4,6 @@
 * ``damping`` — variable damping: phase covariances, SPD curves, ``VariableDampingDS``;
 * ``fallback`` — what the evaluators need of CasADi (``CasadiEvaluator``, ``multi_parameters``);
 * ``grouping`` — ``group_demos`` and the far curves;
-* ``multi`` — ``MultiCurveDS``, ``fit_curves``.
+* ``multi`` — ``MultiCurveDS``, ``fit_curves``;
+* ``tracking`` — ``TrackerGuard``, ``TwistBlend``: camera keypoints guarded for the online curve.
 """

@@ -54,8 +54,11 @@ accepted measurement, capped at ``gate_horizon``):
    move, rule 4 passed) captured within ``timeout`` (0.25 s) before now, the guard is *holding*:
    ρ goes to 0 along a C¹ profile (bounded ρ̈ = 4/``braking_time``², ``braking_time`` = 0.2 s
    from 1 to 0, |ρ̇| ≤ 2/``braking_time``): the robot is still 0.45 s after the last accepted
-   frame, inside a 0.5 s dropout. The robot's desired twist goes to zero: the impedance
-   loop then only damps, so the robot stops and holds compliantly where it is. It resumes after
+   frame, inside a 0.5 s dropout. Applied as ρ f, the desired twist goes to zero and the
+   impedance loop only damps (the robot stops and holds compliantly where it is, a push moves
+   it for good); applied to the propagation part only, f_N + ρ (f − f_N) with f_N the DS's
+   convergence term k_NC log_x π(x) (what ``sim/dressing.py`` does), the robot stops on the
+   curve and the convergence term keeps holding it there against pushes. It resumes after
    ``resume_frames`` (3) consecutive accepted frames: ρ back to 1 along the same kind of profile
    over ``resume_time`` (1.0 s, ρ̈ = 4/``resume_time``²). 100 ms of latency leaves a frame
    133 ms old at most, under the timeout: latency alone does not stop the robot.
