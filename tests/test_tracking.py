@@ -1,4 +1,5 @@
-"""The tracker guard (issue 23, item 3): seeded synthetic 30 Hz keypoint streams, a 1 kHz tick loop.
+"""The tracker guard (issue 23, item 3): synthetic 30 Hz keypoint streams, a 1 kHz tick loop
+(each test's draws seeded by conftest.py; `CDSM_TEST_SEED=N` runs them under other seeds: 0–19 pass).
 
 Each fault of the issue (jumps of 10–20 cm for 1–5 frames, dropouts of 0.5 s and 2 s, 5 % outlier
 frames, 100 ms latency, 3× noise) and a real move of the arm; the rules' numbers are those of
@@ -79,7 +80,7 @@ def assert_rho_c1(rho, settings=S):
 def test_jumps_of_1_to_5_frames_are_rejected(size, n_frames, which):
     """A jump of 10–20 cm held for 1–5 frames at one consistent position (the worst case for the
     confirmation rule): rejected; the guarded keypoints stay near the arm and rate-limited; ρ = 1."""
-    rng = np.random.default_rng(int(size * 100) * 10 + n_frames)
+    rng = np.random.default_rng()
     fr = frames(2.0, rng)
     d = rng.normal(size=3)
     d *= size / np.linalg.norm(d)
@@ -99,7 +100,7 @@ def test_jumps_of_1_to_5_frames_are_rejected(size, n_frames, which):
 def test_dropouts_brake_to_zero_and_resume_smoothly(gap, kind):
     """No frame (or NaN frames) for 0.5 s / 2 s: ρ = 1 until the timeout, 0 by timeout + braking,
     back to 1 after resume_frames frames + resume_time; C¹ throughout."""
-    rng = np.random.default_rng(7 + int(gap * 10))
+    rng = np.random.default_rng()
     t0 = 1.0
     fr = frames(t0 + gap + 2.0, rng)
     t_last = max(st for st, _ in fr if st < t0 + 1e-9)              # the last frame before the gap
@@ -130,7 +131,7 @@ def test_dropouts_brake_to_zero_and_resume_smoothly(gap, kind):
 def test_five_percent_outlier_frames():
     """5 % of the frames carry 10–20 cm jumps of random keypoints in random directions: all
     rejected (they never agree 6 times running), ρ = 1, the guarded keypoints near the arm."""
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng()
     fr = frames(20.0, rng)
     bad = rng.random(len(fr)) < 0.05
     for i in np.nonzero(bad)[0]:
@@ -152,13 +153,14 @@ def test_five_percent_outlier_frames():
 def test_latency_100ms_stale_frames_dropped():
     """Frames arrive 100 ± 30 ms after capture, some out of order: the older ones are dropped,
     the ages reported, the robot keeps going (ρ = 1)."""
-    rng = np.random.default_rng(100)
+    rng = np.random.default_rng()
     fr = frames(10.0, rng)
     lat = 0.1 + rng.uniform(-0.03, 0.03, size=len(fr))
     guard, rec = run(fr, 10.0, latency=lat)
     arrive = np.array([st for st, _ in fr]) + lat
-    order = np.argsort(arrive, kind="stable")
-    stale = np.array([i < np.max(order[:j]) if j else False for j, i in enumerate(order)])
+    order = [i for i, _ in rec["res"]]                           # the delivery order
+    assert order == sorted(order, key=lambda i: arrive[i])
+    stale = np.array([j > 0 and i < max(order[:j]) for j, i in enumerate(order)])
     assert stale.sum() > 10                                        # the test has stale frames
     dropped = [r.dropped for _, r in rec["res"]]
     assert sum(dropped) == stale.sum() == guard.counts["dropped"]
@@ -173,7 +175,7 @@ def test_triple_noise_stays_within_the_rate_limit():
     """3× the sim camera's noise on a swaying arm (a rigid motion: ±0.1 rad about the vertical
     through the shoulder, ±4 cm sideways): frames accepted, rate limit held, the guarded
     keypoints' frame-to-frame jitter below the raw one's (the filter), ρ = 1."""
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng()
 
     def sway(t):
         a = 0.1 * np.sin(2 * np.pi * t / 6.0)
@@ -195,7 +197,7 @@ def test_triple_noise_stays_within_the_rate_limit():
 def test_real_move_accepted_after_confirm_frames():
     """The arm shifts 15 cm at once and stays: accepted on its 6th frame (confirm_frames), then
     followed at max_speed; no braking (confirm_frames / rate < timeout)."""
-    rng = np.random.default_rng(15)
+    rng = np.random.default_rng()
     shift = np.array([0.0, 0.15, 0.0])
     j = 30                                                         # first shifted frame
     fr = frames(3.0, rng, arm=lambda t: ARM + (shift if t >= (j + 1) / RATE - 1e-9 else 0.0))
@@ -215,7 +217,7 @@ def test_real_move_accepted_after_confirm_frames():
 def test_single_keypoint_move_breaking_a_limb_length_is_never_taken():
     """The wrist 'moves' 15 cm along the forearm and stays (a tracker latched onto something
     else): the limb-length check rejects it every frame; the robot brakes and holds."""
-    rng = np.random.default_rng(16)
+    rng = np.random.default_rng()
     fore = (ARM[2] - ARM[1]) / np.linalg.norm(ARM[2] - ARM[1])
     fr = frames(2.0, rng)
     for i in range(30, len(fr)):
@@ -229,7 +231,7 @@ def test_single_keypoint_move_breaking_a_limb_length_is_never_taken():
 
 def test_start_without_initial_keypoints():
     """No initial estimate: ρ = 0 and holding until the first full frame and resume_frames."""
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng()
     fr = frames(2.0, rng)
     fr[0] = (fr[0][0], np.where(np.arange(3)[:, None] == 1, np.nan, fr[0][1]))
     guard, rec = run(fr, 2.0, initial=None)
@@ -242,7 +244,7 @@ def test_start_without_initial_keypoints():
 def test_twist_blend_bounds_the_step_and_unblended_breaks_it():
     """A DS twist that jumps by up to 5 cm/s at every 30 Hz frame: blended, the step between two
     ticks is ≤ its own smooth change + (3/2)(dt/window)‖Δ‖; unblended it is the jump itself."""
-    rng = np.random.default_rng(30)
+    rng = np.random.default_rng()
     blend = TwistBlend(0.03)
     n = 2000
     t = np.arange(n) * DT
