@@ -42,6 +42,10 @@ Passive control (``cdsm_casadi.extensions.passive``):
     → (wrench, ``TankState``, info); an energy tank (passivity of F_ext ↦ ẋ) and an energy budget
     (default ``ISO_UPPER_ARM_ENERGY`` = 1.5 J, ISO/TS 15066 upper arm); ``passive_step_function``,
     ``compiled_step`` (the tick in C)
+Tracker guard (``cdsm_casadi.extensions.tracking``):
+    ``TrackerGuard(TrackerSettings())``: camera keypoints → gated, filtered, rate-limited
+    keypoints and a speed scale ρ (slow to a stop on a timeout, smooth resume);
+    ``TwistBlend``: the desired twist continuous across curve jumps
 Deployment:
     ``load_evaluator(directory)`` (ctypes + numpy only: ``f``, ``f_batch``, ``rollout``,
     ``set_curve``)
@@ -54,7 +58,7 @@ Layers, one folder each (each imports only from those below it; README "What is 
 tests/test_layers.py)::
 
     7 frontends/   cli, skill, recordings, report, plotting, datasets, bench/; and sim, problems' scripts
-    6 extensions/  ds (CurveDS), damping, passive, fallback, grouping, multi
+    6 extensions/  ds (CurveDS), damping, passive, tracking, fallback, grouping, multi
     5 evaluators/  evaluator, multi_evaluator (ctypes + numpy)
     4 execution/   runtime, multi_runtime (in-process)  |  codegen, multi_codegen (C)
                                                           — neither side imports the other
@@ -90,7 +94,7 @@ LAYOUT = {
     "symbolic": ("projection", "ds_graph", "rollout", "multi_graph", "multi_rollout"),
     "execution": ("runtime", "codegen", "multi_runtime", "multi_codegen"),
     "evaluators": ("evaluator", "multi_evaluator"),
-    "extensions": ("ds", "damping", "passive", "fallback", "grouping", "multi"),
+    "extensions": ("ds", "damping", "passive", "tracking", "fallback", "grouping", "multi"),
     "frontends": ("datasets", "plotting", "recordings", "report", "skill", "cli", "bench"),
 }
 #: the old flat module name → its module path under the package
@@ -147,6 +151,7 @@ _NAMES = {
     "VariableDampingDS": "damping", "LinearDiagonalDamping": "damping", "LogEuclideanSPDCurve": "damping",
     "fit_damping_curve": "damping", "damping_matrices": "damping",
     "PassiveController": "passive", "TankState": "passive", "ISO_UPPER_ARM_ENERGY": "passive",
+    "TrackerGuard": "tracking", "TrackerSettings": "tracking", "TwistBlend": "tracking",
     "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }
