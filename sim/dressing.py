@@ -37,6 +37,7 @@ import pinocchio as pin
 
 from . import se3np
 from .arm import ArmTracker, RingGeometry, curve_vector_from_poses, key_poses
+from .passive_loop import LoopPassiveController, PassiveSettings, cartesian_inertia
 from .controller import ControllerGains, ImpedanceController, PandaSim, external_torque, solve_ik
 from .dsgen import PROJECTION_LENGTH_SCALE, dressing_evaluator
 from .robot import Panda, load_panda
@@ -44,6 +45,7 @@ from .se3np import SWAP
 from cdsm_casadi import SE3, BezierCurve
 from cdsm_casadi.core.messages import show
 from cdsm_casadi.extensions.damping import LinearDiagonalDamping
+from cdsm_casadi.extensions.ds import CurveDS
 from cdsm_casadi.extensions.tracking import TrackerGuard, TrackerSettings, TwistBlend
 
 #: nominal arm in the robot base frame: shoulder, elbow, wrist [m] (arm held out sideways in
@@ -256,6 +258,9 @@ class DressingConfig:
     guard_hold: str = "convergence"  # ρ scales the propagation f − f_N (f_N = k_nc log_x π(x):
     #                                  the robot holds on the curve) | "damping": ρ f (a damper)
     faults: tuple = ()               # TrackerFault, each injected after the camera's own draws
+    controller: str = "paper"        # "paper": τ = Jᵀ D_c (D f − ẋ) + … | "passive": the library's
+    #                                  PassiveController with a tank (sim/passive_loop.py)
+    passive: PassiveSettings = PassiveSettings()   # its gains (controller="passive" only)
 
 
 @dataclass
@@ -285,6 +290,9 @@ class Result:
     goal: np.ndarray        # γ(1) of the final curve
     stats: dict = field(default_factory=dict)
     rho: np.ndarray | None = None      # the guard's speed scale per tick (None without the guard)
+    passive: dict | None = None        # controller="passive": per tick "tank" (s, J), "dissipated",
+    #                                    "drawn" (W), "energy" (E = ½ẋᵀΛẋ + λ1 V + s, J), "budget_rho",
+    #                                    "beta", "wrench" ((m, f) body); None with the paper's law
 
     def curve_at(self, t: float) -> np.ndarray:
         """The curve vector in force at time t."""
@@ -334,6 +342,15 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
     ev.set_curve(vec, **gains)
     ev.set_damping(cfg.damping.schedule(), cfg.damping.threshold)
 
+    if cfg.controller not in ("paper", "passive"):
+        raise ValueError(f"run_case: controller must be 'paper' or 'passive', got {show(cfg.controller)}")
+    passive = None
+    if cfg.controller == "passive":
+        passive = LoopPassiveController(CurveDS(curve0, k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g,
+                                                duration=cfg.T), cfg.passive)
+        tank = passive.tank_init
+        prec = {k: np.empty(n) for k in ("tank", "dissipated", "drawn", "energy", "budget_rho", "beta")}
+        prec["wrench"] = np.empty((n, 6))
     q0 = start_posture(panda, vec[:7], cfg.start_offset)
     ctrl = ImpedanceController(panda, cfg.gains, q_posture=q0)
     sim = PandaSim(panda, q0, dt=cfg.dt, joint_damping=cfg.joint_damping)
@@ -429,6 +446,15 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         tau_sec = ctrl.secondary_torque(J, q, v) + g
         tau = np.clip(J.T @ (Dc * (app[SWAP] - nu)) + tau_sec, -ctrl.tau_max, ctrl.tau_max)
         tau_cmp = np.clip(J.T @ (Dc * (cmp_[SWAP] - nu)) + tau_sec, -ctrl.tau_max, ctrl.tau_max)
+        if passive is not None:                      # the paper's law (above) becomes the comparison
+            tau_cmp = tau
+            passive.set_ds(app, se3np.log(x, pi))
+            lam = cartesian_inertia(model, data, q, J, cfg.passive.inertia_reg)
+            wrench, tank, pinfo = passive.step(x, nu[SWAP], cfg.dt, tank, inertia=lam)
+            tau = np.clip(J.T @ wrench[SWAP] + tau_sec, -ctrl.tau_max, ctrl.tau_max)
+            prec["tank"][k], prec["dissipated"][k], prec["drawn"][k] = tank.level, pinfo.dissipated, pinfo.drawn
+            prec["energy"][k], prec["budget_rho"][k], prec["beta"][k] = pinfo.energy, pinfo.rho, pinfo.beta
+            prec["wrench"][k] = wrench
         c3 = clock()
         # 5. dynamics (+ push)
         tot = tau
@@ -468,10 +494,15 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         stats["guard"] = {**guard.counts, "status": guard.status(n * cfg.dt), "rho_min": float(rho_rec.min()),
                           "xd_step_max": float(np.linalg.norm(np.diff(rec["xd"], axis=0), axis=1).max())
                           if n > 1 else 0.0}
+    if passive is not None:
+        stats["passive"] = {"tank_min": float(prec["tank"].min()), "tank_end": float(prec["tank"][-1]),
+                            "energy_max_seen": float(prec["energy"].max()), "energy_max": passive.energy_max,
+                            "budget_rho_min": float(prec["budget_rho"].min()),
+                            "peak_wrench_force": float(np.linalg.norm(prec["wrench"][:, 3:], axis=1).max())}
     return Result(case, cfg, np.arange(n) * cfg.dt, rec["q"], rec["x"], rec["f"], rec["xd"], rec["xd_cmp"],
                   rec["twist"], s_rec, d_rec, dp_rec, rec["pi"], rec["tau"], rec["tau_cmp"], D_rec,
                   cam_t[:ic], kp_true[:ic], kp_est[:ic], conf[:ic], np.array(curve_t), np.array(curve_vec),
-                  goal, stats, rho_rec)
+                  goal, stats, rho_rec, prec if passive is not None else None)
 
 
 
@@ -487,6 +518,8 @@ def metrics(res: Result, tol: float = 0.01, settle_window: float = 0.0) -> dict:
     out_p = []
     for p in res.case.pushes:
         i0, i1 = np.searchsorted(t, p.t0), np.searchsorted(t, p.t1)
+        if i0 >= len(t):                 # the push starts after a shortened run (--sim-time)
+            continue
         after = np.nonzero(d[i1:] < tol)[0]
         back = float(t[i1 + after[0]] - p.t1) if after.size else None
         j_end = min(i1 + int(round(1.0 / res.config.dt)), len(t))
@@ -514,6 +547,12 @@ def metrics(res: Result, tol: float = 0.01, settle_window: float = 0.0) -> dict:
                         "comparison_max": float(np.abs(res.tau_cmp).max())},
         "stats": res.stats,
     }
+
+
+def finish_time(res: Result, phase: float = 0.98) -> float | None:
+    """The first time the phase s̃ reaches ``phase`` (None: never)."""
+    i = np.nonzero(res.s >= phase)[0]
+    return float(res.t[i[0]]) if i.size else None
 
 
 def with_overrides(config: DressingConfig, **kw) -> DressingConfig:
