@@ -5,6 +5,8 @@
     cdsm sim dressing --case v --view            # live meshcat server instead of files
     cdsm sim dressing --case iii --fixed-damping # apply fixed damping (variable = comparison)
     cdsm sim dressing --robot mobile --case far  # the mobile manipulator → results/sim/mobile_far_*
+    cdsm sim dressing --case iii --controller passive          # the passive law with an energy tank
+    cdsm sim dressing --case v --fault dropout:1.5:2.0 --fault jump:3.0:3.1:0.15   # the guard on
     cdsm sim dressing --robot mobile --case all  # near, side, far, move, sway + mobile_summary.json
 
 Per case: ``case_<c>.json`` (figures: distance after each push, time back within 1 cm, end
@@ -27,6 +29,7 @@ import numpy as np
 from cdsm_casadi.core._io import atomic_write_text
 from cdsm_casadi import SE3, BezierCurve
 from cdsm_casadi.core.messages import show
+from cdsm_casadi.extensions.tracking import TrackerSettings
 
 CASES = ("i", "ii", "iii", "iv", "v")
 MOBILE_CASES = ("near", "side", "far", "move", "sway")
@@ -55,6 +58,31 @@ def add_arguments(parser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-html", action="store_true", help="skip the meshcat HTML export")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    p.add_argument("--controller", choices=("paper", "passive"), default="paper",
+                   help="franka: paper (τ = Jᵀ D_c (D f − ẋ) + …, default) or passive (the library's "
+                        "PassiveController: energy tank and budget)")
+    p.add_argument("--guard", action="store_true",
+                   help="franka: the tracker guard between the camera and the curve re-fit")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND:T0:T1[:SIZE]",
+                   help="franka: inject a tracker fault (dropout | jump, SIZE in m, default 0.15) for "
+                        "T0 ≤ t < T1 [s]; repeatable; implies --guard")
+
+
+def parse_fault(text: str):
+    """``KIND:T0:T1[:SIZE]`` → :class:`cdsm_casadi.sim.dressing.TrackerFault` (``SystemExit`` if malformed)."""
+    # optional: the sim extra (Pinocchio)
+    from .dressing import TrackerFault
+    parts = text.split(":")
+    if len(parts) not in (3, 4):
+        raise SystemExit(f"cdsm sim dressing: --fault wants KIND:T0:T1[:SIZE], got {show(text)}")
+    try:
+        nums = [float(v) for v in parts[1:]]
+    except ValueError:
+        raise SystemExit(f"cdsm sim dressing: --fault wants numbers for T0, T1, SIZE, got {show(text)}") from None
+    try:
+        return TrackerFault(parts[0], nums[0], nums[1], *nums[2:])
+    except ValueError as exc:
+        raise SystemExit(f"cdsm sim dressing: --fault {show(text)}: {exc}") from None
 
 
 def viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: int = 40) -> dict:
@@ -124,7 +152,10 @@ def run(args) -> int:
         raise SystemExit(f"cdsm sim dressing: --case {args.case} is not a case of --robot {args.robot} "
                          f"(choose from {', '.join(valid)}, all)")
     if args.robot == "mobile":
+        if args.controller != "paper" or args.guard or args.fault:
+            raise SystemExit("cdsm sim dressing: --controller, --guard and --fault are for --robot franka")
         return run_mobile(args)
+    faults = tuple(parse_fault(f) for f in args.fault)
     # optional: the sim extra (Pinocchio, meshcat)
     from .dressing import Camera, DressingConfig, VariableDamping, cases, metrics, run_case
     from .dsgen import dressing_evaluator
@@ -136,6 +167,10 @@ def run(args) -> int:
     cfg = DressingConfig(T=args.T, sim_time=args.sim_time, seed=args.seed, fixed_damping=args.fixed_damping,
                          damping=VariableDamping(0.5, 2.0, args.threshold),
                          camera=Camera(noise=args.noise, dropout_rate=args.dropout_rate))
+    if args.controller != "paper":
+        cfg = replace(cfg, controller=args.controller)
+    if args.guard or faults:
+        cfg = replace(cfg, guard=TrackerSettings(), faults=faults)
     all_cases = cases(args.T)
     names = CASES if args.case == "all" else (args.case,)
     panda = load_panda()
@@ -254,3 +289,12 @@ def _print(m: dict) -> None:
     print(f"  end pose error: {1000 * e['position']:.1f} mm, {np.rad2deg(e['rotation_rad']):.2f}°; final phase "
           f"{m['final_phase']:.3f}; peak torque {m['peak_torque']['max']:.1f} N m "
           f"({100 * m['peak_torque']['max_over_limit']:.0f} % of its limit)")
+    pa = st.get("passive")
+    if pa:
+        print(f"  passive: tank min {pa['tank_min']:.3f} J, end {pa['tank_end']:.3f} J; energy E ≤ "
+              f"{pa['energy_max_seen']:.3f} J (budget {pa['energy_max']:.2f} J, ρ min {pa['budget_rho_min']:.2f}); "
+              f"peak wrench force {pa['peak_wrench_force']:.1f} N")
+    gd = st.get("guard")
+    if gd:
+        print(f"  guard: status {gd['status']}, ρ min {gd['rho_min']:.2f}, largest desired-twist step "
+              f"{gd['xd_step_max']:.4f} a tick")
