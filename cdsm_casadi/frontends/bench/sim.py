@@ -45,7 +45,15 @@ def add_arguments(p):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--refits", type=int, default=2000)
     p.add_argument("--out", default=None,
-                   help="JSON output (default results/bench_sim.json, mobile: results/bench_sim_mobile.json)")
+                   help="JSON output (default results/bench_sim.json, mobile: results/bench_sim_mobile.json; "
+                        "--faults: a directory, default results/, gets bench_sim_faults.json)")
+    p.add_argument("--faults", action="store_true",
+                   help="franka: cases iii and v × tracker faults with the guard on: one table + JSON")
+    p.add_argument("--controller", default="passive", choices=("paper", "passive"),
+                   help="--faults: the Franka controller (default passive)")
+    p.add_argument("--sim-time", type=float, default=13.0, help="--faults: simulated time per row [s] (default 13)")
+    p.add_argument("--only", action="append", default=[], metavar="CASE:FAULT",
+                   help="--faults: run only these rows (repeatable), e.g. v:dropout_0.5s")
 
 
 def run(args) -> int:
@@ -57,6 +65,8 @@ def run(args) -> int:
                          "pip install -e '.[sim]'") from None
     if args.robot == "mobile":
         return run_mobile(args)
+    if args.faults:
+        return run_faults(args)
     if args.case is None:
         args.case = "iii"
     if args.case in MOBILE_CASES:
@@ -129,6 +139,46 @@ def run(args) -> int:
           f"machine load {out['machine']['load_1min']:.1f}")
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(out, indent=1))
+    print(f"wrote {path}")
+    return 0
+
+
+def run_faults(args) -> int:
+    """``cdsm bench sim --faults``: see ``cdsm_casadi.sim.fault_bench``."""
+    # optional: the sim extra (Pinocchio)
+    from cdsm_casadi.sim.fault_bench import FAULT_CASES, FAULTS, NOT_RUN, bench_config, fault_row, print_table
+    from cdsm_casadi.sim.dsgen import dressing_evaluator
+    from cdsm_casadi.sim.robot import load_panda
+    from cdsm_casadi.sim.arm import arm_curve
+    from cdsm_casadi.sim.dressing import ARM_NOMINAL
+
+    T = 6.0 if args.T == 10.0 else args.T          # the bench's default T is 6 s (short rows)
+    rows = [(c, f) for c in FAULT_CASES for f in FAULTS]
+    if args.only:
+        want = [tuple(o.split(":", 1)) for o in args.only]
+        bad = [o for o, w in zip(args.only, want) if w not in rows]
+        if bad:
+            raise SystemExit(f"cdsm bench sim --faults: --only {bad[0]} is not a row (CASE:FAULT, cases "
+                             f"{', '.join(FAULT_CASES)}, faults {', '.join(FAULTS)})")
+        rows = want
+    base = bench_config(T=T, sim_time=args.sim_time, controller=args.controller)
+    ev = dressing_evaluator(arm_curve(ARM_NOMINAL), k_tc=base.k_tc, k_nc=base.k_nc, k_g=base.k_g,
+                            duration=T, damping=base.damping)
+    panda = load_panda()
+    out_rows = []
+    for c, f in rows:
+        out_rows.append(fault_row(c, f, base, ev, panda))
+    print(f"dressing under tracker faults: guard on, controller {args.controller}, T = {T:g} s, "
+          f"{args.sim_time:g} s simulated per row")
+    print_table(out_rows)
+    out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+           "T": T, "sim_time": args.sim_time, "controller": args.controller, "rows": out_rows,
+           "not_run": NOT_RUN,
+           "all_success": all(r["success"] for r in out_rows)}
+    d = Path(args.out or "results/")
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / "bench_sim_faults.json"
     atomic_write_text(path, json.dumps(out, indent=1))
     print(f"wrote {path}")
     return 0
