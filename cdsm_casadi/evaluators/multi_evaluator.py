@@ -406,14 +406,19 @@ class MultiEvaluator:
         f, w = self._query_one(x, "MultiEvaluator.query")
         return {"f": from_cols(f.copy(), self.tangent_shape), "weights": w.copy()}
 
-    def _points(self, x, who):
-        """(the batch (B, *point_shape) checked in numpy, whether x was one point)."""
+    def _as_batch(self, x, who):
+        """(x as a batch (B, *point_shape), whether x was one point); a wrong shape raises."""
         x = np.asarray(x, dtype=float)
         sh = self.point_shape
         single = x.shape == sh
         xb = x[None] if single else x
         if xb.ndim != 1 + len(sh) or xb.shape[1:] != sh:
             raise ValueError(f"{who}: x must have shape {sh} or (B, {sh}), got {x.shape}")
+        return xb, single
+
+    def _points(self, x, who):
+        """(the batch (B, *point_shape) checked in numpy, whether x was one point)."""
+        xb, single = self._as_batch(x, who)
         return self._check.check(xb, single), single
 
     def f_batch(self, X) -> np.ndarray:
@@ -455,13 +460,8 @@ class MultiEvaluator:
             traj = block_rollout(block, to_cols(xb, self.point_shape), n_steps, self.batch, self.block)
             out = from_cols(traj, self.point_shape)
             return out[0] if single else out
-        x0 = np.asarray(x0, dtype=float)
-        sh = self.point_shape
-        single = x0.shape == sh
-        xb = x0[None] if single else x0
-        if xb.ndim != 1 + len(sh) or xb.shape[1:] != sh:
-            raise ValueError(f"MultiEvaluator.rollout: x must have shape {sh} or (B, {sh}), got {x0.shape}")
-        cols = to_cols(xb, sh)
+        xb, single = self._as_batch(x0, "MultiEvaluator.rollout")
+        cols = to_cols(xb, self.point_shape)
         B, npt = cols.shape
         X = np.empty((B, n_steps + 1, npt))
         t = self._thread()
@@ -490,7 +490,7 @@ class MultiEvaluator:
                 raise FloatingPointError(f"MultiEvaluator.rollout: from {where}, a generated function failed in "
                                          f"step {done + 1} of {n_steps} ({done} steps completed)")
             self._raise("MultiEvaluator.rollout", rc, xc, where)
-        out = from_cols(X.reshape(-1, npt), sh).reshape((B, n_steps + 1) + sh)
+        out = from_cols(X.reshape(-1, npt), self.point_shape).reshape((B, n_steps + 1) + self.point_shape)
         return out[0] if single else out
 
     def set_curves(self, curves, bundles="auto"):
