@@ -36,7 +36,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import se3np
-from .arm import ArmTracker, RingGeometry, curve_vector_from_poses, key_poses
+from .arm import ArmTracker, RingGeometry, arm_curve, curve_vector_from_poses, key_poses
 from .passive_loop import LoopPassiveController, PassiveSettings, cartesian_inertia
 from .controller import ControllerGains, ImpedanceController, PandaSim, external_torque, solve_ik
 from .dsgen import PROJECTION_LENGTH_SCALE, dressing_evaluator
@@ -308,6 +308,13 @@ def start_posture(panda: Panda, curve_start: np.ndarray, offset) -> np.ndarray:
     T0 = se3np.to_se3(curve_start)
     T = T0 * pin.SE3(Rz, np.array([dx, dy, dz]))
     return solve_ik(panda, se3np.from_se3(T), panda.q_neutral)
+
+
+def nominal_evaluator(config: DressingConfig = DressingConfig()):
+    """The generated evaluator of ``config``'s DS on the nominal arm's curve, to pass to
+    :func:`run_case` for several runs (each run retargets it: set_curve, set_damping)."""
+    return dressing_evaluator(arm_curve(ARM_NOMINAL), k_tc=config.k_tc, k_nc=config.k_nc, k_g=config.k_g,
+                              duration=config.T, damping=config.damping)
 
 
 def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=None, panda=None,

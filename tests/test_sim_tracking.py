@@ -16,9 +16,9 @@ pytest.importorskip("example_robot_data", reason="the sim extra (example-robot-d
 
 from cdsm_casadi import SE3, BezierCurve  # noqa: E402
 from cdsm_casadi.extensions.tracking import TrackerSettings  # noqa: E402
-from cdsm_casadi.sim.arm import arm_curve, key_poses  # noqa: E402
-from cdsm_casadi.sim.dressing import (ARM_NOMINAL, DressingConfig, TrackerFault, VariableDamping,  # noqa: E402
-                                      cases, run_case)
+from cdsm_casadi.sim.arm import key_poses  # noqa: E402
+from cdsm_casadi.sim.dressing import (ARM_NOMINAL, DressingConfig, TrackerFault, cases,  # noqa: E402
+                                      nominal_evaluator, run_case)
 from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
 T = 6.0
@@ -32,9 +32,7 @@ def panda():
 
 @pytest.fixture(scope="module")
 def evaluator():
-    from cdsm_casadi.sim.dsgen import dressing_evaluator   # lazy: compiles the C library (sim extra)
-    return dressing_evaluator(arm_curve(ARM_NOMINAL), k_tc=1.0, k_nc=2.0, k_g=8.0, duration=T,
-                              damping=VariableDamping(0.5, 2.0, 0.05))
+    return nominal_evaluator(DressingConfig(T=T))     # compiled once, retargeted by each run
 
 
 def _run(panda, evaluator, guard):

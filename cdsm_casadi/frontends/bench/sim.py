@@ -147,11 +147,9 @@ def run(args) -> int:
 def run_faults(args) -> int:
     """``cdsm bench sim --faults``: see ``cdsm_casadi.sim.fault_bench``."""
     # optional: the sim extra (Pinocchio)
+    from cdsm_casadi.sim.dressing import nominal_evaluator
     from cdsm_casadi.sim.fault_bench import FAULT_CASES, FAULTS, NOT_RUN, bench_config, fault_row, print_table
-    from cdsm_casadi.sim.dsgen import dressing_evaluator
     from cdsm_casadi.sim.robot import load_panda
-    from cdsm_casadi.sim.arm import arm_curve
-    from cdsm_casadi.sim.dressing import ARM_NOMINAL
 
     T = 6.0 if args.T == 10.0 else args.T          # the bench's default T is 6 s (short rows)
     rows = [(c, f) for c in FAULT_CASES for f in FAULTS]
@@ -163,8 +161,7 @@ def run_faults(args) -> int:
                              f"{', '.join(FAULT_CASES)}, faults {', '.join(FAULTS)})")
         rows = want
     base = bench_config(T=T, sim_time=args.sim_time, controller=args.controller)
-    ev = dressing_evaluator(arm_curve(ARM_NOMINAL), k_tc=base.k_tc, k_nc=base.k_nc, k_g=base.k_g,
-                            duration=T, damping=base.damping)
+    ev = nominal_evaluator(base)
     panda = load_panda()
     out_rows = []
     for c, f in rows:
