@@ -312,24 +312,32 @@ int main(void) {
     np.testing.assert_allclose(xn, mds.rollout(x0, 0.01, 40)[-1], rtol=0, atol=TOL_C)
 
 
+def _concurrently(call, n=4):
+    """``[call(0), …, call(n − 1)]``, each from its own thread, all started together (a thread
+    that raises leaves None, which the caller's comparison with the serial results reports)."""
+    got = [None] * n
+    barrier = threading.Barrier(n)
+
+    def work(i):
+        barrier.wait()
+        got[i] = call(i)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return got
+
+
 def test_in_process_calls_are_thread_safe(s2):
     _, mds = s2
     rng = np.random.default_rng(8)
     pts = S2.random_point(rng, 4 * 30)
     chunks = pts.reshape(4, 30, 3)
     serial = [([mds(x) for x in c], mds(c), mds.rollout(c[:2], 0.01, 10)) for c in chunks]
-    got = [None] * 4
-    barrier = threading.Barrier(4)
-
-    def work(i):
-        barrier.wait()
-        got[i] = ([mds(x) for x in chunks[i]], mds(chunks[i]), mds.rollout(chunks[i][:2], 0.01, 10))
-
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    got = _concurrently(lambda i: ([mds(x) for x in chunks[i]], mds(chunks[i]),
+                                   mds.rollout(chunks[i][:2], 0.01, 10)))
     for s, g in zip(serial, got):
         assert all(np.array_equal(a, b) for a, b in zip(s[0], g[0]))
         assert np.array_equal(s[1], g[1]) and np.array_equal(s[2], g[2])
@@ -627,18 +635,7 @@ def test_checked_rollout_thread_safe(s2, tmp_path):
     ev = mds.generate(tmp_path, "mthr")
     pts = S2.random_point(np.random.default_rng(9), 4 * 3).reshape(4, 3, 3)
     serial = [(ev.rollout(c, 0.01, 40), [ev.f(p) for p in c]) for c in pts]
-    got = [None] * 4
-    barrier = threading.Barrier(4)
-
-    def work(i):
-        barrier.wait()
-        got[i] = (ev.rollout(pts[i], 0.01, 40), [ev.f(p) for p in pts[i]])
-
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    got = _concurrently(lambda i: (ev.rollout(pts[i], 0.01, 40), [ev.f(p) for p in pts[i]]))
     for s, g in zip(serial, got):
         assert np.array_equal(s[0], g[0]) and all(np.array_equal(a, b) for a, b in zip(s[1], g[1]))
 
