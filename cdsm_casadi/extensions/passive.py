@@ -121,10 +121,11 @@ from ..core._build import compile_cached
 from ..core._ops import backend
 from ..core.messages import show
 from ..geometry.manifolds import Euclidean, LieGroup
+from .damping import smoothstep
 from .ds import CurveDS
 
 __all__ = ["ISO_UPPER_ARM_FORCE", "ISO_UPPER_ARM_STIFFNESS", "ISO_UPPER_ARM_ENERGY",
-           "PassiveController", "TankState", "StepInfo", "passive_step_function", "compiled_step", "smoothstep"]
+           "PassiveController", "TankState", "StepInfo", "passive_step_function", "compiled_step"]
 
 #: ISO/TS 15066:2016 Table A.2, upper arm and elbow joint: transient contact force (2 × 150 N), N
 ISO_UPPER_ARM_FORCE = 300.0
@@ -138,12 +139,6 @@ PARAMS = ("lambda1", "lambda2", "tank_max", "tank_band", "z_band", "energy_max",
           "speed_eps", "k_nc")
 #: order of the info vector of the generated step
 INFO = ("dissipated", "drawn", "alpha", "beta", "rho", "energy", "guard", "settled")
-
-
-def smoothstep(ops, u):
-    """h(u) = 3u² − 2u³ on u clamped to [0, 1]: C¹, 0 at u ≤ 0, 1 at u ≥ 1."""
-    u = ops.fmin(ops.fmax(u, 0.0), 1.0)
-    return u * u * (3.0 - 2.0 * u)
 
 
 def _law(ops, v, f, fc, V, T, delta, dt, G, Lam, p, n):
@@ -160,16 +155,16 @@ def _law(ops, v, f, fc, V, T, delta, dt, G, Lam, p, n):
     fr = f - fc
     Gv, Gfc, Gfr = ops.matvec(G, v), ops.matvec(G, fc), ops.matvec(G, fr)
     energy = 0.5 * ops.dot(v, ops.matvec(Lam, v)) + lam1 * V + s
-    rho = smoothstep(ops, (emax - energy) / de)
+    rho = smoothstep((emax - energy) / de)
     fd = fc + rho * fr
     Gfd = ops.matvec(G, fd)
     Gw = Gfd / ops.sqrt(ops.dot(fd, Gfd) + eps * eps)
     Dv = lam2 * Gv + (lam1 - lam2) * ops.dot(Gw, v) * Gw
     p_d = ops.dot(v, Dv)                                    # ẋᵀ D ẋ ≥ 0
     z = ops.dot(v, Gfr)
-    alpha = smoothstep(ops, (smax - s) / dlt) * smoothstep(ops, (emax - energy) / de)
-    g = smoothstep(ops, (z + dz) / dz)
-    beta = 1.0 - g * (1.0 - smoothstep(ops, s / dlt))
+    alpha = smoothstep((smax - s) / dlt) * smoothstep((emax - energy) / de)
+    g = smoothstep((z + dz) / dz)
+    beta = 1.0 - g * (1.0 - smoothstep(s / dlt))
     # the guard: never plan to draw more over this tick than the tank holds after its refill
     avail = ops.fmax(s, 0.0) + dt * alpha * p_d
     want = dt * rho * lam1 * z
