@@ -106,27 +106,32 @@ ENVS = {"opposing": _opposing(), "resonant": _resonant(), "random": _random(), "
         "none": lambda t, x, v, rng: np.zeros(3)}
 
 
-def simulate(ds, env, T=5.0, law="passive", ctl=None, seed=0):
+def simulate(ds, env, T=5.0, law="passive", ctl=None, seed=0, refit=None):
     """Run the loop; per-tick arrays: R (received by the environment), W (storage at the tick,
-    the tank settled through the previous one), tank levels, wrenches, points."""
+    the tank settled through the previous one), tank levels, κ, wrenches, points.
+    ``refit = (t, ctl2)``: from t on the loop runs ``ctl2`` (the same law on another curve)
+    with the same tank, as a re-fit to a moved arm does."""
     rng = np.random.default_rng(seed)
     x = ds.curve(np.array([0.0]))[0] + np.array([0.02, 0.0, 0.0])
     v = np.zeros(3)
     tank = TANK_INIT
     n = int(round(T / DT))
-    R, W, level, hold = np.zeros(n + 1), np.zeros(n + 1), np.zeros(n + 1), np.zeros(n + 1)
+    R, W, level, hold, kappa = (np.zeros(n + 1) for _ in range(5))
     wrench, xs = np.zeros((n + 1, 3)), np.zeros((n + 1, 3))
     for k in range(n + 1):
+        if refit is not None and k * DT >= refit[0]:
+            ctl = refit[1]
         if law == "passive":
             F, tank, info = ctl.step(x, v, DT, tank)
-            V, s = info.potential, tank.level
-            held = np.linalg.norm(tank.vector[4:7]) + np.linalg.norm(tank.vector[7:10])   # |D ẋ|, |drive|
+            V, s = tank.kappa * info.potential, tank.level
+            held = np.linalg.norm(tank.vector[5:8]) + np.linalg.norm(tank.vector[8:11])   # |D ẋ|, |drive|
         else:                                          # the paper's F = D_c (f − ẋ), no tank
             f, fc, V = ctl.split(x)
             F, s = LAM1 * (f - v), TANK_INIT
             held = LAM1 * (np.linalg.norm(v) + np.linalg.norm(f - fc))
         W[k] = 0.5 * MASS * v @ v + LAM1 * V + s
         level[k], wrench[k], xs[k] = s, F, x
+        kappa[k] = tank.kappa if law == "passive" else 1.0
         if k == n:
             break
         Fe = env(k * DT, x, v, rng)
@@ -137,7 +142,7 @@ def simulate(ds, env, T=5.0, law="passive", ctl=None, seed=0):
         # ½ λ1 k_NC |Δx|² (semiconcavity of d²) and ½ dt² |a| (|D ẋ| + |drive|)
         hold[k + 1] = hold[k] + 0.5 * LAM1 * ds.k_nc * dx @ dx + 0.5 * DT * DT * np.linalg.norm(a) * held
         x, v = x + dx, v + DT * a
-    return {"R": R, "W": W, "tank": level, "wrench": wrench, "x": xs, "W0": W[0], "hold": hold}
+    return {"R": R, "W": W, "tank": level, "kappa": kappa, "wrench": wrench, "x": xs, "W0": W[0], "hold": hold}
 
 
 @pytest.mark.parametrize("env", ["opposing", "resonant", "random", "stuck"])
@@ -254,7 +259,7 @@ def test_se3_translation(ds_r3):
     for k in range(3001):
         F, tank, info = ctl6.step(np.concatenate([q0, p]), np.concatenate([np.zeros(3), v]), DT, tank)
         assert np.abs(F[:3]).max() < 1e-9
-        W = 0.5 * MASS * v @ v + LAM1 * info.potential + tank.level
+        W = 0.5 * MASS * v @ v + tank.kappa * LAM1 * info.potential + tank.level
         W0 = W if W0 is None else W0
         assert R + W <= W0 + 1e-9 and tank.level >= 0.0
         Fe = env(k * DT, p, v, None)
@@ -274,6 +279,8 @@ def test_generated_c_matches_python(ds_r3, ctl):
         pytest.skip("no C compiler")
     rng = np.random.default_rng(7)
     G, Lam = ctl.metric, ctl.inertia
+    rng_port = np.random.default_rng(8)
+    kappas = []
     assert len(ctl.params) == len(PARAMS)
     x = ds_r3.curve(np.array([0.2]))[0]
     tank = 0.0
@@ -281,18 +288,21 @@ def test_generated_c_matches_python(ds_r3, ctl):
         v = rng.normal(size=3) * 0.3
         x_prev = None if k == 0 else x
         x = ds_r3.curve(rng.uniform(0, 1, 1))[0] + rng.normal(size=3) * 0.05 if k % 10 == 0 else x + DT * v
-        vec = np.zeros(3 * 3 + 4) if k == 0 else tank.vector
-        if k == 0:
-            vec[0] = 0.0
+        vec = cd.extensions.passive.TankState.fresh(0.0, 3).vector if k == 0 else tank.vector
         delta = np.zeros(3) if x_prev is None else x - x_prev
-        F, tank_new, info = ctl.step(x, v, DT, tank)
+        port = 0.0 if k % 7 else float(rng_port.normal()) * 0.05      # ports: in, out, none
+        F, tank_new, info = ctl.step(x, v, DT, tank, port=port)
         f, fc, V = ctl.split(x)
-        Fc, Tc, ic = (np.array(o).ravel() for o in step_c(v, f, fc, V, vec, delta, DT, G, Lam, ctl.params))
+        kin = 0.5 * float(v @ Lam @ v)
+        Fc, Tc, ic = (np.array(o).ravel() for o in step_c(v, f, fc, V, vec, delta, DT, G, kin, port, ctl.params))
         np.testing.assert_allclose(Fc, F, rtol=0, atol=1e-12 * max(1.0, np.abs(F).max()))
         np.testing.assert_allclose(Tc, tank_new.vector, rtol=0, atol=1e-12 * max(1.0, np.abs(Tc).max()))
         np.testing.assert_allclose(ic, [info.dissipated, info.drawn, info.alpha, info.beta, info.rho,
-                                        info.energy, float(info.guard), info.settled], rtol=1e-12, atol=1e-12)
+                                        info.energy, float(info.guard), info.settled, info.kappa],
+                                   rtol=1e-12, atol=1e-12)
         tank = tank_new
+        kappas.append(info.kappa)
+    assert min(kappas) < 0.999, "a port's debt was paid from the spring (κ's branch exercised)"
 
 
 def test_tick_rate_chatter_debt_is_reported(ds_r3, ctl):
@@ -364,3 +374,72 @@ def test_threads_share_nothing(ds_r3, ctl):
         t.join()
     for o in outs:
         np.testing.assert_array_equal(np.array(o), np.array(ref))
+
+
+def _moved(ds, shift):
+    """``ds``'s law on its curve translated by ``shift`` (a re-fit to a moved arm)."""
+    c = ds.curve
+    return cd.CurveDS(BezierCurve(c.manifold, c.base_points + shift, c.w2, c.w3), k_tc=ds.k_tc, k_nc=ds.k_nc,
+                      k_g=ds.k_g, duration=ds.duration)
+
+
+def test_refit_beyond_the_tank_is_paid_by_the_spring(ds_r3, ctl):
+    """A re-fit that moves the curve 12 cm away at once (ΔV = λ1 ½ k_NC d² ≈ 1.9 J, above the
+    tank's 0.5 J): the tank never goes below 0 (κ pays what the tank cannot), the bound
+    R + W ≤ W0 holds across the re-fit (W continuous: the tank and spring pay ΔV), and the robot
+    still reaches the moved curve's end with κ back at 1 (dissipation refills the tank)."""
+    shift = np.array([0.0, 0.12, 0.0])
+    moved = cd.PassiveController(_moved(ds_r3, shift), LAM1, LAM2, TANK_MAX, TANK_INIT, inertia=MASS * np.eye(3))
+    r = simulate(ds_r3, ENVS["none"], ctl=ctl, T=9.0, refit=(1.0, moved))
+    k = int(round(1.0 / DT))
+    assert r["kappa"][k] < 0.9, "the re-fit's debt was paid from the spring"
+    assert r["tank"].min() >= -1e-12
+    assert (r["R"] + r["W"] - r["W0"]).max() <= 1e-9
+    assert r["kappa"][-1] == 1.0
+    goal = ds_r3.curve(np.array([1.0]))[0] + shift
+    assert np.linalg.norm(r["x"][-1] - goal) < 0.01
+
+
+@pytest.mark.parametrize("env", ["opposing", "random"])
+def test_other_ports_are_charged(ds_r3, ctl, env):
+    """A torque the law does not command (a null-space-like spring pulling towards a point,
+    F_p = −k (x − x_p), held over the tick), reported as port = F_pᵀ Δx: the storage balance
+    holds with it as with F_ext alone, and the tank never goes below 0."""
+    rng = np.random.default_rng(9)
+    x = ds_r3.curve(np.array([0.0]))[0] + np.array([0.02, 0.0, 0.0])
+    xp = x + np.array([0.1, -0.1, 0.05])
+    v, tank, port, R = np.zeros(3), TANK_INIT, 0.0, 0.0
+    W0 = None
+    for k in range(3000):
+        F, tank, info = ctl.step(x, v, DT, tank, port=port)
+        W = 0.5 * MASS * v @ v + tank.kappa * LAM1 * info.potential + tank.level
+        W0 = W if W0 is None else W0
+        assert R + W <= W0 + 1e-9
+        assert tank.level >= -1e-12
+        Fe, Fp = ENVS[env](k * DT, x, v, rng), -40.0 * (x - xp)
+        a = (F + Fe + Fp) / MASS
+        dx = DT * v + 0.5 * DT * DT * a
+        R -= Fe @ dx
+        port = float(Fp @ dx)
+        x, v = x + dx, v + DT * a
+
+
+def test_keywords_default_to_the_rigid_body(ds_r3, ctl):
+    """kinetic = ½ ẋᵀ Λ ẋ and delta = x − x_prev passed explicitly give the defaults' tick."""
+    rng = np.random.default_rng(1)
+    x, tank_a, tank_b = ds_r3.curve(np.array([0.3]))[0], 0.2, 0.2
+    for _ in range(20):
+        v = rng.normal(size=3) * 0.2
+        xp = x
+        x = x + DT * v + rng.normal(size=3) * 1e-4
+        Fa, tank_a, _ = ctl.step(x, v, DT, tank_a)
+        d = None if not isinstance(tank_b, cd.extensions.passive.TankState) else x - xp
+        Fb, tank_b, _ = ctl.step(x, v, DT, tank_b, kinetic=0.5 * MASS * float(v @ v), delta=d)
+        np.testing.assert_allclose(Fb, Fa, rtol=0, atol=1e-13 * max(1.0, np.abs(Fa).max()))
+        assert abs(tank_a.level - tank_b.level) <= 1e-15 * max(1.0, abs(tank_a.level)) + 1e-15
+    with pytest.raises(ValueError, match="kinetic"):
+        ctl.step(x, v, DT, tank_a, kinetic=-1.0)
+    with pytest.raises(ValueError, match="port"):
+        ctl.step(x, v, DT, tank_a, port=float("nan"))
+    with pytest.raises(ValueError, match="delta"):
+        ctl.step(x, v, DT, tank_a, delta=np.zeros(2))
