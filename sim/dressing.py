@@ -19,7 +19,15 @@ One run (:func:`run_case`) wires the pieces together, tick by tick (dt = 1 ms):
    to it, all from the generated C evaluator of ``VariableDampingDS`` (:class:`VariableDamping`);
 4. controller: τ of :mod:`cdsm_casadi.sim.controller` (applied), and the same law with the *other* damping
    choice (fixed if variable is applied, and vice versa) for the paper's comparison plots;
-5. dynamics: external push wrench at the TCP, ``pin.aba``, semi-implicit Euler, joint stops.
+5. dynamics: external push wrench at the TCP (the case's pushes, and ``DressingConfig.disturbance``:
+   the adversarial environments of :class:`Disturbance`), ``pin.aba``, semi-implicit Euler, joint stops.
+
+``DressingConfig.audit`` (on with a disturbance) records the energy balance per tick
+(``Result.audit``): what the environment received, R_k = −Σ_j τ_ext,jᵀ (q_{j+1} − q_j); the
+storage W_k = ½ q̇ᵀ M q̇ + κ λ1 V + s (the paper's law: ½ q̇ᵀ M q̇ + λ1 V + s(0), the same
+allowance); and the integrator's energy error of each tick, r_k = ΔK + ΔP_g − (τ + τ_ext −
+b q̇)ᵀ Δq (semi-implicit Euler; from Pinocchio's CRBA and potential energy), whose positive
+part is the slack the passivity bound R_k ≤ W_0 + Σ_{j<k} max(r_j, 0) allows.
 
 Goal behaviour: the DS's ζ(s̃) = 1 − s̃^{k_g} with k_g = 8 (the paper's k_g = 0 would remove the
 propagation term entirely, since s̃⁰ = 1): full speed along the arm, a smooth stop at γ(1), the
@@ -37,7 +45,7 @@ import pinocchio as pin
 
 from . import se3np
 from .arm import ArmTracker, RingGeometry, arm_curve, curve_vector_from_poses, key_poses
-from .passive_loop import LoopPassiveController, PassiveSettings, cartesian_inertia
+from .passive_loop import LoopPassiveController, PassiveSettings
 from .controller import ControllerGains, ImpedanceController, PandaSim, external_torque, solve_ik
 from .dsgen import PROJECTION_LENGTH_SCALE, dressing_evaluator
 from .robot import Panda, load_panda
@@ -236,6 +244,72 @@ class TrackerFault:
 
 
 @dataclass(frozen=True)
+class Disturbance:
+    """An adversarial environment at the TCP (a force, world axes) for t0 ≤ t < t1, to try to
+    break the passivity bound (issue 23, item 4):
+
+    * ``"opposing"``: F = −size v / sqrt(|v|² + v0²), always against the TCP's velocity (the
+      low-speed gain size/v0 stays within the 1 kHz sampling: size/v0 · dt / m ≪ 1);
+    * ``"resonant"``: F = size sin(freq (t − t0)) d, d the unit ``direction`` (default the
+      world y axis); ``freq`` (rad/s) the loop's natural frequency sqrt(λ1 k_NC / m);
+    * ``"random"``: a Gaussian force of std ``size`` per axis, redrawn every ``hold`` seconds
+      (its own generator, seeded by ``seed``);
+    * ``"stuck"``: the garment snags: a spring ``stiffness`` and damper ``damping`` hold the TCP
+      at its position at t0 until t1, then let go.
+    """
+
+    kind: str
+    t0: float
+    t1: float
+    size: float = 20.0               # N (opposing, resonant amplitude, random std)
+    v0: float = 0.05                 # m/s (opposing)
+    freq: float = 8.0                # rad/s (resonant)
+    direction: tuple = (0.0, 1.0, 0.0)
+    hold: float = 0.05               # s (random)
+    stiffness: float = 1e4           # N/m (stuck)
+    damping: float = 50.0            # N s/m (stuck)
+    seed: int = 0
+
+    KINDS = ("opposing", "resonant", "random", "stuck")
+
+    def __post_init__(self):
+        if self.kind not in self.KINDS:
+            raise ValueError(f"Disturbance: unknown kind {show(self.kind)} ({' | '.join(self.KINDS)})")
+        if not (np.isfinite(self.t0) and np.isfinite(self.t1) and 0 <= self.t0 < self.t1):
+            raise ValueError(f"Disturbance: need 0 ≤ t0 < t1, got {show(self.t0)}, {show(self.t1)}")
+        for k in ("size", "v0", "freq", "hold", "stiffness", "damping"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"Disturbance: {k} must be positive and finite, got {show(v)}")
+        d = np.asarray(self.direction, dtype=float)
+        if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) == 0:
+            raise ValueError(f"Disturbance: direction must be a non-zero 3-vector, got {show(self.direction)}")
+
+    def force(self):
+        """A callable (t, p, v) → world force (3,) [N], p, v the TCP's world position and
+        linear velocity; it keeps its own state (the random draws, the snag point)."""
+        state = {"rng": np.random.default_rng(self.seed)}
+        d = np.asarray(self.direction, dtype=float)
+        d = d / np.linalg.norm(d)
+
+        def f(t, p, v):
+            if not (self.t0 <= t < self.t1):
+                return np.zeros(3)
+            if self.kind == "opposing":
+                return -self.size * v / np.sqrt(v @ v + self.v0 * self.v0)
+            if self.kind == "resonant":
+                return self.size * np.sin(self.freq * (t - self.t0)) * d
+            if self.kind == "random":
+                k = int((t - self.t0) / self.hold)
+                if state.get("k") != k:
+                    state["k"], state["F"] = k, state["rng"].normal(size=3) * self.size
+                return state["F"]
+            anchor = state.setdefault("anchor", p.copy())
+            return -self.stiffness * (p - anchor) - self.damping * v
+        return f
+
+
+@dataclass(frozen=True)
 class DressingConfig:
     T: float = 10.0                  # DS duration (phase rate 1/T on the curve)
     k_tc: float = 1.0
@@ -261,6 +335,8 @@ class DressingConfig:
     controller: str = "paper"        # "paper": τ = Jᵀ D_c (D f − ẋ) + … | "passive": the library's
     #                                  PassiveController with a tank (sim/passive_loop.py)
     passive: PassiveSettings = PassiveSettings()   # its gains (controller="passive" only)
+    disturbance: Disturbance | None = None          # an adversarial environment at the TCP
+    audit: bool = False              # record the energy balance (Result.audit; on with a disturbance)
 
 
 @dataclass
@@ -292,7 +368,11 @@ class Result:
     rho: np.ndarray | None = None      # the guard's speed scale per tick (None without the guard)
     passive: dict | None = None        # controller="passive": per tick "tank" (s, J), "dissipated",
     #                                    "drawn" (W), "energy" (E = ½ẋᵀΛẋ + λ1 V + s, J), "budget_rho",
-    #                                    "beta", "wrench" ((m, f) body); None with the paper's law
+    #                                    "beta", "wrench" ((m, f) body), "kappa", "port" (J),
+    #                                    "kinetic" (½ q̇ᵀMq̇, J); None with the paper's law
+    audit: dict | None = None          # the energy balance (see the module): per tick "received"
+    #                                    R (J), "storage" W (J), "residual" r (J), "slack" (J),
+    #                                    "external_power" (W, τ_extᵀ q̇), "force" (disturbance, N, world)
 
     def curve_at(self, t: float) -> np.ndarray:
         """The curve vector in force at time t."""
@@ -354,10 +434,20 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
     passive = None
     if cfg.controller == "passive":
         passive = LoopPassiveController(CurveDS(curve0, k_tc=cfg.k_tc, k_nc=cfg.k_nc, k_g=cfg.k_g,
-                                                duration=cfg.T), cfg.passive)
-        tank = passive.tank_init
-        prec = {k: np.empty(n) for k in ("tank", "dissipated", "drawn", "energy", "budget_rho", "beta")}
+                                                duration=cfg.T), cfg.passive, panda.model)
+        prec = {k: np.empty(n) for k in ("tank", "dissipated", "drawn", "energy", "budget_rho", "beta",
+                                         "kappa", "port", "kinetic")}
         prec["wrench"] = np.empty((n, 6))
+    audit = cfg.audit or cfg.disturbance is not None
+    disturb = cfg.disturbance.force() if cfg.disturbance is not None else None
+    if audit:
+        arec = {k: np.empty(n) for k in ("received", "storage", "residual", "external_power")}
+        arec["force"] = np.zeros((n, 3))
+        adata = panda.model.createData()
+        lam1_paper = float(cfg.gains.D_c[0])             # the paper's spring λ1 V, V as the passive law's
+        G_paper = np.diag([cfg.gains.D_c[3] / lam1_paper] * 3 + [1.0] * 3)
+        s_paper = cfg.passive.tank_init
+        received = 0.0
     q0 = start_posture(panda, vec[:7], cfg.start_offset)
     ctrl = ImpedanceController(panda, cfg.gains, q_posture=q0)
     sim = PandaSim(panda, q0, dt=cfg.dt, joint_damping=cfg.joint_damping)
@@ -455,22 +545,49 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         tau_cmp = np.clip(J.T @ (Dc * (cmp_[SWAP] - nu)) + tau_sec, -ctrl.tau_max, ctrl.tau_max)
         if passive is not None:                      # the paper's law (above) becomes the comparison
             tau_cmp = tau
-            passive.set_ds(app, se3np.log(x, pi))
-            lam = cartesian_inertia(model, data, q, J, cfg.passive.inertia_reg)
-            wrench, tank, pinfo = passive.step(x, nu[SWAP], cfg.dt, tank, inertia=lam)
-            tau = np.clip(J.T @ wrench[SWAP] + tau_sec, -ctrl.tau_max, ctrl.tau_max)
-            prec["tank"][k], prec["dissipated"][k], prec["drawn"][k] = tank.level, pinfo.dissipated, pinfo.drawn
+            wrench, pinfo = passive.tick(q, v, J, nu[SWAP], app, se3np.log(x, pi), cfg.dt)
+            tau = passive.torque(J, wrench, tau_sec, ctrl.tau_max)
+            prec["tank"][k], prec["dissipated"][k], prec["drawn"][k] = pinfo.level, pinfo.dissipated, pinfo.drawn
             prec["energy"][k], prec["budget_rho"][k], prec["beta"][k] = pinfo.energy, pinfo.rho, pinfo.beta
-            prec["wrench"][k] = wrench
+            prec["kappa"][k], prec["port"][k], prec["kinetic"][k] = pinfo.kappa, pinfo.port, pinfo.kinetic
+            prec["wrench"][k] = passive.scale * wrench
         c3 = clock()
-        # 5. dynamics (+ push)
+        # 5. dynamics (+ push, + disturbance)
         tot = tau
+        ext = None
         for k0, k1, w in pushes:
             if k0 <= k < k1:
                 tau_ext = external_torque(J, oMf.rotation, w)
-                tot = tau + tau_ext
+                ext = tau_ext
+        if disturb is not None:
+            F_d = disturb(t, oMf.translation, oMf.rotation @ nu[:3])
+            if F_d.any():
+                tau_d = external_torque(J, oMf.rotation, np.concatenate([F_d, np.zeros(3)]))
+                ext = tau_d if ext is None else ext + tau_d
+            arec["force"][k] = F_d
+        if ext is not None:
+            tot = tau + ext
+        if audit:
+            Ma = pin.crba(model, adata, q)
+            kin0 = 0.5 * float(v @ (np.triu(Ma) + np.triu(Ma, 1).T) @ v)
+            pg0 = float(pin.computePotentialEnergy(model, adata, q))
+            v_old, q_old = v.copy(), q.copy()
+            if passive is not None:
+                arec["storage"][k] = kin0 + pinfo.kappa * cfg.passive.lambda1 * pinfo.potential + pinfo.level
+            else:
+                xi = se3np.log(x, pi)
+                arec["storage"][k] = kin0 + 0.5 * lam1_paper * cfg.k_nc * float(xi @ G_paper @ xi) + s_paper
+            arec["received"][k] = received
+            arec["external_power"][k] = 0.0 if ext is None else float(ext @ v)
         rec["q"][k] = q
         sim.step(tot)
+        if audit:
+            dq = sim.q - q_old
+            Mb = pin.crba(model, adata, sim.q)
+            received -= 0.0 if ext is None else float(ext @ dq)
+            arec["residual"][k] = (0.5 * float(sim.v @ (np.triu(Mb) + np.triu(Mb, 1).T) @ sim.v) - kin0
+                                   + float(pin.computePotentialEnergy(model, adata, sim.q)) - pg0
+                                   - float((tot - sim.joint_damping * v_old) @ dq))
         c4 = clock()
         t_ctrl += (c1 - c0) + (c3 - c2)
         t_ds += c2 - c1
@@ -505,11 +622,21 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         stats["passive"] = {"tank_min": float(prec["tank"].min()), "tank_end": float(prec["tank"][-1]),
                             "energy_max_seen": float(prec["energy"].max()), "energy_max": passive.energy_max,
                             "budget_rho_min": float(prec["budget_rho"].min()),
-                            "peak_wrench_force": float(np.linalg.norm(prec["wrench"][:, 3:], axis=1).max())}
+                            "peak_wrench_force": float(np.linalg.norm(prec["wrench"][:, 3:], axis=1).max()),
+                            "kappa_min": float(prec["kappa"].min()), "implementation": passive.implementation}
+    if audit:
+        slack = np.concatenate([[0.0], np.cumsum(np.maximum(arec["residual"], 0.0))[:-1]])
+        margin = arec["storage"][0] + slack - arec["received"]
+        arec["slack"] = slack
+        stats["audit"] = {"bound_J": float(arec["storage"][0]), "received_max_J": float(arec["received"].max()),
+                          "integrator_slack_J": float(slack[-1]), "margin_min_J": float(margin.min()),
+                          "passivity_violations": int(np.count_nonzero(margin < -1e-9)),
+                          "storage_excess_max_J": float((arec["storage"] + arec["received"] - arec["storage"][0]
+                                                         - slack).max())}
     return Result(case, cfg, np.arange(n) * cfg.dt, rec["q"], rec["x"], rec["f"], rec["xd"], rec["xd_cmp"],
                   rec["twist"], s_rec, d_rec, dp_rec, rec["pi"], rec["tau"], rec["tau_cmp"], D_rec,
                   cam_t[:ic], kp_true[:ic], kp_est[:ic], conf[:ic], np.array(curve_t), np.array(curve_vec),
-                  goal, stats, rho_rec, prec if passive is not None else None)
+                  goal, stats, rho_rec, prec if passive is not None else None, arec if audit else None)
 
 
 

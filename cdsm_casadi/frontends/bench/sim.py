@@ -19,6 +19,11 @@ solved again by each shipped solver (DAQP, qpOASES, OSQP, PROXQP through CasADi 
 time per solve and the largest difference from DAQP's solution, and the unconstrained
 minimiser (a damped least-squares step, ``numpy.linalg.solve``) with how often it breaks a
 bound or a collision row.
+
+``--faults``: the dressing under tracker faults (``cdsm_casadi.sim.fault_bench``);
+``--passivity``: the passivity bound tried to break with adversarial forces, the paper's law
+against the passive one, and the tank's cost on the nominal cases
+(``cdsm_casadi.sim.passivity_bench``; ``bench_sim_passivity.json``).
 """
 from __future__ import annotations
 
@@ -46,14 +51,19 @@ def add_arguments(p):
     p.add_argument("--refits", type=int, default=2000)
     p.add_argument("--out", default=None,
                    help="JSON output (default results/bench_sim.json, mobile: results/bench_sim_mobile.json; "
-                        "--faults: a directory, default results/, gets bench_sim_faults.json)")
+                        "--faults / --passivity: a directory, default results/, gets bench_sim_faults.json / "
+                        "bench_sim_passivity.json)")
     p.add_argument("--faults", action="store_true",
                    help="franka: cases iii and v × tracker faults with the guard on: one table + JSON")
+    p.add_argument("--passivity", action="store_true",
+                   help="franka: the passivity bound under adversarial forces (paper vs passive law) and the "
+                        "tank's cost on cases i–v: two tables + JSON")
     p.add_argument("--controller", default="passive", choices=("paper", "passive"),
                    help="--faults: the Franka controller (default passive)")
     p.add_argument("--sim-time", type=float, default=13.0, help="--faults: simulated time per row [s] (default 13)")
     p.add_argument("--only", action="append", default=[], metavar="CASE:FAULT",
-                   help="--faults: run only these rows (repeatable), e.g. v:dropout_0.5s")
+                   help="--faults: run only these rows (repeatable), e.g. v:dropout_0.5s; --passivity: "
+                        "ADVERSARY:LAW (e.g. opposing:paper) or nominal:CASE")
 
 
 def run(args) -> int:
@@ -65,8 +75,12 @@ def run(args) -> int:
                          "pip install -e '.[sim]'") from None
     if args.robot == "mobile":
         return run_mobile(args)
+    if args.faults and args.passivity:
+        raise SystemExit("cdsm bench sim: --faults and --passivity are two benches; run them one at a time")
     if args.faults:
         return run_faults(args)
+    if args.passivity:
+        return run_passivity(args)
     if args.case is None:
         args.case = "iii"
     if args.case in MOBILE_CASES:
@@ -176,6 +190,51 @@ def run_faults(args) -> int:
     d = Path(args.out or "results/")
     d.mkdir(parents=True, exist_ok=True)
     path = d / "bench_sim_faults.json"
+    atomic_write_text(path, json.dumps(out, indent=1))
+    print(f"wrote {path}")
+    return 0
+
+
+def run_passivity(args) -> int:
+    """``cdsm bench sim --passivity``: see ``cdsm_casadi.sim.passivity_bench``."""
+    # optional: the sim extra (Pinocchio)
+    from cdsm_casadi.sim.dressing import DressingConfig, nominal_evaluator
+    from cdsm_casadi.sim.passivity_bench import (ADVERSARIES, CONTROLLERS, NOMINAL_CASES, adversary_row,
+                                                 nominal_row, print_tables)
+    from cdsm_casadi.sim.robot import load_panda
+
+    adv = [(a, c) for a in ADVERSARIES for c in CONTROLLERS]
+    nom = list(NOMINAL_CASES)
+    if args.only:
+        want = [tuple(o.split(":", 1)) for o in args.only]
+        bad = [o for o, w in zip(args.only, want) if w not in adv and not (w[0] == "nominal" and w[1:] and w[1] in nom)]
+        if bad:
+            raise SystemExit(f"cdsm bench sim --passivity: --only {bad[0]} is not a row (ADVERSARY:LAW with "
+                             f"{', '.join(ADVERSARIES)} × {', '.join(CONTROLLERS)}, or nominal:CASE with "
+                             f"{', '.join(NOMINAL_CASES)})")
+        adv = [w for w in want if w in adv]
+        nom = [w[1] for w in want if w[0] == "nominal"]
+    base = DressingConfig(T=args.T)
+    ev = nominal_evaluator(base)
+    panda = load_panda()
+    adv_rows = [adversary_row(a, c, ev, panda, base=base) for a, c in adv]
+    nom_rows = [nominal_row(c, ev, panda, base=base) for c in nom]
+    print(f"passivity of F_ext ↦ ẋ in the Franka loop, T = {args.T:g} s, case (i) with the camera's re-fits; "
+          f"bound: W(0) + the integrator's slack, every tick")
+    print_tables(adv_rows, nom_rows)
+    passive_rows = [r for r in adv_rows if r["controller"] == "passive"]
+    paper_rows = [r for r in adv_rows if r["controller"] == "paper"]
+    out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()}, "T": args.T,
+           "adversarial": adv_rows, "nominal": nom_rows,
+           "passive_violations_total": sum(r["passivity_violations"] for r in passive_rows),
+           "paper_violations_total": sum(r["passivity_violations"] for r in paper_rows),
+           "targets": {"passive_zero_violations": all(r["passivity_violations"] == 0 for r in passive_rows),
+                       "paper_violates_somewhere": any(r["passivity_violations"] > 0 for r in paper_rows)
+                       if paper_rows else None,
+                       "nominal_within_10pct": all(r["within_10pct"] for r in nom_rows) if nom_rows else None}}
+    d = Path(args.out or "results/")
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / "bench_sim_passivity.json"
     atomic_write_text(path, json.dumps(out, indent=1))
     print(f"wrote {path}")
     return 0
