@@ -1,7 +1,16 @@
 """The passive controller in the Franka dressing loop and the ``cdsm sim dressing`` flags (issue 23,
 item 4): ``DressingConfig(controller="passive")`` against the paper's law on the nominal cases
 (iii) and (v): end pose error and finish time within 10 %; the tank carried across the ticks and
-recorded; the ``--fault`` / ``--controller`` parsing; the default stays the paper's law."""
+recorded; the ``--fault`` / ``--controller`` parsing; the default stays the paper's law.
+
+Passivity tried to break in the loop (``cdsm_casadi.sim.passivity_bench``): each adversary
+against the passive law, at every tick, R(t) ≤ W(0) + slack(t) + 1e-9 J, where the slack is
+the positive part of the integrator's own energy error (semi-implicit Euler, measured per tick
+from Pinocchio's M(q) and potential energy; the only error the balance leaves, since the law
+settles each tick's exact joint work) and 1e-9 J the rounding of ≈ 10⁴ sums of terms ≤ 1 J;
+the same audit on the paper's law must show a violation (else the test could not fail). The
+audit's R is checked against an independent sum of the disturbance force times the TCP's
+recorded displacement."""
 from __future__ import annotations
 
 import argparse
@@ -14,9 +23,11 @@ pytest.importorskip("example_robot_data", reason="the sim extra (example-robot-d
 
 from cdsm_casadi.extensions.tracking import TrackerSettings  # noqa: E402
 from cdsm_casadi.sim import cli  # noqa: E402
+from cdsm_casadi.sim import dressing as cd_dressing  # noqa: E402
 from cdsm_casadi.sim.dressing import (DressingConfig, TrackerFault, cases, finish_time, metrics,  # noqa: E402
                                       nominal_evaluator, run_case)
-from cdsm_casadi.sim.passive_loop import PassiveSettings  # noqa: E402
+from cdsm_casadi.sim.passive_loop import LoopPassiveController, PassiveSettings  # noqa: E402
+from cdsm_casadi.sim.passivity_bench import ADVERSARIES, adversary_row  # noqa: E402
 from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
 T = 10.0
@@ -83,3 +94,75 @@ def test_cli_flags():
         with pytest.raises(SystemExit):
             cli.parse_fault(bad)
     assert DressingConfig().controller == "paper"
+
+
+@pytest.mark.parametrize("kind", ADVERSARIES)
+def test_passive_law_keeps_the_bound_under_adversaries(panda, evaluator, kind):
+    """Opposing, resonant, random forces and a stuck garment (6 s: the stuck one released at 3 s):
+    no tick where the environment has received more than W(0) + the integrator's slack; the
+    storage never exceeds W(0) + what the environment put in (the law creates no energy); the
+    tank never in debt; E above E_max only by what the environment put in."""
+    row = adversary_row(kind, "passive", evaluator, panda, sim_time=6.0)
+    assert row["passivity_violations"] == 0 and row["margin_min_J"] >= -1e-9, row
+    assert row["storage_excess_max_J"] <= 1e-9, row
+    assert row["tank_min_J"] >= -1e-12, row
+    assert not row["above_budget_beyond_environment"], row
+    assert row["integrator_slack_J"] < 1e-2 * row["bound_J"], "the slack is small against the bound"
+    if kind == "stuck":
+        assert row["release_under_budget"], row
+
+
+def test_paper_law_breaks_the_bound(panda, evaluator):
+    """The paper's τ = Jᵀ D_c (D f − ẋ) against the opposing force over the whole motion: the
+    environment receives more than W(0) + slack (the propagation term is nobody's gradient)."""
+    row = adversary_row("opposing", "paper", evaluator, panda, sim_time=12.0)
+    assert row["passivity_violations"] > 0 and row["margin_min_J"] < -0.1, row
+    assert row["storage_excess_max_J"] > 0.1, row
+
+
+def test_audit_received_matches_force_times_displacement(panda, evaluator):
+    """R from the audit (−Σ τ_extᵀ Δq) against −Σ F · Δp from the recorded world force and TCP
+    positions: equal up to the O(dt²) per tick of evaluating the force at the tick's start."""
+    cfg = DressingConfig(T=T, sim_time=3.0, controller="passive",
+                         disturbance=cd_dressing.Disturbance("random", 0.5, 3.0))
+    res = run_case(cases(T)["i"], cfg, evaluator=evaluator, panda=panda)
+    F, p = res.audit["force"], res.x[:, 4:]
+    indep = -np.concatenate([[0.0], np.cumsum(np.einsum("ij,ij->i", F[:-1], np.diff(p, axis=0)))])
+    work = np.abs(np.einsum("ij,ij->i", F[:-1], np.diff(p, axis=0))).sum()
+    assert work > 0.05, "the force did work"
+    np.testing.assert_allclose(res.audit["received"], indep, rtol=0, atol=2e-3 * work)
+
+
+def test_loop_law_in_c_equals_python(panda):
+    """The loop's generated-C tick and the library's Python tick, fed the same joint states and
+    DS terms (random, with saturation), give the same wrench, tank and κ to 1e-12."""
+    import pinocchio as pin                  # lazy: the sim extra (above)
+    from cdsm_casadi.extensions.ds import CurveDS
+    from cdsm_casadi.sim.dressing import ARM_NOMINAL
+    from cdsm_casadi.sim.arm import arm_curve
+    ds = CurveDS(arm_curve(ARM_NOMINAL), k_nc=2.0, duration=T)
+    rng = np.random.default_rng(3)
+    loops = [LoopPassiveController(ds, PassiveSettings(), panda.model, compiled=c) for c in (True, False)]
+    if loops[0].implementation != "generated C":
+        pytest.skip("no C compiler")
+    model, data = panda.model, panda.model.createData()
+    q = panda.q_neutral.copy()
+    for k in range(40):
+        q = q + rng.normal(size=7) * 1e-3
+        v = rng.normal(size=7) * 0.5
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacement(model, data, panda.tcp)
+        J = pin.getFrameJacobian(model, data, panda.tcp, pin.LOCAL)
+        xdot = (J @ v)[[3, 4, 5, 0, 1, 2]]
+        f, xi = rng.normal(size=6) * 0.1, rng.normal(size=6) * 0.02
+        rest = rng.normal(size=7) * 5.0
+        outs = []
+        for lp in loops:
+            F, info = lp.tick(q, v, J, xdot, f, xi, 1e-3)
+            tau = lp.torque(J, F, rest, panda.tau_max)
+            outs.append((F, tau, info.level, info.kappa))
+        (F0, t0, s0, k0), (F1, t1, s1, k1) = outs
+        np.testing.assert_allclose(F0, F1, rtol=0, atol=1e-12 * max(1.0, np.abs(F1).max()))
+        np.testing.assert_allclose(t0, t1, rtol=0, atol=1e-12 * max(1.0, np.abs(t1).max()))
+        assert abs(s0 - s1) <= 1e-12 and abs(k0 - k1) <= 1e-12
+        assert np.all(np.abs(t0) <= panda.tau_max * (1 + 1e-12))
