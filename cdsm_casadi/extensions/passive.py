@@ -49,7 +49,9 @@ evaluated on the curve of tick k), and ``port``: what the other power ports put 
 (s_k' < 0) is paid from the spring, κ_k = max(0, κ_{k−1} + s_k'/(λ1 V_k)) (at x fixed, lowering
 the stiffness moves λ1 Δκ V from the spring into the tank: W is unchanged); otherwise κ
 recovers towards 1 by at most ``stiffness_rate`` dt a tick and half the tank; s_k = s_k' −
-λ1 (κ_k − κ_{k−1}) V_k. So the level is ≥ 0 after every tick, unless the spring holds less
+λ1 (κ_k − κ_{k−1}) V_k, capped at s_max (α stops the storing smoothly before; what a tick's
+settling still brings above s_max, e.g. a re-fit that moves the curve closer, is let go: W
+only decreases). So the level is ≥ 0 after every tick, unless the spring holds less
 than the debt (V_k ≈ 0 or κ = 0): a debt is then kept, never hidden (β = 0 while s ≤ 0; the
 dissipation repays it). Then β, α, ρ are computed from s_k, and the guard lowers β for this
 tick so that the planned draw dt ρβλ1 z does not exceed s_k + dt α P_D (``info.guard``); what
@@ -176,6 +178,7 @@ def _law(ops, v, f, fc, V, T, delta, dt, G, kinetic, port, p, n):
     dk = ops.where(spring > 1e-15, dk, ops.where(s >= 0.0, krate * dt, 0.0))
     kappa = ops.fmin(1.0, ops.fmax(0.0, k_prev + dk))
     s = s - spring * (kappa - k_prev)
+    s = ops.fmin(s, smax)            # what a full tank cannot take is let go (W only decreases)
     fr = f - fc
     Gv, Gfc, Gfr = ops.matvec(G, v), ops.matvec(G, fc), ops.matvec(G, fr)
     energy = kinetic + kappa * spring + s

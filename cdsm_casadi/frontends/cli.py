@@ -9,6 +9,7 @@
     cdsm bench phase       phase modulation (speed limit) over the 26 LASA S² shapes
     cdsm bench codegen     latency of the generated C evaluator (C, ctypes, casadi.external, VM)
     cdsm bench damping     variable damping: covariance → SPD curve build time, D(x)f(x) latency
+    cdsm bench passive     latency of the passive impedance tick (energy tank, budget): C loop, Python
     cdsm bench sim         real-time factor of the Franka dressing torque loop (--robot mobile: the mobile manipulator's)
     cdsm codegen CURVE_FILE --out DIR   generate and compile a C evaluator of a curve's DS
     cdsm fit DEMOS... --manifold SE3 --out SKILL_DIR
@@ -55,6 +56,7 @@ BENCHES = {
     "codegen": "codegen",
     "phase": "phase",
     "damping": "damping",
+    "passive": "passive",
     "sim": "sim",
 }
 
