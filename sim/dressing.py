@@ -4,7 +4,8 @@ One run (:func:`run_case`) wires the pieces together, tick by tick (dt = 1 ms):
 
 1. camera (30 Hz): true keypoints (static, moving to a new configuration, or moving
    continuously) + Gaussian noise, a confidence, occasional dropouts (confidence < 0.9 and a
-   wrong estimate: a jump); :class:`cdsm_casadi.sim.arm.ArmTracker` keeps the last good estimate; when it
+   wrong estimate: a jump), delivered ``Camera.latency`` later (default 0: in the same tick)
+   stamped with its capture time; :class:`cdsm_casadi.sim.arm.ArmTracker` keeps the last good estimate; when it
    changes, the arm curve is rebuilt in closed form and the generated evaluator re-targeted
    with ``set_curve`` (no recompilation). With ``DressingConfig.guard`` (a
    :class:`cdsm_casadi.extensions.tracking.TrackerSettings`; default None: the tracker above,
@@ -30,6 +31,7 @@ k_NC log_x(π(x)) holds the pose there against pushes.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -187,7 +189,13 @@ def cases(T: float = 10.0) -> dict[str, Case]:
 
 @dataclass(frozen=True)
 class Camera:
-    """30 Hz keypoint tracker: noise, confidence, dropouts (with a wrong, jumped estimate)."""
+    """30 Hz keypoint tracker: noise, confidence, dropouts (with a wrong, jumped estimate), latency.
+
+    A frame is captured every :meth:`frame_ticks` loop ticks (rate rounded to the loop's tick:
+    33 ms at 30 Hz and dt = 1 ms) and handed to the tracker (or the guard) ``latency`` seconds
+    later (rounded to a tick), stamped with its capture time: the curve re-fit from a frame
+    captured at t happens at t + latency. ``latency = 0`` delivers it in the tick it is captured.
+    """
 
     rate: float = 30.0
     noise: float = 0.002             # std of each coordinate [m]
@@ -195,6 +203,21 @@ class Camera:
     dropout_duration: tuple = (0.1, 0.4)
     jump: float = 0.08               # size of the wrong estimate during a dropout [m]
     threshold: float = 0.9           # tracker confidence threshold
+    latency: float = 0.0             # capture → delivery to the tracker [s]
+
+    def __post_init__(self):
+        if not (np.isfinite(self.rate) and self.rate > 0):
+            raise ValueError(f"Camera: rate must be positive, got {show(self.rate)}")
+        if not (np.isfinite(self.latency) and self.latency >= 0):
+            raise ValueError(f"Camera: latency must be finite and ≥ 0 s, got {show(self.latency)}")
+
+    def frame_ticks(self, dt: float) -> int:
+        """Loop ticks between two frames (≥ 1)."""
+        return max(int(round(1.0 / (self.rate * dt))), 1)
+
+    def latency_ticks(self, dt: float) -> int:
+        """Loop ticks from a frame's capture to its delivery."""
+        return int(round(self.latency / dt))
 
     def schedule(self, t_end: float, rng) -> list[tuple[float, float]]:
         out, t = [], 0.0
@@ -285,7 +308,7 @@ class Result:
     keypoints_true: np.ndarray
     keypoints_est: np.ndarray
     confidence: np.ndarray
-    curve_t: np.ndarray     # times of curve rebuilds
+    curve_t: np.ndarray     # times of curve rebuilds (a frame's delivery: capture + latency)
     curve_vec: np.ndarray   # (K, 38) curve vectors (BezierCurve.to_vector layout)
     goal: np.ndarray        # γ(1) of the final curve
     stats: dict = field(default_factory=dict)
@@ -293,6 +316,8 @@ class Result:
     passive: dict | None = None        # controller="passive": per tick "tank" (s, J), "dissipated",
     #                                    "drawn" (W), "energy" (E = ½ẋᵀΛẋ + λ1 V + s, J), "budget_rho",
     #                                    "beta", "wrench" ((m, f) body); None with the paper's law
+    curve_stamp: np.ndarray | None = None   # capture time of the frame each curve was built from
+    #                                         (curve_t − curve_stamp = the camera's latency; 0 at start)
 
     def curve_at(self, t: float) -> np.ndarray:
         """The curve vector in force at time t."""
@@ -365,7 +390,9 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
     Dc = ctrl.Dc
     LOCAL = pin.LOCAL
 
-    cam_every = max(int(round(1.0 / (cam.rate * cfg.dt))), 1)
+    cam_every = cam.frame_ticks(cfg.dt)
+    cam_delay = cam.latency_ticks(cfg.dt)
+    in_flight = deque()                      # captured frames (delivery tick, stamp, est, c)
     drop = cam.schedule(sim_time, rng)
     pushes = [(int(round(p.t0 / cfg.dt)), int(round(p.t1 / cfg.dt)), np.asarray(p.wrench, float))
               for p in case.pushes]
@@ -376,7 +403,7 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
     s_rec, d_rec, dp_rec, D_rec = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     n_cam = (n + cam_every - 1) // cam_every
     cam_t, kp_true, kp_est, conf = np.empty(n_cam), np.empty((n_cam, 3, 3)), np.empty((n_cam, 3, 3)), np.empty(n_cam)
-    curve_t, curve_vec = [0.0], [vec.copy()]
+    curve_t, curve_stamp, curve_vec = [0.0], [0.0], [vec.copy()]
     t_ds = t_ctrl = t_dyn = t_cam = 0.0
     refit_times = []
     clock = time.perf_counter
@@ -407,8 +434,14 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
                         c = max(c, 0.95)
             cam_t[ic], kp_true[ic], kp_est[ic], conf[ic] = t, true, est, c
             ic += 1
+            in_flight.append((k + cam_delay, t, est, c))
+            t_cam += clock() - c0
+        # ... delivered to the tracker (or the guard) after the latency, stamped with its capture
+        while in_flight and in_flight[0][0] <= k:
+            c0 = clock()
+            _, stamp, est, c = in_flight.popleft()
             if guard is not None:
-                gf = guard.update(t, est, confidence=c >= cam.threshold)
+                gf = guard.update(stamp, est, confidence=c >= cam.threshold, now=t)
                 new_keypoints = gf.keypoints if gf.changed else None
             else:
                 new_keypoints = tracker.keypoints if tracker.update(est, c) else None
@@ -418,6 +451,7 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
                 ev.set_curve(vec, **gains)
                 refit_times.append(clock() - r0)
                 curve_t.append(t)
+                curve_stamp.append(stamp)
                 curve_vec.append(vec)
                 switched = True
             t_cam += clock() - c0
@@ -509,7 +543,7 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
     return Result(case, cfg, np.arange(n) * cfg.dt, rec["q"], rec["x"], rec["f"], rec["xd"], rec["xd_cmp"],
                   rec["twist"], s_rec, d_rec, dp_rec, rec["pi"], rec["tau"], rec["tau_cmp"], D_rec,
                   cam_t[:ic], kp_true[:ic], kp_est[:ic], conf[:ic], np.array(curve_t), np.array(curve_vec),
-                  goal, stats, rho_rec, prec if passive is not None else None)
+                  goal, stats, rho_rec, prec if passive is not None else None, np.array(curve_stamp))
 
 
 
