@@ -7,11 +7,14 @@
     cdsm sim dressing --robot mobile --case far  # the mobile manipulator → results/sim/mobile_far_*
     cdsm sim dressing --case iii --controller passive          # the passive law with an energy tank
     cdsm sim dressing --case v --fault dropout:1.5:2.0 --fault jump:3.0:3.1:0.15   # the guard on
+    cdsm sim dressing --case v --guard --latency 0.1             # frames reach the guard 100 ms late
     cdsm sim dressing --robot mobile --case all  # near, side, far, move, sway + mobile_summary.json
 
 Per case: ``case_<c>.json`` (figures: distance after each push, time back within 1 cm, end
-pose error, peak torque, loop timings), ``case_<c>_{se3,twists,torques,distance}.png`` and
-``case_<c>.html`` (meshcat animation, self-contained; ``--no-html`` skips it). The mobile
+pose error, peak torque, loop timings), ``case_<c>_{se3,twists,torques,distance}.png`` (with
+``--controller passive`` also ``case_<c>_passive.png``: tank, power flows, energy budget, force)
+and ``case_<c>.html`` (meshcat animation, self-contained, with the tank's gauge for the passive
+controller; ``--no-html`` skips it). The mobile
 manipulator (``--robot mobile``): ``mobile_<c>.json`` (end pose error, time to finish, distance to
 the curve, the elbow reconfiguration, limit margins, loop timings),
 ``mobile_<c>_{path,velocities,distance}.png`` and ``mobile_<c>.html``.
@@ -66,6 +69,9 @@ def add_arguments(parser) -> None:
     p.add_argument("--fault", action="append", default=[], metavar="KIND:T0:T1[:SIZE]",
                    help="franka: inject a tracker fault (dropout | jump, SIZE in m, default 0.15) for "
                         "T0 ≤ t < T1 [s]; repeatable; implies --guard")
+    p.add_argument("--latency", type=float, default=0.0, metavar="S",
+                   help="franka: camera latency [s]: each frame reaches the tracker S after its capture, "
+                        "stamped with its capture time (default 0)")
 
 
 def parse_fault(text: str):
@@ -152,8 +158,8 @@ def run(args) -> int:
         raise SystemExit(f"cdsm sim dressing: --case {args.case} is not a case of --robot {args.robot} "
                          f"(choose from {', '.join(valid)}, all)")
     if args.robot == "mobile":
-        if args.controller != "paper" or args.guard or args.fault:
-            raise SystemExit("cdsm sim dressing: --controller, --guard and --fault are for --robot franka")
+        if args.controller != "paper" or args.guard or args.fault or args.latency:
+            raise SystemExit("cdsm sim dressing: --controller, --guard, --fault and --latency are for --robot franka")
         return run_mobile(args)
     faults = tuple(parse_fault(f) for f in args.fault)
     # optional: the sim extra (Pinocchio, meshcat)
@@ -164,9 +170,12 @@ def run(args) -> int:
         raise SystemExit("cdsm sim dressing: --T must be positive")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        camera = Camera(noise=args.noise, dropout_rate=args.dropout_rate, latency=args.latency)
+    except ValueError as exc:
+        raise SystemExit(f"cdsm sim dressing: {exc}") from None
     cfg = DressingConfig(T=args.T, sim_time=args.sim_time, seed=args.seed, fixed_damping=args.fixed_damping,
-                         damping=VariableDamping(0.5, 2.0, args.threshold),
-                         camera=Camera(noise=args.noise, dropout_rate=args.dropout_rate))
+                         damping=VariableDamping(0.5, 2.0, args.threshold), camera=camera)
     if args.controller != "paper":
         cfg = replace(cfg, controller=args.controller)
     if args.guard or faults:

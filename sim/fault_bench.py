@@ -1,18 +1,23 @@
 """``cdsm bench sim --faults``: the dressing under tracker faults, the tracker guard on (issue 23,
 item 4): cases (iii) and (v) × the faults of :data:`FAULTS`, one row each.
 
-Faults (frames at 30 Hz; :class:`cdsm_casadi.sim.dressing.TrackerFault` and the camera's noise):
+Faults (frames at 30 Hz, captured every 33 ticks of 1 ms: :meth:`Camera.frame_ticks`;
+:class:`cdsm_casadi.sim.dressing.TrackerFault` and the camera's own settings):
 
 * ``none``: the guard on, no injected fault (the sim camera's noise stays; its own random
   dropouts are off in the bench's base config, :func:`bench_config`, so each row holds its fault only);
-* ``jump_15cm_3frames``: all three keypoints offset 15 cm (a confident wrong estimate) for 3 frames;
+* ``jump_10cm_1frame``, ``jump_15cm_3frames``, ``jump_20cm_5frames`` (:data:`JUMPS`): all three
+  keypoints offset by 10 / 15 / 20 cm along one random direction (a confident wrong estimate) in
+  exactly 1 / 3 / 5 consecutive frames, the first captured at or after ``t0`` — the issue's
+  "keypoint jumps of 10–20 cm for 1–5 frames" at its corners and its middle;
 * ``dropout_0.5s``, ``dropout_2s``: no keypoints for 0.5 s / 2 s;
 * ``outliers_5pct``: 5 % of the frames (drawn with the row's seed) each a one-frame 15 cm jump of
   one random keypoint;
+* ``latency_100ms``: every frame delivered to the guard 100 ms after its capture, stamped with
+  its capture time (``Camera(latency=0.1)``), the whole run;
 * ``noise_3x``: the camera's keypoint noise tripled (2 → 6 mm std).
 
-100 ms latency is not run: the sim's camera has no latency model (the guard itself handles
-stamps; ``tests/test_tracking.py``). Fault windows start at ``fault_t0`` (default 1.5 s).
+Fault windows start at ``t0`` (default 1.5 s).
 
 Row fields (JSON; names say what they hold): ``success`` (dressed: TCP position within
 ``success_tol`` of γ(1) of the true arm at the end), ``end_error_m``, ``holding_still_at_end``
@@ -36,8 +41,10 @@ from cdsm_casadi.core.messages import show
 from cdsm_casadi.extensions.tracking import TrackerSettings
 
 FAULT_CASES = ("iii", "v")
-FAULTS = ("none", "jump_15cm_3frames", "dropout_0.5s", "dropout_2s", "outliers_5pct", "noise_3x")
-NOT_RUN = {"latency_100ms": "the sim's camera has no latency model"}
+#: jump faults: name → (offset [m], consecutive frames)
+JUMPS = {"jump_10cm_1frame": (0.10, 1), "jump_15cm_3frames": (0.15, 3), "jump_20cm_5frames": (0.20, 5)}
+FAULTS = ("none", *JUMPS, "dropout_0.5s", "dropout_2s", "outliers_5pct", "latency_100ms", "noise_3x")
+NOT_RUN: dict = {}      # issue 23's faults not run here, with the reason (none left)
 
 
 def bench_config(T: float = 6.0, sim_time: float = 13.0, controller: str = "passive", seed: int = 0) -> DressingConfig:
@@ -47,14 +54,22 @@ def bench_config(T: float = 6.0, sim_time: float = 13.0, controller: str = "pass
                           camera=Camera(dropout_rate=0.0))
 
 
+def frame_window(base: DressingConfig, t0: float, frames: int) -> tuple[float, float]:
+    """[a, b) holding exactly ``frames`` consecutive camera frames of ``base``, the first one
+    captured at or after ``t0`` (margins of a quarter and a half frame against rounding)."""
+    period = base.camera.frame_ticks(base.dt) * base.dt
+    j0 = max(int(np.ceil(t0 / period - 1e-9)), 1)
+    return (j0 - 0.25) * period, (j0 + frames - 0.5) * period
+
+
 def fault_config(name: str, base: DressingConfig, t0: float = 1.5) -> DressingConfig:
     """``base`` with the guard on and the fault ``name`` injected (see the module)."""
-    frame = 1.0 / base.camera.rate
     cfg = replace(base, guard=base.guard or TrackerSettings())
     if name == "none":
         return cfg
-    if name == "jump_15cm_3frames":
-        return replace(cfg, faults=(TrackerFault("jump", t0, t0 + 2.5 * frame, size=0.15),))
+    if name in JUMPS:
+        size, frames = JUMPS[name]
+        return replace(cfg, faults=(TrackerFault("jump", *frame_window(base, t0, frames), size=size),))
     if name == "dropout_0.5s":
         return replace(cfg, faults=(TrackerFault("dropout", t0, t0 + 0.5),))
     if name == "dropout_2s":
@@ -62,10 +77,13 @@ def fault_config(name: str, base: DressingConfig, t0: float = 1.5) -> DressingCo
     if name == "outliers_5pct":
         rng = np.random.default_rng([base.seed, 5])
         sim_time = base.sim_time if base.sim_time is not None else 16.0
-        frames = np.nonzero(rng.uniform(size=int(sim_time / frame)) < 0.05)[0]
-        return replace(cfg, faults=tuple(TrackerFault("jump", k * frame - 0.25 * frame, k * frame + 0.5 * frame,
+        period = base.camera.frame_ticks(base.dt) * base.dt
+        frames = np.nonzero(rng.uniform(size=int(sim_time / period)) < 0.05)[0]
+        return replace(cfg, faults=tuple(TrackerFault("jump", *frame_window(base, k * period, 1),
                                                       size=0.15, keypoints=(int(rng.integers(3)),))
                                          for k in frames if k > 0))
+    if name == "latency_100ms":
+        return replace(cfg, camera=replace(cfg.camera, latency=0.1))
     if name == "noise_3x":
         return replace(cfg, camera=replace(cfg.camera, noise=3.0 * cfg.camera.noise))
     raise ValueError(f"fault_config: unknown fault {show(name)} (one of {', '.join(FAULTS)})")
@@ -105,13 +123,13 @@ def fault_row(case_name: str, fault: str, base: DressingConfig, evaluator, panda
 
 def print_table(rows: list[dict]) -> None:
     """One table: a row per (case, fault)."""
-    head = (f"{'case':<5}{'fault':<19}{'ok':<4}{'end err':>9}{'peak v':>9}{'peak F':>8}{'max Δxd':>9}"
+    head = (f"{'case':<5}{'fault':<20}{'ok':<4}{'end err':>9}{'peak v':>9}{'peak F':>8}{'max Δxd':>9}"
             f"{'resume':>8}{'ρ min':>7}{'tank min':>10}")
     print(head)
     print("-" * len(head))
     for r in rows:
         res = "—" if r["time_to_resume_s"] is None else f"{r['time_to_resume_s']:.2f} s"
         tank = "—" if r["tank_min_J"] is None else f"{r['tank_min_J']:.3f} J"
-        print(f"{r['case']:<5}{r['fault']:<19}{'yes' if r['success'] else 'no':<4}{1000 * r['end_error_m']:>6.1f} mm"
+        print(f"{r['case']:<5}{r['fault']:<20}{'yes' if r['success'] else 'no':<4}{1000 * r['end_error_m']:>6.1f} mm"
               f"{r['peak_tcp_speed_m_s']:>7.3f}/s{r['peak_command_force_N']:>6.1f} N{r['max_twist_step']:>9.4f}"
               f"{res:>8}{r['rho_min']:>7.2f}{tank:>10}")

@@ -1,5 +1,6 @@
 """Figures of a dressing run, after the paper's ``fig:experiment_SE3``,
-``fig:experiment_twists_over_time`` and ``fig:experiment_torques_over_time``."""
+``fig:experiment_twists_over_time`` and ``fig:experiment_torques_over_time``; with the passive
+controller, its tank, power flows, energy budget and force over time (:func:`plot_passive`)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,7 +10,7 @@ import numpy as np
 from cdsm_casadi import SE3, BezierCurve
 from cdsm_casadi import SE3
 
-PINK, BLUE, GRAY, LIGHTBLUE, VIOLET = "#d6336c", "#1c7ed6", "#868e96", "#74c0fc", "#5f3dc4"
+PINK, BLUE, GRAY, LIGHTBLUE, VIOLET, ORANGE = "#d6336c", "#1c7ed6", "#868e96", "#74c0fc", "#5f3dc4", "#f76707"
 
 
 def _curve_points(vec, n=120):
@@ -166,11 +167,124 @@ def plot_distance(res, path):
     return Path(path)
 
 
+def _shade_windows(ax, res, labels=False):
+    """Pushes (gray) and injected tracker faults (orange) as shaded time windows."""
+    for i, p in enumerate(res.case.pushes):
+        ax.axvspan(p.t0, p.t1, color=GRAY, alpha=0.2, lw=0, label="push" if labels and i == 0 else None)
+    t_end = float(res.t[-1])
+    for i, f in enumerate(res.config.faults):
+        if f.t0 <= t_end:
+            ax.axvspan(f.t0, min(f.t1, t_end), color=ORANGE, alpha=0.18, lw=0,
+                       label="tracker fault" if labels and i == 0 else None)
+
+
+#: Result.passive's per-tick records that :func:`plot_passive` draws by name; others that are
+#: (n,) series are drawn as extra curves (a power port [W] in the power panel, anything else on
+#: the budget panel's unit axis)
+_PASSIVE_KNOWN = ("tank", "dissipated", "drawn", "energy", "budget_rho", "beta", "wrench")
+
+
+HEADROOM = 1.4      # y-axis top over the largest value drawn, the legends sit above the curves
+
+
+def plot_passive(res, path):
+    """The passive controller over time (``res.passive``, ``DressingConfig(controller="passive")``):
+
+    1. tank level s [J] with s_max and the low band δ = s_max/10 where drawing fades (the
+       controller's default), β (the draw switch) on the right axis;
+    2. power flows [W]: dissipated ẋᵀDẋ (fills the tank) and drawn from it (the non-conservative
+       power), and any recorded port (a per-tick ``*port*`` series);
+    3. energy budget: E = ½ẋᵀΛẋ + λ1 V + s [J] against E_max and E_max − ΔE (where the DS speed
+       starts to be scaled), the budget's ρ (and the tracker guard's ρ, if on) on the right axis;
+    4. the command force |F| [N] (the force part of the passive law's wrench).
+
+    Pushes (gray) and injected tracker faults (orange) shaded. Raises ValueError for a run
+    without the passive controller.
+    """
+    pa = res.passive
+    if pa is None:
+        raise ValueError("plot_passive: the run has no passive-controller records (controller='paper')")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
+    import matplotlib
+    matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
+    import matplotlib.pyplot as plt
+    ps = res.config.passive
+    t, n = res.t, res.t.size
+    extra = {k: np.asarray(v) for k, v in pa.items()
+             if k not in _PASSIVE_KNOWN and np.shape(v) == (n,)}
+    ports = {k: v for k, v in extra.items() if "port" in k}
+    scalars = {k: v for k, v in extra.items() if k not in ports}
+    fig, axs = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    for ax in axs:
+        _shade_windows(ax, res, labels=ax is axs[0])
+    ax = axs[0]
+    ax.plot(t, pa["tank"], color=VIOLET, lw=1.2, label="tank level s")
+    ax.axhline(ps.tank_max, color="k", ls="--", lw=0.8, label=f"s_max = {ps.tank_max:g} J")
+    ax.axhline(ps.tank_max / 10, color="k", ls=":", lw=0.8, label="low band δ = s_max/10")
+    ax.set_ylabel("tank [J]", fontsize=8)
+    top = HEADROOM * max(ps.tank_max, float(np.max(pa["tank"])))   # room for the legend above
+    ax.set_ylim(min(0.0, float(np.min(pa["tank"]))) - 0.02 * ps.tank_max, top)
+    ax2 = ax.twinx()
+    ax2.plot(t, pa["beta"], color=GRAY, lw=0.8)
+    ax2.set_ylim(-0.05, HEADROOM)
+    ax2.set_ylabel("β", color=GRAY, fontsize=8)
+    ax2.tick_params(labelsize=7, colors=GRAY)
+    ax.legend(fontsize=7, loc="upper center", ncol=3)
+    ax = axs[1]
+    ax.plot(t, pa["dissipated"], color=BLUE, lw=1, label="dissipated ẋᵀDẋ (fills the tank)")
+    ax.plot(t, pa["drawn"], color=PINK, lw=1, label="drawn from the tank")
+    for k, v in ports.items():
+        ax.plot(t, v, lw=1, label=k)
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_ylabel("power [W]", fontsize=8)
+    ax.legend(fontsize=7, loc="upper right")
+    ax = axs[2]
+    e_max = ps.energy_max
+    band = e_max / 5 if ps.energy_band is None else ps.energy_band
+    ax.plot(t, pa["energy"], color=VIOLET, lw=1.2, label="E = ½ẋᵀΛẋ + λ1 V + s")
+    ax.axhline(e_max, color="k", ls="--", lw=0.8, label=f"E_max = {e_max:g} J")
+    ax.axhline(e_max - band, color="k", ls=":", lw=0.8, label="E_max − ΔE (speed scaling starts)")
+    ax.set_ylim(0.0, HEADROOM * max(e_max, float(np.max(pa["energy"]))))
+    ax.set_ylabel("energy [J]", fontsize=8)
+    ax2 = ax.twinx()
+    ax2.plot(t, pa["budget_rho"], color=GRAY, lw=1, label="budget ρ")
+    if res.rho is not None:
+        ax2.plot(t, res.rho, color=ORANGE, lw=1, ls="--", label="guard ρ")
+    for k, v in scalars.items():
+        ax2.plot(t, v, lw=0.8, label=k)
+    ax2.set_ylim(-0.05, HEADROOM)
+    ax2.set_ylabel("ρ", color=GRAY, fontsize=8)
+    ax2.tick_params(labelsize=7, colors=GRAY)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center", ncol=3)
+    ax = axs[3]
+    force = np.linalg.norm(np.asarray(pa["wrench"])[:, 3:], axis=1)
+    ax.plot(t, force, color=PINK, lw=1, label=f"|F| (peak {force.max():.1f} N)")
+    ax.set_ylabel("command force [N]", fontsize=8)
+    ax.legend(fontsize=7, loc="upper right")
+    axs[0].set_title(f"{res.case.title}: passive controller, energy tank and budget "
+                     "(pushes gray, tracker faults orange)", fontsize=8)
+    axs[-1].set_xlabel("t [s]")
+    for ax in axs:
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
 def save_all(res, out_dir, stem):
+    """The run's figures: ``<stem>_{se3,twists,torques,distance}.png``, and ``<stem>_passive.png``
+    with the passive controller."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    return [plot_se3(res, out / f"{stem}_se3.png"), plot_twists(res, out / f"{stem}_twists.png"),
-            plot_torques(res, out / f"{stem}_torques.png"), plot_distance(res, out / f"{stem}_distance.png")]
+    files = [plot_se3(res, out / f"{stem}_se3.png"), plot_twists(res, out / f"{stem}_twists.png"),
+             plot_torques(res, out / f"{stem}_torques.png"), plot_distance(res, out / f"{stem}_distance.png")]
+    if res.passive is not None:
+        files.append(plot_passive(res, out / f"{stem}_passive.png"))
+    return files
 
 
 # -- the mobile manipulator (sim.mobile_dressing.MobileResult) --------------------------------
