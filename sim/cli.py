@@ -92,7 +92,8 @@ def parse_fault(text: str):
 
 
 def viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: int = 40) -> dict:
-    """Decimate a run to ``fps`` frames and ≤ ``curve_rate`` curve snapshots per second."""
+    """Decimate a run to ``fps`` frames and ≤ ``curve_rate`` curve snapshots per second (and the
+    tank's level, for the passive controller: ``tank`` of :func:`cdsm_casadi.sim.viz.build_scene`)."""
     step = max(int(round(1.0 / (fps * res.config.dt))), 1)
     idx = np.arange(0, res.t.size, step)
     ic = np.clip(np.searchsorted(res.cam_t, res.t[idx], side="right") - 1, 0, None)
@@ -105,9 +106,12 @@ def viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: i
             snaps_t.append(tc)
             snaps.append(BezierCurve.from_vector(M, 2, vec)(s))
             last = tc
-    return dict(t=res.t[idx], q=res.q[idx], ee=res.x[idx],
-                curve=(np.array(snaps_t), np.array(snaps)), keypoints=res.keypoints_true[ic],
-                pushes=[p.as_dict() for p in res.case.pushes], fps=fps, title=res.case.title)
+    out = dict(t=res.t[idx], q=res.q[idx], ee=res.x[idx],
+               curve=(np.array(snaps_t), np.array(snaps)), keypoints=res.keypoints_true[ic],
+               pushes=[p.as_dict() for p in res.case.pushes], fps=fps, title=res.case.title)
+    if getattr(res, "passive", None) is not None:       # the passive controller: the tank's gauge
+        out["tank"] = (res.t[idx], res.passive["tank"][idx], float(res.config.passive.tank_max))
+    return out
 
 
 def mobile_viz_inputs(res, fps: float = 30.0) -> dict:

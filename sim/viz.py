@@ -26,6 +26,10 @@ Scene tree (paths under ``/meshcat/scene``)::
     arm/{shoulder,elbow,wrist} spheres; arm/{upper,fore}: cylinders (animated)
     curve/<k>                  snapshot k of the SE(3) curve: magenta tube + pose triads,
                                visible while it is the current curve
+    tank/frame                 the energy tank's gauge beside the robot: an outline whose top is
+                               the tank's capacity s_max, a tick at the low band (s_max/10)
+    tank/level/{ok,low}        its level: a column whose height (a scale track of tank/level) is
+                               s(t)/s_max of the gauge, green, red while below the low band
 """
 from __future__ import annotations
 
@@ -55,7 +59,7 @@ from pinocchio.visualize import MeshcatVisualizer
 from ._chromium import ChromiumNotFound, find_chromium, screenshot  # noqa: F401 (re-exported)
 from cdsm_casadi.core.messages import show
 
-__all__ = ["export_html", "open_live", "screenshot", "build_scene", "scene_html",
+__all__ = ["export_html", "open_live", "screenshot", "build_scene", "scene_html", "tank_fraction",
            "SceneRecorder", "LiveVisualizer", "ChromiumNotFound", "COLORS"]
 
 #: 0xRRGGBB colours of the scene (the curve's magenta is what the visual check looks for)
@@ -68,6 +72,9 @@ COLORS = {
     "arrow": 0xD62728,
     "floor": 0xB0B0B0,
     "base_path": 0x2F9E44,
+    "tank": 0x37B24D,
+    "tank_low": 0xE03131,
+    "tank_frame": 0x495057,
 }
 CURVE_TUBE_RADIUS = 0.01       # m
 TRAIL_TUBE_RADIUS = 0.003      # m
@@ -85,6 +92,14 @@ MAX_TRAIL_POINTS = 2000
 CAMERA_DIRECTION = np.array([1.0, -0.7, 0.8])
 CAMERA_FOV_DEG = 75.0          # meshcat's default PerspectiveCamera (vertical)
 ANIMATION_NODE = "~animation"   # under /meshcat/scene, created last: see build_scene
+#: the tank's gauge: bottom centre on the floor (world x, y) beside the robot (to its left, past
+#: the shoulder: seen upright from the default camera, clear of the robot), height of a full tank, column width
+TANK_GAUGE_XY = (0.1, 0.8)
+TANK_GAUGE_HEIGHT = 0.4        # m, = s_max
+TANK_GAUGE_WIDTH = 0.07        # m
+TANK_LOW = 0.1                 # the low band, a share of s_max: the passive controller's default
+#                                tank band δ = s_max/10, where its draw from the tank fades out
+TANK_MIN_SCALE = 1e-3          # an empty (or indebted) tank's column: flat, not a zero scale
 
 
 # -- input validation ----------------------------------------------------------------------
@@ -126,7 +141,7 @@ def _times(name, t) -> np.ndarray:
 
 
 def _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps,
-              floor_path=None) -> dict[str, Any]:
+              floor_path=None, tank=None) -> dict[str, Any]:
     if not isinstance(model, pin.Model):
         raise TypeError(f"model: expected a pinocchio.Model, got {type(model).__name__}")
     if not isinstance(visual_model, pin.GeometryModel):
@@ -156,6 +171,7 @@ def _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps,
     out["keypoints"] = None if keypoints is None else _array("keypoints", keypoints, (n, 3, 3))
     out["pushes"] = [_push(i, p) for i, p in enumerate(pushes)]
     out["floor_path"] = None if floor_path is None else _array("floor_path", floor_path, (None, 2))
+    out["tank"] = None if tank is None else _tank(tank)
     if out["pushes"] and out["ee"] is None:
         raise ValueError("pushes: marking pushes needs the end-effector poses (ee)")
     if isinstance(fps, bool) or not (isinstance(fps, numbers.Real) and np.isfinite(fps)
@@ -163,6 +179,17 @@ def _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps,
         raise ValueError(f"fps: expected a positive number, got {show(fps)}")
     out["fps"] = float(fps)   # a plain float: it goes into the msgpack'd animation clip
     return out
+
+
+def _tank(tank) -> tuple[np.ndarray, np.ndarray, float]:
+    if not isinstance(tank, tuple) or len(tank) != 3:
+        raise ValueError("tank: expected a tuple (t, level, tank_max)")
+    tt = _times("tank t", tank[0])
+    level = _array("tank level", tank[1], (tt.size,))
+    cap = float(_array("tank_max", tank[2], ()))
+    if not cap > 0:
+        raise ValueError(f"tank_max: expected a positive number, got {show(cap)}")
+    return tt, level, cap
 
 
 def _push(i, p) -> dict[str, Any]:
@@ -332,15 +359,15 @@ def _fit_camera(pts: np.ndarray, direction: np.ndarray, fill: float = 0.6,
 
 
 def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoints=None,
-                pushes=(), fps=30, title="", floor_path=None) -> dict[str, Any]:
+                pushes=(), fps=30, title="", floor_path=None, tank=None) -> dict[str, Any]:
     """Draw the scene into the meshcat ``vis`` and set its animation; return a summary.
 
     Arguments as :func:`export_html`. The summary holds ``frames`` (animation frames), ``duration``
-    (s), ``center`` (world point at the viewer's origin), ``camera`` (camera position, world) and
-    ``curve_snapshots`` (drawn).
+    (s), ``center`` (world point at the viewer's origin), ``camera`` (camera position, world),
+    ``curve_snapshots`` (drawn) and ``tank`` (the gauge drawn).
     """
 
-    d = _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps, floor_path)
+    d = _validate(model, visual_model, t, q, ee, curve, keypoints, pushes, fps, floor_path, tank)
     t, q, fps = d["t"], d["q"], d["fps"]
     duration = float(t[-1] - t[0])
     nf = int(np.floor(duration * fps + 1e-9)) + 1
@@ -359,6 +386,8 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
         pts.append(d["keypoints"].reshape(-1, 3))
     if d["floor_path"] is not None:
         pts.append(np.column_stack([d["floor_path"], np.zeros(len(d["floor_path"]))]))
+    if d["tank"] is not None:
+        pts.append(_tank_corners())
     pts = np.concatenate(pts)
     lo, hi = pts.min(0), pts.max(0)
     center = 0.5 * (lo + hi)
@@ -444,6 +473,10 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
     if d["curve"] is not None:
         n_snap = _draw_curve(root, anim, d["curve_t"], d["curve"], tf)
 
+    # the energy tank's gauge
+    if d["tank"] is not None:
+        _draw_tank(root, anim, *d["tank"], tf)
+
     # the animation last, on a node created last: meshcat's scene walk (what a browser that
     # connects later, and static_html, receive) then sends it after every object it drives,
     # instead of first (the root node's slot). Defensive: with meshcat 0.3.2 an animation sent
@@ -452,7 +485,7 @@ def build_scene(vis, model, visual_model, t, q, *, ee=None, curve=None, keypoint
     if nf > 1:
         _set_animation_last(root, anim)
     return {"frames": nf, "duration": duration, "center": center, "camera": cam + center,
-            "curve_snapshots": n_snap, "title": title}
+            "curve_snapshots": n_snap, "tank": d["tank"] is not None, "title": title}
 
 
 def _place_arm(node, kp: np.ndarray, animated: bool):
@@ -547,6 +580,58 @@ def _draw_curve(root, anim, curve_t, curves, tf) -> int:
                 anim.at_frame(node, last + 1)[str(int(s))].set_property("visible", "boolean",
                                                                            False)
     return len(shown)
+
+
+def _tank_corners() -> np.ndarray:
+    """The 8 corners (8, 3) of the gauge's outline (world)."""
+    x, y = TANK_GAUGE_XY
+    h = TANK_GAUGE_WIDTH / 2
+    return np.array([[x + a, y + b, z] for z in (0.0, TANK_GAUGE_HEIGHT) for a in (-h, h) for b in (-h, h)])
+
+
+def tank_fraction(level: np.ndarray, tank_max: float) -> np.ndarray:
+    """The gauge column's height scale: s / s_max, at least TANK_MIN_SCALE (an empty tank's,
+    or one in the discrete-time debt below 0, is drawn flat), not capped above (an overfull
+    tank shows above the outline)."""
+    return np.maximum(np.asarray(level, dtype=float) / tank_max, TANK_MIN_SCALE)
+
+
+def _draw_tank(root, anim, tt, level, tank_max, tf) -> None:
+    """The gauge (see the scene tree): ``tank/level`` sits at the gauge's bottom and carries the
+    height as a scale track (z: s/s_max), so its child columns, each a box of the full height
+    from z = 0 up, grow from the floor; the green and the red column switch visibility at the
+    low band (keys at the switches only)."""
+    c = _tank_corners()
+    edges = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
+    seg = [c[i] for e in edges for i in e]
+    x, y = TANK_GAUGE_XY
+    h = 0.75 * TANK_GAUGE_WIDTH
+    z_low = TANK_LOW * TANK_GAUGE_HEIGHT
+    seg += [[x - h, y, z_low], [x + h, y, z_low], [x, y - h, z_low], [x, y + h, z_low]]
+    root["tank/frame"].set_object(mg.LineSegments(mg.PointsGeometry(np.array(seg, np.float32).T),
+                                                  mg.LineBasicMaterial(color=COLORS["tank_frame"], linewidth=2)))
+    node = root["tank/level"]
+    w = 0.8 * TANK_GAUGE_WIDTH
+    Tc = np.eye(4)
+    Tc[2, 3] = TANK_GAUGE_HEIGHT / 2
+    for name, col in (("ok", COLORS["tank"]), ("low", COLORS["tank_low"])):
+        node[name].set_object(mg.Box([w, w, TANK_GAUGE_HEIGHT]), _phong(col, opacity=0.85, transparent=True))
+        node[name].set_transform(Tc)
+    lf = _resample(tt, level, tf)
+    frac, low = tank_fraction(lf, tank_max), lf < TANK_LOW * tank_max
+    T0 = np.eye(4)
+    T0[:3, 3] = [x, y, 0.0]
+    T0[:3, :3] = np.diag([1.0, 1.0, frac[0]])
+    node.set_transform(T0)
+    node["ok"].set_property("visible", not bool(low[0]))
+    node["low"].set_property("visible", bool(low[0]))
+    if len(tf) > 1:
+        for k in range(len(tf)):
+            anim.at_frame(root, k)["tank/level"].set_property("scale", "vector3", [1.0, 1.0, float(frac[k])])
+        for k in [0] + [int(i) + 1 for i in np.flatnonzero(low[1:] != low[:-1])]:
+            frame = anim.at_frame(node, k)
+            frame["ok"].set_property("visible", "boolean", not bool(low[k]))
+            frame["low"].set_property("visible", "boolean", bool(low[k]))
 
 
 class _SetAnimationAt(SetAnimation):
@@ -683,7 +768,7 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
 
 # -- public entry points -------------------------------------------------------------------
 def export_html(path, model, visual_model, t, q, *, ee=None, curve=None, keypoints=None,
-                pushes=(), fps=30, title="", floor_path=None) -> pathlib.Path:
+                pushes=(), fps=30, title="", floor_path=None, tank=None) -> pathlib.Path:
     """Write the animated scene as one self-contained HTML file; return its path.
 
     model, visual_model : Pinocchio ``Model`` and ``GeometryModel`` of the robot.
@@ -696,20 +781,22 @@ def export_html(path, model, visual_model, t, q, *, ee=None, curve=None, keypoin
         effector while active and orange points on the trail (needs ``ee``).
     fps : animation frame rate (the trajectory is resampled linearly). title : page title.
     floor_path : (K, 2) points (x, y) drawn as a green path on the floor (the mobile base's).
+    tank : ``(t (L,), level (L,), tank_max)``: an energy tank's level over time [J] and its
+        capacity, drawn as a gauge beside the robot (``tank/`` in the scene tree).
 
     Raises ``ValueError``/``TypeError`` naming the offending input (shape, NaN, order).
     """
     path = pathlib.Path(path)
     vis = meshcat.Visualizer(window=SceneRecorder(title))
     build_scene(vis, model, visual_model, t, q, ee=ee, curve=curve, keypoints=keypoints,
-                pushes=pushes, fps=fps, title=title, floor_path=floor_path)
+                pushes=pushes, fps=fps, title=title, floor_path=floor_path, tank=tank)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(vis.static_html(), encoding="utf-8")
     return path
 
 
 def open_live(model, visual_model, t, q, *, ee=None, curve=None, keypoints=None, pushes=(),
-              fps=30, title="", zmq_url: str | None = None, floor_path=None) -> "LiveVisualizer":
+              fps=30, title="", zmq_url: str | None = None, floor_path=None, tank=None) -> "LiveVisualizer":
     """Start a meshcat server, draw the scene, print its URL; the animation plays in every
     browser that opens it (use the viewer's Animations › play / reset to replay).
 
@@ -722,7 +809,7 @@ def open_live(model, visual_model, t, q, *, ee=None, curve=None, keypoints=None,
     vis = LiveVisualizer(window=window)
     try:
         build_scene(vis, model, visual_model, t, q, ee=ee, curve=curve, keypoints=keypoints,
-                    pushes=pushes, fps=fps, title=title, floor_path=floor_path)
+                    pushes=pushes, fps=fps, title=title, floor_path=floor_path, tank=tank)
     except BaseException:
         vis.close()
         raise
