@@ -172,12 +172,12 @@ def run(args) -> int:
     from .robot import load_panda
     if not (np.isfinite(args.T) and args.T > 0):
         raise SystemExit("cdsm sim dressing: --T must be positive")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     try:
         camera = Camera(noise=args.noise, dropout_rate=args.dropout_rate, latency=args.latency)
     except ValueError as exc:
         raise SystemExit(f"cdsm sim dressing: {exc}") from None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     cfg = DressingConfig(T=args.T, sim_time=args.sim_time, seed=args.seed, fixed_damping=args.fixed_damping,
                          damping=VariableDamping(0.5, 2.0, args.threshold), camera=camera)
     if args.controller != "paper":

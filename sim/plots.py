@@ -45,7 +45,8 @@ def plot_se3(res, path):
     import matplotlib.pyplot as plt
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
-    t_snap = res.case.pushes[0].t0 if res.case.pushes else res.t[-1]
+    pushes = [p for p in res.case.pushes if p.t0 <= res.t[-1]]     # those of a shortened run too
+    t_snap = pushes[0].t0 if pushes else res.t[-1]
     C = _curve_points(res.curve_at(t_snap))
     ax.plot(C[:, 4], C[:, 5], C[:, 6], color=VIOLET, lw=2.5, label=f"curve (t = {t_snap:.1f} s)")
     Mx = SE3(0.1).to_matrix(C[::20])
@@ -64,8 +65,8 @@ def plot_se3(res, path):
         Y = X.copy()
         Y[~mask] = np.nan
         ax.plot(Y[:, 0], Y[:, 1], Y[:, 2], color=col, lw=1.8, label=lab)
-    for p in res.case.pushes:
-        j = np.searchsorted(res.t, p.t0)
+    for p in pushes:
+        j = min(int(np.searchsorted(res.t, p.t0)), res.t.size - 1)
         w = np.asarray(p.wrench)
         if np.linalg.norm(w[:3]) > 0:
             d = 0.05 * w[:3] / np.linalg.norm(w[:3])
@@ -168,14 +169,15 @@ def plot_distance(res, path):
 
 
 def _shade_windows(ax, res, labels=False):
-    """Pushes (gray) and injected tracker faults (orange) as shaded time windows."""
-    for i, p in enumerate(res.case.pushes):
-        ax.axvspan(p.t0, p.t1, color=GRAY, alpha=0.2, lw=0, label="push" if labels and i == 0 else None)
+    """Pushes (gray) and injected tracker faults (orange) as shaded time windows (those of a
+    shortened run's time span only)."""
     t_end = float(res.t[-1])
-    for i, f in enumerate(res.config.faults):
-        if f.t0 <= t_end:
-            ax.axvspan(f.t0, min(f.t1, t_end), color=ORANGE, alpha=0.18, lw=0,
-                       label="tracker fault" if labels and i == 0 else None)
+    for kind, windows, color, alpha in (("push", res.case.pushes, GRAY, 0.2),
+                                        ("tracker fault", res.config.faults, ORANGE, 0.18)):
+        shown = [w for w in windows if w.t0 <= t_end]
+        for i, w in enumerate(shown):
+            ax.axvspan(w.t0, min(w.t1, t_end), color=color, alpha=alpha, lw=0,
+                       label=kind if labels and i == 0 else None)
 
 
 #: Result.passive's per-tick records that :func:`plot_passive` draws by name; others that are

@@ -39,6 +39,7 @@ import html as _html
 import numbers
 import os
 import pathlib
+import re
 import signal
 import subprocess
 import sys
@@ -59,7 +60,7 @@ from pinocchio.visualize import MeshcatVisualizer
 from ._chromium import ChromiumNotFound, find_chromium, screenshot  # noqa: F401 (re-exported)
 from cdsm_casadi.core.messages import show
 
-__all__ = ["export_html", "open_live", "screenshot", "build_scene", "scene_html", "tank_fraction",
+__all__ = ["export_html", "open_live", "screenshot", "build_scene", "scene_html", "scene_commands", "tank_fraction",
            "SceneRecorder", "LiveVisualizer", "ChromiumNotFound", "COLORS"]
 
 #: 0xRRGGBB colours of the scene (the curve's magenta is what the visual check looks for)
@@ -764,6 +765,17 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
 </body>
 </html>
 """
+
+
+def scene_commands(page: str) -> list[dict]:
+    """The meshcat commands inlined in a page of :func:`scene_html` (what :func:`export_html`
+    writes), decoded, in the page's order: the inverse of :func:`scene_html`, to inspect an
+    exported scene. Raises ValueError for a page without the command list."""
+    start = page.find("var commands = [")
+    end = page.find("];", start)
+    if start < 0 or end < 0:
+        raise ValueError("scene_commands: not a page of cdsm_casadi.sim.viz.scene_html (no command list)")
+    return [umsgpack.unpackb(base64.b64decode(b)) for b in re.findall(r'"([A-Za-z0-9+/=]+)"', page[start:end])]
 
 
 # -- public entry points -------------------------------------------------------------------

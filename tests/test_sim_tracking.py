@@ -4,7 +4,8 @@ With ``DressingConfig(guard=TrackerSettings())`` the case ends dressed (within 1
 shoulder pose of the true arm) after braking to a stop in the dropout and resuming; the desired
 twist's largest step between two ticks stays small. The same faults without the guard take the
 jumped estimate (a confident one), move the curve's goal by 15 cm and step the desired twist: the
-comparison the test can fail on.
+comparison the test can fail on. A camera latency delays every re-fit by exactly the latency and
+builds the same curves from the same frames (their capture stamps recorded).
 """
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ pytest.importorskip("example_robot_data", reason="the sim extra (example-robot-d
 from cdsm_casadi import SE3, BezierCurve  # noqa: E402
 from cdsm_casadi.extensions.tracking import TrackerSettings  # noqa: E402
 from cdsm_casadi.sim.arm import key_poses  # noqa: E402
-from cdsm_casadi.sim.dressing import (ARM_NOMINAL, DressingConfig, TrackerFault, cases,  # noqa: E402
+from cdsm_casadi.sim import cli  # noqa: E402
+from cdsm_casadi.sim.dressing import (ARM_NOMINAL, Camera, DressingConfig, TrackerFault, cases,  # noqa: E402
                                       nominal_evaluator, run_case)
 from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
@@ -78,3 +80,52 @@ def test_dropout_and_jump_end_dressed_with_the_guard(panda, evaluator):
 def test_default_config_has_no_guard():
     """The guard is off by default: the existing cases and figures are unchanged."""
     assert DressingConfig().guard is None and DressingConfig().faults == ()
+
+
+@pytest.mark.parametrize("guard", [TrackerSettings(), None], ids=["guard", "tracker"])
+def test_latency_delays_each_refit_by_the_latency(panda, evaluator, guard):
+    """Case (v) (the arm sways: a new curve at nearly every frame), the sim camera's own dropouts:
+    with ``Camera(latency=0.1)`` each curve is rebuilt 100 ms (100 ticks) after the capture of
+    its frame, from a frame the camera recorded, and it is the very curve the run without latency
+    built from that frame at its capture (same draws, the guard's keypoints depend on the stamps
+    only); frames still in flight at the end are not delivered. With latency 0 (the default) the
+    curve is rebuilt in the tick its frame is captured, and an explicit 0 changes nothing."""
+    def run(**cam):
+        cfg = DressingConfig(T=T, sim_time=2.0, seed=3, guard=guard, camera=Camera(**cam))
+        return run_case(cases(T)["v"], cfg, evaluator=evaluator, panda=panda)
+
+    r0, r1 = run(), run(latency=0.1)
+    assert len(r0.curve_t) > 30                                    # most frames re-fit the curve
+    np.testing.assert_array_equal(r0.curve_t, r0.curve_stamp)      # no latency: at the capture
+    assert np.isin(r0.curve_t[1:], r0.cam_t).all()
+    lag = r1.curve_t[1:] - r1.curve_stamp[1:]
+    np.testing.assert_allclose(lag, 0.1, rtol=0, atol=1e-9)        # 100 ticks of 1 ms, to rounding
+    assert np.isin(r1.curve_stamp[1:], r1.cam_t).all()
+    np.testing.assert_array_equal(r1.cam_t, r0.cam_t)              # the same frames captured ...
+    np.testing.assert_array_equal(r1.keypoints_est, r0.keypoints_est)
+    m = len(r1.curve_t)
+    assert m == 1 + np.count_nonzero(r0.curve_t[1:] <= r0.t[-1] - 0.1)   # ... the last 100 ms in flight
+    np.testing.assert_array_equal(r1.curve_stamp, r0.curve_t[:m])
+    np.testing.assert_array_equal(r1.curve_vec, r0.curve_vec[:m])  # the same curves, 100 ms later
+    assert not np.array_equal(r1.x, r0.x)                          # the robot did follow them later
+    explicit = run(latency=0.0)
+    for k in ("q", "x", "xd", "tau", "curve_t", "curve_vec"):
+        np.testing.assert_array_equal(getattr(explicit, k), getattr(r0, k))
+
+
+def test_latency_is_validated_and_reaches_the_cli():
+    with pytest.raises(ValueError, match="latency"):
+        Camera(latency=-0.01)
+    with pytest.raises(ValueError, match="latency"):
+        Camera(latency=float("nan"))
+    assert Camera().latency == 0.0 and Camera(latency=0.1).latency_ticks(1e-3) == 100
+    import argparse
+
+    p = argparse.ArgumentParser()
+    cli.add_arguments(p)
+    assert p.parse_args(["dressing"]).latency == 0.0
+    assert p.parse_args(["dressing", "--latency", "0.1"]).latency == 0.1
+    with pytest.raises(SystemExit, match="latency"):
+        cli.run(p.parse_args(["dressing", "--latency", "-1", "--no-html", "--no-plots"]))
+    with pytest.raises(SystemExit, match="latency"):
+        cli.run(p.parse_args(["dressing", "--robot", "mobile", "--latency", "0.1"]))

@@ -193,6 +193,11 @@ BAD = {
                           r"pushes\[0\]\['wrench'\]: expected shape \(6\)"),
     "pushes without ee": (dict(ee=lambda s: None), "pushes: marking pushes needs"),
     "fps zero": (dict(fps=lambda s: 0), "fps: expected a positive number"),
+    "tank not a tuple": (dict(tank=lambda s: [s["t"], s["t"], 0.5]), r"tank: expected a tuple \(t, level"),
+    "tank level wrong shape": (dict(tank=lambda s: (s["t"], s["t"][:-1], 0.5)),
+                               r"tank level: expected shape \(31\)"),
+    "tank level NaN": (dict(tank=lambda s: (s["t"], s["t"] * np.nan, 0.5)), "tank level: non-finite"),
+    "tank_max zero": (dict(tank=lambda s: (s["t"], s["t"], 0.0)), "tank_max: expected a positive"),
 }
 
 
@@ -273,6 +278,41 @@ def test_recorded_scene_order_and_animation(panda, scene):
                  if tr["name"] == ".visible")
     on = [k["time"] for k in arrow["keys"] if k["value"]]
     assert on == list(range(6, 13))   # 0.3 s … 0.6 s at 20 fps
+
+
+def test_tank_gauge_animates_the_recorded_levels(panda, scene, tmp_path):
+    """``tank=(t, level, tank_max)``: the exported page holds the gauge (outline, green and red
+    column) and, in its one animation, the column's height scale s/s_max at every frame — the
+    recorded levels interpolated at the frame times (numpy's interp here, the scene's own
+    resampling there) — with the red column shown exactly while the level is below s_max/10."""
+    model, visual = panda
+    tank_max = 0.5
+    lt = np.linspace(0.0, 1.5, 151)                        # the tank's own (finer) clock
+    level = tank_max * (0.9 - 0.88 * np.sin(np.pi * lt / 1.5) ** 2)   # full → nearly empty → full
+    path = viz.export_html(tmp_path / "tank.html", model, visual, **scene, tank=(lt, level, tank_max))
+    cmds = viz.scene_commands(path.read_text(encoding="utf-8"))
+    objects = {c["path"] for c in cmds if c["type"] == "set_object"}
+    for p in ("tank/frame", "tank/level/ok", "tank/level/low"):
+        assert "/meshcat/scene/" + p in objects, p
+    assert cmds[-1]["type"] == "set_animation"
+    clips = {a["path"]: a["clip"] for a in cmds[-1]["animations"]}
+    tf = np.arange(31) / FPS                               # the scene's frames: 1.5 s at 20 fps
+    want = np.interp(tf, lt, level)
+    scale = next(tr for tr in clips["/meshcat/scene/tank/level"]["tracks"] if tr["name"] == ".scale")
+    assert [k["time"] for k in scale["keys"]] == list(range(31))
+    got = np.array([k["value"] for k in scale["keys"]])
+    np.testing.assert_allclose(got[:, :2], 1.0, rtol=0, atol=0)
+    np.testing.assert_allclose(got[:, 2] * tank_max, want, rtol=0, atol=1e-12)   # linear interp, exact
+    low = want < 0.1 * tank_max
+    assert 0 < low.sum() < 31                              # the run dips into the low band and back
+    for name, shown in (("low", low), ("ok", ~low)):
+        vis = next(tr for tr in clips[f"/meshcat/scene/tank/level/{name}"]["tracks"] if tr["name"] == ".visible")
+        keys = [(k["time"], k["value"]) for k in vis["keys"]]
+        switches = [0] + [int(i) + 1 for i in np.flatnonzero(shown[1:] != shown[:-1])]
+        assert keys == [(i, bool(shown[i])) for i in switches]
+    # an empty (or indebted) tank is drawn flat, not with a zero (singular) scale
+    assert viz.tank_fraction(np.array([-0.01, 0.0, 0.25]), 0.5).tolist() == [viz.TANK_MIN_SCALE,
+                                                                            viz.TANK_MIN_SCALE, 0.5]
 
 
 def test_export_is_self_contained(panda, scene, tmp_path):
