@@ -2,7 +2,7 @@
 
 * Input validation: every bad input names itself in a ``ValueError``/``TypeError``.
 * The export: one self-contained HTML page (no network reference), a sane size, the animation
-  sent after every object it drives.
+  sent after every object it drives; the energy tank's gauge animated with the recorded levels.
 * The visual check: the page rendered in headless Chromium. The robot is found as the pixels that
   change when the same scene is rendered without its meshes, inside the image box where its
   joints project at the last frame; the curve as magenta pixels around the projection of the
