@@ -7,11 +7,14 @@
     cdsm sim dressing --robot mobile --case far  # the mobile manipulator → results/sim/mobile_far_*
     cdsm sim dressing --case iii --controller passive          # the passive law with an energy tank
     cdsm sim dressing --case v --fault dropout:1.5:2.0 --fault jump:3.0:3.1:0.15   # the guard on
+    cdsm sim dressing --case v --guard --latency 0.1             # frames reach the guard 100 ms late
     cdsm sim dressing --robot mobile --case all  # near, side, far, move, sway + mobile_summary.json
 
 Per case: ``case_<c>.json`` (figures: distance after each push, time back within 1 cm, end
-pose error, peak torque, loop timings), ``case_<c>_{se3,twists,torques,distance}.png`` and
-``case_<c>.html`` (meshcat animation, self-contained; ``--no-html`` skips it). The mobile
+pose error, peak torque, loop timings), ``case_<c>_{se3,twists,torques,distance}.png`` (with
+``--controller passive`` also ``case_<c>_passive.png``: tank, power flows, energy budget, force)
+and ``case_<c>.html`` (meshcat animation, self-contained, with the tank's gauge for the passive
+controller; ``--no-html`` skips it). The mobile
 manipulator (``--robot mobile``): ``mobile_<c>.json`` (end pose error, time to finish, distance to
 the curve, the elbow reconfiguration, limit margins, loop timings),
 ``mobile_<c>_{path,velocities,distance}.png`` and ``mobile_<c>.html``.
@@ -66,6 +69,9 @@ def add_arguments(parser) -> None:
     p.add_argument("--fault", action="append", default=[], metavar="KIND:T0:T1[:SIZE]",
                    help="franka: inject a tracker fault (dropout | jump, SIZE in m, default 0.15) for "
                         "T0 ≤ t < T1 [s]; repeatable; implies --guard")
+    p.add_argument("--latency", type=float, default=0.0, metavar="S",
+                   help="franka: camera latency [s]: each frame reaches the tracker S after its capture, "
+                        "stamped with its capture time (default 0)")
 
 
 def parse_fault(text: str):
@@ -86,7 +92,8 @@ def parse_fault(text: str):
 
 
 def viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: int = 40) -> dict:
-    """Decimate a run to ``fps`` frames and ≤ ``curve_rate`` curve snapshots per second."""
+    """Decimate a run to ``fps`` frames and ≤ ``curve_rate`` curve snapshots per second (and the
+    tank's level, for the passive controller: ``tank`` of :func:`cdsm_casadi.sim.viz.build_scene`)."""
     step = max(int(round(1.0 / (fps * res.config.dt))), 1)
     idx = np.arange(0, res.t.size, step)
     ic = np.clip(np.searchsorted(res.cam_t, res.t[idx], side="right") - 1, 0, None)
@@ -99,9 +106,12 @@ def viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: i
             snaps_t.append(tc)
             snaps.append(BezierCurve.from_vector(M, 2, vec)(s))
             last = tc
-    return dict(t=res.t[idx], q=res.q[idx], ee=res.x[idx],
-                curve=(np.array(snaps_t), np.array(snaps)), keypoints=res.keypoints_true[ic],
-                pushes=[p.as_dict() for p in res.case.pushes], fps=fps, title=res.case.title)
+    out = dict(t=res.t[idx], q=res.q[idx], ee=res.x[idx],
+               curve=(np.array(snaps_t), np.array(snaps)), keypoints=res.keypoints_true[ic],
+               pushes=[p.as_dict() for p in res.case.pushes], fps=fps, title=res.case.title)
+    if getattr(res, "passive", None) is not None:       # the passive controller: the tank's gauge
+        out["tank"] = (res.t[idx], res.passive["tank"][idx], float(res.config.passive.tank_max))
+    return out
 
 
 def mobile_viz_inputs(res, fps: float = 30.0) -> dict:
@@ -152,8 +162,8 @@ def run(args) -> int:
         raise SystemExit(f"cdsm sim dressing: --case {args.case} is not a case of --robot {args.robot} "
                          f"(choose from {', '.join(valid)}, all)")
     if args.robot == "mobile":
-        if args.controller != "paper" or args.guard or args.fault:
-            raise SystemExit("cdsm sim dressing: --controller, --guard and --fault are for --robot franka")
+        if args.controller != "paper" or args.guard or args.fault or args.latency:
+            raise SystemExit("cdsm sim dressing: --controller, --guard, --fault and --latency are for --robot franka")
         return run_mobile(args)
     faults = tuple(parse_fault(f) for f in args.fault)
     # optional: the sim extra (Pinocchio, meshcat)
@@ -162,11 +172,14 @@ def run(args) -> int:
     from .robot import load_panda
     if not (np.isfinite(args.T) and args.T > 0):
         raise SystemExit("cdsm sim dressing: --T must be positive")
+    try:
+        camera = Camera(noise=args.noise, dropout_rate=args.dropout_rate, latency=args.latency)
+    except ValueError as exc:
+        raise SystemExit(f"cdsm sim dressing: {exc}") from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = DressingConfig(T=args.T, sim_time=args.sim_time, seed=args.seed, fixed_damping=args.fixed_damping,
-                         damping=VariableDamping(0.5, 2.0, args.threshold),
-                         camera=Camera(noise=args.noise, dropout_rate=args.dropout_rate))
+                         damping=VariableDamping(0.5, 2.0, args.threshold), camera=camera)
     if args.controller != "paper":
         cfg = replace(cfg, controller=args.controller)
     if args.guard or faults:
