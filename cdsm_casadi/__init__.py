@@ -46,6 +46,9 @@ Tracker guard (``cdsm_casadi.extensions.tracking``):
     ``TrackerGuard(TrackerSettings())``: camera keypoints → gated, filtered, rate-limited
     keypoints and a speed scale ρ (slow to a stop on a timeout, smooth resume);
     ``TwistBlend``: the desired twist continuous across curve jumps
+Energy budget of a velocity-controlled robot (``cdsm_casadi.extensions.budget``):
+    ``VelocityBudget(energy_max, human_mass)``: ``scale(twist, distance, inertia)`` → ρ ∈ (0, 1],
+    the relative kinetic energy ½ μ |v|² of ρ ξ capped near the person (ISO/TS 15066 upper arm)
 Deployment:
     ``load_evaluator(directory)`` (ctypes + numpy only: ``f``, ``f_batch``, ``rollout``,
     ``set_curve``)
@@ -58,7 +61,7 @@ Layers, one folder each (each imports only from those below it; README "What is 
 tests/test_layers.py)::
 
     7 frontends/   cli, skill, recordings, report, plotting, datasets, bench/; and sim, problems' scripts
-    6 extensions/  ds (CurveDS), damping, passive, tracking, fallback, grouping, multi
+    6 extensions/  ds (CurveDS), damping, passive, tracking, budget, fallback, grouping, multi
     5 evaluators/  evaluator, multi_evaluator (ctypes + numpy)
     4 execution/   runtime, multi_runtime (in-process)  |  codegen, multi_codegen (C)
                                                           — neither side imports the other
@@ -94,7 +97,7 @@ LAYOUT = {
     "symbolic": ("projection", "ds_graph", "rollout", "multi_graph", "multi_rollout"),
     "execution": ("runtime", "codegen", "multi_runtime", "multi_codegen"),
     "evaluators": ("evaluator", "multi_evaluator"),
-    "extensions": ("ds", "damping", "passive", "tracking", "fallback", "grouping", "multi"),
+    "extensions": ("ds", "damping", "passive", "tracking", "budget", "fallback", "grouping", "multi"),
     "frontends": ("datasets", "plotting", "recordings", "report", "skill", "cli", "bench"),
 }
 #: the old flat module name → its module path under the package
@@ -152,6 +155,7 @@ _NAMES = {
     "fit_damping_curve": "damping", "damping_matrices": "damping",
     "PassiveController": "passive", "TankState": "passive", "ISO_UPPER_ARM_ENERGY": "passive",
     "TrackerGuard": "tracking", "TrackerSettings": "tracking", "TwistBlend": "tracking",
+    "VelocityBudget": "budget",
     "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }

@@ -5,5 +5,6 @@
 * ``fallback`` — what the evaluators need of CasADi (``CasadiEvaluator``, ``multi_parameters``);
 * ``grouping`` — ``group_demos`` and the far curves;
 * ``multi`` — ``MultiCurveDS``, ``fit_curves``;
-* ``tracking`` — ``TrackerGuard``, ``TwistBlend``: camera keypoints guarded for the online curve.
+* ``tracking`` — ``TrackerGuard``, ``TwistBlend``: camera keypoints guarded for the online curve;
+* ``budget`` — ``VelocityBudget``: the energy budget of a velocity-controlled robot near a person.
 """
