@@ -8,12 +8,15 @@
     cdsm sim dressing --case iii --controller passive          # the passive law with an energy tank
     cdsm sim dressing --case v --fault dropout:1.5:2.0 --fault jump:3.0:3.1:0.15   # the guard on
     cdsm sim dressing --robot mobile --case all  # near, side, far, move, sway + mobile_summary.json
+    cdsm sim dressing --robot mobile --fault dropout:4:6 --energy-max 0.002   # guard on, a tighter budget
 
 Per case: ``case_<c>.json`` (figures: distance after each push, time back within 1 cm, end
 pose error, peak torque, loop timings), ``case_<c>_{se3,twists,torques,distance}.png`` and
 ``case_<c>.html`` (meshcat animation, self-contained; ``--no-html`` skips it). The mobile
 manipulator (``--robot mobile``): ``mobile_<c>.json`` (end pose error, time to finish, distance to
-the curve, the elbow reconfiguration, limit margins, loop timings),
+the curve, the elbow reconfiguration, limit margins, loop timings, and under ``safety`` the energy
+budget's and the tracker guard's figures: peak relative kinetic energy near the person against
+E_max, the lowest ρ of each, the time to resume after the faults; ``success``),
 ``mobile_<c>_{path,velocities,distance}.png`` and ``mobile_<c>.html``.
 """
 from __future__ import annotations
@@ -62,10 +65,14 @@ def add_arguments(parser) -> None:
                    help="franka: paper (τ = Jᵀ D_c (D f − ẋ) + …, default) or passive (the library's "
                         "PassiveController: energy tank and budget)")
     p.add_argument("--guard", action="store_true",
-                   help="franka: the tracker guard between the camera and the curve re-fit")
+                   help="the tracker guard between the camera (mobile: the motion capture) and the curve re-fit")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:T0:T1[:SIZE]",
-                   help="franka: inject a tracker fault (dropout | jump, SIZE in m, default 0.15) for "
+                   help="inject a tracker fault (dropout | jump, SIZE in m, default 0.15) for "
                         "T0 ≤ t < T1 [s]; repeatable; implies --guard")
+    p.add_argument("--energy-max", type=float, default=None, metavar="J",
+                   help="mobile: the energy budget's E_max near the person [J] (default 1.5, ISO/TS 15066 upper "
+                        "arm; the budget is on by default)")
+    p.add_argument("--no-budget", action="store_true", help="mobile: no energy budget")
 
 
 def parse_fault(text: str):
@@ -152,9 +159,12 @@ def run(args) -> int:
         raise SystemExit(f"cdsm sim dressing: --case {args.case} is not a case of --robot {args.robot} "
                          f"(choose from {', '.join(valid)}, all)")
     if args.robot == "mobile":
-        if args.controller != "paper" or args.guard or args.fault:
-            raise SystemExit("cdsm sim dressing: --controller, --guard and --fault are for --robot franka")
+        if args.controller != "paper":
+            raise SystemExit("cdsm sim dressing: --controller is for --robot franka")
         return run_mobile(args)
+    if args.energy_max is not None or args.no_budget:
+        raise SystemExit("cdsm sim dressing: --energy-max and --no-budget are for --robot mobile (the Franka's "
+                         "passive controller has its own budget)")
     faults = tuple(parse_fault(f) for f in args.fault)
     # optional: the sim extra (Pinocchio, meshcat)
     from .dressing import Camera, DressingConfig, VariableDamping, cases, metrics, run_case
@@ -214,12 +224,26 @@ def run_mobile(args) -> int:
     from .dsgen import dressing_evaluator
     from .mobile import load_mobile
     from .mobile_dressing import MobileConfig, arm_only_residual, metrics, mobile_cases, run_mobile_case
+    from cdsm_casadi.extensions.budget import VelocityBudget
     if not (np.isfinite(args.T) and args.T > 0):
         raise SystemExit("cdsm sim dressing: --T must be positive")
+    if args.no_budget and args.energy_max is not None:
+        raise SystemExit("cdsm sim dressing: --energy-max and --no-budget exclude each other")
+    faults = tuple(parse_fault(f) for f in args.fault)
+    budget = VelocityBudget()
+    if args.no_budget:
+        budget = None
+    elif args.energy_max is not None:
+        try:
+            budget = VelocityBudget(energy_max=args.energy_max)
+        except ValueError as exc:
+            raise SystemExit(f"cdsm sim dressing: --energy-max: {exc}") from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = MobileConfig(T=args.T, sim_time=args.sim_time, seed=args.seed, solver=args.solver,
-                       damping=VariableDamping(0.5, 2.0, args.threshold))
+                       damping=VariableDamping(0.5, 2.0, args.threshold), budget=budget)
+    if args.guard or faults:
+        cfg = replace(cfg, guard=TrackerSettings(rate=cfg.capture.rate), faults=faults)
     all_cases = mobile_cases(args.T)
     names = MOBILE_CASES if args.case == "all" else (args.case,)
     robot = load_mobile()
@@ -271,9 +295,20 @@ def print_mobile(m: dict) -> None:
     print(f"  limits: joint position margin {lm['position_min_rad']:.2f} rad, velocity ≤ "
           f"{100 * lm['velocity_max_over_limit']:.0f} % of its limit, self-collision distance ≥ "
           f"{100 * lm['collision_min_m']:.1f} cm; {st['qp_failures']} QP failures, {st['limit_hits']} joint stops")
-    print(f"  per 40 Hz tick: DS {1e6 * pt['ds']:.0f} µs | QP {1e6 * pt['qp']:.0f} µs | integration "
-          f"{1e6 * pt['integration']:.0f} µs | capture + re-fit {1e6 * pt['capture_and_refit']:.0f} µs | total "
-          f"{1e6 * pt['total']:.0f} µs")
+    print(f"  per 40 Hz tick: DS {1e6 * pt['ds']:.0f} µs | QP {1e6 * pt['qp']:.0f} µs | budget {1e6 * pt.get('budget', 0.0):.0f} µs | "
+          f"integration {1e6 * pt['integration']:.0f} µs | capture + re-fit {1e6 * pt['capture_and_refit']:.0f} µs | "
+          f"total {1e6 * pt['total']:.0f} µs")
+    sf = m.get("safety") or {}
+    if sf.get("energy_max_J") is not None:
+        cmd, act = sf["peak_energy_cmd_near_J"], sf["peak_energy_actual_near_J"]
+        near = "never near the person" if cmd is None else \
+            f"peak relative kinetic energy near the person {1000 * cmd:.2f} mJ commanded, {1000 * act:.2f} mJ actual"
+        print(f"  budget: E_max {sf['energy_max_J']:.3g} J, {near}, ρ min {sf['budget_rho_min']:.2f}")
+    if sf.get("guard_rho_min") is not None:
+        res = sf["time_to_resume_s"]
+        res = "—" if res is None else f"{res:.2f} s"
+        print(f"  guard: ρ min {sf['guard_rho_min']:.2f}, resumed {res} after the faults, largest twist step "
+              f"{sf['max_twist_step']:.4f} a tick; success {m['success']}")
 
 
 def _print(m: dict) -> None:

@@ -21,6 +21,36 @@ One run (:func:`run_mobile_case`), on a 200 Hz simulation clock (dt = 5 ms):
    saturated at the velocity limits, ``pin.integrate``; joint stops clamp the limited joints
    (counted in ``stats["limit_hits"]``). No dynamics beyond that.
 
+Safety near the person (issue 23, item 5), both applied at the control ticks:
+
+* **Energy budget** (``MobileConfig.budget``, a :class:`cdsm_casadi.extensions.budget.VelocityBudget`;
+  on by default with the ISO/TS 15066 upper-arm numbers, E_max = 1.5 J, m_H = 3 kg): the QP's
+  command u is scaled by ρ_b ∈ (0, 1] (u ↦ ρ_b u: the end effector's twist J u keeps its direction,
+  and every bound and collision row with 0 inside holds for ρ_b u too) so that the relative kinetic
+  energy ½ μ |J_v u|² of the end effector stays below E_max within ``budget.radius`` of the
+  person's arm (the polyline of the keypoints the current curve was built from), relaxed (C¹)
+  over ``budget.blend``. The robot's effective mass is the model's, 1 / (uᵀ J_v M⁻¹ J_vᵀ u) along
+  the direction of motion (:func:`budget_inertia`: the 40 kg chassis counts when the base moves).
+  The cases' speeds (≤ 0.15 m/s, effective masses 0.4–2.3 kg: ≤ 0.05 J) stay far below the fade
+  (E_max − ΔE = 1.125 J), where ρ_b = 1 exactly: the results are the same bit for bit with
+  ``budget=None`` (tested); the budget binds for a faster robot, a heavier one, or a smaller E_max.
+  What the platform then does lags the command (first-order lags τ, the 25 ms hold): the actual
+  energy is bounded by the commanded cap plus that lag (``tests/test_sim_mobile_safety.py`` derives
+  the bound per tick).
+* **Tracker guard** (``MobileConfig.guard``, a :class:`cdsm_casadi.extensions.tracking.TrackerSettings`;
+  default None: the motion capture's keypoints go straight to the curve, as before): the 50 Hz
+  keypoints go through a :class:`~cdsm_casadi.extensions.tracking.TrackerGuard` (gate, confirmed
+  moves, limb lengths, filter, rate limit, timeout), the curve is rebuilt from the guarded
+  keypoints, and the speed scale ρ_g multiplies the held DS twist (``guard_hold="stop"``: ρ_g ξ,
+  the end effector slows to a stop where it is and holds: a velocity-controlled robot has no
+  compliance to hold with, and the curve of a lost arm is stale; ``"convergence"``: f_N + ρ_g
+  (ξ − f_N), f_N = k_NC log_x π(x), the Franka's default, which keeps converging to the stale
+  curve). A :class:`~cdsm_casadi.extensions.tracking.TwistBlend` (window ``blend_window``, 0.1 s:
+  four control ticks, two DS updates) removes the step of the twist at each curve switch and
+  re-introduces it over the window. ``MobileConfig.faults`` (:class:`cdsm_casadi.sim.dressing.TrackerFault`)
+  injects dropouts (NaN keypoints) and confident jumps on the motion-capture keypoints; without
+  the guard a frame with missing keypoints is ignored (the curve holds).
+
 Recorded at 40 Hz (control ticks), true state: the end-effector pose, the phase s̃ and the
 SE(3) distance to π(x) of the curve in force (one extra DS call on the true pose; recording,
 not control), base pose, commands and velocities, collision distances.
@@ -36,12 +66,18 @@ import pinocchio as pin
 from cdsm_casadi import SE3, BezierCurve
 
 from . import se3np
+from .se3np import SWAP
 from .arm import RingGeometry, check_keypoints, curve_vector_from_poses, key_poses
-from .dressing import ARM_NOMINAL, ArmMotion, VariableDamping, rot_about_shoulder
+from .dressing import ARM_NOMINAL, ArmMotion, TrackerFault, VariableDamping, rot_about_shoulder
 from .dsgen import dressing_evaluator
 from .mobile import COLLISION_PAIRS, MobileRobot, arm_ik, base_pose, load_mobile, with_base
 from .mobile_control import QPGains, VelocityQP
 from cdsm_casadi.core.messages import show
+from cdsm_casadi.extensions.budget import VelocityBudget, distance_to_keypoints
+from cdsm_casadi.extensions.tracking import TrackerGuard, TrackerSettings, TwistBlend
+
+#: the values of ``MobileConfig.guard_hold``
+GUARD_HOLDS = ("stop", "convergence")
 
 #: the mannequin arm in the world (floor) frame: shoulder, elbow, wrist [m] — the Franka's
 #: nominal arm (``cdsm_casadi.sim.dressing.ARM_NOMINAL``) moved 0.55 m forward and 0.55 m up
@@ -155,6 +191,11 @@ class MobileConfig:
     sim_time: float | None = None   # default: the case's
     finish_phase: float = 0.97
     finish_tol: float = 0.02        # m, position distance to γ(1)
+    budget: VelocityBudget | None = VelocityBudget()   # None: no energy budget (module doc)
+    guard: TrackerSettings | None = None     # None: the keypoints straight to the curve (as before)
+    guard_hold: str = "stop"                 # "stop": ρ ξ | "convergence": f_N + ρ (ξ − f_N)
+    blend_window: float = 0.1                # s, the TwistBlend's window (with the guard)
+    faults: tuple = ()                       # TrackerFault, on the motion-capture keypoints
 
     def __post_init__(self):
         for k in ("T", "k_tc", "k_nc", "k_g", "length_scale", "finish_tol"):
@@ -165,6 +206,18 @@ class MobileConfig:
             raise ValueError(f"MobileConfig: finish_phase must lie in (0, 1], got {show(self.finish_phase)}")
         if self.sim_time is not None and not (np.isfinite(self.sim_time) and self.sim_time > 0):
             raise ValueError(f"MobileConfig: sim_time must be positive, got {show(self.sim_time)}")
+        if self.budget is not None and not isinstance(self.budget, VelocityBudget):
+            raise ValueError(f"MobileConfig: budget must be a VelocityBudget or None, got "
+                             f"{show(type(self.budget).__name__)}")
+        if self.guard is not None and not isinstance(self.guard, TrackerSettings):
+            raise ValueError(f"MobileConfig: guard must be a TrackerSettings or None, got "
+                             f"{show(type(self.guard).__name__)}")
+        if self.guard_hold not in GUARD_HOLDS:
+            raise ValueError(f"MobileConfig: guard_hold must be one of {show(GUARD_HOLDS)}, got {show(self.guard_hold)}")
+        if not (np.isfinite(self.blend_window) and self.blend_window > 0):
+            raise ValueError(f"MobileConfig: blend_window must be finite and > 0, got {show(self.blend_window)}")
+        if not all(isinstance(f, TrackerFault) for f in self.faults):
+            raise ValueError("MobileConfig: faults must be TrackerFault objects")
 
     @property
     def dt(self) -> float:
@@ -197,6 +250,12 @@ class MobileResult:
     curve_t: np.ndarray
     curve_vec: np.ndarray
     stats: dict = field(default_factory=dict)
+    rho_budget: np.ndarray | None = None    # (n,) the budget's ρ_b per tick (None without a budget)
+    energy_cmd: np.ndarray | None = None    # (n,) ½ μ |J_v u|² of the (scaled) command [J]
+    energy_actual: np.ndarray | None = None  # (n,) ½ μ |J_v v|² of the true velocity, true q [J]
+    person_dist: np.ndarray | None = None   # (n,) true end-effector distance to the true arm [m]
+    rho_guard: np.ndarray | None = None     # (n,) the guard's ρ_g per tick (None without the guard)
+    budget_dist: np.ndarray | None = None   # (n,) the distance the budget used (tracked pose, known arm) [m]
 
     def curve_at(self, t: float) -> np.ndarray:
         i = max(int(np.searchsorted(self.curve_t, t, side="right")) - 1, 0)
@@ -208,6 +267,16 @@ def lag_factors(robot: MobileRobot, platform: Platform) -> np.ndarray:
     tau = np.full(robot.nv, platform.tau_arm)
     tau[:3] = platform.tau_base
     return 1.0 - np.exp(-platform.dt / tau)
+
+
+def budget_inertia(model, data, q: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """Λ_v (3, 3) = (J_v M(q)⁻¹ J_vᵀ)⁻¹, the end effector's translational Cartesian inertia of the
+    model (J (6, nv) LOCAL, rows (v, ω)): what :class:`VelocityBudget` takes as ``inertia``."""
+    Minv = pin.computeMinverse(model, data, q)
+    Minv = np.triu(Minv) + np.triu(Minv, 1).T          # Pinocchio fills the upper triangle
+    Jv = J[:3]
+    A = Jv @ Minv @ Jv.T
+    return np.linalg.inv(0.5 * (A + A.T))
 
 
 def platform_step(robot: MobileRobot, q: np.ndarray, v: np.ndarray, u: np.ndarray, alpha: np.ndarray,
@@ -255,6 +324,18 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     ev = evaluator
     ev.set_curve(vec, **gains)
     ev.set_damping(cfg.damping.schedule(), cfg.damping.threshold)
+    guard = None if cfg.guard is None else TrackerGuard(cfg.guard, initial=kp_est, t0=0.0)
+    blend = None if guard is None else TwistBlend(cfg.blend_window)
+    fault_dirs = []
+    for fault in cfg.faults:                 # own generators: the capture's draws stay as without
+        d = np.random.default_rng([cfg.seed, len(fault_dirs)]).normal(size=3)
+        fault_dirs.append(fault.size * d / np.linalg.norm(d))
+    budget = cfg.budget
+    kp_use = kp_est.copy()                   # the keypoints for the next curve
+    kp_known = kp_est.copy()                 # the keypoints of the curve in force (the budget's person)
+    switched = False
+    xi_ds = np.zeros(6)
+    f_n = np.zeros(6)
 
     q = with_base(robot.q_home, case.base_start)
     v = np.zeros(robot.nv)
@@ -262,7 +343,7 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     xi = np.zeros(6)
     ctrl = VelocityQP(robot, cfg.gains, q_posture=robot.q_home, solver=cfg.solver)
     alpha = lag_factors(robot, pf)
-    data, rdata = model.createData(), model.createData()
+    data, rdata, bdata = model.createData(), model.createData(), model.createData()
     ee = robot.ee
     LOCAL = pin.LOCAL
 
@@ -270,13 +351,16 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     rec = {k: np.empty((n, w)) for k, w in (("q", robot.nq), ("v", robot.nv), ("u", robot.nv), ("x", 7),
                                              ("x_meas", 7), ("base", 3), ("xi", 6), ("goal", 7),
                                              ("collision", len(COLLISION_PAIRS)))}
-    s_rec, d_rec, dp_rec, rr_rec, wb_rec, ok_rec = (np.empty(n) for _ in range(6))
+    s_rec, d_rec, dp_rec, rr_rec, wb_rec, ok_rec, pd_rec = (np.empty(n) for _ in range(7))
+    rb_rec, ec_rec, ea_rec, bd_rec = ((np.ones(n), np.empty(n), np.empty(n), np.empty(n)) if budget is not None
+                                      else (None, None, None, None))
+    rg_rec = np.ones(n) if guard is not None else None
     n_cap = (n_steps + every_cap - 1) // every_cap
     kp_rec = np.empty((n_cap, 3, 3))
     cam_t, curve_t, curve_vec = np.empty(n_cap), [0.0], [vec.copy()]
     base_meas = np.array(case.base_start, dtype=float)
     clock = time.perf_counter
-    t_ds = t_qp = t_int = t_cap = t_rec = 0.0
+    t_ds = t_qp = t_int = t_cap = t_rec = t_bud = 0.0
     hits = 0
     ic = 0
     ik = 0
@@ -289,18 +373,32 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             base_meas = base_pose(q) + rng.normal(size=3) * (cap.base_noise, cap.base_noise, cap.yaw_noise)
             kp_rec[ic] = case.arm(t)
             kp_est = kp_rec[ic] + rng.normal(scale=cap.keypoint_noise, size=(3, 3))
+            for fault, d in zip(cfg.faults, fault_dirs):
+                if fault.t0 <= t < fault.t1:
+                    if fault.kind == "dropout":
+                        kp_est = np.full((3, 3), np.nan)
+                    else:
+                        kp_est = kp_est.copy()
+                        kp_est[list(fault.keypoints)] += d
             cam_t[ic] = t
             ic += 1
-            fresh = True
+            if guard is not None:
+                gf = guard.update(t, kp_est)
+                if gf.changed:
+                    kp_use, fresh = gf.keypoints, True
+            elif np.all(np.isfinite(kp_est)):       # a frame with missing markers is ignored
+                kp_use, fresh = kp_est, True
             t_cap += clock() - c0
         if k % every_ds == 0 and fresh:                         # the latest keypoints, when the DS
             c0 = clock()                                        # runs next: the curve
-            P = key_poses(kp_est, ring)             # validates (raises on unusable keypoints)
+            P = key_poses(kp_use, ring)             # validates (raises on unusable keypoints)
             vec = curve_vector_from_poses(P)
             ev.set_curve(vec, **gains)
             curve_t.append(t)
             curve_vec.append(vec)
+            kp_known = np.array(kp_use, dtype=float)
             fresh = False
+            switched = True
             t_cap += clock() - c0
         if k % every_ctrl == 0:
             c0 = clock()                                        # kinematics at the tracked base
@@ -310,7 +408,19 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             x_meas = se3np.from_se3(data.oMf[ee])
             c1 = clock()
             if k % every_ds == 0:                               # 2. DS (20 Hz), held
-                xi = ev.damping(x_meas)["f"]
+                if guard is None:
+                    xi = ev.damping(x_meas)["f"]
+                else:
+                    dm_c = ev.damping(x_meas)
+                    xi_ds = dm_c["f"]
+                    if cfg.guard_hold == "convergence":
+                        f_n = cfg.k_nc * se3np.log(x_meas, dm_c["pi"])
+            if guard is not None:                               # the guard's ρ_g, the blend
+                rho_g = guard.speed_scale(t)
+                app = rho_g * xi_ds if cfg.guard_hold == "stop" else f_n + rho_g * (xi_ds - f_n)
+                xi = blend(t, app, switched)
+                switched = False
+                rg_rec[ik] = rho_g
             c2 = clock()
             J = pin.getFrameJacobian(model, data, ee, LOCAL)    # 3. QP (40 Hz), held
             R_b = data.oMi[1].rotation
@@ -318,14 +428,31 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             u, ok = ctrl.solve(prob)
             if problems is not None:
                 problems.append(prob)
+            c25 = clock()
+            if budget is not None:                              # the energy budget on u
+                lam = None if budget.robot_mass is not None else budget_inertia(model, bdata, q_meas, J)
+                xi_u = (J @ u)[SWAP]
+                bd_rec[ik] = distance_to_keypoints(x_meas[4:], kp_known)
+                e_u = budget.energy(xi_u, inertia=lam)
+                rho_b = budget.scale_energy(e_u, bd_rec[ik])
+                if rho_b < 1.0:
+                    u = rho_b * u
+                rb_rec[ik] = rho_b
+                ec_rec[ik] = rho_b * rho_b * e_u
             c3 = clock()
             t_ds += c2 - c1
-            t_qp += (c1 - c0) + (c3 - c2)
+            t_qp += (c1 - c0) + (c25 - c2)
+            t_bud += c3 - c25
             # recording (true state)
             pin.framesForwardKinematics(model, rdata, q)
             x = se3np.from_se3(rdata.oMf[ee])
             dm = ev.damping(x)
             pi = dm["pi"]
+            pd_rec[ik] = distance_to_keypoints(x[4:], kp_rec[ic - 1])
+            if budget is not None:
+                J_true = pin.computeFrameJacobian(model, rdata, q, ee, LOCAL)
+                lam_t = None if budget.robot_mass is not None else budget_inertia(model, bdata, q, J_true)
+                ea_rec[ik] = budget.energy((J_true @ v)[SWAP], inertia=lam_t)
             rec["q"][ik], rec["v"][ik], rec["u"][ik], rec["x"][ik], rec["x_meas"][ik] = q, v, u, x, x_meas
             rec["base"][ik], rec["xi"][ik], rec["goal"][ik] = base_pose(q), xi, P[2]
             rec["collision"][ik] = prob.collision_distance
@@ -342,17 +469,50 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     n_ctrl = ik
     stats = {"wall_time": wall, "sim_time": n_steps * pf.dt, "real_time_factor": n_steps * pf.dt / wall,
              "steps": n_steps, "control_ticks": n_ctrl, "ds_updates": (n_steps + every_ds - 1) // every_ds,
-             "per_control_tick": {"ds": t_ds / n_ctrl, "qp": t_qp / n_ctrl,
+             "per_control_tick": {"ds": t_ds / n_ctrl, "qp": t_qp / n_ctrl, "budget": t_bud / n_ctrl,
                                   "integration": t_int / n_ctrl, "capture_and_refit": t_cap / n_ctrl,
                                   "recording": t_rec / n_ctrl, "total": wall / n_ctrl},
              "ds_per_call": t_ds / max((n_steps + every_ds - 1) // every_ds, 1),
              "qp_solver": cfg.solver, "qp_failures": ctrl.failures, "qp_solves": ctrl.solves,
              "limit_hits": hits, "v_max": robot.v_max.tolist(), "elbow_window": list(ELBOW_WINDOW), "rates_hz": {"control": pf.control_rate, "ds": pf.ds_rate,
                                               "capture": cap.rate, "simulation": 1.0 / pf.dt}}
-    return MobileResult(case, cfg, np.arange(n_ctrl) * every_ctrl * pf.dt, rec["q"], rec["v"], rec["u"],
+    t_rec_all = np.arange(n_ctrl) * every_ctrl * pf.dt
+    near = bd_rec <= budget.radius if budget is not None else None
+    if budget is not None:
+        stats["budget"] = {"energy_max": budget.energy_max, "human_mass": budget.human_mass,
+                           "radius": budget.radius, "blend": budget.blend,
+                           "robot_mass": budget.robot_mass if budget.robot_mass is not None else "model (Λ at the TCP)",
+                           "rho_min": float(rb_rec.min()), "ticks_scaled": int((rb_rec < 1.0).sum()),
+                           "ticks_near": int(near.sum()), "near_rule": "the budget's own distance ≤ radius",
+                           "peak_energy_cmd_near": float(ec_rec[near].max()) if near.any() else None,
+                           "peak_energy_actual_near": float(ea_rec[near].max()) if near.any() else None,
+                           "peak_energy_cmd": float(ec_rec.max()), "peak_energy_actual": float(ea_rec.max())}
+    if guard is not None:
+        xi_step = np.linalg.norm(np.diff(rec["xi"], axis=0), axis=1)
+        stats["guard"] = {**guard.counts, "status": guard.status(n_steps * pf.dt), "hold": cfg.guard_hold,
+                          "rho_min": float(rg_rec.min()), "xi_step_max": float(xi_step.max()) if xi_step.size else 0.0,
+                          "time_to_resume_s": time_to_resume(t_rec_all, rg_rec, cfg.faults)}
+    return MobileResult(case, cfg, t_rec_all, rec["q"], rec["v"], rec["u"],
                         rec["x"], rec["x_meas"], rec["base"], rec["xi"], s_rec, d_rec, dp_rec, rec["goal"],
                         rec["collision"], rr_rec, wb_rec, ok_rec.astype(bool), cam_t[:ic], kp_rec[:ic],
-                        np.array(curve_t), np.array(curve_vec), stats)
+                        np.array(curve_t), np.array(curve_vec), stats, rb_rec, ec_rec, ea_rec, pd_rec, rg_rec, bd_rec)
+
+
+def time_to_resume(t: np.ndarray, rho: np.ndarray, faults) -> float | None:
+    """The longest time from the end of a fault window to the guard's ρ back at 1 [s], over the
+    faults during which ρ fell (from the fault's start to the next fault's start, or the end);
+    None without faults or if ρ never fell; inf if it never came back."""
+    fs = sorted(faults, key=lambda f: f.t0)
+    out = None
+    for i, f in enumerate(fs):
+        t_next = fs[i + 1].t0 if i + 1 < len(fs) else np.inf
+        during = (t >= f.t0) & (t < t_next)
+        if not during.any() or rho[during].min() >= 1.0:
+            continue
+        back = np.nonzero((t >= f.t1) & (rho >= 1.0))[0]
+        r = float(t[back[0]] - f.t1) if back.size else float("inf")
+        out = r if out is None else max(out, r)
+    return out
 
 
 def arm_only_residual(robot: MobileRobot, case: MobileCase, config: MobileConfig = MobileConfig()) -> float:
@@ -400,8 +560,26 @@ def metrics(res: MobileResult, robot: MobileRobot | None = None) -> dict:
            "elbow_reconfiguration": elbow,
            "base_travel": float(np.linalg.norm(np.diff(res.base[:, :2], axis=0), axis=1).sum()),
            "limit_margins": limit_margins(res, robot),
+           "success": finish is not None and finish <= res.case.finish_bound,
+           "safety": safety_figures(res),
            "stats": res.stats}
     return out
+
+
+def safety_figures(res: MobileResult) -> dict:
+    """The budget's and the guard's figures of a run: peak relative kinetic energy (commanded and
+    actual) against E_max near the person, the budget's and the guard's lowest ρ, the largest step
+    of the twist sent to the QP, the time to resume after the faults (None where off)."""
+    b, g = res.stats.get("budget"), res.stats.get("guard")
+    xi_step = np.linalg.norm(np.diff(res.xi, axis=0), axis=1)
+    return {"energy_max_J": b["energy_max"] if b else None,
+            "peak_energy_cmd_near_J": b["peak_energy_cmd_near"] if b else None,
+            "peak_energy_actual_near_J": b["peak_energy_actual_near"] if b else None,
+            "budget_rho_min": b["rho_min"] if b else None,
+            "guard_rho_min": g["rho_min"] if g else None,
+            "time_to_resume_s": g["time_to_resume_s"] if g else None,
+            "faults": [{"kind": f.kind, "t0": f.t0, "t1": f.t1, "size": f.size} for f in res.config.faults],
+            "max_twist_step": float(xi_step.max()) if xi_step.size else 0.0}
 
 
 def limit_margins(res: MobileResult, robot: MobileRobot | None = None) -> dict:

@@ -302,9 +302,12 @@ class VelocityBudget:
         twist (..., 6) (ω, v) or (..., 3); distance (...) [m] to the person (default 0: the full
         budget); inertia Λ (..., 6, 6) or (..., 3, 3), unless the budget has a robot_mass.
         A float for single inputs, an array for batches."""
-        rho_near = self.energy_scale(self.energy(twist, inertia))
-        w = self.near_weight(distance)
-        rho = 1.0 - w * (1.0 - rho_near)
+        return self.scale_energy(self.energy(twist, inertia), distance)
+
+    def scale_energy(self, energy, distance=0.0):
+        """ρ for a commanded energy E [J] (:meth:`energy`) at a distance d [m]: 1 − w(d)(1 − ρ_near(E)).
+        The applied energy is then ρ² E (the same direction, the same effective mass)."""
+        rho = 1.0 - self.near_weight(distance) * (1.0 - self.energy_scale(energy))
         return float(rho) if np.ndim(rho) == 0 else rho
 
     def apply(self, twist, distance=0.0, inertia=None):
