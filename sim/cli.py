@@ -32,6 +32,7 @@ import numpy as np
 from cdsm_casadi.core._io import atomic_write_text
 from cdsm_casadi import SE3, BezierCurve
 from cdsm_casadi.core.messages import show
+from cdsm_casadi.extensions.budget import VelocityBudget
 from cdsm_casadi.extensions.tracking import TrackerSettings
 
 CASES = ("i", "ii", "iii", "iv", "v")
@@ -224,7 +225,6 @@ def run_mobile(args) -> int:
     from .dsgen import dressing_evaluator
     from .mobile import load_mobile
     from .mobile_dressing import MobileConfig, arm_only_residual, metrics, mobile_cases, run_mobile_case
-    from cdsm_casadi.extensions.budget import VelocityBudget
     if not (np.isfinite(args.T) and args.T > 0):
         raise SystemExit("cdsm sim dressing: --T must be positive")
     if args.no_budget and args.energy_max is not None:
