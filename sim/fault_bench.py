@@ -26,7 +26,9 @@ force part of the commanded Cartesian wrench: the paper's D_c (D f − ẋ), or 
 the sim has no contact model for the arm), ``max_twist_step`` (largest ‖Δ desired twist‖ between
 two 1 ms ticks, (ω, v) mixed units as recorded), ``time_to_resume_s`` (from the end of the last
 fault window to the guard's ρ back at 1; None if the guard never slowed after the fault began),
-``rho_min``, ``tank_min_J`` and ``energy_max_seen_J`` (passive controller only, else None),
+``rho_min``, ``tank_min_J``, ``kappa_min`` (the spring's scale: < 1 where a re-fit's ΔV was paid
+from the spring), ``energy_max_seen_J`` and ``above_budget`` (E above E_max at any tick; passive
+controller only, else None), ``dressed_or_holding_still`` (the issue's target for every row),
 ``real_time_factor``.
 """
 from __future__ import annotations
@@ -118,6 +120,9 @@ def fault_row(case_name: str, fault: str, base: DressingConfig, evaluator, panda
             "max_twist_step": float(np.linalg.norm(np.diff(res.xd, axis=0), axis=1).max()),
             "time_to_resume_s": resume, "rho_min": float(res.rho.min()),
             "tank_min_J": pa["tank_min"] if pa else None, "energy_max_seen_J": pa["energy_max_seen"] if pa else None,
+            "kappa_min": pa["kappa_min"] if pa else None,
+            "above_budget": bool(pa["energy_max_seen"] > pa["energy_max"]) if pa else None,
+            "dressed_or_holding_still": bool(end_err <= success_tol or speed[-1] < 0.005),
             "faults_injected": len(cfg.faults), "real_time_factor": res.stats["real_time_factor"]}
 
 

@@ -19,7 +19,7 @@ from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
 FIELDS = {"case", "fault", "controller", "success", "end_error_m", "holding_still_at_end", "peak_tcp_speed_m_s",
           "peak_command_force_N", "max_twist_step", "time_to_resume_s", "rho_min", "tank_min_J",
-          "energy_max_seen_J", "real_time_factor"}
+          "energy_max_seen_J", "real_time_factor", "kappa_min", "above_budget", "dressed_or_holding_still"}
 
 
 def test_one_row(tmp_path, capsys):
@@ -85,3 +85,13 @@ def test_latency_row_ends_dressed_or_holding_still(panda, evaluator):
     row = fault_row("v", "latency_100ms", bench_config(), evaluator, panda)
     assert row["success"] or row["holding_still_at_end"], row
     assert row["rho_min"] == 1.0 and row["time_to_resume_s"] is None
+
+
+def test_long_dropout_on_the_swaying_arm_leaves_no_tank_debt(panda, evaluator):
+    """Case (v), 2 s without keypoints while the arm sways on: at the resume the re-fits move the
+    curve by more than the tank holds (this row's tank went to −0.10 J before the spring's κ paid
+    such debts). Now the tank never goes below 0 (to rounding), E never above the budget, and the
+    run ends dressed or holding still."""
+    row = fault_row("v", "dropout_2s", bench_config(), evaluator, panda)
+    assert row["tank_min_J"] >= -1e-12, row
+    assert not row["above_budget"] and row["dressed_or_holding_still"], row

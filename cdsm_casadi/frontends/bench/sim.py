@@ -186,7 +186,9 @@ def run_faults(args) -> int:
     out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
            "T": T, "sim_time": args.sim_time, "controller": args.controller, "rows": out_rows,
            "not_run": NOT_RUN,
-           "all_success": all(r["success"] for r in out_rows)}
+           "all_success": all(r["success"] for r in out_rows),
+           "all_dressed_or_holding_still": all(r["dressed_or_holding_still"] for r in out_rows),
+           "none_above_budget": all(not r["above_budget"] for r in out_rows) if args.controller == "passive" else None}
     d = Path(args.out or "results/")
     d.mkdir(parents=True, exist_ok=True)
     path = d / "bench_sim_faults.json"
