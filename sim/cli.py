@@ -76,6 +76,9 @@ def add_arguments(parser) -> None:
     p.add_argument("--latency", type=float, default=0.0, metavar="S",
                    help="franka: camera latency [s]: each frame reaches the tracker S after its capture, "
                         "stamped with its capture time (default 0)")
+    p.add_argument("--disturbance", default=None, metavar="KIND:T0:T1[:SIZE]",
+                   help="franka: an adversarial force at the TCP (opposing | resonant | random | stuck, SIZE in N, "
+                        "default 20) for T0 ≤ t < T1 [s]; the energy balance is audited (stats.audit in the JSON)")
     p.add_argument("--energy-max", type=float, default=None, metavar="J",
                    help="mobile: the energy budget's E_max near the person [J] (default 1.5, ISO/TS 15066 upper "
                         "arm; the budget is on by default)")
@@ -97,6 +100,23 @@ def parse_fault(text: str):
         return TrackerFault(parts[0], nums[0], nums[1], *nums[2:])
     except ValueError as exc:
         raise SystemExit(f"cdsm sim dressing: --fault {show(text)}: {exc}") from None
+
+
+def parse_disturbance(text: str):
+    """``KIND:T0:T1[:SIZE]`` → :class:`cdsm_casadi.sim.dressing.Disturbance` (``SystemExit`` if malformed)."""
+    # optional: the sim extra (Pinocchio)
+    from .dressing import Disturbance
+    parts = text.split(":")
+    if len(parts) not in (3, 4):
+        raise SystemExit(f"cdsm sim dressing: --disturbance wants KIND:T0:T1[:SIZE], got {show(text)}")
+    try:
+        nums = [float(v) for v in parts[1:]]
+    except ValueError:
+        raise SystemExit(f"cdsm sim dressing: --disturbance wants numbers for T0, T1, SIZE, got {show(text)}") from None
+    try:
+        return Disturbance(parts[0], nums[0], nums[1], *nums[2:])
+    except ValueError as exc:
+        raise SystemExit(f"cdsm sim dressing: --disturbance {show(text)}: {exc}") from None
 
 
 def viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: int = 40) -> dict:
@@ -170,8 +190,8 @@ def run(args) -> int:
         raise SystemExit(f"cdsm sim dressing: --case {args.case} is not a case of --robot {args.robot} "
                          f"(choose from {', '.join(valid)}, all)")
     if args.robot == "mobile":
-        if args.controller != "paper" or args.latency:
-            raise SystemExit("cdsm sim dressing: --controller and --latency are for --robot franka")
+        if args.controller != "paper" or args.latency or args.disturbance:
+            raise SystemExit("cdsm sim dressing: --controller, --latency and --disturbance are for --robot franka")
         return run_mobile(args)
     if args.energy_max is not None or args.no_budget:
         raise SystemExit("cdsm sim dressing: --energy-max and --no-budget are for --robot mobile (the Franka's "
@@ -195,6 +215,8 @@ def run(args) -> int:
         cfg = replace(cfg, controller=args.controller)
     if args.guard or faults:
         cfg = replace(cfg, guard=TrackerSettings(), faults=faults)
+    if args.disturbance:
+        cfg = replace(cfg, disturbance=parse_disturbance(args.disturbance))
     all_cases = cases(args.T)
     names = CASES if args.case == "all" else (args.case,)
     panda = load_panda()
@@ -342,6 +364,11 @@ def _print(m: dict) -> None:
         print(f"  passive: tank min {pa['tank_min']:.3f} J, end {pa['tank_end']:.3f} J; energy E ≤ "
               f"{pa['energy_max_seen']:.3f} J (budget {pa['energy_max']:.2f} J, ρ min {pa['budget_rho_min']:.2f}); "
               f"peak wrench force {pa['peak_wrench_force']:.1f} N")
+    au = st.get("audit")
+    if au:
+        print(f"  energy audit: the environment received ≤ {au['received_max_J']:.3f} J against the bound "
+              f"{au['bound_J']:.3f} J + {au['integrator_slack_J']:.1e} J (integrator); "
+              f"{au['passivity_violations']} ticks above it")
     gd = st.get("guard")
     if gd:
         print(f"  guard: status {gd['status']}, ρ min {gd['rho_min']:.2f}, largest desired-twist step "

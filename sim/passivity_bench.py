@@ -88,11 +88,14 @@ def _command_force(res) -> np.ndarray:
 
 
 def adversary_row(kind: str, controller: str, evaluator, panda, sim_time: float = 12.0,
-                  base: DressingConfig = DressingConfig()) -> dict:
-    """One adversarial run, measured (see the module for the fields)."""
+                  base: DressingConfig = DressingConfig(), keep: dict | None = None) -> dict:
+    """One adversarial run, measured (see the module for the fields); ``keep``: a dict that
+    receives the run's Result under (kind, controller)."""
     dist = adversary(kind, base, panda)
     cfg = replace(base, controller=controller, disturbance=dist, sim_time=sim_time)
     res = run_case(cases(cfg.T)[ADVERSARY_CASE], cfg, evaluator=evaluator, panda=panda)
+    if keep is not None:
+        keep[(kind, controller)] = res
     a, au, pa = res.stats["audit"], res.audit, res.stats.get("passive")
     speed = np.linalg.norm(res.twist[:, 3:], axis=1)
     e_max = cfg.passive.energy_max
@@ -108,7 +111,7 @@ def adversary_row(kind: str, controller: str, evaluator, panda, sim_time: float 
            "above_budget_beyond_environment": bool(pa["energy_max_seen"] > max(e_max, a["bound_J"]) + work_in + 1e-9)
            if pa else None,
            "peak_tcp_speed_m_s": float(speed.max()), "peak_command_force_N": float(_command_force(res).max()),
-           "real_time_factor": res.stats["real_time_factor"]}
+           "final_phase": float(res.s[-1]), "real_time_factor": res.stats["real_time_factor"]}
     if kind == "stuck":
         after = res.t >= dist.t1
         k1 = int(np.argmax(after))

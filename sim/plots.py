@@ -183,7 +183,8 @@ def _shade_windows(ax, res, labels=False):
 #: Result.passive's per-tick records that :func:`plot_passive` draws by name; others that are
 #: (n,) series are drawn as extra curves (a power port [W] in the power panel, anything else on
 #: the budget panel's unit axis)
-_PASSIVE_KNOWN = ("tank", "dissipated", "drawn", "energy", "budget_rho", "beta", "wrench")
+_PASSIVE_KNOWN = ("tank", "dissipated", "drawn", "energy", "budget_rho", "beta", "wrench", "kappa", "port",
+                  "kinetic")
 
 
 HEADROOM = 1.4      # y-axis top over the largest value drawn, the legends sit above the curves
@@ -193,11 +194,14 @@ def plot_passive(res, path):
     """The passive controller over time (``res.passive``, ``DressingConfig(controller="passive")``):
 
     1. tank level s [J] with s_max and the low band δ = s_max/10 where drawing fades (the
-       controller's default), β (the draw switch) on the right axis;
+       controller's default), β (the draw switch) and κ (the spring's scale, < 1 where a
+       port's debt was paid from the spring) on the right axis;
     2. power flows [W]: dissipated ẋᵀDẋ (fills the tank) and drawn from it (the non-conservative
-       power), and any recorded port (a per-tick ``*port*`` series);
-    3. energy budget: E = ½ẋᵀΛẋ + λ1 V + s [J] against E_max and E_max − ΔE (where the DS speed
-       starts to be scaled), the budget's ρ (and the tracker guard's ρ, if on) on the right axis;
+       power), and the other ports' power (port energy per tick / dt: null space, limits,
+       saturation, gravity's hold);
+    3. energy budget: E = K + κλ1 V + s [J] and the kinetic energy K = ½q̇ᵀMq̇ against E_max
+       and E_max − ΔE (where the DS speed starts to be scaled), the budget's ρ (and the tracker
+       guard's ρ, if on) on the right axis;
     4. the command force |F| [N] (the force part of the passive law's wrench).
 
     Pushes (gray) and injected tracker faults (orange) shaded. Raises ValueError for a run
@@ -228,14 +232,21 @@ def plot_passive(res, path):
     top = HEADROOM * max(ps.tank_max, float(np.max(pa["tank"])))   # room for the legend above
     ax.set_ylim(min(0.0, float(np.min(pa["tank"]))) - 0.02 * ps.tank_max, top)
     ax2 = ax.twinx()
-    ax2.plot(t, pa["beta"], color=GRAY, lw=0.8)
+    ax2.plot(t, pa["beta"], color=GRAY, lw=0.8, label="β (draw switch)")
+    if "kappa" in pa:
+        ax2.plot(t, pa["kappa"], color=ORANGE, lw=0.8, label="κ (spring scale)")
     ax2.set_ylim(-0.05, HEADROOM)
-    ax2.set_ylabel("β", color=GRAY, fontsize=8)
+    ax2.set_ylabel("β, κ", color=GRAY, fontsize=8)
     ax2.tick_params(labelsize=7, colors=GRAY)
-    ax.legend(fontsize=7, loc="upper center", ncol=3)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center", ncol=3)
     ax = axs[1]
     ax.plot(t, pa["dissipated"], color=BLUE, lw=1, label="dissipated ẋᵀDẋ (fills the tank)")
     ax.plot(t, pa["drawn"], color=PINK, lw=1, label="drawn from the tank")
+    if "port" in pa:
+        ax.plot(t, np.asarray(pa["port"]) / res.config.dt, color=GRAY, lw=0.8,
+                label="other ports (null space, limits, saturation)")
     for k, v in ports.items():
         ax.plot(t, v, lw=1, label=k)
     ax.axhline(0.0, color="k", lw=0.5)
@@ -244,10 +255,12 @@ def plot_passive(res, path):
     ax = axs[2]
     e_max = ps.energy_max
     band = e_max / 5 if ps.energy_band is None else ps.energy_band
-    ax.plot(t, pa["energy"], color=VIOLET, lw=1.2, label="E = ½ẋᵀΛẋ + λ1 V + s")
+    ax.plot(t, pa["energy"], color=VIOLET, lw=1.2, label="E = K + κλ1 V + s")
+    if "kinetic" in pa:
+        ax.plot(t, pa["kinetic"], color=BLUE, lw=0.8, label="K = ½q̇ᵀMq̇")
     ax.axhline(e_max, color="k", ls="--", lw=0.8, label=f"E_max = {e_max:g} J")
     ax.axhline(e_max - band, color="k", ls=":", lw=0.8, label="E_max − ΔE (speed scaling starts)")
-    ax.set_ylim(0.0, HEADROOM * max(e_max, float(np.max(pa["energy"]))))
+    ax.set_ylim(0.0, 1.6 * max(e_max, float(np.max(pa["energy"]))))
     ax.set_ylabel("energy [J]", fontsize=8)
     ax2 = ax.twinx()
     ax2.plot(t, pa["budget_rho"], color=GRAY, lw=1, label="budget ρ")
@@ -268,6 +281,54 @@ def plot_passive(res, path):
     ax.legend(fontsize=7, loc="upper right")
     axs[0].set_title(f"{res.case.title}: passive controller, energy tank and budget "
                      "(pushes gray, tracker faults orange)", fontsize=8)
+    axs[-1].set_xlabel("t [s]")
+    for ax in axs:
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_passivity(runs: dict, path, title: str = ""):
+    """The passivity bound under one adversary, one law per entry of ``runs`` (label → Result
+    with ``audit``, e.g. from :func:`cdsm_casadi.sim.passivity_bench.adversary_row`):
+
+    1. R(t), the energy the environment has received [J], each law against its bound
+       W(0) + the integrator's slack (dashed);
+    2. the phase s̃ along the curve (what each law made of the task);
+    3. the passive law's tank s [J] and κ (right axis).
+    """
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
+    import matplotlib
+    matplotlib.use("Agg")
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
+    import matplotlib.pyplot as plt
+    colors = [PINK, VIOLET, BLUE, ORANGE]
+    fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for (label, res), c in zip(runs.items(), colors):
+        au = res.audit
+        if au is None:
+            raise ValueError(f"plot_passivity: run {label} has no energy audit (DressingConfig(audit=True))")
+        bound = au["storage"][0] + au["slack"]
+        axs[0].plot(res.t, au["received"], color=c, lw=1.2, label=f"{label}: received R(t)")
+        axs[0].plot(res.t, bound, color=c, lw=0.8, ls="--", label=f"{label}: bound W(0) + slack")
+        axs[1].plot(res.t, res.s, color=c, lw=1.2, label=label)
+        if res.passive is not None:
+            axs[2].plot(res.t, res.passive["tank"], color=c, lw=1.2, label=f"{label}: tank s")
+            ax2 = axs[2].twinx()
+            ax2.plot(res.t, res.passive["kappa"], color=GRAY, lw=0.8, label="κ")
+            ax2.set_ylim(-0.05, HEADROOM)
+            ax2.set_ylabel("κ", color=GRAY, fontsize=8)
+            ax2.tick_params(labelsize=7, colors=GRAY)
+    axs[0].set_ylabel("energy [J]", fontsize=8)
+    axs[0].legend(fontsize=7, loc="upper left", ncol=2)
+    axs[1].set_ylabel("phase s̃", fontsize=8)
+    axs[1].set_ylim(0.0, 1.05)
+    axs[1].legend(fontsize=7, loc="upper left")
+    axs[2].set_ylabel("tank [J]", fontsize=8)
+    axs[2].legend(fontsize=7, loc="upper right")
+    axs[0].set_title(title, fontsize=8)
     axs[-1].set_xlabel("t [s]")
     for ax in axs:
         ax.tick_params(labelsize=7)

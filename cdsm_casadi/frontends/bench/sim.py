@@ -219,7 +219,8 @@ def run_passivity(args) -> int:
     base = DressingConfig(T=args.T)
     ev = nominal_evaluator(base)
     panda = load_panda()
-    adv_rows = [adversary_row(a, c, ev, panda, base=base) for a, c in adv]
+    kept: dict = {}
+    adv_rows = [adversary_row(a, c, ev, panda, base=base, keep=kept) for a, c in adv]
     nom_rows = [nominal_row(c, ev, panda, base=base) for c in nom]
     print(f"passivity of F_ext ↦ ẋ in the Franka loop, T = {args.T:g} s, case (i) with the camera's re-fits; "
           f"bound: W(0) + the integrator's slack, every tick")
@@ -236,6 +237,14 @@ def run_passivity(args) -> int:
                        "nominal_within_10pct": all(r["within_10pct"] for r in nom_rows) if nom_rows else None}}
     d = Path(args.out or "results/")
     d.mkdir(parents=True, exist_ok=True)
+    if ("opposing", "paper") in kept and ("opposing", "passive") in kept:
+        # lazy: matplotlib only for plots
+        from cdsm_casadi.sim.plots import plot_passivity
+        fig = plot_passivity({c: kept[("opposing", c)] for c in ("paper", "passive")}, d / "passivity_opposing.png",
+                             title="a force always opposing the TCP's velocity (20 N): the energy the environment "
+                                   "receives against W(0)")
+        out["figure"] = str(fig)
+        print(f"wrote {fig}")
     path = d / "bench_sim_passivity.json"
     atomic_write_text(path, json.dumps(out, indent=1))
     print(f"wrote {path}")
