@@ -192,7 +192,7 @@ def test_cli_mobile_guard_fault_and_budget(tmp_path, capsys):
     for argv, match in ((["--robot", "mobile", "--energy-max", "-1"], "energy_max must be finite and > 0"),
                         (["--robot", "mobile", "--energy-max", "1", "--no-budget"], "exclude each other"),
                         (["--energy-max", "1"], "are for --robot mobile"),
-                        (["--robot", "mobile", "--controller", "passive"], "--controller is for --robot franka")):
+                        (["--robot", "mobile", "--controller", "passive"], "--controller, --latency and --disturbance are for")):
         with pytest.raises(SystemExit, match=match):
             main(["sim", "dressing", *argv, "--sim-time", "0.5", "--no-html", "--no-plots", "--out", str(tmp_path)])
 

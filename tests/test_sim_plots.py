@@ -42,13 +42,12 @@ def _captured(monkeypatch):
 
 def test_plot_passive_draws_the_records(passive_run, tmp_path, monkeypatch):
     res, _, _ = passive_run
-    res.passive["kappa"] = np.linspace(0.0, 1.0, res.t.size)       # records the loop may add
-    res.passive["port_refit"] = np.zeros(res.t.size)
+    res.passive["port_refit"] = np.zeros(res.t.size)                # a record the loop may add
     try:
         figs = _captured(monkeypatch)
         path = plots.plot_passive(res, tmp_path / "p.png")
     finally:
-        del res.passive["kappa"], res.passive["port_refit"]
+        del res.passive["port_refit"]
     assert path.stat().st_size > 20_000
     tank, power, energy, force = figs[0].axes[:4]
     ps = res.config.passive
@@ -62,12 +61,15 @@ def test_plot_passive_draws_the_records(passive_run, tmp_path, monkeypatch):
                                   res.passive["dissipated"])
     np.testing.assert_array_equal(line(power, "drawn from the tank").get_ydata(), res.passive["drawn"])
     assert line(power, "port_refit") is not None
-    np.testing.assert_array_equal(line(energy, "E = ½ẋᵀΛẋ + λ1 V + s").get_ydata(), res.passive["energy"])
+    np.testing.assert_array_equal(line(power, "other ports (null space, limits, saturation)").get_ydata(),
+                                  res.passive["port"] / res.config.dt)
+    np.testing.assert_array_equal(line(energy, "E = K + κλ1 V + s").get_ydata(), res.passive["energy"])
+    np.testing.assert_array_equal(line(energy, "K = ½q̇ᵀMq̇").get_ydata(), res.passive["kinetic"])
+    np.testing.assert_array_equal(line(figs[0].axes[4], "κ (spring scale)").get_ydata(), res.passive["kappa"])
     assert line(energy, f"E_max = {ps.energy_max:g} J").get_ydata()[0] == ps.energy_max
     rho_ax = figs[0].axes[5]                                        # the energy panel's right axis
     np.testing.assert_array_equal(line(rho_ax, "budget ρ").get_ydata(), res.passive["budget_rho"])
     np.testing.assert_array_equal(line(rho_ax, "guard ρ").get_ydata(), res.rho)
-    assert line(rho_ax, "kappa") is not None
     f = np.hypot.reduce(res.passive["wrench"][:, 3:], axis=1)       # |F| of the body wrench (m, f)
     (fl,) = force.get_lines()
     np.testing.assert_allclose(fl.get_ydata(), f, rtol=1e-15, atol=0)
