@@ -28,6 +28,7 @@ against the passive one, and the tank's cost on the nominal cases
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import os
 import platform
 import time
@@ -108,6 +109,12 @@ def run(args) -> int:
         print(f"  run {r + 1}: {res.stats['sim_time']:.1f} s simulated in {res.stats['wall_time']:.2f} s "
               f"({res.stats['real_time_factor']:.1f}× real time)")
     best = max(runs, key=lambda s: s["real_time_factor"])
+    # the same case with the passive law (energy tank, budget, ports in joint space): issue 23
+    pruns = []
+    for r in range(max(args.repeats, 1)):
+        res = run_case(case, replace(cfg, controller="passive"), evaluator=ev, panda=panda)
+        pruns.append(res.stats)
+    pbest = max(pruns, key=lambda s: s["real_time_factor"])
 
     # the online re-fit alone
     rng = np.random.default_rng(0)
@@ -137,15 +144,23 @@ def run(args) -> int:
                        "load_1min": os.getloadavg()[0]},
            "case": args.case, "T": args.T, "evaluator_build_or_cache_s": t_gen,
            "real_time_factor": best["real_time_factor"], "all_runs_rtf": [s["real_time_factor"] for s in runs],
+           "passive": {"real_time_factor": pbest["real_time_factor"],
+                       "all_runs_rtf": [s["real_time_factor"] for s in pruns], "per_tick_s": pbest["per_tick"],
+                       "implementation": pbest["passive"]["implementation"]},
            "per_tick_s": pt, "refits_in_loop": best["refits"], "refit_in_loop_mean_s": best["refit_mean"],
            "refit_alone_s": refit, "projection": best["projection"], "damping_impl": best["damping_impl"],
            "targets": {"real_time_factor_ge_5": best["real_time_factor"] >= 5.0,
+                       "passive_real_time_factor_ge_5": pbest["real_time_factor"] >= 5.0,
                        "refit_le_1ms": refit["total_p99"] <= 1e-3}}
     us = lambda x: f"{1e6 * x:6.1f} µs"  # noqa: E731
     print(f"\ndressing loop, case ({args.case}), 1 kHz, best of {len(runs)}: "
           f"{best['real_time_factor']:.1f}× real time (target ≥ 5×)")
     print(f"  per tick: DS {us(pt['ds'])} | controller {us(pt['controller'])} | dynamics {us(pt['dynamics'])} | "
           f"camera + re-fit {us(pt['camera_and_refit'])} | total {us(pt['total'])}")
+    ppt = pbest["per_tick"]
+    print(f"  passive law ({pbest['passive']['implementation']} tick, ports in joint space): "
+          f"{pbest['real_time_factor']:.1f}× real time (target ≥ 5×), controller {us(ppt['controller'])} a tick, "
+          f"total {us(ppt['total'])}")
     print(f"  online re-fit ({args.refits} noisy keypoint sets): key poses {us(refit['key_poses'])} + "
           f"Bézier {us(refit['bezier'])} + set_curve {us(refit['set_curve'])} = median {us(refit['total_median'])}, "
           f"p99 {us(refit['total_p99'])} (target ≤ 1 ms)")
