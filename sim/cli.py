@@ -85,38 +85,33 @@ def add_arguments(parser) -> None:
     p.add_argument("--no-budget", action="store_true", help="mobile: no energy budget")
 
 
+def _parse_window(text: str, flag: str, cls):
+    """``KIND:T0:T1[:SIZE]`` → ``cls(KIND, T0, T1[, SIZE])`` (``SystemExit`` naming ``flag`` if malformed)."""
+    parts = text.split(":")
+    if len(parts) not in (3, 4):
+        raise SystemExit(f"cdsm sim dressing: {flag} wants KIND:T0:T1[:SIZE], got {show(text)}")
+    try:
+        nums = [float(v) for v in parts[1:]]
+    except ValueError:
+        raise SystemExit(f"cdsm sim dressing: {flag} wants numbers for T0, T1, SIZE, got {show(text)}") from None
+    try:
+        return cls(parts[0], nums[0], nums[1], *nums[2:])
+    except ValueError as exc:
+        raise SystemExit(f"cdsm sim dressing: {flag} {show(text)}: {exc}") from None
+
+
 def parse_fault(text: str):
     """``KIND:T0:T1[:SIZE]`` → :class:`cdsm_casadi.sim.dressing.TrackerFault` (``SystemExit`` if malformed)."""
     # optional: the sim extra (Pinocchio)
     from .dressing import TrackerFault
-    parts = text.split(":")
-    if len(parts) not in (3, 4):
-        raise SystemExit(f"cdsm sim dressing: --fault wants KIND:T0:T1[:SIZE], got {show(text)}")
-    try:
-        nums = [float(v) for v in parts[1:]]
-    except ValueError:
-        raise SystemExit(f"cdsm sim dressing: --fault wants numbers for T0, T1, SIZE, got {show(text)}") from None
-    try:
-        return TrackerFault(parts[0], nums[0], nums[1], *nums[2:])
-    except ValueError as exc:
-        raise SystemExit(f"cdsm sim dressing: --fault {show(text)}: {exc}") from None
+    return _parse_window(text, "--fault", TrackerFault)
 
 
 def parse_disturbance(text: str):
     """``KIND:T0:T1[:SIZE]`` → :class:`cdsm_casadi.sim.dressing.Disturbance` (``SystemExit`` if malformed)."""
     # optional: the sim extra (Pinocchio)
     from .dressing import Disturbance
-    parts = text.split(":")
-    if len(parts) not in (3, 4):
-        raise SystemExit(f"cdsm sim dressing: --disturbance wants KIND:T0:T1[:SIZE], got {show(text)}")
-    try:
-        nums = [float(v) for v in parts[1:]]
-    except ValueError:
-        raise SystemExit(f"cdsm sim dressing: --disturbance wants numbers for T0, T1, SIZE, got {show(text)}") from None
-    try:
-        return Disturbance(parts[0], nums[0], nums[1], *nums[2:])
-    except ValueError as exc:
-        raise SystemExit(f"cdsm sim dressing: --disturbance {show(text)}: {exc}") from None
+    return _parse_window(text, "--disturbance", Disturbance)
 
 
 def viz_inputs(res, fps: float = 30.0, curve_rate: float = 5.0, curve_samples: int = 40) -> dict:

@@ -293,6 +293,14 @@ def platform_step(robot: MobileRobot, q: np.ndarray, v: np.ndarray, u: np.ndarra
     return q, v, int(hit.sum())
 
 
+def nominal_evaluator(config: MobileConfig = MobileConfig()):
+    """The generated evaluator of ``config``'s DS on the mannequin's curve, to pass to
+    :func:`run_mobile_case` for several runs (each run retargets it with ``set_curve``)."""
+    vec = curve_vector_from_poses(key_poses(MANNEQUIN, config.ring))
+    return dressing_evaluator(BezierCurve.from_vector(SE3(config.length_scale), 2, vec), k_tc=config.k_tc,
+                              k_nc=config.k_nc, k_g=config.k_g, duration=config.T, damping=config.damping)
+
+
 def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), evaluator=None,
                     robot: MobileRobot | None = None, problems: list | None = None) -> MobileResult:
     """Simulate one case (see module doc); ``stats`` holds the loop timings. ``problems``: a list

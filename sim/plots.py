@@ -190,6 +190,13 @@ _PASSIVE_KNOWN = ("tank", "dissipated", "drawn", "energy", "budget_rho", "beta",
 HEADROOM = 1.4      # y-axis top over the largest value drawn, the legends sit above the curves
 
 
+def _legend_both(ax, twin):
+    """One legend above the curves for an axis and its twin."""
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = twin.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center", ncol=3)
+
+
 def plot_passive(res, path):
     """The passive controller over time (``res.passive``, ``DressingConfig(controller="passive")``):
 
@@ -238,9 +245,7 @@ def plot_passive(res, path):
     ax2.set_ylim(-0.05, HEADROOM)
     ax2.set_ylabel("β, κ", color=GRAY, fontsize=8)
     ax2.tick_params(labelsize=7, colors=GRAY)
-    h1, l1 = ax.get_legend_handles_labels()
-    h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center", ncol=3)
+    _legend_both(ax, ax2)
     ax = axs[1]
     ax.plot(t, pa["dissipated"], color=BLUE, lw=1, label="dissipated ẋᵀDẋ (fills the tank)")
     ax.plot(t, pa["drawn"], color=PINK, lw=1, label="drawn from the tank")
@@ -271,9 +276,7 @@ def plot_passive(res, path):
     ax2.set_ylim(-0.05, HEADROOM)
     ax2.set_ylabel("ρ", color=GRAY, fontsize=8)
     ax2.tick_params(labelsize=7, colors=GRAY)
-    h1, l1 = ax.get_legend_handles_labels()
-    h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center", ncol=3)
+    _legend_both(ax, ax2)
     ax = axs[3]
     force = np.linalg.norm(np.asarray(pa["wrench"])[:, 3:], axis=1)
     ax.plot(t, force, color=PINK, lw=1, label=f"|F| (peak {force.max():.1f} N)")

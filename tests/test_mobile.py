@@ -31,7 +31,7 @@ from cdsm_casadi.sim.mobile import (BASE_V_MAX, CHASSIS_SIZE, COLLISION_PAIRS, M
                         with_base)
 from cdsm_casadi.sim.mobile_control import QPGains, VelocityQP, random_problem  # noqa: E402
 from cdsm_casadi.sim.dressing import ArmMotion  # noqa: E402
-from cdsm_casadi.sim.mobile_dressing import (MANNEQUIN, MobileCase, MobileConfig, MotionCapture, Platform,  # noqa: E402
+from cdsm_casadi.sim.mobile_dressing import (MobileCase, MobileConfig, MotionCapture, Platform,  # noqa: E402
                                  arm_only_residual, lag_factors, metrics, mobile_cases, platform_step,
                                  run_mobile_case)
 
@@ -48,13 +48,8 @@ def robot():
 
 @pytest.fixture(scope="module")
 def evaluator():
-    from cdsm_casadi import SE3, BezierCurve
-    from cdsm_casadi.sim.arm import curve_vector_from_poses, key_poses
-    from cdsm_casadi.sim.dsgen import dressing_evaluator
-    cfg = MobileConfig()
-    vec = curve_vector_from_poses(key_poses(MANNEQUIN, cfg.ring))
-    return dressing_evaluator(BezierCurve.from_vector(SE3(0.1), 2, vec), k_tc=cfg.k_tc, k_nc=cfg.k_nc,
-                              k_g=cfg.k_g, duration=cfg.T, damping=cfg.damping)
+    from cdsm_casadi.sim.mobile_dressing import nominal_evaluator
+    return nominal_evaluator(MobileConfig())
 
 
 # -- model ---------------------------------------------------------------------------------

@@ -31,9 +31,8 @@ pytest.importorskip("example_robot_data", reason="the sim extra (example-robot-d
 from cdsm_casadi import SE3, BezierCurve  # noqa: E402
 from cdsm_casadi.extensions.budget import VelocityBudget  # noqa: E402
 from cdsm_casadi.extensions.tracking import TrackerSettings, TwistBlend  # noqa: E402
-from cdsm_casadi.sim.arm import curve_vector_from_poses, key_poses  # noqa: E402
+from cdsm_casadi.sim.arm import key_poses  # noqa: E402
 from cdsm_casadi.sim.dressing import TrackerFault  # noqa: E402
-from cdsm_casadi.sim.dsgen import dressing_evaluator  # noqa: E402
 from cdsm_casadi.sim.mobile import load_mobile  # noqa: E402
 from cdsm_casadi.sim.mobile_dressing import (MANNEQUIN, MobileConfig, lag_factors, metrics,  # noqa: E402
                                              mobile_cases, run_mobile_case)
@@ -51,10 +50,8 @@ def robot():
 
 @pytest.fixture(scope="module")
 def evaluator():
-    cfg = MobileConfig()
-    vec = curve_vector_from_poses(key_poses(MANNEQUIN, cfg.ring))
-    return dressing_evaluator(BezierCurve.from_vector(SE3(0.1), 2, vec), k_tc=cfg.k_tc, k_nc=cfg.k_nc,
-                              k_g=cfg.k_g, duration=cfg.T, damping=cfg.damping)
+    from cdsm_casadi.sim.mobile_dressing import nominal_evaluator
+    return nominal_evaluator(MobileConfig())
 
 
 def _run(robot, evaluator, name="near", **kw):
