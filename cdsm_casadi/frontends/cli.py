@@ -42,7 +42,8 @@ from ..curves.fitting import FitError
 from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
 from ..extensions.ds import CurveDS
-from .recordings import (MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, RecordingWarning,
+from .rosbag import write_rollout_bag
+from .recordings import (MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, RecordingWarning, is_manifold_name,
                          point_from_row)
 from .report import scene_commands, send_commands
 from .skill import DEFAULT_GAINS, DEFAULT_SEGMENTS, SkillError, fit_skill, load_skill, read_skill, write_rollout
@@ -87,6 +88,12 @@ def _codegen(args) -> int:
     return 0
 
 
+def _manifold_name(text: str) -> str:
+    if not is_manifold_name(text):
+        raise argparse.ArgumentTypeError(f"unknown manifold {show(text)} (one of {', '.join(MANIFOLDS)}, or R<n>)")
+    return text
+
+
 def _gains(text: str) -> tuple[float, float, float]:
     try:
         g = tuple(float(v) for v in text.replace(" ", "").split(","))
@@ -115,13 +122,27 @@ def _fit(args) -> int:
 
 
 def _fit_skill(args, columns) -> int:
+    bag = {}
+    if args.topic is not None:
+        bag["topic"] = args.topic
+    if args.tf is not None:
+        parts = [p.strip() for p in args.tf.split(",")]
+        if len(parts) != 2 or not all(parts):
+            raise SystemExit(f"cdsm fit: --tf wants PARENT,CHILD, got {show(args.tf)}")
+        bag["tf"] = tuple(parts)
+    if args.joints is not None:
+        bag["joints"] = tuple(j.strip() for j in args.joints.split(",") if j.strip())
+    if args.split is not None:
+        bag["split"] = args.split
+    if args.receive_time:
+        bag["stamps"] = "receive"
     try:
         skill = fit_skill(args.demos, args.manifold, args.out, segments=args.segments, gains=args.gains,
                           length_scale=args.length_scale, quat=args.quat, columns=columns,
                           time_column=args.time_column, time_unit=args.time_unit, drop_bad=args.drop_bad,
                           name=args.name,
                           duration=args.duration, report=not args.no_report,
-                          evaluator=not args.no_evaluator, progress=_progress(args))
+                          evaluator=not args.no_evaluator, progress=_progress(args), **bag)
     except (RecordingError, SkillError, ValueError) as exc:
         raise SystemExit(f"cdsm fit: {exc}") from None
     except FitError as exc:     # IPOPT did not converge: nothing was written
@@ -211,6 +232,16 @@ def _rollout(args) -> int:
         X = model.rollout(x0, args.dt, args.steps)
     except (SkillError, ValueError, FileNotFoundError) as exc:
         raise SystemExit(f"cdsm rollout: {exc}") from None
+    if str(args.out).lower().endswith(".mcap"):
+        try:
+            out = write_rollout_bag(args.out, X, np.arange(X.shape[0]) * args.dt, info["manifold"],
+                                    topic=args.topic, frame_id=args.frame_id)
+        except (ValueError, RecordingError) as exc:
+            raise SystemExit(f"cdsm rollout: {exc}") from None
+        if not args.quiet:
+            print(f"cdsm rollout: wrote {out}/ (ROS 2 bag, MCAP: {X.shape[0]} PoseStamped on {args.topic}, "
+                  f"one nav_msgs/Path on {args.topic}/path)", file=sys.stderr)
+        return 0
     out = write_rollout(args.out, info, X, args.dt)
     if not args.quiet:
         cols = ", ".join(conv.header() if conv.time else ["t", *conv.names])
@@ -220,12 +251,26 @@ def _rollout(args) -> int:
 
 
 def _add_skill_commands(sub) -> None:
-    f = sub.add_parser("fit", help="fit a skill to your recordings (CSV/TSV, .npy/.npz, S² JSON)",
-                       description="Read demonstrations (one file per demo, or folders of them), fit a "
-                       "curve on the manifold and write a skill folder: curve.json, skill.json, the "
+    f = sub.add_parser("fit", help="fit a skill to your recordings (CSV/TSV, .npy/.npz, S² JSON, ROS bags)",
+                       description="Read demonstrations (one file per demo, or folders of them, or ROS bags), "
+                       "fit a curve on the manifold and write a skill folder: curve.json, skill.json, the "
                        "generated C evaluator (NAME.h/.c, libNAME.so, NAME.json) and report.html.")
-    f.add_argument("demos", nargs="+", help="recordings: files or folders")
-    f.add_argument("--manifold", required=True, choices=MANIFOLDS)
+    f.add_argument("demos", nargs="+", help="recordings: files or folders; or ROS bags (a ROS 2 bag folder, "
+                                            ".mcap, .db3, a ROS 1 .bag) with --topic, --tf or --joints")
+    f.add_argument("--manifold", default=None, type=_manifold_name, metavar="{" + ",".join(MANIFOLDS) + ",R<n>}",
+                   help="the demos' manifold (required for files; ROS bags: SE3 for poses, R<n> for --joints)")
+    f.add_argument("--topic", default=None,
+                   help="ROS bag: the pose topic (PoseStamped, PoseWithCovarianceStamped, TransformStamped, "
+                        "Odometry), or with --joints the JointState topic")
+    f.add_argument("--tf", default=None, metavar="PARENT,CHILD",
+                   help="ROS bag: the transform PARENT → CHILD out of /tf and /tf_static (chains composed)")
+    f.add_argument("--joints", default=None, metavar="A,B,..",
+                   help="ROS bag: sensor_msgs/JointState positions of these joints (a DS in joint space, R<n>)")
+    f.add_argument("--split", default=None, metavar="none|gap:S|rest:V,S|windows:FILE",
+                   help="ROS bag: several demos in one bag: cut at time gaps > S s, at rests (speed < V for ≥ S s), "
+                        "or at the t0,t1 windows of FILE (s from the first stamp); default none")
+    f.add_argument("--receive-time", action="store_true",
+                   help="ROS bag: use the bag's receive times instead of the messages' header stamps")
     f.add_argument("--out", required=True, help="the skill folder to write (replaced if it is a skill)")
     f.add_argument("--segments", type=int, default=DEFAULT_SEGMENTS, help="Bézier segments (default %(default)s)")
     f.add_argument("--gains", type=_gains, default=DEFAULT_GAINS, help="k_tc,k_nc,k_g (default 1,3,8)")
@@ -261,7 +306,10 @@ def _add_skill_commands(sub) -> None:
                    help="the start, in the demos' value columns and order (e.g. \"x,y,z,qx,qy,qz,qw\")")
     r.add_argument("--dt", type=float, default=0.01)
     r.add_argument("--steps", type=int, default=500)
-    r.add_argument("--out", required=True, help="CSV (or .tsv) to write")
+    r.add_argument("--out", required=True, help="CSV (or .tsv) to write; a name ending in .mcap: a ROS 2 bag "
+                                                "(MCAP) of PoseStamped and one nav_msgs/Path (SE3, SO3, R3 skills)")
+    r.add_argument("--topic", default="/cdsm/rollout", help=".mcap: the PoseStamped topic (default %(default)s)")
+    r.add_argument("--frame-id", default="world", help=".mcap: the header frame_id (default %(default)s)")
     r.add_argument("--python", action="store_true", help="use the CurveDS instead of the compiled evaluator")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_rollout)

@@ -79,8 +79,28 @@ class RecordingWarning(UserWarning):
     """Something read differently than asked, named (``cdsm fit`` prints it, ``--quiet`` or not)."""
 
 
+#: ℝⁿ beyond R2, R3 (a DS in joint space, from ROS JointState): ``R<n>``, 1 ≤ n ≤ MAX_EUCLIDEAN
+MAX_EUCLIDEAN = 32
+
+
+def euclidean_n(name: str) -> int:
+    """n of an ``R<n>`` name (1 ≤ n ≤ :data:`MAX_EUCLIDEAN`), else 0."""
+    if isinstance(name, str) and name.startswith("R") and name[1:].isdigit():
+        n = int(name[1:])
+        return n if 1 <= n <= MAX_EUCLIDEAN else 0
+    return 0
+
+
+def is_manifold_name(name: str) -> bool:
+    """One of :data:`MANIFOLDS` or ``R<n>`` (joint spaces)."""
+    return name in MANIFOLDS or euclidean_n(name) > 0
+
+
 def manifold_for(name: str, length_scale: float = 1.0) -> Manifold:
-    """The manifold of a ``--manifold`` name (``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2``, ``SPD3``)."""
+    """The manifold of a ``--manifold`` name (``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2``, ``SPD3``;
+    ``R<n>`` for a joint space)."""
+    if name not in MANIFOLDS and euclidean_n(name):
+        return Euclidean(euclidean_n(name))
     table = {"R2": lambda: Euclidean(2), "R3": lambda: Euclidean(3), "S2": lambda: Sphere(),
              "SO3": lambda: SO3(), "SE3": lambda: SE3(length_scale=length_scale),
              "SPD2": lambda: SPD(2), "SPD3": lambda: SPD(3)}
@@ -100,6 +120,8 @@ def roles(manifold: str, quat: str | None = None) -> tuple[str, ...]:
     n = _spd_n(manifold)
     if n:
         return tuple(f"p{i + 1}{j + 1}" for i in range(n) for j in range(i, n))
+    if manifold not in MANIFOLDS and euclidean_n(manifold):
+        return tuple(f"x{i + 1}" for i in range(euclidean_n(manifold)))
     return {"R2": ("x", "y"), "R3": ("x", "y", "z"), "S2": ("x", "y", "z"), "SO3": q,
             "SE3": ("x", "y", "z") + q}[manifold]
 
@@ -143,6 +165,8 @@ def _role_values(manifold: str, x: np.ndarray) -> dict:
         return dict(zip(("qw", "qx", "qy", "qz"), x.T))
     if manifold == "SE3":
         return dict(zip(("qw", "qx", "qy", "qz", "x", "y", "z"), x.T))
+    if manifold not in MANIFOLDS and euclidean_n(manifold):
+        return dict(zip(roles(manifold), x.T))
     return dict(zip(("x", "y", "z"), x.T))
 
 
@@ -157,6 +181,8 @@ def _points_from_roles(manifold: str, cols: dict) -> np.ndarray:
                 key = f"p{i + 1}{j + 1}" if f"p{i + 1}{j + 1}" in cols else f"p{j + 1}{i + 1}"
                 P[:, i, j] = cols[key]
         return P
+    if manifold not in MANIFOLDS and euclidean_n(manifold):
+        return np.stack([cols[r] for r in roles(manifold)], axis=1)
     order = {"SO3": ("qw", "qx", "qy", "qz"), "SE3": ("qw", "qx", "qy", "qz", "x", "y", "z"),
              "R2": ("x", "y")}.get(manifold, ("x", "y", "z"))
     return np.stack([cols[r] for r in order], axis=1)
@@ -210,6 +236,7 @@ class Recordings:
     recordings: tuple
     columns: ColumnConvention
     files: tuple = field(default=())
+    source: dict | None = None       # where they came from beyond files (a ROS bag: topic, split, cuts)
 
     @property
     def demos(self) -> list[np.ndarray]:
@@ -295,6 +322,13 @@ def example_recordings() -> Path:
     """The folder of the shipped example: three SE(3) demos, ``t,x,y,z,qx,qy,qz,qw`` (xyzw), 50 Hz,
     one quaternion sign flip (``cdsm fit $(python -c ...) --manifold SE3``; see its README.md)."""
     return Path(str(files("cdsm_casadi") / "data" / "se3_reach"))
+
+
+def example_bag() -> Path:
+    """The shipped example as a ROS 2 bag (MCAP): the three demos of :func:`example_recordings`
+    back to back on ``/tool_pose`` (PoseStamped) and ``/tf`` (base → tool), 1 s at rest between
+    them (``cdsm fit BAG --topic /tool_pose --split rest:0.005,0.3s``; see its README.md)."""
+    return Path(str(files("cdsm_casadi") / "data" / "se3_reach_bag"))
 
 
 # -- reading a table ----------------------------------------------------------------------------
@@ -824,7 +858,8 @@ def write_table(path, columns: ColumnConvention, points, times=None) -> Path:
     return atomic_write_text(path, buf.getvalue())
 
 
-__all__ = ["MANIFOLDS", "ColumnConvention", "example_recordings", "Recording", "Recordings", "RecordingError",
+__all__ = ["MANIFOLDS", "MAX_EUCLIDEAN", "ColumnConvention", "euclidean_n", "is_manifold_name", "example_bag",
+           "example_recordings", "Recording", "Recordings", "RecordingError",
            "RecordingWarning",
            "expand_paths",
            "manifold_for", "point_from_row", "points_from_rows", "read_recordings", "roles", "write_table"]

@@ -74,7 +74,9 @@ from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
 from ..extensions.ds import CurveDS
 from ..geometry.manifolds import SO3
-from .recordings import MANIFOLDS, TIME_UNITS, ColumnConvention, Recordings, manifold_for, read_recordings, write_table
+from .rosbag import is_bag, read_bag
+from .recordings import (MANIFOLDS, TIME_UNITS, ColumnConvention, Recordings, is_manifold_name, manifold_for,
+                         read_recordings, write_table)
 from .report import write_report
 
 SKILL_FORMAT = "cdsm-skill"
@@ -250,10 +252,15 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
               time_column: str | None = None, time_unit: str = "s", drop_bad: bool = False,
               name: str = "cdsm_ds",
               duration: float | None = None, report: bool = True, evaluator: bool = True,
-              progress: Callable[[str], None] | None = None) -> Skill:
-    """Read demos (files or folders), fit a curve, write the skill folder ``out``.
+              progress: Callable[[str], None] | None = None, topic: str | None = None,
+              tf: Sequence[str] | None = None, joints: Sequence[str] | None = None, split: str | None = None,
+              stamps: str = "header") -> Skill:
+    """Read demos (files or folders, or ROS bags), fit a curve, write the skill folder ``out``.
 
-    manifold : ``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2``, ``SPD3``. segments : Bézier
+    manifold : ``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2``, ``SPD3``, ``R<n>`` (joint
+    spaces); None for ROS bags (SE3 for poses, R<n> for n joints). topic, tf, joints, split,
+    stamps : the ROS bag source (:func:`cdsm_casadi.frontends.rosbag.read_bag`; every input is
+    then a bag). segments : Bézier
     segments. gains : (k_tc, k_nc, k_g). length_scale : SE(3)'s L_c (default: from the demos,
     :func:`auto_length_scale`). quat, columns, time_column, time_unit, drop_bad : see
     :func:`cdsm_casadi.frontends.recordings.read_recordings`. duration : time to traverse the curve
@@ -269,8 +276,17 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     ``ValueError`` for bad settings, :class:`~cdsm_casadi.FitError` when IPOPT fails (nothing is
     written then), :class:`SkillError` when ``out`` exists and is not a skill folder.
     """
-    if manifold not in MANIFOLDS:
-        raise ValueError(f"fit_skill: unknown manifold {show(manifold)}; expected one of {', '.join(MANIFOLDS)}")
+    bags = [p for p in ([inputs] if isinstance(inputs, (str, os.PathLike)) else list(inputs)) if is_bag(p)]
+    if bags and len(bags) != (1 if isinstance(inputs, (str, os.PathLike)) else len(list(inputs))):
+        raise ValueError("fit_skill: give ROS bags or recording files, not both")
+    if not bags and any(v is not None for v in (topic, tf, joints, split)):
+        raise ValueError("fit_skill: topic, tf, joints and split are for ROS bags (a folder with metadata.yaml, "
+                         "or a .bag, .mcap or .db3 file)")
+    if manifold is None and not bags:
+        raise ValueError(f"fit_skill: give the manifold (one of {', '.join(MANIFOLDS)}, or R<n>)")
+    if manifold is not None and not is_manifold_name(manifold):
+        raise ValueError(f"fit_skill: unknown manifold {show(manifold)}; expected one of {', '.join(MANIFOLDS)} "
+                         "or R<n> (a joint space)")
     gains = tuple(float(g) for g in gains)
     if len(gains) != 3 or not all(np.isfinite(g) and g > 0 for g in gains):
         raise ValueError(f"fit_skill: gains must be three positive numbers k_tc, k_nc, k_g, got {gains}")
@@ -289,8 +305,17 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
                          f"another --out or remove it")
     steps = Steps(progress)
     t_all = time.perf_counter()
-    rec = steps.run("reading the recordings", read_recordings, inputs, manifold, quat=quat, columns=columns,
-                    time_column=time_column, drop_bad=drop_bad, time_unit=time_unit)
+    if bags:
+        rec = steps.run("reading the ROS bag(s)", _read_bags, bags, manifold, topic=topic, tf=tf, joints=joints,
+                        split=split, stamps=stamps, drop_bad=drop_bad)
+        manifold = rec.manifold
+        time_unit = "s"
+        for c in rec.source["cuts"]:
+            steps.say(f"  demo {c['index']}: {c['samples']} samples, t = {c['t0']:.3f}–{c['t1']:.3f} s "
+                      f"(cut by {c['by']})")
+    else:
+        rec = steps.run("reading the recordings", read_recordings, inputs, manifold, quat=quat, columns=columns,
+                        time_column=time_column, drop_bad=drop_bad, time_unit=time_unit)
     n_rows = sum(r.points.shape[0] for r in rec.recordings)
     steps.say(f"read {len(rec.recordings)} demos ({n_rows} samples) from {len(rec.files)} file(s); "
               f"columns {', '.join(rec.columns.header())}"
@@ -356,6 +381,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
             "segments": int(segments), "length_scale": L,
             "gains": {"k_tc": gains[0], "k_nc": gains[1], "k_g": gains[2], "duration": T},
             "quaternion": rec.columns.quat, "columns": rec.columns.to_dict(), "time_unit": time_unit,
+            "source": rec.source,
             "data": [{"file": Path(r.path).name, "path": r.path, "sha256": r.sha256, "demo": r.label,
                       "rows_used": int(r.points.shape[0]), "rows_dropped": len(r.dropped),
                       "dropped": [list(d) for d in r.dropped[:20]], "sign_flips": r.sign_flips,
@@ -387,6 +413,19 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
               + (", report.html" if report else "") + f") in {time.perf_counter() - t_all:.2f} s; "
               f"mean residual {fit['residual_mean']:.3g}, rollouts end {max(final):.2g} from the goal")
     return Skill(out, ds, curve, rec, info)
+
+
+def _read_bags(bags, manifold, **kw) -> Recordings:
+    """Every bag's demos, one Recordings (the first bag's columns; ``source`` lists each bag's)."""
+    parts = [read_bag(b, manifold, **kw) for b in bags]
+    if len({r.manifold for r in parts}) != 1:
+        raise ValueError(f"fit_skill: the bags give demos on {', '.join(sorted({r.manifold for r in parts}))}")
+    recs = tuple(r for part in parts for r in part.recordings)
+    source = dict(parts[0].source)
+    if len(parts) > 1:
+        source = {"kind": "ros bags", "bags": [p.source for p in parts],
+                  "cuts": [c for p in parts for c in p.source["cuts"]]}
+    return Recordings(parts[0].manifold, recs, parts[0].columns, tuple(f for p in parts for f in p.files), source)
 
 
 # -- load ---------------------------------------------------------------------------------------
