@@ -93,27 +93,32 @@ def write_bag(path, messages, storage="mcap"):
     return path
 
 
-def _concat(demos, pause=1.0, rate=50.0, t0_ns=1_700_000_000_000_000_000):
-    """The demos back to back, each followed by ``pause`` s at rest (the last sample repeated at
-    ``rate``): (stamps ns, rows, windows [(t0, t1)] in s from the first stamp)."""
+def _concat(demos, rest=0.5, silence=1.0, rate=50.0, t0_ns=1_700_000_000_000_000_000):
+    """The demos one after another as a recorder would hold them: each demo's first pose held
+    ``rest`` s, the demo, its last pose held ``rest`` s (at ``rate``), then ``silence`` s without
+    messages (the operator moving back, not recorded): (stamps ns, rows, windows [(t0, t1)] of
+    the demos' own samples, in s from the first stamp)."""
     ts, rows, wins, t = [], [], [], 0.0
+    n_rest = int(round(rest * rate))
     for tt, rr in demos:
+        ts.extend(t + np.arange(n_rest) / rate)
+        rows.extend([rr[0]] * n_rest)
+        t += n_rest / rate
         start = t
         ts.extend(t + tt - tt[0])
         rows.extend(rr)
-        t = t + tt[-1] - tt[0]
+        t += tt[-1] - tt[0]
         wins.append((start, t))
-        n_rest = int(pause * rate)
         ts.extend(t + (np.arange(n_rest) + 1) / rate)
         rows.extend([rr[-1]] * n_rest)
-        t += n_rest / rate + 1.0 / rate
+        t += n_rest / rate + silence
     ns = t0_ns + np.round(np.array(ts) * 1e9).astype(np.int64)
     return ns, np.array(rows), wins
 
 
-def _pose_bag(tmp_path, storage="mcap", kind="PoseStamped", topic="/tool_pose", demos=None, pause=1.0, name="b"):
+def _pose_bag(tmp_path, storage="mcap", kind="PoseStamped", topic="/tool_pose", demos=None, rest=0.5, name="b"):
     demos = demos if demos is not None else _example_demos()
-    ns, rows, wins = _concat(demos, pause)
+    ns, rows, wins = _concat(demos, rest)
     ts = TS1 if storage == "ros1" else TS2
     mt = {"PoseStamped": "geometry_msgs/msg/PoseStamped", "Odometry": "nav_msgs/msg/Odometry",
           "TransformStamped": "geometry_msgs/msg/TransformStamped",
@@ -130,7 +135,7 @@ def test_pose_topics_read_back(tmp_path, storage, kind):
     """Every pose type, every storage: the samples and stamps come back, xyzw → wxyz, with the
     quaternion signs continuous."""
     demos = [(t, r) for t, r in _example_demos()[:1]]
-    path, ns, rows, _ = _pose_bag(tmp_path, storage, kind, demos=demos, pause=0.0)
+    path, ns, rows, _ = _pose_bag(tmp_path, storage, kind, demos=demos, rest=0.0)
     assert is_bag(path)
     rec = read_bag(path, topic="/tool_pose")
     (r,) = rec.recordings
@@ -145,8 +150,8 @@ def test_pose_topics_read_back(tmp_path, storage, kind):
 
 
 def test_split_by_rest_gap_and_windows(tmp_path):
-    """Three demos in one bag, 1 s at rest between them: split by rest, by gaps (the rests
-    written as a silence instead) and by explicit windows all give the three demos back."""
+    """Three demos in one bag, each held at rest 0.5 s before and after, 1 s of silence between
+    them: split by rest, by gaps and by explicit windows all give the three demos back."""
     path, ns, rows, wins = _pose_bag(tmp_path)
     rec = read_bag(path, topic="/tool_pose", split="rest:0.005,0.3s")
     assert len(rec.recordings) == 3
@@ -168,7 +173,7 @@ def test_split_by_rest_gap_and_windows(tmp_path):
     rec = read_bag(gp, topic="/p", split="gap:0.5s")
     assert [len(r.points) for r in rec.recordings] == [len(d[0]) for d in demos]
     wf = tmp_path / "windows.csv"
-    wf.write_text("t0,t1\n" + "\n".join(f"{a},{b}" for a, b in wins) + "\n")
+    wf.write_text("t0,t1\n" + "\n".join(f"{a - 1e-6},{b + 1e-6}" for a, b in wins) + "\n")   # ns stamps
     rec = read_bag(path, topic="/tool_pose", split=f"windows:{wf}")
     assert [len(r.points) for r in rec.recordings] == [len(d[0]) for d in demos]
 
@@ -225,7 +230,7 @@ def test_joint_states(tmp_path):
 
 
 def test_bad_bags_are_named(tmp_path):
-    path, ns, rows, _ = _pose_bag(tmp_path, demos=_example_demos()[:1], pause=0.0)
+    path, ns, rows, _ = _pose_bag(tmp_path, demos=_example_demos()[:1], rest=0.0)
     with pytest.raises(RecordingError, match=r"no topic /nope in the bag; topics there: /tool_pose "
                                              r"\(geometry_msgs/msg/PoseStamped\)"):
         read_bag(path, topic="/nope")
@@ -307,10 +312,11 @@ def test_rollout_bag_refuses_to_overwrite(tmp_path):
 
 def test_shipped_example_bag_holds_the_csv_demos(tmp_path):
     """The example bag shipped as package data (``cdsm_casadi/data/se3_reach_bag``): cut at the
-    windows its README describes (each demo, then 1 s at rest), its three demos are the CSV
+    windows its README describes (each demo held 0.5 s at rest before and after, 1 s of silence
+    between), its three demos are the CSV
     example's samples; split by rest, the same three demos (each within its window)."""
     from cdsm_casadi.frontends.recordings import example_bag
-    _, _, wins = _concat(_example_demos(), pause=1.0)
+    _, _, wins = _concat(_example_demos())
     wf = tmp_path / "w.txt"
     wf.write_text("\n".join(f"{a - 1e-6} {b + 1e-6}" for a, b in wins))
     rec = read_bag(example_bag(), topic="/tool_pose", split=f"windows:{wf}")

@@ -27,8 +27,8 @@ time (``stamps="receive"``). They must increase strictly within a topic.
 Several demos in one bag (``split``): ``"none"`` (one demo, the default), ``"gap:0.5s"`` (cut
 where consecutive stamps are more than 0.5 s apart), ``"rest:0.01,0.3s"`` (cut in the rest
 periods: speed below 0.01 (m/s for positions, rad/s for rotations, units/s for joints) for at
-least 0.3 s; each demo keeps the motion between two rests and one sample of rest at each end,
-as demos start and end at rest), ``"windows:FILE"`` (a CSV/text file of ``t0,t1`` rows, seconds
+least 0.3 s, and at silences (an interval over 10× the median); each demo keeps the motion
+between two rests and one sample of rest at each end, as demos start and end at rest), ``"windows:FILE"`` (a CSV/text file of ``t0,t1`` rows, seconds
 from the source's first stamp). :attr:`Recordings.cuts` says how each demo was cut.
 
 Quaternions arrive as ROS stores them (x, y, z, w); they are put in the library's (w, x, y, z)
@@ -372,8 +372,11 @@ def split_samples(manifold: str, t: np.ndarray, rows: np.ndarray, split) -> list
         return [(slice(a, b), "gap") for a, b in zip(edges[:-1], edges[1:])]
     if kind == "rest":
         v_rest, t_rest = args
-        still = _speed(manifold, t, rows) < v_rest            # interval i: samples i → i + 1
-        rest = np.zeros(n - 1, bool)                          # intervals inside a long-enough rest
+        dt = np.diff(t)
+        # a silence (the recorder paused: 10× the median sample interval) is never motion: a cut
+        silent = dt > 10.0 * float(np.median(dt)) if n > 1 else np.zeros(0, bool)
+        still = (_speed(manifold, t, rows) < v_rest) & ~silent   # interval i: samples i → i + 1
+        rest = silent.copy()                                  # intervals inside a long-enough rest
         i = 0
         while i < n - 1:
             if still[i]:
@@ -393,7 +396,8 @@ def split_samples(manifold: str, t: np.ndarray, rows: np.ndarray, split) -> list
             j = i
             while j < n - 1 and not rest[j]:
                 j += 1
-            a, b = max(i - 1, 0), min(j + 1, n - 1)           # one sample of rest at each end
+            a = i - 1 if i > 0 and not silent[i - 1] else i   # one sample of rest at each end
+            b = j + 1 if j < n - 1 and not silent[j] else j
             out.append((slice(a, b + 1), "rest"))
             i = j
         return out
@@ -522,7 +526,7 @@ def read_bag(path, manifold: str | None = None, *, topic: str | None = None, tf:
             if manifold == "SO3":
                 SO3().check_point(q)
         idx = len(recs)
-        recs.append(Recording(f"{p}#{what}", digest, pts, tt, np.arange(sl.start, sl.stop) + 1,
+        recs.append(Recording(str(p), digest, pts, tt, np.arange(sl.start, sl.stop) + 1,
                               tuple(dropped) if idx == 0 else (), flips, renorm if idx == 0 else 0, idx))
         cuts.append(Cut(idx, float(tt[0]), float(tt[-1]), int(len(tt)), by))
     if not recs:

@@ -3,10 +3,10 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 9640000000
+    nanoseconds: 11600000000
   files:
   - duration:
-      nanoseconds: 9640000000
+      nanoseconds: 11600000000
     message_count: 967
     path: se3_reach_bag.mcap
     starting_time:
