@@ -244,7 +244,7 @@ def test_bad_bags_are_named(tmp_path):
     n2 = ns[:20].copy()
     n2[7] = n2[5]
     bad = write_bag(tmp_path / "back", {"/p": ("geometry_msgs/msg/PoseStamped",
-                                              [(int(k), _pose_msg(TS2, "PoseStamped", n, r))
+                                              [(1_000_000_000 + k, _pose_msg(TS2, "PoseStamped", n, r))
                                                for k, (n, r) in enumerate(zip(n2, r2))])})
     with pytest.raises(RecordingError, match=rf"topic /p, message 7: stamp {int(n2[7])} ns is not after"):
         read_bag(bad, topic="/p")

@@ -42,7 +42,8 @@ unknown storage plugin, a broken file). ``drop_bad=True`` drops NaN samples (cou
 The rollout side: :func:`write_rollout_bag` writes a rollout as ``PoseStamped`` messages and one
 ``nav_msgs/Path`` to a ROS 2 MCAP bag (Foxglove, RViz: beside the recording).
 
-Layer 7 (front ends). Needs ``rosbags`` (the ``data`` extra: ``pip install -e ".[data]"``).
+Layer 7 (front ends). Needs ``rosbags`` ≥ 0.10.9 (MCAP writing; the ``data`` extra: ``pip install
+-e ".[data]"``); tested with 0.10.9 and 0.11.9.
 """
 from __future__ import annotations
 
@@ -547,10 +548,11 @@ def read_bag(path, manifold: str | None = None, *, topic: str | None = None, tf:
 
 # -- writing a rollout --------------------------------------------------------------------------
 def write_rollout_bag(path, points, times, manifold: str = "SE3", topic: str = "/cdsm/rollout",
-                      frame_id: str = "world", t0_ns: int = 0) -> Path:
+                      frame_id: str = "world", t0_ns: int = 1_000_000_000) -> Path:
     """A rollout as a ROS 2 bag with MCAP storage (``path``: the bag folder to create, or a name
     ending in ``.mcap`` whose stem names the folder): ``PoseStamped`` on ``topic`` at each sample
-    (stamp ``t0_ns`` + times) and one ``nav_msgs/Path`` of all of them on ``topic + "/path"``.
+    (stamp ``t0_ns`` + times; default 1 s after the epoch: rosbags 0.10 skips messages logged
+    at 0) and one ``nav_msgs/Path`` of all of them on ``topic + "/path"``.
     points: SE(3) (N, 7) wxyz + xyz, SO(3) (N, 4) (position 0) or ℝ³ (N, 3) (identity orientation)."""
     _rosbags()
     # optional: the data extra (rosbags)
