@@ -255,7 +255,7 @@ def _c_doubles(v) -> str:
 
 
 def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-errno"),
-             werror: bool = False, progress: Progress = "auto") -> Path:
+             werror: bool = False, progress: Progress = "auto", compile: bool = True) -> Path:
     """Write ``directory/name.c`` (the Functions of :func:`build_functions` with prefix ``name``,
     the warm-started loop and the C API of ``directory/name.h``: ``name_query``,
     ``name_rollout``, their checked forms ``name_query_checked``, ``name_rollout_checked`` with
@@ -271,7 +271,8 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     ``progress``: "auto" (default: lines to stderr when it is a terminal), True (to stderr
     always), None (quiet) or a callable taking one line
     (:mod:`cdsm_casadi.core.progress`): a line before and after building the graph, writing C and
-    compiling (most of the ≈ 10 s)."""
+    compiling (most of the ≈ 10 s). ``compile=False``: the sources and the manifest only (a
+    caller that compiles ``name.c`` itself, e.g. through a cache: ``cdsm fit``)."""
     if not isinstance(name, str) or not name.isidentifier() or not name.isascii():
         raise ValueError(f"MultiCurveDS.generate: name must be a C identifier, got {show(name)}")
     steps = Steps(progress_sink(progress, "MultiCurveDS.generate"))
@@ -319,10 +320,11 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
                                check_source=point_check_c_source(name, M.point_constraint, npt),
                                params_source=params_c_source(name, f"{name}_param_size()")))
     so_path = directory / f"lib{name}.so"
-    tmp = so_path.with_suffix(f".{os.getpid()}.tmp")
-    steps.run(f"compiling {so_path.name} (gcc {' '.join(flags)})", compile_c, c_path, tmp, flags=tuple(flags),
-              werror=werror)
-    os.replace(tmp, so_path)
+    if compile:
+        tmp = so_path.with_suffix(f".{os.getpid()}.tmp")
+        steps.run(f"compiling {so_path.name} (gcc {' '.join(flags)})", compile_c, c_path, tmp, flags=tuple(flags),
+                  werror=werror)
+        os.replace(tmp, so_path)
     manifest = {
         "format": FORMAT, "name": name, "library": so_path.name,
         "manifold": {"name": M.name, "type": type(M).__name__, "repr": repr(M),

@@ -36,8 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core._io import atomic_write_text
 from ..core.messages import show
-from ..curves.curve import BezierCurve
+from ..curves.curve import BezierCurve, manifold_from_dict
 from ..curves.fitting import FitError
 from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
@@ -47,6 +48,7 @@ from .recordings import (MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingErro
                          point_from_row)
 from .report import scene_commands, send_commands
 from .skill import DEFAULT_GAINS, DEFAULT_SEGMENTS, SkillError, fit_skill, load_skill, read_skill, write_rollout
+from .skill_kinds import CURVES
 
 # bench name -> module in cdsm_casadi.frontends.bench exposing ``add_arguments(parser)`` and ``run(args)``
 BENCHES = {
@@ -142,7 +144,8 @@ def _fit_skill(args, columns) -> int:
                           time_column=args.time_column, time_unit=args.time_unit, drop_bad=args.drop_bad,
                           name=args.name,
                           duration=args.duration, report=not args.no_report,
-                          evaluator=not args.no_evaluator, progress=_progress(args), **bag)
+                          evaluator=not args.no_evaluator, progress=_progress(args), curves=args.curves,
+                          v_max=args.v_max, damping=True if args.damping else None, **bag)
     except (RecordingError, SkillError, ValueError) as exc:
         raise SystemExit(f"cdsm fit: {exc}") from None
     except FitError as exc:     # IPOPT did not converge: nothing was written
@@ -185,7 +188,11 @@ def _view_live(args, info) -> int:
     ro = info["rollouts"]
     starts = np.array(ro["starts"]).reshape((-1,) + tuple(ds.manifold.point_shape))
     rollouts = ds.rollout(starts, ro["dt"], ro["steps"])
-    commands = scene_commands(info["manifold"], ds.curve, rollouts)
+    curve = ds.curve if hasattr(ds, "curve") else ds.curves[0]      # several curves: the scene draws curve 0
+    if not hasattr(ds, "curve"):
+        print(f"cdsm view --live: the scene draws curve 0 of {ds.n_curves} (report.html draws them all, by group)",
+              file=sys.stderr)
+    commands = scene_commands(info["manifold"], curve, rollouts)
     vis = meshcat.Visualizer()
     try:
         send_commands(vis, commands)
@@ -225,13 +232,25 @@ def _rollout(args) -> int:
         vals, typed = _parse_point(args.x0, len(conv.names))
         x0 = point_from_row(conv, vals, who="--from", typed=typed)
         use_ev = info.get("evaluator") is not None and not args.python
-        model = load_skill(args.skill_dir, evaluator=use_ev, canonicalize=True) if use_ev else \
-            load_skill(args.skill_dir)
-        if not use_ev:
-            x0 = model.manifold.point_check("--from", canonicalize=True).check(x0[None], True)[0]
+        kind = info.get("kind") or {}
+        multi = kind.get("curves", "one") != "one"
+        if args.damping_out is not None and not kind.get("damping"):
+            raise SystemExit(f"cdsm rollout: --damping-out: {args.skill_dir} has no variable damping (fit it with "
+                             f"cdsm fit --damping)")
+        model = load_skill(args.skill_dir, evaluator=use_ev, canonicalize=True) if use_ev and not multi else \
+            load_skill(args.skill_dir, evaluator=use_ev)
+        if not use_ev or multi:      # the multi-curve evaluator checks, but does not canonicalize
+            M = getattr(model, "manifold", None) or manifold_from_dict(info["manifold_spec"], "skill.json")
+            x0 = M.point_check("--from", canonicalize=True).check(x0[None], True)[0]
         X = model.rollout(x0, args.dt, args.steps)
+        damp = None if args.damping_out is None else _damping_along(model, X)
     except (SkillError, ValueError, FileNotFoundError) as exc:
         raise SystemExit(f"cdsm rollout: {exc}") from None
+    if damp is not None:
+        dout = write_damping(args.damping_out, damp, args.dt, info)
+        if not args.quiet:
+            print(f"cdsm rollout: wrote {dout} ({X.shape[0]} rows: t, s, dist, D11..D{damp['D'].shape[1]}"
+                  f"{damp['D'].shape[1]}, D(x) row by row)", file=sys.stderr)
     if str(args.out).lower().endswith(".mcap"):
         try:
             out = write_rollout_bag(args.out, X, np.arange(X.shape[0]) * args.dt, info["manifold"],
@@ -245,9 +264,44 @@ def _rollout(args) -> int:
     out = write_rollout(args.out, info, X, args.dt)
     if not args.quiet:
         cols = ", ".join(conv.header() if conv.time else ["t", *conv.names])
+        what = {"each": "MultiCurveDS", "groups": "MultiCurveDS"}.get(kind.get("curves"), "CurveDS")
+        what = "VariableDampingDS" if kind.get("damping") else what
         print(f"cdsm rollout: wrote {out} ({X.shape[0]} rows: {cols}; "
-              f"{'compiled evaluator' if use_ev else 'CurveDS'})", file=sys.stderr)
+              f"{'compiled evaluator' if use_ev else what})", file=sys.stderr)
     return 0
+
+
+def _damping_along(model, X) -> dict:
+    """D(x), s̃(x) and d(x, π(x)) at each state of a rollout X of a damped skill (its
+    VariableDampingDS, or its evaluator one C call per state)."""
+    if hasattr(model, "evaluate") and hasattr(model, "schedule"):      # VariableDampingDS: batched
+        ev = model.evaluate(X)
+        return {"D": np.asarray(ev["D"]), "s": np.asarray(ev["s"]), "dist": np.asarray(ev["dist"])}
+    rows = [model.damping(x) for x in X]
+    return {"D": np.stack([r["D"] for r in rows]), "s": np.array([r["s"] for r in rows]),
+            "dist": np.array([r["dist"] for r in rows])}
+
+
+def write_damping(path, damp: dict, dt: float, info: dict) -> Path:
+    """CSV of t (the skill's time unit), s, dist and D's entries row by row (D11, D12, ..)."""
+    from .recordings import TIME_UNITS
+    n = damp["D"].shape[1]
+    unit = TIME_UNITS[info.get("time_unit", "s")]
+    head = ["t", "s", "dist"] + [f"D{i + 1}{j + 1}" for i in range(n) for j in range(n)]
+    t = np.arange(damp["D"].shape[0]) * dt / unit
+    rows = np.column_stack([t, damp["s"], damp["dist"], damp["D"].reshape(len(t), -1)])
+    text = ",".join(head) + "\n" + "\n".join(",".join(repr(float(v)) for v in r) for r in rows) + "\n"
+    return atomic_write_text(path, text)
+
+
+def _v_max(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--v-max must be a speed (a positive number), got {show(text)}") from None
+    if not (np.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"--v-max must be positive and finite, got {show(text)}")
+    return v
 
 
 def _add_skill_commands(sub) -> None:
@@ -292,6 +346,17 @@ def _add_skill_commands(sub) -> None:
     f.add_argument("--name", default="cdsm_ds", help="C prefix of the evaluator (default %(default)s)")
     f.add_argument("--no-report", action="store_true", help="skip report.html")
     f.add_argument("--no-evaluator", action="store_true", help="skip generating and compiling the C evaluator")
+    f.add_argument("--curves", choices=CURVES, default="one",
+                   help="one curve (default), one per demo (each), one per group of demos of one shape (groups: "
+                        "group_demos), or auto (group_demos: one group -> one, several -> groups); several "
+                        "curves make a MultiCurveDS skill with its generated multi-curve library")
+    f.add_argument("--v-max", type=_v_max, default=None, metavar="V",
+                   help="speed limit (the manifold's metric per second: R<n> its units, S2/SO3 rad/s, SE3 "
+                        "sqrt(|v|^2 + L_c^2 |w|^2)): the phase layer re-times each curve to it (fit_phase); "
+                        "|f| <= V on the path, + k_nc * distance off it")
+    f.add_argument("--damping", action="store_true",
+                   help="variable damping from the demos' covariance around the curve (VariableDampingDS; "
+                        "--curves one only): D(x) f(x), D = I on the curve")
     f.add_argument("--quiet", action="store_true", help="no progress lines")
     f.set_defaults(func=_fit)
     v = sub.add_parser("view", help="open a skill's report.html (--live: serve its meshcat scene)")
@@ -311,6 +376,9 @@ def _add_skill_commands(sub) -> None:
     r.add_argument("--topic", default="/cdsm/rollout", help=".mcap: the PoseStamped topic (default %(default)s)")
     r.add_argument("--frame-id", default="world", help=".mcap: the header frame_id (default %(default)s)")
     r.add_argument("--python", action="store_true", help="use the CurveDS instead of the compiled evaluator")
+    r.add_argument("--damping-out", default=None, metavar="PATH",
+                   help="a damped skill (cdsm fit --damping): also write D(x) along the rollout to this CSV "
+                        "(t, s, dist, D11..Dnn row by row)")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_rollout)
 

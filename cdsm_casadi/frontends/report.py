@@ -172,18 +172,65 @@ def profiles(manifold, ds, rollouts, dt: float, demos, times):
     B, n1 = rollouts.shape[:2]
     flat = rollouts.reshape((B * n1,) + tuple(M.point_shape))
     ev = ds.evaluate(flat)
-    f = ev["f"]
+    f = ev["Df"] if "Df" in ev else ev["f"]         # a VariableDampingDS: the damped velocity
     speed = np.atleast_1d(M.norm(flat, f)).reshape(B, n1)
-    phase = np.asarray(ev["s"]).reshape(B, n1)
-    goal = ds.curve.end_point
+    phase = np.asarray(ev["s"])
+    if phase.ndim == 2:         # a MultiCurveDS: each slot's phase, weighted
+        phase = np.sum(ev["weights"] * phase, axis=1)
+    phase = phase.reshape(B, n1)
+    goal = ds.curve.end_point if hasattr(ds, "curve") else ds.goal
+    duration = getattr(ds, "duration", None) or getattr(ds, "ds_options", {}).get("duration", 1.0)
     dist = np.atleast_1d(M.dist(flat, np.broadcast_to(goal, flat.shape))).reshape(B, n1)
     demo_speed = []
     for k, d in enumerate(demos):
-        t = times[k] if times[k] is not None else np.linspace(0, ds.duration, d.shape[0])
+        t = times[k] if times[k] is not None else np.linspace(0, duration, d.shape[0])
         h = max(1, d.shape[0] // 20)     # differences over h samples: sensor noise not amplified 1/dt
         step = np.atleast_1d(M.dist(d[:-h], d[h:]))
         demo_speed.append((0.5 * (t[:-h] + t[h:]), step / (t[h:] - t[:-h])))
     return {"t": np.arange(n1) * dt, "speed": speed, "phase": phase, "dist": dist, "demo_speed": demo_speed}
+
+
+#: the groups' colours (matplotlib's tab10)
+GROUP_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+                "#bcbd22", "#17becf")
+
+
+def fig_groups(manifold: str, curves, groups, demos):
+    """The curves of a skill of several curves and their demos, coloured by group (curve k: the
+    demos of ``groups[k]``): positions in the plane of the first two coordinates (ℝⁿ, S²: x, y;
+    SE(3): the translation's x, y), else the first coordinate over the phase."""
+    s = np.linspace(0, 1, 300)
+    fig = _new_figure((7.5, 5.5))
+    ax = fig.add_subplot()
+    planar = manifold.startswith("R") or manifold in ("S2", "SE3")
+
+    def xy(P):
+        P = np.asarray(P).reshape(len(P), -1)
+        return P[:, 4:6] if manifold == "SE3" else P[:, :2]
+    for k, (c, g) in enumerate(zip(curves, groups)):
+        col = GROUP_COLORS[k % len(GROUP_COLORS)]
+        for i in g:
+            d = demos[i]
+            if planar and xy(d).shape[1] == 2:
+                ax.plot(*xy(d).T, color=col, lw=1, alpha=0.35)
+            else:
+                ax.plot(np.linspace(0, 1, d.shape[0]), np.asarray(d).reshape(len(d), -1)[:, 0], color=col, lw=1,
+                        alpha=0.35)
+        G = c(s)
+        lab = f"curve {k}: demos {', '.join(str(i) for i in g)}"
+        if planar and xy(G).shape[1] == 2:
+            ax.plot(*xy(G).T, color=col, lw=2.2, label=lab)
+        else:
+            ax.plot(s, np.asarray(G).reshape(len(G), -1)[:, 0], color=col, lw=2.2, label=lab)
+    if planar:
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+    else:
+        ax.set_xlabel("phase")
+    ax.legend(fontsize=8)
+    ax.set_title("the curves and their demos (light), coloured by group", fontsize=10)
+    return fig
 
 
 def fig_profiles(prof):
@@ -407,7 +454,7 @@ def _img(fig, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{_png(fig)}">'
 
 
-def render(info: dict, curve, ds, recordings, rollouts) -> str:
+def render(info: dict, curve, ds, recordings, rollouts, curves=None) -> str:
     """The report page as a string (see the module docstring)."""
     manifold = info["manifold"]
     demos = recordings.demos
@@ -429,6 +476,15 @@ def render(info: dict, curve, ds, recordings, rollouts) -> str:
         ("evaluator", "none" if info.get("evaluator") is None else
          f"{info['evaluator']['name']}.h / .c, {info['evaluator']['library']} ({info['evaluator']['build']})"),
     ])
+    kind = info.get("kind")
+    if kind is not None:       # skill_kinds: several curves, a speed limit, damping
+        tm, dm = info.get("timing"), info.get("damping")
+        summary += _table([
+            ("curves", f"{kind['curves']} ({kind['n_curves']} curve(s); asked: --curves {kind['requested']})"),
+            ("how", kind["rule"]),
+            ("speed limit v_max", "none" if tm is None else f"{tm['v_max']:g} (duration {tm['duration']:.4g} s)"),
+            ("variable damping", "no" if dm is None else
+             f"d = {dm['d']:.3g}, threshold {dm['threshold']:.3g}, smallest gain {dm['gain_min']:.3g}")])
     data = _table([(d["demo"], d["sha256"][:16] + "…", d["rows_used"], d["rows_dropped"], d["sign_flips"],
                     d["renormalized"], d["duration"]) for d in info["data"]],
                   ["demo", "sha256", "rows used", "rows dropped", "sign flips fixed", "re-normalised", "duration (s)"])
@@ -453,9 +509,20 @@ def render(info: dict, curve, ds, recordings, rollouts) -> str:
             ("Components over the phase", plot_components(curve, demos, phases=recordings.phases)),
             ("Per-demo residuals", fig_residuals(info["residuals"])),
             ("Rollouts from perturbed starts: distance, phase and speed", fig_profiles(prof))]
+    groups_table = ""
+    if curves is not None:      # several curves: by group, first
+        cs, groups = curves
+        figs.insert(0, ("Curves by group", fig_groups(manifold, cs, groups, demos)))
+        figs[1] = ("Demos, curve 0 and the field's rollouts", fig_fit(manifold, cs[0], ds, demos, rollouts))
+        figs[2] = ("Curve 0's components over the phase", plot_components(cs[0], [demos[i] for i in groups[0]]))
+        groups_table = _table([(k, ", ".join(recordings.recordings[i].label for i in g), c.n_segments,
+                                c.info.get("residual_mean")) for k, (c, g) in enumerate(zip(cs, groups))],
+                              ["curve", "demos (its group)", "segments", "mean residual"])
     body = []
     for title, fig in figs:
         body.append(f"<h2>{html.escape(title)}</h2>{_img(fig, title)}")
+        if title.startswith("Curves by group"):
+            body.append(groups_table)
         if title.startswith("Per-demo"):
             body.append(res)
         if title.startswith("Rollouts"):
@@ -484,9 +551,11 @@ first fit of a problem size, building and compiling the NLP (cached on disk afte
 """
 
 
-def write_report(path, info: dict, curve, ds, recordings, rollouts) -> Path:
-    """Write :func:`render`'s page to ``path`` atomically; returns the path."""
-    return atomic_write_text(path, render(info, curve, ds, recordings, rollouts))
+def write_report(path, info: dict, curve, ds, recordings, rollouts, curves=None) -> Path:
+    """Write :func:`render`'s page to ``path`` atomically; returns the path. ``curves``: (the
+    curves, the groups of demo indices) of a skill of several curves (``ds`` its MultiCurveDS):
+    a figure and a table of the curves coloured by group."""
+    return atomic_write_text(path, render(info, curve, ds, recordings, rollouts, curves))
 
 
 __all__ = ["render", "write_report", "scene_commands", "send_commands", "scene_page", "scene_iframe", "profiles"]

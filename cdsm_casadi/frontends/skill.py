@@ -78,6 +78,7 @@ from .rosbag import is_bag, read_bag
 from .recordings import (MANIFOLDS, TIME_UNITS, ColumnConvention, Recordings, is_manifold_name, manifold_for,
                          read_recordings, write_table)
 from .report import write_report
+from .skill_kinds import fit_kind, kind_options, load_kind, verify_kind
 
 SKILL_FORMAT = "cdsm-skill"
 SKILL_VERSION = 2     # 2: "files" (the sha256 of every file), NAME_params.txt's trailer, NAME_params.h
@@ -159,11 +160,15 @@ def demo_residuals(manifold, ds: CurveDS, recordings: Recordings) -> list[dict]:
 
 
 # -- the evaluator, compiled once per source ----------------------------------------------------
-def _compile_cached(folder: Path, name: str, steps: Steps) -> str:
+def _compile_cached(folder: Path, name: str, steps: Steps, files: Sequence[str] | None = None,
+                    flags: Sequence[str] = FLAGS) -> str:
     """Compile ``folder``'s generated sources into ``lib<name>.so`` through the cache; returns
-    "cached", "compiled" or "no compiler"."""
-    sources = [folder / f"{name}.c", folder / f"{name}_casadi.c"]
-    headers = [folder / f"{name}.h", folder / f"{name}_casadi.h"]     # NAME.c includes them
+    "cached", "compiled" or "no compiler". ``files``: the sources then headers (default: the
+    single-curve evaluator's NAME.c, NAME_casadi.c, NAME.h, NAME_casadi.h)."""
+    flags = tuple(flags)
+    names = files or [f"{name}.c", f"{name}_casadi.c", f"{name}.h", f"{name}_casadi.h"]
+    sources = [folder / f for f in names if f.endswith(".c")]
+    headers = [folder / f for f in names if f.endswith(".h")]     # NAME.c includes them
     cc = find_compiler()
     if cc is None:
         warnings.warn("fit_skill: no C compiler found; the skill has the C sources only and "
@@ -172,7 +177,7 @@ def _compile_cached(folder: Path, name: str, steps: Steps) -> str:
     h = hashlib.sha256()
     for s in sources + headers:
         h.update(s.read_bytes())
-    h.update(" ".join(FLAGS).encode() + b"\0" + cc.encode())
+    h.update(" ".join(flags).encode() + b"\0" + cc.encode())
     cache = cache_dir() / "skills"
     remove_stale_once(cache, _LIB_TEMP)       # libraries a killed compile left half-made
     cached = cache / f"lib{name}_{h.hexdigest()[:24]}.so"
@@ -184,8 +189,8 @@ def _compile_cached(folder: Path, name: str, steps: Steps) -> str:
     cached.parent.mkdir(parents=True, exist_ok=True)
     tmp = cached.with_name(f".{cached.name}.{owner_tag()}.tmp")
     try:
-        steps.run(f"compiling the C evaluator (gcc {' '.join(FLAGS)}, first time for this manifold and "
-                  f"segment count)", compile_c, sources, tmp, flags=FLAGS, compiler=cc)
+        steps.run(f"compiling the C evaluator (gcc {' '.join(flags)}, first time for this manifold and "
+                  f"segment count)", compile_c, sources, tmp, flags=flags, compiler=cc)
         os.replace(tmp, cached)       # atomic: a concurrent fit sees the whole library or none
     finally:
         tmp.unlink(missing_ok=True)
@@ -254,7 +259,8 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
               duration: float | None = None, report: bool = True, evaluator: bool = True,
               progress: Callable[[str], None] | None = None, topic: str | None = None,
               tf: Sequence[str] | None = None, joints: Sequence[str] | None = None, split: str | None = None,
-              stamps: str = "header") -> Skill:
+              stamps: str = "header", curves: str = "one", v_max: float | None = None,
+              damping=None) -> Skill:
     """Read demos (files or folders, or ROS bags), fit a curve, write the skill folder ``out``.
 
     manifold : ``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2``, ``SPD3``, ``R<n>`` (joint
@@ -267,7 +273,10 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     (default: the demos' mean duration from their time column, else 1). name : the C prefix of
     the evaluator (not ``skill``, ``curve`` or ``report``: those files are the skill's). evaluator :
     write the generated C evaluator (default True). progress : called with a line before and after
-    each slow step (None: quiet).
+    each slow step (None: quiet). curves : ``"one"`` (default), ``"each"``, ``"groups"``,
+    ``"auto"``; v_max : a speed limit (the phase layer); damping : True (or a dict with ``d``,
+    ``threshold``) for variable damping: see :mod:`cdsm_casadi.frontends.skill_kinds` (with all three
+    at their defaults the skill is the one-curve skill described here, unchanged).
 
     Safe to call from several threads (their fits take turns; two calls with the same ``out``
     leave one complete skill there).
@@ -299,6 +308,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     if name in RESERVED_NAMES or not name.isidentifier() or not name.isascii():
         raise ValueError(f"fit_skill: name must be a C identifier other than {', '.join(RESERVED_NAMES)}, "
                          f"got {show(name)}")
+    kind = kind_options(curves, v_max, damping)     # None: the one-curve skill below
     out = Path(os.path.abspath(out))      # a name to put the staging folder beside, even for "."
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not _is_skill(out))):
         raise SkillError(f"fit_skill: {out} exists and is not a skill folder (no skill.json); choose "
@@ -334,6 +344,10 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     M = manifold_for(manifold, L if L is not None else 1.0)
     durs = [d for d in rec.durations if d is not None]
     T = float(duration) if duration is not None else (float(np.mean(durs)) if durs else 1.0)
+    if kind is not None:      # several curves, a speed limit, variable damping: frontends/skill_kinds.py
+        return fit_kind(kind, rec=rec, M=M, manifold=manifold, L=L, T=T, segments=int(segments), gains=gains,
+                        name=name, out=out, evaluator=evaluator, report=report, steps=steps, t_all=t_all,
+                        time_unit=time_unit)
     with _FIT_LOCK:
         curve = steps.run(f"fitting {int(segments)} segments on {M.name} to {n_rows} samples (IPOPT; the first "
                           f"fit of a problem size also builds and compiles its NLP)",
@@ -521,6 +535,10 @@ def verify_skill(directory, info: dict | None = None) -> dict:
     curve_file = info.get("curve", {}).get("file", "curve.json")
     if curve_file not in info["files"]:
         raise SkillError(f"{d / 'skill.json'}: lists no sha256 for {curve_file}; {_RERUN}")
+    kind = info.get("kind")      # several curves, a speed limit, damping (skill_kinds.verify_kind)
+    if kind is not None and (ev is None or not isinstance(kind, dict) or kind.get("curves") != "one"):
+        verify_kind(d, info, None)
+        return info
     if ev is None:
         return info
     for k in ("manifest", "params", "params_header"):
@@ -555,6 +573,8 @@ def verify_skill(directory, info: dict | None = None) -> dict:
     if m is None or m.group(1) != crc:
         raise SkillError(f"{hpath}: its CRC-32 {m.group(1) if m else '(none)'} is not {mpath.name}'s "
                          f"params_crc32 {crc}; {_RERUN}")
+    if kind is not None:
+        verify_kind(d, info, manifest)
     return info
 
 
@@ -585,6 +605,8 @@ def load_skill(directory, evaluator: bool = False, **evaluator_kw):
     Thread-safe (reads only)."""
     d = Path(directory)
     info = read_skill(d, verify=True)
+    if info.get("kind") is not None:     # a MultiCurveDS, a speed limit, damping (skill_kinds.load_kind)
+        return load_kind(d, info, evaluator, evaluator_kw)
     curve_file = info.get("curve", {}).get("file", "curve.json")
     curve_doc = _json(d, info, curve_file, "a cdsm-bezier-curve file")
     ev_info = info.get("evaluator")
