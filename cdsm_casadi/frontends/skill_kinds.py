@@ -247,7 +247,7 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
                                 f"samples (IPOPT)", fit_curve, M, demos, segments, phases=rec.phases, end="mean")]
             bundles, far_bundles, far = [[0]], [], []
         else:
-            curves = steps.run(f"fitting {len(groups)} curves of {segments} segments on {M.name} (IPOPT, one "
+            curves = steps.run(f"fitting {len(groups)} curve(s) of {segments} segments on {M.name} (IPOPT, one "
                                f"shared goal)", fit_curves, M, demos, segments, groups=groups, progress=None)
             bundles = resolve_bundles(M, curves, "auto")
             far_bundles = [list(b) for b in bundles if len(b) > 1]
@@ -289,7 +289,7 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
                 steps.say(f"damping: d = {damping_info['d']:.3g}, threshold {damping_info['threshold']:.3g}, "
                           f"smallest gain {damping_info['gain_min']:.3g}")
         else:
-            model = steps.run(f"building the MultiCurveDS ({len(curves)} curves, {len(far)} far)", MultiCurveDS,
+            model = steps.run(f"building the MultiCurveDS ({len(curves)} curve(s), {len(far)} far)", MultiCurveDS,
                               curves, k_tc=k_tc, k_nc=k_nc, k_g=k_g, far_curves=far, bundles=bundles,
                               progress=None, duration=duration)
             systems = model.systems
@@ -381,8 +381,8 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    what = {"one": "one curve", "each": f"{len(curves)} curves, one per demo",
-            "groups": f"{len(curves)} curves, one per group"}[mode]
+    what = {"one": "one curve", "each": f"{len(curves)} curve(s), one per demo",
+            "groups": f"{len(curves)} curve(s), one per group"}[mode]
     steps.say(f"wrote {out}/ ({what}" + (f", speed limit {opts.v_max:g}" if timing else "")
               + (", variable damping" if damping_info else "") + f") in {time.perf_counter() - t_all:.2f} s; "
               f"mean residual {fit['residual_mean']:.3g}, rollouts end {max(final):.2g} from the goal")
