@@ -44,7 +44,8 @@ from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
 from ..extensions.ds import CurveDS
 from .rosbag import write_rollout_bag
-from .recordings import (MANIFOLDS, QUAT_ORDERS, ColumnConvention, RecordingError, RecordingWarning, is_manifold_name,
+from .recordings import (MANIFOLDS, QUAT_ORDERS, TIME_UNITS, ColumnConvention, RecordingError, RecordingWarning,
+                         is_manifold_name,
                          point_from_row)
 from .report import scene_commands, send_commands
 from .skill import DEFAULT_GAINS, DEFAULT_SEGMENTS, SkillError, fit_skill, load_skill, read_skill, write_rollout
@@ -284,7 +285,6 @@ def _damping_along(model, X) -> dict:
 
 def write_damping(path, damp: dict, dt: float, info: dict) -> Path:
     """CSV of t (the skill's time unit), s, dist and D's entries row by row (D11, D12, ..)."""
-    from .recordings import TIME_UNITS
     n = damp["D"].shape[1]
     unit = TIME_UNITS[info.get("time_unit", "s")]
     head = ["t", "s", "dist"] + [f"D{i + 1}{j + 1}" for i in range(n) for j in range(n)]

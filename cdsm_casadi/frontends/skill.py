@@ -43,32 +43,23 @@ Layer 7 (front ends).
 """
 from __future__ import annotations
 
-import ctypes
 import datetime
-import hashlib
-import json
 import os
 import re
 import shutil
-import sys
-import threading
 import time
-import warnings
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
 from .. import __version__
-from ..core._build import cache_dir
 from ..core._io import CurveFileError, atomic_write_json, atomic_write_text, check_format, get_key, load_json
 from ..core.checksum import file_sha256, params_h_text, params_text, parse_params_text
-from ..core.codegen_util import compile_c, find_compiler
-from ..core.debris import TAG_PATTERN, owner_tag, remove_stale, remove_stale_once
+from ..core.debris import owner_tag, remove_stale
 from ..core.messages import show
 from ..core.progress import Steps
-from ..curves.curve import BezierCurve, curve_from_file_dict, manifold_to_dict
+from ..curves.curve import curve_from_file_dict, manifold_to_dict
 from ..curves.fitting import fit_curve
 from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
@@ -78,41 +69,25 @@ from .rosbag import is_bag, read_bag
 from .recordings import (MANIFOLDS, TIME_UNITS, ColumnConvention, Recordings, is_manifold_name, manifold_for,
                          read_recordings, write_table)
 from .report import write_report
+from .skill_common import FIT_LOCK as _FIT_LOCK
+from .skill_common import LIB_TEMP as _LIB_TEMP  # noqa: F401
+from .skill_common import RERUN as _RERUN
+from .skill_common import (FLAGS, N_ROLLOUTS, P_TOL, PERTURBATION, SKILL_FORMAT, SKILL_VERSION, Skill,  # noqa: F401
+                           SkillError, perturbed_starts, skill_sha256)
+from .skill_common import check_params as _check_params
+from .skill_common import compile_cached as _compile_cached
+from .skill_common import debris_pattern as _debris_pattern
+from .skill_common import is_skill as _is_skill
+from .skill_common import publish as _publish
+from .skill_common import read_json as _json
+from .skill_common import verified_bytes as _verified_bytes
 from .skill_kinds import fit_kind, kind_options, load_kind, verify_kind
 
-SKILL_FORMAT = "cdsm-skill"
-SKILL_VERSION = 2     # 2: "files" (the sha256 of every file), NAME_params.txt's trailer, NAME_params.h
 #: (k_tc, k_nc, k_g): the library's CurveDS defaults
 DEFAULT_GAINS = (1.0, 3.0, 8.0)
 DEFAULT_SEGMENTS = 6
-FLAGS = ("-O3",)
-#: rollouts from perturbed starts: two per demo start, at most this many
-N_ROLLOUTS = 6
-#: perturbation of the starts: this fraction of the mean start → goal distance
-PERTURBATION = 0.15
-
 #: evaluator names that would clash with the skill's own files
-RESERVED_NAMES = ("skill", "curve", "report")
-
-_PUBLISH_LOCK = threading.Lock()
-#: fit_curve shares its cached IPOPT solvers between callers: fits from several threads take turns
-#: (a fit is 0.1–1 s; reading, compiling and the report run in parallel)
-_FIT_LOCK = threading.Lock()
-
-
-class SkillError(ValueError):
-    """A skill cannot be made or read (the message says which file and why)."""
-
-
-@dataclass
-class Skill:
-    """What :func:`fit_skill` made: the folder, the DS, the curve, the recordings, skill.json's dict."""
-
-    directory: Path
-    ds: CurveDS
-    curve: BezierCurve
-    recordings: Recordings
-    info: dict
+RESERVED_NAMES = ("skill", "curve", "curves", "damping", "report")
 
 
 # -- the length scale and the rollouts ---------------------------------------------------------
@@ -130,23 +105,6 @@ def auto_length_scale(demos) -> float:
     return float(np.clip(trans / rot, 1e-3, 1e3))
 
 
-def perturbed_starts(manifold, demos, goal, n: int = N_ROLLOUTS, scale: float = PERTURBATION,
-                     seed: int = 0) -> np.ndarray:
-    """(n, *point_shape): demo starts moved by random tangents of norm ``scale`` × the mean
-    start → goal distance (seeded)."""
-    rng = np.random.default_rng(seed)
-    starts = [d[0] for d in demos]
-    size = scale * float(np.mean([manifold.dist(s, goal) for s in starts]))
-    out = []
-    for k in range(n):
-        x = starts[k % len(starts)]
-        v = manifold.random_tangent(x, rng)
-        v = manifold.to_tangent(x, v)
-        nv = float(manifold.norm(x, v))
-        out.append(manifold.exp(x, v * (size / nv)) if nv > 0 else x)
-    return np.array(out)
-
-
 def demo_residuals(manifold, ds: CurveDS, recordings: Recordings) -> list[dict]:
     """Per demo: distance of its samples to the curve (closest point), mean / max, and of its
     end to the goal."""
@@ -157,97 +115,6 @@ def demo_residuals(manifold, ds: CurveDS, recordings: Recordings) -> list[dict]:
         out.append({"demo": r.label, "samples": int(r.points.shape[0]), "mean": float(np.mean(d)),
                     "max": float(np.max(d)), "end_to_goal": float(manifold.dist(r.points[-1], goal))})
     return out
-
-
-# -- the evaluator, compiled once per source ----------------------------------------------------
-def _compile_cached(folder: Path, name: str, steps: Steps, files: Sequence[str] | None = None,
-                    flags: Sequence[str] = FLAGS) -> str:
-    """Compile ``folder``'s generated sources into ``lib<name>.so`` through the cache; returns
-    "cached", "compiled" or "no compiler". ``files``: the sources then headers (default: the
-    single-curve evaluator's NAME.c, NAME_casadi.c, NAME.h, NAME_casadi.h)."""
-    flags = tuple(flags)
-    names = files or [f"{name}.c", f"{name}_casadi.c", f"{name}.h", f"{name}_casadi.h"]
-    sources = [folder / f for f in names if f.endswith(".c")]
-    headers = [folder / f for f in names if f.endswith(".h")]     # NAME.c includes them
-    cc = find_compiler()
-    if cc is None:
-        warnings.warn("fit_skill: no C compiler found; the skill has the C sources only and "
-                      "load_skill(..., evaluator=True) falls back to CasADi")
-        return "no compiler"
-    h = hashlib.sha256()
-    for s in sources + headers:
-        h.update(s.read_bytes())
-    h.update(" ".join(flags).encode() + b"\0" + cc.encode())
-    cache = cache_dir() / "skills"
-    remove_stale_once(cache, _LIB_TEMP)       # libraries a killed compile left half-made
-    cached = cache / f"lib{name}_{h.hexdigest()[:24]}.so"
-    target = folder / f"lib{name}.so"
-    if cached.is_file():
-        shutil.copyfile(cached, target)
-        steps.say(f"compiled evaluator found in the cache ({cached.parent})")
-        return "cached"
-    cached.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cached.with_name(f".{cached.name}.{owner_tag()}.tmp")
-    try:
-        steps.run(f"compiling the C evaluator (gcc {' '.join(flags)}, first time for this manifold and "
-                  f"segment count)", compile_c, sources, tmp, flags=flags, compiler=cc)
-        os.replace(tmp, cached)       # atomic: a concurrent fit sees the whole library or none
-    finally:
-        tmp.unlink(missing_ok=True)
-    shutil.copyfile(cached, target)
-    return "compiled"
-
-
-# -- publishing the folder ----------------------------------------------------------------------
-def _is_skill(folder: Path) -> bool:
-    return (folder / "skill.json").is_file()
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """Swap two paths in one atomic step (Linux ``renameat2(RENAME_EXCHANGE)``); False where the
-    system or the file system cannot."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        fn = libc.renameat2
-    except (OSError, AttributeError):
-        return False
-    AT_FDCWD, RENAME_EXCHANGE = -100, 2
-    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
-    return fn(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0
-
-
-def _publish(staging: Path, out: Path) -> None:
-    """Rename the staging folder to ``out``. An existing skill there is replaced: swapped with the
-    staging folder in one atomic step where the system can (Linux), else renamed away first (a
-    moment without ``out``), then deleted. Anything else there is refused."""
-    with _PUBLISH_LOCK:
-        if out.exists():
-            if not out.is_dir() or (any(out.iterdir()) and not _is_skill(out)):
-                raise SkillError(f"{out}: exists and is not a skill folder (no skill.json); not replacing it")
-            if _exchange(staging, out):
-                shutil.rmtree(staging, ignore_errors=True)      # now the old skill
-                return
-            old = out.with_name(f".{out.name}.old-{owner_tag()}")
-            os.rename(out, old)
-            try:
-                os.rename(staging, out)
-            except BaseException:
-                os.rename(old, out)
-                raise
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(staging, out)
-
-
-def _debris_pattern(out_name: str) -> str:
-    """The staging and old folders of fits to ``out_name`` (the owner tag as the group ``tag``)."""
-    return rf"\.{re.escape(out_name)}\.(?:staging|old)-(?P<tag>{TAG_PATTERN})"
-
-
-#: the compile cache's temporary libraries (``_compile_cached``)
-_LIB_TEMP = rf"\.lib[A-Za-z_][A-Za-z0-9_]*_[0-9a-f]{{24}}\.so\.(?P<tag>{TAG_PATTERN})\.tmp"
 
 
 # -- fit ----------------------------------------------------------------------------------------
@@ -443,21 +310,6 @@ def _read_bags(bags, manifold, **kw) -> Recordings:
 
 
 # -- load ---------------------------------------------------------------------------------------
-#: |P(curve.json) − P(manifest)|∞ ≤ P_TOL · max(1, |P|∞): the same SX graph evaluated by two builds
-#: (the fit's CurveDS, the evaluator's gcc -O3 library) rounds differently by a few ulp per
-#: operation (e.g. fused multiply-adds where the target has them); an edited number is far above
-P_TOL = 1e-9
-_RERUN = "re-run cdsm fit (the recordings are listed in skill.json under 'data')"
-
-
-def skill_sha256(info: dict) -> str:
-    """skill.json's own sha256: of the canonical JSON of its dict without the key ``"sha256"``
-    (``json.dumps(..., sort_keys=True, separators=(",", ":"))``, UTF-8)."""
-    rest = {k: v for k, v in info.items() if k != "sha256"}
-    return hashlib.sha256(json.dumps(rest, sort_keys=True, separators=(",", ":"), allow_nan=False)
-                          .encode("utf-8")).hexdigest()
-
-
 def read_skill(directory, verify: bool = True) -> dict:
     """skill.json of a skill folder, checked (format, version, the keys the loaders use); with
     ``verify`` (the default) also every file of the folder (:func:`verify_skill`)."""
@@ -492,31 +344,6 @@ def read_skill(directory, verify: bool = True) -> dict:
     if verify:
         verify_skill(d, info)
     return info
-
-
-def _verified_bytes(d: Path, info: dict, name: str) -> bytes:
-    """The bytes of the skill's file ``name``, read once and compared with skill.json's sha256."""
-    want = info["files"].get(name)
-    path = d / name
-    if want is None:
-        raise SkillError(f"{d / 'skill.json'}: lists no sha256 for {name}: the folder is not as cdsm fit "
-                         f"wrote it; {_RERUN}")
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise SkillError(f"{path}: missing (skill.json lists it); {_RERUN}") from None
-    except OSError as exc:
-        raise SkillError(f"{path}: cannot be read ({exc.strerror or exc}); {_RERUN}") from None
-    if hashlib.sha256(data).hexdigest() != want:
-        raise SkillError(f"{path}: changed since the fit (its sha256 differs from skill.json's); {_RERUN}")
-    return data
-
-
-def _json(d: Path, info: dict, name: str, what: str):
-    try:
-        return json.loads(_verified_bytes(d, info, name).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:     # unchanged, but not JSON: as written
-        raise CurveFileError(f"{d / name}: not {what} ({exc})", str(d / name)) from None
 
 
 def verify_skill(directory, info: dict | None = None) -> dict:
@@ -580,16 +407,6 @@ def verify_skill(directory, info: dict | None = None) -> dict:
 
 def skill_columns(info: dict) -> ColumnConvention:
     return ColumnConvention.from_dict(info["columns"])
-
-
-def _check_params(what: str, got: np.ndarray, want: np.ndarray, src: Path) -> None:
-    """P recomputed from curve.json (``got``) against the stored one, within :data:`P_TOL`."""
-    got, want = np.asarray(got, dtype=float), np.asarray(want, dtype=float)
-    scale = max(1.0, float(np.max(np.abs(want)))) if want.size else 1.0
-    err = float(np.max(np.abs(got - want))) if got.shape == want.shape else np.inf
-    if not err <= P_TOL * scale:
-        raise SkillError(f"{src}: its params are not what curve.json gives ({what}: max difference {err:.3g}); "
-                         f"{_RERUN}")
 
 
 def load_skill(directory, evaluator: bool = False, **evaluator_kw):

@@ -80,6 +80,10 @@ from ..extensions.grouping import far_curves as fit_far_curves
 from ..extensions.grouping import group_demos, resolve_bundles
 from ..extensions.multi import MultiCurveDS, fit_curves
 from ..geometry import linalg
+from .report import write_report
+from .skill_common import (FIT_LOCK, FLAGS, PERTURBATION, RERUN, SKILL_FORMAT, SKILL_VERSION, Skill, SkillError,
+                           check_params, compile_cached, debris_pattern, publish, read_json, skill_sha256,
+                           verified_bytes, perturbed_starts)
 
 #: what ``--curves`` takes
 CURVES = ("one", "each", "groups", "auto")
@@ -215,7 +219,8 @@ def _fit_summary(curves) -> dict:
             "residual_rms": float(math.sqrt(sum(k * float(i.get("residual_rms") or 0.0) ** 2
                                                 for k, i in zip(n, infos)) / tot)),
             "n_samples": int(sum(n)),
-            **{k: float(sum(float(i.get(k) or 0.0) for i in infos)) for k in ("time_build", "time_solve", "time_total")}}
+            **{k: float(sum(float(i.get(k) or 0.0) for i in infos))
+               for k in ("time_build", "time_solve", "time_total")}}
 
 
 def _residuals(M, systems, groups, rec) -> list[dict]:
@@ -236,12 +241,11 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
     """The part of :func:`~cdsm_casadi.frontends.skill.fit_skill` after reading the demos, for the
     kinds of this module (its arguments, checked; ``M`` the manifold, ``L`` SE(3)'s length scale,
     ``T`` the demos' duration). Returns the Skill."""
-    from . import skill as sk       # the default skill's helpers (it imports this module lazily)
     demos = rec.demos
     k_tc, k_nc, k_g = gains
     mode, groups, rule = choose_curves(opts.curves, M, demos)
     steps.say(rule)
-    with sk._FIT_LOCK:       # fit_curve's and fit_phase's cached IPOPT solvers: fits take turns
+    with FIT_LOCK:       # fit_curve's and fit_phase's cached IPOPT solvers: fits take turns
         if mode == "one":
             curves = [steps.run(f"fitting {segments} segments on {M.name} to {sum(d.shape[0] for d in demos)} "
                                 f"samples (IPOPT)", fit_curve, M, demos, segments, phases=rec.phases, end="mean")]
@@ -294,7 +298,7 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
                               progress=None, duration=duration)
             systems = model.systems
     goal = curves[0].end_point
-    starts = sk.perturbed_starts(M, demos, goal)
+    starts = perturbed_starts(M, demos, goal)
     dt = duration / 200.0
     n_steps = 400
     rollouts = np.asarray(model.rollout(starts, dt, n_steps))
@@ -305,7 +309,7 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
               f"perturbed starts end ≤ {max(final):.2g} from the goal after {n_steps} steps of {dt:.3g} s")
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    for gone in remove_stale(out.parent, sk._debris_pattern(out.name)):
+    for gone in remove_stale(out.parent, debris_pattern(out.name)):
         steps.say(f"removed {gone.name}/, left by a fit that did not finish (its process has ended)")
     staging = out.with_name(f".{out.name}.staging-{owner_tag()}")
     if staging.exists():
@@ -319,9 +323,9 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
             if damping_info is not None:
                 model.schedule.save(staging / DAMPING_FILE)
             if evaluator:
-                steps.run("generating the C evaluator", generate, model, staging, name=name, flags=sk.FLAGS,
+                steps.run("generating the C evaluator", generate, model, staging, name=name, flags=FLAGS,
                           compile=False)
-                built = sk._compile_cached(staging, name, steps)
+                built = compile_cached(staging, name, steps)
                 P = np.asarray(model.param_vector, dtype=float)
                 atomic_write_text(staging / f"{name}_params.txt", params_text(P))
                 atomic_write_text(staging / f"{name}_params.h", params_h_text(name, P))
@@ -334,11 +338,11 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
             if evaluator:
                 steps.run(f"generating the multi-curve C library ({model.n_slots} slots)", generate_multi, model,
                           staging, name=name, flags=MULTI_FLAGS, progress=None, compile=False)
-                built = sk._compile_cached(staging, name, steps, files=[f"{name}.c", f"{name}.h"], flags=MULTI_FLAGS)
+                built = compile_cached(staging, name, steps, files=[f"{name}.c", f"{name}.h"], flags=MULTI_FLAGS)
                 P = np.concatenate(model.parameter_list)
                 atomic_write_text(staging / f"{name}_params.txt", params_text(P))
         info = {
-            "format": sk.SKILL_FORMAT, "version": sk.SKILL_VERSION, "name": name,
+            "format": SKILL_FORMAT, "version": SKILL_VERSION, "name": name,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "cdsm_casadi": __version__,
             "manifold": manifold, "manifold_spec": manifold_to_dict(M), "manifold_name": M.name,
@@ -354,7 +358,7 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
                       "renormalized": r.renormalized, "duration": r.duration} for r in rec.recordings],
             "fit": fit, "residuals": residuals,
             "rollouts": {"dt": dt, "steps": n_steps, "starts": starts.reshape(len(starts), -1).tolist(),
-                         "final_distance_to_goal": final, "perturbation": sk.PERTURBATION},
+                         "final_distance_to_goal": final, "perturbation": PERTURBATION},
             "curve": {"file": curve_file, "sha256": file_sha256(staging / curve_file)},
             "timing": timing,
             "damping": None if damping_info is None else {"file": DAMPING_FILE, **damping_info},
@@ -366,18 +370,18 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
             "evaluator": None if not evaluator else {
                 "name": name, "manifest": f"{name}.json", "library": f"lib{name}.so", "build": built,
                 "params": f"{name}_params.txt", "params_header": f"{name}_params.h" if mode == "one" else None,
-                "flags": list(sk.FLAGS if mode == "one" else MULTI_FLAGS),
+                "flags": list(FLAGS if mode == "one" else MULTI_FLAGS),
                 "format": "cdsm-evaluator" if mode == "one" else "cdsm-multi-evaluator/4"},
         }
         if report:
-            steps.run("writing report.html", sk.write_report, staging / "report.html", info, curves[0], model, rec,
+            steps.run("writing report.html", write_report, staging / "report.html", info, curves[0], model, rec,
                       rollouts, curves=None if mode == "one" else (curves, groups))
         info["time_total"] = time.perf_counter() - t_all
         info["files"] = {f.name: file_sha256(f) for f in sorted(staging.iterdir())
                          if f.is_file() and f.name != "skill.json"}
-        info["sha256"] = sk.skill_sha256(info)
+        info["sha256"] = skill_sha256(info)
         atomic_write_json(staging / "skill.json", info, indent=1, allow_nan=False)
-        sk._publish(staging, out)
+        publish(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -386,15 +390,14 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
     steps.say(f"wrote {out}/ ({what}" + (f", speed limit {opts.v_max:g}" if timing else "")
               + (", variable damping" if damping_info else "") + f") in {time.perf_counter() - t_all:.2f} s; "
               f"mean residual {fit['residual_mean']:.3g}, rollouts end {max(final):.2g} from the goal")
-    return sk.Skill(out, model, curves[0], rec, info)
+    return Skill(out, model, curves[0], rec, info)
 
 
 # -- verifying and loading ------------------------------------------------------------------------
 def _curves_doc(d: Path, info: dict):
     """(curves, far curves, the document) of curves.json (already hash-checked)."""
-    from . import skill as sk
     src = str(d / CURVES_FILE)
-    doc = sk._json(d, info, CURVES_FILE, "a cdsm-skill-curves file")
+    doc = read_json(d, info, CURVES_FILE, "a cdsm-skill-curves file")
     if not isinstance(doc, dict) or doc.get("format") != CURVES_FORMAT:
         raise CurveFileError(f"{src}: not a {CURVES_FORMAT} file", src)
     lists = {k: get_key(doc, k, src, "a cdsm-skill-curves file", list, "a list") for k in ("curves", "far_curves")}
@@ -410,7 +413,6 @@ def verify_kind(d: Path, info: dict, manifest: dict | None) -> None:
     manifest's schedule, threshold and the tail of its params; a timed skill's curve.json timing
     against the manifest's curve. ``manifest``: the verified single-curve manifest (None: none,
     or a multi-curve skill)."""
-    from . import skill as sk
     kind = info["kind"]
     sj = d / "skill.json"
     if not isinstance(kind, dict) or kind.get("curves") not in ("one", "each", "groups"):
@@ -421,7 +423,7 @@ def verify_kind(d: Path, info: dict, manifest: dict | None) -> None:
         if ev is None:
             return
         mpath = d / ev["manifest"]
-        man = sk._json(d, info, ev["manifest"], "a cdsm-multi-evaluator manifest")
+        man = read_json(d, info, ev["manifest"], "a cdsm-multi-evaluator manifest")
         try:
             segs = [int(c["n_segments"]) for c in man["curves"]]
             checks = [("the number of curves", man["n_curves"], len(curves)),
@@ -436,32 +438,33 @@ def verify_kind(d: Path, info: dict, manifest: dict | None) -> None:
             raise CurveFileError(f"{mpath}: lacks or mis-types {exc}", str(mpath)) from None
         for what, got, want in checks:
             if got != want:
-                raise sk.SkillError(f"{mpath}: {what} ({show(got)}) are not curves.json's and skill.json's ({show(want)}); {sk._RERUN}")
+                raise SkillError(f"{mpath}: {what} ({show(got)}) are not curves.json's and skill.json's "
+                                 f"({show(want)}); {RERUN}")
         ppath = d / ev["params"]
-        Pt = parse_params_text(sk._verified_bytes(d, info, ev["params"]).decode("utf-8", "replace"), str(ppath),
+        Pt = parse_params_text(verified_bytes(d, info, ev["params"]).decode("utf-8", "replace"), str(ppath),
                                size=P.size)
         if not np.array_equal(Pt, P):
             i = int(np.flatnonzero(Pt != P)[0])
-            raise sk.SkillError(f"{ppath}: line {i + 1} is {show(Pt[i])}, {mpath.name}'s parameters[{i}] {show(P[i])}; "
-                             f"{sk._RERUN}")
+            raise SkillError(f"{ppath}: line {i + 1} is {show(Pt[i])}, {mpath.name}'s parameters[{i}] {show(P[i])}; "
+                             f"{RERUN}")
         return
     if manifest is None:
         return
     mpath = d / ev["manifest"]
-    curve = sk._json(d, info, info["curve"]["file"], "a cdsm-bezier-curve file")
+    curve = read_json(d, info, info["curve"]["file"], "a cdsm-bezier-curve file")
     if manifest.get("curve", {}).get("timing") != curve.get("timing"):
-        raise sk.SkillError(f"{mpath}: its curve's timing is not {d / info['curve']['file']}'s; {sk._RERUN}")
+        raise SkillError(f"{mpath}: its curve's timing is not {d / info['curve']['file']}'s; {RERUN}")
     dm = info.get("damping")
     if (dm is None) != (manifest.get("damping") is None):
-        raise sk.SkillError(f"{mpath}: {'has' if manifest.get('damping') else 'lacks'} variable damping, skill.json "
-                         f"{'does not' if dm is None else 'does'}; {sk._RERUN}")
+        raise SkillError(f"{mpath}: {'has' if manifest.get('damping') else 'lacks'} variable damping, skill.json "
+                         f"{'does not' if dm is None else 'does'}; {RERUN}")
     if dm is None:
         return
-    doc = sk._json(d, info, dm["file"], "a damping schedule file")
+    doc = read_json(d, info, dm["file"], "a damping schedule file")
     md = manifest["damping"]
     if md.get("schedule") != doc or md.get("threshold") != dm.get("threshold"):
-        raise sk.SkillError(f"{mpath}: its damping schedule or threshold is not {d / dm['file']}'s and skill.json's; "
-                         f"{sk._RERUN}")
+        raise SkillError(f"{mpath}: its damping schedule or threshold is not {d / dm['file']}'s and skill.json's; "
+                         f"{RERUN}")
     try:
         sched = schedule_from_dict(doc)
     except (KeyError, TypeError, ValueError) as exc:
@@ -470,26 +473,25 @@ def verify_kind(d: Path, info: dict, manifest: dict | None) -> None:
     tail = np.concatenate([sched.param_vector(), [float(dm["threshold"])]])
     n0 = int(manifest["ds_param_size"])
     if P.size != n0 + tail.size or not np.array_equal(P[n0:], tail):
-        raise sk.SkillError(f"{mpath}: the damping part of its params is not {d / dm['file']}'s schedule and threshold; "
-                         f"{sk._RERUN}")
+        raise SkillError(f"{mpath}: the damping part of its params is not {d / dm['file']}'s schedule and threshold; "
+                         f"{RERUN}")
 
 
 def load_kind(d: Path, info: dict, evaluator: bool, evaluator_kw: dict):
     """:func:`~cdsm_casadi.frontends.skill.load_skill` for this module's kinds (the folder verified)."""
-    from . import skill as sk
     kind, g = info["kind"], info["gains"]
     ev_info = info.get("evaluator")
     if evaluator and ev_info is None:
-        raise sk.SkillError(f"load_skill: {d} has no evaluator (fitted with --no-evaluator)")
+        raise SkillError(f"load_skill: {d} has no evaluator (fitted with --no-evaluator)")
     mpath = None if ev_info is None else d / ev_info["manifest"]
     if kind["curves"] == "one":
-        curve_doc = sk._json(d, info, info["curve"]["file"], "a cdsm-bezier-curve file")
-        manifest = None if ev_info is None else sk._json(d, info, ev_info["manifest"], "a cdsm-evaluator manifest")
+        curve_doc = read_json(d, info, info["curve"]["file"], "a cdsm-bezier-curve file")
+        manifest = None if ev_info is None else read_json(d, info, ev_info["manifest"], "a cdsm-evaluator manifest")
         if evaluator:
             retarget = evaluator_kw.pop("curve", None)
             ev = load_evaluator(d, manifest=manifest, manifest_file=mpath, **evaluator_kw)
             if hasattr(ev, "params_for"):
-                sk._check_params("the library's prepare", ev.params_for(curve_doc), ev.params, mpath)
+                check_params("the library's prepare", ev.params_for(curve_doc), ev.params, mpath)
             if retarget is not None:
                 ev.set_curve(retarget)
             return ev
@@ -497,14 +499,14 @@ def load_kind(d: Path, info: dict, evaluator: bool, evaluator_kw: dict):
         model = CurveDS(curve, k_tc=g["k_tc"], k_nc=g["k_nc"], k_g=g["k_g"], duration=g["duration"])
         dm = info.get("damping")
         if dm is not None:
-            doc = sk._json(d, info, dm["file"], "a damping schedule file")
+            doc = read_json(d, info, dm["file"], "a damping schedule file")
             try:
                 sched = schedule_from_dict(doc)
             except (KeyError, TypeError, ValueError) as exc:
                 raise CurveFileError(f"{d / dm['file']}: not a damping schedule ({exc})", str(d / dm["file"])) from None
             model = VariableDampingDS(model, sched, threshold=float(dm["threshold"]))
         if manifest is not None:
-            sk._check_params("the DS", model.param_vector, manifest["params"], mpath)
+            check_params("the DS", model.param_vector, manifest["params"], mpath)
         return model
     curves, far, doc = _curves_doc(d, info)
     settings = info["multi"]["settings"]
@@ -519,13 +521,13 @@ def load_kind(d: Path, info: dict, evaluator: bool, evaluator_kw: dict):
                              f"{', '.join(sorted(evaluator_kw))}")
         ev = MultiEvaluator(mpath)
         ref = build(False)      # P from curves.json: CasADi's VM, no compile
-        sk._check_params("curves.json's curves", np.concatenate(ref.parameter_list), ev.manifest["parameters"], mpath)
+        check_params("curves.json's curves", np.concatenate(ref.parameter_list), ev.manifest["parameters"], mpath)
         return ev
     mds = build(True)
     if mpath is not None:
-        man = sk._json(d, info, ev_info["manifest"], "a cdsm-multi-evaluator manifest")
-        sk._check_params("the MultiCurveDS", np.concatenate(mds.parameter_list), man["parameters"], mpath)
-        sk._check_params("the MultiCurveDS's C", np.asarray(mds.coefficients, dtype=float).ravel(),
+        man = read_json(d, info, ev_info["manifest"], "a cdsm-multi-evaluator manifest")
+        check_params("the MultiCurveDS", np.concatenate(mds.parameter_list), man["parameters"], mpath)
+        check_params("the MultiCurveDS's C", np.asarray(mds.coefficients, dtype=float).ravel(),
                          np.asarray(man["C"], dtype=float).ravel(), mpath)
     return mds
 
