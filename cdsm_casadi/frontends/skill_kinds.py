@@ -40,8 +40,9 @@ file against skill.json's sha256, then the files against each other.
 ``damping``
     Variable damping (one curve only): the demos' covariance around the curve in its moving
     tangent space (:func:`~cdsm_casadi.extensions.damping.phase_statistics`, aligned by
-    projection, 50 phases), D_s = d (Σ_s + d I)⁻¹ (gains in (0, 1]: 1 where the demos agree, 1/2
-    where they spread by √d), fitted as a log-Euclidean SPD curve (4 segments), applied as
+    projection, 50 phases), D_s = d (Σ_s + d I)⁻¹ (gains in (0, 1] at the 50 phases — the fitted
+    curve between them may overshoot 1 by its residual — 1 where the demos agree, 1/2 where they
+    spread by √d), fitted as a log-Euclidean SPD curve (4 segments), applied as
     D(x) = D(s̃)^α, α = smoothstep(dist / threshold): I on the curve.
     d defaults to the demos' mean variance per coordinate (raised, and said so, where the gains
     would span more than the generated matrix exponential handles), the threshold to √(n d), the
@@ -300,7 +301,8 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
     goal = curves[0].end_point
     starts = perturbed_starts(M, demos, goal)
     dt = duration / 200.0
-    n_steps = 400
+    # damping slows the approach where the demos spread (gains down to gain_min): a longer horizon
+    n_steps = 400 if damping_info is None else int(400 / max(damping_info["gain_min"], 0.1))
     rollouts = np.asarray(model.rollout(starts, dt, n_steps))
     final = [float(M.dist(X[-1], goal)) for X in rollouts]
     residuals = _residuals(M, systems, groups, rec)
