@@ -199,7 +199,7 @@ class VelocityBudget:
     robot_mass : a fixed effective mass m_R [kg]; None: from ``inertia`` at every call
     energy_band : ΔE [J], the fade starts at E_max − ΔE (default E_max / 4; 0 < ΔE ≤ E_max)
     radius : full budget within this distance of the person [m]
-    blend : relaxed to none over [radius, radius + blend] [m]
+    blend : relaxed to none over ``[radius, radius + blend]`` [m]
     lever : points within this distance of the TCP count (s = |v| + lever |ω|) [m]
     """
 

@@ -333,7 +333,9 @@ def _add_sim(sub) -> None:
     p.set_defaults(func=module.run)
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The ``cdsm`` argument parser, every subcommand and flag (the documentation's CLI page is
+    generated from it: ``docs/hooks/cli_page.py``)."""
     parser = argparse.ArgumentParser(prog="cdsm", description=plain_text(__doc__),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -363,7 +365,11 @@ def main(argv=None) -> int:
     cg.set_defaults(func=_codegen)
     _add_skill_commands(sub)
     _add_sim(sub)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     return int(args.func(args) or 0)
 
 
