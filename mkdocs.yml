@@ -74,6 +74,19 @@ markdown_extensions:
 
 nav:
   - Home: index.md
+  - Quickstart: quickstart.md
+  - The method: method.md
+  - Topics:
+      - Several curves: curves.md
+      - Timing: timing.md
+      - Variable damping: damping.md
+      - Passive control: passive.md
+      - Deployment in C: deploy.md
+  - Robots:
+      - Franka Panda: franka.md
+      - Mobile manipulator: mobile.md
+  - Benchmarks: benchmarks.md
+  - CLI: cli.md
   - API reference:
       - api/index.md
       - api/core.md
@@ -84,4 +97,7 @@ nav:
       - api/evaluators.md
       - api/extensions.md
       - api/frontends.md
-  - CLI: cli.md
+  - Project:
+      - What is where: layout.md
+      - Design notes: design.md
+      - Tests: tests.md

@@ -962,14 +962,15 @@ def test_kill_9_during_the_compile_leaves_debris_the_next_fit_removes(r2_skill, 
 
 
 def test_readme_c_example(tmp_path):
-    """The README's C program, as printed (its own file names: a skill ``reach`` fitted to the
-    shipped SE(3) recordings), compiled with the README's command line: it prints rc 0 and Python's
-    velocity; with one number of reach_params.txt edited it refuses, with the checksum's code."""
+    """The documented C program (docs/deploy.md, "One curve"), as printed (its own file names: a
+    skill ``reach`` fitted to the shipped SE(3) recordings), compiled with the page's command line:
+    it prints rc 0 and Python's velocity; with one number of reach_params.txt edited it refuses,
+    with the checksum's code."""
     cc = shutil.which("gcc")
     if cc is None:
-        pytest.skip("no gcc (the README's command line)")
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    prog = re.search(r"and from C.*?```c\n(.*?)```", readme, re.S).group(1)
+        pytest.skip("no gcc (the documented command line)")
+    readme = (Path(__file__).resolve().parents[1] / "docs" / "deploy.md").read_text()
+    prog = re.search(r"## One curve.*?```c\n(.*?)```", readme, re.S).group(1)
     cmd = re.search(r"\n    (gcc main\.c .*)\n", readme).group(1)
     assert "reach_read_params" in prog
     fit_skill([example_recordings()], "SE3", tmp_path / "reach", segments=SEG, name="reach", report=False)

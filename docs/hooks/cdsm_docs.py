@@ -22,9 +22,8 @@ from pathlib import Path
 
 from mkdocs.structure.files import File
 
-ROOT = Path(__file__).resolve().parents[2]
-#: folders outside ``docs/`` whose figures the site serves: source → URL folder
-FIGURES = {ROOT / "sim" / "figures": "figures"}
+#: folders outside ``docs/`` whose figures the site serves (relative to ``mkdocs.yml``) → URL folder
+FIGURES = {"sim/figures": "figures"}
 
 
 # -- the CLI page ----------------------------------------------------------------------------------
@@ -134,8 +133,9 @@ def math_to_mathml(text: str) -> str:
 # -- hooks ---------------------------------------------------------------------------------------------
 def on_files(files, config):
     files.append(File.generated(config, "cli.md", content=cli_markdown()))
+    root = Path(config["config_file_path"]).resolve().parent
     for src, dest in FIGURES.items():
-        for png in sorted(src.glob("*.png")):
+        for png in sorted((root / src).glob("*.png")):
             files.append(File.generated(config, f"{dest}/{png.name}", abs_src_path=str(png)))
     return files
 
