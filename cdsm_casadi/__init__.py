@@ -49,6 +49,10 @@ Tracker guard (``cdsm_casadi.extensions.tracking``):
 Energy budget of a velocity-controlled robot (``cdsm_casadi.extensions.budget``):
     ``VelocityBudget(energy_max, human_mass)``: ``scale(twist, distance, inertia)`` → ρ ∈ (0, 1],
     the relative kinetic energy ½ μ |v|² of ρ ξ capped near the person (ISO/TS 15066 upper arm)
+Human-aware timing (``cdsm_casadi.extensions.timing``):
+    ``HumanAwareTiming(SeparationMonitor(SeparationSettings()))``: ``update(t, separation,
+    robot_speed, v_h)`` → σ ∈ [0, 1] (ISO/TS 15066 speed and separation monitoring, C¹ profile);
+    ẋ = σ f(x): the same path, re-timed; ``timed_rollout``
 Deployment:
     ``load_evaluator(directory)`` (ctypes + numpy only: ``f``, ``f_batch``, ``rollout``,
     ``set_curve``)
@@ -61,7 +65,7 @@ Layers, one folder each (each imports only from those below it; README "What is 
 tests/test_layers.py)::
 
     7 frontends/   cli, skill, recordings, report, plotting, datasets, bench/; and sim, problems' scripts
-    6 extensions/  ds (CurveDS), damping, passive, tracking, budget, fallback, grouping, multi
+    6 extensions/  ds (CurveDS), damping, passive, tracking, budget, fallback, grouping, multi, timing
     5 evaluators/  evaluator, multi_evaluator (ctypes + numpy)
     4 execution/   runtime, multi_runtime (in-process)  |  codegen, multi_codegen (C)
                                                           — neither side imports the other
@@ -97,7 +101,7 @@ LAYOUT = {
     "symbolic": ("projection", "ds_graph", "rollout", "multi_graph", "multi_rollout"),
     "execution": ("runtime", "codegen", "multi_runtime", "multi_codegen"),
     "evaluators": ("evaluator", "multi_evaluator"),
-    "extensions": ("ds", "damping", "passive", "tracking", "budget", "fallback", "grouping", "multi"),
+    "extensions": ("ds", "damping", "passive", "tracking", "budget", "fallback", "grouping", "multi", "timing"),
     "frontends": ("datasets", "plotting", "recordings", "report", "skill", "cli", "bench"),
 }
 #: the old flat module name → its module path under the package
@@ -156,6 +160,7 @@ _NAMES = {
     "PassiveController": "passive", "TankState": "passive", "ISO_UPPER_ARM_ENERGY": "passive",
     "TrackerGuard": "tracking", "TrackerSettings": "tracking", "TwistBlend": "tracking",
     "VelocityBudget": "budget",
+    "SeparationSettings": "timing", "SeparationMonitor": "timing", "HumanAwareTiming": "timing",
     "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }

@@ -192,7 +192,8 @@ def trim_leading_rest(manifold: Manifold, demos, phases, fraction: float):
 
 #: floor of the timing curve's phase rate, relative to the mean rate 1/T (see fit_timing)
 TIMING_MIN_RATE = 0.35
-#: timings closer than this to uniform phase (max |σ(τ) − τ|) are dropped: no phase layer
+#: timings closer than this to uniform phase (max |σ(τ) − τ|) are dropped: no phase layer; with
+#: ``timing="pace"``: demos whose rest takes less than this share of their duration get none
 TIMING_UNIFORM_TOL = 0.01
 #: segments of the timing curve
 TIMING_SEGMENTS = 10
@@ -249,6 +250,31 @@ def fit_timing(tau, s, n_segments: int = 10, min_rate: float = TIMING_MIN_RATE, 
     ph = _phase_from_rates(r, T)
     ph.info.update({"source": "demos", "min_rate": float(min_rate),
                     "residual_rms": float(np.sqrt(np.mean((A @ r - s) ** 2)))})
+    return ph
+
+
+def _pace_timing(X_full, S_full, X_kept, S_kept, n_segments):
+    """``timing="pace"``: the timing of trimmed demos (None when they hardly rest): the uniform phase σ(τ) = τ over
+    the share of the demos' duration they spend moving, ``T`` = mean over demos of the phase
+    (normalised time) left after the rest, so a DS of ``duration`` = the demos' duration covers
+    the curve in T × duration, at the moving demos' own pace.
+
+    The trim re-normalises each demo's kept phases linearly over its kept samples, so on the
+    curve the demos' timing is uniform; what the trim removes is the rest alone. The rest
+    happened at one spot, behind the curve's start, and a phase-indexed rate cannot wait at a
+    point: the earlier timing (σ fitted with the rest samples at phase 0, its rate floored at
+    ``TIMING_MIN_RATE``) spread the rest over the first part of the curve, where the DS then
+    crawled at 0.35 × the mean rate (issue 24: 0.4–0.5 s late leaving the start of the example
+    recordings). A start from rest now leaves at the pace the demos move at there."""
+    moving = []
+    for xf, sf, xk, sk in zip(X_full, S_full, X_kept, S_kept):
+        n_rest = xf.shape[0] - xk.shape[0]
+        moving.append(float(sf[-1] - sf[n_rest]) if n_rest else float(sf[-1] - sf[0]))
+    share = float(np.mean(moving))
+    if not (0.0 < share <= 1.0 - TIMING_UNIFORM_TOL):
+        return None
+    ph = PhaseCurve.identity(n_segments, T=share)
+    ph.info.update({"source": "demos", "moving_share": share})
     return ph
 
 
@@ -315,7 +341,7 @@ def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compi
 
 
 def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int = 6, phases=None,
-              end=None, start=None, trim_rest: float = 0.01, timing: bool = True, c1: str = "dexp",
+              end=None, start=None, trim_rest: float = 0.01, timing: bool | str = True, c1: str = "dexp",
               hessian: str = "gauss-newton", compile: bool = True,
               ipopt_options: dict | None = None, atol: float = 1e-6) -> BezierCurve:
     """Fit a composite quadratic Bézier curve with J = ``n_segments`` segments to demos.
@@ -344,7 +370,12 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
         samples at phase 0; :func:`fit_timing`), with a rate floor of ``TIMING_MIN_RATE`` × the
         mean rate, so the DS starts slowly from a demo's start as the demo does but never stops
         on the curve. ``CurveDS`` uses it as its phase layer by default. None when the timing is
-        uniform to 1 % of the phase (no trim, or demos that never rest).
+        uniform to 1 % of the phase (no trim, or demos that never rest). ``"pace"`` (issue 24):
+        the uniform σ over ``T`` = the demos' mean share of their duration spent moving, so a
+        ``CurveDS`` of ``duration`` = the demos' duration runs the curve in T × duration and a
+        start from rest leaves at the moving demos' pace instead of crawling through the rest
+        that the default spreads over the curve's start (it does not wait the rest out: worse
+        time-aligned figures on LASA, README "Human-aware timing"). False: no timing
     c1 : ``"dexp"`` (exact C¹, default) or ``"transport"`` (the paper's form)
     hessian : ``"gauss-newton"`` (fast) or ``"exact"`` (reference)
     compile : compile the NLP functions to C (cached on disk) for speed
@@ -364,13 +395,16 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
     J = int(n_segments)
     if J < 1:
         raise ValueError(f"fit_curve: n_segments must be ≥ 1, got {n_segments}")
+    if timing not in (True, False, "pace"):
+        raise ValueError(f"fit_curve: timing must be True, False or 'pace', got {show(timing)}")
     X, S = validate_demos(M, demos, phases, atol=atol)
     demo_timing = None
     if trim_rest:
         X_full, S_full = X, S
         X, S = trim_leading_rest(M, X, S, trim_rest)
         if timing:
-            demo_timing = _demo_timing(X_full, S_full, X, S, TIMING_SEGMENTS)
+            make = _pace_timing if timing == "pace" else _demo_timing
+            demo_timing = make(X_full, S_full, X, S, TIMING_SEGMENTS)
     x_end = _fixed_point(M, end, [d[-1] for d in X], "end", atol)
     x_start = _fixed_point(M, start, [d[0] for d in X], "start", atol)
     s_all = np.concatenate(S)

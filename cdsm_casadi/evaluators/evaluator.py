@@ -166,12 +166,13 @@ def check_curve(manifest: dict, curve, src=None) -> np.ndarray:
 
 
 def _curve_timing(doc):
-    """(w2, w3) of the timing a curve document (:func:`curve_document`) carries, or None."""
+    """(w2, w3, T) of the timing a curve document (:func:`curve_document`) carries, or None."""
     t = doc.get("timing") if isinstance(doc, dict) else None
     if t is None:
         return None
     try:
-        return np.asarray(t["w2"], dtype=float).ravel(), np.asarray(t["w3"], dtype=float).ravel()
+        return (np.asarray(t["w2"], dtype=float).ravel(), np.asarray(t["w3"], dtype=float).ravel(),
+                float(t.get("T", 1.0)))
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"set_curve: the curve's timing is malformed ({exc})") from None
 
@@ -187,13 +188,14 @@ def next_phase(manifest: dict, doc, duration: float):
     Js = (nph - 2) // 3
     timing = _curve_timing(doc)
     if timing is None:
-        w2, w3 = np.full(Js, 0.5 / Js), np.full(Js, 1.0 / Js)
+        w2, w3, share = np.full(Js, 0.5 / Js), np.full(Js, 1.0 / Js), 1.0
     else:
-        w2, w3 = timing
+        w2, w3, share = timing
         if w2.size != Js or w3.size != Js:
             raise EvaluatorMismatch(f"the curve's timing has {w2.size} segments, the evaluator's phase layer "
                                     f"{Js}: pass phase= explicitly or regenerate")
-    return np.concatenate([[0.0], np.cumsum(w3), w2, w3, [float(duration)]])
+    # as CurveDS(phase="auto"): the timing stretched to duration × its T (the demos' moving share)
+    return np.concatenate([[0.0], np.cumsum(w3), w2, w3, [float(duration) * share]])
 
 
 class Evaluator:

@@ -76,10 +76,12 @@ class CurveDS:
     curve : BezierCurve (γ(1) is the goal x*)
     k_tc, k_nc : propagation and convergence gains (> 0)
     k_g : goal exponent of ζ(s̃) = 1 − s̃^{k_g} (> 0)
-    duration : time to traverse the curve on it (phase rate 1/T)
-    phase : ``"auto"`` (default): the curve's own ``timing`` (the demos' timing that
-        :func:`~cdsm_casadi.curves.fitting.fit_curve` keeps when it trims their rest at the start),
-        stretched to ``duration``; none when the curve has no timing. A PhaseCurve
+    duration : time to traverse the curve on it (phase rate 1/T); with the curve's own timing,
+        the demos' duration (rest included): the curve then takes ``timing.T`` × duration
+    phase : ``"auto"`` (default): the curve's own ``timing`` (the demos' pace that
+        :func:`~cdsm_casadi.curves.fitting.fit_curve` keeps when it trims their rest at the start:
+        σ over the share ``timing.T`` of their duration they spend moving), stretched to
+        ``duration`` × ``timing.T``; none when the curve has no timing. A PhaseCurve
         (:func:`cdsm_casadi.curves.phase.fit_phase`, e.g. a speed limit) replaces it; ``None`` gives the
         paper's uniform rate 1/duration. With a phase layer the propagation term is scaled by
         its ds/dt at the current phase (on the virtual extension: ramped from the rate at the
@@ -122,7 +124,7 @@ class CurveDS:
             if phase != "auto":
                 raise ValueError(f"CurveDS: phase must be 'auto', None or a PhaseCurve, got {show(phase)}")
             timing = getattr(curve, "timing", None)
-            phase = None if timing is None else timing.stretched(self.duration)
+            phase = None if timing is None else timing.stretched(self.duration * timing.T)
             self.phase_source = None if phase is None else "timing"
         elif phase is not None:
             if duration != 1.0:

@@ -221,7 +221,9 @@ def ds_field(layout: DSLayout, X, parts, s, pi, vel):
         # start (a demo's timing from rest) and f stays continuous at s = 0
         Js = layout.phase_segments
         rate0 = phase_rate(Js, parts["phase"], s_tilde)
-        far = ca.fmax(rate0, 1.0 / parts["phase"][3 * Js + 1])
+        # the extension is ridden in the time of one segment's phase at least, however long it
+        # is (J s_ext ≥ 1 is the factor; 1 for the default length 1/J: unchanged)
+        far = ca.fmax(rate0, 1.0 / parts["phase"][3 * Js + 1]) * ca.fmax(1.0, -layout.n_segments * parts["knots"][0])
         behind = ca.fmin(ca.fmax(s / (EXTENSION_RAMP * parts["knots"][0]), 0.0), 1.0)   # knots[0] = −s_ext
         rate = rate0 + (far - rate0) * behind
     return k_tc * zeta * rate * prop + k_nc * conv
