@@ -69,7 +69,7 @@ from ..core.debris import TAG_PATTERN, owner_tag, remove_stale, remove_stale_onc
 from ..core.messages import show
 from ..core.progress import Steps
 from ..curves.curve import BezierCurve, curve_from_file_dict, manifold_to_dict
-from ..curves.fitting import fit_curve
+from ..curves.fitting import fit_curve, karcher_mean
 from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
 from ..extensions.ds import CurveDS
@@ -312,9 +312,10 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     with _FIT_LOCK:
         curve = steps.run(f"fitting {int(segments)} segments on {M.name} to {n_rows} samples (IPOPT; the first "
                           f"fit of a problem size also builds and compiles its NLP)",
-                          fit_curve, M, rec.demos, int(segments), phases=rec.phases, end="mean")
+                          fit_curve, M, rec.demos, int(segments), phases=rec.phases, end="mean", timing="pace")
+    ext = start_extension(M, curve, rec.demos)
     ds = steps.run("building the DS (compiled C, cached per manifold and segment count)", CurveDS, curve,
-                   k_tc=gains[0], k_nc=gains[1], k_g=gains[2], duration=T)
+                   k_tc=gains[0], k_nc=gains[1], k_g=gains[2], duration=T, extension=ext)
     goal = curve.end_point
     starts = perturbed_starts(M, rec.demos, goal)
     dt = T / 200.0
@@ -355,6 +356,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
             "manifold": manifold, "manifold_spec": manifold_to_dict(M), "manifold_name": M.name,
             "segments": int(segments), "length_scale": L,
             "gains": {"k_tc": gains[0], "k_nc": gains[1], "k_g": gains[2], "duration": T},
+            "extension": ext,      # the virtual extension's phase length (None: one segment), start_extension
             "quaternion": rec.columns.quat, "columns": rec.columns.to_dict(), "time_unit": time_unit,
             "data": [{"file": Path(r.path).name, "path": r.path, "sha256": r.sha256, "demo": r.label,
                       "rows_used": int(r.points.shape[0]), "rows_dropped": len(r.dropped),
@@ -387,6 +389,29 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
               + (", report.html" if report else "") + f") in {time.perf_counter() - t_all:.2f} s; "
               f"mean residual {fit['residual_mean']:.3g}, rollouts end {max(final):.2g} from the goal")
     return Skill(out, ds, curve, rec, info)
+
+
+#: the longest virtual extension a skill gets (phase units): a longer one, for demos whose rest spot is
+#: far behind the curve's start, would reach round towards the goal (MultiCurveDS's docstring)
+MAX_START_EXTENSION = 0.5
+
+
+def start_extension(M, curve, demos) -> float | None:
+    """The virtual extension (phase length) that reaches back from the curve's start γ(0) to the
+    demos' mean first sample (where the robot rests before a demo; the fit trims that rest, so the
+    spot lies behind γ(0)): d(x_rest, γ(0)) / |γ'(0)|, so that a start from rest there is on the
+    extension and leaves at the curve's pace instead of creeping onto a short extension's far end
+    (issue 24). None (the default, one segment) when that is shorter; at most
+    :data:`MAX_START_EXTENSION`."""
+    x_rest = karcher_mean(M, np.stack([np.asarray(d)[0] for d in demos]))
+    g0 = curve.start_point
+    speed = float(M.norm(g0, curve.velocity(0.0)))
+    if not (np.isfinite(speed) and speed > 0):
+        return None
+    ext = float(M.dist(x_rest, g0)) / speed
+    if ext <= 1.0 / curve.n_segments:
+        return None
+    return min(ext, MAX_START_EXTENSION)
 
 
 # -- load ---------------------------------------------------------------------------------------
@@ -563,7 +588,8 @@ def load_skill(directory, evaluator: bool = False, **evaluator_kw):
         return ev
     curve = curve_from_file_dict(curve_doc, str(d / curve_file))
     g = info["gains"]
-    ds = CurveDS(curve, k_tc=g["k_tc"], k_nc=g["k_nc"], k_g=g["k_g"], duration=g["duration"])
+    ds = CurveDS(curve, k_tc=g["k_tc"], k_nc=g["k_nc"], k_g=g["k_g"], duration=g["duration"],
+                 extension=info.get("extension"))
     if ev_info is not None:
         mpath = d / ev_info["manifest"]
         _check_params("the CurveDS", ds.parameters(), _json(d, info, ev_info["manifest"], "a manifest")["params"],
