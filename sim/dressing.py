@@ -48,6 +48,8 @@ import pinocchio as pin
 from . import se3np
 from .arm import ArmTracker, RingGeometry, arm_curve, curve_vector_from_poses, key_poses
 from .passive_loop import LoopPassiveController, PassiveSettings
+from .person import (OTHER_ARM, PARTS, BodyShape, ClearanceRecorder, OtherHand, Person, franka_spheres,
+                     smoothstep as _smooth, sphere_capsule)
 from .controller import ControllerGains, ImpedanceController, PandaSim, external_torque, solve_ik
 from .dsgen import PROJECTION_LENGTH_SCALE, dressing_evaluator
 from .robot import Panda, load_panda
@@ -163,6 +165,7 @@ class Case:
     arm: ArmMotion
     pushes: tuple = ()
     sim_time: float = 16.0
+    other: OtherHand = OtherHand()       # the person's other hand (issue 24: "cross" in case vi)
 
 
 def cases(T: float = 10.0) -> dict[str, Case]:
@@ -192,6 +195,8 @@ def cases(T: float = 10.0) -> dict[str, Case]:
         "iv": Case("iv", "(iv) push while the arm moves to a new configuration",
                    ArmMotion("move", target=moved, t0=5.2 * k, t1=7.2 * k), iv, end),
         "v": Case("v", "(v) continuously moving arm", ArmMotion("sway", amplitude=0.04), (), end),
+        "vi": Case("vi", "(vi) the other hand reaches across the path onto the upper arm", ArmMotion("static"), (),
+                   2.0 * T, OtherHand("cross", 2.5 * k, 4.0 * k, 8.0 * k, 9.5 * k)),
     }
 
 
@@ -333,6 +338,71 @@ class Disturbance:
 
 
 @dataclass(frozen=True)
+class Avoidance:
+    """The person as an obstacle for the Franka's links (issue 24, item 4).
+
+    Per tick, for every non-exempt pair (sphere i on a link, person capsule j; the sleeve path
+    exempt, see :mod:`cdsm_casadi.sim.person`) with clearance d < ``influence``, a force at the
+    sphere's centre along the unit normal n from the person::
+
+        F_ij = n (k (d_inf − d)² / d_inf − c ((d_inf − d)/d_inf)² n·ṗ_i),   |F_ij| ≤ F_max
+        τ_avoid = Σ J_iᵀ F_ij          (J_i the centre's world Jacobian)
+
+    the gradient of U = k (d_inf − d)³ / (3 d_inf) (C¹ at d_inf: zero force and slope there) plus a
+    damper on the sphere's own velocity (dissipative). For a static person it is conservative +
+    dissipative; the moving hand does work on it, which the passive law's port accounts
+    (τ_avoid goes into τ_rest, see :meth:`LoopPassiveController.torque`). Off (exactly 0) beyond
+    d_inf. And the DS slows for the other arm: ρ_p = smoothstep((d_o − stop)/(go − stop)), d_o the
+    smallest clearance of the wrist and the gripper to the other arm, scales the propagation part
+    of the DS (f_N + ρ_p (f − f_N), as the tracker guard's ρ): the robot holds on the curve while
+    the hand is near and goes on when it has passed. ρ_p = 1 exactly while d_o ≥ go.
+
+    The avoidance sees the person the robot knows: the dressed arm from the tracker's estimate,
+    the rest of the body and the other hand at the camera's frames (30 Hz, without noise).
+    """
+
+    influence: float = 0.10          # d_inf [m]
+    stiffness: float = 3000.0        # k [N/m]
+    damping: float = 40.0            # c [N s/m]
+    force_max: float = 60.0          # F_max per pair [N]
+    slow_stop: float = 0.08          # m: ρ_p = 0 at or below
+    slow_go: float = 0.20            # m: ρ_p = 1 at or above
+
+    def __post_init__(self):
+        for k in ("influence", "stiffness", "damping", "force_max", "slow_stop", "slow_go"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"Avoidance: {k} must be positive and finite, got {show(v)}")
+        if not self.slow_stop < self.slow_go:
+            raise ValueError(f"Avoidance: need slow_stop < slow_go, got {show(self.slow_stop)}, {show(self.slow_go)}")
+
+    def slow(self, d_other: float) -> float:
+        """ρ_p from the clearance to the other arm."""
+        if d_other >= self.slow_go:
+            return 1.0
+        return float(_smooth((d_other - self.slow_stop) / (self.slow_go - self.slow_stop)))
+
+    def torque(self, model, data, spheres, c, d, n, active, v):
+        """τ_avoid (nv,) or None when no pair is within the influence. ``active`` (k, m): the
+        non-exempt pairs; c (k, 3) centres, d (k, m), n (k, m, 3) from :func:`sphere_capsule`."""
+        near = active & (d < self.influence)
+        if not near.any():
+            return None
+        tau = np.zeros(model.nv)
+        for i in np.flatnonzero(near.any(axis=1)):
+            Ji = spheres.point_jacobian(model, data, int(i), c[i])
+            pd = Ji @ v
+            F = np.zeros(3)
+            for j in np.flatnonzero(near[i]):
+                gap = (self.influence - d[i, j]) / self.influence
+                nij = n[i, j]
+                mag = self.stiffness * self.influence * gap * gap - self.damping * gap * gap * float(nij @ pd)
+                F += nij * min(max(mag, -self.force_max), self.force_max)
+            tau += Ji.T @ F
+        return tau
+
+
+@dataclass(frozen=True)
 class DressingConfig:
     T: float = 10.0                  # DS duration (phase rate 1/T on the curve)
     k_tc: float = 1.0
@@ -360,6 +430,8 @@ class DressingConfig:
     passive: PassiveSettings = PassiveSettings()   # its gains (controller="passive" only)
     disturbance: Disturbance | None = None          # an adversarial environment at the TCP
     audit: bool = False              # record the energy balance (Result.audit; on with a disturbance)
+    body: BodyShape = BodyShape()    # the person's capsules (sim/person.py)
+    avoidance: Avoidance | None = Avoidance()   # the person as an obstacle (None: off, measured only)
 
 
 @dataclass
@@ -398,6 +470,9 @@ class Result:
     audit: dict | None = None          # the energy balance (see the module): per tick "received"
     #                                    R (J), "storage" W (J), "residual" r (J), "slack" (J),
     #                                    "external_power" (W, τ_extᵀ q̇), "force" (disturbance, N, world)
+
+    clearance: dict | None = None      # per tick: "overall", "sleeve", per group and per part (m)
+    rho_person: np.ndarray | None = None   # the avoidance's ρ_p per tick
 
     def curve_at(self, t: float) -> np.ndarray:
         """The curve vector in force at time t."""
@@ -480,6 +555,19 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
     Dc = ctrl.Dc
     LOCAL = pin.LOCAL
 
+    # the person as an obstacle (issue 24): capsules, the links' spheres, the clearance record
+    person = Person.around(case.arm(0.0), shape=cfg.body, other=case.other)
+    spheres = franka_spheres(panda)
+    clr = ClearanceRecorder(spheres, n)
+    active = ~spheres.exempt()
+    slow_rows = np.array([g in ("wrist", "gripper") for g in spheres.groups])
+    other_cols = np.array([p in OTHER_ARM for p in PARTS])
+    av = cfg.avoidance
+    kp_known = tracker.keypoints.copy()
+    caps = person.capsules(kp_known, 0.0)
+    rp_rec = np.ones(n)
+    av_ticks = 0
+    t_person = 0.0
     cam_every = cam.frame_ticks(cfg.dt)
     cam_delay = cam.latency_ticks(cfg.dt)
     in_flight = deque()                      # captured frames (delivery tick, stamp, est, c)
@@ -536,6 +624,7 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
             else:
                 new_keypoints = tracker.keypoints if tracker.update(est, c) else None
             if new_keypoints is not None:
+                kp_known = np.array(new_keypoints, dtype=float)
                 r0 = clock()
                 vec = curve_vector_from_poses(key_poses(new_keypoints, ring))
                 ev.set_curve(vec, **gains)
@@ -554,6 +643,20 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         J = pin.getFrameJacobian(model, data, tcp, LOCAL)
         x = se3np.from_se3(oMf)
         nu = J @ v                                     # LOCAL (v, ω)
+        # the person: the known one for the avoidance, the true one for the record
+        p0 = clock()
+        if k % cam_every == 0:
+            caps = person.capsules(kp_known, t)
+        cs = spheres.centres(data)
+        tau_av, rho_p = None, 1.0
+        if av is not None:
+            dcl, ncl = sphere_capsule(cs, spheres.radii, *caps)
+            tau_av = av.torque(model, data, spheres, cs, dcl, ncl, active, v)
+            rho_p = av.slow(float(dcl[np.ix_(slow_rows, other_cols)].min()))
+            av_ticks += tau_av is not None
+            rp_rec[k] = rho_p
+        clr.record(sphere_capsule(cs, spheres.radii, *person.capsules(case.arm(t), t))[0])
+        t_person += clock() - p0
         c1 = clock()
         # 3. DS + damping, one generated-C call: D(x) f(x), D, nominal f, dist(x, π(x)), s̃, π(x)
         dm = ev.damping(x)
@@ -562,19 +665,22 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         c2 = clock()
         # 4. controller
         app, cmp_ = (f, Df) if cfg.fixed_damping else (Df, f)
-        if guard is not None:
-            rho = guard.speed_scale(t)
-            if cfg.guard_hold == "convergence":      # ρ on the propagation only: f_N + ρ (f − f_N)
+        if guard is not None or rho_p < 1.0:
+            rho = (guard.speed_scale(t) if guard is not None else 1.0) * rho_p
+            if cfg.guard_hold == "convergence" or guard is None:   # ρ on the propagation: f_N + ρ (f − f_N)
                 f_t = (1.0 - rho) * (f - cfg.k_nc * se3np.log(x, pi))
                 slow = (f - f_t, dm["D"] @ (f - f_t))
                 app, cmp_ = (slow[0], slow[1]) if cfg.fixed_damping else (slow[1], slow[0])
             else:                                    # ρ f: the path kept, a damper at ρ = 0
                 app, cmp_ = rho * app, rho * cmp_
-            app = blends[0](t, app, switched)
-            cmp_ = blends[1](t, cmp_, switched)
-            rho_rec[k], switched = rho, False
+            if guard is not None:
+                app = blends[0](t, app, switched)
+                cmp_ = blends[1](t, cmp_, switched)
+                rho_rec[k], switched = rho, False
         g = pin.computeGeneralizedGravity(model, data, q)
         tau_sec = ctrl.secondary_torque(J, q, v) + g
+        if tau_av is not None:                       # into τ_rest: the passive law's port settles it
+            tau_sec = tau_sec + tau_av
         tau = np.clip(J.T @ (Dc * (app[SWAP] - nu)) + tau_sec, -ctrl.tau_max, ctrl.tau_max)
         tau_cmp = np.clip(J.T @ (Dc * (cmp_[SWAP] - nu)) + tau_sec, -ctrl.tau_max, ctrl.tau_max)
         if passive is not None:                      # the paper's law (above) becomes the comparison
@@ -652,6 +758,9 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         stats["guard"] = {**guard.counts, "status": guard.status(n * cfg.dt), "rho_min": float(rho_rec.min()),
                           "xd_step_max": float(np.linalg.norm(np.diff(rec["xd"], axis=0), axis=1).max())
                           if n > 1 else 0.0}
+    stats["person"] = {**clr.summary(cfg.dt), "avoidance": av is not None,
+                       "avoidance_ticks": av_ticks, "rho_person_min": float(rp_rec.min()),
+                       "per_tick": t_person / n}
     if passive is not None:
         stats["passive"] = {"tank_min": float(prec["tank"].min()), "tank_end": float(prec["tank"][-1]),
                             "energy_max_seen": float(prec["energy"].max()), "energy_max": passive.energy_max,
@@ -671,11 +780,16 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
                   rec["twist"], s_rec, d_rec, dp_rec, rec["pi"], rec["tau"], rec["tau_cmp"], D_rec,
                   cam_t[:ic], kp_true[:ic], kp_est[:ic], conf[:ic], np.array(curve_t), np.array(curve_vec),
                   goal, stats, rho_rec, prec if passive is not None else None, np.array(curve_stamp),
-                  arec if audit else None)
+                  arec if audit else None,
+                  {"overall": clr.overall, "sleeve": clr.sleeve, **{f"group_{g}": a for g, a in clr.group.items()},
+                   **{f"part_{p}": a for p, a in clr.part.items()}}, rp_rec)
 
 
 
 # -- figures of merit --------------------------------------------------------------------------
+#: a run ends dressed: the final phase and the end position error against γ(1) of the final curve
+DRESSED_PHASE = 0.97
+DRESSED_TOL = 0.02
 def metrics(res: Result, tol: float = 0.01, settle_window: float = 0.0) -> dict:
     """Distance to the curve after each push, time back within ``tol``, end pose error, peak torque.
 
@@ -711,6 +825,11 @@ def metrics(res: Result, tol: float = 0.01, settle_window: float = 0.0) -> dict:
                            "se3_dist": se3np.dist(x_end, goal, res.config.length_scale)},
         "final_phase": float(res.s[-1]),
         "final_dist_to_curve": float(d[-1]),
+        "dressed": bool(res.s[-1] >= DRESSED_PHASE and np.linalg.norm(x_end[4:] - goal[4:]) <= DRESSED_TOL),
+        "dressed_rule": f"final s̃ ≥ {DRESSED_PHASE} and ‖p − γ(1)‖ ≤ {DRESSED_TOL} m",
+        "min_clearance_m": res.stats["person"]["min_clearance_m"],
+        "contacts": res.stats["person"]["contacts"],
+        "person": {k: v for k, v in res.stats["person"].items() if k != "per_tick"},
         "peak_torque": {"per_joint": tau_peak.tolist(), "max": float(tau_peak.max()),
                         "max_over_limit": float((tau_peak / np.asarray(res.stats["tau_max"])).max()),
                         "comparison_max": float(np.abs(res.tau_cmp).max())},
