@@ -38,8 +38,8 @@ from cdsm_casadi.core.messages import show
 from cdsm_casadi.extensions.budget import VelocityBudget
 from cdsm_casadi.extensions.tracking import TrackerSettings
 
-CASES = ("i", "ii", "iii", "iv", "v")
-MOBILE_CASES = ("near", "side", "far", "move", "sway")
+CASES = ("i", "ii", "iii", "iv", "v", "vi")
+MOBILE_CASES = ("near", "side", "far", "move", "sway", "cross")
 
 
 def add_arguments(parser) -> None:
@@ -241,6 +241,7 @@ def run(args) -> int:
         atomic_write_text(out / f"{stem}.json", json.dumps(m, indent=1))
         summary[name] = m
         _print(m)
+        print_person(m)
     if len(names) > 1:
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
         print(f"wrote {out / 'summary.json'}")
@@ -300,10 +301,22 @@ def run_mobile(args) -> int:
         atomic_write_text(out / f"{stem}.json", json.dumps(m, indent=1))
         summary[name] = m
         print_mobile(m)
+        print_person(m)
     if len(names) > 1:
         atomic_write_text(out / "mobile_summary.json", json.dumps(summary, indent=1))
         print(f"wrote {out / 'mobile_summary.json'}")
     return 0
+
+
+def print_person(m: dict) -> None:
+    """The person-as-obstacle line (issue 24): the smallest clearance, contacts, the sleeve path."""
+    p = m.get("person")
+    if p is None:
+        return
+    pairs = ", ".join(sorted(p["contact_pairs"], key=p["contact_pairs"].get, reverse=True)[:3])
+    print(f"  person: min clearance {100 * p['min_clearance_m']:.1f} cm (t = {p['min_clearance_t']:.2f} s), "
+          f"contacts {p['contacts']} ticks{' (' + pairs + ')' if pairs else ''}; sleeve path (exempt) "
+          f"{100 * p['sleeve_clearance_m']:.1f} cm; avoidance {'on' if p['avoidance'] else 'off'}")
 
 
 def print_mobile(m: dict) -> None:

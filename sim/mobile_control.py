@@ -104,20 +104,24 @@ class QPProblem:
     reach_ratio: float
     w_base: float
     collision_distance: np.ndarray
+    lbx_free: np.ndarray | None = None   # the bounds without the acceleration limits (None: none)
+    ubx_free: np.ndarray | None = None
 
 
 class VelocityQP:
     """u = (base v_x, v_y, ω_z, q̇_arm) from the DS twist, one QP per call (see module doc)."""
 
     def __init__(self, robot: MobileRobot, gains: QPGains = QPGains(), q_posture=None,
-                 solver: str = "daqp"):
+                 solver: str = "daqp", person_rows: int = 0):
         if solver not in SOLVER_OPTIONS:
             raise ValueError(f"VelocityQP: solver must be one of {sorted(SOLVER_OPTIONS)}, got {show(solver)}")
         self.robot, self.gains, self.solver = robot, gains, solver
         self.q_posture = robot.q_home.copy() if q_posture is None else np.array(q_posture, dtype=float)
         if self.q_posture.shape != (robot.nq,):
             raise ValueError(f"VelocityQP: q_posture must be ({robot.nq},), got {self.q_posture.shape}")
-        nv, nc = robot.nv, len(COLLISION_PAIRS)
+        nv, nc = robot.nv, len(COLLISION_PAIRS) + int(person_rows)
+        self.person_rows = int(person_rows)
+        self.relaxed = 0          # solves retried without the acceleration limits (infeasible with them)
         self.nv = nv
         L2 = gains.rot_length ** 2
         self.W = gains.w_task * np.array([1.0, 1.0, 1.0, L2, L2, L2])
@@ -138,10 +142,14 @@ class VelocityQP:
         self.solves = 0
 
     def problem(self, q: np.ndarray, data, J: np.ndarray, xi: np.ndarray, base_R: np.ndarray,
-                base_t: np.ndarray) -> QPProblem:
+                base_t: np.ndarray, rows=None, accel=None) -> QPProblem:
         """The QP of one tick. ``data``: Pinocchio data with joint Jacobians and frame placements
         of q; J (6, 9) the LOCAL Jacobian of the end effector (rows (v, ω)); xi (6,) the DS body
-        twist (ω, v); base_R (3, 3), base_t (3,) the base pose in the world (the frame of data)."""
+        twist (ω, v); base_R (3, 3), base_t (3,) the base pose in the world (the frame of data).
+        ``rows``: (G (R, 9), lb (R,)), R = ``person_rows``: more rows G u ≥ lb (the person's);
+        ``accel``: (u_prev (9,), step (9,)): the acceleration limits |u − u_prev| ≤ step, intersected
+        with the bounds above (where they cannot both hold, the velocity and position limits win:
+        the axis's bound is the one of the limits nearest to the step's interval)."""
         g_, r = self.gains, self.robot
         nu = twist_ds_to_local(cap_twist(xi, g_.v_cap, g_.w_cap))
         ee = data.oMf[r.ee].translation
@@ -169,8 +177,26 @@ class VelocityQP:
         ubx[li] = np.maximum(np.minimum(ubx[li], hi), lbx[li])
         d, G = collision_rows(r, data, base_R, base_t)
         lba = -(d - g_.d_min) / g_.collision_horizon
-        return QPProblem(H=H, g=-lin, A=G, lba=lba, uba=np.full(len(d), np.inf), lbx=lbx, ubx=ubx,
-                         reach_ratio=ratio, w_base=w_base, collision_distance=d)
+        if self.person_rows:
+            if rows is None:
+                raise ValueError(f"VelocityQP.problem: this QP has {self.person_rows} person rows; pass rows")
+            Gp, lbp = rows
+            if Gp.shape != (self.person_rows, self.nv) or lbp.shape != (self.person_rows,):
+                raise ValueError(f"VelocityQP.problem: rows must be ({self.person_rows}, {self.nv}) and "
+                                 f"({self.person_rows},), got {Gp.shape}, {lbp.shape}")
+            G = np.vstack([G, Gp])
+            lba = np.concatenate([lba, lbp])
+        lbx_free = ubx_free = None
+        if accel is not None:
+            u_prev, step = accel
+            lbx_free, ubx_free = lbx, ubx
+            lo_a, hi_a = u_prev - step, u_prev + step
+            lbx = np.minimum(np.maximum(lbx_free, lo_a), ubx_free)
+            ubx = np.maximum(np.minimum(ubx_free, hi_a), lbx_free)
+            lbx = np.minimum(lbx, ubx)
+        return QPProblem(H=H, g=-lin, A=G, lba=lba, uba=np.full(len(lba), np.inf), lbx=lbx, ubx=ubx,
+                         reach_ratio=ratio, w_base=w_base, collision_distance=d,
+                         lbx_free=lbx_free, ubx_free=ubx_free)
 
     def solve(self, p: QPProblem) -> tuple[np.ndarray, bool]:
         """(u, ok): the QP solution, or zeros when the solver reports a failure."""
@@ -187,6 +213,14 @@ class VelocityQP:
         except RuntimeError:          # an ill-posed problem (CasADi's bound checks)
             ok = False
         u = self._res[0].copy()
+        if (not ok or not np.all(np.isfinite(u))) and p.lbx_free is not None:
+            # infeasible with the acceleration limits (a person row that must push harder than
+            # they allow): the safety rows win, the limits are dropped for this tick (counted)
+            self.relaxed += 1
+            self.solves -= 1
+            free = QPProblem(p.H, p.g, p.A, p.lba, p.uba, p.lbx_free, p.ubx_free, p.reach_ratio, p.w_base,
+                             p.collision_distance)
+            return self.solve(free)
         if not ok or not np.all(np.isfinite(u)):
             self.failures += 1
             return np.zeros(self.nv), False

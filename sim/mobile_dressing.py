@@ -70,7 +70,9 @@ from .se3np import SWAP
 from .arm import RingGeometry, check_keypoints, curve_vector_from_poses, key_poses
 from .dressing import ARM_NOMINAL, ArmMotion, TrackerFault, VariableDamping, rot_about_shoulder
 from .dsgen import dressing_evaluator
-from .mobile import COLLISION_PAIRS, MobileRobot, arm_ik, base_pose, load_mobile, with_base
+from .mobile import CHASSIS_SIZE, COLLISION_PAIRS, MobileRobot, arm_ik, base_pose, load_mobile, with_base
+from .person import (OTHER_ARM, PARTS, BodyShape, ClearanceRecorder, OtherHand, Person, box_capsules,
+                     kinova_spheres, smoothstep as _smooth, sphere_capsule)
 from .mobile_control import QPGains, VelocityQP
 from cdsm_casadi.core.messages import show
 from cdsm_casadi.extensions.budget import VelocityBudget, distance_to_keypoints
@@ -95,6 +97,7 @@ class MobileCase:
     sim_time: float = 20.0
     finish_bound: float = 18.0      # s: the case must finish (see ``metrics``) by then
     pushes: tuple = ()              # none on this platform (kept for the shared plots/scene)
+    other: OtherHand = OtherHand()  # the person's other hand (issue 24: "cross")
 
     def __post_init__(self):
         b = np.asarray(self.base_start, dtype=float)
@@ -128,6 +131,8 @@ def mobile_cases(T: float = 10.0) -> dict[str, MobileCase]:
                            near, 2.0 * T, 1.8 * T),
         "sway": MobileCase("sway", "continuously moving arm",
                            ArmMotion("sway", base=MANNEQUIN.copy(), amplitude=0.04), near, 2.0 * T, 1.8 * T),
+        "cross": MobileCase("cross", "the other hand reaches across the path onto the upper arm", static, near,
+                            2.4 * T, 2.2 * T, other=OtherHand("cross", 2.5 * k, 4.0 * k, 8.0 * k, 9.5 * k)),
     }
 
 
@@ -175,6 +180,93 @@ class MotionCapture:
 
 
 @dataclass(frozen=True)
+class MobileAvoidance:
+    """The person as an obstacle for every link of the mobile manipulator (issue 24, item 4).
+
+    At each control tick, from the person the robot knows (the motion capture's latest arm
+    keypoints, the body and the other hand at its frames) and the tracked base:
+
+    * **distance rows**, in the QP's collision-row form: for the ``rows`` nearest non-exempt pairs
+      within ``activation`` (every arm sphere of :func:`cdsm_casadi.sim.person.kinova_spheres`
+      against every person capsule, the sleeve path exempt; the chassis box against every capsule,
+      ``coal``), ḋ ≥ −(d − d_min)/``horizon``: n_ijᵀ J_i u ≥ −(d − d_min)/h + n_ijᵀ v_person, J_i the
+      sphere centre's Jacobian (base columns included), v_person the person's point velocity from
+      the last two capture frames. Unused rows are 0 u ≥ −∞.
+    * **acceleration limits**: |u − u_prev| ≤ a_max / f_control per axis (base ``accel_base``,
+      arm joints ``accel_arm``), u_prev the last command sent; where the rows cannot hold within
+      them the QP is solved again without them (``stats["person"]["accel_relaxed"]``).
+    * **DS slowdown** as the Franka's: ρ_p = smoothstep((d_o − stop)/(go − stop)), d_o the smallest
+      clearance of the wrist and the gripper to the other arm, on the propagation (f_N + ρ_p (ξ − f_N)).
+    """
+
+    d_min: float = 0.06              # m: 5 cm and a 1 cm margin
+    horizon: float = 0.3             # s
+    activation: float = 0.30         # m
+    rows: int = 24
+    accel_base: tuple = (1.0, 1.0, 2.0)    # m/s², m/s², rad/s²
+    accel_arm: float = 4.0           # rad/s²
+    slow_stop: float = 0.08
+    slow_go: float = 0.20
+
+    def __post_init__(self):
+        for k in ("d_min", "horizon", "activation", "accel_arm", "slow_stop", "slow_go"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"MobileAvoidance: {k} must be positive and finite, got {show(v)}")
+        if len(self.accel_base) != 3 or not all(np.isfinite(a) and a > 0 for a in self.accel_base):
+            raise ValueError(f"MobileAvoidance: accel_base must be 3 positive numbers, got {show(self.accel_base)}")
+        if not (isinstance(self.rows, int) and self.rows > 0):
+            raise ValueError(f"MobileAvoidance: rows must be a positive int, got {show(self.rows)}")
+        if not self.slow_stop < self.slow_go:
+            raise ValueError("MobileAvoidance: need slow_stop < slow_go")
+
+    def accel_step(self, nv: int, control_rate: float) -> np.ndarray:
+        """(nv,) the largest command change per control tick."""
+        a = np.full(nv, self.accel_arm)
+        a[:3] = self.accel_base
+        return a / control_rate
+
+    def slow(self, d_other: float) -> float:
+        if d_other >= self.slow_go:
+            return 1.0
+        return float(_smooth((d_other - self.slow_stop) / (self.slow_go - self.slow_stop)))
+
+
+def person_rows(av: MobileAvoidance, robot: MobileRobot, spheres, data, caps, caps_vel, active,
+                base_R, base_t):
+    """The person's QP rows (G (R, nv), lb (R,)) at the configuration of ``data`` (joint
+    Jacobians done), and the clearances (spheres d (k, m), chassis (m,)); see
+    :class:`MobileAvoidance`. caps = (a, b, r) known capsules, caps_vel = (v_a, v_b) their
+    endpoints' velocities."""
+    model = robot.model
+    a, b, r = caps
+    va, vb = caps_vel
+    cs = spheres.centres(data)
+    d, n, s = sphere_capsule(cs, spheres.radii, a, b, r, with_param=True)
+    lz = CHASSIS_SIZE[2]
+    d_ch, p_ch, n_ch = box_capsules(CHASSIS_SIZE, (base_R, base_t + base_R @ np.array([0.0, 0.0, lz / 2])), a, b, r)
+    G = np.zeros((av.rows, model.nv))
+    lb = np.full(av.rows, -np.inf)
+    cand = [(d[i, j], 0, i, j) for i, j in zip(*np.nonzero(active & (d < av.activation)))]
+    cand += [(d_ch[j], 1, -1, j) for j in np.flatnonzero(d_ch < av.activation)]
+    cand.sort()
+    for row, (dij, kind, i, j) in enumerate(cand[:av.rows]):
+        if kind == 0:
+            nij = n[i, j]
+            G[row] = nij @ spheres.point_jacobian(model, data, i, cs[i])
+            vp = (1.0 - s[i, j]) * va[j] + s[i, j] * vb[j]
+        else:
+            nij = n_ch[j]
+            rel = p_ch[j] - base_t
+            G[row, :2] = nij @ base_R[:, :2]
+            G[row, 2] = nij @ np.array([-rel[1], rel[0], 0.0])
+            sj = 0.5
+            vp = (1.0 - sj) * va[j] + sj * vb[j]
+        lb[row] = -(dij - av.d_min) / av.horizon + float(nij @ vp)
+    return G, lb, d, d_ch, len(cand)
+
+
+@dataclass(frozen=True)
 class MobileConfig:
     T: float = 10.0
     k_tc: float = 1.0
@@ -196,6 +288,8 @@ class MobileConfig:
     guard_hold: str = "stop"                 # "stop": ρ ξ | "convergence": f_N + ρ (ξ − f_N)
     blend_window: float = 0.1                # s, the TwistBlend's window (with the guard)
     faults: tuple = ()                       # TrackerFault, on the motion-capture keypoints
+    body: BodyShape = BodyShape()            # the person's capsules (sim/person.py)
+    avoidance: MobileAvoidance | None = None   # None: the person measured only (README: why off)
 
     def __post_init__(self):
         for k in ("T", "k_tc", "k_nc", "k_g", "length_scale", "finish_tol"):
@@ -256,6 +350,8 @@ class MobileResult:
     person_dist: np.ndarray | None = None   # (n,) true end-effector distance to the true arm [m]
     rho_guard: np.ndarray | None = None     # (n,) the guard's ρ_g per tick (None without the guard)
     budget_dist: np.ndarray | None = None   # (n,) the distance the budget used (tracked pose, known arm) [m]
+    clearance: dict | None = None           # per tick: "overall", "sleeve", per group and part [m] (true)
+    rho_person: np.ndarray | None = None    # (n,) the avoidance's DS slowdown ρ_p
 
     def curve_at(self, t: float) -> np.ndarray:
         i = max(int(np.searchsorted(self.curve_t, t, side="right")) - 1, 0)
@@ -349,7 +445,20 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     v = np.zeros(robot.nv)
     u = np.zeros(robot.nv)
     xi = np.zeros(6)
-    ctrl = VelocityQP(robot, cfg.gains, q_posture=robot.q_home, solver=cfg.solver)
+    av = cfg.avoidance
+    ctrl = VelocityQP(robot, cfg.gains, q_posture=robot.q_home, solver=cfg.solver,
+                      person_rows=av.rows if av is not None else 0)
+    person = Person.around(case.arm(0.0), shape=cfg.body, other=case.other)
+    spheres = kinova_spheres(robot)
+    active = ~spheres.exempt()
+    slow_rows = np.array([g in ("wrist", "gripper") for g in spheres.groups])
+    other_cols = np.array([p_ in OTHER_ARM for p_ in PARTS])
+    caps, caps_t = person.capsules(kp_use, 0.0), 0.0
+    caps_vel = (np.zeros((len(PARTS), 3)), np.zeros((len(PARTS), 3)))
+    step_acc = av.accel_step(robot.nv, pf.control_rate) if av is not None else None
+    u_prev = np.zeros(robot.nv)
+    fn_p = np.zeros(6)
+    rows_max = 0
     alpha = lag_factors(robot, pf)
     data, rdata, bdata = model.createData(), model.createData(), model.createData()
     ee = robot.ee
@@ -363,6 +472,9 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     rb_rec, ec_rec, ea_rec, bd_rec = ((np.ones(n), np.empty(n), np.empty(n), np.empty(n)) if budget is not None
                                       else (None, None, None, None))
     rg_rec = np.ones(n) if guard is not None else None
+    clr = ClearanceRecorder(spheres, n)
+    rp_rec = np.ones(n)
+    t_person = 0.0
     n_cap = (n_steps + every_cap - 1) // every_cap
     kp_rec = np.empty((n_cap, 3, 3))
     cam_t, curve_t, curve_vec = np.empty(n_cap), [0.0], [vec.copy()]
@@ -396,6 +508,10 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
                     kp_use, fresh = gf.keypoints, True
             elif np.all(np.isfinite(kp_est)):       # a frame with missing markers is ignored
                 kp_use, fresh = kp_est, True
+            new = person.capsules(kp_use, t)        # the person the avoidance knows
+            if t > caps_t:
+                caps_vel = ((new[0] - caps[0]) / (t - caps_t), (new[1] - caps[1]) / (t - caps_t))
+            caps, caps_t = new, t
             t_cap += clock() - c0
         if k % every_ds == 0 and fresh:                         # the latest keypoints, when the DS
             c0 = clock()                                        # runs next: the curve
@@ -416,10 +532,12 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             x_meas = se3np.from_se3(data.oMf[ee])
             c1 = clock()
             if k % every_ds == 0:                               # 2. DS (20 Hz), held
+                dm_c = ev.damping(x_meas)
+                if av is not None:
+                    fn_p = cfg.k_nc * se3np.log(x_meas, dm_c["pi"])
                 if guard is None:
-                    xi = ev.damping(x_meas)["f"]
+                    xi = dm_c["f"]
                 else:
-                    dm_c = ev.damping(x_meas)
                     xi_ds = dm_c["f"]
                     if cfg.guard_hold == "convergence":
                         f_n = cfg.k_nc * se3np.log(x_meas, dm_c["pi"])
@@ -432,7 +550,19 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             c2 = clock()
             J = pin.getFrameJacobian(model, data, ee, LOCAL)    # 3. QP (40 Hz), held
             R_b = data.oMi[1].rotation
-            prob = ctrl.problem(q_meas, data, J, xi, R_b, data.oMi[1].translation)
+            xi_q, rows = xi, None
+            if av is not None:                                  # the person: rows, ρ_p
+                p0 = clock()
+                Gp, lbp, dk, _, ncand = person_rows(av, robot, spheres, data, caps, caps_vel, active, R_b,
+                                                    data.oMi[1].translation)
+                rows, rows_max = (Gp, lbp), max(rows_max, ncand)
+                rho_p = av.slow(float(dk[np.ix_(slow_rows, other_cols)].min()))
+                rp_rec[ik] = rho_p
+                if rho_p < 1.0:
+                    xi_q = fn_p + rho_p * (xi - fn_p)
+                t_person += clock() - p0
+            prob = ctrl.problem(q_meas, data, J, xi_q, R_b, data.oMi[1].translation, rows=rows,
+                                accel=(u_prev, step_acc) if av is not None else None)
             u, ok = ctrl.solve(prob)
             if problems is not None:
                 problems.append(prob)
@@ -447,6 +577,7 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
                     u = rho_b * u
                 rb_rec[ik] = rho_b
                 ec_rec[ik] = rho_b * rho_b * e_u
+            u_prev = u
             c3 = clock()
             t_ds += c2 - c1
             t_qp += (c1 - c0) + (c25 - c2)
@@ -457,6 +588,14 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             dm = ev.damping(x)
             pi = dm["pi"]
             pd_rec[ik] = distance_to_keypoints(x[4:], kp_rec[ic - 1])
+            p0 = clock()                                        # the true clearance to the person
+            caps_true = person.capsules(case.arm(t), t)
+            d_true = sphere_capsule(spheres.centres(rdata), spheres.radii, *caps_true)[0]
+            Mb = rdata.oMi[1]
+            d_ch = box_capsules(CHASSIS_SIZE, (Mb.rotation, Mb.translation + Mb.rotation @ np.array(
+                [0.0, 0.0, CHASSIS_SIZE[2] / 2])), *caps_true)[0]
+            clr.record(d_true, {"chassis": d_ch})
+            t_person += clock() - p0
             if budget is not None:
                 J_true = pin.computeFrameJacobian(model, rdata, q, ee, LOCAL)
                 lam_t = None if budget.robot_mass is not None else budget_inertia(model, bdata, q, J_true)
@@ -495,6 +634,10 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
                            "peak_energy_cmd_near": float(ec_rec[near].max()) if near.any() else None,
                            "peak_energy_actual_near": float(ea_rec[near].max()) if near.any() else None,
                            "peak_energy_cmd": float(ec_rec.max()), "peak_energy_actual": float(ea_rec.max())}
+    stats["person"] = {**clr.summary(1.0 / pf.control_rate), "avoidance": av is not None,
+                       "rho_person_min": float(rp_rec.min()), "accel_relaxed": ctrl.relaxed,
+                       "rows_candidates_max": rows_max, "rows": av.rows if av is not None else 0,
+                       "per_control_tick": t_person / n_ctrl}
     if guard is not None:
         xi_step = np.linalg.norm(np.diff(rec["xi"], axis=0), axis=1)
         stats["guard"] = {**guard.counts, "status": guard.status(n_steps * pf.dt), "hold": cfg.guard_hold,
@@ -503,7 +646,9 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     return MobileResult(case, cfg, t_rec_all, rec["q"], rec["v"], rec["u"],
                         rec["x"], rec["x_meas"], rec["base"], rec["xi"], s_rec, d_rec, dp_rec, rec["goal"],
                         rec["collision"], rr_rec, wb_rec, ok_rec.astype(bool), cam_t[:ic], kp_rec[:ic],
-                        np.array(curve_t), np.array(curve_vec), stats, rb_rec, ec_rec, ea_rec, pd_rec, rg_rec, bd_rec)
+                        np.array(curve_t), np.array(curve_vec), stats, rb_rec, ec_rec, ea_rec, pd_rec, rg_rec, bd_rec,
+                        {"overall": clr.overall, "sleeve": clr.sleeve, **{f"group_{g}": a for g, a in clr.group.items()},
+                         **{f"part_{p_}": a for p_, a in clr.part.items()}}, rp_rec)
 
 
 def time_to_resume(t: np.ndarray, rho: np.ndarray, faults) -> float | None:
@@ -569,6 +714,9 @@ def metrics(res: MobileResult, robot: MobileRobot | None = None) -> dict:
            "base_travel": float(np.linalg.norm(np.diff(res.base[:, :2], axis=0), axis=1).sum()),
            "limit_margins": limit_margins(res, robot),
            "success": finish is not None and finish <= res.case.finish_bound,
+           "min_clearance_m": res.stats["person"]["min_clearance_m"],
+           "contacts": res.stats["person"]["contacts"],
+           "person": {k: v for k, v in res.stats["person"].items() if k != "per_control_tick"},
            "safety": safety_figures(res),
            "stats": res.stats}
     return out

@@ -202,7 +202,8 @@ def person_capsules(keypoints, person: Person, t: float):
 
 
 # -- distances -------------------------------------------------------------------------------
-def sphere_capsule(c: np.ndarray, rs: np.ndarray, a: np.ndarray, b: np.ndarray, rc: np.ndarray):
+def sphere_capsule(c: np.ndarray, rs: np.ndarray, a: np.ndarray, b: np.ndarray, rc: np.ndarray,
+                   with_param: bool = False):
     """Clearances of spheres (centres c (k, 3), radii rs (k,)) to capsules (a, b (m, 3), radii
     rc (m,)): d (k, m) = |c − p| − rs − rc, p the closest point of segment a–b to c, and the unit
     normals n (k, m, 3) from p to c (the gradient of d wrt c; (0, 0, 1) where c lies on the axis).
@@ -219,7 +220,44 @@ def sphere_capsule(c: np.ndarray, rs: np.ndarray, a: np.ndarray, b: np.ndarray, 
     n = np.zeros_like(diff)
     n[..., 2] = 1.0
     n[ok] = diff[ok] / nd[ok][:, None]
+    if with_param:
+        return nd - rs[:, None] - rc[None, :], n, s
     return nd - rs[:, None] - rc[None, :], n
+
+
+def _rotation_to(z: np.ndarray) -> np.ndarray:
+    """A rotation whose z axis is the unit vector z."""
+    h = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(h, z)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def box_capsules(size, M_box, a: np.ndarray, b: np.ndarray, rc: np.ndarray):
+    """Clearances of a box (``size`` (3,), centred at the pose M_box: rotation (3, 3),
+    translation (3,)) to capsules (a, b (m, 3), rc (m,)) with ``coal`` (Pinocchio's collision
+    library): d (m,), the box's witness points p (m, 3) and the unit normals n (m, 3) from the
+    capsule to the box (the direction in which moving the box increases d)."""
+    from .mobile import FCL
+    R, t = M_box
+    box = FCL.Box(*size)
+    tb = FCL.Transform3s(np.asarray(R, dtype=float), np.asarray(t, dtype=float))
+    req = FCL.DistanceRequest()
+    m = len(rc)
+    d, p, n = np.empty(m), np.empty((m, 3)), np.empty((m, 3))
+    for j in range(m):
+        ax = b[j] - a[j]
+        L = float(np.linalg.norm(ax))
+        Rc = _rotation_to(ax / L) if L > 1e-12 else np.eye(3)
+        cap = FCL.Capsule(float(rc[j]), L)
+        res = FCL.DistanceResult()
+        d[j] = FCL.distance(box, tb, cap, FCL.Transform3s(Rc, 0.5 * (a[j] + b[j])), req, res)
+        p1, p2 = np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2())
+        g = p1 - p2
+        ng = float(np.linalg.norm(g))
+        n[j] = g / ng if ng > 1e-9 else -np.array(res.normal)
+        p[j] = p1
+    return d, p, n
 
 
 @dataclass(frozen=True)
@@ -306,9 +344,11 @@ def kinova_spheres(robot) -> RobotSpheres:
     rows += _segment_spheres(m, jid["j2s6s200_joint_3"], jp[4], 0.05, 4, "link3_", "forearm")
     rows += _segment_spheres(m, jid["j2s6s200_joint_4"], jp[5], 0.045, 2, "link4_", "wrist")
     rows += _segment_spheres(m, jid["j2s6s200_joint_5"], jp[6], 0.045, 2, "link5_", "wrist")
+    # the hand: joint 6's origin → the end-effector point (0.16 m along joint 6's −z: the gripper
+    # lies along the travel direction when the end-effector frame's z points down at the arm)
     ee = m.frames[robot.ee]
-    for k, (z, r) in enumerate(((-0.10, 0.05), (-0.05, 0.045), (-0.015, 0.03))):
-        rows.append((ee.parentJoint, ee.placement.act(np.array([0.0, 0.0, z])), r, f"hand{k}", GRIPPER))
+    for k, (f, r) in enumerate(((0.3, 0.045), (0.65, 0.04), (0.92, 0.025))):
+        rows.append((ee.parentJoint, f * ee.placement.translation, r, f"hand{k}", GRIPPER))
     return _build(rows)
 
 
