@@ -565,6 +565,8 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
     av = cfg.avoidance
     kp_known = tracker.keypoints.copy()
     caps = person.capsules(kp_known, 0.0)
+    # a static arm and an other hand at rest: the true capsules are the same every tick
+    true_static = True if (case.arm.kind == "static" and person.velocity_free()) else None
     rp_rec = np.ones(n)
     av_ticks = 0
     t_person = 0.0
@@ -649,13 +651,19 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
             caps = person.capsules(kp_known, t)
         cs = spheres.centres(data)
         tau_av, rho_p = None, 1.0
-        if av is not None:
-            dcl, ncl = sphere_capsule(cs, spheres.radii, *caps)
+        if true_static is None or k == 0:            # the true person (the record), unless it never moves
+            true_caps = person.capsules(case.arm(t), t)
+        if av is not None:                           # the known person and the true one, one call
+            m = len(caps[2])
+            dall, nall = sphere_capsule(cs, spheres.radii, *(np.concatenate([u, w]) for u, w in zip(caps, true_caps)))
+            dcl, ncl = dall[:, :m], nall[:, :m]
             tau_av = av.torque(model, data, spheres, cs, dcl, ncl, active, v)
             rho_p = av.slow(float(dcl[np.ix_(slow_rows, other_cols)].min()))
             av_ticks += tau_av is not None
             rp_rec[k] = rho_p
-        clr.record(sphere_capsule(cs, spheres.radii, *person.capsules(case.arm(t), t))[0])
+            clr.record(dall[:, m:])
+        else:
+            clr.record(sphere_capsule(cs, spheres.radii, *true_caps)[0])
         t_person += clock() - p0
         c1 = clock()
         # 3. DS + damping, one generated-C call: D(x) f(x), D, nominal f, dist(x, π(x)), s̃, π(x)

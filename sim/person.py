@@ -273,12 +273,26 @@ class RobotSpheres:
     group_names: tuple = field(default=())
 
     def centres(self, data) -> np.ndarray:
-        """(k, 3) world centres from ``data.oMi`` (forward kinematics done)."""
-        out = np.empty((len(self.joints), 3))
-        for i, (j, o) in enumerate(zip(self.joints, self.offsets)):
+        """(k, 3) world centres from ``data.oMi`` (forward kinematics done): one read of each
+        distinct joint's placement, then one batched product."""
+        uj = self._unique()
+        R = np.empty((len(uj), 3, 3))
+        p = np.empty((len(uj), 3))
+        for u, j in enumerate(uj):
             M = data.oMi[int(j)]
-            out[i] = M.rotation @ o + M.translation
-        return out
+            R[u], p[u] = M.rotation, M.translation
+        idx = self._index()
+        return np.einsum("kij,kj->ki", R[idx], self.offsets) + p[idx]
+
+    def _unique(self) -> np.ndarray:
+        if "_uj" not in self.__dict__:
+            object.__setattr__(self, "_uj", np.unique(self.joints))
+        return self.__dict__["_uj"]
+
+    def _index(self) -> np.ndarray:
+        if "_ix" not in self.__dict__:
+            object.__setattr__(self, "_ix", np.searchsorted(self._unique(), self.joints))
+        return self.__dict__["_ix"]
 
     def point_jacobian(self, model, data, i: int, c: np.ndarray) -> np.ndarray:
         """(3, nv) world-frame Jacobian of sphere i's centre c (needs computeJointJacobians)."""
