@@ -6,8 +6,8 @@ the ring's plane across the arm:
 
 * travel direction d: the forearm direction (W → E) at the start, the bisector of forearm and
   upper arm at the elbow, the upper-arm direction (E → S) at the end;
-* position: the arm-axis point + ``ring_radius`` · n, n the unit component of world +z across
-  d; the start lies ``approach`` beyond the wrist (the ring passes over the hand first), the end
+* position: the arm-axis point + ``ring_radius`` · n, n the unit component across d of the
+  ring's held side ``rim`` (a world direction; +z by default: the rim's top); the start lies ``approach`` beyond the wrist (the ring passes over the hand first), the end
   ``shoulder_stop`` before the shoulder (the armpit stops the ring);
 * orientation (TCP frame): x along d, z = −n (the gripper points down at the arm axis, through
   the ring centre), y = z × x.
@@ -42,15 +42,22 @@ from . import se3np
 class RingGeometry:
     """Offsets of the TCP path from the arm's keypoints [m]."""
 
-    ring_radius: float = 0.10     # TCP above the arm axis
+    ring_radius: float = 0.10     # TCP off the arm axis, towards ``rim``
     approach: float = 0.18        # curve start beyond the wrist (over the hand)
     shoulder_stop: float = 0.06   # curve end before the shoulder
+    #: the side of the ring the gripper holds, a world direction (its part across the arm is n):
+    #: (0, 0, 1), the rim's top, for the Franka; the mobile manipulator holds the side facing it
+    #: (``cdsm_casadi.sim.mobile_dressing.KINOVA_RING``)
+    rim: tuple = (0.0, 0.0, 1.0)
 
     def __post_init__(self):
         for k in ("ring_radius", "approach", "shoulder_stop"):
             v = getattr(self, k)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"RingGeometry: {k} must be finite and ≥ 0, got {show(v)}")
+        r = np.asarray(self.rim, dtype=float)
+        if r.shape != (3,) or not np.all(np.isfinite(r)) or np.linalg.norm(r) < 1e-9:
+            raise ValueError(f"RingGeometry: rim must be a non-zero finite 3-vector, got {show(self.rim)}")
 
 
 def check_keypoints(keypoints, min_segment: float = 0.05) -> np.ndarray:
@@ -80,13 +87,16 @@ def _unit(v, what):
     return v / n
 
 
-def _frame_pose(p, d, ring_radius):
+def _frame_pose(p, d, ring_radius, rim=(0.0, 0.0, 1.0)):
     """TCP pose (7,) for arm-axis point ``p`` and travel direction ``d`` (unit): x = d, z = −n,
-    position p + ring_radius · n, n the unit component of world +z across d."""
-    n = np.array([-d[2] * d[0], -d[2] * d[1], 1.0 - d[2] * d[2]])    # e_z − (e_z·d) d
+    position p + ring_radius · n, n the unit component of ``rim`` (unit) across d."""
+    e = np.asarray(rim, dtype=float)
+    e = e / np.sqrt(e @ e)
+    n = e - (e @ d) * d
     nn = np.sqrt(n @ n)
-    if nn < 0.2:   # arm within ~11.5° of vertical
-        raise ValueError("keypoints: the arm is (nearly) vertical; the ring offset direction is undefined")
+    if nn < 0.2:   # arm within ~11.5° of the rim direction (of vertical for the default rim)
+        raise ValueError("keypoints: the arm is (nearly) along the ring's rim direction (vertical, by default); "
+                         "the ring offset direction is undefined")
     n /= nn
     R = np.empty((3, 3))
     R[:, 0] = d
@@ -102,9 +112,9 @@ def key_poses(keypoints, ring: RingGeometry = RingGeometry()) -> np.ndarray:
     d_upper = _unit(S - E, "upper arm")
     d_elbow = _unit(d_fore + d_upper, "elbow bisector (arm folded back on itself)")
     out = np.empty((3, 7))
-    out[0] = _frame_pose(W - ring.approach * d_fore, d_fore, ring.ring_radius)
-    out[1] = _frame_pose(E, d_elbow, ring.ring_radius)
-    out[2] = _frame_pose(S - ring.shoulder_stop * d_upper, d_upper, ring.ring_radius)
+    out[0] = _frame_pose(W - ring.approach * d_fore, d_fore, ring.ring_radius, ring.rim)
+    out[1] = _frame_pose(E, d_elbow, ring.ring_radius, ring.rim)
+    out[2] = _frame_pose(S - ring.shoulder_stop * d_upper, d_upper, ring.ring_radius, ring.rim)
     # one quaternion hemisphere along the curve (both signs are the same pose)
     for i in (1, 2):
         if out[i, :4] @ out[i - 1, :4] < 0:

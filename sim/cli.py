@@ -10,6 +10,7 @@
     cdsm sim dressing --case v --guard --latency 0.1             # frames reach the guard 100 ms late
     cdsm sim dressing --robot mobile --case all  # near, side, far, move, sway + mobile_summary.json
     cdsm sim dressing --robot mobile --fault dropout:4:6 --energy-max 0.002   # guard on, a tighter budget
+    cdsm sim dressing --robot mobile --case cross --no-avoidance   # the person measured, not avoided
 
 Per case: ``case_<c>.json`` (figures: distance after each push, time back within 1 cm, end
 pose error, peak torque, loop timings), ``case_<c>_{se3,twists,torques,distance}.png`` (with
@@ -83,6 +84,9 @@ def add_arguments(parser) -> None:
                    help="mobile: the energy budget's E_max near the person [J] (default 1.5, ISO/TS 15066 upper "
                         "arm; the budget is on by default)")
     p.add_argument("--no-budget", action="store_true", help="mobile: no energy budget")
+    p.add_argument("--no-avoidance", action="store_true",
+                   help="the person not avoided, only measured (Franka: no repulsive field; mobile: no person rows, "
+                        "no acceleration limits, no slowdown)")
 
 
 def _parse_window(text: str, flag: str, cls):
@@ -212,6 +216,8 @@ def run(args) -> int:
         cfg = replace(cfg, guard=TrackerSettings(), faults=faults)
     if args.disturbance:
         cfg = replace(cfg, disturbance=parse_disturbance(args.disturbance))
+    if args.no_avoidance:
+        cfg = replace(cfg, avoidance=None)
     all_cases = cases(args.T)
     names = CASES if args.case == "all" else (args.case,)
     panda = load_panda()
@@ -275,6 +281,8 @@ def run_mobile(args) -> int:
                        damping=VariableDamping(0.5, 2.0, args.threshold), budget=budget)
     if args.guard or faults:
         cfg = replace(cfg, guard=TrackerSettings(rate=cfg.capture.rate), faults=faults)
+    if args.no_avoidance:
+        cfg = replace(cfg, avoidance=None)
     all_cases = mobile_cases(args.T)
     names = MOBILE_CASES if args.case == "all" else (args.case,)
     robot = load_mobile()

@@ -37,6 +37,14 @@ from cdsm_casadi.core.messages import show
 FCL = getattr(pin, "coal", None) or pin.hppfcl
 
 EE_FRAME = "j2s6s200_end_effector"
+#: the tool frame the DS drives (``MobileRobot.ee``): at the end-effector point, its z axis the
+#: gripper's approach axis (joint 6's −z, the end-effector frame's x: the URDF's end-effector
+#: frame points its z across the fingers), as the Panda's ``panda_hand_tcp`` does; x along
+#: joint 6's x. The curve's TCP convention (``cdsm_casadi.sim.arm``: z = −n, at the arm's axis)
+#: then means the same grip on both robots: the fingers point at the arm, the wrist behind them.
+TCP_FRAME = "kinova_tcp"
+#: joint 6 frame → tool frame rotation: x = x₆, z = −z₆ (a half turn about x₆)
+R_J6_TCP = np.diag([1.0, -1.0, -1.0])
 ARM_JOINTS = tuple(f"j2s6s200_joint_{i}" for i in range(1, 7))
 CHASSIS_SIZE = (0.68, 0.52, 0.20)        # m, x (forward) × y × z (height, bottom on the floor)
 MOUNT_XYZ = (0.18, 0.0, 0.20)            # m, arm base frame in the base frame
@@ -158,8 +166,11 @@ def load_mobile() -> MobileRobot:
         radius[name] = r
     if not model.existFrame(EE_FRAME):
         raise RuntimeError(f"Kinova model has no frame {show(EE_FRAME)}")
+    ee = model.frames[model.getFrameId(EE_FRAME)]
+    tcp = model.addFrame(pin.Frame(TCP_FRAME, ee.parentJoint, pin.SE3(R_J6_TCP, ee.placement.translation.copy()),
+                                   pin.FrameType.OP_FRAME))
     robot = MobileRobot(model=model, visual_model=visual, collision_model=collision,
-                        ee=model.getFrameId(EE_FRAME), shoulder=model.getJointId("j2s6s200_joint_2"),
+                        ee=tcp, shoulder=model.getJointId("j2s6s200_joint_2"),
                         v_max=v_max, limited=np.array(lim_v), q_idx=np.array(lim_q),
                         q_min=np.array(lo), q_max=np.array(hi), sphere_frames=frames,
                         sphere_radius=radius, reach=0.0, q_home=pin.neutral(model))
@@ -232,14 +243,29 @@ def arm_ik(robot: MobileRobot, target, q0, iters: int = 300, tol: float = 1e-6,
     return best_q, best
 
 
-#: the start posture's end-effector pose in the base frame: 0.55 m ahead, 0.75 m above the
-#: floor, gripper pointing down, its x axis to the base's left (the curve's travel direction)
-HOME_EE = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.55, 0.0, 0.75])
+def tcp_pose(position, rim) -> np.ndarray:
+    """The tool pose (7,) (q_wxyz, xyz) at ``position`` holding a ring whose held side is ``rim``
+    (both in the base frame), travelling along the base's +y: x = +y, z = −n (n the unit part of
+    rim across y), y = z × x — the curve's TCP convention (``cdsm_casadi.sim.arm``)."""
+    x = np.array([0.0, 1.0, 0.0])
+    n = np.asarray(rim, dtype=float) - float(np.asarray(rim, dtype=float) @ x) * x
+    nn = float(np.linalg.norm(n))
+    if nn < 1e-6:
+        raise ValueError(f"tcp_pose: rim {show(rim)} is along the travel direction")
+    z = -n / nn
+    return se3np.matrix_to_pose(np.column_stack([x, np.cross(z, x), z]), np.asarray(position, dtype=float))
 
 
-def home_posture(robot: MobileRobot, q0: np.ndarray) -> np.ndarray:
-    """The arm's start posture (base at the origin): IK to :data:`HOME_EE` from q0 (13,)."""
-    q, res = arm_ik(robot, HOME_EE, q0)
+#: the start posture's tool pose in the base frame: 0.55 m ahead, 0.75 m above the floor, the
+#: gripper pointing ahead (the base faces the person; the ring held at its side facing the robot,
+#: ``mobile_dressing.KINOVA_RING``), its x axis to the base's left (the curve's travel direction)
+HOME_EE = tcp_pose((0.55, 0.0, 0.75), (-1.0, 0.0, 0.0))
+
+
+def home_posture(robot: MobileRobot, q0: np.ndarray, target=None) -> np.ndarray:
+    """The arm's start posture (base at the origin): IK to ``target`` (7,) in the base frame
+    (default :data:`HOME_EE`) from q0 (13,)."""
+    q, res = arm_ik(robot, HOME_EE if target is None else target, q0)
     if res > 1e-5:
         raise RuntimeError(f"home_posture: IK residual {res:.3g}")
     return q

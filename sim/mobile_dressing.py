@@ -84,6 +84,12 @@ GUARD_HOLDS = ("stop", "convergence")
 #: the mannequin arm in the world (floor) frame: shoulder, elbow, wrist [m] — the Franka's
 #: nominal arm (``cdsm_casadi.sim.dressing.ARM_NOMINAL``) moved 0.55 m forward and 0.55 m up
 MANNEQUIN = ARM_NOMINAL + np.array([0.55, 0.0, 0.55])
+#: the way the mannequin faces (world, horizontal): towards the robots' side of the room
+MANNEQUIN_FORWARD = (-1.0, 0.0, 0.0)
+#: the ring as the Kinova holds it: at its rim on the side facing the robot (the mannequin's
+#: front), the gripper pointing horizontally at the arm's axis (``cdsm_casadi.sim.mobile.TCP_FRAME``);
+#: the Franka's default holds the rim's top. See :data:`cdsm_casadi.sim.mobile.HOME_EE`.
+KINOVA_RING = RingGeometry(rim=MANNEQUIN_FORWARD)
 #: the elbow is γ(½); the reconfiguration window is the phase interval around it
 ELBOW_WINDOW = (0.35, 0.65)
 
@@ -190,8 +196,9 @@ class MobileAvoidance:
       within ``activation`` (every arm sphere of :func:`cdsm_casadi.sim.person.kinova_spheres`
       against every person capsule, the sleeve path exempt; the chassis box against every capsule,
       ``coal``), ḋ ≥ −(d − d_min)/``horizon``: n_ijᵀ J_i u ≥ −(d − d_min)/h + n_ijᵀ v_person, J_i the
-      sphere centre's Jacobian (base columns included), v_person the person's point velocity from
-      the last two capture frames. Unused rows are 0 u ≥ −∞.
+      sphere centre's Jacobian (base columns included), v_person the person's point velocity: the
+      least-squares slope of the capsules' endpoints over the capture frames of the last
+      ``velocity_window`` s (:class:`PersonVelocity`). Unused rows are 0 u ≥ −∞.
     * **acceleration limits**: |u − u_prev| ≤ a_max / f_control per axis (base ``accel_base``,
       arm joints ``accel_arm``), u_prev the last command sent; where the rows cannot hold within
       them the QP is solved again without them (``stats["person"]["accel_relaxed"]``).
@@ -207,9 +214,15 @@ class MobileAvoidance:
     accel_arm: float = 4.0           # rad/s²
     slow_stop: float = 0.08
     slow_go: float = 0.20
+    #: s: the person's velocity is the slope over this window. The difference of the last two
+    #: frames (the first version) has a noise of σ √2 · 50 Hz = 0.14 m/s per axis from the 2 mm
+    #: capture noise: rows that asked the robot to flee at up to 0.4 m/s from a still person,
+    #: infeasible QPs (u = 0) and relaxed acceleration limits. Over 0.2 s (11 frames): 0.011 m/s,
+    #: a lag of 0.1 s on a moving arm.
+    velocity_window: float = 0.2
 
     def __post_init__(self):
-        for k in ("d_min", "horizon", "activation", "accel_arm", "slow_stop", "slow_go"):
+        for k in ("d_min", "horizon", "activation", "accel_arm", "slow_stop", "slow_go", "velocity_window"):
             v = getattr(self, k)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"MobileAvoidance: {k} must be positive and finite, got {show(v)}")
@@ -230,6 +243,32 @@ class MobileAvoidance:
         if d_other >= self.slow_go:
             return 1.0
         return float(_smooth((d_other - self.slow_stop) / (self.slow_go - self.slow_stop)))
+
+
+class PersonVelocity:
+    """The velocities of the person's capsule endpoints: the least-squares slope of each
+    coordinate over the frames of the last ``window`` s (the frame at t − window included);
+    zero until two frames are in."""
+
+    def __init__(self, window: float):
+        self.window = float(window)
+        self.t: list = []
+        self.a: list = []
+        self.b: list = []
+
+    def update(self, t: float, a: np.ndarray, b: np.ndarray):
+        """Add the frame (t, endpoints a, b (m, 3)); return (v_a, v_b) (m, 3) each."""
+        self.t.append(float(t))
+        self.a.append(np.array(a, dtype=float))
+        self.b.append(np.array(b, dtype=float))
+        while self.t[0] < t - self.window - 1e-9:
+            del self.t[0], self.a[0], self.b[0]
+        if len(self.t) < 2:
+            return np.zeros_like(self.a[0]), np.zeros_like(self.b[0])
+        tt = np.array(self.t)
+        w = tt - tt.mean()
+        w /= w @ w
+        return np.tensordot(w, np.array(self.a), 1), np.tensordot(w, np.array(self.b), 1)
 
 
 def person_rows(av: MobileAvoidance, robot: MobileRobot, spheres, data, caps, caps_vel, active,
@@ -277,7 +316,7 @@ class MobileConfig:
     gains: QPGains = QPGains()
     platform: Platform = Platform()
     capture: MotionCapture = MotionCapture()
-    ring: RingGeometry = RingGeometry()
+    ring: RingGeometry = KINOVA_RING
     solver: str = "daqp"
     seed: int = 0
     sim_time: float | None = None   # default: the case's
@@ -289,7 +328,7 @@ class MobileConfig:
     blend_window: float = 0.1                # s, the TwistBlend's window (with the guard)
     faults: tuple = ()                       # TrackerFault, on the motion-capture keypoints
     body: BodyShape = BodyShape()            # the person's capsules (sim/person.py)
-    avoidance: MobileAvoidance | None = None   # None: the person measured only (README: why off)
+    avoidance: MobileAvoidance | None = MobileAvoidance()   # None: the person measured only
 
     def __post_init__(self):
         for k in ("T", "k_tc", "k_nc", "k_g", "length_scale", "finish_tol"):
@@ -448,13 +487,14 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
     av = cfg.avoidance
     ctrl = VelocityQP(robot, cfg.gains, q_posture=robot.q_home, solver=cfg.solver,
                       person_rows=av.rows if av is not None else 0)
-    person = Person.around(case.arm(0.0), shape=cfg.body, other=case.other)
+    person = Person.around(case.arm(0.0), forward=MANNEQUIN_FORWARD, shape=cfg.body, other=case.other)
     spheres = kinova_spheres(robot)
     active = ~spheres.exempt()
     slow_rows = np.array([g in ("wrist", "gripper") for g in spheres.groups])
     other_cols = np.array([p_ in OTHER_ARM for p_ in PARTS])
-    caps, caps_t = person.capsules(kp_use, 0.0), 0.0
+    caps = person.capsules(kp_use, 0.0)
     caps_vel = (np.zeros((len(PARTS), 3)), np.zeros((len(PARTS), 3)))
+    person_vel = PersonVelocity(av.velocity_window) if av is not None else None
     step_acc = av.accel_step(robot.nv, pf.control_rate) if av is not None else None
     u_prev = np.zeros(robot.nv)
     fn_p = np.zeros(6)
@@ -508,10 +548,9 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
                     kp_use, fresh = gf.keypoints, True
             elif np.all(np.isfinite(kp_est)):       # a frame with missing markers is ignored
                 kp_use, fresh = kp_est, True
-            new = person.capsules(kp_use, t)        # the person the avoidance knows
-            if t > caps_t:
-                caps_vel = ((new[0] - caps[0]) / (t - caps_t), (new[1] - caps[1]) / (t - caps_t))
-            caps, caps_t = new, t
+            caps = person.capsules(kp_use, t)       # the person the avoidance knows
+            if person_vel is not None:
+                caps_vel = person_vel.update(t, caps[0], caps[1])
             t_cap += clock() - c0
         if k % every_ds == 0 and fresh:                         # the latest keypoints, when the DS
             c0 = clock()                                        # runs next: the curve
