@@ -256,10 +256,18 @@ def tcp_pose(position, rim) -> np.ndarray:
     return se3np.matrix_to_pose(np.column_stack([x, np.cross(z, x), z]), np.asarray(position, dtype=float))
 
 
-#: the start posture's tool pose in the base frame: 0.55 m ahead, 0.75 m above the floor, the
-#: gripper pointing ahead (the base faces the person; the ring held at its side facing the robot,
+#: the start posture's tool position in the base frame [m]: 0.45 m ahead, 0.30 m to the left,
+#: 0.75 m above the floor. Straight ahead (0.55, 0, 0.75) the arm folds in the base's x–z plane
+#: with the wrist straight: joint 5's axis is then horizontal and no wrist joint can undo the yaw
+#: of joint 1, so the tool cannot move along y (the curve's travel) without turning (smallest
+#: singular value of the arm's Jacobian 0.021, half of a 0.1 m/s y step done by the base). Off to
+#: the side the forearm reaches in diagonally and the wrist bends in the horizontal plane
+#: (smallest singular value 0.21; the old gripper-along-the-arm posture had 0.19).
+HOME_TOOL_XYZ = (0.45, 0.30, 0.75)
+#: the start posture's tool pose in the base frame: at :data:`HOME_TOOL_XYZ`, the gripper pointing
+#: ahead (the base faces the person; the ring held at its side facing the robot,
 #: ``mobile_dressing.KINOVA_RING``), its x axis to the base's left (the curve's travel direction)
-HOME_EE = tcp_pose((0.55, 0.0, 0.75), (-1.0, 0.0, 0.0))
+HOME_EE = tcp_pose(HOME_TOOL_XYZ, (-1.0, 0.0, 0.0))
 
 
 def home_posture(robot: MobileRobot, q0: np.ndarray, target=None) -> np.ndarray:

@@ -70,7 +70,8 @@ from .se3np import SWAP
 from .arm import RingGeometry, check_keypoints, curve_vector_from_poses, key_poses
 from .dressing import ARM_NOMINAL, ArmMotion, TrackerFault, VariableDamping, rot_about_shoulder
 from .dsgen import dressing_evaluator
-from .mobile import CHASSIS_SIZE, COLLISION_PAIRS, MobileRobot, arm_ik, base_pose, load_mobile, with_base
+from .mobile import (CHASSIS_SIZE, COLLISION_PAIRS, HOME_TOOL_XYZ, MobileRobot, arm_ik, base_pose, load_mobile,
+                     with_base)
 from .person import (OTHER_ARM, PARTS, BodyShape, ClearanceRecorder, OtherHand, Person, box_capsules,
                      kinova_spheres, smoothstep as _smooth, sphere_capsule)
 from .mobile_control import QPGains, VelocityQP
@@ -118,20 +119,38 @@ class MobileCase:
             raise ValueError(f"MobileCase {show(self.name)}: the mobile cases have no pushes")
 
 
+#: the cases' starts are given as the base pose that would put the tool 0.55 m straight ahead
+#: (the first start posture's tool position, gripper along the arm); the base starts where the
+#: start posture's tool (:data:`cdsm_casadi.sim.mobile.HOME_TOOL_XYZ`) lands on that same point,
+#: so the tool starts where it did (in front of the hand) with the gripper pointing at the arm
+TOOL_AHEAD = (0.55, 0.0)
+
+
+def base_for_tool(x: float, y: float, yaw: float) -> tuple:
+    """The base pose (x, y, yaw) whose start tool position is the point :data:`TOOL_AHEAD` of the
+    base pose (x, y, yaw) (same yaw)."""
+    dx, dy = TOOL_AHEAD[0] - HOME_TOOL_XYZ[0], TOOL_AHEAD[1] - HOME_TOOL_XYZ[1]
+    c, s = np.cos(yaw), np.sin(yaw)
+    return (float(x + c * dx - s * dy), float(y + s * dx + c * dy), float(yaw))
+
+
 def mobile_cases(T: float = 10.0) -> dict[str, MobileCase]:
     """Static arm from three base starts (``far``: the shoulder is out of the arm's reach, the
-    base must drive), an arm moved to a new configuration mid-task, a continuously moving arm."""
+    base must drive), an arm moved to a new configuration mid-task, a continuously moving arm, the
+    other hand crossing. Base starts: :func:`base_for_tool` of (0.40, −0.40, 0) (``near``: the tool
+    starts 0.55 m ahead of it, in front of the hand), (0.25, −0.95, 0.7) (``side``) and
+    (−0.30, −0.90, 0.5) (``far``)."""
     k = T / 10.0
     static = ArmMotion("static", base=MANNEQUIN.copy())
-    near = (0.40, -0.40, 0.0)
+    near = base_for_tool(0.40, -0.40, 0.0)
     moved = rot_about_shoulder(MANNEQUIN, np.deg2rad(-15.0), 0.05)
     return {
         "near": MobileCase("near", "static arm, base started in front of it", static, near,
                            2.0 * T, 1.8 * T),
         "side": MobileCase("side", "static arm, base started to its side, turned", static,
-                           (0.25, -0.95, 0.7), 2.0 * T, 1.8 * T),
+                           base_for_tool(0.25, -0.95, 0.7), 2.0 * T, 1.8 * T),
         "far": MobileCase("far", "static arm, base started out of the arm's reach", static,
-                          (-0.30, -0.90, 0.5), 2.4 * T, 2.2 * T),
+                          base_for_tool(-0.30, -0.90, 0.5), 2.4 * T, 2.2 * T),
         "move": MobileCase("move", "arm moved to a new configuration mid-task",
                            ArmMotion("move", base=MANNEQUIN.copy(), target=moved, t0=5.0 * k, t1=7.0 * k),
                            near, 2.0 * T, 1.8 * T),
