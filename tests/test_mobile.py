@@ -229,7 +229,11 @@ def test_qp_respects_every_limit_on_random_twists(robot):
 
 
 @pytest.mark.parametrize("name, world_v", [("down onto the chassis and the floor", (0.0, 0.0, -0.15)),
-                                           ("back over the base", (-0.15, 0.0, -0.05)),
+                                           # the start posture holds the tool 0.30 m left of the base's
+                                           # axis, beside the chassis (0.26 m): back at −0.05 m/s it
+                                           # passes beside it and nothing binds; at −0.10 m/s it comes
+                                           # down onto the chassis' edge
+                                           ("back and down onto the base", (-0.15, 0.0, -0.10)),
                                            ("up, stretched", (0.0, 0.0, 0.15))])
 def test_closed_loop_stops_at_collision_and_limit_margins(robot, name, world_v):
     """A constant world-frame EE velocity for 8 s through the lagged, saturated platform: the
@@ -294,10 +298,13 @@ def test_case_finishes_within_its_bound(runs, robot, name):
 
 def test_far_start_needs_the_base(runs, robot):
     """From the far start the arm alone cannot reach the shoulder pose (IK residual), the base
-    drives; from the near start it can, and the base moves less."""
+    drives; from the near start it misses it by less, and the base moves less. (With the gripper
+    along the arm the arm alone reached it from ``near``; holding the ring's front rim, the
+    gripper pointing at the arm, the tool's 0.7 m along the arm is beyond the arm alone: 0.23 m.)"""
     cases = mobile_cases()
-    assert arm_only_residual(robot, cases["far"]) > 0.3
-    assert arm_only_residual(robot, cases["near"]) < 1e-3
+    far_res, near_res = arm_only_residual(robot, cases["far"]), arm_only_residual(robot, cases["near"])
+    assert far_res > 0.3
+    assert near_res < far_res - 0.3
     far, near = runs["far"][1], runs["near"][1]
     assert far["base_travel"] > 1.0
     assert far["base_travel"] > near["base_travel"] + 0.5
@@ -366,6 +373,12 @@ def _green(img):
     return (g > 90) & (g < 215) & (r < 0.6 * g) & (b < 0.75 * g)
 
 
+#: the curve runs at the arm's height 10 cm in front of it (the Kinova holds the ring's front rim,
+#: ``mobile_dressing.KINOVA_RING``): from this camera the mannequin's forearm hides a stretch of it
+#: (863 px where the curve above the arm gave ≥ 1000, ``test_sim_viz.CURVE_PIXELS_MIN``)
+MOBILE_CURVE_PIXELS_MIN = 700
+
+
 def test_scene_shows_the_mobile_robot_its_base_path_and_the_curve(robot, evaluator, tmp_path):
     """A 4 s run of case ``side`` (the base drives) rendered at its last frame in headless
     Chromium: the robot's meshes and the chassis change ≥ 15k pixels, ≥ 97 % of them where its
@@ -376,7 +389,7 @@ def test_scene_shows_the_mobile_robot_its_base_path_and_the_curve(robot, evaluat
 
     from cdsm_casadi.sim import viz
     from cdsm_casadi.sim.cli import mobile_viz_inputs
-    from test_sim_viz import CURVE_PIXELS_MIN, ROBOT_DIFF_MIN, ROBOT_IN_BOX_MIN, magenta, near_mask, project
+    from test_sim_viz import ROBOT_DIFF_MIN, ROBOT_IN_BOX_MIN, magenta, near_mask, project
     try:
         viz.find_chromium()
     except viz.ChromiumNotFound as e:
@@ -422,7 +435,7 @@ def test_scene_shows_the_mobile_robot_its_base_path_and_the_curve(robot, evaluat
     g = _green(b)
     n_path, n_stray = int((g & path).sum()), int((g & ~path).sum())
     print(f"curve: {n_curve} magenta pixels; base path: {n_path} green pixels near it, {n_stray} elsewhere")
-    assert n_curve >= CURVE_PIXELS_MIN
+    assert n_curve >= MOBILE_CURVE_PIXELS_MIN
     assert n_path >= 300 and n_stray <= 0.1 * n_path
 
 

@@ -136,7 +136,12 @@ def test_dropout_stops_holds_resumes_and_finishes(robot, evaluator):
     i = np.nonzero(held)[0]
     before = speed[np.nonzero(t < t0)[0][-1]]
     assert before > 0.03                                            # it was moving
-    assert speed[i[4:-1]].max() < 0.005                             # stopped (the QP's posture term leaks < 5 mm/s)
+    # stopped: what leaks is the QP's posture pull through the platform's lag (the base, τ = 0.2 s,
+    # still at 3.9 cm/s when the hold starts: the start posture holds the tool off to the base's
+    # side, so the base follows the travel): 5.7 mm/s four ticks in, 2 mm/s by the end (it was
+    # < 5 mm/s with the gripper along the arm); scaling the pull by ρ too leaves 15 mm/s (the
+    # pull's arm motion had been cancelling the base's residual): not done
+    assert speed[i[4:-1]].max() < 0.006
     assert np.linalg.norm(res.x[i[-1], 4:] - res.x[i[0], 4:]) < 0.01  # and held in place
     # resumes: three frames, then ρ_g back at 1 over the resume time
     back = np.nonzero((t >= t1) & (res.rho_guard >= 1.0))[0][0]

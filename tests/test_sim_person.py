@@ -180,3 +180,34 @@ def test_bad_inputs_raise():
         MD.MobileAvoidance(rows=0)
     with pytest.raises(ValueError):
         Person.around(np.array([[0, 0, 1.0], [0, 0, 0.5], [0, 0, 0.2]]))
+
+
+@pytest.fixture(scope="module")
+def mobile():
+    return load_mobile(), MD.nominal_evaluator()
+
+
+@pytest.mark.parametrize("name", ["near", "side", "far", "move", "sway", "cross"])
+def test_mobile_case_ends_dressed_clear_of_the_person(mobile, name):
+    """Every mobile case with the defaults (the avoidance on, the Kinova holding the ring's front
+    rim): finished within its bound (s̃ ≥ 0.97, ≤ 2 cm from γ(1)), no contact, every non-exempt
+    pair ≥ 5 cm from the person at every control tick, no QP failure, no relaxed acceleration
+    limit."""
+    robot, ev = mobile
+    m = MD.metrics(MD.run_mobile_case(MD.mobile_cases()[name], MD.MobileConfig(), evaluator=ev, robot=robot), robot)
+    p = m["person"]
+    assert m["success"], (m["time_to_finish"], m["final_phase"], m["end_pose_error"])
+    assert m["contacts"] == 0, p["contact_pairs"]
+    assert m["min_clearance_m"] >= TARGET, p["min_clearance_per_group_m"]
+    assert m["stats"]["qp_failures"] == 0 and p["accel_relaxed"] == 0
+    if name == "cross":
+        assert p["rho_person_min"] < 0.5                    # the DS waited for the other hand
+
+
+def test_mobile_cross_without_the_avoidance_comes_too_close(mobile):
+    """The check above can fail: without the avoidance the gripper runs into the other hand's
+    path in case cross (clearance < 5 cm)."""
+    robot, ev = mobile
+    m = MD.metrics(MD.run_mobile_case(MD.mobile_cases()["cross"], MD.MobileConfig(avoidance=None), evaluator=ev,
+                                      robot=robot), robot)
+    assert m["min_clearance_m"] < TARGET

@@ -305,8 +305,10 @@ def run_mobile(args) -> int:
     clock = time.perf_counter
     for set_name, probs in sets.items():
         ref = None
+        # the run's QPs carry the person rows of the avoidance (on by default), the random ones none
+        extra = probs[0].A.shape[0] - qp0.person_rows - len(probs[0].collision_distance) if probs else 0
         for name in SOLVER_OPTIONS:
-            qp = VelocityQP(robot, cfg.gains, solver=name)
+            qp = VelocityQP(robot, cfg.gains, solver=name, person_rows=extra)
             sol, ts = [], []
             for p in probs:
                 a = clock()
@@ -340,7 +342,8 @@ def run_mobile(args) -> int:
           f"integration {us(pt['integration'])} | capture + re-fit {us(pt['capture_and_refit'])} | recording "
           f"{us(pt['recording'])} | total {us(pt['total'])}")
     for set_name, what in (("run", "the QPs of run 1"), ("random", "as many at random states and twists")):
-        print(f"  {what} ({len(problems)}; 9 variables, 18 bounds, {problems[0].A.shape[0]} collision rows):")
+        print(f"  {what} ({len(problems)}; 9 variables, 18 bounds, {sets[set_name][0].A.shape[0]} collision and "
+              f"person rows):")
         for name, s_ in solvers.items():
             s_ = s_[set_name]
             print(f"    {name:<8s} median {us(s_['median_s'])}, p99 {us(s_['p99_s'])}, {s_['failures']} failures, "
