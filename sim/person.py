@@ -23,8 +23,9 @@ reaching across the dressing path to rest on the dressed upper arm (the sleeve's
 the robot) and back; the other elbow from a two-link arm (0.30 m, 0.30 m) bending down.
 
 **The sleeve path (exempt pairs).** The robot's TCP holds the garment's ring at its rim, 10 cm
-above the dressed arm's axis (:class:`cdsm_casadi.sim.arm.RingGeometry`), and travels from over
-the hand to the shoulder: the gripper is *meant* to pass around the dressed arm. Exempt from the
+off the dressed arm's axis (:class:`cdsm_casadi.sim.arm.RingGeometry`: above it on the Franka, in
+front of it on the Kinova, ``mobile_dressing.KINOVA_RING``), and travels from over the hand to
+the shoulder: the gripper is *meant* to pass around the dressed arm. Exempt from the
 clearance requirement are exactly the pairs (gripper group) × (``upper_arm``, ``forearm``,
 ``hand``): the gripper's spheres (the Panda's hand and fingers; the Kinova's hand, the last
 link) against the dressed arm's three capsules. Their clearance is still recorded
@@ -344,8 +345,8 @@ def kinova_spheres(robot) -> RobotSpheres:
     rows += _segment_spheres(m, jid["j2s6s200_joint_3"], jp[4], 0.05, 4, "link3_", "forearm")
     rows += _segment_spheres(m, jid["j2s6s200_joint_4"], jp[5], 0.045, 2, "link4_", "wrist")
     rows += _segment_spheres(m, jid["j2s6s200_joint_5"], jp[6], 0.045, 2, "link5_", "wrist")
-    # the hand: joint 6's origin → the end-effector point (0.16 m along joint 6's −z: the gripper
-    # lies along the travel direction when the end-effector frame's z points down at the arm)
+    # the hand: joint 6's origin → the end-effector point (0.16 m along joint 6's −z, the gripper's
+    # approach axis: the z of the tool frame the DS drives, ``cdsm_casadi.sim.mobile.TCP_FRAME``)
     ee = m.frames[robot.ee]
     for k, (f, r) in enumerate(((0.3, 0.045), (0.65, 0.04), (0.92, 0.025))):
         rows.append((ee.parentJoint, f * ee.placement.translation, r, f"hand{k}", GRIPPER))
