@@ -43,6 +43,8 @@ centre (:func:`sphere_capsule`, tested against ``coal`` and brute-force surface 
 """
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -226,12 +228,33 @@ def sphere_capsule(c: np.ndarray, rs: np.ndarray, a: np.ndarray, b: np.ndarray, 
     return nd - rs[:, None] - rc[None, :], n
 
 
+def _cross(u, v):
+    return np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+
+
 def _rotation_to(z: np.ndarray) -> np.ndarray:
     """A rotation whose z axis is the unit vector z."""
     h = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(h, z)
-    x /= np.linalg.norm(x)
-    return np.column_stack([x, np.cross(z, x), z])
+    x = _cross(h, z)
+    x /= np.sqrt(x @ x)
+    R = np.empty((3, 3))
+    R[:, 0], R[:, 1], R[:, 2] = x, _cross(z, x), z
+    return R
+
+
+@functools.lru_cache(maxsize=64)
+def _capsule_shapes(key: bytes, m: int):
+    """coal capsules and their placements for capsules (a, b, rc) packed in ``key`` (the person's
+    capsules change at the capture rate, the distance queries run at the control rate)."""
+    from .mobile import FCL
+    abr = np.frombuffer(key, dtype=float).reshape(m, 7)
+    out = []
+    for a, b, r in zip(abr[:, :3], abr[:, 3:6], abr[:, 6]):
+        ax = b - a
+        L = float(np.sqrt(ax @ ax))
+        Rc = _rotation_to(ax / L) if L > 1e-12 else np.eye(3)
+        out.append((FCL.Capsule(float(r), L), FCL.Transform3s(Rc, 0.5 * (a + b))))
+    return tuple(out)
 
 
 def box_capsules(size, M_box, a: np.ndarray, b: np.ndarray, rc: np.ndarray):
@@ -246,13 +269,10 @@ def box_capsules(size, M_box, a: np.ndarray, b: np.ndarray, rc: np.ndarray):
     req = FCL.DistanceRequest()
     m = len(rc)
     d, p, n = np.empty(m), np.empty((m, 3)), np.empty((m, 3))
-    for j in range(m):
-        ax = b[j] - a[j]
-        L = float(np.linalg.norm(ax))
-        Rc = _rotation_to(ax / L) if L > 1e-12 else np.eye(3)
-        cap = FCL.Capsule(float(rc[j]), L)
+    key = np.ascontiguousarray(np.column_stack([a, b, rc]), dtype=float).tobytes()
+    for j, (cap, tc) in enumerate(_capsule_shapes(key, m)):
         res = FCL.DistanceResult()
-        d[j] = FCL.distance(box, tb, cap, FCL.Transform3s(Rc, 0.5 * (a[j] + b[j])), req, res)
+        d[j] = FCL.distance(box, tb, cap, tc, req, res)
         p1, p2 = np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2())
         g = p1 - p2
         ng = float(np.linalg.norm(g))
