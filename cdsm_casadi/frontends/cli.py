@@ -58,6 +58,7 @@ BENCHES = {
     "damping": "damping",
     "passive": "passive",
     "sim": "sim",
+    "obstacles": "obstacles",
 }
 
 
