@@ -698,13 +698,14 @@ def modulation_function(manifold, capacity: dict | None = None) -> ca.Function:
         b = b - ca.dot(b, ns[i]) * ns[i]
         bias = beta * a[i] * (nu - un) ** 2 / (4.0 * nu) * b
         u = (1.0 + a[i]) * u - 2.0 * a[i] * un * ns[i] + bias
-    u_mod = u + vbar
+    # the change, added to f: beyond every influence distance it is exactly 0, so f_mod = f bit for bit
+    du = (u + vbar) - u_f
     if isinstance(manifold, SE3):
-        f_mod = ca.vertcat(f[0:3], Rx.T @ u_mod)
+        f_mod = ca.vertcat(f[0:3], f[3:6] + Rx.T @ du)
     elif space == "S2":
-        f_mod = u_mod - ca.dot(u_mod, x) * x
+        f_mod = f + du - ca.dot(du, x) * x
     else:
-        f_mod = u_mod
+        f_mod = f + du
     H = ca.vertcat(*[ca.if_else(on[i], hs[i], FAR) for i in range(K)])
     return ca.Function("obstacle_mod", [x, f, TH, S], [f_mod, H], ["x", "f", "theta", "settings"], ["f_mod", "h"])
 
