@@ -97,6 +97,7 @@ import casadi as ca
 import numpy as np
 
 from ..core._build import BufferedFunction, compile_cached
+from ..core._ops import backend
 from ..core.codegen_util import CompilerNotFoundError
 from ..core.messages import show
 from ..geometry.manifolds import SE3, SO3, Euclidean, Sphere
@@ -115,19 +116,11 @@ FAR = 1e9
 #: points per call of the batched graph
 BATCH = 128
 
-_NP = None
-
-
 def _np_ops():
-    global _NP
-    if _NP is None:
-        from ..core._ops import backend
-        _NP = backend(np.zeros(1))[0]
-    return _NP
+    return backend(np.zeros(1))[0]
 
 
 def _ca_ops():
-    from ..core._ops import backend
     return backend(ca.SX.sym("z", 1))[0]
 
 

@@ -33,6 +33,7 @@ import math
 import os
 import platform
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import casadi as ca
@@ -40,11 +41,13 @@ import numpy as np
 
 from ...core._build import compile_cached
 from ...core._io import atomic_write_text
+from ...core.messages import show
 from ...curves.curve import BezierCurve
 from ...extensions.ds import CurveDS
 from ...extensions.obstacles import (FAR, Box, Capsule, Ellipsoid, GeodesicDisc, ObstacleDS, ToolAxisCone,
                                      modulation_function)
 from ...geometry.manifolds import SE3, SO3, Sphere
+from ..plotting import plot_sphere, save_figure
 
 MANIFOLDS = ("S2", "SO3", "SE3")
 COUNTS = (1, 3, 10)
@@ -270,7 +273,6 @@ def scenes_at(ods, scenes, t, move, theta0=None):
 
 
 def _stopped(o):
-    from dataclasses import replace
     z = np.zeros(3)
     if hasattr(o, "start_velocities"):
         return replace(o, start_velocities=np.zeros_like(o.start_velocities), end_velocities=np.zeros_like(o.end_velocities))
@@ -385,7 +387,6 @@ def plot_s2(res, path):
     import matplotlib  # optional: figures only
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # optional: figures only
-    from ..plotting import plot_sphere, save_figure
     ods, scenes, X = res["_ods"], res["_scenes"], res["_X"]
     k = int(np.argmax([len(s) for s in scenes]))
     sc = [_stopped(o.moved(2.0)) for o in scenes[k]]
@@ -423,7 +424,6 @@ def plot_se3(res, path):
     import matplotlib  # optional: figures only
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # optional: figures only
-    from ..plotting import save_figure
     X, scenes = res["_X"], res["_scenes"]
     fig, axes = plt.subplots(1, 3, figsize=(12, 4))
     for ax, k in zip(axes, range(3)):
@@ -448,7 +448,6 @@ def run(args) -> int:
     names = [m for m in args.manifolds.split(",") if m]
     bad = [m for m in names if m not in MANIFOLDS]
     if bad or args.scenes < 1 or args.steps < 1:
-        from ...core.messages import show
         raise SystemExit(f"cdsm bench obstacles: manifolds must be among {show(list(MANIFOLDS))}, "
                          f"--scenes and --steps ≥ 1 (got {show(bad)}, {show(args.scenes)}, {show(args.steps)})")
     out = Path(args.out)
