@@ -65,7 +65,8 @@ Layers, one folder each (each imports only from those below it; README "What is 
 tests/test_layers.py)::
 
     7 frontends/   cli, skill, recordings, report, plotting, datasets, bench/; and sim, problems' scripts
-    6 extensions/  ds (CurveDS), damping, passive, tracking, budget, fallback, grouping, multi, timing
+    6 extensions/  ds (CurveDS), damping, passive, tracking, budget, timing, obstacles, fallback,
+                   grouping, multi, timing
     5 evaluators/  evaluator, multi_evaluator (ctypes + numpy)
     4 execution/   runtime, multi_runtime (in-process)  |  codegen, multi_codegen (C)
                                                           — neither side imports the other
@@ -101,7 +102,8 @@ LAYOUT = {
     "symbolic": ("projection", "ds_graph", "rollout", "multi_graph", "multi_rollout"),
     "execution": ("runtime", "codegen", "multi_runtime", "multi_codegen"),
     "evaluators": ("evaluator", "multi_evaluator"),
-    "extensions": ("ds", "damping", "passive", "tracking", "budget", "fallback", "grouping", "multi", "timing"),
+    "extensions": ("ds", "damping", "passive", "tracking", "budget", "fallback", "grouping", "multi", "timing",
+                   "obstacles"),
     "frontends": ("datasets", "plotting", "recordings", "report", "skill", "cli", "bench"),
 }
 #: the old flat module name → its module path under the package
@@ -160,6 +162,8 @@ _NAMES = {
     "PassiveController": "passive", "TankState": "passive", "ISO_UPPER_ARM_ENERGY": "passive",
     "TrackerGuard": "tracking", "TrackerSettings": "tracking", "TwistBlend": "tracking",
     "VelocityBudget": "budget",
+    "ObstacleDS": "obstacles", "Ball": "obstacles", "Ellipsoid": "obstacles", "Box": "obstacles",
+    "Capsule": "obstacles", "CapsuleUnion": "obstacles", "GeodesicDisc": "obstacles", "ToolAxisCone": "obstacles",
     "SeparationSettings": "timing", "SeparationMonitor": "timing", "HumanAwareTiming": "timing",
     "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",

@@ -26,7 +26,9 @@ def progress_times(P, t, fractions=(0.05, 0.5, 0.99)):
     return [float(t[np.argmax(d >= f)]) if (d >= f).any() else float("nan") for f in fractions]
 
 
-def main():
+def main(argv=None) -> int:
+    """Prints the table; exit code 0 when the cdsm fit setting leaves the start (5 %) sooner
+    than the default timing does and reaches the goal sooner, else 1."""
     rec = read_recordings(example_recordings(), "SE3")
     M = manifold_for("SE3", auto_length_scale(rec.demos))
     T = float(np.mean(rec.durations))
@@ -47,8 +49,9 @@ def main():
         Y = ds.rollout(x0[None], dt, int(2 * T / dt))[0]
         rows[label] = progress_times(Y[:, 4:], np.arange(len(Y)) * dt)
         print(f"{label:<46}" + "".join(f"{v:>6.2f} s" for v in rows[label]))
-    return rows
+    before, after = rows["default timing, default extension"], rows["timing='pace', start_extension (cdsm fit)"]
+    return 0 if (after[0] < before[0] and after[2] < before[2]) else 1
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
