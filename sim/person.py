@@ -246,6 +246,7 @@ def _rotation_to(z: np.ndarray) -> np.ndarray:
 def _capsule_shapes(key: bytes, m: int):
     """coal capsules and their placements for capsules (a, b, rc) packed in ``key`` (the person's
     capsules change at the capture rate, the distance queries run at the control rate)."""
+    # optional: coal (Pinocchio's collision library), as sim.mobile loads it
     from .mobile import FCL
     abr = np.frombuffer(key, dtype=float).reshape(m, 7)
     out = []
@@ -262,6 +263,7 @@ def box_capsules(size, M_box, a: np.ndarray, b: np.ndarray, rc: np.ndarray):
     translation (3,)) to capsules (a, b (m, 3), rc (m,)) with ``coal`` (Pinocchio's collision
     library): d (m,), the box's witness points p (m, 3) and the unit normals n (m, 3) from the
     capsule to the box (the direction in which moving the box increases d)."""
+    # optional: coal (Pinocchio's collision library), as sim.mobile loads it
     from .mobile import FCL
     R, t = M_box
     box = FCL.Box(*size)
