@@ -10,6 +10,7 @@
     cdsm sim dressing --case v --guard --latency 0.1             # frames reach the guard 100 ms late
     cdsm sim dressing --robot mobile --case all  # near, side, far, move, sway + mobile_summary.json
     cdsm sim dressing --robot mobile --fault dropout:4:6 --energy-max 0.002   # guard on, a tighter budget
+    cdsm sim dressing --robot mobile --case cross --no-avoidance   # the person measured, not avoided
 
 Per case: ``case_<c>.json`` (figures: distance after each push, time back within 1 cm, end
 pose error, peak torque, loop timings), ``case_<c>_{se3,twists,torques,distance}.png`` (with
@@ -38,8 +39,8 @@ from cdsm_casadi.core.messages import show
 from cdsm_casadi.extensions.budget import VelocityBudget
 from cdsm_casadi.extensions.tracking import TrackerSettings
 
-CASES = ("i", "ii", "iii", "iv", "v")
-MOBILE_CASES = ("near", "side", "far", "move", "sway")
+CASES = ("i", "ii", "iii", "iv", "v", "vi")
+MOBILE_CASES = ("near", "side", "far", "move", "sway", "cross")
 
 
 def add_arguments(parser) -> None:
@@ -83,6 +84,9 @@ def add_arguments(parser) -> None:
                    help="mobile: the energy budget's E_max near the person [J] (default 1.5, ISO/TS 15066 upper "
                         "arm; the budget is on by default)")
     p.add_argument("--no-budget", action="store_true", help="mobile: no energy budget")
+    p.add_argument("--no-avoidance", action="store_true",
+                   help="the person not avoided, only measured (Franka: no repulsive field; mobile: no person rows, "
+                        "no acceleration limits, no slowdown)")
 
 
 def _parse_window(text: str, flag: str, cls):
@@ -212,6 +216,8 @@ def run(args) -> int:
         cfg = replace(cfg, guard=TrackerSettings(), faults=faults)
     if args.disturbance:
         cfg = replace(cfg, disturbance=parse_disturbance(args.disturbance))
+    if args.no_avoidance:
+        cfg = replace(cfg, avoidance=None)
     all_cases = cases(args.T)
     names = CASES if args.case == "all" else (args.case,)
     panda = load_panda()
@@ -241,6 +247,7 @@ def run(args) -> int:
         atomic_write_text(out / f"{stem}.json", json.dumps(m, indent=1))
         summary[name] = m
         _print(m)
+        print_person(m)
     if len(names) > 1:
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
         print(f"wrote {out / 'summary.json'}")
@@ -274,6 +281,8 @@ def run_mobile(args) -> int:
                        damping=VariableDamping(0.5, 2.0, args.threshold), budget=budget)
     if args.guard or faults:
         cfg = replace(cfg, guard=TrackerSettings(rate=cfg.capture.rate), faults=faults)
+    if args.no_avoidance:
+        cfg = replace(cfg, avoidance=None)
     all_cases = mobile_cases(args.T)
     names = MOBILE_CASES if args.case == "all" else (args.case,)
     robot = load_mobile()
@@ -300,10 +309,22 @@ def run_mobile(args) -> int:
         atomic_write_text(out / f"{stem}.json", json.dumps(m, indent=1))
         summary[name] = m
         print_mobile(m)
+        print_person(m)
     if len(names) > 1:
         atomic_write_text(out / "mobile_summary.json", json.dumps(summary, indent=1))
         print(f"wrote {out / 'mobile_summary.json'}")
     return 0
+
+
+def print_person(m: dict) -> None:
+    """The person-as-obstacle line (issue 24): the smallest clearance, contacts, the sleeve path."""
+    p = m.get("person")
+    if p is None:
+        return
+    pairs = ", ".join(sorted(p["contact_pairs"], key=p["contact_pairs"].get, reverse=True)[:3])
+    print(f"  person: min clearance {100 * p['min_clearance_m']:.1f} cm (t = {p['min_clearance_t']:.2f} s), "
+          f"contacts {p['contacts']} ticks{' (' + pairs + ')' if pairs else ''}; sleeve path (exempt) "
+          f"{100 * p['sleeve_clearance_m']:.1f} cm; avoidance {'on' if p['avoidance'] else 'off'}")
 
 
 def print_mobile(m: dict) -> None:

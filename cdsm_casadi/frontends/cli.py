@@ -62,6 +62,7 @@ BENCHES = {
     "damping": "damping",
     "passive": "passive",
     "sim": "sim",
+    "obstacles": "obstacles",
 }
 
 

@@ -72,6 +72,7 @@ from .report import write_report
 from .skill_common import FIT_LOCK as _FIT_LOCK
 from .skill_common import LIB_TEMP as _LIB_TEMP  # noqa: F401
 from .skill_common import RERUN as _RERUN
+from .skill_common import MAX_START_EXTENSION, start_extension  # noqa: F401 (re-exported)
 from .skill_common import (FLAGS, N_ROLLOUTS, P_TOL, PERTURBATION, SKILL_FORMAT, SKILL_VERSION, Skill,  # noqa: F401
                            SkillError, perturbed_starts, skill_sha256)
 from .skill_common import check_params as _check_params
@@ -218,9 +219,10 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
     with _FIT_LOCK:
         curve = steps.run(f"fitting {int(segments)} segments on {M.name} to {n_rows} samples (IPOPT; the first "
                           f"fit of a problem size also builds and compiles its NLP)",
-                          fit_curve, M, rec.demos, int(segments), phases=rec.phases, end="mean")
+                          fit_curve, M, rec.demos, int(segments), phases=rec.phases, end="mean", timing="pace")
+    ext = start_extension(M, curve, rec.demos)
     ds = steps.run("building the DS (compiled C, cached per manifold and segment count)", CurveDS, curve,
-                   k_tc=gains[0], k_nc=gains[1], k_g=gains[2], duration=T)
+                   k_tc=gains[0], k_nc=gains[1], k_g=gains[2], duration=T, extension=ext)
     goal = curve.end_point
     starts = perturbed_starts(M, rec.demos, goal)
     dt = T / 200.0
@@ -261,6 +263,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
             "manifold": manifold, "manifold_spec": manifold_to_dict(M), "manifold_name": M.name,
             "segments": int(segments), "length_scale": L,
             "gains": {"k_tc": gains[0], "k_nc": gains[1], "k_g": gains[2], "duration": T},
+            "extension": ext,      # the virtual extension's phase length (None: one segment), start_extension
             "quaternion": rec.columns.quat, "columns": rec.columns.to_dict(), "time_unit": time_unit,
             "source": rec.source,
             "data": [{"file": Path(r.path).name, "path": r.path, "sha256": r.sha256, "demo": r.label,
@@ -307,6 +310,8 @@ def _read_bags(bags, manifold, **kw) -> Recordings:
         source = {"kind": "ros bags", "bags": [p.source for p in parts],
                   "cuts": [c for p in parts for c in p.source["cuts"]]}
     return Recordings(parts[0].manifold, recs, parts[0].columns, tuple(f for p in parts for f in p.files), source)
+
+
 
 
 # -- load ---------------------------------------------------------------------------------------
@@ -441,7 +446,8 @@ def load_skill(directory, evaluator: bool = False, **evaluator_kw):
         return ev
     curve = curve_from_file_dict(curve_doc, str(d / curve_file))
     g = info["gains"]
-    ds = CurveDS(curve, k_tc=g["k_tc"], k_nc=g["k_nc"], k_g=g["k_g"], duration=g["duration"])
+    ds = CurveDS(curve, k_tc=g["k_tc"], k_nc=g["k_nc"], k_g=g["k_g"], duration=g["duration"],
+                 extension=info.get("extension"))
     if ev_info is not None:
         mpath = d / ev_info["manifest"]
         _check_params("the CurveDS", ds.parameters(), _json(d, info, ev_info["manifest"], "a manifest")["params"],

@@ -31,6 +31,7 @@ from ..core._io import CurveFileError
 from ..core.codegen_util import compile_c, find_compiler
 from ..core.debris import TAG_PATTERN, owner_tag, remove_stale_once
 from ..core.progress import Steps
+from ..curves.fitting import karcher_mean
 from ..curves.curve import BezierCurve
 from ..extensions.ds import CurveDS
 from .recordings import Recordings
@@ -228,3 +229,26 @@ def perturbed_starts(manifold, demos, goal, n: int = N_ROLLOUTS, scale: float = 
         nv = float(manifold.norm(x, v))
         out.append(manifold.exp(x, v * (size / nv)) if nv > 0 else x)
     return np.array(out)
+
+
+#: the longest virtual extension a skill gets (phase units): a longer one, for demos whose rest spot is
+#: far behind the curve's start, would reach round towards the goal (MultiCurveDS's docstring)
+MAX_START_EXTENSION = 0.5
+
+
+def start_extension(M, curve, demos) -> float | None:
+    """The virtual extension (phase length) that reaches back from the curve's start γ(0) to the
+    demos' mean first sample (where the robot rests before a demo; the fit trims that rest, so the
+    spot lies behind γ(0)): d(x_rest, γ(0)) / |γ'(0)|, so that a start from rest there is on the
+    extension and leaves at the curve's pace instead of creeping onto a short extension's far end
+    (issue 24). None (the default, one segment) when that is shorter; at most
+    :data:`MAX_START_EXTENSION`."""
+    x_rest = karcher_mean(M, np.stack([np.asarray(d)[0] for d in demos]))
+    g0 = curve.start_point
+    speed = float(M.norm(g0, curve.velocity(0.0)))
+    if not (np.isfinite(speed) and speed > 0):
+        return None
+    ext = float(M.dist(x_rest, g0)) / speed
+    if ext <= 1.0 / curve.n_segments:
+        return None
+    return min(ext, MAX_START_EXTENSION)

@@ -82,6 +82,7 @@ from ..extensions.grouping import group_demos, resolve_bundles
 from ..extensions.multi import MultiCurveDS, fit_curves
 from ..geometry import linalg
 from .report import write_report
+from .skill_common import start_extension
 from .skill_common import (FIT_LOCK, FLAGS, PERTURBATION, RERUN, SKILL_FORMAT, SKILL_VERSION, Skill, SkillError,
                            check_params, compile_cached, debris_pattern, publish, read_json, skill_sha256,
                            verified_bytes, perturbed_starts)
@@ -249,7 +250,8 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
     with FIT_LOCK:       # fit_curve's and fit_phase's cached IPOPT solvers: fits take turns
         if mode == "one":
             curves = [steps.run(f"fitting {segments} segments on {M.name} to {sum(d.shape[0] for d in demos)} "
-                                f"samples (IPOPT)", fit_curve, M, demos, segments, phases=rec.phases, end="mean")]
+                                f"samples (IPOPT)", fit_curve, M, demos, segments, phases=rec.phases, end="mean",
+                                timing="pace")]
             bundles, far_bundles, far = [[0]], [], []
         else:
             curves = steps.run(f"fitting {len(groups)} curve(s) of {segments} segments on {M.name} (IPOPT, one "
@@ -276,9 +278,12 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
             steps.say(f"speed limit {opts.v_max:g}: the curves take {', '.join(f'{ph.T:.3g}' for ph, _ in limited)} s "
                       f"at it; the skill's duration {duration:.3g} s")
         damping_info = None
+        # as fit_skill's one curve: the extension back to the demos' rest spot, unless a speed
+        # limit times the curve (its stretch covers the default extension only)
+        ext = start_extension(M, curves[0], demos) if mode == "one" and opts.v_max is None else None
         if mode == "one":
             ds = steps.run("building the DS (compiled C, cached per manifold and segment count)", CurveDS,
-                           curves[0], k_tc=k_tc, k_nc=k_nc, k_g=k_g, duration=duration)
+                           curves[0], k_tc=k_tc, k_nc=k_nc, k_g=k_g, duration=duration, extension=ext)
             model, systems = ds, [ds]
             if opts.damping is not None:
                 try:
@@ -350,6 +355,7 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
             "manifold": manifold, "manifold_spec": manifold_to_dict(M), "manifold_name": M.name,
             "segments": int(segments), "length_scale": L,
             "gains": {"k_tc": k_tc, "k_nc": k_nc, "k_g": k_g, "duration": duration},
+            "extension": ext,
             "kind": {"curves": mode, "requested": opts.curves, "rule": rule, "n_curves": len(curves),
                      "v_max": opts.v_max, "damping": damping_info is not None},
             "quaternion": rec.columns.quat, "columns": rec.columns.to_dict(), "time_unit": time_unit,
@@ -498,7 +504,8 @@ def load_kind(d: Path, info: dict, evaluator: bool, evaluator_kw: dict):
                 ev.set_curve(retarget)
             return ev
         curve = curve_from_file_dict(curve_doc, str(d / info["curve"]["file"]))
-        model = CurveDS(curve, k_tc=g["k_tc"], k_nc=g["k_nc"], k_g=g["k_g"], duration=g["duration"])
+        model = CurveDS(curve, k_tc=g["k_tc"], k_nc=g["k_nc"], k_g=g["k_g"], duration=g["duration"],
+                        extension=info.get("extension"))
         dm = info.get("damping")
         if dm is not None:
             doc = read_json(d, info, dm["file"], "a damping schedule file")
