@@ -251,7 +251,7 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
         if mode == "one":
             curves = [steps.run(f"fitting {segments} segments on {M.name} to {sum(d.shape[0] for d in demos)} "
                                 f"samples (IPOPT)", fit_curve, M, demos, segments, phases=rec.phases, end="mean",
-                                timing="pace")]
+                                timing="pace" if opts.v_max is None else True)]   # --v-max: replaced below
             bundles, far_bundles, far = [[0]], [], []
         else:
             curves = steps.run(f"fitting {len(groups)} curve(s) of {segments} segments on {M.name} (IPOPT, one "
@@ -270,7 +270,10 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
             except PhaseInfeasible as exc:
                 raise ValueError(f"fit_skill: --v-max {opts.v_max:g}: {exc}") from None
             duration = max(ph.T for ph, _ in limited)
-            slots = [c.with_timing(ph) for c, (ph, _) in zip(slots, limited)]
+            # a curve's timing is relative (its T the share of the DS's duration it takes, as the
+            # fit's own timing: CurveDS stretches it to duration × T): the limited σ over T = 1,
+            # the seconds in the duration
+            slots = [c.with_timing(ph.stretched(ph.T / duration)) for c, (ph, _) in zip(slots, limited)]
             curves, far = slots[:len(curves)], slots[len(curves):]
             timing = {"v_max": opts.v_max, "propagation_limit": opts.v_max / k_tc, "duration": duration,
                       "phase_segments": PHASE_SEGMENTS, "slots": [fig for _, fig in limited],
