@@ -64,9 +64,10 @@ Names are imported on first use, so ``load_evaluator`` works without CasADi inst
 Layers, one folder each (each imports only from those below it; README "What is where",
 tests/test_layers.py)::
 
-    7 frontends/   cli, skill, recordings, report, plotting, datasets, bench/; and sim, problems' scripts
+    7 frontends/   cli, skill (skill_common, skill_kinds), recordings, rosbag, report, plotting,
+                   datasets, bench/; and sim, problems' scripts
     6 extensions/  ds (CurveDS), damping, passive, tracking, budget, timing, obstacles, fallback,
-                   grouping, multi, timing
+                   grouping, multi
     5 evaluators/  evaluator, multi_evaluator (ctypes + numpy)
     4 execution/   runtime, multi_runtime (in-process)  |  codegen, multi_codegen (C)
                                                           — neither side imports the other
@@ -74,29 +75,24 @@ tests/test_layers.py)::
                                                           — CasADi Function factories
     2 curves/      phase_curve, curve, fitting, phase; problems.curve_fit / phase_fit
     1 geometry/    manifolds/, linalg
-    0 core/        _ops, _layout, _io, checksum, progress, codegen_util, _build
+    0 core/        _ops, _layout, _io, messages, debris, checksum, progress, codegen_util, _build
 
-The flat paths of before the folders (``cdsm_casadi.extensions.ds``, ``cdsm_casadi.geometry.manifolds.sphere``,
-``from cdsm_casadi.rollout import X``, ``python -m cdsm_casadi.cli``) still import: each is an
-alias of the module in its layer's folder (:data:`MOVED`, served by a finder on
-``sys.meta_path``: the same module object, not a copy).
+One import path per module: ``cdsm_casadi.<folder>.<module>`` (``from
+cdsm_casadi.extensions.ds import CurveDS``, ``python -m cdsm_casadi.frontends.cli``), and the
+names below on the package itself (``cd.CurveDS``), imported on first use. The flat paths of
+before the folders (``cdsm_casadi.ds``, ...) were never released and do not import.
 """
 from __future__ import annotations
 
 import importlib
-import importlib.abc
-import importlib.util
-import sys
 
 from .core.messages import show
 
 __version__ = "0.1.0"
 
-#: module → its folder (layer), lowest layer first; ``cdsm_casadi.<module>`` is an alias of
-#: ``cdsm_casadi.<folder>.<module>`` (and so are the modules under a package: ``manifolds.*``,
-#: ``bench.*``)
+#: module → its folder (layer), lowest layer first (the package's names below are looked up here)
 LAYOUT = {
-    "core": ("_ops", "_io", "_layout", "checksum", "progress", "codegen_util", "_build"),
+    "core": ("_ops", "_io", "_layout", "messages", "debris", "checksum", "progress", "codegen_util", "_build"),
     "geometry": ("linalg", "manifolds"),
     "curves": ("phase_curve", "curve", "fitting", "phase"),
     "symbolic": ("projection", "ds_graph", "rollout", "multi_graph", "multi_rollout"),
@@ -104,50 +100,10 @@ LAYOUT = {
     "evaluators": ("evaluator", "multi_evaluator"),
     "extensions": ("ds", "damping", "passive", "tracking", "budget", "fallback", "grouping", "multi", "timing",
                    "obstacles"),
-    "frontends": ("datasets", "plotting", "recordings", "report", "skill", "cli", "bench"),
+    "frontends": ("datasets", "plotting", "recordings", "rosbag", "report", "skill_common", "skill_kinds", "skill",
+                  "cli", "bench"),
 }
-#: the old flat module name → its module path under the package
-MOVED = {m: f"{folder}.{m}" for folder, mods in LAYOUT.items() for m in mods}
-
-
-class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """``cdsm_casadi.<old>[.<sub>]`` → the module ``cdsm_casadi.<folder>.<old>[.<sub>]`` itself
-    (imported on first use, registered under both names; its own ``__spec__`` kept)."""
-
-    def find_spec(self, fullname, path=None, target=None):
-        head, _, tail = fullname.partition(".")
-        if head != __name__ or not tail:
-            return None
-        old, _, sub = tail.partition(".")
-        if old not in MOVED:
-            return None
-        real = f"{__name__}.{MOVED[old]}" + (f".{sub}" if sub else "")
-        spec = importlib.util.find_spec(real)
-        if spec is None:
-            return None
-        alias = importlib.util.spec_from_loader(fullname, self, is_package=spec.submodule_search_locations is not None)
-        alias.loader_state = {"real": real}
-        return alias
-
-    def create_module(self, spec):
-        module = importlib.import_module(spec.loader_state["real"])
-        spec.loader_state["spec"] = module.__spec__
-        return module
-
-    def exec_module(self, module):
-        # importlib has set the alias' spec on the module: give it back its own
-        module.__spec__ = module.__spec__.loader_state["spec"]
-
-    def get_code(self, fullname):
-        """``python -m cdsm_casadi.<old>``: run the real module as ``__main__`` (its relative
-        imports need its own package)."""
-        real = self.find_spec(fullname).loader_state["real"]
-        return compile(f"import runpy\nrunpy.run_module({real!r}, run_name='__main__', alter_sys=True)\n",
-                       fullname, "exec")
-
-
-if not any(isinstance(f, _Alias) for f in sys.meta_path):
-    sys.meta_path.insert(0, _Alias())
+_PATH = {m: f"{folder}.{m}" for folder, mods in LAYOUT.items() for m in mods}
 
 _NAMES = {
     "Manifold": "manifolds", "LieGroup": "manifolds", "Euclidean": "manifolds", "Sphere": "manifolds",
@@ -168,20 +124,21 @@ _NAMES = {
     "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }
-_MODULES = tuple(m for m in MOVED if not m.startswith("_"))
+#: the layers' folders, and the datasets (``cd.datasets.lasa_s2(...)``), as attributes
+_PACKAGES = tuple(LAYOUT) + ("datasets",)
 
 __all__ = sorted(_NAMES) + ["datasets"]
 
 
 def __getattr__(name):
     if name in _NAMES:
-        value = getattr(importlib.import_module(f".{MOVED[_NAMES[name]]}", __name__), name)
+        value = getattr(importlib.import_module(f".{_PATH[_NAMES[name]]}", __name__), name)
         globals()[name] = value
         return value
-    if name in _MODULES:
-        return importlib.import_module(f".{name}", __name__)
+    if name in _PACKAGES:
+        return importlib.import_module(f".{_PATH.get(name, name)}", __name__)
     raise AttributeError(f"module 'cdsm_casadi' has no attribute {show(name)}")
 
 
 def __dir__():
-    return sorted(set(globals()) | set(_NAMES) | set(_MODULES))
+    return sorted(set(globals()) | set(_NAMES) | set(_PACKAGES))

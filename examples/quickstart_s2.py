@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     curve.save(out / "angle_curve.json")
     import matplotlib
     matplotlib.use("Agg")
-    from cdsm_casadi.plotting import plot_s2_fit, save_figure
+    from cdsm_casadi.frontends.plotting import plot_s2_fit, save_figure
     fig = plot_s2_fit(curve, demos)
     ax = fig.axes[0]
     for r in X:

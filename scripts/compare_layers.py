@@ -33,7 +33,7 @@ import numpy as np
 
 def record(out: Path, shapes: list[str] | None) -> int:
     import cdsm_casadi as cd
-    from cdsm_casadi.datasets import lasa_s2, lasa_s2_names
+    from cdsm_casadi.frontends.datasets import lasa_s2, lasa_s2_names
 
     print(f"cdsm_casadi from {Path(cd.__file__).parent}")
     names = shapes or lasa_s2_names()

@@ -761,7 +761,7 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
              "tracker_rejected": tracker.rejected, "tracker_accepted": tracker.accepted,
              "dropouts": len(drop), "limit_hits": sim.limit_hits, "tau_max": panda.tau_max.tolist(),
              "projection": f"SE3({PROJECTION_LENGTH_SCALE:g})",
-             "damping_impl": "generated C (cdsm_casadi.damping.VariableDampingDS, LinearDiagonalDamping)"}
+             "damping_impl": "generated C (cdsm_casadi.extensions.damping.VariableDampingDS, LinearDiagonalDamping)"}
     if guard is not None:
         stats["guard"] = {**guard.counts, "status": guard.status(n * cfg.dt), "rho_min": float(rho_rec.min()),
                           "xd_step_max": float(np.linalg.norm(np.diff(rec["xd"], axis=0), axis=1).max())

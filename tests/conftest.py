@@ -22,7 +22,7 @@ import pytest
 
 import cdsm_casadi
 from cdsm_casadi import SE3, SO3, Euclidean, Sphere
-from cdsm_casadi.codegen_util import batch_from_casadi, batch_to_casadi
+from cdsm_casadi.core.codegen_util import batch_from_casadi, batch_to_casadi
 
 # -- randomness: every test seeded, its seed printed on failure ------------------------------
 #: ``CDSM_TEST_SEED=N`` runs the suite under other seeds (to hunt a flaky test); default 0
@@ -434,7 +434,7 @@ def assert_close(got, want, tol, what="", rel=True):
 # -- curves and fitting (tests/test_curve.py, tests/test_fitting.py) -------------------------
 # the manifolds the curve tests run over
 CURVE_MANIFOLDS = (Euclidean(2), Sphere(), SO3(), SE3(length_scale=0.1),
-                   cdsm_casadi.manifolds.SPD(2), cdsm_casadi.manifolds.SPD(3))
+                   cdsm_casadi.geometry.manifolds.SPD(2), cdsm_casadi.geometry.manifolds.SPD(3))
 CURVE_TOL = {
     "joint": 1e-9,         # C⁰ distance and C¹ velocity jump at joints (relative to ‖dγ/ds‖)
     "fd_trunc": 1e-10,     # self-check of the joint FD stencil: |D(h) − D(h/2)| / ‖dγ/ds‖
@@ -451,13 +451,13 @@ FIT_TOL = {
 
 
 def random_bezier_curve(m, n_segments, rng, size=0.3, c1="dexp"):
-    """A random continuous composite Bézier curve on ``m`` (``cdsm_casadi.curve.BezierCurve``).
+    """A random continuous composite Bézier curve on ``m`` (``cdsm_casadi.curves.curve.BezierCurve``).
 
     ‖w₂,₀‖ = size, ‖w₃ⱼ‖ = 2·size (the manifold's metric).  Manifolds with a constant tangent
     frame go through ``chain_segments``; embedded ones (spheres), whose w₃ⱼ must be tangent at
     the not yet known p_j, are chained step by step with ``next_segment`` and ``to_tangent``.
     """
-    from cdsm_casadi.curve import BezierCurve, chain_segments, next_segment
+    from cdsm_casadi.curves.curve import BezierCurve, chain_segments, next_segment
 
     def tangent(p, norm):
         v = m.to_tangent(p, m.random_tangent(p, rng))

@@ -22,12 +22,12 @@ import numpy as np
 import pytest
 
 import cdsm_casadi as cd
-from cdsm_casadi.cli import main, plain_text
+from cdsm_casadi.frontends.cli import main, plain_text
 from cdsm_casadi.core.messages import plain, show
 from cdsm_casadi.extensions.damping import damping_from_covariance
-from cdsm_casadi.recordings import (ColumnConvention, RecordingError, example_recordings, point_from_row,
+from cdsm_casadi.frontends.recordings import (ColumnConvention, RecordingError, example_recordings, point_from_row,
                                    read_recordings)
-from cdsm_casadi.skill import read_skill
+from cdsm_casadi.frontends.skill import read_skill
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the f-strings that write code or data, not messages: ``repr`` is what they need there
@@ -307,6 +307,6 @@ def test_help_is_plain_text(capsys):
 
 
 def test_plain_text():
-    doc = "See :func:`~cdsm_casadi.recordings.read_recordings`, :class:`cd.Sphere` and ``cdsm fit``::\n\n" \
+    doc = "See :func:`~cdsm_casadi.frontends.recordings.read_recordings`, :class:`cd.Sphere` and ``cdsm fit``::\n\n" \
           "    cdsm fit X\n\nLayer 7 (front ends).\n"
     assert plain_text(doc) == "See read_recordings, cd.Sphere and cdsm fit:\n\n    cdsm fit X\n"

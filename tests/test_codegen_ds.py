@@ -12,7 +12,7 @@ import pytest
 
 import cdsm_casadi as cd
 from cdsm_casadi import codegen
-from cdsm_casadi.evaluator import EvaluatorMismatch, load_casadi_functions, load_evaluator
+from cdsm_casadi.evaluators.evaluator import EvaluatorMismatch, load_casadi_functions, load_evaluator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from conftest import TOL as TOLS  # noqa: E402
@@ -214,7 +214,7 @@ def test_bad_queries_raise(built):
 def test_cli_codegen(tmp_path):
     curve = random_curve(cd.Sphere(), seed=1)
     path = curve.save(tmp_path / "curve.json")
-    from cdsm_casadi.cli import main
+    from cdsm_casadi.frontends.cli import main
     assert main(["codegen", str(path), "--out", str(tmp_path / "gen"), "--manifold", "Sphere",
                  "--flags=-O1"]) == 0
     man = json.loads((tmp_path / "gen" / "cdsm_ds.json").read_text())

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from cdsm_casadi import Sphere
-from cdsm_casadi.codegen_util import (CompilationError, CompilerNotFoundError, batch_from_casadi,
+from cdsm_casadi.core.codegen_util import (CompilationError, CompilerNotFoundError, batch_from_casadi,
                                       batch_to_casadi, compile_c, compile_function, generate_c,
                                       load_external)
 
@@ -151,7 +151,7 @@ def test_bench_maps_smoke(tmp_path):
     """``cdsm bench maps`` end to end on two small manifolds, writing JSON under tmp_path."""
     import json
 
-    from cdsm_casadi.cli import main
+    from cdsm_casadi.frontends.cli import main
     out = tmp_path / "res" / "bench_maps.json"
     rc = main(["bench", "maps", "--batch", "20", "--repeat", "1", "--vm-calls", "2",
                "--only", r"^(Euclidean|Sphere)", "--build-dir", str(tmp_path / "build"),

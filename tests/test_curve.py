@@ -1,4 +1,4 @@
-"""Composite quadratic Bézier curves on every manifold (:mod:`cdsm_casadi.curve`).
+"""Composite quadratic Bézier curves on every manifold (:mod:`cdsm_casadi.curves.curve`).
 
 * Continuity: C⁰ and C¹ at every joint, checked against an independent one-sided finite
   difference of the *evaluated* curve on each side of the joint (neighbours mapped into
@@ -19,8 +19,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from cdsm_casadi.curve import BezierCurve, symbolic_eval
-from cdsm_casadi.manifolds import SE3, SO3, SPD, Euclidean, Sphere
+from cdsm_casadi.curves.curve import BezierCurve, symbolic_eval
+from cdsm_casadi.geometry.manifolds import SE3, SO3, SPD, Euclidean, Sphere
 
 from conftest import (CURVE_MANIFOLDS, CURVE_TOL, TOL, assert_close, manifold_id,
                       random_bezier_curve, seed_of)

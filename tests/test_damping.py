@@ -307,7 +307,7 @@ def test_generated_damping_retargets_without_recompiling(se3_vds_c, se3_task):
     shifted = cd.BezierCurve(M, M.compose(np.array([1.0, 0, 0, 0, 0.02, 0, 0]), curve.base_points),
                              curve.w2, curve.w3)
     ev.set_curve(shifted)
-    ref = cd.damping.VariableDampingDS(cd.CurveDS(shifted, k_tc=1.0, k_nc=2.0, k_g=8.0), vds.schedule, 0.05)
+    ref = cd.extensions.damping.VariableDampingDS(cd.CurveDS(shifted, k_tc=1.0, k_nc=2.0, k_g=8.0), vds.schedule, 0.05)
     x = M.exp(shifted(0.4), np.array([0.05, 0, 0.02, 0.03, -0.02, 0.01]))
     np.testing.assert_allclose(ev.damping(x)["Df"], ref(x), atol=1e-12)
     # another schedule and threshold of the same kind

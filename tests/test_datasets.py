@@ -1,4 +1,4 @@
-"""Tests for cdsm_casadi.datasets: LASA on S², the S² text format, synthetic demos."""
+"""Tests for cdsm_casadi.frontends.datasets: LASA on S², the S² text format, synthetic demos."""
 from __future__ import annotations
 
 import importlib.util
@@ -23,7 +23,7 @@ FULL_CHECK = ["Angle", "heee", "Sshape", "Khamesh"]
 def _spd_class():
     spd = getattr(cdsm_casadi, "SPD", None)
     if spd is None:
-        spd = getattr(cdsm_casadi.manifolds, "SPD", None)
+        spd = getattr(cdsm_casadi.geometry.manifolds, "SPD", None)
     return spd
 
 

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import cdsm_casadi as cd
-from cdsm_casadi.bench import lasa_s2 as bench
-from cdsm_casadi.evaluator import load_evaluator
+from cdsm_casadi.frontends.bench import lasa_s2 as bench
+from cdsm_casadi.evaluators.evaluator import load_evaluator
 from cdsm_casadi.curves.fitting import _timing_design
-from cdsm_casadi.fitting import fit_timing
+from cdsm_casadi.curves.fitting import fit_timing
 
 M = cd.Sphere()
 GAINS = dict(k_tc=1.0, k_nc=3.0, k_g=8.0)
@@ -148,7 +148,7 @@ def test_lasa_all_shapes_converge_with_defaults():
 
 def _unimodal_s2_files(folder, n_files=20, stride=5):
     """Rest-started S² demos in the PUMA / LieFlows text format: 20 LASA shapes, each scaled to
-    its own extent (not the LASA map of :func:`cdsm_casadi.datasets.lasa_s2`), every 5th sample
+    its own extent (not the LASA map of :func:`cdsm_casadi.frontends.datasets.lasa_s2`), every 5th sample
     (their files hold fewer samples than LASA's 1000), written by ``save_s2_txt``."""
     paths = []
     for name in cd.datasets.lasa_s2_names()[:n_files]:

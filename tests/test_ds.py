@@ -7,7 +7,7 @@ import pytest
 
 import cdsm_casadi as cd
 from cdsm_casadi import SE3, SO3, Euclidean, Sphere
-from cdsm_casadi.curve import BezierCurve, next_segment
+from cdsm_casadi.curves.curve import BezierCurve, next_segment
 
 RNG_SEED = 7
 BRUTE = 20001          # dense samples of the brute-force projection

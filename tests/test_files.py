@@ -22,7 +22,7 @@ from conftest import random_bezier_curve
 import cdsm_casadi as cd
 from cdsm_casadi import _io, codegen
 from cdsm_casadi import datasets as D
-from cdsm_casadi.damping import LogEuclideanSPDCurve
+from cdsm_casadi.extensions.damping import LogEuclideanSPDCurve
 
 CurveFileError, MissingFileError = cd.CurveFileError, cd.MissingFileError
 

@@ -1,4 +1,4 @@
-"""Fitting composite Bézier curves to demonstrations with IPOPT (:func:`cdsm_casadi.fitting.fit_curve`).
+"""Fitting composite Bézier curves to demonstrations with IPOPT (:func:`cdsm_casadi.curves.fitting.fit_curve`).
 
 * Recovery: noisy synthetic demos on ℝ², S², SO(3), SE(3), SPD(2) (residual of the order of the
   noise, fitted curve closer to the truth than the noise), and noise-free samples of a random
@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from cdsm_casadi import datasets as D
-from cdsm_casadi.curve import BezierCurve
-from cdsm_casadi.fitting import FitError, fit_curve, validate_demos
-from cdsm_casadi.manifolds import SE3, SO3, SPD, Euclidean, Sphere
+from cdsm_casadi.curves.curve import BezierCurve
+from cdsm_casadi.curves.fitting import FitError, fit_curve, validate_demos
+from cdsm_casadi.geometry.manifolds import SE3, SO3, SPD, Euclidean, Sphere
 
 from conftest import EPS, FIT_TOL, manifold_id, random_bezier_curve, seed_of
 
@@ -393,7 +393,7 @@ def test_padded_slots_add_exact_zeros(m):
     """An NLP with more slots than samples (weight-0 padding) gives the unpadded NLP's objective,
     gradient and Gauss–Newton Hessian to the last bit, at random parameters; an empty segment
     and too many samples for the slots are handled."""
-    from cdsm_casadi.fitting import initial_guess
+    from cdsm_casadi.curves.fitting import initial_guess
     from cdsm_casadi.problems.curve_fit import build_curve_fit_nlp
     rng = np.random.default_rng(3)
     demos, _ = D.synthetic_demos(m, 2, 20, noise=0.01, rng=rng, time_warp=0.0)

@@ -311,7 +311,7 @@ def test_every_manifold_implements_the_projection_protocol():
     """The DS layer's statement of what it asks of a manifold (projection.ProjectionManifold),
     met by each manifold's adapter."""
     from cdsm_casadi import SE3, SO3, SPD, Euclidean, Sphere
-    from cdsm_casadi.projection import ProjectionManifold, projection_for
+    from cdsm_casadi.symbolic.projection import ProjectionManifold, projection_for
     for M in (Euclidean(3), Sphere(), SO3(), SE3(0.1), SPD(2)):
         assert isinstance(projection_for(M), ProjectionManifold), M
         assert projection_for(M).manifold == M
@@ -319,7 +319,7 @@ def test_every_manifold_implements_the_projection_protocol():
 
 def test_manifolds_define_no_projection_hooks():
     """Manifolds are maps only: the projection's hooks live in the DS layer's adapters."""
-    from cdsm_casadi.projection import HOOKS
+    from cdsm_casadi.symbolic.projection import HOOKS
     bad = []
     for m, path in MODULES.items():
         if not (m == f"{PKG}.geometry.manifolds" or m.startswith(f"{PKG}.geometry.manifolds.")):
@@ -355,15 +355,24 @@ def test_the_layers_are_the_package_folders():
     assert folders == {folder for _, folder in LAYERS}
 
 
-def test_old_flat_paths_are_aliases():
-    """``cdsm_casadi.<module>`` of the flat layout is the module in its layer folder (the same
-    object), for every module that moved and the modules under a moved package."""
+def test_one_import_path_per_module():
+    """Each module imports by its folder's path only: the flat paths of before the folders
+    (``cdsm_casadi.ds``, ``cdsm_casadi.manifolds.sphere``, ...) do not import, no finder serves
+    aliases, and ``cdsm_casadi.LAYOUT`` (where the package's names are looked up) lists every
+    module of the layer folders."""
     import importlib
+    import sys
 
     import cdsm_casadi
-    for old, new in cdsm_casadi.MOVED.items():
-        assert importlib.import_module(f"{PKG}.{old}") is importlib.import_module(f"{PKG}.{new}"), old
-    for old, new in (("manifolds.sphere", "geometry.manifolds.sphere"), ("bench.lasa_s2", "frontends.bench.lasa_s2")):
-        mod = importlib.import_module(f"{PKG}.{old}")
-        assert mod is importlib.import_module(f"{PKG}.{new}") and mod.__spec__.name == f"{PKG}.{new}"
+    for folder, mods in cdsm_casadi.LAYOUT.items():
+        for m in mods:
+            assert importlib.import_module(f"{PKG}.{folder}.{m}").__name__ == f"{PKG}.{folder}.{m}"
+            with pytest.raises(ModuleNotFoundError):
+                importlib.import_module(f"{PKG}.{m}")
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module(f"{PKG}.manifolds.sphere")
+    assert not [f for f in sys.meta_path if type(f).__module__.startswith(PKG)]
     assert [folder for _, folder in LAYERS] == list(cdsm_casadi.LAYOUT)
+    listed = {f"{PKG}.{folder}.{m}" for folder, mods in cdsm_casadi.LAYOUT.items() for m in mods}
+    top = {m for m in MODULES if m.count(".") == 2 and m.split(".")[1] in cdsm_casadi.LAYOUT}
+    assert top <= listed, sorted(top - listed)

@@ -17,7 +17,7 @@ import scipy.linalg
 from scipy.spatial.transform import Rotation
 
 from cdsm_casadi import SE3, SO3, Euclidean, Sphere
-from cdsm_casadi.projection import ManifoldProjection, SphereProjection, projection_for, register_projection
+from cdsm_casadi.symbolic.projection import ManifoldProjection, SphereProjection, projection_for, register_projection
 
 from conftest import (CODEGEN_MAPS, KINDS, MAP_ARGS, TOL, Evaluator, arg_shape, assert_close,
                       has_cut_locus, sample, seed_of, special_point,
@@ -500,7 +500,7 @@ def test_proximity_metric_unknown_for_a_redefined_proximity():
 
 def test_bounded_check_only_where_the_metric_belongs_to_the_proximity():
     from cdsm_casadi import SPD
-    from cdsm_casadi.rollout import has_proximity_metric
+    from cdsm_casadi.symbolic.rollout import has_proximity_metric
 
     class Squashed(Sphere):
         pass

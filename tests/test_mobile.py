@@ -319,7 +319,7 @@ def test_moving_arm_is_followed(runs):
 
 
 def test_cli_writes_the_outputs(tmp_path, capsys):
-    from cdsm_casadi.cli import main
+    from cdsm_casadi.frontends.cli import main
     assert main(["sim", "dressing", "--robot", "mobile", "--case", "near", "--sim-time", "3", "--no-html",
                  "--out", str(tmp_path)]) == 0
     m = json.loads((tmp_path / "mobile_near.json").read_text())
@@ -443,7 +443,7 @@ def test_bench_sim_mobile_writes_its_figures(tmp_path, capsys):
     """``cdsm bench sim --robot mobile`` (short: T = 4 s, one run): the JSON holds the real-time
     factor, the per-tick split and the solver comparison; the shipped solvers agree with DAQP and
     none fails; the unconstrained step breaks limits on the random problems (the QP is needed)."""
-    from cdsm_casadi.cli import main
+    from cdsm_casadi.frontends.cli import main
     out = tmp_path / "bench.json"
     assert main(["bench", "sim", "--robot", "mobile", "--T", "4", "--repeats", "1", "--out", str(out)]) == 0
     b = json.loads(out.read_text())

@@ -16,7 +16,7 @@ import pytest
 
 import cdsm_casadi as cd
 from cdsm_casadi import SE3, SO3, Sphere
-from cdsm_casadi.datasets import synthetic_demos
+from cdsm_casadi.frontends.datasets import synthetic_demos
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_rollout import TOL_WARM  # noqa: E402  (warm vs full projection: its reason there)
@@ -109,7 +109,7 @@ def test_fit_curves_adaptive_segments_takes_the_fewest_that_fit():
     """A gently bent path is fitted to the tolerance by the first count tried (4 segments)."""
     d, _ = synthetic_demos(S2, 1, N_SAMPLES, noise=0.0, rng=7, ground_truth=_arc_truth(0.3, bend=0.2))
     (c,) = cd.fit_curves(S2, d, "auto", segment_tol=5e-3)
-    from cdsm_casadi.multi import AUTO_SEGMENTS
+    from cdsm_casadi.extensions.multi import AUTO_SEGMENTS
     assert c.n_segments == AUTO_SEGMENTS[0]
     # independent residual: distance of every demo sample to a dense sampling of the curve
     dense = c(np.linspace(0.0, 1.0, 4001))
@@ -146,7 +146,7 @@ def test_fit_curves_progress_lines_only_when_asked(s2_setup, capsys):
 
 
 def test_trim_trailing_rest_only_where_a_demo_rests():
-    from cdsm_casadi.multi import trim_trailing_rest
+    from cdsm_casadi.extensions.multi import trim_trailing_rest
     moving = _arc_truth(0.2)(np.linspace(0.0, 1.0, 100))
     np.testing.assert_array_equal(trim_trailing_rest(S2, moving, 0.01), moving)
     # the same path slowing down: its last 1 % of path over its last 30 samples
@@ -237,7 +237,7 @@ def test_lasa_bendedline_whole_sphere_converges():
     an equilibrium 0.083 rad from the goal on LASA BendedLine (a 35 × 35 grid start): six
     curves' weak pulls near the goal balanced a seventh's propagation along its extension.
     Every start of the grid converges now (to 1e-3 in 8 s)."""
-    from cdsm_casadi.bench.common import sphere_grid
+    from cdsm_casadi.frontends.bench.common import sphere_grid
     demos = cd.datasets.lasa_s2("BendedLine")
     curves = cd.fit_curves(S2, demos, 12, groups="each")
     mds = cd.MultiCurveDS(curves)
@@ -295,7 +295,7 @@ def test_velocity_continuous_across_curve_boundaries(s2_setup):
 # -- (c) convergence: V decreasing, every start converges ---------------------------------------
 def test_whole_sphere_converges_and_lyapunov_decreases(s2_setup):
     _, _, curves, mds, _ = s2_setup
-    from cdsm_casadi.bench.lasa_s2 import sphere_grid
+    from cdsm_casadi.frontends.bench.lasa_s2 import sphere_grid
     X0 = sphere_grid(10)
     X = mds.rollout(X0, 0.01, 400)
     assert np.all(np.isfinite(X))
@@ -424,7 +424,7 @@ def test_group_demos_recovers_two_separated_groups(manifold):
 def test_frechet_distance_against_brute_force():
     """The anti-diagonal programme against the recursive definition on small sequences."""
     from functools import lru_cache
-    from cdsm_casadi.grouping import frechet_distance
+    from cdsm_casadi.extensions.grouping import frechet_distance
     rng = np.random.default_rng(1)
     a, b = S2.random_point(rng, 5), S2.random_point(rng, 4)
     D = np.array([[float(S2.dist(p, q)) for q in b] for p in a])

@@ -1,4 +1,4 @@
-"""The multi-curve field as one compiled graph and as generated C (cdsm_casadi.multi_codegen).
+"""The multi-curve field as one compiled graph and as generated C (cdsm_casadi.execution.multi_codegen).
 
 Oracle: MultiCurveDS.evaluate(..., reference=True), numpy over each curve's CurveDS (the weight
 rule's own formulas), and the compiled in-process functions for the generated C. Small cases
@@ -15,8 +15,8 @@ import pytest
 
 import cdsm_casadi as cd
 from cdsm_casadi import SO3, Sphere
-from cdsm_casadi.datasets import synthetic_demos
-from cdsm_casadi.multi_codegen import MultiEvaluator
+from cdsm_casadi.frontends.datasets import synthetic_demos
+from cdsm_casadi.execution.multi_codegen import MultiEvaluator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from conftest import TOL as TOLS  # noqa: E402
@@ -123,7 +123,7 @@ def test_warm_rollout_follows_the_full_projections(case, request):
     """The warm-started loop against the block of full projections (an independent path: grid
     scan + Newton on every curve at every step): the same trajectories to the Newton tolerance,
     with most curve-steps warm."""
-    from cdsm_casadi.multi_rollout import COUNTERS
+    from cdsm_casadi.symbolic.multi_rollout import COUNTERS
     curves, mds = request.getfixturevalue(case)
     M = mds.manifold
     x0 = M.random_point(np.random.default_rng(11), 6)
@@ -145,7 +145,7 @@ def test_pruned_rollout_matches_the_unpruned_one(case, request):
     """Pruning leaves out only slots proven to weigh < 1e-9 of the heaviest: against the same
     loop with every slot at every step (prune = 0), the trajectories agree to 1e-8, and slots
     were in fact left out (random starts on the whole manifold, far from most curves)."""
-    from cdsm_casadi.multi_rollout import COUNTERS
+    from cdsm_casadi.symbolic.multi_rollout import COUNTERS
     curves, mds = request.getfixturevalue(case)
     M = mds.manifold
     x0 = M.random_point(np.random.default_rng(12), 6)
@@ -172,7 +172,7 @@ def test_pruned_rollout_matches_the_unpruned_one(case, request):
 def test_threaded_rollout_is_the_serial_one(s2):
     """The batch split over two POSIX threads (one set of work arrays each): the same
     trajectories bit for bit, the counters summed over the threads."""
-    from cdsm_casadi.multi_rollout import COUNTERS
+    from cdsm_casadi.symbolic.multi_rollout import COUNTERS
     _, mds = s2
     x0 = S2.random_point(np.random.default_rng(5), 9)
     st1, st2 = np.zeros(len(COUNTERS), dtype=np.int64), np.zeros(len(COUNTERS), dtype=np.int64)
@@ -189,7 +189,7 @@ def test_threaded_rollout_is_the_serial_one(s2):
 def test_pruning_needs_a_metric_distance():
     """The bound is the triangle inequality: on for ℝⁿ, S², SO(3), SPD; off for SE(3)'s screw
     distance and for a subclass that redefines the distance."""
-    from cdsm_casadi.multi_rollout import prunable
+    from cdsm_casadi.symbolic.multi_rollout import prunable
 
     class Squashed(Sphere):
         def sq_dist(self, x, y):
@@ -201,7 +201,7 @@ def test_pruning_needs_a_metric_distance():
 
 
 def test_rollout_counters_and_prune_are_checked(s2):
-    from cdsm_casadi.multi_rollout import COUNTERS
+    from cdsm_casadi.symbolic.multi_rollout import COUNTERS
     _, mds = s2
     x0 = S2.random_point(np.random.default_rng(3), 2)
     with pytest.raises(ValueError, match="int64 array of 7 counters"):

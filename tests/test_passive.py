@@ -28,7 +28,7 @@ import pytest
 
 import cdsm_casadi as cd
 from cdsm_casadi import SE3, Euclidean
-from cdsm_casadi.curve import BezierCurve, next_segment
+from cdsm_casadi.curves.curve import BezierCurve, next_segment
 from cdsm_casadi.extensions.passive import ISO_UPPER_ARM_ENERGY, PARAMS, compiled_step
 
 DT = 1e-3

@@ -7,7 +7,7 @@ import pytest
 from scipy.integrate import trapezoid   # numpy's own is np.trapz before 2.0, np.trapezoid after
 
 import cdsm_casadi as cd
-from cdsm_casadi.phase import PhaseCurve, PhaseInfeasible, fit_phase
+from cdsm_casadi.curves.phase import PhaseCurve, PhaseInfeasible, fit_phase
 
 from conftest import PROJ_TOL, TOL, phase_resolution, reference_phase
 

@@ -12,7 +12,7 @@ import pytest
 
 import cdsm_casadi as cd
 from cdsm_casadi import codegen
-from cdsm_casadi.evaluator import EvaluatorMismatch, load_evaluator
+from cdsm_casadi.evaluators.evaluator import EvaluatorMismatch, load_evaluator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from conftest import EPS, TOL as TOLS  # noqa: E402

@@ -1,4 +1,4 @@
-"""Warm-started rollouts (cdsm_casadi.rollout) against the full projection at every step, and the
+"""Warm-started rollouts (cdsm_casadi.symbolic.rollout) against the full projection at every step, and the
 global check where the nearest basin jumps: a curve that crosses itself, checked step by step
 against a brute-force projection."""
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import cdsm_casadi as cd
-from cdsm_casadi.projection import SphereProjection, projection_for, register_projection
+from cdsm_casadi.symbolic.projection import SphereProjection, projection_for, register_projection
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_ds import random_curve  # noqa: E402
@@ -222,7 +222,7 @@ def test_sphere_segment_series_tables(z):
     well beyond their switch (z = 0.1), where their last coefficients count, against the closed
     forms written with numpy's cos/sin. C and S (9 terms) are compared up to z = 1 (truncation
     < 1e-16 there), S' (10 terms) and S'' (12 terms) up to z = 4 (truncation < 1e-15)."""
-    from cdsm_casadi._ops import polyval
+    from cdsm_casadi.core._ops import polyval
     from cdsm_casadi import projection as sp
     q = np.sqrt(z)
     C, S = np.cos(q), np.sin(q) / q

@@ -181,7 +181,7 @@ def test_jump_is_rejected_and_does_not_step_the_twist(robot, evaluator):
 
 
 def test_cli_mobile_guard_fault_and_budget(tmp_path, capsys):
-    from cdsm_casadi.cli import main
+    from cdsm_casadi.frontends.cli import main
     assert main(["sim", "dressing", "--robot", "mobile", "--case", "near", "--sim-time", "3", "--no-html",
                  "--no-plots", "--fault", "dropout:1:1.5", "--energy-max", "0.003", "--out", str(tmp_path)]) == 0
     m = json.loads((tmp_path / "mobile_near.json").read_text())

@@ -31,13 +31,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import cdsm_casadi as cd
-from cdsm_casadi.cli import main
-from cdsm_casadi.plotting import CURVE_COLOR, DEMO_COLOR
-from cdsm_casadi.report import ROLLOUT_COLOR, fig_fit, fig_profiles, profiles
-from cdsm_casadi.recordings import RecordingError, RecordingWarning, example_recordings, read_recordings
+from cdsm_casadi.frontends.cli import main
+from cdsm_casadi.frontends.plotting import CURVE_COLOR, DEMO_COLOR
+from cdsm_casadi.frontends.report import ROLLOUT_COLOR, fig_fit, fig_profiles, profiles
+from cdsm_casadi.frontends.recordings import RecordingError, RecordingWarning, example_recordings, read_recordings
 from cdsm_casadi import CurveFileError
 from cdsm_casadi.core.checksum import params_crc32, params_crc32_hex, params_h_text, params_text, parse_params_text
-from cdsm_casadi.skill import SkillError, fit_skill, read_skill
+from cdsm_casadi.frontends.skill import SkillError, fit_skill, read_skill
 
 SEG = 3          # few segments: small NLPs, quick C builds
 #: the report's 3-D scene needs meshcat (the sim extra); without it the page says so
@@ -823,7 +823,7 @@ def test_concurrent_fits(r2_skill, tmp_path):
 def test_view_live_serves_the_scene_and_stops(se3_cli_skill):
     """`cdsm view --live`: a meshcat server serves the viewer while the command runs, and is gone after."""
     pytest.importorskip("meshcat")
-    proc = subprocess.Popen([sys.executable, "-m", "cdsm_casadi.cli", "view", str(se3_cli_skill), "--live",
+    proc = subprocess.Popen([sys.executable, "-m", "cdsm_casadi.frontends.cli", "view", str(se3_cli_skill), "--live",
                              "--no-browser", "--seconds", "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
@@ -858,7 +858,7 @@ def test_report_without_meshcat(tmp_path, monkeypatch):
 # -- what a killed run leaves ---------------------------------------------------------------------
 FIT_SCRIPT = """
 import sys
-from cdsm_casadi.skill import fit_skill
+from cdsm_casadi.frontends.skill import fit_skill
 fit_skill([sys.argv[1]], "R2", sys.argv[2], segments=3, name=sys.argv[3], report=False,
           progress=lambda line: print(line, flush=True))
 """

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 import cdsm_casadi as cd
-from cdsm_casadi.cli import main
+from cdsm_casadi.frontends.cli import main
 from cdsm_casadi.evaluators.multi_evaluator import MultiEvaluator
 from cdsm_casadi.extensions.damping import VariableDampingDS
-from cdsm_casadi.skill import SkillError, fit_skill, read_skill
+from cdsm_casadi.frontends.skill import SkillError, fit_skill, read_skill
 from conftest import TOL
 from test_skill import write_csv
 

@@ -1,4 +1,4 @@
-"""SPD(n) and cdsm_casadi.linalg: numpy (LAPACK) path and CasADi SX path against scipy.
+"""SPD(n) and cdsm_casadi.geometry.linalg: numpy (LAPACK) path and CasADi SX path against scipy.
 
 * linalg: expm/logm/sqrtm/Cholesky/inverse/triangular solves vs scipy for n = 2, 3, 6 and
   condition numbers 1, 1e2, 1e4 (logm/sqrtm also κ = 1e8), and at repeated eigenvalues.
@@ -24,7 +24,7 @@ import pytest
 import scipy.linalg as sla
 
 from cdsm_casadi import SPD, linalg
-from cdsm_casadi.manifolds import spd as spd_module
+from cdsm_casadi.geometry.manifolds import spd as spd_module
 
 # -- tolerances ------------------------------------------------------------------------------
 RTOL_SCIPY = 1e-10        # vs scipy, normwise relative (κ ≤ 1e4)

@@ -17,7 +17,7 @@ import pytest
 import cdsm_casadi as cd
 from cdsm_casadi import damping as dm
 from cdsm_casadi import codegen
-from cdsm_casadi.evaluator import load_evaluator
+from cdsm_casadi.evaluators.evaluator import load_evaluator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_ds import random_curve  # noqa: E402

@@ -578,7 +578,7 @@ def fallback(kind: str = "evaluator"):
 
 
 def __getattr__(name):
-    if name == "CasadiEvaluator":     # where it was before it moved to cdsm_casadi.fallback
+    if name == "CasadiEvaluator":     # where it was before it moved to cdsm_casadi.extensions.fallback
         return getattr(importlib.import_module("cdsm_casadi.extensions.fallback"), name)
     raise AttributeError(f"module {show(__name__)} has no attribute {show(name)}")
 

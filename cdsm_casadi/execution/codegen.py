@@ -122,7 +122,7 @@ int {name}_f(const double* x, const double* P, double* f, double* s, double* pi,
 #define {NAME}_POINT_NOT_UNIT {c_POINT_NOT_UNIT}             /* | |q| - 1 | > {NAME}_POINT_TOL, q = {unit_part} */
 #define {NAME}_POINT_NOT_SYMMETRIC {c_POINT_NOT_SYMMETRIC}        /* |P - P^T|_F > {NAME}_POINT_TOL * max(1, |P|_F) */
 #define {NAME}_POINT_NOT_POSITIVE_DEFINITE {c_POINT_NOT_POSITIVE_DEFINITE} /* (P + P^T)/2 has no Cholesky factor */
-#define {NAME}_POINT_TOL {point_tol!r}   /* cdsm_casadi._layout.POINT_TOL */
+#define {NAME}_POINT_TOL {point_tol!r}   /* cdsm_casadi.core._layout.POINT_TOL */
 
 /* 0 if x is a point of {manifold} ({point_rule}), else the code of its first defect
  * (checked in the order above). */
@@ -231,7 +231,7 @@ int {name}_rollout(const double* x0, const double* P, double dt, int n, double* 
 """
 
 _ROLLOUT_WARM_HEADER = """
-/* The same steps with the projection warm-started from the previous phases (cdsm_casadi.rollout):
+/* The same steps with the projection warm-started from the previous phases (cdsm_casadi.symbolic.rollout):
  * check_every < 0: the full projection at every step; 0: warm starts never checked against the
  * grid (diagnostics: may stay in a wrong basin); k >= 1: checked every k-th step ({name}_rollout:
  * every step). sigma (n doubles) receives the extended phase used at each step; stats (5

@@ -43,7 +43,7 @@ SCENE_FRAMES = 120
 # -- figures --------------------------------------------------------------------------------
 def _new_figure(figsize):
     # lazy: matplotlib only for plots (`cdsm` starts without it)
-    from matplotlib.figure import Figure    # as in cdsm_casadi.plotting: `cdsm` starts without matplotlib
+    from matplotlib.figure import Figure    # as in cdsm_casadi.frontends.plotting: `cdsm` starts without matplotlib
     return Figure(figsize=figsize, layout="constrained")
 
 

@@ -305,13 +305,13 @@ def _sx_sqrtm_spd(S, iters=SQRTM_DB_ITERS):
 # ================================================================================================
 def _check_n(n: int) -> None:
     if n < 1 or n > MAX_N:
-        raise ValueError(f"cdsm_casadi.linalg: symbolic matrix functions support 1 ≤ n ≤ {MAX_N}, "
+        raise ValueError(f"cdsm_casadi.geometry.linalg: symbolic matrix functions support 1 ≤ n ≤ {MAX_N}, "
                          f"got n = {n}")
 
 
 def _square_casadi(A, what="matrix") -> int:
     if A.shape[0] != A.shape[1]:
-        raise ValueError(f"cdsm_casadi.linalg: {what} must be square, got shape {A.shape}")
+        raise ValueError(f"cdsm_casadi.geometry.linalg: {what} must be square, got shape {A.shape}")
     _check_n(A.shape[0])
     return A.shape[0]
 
@@ -319,7 +319,7 @@ def _square_casadi(A, what="matrix") -> int:
 def _square_numpy(A, what="matrix") -> np.ndarray:
     A = np.asarray(A, dtype=float)
     if A.ndim < 2 or A.shape[-1] != A.shape[-2]:
-        raise ValueError(f"cdsm_casadi.linalg: {what} must have trailing shape (n, n), "
+        raise ValueError(f"cdsm_casadi.geometry.linalg: {what} must have trailing shape (n, n), "
                          f"got {A.shape}")
     return A
 

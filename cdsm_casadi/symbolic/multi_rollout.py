@@ -99,7 +99,7 @@ def _mcomb_function(manifold, K, combine, name):
 
 
 _LOOP_C = r"""
-/* warm-started multi-curve rollout loop (cdsm_casadi.multi_rollout) */
+/* warm-started multi-curve rollout loop (cdsm_casadi.symbolic.multi_rollout) */
 int {M}mcomb(const double** arg, double** res, long long* iw, double* w, int mem);
 int {M}mcomb_work(long long* a, long long* r, long long* i, long long* w);
 

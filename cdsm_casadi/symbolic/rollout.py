@@ -171,7 +171,7 @@ def driver_constants(layout) -> dict:
 #: the CasADi functions it calls ({F}newton, {F}final, {F}prox; the full step is ``{COLD}``); sizes from
 #: :func:`driver_constants`. All scratch memory comes from the caller's work arrays.
 DRIVER_C = r"""
-/* warm-started rollout loop (cdsm_casadi.rollout) */
+/* warm-started rollout loop (cdsm_casadi.symbolic.rollout) */
 #include <math.h>
 #include <string.h>
 

@@ -303,7 +303,7 @@ def bench(names, variants, starts, out, *, grid_n=20, grid_steps=400, segments=1
 
 
 def run(args) -> int:
-    """``python -m cdsm_casadi.bench.multi``: random starts drawn per shape from seeds (seed, i)."""
+    """``python -m cdsm_casadi.frontends.bench.multi``: random starts drawn per shape from seeds (seed, i)."""
     if args.shapes == ["all"]:
         names = cd.datasets.lasa_s2_names()
     else:
@@ -356,7 +356,7 @@ def run_lasa_s2(args) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m cdsm_casadi.bench.multi", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m cdsm_casadi.frontends.bench.multi", description=__doc__.splitlines()[0])
     add_arguments(p)
     return run(p.parse_args(argv))
 
