@@ -5,7 +5,7 @@ batched ``f(x)``) is reshaped in the tangent space at x so that no trajectory st
 obstacle enters it, after Khansari-Zadeh & Billard (Auton. Robots 2012) and Huber, Billard &
 Slotine (RA-L 2019, T-RO 2022), on the manifold itself::
 
-    f_mod(x) = v̄(x) + M(x) (f(x) − v̄(x))
+    f_mod(x) = v̄(x) + M(x) (f(x) − v̄(x)) + κ (|f − v̄| + |v̄|) Σ_i a_i ψ_i n_i
 
 The modulation
 --------------
@@ -25,13 +25,18 @@ boundary (λ_n = 0: no normal velocity relative to the obstacle) with slope −2
 λ_n ≈ 2h/r: the approach slows exponentially, not polynomially), and 0 with zero slope at the
 *influence distance* r_i, beyond which the DS is left exactly as it is (KZ's 1/Γ modulates
 everywhere; a local modulation keeps the curve DS's convergence wherever no obstacle is within
-r_i). Several obstacles: KZ's weights, with far obstacles dropped continuously,
+r_i). On S² and SO(3) the graph evaluates ψ and the weights on h̃ = sin h (continued by 2 − sin h
+past π/2; r_i < π/2) against sin r_i: the same zero set, normal and influence band, no atan2 (the
+clearance output is the exact h). Several obstacles: sum-normalised weights with far obstacles
+dropped continuously,
 
-    w_i = Π_{j≠i} h_j / (h_j + ψ_j h_i)   (h clamped at 1e-12)
+    w_i = (ψ_i / h_i) / Σ_j (ψ_j / h_j)   (h clamped at 1e-12)
 
-which is 1 on obstacle i's boundary (every other h_j > 0) and there makes every other a_j = 0; the
-product M = M_1 ⋯ M_K is applied in slot order (on a boundary only that obstacle's factor is not I,
-so the order does not matter where the guarantee is made). The obstacles' velocities enter as
+— O(K) for K slots, where KZ's Π_{j≠i} h_j / (h_j + h_i) is O(K²), with the properties the
+guarantees use: w_i = 1 on obstacle i's boundary (every other h_j > 0), and there every other
+a_j = 0; w_i = 1 where i is the only obstacle within its influence distance; continuous where every
+h > 0. The product M = M_1 ⋯ M_K is applied in slot order (on a boundary only that obstacle's factor
+is not I, so the order does not matter where the guarantee is made). The obstacles' velocities enter as
 v̄ = Σ a_i v_i, v_i the velocity of obstacle i's material at x (rigid: v + ω × (p − c); capsules:
 the endpoints' velocities interpolated; unions: see :class:`CapsuleUnion`), with its normal part
 set to the boundary's true normal speed −∂h_i/∂t / |grad h_i|.
@@ -44,7 +49,7 @@ obstacle, ``bias`` β (default 0.2)::
 
     β a_i (|u| − u·n_i)² / (4|u|) · b_i
 
-with u = f − v̄, largest when u points straight in and 0 when it points straight out, b_i a
+with u = f − v̄ (|u| and u·n_i of u before the product), largest when u points straight in and 0 when it points straight out, b_i a
 tangent of the boundary: ℝ³: ``bias_axis`` × n_i (circulating about the world vertical by
 default); S²: x × n_i (along the disc's boundary circle, never zero); SO(3): the tool axis
 circulating about the cone's axis. It is tangent to the boundary, so it cannot break
@@ -53,23 +58,40 @@ impenetrability.
 Guarantees and their assumptions
 --------------------------------
 (a) *Impenetrability* (continuous time): a trajectory starting with every h_i > 0 keeps them > 0.
-On the boundary of obstacle i, d h_i/dt = grad h_i·(ẋ − v_i) = λ_n (…) = 0 and near it
-d h_i/dt ≥ −(2/r_i)|u| h_i + O(h_i²), so h_i decays at most exponentially. Assumes: obstacles do
+On the boundary of obstacle i, d h_i/dt = grad h_i·(ẋ − v_i) = κ(|u| + |v_i|) ≥ 0 (the modulation
+makes the normal part 0, the barrier term — ``barrier`` κ, default 0.1 — makes it outward) and
+near it d h_i/dt ≥ −(2/r_i)F_i h_i + κ ψ_i² S, F_i = |f| + 2|v_i|, S = |u| + |v̄|. Assumes: obstacles do
 not overlap one another (an overlap makes a concave crease where two boundaries meet and the
 weights degenerate; merge touching parts into one :class:`CapsuleUnion`, as KZ 2012 merge
 intersecting obstacles) and an obstacle is not squeezed against another or moved faster than the
 robot may follow (the point is carried along at the obstacle's normal speed). Not checked at run
 time (it needs the obstacles' geometry against one another); :meth:`ObstacleDS.clearance` reports
-h. In discrete time x_{k+1} = exp_x(dt f_mod) the step keeps h > 0 when dt · 2|u|/r_i < 1 and dt is
-small against the boundary's curvature radius; the tests count penetrations of 1000s of random
-rollouts at the bench's dt.
+h.
+
+(a') *Discrete time* x_{k+1} = exp_{x_k}(dt f_mod(x_k, t_k)), obstacles at t_{k+1}: along the step,
+h_{k+1} = h_k + dt ḣ_k + ½ dt² ḧ, and ḧ ≥ −A, A the inward normal acceleration of the step's path
+relative to the obstacle (from the obstacle's rotation, ≤ |ω_i| S; from SE(3)'s exp, whose
+translation turns at the twist's angular rate, ≤ |ω_x| |ṗ|; none from the boundary where h is convex
+along the step: convex sets in ℝ³ with the exact distance, discs of radius + influence ≤ π/2 on S²).
+With the bound above (ψ² ≥ 0.3 for h ≤ r/4) h_{k+1} ≥ 0 whenever h_k ≥ 0 and
+
+    dt F_i ≤ r_i / 4   and   dt A ≤ 0.6 κ S
+
+(the first a step shorter than the influence band, the second the barrier outrunning the step's
+second-order drift). Without the barrier (κ = 0) the second cannot hold: a point held on a boundary
+(pressed into it at a saddle, or pushed by a moving obstacle) has h → 0 geometrically while the
+O(dt²) drift stays, and it goes inside by ~dt² A (measured: 6 of 9000 bench scenes, by ≤ 2.5e-6 m,
+all on SE(3); ``tests/test_obstacles.py`` keeps such scenes). With κ = 0.1 such a point rests at
+h ≈ κ r / 2 instead (≈ 3 mm for r = 8 cm). The conditions are not checked at run time (A needs the
+obstacles' and the DS's rates); the bench counts penetrations over 1000s of rollouts at dt = 0.01.
 (b) *Continuity*: f_mod is continuous (C¹ where f, the defining functions and their gradients
-are: ψ is C¹, the weights are continuous where every h > 0). Where |grad h| = 0 outside an obstacle
+are, and u ≠ 0: ψ is C¹, the weights are continuous where every h > 0, the barrier is a_i ψ_i
+times norms). Where |grad h| = 0 outside an obstacle
 (only possible for a union with two parts facing each other across a gap) n is guarded
 (finite but not continuous there).
-(c) *Convergence*: beyond every influence distance f_mod = f exactly, so a goal outside every
-r_i-neighbourhood keeps its basin; inside, M is symmetric positive definite off the boundary, so
-f_mod·f > 0 wherever f ≠ 0 — but the curve DS is not a gradient field and saddles exist (above),
+(c) *Convergence*: beyond every influence distance f_mod = f exactly (every added term carries a
+factor a_i = 0 there), so a goal outside every r_i-neighbourhood keeps its basin; inside, M is
+symmetric positive definite off the boundary, so (M u)·u > 0 wherever u ≠ 0 — but the curve DS is not a gradient field and saddles exist (above),
 so convergence is measured, not proved: ``cdsm bench obstacles`` reports the share of scenes that
 end stalled (at a saddle or pinned by a moving obstacle). A goal inside an obstacle is unreachable
 by construction.
@@ -115,6 +137,12 @@ _HMIN = 1e-12
 FAR = 1e9
 #: points per call of the batched graph
 BATCH = 128
+#: gcc flags of the generated C (those of the compiled DS, :mod:`cdsm_casadi.execution.runtime`)
+C_FLAGS = ("-O3", "-fno-math-errno")
+#: κ: the barrier's outward normal speed on a boundary, a share of |f − v̄| + |v̄| (see (a'))
+DEFAULT_BARRIER = 0.1
+#: the settings vector S = (β, bias axis (3,), κ)
+N_SETTINGS = 5
 
 def _np_ops():
     return backend(np.zeros(1))[0]
@@ -174,6 +202,9 @@ class _Obstacle:
 
     def _check_influence(self):
         _pos(f"{type(self).__name__}: influence", self.influence)
+        if self.space in ("S2", "SO3") and self.influence >= math.pi / 2:
+            # the graph's ψ uses sin h (no atan2): its influence band is exact only for r < π/2
+            raise ValueError(f"{type(self).__name__}: influence must be < π/2 rad, got {show(self.influence)}")
 
 
 @dataclass(frozen=True)
@@ -396,7 +427,8 @@ class GeodesicDisc(_Obstacle):
         self._check_influence()
 
     def row(self):
-        return np.concatenate([[1.0, self.influence], self.centre, [self.radius], self.angular_velocity])
+        return np.concatenate([[1.0, self.influence], self.centre, [self.radius], self.angular_velocity,
+                               [math.cos(self.radius), math.sin(self.radius)]])
 
     def moved(self, t: float):
         return replace(self, centre=_rotate(_rotvec_quat(self.angular_velocity * t), self.centre))
@@ -439,7 +471,8 @@ class ToolAxisCone(_Obstacle):
 
     def row(self):
         return np.concatenate([[1.0, self.influence], self.axis, [self.angle],
-                               [-1.0 if self.keep_within else 1.0], self.angular_velocity])
+                               [-1.0 if self.keep_within else 1.0], self.angular_velocity,
+                               [math.cos(self.angle), math.sin(self.angle)]])
 
     def moved(self, t: float):
         return replace(self, axis=_rotate(_rotvec_quat(self.angular_velocity * t), self.axis))
@@ -447,7 +480,7 @@ class ToolAxisCone(_Obstacle):
 
 #: kinds per obstacle space, in slot order: (kind, row size or None for unions)
 KINDS = {"R3": (("ellipsoid", 18), ("box", 19), ("capsules", None)),
-         "S2": (("disc", 9),), "SO3": (("cone", 10),)}
+         "S2": (("disc", 11),), "SO3": (("cone", 12),)}
 #: default slots per kind (unions: (unions, capsules per union)): the graph's fixed size
 DEFAULT_CAPACITY = {"R3": {"ellipsoid": 10, "box": 2, "capsules": (2, 6)},
                     "S2": {"disc": 10}, "SO3": {"cone": 10}}
@@ -455,8 +488,8 @@ DEFAULT_CAPACITY = {"R3": {"ellipsoid": 10, "box": 2, "capsules": (2, 6)},
 _INACTIVE = {
     "ellipsoid": np.concatenate([[0.0, 1.0], [1e3] * 3, [1.0, 0, 0, 0], [1.0] * 3, [0.0] * 6]),
     "box": np.concatenate([[0.0, 1.0], [1e3] * 3, [1.0, 0, 0, 0], [1.0] * 3, [0.0], [0.0] * 6]),
-    "disc": np.array([0.0, 0.1, 0, 0, 1, 0.1, 0, 0, 0]),
-    "cone": np.array([0.0, 0.1, 0, 0, 1, 1.0, 1.0, 0, 0, 0]),
+    "disc": np.array([0.0, 0.1, 0, 0, 1, 0.1, 0, 0, 0, math.cos(0.1), math.sin(0.1)]),
+    "cone": np.array([0.0, 0.1, 0, 0, 1, 1.0, 1.0, 0, 0, 0, math.cos(1.0), math.sin(1.0)]),
 }
 
 
@@ -524,7 +557,10 @@ def pack(space: str, capacity: dict, obstacles: Sequence) -> np.ndarray:
                 r[0] = 0.0
                 parts.append(r)
             else:
-                parts.append(_INACTIVE[kind])
+                parts.append(_INACTIVE[kind].copy())
+    # the graph takes 1/r (S², SO(3): 1/sin r, see _closed_form): a product per slot, not a division
+    for r in parts:
+        r[1] = 1.0 / (math.sin(r[1]) if space in ("S2", "SO3") else r[1])
     return np.concatenate(parts) if parts else np.zeros(0)
 
 
@@ -616,13 +652,44 @@ def _kind_function(kind, row_size):
 
 
 def _bias_direction(space, x_pos, n, th, settings):
-    if space == "R3":
-        return ca.cross(settings[1:4], n)
-    if space == "S2":
-        return ca.cross(x_pos, n)
-    # SO3: the tool axis circulating about the cone's axis, the roll about e_z removed
-    Ra = _rotmat(x_pos).T @ th[2:5]
-    return ca.vertcat(Ra[0], Ra[1], 0.0)
+    """A tangent of obstacle i's boundary at x (ℝ³ only; S² and SO(3) are written in closed form
+    in :func:`modulation_function`)."""
+    return ca.cross(settings[1:4], n)
+
+
+def _sine_distance(sgn, sn, cs, ca_, sa_):
+    """h̃ = sin h for h = sgn (θ − α) given sin θ, cos θ, cos α, sin α, continued by 2 − sin h
+    past h = π/2: no atan2, the same zero set and normal as h, monotone in h on (−π/2, π), and
+    h̃ ≥ sin r ⇔ h ≥ r for r < π/2 (so ψ(h̃ / sin r) has the same influence band as ψ(h / r))."""
+    sh = sgn * (sn * ca_ - cs * sa_)
+    ch = cs * ca_ + sn * sa_
+    return ca.if_else((ch < 0) * (sh > 0), 2.0 - sh, sh)
+
+
+def _closed_form(kind, th, x, R):
+    """(h, h̃, n, v, b) of a disc (S²) or cone (SO(3)) in closed form: h the exact geodesic
+    distance (the clearance output), h̃ :func:`_sine_distance` (what ψ and the weights use), n the
+    unit normal (|grad h| = 1 exactly: the gradient of a geodesic distance), v the material velocity
+    at x, b a tangent of the boundary (the bias direction), all in the tangent coordinates."""
+    if kind == "disc":
+        c, alpha, w = th[2:5], th[5], th[6:9]
+        xc = ca.cross(x, c)
+        sn = _gnorm(xc)                        # sin θ, θ = ∠(x, c); ≥ √_TINY2 (only at x = ±c)
+        cs = ca.dot(x, c)
+        h = ca.atan2(sn, cs) - alpha
+        ht = _sine_distance(1.0, sn, cs, th[9], th[10])
+        inv = 1.0 / sn
+        n = (cs * x - c) * inv                 # the unit tangent at x pointing away from c
+        return h, ht, n, ca.cross(w, x), -xc * inv     # b = x × n: along the boundary circle
+    # cone: b = Rᵀa (the cone's axis in body coordinates); z = R e_z, so ∠(z, a) = atan2(|e_z × b|, b_z)
+    a, ang, sgn, w = th[2:5], th[5], th[6], th[7:10]
+    b = R.T @ a
+    sn = ca.sqrt(ca.fmax(b[0] ** 2 + b[1] ** 2, _TINY2))
+    h = sgn * (ca.atan2(sn, b[2]) - ang)
+    ht = _sine_distance(sgn, sn, b[2], th[10], th[11])
+    # body angular velocity ξ turns z by R(ξ × e_z), so grad h = sgn e_z × Rᵀ grad_z ∠ = sgn (b_y, −b_x, 0)/sn
+    n = sgn / sn * ca.vertcat(b[1], -b[0], 0.0)
+    return h, ht, n, R.T @ w, ca.vertcat(b[0], b[1], 0.0)
 
 
 def modulation_function(manifold, capacity: dict | None = None) -> ca.Function:
@@ -630,9 +697,12 @@ def modulation_function(manifold, capacity: dict | None = None) -> ca.Function:
 
     x : a point of ``manifold``; f : the DS's tangent vector at x (the manifold's tangent
     coordinates); Θ : :func:`pack` of the scene (every slot's active flag, influence, pose, size
-    and velocities); S = (β, bias axis (3,)) (the bias of the saddles; the axis is used on ℝ³);
-    f_mod : the modulated tangent vector; h : each slot's defining-function value (``FAR`` for an
-    inactive slot), in slot order.
+    and velocities); S = (β, bias axis (3,), κ) (the bias of the saddles, the axis used on ℝ³; the
+    barrier's gain); f_mod : the modulated tangent vector; h : each slot's defining-function value
+    (``FAR`` for an inactive slot), in slot order.
+
+    Cost: O(K) in the number of slots K (the weights are normalised by one sum, |u| is taken once,
+    S² and SO(3) normals are closed forms with one shared rotation matrix).
     """
     space = space_of(manifold)
     cap = _norm_capacity(space, capacity)
@@ -640,67 +710,77 @@ def modulation_function(manifold, capacity: dict | None = None) -> ca.Function:
     x, f = ca.SX.sym("x", npt), ca.SX.sym("f", ntg)
     slots = _slots(space, cap)
     nth = sum(n * size for _, n, size in slots)
-    TH, S = ca.SX.sym("theta", nth), ca.SX.sym("settings", 4)
+    TH, S = ca.SX.sym("theta", nth), ca.SX.sym("settings", N_SETTINGS)
     # the obstacle space's point and the DS velocity in its orthonormal coordinates
+    Rx = _rotmat(x[0:4]) if isinstance(manifold, (SE3, SO3)) else None
     if isinstance(manifold, SE3):
-        Rx = _rotmat(x[0:4])
         pos, u_f = x[4:7], Rx @ f[3:6]
     else:
         pos, u_f = x, f
-    hs, gs, vs, dts, ths, infl, on = [], [], [], [], [], [], []
+    hs, hts, ns, vs, bs, inv_r, on = [], [], [], [], [], [], []
     off = 0
     for kind, n, size in slots:
         if n == 0 or size <= 3:
             continue
-        F = _kind_function(kind, size)
+        F = _kind_function(kind, size) if space == "R3" else None
         for _ in range(n):
             th = TH[off:off + size]
             off += size
-            h, g, v, dh = F(pos, th)
-            hs.append(h), gs.append(g), vs.append(v), dts.append(dh), ths.append(th)
-            infl.append(th[1]), on.append(th[0] > 0.5)
+            if F is None:
+                h, ht, nrm, v, b = _closed_form(kind, th, x, Rx)
+            else:
+                h, g, v, dh = F(pos, th)
+                ht = h
+                gn = _gnorm(g)
+                nrm = g / gn
+                if kind == "capsules":   # the normal part set to the boundary's true normal speed
+                    v = v + (-dh / gn - ca.dot(v, nrm)) * nrm
+                # (rigid kinds: −∂h/∂t / |grad h| = n·v already)
+                b = _bias_direction(space, pos, nrm, th, S)
+                b = b - ca.dot(b, nrm) * nrm
+            hs.append(h), hts.append(ht), ns.append(nrm), vs.append(v), bs.append(b)
+            inv_r.append(th[1]), on.append(th[0])
     K = len(hs)
     if K == 0:
         return ca.Function("obstacle_mod", [x, f, TH, S], [f, ca.SX(0, 1)], ["x", "f", "theta", "settings"],
                            ["f_mod", "h"])
-    ns, psis = [], []
+    # ψ (the active flag is 0 or 1: a product, not a branch), and the sum-normalised weights
+    psis = []
     for i in range(K):
-        ns.append(gs[i] / _gnorm(gs[i]))
-        s = ca.fmin(ca.fmax(hs[i] / infl[i], 0.0), 1.0)
-        psis.append(ca.if_else(on[i], (1.0 - s) ** 2, 0.0))
-    hc = [ca.fmax(h, _HMIN) for h in hs]
-    a = []
-    for i in range(K):
-        w = 1.0
-        for j in range(K):
-            if j != i:
-                w = w * hc[j] / (hc[j] + psis[j] * hc[i])
-        a.append(w * psis[i])
-    # velocities with their normal part the boundary's true normal speed
+        s = ca.fmin(ca.fmax(hts[i] * inv_r[i], 0.0), 1.0)
+        psis.append(on[i] * (1.0 - s) ** 2)
+    e = [psis[i] / ca.fmax(hts[i], _HMIN) for i in range(K)]
+    esum = e[0]
+    for i in range(1, K):
+        esum = esum + e[i]
+    inv_e = 1.0 / ca.fmax(esum, _TINY2)
+    a = [psis[i] * e[i] * inv_e for i in range(K)]
     vbar = 0
     for i in range(K):
-        vn = -dts[i] / _gnorm(gs[i])
-        vi = vs[i] - ca.dot(vs[i], ns[i]) * ns[i] + vn * ns[i]
-        vbar = vbar + a[i] * vi
-    u = u_f - vbar
-    beta = S[0]
+        vbar = vbar + a[i] * vs[i]
+    u0 = u_f - vbar
+    nu = _gnorm(u0)
+    beta, kappa = S[0], S[4]
+    bias_gain = beta / (4.0 * nu)
+    speed = nu + ca.sqrt(ca.dot(vbar, vbar))
+    u = u0
+    push = 0
     for i in range(K):
         un = ca.dot(u, ns[i])
-        nu = _gnorm(u)
-        b = _bias_direction(space, pos, ns[i], ths[i], S)
-        b = b - ca.dot(b, ns[i]) * ns[i]
-        bias = beta * a[i] * (nu - un) ** 2 / (4.0 * nu) * b
-        u = (1.0 + a[i]) * u - 2.0 * a[i] * un * ns[i] + bias
+        un0 = ca.dot(u0, ns[i])
+        u = (1.0 + a[i]) * u - (2.0 * a[i] * un) * ns[i] + (a[i] * bias_gain * (nu - un0) ** 2) * bs[i]
+        push = push + (a[i] * psis[i]) * ns[i]
     # the change, added to f: beyond every influence distance it is exactly 0, so f_mod = f bit for bit
-    du = (u + vbar) - u_f
+    du = (u + vbar + (kappa * speed) * push) - u_f
     if isinstance(manifold, SE3):
         f_mod = ca.vertcat(f[0:3], f[3:6] + Rx.T @ du)
     elif space == "S2":
         f_mod = f + du - ca.dot(du, x) * x
     else:
         f_mod = f + du
-    H = ca.vertcat(*[ca.if_else(on[i], hs[i], FAR) for i in range(K)])
-    return ca.Function("obstacle_mod", [x, f, TH, S], [f_mod, H], ["x", "f", "theta", "settings"], ["f_mod", "h"])
+    H = ca.vertcat(*[ca.if_else(on[i] > 0.5, hs[i], FAR) for i in range(K)])
+    return ca.Function("obstacle_mod", [x, f, TH, S], [f_mod, H], ["x", "f", "theta", "settings"], ["f_mod", "h"],
+                       {"cse": True})
 
 
 _COMPILED: dict = {}
@@ -717,7 +797,7 @@ def compiled_modulation(manifold, capacity=None, compile: bool = True):
         Fb = F.map("obstacle_mod_batch", "serial", BATCH, [], [])
         if compile:
             try:
-                lib = compile_cached([F, Fb], f"obstacles_{space}", flags=("-O2",))
+                lib = compile_cached([F, Fb], f"obstacles_{space}", flags=C_FLAGS)
                 F, Fb = lib["obstacle_mod"], lib["obstacle_mod_batch"]
             except CompilerNotFoundError:
                 pass
@@ -744,6 +824,8 @@ class ObstacleDS:
     bias : β of the tangential bias that moves trajectories off the saddles (0: the plain
         modulation)
     bias_axis : ℝ³ / SE(3): the world axis the bias circulates about (default vertical)
+    barrier : κ, the outward speed on a boundary as a share of |f − v̄| + |v̄| (default
+        :data:`DEFAULT_BARRIER`; 0: the plain modulation, impenetrable in continuous time only)
     compile : compiled C (default) or CasADi's VM
 
     ``ods(x)`` (x one point or (B, *point_shape)), ``ods(x, obstacles)`` for another scene,
@@ -752,7 +834,7 @@ class ObstacleDS:
     """
 
     def __init__(self, ds, obstacles: Sequence = (), capacity: dict | None = None, bias: float = 0.2,
-                 bias_axis=(0.0, 0.0, 1.0), compile: bool = True):
+                 bias_axis=(0.0, 0.0, 1.0), barrier: float = DEFAULT_BARRIER, compile: bool = True):
         M = getattr(ds, "manifold", None)
         if M is None or not callable(ds):
             raise ValueError("ObstacleDS: ds must be a DS of this library (a .manifold and ds(x))")
@@ -772,8 +854,11 @@ class ObstacleDS:
         if not (math.isfinite(bias) and bias >= 0):
             raise ValueError(f"ObstacleDS: bias must be ≥ 0 and finite, got {show(bias)}")
         self.bias = float(bias)
+        if not (isinstance(barrier, (int, float, np.floating)) and math.isfinite(barrier) and barrier >= 0):
+            raise ValueError(f"ObstacleDS: barrier must be ≥ 0 and finite, got {show(barrier)}")
+        self.barrier = float(barrier)
         ax = _vec("ObstacleDS: bias_axis", bias_axis, 3)
-        self.settings = np.concatenate([[self.bias], ax])
+        self.settings = np.concatenate([[self.bias], ax, [self.barrier]])
         self._single, self._batch = compiled_modulation(M, cap, compile)
         self._fs = BufferedFunction(self._single)
         self._fb = BufferedFunction(self._batch)

@@ -44,7 +44,7 @@ from ...core._io import atomic_write_text
 from ...core.messages import show
 from ...curves.curve import BezierCurve
 from ...extensions.ds import CurveDS
-from ...extensions.obstacles import (FAR, Box, Capsule, Ellipsoid, GeodesicDisc, ObstacleDS, ToolAxisCone,
+from ...extensions.obstacles import (C_FLAGS, FAR, Box, Capsule, Ellipsoid, GeodesicDisc, ObstacleDS, ToolAxisCone,
                                      modulation_function)
 from ...geometry.manifolds import SE3, SO3, Sphere
 from ..plotting import plot_sphere, save_figure
@@ -100,141 +100,8 @@ def goal(name: str) -> np.ndarray:
             "SE3": np.array([1.0, 0, 0, 0, 0.3, 0.0, 0.0])}[name]
 
 
-def _unit(rng, n=None):
-    v = rng.normal(size=(3,) if n is None else (n, 3))
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def _angle(a, b):
-    return float(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b)))
-
-
-# -- random scenes ---------------------------------------------------------------------------
-def _sample_times(move):
-    return np.linspace(0.0, move, 9)
-
-
-def _sequential(rng, n, make_one, compatible, tries=200):
-    """n obstacles drawn one at a time, each redrawn until it is compatible with those placed."""
-    for _ in range(50):
-        placed = []
-        for _ in range(n):
-            for _ in range(tries):
-                o = make_one()
-                if compatible(o, placed):
-                    placed.append(o)
-                    break
-            else:
-                break
-        if len(placed) == n:
-            return placed
-    return None
-
-
-def _disc_compatible(o, placed, move, start, g):
-    """Apart from the goal (0.03 rad), the start (at t = 0) and the other discs (0.05) at all times."""
-    for t in _sample_times(move):
-        c = o.moved(t).centre
-        if _angle(c, g) < o.radius + 0.03 or (t == 0 and _angle(c, start) < o.radius + 0.03):
-            return False
-        if any(_angle(c, p.moved(t).centre) < o.radius + p.radius + 0.05 for p in placed):
-            return False
-    return True
-
-
-def _s2_scene(rng, n, move, start, path=None):
-    """Discs apart from one another by 0.05 rad and from the goal and start (at t = 0) by 0.03."""
-    g = goal("S2")
-
-    def one():
-        c = _unit(rng)
-        if path is not None and rng.uniform() < ON_PATH:      # on the free path, give or take
-            c = path[rng.integers(len(path))] + rng.normal(0, 0.1, 3)
-            c /= np.linalg.norm(c)
-        elif _angle(c, g) > 1.9:
-            c = Sphere().exp(g, Sphere().log(g, c) * (rng.uniform(0.2, 1.9) / _angle(c, g)))
-        return GeodesicDisc(c, rng.uniform(0.08, 0.2), _unit(rng) * rng.uniform(0.0, 0.3), influence=0.15)
-    return _sequential(rng, n, one, lambda o, pl: _disc_compatible(o, pl, move, start, g))
-
-
-def _tool_axis(q):
-    return SO3().act(q, np.array([0.0, 0, 1.0]))
-
-
-def _so3_scene(rng, n, move, start, path=None):
-    """Keep-out cones on the tool axis (apart by 0.05 rad); with probability ½ the first one keeps
-    the axis within 60–80° of the vertical (start and goal inside it by 0.05 rad, no keep-out
-    cone within 0.05 of its boundary)."""
-    zg, zs = _tool_axis(goal("SO3")), _tool_axis(start)
-    up = np.array([0.0, 0, 1.0])
-    within = None
-    if rng.uniform() < 0.5:
-        within = ToolAxisCone(up, math.radians(rng.uniform(60, 80)), keep_within=True, influence=0.15)
-        if _angle(zg, up) > within.angle - 0.05 or _angle(zs, up) > within.angle - 0.05:
-            within = None
-
-    def one():
-        a = _unit(rng)
-        if path is not None and rng.uniform() < ON_PATH:
-            a = _tool_axis(path[rng.integers(len(path))]) + rng.normal(0, 0.1, 3)
-            a /= np.linalg.norm(a)
-        elif _angle(a, zg) > 1.6:
-            a = Sphere().exp(zg, Sphere().log(zg, a) * (rng.uniform(0.2, 1.6) / _angle(a, zg)))
-        return ToolAxisCone(a, rng.uniform(0.1, 0.25), keep_within=False,
-                            angular_velocity=_unit(rng) * rng.uniform(0.0, 0.3), influence=0.15)
-
-    def ok(o, placed):
-        d = GeodesicDisc(o.axis, o.angle, o.angular_velocity)
-        if not _disc_compatible(d, [GeodesicDisc(p.axis, p.angle, p.angular_velocity) for p in placed], move, zs, zg):
-            return False
-        return within is None or all(_angle(d.moved(t).centre, up) < within.angle - d.radius - 0.05
-                                     for t in _sample_times(move))
-    obs = _sequential(rng, n - (within is not None), one, ok)
-    return None if obs is None else ([within] if within is not None else []) + obs
-
-
-def _se3_shape(rng, path=None):
-    c = np.array([rng.uniform(-0.3, 0.5), rng.uniform(-0.35, 0.35), rng.uniform(-0.25, 0.25)])
-    if path is not None and rng.uniform() < ON_PATH:
-        c = path[rng.integers(len(path))][4:] + rng.normal(0, 0.04, 3)
-    v = _unit(rng) * rng.uniform(0.0, 0.1)
-    kind = rng.integers(4)
-    q = SO3().random_point(rng)
-    q = q * np.sign(q[0] + 1e-300)
-    if kind == 0:
-        r = rng.uniform(0.05, 0.1)
-        return Ellipsoid(c, np.full(3, r), velocity=v, influence=0.08), r
-    if kind == 1:
-        ax = rng.uniform(0.05, 0.1, 3)
-        return Ellipsoid(c, ax, q, velocity=v, influence=0.08), float(ax.max())
-    if kind == 2:
-        e = rng.uniform(0.03, 0.07, 3)
-        rho = float(rng.choice([0.0, 0.01]))
-        return Box(c, e, rounding=rho, wxyz=q, velocity=v, influence=0.08), float(np.linalg.norm(e) + rho)
-    d = _unit(rng) * rng.uniform(0.03, 0.08)
-    r = rng.uniform(0.03, 0.06)
-    return Capsule(c - d, c + d, r, v, influence=0.08), float(np.linalg.norm(d) + r)
-
-
 def _centre(o):
     return o.centre if hasattr(o, "centre") else 0.5 * (o.starts[0] + o.ends[0])
-
-
-def _se3_scene(rng, n, move, start, path=None):
-    """Shapes apart by 3 cm (bounding balls) from one another, the goal and the start."""
-    g, s0 = goal("SE3")[4:], start[4:]
-
-    def ok(new, placed):
-        o, r = new
-        for t in _sample_times(move):
-            c = _centre(o.moved(t))
-            if np.linalg.norm(c - g) < r + 0.03 or (t == 0 and np.linalg.norm(c - s0) < r + 0.03):
-                return False
-            if any(np.linalg.norm(c - _centre(p.moved(t))) < r + rp + 0.03 for p, rp in placed):
-                return False
-        return True
-    shapes = _sequential(rng, n, lambda: _se3_shape(rng, path), ok)
-    return None if shapes is None else [o for o, _ in shapes]
 
 
 def random_starts(name, rng, n):
@@ -251,19 +118,208 @@ def random_starts(name, rng, n):
     return M.exp(np.broadcast_to(p0, (n,) + p0.shape), v)
 
 
+# -- random scenes (batch rejection sampling) ------------------------------------------------------
+#: the times at which the obstacles' separation is checked, over the motion (9 samples of ``move``)
+N_TIMES = 9
+#: candidates drawn per pending scene and round, rounds per obstacle before a scene starts over
+CANDIDATES, ROUNDS = 8, 25
+
+
+def _sample_times(move):
+    return np.linspace(0.0, move, N_TIMES)
+
+
+def _units(rng, shape):
+    v = rng.normal(size=tuple(shape) + (3,))
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _angles(a, b):
+    """∠(a, b) along the last axis (broadcast)."""
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+
+
+def _turned(c, w, times):
+    """c (P, 3) turned by the rotations exp(t ω) (ω (P, 3)) at each time: (P, T, 3) (Rodrigues)."""
+    th = np.linalg.norm(w, axis=-1)[:, None] * times[None]                 # (P, T)
+    k = w / np.maximum(np.linalg.norm(w, axis=-1, keepdims=True), 1e-300)
+    kc = np.cross(k, c)[:, None]
+    kd = np.sum(k * c, axis=-1)[:, None, None]
+    return (c[:, None] * np.cos(th)[..., None] + kc * np.sin(th)[..., None]
+            + k[:, None] * kd * (1 - np.cos(th))[..., None])
+
+
+def _towards(g, c, lo, hi, rng):
+    """c (P, 3) farther than ``hi`` from the unit vector g moved along the geodesic from g to an
+    angle U(lo, hi) (the others unchanged)."""
+    far = _angles(c, g) > hi
+    d = c - np.sum(c * g, axis=-1, keepdims=True) * g
+    d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
+    phi = rng.uniform(lo, hi, len(c))[:, None]
+    return np.where(far[:, None], np.cos(phi) * g + np.sin(phi) * d, c)
+
+
+def _on_path(rng, paths, sigma):
+    """Points of each scene's free path (``paths`` (P, L, 3), the obstacle space's point) plus
+    N(0, σ²) noise."""
+    i = rng.integers(paths.shape[1], size=len(paths))
+    return paths[np.arange(len(paths)), i] + rng.normal(0, sigma, (len(paths), 3))
+
+
+def _draw_discs(rng, g, paths, lo_hi, radius, speed):
+    """Disc-like candidates on the unit sphere (S² discs, tool-axis cones): centre (P, 3), radius,
+    angular velocity; 70 % of them on the free path (σ = 0.1), the rest within ``lo_hi[1]`` of g."""
+    P = len(paths)
+    c = _units(rng, (P,))
+    on = rng.uniform(size=P) < ON_PATH
+    cp = _on_path(rng, paths, 0.1)
+    cp /= np.linalg.norm(cp, axis=-1, keepdims=True)
+    c = np.where(on[:, None], cp, _towards(g, c, lo_hi[0], lo_hi[1], rng))
+    r = rng.uniform(*radius, P)
+    w = _units(rng, (P,)) * rng.uniform(*speed, P)[:, None]
+    return {"centre": c, "radius": r, "w": w}
+
+
+def _draw_shapes(rng, paths):
+    """SE(3) candidates (P of them): kind 0 ball, 1 ellipsoid, 2 box, 3 capsule; the bounding-ball
+    radius ``radius``, centre, velocity and the shape's parameters."""
+    P = len(paths)
+    c = np.stack([rng.uniform(-0.3, 0.5, P), rng.uniform(-0.35, 0.35, P), rng.uniform(-0.25, 0.25, P)], 1)
+    on = rng.uniform(size=P) < ON_PATH
+    c = np.where(on[:, None], _on_path(rng, paths, 0.04), c)
+    v = _units(rng, (P,)) * rng.uniform(0.0, 0.1, P)[:, None]
+    kind = rng.integers(4, size=P)
+    q = SO3().random_point(rng, P)
+    q = q * np.sign(q[:, :1] + 1e-300)
+    ball = rng.uniform(0.05, 0.1, P)
+    ax = rng.uniform(0.05, 0.1, (P, 3))
+    e = rng.uniform(0.03, 0.07, (P, 3))
+    rho = rng.choice([0.0, 0.01], P)
+    d = _units(rng, (P,)) * rng.uniform(0.03, 0.08, P)[:, None]
+    rc = rng.uniform(0.03, 0.06, P)
+    radius = np.select([kind == 0, kind == 1, kind == 2, kind == 3],
+                       [ball, ax.max(1), np.linalg.norm(e, axis=1) + rho, np.linalg.norm(d, axis=1) + rc])
+    return {"centre": c, "radius": radius, "v": v, "kind": kind, "q": q, "ball": ball, "ax": ax, "e": e,
+            "rho": rho, "d": d, "rc": rc}
+
+
+def _se3_object(p, k):
+    c, v, kind = p["centre"][k], p["v"][k], int(p["kind"][k])
+    if kind == 0:
+        return Ellipsoid(c, np.full(3, p["ball"][k]), velocity=v, influence=0.08)
+    if kind == 1:
+        return Ellipsoid(c, p["ax"][k], p["q"][k], velocity=v, influence=0.08)
+    if kind == 2:
+        return Box(c, p["e"][k], rounding=float(p["rho"][k]), wxyz=p["q"][k], velocity=v, influence=0.08)
+    return Capsule(c - p["d"][k], c + p["d"][k], p["rc"][k], v, influence=0.08)
+
+
+class _Space:
+    """What the rejection test needs per manifold: the obstacle space's distance, the margins
+    (goal and start, between obstacles), the centres' motion."""
+
+    def __init__(self, name):
+        self.name = name
+        self.sphere = name != "SE3"
+        self.m_end, self.m_pair = (0.03, 0.05) if self.sphere else (0.03, 0.03)
+
+    def dist(self, a, b):
+        return _angles(a, b) if self.sphere else np.linalg.norm(a - b, axis=-1)
+
+    def track(self, p, times):
+        if self.sphere:
+            return _turned(p["centre"], p["w"], times)
+        return p["centre"][:, None] + p["v"][:, None] * times[None, :, None]
+
+
+def _tool_axis(q):
+    return SO3().act(q, np.array([0.0, 0, 1.0]))
+
+
 def random_scenes(name, n_obstacles, n_scenes, rng, move=2.0):
-    """(starts (N, *point_shape), scenes: a list of N obstacle lists at t = 0)."""
-    make = {"S2": _s2_scene, "SO3": _so3_scene, "SE3": _se3_scene}[name]
+    """(starts (N, *point_shape), scenes: a list of N obstacle lists at t = 0).
+
+    Batch rejection sampling: every pending scene draws ``CANDIDATES`` candidates per round for
+    its next obstacle and keeps the first that is apart from the goal, the start (at t = 0) and the
+    obstacles placed (at the ``N_TIMES`` sample times of the motion); a scene with no fit after
+    ``ROUNDS`` rounds starts over from a new start. S²: discs (0.05 rad apart, 0.03 from the goal
+    and start); SO(3): tool-axis cones (the same on the tool axis's sphere; with probability ½ the
+    first one keeps the axis within 60–80° of the vertical, start and goal inside it by 0.05 rad and
+    no keep-out cone within 0.05 of its boundary); SE(3): bounding balls 3 cm apart.
+    """
     ds = curve_ds(name)
-    starts, scenes = [], []
-    while len(scenes) < n_scenes:
-        x0 = random_starts(name, rng, 1)[0]
-        path = ds.rollout(x0, 0.02, 60)[5:50]
-        sc = make(rng, n_obstacles, move, x0, path)
-        if sc is not None:
-            starts.append(x0)
-            scenes.append(sc)
-    return np.stack(starts), scenes
+    sp = _Space(name)
+    times = _sample_times(move)
+    g_full = goal(name)
+    g = _tool_axis(g_full) if name == "SO3" else (g_full[4:] if name == "SE3" else g_full)
+    up = np.array([0.0, 0, 1.0])
+    starts = np.empty((n_scenes,) + tuple(ds.manifold.point_shape))
+    params: list = [None] * n_scenes          # per scene: (list of candidate dicts, index) per slot
+    within = np.full(n_scenes, np.nan)        # SO(3): the keep-within cone's angle (NaN: none)
+    todo = np.arange(n_scenes)
+    while todo.size:
+        B = todo.size
+        x0 = random_starts(name, rng, B)
+        starts[todo] = x0
+        path = ds.rollout(x0, 0.02, 60)[:, 5:50]
+        s0 = _tool_axis(x0) if name == "SO3" else (x0[:, 4:] if name == "SE3" else x0)
+        paths = _tool_axis(path) if name == "SO3" else (path[..., 4:] if name == "SE3" else path)
+        n_free = np.full(B, n_obstacles)
+        if name == "SO3":
+            ang = np.radians(rng.uniform(60, 80, B))
+            ok = (rng.uniform(size=B) < 0.5) & (_angles(g, up) <= ang - 0.05) & (_angles(s0, up) <= ang - 0.05)
+            within[todo] = np.where(ok, ang, np.nan)
+            n_free = n_free - ok
+        C = np.full((B, n_obstacles, N_TIMES, 3), np.nan)     # placed centres over time
+        R = np.zeros((B, n_obstacles))
+        chosen = [[] for _ in range(B)]
+        failed = np.zeros(B, bool)
+        for j in range(n_obstacles):
+            need = np.where(~failed & (n_free > j))[0]
+            for _ in range(ROUNDS):
+                if need.size == 0:
+                    break
+                P = np.repeat(need, CANDIDATES)
+                if name == "SE3":
+                    p = _draw_shapes(rng, paths[P])
+                else:
+                    lim = 1.6 if name == "SO3" else 1.9
+                    rad = (0.1, 0.25) if name == "SO3" else (0.08, 0.2)
+                    p = _draw_discs(rng, g, paths[P], (0.2, lim), rad, (0.0, 0.3))
+                Ct = sp.track(p, times)                                   # (P, T, 3)
+                r = p["radius"]
+                good = np.all(sp.dist(Ct, g) >= r[:, None] + sp.m_end, axis=1)
+                good &= sp.dist(Ct[:, 0], s0[P]) >= r + sp.m_end
+                if j:
+                    dd = sp.dist(Ct[:, None], C[P, :j])                   # (P, j, T)
+                    good &= np.all(dd >= r[:, None, None] + R[P, :j, None] + sp.m_pair, axis=(1, 2))
+                if name == "SO3":
+                    wa = within[todo[P]]
+                    good &= np.isnan(wa) | np.all(_angles(Ct, up) < (wa - r - 0.05)[:, None], axis=1)
+                good = good.reshape(-1, CANDIDATES)
+                hit = good.any(1)
+                first = good.argmax(1)
+                for b, k in zip(need[hit], np.arange(need.size)[hit] * CANDIDATES + first[hit]):
+                    C[b, j], R[b, j] = Ct[k], r[k]
+                    chosen[b].append((p, k))
+                need = need[~hit]
+            failed[need] = True
+        for b in np.where(~failed)[0]:
+            params[todo[b]] = chosen[b]
+        todo = todo[failed]
+    scenes = []
+    for i, ch in enumerate(params):
+        if name == "SE3":
+            sc = [_se3_object(p, k) for p, k in ch]
+        elif name == "S2":
+            sc = [GeodesicDisc(p["centre"][k], float(p["radius"][k]), p["w"][k], influence=0.15) for p, k in ch]
+        else:
+            sc = [ToolAxisCone(p["centre"][k], float(p["radius"][k]), keep_within=False, angular_velocity=p["w"][k],
+                               influence=0.15) for p, k in ch]
+            if np.isfinite(within[i]):
+                sc = [ToolAxisCone(up, float(within[i]), keep_within=True, influence=0.15)] + sc
+        scenes.append(sc)
+    return starts, scenes
 
 
 def scenes_at(ods, scenes, t, move, theta0=None):
@@ -362,7 +418,7 @@ def query_cost(name, n_points=1000, repeats=20):
     both = ca.Function(f"bench_obs_{name}_mod", [x, P, TH], [mod(x, f, TH, ods.settings)[0]])
     A = alone.map(f"{alone.name()}_map", "serial", n_points, [1], [])
     Bf = both.map(f"{both.name()}_map", "serial", n_points, [1, 2], [])
-    lib = compile_cached([A, Bf], f"bench_obstacles_{name}", flags=("-O2",))
+    lib = compile_cached([A, Bf], f"bench_obstacles_{name}", flags=C_FLAGS)
     X = random_starts(name, rng, n_points)
     cols = ca.DM(X.T)
     Pv = ca.DM(ds.param_vector)
