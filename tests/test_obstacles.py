@@ -373,3 +373,34 @@ def test_random_scenes_keep_their_separation_rules(name):
                 assert np.all(pair[~np.eye(10, dtype=bool)] >= 0.05 - 1e-12)
         ods = ObstacleDS(bo.curve_ds(name), sc, capacity=bo.CAPACITY[name])
         assert ods.clearance(x0).min() > 0
+
+
+#: the SO(3) scene of the first bench (seed 0, 3 cones, scene 220) that went inside by 9.6e-6 rad: a point
+#: pressed against a turning cone while sliding along it. (start, cones)
+_PENETRATING_SO3 = \
+    ([0.8420629646993291, 0.5239031951242019, 0.1141735115318673, 0.05847918334682302],
+     [{'angle': 1.3336549953381003,
+       'angular_velocity': [0.0, 0.0, 0.0],
+       'axis': [0.0, 0.0, 1.0],
+       'influence': 0.15,
+       'keep_within': True},
+      {'angle': 0.1796599483248683,
+       'angular_velocity': [-0.0416840836408436, 0.037087315755812734, 0.2484445956478285],
+       'axis': [0.2910846393203056, -0.7475912981916656, 0.5969731850090653],
+       'influence': 0.15,
+       'keep_within': False},
+      {'angle': 0.2446061059897139,
+       'angular_velocity': [-0.08119137634717447, -0.17718085591413102, -0.032677437385880706],
+       'axis': [0.15361108744573673, -0.36952132734753335, 0.9164374623775784],
+       'influence': 0.15,
+       'keep_within': False}])
+
+
+def test_the_barrier_keeps_the_worst_so3_scene_outside():
+    start, cones = _PENETRATING_SO3
+    scene = [ToolAxisCone(**c) for c in cones]
+    ods = ObstacleDS(bo.curve_ds("SO3"), [], capacity=bo.CAPACITY["SO3"])
+    at = bo.theta_schedule(ods, [scene], 500, bo.DT, 2.0)
+    _, hmin = ods.rollout(np.array([start]), bo.DT, 500, obstacles_at=at, return_clearance=True)
+    # held against the turning cone it rests near κ r / 2 ≈ 7 mm, far above the O(dt²) drift
+    assert hmin.min() > 1e-3, hmin.min()

@@ -80,8 +80,9 @@ With the bound above (ψ² ≥ 0.3 for h ≤ r/4) h_{k+1} ≥ 0 whenever h_k ≥
 (the first a step shorter than the influence band, the second the barrier outrunning the step's
 second-order drift). Without the barrier (κ = 0) the second cannot hold: a point held on a boundary
 (pressed into it at a saddle, or pushed by a moving obstacle) has h → 0 geometrically while the
-O(dt²) drift stays, and it goes inside by ~dt² A (measured: 6 of 9000 bench scenes, by ≤ 2.5e-6 m,
-all on SE(3); ``tests/test_obstacles.py`` keeps such scenes). With κ = 0.1 such a point rests at
+O(dt²) drift stays, and it goes inside by ~dt² A (measured: 6 of 9000 bench scenes twice, SO(3)
+cones by ≤ 1.7e-5 rad — pressed against a turning cone while sliding along it — and SE(3) saddles
+by ≤ 2.5e-6 m; ``tests/test_obstacles.py`` keeps the worst). With κ = 0.1 such a point rests at
 h ≈ κ r / 2 instead (≈ 3 mm for r = 8 cm). The conditions are not checked at run time (A needs the
 obstacles' and the DS's rates); the bench counts penetrations over 1000s of rollouts at dt = 0.01.
 (b) *Continuity*: f_mod is continuous (C¹ where f, the defining functions and their gradients

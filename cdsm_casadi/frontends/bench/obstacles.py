@@ -10,9 +10,9 @@ runs), with 1, 3 and 10 moving obstacles (:mod:`cdsm_casadi.extensions.obstacles
   gripper position, the rotation of the twist untouched.
 
 The obstacles move for ``--move`` seconds (default 2 s) and then stop, so the goal is reachable in
-every scene: scenes are drawn (by rejection) so that the start is outside every obstacle, no
-obstacle ever covers the goal, and obstacles stay apart from one another (the modulation's
-assumption) over the whole motion. Each scene is rolled out with dt = 0.01 (``--steps`` steps)
+every scene: scenes are drawn (batch rejection sampling, :func:`random_scenes`: seconds for 1000)
+so that the start is outside every obstacle, no obstacle ever covers the goal, and obstacles stay
+apart from one another (the modulation's assumption) over the whole motion. Each scene is rolled out with dt = 0.01 (``--steps`` steps)
 and compared with the DS's rollout without obstacles from the same start:
 
 * penetrations: scenes in which some state has h < 0 for some obstacle (must be 0);
