@@ -132,7 +132,7 @@ __all__ = ["Ball", "Capsule", "CapsuleUnion", "Box", "Ellipsoid", "GeodesicDisc"
 #: a squared norm below this is "zero" for the guarded normalisations (only reached inside an
 #: obstacle or at points whose modulation weight is 0)
 _TINY2 = 1e-24
-#: h clamped from below in the weights (keeps h_j / (h_j + ψ_j h_i) finite on a boundary)
+#: h clamped from below in the weights (keeps ψ_i / h_i finite on a boundary)
 _HMIN = 1e-12
 #: the value given for an inactive slot's h in the clearance output
 FAR = 1e9
