@@ -13,7 +13,7 @@ import argparse
 import numpy as np
 
 import cdsm_casadi as cd
-from cdsm_casadi import damping as dm
+from cdsm_casadi.extensions import damping as dm
 
 
 def main(argv=None) -> int:

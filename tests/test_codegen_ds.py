@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import cdsm_casadi as cd
-from cdsm_casadi import codegen
+from cdsm_casadi.execution import codegen
 from cdsm_casadi.evaluators.evaluator import EvaluatorMismatch, load_casadi_functions, load_evaluator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])

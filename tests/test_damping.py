@@ -6,7 +6,7 @@ import pytest
 import scipy.linalg as sla
 
 import cdsm_casadi as cd
-from cdsm_casadi import damping as dm
+from cdsm_casadi.extensions import damping as dm
 
 
 # ------------------------------------------------------------------------------ fixtures --
@@ -324,7 +324,7 @@ def test_generated_damping_retargets_without_recompiling(se3_vds_c, se3_task):
 
 def test_damping_fallback_without_library(se3_vds, tmp_path):
     """No compiled library: the CasADi fallback gives the same damping, re-targets the same way."""
-    from cdsm_casadi import codegen
+    from cdsm_casadi.execution import codegen
     vds, _ = se3_vds
     codegen.generate(vds, tmp_path, name="vfb", compile=False)
     with pytest.warns(UserWarning, match="falling back"):

@@ -191,7 +191,7 @@ def test_generated_evaluator_follows_a_new_curves_timing(tmp_path, compiled):
     given explicitly is kept instead."""
     import warnings
 
-    from cdsm_casadi import codegen
+    from cdsm_casadi.execution import codegen
     angle = cd.fit_curve(M, cd.datasets.lasa_s2("Angle"), 6, end="mean")
     sine = cd.fit_curve(M, cd.datasets.lasa_s2("Sine"), 6, end="mean")
     ds = cd.CurveDS(angle, duration=1.5, **GAINS)
@@ -214,7 +214,7 @@ def test_generated_evaluator_follows_a_new_curves_timing(tmp_path, compiled):
 
 
 def test_set_curve_keeps_a_given_phase(tmp_path):
-    from cdsm_casadi import codegen
+    from cdsm_casadi.execution import codegen
     angle = cd.fit_curve(M, cd.datasets.lasa_s2("Angle"), 6, end="mean")
     sine = cd.fit_curve(M, cd.datasets.lasa_s2("Sine"), 6, end="mean")
     limit = cd.PhaseCurve.identity(angle.timing.n_segments, 2.0)      # "given": not the curve's own

@@ -20,7 +20,8 @@ import pytest
 from conftest import random_bezier_curve
 
 import cdsm_casadi as cd
-from cdsm_casadi import _io, codegen
+from cdsm_casadi.core import _io
+from cdsm_casadi.execution import codegen
 from cdsm_casadi import datasets as D
 from cdsm_casadi.extensions.damping import LogEuclideanSPDCurve
 

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import cdsm_casadi as cd
-from cdsm_casadi import damping as dm
+from cdsm_casadi.extensions import damping as dm
 from cdsm_casadi.evaluators.evaluator import load_evaluator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])

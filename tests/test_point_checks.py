@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 import cdsm_casadi as cd
-from cdsm_casadi import codegen
-from cdsm_casadi import damping as dm
+from cdsm_casadi.execution import codegen
+from cdsm_casadi.extensions import damping as dm
 from cdsm_casadi.core._layout import CANONICALIZE_TOL, POINT_TOL, spd_code
 from cdsm_casadi.evaluators.evaluator import load_evaluator
 

@@ -223,7 +223,7 @@ def test_sphere_segment_series_tables(z):
     forms written with numpy's cos/sin. C and S (9 terms) are compared up to z = 1 (truncation
     < 1e-16 there), S' (10 terms) and S'' (12 terms) up to z = 4 (truncation < 1e-15)."""
     from cdsm_casadi.core._ops import polyval
-    from cdsm_casadi import projection as sp
+    from cdsm_casadi.symbolic import projection as sp
     q = np.sqrt(z)
     C, S = np.cos(q), np.sin(q) / q
     d1 = (C - S) / (2 * z)

@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from cdsm_casadi import SPD, linalg
+from cdsm_casadi import SPD
+from cdsm_casadi.geometry import linalg
 from cdsm_casadi.geometry.manifolds import spd as spd_module
 
 # -- tolerances ------------------------------------------------------------------------------

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 import cdsm_casadi as cd
-from cdsm_casadi import damping as dm
-from cdsm_casadi import codegen
+from cdsm_casadi.extensions import damping as dm
+from cdsm_casadi.execution import codegen
 from cdsm_casadi.evaluators.evaluator import load_evaluator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
