@@ -81,6 +81,7 @@ nav:
       - Timing: timing.md
       - Variable damping: damping.md
       - Passive control: passive.md
+      - Obstacles: obstacles.md
       - Deployment in C: deploy.md
   - Robots:
       - Franka Panda: franka.md
