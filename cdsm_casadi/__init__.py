@@ -61,7 +61,7 @@ Data:
 
 Names are imported on first use, so ``load_evaluator`` works without CasADi installed.
 
-Layers, one folder each (each imports only from those below it; README "What is where",
+Layers, one folder each (each imports only from those below it; docs/layout.md,
 tests/test_layers.py)::
 
     7 frontends/   cli, skill (skill_common, skill_kinds), recordings, rosbag, report, plotting,

@@ -94,7 +94,7 @@ KINDS = ("generic", "small", "near", "equal", "cut")
 # iterate δs away ties to rounding with a converged one while ½ φ'' δs² ≤ 2·phi_ulps·ε·σ_φ, so
 # the phase is resolved to
 #     δs ≤ 2 √(phi_ulps · ε · σ_φ / φ'')          (≈ 1e-8 on S² for φ'' ≈ 10)
-# (README "Warm-started rollouts": "its own ~1e-8 phase resolution"), whichever of the tying
+# (docs/design.md "Warm-started rollouts": "its own ~1e-8 phase resolution"), whichever of the tying
 # iterates the projection keeps (assumed: one of the Newton iterates converged, as 4 exact steps
 # from the grid's bracket do on these curves). A bound on the phase, computed from the curve at
 # hand, not a measurement: it holds under every BLAS kernel (the fitted curve changes in its

@@ -186,7 +186,7 @@ def test_s2_text_files_converge_with_defaults(tmp_path):
 
 @pytest.mark.parametrize("compiled", [True, False], ids=["ctypes", "fallback"])
 def test_generated_evaluator_follows_a_new_curves_timing(tmp_path, compiled):
-    """The README's flow: a default DS generated, then ``set_curve`` with another fitted curve:
+    """The documented flow (docs/timing.md): a default DS generated, then ``set_curve`` with another fitted curve:
     the evaluator runs that curve's own timing (as ``CurveDS(new)`` does); a speed-limit phase
     given explicitly is kept instead."""
     import warnings

@@ -4,7 +4,7 @@
   as ``cdsm_casadi.problems`` and ``cdsm_casadi.sim``);
 * no private name (one leading underscore) imported from another module of the package;
 * each module imports only from its own layer or the layers below it; a module's layer is its
-  folder (:data:`LAYERS`, lowest first; the README's "What is where" draws them), and no module
+  folder (:data:`LAYERS`, lowest first; docs/layout.md draws them), and no module
   lies outside the layer folders (the package's ``__init__`` and the top-level folders
   ``problems/`` and ``sim/`` aside: :data:`OUTSIDE`);
 * a function-level import only for an optional dependency imported lazily, with a comment

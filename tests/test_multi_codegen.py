@@ -258,7 +258,7 @@ def test_generate_load_set_curves_without_recompile(s2, tmp_path):
 
 
 def _run_c(prog, directory, name):
-    """Compile ``prog`` against ``directory/name.h`` and ``libname.so`` with the README's link line
+    """Compile ``prog`` against ``directory/name.h`` and ``libname.so`` with the documented link line (docs/deploy.md)
     (``-I<dir> -L<dir> -lname -lm -Wl,-rpath,<dir>``, -Wall -Werror), run it, return its stdout."""
     import subprocess
     exe = directory / f"{prog.stem}_exe"
@@ -472,7 +472,7 @@ int main(void) {
 
 
 def test_checked_c_api_return_codes(s2, tmp_path):
-    """A C program linked as the README says (-lNAME): NAME_query_checked / NAME_rollout_checked
+    """A C program linked as docs/deploy.md says (-lNAME): NAME_query_checked / NAME_rollout_checked
     give the unchecked results bit for bit on good inputs and the documented codes for a norm-2
     point, the zero vector, NaN, inf, bad dt and n, NULL pointers and non-finite H; a rollout
     whose state goes non-finite, or that its check refuses, stops and says how many steps it

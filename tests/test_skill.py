@@ -331,7 +331,7 @@ def _copy(skill_dir, tmp_path, name="sk"):
 
 
 def _self_sha256(info: dict) -> str:
-    """skill.json's own sha256, as the README defines it: of the canonical JSON of its dict
+    """skill.json's own sha256, as docs/quickstart.md defines it: of the canonical JSON of its dict
     without the key "sha256" (keys sorted, no spaces)."""
     rest = {k: v for k, v in info.items() if k != "sha256"}
     return hashlib.sha256(json.dumps(rest, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
@@ -639,7 +639,7 @@ def _edit_line(text: str, i: int, new: str) -> str:
 
 
 def test_the_evaluator_from_c(r2_skill, tmp_path):
-    """The README's C path: the skill's header, library and params file, from a C program; the
+    """The documented C path (docs/deploy.md): the skill's header, library and params file, from a C program; the
     parameter file checked by r2ds_read_params (count and CRC-32): a corrupted one is refused
     with its code, and never evaluated."""
     cc = shutil.which("gcc") or shutil.which("cc")

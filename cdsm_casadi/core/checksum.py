@@ -21,7 +21,7 @@ The parameter file (``NAME_params.txt`` of a skill, :func:`params_text`): one nu
 
     # cdsm-params n=<number of values> crc32=0x<8 lowercase hex digits>
 
-A reader that reads exactly n numbers and stops (the README's C loop before this line existed)
+A reader that reads exactly n numbers and stops (the C loop of docs/deploy.md before this line existed)
 is unaffected; ``numpy.loadtxt`` skips the line as a comment.
 
 C: :func:`params_c_header` and :func:`params_c_source` give a generated library (the single

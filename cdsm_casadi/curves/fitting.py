@@ -375,7 +375,7 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
         ``CurveDS`` of ``duration`` = the demos' duration runs the curve in T × duration and a
         start from rest leaves at the moving demos' pace instead of crawling through the rest
         that the default spreads over the curve's start (it does not wait the rest out: worse
-        time-aligned figures on LASA, README "Human-aware timing"). False: no timing
+        time-aligned figures on LASA, docs/timing.md, "Starts from rest"). False: no timing
     c1 : ``"dexp"`` (exact C¹, default) or ``"transport"`` (the paper's form)
     hessian : ``"gauss-newton"`` (fast) or ``"exact"`` (reference)
     compile : compile the NLP functions to C (cached on disk) for speed

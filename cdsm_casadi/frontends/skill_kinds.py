@@ -18,7 +18,7 @@ file against skill.json's sha256, then the files against each other.
     it splits only at a merge-height gap ≥ 2.5 between groups ≥ 0.3 median path lengths apart):
     one group → ``"one"``, several → ``"groups"``. Why that rule: one curve through demos of
     several modes runs between them (LASA multimodal: spatial distance 0.0467 against 0.0073 for
-    a curve per group, README "Several curves"); within one mode a curve per demo is 3.4× closer
+    a curve per group, docs/benchmarks.md "Several curves on LASA S²"); within one mode a curve per demo is 3.4× closer
     to each demo but costs 5× per query, which ``--curves each`` asks for explicitly.
     Several curves: the skill holds ``curves.json`` (the curves, the far curves, the groups and
     bundles), skill.json's ``"multi"`` (the MultiCurveDS settings) and the generated multi-curve
@@ -91,7 +91,7 @@ from .skill_common import (FIT_LOCK, FLAGS, PERTURBATION, RERUN, SKILL_FORMAT, S
 CURVES = ("one", "each", "groups", "auto")
 #: segments of a speed limit's phase curve (fit_phase's default; cdsm bench phase)
 PHASE_SEGMENTS = 10
-#: phases of the damping statistics, segments of the damping schedule (README "Variable damping")
+#: phases of the damping statistics, segments of the damping schedule (docs/damping.md)
 DAMPING_PHASES = 50
 DAMPING_SEGMENTS = 4
 #: the multi-curve library's flags (MultiCurveDS.generate's)
