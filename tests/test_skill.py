@@ -64,6 +64,17 @@ def write_csv(path, header, rows, sep=","):
     return path
 
 
+def r2_demo_files(folder):
+    """Three noisy ℝ² demos (minimum-jerk timing, 40/50/60 samples over 2 s) as CSVs in ``folder``."""
+    rng = np.random.default_rng(3)
+    for k in range(3):
+        t = np.linspace(0, 2, 40 + 10 * k)
+        s = 10 * (t / 2) ** 3 - 15 * (t / 2) ** 4 + 6 * (t / 2) ** 5
+        p = np.column_stack([(1 - s) * (1.0 + 0.1 * k), (1 - s) * np.sin(2 * s + k * 0.2)])
+        write_csv(folder / f"d{k}.csv", ["time", "px", "py"], np.column_stack([t, p + 1e-3 * rng.normal(size=p.shape)]))
+    return folder
+
+
 def se3_files(folder, order: str = "xyzw", named: bool = True, lengths=(40, 50, 60), flips=()):
     """One CSV per demo; quaternion columns in ``order``; ``named``: qx.. names, else q0..q3.
     ``flips``: (demo, row) pairs from which on the quaternion's sign is flipped."""
@@ -276,13 +287,7 @@ def test_spd_entries(tmp_path):
 @pytest.fixture(scope="module")
 def r2_skill(tmp_path_factory):
     """An ℝ² skill with its compiled evaluator (a quick C build, cached by source hash)."""
-    tmp = tmp_path_factory.mktemp("r2")
-    rng = np.random.default_rng(3)
-    for k in range(3):
-        t = np.linspace(0, 2, 40 + 10 * k)
-        s = 10 * (t / 2) ** 3 - 15 * (t / 2) ** 4 + 6 * (t / 2) ** 5
-        p = np.column_stack([(1 - s) * (1.0 + 0.1 * k), (1 - s) * np.sin(2 * s + k * 0.2)])
-        write_csv(tmp / f"d{k}.csv", ["time", "px", "py"], np.column_stack([t, p + 1e-3 * rng.normal(size=p.shape)]))
+    tmp = r2_demo_files(tmp_path_factory.mktemp("r2"))
     out = tmp / "skill"
     return fit_skill([tmp], "R2", out, segments=SEG, name="r2ds"), tmp
 

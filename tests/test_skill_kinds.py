@@ -22,7 +22,7 @@ from cdsm_casadi.evaluators.multi_evaluator import MultiEvaluator
 from cdsm_casadi.extensions.damping import VariableDampingDS
 from cdsm_casadi.frontends.skill import SkillError, fit_skill, read_skill
 from conftest import TOL
-from test_skill import write_csv
+from test_skill import r2_demo_files
 
 SEG = 3
 NAME = "r2k"
@@ -35,14 +35,7 @@ SPEED_ROUNDING = 1e-12
 @pytest.fixture(scope="module")
 def demos_dir(tmp_path_factory):
     """Three ℝ² demos (the layout of test_skill.py's r2 skill: its compiled NLPs are reused)."""
-    tmp = tmp_path_factory.mktemp("r2k")
-    rng = np.random.default_rng(3)
-    for k in range(3):
-        t = np.linspace(0, 2, 40 + 10 * k)
-        s = 10 * (t / 2) ** 3 - 15 * (t / 2) ** 4 + 6 * (t / 2) ** 5
-        p = np.column_stack([(1 - s) * (1.0 + 0.1 * k), (1 - s) * np.sin(2 * s + k * 0.2)])
-        write_csv(tmp / f"d{k}.csv", ["time", "px", "py"], np.column_stack([t, p + 1e-3 * rng.normal(size=p.shape)]))
-    return tmp
+    return r2_demo_files(tmp_path_factory.mktemp("r2k"))
 
 
 KINDS = {"each": dict(curves="each"), "vmax": dict(v_max=0.5), "damping": dict(damping=True),

@@ -43,7 +43,6 @@ Layer 7 (front ends).
 """
 from __future__ import annotations
 
-import datetime
 import os
 import re
 import shutil
@@ -59,7 +58,7 @@ from ..core.checksum import file_sha256, params_h_text, params_text, parse_param
 from ..core.debris import owner_tag, remove_stale
 from ..core.messages import show
 from ..core.progress import Steps
-from ..curves.curve import curve_from_file_dict, manifold_to_dict
+from ..curves.curve import curve_from_file_dict
 from ..curves.fitting import fit_curve
 from ..evaluators.evaluator import load_evaluator
 from ..execution.codegen import generate
@@ -72,7 +71,7 @@ from .report import write_report
 from .skill_common import FIT_LOCK as _FIT_LOCK
 from .skill_common import LIB_TEMP as _LIB_TEMP  # noqa: F401
 from .skill_common import RERUN as _RERUN
-from .skill_common import MAX_START_EXTENSION, start_extension  # noqa: F401 (re-exported)
+from .skill_common import MAX_START_EXTENSION, base_info, start_extension  # noqa: F401 (re-exported)
 from .skill_common import (FLAGS, N_ROLLOUTS, P_TOL, PERTURBATION, SKILL_FORMAT, SKILL_VERSION, Skill,  # noqa: F401
                            SkillError, perturbed_starts, skill_sha256)
 from .skill_common import check_params as _check_params
@@ -256,29 +255,18 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
         fit = {k: curve.info.get(k) for k in ("status", "iterations", "objective", "residual_mean",
                                               "residual_rms", "n_samples", "time_build", "time_solve",
                                               "time_total")}
-        info = {
-            "format": SKILL_FORMAT, "version": SKILL_VERSION, "name": name,
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "cdsm_casadi": __version__,
-            "manifold": manifold, "manifold_spec": manifold_to_dict(M), "manifold_name": M.name,
-            "segments": int(segments), "length_scale": L,
-            "gains": {"k_tc": gains[0], "k_nc": gains[1], "k_g": gains[2], "duration": T},
-            "extension": ext,      # the virtual extension's phase length (None: one segment), start_extension
-            "quaternion": rec.columns.quat, "columns": rec.columns.to_dict(), "time_unit": time_unit,
-            "source": rec.source,
-            "data": [{"file": Path(r.path).name, "path": r.path, "sha256": r.sha256, "demo": r.label,
-                      "rows_used": int(r.points.shape[0]), "rows_dropped": len(r.dropped),
-                      "dropped": [list(d) for d in r.dropped[:20]], "sign_flips": r.sign_flips,
-                      "renormalized": r.renormalized, "duration": r.duration} for r in rec.recordings],
-            "fit": fit, "residuals": residuals,
-            "rollouts": {"dt": dt, "steps": n_steps, "starts": starts.reshape(len(starts), -1).tolist(),
-                         "final_distance_to_goal": final, "perturbation": PERTURBATION},
+        info = base_info(name=name, manifold=manifold, M=M, segments=segments, L=L,
+                         gains={"k_tc": gains[0], "k_nc": gains[1], "k_g": gains[2], "duration": T},
+                         extension=ext, rec=rec, time_unit=time_unit, fit=fit, residuals=residuals,
+                         rollouts={"dt": dt, "steps": n_steps, "starts": starts.reshape(len(starts), -1).tolist(),
+                                   "final_distance_to_goal": final}, version=__version__)
+        info.update({
             "curve": {"file": "curve.json", "sha256": file_sha256(staging / "curve.json")},
             "evaluator": None if not evaluator else {
                 "name": name, "manifest": f"{name}.json", "library": f"lib{name}.so", "build": built,
                 "params": f"{name}_params.txt", "params_header": f"{name}_params.h",
                 "flags": list(FLAGS)},
-        }
+        })
         if report:
             steps.run("writing report.html", write_report, staging / "report.html", info, curve, ds, rec,
                       rollouts)

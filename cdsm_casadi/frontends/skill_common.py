@@ -12,6 +12,7 @@ Layer 7 (front ends).
 from __future__ import annotations
 
 import ctypes
+import datetime
 import hashlib
 import json
 import os
@@ -32,7 +33,7 @@ from ..core.codegen_util import compile_c, find_compiler
 from ..core.debris import TAG_PATTERN, owner_tag, remove_stale_once
 from ..core.progress import Steps
 from ..curves.fitting import karcher_mean
-from ..curves.curve import BezierCurve
+from ..curves.curve import BezierCurve, manifold_to_dict
 from ..extensions.ds import CurveDS
 from .recordings import Recordings
 
@@ -252,3 +253,28 @@ def start_extension(M, curve, demos) -> float | None:
     if ext <= 1.0 / curve.n_segments:
         return None
     return min(ext, MAX_START_EXTENSION)
+
+
+def base_info(*, name: str, manifold: str, M, segments: int, L, gains: dict, extension, rec: Recordings,
+              time_unit: str, fit: dict, residuals, rollouts: dict, version: str) -> dict:
+    """The keys every skill.json has (a fit of any kind; the callers add their own): format,
+    version, name, creation time, the library's version, the manifold, the gains, the virtual
+    extension, the recordings' columns, source and per-file figures, the fit, residuals and the
+    report's rollouts (``rollouts``: dt, steps, starts (N, d), final distances)."""
+    return {
+        "format": SKILL_FORMAT, "version": SKILL_VERSION, "name": name,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "cdsm_casadi": version,
+        "manifold": manifold, "manifold_spec": manifold_to_dict(M), "manifold_name": M.name,
+        "segments": int(segments), "length_scale": L,
+        "gains": gains,
+        "extension": extension,      # the virtual extension's phase length (None: one segment), start_extension
+        "quaternion": rec.columns.quat, "columns": rec.columns.to_dict(), "time_unit": time_unit,
+        "source": rec.source,
+        "data": [{"file": Path(r.path).name, "path": r.path, "sha256": r.sha256, "demo": r.label,
+                  "rows_used": int(r.points.shape[0]), "rows_dropped": len(r.dropped),
+                  "dropped": [list(x) for x in r.dropped[:20]], "sign_flips": r.sign_flips,
+                  "renormalized": r.renormalized, "duration": r.duration} for r in rec.recordings],
+        "fit": fit, "residuals": residuals,
+        "rollouts": {**rollouts, "perturbation": PERTURBATION},
+    }

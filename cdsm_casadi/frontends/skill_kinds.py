@@ -53,7 +53,6 @@ Layer 7 (front ends).
 """
 from __future__ import annotations
 
-import datetime
 import math
 import shutil
 import time
@@ -67,7 +66,7 @@ from ..core._io import CurveFileError, atomic_write_json, atomic_write_text, get
 from ..core.checksum import file_sha256, params_h_text, params_text, parse_params_text
 from ..core.debris import owner_tag, remove_stale
 from ..core.messages import show
-from ..curves.curve import curve_from_file_dict, manifold_to_dict
+from ..curves.curve import curve_from_file_dict
 from ..curves.fitting import fit_curve
 from ..curves.phase import PhaseInfeasible, fit_phase
 from ..evaluators.evaluator import load_evaluator
@@ -82,8 +81,8 @@ from ..extensions.grouping import group_demos, resolve_bundles
 from ..extensions.multi import MultiCurveDS, fit_curves
 from ..geometry import linalg
 from .report import write_report
-from .skill_common import start_extension
-from .skill_common import (FIT_LOCK, FLAGS, PERTURBATION, RERUN, SKILL_FORMAT, SKILL_VERSION, Skill, SkillError,
+from .skill_common import base_info, start_extension
+from .skill_common import (FIT_LOCK, FLAGS, RERUN, Skill, SkillError,
                            check_params, compile_cached, debris_pattern, publish, read_json, skill_sha256,
                            verified_bytes, perturbed_starts)
 
@@ -351,25 +350,14 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
                 built = compile_cached(staging, name, steps, files=[f"{name}.c", f"{name}.h"], flags=MULTI_FLAGS)
                 P = np.concatenate(model.parameter_list)
                 atomic_write_text(staging / f"{name}_params.txt", params_text(P))
-        info = {
-            "format": SKILL_FORMAT, "version": SKILL_VERSION, "name": name,
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "cdsm_casadi": __version__,
-            "manifold": manifold, "manifold_spec": manifold_to_dict(M), "manifold_name": M.name,
-            "segments": int(segments), "length_scale": L,
-            "gains": {"k_tc": k_tc, "k_nc": k_nc, "k_g": k_g, "duration": duration},
-            "extension": ext,
+        info = base_info(name=name, manifold=manifold, M=M, segments=segments, L=L,
+                         gains={"k_tc": k_tc, "k_nc": k_nc, "k_g": k_g, "duration": duration},
+                         extension=ext, rec=rec, time_unit=time_unit, fit=fit, residuals=residuals,
+                         rollouts={"dt": dt, "steps": n_steps, "starts": starts.reshape(len(starts), -1).tolist(),
+                                   "final_distance_to_goal": final}, version=__version__)
+        info.update({
             "kind": {"curves": mode, "requested": opts.curves, "rule": rule, "n_curves": len(curves),
                      "v_max": opts.v_max, "damping": damping_info is not None},
-            "quaternion": rec.columns.quat, "columns": rec.columns.to_dict(), "time_unit": time_unit,
-            "source": rec.source,
-            "data": [{"file": Path(r.path).name, "path": r.path, "sha256": r.sha256, "demo": r.label,
-                      "rows_used": int(r.points.shape[0]), "rows_dropped": len(r.dropped),
-                      "dropped": [list(x) for x in r.dropped[:20]], "sign_flips": r.sign_flips,
-                      "renormalized": r.renormalized, "duration": r.duration} for r in rec.recordings],
-            "fit": fit, "residuals": residuals,
-            "rollouts": {"dt": dt, "steps": n_steps, "starts": starts.reshape(len(starts), -1).tolist(),
-                         "final_distance_to_goal": final, "perturbation": PERTURBATION},
             "curve": {"file": curve_file, "sha256": file_sha256(staging / curve_file)},
             "timing": timing,
             "damping": None if damping_info is None else {"file": DAMPING_FILE, **damping_info},
@@ -383,7 +371,7 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
                 "params": f"{name}_params.txt", "params_header": f"{name}_params.h" if mode == "one" else None,
                 "flags": list(FLAGS if mode == "one" else MULTI_FLAGS),
                 "format": "cdsm-evaluator" if mode == "one" else "cdsm-multi-evaluator/4"},
-        }
+        })
         if report:
             steps.run("writing report.html", write_report, staging / "report.html", info, curves[0], model, rec,
                       rollouts, curves=None if mode == "one" else (curves, groups))
