@@ -55,7 +55,6 @@ import numpy as np
 from .. import __version__
 from ..core._io import CurveFileError, atomic_write_json, atomic_write_text, check_format, get_key, load_json
 from ..core.checksum import file_sha256, params_h_text, params_text, parse_params_text
-from ..core.debris import owner_tag, remove_stale
 from ..core.messages import show
 from ..core.progress import Steps
 from ..curves.curve import curve_from_file_dict
@@ -71,12 +70,11 @@ from .report import write_report
 from .skill_common import FIT_LOCK as _FIT_LOCK
 from .skill_common import LIB_TEMP as _LIB_TEMP  # noqa: F401
 from .skill_common import RERUN as _RERUN
-from .skill_common import MAX_START_EXTENSION, base_info, start_extension  # noqa: F401 (re-exported)
+from .skill_common import MAX_START_EXTENSION, base_info, new_staging, start_extension  # noqa: F401 (re-exported)
 from .skill_common import (FLAGS, N_ROLLOUTS, P_TOL, PERTURBATION, SKILL_FORMAT, SKILL_VERSION, Skill,  # noqa: F401
                            SkillError, perturbed_starts, skill_sha256)
 from .skill_common import check_params as _check_params
 from .skill_common import compile_cached as _compile_cached
-from .skill_common import debris_pattern as _debris_pattern
 from .skill_common import is_skill as _is_skill
 from .skill_common import publish as _publish
 from .skill_common import read_json as _json
@@ -233,13 +231,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
               f"{curve.info['residual_mean']:.3g}; {len(starts)} rollouts from perturbed starts end "
               f"≤ {max(final):.2g} from the goal after {n_steps} steps of {dt:.3g} s")
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    for gone in remove_stale(out.parent, _debris_pattern(out.name)):    # what killed fits left
-        steps.say(f"removed {gone.name}/, left by a fit that did not finish (its process has ended)")
-    staging = out.with_name(f".{out.name}.staging-{owner_tag()}")
-    if staging.exists():
-        shutil.rmtree(staging)
-    staging.mkdir()
+    staging = new_staging(out, steps)
     try:
         curve.save(staging / "curve.json")
         built = None

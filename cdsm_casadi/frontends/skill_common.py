@@ -30,7 +30,7 @@ import numpy as np
 from ..core._build import cache_dir
 from ..core._io import CurveFileError
 from ..core.codegen_util import compile_c, find_compiler
-from ..core.debris import TAG_PATTERN, owner_tag, remove_stale_once
+from ..core.debris import TAG_PATTERN, owner_tag, remove_stale, remove_stale_once
 from ..core.progress import Steps
 from ..curves.fitting import karcher_mean
 from ..curves.curve import BezierCurve, manifold_to_dict
@@ -278,3 +278,16 @@ def base_info(*, name: str, manifold: str, M, segments: int, L, gains: dict, ext
         "fit": fit, "residuals": residuals,
         "rollouts": {**rollouts, "perturbation": PERTURBATION},
     }
+
+
+def new_staging(out: Path, steps: Steps) -> Path:
+    """An empty staging folder beside ``out`` (``.<name>.staging-<owner tag>``; published by
+    :func:`publish`), after removing what fits killed part-way left there (said through ``steps``)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for gone in remove_stale(out.parent, debris_pattern(out.name)):    # what killed fits left
+        steps.say(f"removed {gone.name}/, left by a fit that did not finish (its process has ended)")
+    staging = out.with_name(f".{out.name}.staging-{owner_tag()}")
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir()
+    return staging

@@ -64,7 +64,6 @@ import numpy as np
 from .. import __version__
 from ..core._io import CurveFileError, atomic_write_json, atomic_write_text, get_key
 from ..core.checksum import file_sha256, params_h_text, params_text, parse_params_text
-from ..core.debris import owner_tag, remove_stale
 from ..core.messages import show
 from ..curves.curve import curve_from_file_dict
 from ..curves.fitting import fit_curve
@@ -81,9 +80,9 @@ from ..extensions.grouping import group_demos, resolve_bundles
 from ..extensions.multi import MultiCurveDS, fit_curves
 from ..geometry import linalg
 from .report import write_report
-from .skill_common import base_info, start_extension
+from .skill_common import base_info, new_staging, start_extension
 from .skill_common import (FIT_LOCK, FLAGS, RERUN, Skill, SkillError,
-                           check_params, compile_cached, debris_pattern, publish, read_json, skill_sha256,
+                           check_params, compile_cached, publish, read_json, skill_sha256,
                            verified_bytes, perturbed_starts)
 
 #: what ``--curves`` takes
@@ -317,13 +316,7 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
     steps.say(f"fit: {fit['status']}, mean residual {fit['residual_mean']:.3g}; {len(starts)} rollouts from "
               f"perturbed starts end ≤ {max(final):.2g} from the goal after {n_steps} steps of {dt:.3g} s")
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    for gone in remove_stale(out.parent, debris_pattern(out.name)):
-        steps.say(f"removed {gone.name}/, left by a fit that did not finish (its process has ended)")
-    staging = out.with_name(f".{out.name}.staging-{owner_tag()}")
-    if staging.exists():
-        shutil.rmtree(staging)
-    staging.mkdir()
+    staging = new_staging(out, steps)
     try:
         built = None
         if mode == "one":
