@@ -49,7 +49,7 @@ from . import se3np
 from .arm import ArmTracker, RingGeometry, arm_curve, curve_vector_from_poses, key_poses
 from .passive_loop import LoopPassiveController, PassiveSettings
 from .person import (OTHER_ARM, PARTS, BodyShape, ClearanceRecorder, OtherHand, Person, franka_spheres,
-                     smoothstep as _smooth, sphere_capsule)
+                     smoothstep as _smooth, sphere_capsule_fast)
 from .controller import ControllerGains, ImpedanceController, PandaSim, external_torque, solve_ik
 from .dsgen import PROJECTION_LENGTH_SCALE, dressing_evaluator
 from .robot import Panda, load_panda
@@ -562,6 +562,7 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
     active = ~spheres.exempt()
     slow_rows = np.array([g in ("wrist", "gripper") for g in spheres.groups])
     other_cols = np.array([p in OTHER_ARM for p in PARTS])
+    slow_ix = np.ix_(np.flatnonzero(slow_rows), np.flatnonzero(other_cols))   # the slowdown's pairs
     av = cfg.avoidance
     kp_known = tracker.keypoints.copy()
     caps = person.capsules(kp_known, 0.0)
@@ -647,23 +648,26 @@ def run_case(case: Case, config: DressingConfig = DressingConfig(), evaluator=No
         nu = J @ v                                     # LOCAL (v, ω)
         # the person: the known one for the avoidance, the true one for the record
         p0 = clock()
+        fresh = k == 0
         if k % cam_every == 0:
-            caps = person.capsules(kp_known, t)
+            caps, fresh = person.capsules(kp_known, t), True
         cs = spheres.centres(data)
         tau_av, rho_p = None, 1.0
         if true_static is None or k == 0:            # the true person (the record), unless it never moves
-            true_caps = person.capsules(case.arm(t), t)
+            true_caps, fresh = person.capsules(case.arm(t), t), True
         if av is not None:                           # the known person and the true one, one call
             m = len(caps[2])
-            dall, nall = sphere_capsule(cs, spheres.radii, *(np.concatenate([u, w]) for u, w in zip(caps, true_caps)))
+            if fresh:
+                both = tuple(np.concatenate([u, w]) for u, w in zip(caps, true_caps))
+            dall, nall = sphere_capsule_fast(cs, spheres.radii, *both)
             dcl, ncl = dall[:, :m], nall[:, :m]
             tau_av = av.torque(model, data, spheres, cs, dcl, ncl, active, v)
-            rho_p = av.slow(float(dcl[np.ix_(slow_rows, other_cols)].min()))
+            rho_p = av.slow(float(dcl[slow_ix].min()))
             av_ticks += tau_av is not None
             rp_rec[k] = rho_p
             clr.record(dall[:, m:])
         else:
-            clr.record(sphere_capsule(cs, spheres.radii, *true_caps)[0])
+            clr.record(sphere_capsule_fast(cs, spheres.radii, *true_caps)[0])
         t_person += clock() - p0
         c1 = clock()
         # 3. DS + damping, one generated-C call: D(x) f(x), D, nominal f, dist(x, π(x)), s̃, π(x)

@@ -73,7 +73,7 @@ from .dsgen import dressing_evaluator
 from .mobile import (CHASSIS_SIZE, COLLISION_PAIRS, HOME_TOOL_XYZ, MobileRobot, arm_ik, base_pose, load_mobile,
                      with_base)
 from .person import (OTHER_ARM, PARTS, BodyShape, ClearanceRecorder, OtherHand, Person, box_capsules,
-                     kinova_spheres, smoothstep as _smooth, sphere_capsule)
+                     kinova_spheres, smoothstep as _smooth, sphere_capsule_fast)
 from .mobile_control import QPGains, VelocityQP
 from cdsm_casadi.core.messages import show
 from cdsm_casadi.extensions.budget import VelocityBudget, distance_to_keypoints
@@ -300,7 +300,7 @@ def person_rows(av: MobileAvoidance, robot: MobileRobot, spheres, data, caps, ca
     a, b, r = caps
     va, vb = caps_vel
     cs = spheres.centres(data)
-    d, n, s = sphere_capsule(cs, spheres.radii, a, b, r, with_param=True)
+    d, n, s = sphere_capsule_fast(cs, spheres.radii, a, b, r, with_param=True)
     lz = CHASSIS_SIZE[2]
     d_ch, p_ch, n_ch = box_capsules(CHASSIS_SIZE, (base_R, base_t + base_R @ np.array([0.0, 0.0, lz / 2])), a, b, r)
     G = np.zeros((av.rows, model.nv))
@@ -648,7 +648,7 @@ def run_mobile_case(case: MobileCase, config: MobileConfig = MobileConfig(), eva
             pd_rec[ik] = distance_to_keypoints(x[4:], kp_rec[ic - 1])
             p0 = clock()                                        # the true clearance to the person
             caps_true = person.capsules(case.arm(t), t)
-            d_true = sphere_capsule(spheres.centres(rdata), spheres.radii, *caps_true)[0]
+            d_true = sphere_capsule_fast(spheres.centres(rdata), spheres.radii, *caps_true)[0]
             Mb = rdata.oMi[1]
             d_ch = box_capsules(CHASSIS_SIZE, (Mb.rotation, Mb.translation + Mb.rotation @ np.array(
                 [0.0, 0.0, CHASSIS_SIZE[2] / 2])), *caps_true)[0]

@@ -73,6 +73,10 @@ class PassiveSettings:
         return np.diag([self.rot_weight] * 3 + [1.0] * 3)
 
 
+_I_DISSIPATED, _I_DRAWN, _I_ENERGY, _I_RHO, _I_BETA = (INFO.index(k) for k in ("dissipated", "drawn", "energy",
+                                                                                 "rho", "beta"))
+
+
 @dataclass(frozen=True)
 class TickInfo:
     """What one tick of the loop's law did: ``level`` (s after the tick, J), ``kappa``,
@@ -119,6 +123,7 @@ class LoopPassiveController:
         self._tank = TankState.fresh(settings.tank_init, 6)
         self._prev = None        # (q, J, F, P_g) of the last tick
         self._tau = None
+        self._tau_task = None    # c Jᵀ F of the last tick
         self.scale = 1.0         # this tick's saturation scale c of the wrench
 
     def potential(self, log_to_pi: np.ndarray) -> float:
@@ -131,7 +136,8 @@ class LoopPassiveController:
         twist (ω, v); ``log_to_pi``: log_x π(x) (ω, v)."""
         model, data = self.model, self.data
         M = pin.crba(model, data, q)
-        kinetic = 0.5 * float(qdot @ (np.triu(M) + np.triu(M, 1).T) @ qdot)
+        # ½ q̇ᵀ M q̇ from the upper triangle Pinocchio fills: q̇ᵀ U q̇ − ½ Σ M_ii q̇_i²
+        kinetic = float(qdot @ np.triu(M) @ qdot) - 0.5 * float(np.diagonal(M) @ (qdot * qdot))
         Pg = float(pin.computePotentialEnergy(model, data, q))
         if self._prev is None:
             delta, port = np.zeros(6), 0.0
@@ -139,18 +145,17 @@ class LoopPassiveController:
             q0, J0, F0, P0 = self._prev
             dq = q - q0
             delta = (J0 @ dq)[SWAP]
-            tau = self._tau if self._tau is not None else J0.T @ F0[SWAP]
-            port = float((tau - J0.T @ F0[SWAP]) @ dq) - (Pg - P0)
+            # what the applied torque did beyond the held c Jᵀ F (0 when only the wrench was sent)
+            port = (0.0 if self._tau is None else float((self._tau - self._tau_task) @ dq)) - (Pg - P0)
         fc = self.k_nc * log_to_pi
         V = self.potential(log_to_pi)
         if self._fun is not None:
             F, T, info = self._fun(xdot, f, fc, V, self._tank.vector, delta, dt, None, kinetic, port)
             F, T = F.copy(), T.copy()
-            vals = dict(zip(INFO, info))
             T.flags.writeable = False
             self._tank = TankState(float(T[0]), None, T)
-            out = TickInfo(float(T[0]), float(T[4]), float(vals["dissipated"]), float(vals["drawn"]),
-                           float(vals["energy"]), float(vals["rho"]), float(vals["beta"]), port, kinetic, V)
+            out = TickInfo(float(T[0]), float(T[4]), float(info[_I_DISSIPATED]), float(info[_I_DRAWN]),
+                           float(info[_I_ENERGY]), float(info[_I_RHO]), float(info[_I_BETA]), port, kinetic, V)
         else:
             law = _SplitLaw(self.law, f, fc, V)
             F, self._tank, i = law.step(np.zeros(7), xdot, dt, self._tank, kinetic=kinetic, delta=delta, port=port)
@@ -172,10 +177,10 @@ class LoopPassiveController:
         τ_rest changed goes into the port like the rest of τ_rest."""
         tau_task = J.T @ wrench[SWAP]
         c = 1.0
-        for a, b, m in zip(tau_task, tau_rest, tau_max):
-            if a != 0.0 and abs(a + b) > m:          # a c + b within ±m, c ≤ 1
-                lim = ((m if a > 0 else -m) - b) / a
-                c = min(c, max(lim, 0.0))
+        over = (tau_task != 0.0) & (np.abs(tau_task + tau_rest) > tau_max)    # a c + b within ±m, c ≤ 1
+        if over.any():
+            a, b, m = tau_task[over], tau_rest[over], tau_max[over]
+            c = float(min(1.0, np.maximum((np.copysign(m, a) - b) / a, 0.0).min()))
         tau = np.clip(c * tau_task + tau_rest, -tau_max, tau_max)
         if c < 1.0:
             T = self._tank.vector.copy()
@@ -186,6 +191,7 @@ class LoopPassiveController:
             self._prev = (q0, J0, c * F0, P0)
         self.scale = c
         self._tau = tau
+        self._tau_task = c * tau_task
         return tau
 
 

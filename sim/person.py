@@ -212,20 +212,67 @@ def sphere_capsule(c: np.ndarray, rs: np.ndarray, a: np.ndarray, b: np.ndarray, 
     normals n (k, m, 3) from p to c (the gradient of d wrt c; (0, 0, 1) where c lies on the axis).
     """
     ab = b - a                                            # (m, 3)
-    L2 = np.einsum("mi,mi->m", ab, ab)
+    L2 = (ab * ab).sum(axis=1)
+    inv = np.divide(1.0, L2, out=np.zeros_like(L2), where=L2 > 0)
     ac = c[:, None, :] - a[None, :, :]                    # (k, m, 3)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.where(L2 > 0, np.einsum("kmi,mi->km", ac, ab) / np.where(L2 > 0, L2, 1.0), 0.0)
-    s = np.clip(s, 0.0, 1.0)
-    diff = ac - s[..., None] * ab[None]
-    nd = np.sqrt(np.einsum("kmi,kmi->km", diff, diff))
-    ok = nd > 1e-12
-    n = np.zeros_like(diff)
-    n[..., 2] = 1.0
-    n[ok] = diff[ok] / nd[ok][:, None]
+    s = np.clip((ac * ab).sum(axis=2) * inv, 0.0, 1.0)
+    diff = ac - s[..., None] * ab
+    nd = np.sqrt((diff * diff).sum(axis=2))
+    n = diff / np.maximum(nd, 1e-12)[..., None]
+    tiny = nd <= 1e-12
+    if tiny.any():                                        # on the axis: any unit normal, (0, 0, 1)
+        n[tiny] = (0.0, 0.0, 1.0)
     if with_param:
         return nd - rs[:, None] - rc[None, :], n, s
     return nd - rs[:, None] - rc[None, :], n
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_sphere_capsule(k: int, m: int):
+    """:func:`sphere_capsule` for k spheres and m capsules as generated C (the same formula, one
+    CasADi graph; cached on disk), called through preallocated buffers; None without a compiler."""
+    import casadi as ca          # lazy: CasADi only for this fast path (the sim's loops)
+    from cdsm_casadi.core._build import BufferedFunction, compile_cached
+    from cdsm_casadi.core.codegen_util import CompilerNotFoundError
+    C, A, B = ca.SX.sym("c", 3, k), ca.SX.sym("a", 3, m), ca.SX.sym("b", 3, m)
+    rs, rc = ca.SX.sym("rs", k), ca.SX.sym("rc", m)
+    d, n, sp = ca.SX(k, m), ca.SX(3, k * m), ca.SX(k, m)
+    for j in range(m):
+        ab = B[:, j] - A[:, j]
+        L2 = ca.dot(ab, ab)
+        inv = ca.if_else(L2 > 0, 1.0 / ca.fmax(L2, 1e-300), 0.0)
+        for i in range(k):
+            ac = C[:, i] - A[:, j]
+            t = ca.fmin(ca.fmax(ca.dot(ac, ab) * inv, 0.0), 1.0)
+            diff = ac - t * ab
+            nd = ca.sqrt(ca.dot(diff, diff))
+            d[i, j] = nd - rs[i] - rc[j]
+            n[:, i * m + j] = ca.if_else(nd > 1e-12, diff / ca.fmax(nd, 1e-12), ca.DM([0.0, 0.0, 1.0]))
+            sp[i, j] = t
+    fun = ca.Function(f"cdsm_sphere_capsule_{k}_{m}", [C, rs, A, B, rc], [d, n, sp])
+    try:
+        lib = compile_cached([fun], f"cdsm_sphere_capsule_{k}_{m}", flags=("-O2",))
+    except CompilerNotFoundError:
+        return None
+    return BufferedFunction(lib[fun.name()])
+
+
+def sphere_capsule_fast(c, rs, a, b, rc, with_param: bool = False):
+    """:func:`sphere_capsule` in generated C (the loops' per-tick call: ≈ 10× faster than numpy
+    for the Panda's 27 spheres against 14 capsules); numpy where there is no compiler. Returns
+    fresh arrays."""
+    k, m = len(rs), len(rc)
+    fun = _compiled_sphere_capsule(k, m)
+    if fun is None:
+        return sphere_capsule(c, rs, a, b, rc, with_param)
+    # (k, 3) row-major flattened is the (3, k) input in CasADi's column-major order
+    d, n, sp = fun(np.asarray(c, dtype=float).ravel(), rs, np.asarray(a, dtype=float).ravel(),
+                   np.asarray(b, dtype=float).ravel(), rc)
+    d = d.reshape(m, k).T.copy()                       # CasADi is column-major
+    n = n.reshape(k * m, 3).reshape(k, m, 3).copy()
+    if with_param:
+        return d, n, sp.reshape(m, k).T.copy()
+    return d, n
 
 
 def _cross(u, v):
@@ -399,10 +446,14 @@ class ClearanceRecorder:
         self.spheres = spheres
         self.parts = parts
         self.exempt = spheres.exempt(parts)
+        self._mask = np.where(self.exempt, np.inf, 0.0)          # + d: the exempt pairs out of the minima
+        self._has_exempt = bool(self.exempt.any())
         self.group_idx = {g: np.array([i for i, gg in enumerate(spheres.groups) if gg == g])
                           for g in spheres.group_names}
-        self.group = {g: np.empty(n) for g in spheres.group_names}
-        self.part = {p: np.empty(n) for p in parts}
+        self._group_rows = [(self.group_idx[g], np.empty(n)) for g in spheres.group_names]
+        self.group = {g: arr for g, (_, arr) in zip(spheres.group_names, self._group_rows)}
+        self._part = np.empty((n, len(parts)))
+        self.part = {p: self._part[:, j] for j, p in enumerate(parts)}
         self.sleeve = np.empty(n)
         self.overall = np.empty(n)
         self.contact_ticks = 0
@@ -414,17 +465,17 @@ class ClearanceRecorder:
         """Record one tick's clearances d (k, m); ``extra``: {name: (m,) clearances} of other
         robot bodies (the mobile chassis). Returns the tick's smallest non-exempt clearance."""
         k = self.k
-        dm = np.where(self.exempt, np.inf, d)
-        for g, idx in self.group_idx.items():
-            self.group[g][k] = dm[idx].min()
+        dm = d + self._mask
+        per_sphere = dm.min(axis=1)
+        for idx, arr in self._group_rows:
+            arr[k] = per_sphere[idx].min()
         per_part = dm.min(axis=0)
         if extra:
             for name, de in extra.items():
                 self.group.setdefault(name, np.full(len(self.sleeve), np.inf))[k] = de.min()
                 per_part = np.minimum(per_part, de)
-        for j, p in enumerate(self.parts):
-            self.part[p][k] = per_part[j]
-        self.sleeve[k] = d[self.exempt].min() if self.exempt.any() else np.inf
+        self._part[k] = per_part
+        self.sleeve[k] = d[self.exempt].min() if self._has_exempt else np.inf
         low = float(per_part.min())
         self.overall[k] = low
         if low <= 0.0:
@@ -437,7 +488,7 @@ class ClearanceRecorder:
                     for j in np.flatnonzero(de <= 0.0):
                         key = f"{name}-{self.parts[j]}"
                         self.contact_pairs[key] = self.contact_pairs.get(key, 0) + 1
-        if self.exempt.any() and self.sleeve[k] <= 0.0:
+        if self._has_exempt and self.sleeve[k] <= 0.0:
             self.sleeve_contact_ticks += 1
         self.k += 1
         return low

@@ -211,3 +211,20 @@ def test_mobile_cross_without_the_avoidance_comes_too_close(mobile):
     m = MD.metrics(MD.run_mobile_case(MD.mobile_cases()["cross"], MD.MobileConfig(avoidance=None), evaluator=ev,
                                       robot=robot), robot)
     assert m["min_clearance_m"] < TARGET
+
+
+def test_generated_sphere_capsule_equals_numpy():
+    """The loops' generated-C clearances (sphere_capsule_fast) against the numpy formula (checked
+    above against coal and sampling): the same graph, to rounding; a zero-length capsule and a
+    centre on an axis included."""
+    from cdsm_casadi.sim.person import sphere_capsule, sphere_capsule_fast
+    rng = np.random.default_rng(0)
+    c, rs = rng.normal(size=(27, 3)), rng.uniform(0.02, 0.08, 27)
+    a = rng.normal(size=(14, 3))
+    b = a + rng.normal(size=(14, 3)) * 0.3
+    b[3] = a[3]
+    c[5] = 0.5 * (a[7] + b[7])
+    rc = rng.uniform(0.03, 0.1, 14)
+    for got, want in zip(sphere_capsule_fast(c, rs, a, b, rc, with_param=True),
+                         sphere_capsule(c, rs, a, b, rc, with_param=True)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
