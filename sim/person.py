@@ -47,9 +47,12 @@ import functools
 
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 import pinocchio as pin
 
+from cdsm_casadi.core._build import BufferedFunction, compile_cached
+from cdsm_casadi.core.codegen_util import CompilerNotFoundError
 from cdsm_casadi.core.messages import show
 
 PARTS = ("upper_arm", "forearm", "hand", "torso", "head", "other_upper", "other_forearm")
@@ -231,9 +234,6 @@ def sphere_capsule(c: np.ndarray, rs: np.ndarray, a: np.ndarray, b: np.ndarray, 
 def _compiled_sphere_capsule(k: int, m: int):
     """:func:`sphere_capsule` for k spheres and m capsules as generated C (the same formula, one
     CasADi graph; cached on disk), called through preallocated buffers; None without a compiler."""
-    import casadi as ca          # lazy: CasADi only for this fast path (the sim's loops)
-    from cdsm_casadi.core._build import BufferedFunction, compile_cached
-    from cdsm_casadi.core.codegen_util import CompilerNotFoundError
     C, A, B = ca.SX.sym("c", 3, k), ca.SX.sym("a", 3, m), ca.SX.sym("b", 3, m)
     rs, rc = ca.SX.sym("rs", k), ca.SX.sym("rc", m)
     d, n, sp = ca.SX(k, m), ca.SX(3, k * m), ca.SX(k, m)
