@@ -477,3 +477,23 @@ def random_bezier_curve(m, n_segments, rng, size=0.3, c1="dexp"):
                 ps.append(pn)
                 w2s.append(w2n)
     return BezierCurve(m, np.stack(ps), np.stack(w2s), np.stack(w3s))
+
+
+# -- the robots of the simulations (the sim extra): loaded once per session, read only ----------
+@pytest.fixture(scope="session")
+def panda():
+    """The Franka Panda of ``cdsm_casadi.sim.robot.load_panda()`` (its Pinocchio model; tests
+    make their own ``model.createData()``)."""
+    pytest.importorskip("pinocchio", reason="the sim extra (pin) is not installed")
+    pytest.importorskip("example_robot_data", reason="the sim extra (example-robot-data) is not installed")
+    from cdsm_casadi.sim.robot import load_panda       # lazy: the sim extra
+    return load_panda()
+
+
+@pytest.fixture(scope="session")
+def robot():
+    """The mobile manipulator of ``cdsm_casadi.sim.mobile.load_mobile()``."""
+    pytest.importorskip("pinocchio", reason="the sim extra (pin) is not installed")
+    pytest.importorskip("example_robot_data", reason="the sim extra (example-robot-data) is not installed")
+    from cdsm_casadi.sim.mobile import load_mobile     # lazy: the sim extra
+    return load_mobile()

@@ -27,7 +27,7 @@ scipy_optimize = pytest.importorskip("scipy.optimize")
 from cdsm_casadi.sim import se3np  # noqa: E402
 from cdsm_casadi.sim.controller import twist_local_to_ds  # noqa: E402
 from cdsm_casadi.sim.mobile import (BASE_V_MAX, CHASSIS_SIZE, COLLISION_PAIRS, MOUNT_XYZ, base_pose,  # noqa: E402
-                        collision_rows, collision_rows_batched, load_mobile, random_configuration,
+                        collision_rows, collision_rows_batched, random_configuration,
                         with_base)
 from cdsm_casadi.sim.mobile_control import QPGains, VelocityQP, random_problem  # noqa: E402
 from cdsm_casadi.sim.dressing import ArmMotion  # noqa: E402
@@ -39,11 +39,6 @@ FD_STEP = 1e-6
 FD_TOL = 1e-7          # central differences, O(h²) + rounding/h ≈ 1e-10
 QP_TOL = 1e-5          # vs SLSQP (ftol 1e-14): its own accuracy is the limit
 N_RANDOM = 40
-
-
-@pytest.fixture(scope="module")
-def robot():
-    return load_mobile()
 
 
 @pytest.fixture(scope="module")

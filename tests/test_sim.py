@@ -18,15 +18,9 @@ from cdsm_casadi.sim.arm import ArmTracker, RingGeometry, arm_curve, check_keypo
 from cdsm_casadi.sim.controller import (ControllerGains, ImpedanceController, PandaSim, external_torque,  # noqa: E402
                             twist_ds_to_local, twist_local_to_ds)
 from cdsm_casadi.sim.dressing import ARM_NOMINAL, DressingConfig, Push, VariableDamping, cases, metrics, run_case  # noqa: E402
-from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
 TOL = 1e-9
 M = SE3(length_scale=0.1)
-
-
-@pytest.fixture(scope="module")
-def panda():
-    return load_panda()
 
 
 DAMPING = VariableDamping(0.5, 2.0, 0.05)

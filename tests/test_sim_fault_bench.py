@@ -15,7 +15,6 @@ import numpy as np  # noqa: E402
 from cdsm_casadi.frontends import cli  # noqa: E402
 from cdsm_casadi.sim.dressing import cases, nominal_evaluator, run_case  # noqa: E402
 from cdsm_casadi.sim.fault_bench import FAULTS, JUMPS, bench_config, fault_config, fault_row  # noqa: E402
-from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
 FIELDS = {"case", "fault", "controller", "success", "end_error_m", "holding_still_at_end", "peak_tcp_speed_m_s",
           "peak_command_force_N", "max_twist_step", "time_to_resume_s", "rho_min", "tank_min_J",
@@ -50,11 +49,6 @@ def test_every_fault_builds_a_config():
 def test_only_rejects_unknown_rows():
     with pytest.raises(SystemExit):
         cli.main(["bench", "sim", "--faults", "--only", "i:none"])
-
-
-@pytest.fixture(scope="module")
-def panda():
-    return load_panda()
 
 
 @pytest.fixture(scope="module")

@@ -33,7 +33,6 @@ from cdsm_casadi.extensions.budget import VelocityBudget  # noqa: E402
 from cdsm_casadi.extensions.tracking import TrackerSettings, TwistBlend  # noqa: E402
 from cdsm_casadi.sim.arm import key_poses  # noqa: E402
 from cdsm_casadi.sim.dressing import TrackerFault  # noqa: E402
-from cdsm_casadi.sim.mobile import load_mobile  # noqa: E402
 from cdsm_casadi.sim.mobile_dressing import (MANNEQUIN, MobileConfig, lag_factors, metrics,  # noqa: E402
                                              mobile_cases, run_mobile_case)
 
@@ -41,11 +40,6 @@ from cdsm_casadi.sim.mobile_dressing import (MANNEQUIN, MobileConfig, lag_factor
 ROUND = 1e-12
 GUARD = TrackerSettings(rate=50.0)          # the motion capture's rate
 TIGHT = VelocityBudget(energy_max=0.002, robot_mass=2.0)
-
-
-@pytest.fixture(scope="module")
-def robot():
-    return load_mobile()
 
 
 @pytest.fixture(scope="module")

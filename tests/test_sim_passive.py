@@ -28,14 +28,8 @@ from cdsm_casadi.sim.dressing import (DressingConfig, TrackerFault, cases, finis
                                       nominal_evaluator, run_case)
 from cdsm_casadi.sim.passive_loop import LoopPassiveController, PassiveSettings  # noqa: E402
 from cdsm_casadi.sim.passivity_bench import ADVERSARIES, adversary_row  # noqa: E402
-from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
 T = 10.0
-
-
-@pytest.fixture(scope="module")
-def panda():
-    return load_panda()
 
 
 @pytest.fixture(scope="module")

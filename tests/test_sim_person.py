@@ -9,10 +9,9 @@ pytest.importorskip("example_robot_data")
 
 from cdsm_casadi.sim import dressing as D  # noqa: E402
 from cdsm_casadi.sim import mobile_dressing as MD  # noqa: E402
-from cdsm_casadi.sim.mobile import FCL, load_mobile  # noqa: E402
+from cdsm_casadi.sim.mobile import FCL  # noqa: E402
 from cdsm_casadi.sim.person import (DRESSED, GRIPPER, PARTS, Person, box_capsules, franka_spheres,  # noqa: E402
                                     kinova_spheres, sphere_capsule)
-from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
 #: coal's GJK/EPA on sphere–capsule is exact to rounding for separated shapes
 COAL_TOL = 1e-9
@@ -93,25 +92,22 @@ def test_box_capsule_against_sampling():
             assert np.linalg.norm(n[0]) == pytest.approx(1.0, abs=1e-12)
 
 
-def test_sphere_jacobians_against_finite_differences():
-    panda = load_panda()
-    for sph, model, q0 in ((franka_spheres(panda), panda.model, panda.q_neutral + 0.1), None):
-        data = model.createData()
-        pin.computeJointJacobians(model, data, q0)
-        c = sph.centres(data)
-        rng = np.random.default_rng(0)
-        dq = rng.normal(size=model.nv) * 1e-7
-        d2 = model.createData()
-        pin.forwardKinematics(model, d2, pin.integrate(model, q0, dq))
-        c2 = sph.centres(d2)
-        for i in range(len(sph.radii)):
-            np.testing.assert_allclose(c2[i] - c[i], sph.point_jacobian(model, data, i, c[i]) @ dq, atol=1e-12)
-        break
+def test_sphere_jacobians_against_finite_differences(panda):
+    sph, model, q0 = franka_spheres(panda), panda.model, panda.q_neutral + 0.1
+    data = model.createData()
+    pin.computeJointJacobians(model, data, q0)
+    c = sph.centres(data)
+    rng = np.random.default_rng(0)
+    dq = rng.normal(size=model.nv) * 1e-7
+    d2 = model.createData()
+    pin.forwardKinematics(model, d2, pin.integrate(model, q0, dq))
+    c2 = sph.centres(d2)
+    for i in range(len(sph.radii)):
+        np.testing.assert_allclose(c2[i] - c[i], sph.point_jacobian(model, data, i, c[i]) @ dq, atol=1e-12)
 
 
-def test_exemption_is_the_gripper_against_the_dressed_arm():
-    panda = load_panda()
-    for sph in (franka_spheres(panda), kinova_spheres(load_mobile())):
+def test_exemption_is_the_gripper_against_the_dressed_arm(panda, robot):
+    for sph in (franka_spheres(panda), kinova_spheres(robot)):
         ex = sph.exempt()
         for i, g in enumerate(sph.groups):
             for j, part in enumerate(PARTS):
@@ -119,8 +115,8 @@ def test_exemption_is_the_gripper_against_the_dressed_arm():
 
 
 @pytest.fixture(scope="module")
-def franka():
-    return load_panda(), D.nominal_evaluator()
+def franka(panda):
+    return panda, D.nominal_evaluator()
 
 
 def test_case_vi_ends_dressed_clear_of_the_person(franka):
@@ -154,9 +150,8 @@ def test_existing_case_unchanged_by_the_avoidance(franka):
     assert on.stats["person"]["min_clearance_m"] >= TARGET
 
 
-def test_mobile_person_rows_and_acceleration_limits_hold():
-    robot = load_mobile()
-    ev = MD.nominal_evaluator()
+def test_mobile_person_rows_and_acceleration_limits_hold(mobile):
+    robot, ev = mobile
     av = MD.MobileAvoidance()
     problems = []
     cfg = MD.MobileConfig(avoidance=av, sim_time=6.0)
@@ -183,8 +178,8 @@ def test_bad_inputs_raise():
 
 
 @pytest.fixture(scope="module")
-def mobile():
-    return load_mobile(), MD.nominal_evaluator()
+def mobile(robot):
+    return robot, MD.nominal_evaluator()
 
 
 @pytest.mark.parametrize("name", ["near", "side", "far", "move", "sway", "cross"])

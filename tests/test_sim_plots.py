@@ -16,17 +16,15 @@ from cdsm_casadi.extensions.tracking import TrackerSettings  # noqa: E402
 from cdsm_casadi.frontends import cli  # noqa: E402
 from cdsm_casadi.sim import plots  # noqa: E402
 from cdsm_casadi.sim.dressing import DressingConfig, TrackerFault, cases, nominal_evaluator, run_case  # noqa: E402
-from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
 T = 6.0
 FAULT = TrackerFault("dropout", 1.0, 1.3)
 
 
 @pytest.fixture(scope="module")
-def passive_run():
+def passive_run(panda):
     """Case (iii) for 3 s: its first push (2.4–2.8 s) and a 0.3 s dropout, the passive law."""
     cfg = DressingConfig(T=T, sim_time=3.0, controller="passive", guard=TrackerSettings(), faults=(FAULT,))
-    panda = load_panda()
     ev = nominal_evaluator(cfg)
     return run_case(cases(T)["iii"], cfg, evaluator=ev, panda=panda), ev, panda
 

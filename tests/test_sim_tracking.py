@@ -21,15 +21,9 @@ from cdsm_casadi.sim.arm import key_poses  # noqa: E402
 from cdsm_casadi.sim import cli  # noqa: E402
 from cdsm_casadi.sim.dressing import (ARM_NOMINAL, Camera, DressingConfig, TrackerFault, cases,  # noqa: E402
                                       nominal_evaluator, run_case)
-from cdsm_casadi.sim.robot import load_panda  # noqa: E402
 
 T = 6.0
 FAULTS = (TrackerFault("dropout", 1.5, 2.0), TrackerFault("jump", 3.0, 3.1, size=0.15))
-
-
-@pytest.fixture(scope="module")
-def panda():
-    return load_panda()
 
 
 @pytest.fixture(scope="module")
