@@ -197,6 +197,28 @@ def _legend_both(ax, twin):
     ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center", ncol=3)
 
 
+def _unit_twin(ax, label):
+    """A right axis over [0, 1] (switches, scales: β, κ, ρ), gray, room above for the legend."""
+    twin = ax.twinx()
+    twin.set_ylim(-0.05, HEADROOM)
+    twin.set_ylabel(label, color=GRAY, fontsize=8)
+    twin.tick_params(labelsize=7, colors=GRAY)
+    return twin
+
+
+def _finish(fig, axs, path):
+    """Shared x label, small ticks, tight layout, written to ``path`` and closed."""
+    axs[-1].set_xlabel("t [s]")
+    for ax in axs:
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    # lazy: matplotlib only for plots (`cdsm` starts without it)
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    return Path(path)
+
+
 def plot_passive(res, path):
     """The passive controller over time (``res.passive``, ``DressingConfig(controller="passive")``):
 
@@ -238,13 +260,10 @@ def plot_passive(res, path):
     ax.set_ylabel("tank [J]", fontsize=8)
     top = HEADROOM * max(ps.tank_max, float(np.max(pa["tank"])))   # room for the legend above
     ax.set_ylim(min(0.0, float(np.min(pa["tank"]))) - 0.02 * ps.tank_max, top)
-    ax2 = ax.twinx()
+    ax2 = _unit_twin(ax, "β, κ")
     ax2.plot(t, pa["beta"], color=GRAY, lw=0.8, label="β (draw switch)")
     if "kappa" in pa:
         ax2.plot(t, pa["kappa"], color=ORANGE, lw=0.8, label="κ (spring scale)")
-    ax2.set_ylim(-0.05, HEADROOM)
-    ax2.set_ylabel("β, κ", color=GRAY, fontsize=8)
-    ax2.tick_params(labelsize=7, colors=GRAY)
     _legend_both(ax, ax2)
     ax = axs[1]
     ax.plot(t, pa["dissipated"], color=BLUE, lw=1, label="dissipated ẋᵀDẋ (fills the tank)")
@@ -267,15 +286,12 @@ def plot_passive(res, path):
     ax.axhline(e_max - band, color="k", ls=":", lw=0.8, label="E_max − ΔE (speed scaling starts)")
     ax.set_ylim(0.0, 1.6 * max(e_max, float(np.max(pa["energy"]))))
     ax.set_ylabel("energy [J]", fontsize=8)
-    ax2 = ax.twinx()
+    ax2 = _unit_twin(ax, "ρ")
     ax2.plot(t, pa["budget_rho"], color=GRAY, lw=1, label="budget ρ")
     if res.rho is not None:
         ax2.plot(t, res.rho, color=ORANGE, lw=1, ls="--", label="guard ρ")
     for k, v in scalars.items():
         ax2.plot(t, v, lw=0.8, label=k)
-    ax2.set_ylim(-0.05, HEADROOM)
-    ax2.set_ylabel("ρ", color=GRAY, fontsize=8)
-    ax2.tick_params(labelsize=7, colors=GRAY)
     _legend_both(ax, ax2)
     ax = axs[3]
     force = np.linalg.norm(np.asarray(pa["wrench"])[:, 3:], axis=1)
@@ -284,13 +300,7 @@ def plot_passive(res, path):
     ax.legend(fontsize=7, loc="upper right")
     axs[0].set_title(f"{res.case.title}: passive controller, energy tank and budget "
                      "(pushes gray, tracker faults orange)", fontsize=8)
-    axs[-1].set_xlabel("t [s]")
-    for ax in axs:
-        ax.tick_params(labelsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return _finish(fig, axs, path)
 
 
 def plot_passivity(runs: dict, path, title: str = ""):
@@ -319,11 +329,7 @@ def plot_passivity(runs: dict, path, title: str = ""):
         axs[1].plot(res.t, res.s, color=c, lw=1.2, label=label)
         if res.passive is not None:
             axs[2].plot(res.t, res.passive["tank"], color=c, lw=1.2, label=f"{label}: tank s")
-            ax2 = axs[2].twinx()
-            ax2.plot(res.t, res.passive["kappa"], color=GRAY, lw=0.8, label="κ")
-            ax2.set_ylim(-0.05, HEADROOM)
-            ax2.set_ylabel("κ", color=GRAY, fontsize=8)
-            ax2.tick_params(labelsize=7, colors=GRAY)
+            _unit_twin(axs[2], "κ").plot(res.t, res.passive["kappa"], color=GRAY, lw=0.8, label="κ")
     axs[0].set_ylabel("energy [J]", fontsize=8)
     axs[0].legend(fontsize=7, loc="upper left", ncol=2)
     axs[1].set_ylabel("phase s̃", fontsize=8)
@@ -332,13 +338,7 @@ def plot_passivity(runs: dict, path, title: str = ""):
     axs[2].set_ylabel("tank [J]", fontsize=8)
     axs[2].legend(fontsize=7, loc="upper right")
     axs[0].set_title(title, fontsize=8)
-    axs[-1].set_xlabel("t [s]")
-    for ax in axs:
-        ax.tick_params(labelsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return _finish(fig, axs, path)
 
 
 def save_all(res, out_dir, stem):
