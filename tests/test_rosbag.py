@@ -254,7 +254,9 @@ def test_bad_bags_are_named(tmp_path):
                                              [(int(n), _pose_msg(TS2, "PoseStamped", n, r)) for n, r in zip(ns[:20], r3)])})
     with pytest.raises(RecordingError, match=rf"topic /p, message 4 \(stamp {int(ns[4])} ns\): not finite"):
         read_bag(nan, topic="/p")
-    assert len(read_bag(nan, topic="/p", drop_bad=True).recordings[0].points) == 19
+    kept = read_bag(nan, topic="/p", drop_bad=True).recordings[0]
+    assert len(kept.points) == 19
+    assert list(kept.rows[:5]) == [1, 2, 3, 4, 6] and kept.dropped == ((4, "not finite"),)   # 1-based, the NaN gone
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not a bag at all")
     with pytest.raises(RecordingError, match="cannot open the bag"):

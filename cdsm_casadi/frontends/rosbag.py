@@ -482,6 +482,7 @@ def read_bag(path, manifold: str | None = None, *, topic: str | None = None, tf:
                              f"({int(t_ns[k - 1])} ns); stamps must increase (stamps='receive' uses the bag's "
                              "receive times)", p)
     bad = ~np.all(np.isfinite(rows), axis=1)
+    msg_idx = np.arange(len(t_ns))          # each sample's message index in the source (kept past drops)
     dropped = []
     if bad.any():
         k = int(np.nonzero(bad)[0][0])
@@ -489,7 +490,7 @@ def read_bag(path, manifold: str | None = None, *, topic: str | None = None, tf:
             raise RecordingError(f"{p}: {what}, message {k} (stamp {int(t_ns[k])} ns): not finite "
                                  f"({', '.join(show(float(v)) for v in rows[k])}); --drop-bad drops such samples", p)
         dropped = [(int(i), "not finite") for i in np.nonzero(bad)[0]]
-        t_ns, rows = t_ns[~bad], rows[~bad]
+        t_ns, rows, msg_idx = t_ns[~bad], rows[~bad], msg_idx[~bad]
     quat = rows.shape[1] == 7 and manifold in ("SE3", "SO3")
     renorm = 0
     if quat:
@@ -527,7 +528,7 @@ def read_bag(path, manifold: str | None = None, *, topic: str | None = None, tf:
             if manifold == "SO3":
                 SO3().check_point(q)
         idx = len(recs)
-        recs.append(Recording(str(p), digest, pts, tt, np.arange(sl.start, sl.stop) + 1,
+        recs.append(Recording(str(p), digest, pts, tt, msg_idx[sl] + 1,
                               tuple(dropped) if idx == 0 else (), flips, renorm if idx == 0 else 0, idx))
         cuts.append(Cut(idx, float(tt[0]), float(tt[-1]), int(len(tt)), by))
     if not recs:
