@@ -32,10 +32,11 @@ import casadi as ca
 import numpy as np
 
 from cdsm_casadi.core._layout import to_cols as _to_cols
-from cdsm_casadi.core._ops import as_shape as _shape
+from cdsm_casadi.core._ops import CA, as_shape as _shape, even_fn
 from cdsm_casadi.core.messages import show
 from cdsm_casadi.curves.curve import BezierCurve, next_segment
-from cdsm_casadi.geometry.manifolds import Manifold
+from cdsm_casadi.geometry import linalg as la
+from cdsm_casadi.geometry.manifolds import SPD, Manifold
 
 
 @dataclass
@@ -54,7 +55,7 @@ class CurveFitNLP:
     f: ca.MX                       # objective expression (for exact-Hessian reference solves)
     fval: ca.Function              # (z, p) -> f
     grad: ca.Function              # (z, p) -> (f, ∇f)
-    hess_gn: ca.Function           # (z, p) -> (f, ∇f, H_GN)
+    hess_gn: ca.Function           # (z, p) -> (f, ∇f, H_GN) (jacobians="closed-form": H_GN alone)
     chain: ca.Function             # (z, p) -> curve parameter vector
     layout: dict = field(default_factory=dict)
     start_fixed: bool = False
@@ -138,14 +139,165 @@ def _sample_terms(M: Manifold) -> tuple[ca.Function, ca.Function, ca.Function]:
     return f1, f2, f3
 
 
+#: cyclic Jacobi sweeps of the eigen-decompositions in the closed-form Gauss–Newton kernel (values
+#: only: no derivative is taken of a Hessian). Jacobi converges quadratically: 6×6 symmetric
+#: matrices reach rounding in 5–6 sweeps (SPD(2), SPD(3): the kernel matches the automatic
+#: Jacobians' Hessian to ≤ 3e-15 relative, tests/test_fit_spd6.py).
+JACOBI_SWEEPS = 6
+#: sinh(x)/x by its Taylor series in x² below this x² (first dropped term x¹⁰/11! < 1e-17)
+_SINHC_EPS = 0.02
+_SINHC = [1.0, 1.0 / 6, 1.0 / 120, 1.0 / 5040, 1.0 / 362880]
+
+
+def _jacobi_eigh(A, sweeps: int = JACOBI_SWEEPS):
+    """Eigenvalues λ (list) and eigenvectors V (nested lists, columns) of a symmetric SX matrix,
+    A = V diag(λ) Vᵀ, by cyclic Jacobi rotations (φ = ½ atan2(2a_kl, a_kk − a_ll) zeroes a_kl).
+    Smooth in nothing: used for values only."""
+    n = A.shape[0]
+    a = [[A[i, j] for j in range(n)] for i in range(n)]
+    v = [[ca.SX(1.0) if i == j else ca.SX(0.0) for j in range(n)] for i in range(n)]
+    for _ in range(sweeps):
+        for k in range(n - 1):
+            for l in range(k + 1, n):
+                phi = 0.5 * ca.atan2(2.0 * a[k][l], a[k][k] - a[l][l])
+                c, s = ca.cos(phi), ca.sin(phi)
+                for i in range(n):        # A ← A R, V ← V R  (R: the rotation in the (k, l) plane)
+                    aik, ail = a[i][k], a[i][l]
+                    a[i][k], a[i][l] = c * aik + s * ail, c * ail - s * aik
+                    vik, vil = v[i][k], v[i][l]
+                    v[i][k], v[i][l] = c * vik + s * vil, c * vil - s * vik
+                for j in range(n):        # A ← Rᵀ A
+                    akj, alj = a[k][j], a[l][j]
+                    a[k][j], a[l][j] = c * akj + s * alj, c * alj - s * akj
+                a[k][l] = a[l][k] = ca.SX(0.0)
+    return [a[i][i] for i in range(n)], v
+
+
+def _sinhc_half(d):
+    """sinh(d/2)/(d/2), Taylor-safe at d = 0."""
+    return even_fn(CA, 0.25 * d * d, lambda q: ca.sinh(ca.sqrt(q)) / ca.sqrt(q), _SINHC, _SINHC_EPS)
+
+
+def _spd_gauss_newton(M: SPD) -> ca.Function:
+    """Per-sample w · 2 JᵀJ on SPD(n) in θ_sym = (p_ab, w₂_ab, w₃_ab), a ≤ b, in closed form: the
+    Gauss–Newton Hessian of :func:`_sample_terms` (J the Jacobian of r = vec(log S) in θ) without
+    differentiating the matrix functions, so its code stays small (SPD(6): ≈ 90k operations per
+    sample where the automatic Jacobian of exp and log has 4.4M).
+
+    With p = Lp Lpᵀ, X = Lp⁻¹ u Lp⁻ᵀ = V diag(λ) Vᵀ, y = exp_p(u) = F Fᵀ (F = Lp V e^{Λ/2}), Q = Vᵀ Lp⁻¹
+    and a direction dp or du of the full coordinate (a, b) (sym(E_ab): the maps symmetrise their
+    inputs), D̃ = Q sym(E_ab) Qᵀ, Daleckii–Krein for expm gives (dy = dp·expm(p⁻¹u) +
+    p·Dexpm(p⁻¹u)[−p⁻¹ dp p⁻¹ u] for dp)
+
+        F⁻¹ dy F⁻ᵀ = ψ ∘ D̃ (dp),   σ ∘ D̃ (du),   σ_kl = sinh(δ/2)/(δ/2),
+        ψ_kl = cosh(δ/2) − ½(λ_k + λ_l) σ_kl,        δ = λ_k − λ_l.
+
+    The residual's S = Lx⁻¹ y Lx⁻ᵀ = T̂ T̂ᵀ (T̂ = Lx⁻¹ F) = W diag(μ) Wᵀ; in its eigenbasis, with
+    T = Wᵀ T̂, dS = T (F⁻¹ dy F⁻ᵀ) Tᵀ and D log(S)[dS] = Ψ ∘ (Wᵀ dS W), Ψ_kl = (ℓ_k − ℓ_l)/(μ_k − μ_l)
+    = e^{−(ℓ_k+ℓ_l)/2} / (sinh(δ'/2)/(δ'/2)), ℓ = log μ, δ' = ℓ_k − ℓ_l. ‖r‖ is the Frobenius norm,
+    which the orthogonal change of basis keeps. The eigen-decompositions are cyclic Jacobi sweeps
+    (:func:`_jacobi_eigh`); they enter the Hessian only, never the objective or its gradient.
+    """
+    n = M.n
+    npt = n * n
+    th = ca.SX.sym("theta", 3 * npt)
+    t, w = ca.SX.sym("t"), ca.SX.sym("w")
+    x = ca.SX.sym("x", npt)
+    a, b = 2 * (1 - t) * t, t * t
+    P = _shape(th[:npt], (n, n))
+    U = _shape(a * th[npt:2 * npt] + b * th[2 * npt:], (n, n))
+    Xd = _shape(x, (n, n))
+    Lp = la.cholesky(0.5 * (P + P.T))
+    lam, V = _jacobi_eigh(la.whiten(Lp, U))
+    Vm = ca.horzcat(*[ca.vertcat(*[V[i][k] for i in range(n)]) for k in range(n)])
+    Q = ca.mtimes(Vm.T, la.solve_lower(Lp, ca.SX.eye(n)))
+    pairs = [(k, l) for k in range(n) for l in range(k, n)]      # the dim = n(n+1)/2 coordinates
+    sig, psi = ca.SX(n, n), ca.SX(n, n)
+    for k, l in pairs:
+        s_kl = _sinhc_half(lam[k] - lam[l])
+        sig[k, l] = sig[l, k] = s_kl
+        psi[k, l] = psi[l, k] = ca.cosh(0.5 * (lam[k] - lam[l])) - 0.5 * (lam[k] + lam[l]) * s_kl
+    That = la.solve_lower(la.cholesky(0.5 * (Xd + Xd.T)),
+                          ca.mtimes(ca.mtimes(Lp, Vm), ca.diag(ca.exp(0.5 * ca.vertcat(*lam)))))
+    mu, Wv = _jacobi_eigh(ca.mtimes(That, That.T))
+    T = ca.mtimes(ca.horzcat(*[ca.vertcat(*[Wv[i][k] for i in range(n)]) for k in range(n)]).T, That)
+    ell = [ca.log(m) for m in mu]
+    scale = []          # ω_kl Ψ_kl (ω = √2 off the diagonal: ‖c‖² = ‖matrix‖²_F)
+    for k, l in pairs:
+        om = 1.0 if k == l else np.sqrt(2.0)
+        scale.append(om * ca.exp(-0.5 * (ell[k] + ell[l])) / _sinhc_half(ell[k] - ell[l]))
+    cols = {"p": [], "u": []}
+    for i, j in pairs:
+        D = 0.5 * (ca.mtimes(Q[:, i], Q[:, j].T) + ca.mtimes(Q[:, j], Q[:, i].T))
+        for kind, fac in (("p", psi), ("u", sig)):
+            Md = ca.mtimes(ca.mtimes(T, fac * D), T.T)
+            cols[kind].append(ca.vertcat(*[sc * Md[k, l] for sc, (k, l) in zip(scale, pairs)]))
+    Cp, Cu = ca.horzcat(*cols["p"]), ca.horzcat(*cols["u"])
+    Gpp, Gpu, Guu = ca.mtimes(Cp.T, Cp), ca.mtimes(Cp.T, Cu), ca.mtimes(Cu.T, Cu)
+    H = ca.blockcat([[Gpp, a * Gpu, b * Gpu],
+                     [a * Gpu.T, a * a * Guu, a * b * Guu],
+                     [b * Gpu.T, a * b * Guu, b * b * Guu]])
+    return ca.Function("cf_spd_gn", [th, t, w, x], [(2 * w) * H])
+
+
+def _sym_selection(M: SPD) -> ca.DM:
+    """The (3 dim, 3 n²) 0/1 matrix S with H_θ = Sᵀ H_sym S: the closed-form kernel's Hessian in
+    the coordinates (p_ab, w₂_ab, w₃_ab), a ≤ b, on the full θ (column-major n × n blocks); the full
+    coordinates (a, b) and (b, a) share one row."""
+    n = M.n
+    pairs = [(k, l) for k in range(n) for l in range(k, n)]
+    idx = {pq: i for i, pq in enumerate(pairs)}
+    S = ca.DM(3 * len(pairs), 3 * n * n)
+    for blk in range(3):
+        for j in range(n):
+            for i in range(n):
+                S[blk * len(pairs) + idx[(min(i, j), max(i, j))], blk * n * n + i + n * j] = 1.0
+    return S
+
+
+def _sample_gradient(M: Manifold) -> ca.Function:
+    """Per-sample w·(r·r, ∇_θ r·r) by reverse-mode AD (one sweep, ≈ 3× the residual's cost)."""
+    npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
+    th = ca.SX.sym("theta", npt + 2 * ntg)
+    t, w = ca.SX.sym("t"), ca.SX.sym("w")
+    x = ca.SX.sym("x", npt)
+    a, b = 2 * (1 - t) * t, t * t
+    y = M.exp(_shape(th[:npt], M.point_shape),
+              _shape(a * th[npt:npt + ntg] + b * th[npt + ntg:], M.tangent_shape))
+    rr = ca.sumsqr(M.dist_residual(_shape(x, M.point_shape), y))
+    return ca.Function("cf_rr_grad", [th, t, w, x], [w * rr, w * ca.gradient(rr, th)])
+
+
+#: how :func:`build_curve_fit_nlp` differentiates the per-sample residual
+JACOBIANS = ("inlined", "closed-form")
+
+
 def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: bool = False,
-                        c1: str = "dexp", start_fixed: bool = False) -> CurveFitNLP:
+                        c1: str = "dexp", start_fixed: bool = False,
+                        jacobians: str = "inlined") -> CurveFitNLP:
     """Build the fitting NLP for J = ``n_segments`` with ``counts[j]`` sample slots in segment j
-    (each a phase, a weight and a point; :meth:`CurveFitNLP.pack` pads to them)."""
+    (each a phase, a weight and a point; :meth:`CurveFitNLP.pack` pads to them).
+
+    jacobians : ``"inlined"`` (CasADi's automatic Jacobian of the inlined residual per sample,
+        ∂θ/∂z by explicit Jacobians of the chain's steps) or ``"closed-form"`` (SPD(n) only, for
+        the manifolds with ``symbolic_call_nodes`` whose automatic Jacobians are too large to
+        compile: SPD(6) has 4.4M operations per sample, a 255 MB C file that gcc did not compile
+        in 15 min). ``"closed-form"``: the gradient by one reverse sweep per sample, the same
+        Gauss–Newton Hessian from :func:`_spd_gauss_newton` (Daleckii–Krein, no derivative of a
+        matrix function), ∂θ/∂z by one forward sweep of the chain per decision variable (a loop
+        over one small derivative function); ``hess_gn`` then returns the Hessian alone. The
+        objective, gradient and Hessian are the same (to rounding), so are the iterates.
+    """
     M, J = manifold, int(n_segments)
     counts = tuple(int(c) for c in counts)
     if len(counts) != J:
         raise ValueError(f"counts has {len(counts)} entries for {J} segments")
+    if jacobians not in JACOBIANS:
+        raise ValueError(f"jacobians must be one of {', '.join(JACOBIANS)}, got {show(jacobians)}")
+    if jacobians == "closed-form":
+        if not isinstance(M, SPD):
+            raise ValueError(f"jacobians='closed-form' is for SPD(n), not {M.name}")
+        return _build_closed_form_nlp(M, J, counts, end_fixed, c1, start_fixed)
     npt, ntg, d = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape)), M.dim
     n_free_w3 = J - 1 if end_fixed else J
     n_z = d * (1 + (0 if start_fixed else 1) + n_free_w3)
@@ -195,6 +347,113 @@ def build_curve_fit_nlp(manifold: Manifold, n_segments: int, counts, end_fixed: 
     chain = ca.Function("cf_theta", [z, p], [theta_f])
     return CurveFitNLP(M, J, counts, end_fixed, c1, n_z, n_p, z, p, f_val, fval, grad, hess, chain,
                        layout={"n_nominal": n_nom}, start_fixed=start_fixed)
+
+
+def _build_closed_form_nlp(M: SPD, J: int, counts, end_fixed: bool, c1: str, start_fixed: bool) -> CurveFitNLP:
+    """:func:`build_curve_fit_nlp` with ``jacobians="closed-form"`` (see there).
+
+    The NLP functions are a small MX glue (:func:`closed_form_functions`) around five pieces, stored in
+    ``layout["pieces"]`` for compiling on their own (two libraries that compile in parallel):
+    ``cf_chain`` (z, nominal) → θ; ``cf_chain_dz`` (z, nominal, θ) → ∂θ/∂z; ``cf_samples_f``
+    (θ, p) → f; ``cf_samples_g`` (θ, p) → (f, ∂f/∂θ); ``cf_samples_h`` (θ, p) → the per-segment
+    Gauss–Newton Hessians in θ_sym (columns side by side).
+    """
+    npt, ntg, d = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape)), M.dim
+    n_free_w3 = J - 1 if end_fixed else J
+    n_z = d * (1 + (0 if start_fixed else 1) + n_free_w3)
+    n_nom = npt + ntg * d + (npt if end_fixed else 0)
+    n_p = n_nom + sum(c * (2 + npt) for c in counts)
+    n_th = J * (npt + 2 * ntg)
+    z = ca.MX.sym("z", n_z)
+    nom = ca.MX.sym("nominal", n_nom)
+    chain = ca.Function("cf_chain", [z, nom], list(_chain(M, J, n_free_w3, c1, z, nom, False, start_fixed)))
+    # ∂θ/∂z column by column: the chain's forward derivative (its steps' one-direction derivative
+    # functions) in a loop over the n_z unit seeds
+    fwd = chain.forward(1)
+    seeds = fwd.map("cf_chain_seeds", "serial", n_z, [0, 1, 2, 4], [])
+    theta = ca.MX.sym("theta", n_th)
+    dz = ca.Function("cf_chain_dz", [z, nom, theta], [seeds(z, nom, theta, ca.DM.eye(n_z), ca.DM.zeros(n_nom, 1))])
+
+    th = ca.SX.sym("theta", npt + 2 * ntg)
+    t, w, x = ca.SX.sym("t"), ca.SX.sym("w"), ca.SX.sym("x", npt)
+    u = (2 * (1 - t) * t) * th[npt:npt + ntg] + (t * t) * th[npt + ntg:]
+    r = M.dist_residual(_shape(x, M.point_shape), M.exp(_shape(th[:npt], M.point_shape), _shape(u, M.tangent_shape)))
+    f1 = ca.Function("cf_rr", [th, t, w, x], [w * ca.sumsqr(r)])
+    f2 = _sample_gradient(M)
+    f3 = _spd_gauss_newton(M)
+    p = ca.MX.sym("p", n_p)
+    f_val, g_th, hs = 0, [ca.MX(npt + 2 * ntg, 1)] * J, [ca.MX(3 * d, 3 * d)] * J
+    off = n_nom
+    for j, n in enumerate(counts):
+        tj = ca.reshape(p[off:off + n], 1, n)
+        wt = ca.reshape(p[off + n:off + 2 * n], 1, n)
+        X = ca.reshape(p[off + 2 * n:off + 2 * n + n * npt], npt, n)
+        off += n * (2 + npt)
+        if n == 0:
+            continue
+        th_j = theta[_segment_index(M, J, j)]
+        f_val = f_val + f1.map(f"cf_rr_map{j}", "serial", n, [0], [0])(th_j, tj, wt, X)
+        g_th[j] = f2.map(f"cf_rg_map{j}", "serial", n, [0], [0, 1])(th_j, tj, wt, X)[1]
+        hs[j] = f3.map(f"cf_gn_map{j}", "serial", n, [0], [0])(th_j, tj, wt, X)
+    pieces = {
+        "cf_chain": chain, "cf_chain_dz": dz,
+        "cf_samples_f": ca.Function("cf_samples_f", [theta, p], [f_val]),
+        "cf_samples_g": ca.Function("cf_samples_g", [theta, p], [f_val, _unsegment(M, J, g_th)]),
+        "cf_samples_h": ca.Function("cf_samples_h", [theta, p], [ca.horzcat(*hs)]),
+    }
+    return closed_form_nlp(M, J, counts, end_fixed, c1, start_fixed, pieces)
+
+
+def closed_form_nlp(M: SPD, J: int, counts, end_fixed: bool, c1: str, start_fixed: bool,
+                    pieces: dict) -> CurveFitNLP:
+    """The closed-form NLP around its ``pieces`` (symbolic, from :func:`_build_closed_form_nlp`, or
+    compiled ones of the same names and signatures: a cached build loads without rebuilding)."""
+    counts = tuple(int(c) for c in counts)
+    npt, ntg, d = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape)), M.dim
+    n_z = d * (1 + (0 if start_fixed else 1) + (J - 1 if end_fixed else J))
+    n_nom = npt + ntg * d + (npt if end_fixed else 0)
+    n_p = n_nom + sum(c * (2 + npt) for c in counts)
+    fval, grad, hess, chain = closed_form_functions(M, J, n_z, n_p, n_nom, pieces)
+    z, p = ca.MX.sym("z", n_z), ca.MX.sym("p", n_p)
+    return CurveFitNLP(M, J, counts, end_fixed, c1, n_z, n_p, z, p, fval(z, p), fval, grad, hess, chain,
+                       layout={"n_nominal": n_nom, "jacobians": "closed-form", "pieces": pieces},
+                       start_fixed=start_fixed)
+
+
+def _segment_index(M, J, j):
+    """Indices of segment j's (p_j, w₂ⱼ, w₃ⱼ) in the curve vector θ."""
+    npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
+    return (list(range(j * npt, (j + 1) * npt)) + list(range(J * npt + j * ntg, J * npt + (j + 1) * ntg))
+            + list(range(J * (npt + ntg) + j * ntg, J * (npt + ntg) + (j + 1) * ntg)))
+
+
+def _unsegment(M, J, blocks):
+    """Per-segment (p_j, w₂ⱼ, w₃ⱼ) blocks back in the curve vector's order."""
+    npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
+    return ca.vertcat(*[b[:npt] for b in blocks], *[b[npt:npt + ntg] for b in blocks],
+                      *[b[npt + ntg:] for b in blocks])
+
+
+def closed_form_functions(M: SPD, J: int, n_z: int, n_p: int, n_nom: int, pieces: dict):
+    """(``cf_f``, ``cf_grad``, ``cf_hess``, ``cf_theta``) of the closed-form NLP as MX glue around
+    its ``pieces`` (the symbolic ones of :func:`_build_closed_form_nlp`, or compiled ones with the same
+    names and signatures): ∇f = (∂θ/∂z)ᵀ ∂f/∂θ, H = Σⱼ (S ∂θⱼ/∂z)ᵀ Hⱼ (S ∂θⱼ/∂z) with S the
+    full-to-symmetric coordinates (:func:`_sym_selection`)."""
+    z, p = ca.MX.sym("z", n_z), ca.MX.sym("p", n_p)
+    theta = pieces["cf_chain"](z, p[:n_nom])
+    G = pieces["cf_chain_dz"](z, p[:n_nom], theta)
+    f, g_th = pieces["cf_samples_g"].call([theta, p])
+    hs = pieces["cf_samples_h"](theta, p)
+    Sel = _sym_selection(M)
+    k = Sel.shape[0]
+    H = 0
+    for j in range(J):
+        Gj = ca.mtimes(Sel, G[_segment_index(M, J, j), :])
+        H = H + ca.mtimes(Gj.T, ca.mtimes(hs[:, j * k:(j + 1) * k], Gj))
+    return (ca.Function("cf_f", [z, p], [pieces["cf_samples_f"](theta, p)]),
+            ca.Function("cf_grad", [z, p], [f, ca.mtimes(G.T, g_th)]),
+            ca.Function("cf_hess", [z, p], [ca.triu(H)]),
+            ca.Function("cf_theta", [z, p], [theta]))
 
 
 def _chain(M, J, n_free_w3, c1, z, nom, with_jac, start_fixed=False):
@@ -332,7 +591,12 @@ def make_solver(nlp: CurveFitNLP, hessian: str = "gauss-newton", options: dict |
     fg = funcs["cf_grad"](z, p)
     lam_f = ca.MX.sym("lam_f")
     lam_g = ca.MX.sym("lam_g", 0, 1)
-    H = funcs["cf_hess"](z, p)[2]
+    H = funcs["cf_hess"].call([z, p])[-1]          # (f, ∇f, H), or H alone (closed-form)
+    if nlp.layout.get("jacobians") == "closed-form":
+        # no reverse derivative of f (nlpsol's nlp_grad, which calc_lam_p off never calls): its
+        # pieces have none (compiled, it would be every kernel's reverse sweep: SPD(6), 160k more
+        # lines of C), and setting it up through finite differences took 4 s
+        opts["no_nlp_grad"] = True
     opts["grad_f"] = ca.Function("grad_f", [z, p], [fg[0], fg[1]], ["x", "p"], ["f", "grad_f_x"])
     opts["hess_lag"] = ca.Function("hess_lag", [z, p, lam_f, lam_g], [lam_f * H],
                                    ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])

@@ -9,22 +9,29 @@ Layer 2 (curves): the NLP comes from its factory, :mod:`cdsm_casadi.problems.cur
 """
 from __future__ import annotations
 
+import hashlib
+import inspect
+import json
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 from typing import Sequence
 
 import casadi as ca
 import numpy as np
 from scipy.optimize import lsq_linear
 
-from ..core._build import compile_cached
+from ..core._build import cache_dir, compile_cached
+from ..core._io import atomic_write_bytes
 from ..core.codegen_util import CompilerNotFoundError
 from ..core.messages import show
-from ..geometry.manifolds import Manifold
+from ..geometry.manifolds import SPD, Manifold
 from .curve import BezierCurve
 from .phase_curve import PhaseCurve
 # the fitting NLP's factory (rockit's split: the problem there, its solution here)
-from ..problems.curve_fit import build_curve_fit_nlp, make_solver, sample_capacity
+from ..problems import curve_fit as nlp_factory
+from ..problems.curve_fit import JACOBIANS, build_curve_fit_nlp, closed_form_nlp, make_solver, sample_capacity
 
 
 class FitError(RuntimeError):
@@ -314,16 +321,86 @@ def _fixed_point(M, spec, candidates, what, atol):
 _CACHE: dict = {}
 
 
-def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compile_c, ipopt_options):
+def default_jacobians(manifold: Manifold) -> str:
+    """``fit_curve``'s ``jacobians="auto"``: ``"closed-form"`` on SPD(n) where its inlined graphs
+    are too large to compile (``symbolic_call_nodes``: n ≥ 4), else ``"inlined"``."""
+    return "closed-form" if isinstance(manifold, SPD) and manifold.symbolic_call_nodes else "inlined"
+
+
+#: gcc flags of the closed-form NLP's two libraries (chain; samples), compiled side by side.
+#: -O0: gcc compiles these long straight-line functions ≈ 3× faster than at -O1 (SPD(6): 340k
+#: lines), and the solve is ≈ 1.5× slower (measured on a busy 2-core machine: 22 s against 70 s
+#: to compile, 1.5 s against 0.9 s to solve); a first fit is mostly the compile
+CLOSED_FORM_FLAGS = ("-O0",)
+#: the closed-form NLP's libraries: (library name, pieces)
+_CLOSED_FORM_LIBS = (("curve_fit_chain", ("cf_chain", "cf_chain_dz")),
+                     ("curve_fit_samples", ("cf_samples_f", "cf_samples_g", "cf_samples_h")))
+
+
+def _closed_form_sources() -> list[Path]:
+    """The files the closed-form NLP's code is generated from (their bytes key its index)."""
+    geometry = Path(inspect.getsourcefile(SPD)).resolve().parents[1]
+    files = sorted(geometry.rglob("*.py"))
+    files += [Path(inspect.getsourcefile(m)).resolve() for m in (nlp_factory, BezierCurve)]
+    files.append(Path(inspect.getsourcefile(compile_cached)).resolve().with_name("_ops.py"))
+    return files
+
+
+def _closed_form_index(M, J, counts, end_fixed, start_fixed, c1) -> Path:
+    """The index file of a closed-form NLP's compiled libraries: keyed by the problem's structure,
+    the compiler flags, CasADi's version and the bytes of the sources its code comes from, so a
+    later process loads the libraries without building the NLP (SPD(6): seconds of graph
+    construction and code generation) and any change to those sources builds anew."""
+    h = hashlib.sha256(repr((M, J, tuple(counts), end_fixed, start_fixed, c1, CLOSED_FORM_FLAGS,
+                             ca.__version__)).encode())
+    for f in _closed_form_sources():
+        h.update(f.read_bytes())
+    return cache_dir() / f"curve_fit_closed_{h.hexdigest()[:20]}.json"
+
+
+def _closed_form_problem(M, J, counts, end_fixed, start_fixed, c1):
+    """The closed-form NLP with its pieces compiled (two libraries compiled side by side, or
+    loaded through the index of an earlier build)."""
+    index = _closed_form_index(M, J, counts, end_fixed, start_fixed, c1)
+    libs = None
+    try:
+        libs = json.loads(index.read_text())["libraries"]
+        if not all(Path(lib).is_file() for lib in libs.values()):
+            libs = None
+    except (OSError, ValueError, KeyError, TypeError):
+        libs = None
+    if libs is None:
+        nlp = build_curve_fit_nlp(M, J, counts, end_fixed=end_fixed, c1=c1, start_fixed=start_fixed,
+                                  jacobians="closed-form")
+        pieces = nlp.layout["pieces"]
+        with ThreadPoolExecutor(max_workers=len(_CLOSED_FORM_LIBS)) as pool:
+            built = pool.map(lambda g: compile_cached([pieces[k] for k in g[1]], g[0],
+                                                      flags=CLOSED_FORM_FLAGS)["_library"], _CLOSED_FORM_LIBS)
+            libs = dict(zip((g[0] for g in _CLOSED_FORM_LIBS), built))
+        atomic_write_bytes(index, json.dumps({"libraries": libs}).encode())
+    ext = {k: ca.external(k, libs[lib]) for lib, names in _CLOSED_FORM_LIBS for k in names}
+    return closed_form_nlp(M, J, counts, end_fixed, c1, start_fixed, ext)
+
+
+def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compile_c, ipopt_options,
+                 jacobians="inlined"):
     key = (manifold, J, tuple(counts), end_fixed, start_fixed, c1, hessian, compile_c,
-           tuple(sorted((ipopt_options or {}).items())))
+           tuple(sorted((ipopt_options or {}).items())), jacobians)
     entry = _CACHE.get(key)
     if entry is not None:
         return entry, 0.0
     t0 = time.perf_counter()
-    nlp = build_curve_fit_nlp(manifold, J, counts, end_fixed=end_fixed, c1=c1, start_fixed=start_fixed)
+    nlp = None
+    if compile_c and hessian == "gauss-newton" and jacobians == "closed-form":
+        try:
+            nlp = _closed_form_problem(manifold, J, counts, end_fixed, start_fixed, c1)
+        except CompilerNotFoundError:
+            warnings.warn("no C compiler: the fitting NLP runs in CasADi's virtual machine (slower)")
+    if nlp is None:
+        nlp = build_curve_fit_nlp(manifold, J, counts, end_fixed=end_fixed, c1=c1, start_fixed=start_fixed,
+                                  jacobians=jacobians)
     compiled = None
-    if compile_c and hessian == "gauss-newton":
+    if compile_c and hessian == "gauss-newton" and jacobians == "inlined":
         try:
             # nlpsol sets up (and, with calc_lam_p off, never calls) a gradient of f; casadi.external
             # finds the reverse derivative by its name adj1_cf_f in the same library.
@@ -342,7 +419,7 @@ def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compi
 
 def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int = 6, phases=None,
               end=None, start=None, trim_rest: float = 0.01, timing: bool | str = True, c1: str = "dexp",
-              hessian: str = "gauss-newton", compile: bool = True,
+              hessian: str = "gauss-newton", compile: bool = True, jacobians: str = "auto",
               ipopt_options: dict | None = None, atol: float = 1e-6) -> BezierCurve:
     """Fit a composite quadratic Bézier curve with J = ``n_segments`` segments to demos.
 
@@ -379,6 +456,13 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
     c1 : ``"dexp"`` (exact C¹, default) or ``"transport"`` (the paper's form)
     hessian : ``"gauss-newton"`` (fast) or ``"exact"`` (reference)
     compile : compile the NLP functions to C (cached on disk) for speed
+    jacobians : how the Gauss–Newton NLP differentiates each sample's residual: ``"auto"``
+        (default: :func:`default_jacobians`, ``"closed-form"`` on SPD(n ≥ 4)), ``"inlined"``
+        (CasADi's automatic Jacobians of the inlined maps) or ``"closed-form"`` (SPD(n): the same
+        Gauss–Newton Hessian from Daleckii–Krein formulas and the gradient by one reverse sweep,
+        so the same iterates, with code small enough to compile: a first SPD(6) fit in seconds
+        where the inlined Jacobians' 255 MB of C did not compile in 15 min;
+        :func:`cdsm_casadi.problems.curve_fit.build_curve_fit_nlp`)
 
     Returns
     -------
@@ -397,6 +481,13 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
         raise ValueError(f"fit_curve: n_segments must be ≥ 1, got {n_segments}")
     if timing not in (True, False, "pace"):
         raise ValueError(f"fit_curve: timing must be True, False or 'pace', got {show(timing)}")
+    if jacobians == "auto":
+        jacobians = default_jacobians(M)
+    if jacobians not in JACOBIANS:
+        raise ValueError(f"fit_curve: jacobians must be 'auto', {', '.join(map(repr, JACOBIANS))}, "
+                         f"got {show(jacobians)}")
+    if jacobians == "closed-form" and not isinstance(M, SPD):
+        raise ValueError(f"fit_curve: jacobians='closed-form' is for SPD(n), not {M.name}")
     X, S = validate_demos(M, demos, phases, atol=atol)
     demo_timing = None
     if trim_rest:
@@ -423,7 +514,7 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
     # slots rounded up (weight-0 padding in pack): similar data sets share one compiled NLP
     slots = [sample_capacity(c) for c in counts]
     (nlp, solver), t_build = _get_problem(M, J, slots, x_end is not None, x_start is not None, c1,
-                                          hessian, compile, ipopt_options)
+                                          hessian, compile, ipopt_options, jacobians)
     p0, frame0, z0 = initial_guess(M, X, S, J, x_end, x_start)
     P = nlp.pack(p0, frame0, x_end, t_loc, x_loc)
     t0 = time.perf_counter()

@@ -51,7 +51,7 @@ from ..geometry.manifolds import SE3, SO3, SPD, Euclidean, Manifold, Sphere
 from .datasets import load_s2_txt
 
 #: the ``--manifold`` names and the manifolds they stand for (SE3's length scale set later)
-MANIFOLDS = ("R2", "R3", "S2", "SO3", "SE3", "SPD2", "SPD3")
+MANIFOLDS = ("R2", "R3", "S2", "SO3", "SE3", "SPD2", "SPD3", "SPD4", "SPD5", "SPD6")
 #: file suffixes read from a folder
 SUFFIXES = (".csv", ".tsv", ".npy", ".npz", ".json", ".txt")
 TIME_NAMES = ("t", "time", "timestamp", "stamp", "time_s", "t_s")
@@ -97,13 +97,13 @@ def is_manifold_name(name: str) -> bool:
 
 
 def manifold_for(name: str, length_scale: float = 1.0) -> Manifold:
-    """The manifold of a ``--manifold`` name (``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2``, ``SPD3``;
-    ``R<n>`` for a joint space)."""
+    """The manifold of a ``--manifold`` name (``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2`` …
+    ``SPD6``; ``R<n>`` for a joint space)."""
     if name not in MANIFOLDS and euclidean_n(name):
         return Euclidean(euclidean_n(name))
     table = {"R2": lambda: Euclidean(2), "R3": lambda: Euclidean(3), "S2": lambda: Sphere(),
              "SO3": lambda: SO3(), "SE3": lambda: SE3(length_scale=length_scale),
-             "SPD2": lambda: SPD(2), "SPD3": lambda: SPD(3)}
+             **{f"SPD{n}": (lambda n=n: SPD(n)) for n in range(2, 7)}}
     if name not in table:
         raise ValueError(f"unknown manifold {show(name)}; expected one of {', '.join(MANIFOLDS)}")
     return table[name]()

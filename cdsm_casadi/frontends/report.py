@@ -84,8 +84,8 @@ def fig_fit(manifold: str, curve, ds, demos, rollouts):
         return plot_s2_fit(curve, demos, ax=ax, title="demos and fitted curve on S², rollouts (orange)")
     if manifold == "SPD2":
         return plot_spd2_ellipses(curve, demos, title="SPD(2): demos and curve as ellipses")
-    if manifold == "SPD3":
-        return plot_components(curve, demos, title="SPD(3) entries: demos and curve")
+    if manifold.startswith("SPD"):                              # SPD3 … SPD6
+        return plot_components(curve, demos, title=f"{curve.manifold.name} entries: demos and curve")
     if manifold not in ("R2", "R3", "S2", "SO3", "SE3"):         # R<n>: a joint space
         return plot_components(curve, demos, title=f"{curve.manifold.name}: each coordinate (joint) over the "
                                                    "phase, demos (light) and curve (dark)")

@@ -128,7 +128,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
               damping=None) -> Skill:
     """Read demos (files or folders, or ROS bags), fit a curve, write the skill folder ``out``.
 
-    manifold : ``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2``, ``SPD3``, ``R<n>`` (joint
+    manifold : ``R2``, ``R3``, ``S2``, ``SO3``, ``SE3``, ``SPD2`` … ``SPD6``, ``R<n>`` (joint
     spaces); None for ROS bags (SE3 for poses, R<n> for n joints). topic, tf, joints, split,
     stamps : the ROS bag source (:func:`cdsm_casadi.frontends.rosbag.read_bag`; every input is
     then a bag). segments : Bézier
