@@ -366,13 +366,10 @@ def _build_closed_form_nlp(M: SPD, J: int, counts, end_fixed: bool, c1: str, sta
     n_th = J * (npt + 2 * ntg)
     z = ca.MX.sym("z", n_z)
     nom = ca.MX.sym("nominal", n_nom)
-    chain = ca.Function("cf_chain", [z, nom], list(_chain(M, J, n_free_w3, c1, z, nom, False, start_fixed)))
-    # ∂θ/∂z column by column: the chain's forward derivative (its steps' one-direction derivative
-    # functions) in a loop over the n_z unit seeds
-    fwd = chain.forward(1)
-    seeds = fwd.map("cf_chain_seeds", "serial", n_z, [0, 1, 2, 4], [])
+    kernels = (_first_point(M), _segment_step(M, c1), _last_segment(M))     # one copy each in the C
+    chain = ca.Function("cf_chain", [z, nom], list(_chain(M, J, n_free_w3, c1, z, nom, False, start_fixed, kernels)))
     theta = ca.MX.sym("theta", n_th)
-    dz = ca.Function("cf_chain_dz", [z, nom, theta], [seeds(z, nom, theta, ca.DM.eye(n_z), ca.DM.zeros(n_nom, 1))])
+    dz = ca.Function("cf_chain_dz", [z, nom, theta], [_chain_dz(M, J, n_free_w3, z, nom, start_fixed, kernels)])
 
     th = ca.SX.sym("theta", npt + 2 * ntg)
     t, w, x = ca.SX.sym("t"), ca.SX.sym("w"), ca.SX.sym("x", npt)
@@ -420,6 +417,69 @@ def closed_form_nlp(M: SPD, J: int, counts, end_fixed: bool, c1: str, start_fixe
                        start_fixed=start_fixed)
 
 
+def _sym_seeds(n: int) -> tuple[ca.DM, ca.DM]:
+    """(n², dim) seeds ½(E_ab + E_ba) (E_aa on the diagonal), a ≤ b, column-major, and the (dim, n²)
+    S summing the rows (a, b) and (b, a): for f of sym(X) only, ∂f[dX] = (∂f[seeds]) S dX."""
+    pairs = [(a, b) for a in range(n) for b in range(a, n)]
+    seeds, S = ca.DM(n * n, len(pairs)), ca.DM(len(pairs), n * n)
+    for q, (a, b) in enumerate(pairs):
+        for i, j in {(a, b), (b, a)}:
+            seeds[i + n * j, q] = 1.0 if a == b else 0.5
+            S[q, i + n * j] = 1.0
+    return seeds, S
+
+
+def _chain_dz(M: SPD, J, n_free_w3, z, nom, start_fixed, kernels):
+    """∂θ/∂z of :func:`_chain` on SPD(n), step by step: each step's forward derivative on the seeds
+    of its own inputs (p_j, w₂ⱼ by the dim symmetric directions: the maps read sym(·); c₃ⱼ by unit
+    seeds), mapped over the seeds, then the chain rule as matrix products. 2 dim + (J − 1)·3 dim
+    sweeps of one step (J = 4, SPD(6): 231) against n_z sweeps of the whole chain (504)."""
+    npt, ntg, d = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape)), M.dim
+    n_z = z.numel()
+    seeds, S = _sym_seeds(M.n)
+    first, step, last = kernels
+    p0n, B0, xe = nom[:npt], nom[npt:npt + ntg * d], nom[npt + ntg * d:]
+    o = 0 if start_fixed else d
+    delta = ca.MX(d, 1) if start_fixed else z[:d]
+
+    def sweeps(f, ins, seed_blocks, name):
+        """f's forward derivative at ins along the given input seeds (None: zero), side by side."""
+        outs = f.call(ins)
+        k = max(b.shape[1] for b in seed_blocks if b is not None)
+        fwd = f.forward(1).map(name, "serial", k, list(range(len(ins) + len(outs)))
+                               + [len(ins) + len(outs) + i for i, b in enumerate(seed_blocks) if b is None], [])
+        args = list(ins) + list(outs) + [b if b is not None else ca.DM(ins[i].numel(), 1)
+                                         for i, b in enumerate(seed_blocks)]
+        return outs, fwd.call(args)
+
+    def in_z(block, a):             # a (rows × k) derivative block on z[a : a + k]
+        return ca.horzcat(ca.MX(block.shape[0], a), block, ca.MX(block.shape[0], n_z - a - block.shape[1]))
+
+    k0 = o + d                      # (δ, c₂) = z[:k0]
+    seed_first = [None, None, ca.DM.eye(k0)[:d, :] if not start_fixed else None, ca.DM.eye(k0)[o:, :]]
+    (p, w2, B), (dp, dw2, _) = sweeps(first, [p0n, B0, delta, z[o:o + d]], seed_first, "cf_first_dz")
+    Dp, Dw2 = in_z(dp, 0), in_z(dw2, 0)
+    eye3 = ca.DM.eye(3 * d)
+    Dps, Dw2s, Dw3s = [], [], []
+    for j in range(J):
+        Dps.append(Dp)
+        Dw2s.append(Dw2)
+        if j < n_free_w3:
+            a = o + d + j * d
+            (w3, pn, w2n, B), (jw3, jpn, jw2n, _) = sweeps(
+                step, [p, w2, B, z[a:a + d]],
+                [ca.mtimes(seeds, eye3[:d, :]), ca.mtimes(seeds, eye3[d:2 * d, :]), None, eye3[2 * d:, :]],
+                f"cf_step_dz{j}")
+            Din = ca.vertcat(ca.mtimes(S, Dp), ca.mtimes(S, Dw2))
+            Dw3, Dp, Dw2 = (ca.mtimes(Jo[:, :2 * d], Din) + in_z(Jo[:, 2 * d:], a) for Jo in (jw3, jpn, jw2n))
+            p, w2 = pn, w2n
+        else:  # fixed end point (last segment only): w₃ = log_{p} x*
+            (w3,), (jw3,) = sweeps(last, [p, xe], [seeds, None], "cf_last_dz")
+            Dw3 = ca.mtimes(jw3, ca.mtimes(S, Dp))
+        Dw3s.append(Dw3)
+    return ca.vertcat(*Dps, *Dw2s, *Dw3s)
+
+
 def _segment_index(M, J, j):
     """Indices of segment j's (p_j, w₂ⱼ, w₃ⱼ) in the curve vector θ."""
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
@@ -456,7 +516,7 @@ def closed_form_functions(M: SPD, J: int, n_z: int, n_p: int, n_nom: int, pieces
             ca.Function("cf_theta", [z, p], [theta]))
 
 
-def _chain(M, J, n_free_w3, c1, z, nom, with_jac, start_fixed=False):
+def _chain(M, J, n_free_w3, c1, z, nom, with_jac, start_fixed=False, kernels=None):
     """θ = (p_j, w₂ⱼ, w₃ⱼ)_j from z and the nominal (p̄₀, B̄₀[, x*]); with ∂θ/∂z if asked.
 
     One SX function (plus its local Jacobian) per kind of step, called J times from an MX
@@ -466,7 +526,8 @@ def _chain(M, J, n_free_w3, c1, z, nom, with_jac, start_fixed=False):
     npt, ntg, d = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape)), M.dim
     n_z = z.numel()
     wrap = _with_jacobian if with_jac else (lambda f: f)
-    first, step, last = wrap(_first_point(M)), wrap(_segment_step(M, c1)), wrap(_last_segment(M))
+    kernels = kernels or (_first_point(M), _segment_step(M, c1), _last_segment(M))
+    first, step, last = (wrap(f) for f in kernels)
     p0n, B0, xe = nom[:npt], nom[npt:npt + ntg * d], nom[npt + ntg * d:]
     eye = ca.MX.eye(n_z)
     Dz = lambda a, b: eye[a:b, :]  # noqa: E731  (∂ z[a:b] / ∂z)

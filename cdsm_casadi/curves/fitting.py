@@ -327,14 +327,16 @@ def default_jacobians(manifold: Manifold) -> str:
     return "closed-form" if isinstance(manifold, SPD) and manifold.symbolic_call_nodes else "inlined"
 
 
-#: gcc flags of the closed-form NLP's two libraries (chain; samples), compiled side by side.
-#: -O0: gcc compiles these long straight-line functions ≈ 3× faster than at -O1 (SPD(6): 340k
-#: lines), and the solve is ≈ 1.5× slower (measured on a busy 2-core machine: 22 s against 70 s
-#: to compile, 1.5 s against 0.9 s to solve); a first fit is mostly the compile
-CLOSED_FORM_FLAGS = ("-O0",)
-#: the closed-form NLP's libraries: (library name, pieces)
-_CLOSED_FORM_LIBS = (("curve_fit_chain", ("cf_chain", "cf_chain_dz")),
-                     ("curve_fit_samples", ("cf_samples_f", "cf_samples_g", "cf_samples_h")))
+#: the closed-form NLP's libraries, compiled side by side: {library: (pieces, gcc flags)}.
+#: Flags per library by measured benefit (SPD(6), J = 4, fixed end; gcc 12 CPU seconds, which a
+#: busy machine does not distort; evaluation on a busy 2-core machine, load 6):
+#: chain (220k lines): -O0 5.5 s / -O1 ≈ 25 s to compile; samples (231k lines): -O0 5.3 s / -O1
+#: 15 s, and its gradient + Hessian evaluation 98 ms / 43 ms a Gauss–Newton iteration. At 4–5
+#: iterations a fit, -O1 saves ≈ 0.1 s a solve (quiet machine) for ≈ 10 s more of a first fit
+CLOSED_FORM_LIBS = {
+    "curve_fit_chain": (("cf_chain", "cf_chain_dz"), ("-O0",)),
+    "curve_fit_samples": (("cf_samples_f", "cf_samples_g", "cf_samples_h"), ("-O0",)),
+}
 
 
 def _closed_form_sources() -> list[Path]:
@@ -351,7 +353,7 @@ def _closed_form_index(M, J, counts, end_fixed, start_fixed, c1) -> Path:
     the compiler flags, CasADi's version and the bytes of the sources its code comes from, so a
     later process loads the libraries without building the NLP (SPD(6): seconds of graph
     construction and code generation) and any change to those sources builds anew."""
-    h = hashlib.sha256(repr((M, J, tuple(counts), end_fixed, start_fixed, c1, CLOSED_FORM_FLAGS,
+    h = hashlib.sha256(repr((M, J, tuple(counts), end_fixed, start_fixed, c1, CLOSED_FORM_LIBS,
                              ca.__version__)).encode())
     for f in _closed_form_sources():
         h.update(f.read_bytes())
@@ -373,12 +375,12 @@ def _closed_form_problem(M, J, counts, end_fixed, start_fixed, c1):
         nlp = build_curve_fit_nlp(M, J, counts, end_fixed=end_fixed, c1=c1, start_fixed=start_fixed,
                                   jacobians="closed-form")
         pieces = nlp.layout["pieces"]
-        with ThreadPoolExecutor(max_workers=len(_CLOSED_FORM_LIBS)) as pool:
-            built = pool.map(lambda g: compile_cached([pieces[k] for k in g[1]], g[0],
-                                                      flags=CLOSED_FORM_FLAGS)["_library"], _CLOSED_FORM_LIBS)
-            libs = dict(zip((g[0] for g in _CLOSED_FORM_LIBS), built))
+        with ThreadPoolExecutor(max_workers=len(CLOSED_FORM_LIBS)) as pool:
+            built = pool.map(lambda kv: compile_cached([pieces[k] for k in kv[1][0]], kv[0], flags=kv[1][1]),
+                             CLOSED_FORM_LIBS.items())
+            libs = {name: b["_library"] for name, b in zip(CLOSED_FORM_LIBS, built)}
         atomic_write_bytes(index, json.dumps({"libraries": libs}).encode())
-    ext = {k: ca.external(k, libs[lib]) for lib, names in _CLOSED_FORM_LIBS for k in names}
+    ext = {k: ca.external(k, libs[lib]) for lib, (names, _) in CLOSED_FORM_LIBS.items() for k in names}
     return closed_form_nlp(M, J, counts, end_fixed, c1, start_fixed, ext)
 
 

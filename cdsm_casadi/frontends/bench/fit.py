@@ -25,8 +25,17 @@ exact Hessian (slow, uncompiled) and reports the objective difference.
 Target: median fit ≤ 0.1 s per shape. The paper reports 1.26 ± 0.16 s per shape (SLSQP,
 i7 laptop).
 
+``--manifold SPD6`` (or SPD4, SPD5; issue 25) instead times ``fit_curve(SPD(n), demos, 4)`` on
+three synthetic demos of 60 samples (``spd_demos(n, 3, 60, rng=0)``), each fit in a fresh Python
+process: ``spd<n>_fit_first_s`` with an empty compile cache (NLP build, C generation, gcc, solve),
+``spd<n>_fit_repeat_s`` in a new process on the warm cache (the libraries loaded through their
+index, then the solve; median of ``--repeat``), ``spd<n>_fit_repeat_inprocess_s`` a second fit in
+the same process; also the generated C's size. Targets: first ≤ 30 s, repeat ≤ 1 s (before:
+the inlined NLP's 255 MB of C, gcc not done after 15 min).
+
 Run: ``cdsm bench fit [--segments 6] [--shapes Angle CShape] [--end mean|free] [--reference]
-[--out results/bench_fit.json]``.
+[--out results/bench_fit.json]``; ``cdsm bench fit --manifold SPD6 [--repeat 3]
+[--out results/bench_fit_spd6.json]``.
 """
 from __future__ import annotations
 
@@ -35,6 +44,7 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -50,11 +60,16 @@ from cdsm_casadi.frontends.datasets import lasa_s2, lasa_s2_names
 from cdsm_casadi.core._build import cache_dir
 
 TARGET_MEDIAN_S = 0.1
+#: ``--manifold SPD<n>``: first fit (empty cache) and repeat (new process, warm cache) targets
+SPD_TARGETS = {"first_s_max": 30.0, "repeat_s_max": 1.0}
 PAPER = {"mean_s": 1.26, "std_s": 0.16, "solver": "SLSQP", "machine": "i7 laptop"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--segments", type=int, default=6, help="Bézier segments J")
+    parser.add_argument("--manifold", choices=("S2", "SPD4", "SPD5", "SPD6"), default="S2",
+                        help="S2: the LASA shapes; SPD<n>: three synthetic SPD(n) demos of 60 samples, "
+                             "first fit on an empty cache and repeats, each in a fresh process")
+    parser.add_argument("--segments", type=int, default=None, help="Bézier segments J (default 6; SPD: 4)")
     parser.add_argument("--shapes", nargs="+", default=None, metavar="NAME",
                         help="subset of LASA shapes (default: all 26)")
     parser.add_argument("--end", choices=("mean", "free"), default="mean",
@@ -253,7 +268,89 @@ def print_summary(summary, build) -> None:
           f"(different machine)")
 
 
+# -- SPD(n) (issue 25) ------------------------------------------------------------------------
+_SPD_FIT = """
+import json, sys, time
+t0 = time.perf_counter()
+import cdsm_casadi as cd
+from cdsm_casadi.frontends.datasets import spd_demos
+n, J, k = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+demos, _ = spd_demos(n, n_demos=3, n_samples=60, rng=0)
+t_import = time.perf_counter() - t0
+fits, builds, solves = [], [], []
+for _ in range(k):
+    t1 = time.perf_counter()
+    c = cd.fit_curve(cd.SPD(n), demos, J)
+    fits.append(time.perf_counter() - t1)
+    builds.append(c.info["time_build"])
+    solves.append(c.info["time_solve"])
+print(json.dumps({"fits_s": fits, "import_s": t_import, "status": c.info["status"],
+                  "iterations": c.info["iterations"], "residual_mean": c.info["residual_mean"],
+                  "time_build": builds[0], "time_solve": solves[0], "builds_s": builds, "solves_s": solves}))
+"""
+
+
+def _spd_fit_process(n, J, k, cache) -> dict:
+    """One fresh Python process fitting k times on ``cache``: its JSON record."""
+    env = dict(os.environ, CDSM_CACHE_DIR=str(cache))
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", _SPD_FIT, str(n), str(J), str(k)], env=env,
+                         capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise SystemExit(f"cdsm bench fit: the SPD({n}) fit process failed:\n{out.stderr[-2000:]}")
+    rec = json.loads(out.stdout.strip().splitlines()[-1])
+    rec["process_s"] = time.perf_counter() - t0
+    return rec
+
+
+def run_spd(args) -> int:
+    n = int(args.manifold[3:])
+    J = args.segments or 4
+    repeat = max(1, args.repeat)
+    machine = machine_info()
+    print(f"cdsm bench fit --manifold {args.manifold}: fit_curve(SPD({n}), 3 demos × 60 samples, {J}), "
+          f"each fit in a fresh process")
+    print(f"machine: {machine['cpu']} ({machine['cpu_count']} CPUs, load {machine['load_avg_1_5_15']}), "
+          f"casadi {machine['casadi']}")
+    with tempfile.TemporaryDirectory(prefix="cdsm_bench_fit_spd_") as tmp:
+        first = _spd_fit_process(n, J, 2, tmp)
+        sources = {p.name: p.stat().st_size for p in Path(tmp).glob("*.c")}
+        lines = sum(sum(1 for _ in open(Path(tmp) / name, "rb")) for name in sources)
+        repeats = [_spd_fit_process(n, J, 1, tmp) for _ in range(repeat)]
+    key = f"spd{n}"
+    rep = [r["fits_s"][0] for r in repeats]
+    summary = {f"{key}_fit_first_s": first["fits_s"][0],
+               f"{key}_fit_first_build_s": first["time_build"],
+               f"{key}_fit_repeat_s": statistics.median(rep),
+               f"{key}_fit_repeat_solve_s": statistics.median(r["time_solve"] for r in repeats),
+               f"{key}_fit_repeat_inprocess_s": first["fits_s"][1],
+               "c_bytes": sum(sources.values()), "c_lines": lines, "status": first["status"],
+               "iterations": first["iterations"], "residual_mean": first["residual_mean"]}
+    print(f"first fit (empty cache): {summary[key + '_fit_first_s']:.1f} s (build {first['time_build']:.1f} s: "
+          f"NLP, {lines} lines of C in {len(sources)} libraries, gcc; target ≤ {SPD_TARGETS['first_s_max']:.0f} s)")
+    print(f"repeat (new process, warm cache): {summary[key + '_fit_repeat_s']:.2f} s median of {repeat} "
+          f"(solve {summary[key + '_fit_repeat_solve_s']:.2f} s; target ≤ {SPD_TARGETS['repeat_s_max']:.0f} s); "
+          f"same process: {summary[key + '_fit_repeat_inprocess_s']:.2f} s")
+    print(f"IPOPT: {first['status']}, {first['iterations']} iterations, mean residual {first['residual_mean']:.4f}")
+    out = {"bench": "fit", "manifold": args.manifold, "data": f"spd_demos({n}, 3, 60, rng=0)",
+           "segments": J, "repeat": repeat, "machine": machine, "target": SPD_TARGETS,
+           "timing": {"first": "fit_curve in a fresh process on an empty cache (NLP, C, gcc, solve)",
+                      "repeat": "fit_curve in a fresh process on the warm cache (index load, solve)",
+                      "repeat_inprocess": "a second fit_curve in the first process (solver cached)"},
+           "summary": summary, "first": first, "repeats": repeats}
+    path = Path(args.out if args.out != "results/bench_fit.json" else f"results/bench_fit_{key}.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(out, indent=2, default=_json_default) + "\n")
+    print(f"\nwrote {path}")
+    ok = first["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    return 0 if ok else 1
+
+
 def run(args) -> int:
+    if getattr(args, "manifold", "S2") != "S2":
+        return run_spd(args)
+    if args.segments is None:
+        args.segments = 6
     all_names = lasa_s2_names()
     names = list(args.shapes) if args.shapes else all_names
     unknown = [n for n in names if n not in all_names]
