@@ -43,6 +43,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -293,13 +294,16 @@ print(json.dumps({"fits_s": fits, "import_s": t_import, "status": c.info["status
 def _spd_fit_process(n, J, k, cache) -> dict:
     """One fresh Python process fitting k times on ``cache``: its JSON record."""
     env = dict(os.environ, CDSM_CACHE_DIR=str(cache))
-    t0 = time.perf_counter()
+    t0, r0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
     out = subprocess.run([sys.executable, "-c", _SPD_FIT, str(n), str(J), str(k)], env=env,
                          capture_output=True, text=True, check=False)
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if out.returncode != 0:
         raise SystemExit(f"cdsm bench fit: the SPD({n}) fit process failed:\n{out.stderr[-2000:]}")
     rec = json.loads(out.stdout.strip().splitlines()[-1])
     rec["process_s"] = time.perf_counter() - t0
+    # CPU seconds of the process and its gcc runs: what a busy machine's wall time hides
+    rec["process_cpu_s"] = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     return rec
 
 
@@ -324,10 +328,12 @@ def run_spd(args) -> int:
                f"{key}_fit_repeat_s": statistics.median(rep),
                f"{key}_fit_repeat_solve_s": statistics.median(r["time_solve"] for r in repeats),
                f"{key}_fit_repeat_inprocess_s": first["fits_s"][1],
+               f"{key}_fit_first_process_cpu_s": first["process_cpu_s"],
                "c_bytes": sum(sources.values()), "c_lines": lines, "status": first["status"],
                "iterations": first["iterations"], "residual_mean": first["residual_mean"]}
     print(f"first fit (empty cache): {summary[key + '_fit_first_s']:.1f} s (build {first['time_build']:.1f} s: "
-          f"NLP, {lines} lines of C in {len(sources)} libraries, gcc; target ≤ {SPD_TARGETS['first_s_max']:.0f} s)")
+          f"NLP, {lines} lines of C in {len(sources)} libraries, gcc; target ≤ {SPD_TARGETS['first_s_max']:.0f} s); "
+          f"its process and gcc: {first['process_cpu_s']:.1f} CPU s")
     print(f"repeat (new process, warm cache): {summary[key + '_fit_repeat_s']:.2f} s median of {repeat} "
           f"(solve {summary[key + '_fit_repeat_solve_s']:.2f} s; target ≤ {SPD_TARGETS['repeat_s_max']:.0f} s); "
           f"same process: {summary[key + '_fit_repeat_inprocess_s']:.2f} s")
