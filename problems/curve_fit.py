@@ -140,9 +140,10 @@ def _sample_terms(M: Manifold) -> tuple[ca.Function, ca.Function, ca.Function]:
 
 
 #: cyclic Jacobi sweeps of the eigen-decompositions in the closed-form Gauss–Newton kernel (values
-#: only: no derivative is taken of a Hessian). Jacobi converges quadratically: 6×6 symmetric
-#: matrices reach rounding in 5–6 sweeps (SPD(2), SPD(3): the kernel matches the automatic
-#: Jacobians' Hessian to ≤ 3e-15 relative, tests/test_fit_spd6.py).
+#: only: no derivative is taken of a Hessian, and they enter the Hessian alone, so a shortfall
+#: slows IPOPT's steps without moving the optimum). Measured on 3000 random 6 × 6 symmetric
+#: matrices (generic, repeated, clustered to 1e-6, spread ×10, nearly diagonal in reverse order):
+#: ‖V Λ Vᵀ − A‖/‖A‖ and ‖VᵀV − I‖ ≤ 3.6e-15 after 6 sweeps, 1.4e-6 after 5
 JACOBI_SWEEPS = 6
 #: sinh(x)/x by its Taylor series in x² below this x² (first dropped term x¹⁰/11! < 1e-17)
 _SINHC_EPS = 0.02
@@ -151,7 +152,7 @@ _SINHC = [1.0, 1.0 / 6, 1.0 / 120, 1.0 / 5040, 1.0 / 362880]
 
 def _jacobi_eigh(A, sweeps: int = JACOBI_SWEEPS):
     """Eigenvalues λ (list) and eigenvectors V (nested lists, columns) of a symmetric SX matrix,
-    A = V diag(λ) Vᵀ, by cyclic Jacobi rotations (φ = ½ atan2(2a_kl, a_kk − a_ll) zeroes a_kl).
+    A = V diag(λ) Vᵀ, by cyclic Jacobi rotations (tan 2φ = 2a_kl / (a_kk − a_ll) zeroes a_kl).
     Smooth in nothing: used for values only."""
     n = A.shape[0]
     a = [[A[i, j] for j in range(n)] for i in range(n)]
