@@ -26,6 +26,7 @@ few compiled problems instead of one each.
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -411,11 +412,67 @@ def closed_form_nlp(M: SPD, J: int, counts, end_fixed: bool, c1: str, start_fixe
     n_z = d * (1 + (0 if start_fixed else 1) + (J - 1 if end_fixed else J))
     n_nom = npt + ntg * d + (npt if end_fixed else 0)
     n_p = n_nom + sum(c * (2 + npt) for c in counts)
-    fval, grad, hess, chain = closed_form_functions(M, J, n_z, n_p, n_nom, pieces)
+    fval, grad, hess, chain, grad_hess = closed_form_functions(M, J, n_z, n_p, n_nom, pieces)
     z, p = ca.MX.sym("z", n_z), ca.MX.sym("p", n_p)
     return CurveFitNLP(M, J, counts, end_fixed, c1, n_z, n_p, z, p, fval(z, p), fval, grad, hess, chain,
-                       layout={"n_nominal": n_nom, "jacobians": "closed-form", "pieces": pieces},
+                       layout={"n_nominal": n_nom, "jacobians": "closed-form", "pieces": pieces,
+                               "grad_hess": grad_hess},
                        start_fixed=start_fixed)
+
+
+class _GradHessAtOnce:
+    """∇f and the Gauss–Newton Hessian from one evaluation: IPOPT asks for both at every iterate,
+    separately, and on SPD(6) each would spend half its time on the same ∂θ/∂z. The gradient call
+    evaluates ``cf_grad_hess`` and keeps its H for a Hessian call at the same (z, p) in the same
+    thread (``threading.local``: concurrent solves never see each other's); any other point is
+    evaluated afresh."""
+
+    def __init__(self, grad_hess: ca.Function):
+        self.fun = grad_hess
+        self.local = threading.local()
+
+    def __call__(self, z, p):
+        key = (z.tobytes(), p.tobytes())
+        last = getattr(self.local, "last", None)
+        if last is None or last[0] != key:
+            f, g, H = self.fun(z, p)
+            last = (key, (f, g, H))
+            self.local.last = last
+        return last[1]
+
+
+class _Piece(ca.Callback):
+    """One output of :class:`_GradHessAtOnce` as a CasADi Function (no derivatives)."""
+
+    def __init__(self, name, shared, n_z, n_p, which):
+        ca.Callback.__init__(self)
+        self.shared, self.n_z, self.n_p, self.which = shared, n_z, n_p, which
+        self.construct(name, {"enable_fd": False})
+
+    def get_n_in(self):
+        return 2 if self.which == "grad" else 4
+
+    def get_n_out(self):
+        return 2 if self.which == "grad" else 1
+
+    def get_name_in(self, i):
+        return ("x", "p", "lam_f", "lam_g")[i]
+
+    def get_name_out(self, i):
+        return ("f", "grad_f_x")[i] if self.which == "grad" else "triu_hess_gamma_x_x"
+
+    def get_sparsity_in(self, i):
+        return [ca.Sparsity.dense(self.n_z, 1), ca.Sparsity.dense(self.n_p, 1),
+                ca.Sparsity.dense(1, 1), ca.Sparsity(0, 1)][i]
+
+    def get_sparsity_out(self, i):
+        if self.which == "grad":
+            return ca.Sparsity.dense(1, 1) if i == 0 else ca.Sparsity.dense(self.n_z, 1)
+        return ca.Sparsity.upper(self.n_z)
+
+    def eval(self, args):
+        f, g, H = self.shared(np.asarray(args[0]).ravel(), np.asarray(args[1]).ravel())
+        return [f, g] if self.which == "grad" else [float(args[2]) * H]
 
 
 def _sym_seeds(n: int) -> tuple[ca.DM, ca.DM]:
@@ -496,7 +553,8 @@ def _unsegment(M, J, blocks):
 
 
 def closed_form_functions(M: SPD, J: int, n_z: int, n_p: int, n_nom: int, pieces: dict):
-    """(``cf_f``, ``cf_grad``, ``cf_hess``, ``cf_theta``) of the closed-form NLP as MX glue around
+    """(``cf_f``, ``cf_grad``, ``cf_hess``, ``cf_theta``, ``cf_grad_hess``: f, ∇f and H from one
+    ∂θ/∂z) of the closed-form NLP as MX glue around
     its ``pieces`` (the symbolic ones of :func:`_build_closed_form_nlp`, or compiled ones with the same
     names and signatures): ∇f = (∂θ/∂z)ᵀ ∂f/∂θ, H = Σⱼ (S ∂θⱼ/∂z)ᵀ Hⱼ (S ∂θⱼ/∂z) with S the
     full-to-symmetric coordinates (:func:`_sym_selection`)."""
@@ -514,7 +572,8 @@ def closed_form_functions(M: SPD, J: int, n_z: int, n_p: int, n_nom: int, pieces
     return (ca.Function("cf_f", [z, p], [pieces["cf_samples_f"](theta, p)]),
             ca.Function("cf_grad", [z, p], [f, ca.mtimes(G.T, g_th)]),
             ca.Function("cf_hess", [z, p], [ca.triu(H)]),
-            ca.Function("cf_theta", [z, p], [theta]))
+            ca.Function("cf_theta", [z, p], [theta]),
+            ca.Function("cf_grad_hess", [z, p], [f, ca.mtimes(G.T, g_th), ca.triu(H)]))
 
 
 def _chain(M, J, n_free_w3, c1, z, nom, with_jac, start_fixed=False, kernels=None):
@@ -659,6 +718,13 @@ def make_solver(nlp: CurveFitNLP, hessian: str = "gauss-newton", options: dict |
         # pieces have none (compiled, it would be every kernel's reverse sweep: SPD(6), 160k more
         # lines of C), and setting it up through finite differences took 4 s
         opts["no_nlp_grad"] = True
+        # ∇f and H of one iterate from one ∂θ/∂z (the callbacks live in the NLP's layout: a
+        # Callback must outlive the solver that calls it)
+        shared = _GradHessAtOnce(nlp.layout["grad_hess"])
+        nlp.layout["callbacks"] = (_Piece("grad_f", shared, nlp.n_z, nlp.n_p, "grad"),
+                                   _Piece("hess_lag", shared, nlp.n_z, nlp.n_p, "hess"))
+        opts["grad_f"], opts["hess_lag"] = nlp.layout["callbacks"]
+        return ca.nlpsol("curve_fit_gn", "ipopt", {"x": z, "p": p, "f": f}, opts)
     opts["grad_f"] = ca.Function("grad_f", [z, p], [fg[0], fg[1]], ["x", "p"], ["f", "grad_f_x"])
     opts["hess_lag"] = ca.Function("hess_lag", [z, p, lam_f, lam_g], [lam_f * H],
                                    ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
