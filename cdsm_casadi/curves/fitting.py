@@ -328,8 +328,8 @@ def default_jacobians(manifold: Manifold) -> str:
 
 
 #: the closed-form NLP's libraries, compiled side by side: {library: (pieces, gcc flags)}.
-#: Flags per library by measured benefit (SPD(6), J = 4, fixed end; gcc 12 CPU seconds, which a
-#: busy machine does not distort; evaluation on a busy 2-core machine, load 6):
+#: Flags per library by measured benefit (SPD(6), J = 4, fixed end; compile times as gcc's CPU
+#: seconds, which a busy machine does not distort; evaluation on a busy 2-core machine, load 6):
 #: chain (220k lines): -O0 5.5 s / -O1 ≈ 25 s to compile; samples (231k lines): -O0 5.3 s / -O1
 #: 15 s, and its gradient + Hessian evaluation 98 ms / 43 ms a Gauss–Newton iteration. At 4–5
 #: iterations a fit, -O1 saves ≈ 0.1 s a solve (quiet machine) for ≈ 10 s more of a first fit
@@ -462,8 +462,9 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
         (default: :func:`default_jacobians`, ``"closed-form"`` on SPD(n ≥ 4)), ``"inlined"``
         (CasADi's automatic Jacobians of the inlined maps) or ``"closed-form"`` (SPD(n): the same
         Gauss–Newton Hessian from Daleckii–Krein formulas and the gradient by one reverse sweep,
-        so the same iterates, with code small enough to compile: a first SPD(6) fit in seconds
-        where the inlined Jacobians' 255 MB of C did not compile in 15 min;
+        so the same iterates, with code small enough to compile: a first SPD(6) fit in ≈ 20 s on a
+        busy 2-core machine (11 CPU s) where the inlined Jacobians' 255 MB of C did not compile in
+        15 min, and a repeat in a new process < 1 s (the libraries found through an index);
         :func:`cdsm_casadi.problems.curve_fit.build_curve_fit_nlp`)
 
     Returns
