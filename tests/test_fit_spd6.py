@@ -13,6 +13,8 @@
 """
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -153,3 +155,25 @@ def test_spd_n_recordings(tmp_path, n):
     rec = read_recordings([path], name)
     assert np.array_equal(rec.demos[0], X)
     assert not is_manifold_name("SPD7")
+
+
+@pytest.mark.parametrize("m", [SPD(4), Sphere()], ids=["SPD4-closed-form", "S2-inlined"])
+def test_concurrent_fits_match_serial(m):
+    """Three threads fitting different data sets through one cached solver give the serial fits'
+    curves (fit_curve serialises a shared solver's solves: without it, three threads crashed the
+    process, segfault or heap corruption, on S² too; the closed-form gradient / Hessian memo is
+    per thread)."""
+    data = [D.synthetic_demos(m, 2, 20, noise=0.02, rng=seed, time_warp=0.0)[0] for seed in (1, 2, 3)]
+    serial = [fit_curve(m, d, 2, compile=False).to_vector() for d in data]
+    out = [None] * len(data)
+
+    def work(i):
+        out[i] = fit_curve(m, data[i], 2, compile=False).to_vector()
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(data))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for a, b in zip(out, serial):
+        assert np.array_equal(a, b)

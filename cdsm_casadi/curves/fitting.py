@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
+import threading
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -414,7 +415,7 @@ def _get_problem(manifold, J, counts, end_fixed, start_fixed, c1, hessian, compi
         except CompilerNotFoundError:
             warnings.warn("no C compiler: the fitting NLP runs in CasADi's virtual machine (slower)")
     solver = make_solver(nlp, hessian=hessian, options=ipopt_options, compiled=compiled)
-    entry = (nlp, solver)
+    entry = (nlp, solver, threading.Lock())   # one solve at a time per solver (see fit_curve)
     _CACHE[key] = entry
     return entry, time.perf_counter() - t0
 
@@ -516,14 +517,18 @@ def fit_curve(manifold: Manifold, demos: Sequence[np.ndarray], n_segments: int =
 
     # slots rounded up (weight-0 padding in pack): similar data sets share one compiled NLP
     slots = [sample_capacity(c) for c in counts]
-    (nlp, solver), t_build = _get_problem(M, J, slots, x_end is not None, x_start is not None, c1,
-                                          hessian, compile, ipopt_options, jacobians)
+    (nlp, solver, lock), t_build = _get_problem(M, J, slots, x_end is not None, x_start is not None, c1,
+                                                hessian, compile, ipopt_options, jacobians)
     p0, frame0, z0 = initial_guess(M, X, S, J, x_end, x_start)
     P = nlp.pack(p0, frame0, x_end, t_loc, x_loc)
-    t0 = time.perf_counter()
-    sol = solver(x0=z0, p=P)
-    t_solve = time.perf_counter() - t0
-    stats = solver.stats()
+    # the cached solver is shared by every fit of this problem structure, and concurrent calls of
+    # one nlpsol crash (seen: segfaults and heap corruption with three threads fitting S² demos):
+    # its solves are serialised, and its stats read before another solve starts
+    with lock:
+        t0 = time.perf_counter()
+        sol = solver(x0=z0, p=P)
+        t_solve = time.perf_counter() - t0
+        stats = solver.stats()
     z = np.array(sol["x"]).ravel()
     status = stats.get("return_status", "unknown")
     iters = int(stats.get("iter_count", -1))
