@@ -29,8 +29,9 @@ MULTI_ROLLOUT_COUNTERS = ("full_projections", "warm_steps", "newton_evaluations"
 #: :func:`cdsm_casadi.execution.multi_codegen.generate`, read by :class:`cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator`;
 #: 2: the warm-started rollout loop NAME_rollout_batch; 3: its pruning threshold; 4: the library
 #: is libNAME.so, the checked entry points NAME_query_checked / NAME_rollout_checked with
-#: "point_check" and "return_codes", the CRC-32 of P, H and C: "params_crc32", "h_crc32", "c_crc32")
-MULTI_FORMAT = "cdsm-multi-evaluator/4"
+#: "point_check" and "return_codes", the CRC-32 of P, H and C: "params_crc32", "h_crc32", "c_crc32";
+#: 5: the weight rule with a cutoff and a goal region: H ends with the goal, C has 3 rows)
+MULTI_FORMAT = "cdsm-multi-evaluator/5"
 
 
 def to_cols(a, shape) -> np.ndarray:

@@ -500,13 +500,17 @@ class MultiEvaluator:
         bundles must need as many far curves as compiled); every slot's parameters come from
         ``CurveDS(curve, compile=False).parameters()`` (CasADi's prepare Function; needs casadi:
         :func:`cdsm_casadi.extensions.fallback.multi_parameters`, reached through the evaluator's fallback
-        registry). The weight rule's numbers are kept. No recompile: same library."""
+        registry). The weight rule's numbers are kept, the goal in H is the new curves'. No
+        recompile: same library."""
         curves = list(curves)
         if len(curves) != self.n_curves:
             raise ValueError(f"MultiEvaluator.set_curves: {len(curves)} curves given, compiled for {self.n_curves}")
         P, Cf = fallback("multi_parameters")(self.manifest, curves, bundles)
         # one assignment: a concurrent call sees the old state or the new one, whole
-        self._set_state({1: P, 2: self._state[2], 3: np.ascontiguousarray(Cf.T).ravel()})
+        H = self._state[2].copy()
+        H[len(self.manifest["hyper_names"]):] = to_cols(np.asarray(curves[0].end_point, dtype=float)[None],
+                                                        self.point_shape)[0]
+        self._set_state({1: P, 2: H, 3: np.ascontiguousarray(Cf.T).ravel()})
 
 
 def block_rollout(block, cols, n_steps, batch: int, steps: int):

@@ -60,8 +60,9 @@ _HEADER = """\
  *   point {npt} doubles {point_shape}, tangent {ntg} doubles {tangent_shape}
  *   P     {npar} doubles: every slot's DS parameters, stacked ({name}_default_P: as generated;
  *         MultiEvaluator.set_curves computes others)
- *   H     {nh} doubles: the weight rule's numbers {hyper}
- *   C     {nc} doubles: 2 x {n_slots} score coefficients (a_i, c_i), column-major
+ *   H     {nh} doubles: the weight rule's numbers {hyper}, then the goal ({npt} doubles)
+ *   C     {nc} doubles: 3 x {n_slots} score coefficients (a_i, c_i, g_i: 1 for the slot that
+ *         takes over in the goal region), column-major
  *
  * {name}_query and {name}_rollout do NOT check their inputs (speed): a point off {manifold}
  * ({point_rule}), NaN, a NULL pointer, n < 0 or a bad dt gets a meaningless answer or a crash,
@@ -132,7 +133,8 @@ int {name}_query_checked(const double* x, const double* P, const double* H, cons
 
 /* n explicit steps x_{{k+1}} = exp_{{x_k}}(dt f(x_k)), X receives n + 1 points (X[0] = x0); every
  * slot's projection warm-started from its last phases and checked against its grid at every
- * step; a slot proven to weigh less than {prune} times the heaviest is left out of a step
+ * step; a slot proven to weigh exactly 0 (beyond the rule's cutoff, or every slot but the goal
+ * slot in the goal region), or less than {prune} times the heaviest, is left out of a step
  * (cdsm_casadi.symbolic.multi_rollout). Unchecked. */
 int {name}_rollout(const double* x0, const double* P, const double* H, const double* C, double dt,
                    int n, double* X, {name}_workspace* ws);
@@ -342,6 +344,7 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
         **sums, "bundles": mds.bundles,
         "far_bundles": mds.far_bundles,
         "multi_options": {"sharpness": mds.sharpness, "eps": mds.eps, "reach": mds.reach,
+                          "cutoff_ratio": mds.cutoff_ratio, "goal_radius": mds.goal_radius,
                           "far_discount": mds.far_discount, "far_segments": mds.far_segments,
                           "curve_extension": mds.curve_extension,
                           "phase_weight": mds.phase_weight, "lyapunov_width": mds.lyapunov_width,

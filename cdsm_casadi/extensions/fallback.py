@@ -134,7 +134,7 @@ class CasadiEvaluator:
 def multi_parameters(manifest: dict, curves: list, bundles="auto") -> tuple[np.ndarray, np.ndarray]:
     """(P, C) of a generated multi-curve evaluator (its manifest) for new curves (as many as it
     has; the evaluator checks that): the stacked DS parameters of the curves and of the far
-    curves refitted to their bundles, and the score coefficients (2 × slots). Raises
+    curves refitted to their bundles, and the score coefficients (3 × slots). Raises
     ``ValueError`` where the curves do not fit the library (manifold, goal, the number of
     bundles of several curves, segments and phase layers)."""
     man = manifest

@@ -49,11 +49,15 @@ from ..execution.multi_codegen import generate as generate_multi
 from ..execution.multi_runtime import compiled_functions
 from ..geometry.manifolds import Manifold
 from ..symbolic import multi_rollout
-from ..symbolic.multi_graph import BATCH, BLOCK, hyper_vector, score_coefficients
+from ..symbolic.multi_graph import BATCH, BLOCK, hyper_vector, score_coefficients, taper
 from .ds import CurveDS
 from .grouping import far_curves as fit_far_curves
 from .grouping import group_demos, resolve_bundles
 
+#: default distance ratio beyond which a slot weighs exactly 0 (``MultiCurveDS(cutoff_ratio=)``)
+CUTOFF_RATIO = 2.0
+#: default radius of the goal region's inner ball (``MultiCurveDS(goal_radius=)``)
+GOAL_RADIUS = 0.01
 #: segment counts tried, in order, by ``fit_curves(..., n_segments="auto")``
 AUTO_SEGMENTS = (4, 6, 8, 12, 16, 20)
 
@@ -168,7 +172,8 @@ class MultiCurveDS:
 
     def __init__(self, curves: Sequence[BezierCurve], k_tc: float = 1.0, k_nc: float = 3.0,
                  k_g: float = 8.0, *, sharpness: float = 4.0, eps: float = 1e-3,
-                 reach: float = 0.005, far_discount: float = 3e-4, far_curves="auto",
+                 reach: float = 0.005, far_discount: float = 3e-4, cutoff_ratio: float = CUTOFF_RATIO,
+                 goal_radius: float = GOAL_RADIUS, far_curves="auto",
                  far_segments: int = 6, curve_extension: float | None = 0.1, bundles="auto",
                  phase_weight: float = 0.05,
                  lyapunov_width: float = 0.01, goal_tol: float = 1e-6, progress: Progress = "auto",
@@ -196,6 +201,14 @@ class MultiCurveDS:
         if not self.reach > self.eps:
             raise ValueError(f"MultiCurveDS: reach ({show(reach)}) must exceed eps ({show(eps)})")
         self.far_discount = _positive("far_discount", far_discount)
+        try:
+            self.cutoff_ratio = float(cutoff_ratio)
+        except (TypeError, ValueError):
+            self.cutoff_ratio = float("nan")
+        if not self.cutoff_ratio > 1:       # NaN too; inf: no cutoff
+            raise ValueError(f"MultiCurveDS: cutoff_ratio must be a number > 1 (inf: no cutoff), got "
+                             f"{show(cutoff_ratio)}")
+        self.goal_radius = _positive("goal_radius", goal_radius, allow_zero=True)
         if self.far_discount > 1:
             raise ValueError(f"MultiCurveDS: far_discount must lie in (0, 1], got {show(far_discount)}")
         if isinstance(far_segments, bool) or not isinstance(far_segments, (int, np.integer)) or far_segments < 1:
@@ -269,9 +282,11 @@ class MultiCurveDS:
         per-slot layouts, cached on disk) with this DS's stacked parameters, H and C as inputs."""
         #: per-slot DS parameters (``CurveDS.parameters()``), stacked as the graph's input P
         self.parameter_list = [ds.parameters() for ds in self.systems]
+        #: the rule's numbers (:data:`~cdsm_casadi.symbolic.multi_graph.HYPER`, then the goal)
         self.hyper = hyper_vector(self.sharpness, self.phase_weight, self.lyapunov_width,
-                                     self.k_nc, self.k_tc)
-        #: (2, n_slots): a_i, c_i of the scores U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²
+                                  self.k_nc, self.k_tc, self.cutoff, self.goal_radius, self.goal)
+        #: (3, n_slots): a_i, c_i of the scores U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)², and g_i
+        #: (1: the slot that takes over in the goal region)
         self.coefficients = score_coefficients(self.n_curves, len(self.far_curves), self.eps,
                                                   self.reach, self.far_discount)
         funcs = compiled_functions(self.manifold, [ds.layout for ds in self.systems],
@@ -312,11 +327,29 @@ class MultiCurveDS:
         xb = x[None] if single else x
         return self._pcheck.check(xb, single), single
 
-    def _weights(self, d2, sigma):
-        """(B, N) weights: softmax(−β U), U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²."""
-        a, c = self.coefficients
+    @property
+    def cutoff(self) -> float:
+        """T = 2 log(cutoff_ratio): a slot whose score exceeds the smallest by T or more weighs
+        exactly 0 (inf: no cutoff)."""
+        return 2.0 * float(np.log(self.cutoff_ratio))
+
+    @property
+    def goal_slot(self) -> int:
+        """The slot that takes over in the goal region (the first far curve, else curve 0)."""
+        return int(np.argmax(self.coefficients[2]))
+
+    def _weights(self, d2, sigma, d_goal):
+        """(B, N) weights of the rule (module docstring), numpy: d2, sigma (B, N), d_goal (B,)."""
+        a, c, g = self.coefficients
         U = np.log(a + c * d2) + self.phase_weight * (1.0 - sigma) ** 2
-        return _softmax(-self.sharpness * U)
+        t = U - U.min(axis=1, keepdims=True)
+        e = np.exp(-self.sharpness * t) * taper(np.minimum(t / self.cutoff, 1.0))
+        w_soft = e / e.sum(axis=1, keepdims=True)
+        if self.goal_radius > 0:
+            b = taper(np.clip((np.asarray(d_goal) - self.goal_radius) / self.goal_radius, 0.0, 1.0))[:, None]
+        else:
+            b = np.zeros((U.shape[0], 1))
+        return (1.0 - b) * w_soft + b * (g / g.sum())[None, :]
 
     def _lyapunov_values(self, d2, sigma):
         """V = softmin_τ of the single-curve V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2, 0 at the goal."""
@@ -355,7 +388,8 @@ class MultiCurveDS:
         Xr = np.broadcast_to(xb[:, None], Pi.shape).reshape((B * N,) + tuple(M.point_shape))
         d2 = np.asarray(M.sq_dist(Xr, Pi.reshape(Xr.shape)), dtype=float).reshape(B, N)
         d2 = np.maximum(d2, 0.0)
-        w = self._weights(d2, sig)
+        dg = np.asarray(M.dist(xb, np.broadcast_to(self.goal, xb.shape)), dtype=float).reshape(B)
+        w = self._weights(d2, sig, dg)
         f = np.einsum("bn,bn...->b...", w, F)
         res = {"f": f, "weights": w, "s": S, "sigma": sig, "dist": np.sqrt(d2),
                "V": self._lyapunov_values(d2, sig)}
@@ -483,12 +517,6 @@ class MultiCurveDS:
         the ≈ 10 s."""
         return MultiEvaluator(generate_multi(self, directory, name=name, flags=flags, werror=werror,
                                              progress=progress))
-
-
-def _softmax(z):
-    """Softmax over the last axis of logits z (B, n)."""
-    e = np.exp(z - z.max(axis=1, keepdims=True))
-    return e / e.sum(axis=1, keepdims=True)
 
 
 # -- curves for groups of demonstrations ---------------------------------------------------------

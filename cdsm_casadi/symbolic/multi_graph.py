@@ -30,8 +30,14 @@ import numpy as np
 from ..curves.curve import flat_size
 from .ds_graph import renamed
 
-#: the weight rule's numbers, in the order of the graph's input ``H``
-HYPER = ("sharpness", "phase_weight", "lyapunov_width", "k_nc", "k_tc")
+#: the weight rule's numbers, in the order of the graph's input ``H`` (then the goal point, flat
+#: column-major): β, λ, τ, k_NC, k_TC, 1/T (T: the score gap beyond which a slot weighs exactly
+#: 0; 0: no cutoff, plain softmax), r_in and 1/(r_out − r_in) of the goal region (r_in < 0: none)
+HYPER = ("sharpness", "phase_weight", "lyapunov_width", "k_nc", "k_tc", "inv_cutoff", "goal_inner",
+         "goal_inv_width")
+#: rows of the per-slot coefficients ``C``: a_i, c_i of the score, g_i (1: the slot that takes over
+#: in the goal region)
+COEFFICIENT_ROWS = ("a", "c", "goal")
 BATCH = 8         # points per call of the batch functions (inputs padded)
 BLOCK = 25        # rollout steps per call of the rollout block
 
@@ -41,17 +47,64 @@ def _shaped(v, shape):
     return v if len(shape) == 1 else v.reshape((shape[0], shape[1]))
 
 
-def hyper_vector(sharpness, phase_weight, lyapunov_width, k_nc, k_tc) -> np.ndarray:
-    """H in :data:`HYPER` order."""
-    return np.array([sharpness, phase_weight, lyapunov_width, k_nc, k_tc], dtype=float)
+def hyper_vector(sharpness, phase_weight, lyapunov_width, k_nc, k_tc, cutoff, goal_radius, goal) -> np.ndarray:
+    """H: :data:`HYPER` (``cutoff`` T: the score gap, ``inf`` for none; ``goal_radius`` r: the goal
+    region r_in = r, r_out = 2 r, 0 for none), then ``goal`` flattened column-major."""
+    inv_cut = 0.0 if not np.isfinite(cutoff) else 1.0 / float(cutoff)
+    r = float(goal_radius)
+    inner, inv_width = (r, 1.0 / r) if r > 0 else (-1.0, 1.0)
+    g = np.asarray(goal, dtype=float)
+    g = g.ravel() if g.ndim == 1 else g.T.ravel()
+    return np.concatenate([[sharpness, phase_weight, lyapunov_width, k_nc, k_tc, inv_cut, inner, inv_width], g])
 
 
 def score_coefficients(n_curves: int, n_far: int, eps: float, reach: float, discount: float) -> np.ndarray:
-    """C (2 × (n_curves + n_far)): the score U_i = log(a_i + c_i d_i²) + … of each slot: a curve
-    (a, c) = (ε², 1), a far curve (ρ², discount)."""
+    """C (3 × (n_curves + n_far)): the score U_i = log(a_i + c_i d_i²) + … of each slot: a curve
+    (a, c) = (ε², 1), a far curve (ρ², discount); g_i = 1 for the slot that takes over in the goal
+    region (the first far curve, or curve 0 where there is none), 0 for the others."""
     a = [eps ** 2] * n_curves + [reach ** 2] * n_far
     c = [1.0] * n_curves + [discount] * n_far
-    return np.array([a, c], dtype=float)
+    g = [0.0] * (n_curves + n_far)
+    g[n_curves if n_far else 0] = 1.0
+    return np.array([a, c, g], dtype=float)
+
+
+def taper(u):
+    """ψ(u) = (1 − u)³ (1 + 3u) on u ∈ [0, 1] (Wendland's C² function: ψ(0) = 1, ψ(1) = 0, ψ'(0) =
+    ψ'(1) = ψ''(1) = 0), numpy or CasADi; u is clipped to [0, 1] by the caller."""
+    v = 1 - u
+    return v * v * v * (1 + 3 * u)       # products, not pow: the generated C calls no libm here
+
+
+def rule_weights(U, D_goal, H, G, active=None):
+    """The weights w (K × 1) of the rule (SX): U (K × 1) the scores, D_goal the distance to the goal,
+    H as :data:`HYPER`, G (K × 1) the goal row of C, ``active`` (K × 1, 1/0; None: all): slots
+    left out by the rollout loop, whose weights it proved to be exactly 0.
+
+        t_i = U_i − min_j U_j,  ŵ_i = e^{−β t_i} ψ(min(t_i / T, 1)),  w_soft = ŵ / Σ ŵ
+        b = ψ(clip((d_goal − r_in) / (r_out − r_in), 0, 1)),  w = (1 − b) w_soft + b G / Σ G
+    """
+    beta, inv_cut, r_in, inv_w = H[0], H[5], H[6], H[7]
+    if active is not None:      # a left-out slot counts as the best one (no underflow), times 0
+        best = ca.mmin(ca.if_else(active > 0, U, 1e300))
+        U = ca.if_else(active > 0, U, best)
+    t = U - ca.mmin(U)
+    u = ca.fmin(t * inv_cut, 1)
+    e = ca.exp(-beta * t) * taper(u)
+    if active is not None:
+        e = e * active
+    w_soft = e / ca.sum1(e)
+    b = taper(ca.fmin(ca.fmax((D_goal - r_in) * inv_w, 0), 1))
+    return (1 - b) * w_soft + b * G / ca.sum1(G)
+
+
+def goal_distance_function(manifold, prefix):
+    """SX Function (x, H) → d(x, goal), the goal being H's last point entries."""
+    M = manifold
+    npt = flat_size(M.point_shape)
+    x, H = ca.SX.sym("x", npt), ca.SX.sym("H", len(HYPER) + npt)
+    d2 = ca.fmax(M.sq_dist(_shaped(x, M.point_shape), _shaped(H[len(HYPER):], M.point_shape)), 0)
+    return ca.Function(f"{prefix}_goal_dist", [x, H], [ca.sqrt(d2)], ["x", "H"], ["d"])
 
 
 def _sq_dist_function(manifold, prefix):
@@ -64,28 +117,28 @@ def _sq_dist_function(manifold, prefix):
 
 
 def combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
-    """SX Function (F, S, SIG, D2, H, C) → (f, weights, s, sigma, dist, V): the weight rule of
-    :class:`cdsm_casadi.extensions.multi.MultiCurveDS` on the K single-curve outputs (columns) and the
-    squared distances d_i² = d²(x, π_i(x))."""
+    """SX Function (F, S, SIG, D2, DG, H, C) → (f, weights, s, sigma, dist, V): the weight rule of
+    :class:`cdsm_casadi.extensions.multi.MultiCurveDS` (:func:`rule_weights`) on the K single-curve
+    outputs (columns), the squared distances d_i² = d²(x, π_i(x)) and the distance DG to the goal."""
     M = manifold
-    ntg = flat_size(M.tangent_shape)
+    ntg, npt = flat_size(M.tangent_shape), flat_size(M.point_shape)
     F = ca.SX.sym("F", ntg, K)
     S, SIG, D2 = ca.SX.sym("S", 1, K), ca.SX.sym("SIG", 1, K), ca.SX.sym("D2", 1, K)
-    H, Cf = ca.SX.sym("H", len(HYPER)), ca.SX.sym("C", 2, K)
-    beta, lam, tau, k_nc, k_tc = (H[i] for i in range(len(HYPER)))
+    DG = ca.SX.sym("DG")
+    H, Cf = ca.SX.sym("H", len(HYPER) + npt), ca.SX.sym("C", len(COEFFICIENT_ROWS), K)
+    lam, tau, k_nc, k_tc = H[1], H[2], H[3], H[4]
     d2 = D2.T
     sig = SIG.T
-    z = -beta * (ca.log(Cf[0, :].T + Cf[1, :].T * d2) + lam * (1 - sig) ** 2)
-    e = ca.exp(z - ca.mmax(z))
-    w = e / ca.sum1(e)
+    U = ca.log(Cf[0, :].T + Cf[1, :].T * d2) + lam * (1 - sig) ** 2
+    w = rule_weights(U, DG, H, Cf[2, :].T)
     Vi = 0.5 * k_nc * d2 + 0.5 * k_tc * (1 - sig) ** 2
     zv = -Vi / tau
     zmax = ca.mmax(zv)
     V = -tau * (zmax + ca.log(ca.sum1(ca.exp(zv - zmax)))) + tau * np.log(K)
     f = ca.mtimes(F, w)
-    return ca.Function(f"{prefix}_combine", [F, S, SIG, D2, H, Cf],
+    return ca.Function(f"{prefix}_combine", [F, S, SIG, D2, DG, H, Cf],
                        [f, w, S.T, sig, ca.sqrt(d2), V],
-                       ["F", "S", "SIG", "D2", "H", "C"], ["f", "w", "s", "sigma", "dist", "V"])
+                       ["F", "S", "SIG", "D2", "DG", "H", "C"], ["f", "w", "s", "sigma", "dist", "V"])
 
 
 def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
@@ -105,15 +158,16 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
             distinct[id(k)] = renamed(k, f"{prefix}_curve{len(distinct)}")
     combine = combine_function(M, K, prefix)
     sqd = _sq_dist_function(M, prefix)
+    gdist = goal_distance_function(M, prefix)
     x, P = ca.MX.sym("x", npt), ca.MX.sym("P", int(sum(sizes)))
-    H, A = ca.MX.sym("H", len(HYPER)), ca.MX.sym("C", 2, K)
+    H, A = ca.MX.sym("H", len(HYPER) + npt), ca.MX.sym("C", len(COEFFICIENT_ROWS), K)
     outs, off = [], 0
     for k, n in zip(kernels, sizes):
         outs.append(distinct[id(k)](x, P[off:off + n]))
         off += n
     cols = [ca.horzcat(*[o[j] for o in outs]) for j in range(3)]
     d2 = ca.horzcat(*[sqd(x, o[3]) for o in outs])
-    res = combine(cols[0], cols[1], cols[2], d2, H, A)
+    res = combine(cols[0], cols[1], cols[2], d2, gdist(x, H), H, A)
     names_out = ["f", "w", "s", "sigma", "dist", "V"]
     f = ca.Function(f"{prefix}_f", [x, P, H, A], res, ["x", "P", "H", "C"], names_out)
     Xs = ca.MX.sym("X", npt, BATCH)

@@ -44,6 +44,7 @@ import casadi as ca
 from ..core._layout import MULTI_ROLLOUT_COUNTERS, RETURN_CODES
 from ..geometry.manifolds import SO3, SPD, Euclidean, Sphere
 from .ds_graph import renamed
+from .multi_graph import COEFFICIENT_ROWS, goal_distance_function, rule_weights
 from .rollout import (batch_threads_source, driver_constants, driver_source, phase_field, warm_functions,
                       warm_names)
 
@@ -81,37 +82,43 @@ def _cold_function(manifold, kernel, size, name):
 
 
 def _mcomb_function(manifold, K, combine, name):
-    """(x, F (ntg × K), SIG (1 × K), D2 (1 × K), H, C, dt) → (x_next, step): the weight rule of
-    :func:`cdsm_casadi.execution.multi_codegen.combine_function` on the slots' fields at their phases, the
-    step exp_x(dt f) and its length d(x, x_next) (what the pruning bound of the loop adds up)."""
+    """(x, F (ntg × K), U (1 × K), DG, ACT (1 × K), H, C, dt) → (x_next, step): the weight rule
+    (:func:`cdsm_casadi.symbolic.multi_graph.rule_weights`) on the slots' fields and scores U_j =
+    log(a_j + c_j d_j²) + λ (1 − σ_j)² at their phases (the loop computes them), the slots with
+    ACT = 0 left out (the loop proved their weights exactly 0), the step exp_x(dt f) and its
+    length d(x, x_next) (what the pruning bound of the loop adds up)."""
     M = manifold
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
     x, F = ca.SX.sym("x", npt), ca.SX.sym("F", ntg, K)
-    sig, D2 = ca.SX.sym("SIG", 1, K), ca.SX.sym("D2", 1, K)
-    H, A, dt = ca.SX.sym("H", combine.size1_in(4)), ca.SX.sym("C", 2, K), ca.SX.sym("dt")
-    f = combine(F, ca.fmin(ca.fmax(sig, 0), 1), sig, D2, H, A)[0]
+    U, DG, act = ca.SX.sym("U", 1, K), ca.SX.sym("DG"), ca.SX.sym("ACT", 1, K)
+    H, A, dt = ca.SX.sym("H", combine.size1_in(5)), ca.SX.sym("C", combine.size1_in(6), K), ca.SX.sym("dt")
+    f = ca.mtimes(F, rule_weights(U.T, DG, H, A[2, :].T, act.T))
     X = x if len(M.point_shape) == 1 else x.reshape(tuple(M.point_shape))
     v = dt * f if len(M.tangent_shape) == 1 else (dt * f).reshape(tuple(M.tangent_shape))
     xn = M.exp(X, v)
     step = ca.sqrt(ca.fmax(M.sq_dist(X, xn), 0))
-    return ca.Function(name, [x, F, sig, D2, H, A, dt], [ca.vec(xn), step],
-                       ["x", "F", "SIG", "D2", "H", "C", "dt"], ["x_next", "step"])
+    return ca.Function(name, [x, F, U, DG, act, H, A, dt], [ca.vec(xn), step],
+                       ["x", "F", "U", "DG", "ACT", "H", "C", "dt"], ["x_next", "step"])
 
 
 _LOOP_C = r"""
 /* warm-started multi-curve rollout loop (cdsm_casadi.symbolic.multi_rollout) */
 int {M}mcomb(const double** arg, double** res, long long* iw, double* w, int mem);
 int {M}mcomb_work(long long* a, long long* r, long long* i, long long* w);
+int {M}goal_dist(const double** arg, double** res, long long* iw, double* w, int mem);
+int {M}goal_dist_work(long long* a, long long* r, long long* i, long long* w);
 
 #define {M}NC {NC}
 #define {M}NPT {NPT}
 #define {M}NTG {NTG}
+#define {M}NCO {NCO}
 /* scratch after the functions' w: per slot its check state, then x_tmp[NPT] */
 #define {M}SCRATCH ({SCRATCH_SUM} + {M}NPT)
 
 static long long {M}fun_w(void) {{
   long long a, r, i, w, m = 0;
 {FUN_W}  {M}mcomb_work(&a, &r, &i, &w); if (w > m) m = w;
+  {M}goal_dist_work(&a, &r, &i, &w); if (w > m) m = w;
   return m;
 }}
 
@@ -119,25 +126,46 @@ static long long {M}fun_w(void) {{
 void {M}work_sizes(long long* n_arg, long long* n_res, long long* n_iw, long long* n_w) {{
   long long a = 9, r = 2, i = 0, w, sa, sr, si, sw;
 {WORK}  {M}mcomb_work(&sa, &sr, &si, &sw); if (sa > a) a = sa; if (sr > r) r = sr; if (si > i) i = si;
+  {M}goal_dist_work(&sa, &sr, &si, &sw); if (sa > a) a = sa; if (sr > r) r = sr; if (si > i) i = si;
   w = {M}fun_w() + {M}SCRATCH;
   *n_arg = a; *n_res = r; *n_iw = i; *n_w = w;
 }}
 
 /* a slot's projection history and check state; active: evaluated at this step, else left out
- * while its weight is proven below the pruning threshold (dref: its distance when it was left
- * out, moved: the length of the path since) */
-typedef struct {{ double hist[3], dref, moved, cert, xc[{M}NPT]; int nh, have_ref, cell, active, cert_cell; }} {M}state;
+ * while its weight is proven to be 0 (bound: dref, its distance when it was left out, and moved,
+ * the length of the path since, are valid; without: left out in the goal region, where only the
+ * goal slot weighs); last: the step it was last evaluated at */
+typedef struct {{ double hist[3], dref, moved, cert, xc[{M}NPT]; int nh, have_ref, cell, active, bound, cert_cell, last; }} {M}state;
 typedef int (*{M}evalfn)(const double*, const double*, double*, {M}state*, double*, double*, double, double*,
                          double*, long long*, const double**, double**, long long*, double*);
 
 {PROJ}
 static const {M}evalfn {M}evals[{M}NC] = {{{EVALS}}};
 
+/* slot j at step k: its projection (history restarted from the last phase where it was not
+ * evaluated at the step before), field, d^2 and score */
+static int {M}eval_slot(int j, int k, const double* xk, const double* P, const double* A, double lam, double dt,
+                        double* S, double* F, double* D2, double* U, {M}state* st, double* scratch, double* xtmp,
+                        long long* stats, const double** arg, double** res, long long* iw, double* w) {{
+  if (st[j].last != k - 1 && st[j].nh > 1) st[j].nh = 1;     /* stale history: the last phase only */
+  st[j].last = k;
+  if ({M}evals[j](xk, P, S + j, st + j, scratch, xtmp, dt, F + {M}NTG * j, D2 + j, stats, arg, res, iw, w))
+    return 1;
+  U[j] = log(A[{M}NCO * j] + A[{M}NCO * j + 1] * D2[j]) + lam * (1.0 - S[j]) * (1.0 - S[j]);
+  return 0;
+}}
+
 /* one start: n steps from x0 into X ((n + 1) * NPT); stats (7 counters, may be NULL) accumulated.
- * Pruning (prune > 0): a slot whose score U_j = log(a_j + c_j d_j^2) + lambda (1 - s_j)^2 exceeds
- * the best slot's by more than -log(prune) / beta weighs less than prune times the best one; it is
- * left out of the next steps while that stays proven from below: its distance can have shrunk by at
- * most the length of the path since (triangle inequality), U_j >= log(a_j + c_j (dref - moved)^2).
+ * Left out of a step (prune > 0; their weights are exactly 0, so the step is the one with every
+ * slot evaluated, up to the projections' Newton tolerance):
+ *  - in the goal region's inner ball (d(x, goal) <= r_in: H[6]) every slot but the goal slot's
+ *    (C's third row);
+ *  - elsewhere a slot whose score U_j = log(a_j + c_j d_j^2) + lambda (1 - s_j)^2 exceeds the best
+ *    slot's by at least cut = min(T, -log(prune) / beta) (T = 1 / H[5], the rule's cutoff: weight
+ *    exactly 0; the second: weight below prune times the best one's), from the next step on, while
+ *    that stays proven from below: its distance can have shrunk by at most the length of the path
+ *    since (triangle inequality), U_j >= log(a_j + c_j (dref - moved)^2); in the goal region's
+ *    shell (r_in < d(x, goal) < r_out) the goal slot is always evaluated.
  * check: NULL, or a point check (0: on the manifold) of every new state: a non-finite one stops the
  * loop with {OUTPUT_NONFINITE}, one the check refuses with {STEP_OFF_MANIFOLD} (before it is used);
  * a failed function returns {EVAL_FAILED}. done (may be NULL): the steps completed, X[0..done] */
@@ -146,50 +174,60 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
                          const double** arg, double** res, long long* iw, double* w) {{
   double* scratch = w + {M}fun_w();
   double* xtmp = scratch + {SCRATCH_SUM};
-  double S[{M}NC], F[{M}NC * {M}NTG], D2[{M}NC], U[{M}NC], Al[2 * {M}NC], step, ubest, r, ulb;
-  double beta = H[0], lam = H[1], cut = prune > 0.0 && beta > 0.0 ? -log(prune) / beta : HUGE_VAL;
+  double S[{M}NC], F[{M}NC * {M}NTG], D2[{M}NC], U[{M}NC], ACT[{M}NC], step, ubest, r, ulb, dg;
+  double beta = H[0], lam = H[1], r_in = H[6], r_out = H[6] >= 0.0 ? H[6] + 1.0 / H[7] : -1.0;
+  double cut = HUGE_VAL;
+  int skip = prune > 0.0, inball, inshell, goal_j;
   {M}state st[{M}NC];
   int k, j, i;
+  if (skip && H[5] > 0.0) cut = 1.0 / H[5];
+  if (skip && beta > 0.0 && -log(prune) / beta < cut) cut = -log(prune) / beta;
   for (j = 0; j < {M}NC; ++j) {{
-    st[j].nh = 0; st[j].have_ref = 0; st[j].cell = 0; st[j].active = 1; st[j].dref = 0.0; st[j].moved = 0.0;
-    st[j].cert = -1.0; st[j].cert_cell = -1;
+    st[j].nh = 0; st[j].have_ref = 0; st[j].cell = 0; st[j].active = 1; st[j].bound = 0; st[j].dref = 0.0;
+    st[j].moved = 0.0; st[j].cert = -1.0; st[j].cert_cell = -1; st[j].last = -2;
   }}
   memcpy(X, x0, sizeof(double) * {M}NPT);
   if (done) *done = 0;
   for (k = 0; k < n; ++k) {{
     const double* xk = X + (long long)k * {M}NPT;
+    arg[0] = xk; arg[1] = H; res[0] = &dg;
+    if ({M}goal_dist(arg, res, iw, w, 0)) return {EVAL_FAILED};
+    inball = skip && r_in >= 0.0 && dg <= r_in;
+    inshell = skip && r_in >= 0.0 && dg < r_out;
     ubest = HUGE_VAL;
     for (j = 0; j < {M}NC; ++j) {{
-      if (!st[j].active) continue;
-      if ({M}evals[j](xk, P, S + j, st + j, scratch, xtmp, dt, F + {M}NTG * j, D2 + j, stats, arg, res, iw, w))
+      goal_j = A[{M}NCO * j + 2] > 0.0;
+      ACT[j] = 0.0;
+      if (inball && !goal_j) {{ st[j].active = 0; st[j].bound = 0; continue; }}
+      if (!st[j].active && st[j].bound && !(inshell && goal_j)) continue;
+      st[j].active = 1;
+      if ({M}eval_slot(j, k, xk, P, A, lam, dt, S, F, D2, U, st, scratch, xtmp, stats, arg, res, iw, w))
         return {EVAL_FAILED};
-      U[j] = log(A[2 * j] + A[2 * j + 1] * D2[j]) + lam * (1.0 - S[j]) * (1.0 - S[j]);
+      ACT[j] = 1.0;
       if (U[j] < ubest) ubest = U[j];
     }}
-    for (j = 0; j < {M}NC; ++j) {{          /* left-out slots: back in where no longer proven light */
+    if (!inball) for (j = 0; j < {M}NC; ++j) {{   /* left-out slots: back in where no longer proven 0 */
       if (st[j].active) continue;
       r = st[j].dref - st[j].moved;
       if (r < 0.0) r = 0.0;
-      ulb = log(A[2 * j] + A[2 * j + 1] * r * r);
-      if (ulb - ubest > cut) continue;
+      ulb = log(A[{M}NCO * j] + A[{M}NCO * j + 1] * r * r);
+      if (ulb - ubest >= cut) continue;
       st[j].active = 1;
-      if (st[j].nh > 1) st[j].nh = 1;            /* stale history: predict from the last phase only */
-      if ({M}evals[j](xk, P, S + j, st + j, scratch, xtmp, dt, F + {M}NTG * j, D2 + j, stats, arg, res, iw, w))
+      if ({M}eval_slot(j, k, xk, P, A, lam, dt, S, F, D2, U, st, scratch, xtmp, stats, arg, res, iw, w))
         return {EVAL_FAILED};
-      U[j] = log(A[2 * j] + A[2 * j + 1] * D2[j]) + lam * (1.0 - S[j]) * (1.0 - S[j]);
+      ACT[j] = 1.0;
       if (U[j] < ubest) ubest = U[j];
     }}
     for (j = 0; j < {M}NC; ++j) {{
-      Al[2 * j] = A[2 * j]; Al[2 * j + 1] = A[2 * j + 1];
-      if (!st[j].active) {{                       /* weight exactly 0: a_j = inf, c_j d_j^2 = 0 */
-        Al[2 * j] = HUGE_VAL; Al[2 * j + 1] = 0.0; D2[j] = 0.0; S[j] = 1.0;
+      if (ACT[j] == 0.0) {{                       /* weight exactly 0: any finite values */
+        U[j] = 0.0;
         for (i = 0; i < {M}NTG; ++i) F[{M}NTG * j + i] = 0.0;
         if (stats) ++stats[6];
-      }} else if (U[j] - ubest > cut) {{           /* in this step, left out from the next */
-        st[j].active = 0; st[j].dref = sqrt(D2[j]); st[j].moved = 0.0;
+      }} else if (!inball && U[j] - ubest >= cut) {{   /* in this step (weight 0), left out from the next */
+        st[j].active = 0; st[j].bound = 1; st[j].dref = sqrt(D2[j]); st[j].moved = 0.0;
       }}
     }}
-    arg[0] = xk; arg[1] = F; arg[2] = S; arg[3] = D2; arg[4] = H; arg[5] = Al; arg[6] = &dt;
+    arg[0] = xk; arg[1] = F; arg[2] = U; arg[3] = &dg; arg[4] = ACT; arg[5] = H; arg[6] = A; arg[7] = &dt;
     res[0] = X + (long long)(k + 1) * {M}NPT; res[1] = &step;
     if ({M}mcomb(arg, res, iw, w, 0)) return {EVAL_FAILED};
     if (check) {{
@@ -198,7 +236,7 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
       if (check(xn)) return {STEP_OFF_MANIFOLD};
     }}
     if (done) *done = k + 1;
-    for (j = 0; j < {M}NC; ++j) if (!st[j].active) st[j].moved += step;
+    for (j = 0; j < {M}NC; ++j) if (!st[j].active && st[j].bound) st[j].moved += step;
   }}
   return 0;
 }}
@@ -338,6 +376,7 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
         decls.append(f"int {F}pfield(const double** arg, double** res, long long* iw, double* w, int mem);\n"
                      f"int {F}pfield_work(long long* a, long long* r, long long* i, long long* w);\n")
     funcs.append(_mcomb_function(M, len(layouts), combine, f"{prefix}_mcomb"))
+    funcs.append(goal_distance_function(M, prefix))
     Mp = f"{prefix}_"
     proj, fun_w, work = [], [], []
     poff = total = 0
@@ -357,7 +396,7 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
                         f"if (si > i) i = si;\n")
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
     codes = {k: RETURN_CODES[k] for k in ("EVAL_FAILED", "OUTPUT_NONFINITE", "STEP_OFF_MANIFOLD")}
-    loop = _LOOP_C.format(M=Mp, **codes, NC=len(layouts), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
+    loop = _LOOP_C.format(M=Mp, **codes, NC=len(layouts), NCO=len(COEFFICIENT_ROWS), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
                           WORK="".join(work), PROJ="".join(proj),
                           EVALS=", ".join(f"{Mp}eval{j}" for j in range(len(layouts))))
     if threads:
