@@ -292,6 +292,141 @@ def test_velocity_continuous_across_curve_boundaries(s2_setup):
         assert jh[-1] >= 0.5 * jh[0] > 0.01, (i, j, jh)
 
 
+def _rule_parts(mds, singles, X):
+    """(F (B, N, 3), t (B, N), d_goal (B,)) from each slot's own CurveDS (an evaluation
+    independent of the multi graph): fields, score gaps t_i = U_i − min_j U_j, goal distance."""
+    ev = [s.evaluate(X) for s in singles]
+    F = np.stack([np.asarray(e["f"]).reshape(X.shape[0], -1) for e in ev], axis=1)
+    d2 = np.stack([S2.dist(X, e["pi"]) ** 2 for e in ev], axis=1)
+    sig = np.stack([e["sigma"] for e in ev], axis=1)
+    a, c = mds.coefficients[:2]
+    U = np.log(a + c * d2) + mds.phase_weight * (1 - sig) ** 2
+    return F, U - U.min(axis=1, keepdims=True), S2.dist(X, GOAL)
+
+
+def _boundary_points(mds, singles, a, b, n=3000):
+    """Points of the geodesic a → b where a slot crosses the cutoff (t_i = T), the minimiser
+    changes, or d_goal crosses r or 2r: the places a jump would hide."""
+    X = _segment(a, b, n)
+    _, t, dg = _rule_parts(mds, singles, X)
+    T, r = mds.cutoff, mds.goal_radius
+    idx = set()
+    for j in range(t.shape[1]):
+        idx |= set(np.flatnonzero(np.diff(np.sign(t[:, j] - T)) != 0).tolist())
+    idx |= set(np.flatnonzero(np.diff(t.argmin(axis=1)) != 0).tolist())
+    for rr in (r, 2 * r):
+        idx |= set(np.flatnonzero(np.diff(np.sign(dg - rr)) != 0).tolist())
+    return X[sorted(idx)]
+
+
+def _jump_ratio(field, x, v, delta):
+    """Largest |Δf| on a fine grid (2000 steps, h = δ/1000) of x ± δ·v against the
+    Lipschitz-like bound from finite differences on a coarse grid (20 steps, H = δ) of x ± 10δ·v,
+    (largest coarse step / H) × h: ≤ ~1 for a Lipschitz f (mean value theorem), ≈ 1000 for a
+    jump (a fine step keeps the whole jump, the coarse slope spreads it over H)."""
+    def line(half, n):
+        t = np.linspace(-half, half, n + 1)[:, None]
+        return S2.exp(np.broadcast_to(x, (n + 1, 3)), t * v[None])
+    fine = np.linalg.norm(np.diff(field(line(delta, 2000)), axis=0), axis=1).max()
+    coarse = np.linalg.norm(np.diff(field(line(10 * delta, 20)), axis=0), axis=1).max()
+    # 1e-12: the rounding of a difference of two O(1) values of f (≈ 10 ε |f|)
+    return fine / (coarse / 1000 + 1e-12)
+
+
+def test_no_jump_at_the_cutoff_the_goal_region_and_slot_switches(s2_setup):
+    """Dense line scans across every place where the rule switches (a slot reaching the cutoff,
+    the minimiser changing, the goal region's two radii): the largest step of f on a 2000-step
+    grid stays within 3× the coarse finite-difference slope times the step (a Lipschitz f:
+    ≤ ~1; a jump ≈ 1000). The same detector on the rule without its taper (ŵ = e^{−βt}
+    [t < T], built from the single-curve DSs) finds ratios ≥ 30: it can tell a jump."""
+    _, _, curves, mds, singles = s2_setup
+    T = mds.cutoff
+    g = mds.goal_slot
+
+    def hard(X):
+        F, t, dg = _rule_parts(mds, singles, X)
+        e = np.exp(-mds.sharpness * t) * (t < T)
+        w = e / e.sum(axis=1, keepdims=True)
+        return np.einsum("bn,bnk->bk", w, F)
+
+    lines = []
+    for i, j in [(0, 1), (1, 2), (0, N_DEMOS)]:
+        for s in (0.3, 0.6, 0.9):
+            a, b = curves[i](s), curves[j](s)
+            v = S2.log(a, b)
+            lines.append((S2.exp(a, -0.3 * v), S2.exp(a, 1.3 * v)))
+    rng = np.random.default_rng(3)
+    for ang in rng.uniform(0, 2 * np.pi, 4):        # radial lines through the goal region
+        v = 3 * mds.goal_radius * np.array([np.cos(ang), np.sin(ang), 0.0])
+        lines.append((GOAL, S2.exp(GOAL, v)))
+    ratios, hard_ratios, n_pts = [], [], 0
+    for a, b in lines:
+        pts = _boundary_points(mds, singles, a, b)
+        u = S2.log(a, b)
+        u /= np.linalg.norm(u)
+        for x in pts[:6]:
+            v = u - np.dot(u, x) * x
+            v /= np.linalg.norm(v)
+            delta = 2e-4 * min(1.0, 5 * max(S2.dist(x, GOAL), 1e-3))
+            ratios.append(_jump_ratio(lambda X: _ambient_f(mds, X), x, v, delta))
+            n_pts += 1
+    assert n_pts >= 30, n_pts
+    assert max(ratios) <= 3.0, sorted(ratios)[-5:]
+    # the detector sees the untapered rule's jumps at its cutoff crossings
+    a, b = lines[0]
+    for x in _boundary_points(mds, singles, a, b)[:6]:
+        u = S2.log(a, b)
+        v = u - np.dot(u, x) * x
+        v /= np.linalg.norm(v)
+        hard_ratios.append(_jump_ratio(hard, x, v, 2e-4))
+    assert max(hard_ratios) >= 30, hard_ratios
+    assert g == mds.n_curves          # the first far curve takes over at the goal
+
+
+def test_weights_exactly_zero_beyond_the_cutoff_and_one_slot_at_the_goal(s2_setup):
+    """The compiled weights against the rule evaluated from each slot's own CurveDS: a slot
+    with t ≥ T weighs exactly 0; within r of the goal the goal slot weighs exactly 1 and f is
+    its CurveDS's field (to the rounding of the graph against CurveDS: 1e-12)."""
+    _, _, curves, mds, singles = s2_setup
+    rng = np.random.default_rng(8)
+    X = np.concatenate([_segment(curves[0](0.3), curves[N_DEMOS](0.3), 200),
+                        S2.exp(np.broadcast_to(GOAL, (50, 3)),
+                               np.c_[rng.uniform(-1, 1, (50, 2)) * mds.goal_radius / 1.5, np.zeros(50)])])
+    _, t, dg = _rule_parts(mds, singles, X)
+    w = mds.weights(X)
+    far = t >= mds.cutoff + 1e-9                     # 1e-9: the phases' Newton tolerance in U
+    assert far.sum() > 100 and np.all(w[far & (dg[:, None] >= 2 * mds.goal_radius)] == 0.0)
+    inner = dg < mds.goal_radius * (1 - 1e-9)
+    assert inner.sum() >= 40
+    e = np.zeros(mds.n_slots)
+    e[mds.goal_slot] = 1.0
+    np.testing.assert_array_equal(w[inner], np.broadcast_to(e, (inner.sum(), mds.n_slots)))
+    np.testing.assert_allclose(_ambient_f(mds, X[inner]), _ambient_f(singles[mds.goal_slot], X[inner]),
+                               rtol=0, atol=1e-12)
+
+
+def test_goal_region_assumption_every_slot_runs_into_the_goal(s2_setup):
+    """Assumption (G) of property (c) 3. on these curves: within 2r of the goal every slot's
+    field decreases d_goal (⟨f_i, log_x goal⟩ > 0), so every convex combination does and
+    rollouts that enter the region stay in it; the rollouts of the whole-sphere grid that
+    reach d_goal < 2r never leave it."""
+    _, _, curves, mds, singles = s2_setup
+    rng = np.random.default_rng(4)
+    r2 = 2 * mds.goal_radius
+    ang, rad = rng.uniform(0, 2 * np.pi, 400), r2 * np.sqrt(rng.uniform(0.01, 1, 400))
+    X = S2.exp(np.broadcast_to(GOAL, (400, 3)), np.c_[rad * np.cos(ang), rad * np.sin(ang), np.zeros(400)])
+    lg = S2.log(X, np.broadcast_to(GOAL, X.shape))
+    for s in singles:
+        assert np.all(np.einsum("bk,bk->b", _ambient_f(s, X), lg) > 0)
+    from cdsm_casadi.frontends.bench.lasa_s2 import sphere_grid
+    R = mds.rollout(sphere_grid(8), 0.01, 300)
+    dg = S2.dist(R, GOAL)
+    for row in dg:
+        k = np.argmax(row < r2)
+        if row[k] < r2:
+            assert np.all(row[k:] < r2)
+
+
 # -- (c) convergence: V decreasing, every start converges ---------------------------------------
 def test_whole_sphere_converges_and_lyapunov_decreases(s2_setup):
     _, _, curves, mds, _ = s2_setup

@@ -204,7 +204,7 @@ def test_rollout_counters_and_prune_are_checked(s2):
     from cdsm_casadi.symbolic.multi_rollout import COUNTERS
     _, mds = s2
     x0 = S2.random_point(np.random.default_rng(3), 2)
-    with pytest.raises(ValueError, match="int64 array of 7 counters"):
+    with pytest.raises(ValueError, match=f"int64 array of {len(COUNTERS)} counters"):
         mds.rollout(x0, 0.01, 5, stats=np.zeros(5, dtype=np.int64))
     with pytest.raises(ValueError, match="int64 array"):
         mds.rollout(x0, 0.01, 5, stats=np.zeros(len(COUNTERS)))
@@ -451,8 +451,8 @@ int main(void) {
   /* the checksums: the single curve's CRC-32 functions, the header's pinned values */
   printf("checksum %d %d %d\n", NAME_params_checksum(P) == UNAME_PARAMS_CRC32
                           && NAME_crc32(P, NAME_param_size()) == UNAME_PARAMS_CRC32
-                          && NAME_crc32(H, 5) == UNAME_H_CRC32
-                          && NAME_crc32(C, 2 * NAME_n_slots()) == UNAME_C_CRC32
+                          && NAME_crc32(H, HSIZE) == UNAME_H_CRC32
+                          && NAME_crc32(C, CROWS * NAME_n_slots()) == UNAME_C_CRC32
                           && UNAME_PARAMS_SIZE == NAME_param_size(),
          NAME_check_params(P, UNAME_PARAMS_CRC32), NAME_check_params(P, UNAME_PARAMS_CRC32 ^ 1u));
   {
@@ -495,7 +495,8 @@ def test_checked_c_api_return_codes(s2, tmp_path):
     lines[0] = repr(float(lines[0]) + 1.0)                # a number changed: the trailer's CRC-32 differs
     (tmp_path / "mck_params.txt.changed").write_text("\n".join(lines))
     prog.write_text(_CHECKED_C.replace("UNAME", "MCK").replace("NAME", "mck").replace("GOOD", ", ".join(repr(float(v)) for v in x0))
-                    .replace("PRUNE", repr(mds.effective_prune)).replace("PFILE", str(pfile)))
+                    .replace("PRUNE", repr(mds.effective_prune)).replace("PFILE", str(pfile))
+                    .replace("HSIZE", str(mds.hyper.size)).replace("CROWS", str(mds.coefficients.shape[0])))
     out = dict(line.split(" ", 1) for line in _run_c(prog, tmp_path, "mck").strip().split("\n"))
     got = {k: [int(v) for v in vals.split()] for k, vals in out.items()}
     ok, bad = RC["OK"], RC["BAD_ARGUMENT"]
@@ -581,7 +582,7 @@ def test_manifest_format_and_checksums_are_checked(s2, tmp_path):
     ev = mds.generate(tmp_path, "msum")
     path = tmp_path / "msum.json"
     man = json.loads(path.read_text())
-    assert man["format"] == "cdsm-multi-evaluator/4"
+    assert man["format"] == "cdsm-multi-evaluator/5"
     assert man["params_crc32"] == params_crc32_hex(man["parameters"]) == f"0x{ev.params_crc32():08x}"
     assert man["h_crc32"] == params_crc32_hex(man["H"])
     assert man["c_crc32"] == params_crc32_hex(np.asarray(man["C"], dtype=float).T.ravel())   # as the C API takes it

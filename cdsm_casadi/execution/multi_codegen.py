@@ -34,7 +34,7 @@ from ..core.progress import Progress, Steps, progress_sink
 from ..curves.curve import flat_size
 from ..symbolic import multi_rollout
 from ..symbolic.ds_graph import ProjectionSettings
-from ..symbolic.multi_graph import BATCH, BLOCK, HYPER, build_functions, combine_function
+from ..symbolic.multi_graph import BATCH, BLOCK, HYPER, bound_rows, build_functions, combine_function
 
 #: where the names of this module before the split live now (resolved on first use)
 _MOVED = {"MultiEvaluator": "evaluators.multi_evaluator", "block_rollout": "evaluators.multi_evaluator",
@@ -61,8 +61,9 @@ _HEADER = """\
  *   P     {npar} doubles: every slot's DS parameters, stacked ({name}_default_P: as generated;
  *         MultiEvaluator.set_curves computes others)
  *   H     {nh} doubles: the weight rule's numbers {hyper}, then the goal ({npt} doubles)
- *   C     {nc} doubles: 3 x {n_slots} score coefficients (a_i, c_i, g_i: 1 for the slot that
- *         takes over in the goal region), column-major
+ *   C     {nc} doubles: {n_rows} x {n_slots}, column-major: per slot its score coefficients (a_i,
+ *         c_i, g_i: 1 for the slot that takes over in the goal region), then the rollout's
+ *         pruning bounds (cdsm_casadi.symbolic.multi_graph.pruning_bounds)
  *
  * {name}_query and {name}_rollout do NOT check their inputs (speed): a point off {manifold}
  * ({point_rule}), NaN, a NULL pointer, n < 0 or a bad dt gets a meaningless answer or a crash,
@@ -292,9 +293,11 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     sizes = [int(p.size) for p in mds.parameter_list]
 
     def graph():
-        funcs = build_functions(M, kernels, sizes, prefix=name)
-        warm, loop = multi_rollout.sources(M, [ds.layout for ds in mds.systems], kernels, sizes,
-                                           combine_function(M, mds.n_slots, name), name)
+        layouts = [ds.layout for ds in mds.systems]
+        rows = bound_rows(layouts)
+        funcs = build_functions(M, kernels, sizes, prefix=name, rows=rows)
+        warm, loop = multi_rollout.sources(M, layouts, kernels, sizes,
+                                           combine_function(M, mds.n_slots, name, rows), name)
         return funcs, warm, loop
 
     funcs, warm, loop = steps.run(f"building the graph of {mds.n_slots} slots on {M.name}", graph)
@@ -310,7 +313,7 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
                 n_far=mds.n_slots - mds.n_curves,
                 n_slots=mds.n_slots, npt=npt, ntg=ntg, point_shape=tuple(M.point_shape),
                 tangent_shape=tuple(M.tangent_shape), npar=P.size, nh=mds.hyper.size,
-                nc=mds.coefficients.size, hyper=", ".join(HYPER), guard=f"{name.upper()}_H",
+                nc=mds.coefficients.size, n_rows=mds.coefficients.shape[0], hyper=", ".join(HYPER), guard=f"{name.upper()}_H",
                 prune=repr(mds.effective_prune), point_rule=rule, unit_part=unit_part, point_tol=point_tol,
                 P_crc=sums["params_crc32"], H_crc=sums["h_crc32"], C_crc=sums["c_crc32"],
                 params_header=params_c_header(name),

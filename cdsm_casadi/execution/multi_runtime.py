@@ -15,7 +15,7 @@ import warnings
 from ..core._build import compile_cached
 from ..core.codegen_util import CompilerNotFoundError
 from ..symbolic import multi_rollout
-from ..symbolic.multi_graph import build_functions, combine_function
+from ..symbolic.multi_graph import bound_rows, build_functions, combine_function
 
 _CACHE: dict = {}
 _CACHE_LOCK = threading.Lock()
@@ -32,11 +32,12 @@ def compiled_functions(manifold, layouts, kernels, sizes, compile_c: bool = True
         hit = _CACHE.get(key)
         if hit is not None:
             return hit
-        funcs = build_functions(manifold, kernels, sizes)
+        rows = bound_rows(layouts)
+        funcs = build_functions(manifold, kernels, sizes, rows=rows)
         out = {**funcs, "driver": None}
         if compile_c:
             warm, loop = multi_rollout.sources(manifold, layouts, kernels, sizes,
-                                               combine_function(manifold, len(kernels)), "cdsm_multi",
+                                               combine_function(manifold, len(kernels), rows=rows), "cdsm_multi",
                                                threads=True)
             try:
                 # -Bsymbolic, -fno-semantic-interposition: the loop calls this library's

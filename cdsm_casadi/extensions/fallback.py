@@ -19,7 +19,7 @@ import numpy as np
 from ..curves.curve import BezierCurve, manifold_from_dict
 from ..curves.phase_curve import PhaseCurve
 from ..evaluators.evaluator import EvaluatorMismatch, check_curve, curve_document, next_phase, point_check
-from ..symbolic.multi_graph import score_coefficients
+from ..symbolic.multi_graph import pruning_bounds, score_coefficients
 from .damping import VariableDampingDS, schedule_from_dict
 from .ds import CurveDS, ProjectionSettings
 from .grouping import far_curves, resolve_bundles
@@ -134,7 +134,7 @@ class CasadiEvaluator:
 def multi_parameters(manifest: dict, curves: list, bundles="auto") -> tuple[np.ndarray, np.ndarray]:
     """(P, C) of a generated multi-curve evaluator (its manifest) for new curves (as many as it
     has; the evaluator checks that): the stacked DS parameters of the curves and of the far
-    curves refitted to their bundles, and the score coefficients (3 × slots). Raises
+    curves refitted to their bundles, and the coefficients C (score, goal slot, pruning bounds). Raises
     ``ValueError`` where the curves do not fit the library (manifold, goal, the number of
     bundles of several curves, segments and phase layers)."""
     man = manifest
@@ -159,7 +159,7 @@ def multi_parameters(manifest: dict, curves: list, bundles="auto") -> tuple[np.n
     slots = list(curves) + far_curves(M, curves, fb, int(mo["far_segments"]))
     dso = dict(man["ds_options"])
     proj = ProjectionSettings(**dso.pop("projection"))
-    params = []
+    params, layouts = [], []
     for i, (c, slot) in enumerate(zip(slots, man["curves"])):
         opts = {**dso, "extension": slot["extension"]} if slot.get("extension") is not None else dso
         ds = CurveDS(c, k_tc=mo["k_tc"], k_nc=mo["k_nc"], k_g=mo["k_g"], projection=proj,
@@ -169,5 +169,7 @@ def multi_parameters(manifest: dict, curves: list, bundles="auto") -> tuple[np.n
                              f"{ds.layout.phase_segments}-segment phase layer, compiled for "
                              f"{slot['n_segments']} and {slot['phase_segments']}")
         params.append(ds.parameters())
-    Cf = score_coefficients(n_curves, n_far, mo["eps"], mo["reach"], mo["far_discount"])
+        layouts.append(ds.layout)
+    Cf = np.vstack([score_coefficients(n_curves, n_far, mo["eps"], mo["reach"], mo["far_discount"]),
+                    pruning_bounds(M, layouts, params)])
     return np.concatenate(params), Cf

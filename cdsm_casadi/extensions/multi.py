@@ -1,6 +1,16 @@
 """Several curves, one goal: the multi-curve DS and the curves for groups of demonstrations.
 
-    f(x) = Σ_i w_i(x) f_i(x),   w = softmax(−β U),   U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²
+    f(x) = Σ_i w_i(x) f_i(x),   U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²,   t_i = U_i − min_j U_j
+    w = (1 − b) ŵ / Σ ŵ + b g,   ŵ_i = e^{−β t_i} ψ(min(t_i / T, 1)),   b = ψ(clip((d_goal − r) / r, 0, 1))
+
+ψ(u) = (1 − u)³ (1 + 3u) (Wendland's C² taper): a slot whose score exceeds the smallest by
+T = 2 log(cutoff_ratio) or more — a curve ``cutoff_ratio`` times as far as the nearest — weighs
+*exactly* 0, so the rollout loop skips it exactly; below the cutoff the weights are the softmax
+of −βU tapered. Within ``goal_radius`` r of the goal one slot (g: the first far curve, else
+curve 0) is the field, exactly; between r and 2r it blends in (b from 1 to 0). Near the goal
+every curve is within ε of every other, no distance ratio tells them apart and every slot
+weighed: LASA S², 35–40 % of the steps of the random-start rollouts lie within 0.01 of the
+goal with all 8 slots weighing.
 
 The slots i are the given curves and, for every *bundle* of several curves (curves of demos of
 one shape, found by :func:`cdsm_casadi.extensions.grouping.group_demos` on the curves), a *far curve*: one
@@ -49,15 +59,15 @@ from ..execution.multi_codegen import generate as generate_multi
 from ..execution.multi_runtime import compiled_functions
 from ..geometry.manifolds import Manifold
 from ..symbolic import multi_rollout
-from ..symbolic.multi_graph import BATCH, BLOCK, hyper_vector, score_coefficients, taper
+from ..symbolic.multi_graph import BATCH, BLOCK, hyper_vector, pruning_bounds, score_coefficients, taper
 from .ds import CurveDS
 from .grouping import far_curves as fit_far_curves
 from .grouping import group_demos, resolve_bundles
 
 #: default distance ratio beyond which a slot weighs exactly 0 (``MultiCurveDS(cutoff_ratio=)``)
-CUTOFF_RATIO = 2.0
+CUTOFF_RATIO = 1.5
 #: default radius of the goal region's inner ball (``MultiCurveDS(goal_radius=)``)
-GOAL_RADIUS = 0.01
+GOAL_RADIUS = 0.02
 #: segment counts tried, in order, by ``fit_curves(..., n_segments="auto")``
 AUTO_SEGMENTS = (4, 6, 8, 12, 16, 20)
 
@@ -81,12 +91,21 @@ class MultiCurveDS:
     curves : sequence of N ≥ 1 :class:`BezierCurve` on one manifold whose end points (goals)
         agree to ``goal_tol`` (geodesic distance); :func:`fit_curves` makes such curves
     k_tc, k_nc, k_g : the single-curve gains, the same for every curve
-    sharpness : β > 0 of the weights (default 4: a curve twice as far as the nearest gets a
-        relative weight ≈ 2^(−2β) ≈ 0.004)
+    sharpness : β > 0 of the weights (default 4: a curve 1.5 times as far as the nearest gets
+        a relative weight 1.5^(−2β) ψ(log 1.5 / log 2) ≈ 0.0077; twice as far: 0)
     eps : ε > 0, the distance below which curves are not told apart (manifold distance units,
         default 1e-3): where curves cross within ε they blend
     reach : ρ > ε (default 0.005): within ρ of a curve of its bundle the far curve never takes
         over from it
+    cutoff_ratio : > 1 (default 2; ``inf``: no cutoff, the plain softmax): a slot whose score
+        exceeds the smallest by T = 2 log(cutoff_ratio) or more — a curve this many times as far
+        as the nearest — weighs exactly 0 (and rollouts skip it). LASA, 6 shapes, random-start
+        rollouts, slots evaluated per step / path distance: inf 6.6 / 0.0415, 2 2.6 / 0.0413,
+        1.5 (with goal_radius 0.02) 2.4 / 0.0414; spatial 0.0041 for all (with goal_radius 0:
+        only the cutoff)
+    goal_radius : r ≥ 0 (default 0.01; 0: none): within r of the goal one slot's DS (the first
+        far curve, else curve 0: :attr:`goal_slot`) is the field, exactly; between r and 2r it
+        blends in. Property (c) 3. needs every slot's curve to run into the goal within 2r
     far_discount : κ ∈ (0, 1] (default 3e-4): a far curve scores as if √κ ≈ 0.017 times as far
         as it is, so it takes over wherever the bundle's curves are farther than
         max(ρ, √κ d_far). LASA, 26 shapes, path distance from random starts: (ρ, κ) = (0.01,
@@ -123,15 +142,19 @@ class MultiCurveDS:
     Properties
     ----------
     (a) *Near its own curve it is that curve's DS*: f − f_i = Σ_{j≠i} w_j (f_j − f_i). On curve
-        i (d_i = 0), another curve j has w_j/w_i ≤ (ε²/(d_j² + ε²))^β e^{βλ(1+s_ext)²} (a curve
-        0.02 away: ≤ 4e-11 · e^{βλ(1+s_ext)²}), a far curve ≤ (ε/ρ)^{2β} e^{βλ(1+s_ext)²} ≈ 3e-6
-        (defaults).
-    (b) *Continuity*: the weights are smooth functions of the d_i, which are continuous
-        everywhere (also where a projection jumps), and of the σ_i, which are continuous
-        wherever f_i is. So f is as continuous as the f_i it weights: across a boundary between
-        curves the weights change by |∇w| ≲ β / (2 max(d, ε)) per unit length at distance d
-        (a transition as wide as the gap between the curves); the discontinuities left are
+        i (d_i = 0) outside the goal region, another curve j has w_j/w_i ≤ (ε²/(d_j² + ε²))^β
+        e^{βλ(1+s_ext)²}, and exactly 0 where (d_j² + ε²)/ε² ≥ e^{T + λ(1+s_ext)²} (a curve
+        ≥ 1.8 ε away with the defaults); a far curve ≤ (ε/ρ)^{2β} e^{βλ(1+s_ext)²} ≈ 3e-6, and
+        exactly 0 since ρ/ε = 5 > cutoff_ratio e^{λ(1+s_ext)²/2} (defaults).
+    (b) *Continuity*: the d_i are continuous everywhere (also where a projection jumps), the
+        σ_i wherever f_i is, so the U_i and min_j U_j are continuous, ψ is C² on [0, 1] with
+        ψ(1) = ψ'(1) = 0, and Σ ŵ ≥ 1 (the minimiser has t = 0): the weights are continuous,
+        Lipschitz where the U_i are, and f is as continuous as the f_i it weights. Across a
+        boundary between curves the weights change by |∇w| ≲ (β + 1.8/T) |∇t| with |∇t| ≲
+        1/max(d, ε) (a transition as wide as the gap between the curves); a slot enters and
+        leaves the sum with weight 0 and zero slope (ψ'(1) = 0). The discontinuities left are
         each single-curve DS's own, on its cut locus, scaled by its weight there.
+        tests/test_multi.py scans lines across slot switches and the cutoff for jumps.
     (c) *Convergence to the shared goal.*
         1. Where the projection onto slot i is unique with an interior foot point, the
            propagation term is orthogonal to log_x π_i (first-order condition, carried by
@@ -140,25 +163,39 @@ class MultiCurveDS:
            (> 0 before the goal). So every function increasing in d_i and decreasing in σ_i —
            the paper's V_i = k_NC d_i²/2 + k_TC (1 − σ_i)²/2, and the score U_i — decreases
            along f_i, strictly except at the goal (for U_i: λ > 0).
-        2. The hard limit β → ∞ follows the slot with the smallest U_i. This min-switching rule
-           makes U_min decrease along every Filippov solution: where slot i is the minimiser,
-           U̇_min = U̇_i < 0; on a sliding surface U_i = U_j the field is μ f_i + (1 − μ) f_j,
-           tangent to it, with f_j pointing into {U_i < U_j}, so ∇U_i·f_j < ∇U_j·f_j < 0 and
-           U̇_min < 0 — no equilibrium but the goal (multiple Lyapunov functions, Branicky
-           1998; Liberzon 2003 §3.4).
-        3. For the smooth field the Lyapunov candidate is the soft minimum of the single-curve
-           ones, V = −τ log Σ_i exp(−V_i/τ) + τ log N (≥ 0, zero only at the goal), with
-               V̇ = Σ_i ω_i Σ_j w_j ∇V_i·f_j,   ω = softmax(−V/τ).
-           The diagonal terms are < 0 by 1. A cross term ∇V_i·f_j is ≤ 0 where slot j's field
-           advances slot i's phase without pulling away from it — near curves of one shape,
-           which advance together, and far from the curves, where one far curve per bundle
-           carries the weight. It is not guaranteed where the weight passes between slots whose
-           fields disagree (curves of different modes meeting, crossing at large angles), and
-           an average of disagreeing fields can vanish: that is how the bundle-mean rule this
-           one replaced had equilibria (module docstring). The numerical check
-           (tests/test_multi.py; ``cdsm bench lasa-s2 --curves``): every start of a
-           whole-sphere grid converges to the goal, and the share of rollout steps where V
-           rises is reported.
+        2. *Away from the goal region* (d_goal ≥ 2r) f is a convex combination of the fields of
+           the slots in the support S(x) = {i : U_i < min_j U_j + T}. Where S(x) is one slot,
+           f = f_i and U_min = U_i decreases strictly (1.). Where it is several, the upper
+           Dini derivative of U_min along f is max over the minimisers i of Σ_{j ∈ S} w_j
+           ∇U_i·f_j, < 0 when every cross term ∇U_i·f_j ≤ 0 (slot j's field does not pull
+           away from the minimiser's curve) — near curves of one shape, which advance together,
+           and far from the curves, where one far curve per bundle carries the weight. As T → 0
+           (or β → ∞) the support shrinks to the minimisers and f becomes the min-switching
+           system: U_min decreases along every Filippov solution (where slot i is the
+           minimiser U̇_min = U̇_i < 0; on a sliding surface U_i = U_j the field μ f_i +
+           (1 − μ) f_j is tangent to it with f_j pointing into {U_i < U_j}, so ∇U_i·f_j <
+           ∇U_j·f_j < 0) — no equilibrium but the goal (multiple Lyapunov functions, Branicky
+           1998; Liberzon 2003 §3.4). The cutoff makes the rule that system exactly wherever
+           one slot is T below the others. Not guaranteed where the weight passes between
+           slots whose fields disagree (curves of different modes meeting, crossing at large
+           angles), where an average of disagreeing fields can vanish: that is how the
+           bundle-mean rule this one replaced had equilibria (module docstring).
+        3. *In the goal region* (d_goal < 2r) f is a convex combination of slot fields (b g
+           and (1 − b) ŵ/Σŵ, weights ≥ 0 summing to 1). Assumption (G): within 2r of the goal
+           every slot's field decreases d_goal strictly except at the goal — it holds where
+           each slot's curve runs into the goal without turning back within 2r and bends
+           little there: on the extension past the goal π_i = goal and f_i = k_NC log_x(goal);
+           before it, flat to first order, ⟨log_x π_i, log_x goal⟩ = d_i² ≥ 0 and the
+           propagation term k_TC ζ ṡ γ_i' points at the goal, ζ > 0 before it. Under (G) every
+           convex combination decreases d_goal: each ball {d_goal ≤ ρ'}, ρ' < 2r, is forward
+           invariant and every solution that enters the region converges to the goal,
+           whatever the weights; inside the ball r it is slot g's DS, exactly. (G) is a
+           property of the fitted curves, not checked here (``fit_curves`` trims the rest at
+           a demo's end, which otherwise folds a hook past the goal: see ``trim_end``); the
+           test checks it on LASA curves.
+        4. The numerical check (tests/test_multi.py; ``cdsm bench lasa-s2 --curves``): every
+           start of a whole-sphere grid converges to the goal, and the share of rollout steps
+           where the soft minimum V (:meth:`lyapunov`) rises is reported.
 
     Costs: one compiled graph (:mod:`cdsm_casadi.symbolic.multi_graph`) evaluates all slots'
     single-curve DSs (``CurveDS.function()`` on the stacked parameters) and the weights,
@@ -285,10 +322,12 @@ class MultiCurveDS:
         #: the rule's numbers (:data:`~cdsm_casadi.symbolic.multi_graph.HYPER`, then the goal)
         self.hyper = hyper_vector(self.sharpness, self.phase_weight, self.lyapunov_width,
                                   self.k_nc, self.k_tc, self.cutoff, self.goal_radius, self.goal)
-        #: (3, n_slots): a_i, c_i of the scores U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)², and g_i
-        #: (1: the slot that takes over in the goal region)
-        self.coefficients = score_coefficients(self.n_curves, len(self.far_curves), self.eps,
-                                                  self.reach, self.far_discount)
+        #: (rows, n_slots): a_i, c_i of the scores U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)², g_i
+        #: (1: the slot that takes over in the goal region), then the rollout's pruning bounds
+        #: (:func:`~cdsm_casadi.symbolic.multi_graph.pruning_bounds`)
+        self.coefficients = np.vstack([
+            score_coefficients(self.n_curves, len(self.far_curves), self.eps, self.reach, self.far_discount),
+            pruning_bounds(self.manifold, [ds.layout for ds in self.systems], self.parameter_list)])
         funcs = compiled_functions(self.manifold, [ds.layout for ds in self.systems],
                                       [ds.function() for ds in self.systems],
                                       [p.size for p in self.parameter_list], compile_c)
@@ -340,7 +379,7 @@ class MultiCurveDS:
 
     def _weights(self, d2, sigma, d_goal):
         """(B, N) weights of the rule (module docstring), numpy: d2, sigma (B, N), d_goal (B,)."""
-        a, c, g = self.coefficients
+        a, c, g = self.coefficients[:3]
         U = np.log(a + c * d2) + self.phase_weight * (1.0 - sigma) ** 2
         t = U - U.min(axis=1, keepdims=True)
         e = np.exp(-self.sharpness * t) * taper(np.minimum(t / self.cutoff, 1.0))

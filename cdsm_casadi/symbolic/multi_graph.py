@@ -28,7 +28,9 @@ import casadi as ca
 import numpy as np
 
 from ..curves.curve import flat_size
+from ..geometry.manifolds import Euclidean, Sphere
 from .ds_graph import renamed
+from .rollout import driver_constants
 
 #: the weight rule's numbers, in the order of the graph's input ``H`` (then the goal point, flat
 #: column-major): β, λ, τ, k_NC, k_TC, 1/T (T: the score gap beyond which a slot weighs exactly
@@ -67,6 +69,97 @@ def score_coefficients(n_curves: int, n_far: int, eps: float, reach: float, disc
     g = [0.0] * (n_curves + n_far)
     g[n_curves if n_far else 0] = 1.0
     return np.array([a, c, g], dtype=float)
+
+
+#: dense samples per segment of the curves whose distances :func:`pruning_bounds` bounds, and
+#: sub-steps per grid cell of the chord sums that bound a cell's arc length
+BOUND_DENSE = 128
+BOUND_SUBSTEPS = 8
+#: the chord sums' safety factor on arc lengths (a chord sum of n sub-steps underestimates the
+#: arc by ≈ κ²h²/24 relatively: ≤ 1e-4 for these curves; 2 % is margin)
+ARC_MARGIN = 1.02
+
+
+def bound_rows(layouts) -> int:
+    """Rows of C: the rule's 3, then per other slot one lower bound per grid cell of the slot's
+    own grid (:func:`pruning_bounds`), padded to the largest grid."""
+    G = max(lay.grid_phases_count for lay in layouts)
+    return len(COEFFICIENT_ROWS) + len(layouts) * (G - 1)
+
+
+def _segment_points(M, P, c, k, t):
+    """Points of segment k of a slot's extended curve at local parameters t (numpy, vectors)."""
+    npt, ntg = c["NPT"], c["NTG"]
+    p = P[k * npt:(k + 1) * npt]
+    w2 = P[c["OFF_W2"] + k * ntg:c["OFF_W2"] + (k + 1) * ntg]
+    w3 = P[c["OFF_W3"] + k * ntg:c["OFF_W3"] + (k + 1) * ntg]
+    t = np.asarray(t, dtype=float)[:, None]
+    u = 2 * (1 - t) * t * w2[None] + t * t * w3[None]
+    return np.asarray(M.exp(np.broadcast_to(p, u.shape), u), dtype=float)
+
+
+def _curve_at(M, P, c, s):
+    """γ(s) of a slot's extended curve at phases s (the segment with knots[k] <= s < knots[k+1])."""
+    knots = P[c["OFF_KNOTS"]:c["OFF_KNOTS"] + c["K"] + 1]
+    s = np.clip(np.asarray(s, dtype=float), knots[0], knots[-1])
+    k = np.clip(np.searchsorted(knots, s, side="right") - 1, 0, c["K"] - 1)
+    out = np.empty((s.size, c["NPT"]))
+    for kk in np.unique(k):
+        m = k == kk
+        out[m] = _segment_points(M, P, c, kk, (s[m] - knots[kk]) / (knots[kk + 1] - knots[kk]))
+    return out
+
+
+def pruning_bounds(manifold, layouts, params) -> np.ndarray:
+    """((rows − 3) × K): for slot i (column), per other slot j a block of lower bounds, one per
+    cell [g_k, g_{k+1}] of slot i's grid phases: L_ij[k] ≤ d(γ_i(s), γ_j) for every s in the
+    cell (γ_j the extended curve). With them the rollout loop bounds a left-out slot j from the
+    best slot i's phase σ_i and distance d_i: d_j(x) ≥ d(γ_i(σ_i), γ_j) − d(x, γ_i(σ_i)) ≥
+    L_ij[cell(σ_i)] − d_i (triangle inequality), a bound that does not decay as x moves along
+    slot i. Each cell is cut into BOUND_SUBSTEPS pieces with points y_m; D_m ≤ d(y_m, γ_j) is the
+    distance to BOUND_DENSE samples per segment of γ_j less half their largest spacing (every
+    point of γ_j is that close to a sample), ℓ_m ≥ the arc from y_m to y_{m+1} (their distance ×
+    ARC_MARGIN), and L = min_m (D_m + D_{m+1} − ℓ_m) / 2, at least 0 (d(·, γ_j) is 1-Lipschitz).
+    S² and ℝⁿ only (elsewhere zeros: no bound, the loop keeps its path-length bound)."""
+    K = len(layouts)
+    G = max(lay.grid_phases_count for lay in layouts)
+    out = np.zeros((K * (G - 1), K))
+    M = manifold
+    if type(M) not in (Sphere, Euclidean):
+        return out
+    sphere = isinstance(M, Sphere)
+
+    def nearest(A, B):      # each row of A: its distance to the nearest row of B
+        if sphere:          # arccos is decreasing: the largest dot product is the nearest
+            return np.arccos(np.clip((A @ B.T).max(axis=1), -1.0, 1.0))
+        return np.sqrt(np.maximum((A * A).sum(1) + ((B * B).sum(1)[None] - 2 * A @ B.T).min(axis=1), 0.0))
+
+    def edist(A, B):        # row by row
+        return np.arccos(np.clip(np.sum(A * B, axis=-1), -1.0, 1.0)) if sphere else np.linalg.norm(A - B, axis=-1)
+
+    cs = [driver_constants(lay) for lay in layouts]
+    dense, rho, subs, arcs = [], [], [], []
+    for c, P in zip(cs, params):
+        P = np.asarray(P, dtype=float)
+        gs = P[c["OFF_GS"]:c["OFF_GS"] + c["G"]]
+        q = np.concatenate([_segment_points(M, P, c, k, np.linspace(0, 1, BOUND_DENSE + 1)) for k in range(c["K"])])
+        dense.append(q)
+        # every point of γ_j is within half an arc between neighbouring dense samples of one of them
+        rho.append(0.5 * ARC_MARGIN * float(edist(q[:-1], q[1:]).max()))
+        sub = np.linspace(gs[:-1], gs[1:], BOUND_SUBSTEPS + 1).T            # (G − 1, n + 1)
+        pts = _curve_at(M, P, c, sub.ravel()).reshape(sub.shape + (c["NPT"],))
+        subs.append(pts)
+        arcs.append(ARC_MARGIN * edist(pts[:, :-1], pts[:, 1:]))          # (G − 1, n)
+    for i in range(K):
+        Gi, n1 = subs[i].shape[0], subs[i].shape[1]
+        Y = subs[i].reshape(Gi * n1, -1)
+        for j in range(K):
+            if j == i:
+                continue
+            D = (nearest(Y, dense[j]) - rho[j]).reshape(Gi, n1)
+            L = np.maximum(0.5 * (D[:, :-1] + D[:, 1:] - arcs[i]).min(axis=1), 0.0)
+            out[j * (G - 1):j * (G - 1) + Gi, i] = L
+    return out
 
 
 def taper(u):
@@ -116,7 +209,7 @@ def _sq_dist_function(manifold, prefix):
     return ca.Function(f"{prefix}_sq_dist", [x, y], [d2])
 
 
-def combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
+def combine_function(manifold, K: int, prefix: str = "cdsm_multi", rows: int = len(COEFFICIENT_ROWS)):
     """SX Function (F, S, SIG, D2, DG, H, C) → (f, weights, s, sigma, dist, V): the weight rule of
     :class:`cdsm_casadi.extensions.multi.MultiCurveDS` (:func:`rule_weights`) on the K single-curve
     outputs (columns), the squared distances d_i² = d²(x, π_i(x)) and the distance DG to the goal."""
@@ -125,7 +218,7 @@ def combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
     F = ca.SX.sym("F", ntg, K)
     S, SIG, D2 = ca.SX.sym("S", 1, K), ca.SX.sym("SIG", 1, K), ca.SX.sym("D2", 1, K)
     DG = ca.SX.sym("DG")
-    H, Cf = ca.SX.sym("H", len(HYPER) + npt), ca.SX.sym("C", len(COEFFICIENT_ROWS), K)
+    H, Cf = ca.SX.sym("H", len(HYPER) + npt), ca.SX.sym("C", rows, K)
     lam, tau, k_nc, k_tc = H[1], H[2], H[3], H[4]
     d2 = D2.T
     sig = SIG.T
@@ -141,7 +234,7 @@ def combine_function(manifold, K: int, prefix: str = "cdsm_multi"):
                        ["F", "S", "SIG", "D2", "DG", "H", "C"], ["f", "w", "s", "sigma", "dist", "V"])
 
 
-def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
+def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi", rows: int = len(COEFFICIENT_ROWS)):
     """The multi-curve Functions for per-curve kernels (``CurveDS.function()`` of each slot) and
     parameter sizes: ``{"f", "batch", "rollout_block"}`` named ``<prefix>_f`` etc.
 
@@ -156,11 +249,11 @@ def build_functions(manifold, kernels, sizes, prefix: str = "cdsm_multi"):
     for k in kernels:                    # one renamed Function per distinct kernel
         if id(k) not in distinct:
             distinct[id(k)] = renamed(k, f"{prefix}_curve{len(distinct)}")
-    combine = combine_function(M, K, prefix)
+    combine = combine_function(M, K, prefix, rows)
     sqd = _sq_dist_function(M, prefix)
     gdist = goal_distance_function(M, prefix)
     x, P = ca.MX.sym("x", npt), ca.MX.sym("P", int(sum(sizes)))
-    H, A = ca.MX.sym("H", len(HYPER) + npt), ca.MX.sym("C", len(COEFFICIENT_ROWS), K)
+    H, A = ca.MX.sym("H", len(HYPER) + npt), ca.MX.sym("C", rows, K)
     outs, off = [], 0
     for k, n in zip(kernels, sizes):
         outs.append(distinct[id(k)](x, P[off:off + n]))

@@ -20,7 +20,9 @@ A step of :class:`~cdsm_casadi.extensions.multi.MultiCurveDS`'s rollout is, in C
    (triangle inequality), so U_j ≥ log(a_j + c_j (d_ref − moved)²); it is back in (projected from
    its last phase, or restarted) as soon as the bound no longer excludes it. With the default
    1e-9 the trajectories move by ≈ 1e-9 (LASA: ≤ 2.5e-9 over 200 steps);
-4. one generated function ``mcomb`` (x, F, SIG, D2, H, C, dt) → (x_next, step length): the weight
+4. the weights (:func:`cdsm_casadi.symbolic.multi_graph.rule_weights`' formulas, in C, on the
+   evaluated slots), f = Σ w_j f_j, and one generated function ``mstep`` (x, f, dt) → (x_next,
+   step length): the step; formerly ``mcomb`` (x, F, SIG, D2, H, C, dt) → (x_next, step length): the weight
    rule of :func:`cdsm_casadi.execution.multi_codegen.combine_function` and the step exp_x(dt f).
 
 The field is the one-graph field of :mod:`cdsm_casadi.execution.multi_codegen` up to the projections'
@@ -44,7 +46,7 @@ import casadi as ca
 from ..core._layout import MULTI_ROLLOUT_COUNTERS, RETURN_CODES
 from ..geometry.manifolds import SO3, SPD, Euclidean, Sphere
 from .ds_graph import renamed
-from .multi_graph import COEFFICIENT_ROWS, goal_distance_function, rule_weights
+from .multi_graph import COEFFICIENT_ROWS, goal_distance_function
 from .rollout import (batch_threads_source, driver_constants, driver_source, phase_field, warm_functions,
                       warm_names)
 
@@ -81,30 +83,23 @@ def _cold_function(manifold, kernel, size, name):
     return ca.Function(name, [x, P, dt], [ca.vec(M.exp(X, v)), sigma], ["x", "P", "dt"], ["x_next", "sigma"])
 
 
-def _mcomb_function(manifold, K, combine, name):
-    """(x, F (ntg × K), U (1 × K), DG, ACT (1 × K), H, C, dt) → (x_next, step): the weight rule
-    (:func:`cdsm_casadi.symbolic.multi_graph.rule_weights`) on the slots' fields and scores U_j =
-    log(a_j + c_j d_j²) + λ (1 − σ_j)² at their phases (the loop computes them), the slots with
-    ACT = 0 left out (the loop proved their weights exactly 0), the step exp_x(dt f) and its
-    length d(x, x_next) (what the pruning bound of the loop adds up)."""
+def _step_function(manifold, name):
+    """(x, v, dt) → (x_next, step): exp_x(dt v) and its length d(x, x_next) (what the pruning bound
+    of the loop adds up); the loop computes the weights and v = f = Σ w_j f_j itself."""
     M = manifold
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
-    x, F = ca.SX.sym("x", npt), ca.SX.sym("F", ntg, K)
-    U, DG, act = ca.SX.sym("U", 1, K), ca.SX.sym("DG"), ca.SX.sym("ACT", 1, K)
-    H, A, dt = ca.SX.sym("H", combine.size1_in(5)), ca.SX.sym("C", combine.size1_in(6), K), ca.SX.sym("dt")
-    f = ca.mtimes(F, rule_weights(U.T, DG, H, A[2, :].T, act.T))
+    x, f, dt = ca.SX.sym("x", npt), ca.SX.sym("f", ntg), ca.SX.sym("dt")
     X = x if len(M.point_shape) == 1 else x.reshape(tuple(M.point_shape))
     v = dt * f if len(M.tangent_shape) == 1 else (dt * f).reshape(tuple(M.tangent_shape))
     xn = M.exp(X, v)
     step = ca.sqrt(ca.fmax(M.sq_dist(X, xn), 0))
-    return ca.Function(name, [x, F, U, DG, act, H, A, dt], [ca.vec(xn), step],
-                       ["x", "F", "U", "DG", "ACT", "H", "C", "dt"], ["x_next", "step"])
+    return ca.Function(name, [x, f, dt], [ca.vec(xn), step], ["x", "f", "dt"], ["x_next", "step"])
 
 
 _LOOP_C = r"""
 /* warm-started multi-curve rollout loop (cdsm_casadi.symbolic.multi_rollout) */
-int {M}mcomb(const double** arg, double** res, long long* iw, double* w, int mem);
-int {M}mcomb_work(long long* a, long long* r, long long* i, long long* w);
+int {M}mstep(const double** arg, double** res, long long* iw, double* w, int mem);
+int {M}mstep_work(long long* a, long long* r, long long* i, long long* w);
 int {M}goal_dist(const double** arg, double** res, long long* iw, double* w, int mem);
 int {M}goal_dist_work(long long* a, long long* r, long long* i, long long* w);
 
@@ -117,7 +112,7 @@ int {M}goal_dist_work(long long* a, long long* r, long long* i, long long* w);
 
 static long long {M}fun_w(void) {{
   long long a, r, i, w, m = 0;
-{FUN_W}  {M}mcomb_work(&a, &r, &i, &w); if (w > m) m = w;
+{FUN_W}  {M}mstep_work(&a, &r, &i, &w); if (w > m) m = w;
   {M}goal_dist_work(&a, &r, &i, &w); if (w > m) m = w;
   return m;
 }}
@@ -125,7 +120,7 @@ static long long {M}fun_w(void) {{
 /* sizes of the work arrays for {M}rollout_batch */
 void {M}work_sizes(long long* n_arg, long long* n_res, long long* n_iw, long long* n_w) {{
   long long a = 9, r = 2, i = 0, w, sa, sr, si, sw;
-{WORK}  {M}mcomb_work(&sa, &sr, &si, &sw); if (sa > a) a = sa; if (sr > r) r = sr; if (si > i) i = si;
+{WORK}  {M}mstep_work(&sa, &sr, &si, &sw); if (sa > a) a = sa; if (sr > r) r = sr; if (si > i) i = si;
   {M}goal_dist_work(&sa, &sr, &si, &sw); if (sa > a) a = sa; if (sr > r) r = sr; if (si > i) i = si;
   w = {M}fun_w() + {M}SCRATCH;
   *n_arg = a; *n_res = r; *n_iw = i; *n_w = w;
@@ -141,6 +136,20 @@ typedef int (*{M}evalfn)(const double*, const double*, double*, {M}state*, doubl
 
 {PROJ}
 static const {M}evalfn {M}evals[{M}NC] = {{{EVALS}}};
+/* per slot: its grid phases' count and offset in P; GW: the length of a block of C's pruning
+ * bounds (multi_graph.pruning_bounds: column i, rows 3 + j GW + cell: slot j from slot i's cell) */
+static const int {M}GJ[{M}NC] = {{{GJ}}};
+static const long long {M}GSOFF[{M}NC] = {{{GSOFF}}};
+#define {M}GW {GW}
+
+/* the cell a (0 <= a <= G - 2) of grid phases gs with gs[a] <= s < gs[a + 1] (clamped) */
+static int {M}cell_of(const double* gs, int G, double s) {{
+  int lo = 0, hi = G - 2, mid;
+  if (s <= gs[0]) return 0;
+  if (s >= gs[G - 2]) return G - 2;
+  while (lo < hi) {{ mid = (lo + hi + 1) / 2; if (gs[mid] <= s) lo = mid; else hi = mid - 1; }}
+  return lo;
+}}
 
 /* slot j at step k: its projection (history restarted from the last phase where it was not
  * evaluated at the step before), field, d^2 and score */
@@ -155,7 +164,7 @@ static int {M}eval_slot(int j, int k, const double* xk, const double* P, const d
   return 0;
 }}
 
-/* one start: n steps from x0 into X ((n + 1) * NPT); stats (7 counters, may be NULL) accumulated.
+/* one start: n steps from x0 into X ((n + 1) * NPT); stats (COUNTERS, may be NULL) accumulated.
  * Left out of a step (prune > 0; their weights are exactly 0, so the step is the one with every
  * slot evaluated, up to the projections' Newton tolerance):
  *  - in the goal region's inner ball (d(x, goal) <= r_in: H[6]) every slot but the goal slot's
@@ -174,10 +183,12 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
                          const double** arg, double** res, long long* iw, double* w) {{
   double* scratch = w + {M}fun_w();
   double* xtmp = scratch + {SCRATCH_SUM};
-  double S[{M}NC], F[{M}NC * {M}NTG], D2[{M}NC], U[{M}NC], ACT[{M}NC], step, ubest, r, ulb, dg;
+  double S[{M}NC], F[{M}NC * {M}NTG], D2[{M}NC], U[{M}NC], ACT[{M}NC], Wt[{M}NC], fv[{M}NTG], step, ubest, r, dg;
+  double thr, sw, sg, b, u, v, e, fw, tj;
   double beta = H[0], lam = H[1], r_in = H[6], r_out = H[6] >= 0.0 ? H[6] + 1.0 / H[7] : -1.0;
-  double cut = HUGE_VAL;
-  int skip = prune > 0.0, inball, inshell, goal_j;
+  double cut = HUGE_VAL, dbest = 0.0, r2;
+  const double* lb = 0;
+  int skip = prune > 0.0, inball, inshell, goal_j, ibest;
   {M}state st[{M}NC];
   int k, j, i;
   if (skip && H[5] > 0.0) cut = 1.0 / H[5];
@@ -194,7 +205,7 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
     if ({M}goal_dist(arg, res, iw, w, 0)) return {EVAL_FAILED};
     inball = skip && r_in >= 0.0 && dg <= r_in;
     inshell = skip && r_in >= 0.0 && dg < r_out;
-    ubest = HUGE_VAL;
+    ubest = HUGE_VAL; ibest = -1;
     for (j = 0; j < {M}NC; ++j) {{
       goal_j = A[{M}NCO * j + 2] > 0.0;
       ACT[j] = 0.0;
@@ -204,15 +215,22 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
       if ({M}eval_slot(j, k, xk, P, A, lam, dt, S, F, D2, U, st, scratch, xtmp, stats, arg, res, iw, w))
         return {EVAL_FAILED};
       ACT[j] = 1.0;
-      if (U[j] < ubest) ubest = U[j];
+      if (U[j] < ubest) {{ ubest = U[j]; ibest = j; }}
+    }}
+    lb = 0;
+    if (ibest >= 0 && {M}GW > 0) {{   /* the best slot's point gamma_i(s_i) bounds the others' distances */
+      lb = A + (long long){M}NCO * ibest + 3 + {M}cell_of(P + {M}GSOFF[ibest], {M}GJ[ibest], S[ibest]);
+      dbest = sqrt(D2[ibest]);
     }}
     if (!inball) for (j = 0; j < {M}NC; ++j) {{   /* left-out slots: back in where no longer proven 0 */
       if (st[j].active) continue;
       r = st[j].dref - st[j].moved;
+      if (lb) {{ r2 = lb[(long long)j * {M}GW] - dbest; if (r2 > r) r = r2; }}
       if (r < 0.0) r = 0.0;
-      ulb = log(A[{M}NCO * j] + A[{M}NCO * j + 1] * r * r);
-      if (ulb - ubest >= cut) continue;
+      thr = exp(ubest + cut);                     /* log(a + c r^2) - ubest >= cut, without the log */
+      if (A[{M}NCO * j] + A[{M}NCO * j + 1] * r * r >= thr) continue;
       st[j].active = 1;
+      if (stats) ++stats[7];
       if ({M}eval_slot(j, k, xk, P, A, lam, dt, S, F, D2, U, st, scratch, xtmp, stats, arg, res, iw, w))
         return {EVAL_FAILED};
       ACT[j] = 1.0;
@@ -224,12 +242,33 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
         for (i = 0; i < {M}NTG; ++i) F[{M}NTG * j + i] = 0.0;
         if (stats) ++stats[6];
       }} else if (!inball && U[j] - ubest >= cut) {{   /* in this step (weight 0), left out from the next */
+        if (stats) ++stats[8];
         st[j].active = 0; st[j].bound = 1; st[j].dref = sqrt(D2[j]); st[j].moved = 0.0;
       }}
     }}
-    arg[0] = xk; arg[1] = F; arg[2] = U; arg[3] = &dg; arg[4] = ACT; arg[5] = H; arg[6] = A; arg[7] = &dt;
-    res[0] = X + (long long)(k + 1) * {M}NPT; res[1] = &step;
-    if ({M}mcomb(arg, res, iw, w, 0)) return {EVAL_FAILED};
+    /* the rule (multi_graph.rule_weights, the same formulas) on the evaluated slots, f = sum w_j f_j */
+    sw = 0.0; sg = 0.0;
+    for (j = 0; j < {M}NC; ++j) {{
+      Wt[j] = 0.0;
+      sg += A[{M}NCO * j + 2];
+      if (ACT[j] == 0.0) continue;
+      tj = U[j] - ubest;
+      u = tj * H[5]; if (u > 1.0) u = 1.0;
+      v = 1.0 - u;
+      e = v * v * v * (1.0 + 3.0 * u);
+      if (e > 0.0) e *= exp(-beta * tj);
+      Wt[j] = e; sw += e;
+    }}
+    u = (dg - H[6]) * H[7]; if (u < 0.0) u = 0.0; if (u > 1.0) u = 1.0;
+    v = 1.0 - u;
+    b = v * v * v * (1.0 + 3.0 * u);
+    for (i = 0; i < {M}NTG; ++i) fv[i] = 0.0;
+    for (j = 0; j < {M}NC; ++j) {{
+      fw = (1.0 - b) * (Wt[j] / sw) + b * (A[{M}NCO * j + 2] / sg);
+      if (fw != 0.0) for (i = 0; i < {M}NTG; ++i) fv[i] += fw * F[{M}NTG * j + i];
+    }}
+    arg[0] = xk; arg[1] = fv; arg[2] = &dt; res[0] = X + (long long)(k + 1) * {M}NPT; res[1] = &step;
+    if ({M}mstep(arg, res, iw, w, 0)) return {EVAL_FAILED};
     if (check) {{
       const double* xn = X + (long long)(k + 1) * {M}NPT;
       for (i = 0; i < {M}NPT; ++i) if (!isfinite(xn[i])) return {OUTPUT_NONFINITE};
@@ -375,7 +414,9 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
         drivers.append(driver_source(lay, f"{prefix}_d{l}_", F, cold_name=F + "cold"))
         decls.append(f"int {F}pfield(const double** arg, double** res, long long* iw, double* w, int mem);\n"
                      f"int {F}pfield_work(long long* a, long long* r, long long* i, long long* w);\n")
-    funcs.append(_mcomb_function(M, len(layouts), combine, f"{prefix}_mcomb"))
+    funcs.append(_step_function(M, f"{prefix}_mstep"))
+    nco = combine.size1_in(6)
+    gj, gsoff = [], []
     funcs.append(goal_distance_function(M, prefix))
     Mp = f"{prefix}_"
     proj, fun_w, work = [], [], []
@@ -386,6 +427,8 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
         proj.append(_PROJ_C.format(M=Mp, j=j, l=l, D=f"{prefix}_d{l}_", COLD=f"{prefix}_l{l}_cold", F=f"{prefix}_l{l}_",
                                    FIELD=f"{prefix}_l{l}_pfield", POFF=poff, SOFF=total, WIN=repr(WARM_WINDOW), **c))
         total += c["G"] + 2 + 2 * ((c["G"] + 7) // 8) + c["NPT"] + c["W"]
+        gj.append(str(c["G"]))
+        gsoff.append(str(poff + c["OFF_GS"]))
         poff += int(n)
     for lay, (l, _, _) in distinct.items():
         D, F = f"{prefix}_d{l}_", f"{prefix}_l{l}_"
@@ -396,7 +439,8 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
                         f"if (si > i) i = si;\n")
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
     codes = {k: RETURN_CODES[k] for k in ("EVAL_FAILED", "OUTPUT_NONFINITE", "STEP_OFF_MANIFOLD")}
-    loop = _LOOP_C.format(M=Mp, **codes, NC=len(layouts), NCO=len(COEFFICIENT_ROWS), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
+    loop = _LOOP_C.format(M=Mp, **codes, NC=len(layouts), NCO=nco, GJ=", ".join(gj), GSOFF=", ".join(gsoff),
+                          GW=(nco - len(COEFFICIENT_ROWS)) // len(layouts), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
                           WORK="".join(work), PROJ="".join(proj),
                           EVALS=", ".join(f"{Mp}eval{j}" for j in range(len(layouts))))
     if threads:
