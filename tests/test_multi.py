@@ -337,8 +337,9 @@ def test_no_jump_at_the_cutoff_the_goal_region_and_slot_switches(s2_setup):
     """Dense line scans across every place where the rule switches (a slot reaching the cutoff,
     the minimiser changing, the goal region's two radii): the largest step of f on a 2000-step
     grid stays within 3× the coarse finite-difference slope times the step (a Lipschitz f:
-    ≤ ~1; a jump ≈ 1000). The same detector on the rule without its taper (ŵ = e^{−βt}
-    [t < T], built from the single-curve DSs) finds ratios ≥ 30: it can tell a jump."""
+    ≤ ~1, measured ≤ 1.06 at 78 points; a jump ≈ 1000). The same detector on the rule without
+    its taper (ŵ = e^{−βt} [t < T], built from the single-curve DSs) finds ratios ≥ 30
+    (measured up to 944): it can tell a jump."""
     _, _, curves, mds, singles = s2_setup
     T = mds.cutoff
     g = mds.goal_slot
@@ -425,6 +426,32 @@ def test_goal_region_assumption_every_slot_runs_into_the_goal(s2_setup):
         k = np.argmax(row < r2)
         if row[k] < r2:
             assert np.all(row[k:] < r2)
+
+
+def test_pruning_bounds_are_lower_bounds_of_the_curves_distances(s2_setup):
+    """pruning_bounds' L_ij[cell] against the distance from points of slot i's curve in the cell
+    to slot j's extended curve by slot j's own CurveDS projection (the full projection: grid +
+    Newton; an independent path): never above it (a bound that was would let the loop skip a
+    slot that weighs), and not vacuous (median ≥ 0.9 of the smallest sampled distance; measured
+    0.97 over 192 cells, min 0.23)."""
+    from cdsm_casadi.symbolic.rollout import driver_constants
+    _, _, curves, mds, singles = s2_setup
+    GW = (mds.coefficients.shape[0] - 3) // mds.n_slots
+    ratios = []
+    for i, j in [(0, 1), (1, 0), (0, N_DEMOS), (N_DEMOS, 0), (mds.n_curves, 2), (2, mds.n_curves)]:
+        c = driver_constants(mds.systems[i].layout)
+        gs = mds.parameter_list[i][c["OFF_GS"]:c["OFF_GS"] + c["G"]]
+        L = mds.coefficients[3 + j * GW:3 + j * GW + c["G"] - 1, i]
+        cells = [k for k in range(c["G"] - 1) if gs[k] >= 0.0 and gs[k + 1] < 0.999]   # the curve proper
+        for k in cells[::3]:
+            s = np.linspace(gs[k], gs[k + 1], 9)
+            Y = mds.slots[i](s)
+            d = S2.dist(Y, singles[j].project(Y))
+            # 1e-9: the projection's Newton tolerance in distance (its phase to ~1e-9, |γ'| ≤ ~3)
+            assert np.all(L[k] <= d + 1e-9), (i, j, k, L[k], d.min())
+            if d.min() > 1e-3:
+                ratios.append(L[k] / d.min())
+    assert len(ratios) > 50 and np.median(ratios) >= 0.9, (len(ratios), np.median(ratios))
 
 
 # -- (c) convergence: V decreasing, every start converges ---------------------------------------
@@ -611,6 +638,11 @@ def test_bad_input_errors(s2_setup):
         (lambda: cd.MultiCurveDS(curves, far_curves=[curves[0]]), "one per bundle"),
         (lambda: cd.MultiCurveDS(curves, far_curves=[curves[0], other_goal]), "share one goal"),
         (lambda: cd.MultiCurveDS(curves, far_discount=2.0), "far_discount"),
+        (lambda: cd.MultiCurveDS(curves, cutoff_ratio=1.0), "cutoff_ratio must be a number > 1"),
+        (lambda: cd.MultiCurveDS(curves, cutoff_ratio=np.nan), "cutoff_ratio"),
+        (lambda: cd.MultiCurveDS(curves, cutoff_ratio="wide"), "cutoff_ratio"),
+        (lambda: cd.MultiCurveDS(curves, goal_radius=-0.01), "goal_radius"),
+        (lambda: cd.MultiCurveDS(curves, goal_radius=np.inf), "goal_radius"),
         (lambda: cd.MultiCurveDS(curves, far_segments=0), "far_segments"),
         (lambda: mds(np.zeros(4)), "shape"),
         (lambda: mds(np.array([np.nan, 0, 1.0])), "non-finite"),

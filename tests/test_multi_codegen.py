@@ -142,9 +142,10 @@ def test_warm_rollout_follows_the_full_projections(case, request):
 
 @pytest.mark.parametrize("case", ["s2", "so3"])
 def test_pruned_rollout_matches_the_unpruned_one(case, request):
-    """Pruning leaves out only slots proven to weigh < 1e-9 of the heaviest: against the same
-    loop with every slot at every step (prune = 0), the trajectories agree to 1e-8, and slots
-    were in fact left out (random starts on the whole manifold, far from most curves)."""
+    """The loop skips only slots whose weights it proves to be 0 (beyond the rule's cutoff, or
+    all but the goal slot in the goal ball; the prune threshold 1e-9 is looser than the cutoff):
+    against the same loop with every slot at every step (prune = 0), the trajectories agree to
+    1e-8, and slots were in fact left out (random starts on the whole manifold)."""
     from cdsm_casadi.symbolic.multi_rollout import COUNTERS
     curves, mds = request.getfixturevalue(case)
     M = mds.manifold
@@ -161,11 +162,11 @@ def test_pruned_rollout_matches_the_unpruned_one(case, request):
     pruned = dict(zip(COUNTERS, st.tolist()))["pruned"]
     assert pruned > 0.05 * 6 * 300 * mds.n_slots, dict(zip(COUNTERS, st.tolist()))
     assert dict(zip(COUNTERS, st0.tolist()))["pruned"] == 0
-    # a left-out slot weighs < prune·w_max while it stays out, so it moves f by < prune·|f_j − f|: a
-    # step moves by ≤ dt·(N − 1)·prune·max_j |f_j − f|, which summed over the 300 steps along these
-    # trajectories is ≤ 9.9e-9 (the flow's growth of earlier deviations left out: it contracts
-    # towards the goal): 1e-8 is that worst case. The weight actually left out is far below prune
-    # (moving the trajectories by ≤ 7.7e-11 summed); measured gap ≤ 5.1e-11, both kernels
+    # a left-out slot weighs exactly 0, so the two loops differ only by their warm projections'
+    # histories: phases within the Newton tolerance (rollout.NEWTON_TOL, exact steps: error ≈
+    # C·step² ≤ 1e-9), which move f by ≤ |∂f/∂s|·1e-9 a step; summed over 300 steps of 0.01 s
+    # ≤ ~1e-9 (the flow contracts towards the goal): 1e-8 is margin on that worst case (measured
+    # 8e-13 on S²)
     assert np.max(M.dist(Xp.reshape(-1, *M.point_shape), X0.reshape(-1, *M.point_shape))) < 1e-8
 
 

@@ -91,19 +91,20 @@ class MultiCurveDS:
     curves : sequence of N ≥ 1 :class:`BezierCurve` on one manifold whose end points (goals)
         agree to ``goal_tol`` (geodesic distance); :func:`fit_curves` makes such curves
     k_tc, k_nc, k_g : the single-curve gains, the same for every curve
-    sharpness : β > 0 of the weights (default 4: a curve 1.5 times as far as the nearest gets
-        a relative weight 1.5^(−2β) ψ(log 1.5 / log 2) ≈ 0.0077; twice as far: 0)
+    sharpness : β > 0 of the weights (default 4: a curve 1.2 times as far as the nearest gets
+        a relative weight 1.2^(−2β) ψ(log 1.2 / log 1.5) ≈ 0.09; 1.5 times as far or more: 0)
     eps : ε > 0, the distance below which curves are not told apart (manifold distance units,
         default 1e-3): where curves cross within ε they blend
     reach : ρ > ε (default 0.005): within ρ of a curve of its bundle the far curve never takes
         over from it
-    cutoff_ratio : > 1 (default 2; ``inf``: no cutoff, the plain softmax): a slot whose score
-        exceeds the smallest by T = 2 log(cutoff_ratio) or more — a curve this many times as far
-        as the nearest — weighs exactly 0 (and rollouts skip it). LASA, 6 shapes, random-start
-        rollouts, slots evaluated per step / path distance: inf 6.6 / 0.0415, 2 2.6 / 0.0413,
-        1.5 (with goal_radius 0.02) 2.4 / 0.0414; spatial 0.0041 for all (with goal_radius 0:
-        only the cutoff)
-    goal_radius : r ≥ 0 (default 0.01; 0: none): within r of the goal one slot's DS (the first
+    cutoff_ratio : > 1 (default 1.5; ``inf``: no cutoff, the plain softmax): a slot whose
+        score exceeds the smallest by T = 2 log(cutoff_ratio) or more — a curve this many times
+        as far as the nearest — weighs exactly 0 (and rollouts skip it). LASA, 6 shapes,
+        random-start rollouts, (cutoff_ratio, goal_radius): slots evaluated per step / path
+        distance / path distance over 4 more draws: (inf, 0) the rule before 6.6 / 0.0415 /
+        0.0458, (2, 0.01) 2.2 / 0.0413 / 0.0457, (1.5, 0.02) 1.9 / 0.0414 / 0.0460, (1.5, 0.03)
+        1.9 / 0.0414 / 0.0460; spatial 0.0041 and success 1.0 for all
+    goal_radius : r ≥ 0 (default 0.02; 0: none): within r of the goal one slot's DS (the first
         far curve, else curve 0: :attr:`goal_slot`) is the field, exactly; between r and 2r it
         blends in. Property (c) 3. needs every slot's curve to run into the goal within 2r
     far_discount : κ ∈ (0, 1] (default 3e-4): a far curve scores as if √κ ≈ 0.017 times as far
@@ -144,7 +145,7 @@ class MultiCurveDS:
     (a) *Near its own curve it is that curve's DS*: f − f_i = Σ_{j≠i} w_j (f_j − f_i). On curve
         i (d_i = 0) outside the goal region, another curve j has w_j/w_i ≤ (ε²/(d_j² + ε²))^β
         e^{βλ(1+s_ext)²}, and exactly 0 where (d_j² + ε²)/ε² ≥ e^{T + λ(1+s_ext)²} (a curve
-        ≥ 1.8 ε away with the defaults); a far curve ≤ (ε/ρ)^{2β} e^{βλ(1+s_ext)²} ≈ 3e-6, and
+        ≥ 1.2 ε away with the defaults); a far curve ≤ (ε/ρ)^{2β} e^{βλ(1+s_ext)²} ≈ 3e-6, and
         exactly 0 since ρ/ε = 5 > cutoff_ratio e^{λ(1+s_ext)²/2} (defaults).
     (b) *Continuity*: the d_i are continuous everywhere (also where a projection jumps), the
         σ_i wherever f_i is, so the U_i and min_j U_j are continuous, ψ is C² on [0, 1] with

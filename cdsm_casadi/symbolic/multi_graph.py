@@ -5,10 +5,12 @@
 Each f_i is a slot's single-curve DS, ``CurveDS.function()`` (x, P) → (f, s̃, σ, π), called on
 its slice of the stacked parameters [P_1..P_K]; the slots are the curves, then the bundles' far
 curves (:class:`~cdsm_casadi.extensions.multi.MultiCurveDS`). The weights are its rule written
-symbolically (the same formulas, so the numpy reference and the graph agree to rounding):
-w = softmax(−β U), U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)². The slots' parameters, the rule's
-numbers ``H`` (:data:`HYPER`) and the per-slot coefficients ``C`` (2 × K: a_i, c_i;
-:func:`score_coefficients`) are *inputs*: re-fitted curves, other bundles or other settings
+symbolically (:func:`rule_weights`; the same formulas as the numpy reference and the rollout
+loop's C, so they agree to rounding): U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)², a softmax of
+−βU tapered to exactly 0 at a score gap T, and a goal region where one slot takes over. The
+slots' parameters, the rule's numbers ``H`` (:data:`HYPER`, then the goal) and the per-slot
+coefficients ``C`` (a_i, c_i, g_i: :func:`score_coefficients`; then the rollout's pruning
+bounds: :func:`pruning_bounds`) are *inputs*: re-fitted curves, other bundles or other settings
 need no recompile. The graph depends only on the manifold and the per-slot layouts (segments
 and phase layer of each slot).
 

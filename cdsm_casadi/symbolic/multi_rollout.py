@@ -13,21 +13,27 @@ A step of :class:`~cdsm_casadi.extensions.multi.MultiCurveDS`'s rollout is, in C
    check); the full ("cold") projection only where that fails too;
 2. slot j's field and d_j² at its phase (:func:`cdsm_casadi.symbolic.rollout.phase_field`), and its score
    U_j = log(a_j + c_j d_j²) + λ (1 − σ_j)²;
-3. *pruning* (``prune`` > 0, where the manifold's distance is a metric: :func:`prunable`): a slot
-   whose score exceeds the best by more than −log(prune)/β weighs less than ``prune`` times the
-   heaviest slot; from the next step it is left out (weight exactly 0, no projection, no field)
-   while that stays proven: its distance can have shrunk by at most the length of the path since
-   (triangle inequality), so U_j ≥ log(a_j + c_j (d_ref − moved)²); it is back in (projected from
-   its last phase, or restarted) as soon as the bound no longer excludes it. With the default
-   1e-9 the trajectories move by ≈ 1e-9 (LASA: ≤ 2.5e-9 over 200 steps);
-4. the weights (:func:`cdsm_casadi.symbolic.multi_graph.rule_weights`' formulas, in C, on the
-   evaluated slots), f = Σ w_j f_j, and one generated function ``mstep`` (x, f, dt) → (x_next,
-   step length): the step; formerly ``mcomb`` (x, F, SIG, D2, H, C, dt) → (x_next, step length): the weight
-   rule of :func:`cdsm_casadi.execution.multi_codegen.combine_function` and the step exp_x(dt f).
+3. *skipping* (``prune`` > 0), of slots whose weight is proven to be exactly 0 by the rule
+   (:func:`cdsm_casadi.symbolic.multi_graph.rule_weights`): within r_in of the goal (the goal
+   distance is computed at every step: ``goal_dist``) every slot but the goal slot; elsewhere,
+   where the manifold's distance is a metric (:func:`prunable`), a slot whose score exceeds the
+   best by at least cut = min(T, −log(prune)/β) (T the rule's cutoff: weight 0; the second:
+   weight below ``prune`` times the heaviest, for rules without a cutoff), from the next step
+   on, while that stays proven from below: d_j ≥ max(d_ref − moved, L_ij[cell(σ_i)] − d_i),
+   the first because its distance can have shrunk by at most the length of the path since it
+   was left out, the second from the best slot i's point γ_i(σ_i) and the pair bounds of
+   :func:`~cdsm_casadi.symbolic.multi_graph.pruning_bounds` (C's rows after the rule's; both
+   triangle inequalities). It is back in (projected from its last phase, or restarted) as
+   soon as the bound no longer excludes it; in the goal region's shell the goal slot is always
+   in. With the defaults the cutoff decides (T < −log(1e-9)/β): a rollout is the one with every
+   slot at every step up to the projections' Newton tolerance (their histories differ);
+4. the weights (:func:`~cdsm_casadi.symbolic.multi_graph.rule_weights`' formulas, written out in
+   C on the evaluated slots), f = Σ w_j f_j, and one generated function ``mstep`` (x, f, dt) →
+   (x_next, step length): the step exp_x(dt f) and its length.
 
 The field is the one-graph field of :mod:`cdsm_casadi.execution.multi_codegen` up to the projections'
 Newton tolerance (the single-curve warm rollout's: the same basins, phases within
-``rollout.NEWTON_TOL``) and the pruning threshold. Curves of one layout share their routines and
+``rollout.NEWTON_TOL``). Curves of one layout share their routines and
 kernels in C.
 
 :func:`sources` returns the CasADi Functions and the C loop for a library with a prefix; the
