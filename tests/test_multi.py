@@ -261,9 +261,13 @@ def _largest_jumps(field, a, b, ns):
 def test_velocity_continuous_across_curve_boundaries(s2_setup):
     """Refining the grid 16× shrinks the largest step of f ~16× (Lipschitz across every
     boundary); a hard nearest-curve selection built from the same single-curve DSs keeps
-    its jump (the test can tell a jump from a transition)."""
+    its jump (the test can tell a jump from a transition). The grids start at 1600 steps: the
+    steepest transition on these lines, between a curve and its bundle's far curve 0.95 rad
+    from the goal (pair (0, 3)), is ~1/1000 of the line wide, so 400 steps do not resolve it
+    (largest step 400 → 6400: × 0.133 with the plain softmax, × 0.157 with the default cutoff;
+    1600 → 25600: × 0.074)."""
     _, labels, curves, mds, singles = s2_setup
-    ns = (400, 1600, 6400)
+    ns = (1600, 6400, 25600)
 
     def hard(X):
         d = np.stack([S2.dist(X, s.project(X)) for s in singles[:len(curves)]], axis=1)
@@ -284,7 +288,7 @@ def test_velocity_continuous_across_curve_boundaries(s2_setup):
         slope = jm[-1] / h[-1]
         # + 1e-12: the rounding of a difference of two O(1) values of f (≈ 10 ε |f|); the phase
         # resolution's noise (~1e-8·|∂f/∂s|) is in every jm alike, far below the grid's steps
-        # (h ≥ 1.6·0.1/6400 rad times a slope of order 1)
+        # (h ≥ 1.6·0.1/25600 rad times a slope of order 1)
         assert np.all(jm <= 1.5 * slope * h + 1e-12), (i, j, jm, slope * h)
         if labels[i] != labels[j]:
             continue
