@@ -201,8 +201,9 @@ class MultiCurveDS:
     Costs: one compiled graph (:mod:`cdsm_casadi.symbolic.multi_graph`) evaluates all slots'
     single-curve DSs (``CurveDS.function()`` on the stacked parameters) and the weights,
     compiled once per manifold and per-slot layouts, cached on disk; the parameters and the
-    rule's numbers are inputs. Rollouts warm-start every slot's projection and leave out the
-    slots proven negligible (:mod:`cdsm_casadi.symbolic.multi_rollout`). ``evaluate(x, reference=True)`` is the numpy path over
+    rule's numbers are inputs. Rollouts warm-start every slot's projection and skip the slots
+    whose weight they prove to be exactly 0 (:mod:`cdsm_casadi.symbolic.multi_rollout`: beyond the
+    cutoff, by lower bounds on their distances; all but the goal slot in the goal ball). ``evaluate(x, reference=True)`` is the numpy path over
     each CurveDS's ``evaluate`` (the same formulas, agreeing to rounding). :meth:`generate`
     writes the same graph and loop as C with a ctypes loader. Every call may come from several
     threads at once (per-thread buffers).
@@ -487,10 +488,11 @@ class MultiCurveDS:
     #: threads for batch rollouts of the warm C loop (each start is independent; one set of work
     #: arrays per thread) where the batch has at least 1000 steps in all; 1: the calling thread
     rollout_threads: int = 1
-    #: warm rollouts leave out a slot while its weight is proven below this fraction of the
-    #: heaviest slot's (the slot's distance can shrink by at most the path length since it was
-    #: left out); 0: every slot at every step. Only where the manifold's distance is a metric
-    #: (ℝⁿ, S², SO(3), SPD; not SE(3)'s screw distance): see :attr:`effective_prune`
+    #: warm rollouts skip a slot while its weight is proven to be 0 (beyond the cutoff; in the
+    #: goal ball every slot but the goal slot) or below this fraction of the heaviest slot's
+    #: (what decides for a rule without a cutoff, ``cutoff_ratio=inf``); 0: every slot at every
+    #: step. Only where the manifold's distance is a metric (ℝⁿ, S², SO(3), SPD; not SE(3)'s
+    #: screw distance, where every slot is evaluated at every step): see :attr:`effective_prune`
     rollout_prune: float = multi_rollout.PRUNE
 
     @property

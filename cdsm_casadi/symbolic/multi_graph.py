@@ -75,8 +75,8 @@ def score_coefficients(n_curves: int, n_far: int, eps: float, reach: float, disc
 
 #: dense samples per segment of the curves whose distances :func:`pruning_bounds` bounds, and
 #: sub-steps per grid cell of the chord sums that bound a cell's arc length
-BOUND_DENSE = 128
-BOUND_SUBSTEPS = 8
+BOUND_DENSE = 64
+BOUND_SUBSTEPS = 4
 #: the chord sums' safety factor on arc lengths (a chord sum of n sub-steps underestimates the
 #: arc by ≈ κ²h²/24 relatively: ≤ 1e-4 for these curves; 2 % is margin)
 ARC_MARGIN = 1.02

@@ -13,10 +13,10 @@ A step of :class:`~cdsm_casadi.extensions.multi.MultiCurveDS`'s rollout is, in C
    check); the full ("cold") projection only where that fails too;
 2. slot j's field and d_j² at its phase (:func:`cdsm_casadi.symbolic.rollout.phase_field`), and its score
    U_j = log(a_j + c_j d_j²) + λ (1 − σ_j)²;
-3. *skipping* (``prune`` > 0), of slots whose weight is proven to be exactly 0 by the rule
+3. *skipping* (``prune`` > 0: where the manifold's distance is a metric, :func:`prunable`), of
+   slots whose weight is proven to be exactly 0 by the rule
    (:func:`cdsm_casadi.symbolic.multi_graph.rule_weights`): within r_in of the goal (the goal
-   distance is computed at every step: ``goal_dist``) every slot but the goal slot; elsewhere,
-   where the manifold's distance is a metric (:func:`prunable`), a slot whose score exceeds the
+   distance is computed at every step: ``goal_dist``) every slot but the goal slot; elsewhere a slot whose score exceeds the
    best by at least cut = min(T, −log(prune)/β) (T the rule's cutoff: weight 0; the second:
    weight below ``prune`` times the heaviest, for rules without a cutoff), from the next step
    on, while that stays proven from below: d_j ≥ max(d_ref − moved, L_ij[cell(σ_i)] − d_i),
