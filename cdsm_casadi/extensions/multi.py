@@ -1,7 +1,8 @@
 """Several curves, one goal: the multi-curve DS and the curves for groups of demonstrations.
 
     f(x) = Σ_i w_i(x) f_i(x),   U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)²,   t_i = U_i − min_j U_j
-    w = (1 − b) ŵ / Σ ŵ + b g,   ŵ_i = e^{−β t_i} ψ(min(t_i / T, 1)),   b = ψ(clip((d_goal − r) / r, 0, 1))
+    w = (1 − b) ŵ / Σ ŵ + b g,   ŵ_i = e^{−β t_i} ψ(min(t_i / T, 1)),
+    b = ψ(clip((d_goal − r) / r, 0, 1))
 
 ψ(u) = (1 − u)³ (1 + 3u) (Wendland's C² taper): a slot whose score exceeds the smallest by
 T = 2 log(cutoff_ratio) or more — a curve ``cutoff_ratio`` times as far as the nearest — weighs
@@ -9,8 +10,8 @@ T = 2 log(cutoff_ratio) or more — a curve ``cutoff_ratio`` times as far as the
 of −βU tapered. Within ``goal_radius`` r of the goal one slot (g: the first far curve, else
 curve 0) is the field, exactly; between r and 2r it blends in (b from 1 to 0). Near the goal
 every curve is within ε of every other, no distance ratio tells them apart and every slot
-weighed: LASA S², 35–40 % of the steps of the random-start rollouts lie within 0.01 of the
-goal with all 8 slots weighing.
+weighed: LASA S² (4 shapes), 26–43 % of the steps of the random-start rollouts lie within 0.01
+of the goal with all 8 slots weighing.
 
 The slots i are the given curves and, for every *bundle* of several curves (curves of demos of
 one shape, found by :func:`cdsm_casadi.extensions.grouping.group_demos` on the curves), a *far curve*: one
@@ -203,8 +204,9 @@ class MultiCurveDS:
     compiled once per manifold and per-slot layouts, cached on disk; the parameters and the
     rule's numbers are inputs. Rollouts warm-start every slot's projection and skip the slots
     whose weight they prove to be exactly 0 (:mod:`cdsm_casadi.symbolic.multi_rollout`: beyond the
-    cutoff, by lower bounds on their distances; all but the goal slot in the goal ball). ``evaluate(x, reference=True)`` is the numpy path over
-    each CurveDS's ``evaluate`` (the same formulas, agreeing to rounding). :meth:`generate`
+    cutoff, by lower bounds on their distances; all but the goal slot in the goal ball).
+    ``evaluate(x, reference=True)`` is the numpy path over each CurveDS's ``evaluate`` (the
+    same formulas, agreeing to rounding). :meth:`generate`
     writes the same graph and loop as C with a ctypes loader. Every call may come from several
     threads at once (per-thread buffers).
     """

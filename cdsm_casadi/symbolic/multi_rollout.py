@@ -16,8 +16,8 @@ A step of :class:`~cdsm_casadi.extensions.multi.MultiCurveDS`'s rollout is, in C
 3. *skipping* (``prune`` > 0: where the manifold's distance is a metric, :func:`prunable`), of
    slots whose weight is proven to be exactly 0 by the rule
    (:func:`cdsm_casadi.symbolic.multi_graph.rule_weights`): within r_in of the goal (the goal
-   distance is computed at every step: ``goal_dist``) every slot but the goal slot; elsewhere a slot whose score exceeds the
-   best by at least cut = min(T, −log(prune)/β) (T the rule's cutoff: weight 0; the second:
+   distance is computed at every step: ``goal_dist``) every slot but the goal slot; elsewhere a
+   slot whose score exceeds the best by at least cut = min(T, −log(prune)/β) (T the rule's cutoff: weight 0; the second:
    weight below ``prune`` times the heaviest, for rules without a cutoff), from the next step
    on, while that stays proven from below: d_j ≥ max(d_ref − moved, L_ij[cell(σ_i)] − d_i),
    the first because its distance can have shrunk by at most the length of the path since it
