@@ -261,9 +261,13 @@ def _largest_jumps(field, a, b, ns):
 def test_velocity_continuous_across_curve_boundaries(s2_setup):
     """Refining the grid 16× shrinks the largest step of f ~16× (Lipschitz across every
     boundary); a hard nearest-curve selection built from the same single-curve DSs keeps
-    its jump (the test can tell a jump from a transition)."""
+    its jump (the test can tell a jump from a transition). The grids start at 1600 steps: the
+    steepest transition on these lines, between a curve and its bundle's far curve 0.95 rad
+    from the goal (pair (0, 3)), is ~1/1000 of the line wide, so 400 steps do not resolve it
+    (largest step 400 → 6400: × 0.133 with the plain softmax, × 0.157 with the default cutoff;
+    1600 → 25600: × 0.074)."""
     _, labels, curves, mds, singles = s2_setup
-    ns = (400, 1600, 6400)
+    ns = (1600, 6400, 25600)
 
     def hard(X):
         d = np.stack([S2.dist(X, s.project(X)) for s in singles[:len(curves)]], axis=1)
@@ -284,12 +288,174 @@ def test_velocity_continuous_across_curve_boundaries(s2_setup):
         slope = jm[-1] / h[-1]
         # + 1e-12: the rounding of a difference of two O(1) values of f (≈ 10 ε |f|); the phase
         # resolution's noise (~1e-8·|∂f/∂s|) is in every jm alike, far below the grid's steps
-        # (h ≥ 1.6·0.1/6400 rad times a slope of order 1)
+        # (h ≥ 1.6·0.1/25600 rad times a slope of order 1)
         assert np.all(jm <= 1.5 * slope * h + 1e-12), (i, j, jm, slope * h)
         if labels[i] != labels[j]:
             continue
         jh = _largest_jumps(hard, a2, b2, ns)
         assert jh[-1] >= 0.5 * jh[0] > 0.01, (i, j, jh)
+
+
+def _rule_parts(mds, singles, X):
+    """(F (B, N, 3), t (B, N), d_goal (B,)) from each slot's own CurveDS (an evaluation
+    independent of the multi graph): fields, score gaps t_i = U_i − min_j U_j, goal distance."""
+    ev = [s.evaluate(X) for s in singles]
+    F = np.stack([np.asarray(e["f"]).reshape(X.shape[0], -1) for e in ev], axis=1)
+    d2 = np.stack([S2.dist(X, e["pi"]) ** 2 for e in ev], axis=1)
+    sig = np.stack([e["sigma"] for e in ev], axis=1)
+    a, c = mds.coefficients[:2]
+    U = np.log(a + c * d2) + mds.phase_weight * (1 - sig) ** 2
+    return F, U - U.min(axis=1, keepdims=True), S2.dist(X, GOAL)
+
+
+def _boundary_points(mds, singles, a, b, n=3000):
+    """Points of the geodesic a → b where a slot crosses the cutoff (t_i = T), the minimiser
+    changes, or d_goal crosses r or 2r: the places a jump would hide."""
+    X = _segment(a, b, n)
+    _, t, dg = _rule_parts(mds, singles, X)
+    T, r = mds.cutoff, mds.goal_radius
+    idx = set()
+    for j in range(t.shape[1]):
+        idx |= set(np.flatnonzero(np.diff(np.sign(t[:, j] - T)) != 0).tolist())
+    idx |= set(np.flatnonzero(np.diff(t.argmin(axis=1)) != 0).tolist())
+    for rr in (r, 2 * r):
+        idx |= set(np.flatnonzero(np.diff(np.sign(dg - rr)) != 0).tolist())
+    return X[sorted(idx)]
+
+
+def _jump_ratio(field, x, v, delta):
+    """Largest |Δf| on a fine grid (2000 steps, h = δ/1000) of x ± δ·v against the
+    Lipschitz-like bound from finite differences on a coarse grid (20 steps, H = δ) of x ± 10δ·v,
+    (largest coarse step / H) × h: ≤ ~1 for a Lipschitz f (mean value theorem), ≈ 1000 for a
+    jump (a fine step keeps the whole jump, the coarse slope spreads it over H)."""
+    def line(half, n):
+        t = np.linspace(-half, half, n + 1)[:, None]
+        return S2.exp(np.broadcast_to(x, (n + 1, 3)), t * v[None])
+    fine = np.linalg.norm(np.diff(field(line(delta, 2000)), axis=0), axis=1).max()
+    coarse = np.linalg.norm(np.diff(field(line(10 * delta, 20)), axis=0), axis=1).max()
+    # 1e-12: the rounding of a difference of two O(1) values of f (≈ 10 ε |f|)
+    return fine / (coarse / 1000 + 1e-12)
+
+
+def test_no_jump_at_the_cutoff_the_goal_region_and_slot_switches(s2_setup):
+    """Dense line scans across every place where the rule switches (a slot reaching the cutoff,
+    the minimiser changing, the goal region's two radii): the largest step of f on a 2000-step
+    grid stays within 3× the coarse finite-difference slope times the step (a Lipschitz f:
+    ≤ ~1, measured ≤ 1.06 at 78 points; a jump ≈ 1000). The same detector on the rule without
+    its taper (ŵ = e^{−βt} [t < T], built from the single-curve DSs) finds ratios ≥ 30
+    (measured up to 944): it can tell a jump."""
+    _, _, curves, mds, singles = s2_setup
+    T = mds.cutoff
+    g = mds.goal_slot
+
+    def hard(X):
+        F, t, dg = _rule_parts(mds, singles, X)
+        e = np.exp(-mds.sharpness * t) * (t < T)
+        w = e / e.sum(axis=1, keepdims=True)
+        return np.einsum("bn,bnk->bk", w, F)
+
+    lines = []
+    for i, j in [(0, 1), (1, 2), (0, N_DEMOS)]:
+        for s in (0.3, 0.6, 0.9):
+            a, b = curves[i](s), curves[j](s)
+            v = S2.log(a, b)
+            lines.append((S2.exp(a, -0.3 * v), S2.exp(a, 1.3 * v)))
+    rng = np.random.default_rng(3)
+    for ang in rng.uniform(0, 2 * np.pi, 4):        # radial lines through the goal region
+        v = 3 * mds.goal_radius * np.array([np.cos(ang), np.sin(ang), 0.0])
+        lines.append((GOAL, S2.exp(GOAL, v)))
+    ratios, hard_ratios, n_pts = [], [], 0
+    for a, b in lines:
+        pts = _boundary_points(mds, singles, a, b)
+        u = S2.log(a, b)
+        u /= np.linalg.norm(u)
+        for x in pts[:6]:
+            v = u - np.dot(u, x) * x
+            v /= np.linalg.norm(v)
+            delta = 2e-4 * min(1.0, 5 * max(S2.dist(x, GOAL), 1e-3))
+            ratios.append(_jump_ratio(lambda X: _ambient_f(mds, X), x, v, delta))
+            n_pts += 1
+    assert n_pts >= 30, n_pts
+    assert max(ratios) <= 3.0, sorted(ratios)[-5:]
+    # the detector sees the untapered rule's jumps at its cutoff crossings
+    a, b = lines[0]
+    for x in _boundary_points(mds, singles, a, b)[:6]:
+        u = S2.log(a, b)
+        v = u - np.dot(u, x) * x
+        v /= np.linalg.norm(v)
+        hard_ratios.append(_jump_ratio(hard, x, v, 2e-4))
+    assert max(hard_ratios) >= 30, hard_ratios
+    assert g == mds.n_curves          # the first far curve takes over at the goal
+
+
+def test_weights_exactly_zero_beyond_the_cutoff_and_one_slot_at_the_goal(s2_setup):
+    """The compiled weights against the rule evaluated from each slot's own CurveDS: a slot
+    with t ≥ T weighs exactly 0; within r of the goal the goal slot weighs exactly 1 and f is
+    its CurveDS's field (to the rounding of the graph against CurveDS: 1e-12)."""
+    _, _, curves, mds, singles = s2_setup
+    rng = np.random.default_rng(8)
+    X = np.concatenate([_segment(curves[0](0.3), curves[N_DEMOS](0.3), 200),
+                        S2.exp(np.broadcast_to(GOAL, (50, 3)),
+                               np.c_[rng.uniform(-1, 1, (50, 2)) * mds.goal_radius / 1.5, np.zeros(50)])])
+    _, t, dg = _rule_parts(mds, singles, X)
+    w = mds.weights(X)
+    far = t >= mds.cutoff + 1e-9                     # 1e-9: the phases' Newton tolerance in U
+    assert far.sum() > 100 and np.all(w[far & (dg[:, None] >= 2 * mds.goal_radius)] == 0.0)
+    inner = dg < mds.goal_radius * (1 - 1e-9)
+    assert inner.sum() >= 40
+    e = np.zeros(mds.n_slots)
+    e[mds.goal_slot] = 1.0
+    np.testing.assert_array_equal(w[inner], np.broadcast_to(e, (inner.sum(), mds.n_slots)))
+    np.testing.assert_allclose(_ambient_f(mds, X[inner]), _ambient_f(singles[mds.goal_slot], X[inner]),
+                               rtol=0, atol=1e-12)
+
+
+def test_goal_region_assumption_every_slot_runs_into_the_goal(s2_setup):
+    """Assumption (G) of property (c) 3. on these curves: within 2r of the goal every slot's
+    field decreases d_goal (⟨f_i, log_x goal⟩ > 0), so every convex combination does and
+    rollouts that enter the region stay in it; the rollouts of the whole-sphere grid that
+    reach d_goal < 2r never leave it."""
+    _, _, curves, mds, singles = s2_setup
+    rng = np.random.default_rng(4)
+    r2 = 2 * mds.goal_radius
+    ang, rad = rng.uniform(0, 2 * np.pi, 400), r2 * np.sqrt(rng.uniform(0.01, 1, 400))
+    X = S2.exp(np.broadcast_to(GOAL, (400, 3)), np.c_[rad * np.cos(ang), rad * np.sin(ang), np.zeros(400)])
+    lg = S2.log(X, np.broadcast_to(GOAL, X.shape))
+    for s in singles:
+        assert np.all(np.einsum("bk,bk->b", _ambient_f(s, X), lg) > 0)
+    from cdsm_casadi.frontends.bench.lasa_s2 import sphere_grid
+    R = mds.rollout(sphere_grid(8), 0.01, 300)
+    dg = S2.dist(R, GOAL)
+    for row in dg:
+        k = np.argmax(row < r2)
+        if row[k] < r2:
+            assert np.all(row[k:] < r2)
+
+
+def test_pruning_bounds_are_lower_bounds_of_the_curves_distances(s2_setup):
+    """pruning_bounds' L_ij[cell] against the distance from points of slot i's curve in the cell
+    to slot j's extended curve by slot j's own CurveDS projection (the full projection: grid +
+    Newton; an independent path): never above it (a bound that was would let the loop skip a
+    slot that weighs), and not vacuous (median ≥ 0.9 of the smallest sampled distance; measured
+    0.97 over 192 cells, min 0.23)."""
+    from cdsm_casadi.symbolic.rollout import driver_constants
+    _, _, curves, mds, singles = s2_setup
+    GW = (mds.coefficients.shape[0] - 3) // mds.n_slots
+    ratios = []
+    for i, j in [(0, 1), (1, 0), (0, N_DEMOS), (N_DEMOS, 0), (mds.n_curves, 2), (2, mds.n_curves)]:
+        c = driver_constants(mds.systems[i].layout)
+        gs = mds.parameter_list[i][c["OFF_GS"]:c["OFF_GS"] + c["G"]]
+        L = mds.coefficients[3 + j * GW:3 + j * GW + c["G"] - 1, i]
+        cells = [k for k in range(c["G"] - 1) if gs[k] >= 0.0 and gs[k + 1] < 0.999]   # the curve proper
+        for k in cells[::3]:
+            s = np.linspace(gs[k], gs[k + 1], 9)
+            Y = mds.slots[i](s)
+            d = S2.dist(Y, singles[j].project(Y))
+            # 1e-9: the projection's Newton tolerance in distance (its phase to ~1e-9, |γ'| ≤ ~3)
+            assert np.all(L[k] <= d + 1e-9), (i, j, k, L[k], d.min())
+            if d.min() > 1e-3:
+                ratios.append(L[k] / d.min())
+    assert len(ratios) > 50 and np.median(ratios) >= 0.9, (len(ratios), np.median(ratios))
 
 
 # -- (c) convergence: V decreasing, every start converges ---------------------------------------
@@ -476,6 +642,11 @@ def test_bad_input_errors(s2_setup):
         (lambda: cd.MultiCurveDS(curves, far_curves=[curves[0]]), "one per bundle"),
         (lambda: cd.MultiCurveDS(curves, far_curves=[curves[0], other_goal]), "share one goal"),
         (lambda: cd.MultiCurveDS(curves, far_discount=2.0), "far_discount"),
+        (lambda: cd.MultiCurveDS(curves, cutoff_ratio=1.0), "cutoff_ratio must be a number > 1"),
+        (lambda: cd.MultiCurveDS(curves, cutoff_ratio=np.nan), "cutoff_ratio"),
+        (lambda: cd.MultiCurveDS(curves, cutoff_ratio="wide"), "cutoff_ratio"),
+        (lambda: cd.MultiCurveDS(curves, goal_radius=-0.01), "goal_radius"),
+        (lambda: cd.MultiCurveDS(curves, goal_radius=np.inf), "goal_radius"),
         (lambda: cd.MultiCurveDS(curves, far_segments=0), "far_segments"),
         (lambda: mds(np.zeros(4)), "shape"),
         (lambda: mds(np.array([np.nan, 0, 1.0])), "non-finite"),

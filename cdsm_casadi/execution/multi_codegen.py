@@ -34,7 +34,7 @@ from ..core.progress import Progress, Steps, progress_sink
 from ..curves.curve import flat_size
 from ..symbolic import multi_rollout
 from ..symbolic.ds_graph import ProjectionSettings
-from ..symbolic.multi_graph import BATCH, BLOCK, HYPER, build_functions, combine_function
+from ..symbolic.multi_graph import BATCH, BLOCK, HYPER, bound_rows, build_functions, combine_function
 
 #: where the names of this module before the split live now (resolved on first use)
 _MOVED = {"MultiEvaluator": "evaluators.multi_evaluator", "block_rollout": "evaluators.multi_evaluator",
@@ -60,8 +60,10 @@ _HEADER = """\
  *   point {npt} doubles {point_shape}, tangent {ntg} doubles {tangent_shape}
  *   P     {npar} doubles: every slot's DS parameters, stacked ({name}_default_P: as generated;
  *         MultiEvaluator.set_curves computes others)
- *   H     {nh} doubles: the weight rule's numbers {hyper}
- *   C     {nc} doubles: 2 x {n_slots} score coefficients (a_i, c_i), column-major
+ *   H     {nh} doubles: the weight rule's numbers {hyper}, then the goal ({npt} doubles)
+ *   C     {nc} doubles: {n_rows} x {n_slots}, column-major: per slot its score coefficients (a_i,
+ *         c_i, g_i: 1 for the slot that takes over in the goal region), then the rollout's
+ *         pruning bounds (cdsm_casadi.symbolic.multi_graph.pruning_bounds)
  *
  * {name}_query and {name}_rollout do NOT check their inputs (speed): a point off {manifold}
  * ({point_rule}), NaN, a NULL pointer, n < 0 or a bad dt gets a meaningless answer or a crash,
@@ -132,7 +134,8 @@ int {name}_query_checked(const double* x, const double* P, const double* H, cons
 
 /* n explicit steps x_{{k+1}} = exp_{{x_k}}(dt f(x_k)), X receives n + 1 points (X[0] = x0); every
  * slot's projection warm-started from its last phases and checked against its grid at every
- * step; a slot proven to weigh less than {prune} times the heaviest is left out of a step
+ * step; a slot proven to weigh exactly 0 (beyond the rule's cutoff, or every slot but the goal
+ * slot in the goal region), or less than {prune} times the heaviest, is left out of a step
  * (cdsm_casadi.symbolic.multi_rollout). Unchecked. */
 int {name}_rollout(const double* x0, const double* P, const double* H, const double* C, double dt,
                    int n, double* X, {name}_workspace* ws);
@@ -290,9 +293,11 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
     sizes = [int(p.size) for p in mds.parameter_list]
 
     def graph():
-        funcs = build_functions(M, kernels, sizes, prefix=name)
-        warm, loop = multi_rollout.sources(M, [ds.layout for ds in mds.systems], kernels, sizes,
-                                           combine_function(M, mds.n_slots, name), name)
+        layouts = [ds.layout for ds in mds.systems]
+        rows = bound_rows(layouts)
+        funcs = build_functions(M, kernels, sizes, prefix=name, rows=rows)
+        warm, loop = multi_rollout.sources(M, layouts, kernels, sizes,
+                                           combine_function(M, mds.n_slots, name, rows), name)
         return funcs, warm, loop
 
     funcs, warm, loop = steps.run(f"building the graph of {mds.n_slots} slots on {M.name}", graph)
@@ -308,7 +313,7 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
                 n_far=mds.n_slots - mds.n_curves,
                 n_slots=mds.n_slots, npt=npt, ntg=ntg, point_shape=tuple(M.point_shape),
                 tangent_shape=tuple(M.tangent_shape), npar=P.size, nh=mds.hyper.size,
-                nc=mds.coefficients.size, hyper=", ".join(HYPER), guard=f"{name.upper()}_H",
+                nc=mds.coefficients.size, n_rows=mds.coefficients.shape[0], hyper=", ".join(HYPER), guard=f"{name.upper()}_H",
                 prune=repr(mds.effective_prune), point_rule=rule, unit_part=unit_part, point_tol=point_tol,
                 P_crc=sums["params_crc32"], H_crc=sums["h_crc32"], C_crc=sums["c_crc32"],
                 params_header=params_c_header(name),
@@ -342,6 +347,7 @@ def generate(mds, directory, name: str = "cdsm_multi", flags=("-O3", "-fno-math-
         **sums, "bundles": mds.bundles,
         "far_bundles": mds.far_bundles,
         "multi_options": {"sharpness": mds.sharpness, "eps": mds.eps, "reach": mds.reach,
+                          "cutoff_ratio": mds.cutoff_ratio, "goal_radius": mds.goal_radius,
                           "far_discount": mds.far_discount, "far_segments": mds.far_segments,
                           "curve_extension": mds.curve_extension,
                           "phase_weight": mds.phase_weight, "lyapunov_width": mds.lyapunov_width,
