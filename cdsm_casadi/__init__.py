@@ -28,6 +28,7 @@ Dynamical system:
 Several curves (one goal; multimodal demos, each demo from its own start):
     ``group_demos(manifold, demos, n_groups=None)`` (discrete Fréchet, average linkage),
     ``fit_curves(manifold, demos, n_segments, groups="each" | list | "auto")``,
+    ``select_curves(...)`` (the same, fewer curves where they reproduce the demos better),
     ``MultiCurveDS(curves, k_tc, k_nc, k_g)``: ``f``, ``evaluate`` (weights, phases),
     ``rollout``, ``lyapunov``, ``generate`` (C + ``MultiEvaluator`` with ``set_curves``)
 Timing:
@@ -121,7 +122,7 @@ _NAMES = {
     "ObstacleDS": "obstacles", "Ball": "obstacles", "Ellipsoid": "obstacles", "Box": "obstacles",
     "Capsule": "obstacles", "CapsuleUnion": "obstacles", "GeodesicDisc": "obstacles", "ToolAxisCone": "obstacles",
     "SeparationSettings": "timing", "SeparationMonitor": "timing", "HumanAwareTiming": "timing",
-    "MultiCurveDS": "multi", "fit_curves": "multi", "group_demos": "grouping",
+    "MultiCurveDS": "multi", "fit_curves": "multi", "select_curves": "multi", "group_demos": "grouping",
     "load_skill": "skill", "fit_skill": "skill", "read_recordings": "recordings",
 }
 #: the layers' folders, and the datasets (``cd.datasets.lasa_s2(...)``), as attributes

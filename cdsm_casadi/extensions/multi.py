@@ -663,3 +663,135 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
         curves.append(c)
     steps.say(f"fitted {len(curves)} curve(s) in {time.perf_counter() - t_all:.2f} s")
     return curves
+
+
+# -- several curves only where they reproduce the demos better than fewer ------------------------
+#: coarse samples per demo of :func:`reproduction_error`'s nearest-sample search
+_COARSE = 48
+
+
+def _nearest_sample_distance(M: Manifold, points: np.ndarray, demo: np.ndarray) -> np.ndarray:
+    """(P,) geodesic distance from each of ``points`` (P, *ps) to its nearest sample of ``demo``
+    (I, *ps): the nearest of every ``stride``-th sample first, then every sample within one stride
+    of the three nearest of those (exact unless the demo comes back within a stride of itself
+    farther than those three)."""
+    P, I = points.shape[0], demo.shape[0]
+    stride = max(1, I // _COARSE)
+
+    def dists(idx):                                   # (P, m) distances to demo[idx] (P, m)
+        m = idx.shape[1]
+        X = np.repeat(points, m, axis=0)
+        return np.asarray(M.dist(X, demo[idx.ravel()]), dtype=float).reshape(P, m)
+
+    coarse = np.arange(0, I, stride)
+    Dc = dists(np.broadcast_to(coarse, (P, coarse.size)))
+    if stride == 1:
+        return Dc.min(axis=1)
+    best = coarse[np.argsort(Dc, axis=1)[:, :min(3, coarse.size)]]            # (P, 3)
+    window = (best[:, :, None] + np.arange(-stride, stride + 1)).reshape(P, -1)
+    return dists(np.clip(window, 0, I - 1)).min(axis=1)
+
+
+#: rollout steps of :func:`reproduction_error` (the paper's protocol: 100 steps at the demos'
+#: sampling interval)
+HORIZON = 100
+
+
+def _demo_rollouts(ds, demos, duration, horizon):
+    """Per demo k: the rollout of ``ds`` from its first sample, min(horizon, I_k − 1) steps of
+    duration / (I_k − 1) (horizon None: I_k − 1)."""
+    out = []
+    for d in demos:
+        n = max(d.shape[0] - 1, 1)
+        out.append(np.asarray(ds.rollout(d[0], duration / n, n if horizon is None else min(int(horizon), n))))
+    return out
+
+
+def reproduction_error(ds, demos, duration: float = 1.0, horizon: int | None = HORIZON, rollouts=None) -> float:
+    """How closely ``ds`` (a :class:`MultiCurveDS` or :class:`~cdsm_casadi.extensions.ds.CurveDS`)
+    reproduces the demos from their own starts — the paper's spatial trajectory distance: for
+    each demo k (I_k samples), the rollout from its first sample, ``horizon`` steps (default 100,
+    the paper's; None: the demo's whole duration) at its own sampling interval
+    ``duration`` / (I_k − 1); the mean over the rollout's points (the start left out) of the
+    geodesic distance to the nearest sample of the closest demo (the demo whose mean is
+    smallest); the mean over the demos. ``rollouts``: those rollouts, if already made."""
+    M = ds.manifold
+    R = _demo_rollouts(ds, demos, duration, horizon) if rollouts is None else rollouts
+    errs = [min(float(np.mean(_nearest_sample_distance(M, r[1:], e))) for e in demos) for r in R]
+    return float(np.mean(errs)) if errs else 0.0
+
+
+def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds_options=None,
+                  one_segments: int = 6, horizon: int | None = HORIZON, progress: Progress = "auto",
+                  **options) -> list[BezierCurve]:
+    """:func:`fit_curves`, but never more curves than reproduce the demos better: the curves for
+    ``groups``, for :func:`~cdsm_casadi.extensions.grouping.group_demos`' groups and one curve
+    through every demo are each scored by :func:`reproduction_error` (rollouts of the
+    :class:`MultiCurveDS` they make, ``ds_options`` passed to it, from every demo's start over its
+    duration), and the candidate with the smallest error is returned (a tie: the fewer curves).
+
+    Why. One curve per demo follows each demo from its start only while the rollout stays on
+    that demo's curve. Where demos cross, or run closer than a rollout's distance from its own
+    curve at different phases (a sampling interval of 0.01 of the duration already leaves a
+    rollout ≈ 0.01–0.03 rad off a sharply bending S² curve), the nearest curve becomes another
+    demo's, further along or behind, and the rollout wanders between demos (LASA on S², 101
+    samples per demo: one curve per demo farther from the demos than one curve on 12 of 30
+    shapes, e.g. Saeghe 0.0405 against 0.0207; the 1000-sample shapes: Leaf_1, 0.0103 against
+    0.0096, a rollout captured where demo 0 crosses the start of demo 4). Fewer curves merge the
+    demos that the rollouts would jump between. The rule uses only the demos (their starts and
+    samples); it is what ``cdsm fit --curves each|groups|auto`` and ``cdsm bench lasa-s2
+    --curves each,groups`` use. It does not judge rollouts from elsewhere (random starts: the
+    far curves' part, docs/curves.md).
+
+    Parameters
+    ----------
+    manifold, demos, n_segments, groups, progress, **options : as :func:`fit_curves` (``groups``
+        is the first candidate: ``"each"``, ``"auto"`` or a list)
+    ds_options : dict of :class:`MultiCurveDS` arguments for the scoring rollouts (gains,
+        ``duration``, ...; default: its defaults). The rollout step is ``duration`` / (I_k − 1).
+
+    Returns
+    -------
+    the chosen candidate's curves (as :func:`fit_curves`; each curve's ``info["selection"]``: the
+    candidates' groups and errors, and the index of the chosen one).
+    """
+    M = manifold
+    X, _ = validate_demos(M, demos)
+    ds_options = dict(ds_options or {})
+    ds_options.setdefault("progress", None)
+    duration = float(ds_options.get("duration", 1.0))
+    steps = Steps(progress_sink(progress, "select_curves"))
+    if isinstance(one_segments, bool) or not isinstance(one_segments, (int, np.integer)) or one_segments < 1:
+        raise ValueError(f"select_curves: one_segments must be a positive integer, got {show(one_segments)}")
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))
+                                or horizon < 1):
+        raise ValueError(f"select_curves: horizon must be a positive integer or None, got {show(horizon)}")
+    everyone = [list(range(len(X)))]
+    candidates = []                 # decreasing numbers of curves, each once
+    for g in (_resolve_groups(M, X, groups), group_demos(M, X), everyone):
+        if g not in candidates and (not candidates or len(g) < len(candidates[0])):
+            candidates.append(g)
+    rows, best = [], None
+    for ci, g in enumerate(candidates):
+        if g == everyone:       # one curve as fit_curve fits it alone (one_segments), on the shared goal
+            end = options.get("end", "mean")
+            goal = karcher_mean(M, np.stack([d[-1] for d in X])) if isinstance(end, str) else end
+            one = steps.run(f"one curve through every demo: {one_segments} segments", fit_curve, M, X,
+                            one_segments, end=goal)
+            one.info["demos"] = list(range(len(X)))
+            curves = [one]
+        else:
+            curves = fit_curves(M, X, n_segments, groups=g, progress=progress, **options)
+        ds = steps.run(f"candidate {ci + 1} of {len(candidates)}: the DS of {len(g)} curve(s)", MultiCurveDS,
+                       curves, **ds_options)
+        err = reproduction_error(ds, X, duration, horizon)
+        steps.say(f"  {len(g)} curve(s) {g}: reproduction error {err:.4g}")
+        rows.append({"groups": [list(x) for x in g], "error": err})
+        # a tie: the fewer curves (then the earlier candidate)
+        if best is None or err < best[0] or (err == best[0] and len(g) < len(best[2])):
+            best = (err, len(rows) - 1, curves)
+    _, chosen, curves = best
+    for c in curves:
+        c.info["selection"] = {"candidates": rows, "chosen": chosen}
+    steps.say(f"chose {len(curves)} curve(s) (candidate {chosen + 1}: reproduction error {best[0]:.4g})")
+    return curves

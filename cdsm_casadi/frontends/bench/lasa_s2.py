@@ -35,7 +35,9 @@ the default, is this benchmark) and ``--multimodal`` (adds ``Multi_Models_1..4``
 :mod:`cdsm_casadi.frontends.bench.multi` instead, with these shapes, random starts, segments, grid and
 output folder (``results/lasa_s2_curves`` when ``--out`` is left at its default): the table for
 each variant side by side, with whole-sphere convergence, query latency and the 7 × 200 rollout
-time per variant, and PNGs per shape.
+time per variant, and PNGs per shape. ``--s2-files FILE ...`` runs that table on S² files of the
+PUMA / LieFlows format (:func:`cdsm_casadi.frontends.datasets.load_s2_txt`; one row per file,
+named by its stem, the goal the files' mean last sample) instead of the LASA shapes.
 """
 from __future__ import annotations
 
@@ -87,6 +89,9 @@ def add_arguments(p):
                    help="add LASA Multi_Models_1..4 (runs the several-curves table, as --curves does)")
     p.add_argument("--multi-segments", type=int, default=12,
                    help="segments per curve of the each / groups variants")
+    p.add_argument("--s2-files", nargs="+", default=None, metavar="FILE",
+                   help="S² demo files of the PUMA / LieFlows format (datasets.load_s2_txt) instead of the LASA "
+                        "shapes: the several-curves table on them (with --curves), one row per file")
 
 
 def _progress(i, n, name, t0):
@@ -282,7 +287,8 @@ def _fmt(vals):
 
 
 def run(args) -> int:
-    if str(getattr(args, "curves", "one")).strip() != "one" or getattr(args, "multimodal", False):
+    if (str(getattr(args, "curves", "one")).strip() != "one" or getattr(args, "multimodal", False)
+            or getattr(args, "s2_files", None)):
         return run_lasa_s2(args)
     names = args.shapes or cd.datasets.lasa_s2_names()
     out = Path(args.out)

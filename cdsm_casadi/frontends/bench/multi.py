@@ -3,8 +3,10 @@
 Variants, side by side on the same shapes and the same random starts:
 
 * ``one``: ``fit_curve`` with 6 segments and ``CurveDS`` (today's ``bench lasa-s2``);
-* ``each``: ``fit_curves(..., groups="each")``, one 12-segment curve per demo, ``MultiCurveDS``;
-* ``groups``: ``fit_curves(..., groups="auto")`` (``group_demos``), 12 segments per curve.
+* ``each``: ``select_curves(..., groups="each")``: one 12-segment curve per demo, ``MultiCurveDS``,
+  unless fewer curves (``group_demos``' groups, one curve) reproduce the demos from their starts
+  more closely (:func:`~cdsm_casadi.extensions.multi.select_curves`);
+* ``groups``: ``select_curves(..., groups="auto")`` (``group_demos``), 12 segments per curve.
 
 Per shape and variant: the spatial trajectory distance from each demo's own start (100 steps of
 dt = 1/(I−1); mean distance to the nearest sample of the closest demo), the path distance and
@@ -33,6 +35,8 @@ import argparse
 import numpy as np
 
 from ...core._io import atomic_write_text
+from ...curves.fitting import karcher_mean
+from ...extensions.multi import select_curves
 from .common import EXTRA_DRAWS, GOAL, SUCCESS_RADIUS, best_time, sphere_grid
 from .common import nearest_dist as _nearest
 from .common import tangent_xy as _chart
@@ -65,8 +69,10 @@ def _build(variant, demos, segments, one_segments):
         ds = cd.CurveDS(curves[0], k_tc=1.0, k_nc=3.0, k_g=8.0)
     else:
         # quiet: the bench prints its own progress line per shape
-        curves = cd.fit_curves(M, demos, segments, groups="each" if variant == "each" else "auto", progress=None)
-        ds = cd.MultiCurveDS(curves, k_tc=1.0, k_nc=3.0, k_g=8.0, progress=None)
+        gains = {"k_tc": 1.0, "k_nc": 3.0, "k_g": 8.0}
+        curves = select_curves(M, demos, segments, groups="each" if variant == "each" else "auto",
+                               ds_options=gains, progress=None)
+        ds = cd.MultiCurveDS(curves, **gains, progress=None)
     return curves, ds, time.perf_counter() - t0
 
 
@@ -82,27 +88,30 @@ def _best_rollout(ds, X, dt, n_steps, budget=0.5, max_runs=100):
 
 
 def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6, more_deltas=(),
-                grid_steps=400, plots=None):
+                grid_steps=400, plots=None, goal=GOAL):
     """One shape, one variant: the figures of the module docstring (a dict). ``plots``: a dict
-    that receives what :func:`plot_shape` draws (curves, DS, random starts and their rollouts)."""
+    that receives what :func:`plot_shape` draws (curves, DS, random starts and their rollouts);
+    ``goal``: the point the random starts are drawn around and success is measured at (LASA: the
+    north pole)."""
     M = cd.Sphere()
+    goal = np.asarray(goal, dtype=float)
     curves, ds, t_fit = _build(variant, demos, segments, one_segments)
     I = demos[0].shape[0]
     X0 = np.stack([d[0] for d in demos])
     R = ds.rollout(X0, 1.0 / (I - 1), 100)[:, 1:]
     spatial = float(np.mean([min(np.mean(_nearest(r, d)) for d in demos) for r in R]))
-    Xr = M.exp(GOAL, M.log(GOAL, X0) + np.c_[delta, np.zeros(len(demos))])
+    Xr = M.exp(goal, M.log(goal, X0) + np.c_[delta, np.zeros(len(demos))])
     Rr, t_roll = _best_rollout(ds, Xr, 0.01, 200)
     ds.rollout_threads = 2          # the batch over two threads (both DS types have the setting)
     _, t_roll2 = _best_rollout(ds, Xr, 0.01, 200)
     ds.rollout_threads = 1
     path = float(np.mean(_nearest(Rr.reshape(-1, 3), np.concatenate(demos))))
-    success = float(np.mean(M.dist(Rr[:, -1], GOAL) <= SUCCESS_RADIUS))
+    success = float(np.mean(M.dist(Rr[:, -1], goal) <= SUCCESS_RADIUS))
     path_draws, success_draws = [], []
     for d2 in more_deltas:
-        R2 = ds.rollout(M.exp(GOAL, M.log(GOAL, X0) + np.c_[d2, np.zeros(len(demos))]), 0.01, 200)
+        R2 = ds.rollout(M.exp(goal, M.log(goal, X0) + np.c_[d2, np.zeros(len(demos))]), 0.01, 200)
         path_draws.append(float(np.mean(_nearest(R2.reshape(-1, 3), np.concatenate(demos)))))
-        success_draws.append(float(np.mean(M.dist(R2[:, -1], GOAL) <= SUCCESS_RADIUS)))
+        success_draws.append(float(np.mean(M.dist(R2[:, -1], goal) <= SUCCESS_RADIUS)))
     x = X0[0]
     t_query = best_time(lambda: ds(x), 300)
     one_curve = cd.CurveDS(curves[0], k_tc=1.0, k_nc=3.0, k_g=8.0)
@@ -117,7 +126,7 @@ def run_variant(name, variant, demos, delta, grid, segments=12, one_segments=6, 
     if grid is not None:
         t0 = time.perf_counter()
         Rg = ds.rollout(grid, 0.01, grid_steps)
-        dg = M.dist(Rg[:, -1], GOAL)
+        dg = M.dist(Rg[:, -1], goal)
         V = np.stack([np.asarray(ds.lyapunov(Rg[:, k])) for k in range(Rg.shape[1])], axis=1)
         rises = np.diff(V, axis=1) > 1e-9 * (1 + V[:, :-1])
         res.update({"grid_conv_rate": float(np.mean(dg <= SUCCESS_RADIUS)),
@@ -221,13 +230,15 @@ def _parse_variants(text, prog):
 
 
 def bench(names, variants, starts, out, *, grid_n=20, grid_steps=400, segments=12, one_segments=6,
-          plots=True, draws=9, meta=None) -> dict:
+          plots=True, draws=9, meta=None, load=None) -> dict:
     """Run ``variants`` on the LASA S² shapes ``names``; print one line per shape and variant
     and the side-by-side tables; write ``out/results.json`` and ``out/table.md`` (atomically)
     and, with ``plots``, ``out/<shape>_curves.png``.
 
     ``starts(i, name, K)`` → (δ (K, 2), [δ of each further draw]): the random starts of shape i
-    (the same for every variant). Returns the summary (``"unimodal/one"``, … → figures).
+    (the same for every variant). ``load(name)`` → the demos of ``name`` (default: the LASA S²
+    shape, goal the north pole; else the goal is the Karcher mean of the demos' last samples).
+    Returns the summary (``"unimodal/one"``, … → figures).
     """
     grid = sphere_grid(grid_n) if grid_n > 0 else None
     out = Path(out)
@@ -235,11 +246,15 @@ def bench(names, variants, starts, out, *, grid_n=20, grid_steps=400, segments=1
     rows = []
     t0 = time.perf_counter()
     for i, name in enumerate(names):
-        demos = cd.datasets.lasa_s2(name)
+        if load is None:
+            demos, goal = cd.datasets.lasa_s2(name), GOAL
+        else:
+            demos = load(name)
+            goal = karcher_mean(cd.Sphere(), np.stack([d[-1] for d in demos]))
         delta, more = starts(i, name, len(demos))
         drawn = {} if plots else None
         for v in variants:
-            r = run_variant(name, v, demos, delta, grid, segments, one_segments, more, grid_steps, drawn)
+            r = run_variant(name, v, demos, delta, grid, segments, one_segments, more, grid_steps, drawn, goal)
             rows.append(r)
             extra = "" if grid is None else (f" | sphere {r['grid_conv_rate']:.3f} (max final distance "
                                              f"{r['grid_final_dist_max']:.1e}), V rises on "
@@ -335,7 +350,19 @@ def run_lasa_s2(args) -> int:
     shape; further draws seeded (seed, 1 + k, i)), one-curve segments (``--segments``), whole-
     sphere grid (``--grid``, ``--grid-steps``) and output folder of ``bench lasa-s2``."""
     variants = _parse_variants(args.curves, "cdsm bench lasa-s2 --curves")
-    names = list(args.shapes or cd.datasets.lasa_s2_names())
+    files = {}
+    if getattr(args, "s2_files", None):
+        if args.shapes or args.multimodal:
+            raise SystemExit("cdsm bench lasa-s2: --s2-files replaces the LASA shapes: leave out --shapes "
+                             "and --multimodal")
+        for f in args.s2_files:
+            stem = Path(f).stem
+            if stem in files:
+                raise SystemExit(f"cdsm bench lasa-s2 --s2-files: two files named {stem!r}")
+            files[stem] = f
+        names = list(files)
+    else:
+        names = list(args.shapes or cd.datasets.lasa_s2_names())
     if args.multimodal:
         names += [m for m in cd.datasets.lasa_s2_multimodal_names() if m not in names]
     out = LASA_S2_CURVES_OUT if args.out == LASA_S2_DEFAULT_OUT else args.out
@@ -351,7 +378,8 @@ def run_lasa_s2(args) -> int:
           f"segments, each / groups: {args.multi_segments} per curve; k_NC=3, k_TC=1, k_g=8")
     bench(names, variants, starts, out, grid_n=args.grid, grid_steps=args.grid_steps,
           segments=args.multi_segments, one_segments=args.segments, plots=not args.no_plots,
-          draws=EXTRA_DRAWS, meta={"seed": args.seed, "protocol": "bench lasa-s2"})
+          draws=EXTRA_DRAWS, meta={"seed": args.seed, "protocol": "bench lasa-s2", "s2_files": files or None},
+          load=(lambda name: cd.datasets.load_s2_txt(files[name]).x) if files else None)
     return 0
 
 

@@ -1,0 +1,91 @@
+"""select_curves and reproduction_error (issue 25: several curves never worse than one).
+
+Oracles: a brute-force nearest-sample search written here (every rollout point against every
+demo sample, by the manifold's own distance) for the paper's spatial trajectory distance, and the
+synthetic two-mode demos of tests/test_multi.py, where one curve runs between the modes. The
+DSs run in CasADi's VM (``compile=False``: no library built for these slot counts) and the
+curves have 6 segments on 60-sample demos, NLP sizes other tests compile.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+import cdsm_casadi as cd
+from cdsm_casadi import Sphere
+from cdsm_casadi.extensions.multi import HORIZON, reproduction_error
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from test_multi import J, N_DEMOS, _two_groups  # noqa: E402  (the demos of the several-curves tests)
+
+S2 = Sphere()
+VM = {"compile": False}
+
+
+def _brute_error(ds, demos, horizon):
+    """The paper's spatial trajectory distance by exhaustive search: rollouts of ``horizon`` steps
+    of 1/(I − 1) from each demo's start, each point's distance to every sample of every demo."""
+    errs = []
+    for d in demos:
+        n = d.shape[0] - 1
+        R = np.asarray(ds.rollout(d[0], 1.0 / n, min(horizon, n)))[1:]
+        per_demo = []
+        for e in demos:
+            D = np.asarray(S2.dist(np.repeat(R, e.shape[0], axis=0), np.tile(e, (R.shape[0], 1)))).reshape(R.shape[0], -1)
+            per_demo.append(D.min(axis=1).mean())
+        errs.append(min(per_demo))
+    return float(np.mean(errs))
+
+
+@pytest.fixture(scope="module")
+def selected():
+    demos, labels = _two_groups()
+    curves = cd.select_curves(S2, demos, J, groups="each", ds_options=VM, one_segments=J, progress=None)
+    return demos, labels, curves
+
+
+def test_reproduction_error_is_the_spatial_distance_of_an_exhaustive_search():
+    """The coarse-to-fine nearest-sample search gives the exhaustive search's figure: these arcs do
+    not come back near themselves, so the two pick the same samples and agree to rounding (1e-12:
+    the mean of the same distances, summed in another order)."""
+    demos, _ = _two_groups()
+    ds = cd.CurveDS(cd.fit_curve(S2, demos[:N_DEMOS], J, end="mean"), compile=False)
+    for horizon in (HORIZON, 20):
+        got = reproduction_error(ds, demos[:N_DEMOS], horizon=horizon)
+        assert got == pytest.approx(_brute_error(ds, demos[:N_DEMOS], horizon), rel=0, abs=1e-12)
+        assert got > 0
+
+
+def test_select_curves_takes_the_candidate_with_the_smallest_error(selected):
+    """The candidates are a curve per demo, group_demos' groups and one curve (fewer each time);
+    the returned one has the smallest error, and its error is the exhaustive search's figure for
+    the DS of the returned curves."""
+    demos, labels, curves = selected
+    sel = curves[0].info["selection"]
+    groups = [c["groups"] for c in sel["candidates"]]
+    assert groups[0] == [[k] for k in range(len(demos))]
+    assert groups[-1] == [list(range(len(demos)))]
+    assert [len(g) for g in groups] == sorted({len(g) for g in groups}, reverse=True)
+    errs = [c["error"] for c in sel["candidates"]]
+    assert sel["chosen"] == int(np.argmin(errs))
+    assert [c.info["demos"] for c in curves] == groups[sel["chosen"]]
+    ds = cd.MultiCurveDS(curves, progress=None, **VM)
+    assert errs[sel["chosen"]] == pytest.approx(_brute_error(ds, demos, HORIZON), rel=0, abs=1e-12)
+
+
+def test_one_curve_through_two_modes_is_not_chosen(selected):
+    """Demos of two modes (fans into the pole from opposite sides): one curve runs between them,
+    so its rollouts from the demos' starts stay far from every demo, and several curves win."""
+    demos, labels, curves = selected
+    sel = curves[0].info["selection"]
+    assert len(curves) > 1
+    assert sel["candidates"][-1]["error"] > 2 * min(c["error"] for c in sel["candidates"])
+
+
+@pytest.mark.parametrize("kw", [{"horizon": 0}, {"horizon": 2.5}, {"one_segments": 0}, {"one_segments": True}])
+def test_select_curves_refuses_bad_settings(kw):
+    demos, _ = _two_groups()
+    with pytest.raises(ValueError, match="select_curves"):
+        cd.select_curves(S2, demos, J, progress=None, ds_options=VM, **kw)
