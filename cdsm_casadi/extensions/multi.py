@@ -700,11 +700,14 @@ HORIZON = 100
 def _demo_rollouts(ds, demos, duration, horizon):
     """Per demo k: the rollout of ``ds`` from its first sample, min(horizon, I_k − 1) steps of
     duration / (I_k − 1) (horizon None: I_k − 1)."""
-    out = []
-    for d in demos:
+    def steps(d):
         n = max(d.shape[0] - 1, 1)
-        out.append(np.asarray(ds.rollout(d[0], duration / n, n if horizon is None else min(int(horizon), n))))
-    return out
+        return n, (n if horizon is None else min(int(horizon), n))
+
+    if len({steps(d) for d in demos}) == 1:          # one batch (the usual case: equal sample counts)
+        n, m = steps(demos[0])
+        return list(np.asarray(ds.rollout(np.stack([d[0] for d in demos]), duration / n, m)))
+    return [np.asarray(ds.rollout(d[0], duration / steps(d)[0], steps(d)[1])) for d in demos]
 
 
 def reproduction_error(ds, demos, duration: float = 1.0, horizon: int | None = HORIZON, rollouts=None) -> float:
@@ -721,8 +724,36 @@ def reproduction_error(ds, demos, duration: float = 1.0, horizon: int | None = H
     return float(np.mean(errs)) if errs else 0.0
 
 
+def first_capture(ds, groups, rollouts):
+    """The pair of groups (a, b), a < b, whose crossing the rollouts meet first, or None: the
+    rollout from demo k's start (``rollouts[k]``, of the :class:`MultiCurveDS` ``ds`` of one curve
+    per group) is *captured* at the first step where another group's curve is the heaviest slot
+    while the rollout is farther than ``ds.reach`` from its own group's curve (it left its own
+    demo's curve for another's, at that curve's phase); of all rollouts, the earliest capture (then
+    the lowest demo index)."""
+    if ds.n_slots == 1:
+        return None
+    of = {k: gi for gi, g in enumerate(groups) for k in g}
+    best = None
+    for k, r in enumerate(rollouts):
+        e = ds.evaluate(r)
+        own = of[k]
+        top = np.argmax(e["weights"], axis=1)
+        hit = np.flatnonzero((e["dist"][:, own] > ds.reach) & (top < len(groups)) & (top != own))
+        if hit.size and (best is None or hit[0] < best[0]):
+            best = (int(hit[0]), tuple(sorted((own, int(top[hit[0]])))))
+    return None if best is None else best[1]
+
+
+def _merged(groups, pair):
+    a, b = pair
+    out = [g for i, g in enumerate(groups) if i not in pair] + [sorted(groups[a] + groups[b])]
+    return sorted(out, key=lambda g: g[0])
+
+
 def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds_options=None,
-                  one_segments: int = 6, horizon: int | None = HORIZON, progress: Progress = "auto",
+                  one_segments: int = 6, horizon: int | None = HORIZON, merge: bool = True,
+                  progress: Progress = "auto",
                   **options) -> list[BezierCurve]:
     """:func:`fit_curves`, but never more curves than reproduce the demos better: the curves for
     ``groups``, for :func:`~cdsm_casadi.extensions.grouping.group_demos`' groups and one curve
@@ -771,8 +802,14 @@ def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds
     for g in (_resolve_groups(M, X, groups), group_demos(M, X), everyone):
         if g not in candidates and (not candidates or len(g) < len(candidates[0])):
             candidates.append(g)
-    rows, best = [], None
-    for ci, g in enumerate(candidates):
+    rows, best, tried = [], None, []
+    ci = -1
+    while candidates:
+        g = candidates.pop(0)
+        if g in tried:
+            continue
+        tried.append(g)
+        ci += 1
         if g == everyone:       # one curve as fit_curve fits it alone (one_segments), on the shared goal
             end = options.get("end", "mean")
             goal = karcher_mean(M, np.stack([d[-1] for d in X])) if isinstance(end, str) else end
@@ -782,14 +819,17 @@ def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds
             curves = [one]
         else:
             curves = fit_curves(M, X, n_segments, groups=g, progress=progress, **options)
-        ds = steps.run(f"candidate {ci + 1} of {len(candidates)}: the DS of {len(g)} curve(s)", MultiCurveDS,
-                       curves, **ds_options)
-        err = reproduction_error(ds, X, duration, horizon)
+        ds = steps.run(f"candidate {ci + 1}: the DS of {len(g)} curve(s)", MultiCurveDS, curves, **ds_options)
+        R = _demo_rollouts(ds, X, duration, horizon)
+        err = reproduction_error(ds, X, duration, horizon, R)
         steps.say(f"  {len(g)} curve(s) {g}: reproduction error {err:.4g}")
         rows.append({"groups": [list(x) for x in g], "error": err})
         # a tie: the fewer curves (then the earlier candidate)
         if best is None or err < best[0] or (err == best[0] and len(g) < len(best[2])):
             best = (err, len(rows) - 1, curves)
+        pair = first_capture(ds, g, R) if merge else None
+        if pair is not None and len(g) > 2:         # two merged are one curve: the last candidate
+            candidates.insert(0, _merged(g, pair))
     _, chosen, curves = best
     for c in curves:
         c.info["selection"] = {"candidates": rows, "chosen": chosen}

@@ -77,7 +77,7 @@ from ..extensions.damping import (VariableDampingDS, damping_from_covariance, fi
 from ..extensions.ds import CurveDS
 from ..extensions.grouping import far_curves as fit_far_curves
 from ..extensions.grouping import group_demos, resolve_bundles
-from ..extensions.multi import MultiCurveDS, fit_curves
+from ..extensions.multi import MultiCurveDS, select_curves
 from ..geometry import linalg
 from .report import write_report
 from .skill_common import base_info, new_staging, start_extension
@@ -246,14 +246,33 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
     mode, groups, rule = choose_curves(opts.curves, M, demos)
     steps.say(rule)
     with FIT_LOCK:       # fit_curve's and fit_phase's cached IPOPT solvers: fits take turns
+        if mode != "one":
+            # several curves only where they reproduce the demos from their starts more closely than
+            # fewer (select_curves: merged groups, group_demos' groups, one curve), scored in CasADi's VM
+            # (no library compiled per candidate; its rollouts agree with the compiled ones to ≈ 1e-5)
+            curves = steps.run(f"choosing the curves: {len(groups)} group(s) {groups}, merged where the demos' "
+                               f"rollouts cross, or one curve (select_curves, {segments} segments)",
+                               select_curves, M, demos, segments, groups=groups, one_segments=segments,
+                               ds_options={"k_tc": k_tc, "k_nc": k_nc, "k_g": k_g, "duration": T, "compile": False},
+                               progress=None)
+            sel = curves[0].info["selection"]
+            errors = ", ".join(f"{len(c['groups'])}: {c['error']:.3g}" for c in sel["candidates"])
+            chosen = [list(c.info["demos"]) for c in curves]
+            if len(curves) == 1:
+                mode, groups = "one", chosen
+                rule += f"; select_curves: one curve reproduces the demos best (error by curve count {errors})"
+            else:
+                if chosen != groups:
+                    mode = "groups"
+                groups = chosen
+                rule += f"; select_curves: {len(curves)} curves {groups} (error by curve count {errors})"
+            steps.say(rule)
         if mode == "one":
             curves = [steps.run(f"fitting {segments} segments on {M.name} to {sum(d.shape[0] for d in demos)} "
                                 f"samples (IPOPT)", fit_curve, M, demos, segments, phases=rec.phases, end="mean",
                                 timing="pace" if opts.v_max is None else True)]   # --v-max: replaced below
             bundles, far_bundles, far = [[0]], [], []
         else:
-            curves = steps.run(f"fitting {len(groups)} curve(s) of {segments} segments on {M.name} (IPOPT, one "
-                               f"shared goal)", fit_curves, M, demos, segments, groups=groups, progress=None)
             bundles = resolve_bundles(M, curves, "auto")
             far_bundles = [list(b) for b in bundles if len(b) > 1]
             far = (steps.run(f"fitting {len(far_bundles)} far curve(s) (one per bundle of several curves)",

@@ -71,7 +71,7 @@ def _build(variant, demos, segments, one_segments):
         # quiet: the bench prints its own progress line per shape
         gains = {"k_tc": 1.0, "k_nc": 3.0, "k_g": 8.0}
         curves = select_curves(M, demos, segments, groups="each" if variant == "each" else "auto",
-                               ds_options=gains, progress=None)
+                               ds_options=gains, one_segments=one_segments, progress=None)
         ds = cd.MultiCurveDS(curves, **gains, progress=None)
     return curves, ds, time.perf_counter() - t0
 
