@@ -15,7 +15,7 @@ import pytest
 
 import cdsm_casadi as cd
 from cdsm_casadi import Sphere
-from cdsm_casadi.extensions.multi import HORIZON, reproduction_error
+from cdsm_casadi.extensions.multi import HORIZON, path_error, perturbed_starts, reproduction_error
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_multi import J, N_DEMOS, _two_groups  # noqa: E402  (the demos of the several-curves tests)
@@ -59,15 +59,20 @@ def test_reproduction_error_is_the_spatial_distance_of_an_exhaustive_search():
 
 
 def test_select_curves_takes_the_candidate_with_the_smallest_error(selected):
-    """The candidates are a curve per demo, group_demos' groups and one curve (fewer each time);
+    """The candidates are a curve per demo, merges of two groups, group_demos' groups and one curve;
     the returned one has the smallest error, and its error is the exhaustive search's figure for
     the DS of the returned curves."""
     demos, labels, curves = selected
     sel = curves[0].info["selection"]
     groups = [c["groups"] for c in sel["candidates"]]
     assert groups[0] == [[k] for k in range(len(demos))]
-    assert groups[-1] == [list(range(len(demos)))]
-    assert [len(g) for g in groups] == sorted({len(g) for g in groups}, reverse=True)
+    assert groups[-1] == [list(range(len(demos)))] and sel["candidates"][-1]["one_curve"]
+    assert not any(c["one_curve"] for c in sel["candidates"][:-1])
+    gd = cd.group_demos(S2, demos)
+    for prev, g in zip(groups, groups[1:-1]):     # a merge of two groups of the one before, or group_demos'
+        new = [x for x in g if x not in prev]
+        gone = sorted(i for x in prev if x not in g for i in x)
+        assert g == gd or (len(g) == len(prev) - 1 and len(new) == 1 and new[0] == gone), (prev, g)
     errs = [c["error"] for c in sel["candidates"]]
     assert sel["chosen"] == int(np.argmin(errs))
     assert [c.info["demos"] for c in curves] == groups[sel["chosen"]]
@@ -84,8 +89,45 @@ def test_one_curve_through_two_modes_is_not_chosen(selected):
     assert sel["candidates"][-1]["error"] > 2 * min(c["error"] for c in sel["candidates"])
 
 
-@pytest.mark.parametrize("kw", [{"horizon": 0}, {"horizon": 2.5}, {"one_segments": 0}, {"one_segments": True}])
+@pytest.mark.parametrize("kw", [{"horizon": 0}, {"horizon": 2.5}, {"one_segments": 0}, {"one_segments": True},
+                                {"perturbed": -1}, {"perturbed": True}])
 def test_select_curves_refuses_bad_settings(kw):
     demos, _ = _two_groups()
     with pytest.raises(ValueError, match="select_curves"):
         cd.select_curves(S2, demos, J, progress=None, ds_options=VM, **kw)
+
+
+def _brute_path(ds, demos, starts):
+    R = np.asarray(ds.rollout(starts, 0.01, 200))[:, ::4].reshape(-1, 3)
+    S = np.concatenate(demos)
+    D = np.asarray(S2.dist(np.repeat(R, S.shape[0], axis=0), np.tile(S, (R.shape[0], 1)))).reshape(R.shape[0], -1)
+    return float(D.min(axis=1).mean())
+
+
+def test_perturbed_starts_and_path_error():
+    """Starts within d(start, goal) of their demo's start, the same for the same seed, others for
+    another; the path error is the exhaustive search's figure."""
+    demos, _ = _two_groups()
+    goal = np.array([0.0, 0.0, 1.0])
+    P = perturbed_starts(S2, demos, goal, 2)
+    assert P.shape == (2 * len(demos), 3)
+    for k, d in enumerate(demos):
+        for x in P[2 * k:2 * k + 2]:
+            assert 0 < S2.dist(x, d[0]) < S2.dist(d[0], goal)
+    assert np.array_equal(P, perturbed_starts(S2, demos, goal, 2))
+    assert not np.allclose(P, perturbed_starts(S2, demos, goal, 2, seed=1))
+    ds = cd.CurveDS(cd.fit_curve(S2, demos[:N_DEMOS], J, end="mean"), compile=False)
+    assert path_error(ds, demos[:N_DEMOS], P[:4]) == pytest.approx(_brute_path(ds, demos[:N_DEMOS], P[:4]),
+                                                                   rel=0, abs=1e-12)
+
+
+def test_select_curves_with_perturbed_starts_admits_only_paths_no_worse_than_one_curve():
+    demos, _ = _two_groups()
+    curves = cd.select_curves(S2, demos, J, ds_options=VM, one_segments=J, perturbed=1, merge=False, progress=None)
+    sel = curves[0].info["selection"]
+    rows = sel["candidates"]
+    one = rows[-1]
+    assert all("path_error" in r for r in rows)
+    ok = [i for i, r in enumerate(rows) if r["path_error"] <= one["path_error"]]
+    assert sel["chosen"] in ok
+    assert rows[sel["chosen"]]["error"] == min(rows[i]["error"] for i in ok)

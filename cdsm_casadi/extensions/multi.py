@@ -724,6 +724,31 @@ def reproduction_error(ds, demos, duration: float = 1.0, horizon: int | None = H
     return float(np.mean(errs)) if errs else 0.0
 
 
+def perturbed_starts(manifold: Manifold, demos, goal, n_per_demo: int, seed: int = 0) -> np.ndarray:
+    """(K · n_per_demo, *point_shape): each demo's first sample moved along a random tangent
+    direction (``Manifold.random_tangent``) by a length uniform in [0, d(start, goal)) — starts
+    as far from the demo's as that is from the goal at most; seeded (``seed``, deterministic)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for d in demos:
+        x = np.asarray(d[0], dtype=float)
+        reach = float(manifold.dist(x, goal))
+        for _ in range(int(n_per_demo)):
+            v = manifold.to_tangent(x, manifold.random_tangent(x, rng))
+            nv = float(manifold.norm(x, v))
+            out.append(manifold.exp(x, v * (rng.uniform(0.0, reach) / nv)) if nv > 0 else x)
+    return np.array(out)
+
+
+def path_error(ds, demos, starts, duration: float = 1.0, stride: int = 4) -> float:
+    """The paper's path distance from ``starts``: rollouts of two durations in 200 steps, the mean
+    over every ``stride``-th point of the geodesic distance to the nearest sample of any demo."""
+    M = ds.manifold
+    R = np.asarray(ds.rollout(starts, duration / 100.0, 200))[:, ::stride]
+    pts = R.reshape((-1,) + R.shape[2:])
+    return float(np.mean(np.min([_nearest_sample_distance(M, pts, d) for d in demos], axis=0)))
+
+
 def first_capture(ds, groups, rollouts):
     """The pair of groups (a, b), a < b, whose crossing the rollouts meet first, or None: the
     rollout from demo k's start (``rollouts[k]``, of the :class:`MultiCurveDS` ``ds`` of one curve
@@ -753,33 +778,57 @@ def _merged(groups, pair):
 
 def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds_options=None,
                   one_segments: int = 6, horizon: int | None = HORIZON, merge: bool = True,
-                  progress: Progress = "auto",
+                  perturbed: int = 0, progress: Progress = "auto",
                   **options) -> list[BezierCurve]:
-    """:func:`fit_curves`, but never more curves than reproduce the demos better: the curves for
-    ``groups``, for :func:`~cdsm_casadi.extensions.grouping.group_demos`' groups and one curve
-    through every demo are each scored by :func:`reproduction_error` (rollouts of the
-    :class:`MultiCurveDS` they make, ``ds_options`` passed to it, from every demo's start over its
-    duration), and the candidate with the smallest error is returned (a tie: the fewer curves).
+    """:func:`fit_curves`, but several curves only where they reproduce the demos more closely than
+    fewer: a *fallback chosen by rollouts from the demos' own starts*.
 
-    Why. One curve per demo follows each demo from its start only while the rollout stays on
-    that demo's curve. Where demos cross, or run closer than a rollout's distance from its own
-    curve at different phases (a sampling interval of 0.01 of the duration already leaves a
-    rollout ≈ 0.01–0.03 rad off a sharply bending S² curve), the nearest curve becomes another
-    demo's, further along or behind, and the rollout wanders between demos (LASA on S², 101
-    samples per demo: one curve per demo farther from the demos than one curve on 12 of 30
-    shapes, e.g. Saeghe 0.0405 against 0.0207; the 1000-sample shapes: Leaf_1, 0.0103 against
-    0.0096, a rollout captured where demo 0 crosses the start of demo 4). Fewer curves merge the
-    demos that the rollouts would jump between. The rule uses only the demos (their starts and
-    samples); it is what ``cdsm fit --curves each|groups|auto`` and ``cdsm bench lasa-s2
-    --curves each,groups`` use. It does not judge rollouts from elsewhere (random starts: the
-    far curves' part, docs/curves.md).
+    Candidates, in decreasing numbers of curves: the curves for ``groups``; then, while the
+    rollouts of the last candidate's :class:`MultiCurveDS` from the demos' starts leave their
+    own demo's curve for another's (:func:`first_capture`: the crossing met first), the same with
+    those two groups merged into one curve (``merge``); :func:`~cdsm_casadi.extensions.grouping.group_demos`'
+    groups; and one curve through every demo as :func:`~cdsm_casadi.curves.fitting.fit_curve`
+    fits it alone (``one_segments`` segments, on the same goal; its DS is that curve's
+    :class:`~cdsm_casadi.extensions.ds.CurveDS`). Each is scored by :func:`reproduction_error`
+    (the paper's spatial trajectory distance: rollouts from every demo's start, ``horizon`` steps
+    at the demos' sampling interval), and the smallest error wins (a tie: the fewer curves). So
+    the chosen curves reproduce the demos from their starts at least as closely as one curve
+    does, by construction — with this DS (``ds_options``) and this step; with ``perturbed`` > 0
+    also only candidates whose :func:`path_error` from :func:`perturbed_starts` (``perturbed``
+    per demo, seeded) is at most one curve's are admitted.
+
+    Why. One curve per demo follows each demo from its start only while the rollout stays on that
+    demo's curve. Where demos cross, or run closer at different phases than a rollout keeps to its
+    own curve, the nearest curve becomes another demo's — further along or behind — and the
+    rollout follows it. Measured (``cdsm bench lasa-s2 --curves one,each``): on the 1000-sample
+    LASA S² shapes, Leaf_1 (one curve per demo 0.0103 against one curve's 0.0096: the rollout
+    from demo 0's start is captured where it crosses the start of demo 4, then demo 2's); on the
+    same shapes written as PUMA / LieFlows files with 101 samples per demo (``--s2-files``; the
+    step, 1/100 of the duration, leaves a rollout ≈ 0.01–0.03 rad off a sharply bending curve)
+    on 12 of 30 shapes (Saeghe 0.0405 against 0.0207). Merging the demos a rollout jumps between
+    removes the jump (Leaf_1: 5 curves, 0.0070); where no merge helps, one curve is the fallback.
+    Why not a phase term in the score, or grouping by shape alone: the weights are
+    :class:`MultiCurveDS`'s (a larger phase weight outvotes distances near a demo's start, its
+    docstring), and demos of one shape that never meet lose nothing by keeping their own curves;
+    the rollouts test exactly what goes wrong, with data the fit has (the demos), at fit time.
+    Not judged without ``perturbed``: rollouts from elsewhere (random starts; docs/curves.md has
+    the figures: not guaranteed there).
+
+    Costs: a fit, a DS and rollouts per candidate (≤ K + 1 candidates; each new slot count
+    compiles its DS graph once, ≈ 20 s, cached on disk; ``ds_options={"compile": False}``
+    scores in CasADi's VM instead, ≈ 2 s per candidate, rollouts agreeing to ≈ 1e-5).
 
     Parameters
     ----------
     manifold, demos, n_segments, groups, progress, **options : as :func:`fit_curves` (``groups``
         is the first candidate: ``"each"``, ``"auto"`` or a list)
-    ds_options : dict of :class:`MultiCurveDS` arguments for the scoring rollouts (gains,
-        ``duration``, ...; default: its defaults). The rollout step is ``duration`` / (I_k − 1).
+    ds_options : dict of :class:`MultiCurveDS` arguments for the scoring DSs (gains,
+        ``duration``, ``compile``...; default: its defaults). The rollout step is ``duration`` / (I_k − 1).
+    one_segments : segments of the one-curve candidate (default 6, as ``cdsm bench lasa-s2``)
+    horizon : rollout steps of :func:`reproduction_error` (default 100, the paper's; None: each
+        demo's whole duration)
+    merge : whether to try the merged candidates (default True)
+    perturbed : perturbed starts per demo for the path condition (default 0: none)
 
     Returns
     -------
@@ -797,20 +846,32 @@ def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds
     if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))
                                 or horizon < 1):
         raise ValueError(f"select_curves: horizon must be a positive integer or None, got {show(horizon)}")
+    if isinstance(perturbed, bool) or not isinstance(perturbed, (int, np.integer)) or perturbed < 0:
+        raise ValueError(f"select_curves: perturbed must be a non-negative integer, got {show(perturbed)}")
     everyone = [list(range(len(X)))]
-    candidates = []                 # decreasing numbers of curves, each once
-    for g in (_resolve_groups(M, X, groups), group_demos(M, X), everyone):
-        if g not in candidates and (not candidates or len(g) < len(candidates[0])):
-            candidates.append(g)
-    rows, best, tried = [], None, []
+    # (groups, whether the one curve of fit_curve alone): decreasing numbers of curves, each once;
+    # one curve through every demo twice if asked for or group_demos' (n_segments by fit_curves, as
+    # a group) and always as the one-curve DS (one_segments by fit_curve)
+    first = _resolve_groups(M, X, groups)
+    candidates = [(first, False)]
+    for g in (group_demos(M, X),):
+        if len(g) < len(first):
+            candidates.append((g, False))
+    candidates.append((everyone, True))
+    rows, tried, found = [], [], []
+    P = None
+    if perturbed:
+        end = options.get("end", "mean")
+        goal = karcher_mean(M, np.stack([d[-1] for d in X])) if isinstance(end, str) else end
+        P = perturbed_starts(M, X, goal, perturbed)
     ci = -1
     while candidates:
-        g = candidates.pop(0)
-        if g in tried:
+        g, alone = candidates.pop(0)
+        if (g, alone) in tried:
             continue
-        tried.append(g)
+        tried.append((g, alone))
         ci += 1
-        if g == everyone:       # one curve as fit_curve fits it alone (one_segments), on the shared goal
+        if alone:               # one curve as fit_curve fits it alone (one_segments), on the shared goal
             end = options.get("end", "mean")
             goal = karcher_mean(M, np.stack([d[-1] for d in X])) if isinstance(end, str) else end
             one = steps.run(f"one curve through every demo: {one_segments} segments", fit_curve, M, X,
@@ -822,16 +883,23 @@ def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds
         ds = steps.run(f"candidate {ci + 1}: the DS of {len(g)} curve(s)", MultiCurveDS, curves, **ds_options)
         R = _demo_rollouts(ds, X, duration, horizon)
         err = reproduction_error(ds, X, duration, horizon, R)
-        steps.say(f"  {len(g)} curve(s) {g}: reproduction error {err:.4g}")
-        rows.append({"groups": [list(x) for x in g], "error": err})
-        # a tie: the fewer curves (then the earlier candidate)
-        if best is None or err < best[0] or (err == best[0] and len(g) < len(best[2])):
-            best = (err, len(rows) - 1, curves)
+        row = {"groups": [list(x) for x in g], "one_curve": alone, "error": err}
+        if P is not None:
+            row["path_error"] = path_error(ds, X, P, duration)
+        steps.say(f"  {len(g)} curve(s) {g}: reproduction error {err:.4g}"
+                  + (f", path error {row['path_error']:.4g}" if P is not None else ""))
+        rows.append(row)
+        found.append(curves)
         pair = first_capture(ds, g, R) if merge else None
         if pair is not None and len(g) > 2:         # two merged are one curve: the last candidate
-            candidates.insert(0, _merged(g, pair))
-    _, chosen, curves = best
+            candidates.insert(0, (_merged(g, pair), False))
+    # the smallest error (a tie: the fewer curves, then the earlier); with perturbed starts among
+    # the candidates whose path error is at most the one-curve DS's
+    one = next(i for i, r in enumerate(rows) if r["one_curve"])
+    ok = [i for i, r in enumerate(rows) if P is None or r["path_error"] <= rows[one]["path_error"]]
+    chosen = min(ok, key=lambda i: (rows[i]["error"], len(rows[i]["groups"]), i))
+    curves = found[chosen]
     for c in curves:
         c.info["selection"] = {"candidates": rows, "chosen": chosen}
-    steps.say(f"chose {len(curves)} curve(s) (candidate {chosen + 1}: reproduction error {best[0]:.4g})")
+    steps.say(f"chose {len(curves)} curve(s) (candidate {chosen + 1}: reproduction error {rows[chosen]['error']:.4g})")
     return curves
