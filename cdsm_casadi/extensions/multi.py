@@ -803,9 +803,10 @@ def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds
     rollout follows it. Measured (``cdsm bench lasa-s2 --curves one,each``): on the 1000-sample
     LASA S² shapes, Leaf_1 (one curve per demo 0.0103 against one curve's 0.0096: the rollout
     from demo 0's start is captured where it crosses the start of demo 4, then demo 2's); on the
-    same shapes written as PUMA / LieFlows files with 101 samples per demo (``--s2-files``; the
-    step, 1/100 of the duration, leaves a rollout ≈ 0.01–0.03 rad off a sharply bending curve)
-    on 12 of 30 shapes (Saeghe 0.0405 against 0.0207). Merging the demos a rollout jumps between
+    same shapes written as PUMA / LieFlows files with 101 samples per demo (``--s2-files``) on 12
+    of 30 shapes (Saeghe 0.0405 against 0.0207): at that step, 1/100 of the duration, a curve's
+    own single-curve DS strays from it by up to 0.008–0.021 rad (Angle, Saeghe; 10× less at
+    1/999), more than neighbouring demos lie apart. Merging the demos a rollout jumps between
     removes the jump (Leaf_1: 5 curves, 0.0070); where no merge helps, one curve is the fallback.
     Why not a phase term in the score, or grouping by shape alone: the weights are
     :class:`MultiCurveDS`'s (a larger phase weight outvotes distances near a demo's start, its

@@ -16,7 +16,11 @@ file against skill.json's sha256, then the files against each other.
     ``"groups"`` (a curve per :func:`~cdsm_casadi.group_demos` group), ``"auto"``: the library's
     own rule, :func:`~cdsm_casadi.group_demos` (Fréchet distances of the demos, average linkage;
     it splits only at a merge-height gap ≥ 2.5 between groups ≥ 0.3 median path lengths apart):
-    one group → ``"one"``, several → ``"groups"``. Why that rule: one curve through demos of
+    one group → ``"one"``, several → ``"groups"``. ``"each"``, ``"groups"`` and ``"auto"``'s several
+    groups then go through :func:`~cdsm_casadi.extensions.multi.select_curves` (scored in CasADi's
+    VM): merged groups or one curve where they reproduce the demos from their starts more closely
+    (the skill's ``"kind"`` records what was fitted — ``"one"`` if one curve won — and the
+    ``"rule"`` the candidates' errors). Why that rule: one curve through demos of
     several modes runs between them (LASA multimodal: spatial distance 0.0467 against 0.0073 for
     a curve per group, docs/benchmarks.md "Several curves on LASA S²"); within one mode a curve per demo is 3.4× closer
     to each demo but costs 5× per query, which ``--curves each`` asks for explicitly.
@@ -260,13 +264,14 @@ def fit_kind(opts: KindOptions, *, rec, M, manifold: str, L, T: float, segments:
             chosen = [list(c.info["demos"]) for c in curves]
             if len(curves) == 1:
                 mode, groups = "one", chosen
-                rule += f"; select_curves: one curve reproduces the demos best (error by curve count {errors})"
+                said = f"select_curves: one curve reproduces the demos best (error by curve count {errors})"
             else:
                 if chosen != groups:
                     mode = "groups"
                 groups = chosen
-                rule += f"; select_curves: {len(curves)} curves {groups} (error by curve count {errors})"
-            steps.say(rule)
+                said = f"select_curves: {len(curves)} curves {groups} (error by curve count {errors})"
+            steps.say(said)
+            rule += f"; {said}"
         if mode == "one":
             curves = [steps.run(f"fitting {segments} segments on {M.name} to {sum(d.shape[0] for d in demos)} "
                                 f"samples (IPOPT)", fit_curve, M, demos, segments, phases=rec.phases, end="mean",
