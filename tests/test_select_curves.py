@@ -131,3 +131,28 @@ def test_select_curves_with_perturbed_starts_admits_only_paths_no_worse_than_one
     ok = [i for i, r in enumerate(rows) if r["path_error"] <= one["path_error"]]
     assert sel["chosen"] in ok
     assert rows[sel["chosen"]]["error"] == min(rows[i]["error"] for i in ok)
+
+
+def test_bench_s2_files_runs_on_the_files(tmp_path, monkeypatch):
+    """``cdsm bench lasa-s2 --curves one,each --s2-files A.json B.json``: one row per file, named by
+    its stem, the demos read back from the file (PUMA / LieFlows format, save_s2_txt)."""
+    import argparse
+    from cdsm_casadi.frontends.bench import lasa_s2, multi
+    from cdsm_casadi.frontends.datasets import save_s2_txt
+    demos, _ = _two_groups()
+    paths = []
+    for name, part in (("A", demos[:N_DEMOS]), ("B", demos[N_DEMOS:])):
+        paths.append(str(tmp_path / f"{name}.json"))
+        save_s2_txt(paths[-1], part)
+    seen = {}
+    monkeypatch.setattr(multi, "bench", lambda names, variants, starts, out, **kw: seen.update(
+        names=names, variants=variants, load=kw["load"]))
+    p = argparse.ArgumentParser()
+    lasa_s2.add_arguments(p)
+    assert lasa_s2.run(p.parse_args(["--curves", "one,each", "--s2-files", *paths])) == 0
+    assert seen["names"] == ["A", "B"] and seen["variants"] == ["one", "each"]
+    for name, part in (("A", demos[:N_DEMOS]), ("B", demos[N_DEMOS:])):
+        got = seen["load"](name)
+        assert len(got) == len(part) and all(np.allclose(g, d, rtol=0, atol=1e-15) for g, d in zip(got, part))
+    with pytest.raises(SystemExit, match="--s2-files replaces"):
+        lasa_s2.run(p.parse_args(["--curves", "each", "--s2-files", paths[0], "--shapes", "Angle"]))
