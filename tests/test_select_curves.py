@@ -89,12 +89,12 @@ def test_one_curve_through_two_modes_is_not_chosen(selected):
     assert sel["candidates"][-1]["error"] > 2 * min(c["error"] for c in sel["candidates"])
 
 
-@pytest.mark.parametrize("kw", [{"horizon": 0}, {"horizon": 2.5}, {"one_segments": 0}, {"one_segments": True},
+@pytest.mark.parametrize("kw", [{"horizon": 0}, {"horizon": 2.5}, {"one_segments": 0}, {"one_segments": True}, {"ds_options": [1]},
                                 {"perturbed": -1}, {"perturbed": True}])
 def test_select_curves_refuses_bad_settings(kw):
     demos, _ = _two_groups()
     with pytest.raises(ValueError, match="select_curves"):
-        cd.select_curves(S2, demos, J, progress=None, ds_options=VM, **kw)
+        cd.select_curves(S2, demos, J, progress=None, **{"ds_options": VM, **kw})
 
 
 def _brute_path(ds, demos, starts):

@@ -672,9 +672,9 @@ _COARSE = 48
 
 def _nearest_sample_distance(M: Manifold, points: np.ndarray, demo: np.ndarray) -> np.ndarray:
     """(P,) geodesic distance from each of ``points`` (P, *ps) to its nearest sample of ``demo``
-    (I, *ps): the nearest of every ``stride``-th sample first, then every sample within one stride
-    of the three nearest of those (exact unless the demo comes back within a stride of itself
-    farther than those three)."""
+    (I, *ps): the three nearest of every ``stride``-th sample (stride I // 48) first, then every
+    sample within one stride of those three — exact wherever the nearest sample lies within a
+    stride of one of them (a demo that passes near itself again could defeat it)."""
     P, I = points.shape[0], demo.shape[0]
     stride = max(1, I // _COARSE)
 
@@ -783,7 +783,7 @@ def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds
     """:func:`fit_curves`, but several curves only where they reproduce the demos more closely than
     fewer: a *fallback chosen by rollouts from the demos' own starts*.
 
-    Candidates, in decreasing numbers of curves: the curves for ``groups``; then, while the
+    Candidates, in this order: the curves for ``groups``; then, while the
     rollouts of the last candidate's :class:`MultiCurveDS` from the demos' starts leave their
     own demo's curve for another's (:func:`first_capture`: the crossing met first), the same with
     those two groups merged into one curve (``merge``); :func:`~cdsm_casadi.extensions.grouping.group_demos`'
@@ -833,11 +833,16 @@ def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds
 
     Returns
     -------
-    the chosen candidate's curves (as :func:`fit_curves`; each curve's ``info["selection"]``: the
-    candidates' groups and errors, and the index of the chosen one).
+    the chosen candidate's curves (as :func:`fit_curves`; each curve's ``info["selection"]``:
+    ``"candidates"``, one dict per candidate in the order tried — ``"groups"``, ``"one_curve"``
+    (the one-curve DS's candidate), ``"error"`` and with ``perturbed`` ``"path_error"`` — and
+    ``"chosen"``, the index of the one returned).
     """
     M = manifold
     X, _ = validate_demos(M, demos)
+    if ds_options is not None and not isinstance(ds_options, dict):
+        raise ValueError(f"select_curves: ds_options must be a dict of MultiCurveDS arguments, got "
+                         f"{type(ds_options).__name__}")
     ds_options = dict(ds_options or {})
     ds_options.setdefault("progress", None)
     duration = float(ds_options.get("duration", 1.0))
