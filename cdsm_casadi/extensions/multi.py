@@ -27,7 +27,10 @@ its own, which converges; and with ratio scores the weight passes between slots 
 as narrow as the min-switching argument of property (c) needs.
 
 ``fit_curves`` fits one curve per group of demos, all ending exactly at one goal (the Karcher
-mean of every demo's last sample) and each starting where its demos started.
+mean of every demo's last sample) and each starting where its demos started. ``select_curves``
+fits several candidates (the groups asked for, merges of the groups whose demos' rollouts cross,
+``group_demos``' groups, one curve) and keeps the one that reproduces the demos from their starts
+most closely: several curves never reproduce them worse than one curve.
 
 Layer 6 (extensions): several CurveDS graphs blended, on the public interfaces below.
 """
