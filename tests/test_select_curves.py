@@ -156,3 +156,17 @@ def test_bench_s2_files_runs_on_the_files(tmp_path, monkeypatch):
         assert len(got) == len(part) and all(np.allclose(g, d, rtol=0, atol=1e-15) for g, d in zip(got, part))
     with pytest.raises(SystemExit, match="--s2-files replaces"):
         lasa_s2.run(p.parse_args(["--curves", "each", "--s2-files", paths[0], "--shapes", "Angle"]))
+
+
+def test_one_group_is_the_one_curve_ds():
+    """A single group asked for is the one-curve candidate: fit_curve's own fit (one_segments, the
+    demos' mean goal), the same curve as a direct fit_curve call."""
+    demos, _ = _two_groups()
+    part = demos[:N_DEMOS]
+    curves = cd.select_curves(S2, part, 12, groups=[list(range(N_DEMOS))], ds_options=VM, one_segments=J,
+                              progress=None)
+    ref = cd.fit_curve(S2, part, J, end="mean")
+    assert len(curves) == 1 and curves[0].n_segments == J
+    s = np.linspace(0.0, 1.0, 50)
+    assert np.max(S2.dist(curves[0](s), ref(s))) <= 1e-12      # the same NLP and data: the same solution
+    assert curves[0].info["selection"]["candidates"] == [curves[0].info["selection"]["candidates"][0]]

@@ -786,13 +786,14 @@ def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds
     """:func:`fit_curves`, but several curves only where they reproduce the demos more closely than
     fewer: a *fallback chosen by rollouts from the demos' own starts*.
 
-    Candidates, in this order: the curves for ``groups``; then, while the
+    Candidates, in this order: the curves for ``groups`` (if several); then, while the
     rollouts of the last candidate's :class:`MultiCurveDS` from the demos' starts leave their
     own demo's curve for another's (:func:`first_capture`: the crossing met first), the same with
     those two groups merged into one curve (``merge``); :func:`~cdsm_casadi.extensions.grouping.group_demos`'
-    groups; and one curve through every demo as :func:`~cdsm_casadi.curves.fitting.fit_curve`
-    fits it alone (``one_segments`` segments, on the same goal; its DS is that curve's
-    :class:`~cdsm_casadi.extensions.ds.CurveDS`). Each is scored by :func:`reproduction_error`
+    groups (if several, and fewer than asked); and one curve through every demo as
+    :func:`~cdsm_casadi.curves.fitting.fit_curve` fits it alone (``one_segments`` segments, on the
+    same goal; its DS is that curve's :class:`~cdsm_casadi.extensions.ds.CurveDS`) — the only
+    single-curve candidate, so a fallback is exactly the one-curve DS. Each is scored by :func:`reproduction_error`
     (the paper's spatial trajectory distance: rollouts from every demo's start, ``horizon`` steps
     at the demos' sampling interval), and the smallest error wins (a tie: the fewer curves). So
     the chosen curves reproduce the demos from their starts at least as closely as one curve
@@ -858,14 +859,15 @@ def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds
     if isinstance(perturbed, bool) or not isinstance(perturbed, (int, np.integer)) or perturbed < 0:
         raise ValueError(f"select_curves: perturbed must be a non-negative integer, got {show(perturbed)}")
     everyone = [list(range(len(X)))]
-    # (groups, whether the one curve of fit_curve alone): decreasing numbers of curves, each once;
-    # one curve through every demo twice if asked for or group_demos' (n_segments by fit_curves, as
-    # a group) and always as the one-curve DS (one_segments by fit_curve)
+    # (groups, whether the one curve of fit_curve alone): several curves, then one curve through
+    # every demo only as the one-curve DS (fit_curve, one_segments) — a single group of fit_curves
+    # (n_segments, its start and end rules) is another DS, whose path from random starts can be
+    # worse than both (LASA Leaf_1, 201 samples: 0.0485 against 0.0396)
     first = _resolve_groups(M, X, groups)
-    candidates = [(first, False)]
-    for g in (group_demos(M, X),):
-        if len(g) < len(first):
-            candidates.append((g, False))
+    candidates = [(first, False)] if len(first) > 1 else []
+    gd = group_demos(M, X)
+    if 1 < len(gd) < len(first):
+        candidates.append((gd, False))
     candidates.append((everyone, True))
     rows, tried, found = [], [], []
     P = None
