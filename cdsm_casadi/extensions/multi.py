@@ -38,7 +38,10 @@ its own, which converges; and with ratio scores the weight passes between slots 
 as narrow as the min-switching argument of property (c) needs.
 
 ``fit_curves`` fits one curve per group of demos, all ending exactly at one goal (the Karcher
-mean of every demo's last sample) and each starting where its demos started.
+mean of every demo's last sample) and each starting where its demos started. ``select_curves``
+fits several candidates (the groups asked for, merges of the groups whose demos' rollouts cross,
+``group_demos``' groups, one curve) and keeps the one that reproduces the demos from their starts
+most closely: several curves never reproduce them worse than one curve.
 
 Layer 6 (extensions): several CurveDS graphs blended, on the public interfaces below.
 """
@@ -734,4 +737,252 @@ def fit_curves(manifold: Manifold, demos, n_segments=12, groups="each", end="mea
         c.info["demos"] = list(g)
         curves.append(c)
     steps.say(f"fitted {len(curves)} curve(s) in {time.perf_counter() - t_all:.2f} s")
+    return curves
+
+
+# -- several curves only where they reproduce the demos better than fewer ------------------------
+#: coarse samples per demo of :func:`reproduction_error`'s nearest-sample search
+_COARSE = 48
+
+
+def _nearest_sample_distance(M: Manifold, points: np.ndarray, demo: np.ndarray) -> np.ndarray:
+    """(P,) geodesic distance from each of ``points`` (P, *ps) to its nearest sample of ``demo``
+    (I, *ps): the three nearest of every ``stride``-th sample (stride I // 48) first, then every
+    sample within one stride of those three — exact wherever the nearest sample lies within a
+    stride of one of them (a demo that passes near itself again could defeat it)."""
+    P, I = points.shape[0], demo.shape[0]
+    stride = max(1, I // _COARSE)
+
+    def dists(idx):                                   # (P, m) distances to demo[idx] (P, m)
+        m = idx.shape[1]
+        X = np.repeat(points, m, axis=0)
+        return np.asarray(M.dist(X, demo[idx.ravel()]), dtype=float).reshape(P, m)
+
+    coarse = np.arange(0, I, stride)
+    Dc = dists(np.broadcast_to(coarse, (P, coarse.size)))
+    if stride == 1:
+        return Dc.min(axis=1)
+    best = coarse[np.argsort(Dc, axis=1)[:, :min(3, coarse.size)]]            # (P, 3)
+    window = (best[:, :, None] + np.arange(-stride, stride + 1)).reshape(P, -1)
+    return dists(np.clip(window, 0, I - 1)).min(axis=1)
+
+
+#: rollout steps of :func:`reproduction_error` (the paper's protocol: 100 steps at the demos'
+#: sampling interval)
+HORIZON = 100
+
+
+def _demo_rollouts(ds, demos, duration, horizon):
+    """Per demo k: the rollout of ``ds`` from its first sample, min(horizon, I_k − 1) steps of
+    duration / (I_k − 1) (horizon None: I_k − 1)."""
+    def steps(d):
+        n = max(d.shape[0] - 1, 1)
+        return n, (n if horizon is None else min(int(horizon), n))
+
+    if len({steps(d) for d in demos}) == 1:          # one batch (the usual case: equal sample counts)
+        n, m = steps(demos[0])
+        return list(np.asarray(ds.rollout(np.stack([d[0] for d in demos]), duration / n, m)))
+    return [np.asarray(ds.rollout(d[0], duration / steps(d)[0], steps(d)[1])) for d in demos]
+
+
+def reproduction_error(ds, demos, duration: float = 1.0, horizon: int | None = HORIZON, rollouts=None) -> float:
+    """How closely ``ds`` (a :class:`MultiCurveDS` or :class:`~cdsm_casadi.extensions.ds.CurveDS`)
+    reproduces the demos from their own starts — the paper's spatial trajectory distance: for
+    each demo k (I_k samples), the rollout from its first sample, ``horizon`` steps (default 100,
+    the paper's; None: the demo's whole duration) at its own sampling interval
+    ``duration`` / (I_k − 1); the mean over the rollout's points (the start left out) of the
+    geodesic distance to the nearest sample of the closest demo (the demo whose mean is
+    smallest); the mean over the demos. ``rollouts``: those rollouts, if already made."""
+    M = ds.manifold
+    R = _demo_rollouts(ds, demos, duration, horizon) if rollouts is None else rollouts
+    errs = [min(float(np.mean(_nearest_sample_distance(M, r[1:], e))) for e in demos) for r in R]
+    return float(np.mean(errs)) if errs else 0.0
+
+
+def perturbed_starts(manifold: Manifold, demos, goal, n_per_demo: int, seed: int = 0) -> np.ndarray:
+    """(K · n_per_demo, *point_shape): each demo's first sample moved along a random tangent
+    direction (``Manifold.random_tangent``) by a length uniform in [0, d(start, goal)) — starts
+    as far from the demo's as that is from the goal at most; seeded (``seed``, deterministic)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for d in demos:
+        x = np.asarray(d[0], dtype=float)
+        reach = float(manifold.dist(x, goal))
+        for _ in range(int(n_per_demo)):
+            v = manifold.to_tangent(x, manifold.random_tangent(x, rng))
+            nv = float(manifold.norm(x, v))
+            out.append(manifold.exp(x, v * (rng.uniform(0.0, reach) / nv)) if nv > 0 else x)
+    return np.array(out)
+
+
+def path_error(ds, demos, starts, duration: float = 1.0, stride: int = 4) -> float:
+    """The paper's path distance from ``starts``: rollouts of two durations in 200 steps, the mean
+    over every ``stride``-th point of the geodesic distance to the nearest sample of any demo."""
+    M = ds.manifold
+    R = np.asarray(ds.rollout(starts, duration / 100.0, 200))[:, ::stride]
+    pts = R.reshape((-1,) + R.shape[2:])
+    return float(np.mean(np.min([_nearest_sample_distance(M, pts, d) for d in demos], axis=0)))
+
+
+def first_capture(ds, groups, rollouts):
+    """The pair of groups (a, b), a < b, whose crossing the rollouts meet first, or None: the
+    rollout from demo k's start (``rollouts[k]``, of the :class:`MultiCurveDS` ``ds`` of one curve
+    per group) is *captured* at the first step where another group's curve is the heaviest slot
+    while the rollout is farther than ``ds.reach`` from its own group's curve (it left its own
+    demo's curve for another's, at that curve's phase); of all rollouts, the earliest capture (then
+    the lowest demo index)."""
+    if ds.n_slots == 1:
+        return None
+    of = {k: gi for gi, g in enumerate(groups) for k in g}
+    best = None
+    for k, r in enumerate(rollouts):
+        e = ds.evaluate(r)
+        own = of[k]
+        top = np.argmax(e["weights"], axis=1)
+        hit = np.flatnonzero((e["dist"][:, own] > ds.reach) & (top < len(groups)) & (top != own))
+        if hit.size and (best is None or hit[0] < best[0]):
+            best = (int(hit[0]), tuple(sorted((own, int(top[hit[0]])))))
+    return None if best is None else best[1]
+
+
+def _merged(groups, pair):
+    a, b = pair
+    out = [g for i, g in enumerate(groups) if i not in pair] + [sorted(groups[a] + groups[b])]
+    return sorted(out, key=lambda g: g[0])
+
+
+def select_curves(manifold: Manifold, demos, n_segments=12, groups="each", *, ds_options=None,
+                  one_segments: int = 6, horizon: int | None = HORIZON, merge: bool = True,
+                  perturbed: int = 0, progress: Progress = "auto",
+                  **options) -> list[BezierCurve]:
+    """:func:`fit_curves`, but several curves only where they reproduce the demos more closely than
+    fewer: a *fallback chosen by rollouts from the demos' own starts*.
+
+    Candidates, in this order: the curves for ``groups`` (if several); then, while the
+    rollouts of the last candidate's :class:`MultiCurveDS` from the demos' starts leave their
+    own demo's curve for another's (:func:`first_capture`: the crossing met first), the same with
+    those two groups merged into one curve (``merge``); :func:`~cdsm_casadi.extensions.grouping.group_demos`'
+    groups (if several, and fewer than asked); and one curve through every demo as
+    :func:`~cdsm_casadi.curves.fitting.fit_curve` fits it alone (``one_segments`` segments, on the
+    same goal; its DS is that curve's :class:`~cdsm_casadi.extensions.ds.CurveDS`) — the only
+    single-curve candidate, so a fallback is exactly the one-curve DS. Each is scored by :func:`reproduction_error`
+    (the paper's spatial trajectory distance: rollouts from every demo's start, ``horizon`` steps
+    at the demos' sampling interval), and the smallest error wins (a tie: the fewer curves). So
+    the chosen curves reproduce the demos from their starts at least as closely as one curve
+    does, by construction — with this DS (``ds_options``) and this step; with ``perturbed`` > 0
+    also only candidates whose :func:`path_error` from :func:`perturbed_starts` (``perturbed``
+    per demo, seeded) is at most one curve's are admitted.
+
+    Why. One curve per demo follows each demo from its start only while the rollout stays on that
+    demo's curve. Where demos cross, or run closer at different phases than a rollout keeps to its
+    own curve, the nearest curve becomes another demo's — further along or behind — and the
+    rollout follows it. Measured (``cdsm bench lasa-s2 --curves one,each``): on the 1000-sample
+    LASA S² shapes, Leaf_1 (one curve per demo 0.0103 against one curve's 0.0096: the rollout
+    from demo 0's start is captured where it crosses the start of demo 4, then demo 2's); on the
+    same shapes written as PUMA / LieFlows files with 101 samples per demo (``--s2-files``) on 12
+    of 30 shapes (Saeghe 0.0405 against 0.0207): at that step, 1/100 of the duration, a curve's
+    own single-curve DS strays from it by up to 0.008–0.021 rad (Angle, Saeghe; 10× less at
+    1/999), more than neighbouring demos lie apart. Merging the demos a rollout jumps between
+    removes the jump (Leaf_1: 5 curves, 0.0070); where no merge helps, one curve is the fallback.
+    Why not a phase term in the score, or grouping by shape alone: the weights are
+    :class:`MultiCurveDS`'s (a larger phase weight outvotes distances near a demo's start, its
+    docstring), and demos of one shape that never meet lose nothing by keeping their own curves;
+    the rollouts test exactly what goes wrong, with data the fit has (the demos), at fit time.
+    Not judged without ``perturbed``: rollouts from elsewhere (random starts; docs/curves.md has
+    the figures: not guaranteed there).
+
+    Costs: a fit, a DS and rollouts per candidate (≤ K + 1 candidates; each new slot count
+    compiles its DS graph once, ≈ 20 s, cached on disk; ``ds_options={"compile": False}``
+    scores in CasADi's VM instead, ≈ 2 s per candidate, rollouts agreeing to ≈ 1e-5).
+
+    Parameters
+    ----------
+    manifold, demos, n_segments, groups, progress, **options : as :func:`fit_curves` (``groups``
+        is the first candidate: ``"each"``, ``"auto"`` or a list)
+    ds_options : dict of :class:`MultiCurveDS` arguments for the scoring DSs (gains,
+        ``duration``, ``compile``...; default: its defaults). The rollout step is ``duration`` / (I_k − 1).
+    one_segments : segments of the one-curve candidate (default 6, as ``cdsm bench lasa-s2``)
+    horizon : rollout steps of :func:`reproduction_error` (default 100, the paper's; None: each
+        demo's whole duration)
+    merge : whether to try the merged candidates (default True)
+    perturbed : perturbed starts per demo for the path condition (default 0: none)
+
+    Returns
+    -------
+    the chosen candidate's curves (as :func:`fit_curves`; each curve's ``info["selection"]``:
+    ``"candidates"``, one dict per candidate in the order tried — ``"groups"``, ``"one_curve"``
+    (the one-curve DS's candidate), ``"error"`` and with ``perturbed`` ``"path_error"`` — and
+    ``"chosen"``, the index of the one returned).
+    """
+    M = manifold
+    X, _ = validate_demos(M, demos)
+    if ds_options is not None and not isinstance(ds_options, dict):
+        raise ValueError(f"select_curves: ds_options must be a dict of MultiCurveDS arguments, got "
+                         f"{type(ds_options).__name__}")
+    ds_options = dict(ds_options or {})
+    ds_options.setdefault("progress", None)
+    duration = float(ds_options.get("duration", 1.0))
+    steps = Steps(progress_sink(progress, "select_curves"))
+    if isinstance(one_segments, bool) or not isinstance(one_segments, (int, np.integer)) or one_segments < 1:
+        raise ValueError(f"select_curves: one_segments must be a positive integer, got {show(one_segments)}")
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))
+                                or horizon < 1):
+        raise ValueError(f"select_curves: horizon must be a positive integer or None, got {show(horizon)}")
+    if isinstance(perturbed, bool) or not isinstance(perturbed, (int, np.integer)) or perturbed < 0:
+        raise ValueError(f"select_curves: perturbed must be a non-negative integer, got {show(perturbed)}")
+    everyone = [list(range(len(X)))]
+    # (groups, whether the one curve of fit_curve alone): several curves, then one curve through
+    # every demo only as the one-curve DS (fit_curve, one_segments) — a single group of fit_curves
+    # (n_segments, its start and end rules) is another DS, whose path from random starts can be
+    # worse than both (LASA Leaf_1, 201 samples: 0.0485 against 0.0396)
+    first = _resolve_groups(M, X, groups)
+    candidates = [(first, False)] if len(first) > 1 else []
+    gd = group_demos(M, X)
+    if 1 < len(gd) < len(first):
+        candidates.append((gd, False))
+    candidates.append((everyone, True))
+    rows, tried, found = [], [], []
+    P = None
+    if perturbed:
+        end = options.get("end", "mean")
+        goal = karcher_mean(M, np.stack([d[-1] for d in X])) if isinstance(end, str) else end
+        P = perturbed_starts(M, X, goal, perturbed)
+    ci = -1
+    while candidates:
+        g, alone = candidates.pop(0)
+        if (g, alone) in tried:
+            continue
+        tried.append((g, alone))
+        ci += 1
+        if alone:               # one curve as fit_curve fits it alone (one_segments), on the shared goal
+            end = options.get("end", "mean")
+            goal = karcher_mean(M, np.stack([d[-1] for d in X])) if isinstance(end, str) else end
+            one = steps.run(f"one curve through every demo: {one_segments} segments", fit_curve, M, X,
+                            one_segments, end=goal)
+            one.info["demos"] = list(range(len(X)))
+            curves = [one]
+        else:
+            curves = fit_curves(M, X, n_segments, groups=g, progress=progress, **options)
+        ds = steps.run(f"candidate {ci + 1}: the DS of {len(g)} curve(s)", MultiCurveDS, curves, **ds_options)
+        R = _demo_rollouts(ds, X, duration, horizon)
+        err = reproduction_error(ds, X, duration, horizon, R)
+        row = {"groups": [list(x) for x in g], "one_curve": alone, "error": err}
+        if P is not None:
+            row["path_error"] = path_error(ds, X, P, duration)
+        steps.say(f"  {len(g)} curve(s) {g}: reproduction error {err:.4g}"
+                  + (f", path error {row['path_error']:.4g}" if P is not None else ""))
+        rows.append(row)
+        found.append(curves)
+        pair = first_capture(ds, g, R) if merge else None
+        if pair is not None and len(g) > 2:         # two merged are one curve: the last candidate
+            candidates.insert(0, (_merged(g, pair), False))
+    # the smallest error (a tie: the fewer curves, then the earlier); with perturbed starts among
+    # the candidates whose path error is at most the one-curve DS's
+    one = next(i for i, r in enumerate(rows) if r["one_curve"])
+    ok = [i for i, r in enumerate(rows) if P is None or r["path_error"] <= rows[one]["path_error"]]
+    chosen = min(ok, key=lambda i: (rows[i]["error"], len(rows[i]["groups"]), i))
+    curves = found[chosen]
+    for c in curves:
+        c.info["selection"] = {"candidates": rows, "chosen": chosen}
+    steps.say(f"chose {len(curves)} curve(s) (candidate {chosen + 1}: reproduction error {rows[chosen]['error']:.4g})")
     return curves
