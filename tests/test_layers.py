@@ -334,7 +334,7 @@ def test_manifolds_define_no_projection_hooks():
             else:
                 continue
             bad += [f"{path.relative_to(ROOT)}:{node.lineno}: {n}" for n in names if n in HOOKS]
-    assert len(HOOKS) == 7
+    assert len(HOOKS) == 8
     assert not bad, "projection hooks in the geometry layer:\n" + "\n".join(bad)
 
 

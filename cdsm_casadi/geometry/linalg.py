@@ -56,12 +56,12 @@ from typing import Sequence
 import casadi as ca
 import numpy as np
 
-from ..core._ops import is_casadi
+from ..core._ops import CA, even_fn, is_casadi
 
 __all__ = [
     "cholesky", "solve_lower", "solve_upper", "spd_inv", "whiten", "logdet_spd",
-    "expm_sym", "logm_spd", "sqrtm_spd",
-    "EXPM_VALID_NORM", "LOGM_VALID_COND",
+    "expm_sym", "logm_spd", "sqrtm_spd", "eigh_sym", "log_path_derivatives",
+    "EXPM_VALID_NORM", "LOGM_VALID_COND", "JACOBI_SWEEPS",
 ]
 
 MAX_N = 6
@@ -77,6 +77,8 @@ LOGM_ROOTS = 4
 LOGM_DB_ITERS = (7, 6, 6, 5)
 LOGM_TERMS = 20
 LOGM_VALID_COND = 1e8
+# Jacobi: cyclic sweeps of the symmetric eigen-decomposition (values only, see _sx_jacobi_eigh)
+JACOBI_SWEEPS = 6
 
 
 # ================================================================================================
@@ -300,6 +302,99 @@ def _sx_sqrtm_spd(S, iters=SQRTM_DB_ITERS):
     return _sx_db_sqrt(S, iters)
 
 
+# ------------------------------------------------------------------------------------------------
+# Jacobi eigen-decomposition and the closed-form derivatives of ½‖log S‖² along a path S(s)
+# ------------------------------------------------------------------------------------------------
+def _sx_jacobi_eigh(S, sweeps=None):
+    """Eigen-decomposition ``S = U diag(w) Uᵀ`` of a symmetric SX matrix by cyclic Jacobi sweeps.
+
+    Returns ``(w, U)``: a list of n SX scalars (unordered) and an SX n × n orthogonal matrix.
+    A fixed number of sweeps (``JACOBI_SWEEPS``, each rotating every pair (p, q) once by the
+    Golub–Van Loan ``sym.schur2`` angle): no branches, so the generated C has a fixed operation
+    count.  Reads the upper triangle.  **Values only**: the automatic derivative of the sweeps is
+    wrong at repeated eigenvalues (the rotation angles are not differentiable there); use the
+    closed forms of :func:`_sx_log_path_derivatives` for derivatives.
+    """
+    n = S.shape[0]
+    sweeps = JACOBI_SWEEPS if sweeps is None else sweeps
+    a = [[S[min(i, j), max(i, j)] for j in range(n)] for i in range(n)]
+    V = [[1.0 if i == j else 0.0 for j in range(n)] for i in range(n)]
+    for _ in range(sweeps):
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = a[p][q]
+                d = a[q][q] - a[p][p]
+                # t = tan θ = sign(d)·2apq / (|d| + √(d² + 4apq²)), sign(0) = +1; 0 where
+                # d = apq = 0 (the numerator is 0 there: only the denominator needs a guard)
+                den = ca.fabs(d) + ca.sqrt(d * d + 4.0 * apq * apq)
+                den = ca.if_else(den > 0, den, 1.0)
+                t = ca.if_else(d < 0, -2.0, 2.0) * apq / den
+                c = 1.0 / ca.sqrt(1.0 + t * t)
+                s = t * c
+                for k in range(n):
+                    if k != p and k != q:
+                        akp, akq = a[k][p], a[k][q]
+                        a[k][p] = a[p][k] = c * akp - s * akq
+                        a[k][q] = a[q][k] = s * akp + c * akq
+                a[p][p] = a[p][p] - t * apq
+                a[q][q] = a[q][q] + t * apq
+                a[p][q] = a[q][p] = 0.0
+                for k in range(n):
+                    vkp, vkq = V[k][p], V[k][q]
+                    V[k][p] = c * vkp - s * vkq
+                    V[k][q] = s * vkp + c * vkq
+    return [a[i][i] for i in range(n)], _to_sx(V)
+
+
+#: atanh(√z)/√z = Σ z^k/(2k+1) below _ATANH_EPS (first dropped term < 1e-17 there)
+_ATANH_EPS = 1e-2
+_ATANH_SERIES = [1.0 / (2 * k + 1) for k in range(9)]
+
+
+def _sx_log_divided_difference(a, b):
+    """(log a − log b)/(a − b) for a, b > 0 (1/a at a = b): 2 atanh(z)/(z (a + b)),
+    z = (a − b)/(a + b), with atanh(z)/z as a series in z² near 0 (one Taylor-safe helper)."""
+    z = (a - b) / (a + b)
+    r = even_fn(CA, z * z, lambda z2: ca.atanh(ca.sqrt(z2)) / ca.sqrt(z2), _ATANH_SERIES, _ATANH_EPS)
+    return 2.0 * r / (a + b)
+
+
+def _sx_log_path_derivatives(S, Sd, sweeps=None):
+    """(φ, dφ/ds, ‖d log S/ds‖_F²) of φ = ½‖log S‖_F² along a path S(s) of SPD matrices.
+
+    ``S``, ``Sd`` = dS/ds: symmetric SX n × n (upper triangles read).  With the Jacobi
+    decomposition S = U diag(λ) Uᵀ (:func:`_sx_jacobi_eigh`), M = Uᵀ Ṡ U and ℓ = log λ:
+
+    * φ = ½ Σ ℓᵢ², dφ/ds = Σ ℓᵢ Mᵢᵢ / λᵢ (= tr(log S · S⁻¹Ṡ));
+    * d log S/ds = U (F ∘ M) Uᵀ (Daleckii–Krein), Fᵢⱼ = (ℓᵢ − ℓⱼ)/(λᵢ − λⱼ), Fᵢᵢ = 1/λᵢ, so
+      ‖d log S/ds‖² = Σᵢⱼ Fᵢⱼ² Mᵢⱼ² (the Gauss–Newton curvature of φ).
+
+    The three are symmetric functions of the eigen-pairs, continuous where eigenvalues coincide
+    (F by a divided difference that is exact at λᵢ = λⱼ), so they are right also at S = I and at
+    clusters, where differentiating the Jacobi sweeps is not.  Their accuracy is that of the
+    decomposition (≲ 1e-13 relative for κ(S) ≤ 1e8, ``tests/test_linalg_eigh.py``).
+    """
+    n = S.shape[0]
+    lam, U = _sx_jacobi_eigh(S, sweeps)
+    Sds = _mirror_upper(Sd)
+    M = ca.mtimes(ca.mtimes(U.T, Sds), U)
+    ell = [ca.log(l) for l in lam]
+    phi = 0.5 * sum(e * e for e in ell)
+    g = sum(ell[i] * M[i, i] / lam[i] for i in range(n))
+    h = sum((M[i, i] / lam[i]) ** 2 for i in range(n))
+    for i in range(n):
+        for j in range(i + 1, n):
+            f = _sx_log_divided_difference(lam[i], lam[j])
+            h = h + 2.0 * (f * M[i, j]) ** 2
+    return phi, g, h
+
+
+def _sx_eig_fn(lam, U, fn):
+    """U diag(fn(λ)) Uᵀ (symmetric, upper triangle computed)."""
+    D = ca.diag(ca.vertcat(*[fn(l) for l in lam]))
+    return _mirror_upper(ca.mtimes(ca.mtimes(U, D), U.T))
+
+
 # ================================================================================================
 # Cached kernels and dispatch
 # ================================================================================================
@@ -338,6 +433,11 @@ def _kernel(name: str, n: int, m: int = 0) -> ca.Function:
             dinv = [1.0 / A[i, i] for i in range(n)]
             out = _sx_solve_upper(U, dinv, B)
         return ca.Function(f"{name}_{n}x{m}", [A, B], [out], ["A", "B"], ["X"])
+    if name == "log_path_derivatives":
+        B = ca.SX.sym("Sd", n, n)
+        out = _sx_log_path_derivatives(_sx_sym(A), _sx_sym(B))
+        return ca.Function(f"log_path_derivatives_{n}", [A, B], list(out), ["S", "Sd"],
+                           ["phi", "g", "h"])
     if name == "whiten":
         B = ca.SX.sym("B", n, n)
         L = [[A[i, j] if j <= i else None for j in range(n)] for i in range(n)]
@@ -359,6 +459,9 @@ def _kernel(name: str, n: int, m: int = 0) -> ca.Function:
         out = _sx_logm_spd(As)
     elif name == "sqrtm_spd":
         out = _sx_sqrtm_spd(As)
+    elif name == "eigh_sym":
+        w, U = _sx_jacobi_eigh(As)
+        return ca.Function(f"{name}_{n}", [A], [ca.vertcat(*w), U], ["A"], ["w", "U"])
     else:  # pragma: no cover - internal
         raise KeyError(name)
     return ca.Function(f"{name}_{n}", [A], [out], ["A"], ["out"])
@@ -476,6 +579,50 @@ def logm_spd(S):
         return _call("logm_spd", S)
     U, sig = _np_chol_svd(_square_numpy(S))
     return _np_svd_fn(U, sig, lambda s: 2.0 * np.log(s))
+
+
+def log_path_derivatives(S, Sd):
+    """(φ, dφ/ds, ‖d log S/ds‖_F²) of φ = ½‖log S‖_F² along a path of SPD matrices S(s).
+
+    ``S`` ``(n, n)`` SPD, ``Sd`` ``(n, n)`` symmetric: S(s) and dS/ds (numpy: leading batch axes
+    allowed; CasADi: n × n, three scalars out).  Closed forms from the eigen-decomposition
+    S = U diag(λ) Uᵀ (symbolic: Jacobi sweeps, values only; numpy: ``eigh``) with the
+    Daleckii–Krein divided differences (see :func:`_sx_log_path_derivatives`): correct also at
+    repeated eigenvalues.  Symbolic accuracy ≲ 1e-13 relative for κ(S) ≤ 1e4 (≈ 1e-9 at 1e6).
+    """
+    if is_casadi(S) or is_casadi(Sd):
+        cas, (S, Sd) = _as_casadi(S, Sd)
+        if S.shape != Sd.shape:
+            raise ValueError(f"log_path_derivatives: shapes {S.shape} and {Sd.shape} do not match")
+        return _call("log_path_derivatives", S, Sd)
+    S, Sd = _square_numpy(S), _np_sym(_square_numpy(Sd, "Sd"))
+    if S.shape != Sd.shape:
+        raise ValueError(f"log_path_derivatives: shapes {S.shape} and {Sd.shape} do not match")
+    lam, U = np.linalg.eigh(_np_sym(S))
+    if np.any(lam <= 0):
+        raise ValueError("log_path_derivatives: S is not positive definite")
+    M = np.swapaxes(U, -1, -2) @ Sd @ U
+    ell = np.log(lam)
+    a, b = lam[..., :, None], lam[..., None, :]
+    z = (a - b) / (a + b)
+    small = np.abs(z) < 1e-8
+    zs = np.where(small, 0.5, z)
+    F = np.where(small, 1.0, np.arctanh(zs) / zs) * 2.0 / (a + b)
+    phi = 0.5 * np.sum(ell ** 2, axis=-1)
+    g = np.sum(ell * np.diagonal(M, axis1=-2, axis2=-1) / lam, axis=-1)
+    return phi, g, np.sum((F * M) ** 2, axis=(-2, -1))
+
+
+def eigh_sym(S):
+    """Eigenvalues and eigenvectors ``(w, U)`` of a symmetric matrix, ``S = U diag(w) Uᵀ``.
+
+    numpy: ``np.linalg.eigh`` (ascending w, batched).  CasADi (n × n): ``JACOBI_SWEEPS`` cyclic
+    Jacobi sweeps, w as an n × 1 column in no particular order; **values only** (the automatic
+    derivative of the sweeps is wrong at repeated eigenvalues).
+    """
+    if is_casadi(S):
+        return _call("eigh_sym", S)
+    return np.linalg.eigh(_np_sym(_square_numpy(S)))
 
 
 def sqrtm_spd(S):

@@ -210,8 +210,7 @@ def ds_field(layout: DSLayout, X, parts, s, pi, vel):
     k_tc, k_nc, k_g, inv_T = (parts["gains"][i] for i in range(4))
     s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
     zeta = 1 - s_tilde ** k_g
-    prop = M.transport(pi, X, vel)
-    conv = M.log(X, pi)
+    prop, conv = projection_for(M).field_maps(X, pi, vel)
     if not layout.phase_segments:
         rate = inv_T
     else:
@@ -433,7 +432,8 @@ def segment_derivatives(layout, X, p, w2, w3, k0, k1, s):
     rounding (tests/test_rollout.py)."""
     M, Mp = layout.manifold, layout.projection_manifold
     mode, _ = layout.settings.resolved(Mp)
-    closed = closed_segment_derivatives(M) if mode == "exact" and Mp == M else None
+    closed = closed_segment_derivatives(M) \
+        if Mp == M and mode == layout.projection_adapter.closed_segment_mode else None
     if closed is not None:
         inv_len = 1 / (k1 - k0)
         return closed(ca.vec(X), p, w2, w3, (s - k0) * inv_len, inv_len)

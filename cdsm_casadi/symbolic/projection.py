@@ -38,7 +38,8 @@ from ..geometry.manifolds import SE3, SO3, SPD, Manifold, Sphere
 #: the hooks a :class:`ProjectionManifold` has beyond the manifold's maps (none of them is
 #: defined in :mod:`cdsm_casadi.geometry.manifolds`)
 HOOKS = ("proximity", "proximity_features", "proximity_metric", "proximity_from_features",
-         "projection_objective", "projection_segment_derivatives", "exact_projection_hessian")
+         "projection_objective", "projection_segment_derivatives", "exact_projection_hessian",
+         "field_maps")
 
 
 @runtime_checkable
@@ -83,6 +84,9 @@ class ManifoldProjection:
     #: False where exact second derivatives of the distance are very large graphs (SPD's matrix
     #: logarithm): the DS projection then takes Gauss–Newton/secant steps instead.
     exact_projection_hessian = True
+    #: the Newton mode whose third derivative ``projection_segment_derivatives`` gives, where an
+    #: adapter has that closed form ("exact": d²φ/ds²; "gauss-newton": the Gauss–Newton model's)
+    closed_segment_mode = "exact"
 
     def proximity(self, x, y):
         """A cheap quantity ordered like ``dist(x, y)`` (smaller is closer).
@@ -123,6 +127,13 @@ class ManifoldProjection:
             ops, (p,) = backend(p)
             return ops.sqrt(ops.fabs(p))
         return None
+
+    def field_maps(self, x, pi, v):
+        """(transport(π, x, v), log(x, π)): the two maps of the DS field at a query x with
+        projection π and curve velocity v ∈ T_π (:func:`~cdsm_casadi.symbolic.ds_graph.ds_field`).
+        Default: the manifold's own maps; an adapter may compute both at once."""
+        M = self.manifold
+        return M.transport(pi, x, v), M.log(x, pi)
 
     def proximity_from_features(self, fx, fy):
         """Default: :meth:`proximity` of the points the features are."""
@@ -252,6 +263,38 @@ class SPDProjection(ManifoldProjection):
     second derivatives large)."""
 
     exact_projection_hessian = False
+    #: the third output of :meth:`projection_segment_derivatives` is the Gauss–Newton curvature
+    closed_segment_mode = "gauss-newton"
+
+    def projection_segment_derivatives(self, x, p, w2, w3, t, inv_len):
+        """(φ, dφ/ds, ‖dr/ds‖²) of φ = ½‖r‖², r = vec(log S), S = L⁻¹γ(s)L⁻ᵀ (X = L Lᵀ), on one
+        segment γ(s) = exp_p(u(t)), u = 2(1−t)t w2 + t² w3, t = (s − k0) · inv_len: the
+        Gauss–Newton model of :func:`~cdsm_casadi.symbolic.ds_graph.newton_derivatives` in closed
+        form.  One Jacobi eigen-decomposition of S and the Daleckii–Krein formulas
+        (:func:`cdsm_casadi.geometry.linalg.log_path_derivatives`) replace the matrix logarithm
+        and its forward derivative: ≈ 8× fewer operations on SPD(6) (70k → 9k SX nodes per
+        Newton evaluation), the same values to ≈ 1e-13 for κ(S) ≤ 1e4 (1e-9 at κ(S) = 1e6)."""
+        M = self.manifold
+        n = M.n
+        X, P = ca.reshape(x, n, n), ca.reshape(p, n, n)
+        u = 2 * (1 - t) * t * w2 + t * t * w3
+        du = (2 * (1 - 2 * t) * w2 + 2 * t * w3) * inv_len
+        U, dU = ca.reshape(u, n, n), ca.reshape(du, n, n)
+        gam, gam_dot = M.exp(P, U), ca.reshape(M.dexp(P, U, dU), n, n)
+        L = la.cholesky(X)
+        return la.log_path_derivatives(la.whiten(L, gam), la.whiten(L, gam_dot))
+
+    def field_maps(self, x, pi, v):
+        """(transport(π, X, V), log(X, π)) from one eigen-decomposition S = L⁻¹πL⁻ᵀ = U Λ Uᵀ
+        (X = L Lᵀ, Jacobi sweeps): log(X, π) = L U log Λ Uᵀ Lᵀ and, as (X π⁻¹)^{1/2} =
+        L S^{-1/2} L⁻¹, transport = L S^{-1/2} (L⁻¹VL⁻ᵀ) S^{-1/2} Lᵀ, the manifold's maps to
+        ≈ 1e-13 for κ(S) ≤ 1e4 (31k → 9k operations on SPD(6)).  Values only: the Jacobi sweeps
+        have wrong automatic derivatives where eigenvalues repeat (x = π), and the DS graphs
+        take no derivative of the field.  numpy inputs: the manifold's maps."""
+        ops, (x, pi, v) = backend(x, pi, v)
+        if ops.name == "numpy":
+            return super().field_maps(x, pi, v)
+        return _spd_field_function(self.manifold.n)(x, pi, v)
 
     def proximity_features(self, x):
         """(vec(X), log det X): features for :meth:`proximity_from_features`."""
@@ -277,6 +320,19 @@ class SPDProjection(ManifoldProjection):
         matrices and the S-divergence", Proc. AMS 2016)."""
         ops, (p,) = backend(p)
         return ops.sqrt(ops.fabs(p))
+
+
+@functools.lru_cache(maxsize=None)
+def _spd_field_function(n: int) -> ca.Function:
+    """SX (X, π, V) → (transport(π, X, V), log(X, π)) on SPD(n) (see SPDProjection.field_maps)."""
+    X, Pi, V = (ca.SX.sym(k, n, n) for k in ("X", "pi", "V"))
+    L, dinv, _ = la._sx_chol(la._sx_sym(X))
+    w, U = la._sx_jacobi_eigh(la._sx_whiten(L, dinv, la._sx_sym(Pi)))
+    conv = la._sx_unwhiten(L, la._sx_eig_fn(w, U, ca.log))
+    root_inv = la._sx_eig_fn(w, U, lambda lam: 1.0 / ca.sqrt(lam))
+    prop = la._sx_unwhiten(L, la._sym_congruence(root_inv, la._sx_whiten(L, dinv, la._sx_sym(V))))
+    return ca.Function(f"spd{n}_field_maps", [X, Pi, V], [prop, conv], ["X", "pi", "V"],
+                       ["transport", "log"])
 
 
 # -- the registry ---------------------------------------------------------------------------
