@@ -261,7 +261,7 @@ def ds_function(layout: DSLayout) -> ca.Function:
 
     SX, or MX with the matrix kernels as call nodes for large manifolds (:func:`symbol_type`)."""
     M, K, st = layout.manifold, layout.n_ext_segments, layout.settings
-    Mp, proj = layout.projection_manifold, layout.projection_adapter
+    Mp = layout.projection_manifold
     npt = flat_size(M.point_shape)
     sym = symbol_type(layout)
     xs = sym.sym("x", npt)
@@ -269,20 +269,10 @@ def ds_function(layout: DSLayout) -> ca.Function:
     parts = layout.split(Ps)
     X = _shape(xs, M.point_shape)
     curve, knots = parts["curve"], parts["knots"]
-    G = layout.grid_phases_count
     gs = parts["grid_s"]
-    nf = layout.n_features
-    gf = ca.reshape(parts["grid_feat"], nf, G)
-    fx = proj.proximity_features(X)
 
     # 1. grid: nearest sample, ties → largest phase (scan with <=)
-    best = proj.proximity_from_features(fx, gf[:, 0])
-    s0 = gs[0]
-    for k in range(1, G):
-        dk = proj.proximity_from_features(fx, gf[:, k])
-        take = dk <= best
-        best = ca.if_else(take, dk, best)
-        s0 = ca.if_else(take, gs[k], s0)
+    s0 = grid_scan(layout)(xs, gs, parts["grid_feat"])
     # the bracket between the neighbouring samples, from the grid's two spacings (uniform on
     # the curve, uniform on the extension) rather than two more selects per sample
     spacing, h_ext = 1.0 / (st.grid * layout.n_segments), gs[1] - gs[0]
@@ -332,6 +322,27 @@ def ds_function(layout: DSLayout) -> ca.Function:
     outs = ca.vertsplit(ca.cse(ca.vertcat(ca.vec(f), s_tilde, s, ca.vec(pi))),
                         np.cumsum([0, f.numel(), 1, 1, pi.numel()]).tolist())
     return ca.Function("cdsm_ds", [xs, Ps], outs, ["x", "P"], ["f", "s", "sigma", "pi"])
+
+
+@functools.lru_cache(maxsize=None)
+def grid_scan(layout: DSLayout) -> ca.Function:
+    """SX (x, grid phases, grid features) → the phase of the nearest grid sample by the
+    adapter's proximity (ties → the largest phase: a scan with <=).  One Function, inlined into
+    SX graphs and one call node in MX graphs (where per-sample MX operations and call nodes
+    of the proximity cost more than its arithmetic)."""
+    M, proj = layout.manifold, layout.projection_adapter
+    G, nf = layout.grid_phases_count, layout.n_features
+    xs, gs, gfv = ca.SX.sym("x", flat_size(M.point_shape)), ca.SX.sym("gs", G), ca.SX.sym("gf", nf * G)
+    gf = ca.reshape(gfv, nf, G)
+    fx = proj.proximity_features(_shape(xs, M.point_shape))
+    best = proj.proximity_from_features(fx, gf[:, 0])
+    s0 = gs[0]
+    for k in range(1, G):
+        dk = proj.proximity_from_features(fx, gf[:, k])
+        take = dk <= best
+        best = ca.if_else(take, dk, best)
+        s0 = ca.if_else(take, gs[k], s0)
+    return ca.Function("cdsm_grid_scan", [xs, gs, gfv], [s0], ["x", "grid_s", "grid_feat"], ["s0"])
 
 
 def phase_rate(Js, ph, s):
