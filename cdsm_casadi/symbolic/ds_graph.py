@@ -193,6 +193,14 @@ def _newton_by_segment(layout: DSLayout, ssym, xs, curve, knots, Ps) -> ca.Funct
 PHI_TIE_ULPS = 64
 
 
+#: a Newton step of at most this size ends the projection's iteration in MX graphs (SPD(n ≥ 4)):
+#: with superlinear (secant, order ≈ 1.6) or quadratic convergence the iterate is then within
+#: ≪ 1e-12 of the fixed point, and the steps left would move it by less than rounding.  On
+#: the 74 seeded SPD(6) queries of tests/test_spd_projection.py, 6 steps from the grid leave
+#: |Δs| ≤ 2e-11 against 5, 2e-7 against 4: most queries skip one step, some two.
+NEWTON_CONVERGED = 1e-10
+
+
 def phi_tie(a, b):
     """Rounding slack of a comparison between two projection objectives ``a``, ``b``."""
     return PHI_TIE_ULPS * np.finfo(float).eps * ca.fmax(ca.fabs(a), ca.fabs(b))
@@ -287,10 +295,7 @@ def ds_function(layout: DSLayout) -> ca.Function:
         newton = ca.Function("cdsm_newton", [ssym, xs, Ps], list(newton_derivatives(layout, X, gam, ssym)))
     else:
         newton = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
-    s = s0
-    s_best, phi_best = s0, None
-    s_prev = g_prev = None
-    for _ in range(n_steps):
+    def step(s, s_best, phi_best, s_prev, g_prev, lo=lo, hi=hi):
         ph, g, h = newton(s, xs, Ps)
         if phi_best is None:
             phi_best = ph
@@ -306,10 +311,28 @@ def ds_function(layout: DSLayout) -> ca.Function:
             ok = ca.fabs(ds_) > 1e-13
             sec = (g - g_prev) / ca.if_else(ok, ds_, 1.0)
             h = ca.if_else(ok * (sec > 0), sec, h)
-        s_prev, g_prev = s, g
         # positive curvature floor: the step goes downhill and is clamped to the bracket
         h_safe = ca.fmax(h, 1e-9 + 0 * h)
-        s = ca.fmin(ca.fmax(s - g / h_safe, lo), hi)
+        return ca.fmin(ca.fmax(s - g / h_safe, lo), hi), s_best, phi_best, s, g
+
+    state = (s0, s0, None, None, None)
+    if sym is ca.MX and n_steps > 2:
+        # once converged (the last step moved s by ≤ NEWTON_CONVERGED) the remaining steps are
+        # skipped, in generated C by a branch: a conditional call of one step as a Function of
+        # the iteration's state (MX graphs only; SX evaluates both sides of every if_else)
+        # (the bracket is an argument, so that the grid scan behind it is not recomputed)
+        z, b = ca.MX.sym("state", 5), ca.MX.sym("bracket", 2)
+        stepped = ca.Function("cdsm_newton_step", [z, b, xs, Ps],
+                              [ca.vertcat(*step(*ca.vertsplit(z), lo=b[0], hi=b[1]))])
+        kept = ca.Function("cdsm_newton_kept", [z, b, xs, Ps], [z])
+        skip = ca.Function.if_else("cdsm_newton_if", kept, stepped)
+    for k in range(n_steps):
+        if sym is ca.MX and k >= 2:
+            done = ca.fabs(state[0] - state[3]) <= NEWTON_CONVERGED
+            state = tuple(ca.vertsplit(skip(done, ca.vertcat(*state), ca.vertcat(lo, hi), xs, Ps)))
+        else:
+            state = step(*state)
+    s, s_best, phi_best = state[:3]
     if n_steps > 0:
         ph = newton(s, xs, Ps)[0]
         s = ca.if_else(ph <= phi_best + phi_tie(ph, phi_best), s, s_best)
