@@ -172,9 +172,13 @@ def _newton_by_segment(layout: DSLayout, ssym, xs, curve, knots, Ps) -> ca.Funct
     c = ca.jtimes(sc, ssym, ca.DM(1.0))
     onehot = segment_onehot(sc, knots, K)
     k0, k1 = ca.dot(onehot, knots[:K]), ca.dot(onehot, knots[1:])
-    phi, g, h = segment_newton(layout)(xs, sc, ca.mtimes(Pm, onehot), ca.mtimes(W2, onehot),
-                                       ca.mtimes(W3, onehot), k0, k1)
-    return ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, c * g, c * c * h])
+    args = (xs, sc, ca.mtimes(Pm, onehot), ca.mtimes(W2, onehot), ca.mtimes(W3, onehot), k0, k1)
+    phi, g, h = segment_newton(layout)(*args)
+    newton = ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, c * g, c * c * h])
+    # φ alone (the last iterate's check): the SX Function of φ keeps only what φ depends on
+    # (on SPD: no curve velocity, no eigenvectors): ≈ 2.5× fewer operations than (φ, g, h)
+    objective = ca.Function("cdsm_objective", [ssym, xs, Ps], [segment_objective(layout)(*args)])
+    return newton, objective
 
 
 #: Two projection iterates whose objectives differ by less than this many ulps of the larger
@@ -293,8 +297,9 @@ def ds_function(layout: DSLayout) -> ca.Function:
     if sym is ca.SX:
         gam, _ = eval_extended(M, K, curve, knots, ssym)
         newton = ca.Function("cdsm_newton", [ssym, xs, Ps], list(newton_derivatives(layout, X, gam, ssym)))
+        objective = None
     else:
-        newton = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
+        newton, objective = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
     def step(s, s_best, phi_best, s_prev, g_prev, lo=lo, hi=hi):
         ph, g, h = newton(s, xs, Ps)
         if phi_best is None:
@@ -334,7 +339,7 @@ def ds_function(layout: DSLayout) -> ca.Function:
             state = step(*state)
     s, s_best, phi_best = state[:3]
     if n_steps > 0:
-        ph = newton(s, xs, Ps)[0]
+        ph = newton(s, xs, Ps)[0] if objective is None else objective(s, xs, Ps)
         s = ca.if_else(ph <= phi_best + phi_tie(ph, phi_best), s, s_best)
 
     pi, vel = eval_extended(M, K, curve, knots, s)
@@ -479,6 +484,15 @@ def cse_function(name, ins, outs, names_in, names_out):
     outs = ca.vertsplit(ca.cse(ca.vertcat(*[ca.vec(o) for o in outs])),
                         [0] + list(itertools.accumulate(o.numel() for o in outs)))
     return ca.Function(name, ins, outs, names_in, names_out)
+
+
+@functools.lru_cache(maxsize=None)
+def segment_objective(layout) -> ca.Function:
+    """SX (x, s, p, w2, w3, k0, k1) → φ on one segment: the first output of
+    :func:`segment_newton` alone (CasADi keeps only the operations φ depends on)."""
+    f = segment_newton(layout)
+    args = f.sx_in()
+    return ca.Function("cdsm_segment_objective", args, [f.call(args)[0]], f.name_in(), ["phi"])
 
 
 @functools.lru_cache(maxsize=None)

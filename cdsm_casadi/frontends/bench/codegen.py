@@ -8,6 +8,8 @@ For the S² DS of a LASA shape (6 segments) and an SE(3) DS (6 segments, synthet
 * the paper's "computation time trajectory": 7 starts × 200 steps through NAME_rollout, from
   Python (1 thread and parallel) and from a C loop, the latter also with the full projection at
   every step and with the warm start unchecked, with the loop's counters;
+* an SPD(6) DS (3 segments, seeded random curve) in a C loop at 15 query points on the curve,
+  near it, far and ill-conditioned (JSON ``spd6_query_us``: the median; target ≤ 25 µs);
 * where the time goes: the same DS generated with 0 Newton steps and with a coarser grid, and
   the warm step's parts timed in C (Newton evaluation, final evaluation + step, the proximities
   of the whole grid), the global check per warm step (checked − unchecked loop) and how many
@@ -21,6 +23,7 @@ import platform
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 import re
 
@@ -34,6 +37,7 @@ from .common import best_time
 from cdsm_casadi.evaluators.evaluator import load_casadi_functions
 import cdsm_casadi as cd
 from cdsm_casadi.extensions.ds import ProjectionSettings
+from cdsm_casadi.curves.curve import BezierCurve, next_segment
 
 _ROLL_DRIVER = r"""
 #include <stdio.h>
@@ -125,6 +129,60 @@ int main(int argc, char** argv) {
   return 0;
 }
 """
+
+
+def spd_curve(n=6, J=3, scale=0.3, seed=6):
+    """A seeded continuous Bézier curve on SPD(n) (random controls, C¹ by next_segment): the
+    curve of the SPD(6) query row (the same construction as tests' random_curve)."""
+    M = cd.SPD(n)
+    rng = np.random.default_rng(seed)
+    p = M.random_point(rng)
+    ps, w2s, w3s = [p], [], []
+    w2 = M.to_tangent(p, M.random_tangent(p, rng, 0.5 * scale))
+    for j in range(J):
+        w3 = M.to_tangent(ps[j], M.random_tangent(ps[j], rng, scale)) + 1.5 * w2
+        w2s.append(w2)
+        w3s.append(w3)
+        if j < J - 1:
+            pn, w2 = next_segment(M, ps[j], w2, w3)
+            ps.append(pn)
+    return BezierCurve(M, np.array(ps), np.array(w2s), np.array(w3s))
+
+
+def spd_queries(curve, rng=0):
+    """Query points for the SPD row: on the curve, near it (0.05), 0.3 and 1.0 away, κ = 1e3
+    around a curve point (each at phases 0.2, 0.5, 0.8)."""
+    M, rng = curve.manifold, np.random.default_rng(rng)
+    base = curve(np.array([0.2, 0.5, 0.8]))
+    out = {"on": base}
+    for key, sc in (("near", 0.05), ("mid", 0.3), ("far", 1.0)):
+        out[key] = np.stack([M.exp(b, M.random_tangent(b, rng, sc)) for b in base])
+    ill = []
+    for b in base:
+        Q = np.linalg.qr(rng.normal(size=(M.n, M.n)))[0]
+        K = (Q * np.logspace(0, -3, M.n)) @ Q.T
+        L = np.linalg.cholesky(b)
+        ill.append(0.5 * (L @ K @ L.T + (L @ K @ L.T).T))
+    out["ill"] = np.stack(ill)
+    return out
+
+
+def _spd_query(n_reps, flags, tmp):
+    """The SPD(6) DS query in a C loop at each query point of :func:`spd_queries`."""
+    curve = spd_curve()
+    ds = cd.CurveDS(curve, k_tc=1.0, k_nc=3.0, k_g=8.0, compile=False)
+    d = Path(tmp) / "b_spd6"
+    t0 = time.perf_counter()
+    ev = ds.generate(d, name="b_spd6", flags=flags)
+    build = time.perf_counter() - t0
+    per = {}
+    for key, X in spd_queries(curve).items():
+        per[key] = [_c_loop(d, "b_spd6", ev, x, n_reps, flags) for x in X]
+    allv = np.concatenate([v for v in per.values()])
+    return {"label": "SPD(6) (3 segments)", "manifold": "SPD(6)", "segments": 3,
+            "generate_s": build, "c_source_mb": sum(p.stat().st_size for p in d.glob("*.c")) / 1e6,
+            "c_loop_by_group": {k: [float(t) for t in v] for k, v in per.items()},
+            "spd6_query_us": float(np.median(allv) * 1e6), "spd6_query_max_us": float(np.max(allv) * 1e6)}
 
 
 def add_arguments(p):
@@ -223,6 +281,8 @@ def run(args) -> int:
         for label, ds, xq, x0 in cases:
             print(f"  {label} ...", flush=True)
             rows.append(_measure(label, ds, xq, x0, args.reps, flags, tmp))
+        print("  SPD(6) ...", flush=True)
+        spd = _spd_query(max(args.reps // 10, 200), flags, tmp)
     print(f"\ncdsm bench codegen ({' '.join(flags)}; µs per query unless noted)")
     hdr = (f"{'DS':<24s}{'nodes':>7s}{'C loop':>9s}{'C batch':>9s}{'ctypes':>9s}{'external':>10s}{'VM':>9s}"
            f"{'7×200 [ms]':>12s}{'threads':>9s}")
@@ -259,10 +319,14 @@ def run(args) -> int:
         print(f"S² warm step ≈ {w['warm_step_time'] * 1e9:.0f} ns (of which the global check ≈ {w['check_time'] * 1e9:.0f} ns) "
               f"vs {w['c_rollout_full'] / 1400 * 1e9:.0f} ns with the full projection; 7×200 target ≤ 1 ms: "
               f"{'met' if w['rollout_7x200'] <= 1e-3 else 'NOT met'} from Python ({w['rollout_7x200'] * 1e3:.3f} ms, 1 thread)")
+    print(f"\nSPD(6) DS query in C ({spd['segments']} segments, 15 points on/near/far/κ = 1e3): median "
+          f"{spd['spd6_query_us']:.1f} µs, max {spd['spd6_query_max_us']:.1f} µs (target ≤ 25 µs); "
+          f"generate + gcc {spd['generate_s']:.1f} s, {spd['c_source_mb']:.1f} MB of C")
     meta = {"platform": platform.platform(), "cpus": os.cpu_count(), "casadi": casadi.__version__,
             "python": sys.version.split()[0], "flags": list(flags), "load": os.getloadavg()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps({"meta": meta, "rows": rows}, indent=2))
+    atomic_write_text(out, json.dumps({"meta": meta, "rows": rows, "spd6": spd,
+                                       "spd6_query_us": spd["spd6_query_us"]}, indent=2))
     print(f"wrote {out}")
     return 0
