@@ -41,9 +41,17 @@ Derivatives (first and second, checked against Daleckii–Krein formulas) are ac
 level, including at repeated eigenvalues (S = I, 2I, diag(1, 1, 3)): everything is smooth
 arithmetic (Cholesky with √ of positive pivots, log/exp of scalars, rational iterations).
 
-No eigen-decomposition is used symbolically: Jacobi sweeps give wrong automatic derivatives at
+The maps above use no eigen-decomposition: Jacobi sweeps give wrong automatic derivatives at
 repeated eigenvalues.  Symmetric inputs are symmetrised ``(A + Aᵀ)/2`` first in the symbolic
 path, so derivatives with respect to a full ``n × n`` symbol are symmetric.
+
+For the DS projection (values and hand-written derivatives, no automatic derivative):
+
+* ``eigh_sym(S)``: ``JACOBI_SWEEPS`` = 6 cyclic Jacobi sweeps (7.2k SX nodes at n = 6); logm
+  from it within 1.4e-13 of scipy for κ ≤ 1e4 (6e-10 at 1e6, 3e-10 at 1e8, as the DB logm).
+* ``log_path_derivatives(S, Ṡ)``: φ = ½‖log S‖², dφ/ds and ‖d log S/ds‖² along a path S(s),
+  from one decomposition and the Daleckii–Krein divided differences: correct at repeated
+  eigenvalues (checked against the derivative of ``logm_spd`` and finite differences).
 
 Layer 1 (geometry).
 """
