@@ -200,8 +200,8 @@ PHI_TIE_ULPS = 64
 #: a Newton step of at most this size ends the projection's iteration in MX graphs (SPD(n ≥ 4)):
 #: with superlinear (secant, order ≈ 1.6) or quadratic convergence the iterate is then within
 #: ≪ 1e-12 of the fixed point, and the steps left would move it by less than rounding.  On
-#: the 74 seeded SPD(6) queries of tests/test_spd_projection.py, 6 steps from the grid leave
-#: |Δs| ≤ 2e-11 against 5, 2e-7 against 4: most queries skip one step, some two.
+#: 74 seeded SPD(6) queries (44 of them in tests/data/spd6_ds_reference.npz) six steps from
+#: the grid differ from five by ≤ 2e-11 in s, from four by ≤ 2e-7: most queries skip one or two.
 NEWTON_CONVERGED = 1e-10
 
 
@@ -300,6 +300,7 @@ def ds_function(layout: DSLayout) -> ca.Function:
         objective = None
     else:
         newton, objective = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
+
     def step(s, s_best, phi_best, s_prev, g_prev, lo=lo, hi=hi):
         ph, g, h = newton(s, xs, Ps)
         if phi_best is None:

@@ -11,7 +11,8 @@ second derivative is affordable. That is this layer's own protocol,
   user's manifold with no adapter of its own gets;
 * :class:`SphereProjection` (−x·y, the chordal metric, the closed-form Newton derivatives),
   :class:`SO3Projection` (−|q·q'|), :class:`SE3Projection` (a product-metric stand-in),
-  :class:`SPDProjection` (the Stein divergence; Gauss–Newton steps);
+  :class:`SPDProjection` (the Stein divergence; Gauss–Newton steps and the field's maps from
+  one Jacobi eigen-decomposition with Daleckii–Krein derivatives);
 * :func:`register_projection` (manifold class → adapter class; a subclass inherits its base's
   adapter) and :func:`projection_for` (the adapter of a manifold instance, cached);
 * :func:`has_proximity_metric`, :func:`closed_segment_derivatives` — which of an adapter's
@@ -50,7 +51,9 @@ class ProjectionManifold(Protocol):
     ``sq_dist``, ``dist_residual`` for the Gauss–Newton model, the shapes,
     ``injectivity_radius``, ``symbolic_call_nodes``); the rest is the projection's own. An
     adapter may also have the closed form ``projection_segment_derivatives(x, p, w2, w3, t,
-    inv_len)`` → (φ, dφ/ds, d²φ/ds²) on one segment (see :class:`SphereProjection`).
+    inv_len)`` → (φ, dφ/ds, d²φ/ds²) on one segment (see :class:`SphereProjection`; the third
+    is the Gauss–Newton curvature where ``closed_segment_mode`` is "gauss-newton", see
+    :class:`SPDProjection`), and ``field_maps(x, π, v)`` → (transport(π, x, v), log(x, π)).
     """
 
     manifold: Manifold
