@@ -175,9 +175,9 @@ def _spd_query(n_reps, flags, tmp):
     t0 = time.perf_counter()
     ev = ds.generate(d, name="b_spd6", flags=flags)
     build = time.perf_counter() - t0
-    per = {}
-    for key, X in spd_queries(curve).items():
-        per[key] = [_c_loop(d, "b_spd6", ev, x, n_reps, flags) for x in X]
+    groups = spd_queries(curve)
+    times = iter(_c_loops(d, "b_spd6", ev, np.concatenate(list(groups.values())), n_reps, flags))
+    per = {key: [next(times) for _ in X] for key, X in groups.items()}
     allv = np.concatenate([v for v in per.values()])
     return {"label": "SPD(6) (3 segments)", "manifold": "SPD(6)", "segments": 3,
             "generate_s": build, "c_source_mb": sum(p.stat().st_size for p in d.glob("*.c")) / 1e6,
@@ -193,16 +193,25 @@ def add_arguments(p):
 
 
 def _c_loop(directory, name, ev, x, reps, flags):
+    return _c_loops(directory, name, ev, [x], reps, flags)[0]
+
+
+def _c_loops(directory, name, ev, xs, reps, flags):
+    """Seconds per NAME_f call in a C loop at each point of xs (one driver build, linked with
+    the evaluator's sources)."""
     src = Path(directory) / f"{name}_driver.c"
     src.write_text(_DRIVER.replace("NAME", name))
     exe = Path(directory) / f"{name}_driver"
     subprocess.run(["gcc", *flags, "-o", str(exe), str(src), str(Path(directory) / f"{name}.c"),
                     str(Path(directory) / f"{name}_casadi.c"), "-lm"], check=True, capture_output=True)
     data = Path(directory) / "input.bin"
-    xv = np.asarray(x, float).T.ravel() if np.asarray(x).ndim == 2 else np.asarray(x, float)
-    data.write_bytes(np.concatenate([ev.params, xv]).astype(np.float64).tobytes())
-    out = subprocess.run([str(exe), str(reps), str(data)], check=True, capture_output=True, text=True)
-    return float(out.stdout.split()[0]) * 1e-6
+    out = []
+    for x in xs:
+        xv = np.asarray(x, float).T.ravel() if np.asarray(x).ndim == 2 else np.asarray(x, float)
+        data.write_bytes(np.concatenate([ev.params, xv]).astype(np.float64).tobytes())
+        run = subprocess.run([str(exe), str(reps), str(data)], check=True, capture_output=True, text=True)
+        out.append(float(run.stdout.split()[0]) * 1e-6)
+    return out
 
 
 def _c_rollouts(directory, name, ev, X0, flags, n=200, reps=20):
