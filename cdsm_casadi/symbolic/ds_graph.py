@@ -172,9 +172,13 @@ def _newton_by_segment(layout: DSLayout, ssym, xs, curve, knots, Ps) -> ca.Funct
     c = ca.jtimes(sc, ssym, ca.DM(1.0))
     onehot = segment_onehot(sc, knots, K)
     k0, k1 = ca.dot(onehot, knots[:K]), ca.dot(onehot, knots[1:])
-    phi, g, h = segment_newton(layout)(xs, sc, ca.mtimes(Pm, onehot), ca.mtimes(W2, onehot),
-                                       ca.mtimes(W3, onehot), k0, k1)
-    return ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, c * g, c * c * h])
+    args = (xs, sc, ca.mtimes(Pm, onehot), ca.mtimes(W2, onehot), ca.mtimes(W3, onehot), k0, k1)
+    phi, g, h = segment_newton(layout)(*args)
+    newton = ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, c * g, c * c * h])
+    # φ alone (the last iterate's check): the SX Function of φ keeps only what φ depends on
+    # (on SPD: no curve velocity, no eigenvectors): ≈ 2.5× fewer operations than (φ, g, h)
+    objective = ca.Function("cdsm_objective", [ssym, xs, Ps], [segment_objective(layout)(*args)])
+    return newton, objective
 
 
 #: Two projection iterates whose objectives differ by less than this many ulps of the larger
@@ -191,6 +195,14 @@ def _newton_by_segment(layout: DSLayout, ssym, xs, curve, knots, Ps) -> ca.Funct
 #: 4.4e-5, 9.4e-8, then 4e-13 after a fifth step; up to 5e-7 on Sshape and Spoon). A fifth step
 #: would cost ≈ 11 % more operations per query (4951 → 5480 on S²): not the default.
 PHI_TIE_ULPS = 64
+
+
+#: a Newton step of at most this size ends the projection's iteration in MX graphs (SPD(n ≥ 4)):
+#: with superlinear (secant, order ≈ 1.6) or quadratic convergence the iterate is then within
+#: ≪ 1e-12 of the fixed point, and the steps left would move it by less than rounding.  On
+#: 74 seeded SPD(6) queries (44 of them in tests/data/spd6_ds_reference.npz) six steps from
+#: the grid differ from five by ≤ 2e-11 in s, from four by ≤ 2e-7: most queries skip one or two.
+NEWTON_CONVERGED = 1e-10
 
 
 def phi_tie(a, b):
@@ -210,8 +222,7 @@ def ds_field(layout: DSLayout, X, parts, s, pi, vel):
     k_tc, k_nc, k_g, inv_T = (parts["gains"][i] for i in range(4))
     s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
     zeta = 1 - s_tilde ** k_g
-    prop = M.transport(pi, X, vel)
-    conv = M.log(X, pi)
+    prop, conv = projection_for(M).field_maps(X, pi, vel)
     if not layout.phase_segments:
         rate = inv_T
     else:
@@ -262,7 +273,7 @@ def ds_function(layout: DSLayout) -> ca.Function:
 
     SX, or MX with the matrix kernels as call nodes for large manifolds (:func:`symbol_type`)."""
     M, K, st = layout.manifold, layout.n_ext_segments, layout.settings
-    Mp, proj = layout.projection_manifold, layout.projection_adapter
+    Mp = layout.projection_manifold
     npt = flat_size(M.point_shape)
     sym = symbol_type(layout)
     xs = sym.sym("x", npt)
@@ -270,20 +281,10 @@ def ds_function(layout: DSLayout) -> ca.Function:
     parts = layout.split(Ps)
     X = _shape(xs, M.point_shape)
     curve, knots = parts["curve"], parts["knots"]
-    G = layout.grid_phases_count
     gs = parts["grid_s"]
-    nf = layout.n_features
-    gf = ca.reshape(parts["grid_feat"], nf, G)
-    fx = proj.proximity_features(X)
 
     # 1. grid: nearest sample, ties → largest phase (scan with <=)
-    best = proj.proximity_from_features(fx, gf[:, 0])
-    s0 = gs[0]
-    for k in range(1, G):
-        dk = proj.proximity_from_features(fx, gf[:, k])
-        take = dk <= best
-        best = ca.if_else(take, dk, best)
-        s0 = ca.if_else(take, gs[k], s0)
+    s0 = grid_scan(layout)(xs, gs, parts["grid_feat"])
     # the bracket between the neighbouring samples, from the grid's two spacings (uniform on
     # the curve, uniform on the extension) rather than two more selects per sample
     spacing, h_ext = 1.0 / (st.grid * layout.n_segments), gs[1] - gs[0]
@@ -296,12 +297,11 @@ def ds_function(layout: DSLayout) -> ca.Function:
     if sym is ca.SX:
         gam, _ = eval_extended(M, K, curve, knots, ssym)
         newton = ca.Function("cdsm_newton", [ssym, xs, Ps], list(newton_derivatives(layout, X, gam, ssym)))
+        objective = None
     else:
-        newton = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
-    s = s0
-    s_best, phi_best = s0, None
-    s_prev = g_prev = None
-    for _ in range(n_steps):
+        newton, objective = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
+
+    def step(s, s_best, phi_best, s_prev, g_prev, lo=lo, hi=hi):
         ph, g, h = newton(s, xs, Ps)
         if phi_best is None:
             phi_best = ph
@@ -317,12 +317,30 @@ def ds_function(layout: DSLayout) -> ca.Function:
             ok = ca.fabs(ds_) > 1e-13
             sec = (g - g_prev) / ca.if_else(ok, ds_, 1.0)
             h = ca.if_else(ok * (sec > 0), sec, h)
-        s_prev, g_prev = s, g
         # positive curvature floor: the step goes downhill and is clamped to the bracket
         h_safe = ca.fmax(h, 1e-9 + 0 * h)
-        s = ca.fmin(ca.fmax(s - g / h_safe, lo), hi)
+        return ca.fmin(ca.fmax(s - g / h_safe, lo), hi), s_best, phi_best, s, g
+
+    state = (s0, s0, None, None, None)
+    if sym is ca.MX and n_steps > 2:
+        # once converged (the last step moved s by ≤ NEWTON_CONVERGED) the remaining steps are
+        # skipped, in generated C by a branch: a conditional call of one step as a Function of
+        # the iteration's state (MX graphs only; SX evaluates both sides of every if_else)
+        # (the bracket is an argument, so that the grid scan behind it is not recomputed)
+        z, b = ca.MX.sym("state", 5), ca.MX.sym("bracket", 2)
+        stepped = ca.Function("cdsm_newton_step", [z, b, xs, Ps],
+                              [ca.vertcat(*step(*ca.vertsplit(z), lo=b[0], hi=b[1]))])
+        kept = ca.Function("cdsm_newton_kept", [z, b, xs, Ps], [z])
+        skip = ca.Function.if_else("cdsm_newton_if", kept, stepped)
+    for k in range(n_steps):
+        if sym is ca.MX and k >= 2:
+            done = ca.fabs(state[0] - state[3]) <= NEWTON_CONVERGED
+            state = tuple(ca.vertsplit(skip(done, ca.vertcat(*state), ca.vertcat(lo, hi), xs, Ps)))
+        else:
+            state = step(*state)
+    s, s_best, phi_best = state[:3]
     if n_steps > 0:
-        ph = newton(s, xs, Ps)[0]
+        ph = newton(s, xs, Ps)[0] if objective is None else objective(s, xs, Ps)
         s = ca.if_else(ph <= phi_best + phi_tie(ph, phi_best), s, s_best)
 
     pi, vel = eval_extended(M, K, curve, knots, s)
@@ -333,6 +351,27 @@ def ds_function(layout: DSLayout) -> ca.Function:
     outs = ca.vertsplit(ca.cse(ca.vertcat(ca.vec(f), s_tilde, s, ca.vec(pi))),
                         np.cumsum([0, f.numel(), 1, 1, pi.numel()]).tolist())
     return ca.Function("cdsm_ds", [xs, Ps], outs, ["x", "P"], ["f", "s", "sigma", "pi"])
+
+
+@functools.lru_cache(maxsize=None)
+def grid_scan(layout: DSLayout) -> ca.Function:
+    """SX (x, grid phases, grid features) → the phase of the nearest grid sample by the
+    adapter's proximity (ties → the largest phase: a scan with <=).  One Function, inlined into
+    SX graphs and one call node in MX graphs (where per-sample MX operations and call nodes
+    of the proximity cost more than its arithmetic)."""
+    M, proj = layout.manifold, layout.projection_adapter
+    G, nf = layout.grid_phases_count, layout.n_features
+    xs, gs, gfv = ca.SX.sym("x", flat_size(M.point_shape)), ca.SX.sym("gs", G), ca.SX.sym("gf", nf * G)
+    gf = ca.reshape(gfv, nf, G)
+    fx = proj.proximity_features(_shape(xs, M.point_shape))
+    best = proj.proximity_from_features(fx, gf[:, 0])
+    s0 = gs[0]
+    for k in range(1, G):
+        dk = proj.proximity_from_features(fx, gf[:, k])
+        take = dk <= best
+        best = ca.if_else(take, dk, best)
+        s0 = ca.if_else(take, gs[k], s0)
+    return ca.Function("cdsm_grid_scan", [xs, gs, gfv], [s0], ["x", "grid_s", "grid_feat"], ["s0"])
 
 
 def phase_rate(Js, ph, s):
@@ -433,7 +472,8 @@ def segment_derivatives(layout, X, p, w2, w3, k0, k1, s):
     rounding (tests/test_rollout.py)."""
     M, Mp = layout.manifold, layout.projection_manifold
     mode, _ = layout.settings.resolved(Mp)
-    closed = closed_segment_derivatives(M) if mode == "exact" and Mp == M else None
+    closed = closed_segment_derivatives(M) \
+        if Mp == M and mode == layout.projection_adapter.closed_segment_mode else None
     if closed is not None:
         inv_len = 1 / (k1 - k0)
         return closed(ca.vec(X), p, w2, w3, (s - k0) * inv_len, inv_len)
@@ -445,6 +485,15 @@ def cse_function(name, ins, outs, names_in, names_out):
     outs = ca.vertsplit(ca.cse(ca.vertcat(*[ca.vec(o) for o in outs])),
                         [0] + list(itertools.accumulate(o.numel() for o in outs)))
     return ca.Function(name, ins, outs, names_in, names_out)
+
+
+@functools.lru_cache(maxsize=None)
+def segment_objective(layout) -> ca.Function:
+    """SX (x, s, p, w2, w3, k0, k1) → φ on one segment: the first output of
+    :func:`segment_newton` alone (CasADi keeps only the operations φ depends on)."""
+    f = segment_newton(layout)
+    args = f.sx_in()
+    return ca.Function("cdsm_segment_objective", args, [f.call(args)[0]], f.name_in(), ["phi"])
 
 
 @functools.lru_cache(maxsize=None)
