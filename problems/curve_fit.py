@@ -140,39 +140,9 @@ def _sample_terms(M: Manifold) -> tuple[ca.Function, ca.Function, ca.Function]:
     return f1, f2, f3
 
 
-#: cyclic Jacobi sweeps of the eigen-decompositions in the closed-form Gauss–Newton kernel (values
-#: only: no derivative is taken of a Hessian, and they enter the Hessian alone, so a shortfall
-#: slows IPOPT's steps without moving the optimum). Measured on 3000 random 6 × 6 symmetric
-#: matrices (generic, repeated, clustered to 1e-6, spread ×10, nearly diagonal in reverse order):
-#: ‖V Λ Vᵀ − A‖/‖A‖ and ‖VᵀV − I‖ ≤ 3.6e-15 after 6 sweeps, 1.4e-6 after 5
-JACOBI_SWEEPS = 6
 #: sinh(x)/x by its Taylor series in x² below this x² (first dropped term x¹⁰/11! < 1e-17)
 _SINHC_EPS = 0.02
 _SINHC = [1.0, 1.0 / 6, 1.0 / 120, 1.0 / 5040, 1.0 / 362880]
-
-
-def _jacobi_eigh(A, sweeps: int = JACOBI_SWEEPS):
-    """Eigenvalues λ (list) and eigenvectors V (nested lists, columns) of a symmetric SX matrix,
-    A = V diag(λ) Vᵀ, by cyclic Jacobi rotations (tan 2φ = 2a_kl / (a_kk − a_ll) zeroes a_kl).
-    Smooth in nothing: used for values only."""
-    n = A.shape[0]
-    a = [[A[i, j] for j in range(n)] for i in range(n)]
-    v = [[ca.SX(1.0) if i == j else ca.SX(0.0) for j in range(n)] for i in range(n)]
-    for _ in range(sweeps):
-        for k in range(n - 1):
-            for l in range(k + 1, n):
-                phi = 0.5 * ca.atan2(2.0 * a[k][l], a[k][k] - a[l][l])
-                c, s = ca.cos(phi), ca.sin(phi)
-                for i in range(n):        # A ← A R, V ← V R  (R: the rotation in the (k, l) plane)
-                    aik, ail = a[i][k], a[i][l]
-                    a[i][k], a[i][l] = c * aik + s * ail, c * ail - s * aik
-                    vik, vil = v[i][k], v[i][l]
-                    v[i][k], v[i][l] = c * vik + s * vil, c * vil - s * vik
-                for j in range(n):        # A ← Rᵀ A
-                    akj, alj = a[k][j], a[l][j]
-                    a[k][j], a[l][j] = c * akj + s * alj, c * alj - s * akj
-                a[k][l] = a[l][k] = ca.SX(0.0)
-    return [a[i][i] for i in range(n)], v
 
 
 def _sinhc_half(d):
@@ -198,7 +168,7 @@ def _spd_gauss_newton(M: SPD) -> ca.Function:
     T = Wᵀ T̂, dS = T (F⁻¹ dy F⁻ᵀ) Tᵀ and D log(S)[dS] = Ψ ∘ (Wᵀ dS W), Ψ_kl = (ℓ_k − ℓ_l)/(μ_k − μ_l)
     = e^{−(ℓ_k+ℓ_l)/2} / (sinh(δ'/2)/(δ'/2)), ℓ = log μ, δ' = ℓ_k − ℓ_l. ‖r‖ is the Frobenius norm,
     which the orthogonal change of basis keeps. The eigen-decompositions are cyclic Jacobi sweeps
-    (:func:`_jacobi_eigh`); they enter the Hessian only, never the objective or its gradient.
+    (:func:`cdsm_casadi.geometry.linalg.eigh_sym`, values only); they enter the Hessian only, never the objective or its gradient.
     """
     n = M.n
     npt = n * n
@@ -210,8 +180,7 @@ def _spd_gauss_newton(M: SPD) -> ca.Function:
     U = _shape(a * th[npt:2 * npt] + b * th[2 * npt:], (n, n))
     Xd = _shape(x, (n, n))
     Lp = la.cholesky(0.5 * (P + P.T))
-    lam, V = _jacobi_eigh(la.whiten(Lp, U))
-    Vm = ca.horzcat(*[ca.vertcat(*[V[i][k] for i in range(n)]) for k in range(n)])
+    lam, Vm = la.eigh_sym(la.whiten(Lp, U))
     Q = ca.mtimes(Vm.T, la.solve_lower(Lp, ca.SX.eye(n)))
     pairs = [(k, l) for k in range(n) for l in range(k, n)]      # the dim = n(n+1)/2 coordinates
     sig, psi = ca.SX(n, n), ca.SX(n, n)
@@ -220,10 +189,10 @@ def _spd_gauss_newton(M: SPD) -> ca.Function:
         sig[k, l] = sig[l, k] = s_kl
         psi[k, l] = psi[l, k] = ca.cosh(0.5 * (lam[k] - lam[l])) - 0.5 * (lam[k] + lam[l]) * s_kl
     That = la.solve_lower(la.cholesky(0.5 * (Xd + Xd.T)),
-                          ca.mtimes(ca.mtimes(Lp, Vm), ca.diag(ca.exp(0.5 * ca.vertcat(*lam)))))
-    mu, Wv = _jacobi_eigh(ca.mtimes(That, That.T))
-    T = ca.mtimes(ca.horzcat(*[ca.vertcat(*[Wv[i][k] for i in range(n)]) for k in range(n)]).T, That)
-    ell = [ca.log(m) for m in mu]
+                          ca.mtimes(ca.mtimes(Lp, Vm), ca.diag(ca.exp(0.5 * lam))))
+    mu, Wv = la.eigh_sym(ca.mtimes(That, That.T))
+    T = ca.mtimes(Wv.T, That)
+    ell = [ca.log(mu[k]) for k in range(n)]
     scale = []          # ω_kl Ψ_kl (ω = √2 off the diagonal: ‖c‖² = ‖matrix‖²_F)
     for k, l in pairs:
         om = 1.0 if k == l else np.sqrt(2.0)

@@ -329,11 +329,16 @@ class SPDProjection(ManifoldProjection):
 def _spd_field_function(n: int) -> ca.Function:
     """SX (X, π, V) → (transport(π, X, V), log(X, π)) on SPD(n) (see SPDProjection.field_maps)."""
     X, Pi, V = (ca.SX.sym(k, n, n) for k in ("X", "pi", "V"))
-    L, dinv, _ = la._sx_chol(la._sx_sym(X))
-    w, U = la._sx_jacobi_eigh(la._sx_whiten(L, dinv, la._sx_sym(Pi)))
-    conv = la._sx_unwhiten(L, la._sx_eig_fn(w, U, ca.log))
-    root_inv = la._sx_eig_fn(w, U, lambda lam: 1.0 / ca.sqrt(lam))
-    prop = la._sx_unwhiten(L, la._sym_congruence(root_inv, la._sx_whiten(L, dinv, la._sx_sym(V))))
+    L = la.cholesky(0.5 * (X + X.T))
+    w, U = la.eigh_sym(la.whiten(L, Pi))            # L⁻¹ π L⁻ᵀ = U diag(w) Uᵀ
+
+    def eig_fn(fn):
+        return ca.mtimes([U, ca.diag(ca.vertcat(*[fn(w[k]) for k in range(n)])), U.T])
+
+    conv = ca.mtimes([L, eig_fn(ca.log), L.T])
+    root_inv = eig_fn(lambda lam: 1.0 / ca.sqrt(lam))
+    prop = ca.mtimes([L, root_inv, la.whiten(L, V), root_inv, L.T])
+    conv, prop = 0.5 * (conv + conv.T), 0.5 * (prop + prop.T)
     return ca.Function(f"spd{n}_field_maps", [X, Pi, V], [prop, conv], ["X", "pi", "V"],
                        ["transport", "log"])
 
