@@ -6,12 +6,23 @@ NLP with the same structure reuses the library across processes.  Directory:
 ``.NAME_KEY.so.<owner tag>.tmp`` and renamed into place; one that a killed run left is removed by
 the next process that uses the cache (:mod:`cdsm_casadi.core.debris`).
 
+A library can also be built from pieces (:func:`compile_objects`, :func:`link_cached`): one C
+file per piece, each with its own flags, compiled to a cached object file by its own compiler
+process (as many at once as there are CPUs), then linked (≈ 0.1 s). Objects are cached by the
+SHA-256 of their source, flags and compiler, and written to ``.NAME_KEY.o.<owner tag>.tmp``
+first, so several processes building the same library at once each see a whole object or none.
+:func:`renamed_object` gives an object whose exported symbols carry another prefix (binutils'
+``objcopy``), so one compile serves libraries of several names.
+
 Layer 0 (foundation): compiles any CasADi Functions; used by the fitting NLP (layer 2) and the DS runtime (layer 4) alike.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import os
+import shutil
+import subprocess
 import tempfile
 import threading
 from pathlib import Path
@@ -21,11 +32,12 @@ import casadi as ca
 import numpy as np
 
 from ._io import atomic_write_bytes
-from .codegen_util import CompilerNotFoundError, compile_c, find_compiler
+from .codegen_util import CompilerNotFoundError, compile_c, compile_object, find_compiler, link_shared
 from .debris import TAG_PATTERN, owner_tag, remove_stale_once
 
-#: the temporary libraries of :func:`compile_cached` (the owner tag as the group ``tag``)
-TEMP_PATTERN = rf"\.[A-Za-z0-9_]+_[0-9a-f]{{20}}\.so\.(?P<tag>{TAG_PATTERN})\.tmp"
+#: the temporary libraries and objects of :func:`compile_cached`, :func:`compile_objects`,
+#: :func:`link_cached` and :func:`renamed_object` (the owner tag as the group ``tag``)
+TEMP_PATTERN = rf"\.[A-Za-z0-9_]+_[0-9a-f]{{20}}\.(?:so|o)\.(?P<tag>{TAG_PATTERN})\.tmp(?:\.c|\.syms)?"
 
 
 def cache_dir() -> Path:
@@ -69,6 +81,117 @@ def compile_cached(functions: Sequence[ca.Function], name: str,
     out = {f.name(): ca.external(f.name(), str(lib)) for f in functions}
     out["_library"] = str(lib)
     return out
+
+
+def _key(*parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(p if isinstance(p, bytes) else str(p).encode())
+        h.update(b"\0")
+    return h.hexdigest()[:20]
+
+
+def _cache() -> Path:
+    folder = cache_dir()
+    remove_stale_once(folder, TEMP_PATTERN)      # what killed builds left
+    return folder
+
+
+def _publish(make, target: Path) -> None:
+    """``make(tmp)`` writes a file; it is renamed to ``target`` (atomic: a concurrent builder sees
+    the whole file or none)."""
+    tmp = target.with_name(f".{target.name}.{owner_tag()}.tmp")
+    try:
+        make(tmp)
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def compile_objects(pieces: Sequence[tuple[str, str, Sequence[str]]],
+                    werror: bool = False) -> tuple[list[Path], int]:
+    """Compile C pieces to cached object files, several compilers at once; returns (their paths,
+    how many were compiled: the others were in the cache).
+
+    ``pieces``: ``(stem, C source text, flags)`` each (``stem``: a C identifier naming the file;
+    a source may ``#include`` system headers only). Pieces not yet in the cache are compiled in
+    parallel, one compiler process each, at most ``os.cpu_count()`` at a time, the longest source
+    first. Raises ``CompilerNotFoundError`` without a compiler and ``CompilationError`` (with the
+    compiler's message) for a piece that fails. Thread- and process-safe (atomic renames).
+    """
+    cc = find_compiler()
+    if cc is None:
+        raise CompilerNotFoundError("no C compiler found (set $CC or install gcc)")
+    folder = _cache()
+    out, todo = [], []
+    for stem, text, flags in pieces:
+        obj = folder / f"{stem}_{_key(text, ' '.join(flags), werror, cc)}.o"
+        out.append(obj)
+        if not obj.exists():
+            todo.append((text, tuple(flags), obj))
+
+    def build(job):
+        text, flags, obj = job
+        src = obj.with_name(f".{obj.name}.{owner_tag()}.tmp.c")     # this thread's own
+        try:
+            src.write_text(text)
+            _publish(lambda tmp: compile_object(src, tmp, flags=flags, werror=werror, compiler=cc), obj)
+        finally:
+            src.unlink(missing_ok=True)
+
+    todo.sort(key=lambda j: -len(j[0]))
+    if len(todo) == 1:
+        build(todo[0])
+    elif todo:
+        with concurrent.futures.ThreadPoolExecutor(min(len(todo), os.cpu_count() or 1)) as pool:
+            for f in [pool.submit(build, j) for j in todo]:
+                f.result()          # the first failure, after every compiler has finished
+    return out, len(todo)
+
+
+def link_cached(objects: Sequence[Path], stem: str, flags: Sequence[str] = ()) -> Path:
+    """The shared library linked from ``objects`` (:func:`compile_objects`, :func:`renamed_object`)
+    with the linker ``flags``, cached (key: the objects' names, which carry their own keys, and the
+    flags). Returns its path."""
+    cc = find_compiler()
+    if cc is None:
+        raise CompilerNotFoundError("no C compiler found (set $CC or install gcc)")
+    lib = _cache() / f"{stem}_{_key(*[Path(o).name for o in objects], ' '.join(flags), cc)}.so"
+    if not lib.exists():
+        _publish(lambda tmp: link_shared(objects, tmp, flags, compiler=cc), lib)
+    return lib
+
+
+def renamed_object(obj: Path, old: str, new: str) -> Path | None:
+    """``obj`` with every exported symbol ``<old>_…`` renamed ``<new>_…`` (cached); None when
+    binutils' ``nm``/``objcopy`` are missing or the object exports a symbol without that prefix."""
+    nm, objcopy = shutil.which("nm"), shutil.which("objcopy")
+    if nm is None or objcopy is None:
+        return None
+    target = _cache() / f"{new}_{_key(Path(obj).name, old, new)}.o"
+    if target.exists():
+        return target
+    proc = subprocess.run([nm, "-g", "--defined-only", "-P", str(obj)], capture_output=True, text=True)
+    names = [line.split()[0] for line in proc.stdout.splitlines() if line.strip()]
+    if proc.returncode != 0 or not names or any(not n.startswith(old + "_") for n in names):
+        return None
+    table = "".join(f"{n} {new}{n[len(old):]}\n" for n in names)
+
+    def make(tmp):
+        mapping = tmp.with_name(tmp.name + ".syms")
+        try:
+            mapping.write_text(table)
+            r = subprocess.run([objcopy, f"--redefine-syms={mapping}", str(obj), str(tmp)],
+                               capture_output=True, text=True)
+            if r.returncode != 0:
+                raise RuntimeError(f"objcopy failed on {obj}: {r.stderr.strip()}")
+        finally:
+            mapping.unlink(missing_ok=True)
+    try:
+        _publish(make, target)
+    except RuntimeError:
+        return None
+    return target
 
 
 class BufferedFunction:

@@ -37,6 +37,8 @@ __all__ = [
     "CompilationError",
     "generate_c",
     "compile_c",
+    "compile_object",
+    "link_shared",
     "compile_function",
     "load_external",
     "batch_to_casadi",
@@ -136,6 +138,42 @@ def compile_c(c_path, so_path=None, flags: Sequence[str] = ("-O2",), werror: boo
             f"compiling {', '.join(map(str, sources))} failed (exit {proc.returncode})\n"
             f"command: {' '.join(cmd)}\n{proc.stderr.strip()}")
     return so_path
+
+
+def _run(cmd, what: str) -> None:
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise CompilationError(f"{what} failed (exit {proc.returncode})\ncommand: {' '.join(cmd)}\n"
+                               f"{proc.stderr.strip()}")
+
+
+def _compiler(compiler: str | None) -> str:
+    exe = find_compiler(compiler)
+    if exe is None:
+        raise CompilerNotFoundError(
+            f"C compiler {show(compiler or os.environ.get('CC') or 'gcc')} not found on PATH; it is needed "
+            f"to compile generated CasADi code (Debian/Ubuntu: apt-get install gcc)")
+    return exe
+
+
+def compile_object(c_path, o_path, flags: Sequence[str] = ("-O2",), werror: bool = False,
+                   compiler: str | None = None) -> Path:
+    """Compile one C file into a position-independent object file (``-c -fPIC``); return its path.
+
+    Objects compiled separately (each with its own flags, several compilers at once) are joined
+    by :func:`link_shared`. Raises as :func:`compile_c`."""
+    cmd = [_compiler(compiler), *flags, *(["-Wall", "-Werror"] if werror else []), "-c", "-fPIC",
+           "-o", str(o_path), str(c_path)]
+    _run(cmd, f"compiling {c_path}")
+    return Path(o_path)
+
+
+def link_shared(objects: Sequence, so_path, flags: Sequence[str] = (), compiler: str | None = None) -> Path:
+    """Link object files (:func:`compile_object`) into a shared object; ``flags``: linker flags
+    (e.g. ``-pthread``, ``-Wl,-Bsymbolic``). Raises as :func:`compile_c`."""
+    cmd = [_compiler(compiler), "-shared", *flags, "-o", str(so_path), *map(str, objects), "-lm"]
+    _run(cmd, f"linking {so_path}")
+    return Path(so_path)
 
 
 def compile_function(fun: FunctionOrList, directory, name: str | None = None,

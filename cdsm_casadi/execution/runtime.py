@@ -1,30 +1,27 @@
 """In-process execution of the DS graph (layer 4): compiled functions and the rollout driver.
 
-:func:`compiled` turns a layout's symbolic Functions (:mod:`cdsm_casadi.symbolic.ds_graph`) and the
-warm rollout's per-step Functions and C loop (:mod:`cdsm_casadi.symbolic.rollout`) into callables:
-one shared library per layout, compiled and cached on disk (:mod:`cdsm_casadi.core._build`), or
-CasADi's virtual machine when no C compiler is found. :class:`Driver` calls that library's
-warm-started rollout loop through ctypes, one set of work arrays per thread.
+:func:`compiled` turns a layout's library into callables: the library is the layout's generated
+evaluator library (:func:`cdsm_casadi.execution.codegen.library`, compiled once and cached on disk:
+the in-process DS and a deployed evaluator of the same layout share one compile), or CasADi's
+virtual machine when no C compiler is found. :class:`Driver` calls that library's warm-started
+rollout loop through ctypes, one set of work arrays per thread.
 
 It consumes the DS layer through its public interface only; C generation for deployment
-(:mod:`cdsm_casadi.execution.codegen`) is its sibling and neither imports the other.
-:class:`cdsm_casadi.extensions.ds.CurveDS` is the user object on top of both.
+(:mod:`cdsm_casadi.execution.codegen`) is its sibling and neither imports the other (the library
+path comes in as an argument). :class:`cdsm_casadi.extensions.ds.CurveDS` is the user object on top
+of both.
 """
 from __future__ import annotations
 
 import ctypes as C
 import functools
 import threading
-import warnings
 
 import casadi as ca
 import numpy as np
 
-from ..core._build import compile_cached
-from ..core.codegen_util import CompilerNotFoundError
 from ..curves.curve import flat_size
-from ..symbolic.ds_graph import DSLayout, ds_function, renamed, step_function
-from ..symbolic.rollout import driver_source, threads_source, warm_functions, warm_names
+from ..symbolic.ds_graph import DSLayout, ds_function, step_function
 
 
 BATCH = 8        # points per call of the batch function (inputs are padded)
@@ -33,20 +30,21 @@ BLOCK = 25       # rollout steps per call of the rollout function
 
 class Driver:
     """The compiled warm-started rollout loop (:mod:`cdsm_casadi.symbolic.rollout`) through ctypes; a
-    batch over several threads is split in C (POSIX threads), one set of work arrays each."""
+    batch over several threads is split in C (POSIX threads), one set of work arrays each.
+    ``prefix``: the loop's symbol prefix in the library (``<prefix>rollout_batch``, …)."""
 
-    def __init__(self, lib_path: str, threads: int):
+    def __init__(self, lib_path: str, threads: int, prefix: str = "cdsm_drv_"):
         self._C = C
         lib = C.CDLL(lib_path)
-        self._batch = lib.cdsm_drv_rollout_batch
+        self._batch = getattr(lib, f"{prefix}rollout_batch")
         self._batch.restype = C.c_int
         vp = C.c_void_p      # every pointer goes in as an address (int): the cheapest ctypes call
         self._batch.argtypes = [C.c_int, vp, vp, C.c_double, C.c_int, C.c_int, vp, vp, vp, vp, vp, vp]
-        self._batch_threads = lib.cdsm_drv_rollout_batch_threads
+        self._batch_threads = getattr(lib, f"{prefix}rollout_batch_threads")
         self._batch_threads.restype = C.c_int
         self._batch_threads.argtypes = [C.c_int] + self._batch.argtypes
         sizes = [C.c_longlong() for _ in range(4)]
-        lib.cdsm_drv_work_sizes(*[C.byref(v) for v in sizes])
+        getattr(lib, f"{prefix}work_sizes")(*[C.byref(v) for v in sizes])
         self._sizes = tuple(max(int(v.value), 1) for v in sizes)
         self._lib = lib        # keep the library loaded with the handles
         self._work = [self._new_work() for _ in range(max(1, threads))]
@@ -94,16 +92,22 @@ class Driver:
 
 
 @functools.lru_cache(maxsize=None)
-def compiled(layout: DSLayout, compile_c: bool):
-    """{'single', 'batch', 'step_block'} Functions for a layout (compiled and cached on disk),
-    plus 'driver': the path of the library with the warm-started rollout loop (None in the VM)."""
+def compiled(layout: DSLayout, library: str | None = None, prefix: str = "cdsm_ds"):
+    """{'single', 'batch', 'step_block'} Functions for a layout, plus 'driver': the path of the
+    library with the warm-started rollout loop (None in the VM).
+
+    ``library``: the layout's evaluator library (:func:`cdsm_casadi.execution.codegen.library`:
+    the same compiled library a generated evaluator of this layout is, its symbols prefixed
+    ``prefix``): 'single' and 'batch' are its ``<prefix>_eval`` and ``<prefix>_batch``, the
+    driver its ``<prefix>_warm_rollout_batch`` (and ``…_threads``). None: every Function in
+    CasADi's virtual machine. 'step_block' (BATCH starts, BLOCK full-projection steps) runs in
+    the VM either way: only a DS without the compiled loop uses it.
+    """
     ds = ds_function(layout)
     step = step_function(layout)
     npt = flat_size(layout.manifold.point_shape)
     xs = ca.MX.sym("X", npt, BATCH)
     Ps = ca.MX.sym("P", layout.size)
-    outs = ds.map("cdsm_ds_map", "serial", BATCH, [1], []).call([xs, Ps])
-    batch = ca.Function("cdsm_ds_batch", [xs, Ps], outs, ["X", "P"], ["F", "S", "SIGMA", "PI"])
     dt = ca.MX.sym("dt")
     x1 = ca.MX.sym("x0", npt)
     traj, xk = [], x1
@@ -114,26 +118,12 @@ def compiled(layout: DSLayout, compile_c: bool):
     blocks = roll1.map("cdsm_roll_map", "serial", BATCH, [1, 2], [])
     step_block = ca.Function("cdsm_rollout_block", [xs, Ps, dt], [blocks(xs, Ps, dt)],
                              ["X0", "P", "dt"], ["X"])
-    funcs = {"single": ds, "batch": batch, "step_block": step_block}
-    if not compile_c:
-        return {**funcs, "driver": None}
-    warm = warm_functions(layout)
-    drv = [renamed(step, "cdsm_drv_cold")] + [renamed(warm[k], f"cdsm_drv_{k}") for k in warm_names(layout)]
-    try:
-        # gcc -O2 on the largest graphs (SPD) costs minutes for little gain: -O1 there;
-        # -Bsymbolic: the loop calls this library's functions even where another DS library
-        # with the same symbol names is loaded
-        # (MX graphs of SPD(n ≥ 4): ≈ 130k lines of kernels, gcc -O1 18 s, -O3 30 s for SPD(6));
-        # -fno-semantic-interposition: the loop's calls of the step kernels in the same file
-        # are direct (S² 7 × 200 rollout 0.39 → 0.35 ms, same code otherwise)
-        flags = ("-O3", "-fno-semantic-interposition", "-fno-math-errno") if ds.is_a("SXFunction") and ds.n_nodes() < 50_000 else ("-O1",)
-        lib = compile_cached(list(funcs.values()) + drv, f"cdsm_ds_{type(layout.manifold).__name__}",
-                             flags=flags + ("-pthread", "-Wl,-Bsymbolic"),
-                             extra_source=driver_source(layout, "cdsm_drv_", "cdsm_drv_")
-                             + threads_source(layout, "cdsm_drv_"))
-    except CompilerNotFoundError:
-        warnings.warn("no C compiler found: the DS is evaluated by CasADi's virtual machine "
-                      "(slower); install gcc for compiled evaluation")
-        return {**funcs, "driver": None}
-    path = lib.pop("_library")
-    return {**{k: lib[f.name()] for k, f in funcs.items()}, "driver": path}
+    if library is None:
+        outs = ds.map("cdsm_ds_map", "serial", BATCH, [1], []).call([xs, Ps])
+        batch = ca.Function("cdsm_ds_batch", [xs, Ps], outs, ["X", "P"], ["F", "S", "SIGMA", "PI"])
+        return {"single": ds, "batch": batch, "step_block": step_block, "driver": None}
+    batch = ca.external(f"{prefix}_batch", library)
+    if batch.size2_in(0) != BATCH * 1 or batch.size1_in(0) != npt:
+        raise RuntimeError(f"{library}: {prefix}_batch takes {batch.size_in(0)} points, not ({npt}, {BATCH})")
+    return {"single": ca.external(f"{prefix}_eval", library), "batch": batch, "step_block": step_block,
+            "driver": (library, f"{prefix}_warm_")}

@@ -35,11 +35,13 @@ Layer 6 (extensions): :class:`CurveDS` is the user object over the symbolic DS (
 from __future__ import annotations
 
 import math
+import warnings
 
 import casadi as ca
 import numpy as np
 
 from ..core._build import BufferedFunction
+from ..core.codegen_util import CompilerNotFoundError
 from ..core.messages import show
 from ..execution import codegen
 from ..core._layout import POINT_TOL  # noqa: F401 (documented here)
@@ -53,6 +55,17 @@ from ..evaluators.evaluator import load_evaluator
 from ..execution.runtime import BATCH, BLOCK, Driver, compiled  # noqa: F401
 from ..geometry.manifolds import Manifold
 from ..symbolic.ds_graph import EXTENSION_RAMP, DSLayout, ProjectionSettings, ds_function, prepare_function  # noqa: F401
+
+
+def _library(layout) -> str | None:
+    """The layout's compiled library (the evaluator library :func:`codegen.library`, cached), or
+    None (with a warning) where there is no C compiler: CasADi's VM then."""
+    try:
+        return codegen.library(layout, BATCH)
+    except CompilerNotFoundError:
+        warnings.warn("no C compiler found: the DS is evaluated by CasADi's virtual machine "
+                      "(slower); install gcc for compiled evaluation")
+        return None
 
 
 def _check_projection_manifold(M: Manifold, Mp) -> Manifold:
@@ -139,8 +152,9 @@ class CurveDS:
         self._pshape = tuple(self.manifold.point_shape)
         self._vshape = self._pshape if len(self._pshape) == 1 else None   # ds(x)'s fast path
         self._params = self.parameters()
-        self._funcs = compiled(self.layout, compile)
-        self._driver = Driver(self._funcs["driver"], 1) if self._funcs["driver"] else None
+        self._funcs = compiled(self.layout, _library(self.layout) if compile else None, codegen.PREFIX)
+        drv = self._funcs["driver"]          # (library, the loop's symbol prefix), or None
+        self._driver = Driver(drv[0], 1, drv[1]) if drv else None
         # P stays in the buffers (input 1 of each function)
         self._single, self._batch, self._block = (BufferedFunction(self._funcs[k], {1: self._params})
                                                   for k in ("single", "batch", "step_block"))
@@ -331,7 +345,7 @@ class CurveDS:
                 done += take
 
     # -- code generation ----------------------------------------------------------------
-    def generate(self, directory, name: str = "cdsm_ds", flags=("-O3",), werror: bool = False):
+    def generate(self, directory, name: str = "cdsm_ds", flags=None, werror: bool = False):
         """Write and compile a C evaluator of this DS (see :mod:`cdsm_casadi.execution.codegen`); returns
         an evaluator loaded from it (ctypes; the CasADi fallback when there is no compiler)."""
         out = codegen.generate(self, directory, name=name, flags=flags, werror=werror)

@@ -47,6 +47,7 @@ import os
 import re
 import shutil
 import time
+import warnings
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -60,7 +61,8 @@ from ..core.progress import Steps
 from ..curves.curve import curve_from_file_dict
 from ..curves.fitting import fit_curve
 from ..evaluators.evaluator import load_evaluator
-from ..execution.codegen import generate
+from ..core.codegen_util import find_compiler
+from ..execution.codegen import build_library, copy_library, generate, piece_flags
 from ..extensions.ds import CurveDS
 from ..geometry.manifolds import SO3
 from .rosbag import is_bag, read_bag
@@ -74,7 +76,6 @@ from .skill_common import MAX_START_EXTENSION, base_info, new_staging, start_ext
 from .skill_common import (FLAGS, N_ROLLOUTS, P_TOL, PERTURBATION, SKILL_FORMAT, SKILL_VERSION, Skill,  # noqa: F401
                            SkillError, perturbed_starts, skill_sha256)
 from .skill_common import check_params as _check_params
-from .skill_common import compile_cached as _compile_cached
 from .skill_common import is_skill as _is_skill
 from .skill_common import publish as _publish
 from .skill_common import read_json as _json
@@ -236,8 +237,8 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
         curve.save(staging / "curve.json")
         built = None
         if evaluator:
-            steps.run("generating the C evaluator", generate, ds, staging, name=name, flags=FLAGS, compile=False)
-            built = _compile_cached(staging, name, steps)
+            steps.run("generating the C evaluator", generate, ds, staging, name=name, compile=False)
+            built = _build_evaluator(ds, staging, name, steps)
             # P for C programs: the manifest's "params", one number per line (NAME_param_size() of
             # them), then the trailer with their count and CRC-32 (NAME_read_params checks it);
             # NAME_params.h: the same CRC-32 as a macro, for a program that pins this fit
@@ -257,7 +258,7 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
             "evaluator": None if not evaluator else {
                 "name": name, "manifest": f"{name}.json", "library": f"lib{name}.so", "build": built,
                 "params": f"{name}_params.txt", "params_header": f"{name}_params.h",
-                "flags": list(FLAGS)},
+                "flags": list(piece_flags(ds.layout)["kernels"])},
         })
         if report:
             steps.run("writing report.html", write_report, staging / "report.html", info, curve, ds, rec,
@@ -277,6 +278,20 @@ def fit_skill(inputs, manifold: str, out, *, segments: int = DEFAULT_SEGMENTS,
               + (", report.html" if report else "") + f") in {time.perf_counter() - t_all:.2f} s; "
               f"mean residual {fit['residual_mean']:.3g}, rollouts end {max(final):.2g} from the goal")
     return Skill(out, ds, curve, rec, info)
+
+
+def _build_evaluator(ds: CurveDS, folder: Path, name: str, steps: Steps) -> str:
+    """lib<name>.so into ``folder``: the in-process DS's compiled library (the same pieces, renamed
+    for ``name``; :func:`cdsm_casadi.execution.codegen.build_library`), linked from the compile
+    cache. Returns "cached" (nothing compiled), "compiled" or "no compiler"."""
+    if find_compiler() is None:
+        warnings.warn("fit_skill: no C compiler found; the skill has the C sources only and "
+                      "load_skill(..., evaluator=True) falls back to CasADi")
+        return "no compiler"
+    lib, n = steps.run("linking the C evaluator (the DS's compiled kernels, from the cache)", build_library,
+                       ds, name)
+    copy_library(lib, folder / f"lib{name}.so")
+    return "compiled" if n else "cached"
 
 
 def _read_bags(bags, manifold, **kw) -> Recordings:
