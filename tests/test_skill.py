@@ -885,7 +885,7 @@ def _children(pid: int) -> list[int]:
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
 def test_kill_9_during_the_compile_leaves_debris_the_next_fit_removes(r2_skill, tmp_path):
     """A fit killed with SIGKILL while gcc compiles its evaluator leaves its staging folder (and the
-    compile cache its temporary library); the next fit removes exactly those, and nothing of a
+    compile cache its temporary object); the next fit removes exactly those, and nothing of a
     process that still runs, of this process's other threads, of another host (unless a day old),
     or with a name that only looks alike."""
     import os
@@ -898,8 +898,8 @@ def test_kill_9_during_the_compile_leaves_debris_the_next_fit_removes(r2_skill, 
         pytest.skip("no C compiler")
     src = r2_skill[1]
     out = tmp_path / "skill"
-    name = f"kill{secrets.token_hex(4)}"          # sources of their own: the compile cache misses
-    cache = cache_dir() / "skills"
+    name = f"kill{secrets.token_hex(4)}"          # a C API of its own: the compile cache misses
+    cache = cache_dir()
     script = tmp_path / "fit.py"
     script.write_text(FIT_SCRIPT)
     sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(300)"])
@@ -907,7 +907,7 @@ def test_kill_9_during_the_compile_leaves_debris_the_next_fit_removes(r2_skill, 
         proc = subprocess.Popen([sys.executable, str(script), str(src), str(out), name], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         for line in proc.stdout:
-            if line.startswith("compiling the C evaluator"):
+            if line.startswith("building the C evaluator"):
                 break
         else:
             pytest.fail(f"the fit never reached the compile: {proc.stderr.read()}")
@@ -926,10 +926,10 @@ def test_kill_9_during_the_compile_leaves_debris_the_next_fit_removes(r2_skill, 
         dead = staged[0].name.split(".staging-", 1)[1]
         host, pid = dead.split("-")[:2]
         assert int(pid) == proc.pid
-        tmps = list(cache.glob(f".lib{name}_*.so.{dead}.tmp"))
-        if not tmps:     # gcc died with its parent's pipes before writing: the same debris, made by hand
-            tmps = [cache / f".lib{name}_{'0' * 24}.so.{dead}.tmp"]
-            tmps[0].write_bytes(b"\x7fELF half")
+        tmps = list(cache.glob(f".{name}_api_*.o.{dead}.tmp*"))       # the source and maybe the object
+        if not any(t.suffix == ".tmp" for t in tmps):     # gcc died with its parent's pipes before
+            tmps.append(cache / f".{name}_api_{'0' * 20}.o.{dead}.tmp")      # writing: the same debris, by hand
+            tmps[-1].write_bytes(b"\x7fELF half")
 
         live = f"{host}-{sleeper.pid}-{process_start(sleeper.pid)}-7"
         reused = f"{host}-{sleeper.pid}-{process_start(sleeper.pid) + 1}-7"     # that PID, another start
@@ -943,7 +943,7 @@ def test_kill_9_during_the_compile_leaves_debris_the_next_fit_removes(r2_skill, 
             (tmp_path / n / "x").write_text("x")
         old = time.time() - 2 * 24 * 3600
         os.utime(tmp_path / ".skill.old-otherhost9-2-2-2", (old, old))
-        live_tmp = cache / f".lib{name}_{'1' * 24}.so.{live}.tmp"
+        live_tmp = cache / f".{name}_api_{'1' * 20}.o.{live}.tmp"
         live_tmp.write_bytes(b"in use")
 
         # the next run: a new process, to the end
@@ -962,7 +962,7 @@ def test_kill_9_during_the_compile_leaves_debris_the_next_fit_removes(r2_skill, 
     finally:
         sleeper.kill()
         sleeper.wait()
-        for f in cache.glob(f"*lib{name}_*"):
+        for f in [*cache.glob(f"*lib{name}_*"), *cache.glob(f"*{name}_*.o*")]:
             f.unlink()
 
 

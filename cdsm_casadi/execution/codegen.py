@@ -84,7 +84,7 @@ BATCH = 8
 #: docs/deploy.md "Build"): the query and rollout kernels (NAME_eval, NAME_batch, NAME_step; the
 #: warm-start functions; the C API with the rollout loop): -O3 (-O1 queries 9 % slower, -O2 as
 #: -O3); -fno-math-errno: sqrt inlined (the same results: no errno to set)
-HOT_FLAGS = ("-O3", "-fno-math-errno")
+HOT_FLAGS = ("-O3", "-fno-semantic-interposition", "-fno-math-errno")
 #: NAME_prepare_casadi (curve → P, once per curve: 57k lines of C, 4× the query's): -O0 compiles in
 #: a third of -O1's time (3.4 s against 8.9 s) and costs ≈ 0.1 ms a call (-O1: 0.02 ms)
 PREPARE_FLAGS = ("-O0",)

@@ -288,8 +288,8 @@ def _build_evaluator(ds: CurveDS, folder: Path, name: str, steps: Steps) -> str:
         warnings.warn("fit_skill: no C compiler found; the skill has the C sources only and "
                       "load_skill(..., evaluator=True) falls back to CasADi")
         return "no compiler"
-    lib, n = steps.run("linking the C evaluator (the DS's compiled kernels, from the cache)", build_library,
-                       ds, name)
+    lib, n = steps.run("building the C evaluator (the DS's compiled kernels, linked from the cache)",
+                       build_library, ds, name)
     copy_library(lib, folder / f"lib{name}.so")
     return "compiled" if n else "cached"
 
