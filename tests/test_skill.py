@@ -926,8 +926,8 @@ def test_kill_9_during_the_compile_leaves_debris_the_next_fit_removes(r2_skill, 
         dead = staged[0].name.split(".staging-", 1)[1]
         host, pid = dead.split("-")[:2]
         assert int(pid) == proc.pid
-        tmps = list(cache.glob(f".{name}_api_*.o.{dead}.tmp*"))       # the source and maybe the object
-        if not any(t.suffix == ".tmp" for t in tmps):     # gcc died with its parent's pipes before
+        tmps = list(cache.glob(f".{name}_api_*.[co].{dead}.tmp"))       # the source and maybe the object
+        if not any(".o." in t.name for t in tmps):     # gcc died with its parent's pipes before
             tmps.append(cache / f".{name}_api_{'0' * 20}.o.{dead}.tmp")      # writing: the same debris, by hand
             tmps[-1].write_bytes(b"\x7fELF half")
 

@@ -10,7 +10,7 @@ A library can also be built from pieces (:func:`compile_objects`, :func:`link_ca
 file per piece, each with its own flags, compiled to a cached object file by its own compiler
 process (as many at once as there are CPUs), then linked (≈ 0.1 s). Objects are cached by the
 SHA-256 of their source, flags and compiler, and written to ``.NAME_KEY.o.<owner tag>.tmp``
-first, so several processes building the same library at once each see a whole object or none.
+(their source to ``.NAME_KEY.c.<owner tag>.tmp``) first, so several processes building the same library at once each see a whole object or none.
 :func:`renamed_object` gives an object whose exported symbols carry another prefix (binutils'
 ``objcopy``), so one compile serves libraries of several names.
 
@@ -37,7 +37,7 @@ from .debris import TAG_PATTERN, owner_tag, remove_stale_once
 
 #: the temporary libraries and objects of :func:`compile_cached`, :func:`compile_objects`,
 #: :func:`link_cached` and :func:`renamed_object` (the owner tag as the group ``tag``)
-TEMP_PATTERN = rf"\.[A-Za-z0-9_]+_[0-9a-f]{{20}}\.(?:so|o)\.(?P<tag>{TAG_PATTERN})\.tmp(?:\.c|\.syms)?"
+TEMP_PATTERN = rf"\.[A-Za-z0-9_]+_[0-9a-f]{{20}}\.(?:so|o|c|syms)\.(?P<tag>{TAG_PATTERN})\.tmp"
 
 
 def cache_dir() -> Path:
@@ -132,7 +132,7 @@ def compile_objects(pieces: Sequence[tuple[str, str, Sequence[str]]],
 
     def build(job):
         text, flags, obj = job
-        src = obj.with_name(f".{obj.name}.{owner_tag()}.tmp.c")     # this thread's own
+        src = obj.with_name(f".{obj.stem}.c.{owner_tag()}.tmp")     # this thread's own (gcc -x c)
         try:
             src.write_text(text)
             _publish(lambda tmp: compile_object(src, tmp, flags=flags, werror=werror, compiler=cc), obj)
@@ -178,7 +178,7 @@ def renamed_object(obj: Path, old: str, new: str) -> Path | None:
     table = "".join(f"{n} {new}{n[len(old):]}\n" for n in names)
 
     def make(tmp):
-        mapping = tmp.with_name(tmp.name + ".syms")
+        mapping = target.with_name(f".{target.stem}.syms.{owner_tag()}.tmp")
         try:
             mapping.write_text(table)
             r = subprocess.run([objcopy, f"--redefine-syms={mapping}", str(obj), str(tmp)],

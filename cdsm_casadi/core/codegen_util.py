@@ -163,7 +163,7 @@ def compile_object(c_path, o_path, flags: Sequence[str] = ("-O2",), werror: bool
     Objects compiled separately (each with its own flags, several compilers at once) are joined
     by :func:`link_shared`. Raises as :func:`compile_c`."""
     cmd = [_compiler(compiler), *flags, *(["-Wall", "-Werror"] if werror else []), "-c", "-fPIC",
-           "-o", str(o_path), str(c_path)]
+           "-o", str(o_path), "-x", "c", str(c_path)]       # C whatever the file's name ends with
     _run(cmd, f"compiling {c_path}")
     return Path(o_path)
 
