@@ -410,9 +410,9 @@ def build_library(ds, name: str = PREFIX, flags=None, werror: bool = False, *, l
         per = {k: tuple(flags) for k in per}
 
     def jobs(prefix):
-        pieces = _pieces(layout, spec, prefix)
-        return ([(f"{prefix}_k_{k}", _c_text(fs, f"{prefix}_k_{k}"), per[k]) for k, fs in pieces.items()],
-                [f.name() for fs in pieces.values() for f in fs])
+        if not spec:        # the plain DS's: generated once per process (the DS, then its skill)
+            return _plain_jobs(layout, prefix, tuple(sorted(per.items())))
+        return _jobs(_pieces(layout, spec, prefix), prefix, per)
 
     def api(names):
         header, source = _api(layout, name, spec, npar, ncurve)
@@ -432,6 +432,17 @@ def build_library(ds, name: str = PREFIX, flags=None, werror: bool = False, *, l
             objs, n2 = compile_objects(kernels + [api(names)], werror)
             n += n2
     return link_cached(objs, f"lib{name}", LINK_FLAGS), n
+
+
+def _jobs(pieces: dict, prefix: str, per: dict):
+    """(compile jobs (stem, C text, flags), the exported functions' names) of the pieces."""
+    return ([(f"{prefix}_k_{k}", _c_text(fs, f"{prefix}_k_{k}"), tuple(per[k])) for k, fs in pieces.items()],
+            [f.name() for fs in pieces.values() for f in fs])
+
+
+@functools.lru_cache(maxsize=8)
+def _plain_jobs(layout, prefix: str, per_items: tuple):
+    return _jobs(_pieces(layout, {}, prefix), prefix, dict(per_items))
 
 
 def library(layout, batch: int = BATCH) -> str:

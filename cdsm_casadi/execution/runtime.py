@@ -99,13 +99,19 @@ def compiled(layout: DSLayout, library: str | None = None, prefix: str = "cdsm_d
     ``library``: the layout's evaluator library (:func:`cdsm_casadi.execution.codegen.library`:
     the same compiled library a generated evaluator of this layout is, its symbols prefixed
     ``prefix``): 'single' and 'batch' are its ``<prefix>_eval`` and ``<prefix>_batch``, the
-    driver its ``<prefix>_warm_rollout_batch`` (and ``…_threads``). None: every Function in
-    CasADi's virtual machine. 'step_block' (BATCH starts, BLOCK full-projection steps) runs in
-    the VM either way: only a DS without the compiled loop uses it.
+    driver its ``<prefix>_warm_rollout_batch`` (and ``…_threads``); 'step_block' is None (the
+    compiled loop does every rollout). None: every Function in CasADi's virtual machine,
+    'step_block' (BATCH starts, BLOCK full-projection steps) the rollout.
     """
+    npt = flat_size(layout.manifold.point_shape)
+    if library is not None:
+        batch = ca.external(f"{prefix}_batch", library)
+        if batch.size1_in(0) != npt or batch.size2_in(0) != BATCH:
+            raise RuntimeError(f"{library}: {prefix}_batch takes {batch.size_in(0)} points, not ({npt}, {BATCH})")
+        return {"single": ca.external(f"{prefix}_eval", library), "batch": batch, "step_block": None,
+                "driver": (library, f"{prefix}_warm_")}
     ds = ds_function(layout)
     step = step_function(layout)
-    npt = flat_size(layout.manifold.point_shape)
     xs = ca.MX.sym("X", npt, BATCH)
     Ps = ca.MX.sym("P", layout.size)
     dt = ca.MX.sym("dt")
@@ -118,12 +124,6 @@ def compiled(layout: DSLayout, library: str | None = None, prefix: str = "cdsm_d
     blocks = roll1.map("cdsm_roll_map", "serial", BATCH, [1, 2], [])
     step_block = ca.Function("cdsm_rollout_block", [xs, Ps, dt], [blocks(xs, Ps, dt)],
                              ["X0", "P", "dt"], ["X"])
-    if library is None:
-        outs = ds.map("cdsm_ds_map", "serial", BATCH, [1], []).call([xs, Ps])
-        batch = ca.Function("cdsm_ds_batch", [xs, Ps], outs, ["X", "P"], ["F", "S", "SIGMA", "PI"])
-        return {"single": ds, "batch": batch, "step_block": step_block, "driver": None}
-    batch = ca.external(f"{prefix}_batch", library)
-    if batch.size2_in(0) != BATCH * 1 or batch.size1_in(0) != npt:
-        raise RuntimeError(f"{library}: {prefix}_batch takes {batch.size_in(0)} points, not ({npt}, {BATCH})")
-    return {"single": ca.external(f"{prefix}_eval", library), "batch": batch, "step_block": step_block,
-            "driver": (library, f"{prefix}_warm_")}
+    outs = ds.map("cdsm_ds_map", "serial", BATCH, [1], []).call([xs, Ps])
+    batch = ca.Function("cdsm_ds_batch", [xs, Ps], outs, ["X", "P"], ["F", "S", "SIGMA", "PI"])
+    return {"single": ds, "batch": batch, "step_block": step_block, "driver": None}

@@ -156,8 +156,9 @@ class CurveDS:
         drv = self._funcs["driver"]          # (library, the loop's symbol prefix), or None
         self._driver = Driver(drv[0], 1, drv[1]) if drv else None
         # P stays in the buffers (input 1 of each function)
-        self._single, self._batch, self._block = (BufferedFunction(self._funcs[k], {1: self._params})
-                                                  for k in ("single", "batch", "step_block"))
+        self._single, self._batch, self._block = (
+            None if self._funcs[k] is None else BufferedFunction(self._funcs[k], {1: self._params})
+            for k in ("single", "batch", "step_block"))     # step_block: the VM's rollout only
 
     @property
     def point_tol(self) -> float:

@@ -35,9 +35,11 @@ with the atomic writes of :mod:`cdsm_casadi.core._io`. The staging folder
 once its process has ended (:mod:`cdsm_casadi.core.debris`), and the compile cache does the same
 with a killed compile's temporary library.
 
-Compiling the evaluator is the slow step (3–14 s with gcc -O3); the generated C depends only on
-the manifold and the number of segments (the curve is an input), so the library is cached by the
-hash of its sources (and headers) in the library's cache folder and a re-fit reuses it.
+The evaluator is the library the fitted CurveDS itself runs on (compiled once, in pieces, in
+parallel, when the DS is built: :func:`cdsm_casadi.execution.codegen.build_library`, docs/deploy.md
+"How the library is built"); for another ``name`` its objects are renamed and only the C API is
+compiled. The generated C depends only on the manifold and the number of segments (the curve is
+an input), so the compile cache (keyed on the pieces' sources) serves every re-fit.
 
 Layer 7 (front ends).
 """

@@ -32,6 +32,7 @@ from ...core._io import atomic_write_text
 from ...core._layout import ROLLOUT_COUNTERS as COUNTERS
 from .common import best_time
 from cdsm_casadi.evaluators.evaluator import load_casadi_functions
+from cdsm_casadi.execution import codegen
 import cdsm_casadi as cd
 from cdsm_casadi.extensions.ds import ProjectionSettings
 
@@ -131,7 +132,9 @@ def add_arguments(p):
     p.add_argument("--shape", default="Angle", help="LASA shape for the S² DS")
     p.add_argument("--out", default="results/bench_codegen.json")
     p.add_argument("--reps", type=int, default=20000)
-    p.add_argument("--flags", default="-O3")
+    p.add_argument("--flags", default="-O3",
+                   help="gcc flags of every piece of the library, or 'pieces': each piece its own "
+                        "(cdsm_casadi.execution.codegen.piece_flags, what cdsm fit builds)")
 
 
 def _c_loop(directory, name, ev, x, reps, flags):
@@ -176,6 +179,7 @@ def _measure(label, ds, x, X0, reps, flags, tmp):
     name = "b_" + re.sub(r"[^0-9a-z]+", "_", label.lower())
     d = Path(tmp) / name
     ev = ds.generate(d, name=name, flags=flags)
+    flags = codegen.HOT_FLAGS if flags is None else flags
     res = {"label": label, "manifold": ds.manifold.name, "segments": ds.curve.n_segments,
            "sx_nodes": int(ds.function().n_nodes())}
     res["c_loop"] = _c_loop(d, name, ev, x, reps, flags)
@@ -204,6 +208,8 @@ def _measure(label, ds, x, X0, reps, flags, tmp):
 
 def run(args) -> int:
     flags = tuple(args.flags.split())
+    if flags == ("pieces",):      # the library's own flags; the C-only loops with the hot pieces'
+        flags = None
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2(args.shape)
     curve = cd.fit_curve(M, demos, 6, end="mean", trim_rest=0.01)
@@ -223,7 +229,7 @@ def run(args) -> int:
         for label, ds, xq, x0 in cases:
             print(f"  {label} ...", flush=True)
             rows.append(_measure(label, ds, xq, x0, args.reps, flags, tmp))
-    print(f"\ncdsm bench codegen ({' '.join(flags)}; µs per query unless noted)")
+    print(f"\ncdsm bench codegen ({'per-piece flags' if flags is None else ' '.join(flags)}; µs per query unless noted)")
     hdr = (f"{'DS':<24s}{'nodes':>7s}{'C loop':>9s}{'C batch':>9s}{'ctypes':>9s}{'external':>10s}{'VM':>9s}"
            f"{'7×200 [ms]':>12s}{'threads':>9s}")
     print(hdr)
@@ -260,7 +266,7 @@ def run(args) -> int:
               f"vs {w['c_rollout_full'] / 1400 * 1e9:.0f} ns with the full projection; 7×200 target ≤ 1 ms: "
               f"{'met' if w['rollout_7x200'] <= 1e-3 else 'NOT met'} from Python ({w['rollout_7x200'] * 1e3:.3f} ms, 1 thread)")
     meta = {"platform": platform.platform(), "cpus": os.cpu_count(), "casadi": casadi.__version__,
-            "python": sys.version.split()[0], "flags": list(flags), "load": os.getloadavg()}
+            "python": sys.version.split()[0], "flags": "pieces" if flags is None else list(flags), "load": os.getloadavg()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, json.dumps({"meta": meta, "rows": rows}, indent=2))
