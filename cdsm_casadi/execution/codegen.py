@@ -313,7 +313,8 @@ def _step_of(layout, ev: ca.Function, prefix: str) -> ca.Function:
 def _pieces(layout, spec: dict, prefix: str, batch: int = BATCH) -> dict:
     """{piece: [Functions]} of the library, their symbols prefixed ``prefix``: ``kernels``
     (NAME_eval, NAME_batch, NAME_step), ``prepare`` (NAME_prepare_casadi), ``warm`` (the warm-start
-    functions; absent for a wrapper's own step graph)."""
+    functions; absent for a wrapper's own step graph, and in the kernels' piece where the graphs
+    are MX: their call nodes share the matrix functions, which each piece would hold a copy of)."""
     L = layout
     eval_fn = spec.get("eval", ds_function(L))
     ev = renamed(eval_fn, f"{prefix}_eval")
@@ -325,7 +326,11 @@ def _pieces(layout, spec: dict, prefix: str, batch: int = BATCH) -> dict:
     pieces = {"kernels": [ev, bt, step], "prepare": [renamed(prepare_function(L), f"{prefix}_prepare_casadi")]}
     if "step" not in spec:      # the plain DS's rollout warm-starts each projection (symbolic.rollout)
         wf = warm_functions(L)
-        pieces["warm"] = [renamed(wf[k], f"{prefix}_{k}") for k in warm_names(L)]
+        warm = [renamed(wf[k], f"{prefix}_{k}") for k in warm_names(L)]
+        if symbol_type(L) is ca.MX:     # they call the kernels' matrix functions: one copy of those
+            pieces["kernels"] += warm   # (SPD(4): two pieces of 4.9 s and 4.8 s at -O1, one of 6 s)
+        else:
+            pieces["warm"] = warm
     return pieces
 
 
