@@ -154,4 +154,6 @@ def test_threads_building_one_library_into_an_empty_cache(cache):
     lib = ctypes.CDLL(str(out[0]))
     assert lib.cdsm_ds_n_segments() == 2
     assert not list(cache.glob(".*.tmp*"))
-    assert len(list(cache.glob("cdsm_ds_k_*.o"))) == len(codegen.piece_flags(layout)) - 1
+    # the kernels and prepare; the warm functions are compiled with the C API (its loop calls them)
+    assert sorted(p.name.rsplit("_", 1)[0] for p in cache.glob("*.o")) == \
+        ["cdsm_ds_api", "cdsm_ds_k_kernels", "cdsm_ds_k_prepare"]

@@ -325,13 +325,17 @@ def _pieces(layout, spec: dict, prefix: str, batch: int = BATCH) -> dict:
     step = renamed(spec["step"], f"{prefix}_step") if "step" in spec else _step_of(L, ev, prefix)
     pieces = {"kernels": [ev, bt, step], "prepare": [renamed(prepare_function(L), f"{prefix}_prepare_casadi")]}
     if "step" not in spec:      # the plain DS's rollout warm-starts each projection (symbolic.rollout)
-        wf = warm_functions(L)
-        warm = [renamed(wf[k], f"{prefix}_{k}") for k in warm_names(L)]
+        warm = _warm(L, prefix)
         if symbol_type(L) is ca.MX:     # they call the kernels' matrix functions: one copy of those
             pieces["kernels"] += warm   # (SPD(4): two pieces of 4.9 s and 4.8 s at -O1, one of 6 s)
         else:
             pieces["warm"] = warm
     return pieces
+
+
+def _warm(layout, prefix: str) -> list:
+    wf = warm_functions(layout)
+    return [renamed(wf[k], f"{prefix}_{k}") for k in warm_names(layout)]
 
 
 def piece_flags(layout, spec: dict | None = None) -> dict:
@@ -421,11 +425,20 @@ def build_library(ds, name: str = PREFIX, flags=None, werror: bool = False, *, l
 
     def api(names):
         header, source = _api(layout, name, spec, npar, ncurve)
-        return (f"{name}_api", source.replace(f'#include "{name}.h"\n', header, 1)
-                .replace(f'#include "{name}_casadi.h"\n', _declarations(names), 1), per["api"])
+        source = source.replace(f'#include "{name}.h"\n', header, 1).replace(f'#include "{name}_casadi.h"\n',
+                                                                             _declarations(names), 1)
+        if warm is None:
+            return (f"{name}_api", source, per["api"])
+        # the warm functions in the C API's file: its rollout loop calls them at every step, and in
+        # one file gcc inlines their wrappers (S² 7 × 200 rollout in process: 0.265 ms in two files,
+        # 0.25 ms in one, as the library of before)
+        text = warm[1] if name == prefix else _c_text(_warm(layout, name), f"{name}_k_warm")
+        return (f"{name}_api", text + source, per["warm"])
 
     prefix = PREFIX if not spec else name      # a wrapper's own graphs: compiled under its name
     kernels, names = jobs(prefix)
+    warm = next((j for j in kernels if j[0] == f"{prefix}_k_warm"), None)
+    kernels = [j for j in kernels if j is not warm]
     names = [name + k[len(prefix):] for k in names]
     objs, n = compile_objects(kernels + [api(names)], werror)       # all at once, in parallel
     if prefix != name:
@@ -434,7 +447,7 @@ def build_library(ds, name: str = PREFIX, flags=None, werror: bool = False, *, l
             objs = moved + objs[-1:]
         else:                                   # no binutils: the kernels under the name itself
             kernels, _ = jobs(name)
-            objs, n2 = compile_objects(kernels + [api(names)], werror)
+            objs, n2 = compile_objects([j for j in kernels if j[0] != f"{name}_k_warm"] + [api(names)], werror)
             n += n2
     return link_cached(objs, f"lib{name}", LINK_FLAGS), n
 
