@@ -339,10 +339,11 @@ def _warm(layout, prefix: str) -> list:
 
 
 def piece_flags(layout, spec: dict | None = None) -> dict:
-    """{piece: gcc flags} (``kernels``, ``prepare``, ``warm``, ``api``): see :data:`HOT_FLAGS`."""
+    """{piece: gcc flags} (``kernels``, ``prepare``, ``warm``, ``api``: the warm functions are
+    compiled in the C API's file, or with the kernels for MX graphs): see :data:`HOT_FLAGS`."""
     ev = (spec or {}).get("eval", ds_function(layout))
     hot = HOT_FLAGS if ev.is_a("SXFunction") and ev.n_nodes() < LARGE_NODES else LARGE_FLAGS
-    return {"kernels": hot, "prepare": PREPARE_FLAGS, "warm": hot, "api": HOT_FLAGS}
+    return {"kernels": hot, "prepare": PREPARE_FLAGS, "warm": hot, "api": hot}
 
 
 def _api(layout, name: str, spec: dict, npar: int, ncurve: int) -> tuple[str, str]:
@@ -433,7 +434,7 @@ def build_library(ds, name: str = PREFIX, flags=None, werror: bool = False, *, l
         # one file gcc inlines their wrappers (S² 7 × 200 rollout in process: 0.265 ms in two files,
         # 0.25 ms in one, as the library of before)
         text = warm[1] if name == prefix else _c_text(_warm(layout, name), f"{name}_k_warm")
-        return (f"{name}_api", text + source, per["warm"])
+        return (f"{name}_api", text + source, per["api"])
 
     prefix = PREFIX if not spec else name      # a wrapper's own graphs: compiled under its name
     kernels, names = jobs(prefix)
