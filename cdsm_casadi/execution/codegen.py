@@ -80,13 +80,15 @@ VERSION = 4       # 2: NAME_rollout_opts fills 5 counters (full_checks added)
 PREFIX = "cdsm_ds"
 #: points per call of NAME_batch (the in-process DS's batch evaluation: execution.runtime.BATCH)
 BATCH = 8
-#: gcc flags of each piece of the library, chosen by measured benefit (SE(3), 6 segments, gcc 12;
-#: docs/deploy.md "Build"): the query and rollout kernels (NAME_eval, NAME_batch, NAME_step; the
-#: warm-start functions; the C API with the rollout loop): -O3 (-O1 queries 9 % slower, -O2 as
-#: -O3); -fno-math-errno: sqrt inlined (the same results: no errno to set)
+#: gcc flags of each piece of the library, chosen by measured benefit (SE(3), 6 segments, gcc 12,
+#: gcc CPU time and time per query; docs/deploy.md "How the library is built"): the query and
+#: rollout kernels (NAME_eval, NAME_batch, NAME_step; the warm-start functions and the C API with
+#: the rollout loop): -O3 (2.0 s, 2.5 µs; -O2 1.9 s, 2.5 µs; -O1 1.4 s, 3.1 µs);
+#: -fno-semantic-interposition: CasADi's exported helpers (fmin, fmax, sq) inlined (3.1 → 2.5 µs);
+#: -fno-math-errno: sqrt inlined (the same results: no errno to set)
 HOT_FLAGS = ("-O3", "-fno-semantic-interposition", "-fno-math-errno")
 #: NAME_prepare_casadi (curve → P, once per curve: 57k lines of C, 4× the query's): -O0 compiles in
-#: a third of -O1's time (3.4 s against 8.9 s) and costs ≈ 0.1 ms a call (-O1: 0.02 ms)
+#: half of -O1's time (1.7 s against 3.3 s; -O3 5.6 s) and costs 46 µs a call (-O1: 9 µs)
 PREPARE_FLAGS = ("-O0",)
 #: the kernels of graphs too large for -O3 in reasonable time (MX graphs of SPD(n ≥ 4), SX graphs
 #: over LARGE_NODES nodes): gcc -O2 on SPD(6) costs minutes for little gain
