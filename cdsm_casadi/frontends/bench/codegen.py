@@ -35,6 +35,7 @@ from ...core._io import atomic_write_text
 from ...core._layout import ROLLOUT_COUNTERS as COUNTERS
 from .common import best_time
 from cdsm_casadi.evaluators.evaluator import load_casadi_functions
+from cdsm_casadi.execution import codegen
 import cdsm_casadi as cd
 from cdsm_casadi.extensions.ds import ProjectionSettings
 from cdsm_casadi.curves.curve import BezierCurve, next_segment
@@ -175,6 +176,7 @@ def _spd_query(n_reps, flags, tmp):
     t0 = time.perf_counter()
     ev = ds.generate(d, name="b_spd6", flags=flags)
     build = time.perf_counter() - t0
+    flags = codegen.HOT_FLAGS if flags is None else flags
     groups = spd_queries(curve)
     times = iter(_c_loops(d, "b_spd6", ev, np.concatenate(list(groups.values())), n_reps, flags))
     per = {key: [next(times) for _ in X] for key, X in groups.items()}
@@ -189,7 +191,9 @@ def add_arguments(p):
     p.add_argument("--shape", default="Angle", help="LASA shape for the S² DS")
     p.add_argument("--out", default="results/bench_codegen.json")
     p.add_argument("--reps", type=int, default=20000)
-    p.add_argument("--flags", default="-O3")
+    p.add_argument("--flags", default="-O3",
+                   help="gcc flags of every piece of the library, or 'pieces': each piece its own "
+                        "(cdsm_casadi.execution.codegen.piece_flags, what cdsm fit builds)")
 
 
 def _c_loop(directory, name, ev, x, reps, flags):
@@ -243,6 +247,7 @@ def _measure(label, ds, x, X0, reps, flags, tmp):
     name = "b_" + re.sub(r"[^0-9a-z]+", "_", label.lower())
     d = Path(tmp) / name
     ev = ds.generate(d, name=name, flags=flags)
+    flags = codegen.HOT_FLAGS if flags is None else flags
     res = {"label": label, "manifold": ds.manifold.name, "segments": ds.curve.n_segments,
            "sx_nodes": int(ds.function().n_nodes())}
     res["c_loop"] = _c_loop(d, name, ev, x, reps, flags)
@@ -271,6 +276,8 @@ def _measure(label, ds, x, X0, reps, flags, tmp):
 
 def run(args) -> int:
     flags = tuple(args.flags.split())
+    if flags == ("pieces",):      # the library's own flags; the C-only loops with the hot pieces'
+        flags = None
     M = cd.Sphere()
     demos = cd.datasets.lasa_s2(args.shape)
     curve = cd.fit_curve(M, demos, 6, end="mean", trim_rest=0.01)
@@ -292,7 +299,7 @@ def run(args) -> int:
             rows.append(_measure(label, ds, xq, x0, args.reps, flags, tmp))
         print("  SPD(6) ...", flush=True)
         spd = _spd_query(max(args.reps // 10, 200), flags, tmp)
-    print(f"\ncdsm bench codegen ({' '.join(flags)}; µs per query unless noted)")
+    print(f"\ncdsm bench codegen ({'per-piece flags' if flags is None else ' '.join(flags)}; µs per query unless noted)")
     hdr = (f"{'DS':<24s}{'nodes':>7s}{'C loop':>9s}{'C batch':>9s}{'ctypes':>9s}{'external':>10s}{'VM':>9s}"
            f"{'7×200 [ms]':>12s}{'threads':>9s}")
     print(hdr)
@@ -332,7 +339,7 @@ def run(args) -> int:
           f"{spd['spd6_query_us']:.1f} µs, max {spd['spd6_query_max_us']:.1f} µs (target ≤ 25 µs); "
           f"generate + gcc {spd['generate_s']:.1f} s, {spd['c_source_mb']:.1f} MB of C")
     meta = {"platform": platform.platform(), "cpus": os.cpu_count(), "casadi": casadi.__version__,
-            "python": sys.version.split()[0], "flags": list(flags), "load": os.getloadavg()}
+            "python": sys.version.split()[0], "flags": "pieces" if flags is None else list(flags), "load": os.getloadavg()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, json.dumps({"meta": meta, "rows": rows, "spd6": spd,
