@@ -35,6 +35,7 @@ import argparse
 import numpy as np
 
 from ...core._io import atomic_write_text
+from ...core.messages import show
 from ...curves.fitting import karcher_mean
 from ...extensions.multi import select_curves
 from .common import EXTRA_DRAWS, GOAL, SUCCESS_RADIUS, best_time, sphere_grid
@@ -358,7 +359,7 @@ def run_lasa_s2(args) -> int:
         for f in args.s2_files:
             stem = Path(f).stem
             if stem in files:
-                raise SystemExit(f"cdsm bench lasa-s2 --s2-files: two files named {stem!r}")
+                raise SystemExit(f"cdsm bench lasa-s2 --s2-files: two files named {show(stem)}")
             files[stem] = f
         names = list(files)
     else:
