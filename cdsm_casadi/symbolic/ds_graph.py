@@ -12,7 +12,8 @@ Public interface (every factory is cached per layout and returns a ``casadi.Func
 * :func:`ds_field` — f(x) from a phase and its projection (the warm rollout's final step);
 * :func:`segment_newton`, :func:`segment_derivatives`, :func:`newton_derivatives`,
   :func:`segment_curve` — the projection objective on one segment (shared with
-  :mod:`cdsm_casadi.symbolic.rollout`);
+  :mod:`cdsm_casadi.symbolic.rollout`); :func:`segment_field` — φ and the field's inputs at
+  one segment point (the MX graphs' last iterate);
 * :func:`symbol_type` (SX or MX), :func:`renamed`, :func:`cse_function`,
   :func:`has_proximity_metric`.
 
@@ -159,13 +160,15 @@ def eval_extended(M, K, params, knots, s):
     return x, v
 
 
-def _newton_by_segment(layout: DSLayout, ssym, xs, curve, knots, Ps) -> ca.Function:
+def _newton_by_segment(layout: DSLayout, ssym, xs, curve, knots, Ps):
     """MX (s, x, P) → (φ, dφ/ds, d²φ/ds²) on the extended curve, the SX graph's Newton function
     (equal to rounding, ~1e-15): the segment containing s is selected in MX and the derivatives come from one SX
     Function on that segment (:func:`segment_newton`, also the warm
     rollout's), so generated C holds one inlined kernel with exact s-derivatives instead of
     generic forward derivatives of the matrix maps.  The clamp of s to the knots is applied
-    here, with CasADi's derivative of it (½ where s is exactly at a bound)."""
+    here, with CasADi's derivative of it (½ where s is exactly at a bound).  Also returns
+    (s, x, P) → (φ, [vec π; vec γ'; vec transport; vec log]) (:func:`segment_field`): the last
+    iterate's check and the field's inputs in one SX call."""
     M, K = layout.manifold, layout.n_ext_segments
     Pm, W2, W3 = curve_blocks(M, K, curve)
     sc = ca.fmin(ca.fmax(ssym, knots[0]), knots[K])
@@ -175,10 +178,9 @@ def _newton_by_segment(layout: DSLayout, ssym, xs, curve, knots, Ps) -> ca.Funct
     args = (xs, sc, ca.mtimes(Pm, onehot), ca.mtimes(W2, onehot), ca.mtimes(W3, onehot), k0, k1)
     phi, g, h = segment_newton(layout)(*args)
     newton = ca.Function("cdsm_newton", [ssym, xs, Ps], [phi, c * g, c * c * h])
-    # φ alone (the last iterate's check): the SX Function of φ keeps only what φ depends on
-    # (on SPD: no curve velocity, no eigenvectors): ≈ 2.5× fewer operations than (φ, g, h)
-    objective = ca.Function("cdsm_objective", [ssym, xs, Ps], [segment_objective(layout)(*args)])
-    return newton, objective
+    fphi, *fout = segment_field(layout)(*args)
+    field = ca.Function("cdsm_field_at", [ssym, xs, Ps], [fphi, ca.vertcat(*[ca.vec(o) for o in fout])])
+    return newton, field
 
 
 #: Two projection iterates whose objectives differ by less than this many ulps of the larger
@@ -216,13 +218,14 @@ def phi_tie(a, b):
 EXTENSION_RAMP = 0.25
 
 
-def ds_field(layout: DSLayout, X, parts, s, pi, vel):
-    """f(x) from the extended phase s of x's projection π = γ(s) and the velocity γ'(s)."""
+def ds_field(layout: DSLayout, X, parts, s, pi, vel, maps=None):
+    """f(x) from the extended phase s of x's projection π = γ(s) and the velocity γ'(s);
+    ``maps``: the adapter's ``field_maps(X, π, γ'(s))`` where already computed."""
     M = layout.manifold
     k_tc, k_nc, k_g, inv_T = (parts["gains"][i] for i in range(4))
     s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
     zeta = 1 - s_tilde ** k_g
-    prop, conv = projection_for(M).field_maps(X, pi, vel)
+    prop, conv = projection_for(M).field_maps(X, pi, vel) if maps is None else maps
     if not layout.phase_segments:
         rate = inv_T
     else:
@@ -297,9 +300,9 @@ def ds_function(layout: DSLayout) -> ca.Function:
     if sym is ca.SX:
         gam, _ = eval_extended(M, K, curve, knots, ssym)
         newton = ca.Function("cdsm_newton", [ssym, xs, Ps], list(newton_derivatives(layout, X, gam, ssym)))
-        objective = None
+        field_at = None
     else:
-        newton, objective = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
+        newton, field_at = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
 
     def step(s, s_best, phi_best, s_prev, g_prev, lo=lo, hi=hi):
         ph, g, h = newton(s, xs, Ps)
@@ -339,13 +342,31 @@ def ds_function(layout: DSLayout) -> ca.Function:
         else:
             state = step(*state)
     s, s_best, phi_best = state[:3]
-    if n_steps > 0:
-        ph = newton(s, xs, Ps)[0] if objective is None else objective(s, xs, Ps)
-        s = ca.if_else(ph <= phi_best + phi_tie(ph, phi_best), s, s_best)
-
-    pi, vel = eval_extended(M, K, curve, knots, s)
+    maps = None
+    if n_steps > 0 and field_at is not None:
+        # MX: the last iterate's φ comes with π, γ' and the field maps at it (one SX call that
+        # shares the segment point, the whitening and the eigen-decomposition: 21.6k instead
+        # of 30.5k operations on SPD(6), ≈ 5 µs of 36); where an earlier iterate is better
+        # (4 of 60 random SPD(6) queries) the field is recomputed there by a conditional call
+        ph, out = field_at(s, xs, Ps)
+        better = ph <= phi_best + phi_tie(ph, phi_best)
+        b = ca.MX.sym("best", 1)
+        o_in = ca.MX.sym("o", out.numel())
+        kept = ca.Function("cdsm_field_kept", [o_in, b, xs, Ps], [o_in])
+        redo = ca.Function("cdsm_field_redo", [o_in, b, xs, Ps], [field_at(b, xs, Ps)[1]])
+        out = ca.Function.if_else("cdsm_field_if", kept, redo)(better, out, s_best, xs, Ps)
+        s = ca.if_else(better, s, s_best)
+        npt, ntg = flat_size(M.point_shape), flat_size(M.tangent_shape)
+        pi_v, vel_v, prop_v, conv_v = ca.vertsplit(out, np.cumsum([0, npt, ntg, ntg, ntg]).tolist())
+        pi, vel = _shape(pi_v, M.point_shape), _shape(vel_v, M.tangent_shape)
+        maps = (_shape(prop_v, M.tangent_shape), _shape(conv_v, M.tangent_shape))
+    else:
+        if n_steps > 0:
+            ph = newton(s, xs, Ps)[0]
+            s = ca.if_else(ph <= phi_best + phi_tie(ph, phi_best), s, s_best)
+        pi, vel = eval_extended(M, K, curve, knots, s)
     s_tilde = ca.fmin(ca.fmax(s, 0.0), 1.0)
-    f = ds_field(layout, X, parts, s, pi, vel)
+    f = ds_field(layout, X, parts, s, pi, vel, maps)
     # common-subexpression elimination: the unrolled Newton steps and the double-where
     # branches repeat many subexpressions (≈ 16 % fewer nodes on S²)
     outs = ca.vertsplit(ca.cse(ca.vertcat(ca.vec(f), s_tilde, s, ca.vec(pi))),
@@ -488,12 +509,31 @@ def cse_function(name, ins, outs, names_in, names_out):
 
 
 @functools.lru_cache(maxsize=None)
-def segment_objective(layout) -> ca.Function:
-    """SX (x, s, p, w2, w3, k0, k1) → φ on one segment: the first output of
-    :func:`segment_newton` alone (CasADi keeps only the operations φ depends on)."""
-    f = segment_newton(layout)
-    args = f.sx_in()
-    return ca.Function("cdsm_segment_objective", args, [f.call(args)[0]], f.name_in(), ["phi"])
+def segment_field(layout) -> ca.Function:
+    """SX (x, s, p, w2, w3, k0, k1) → (φ, π, γ', transport(π, x, γ'), log(x, π)) on one segment
+    at s (no clamping): :func:`segment_newton`'s φ and the field's inputs at π = γ(s).
+
+    The curve point is built as :func:`segment_derivatives` builds it (t = (s − k0)/(k1 − k0)
+    as a product with the reciprocal length), so CSE shares it and whatever the adapter's φ
+    and ``field_maps`` have in common (SPD: the Cholesky factor of x, the whitened π and its
+    Jacobi eigen-decomposition; φ then costs 13 operations more than the field alone, 21.6k
+    on SPD(6), where apart they cost 8.9k + 21.6k)."""
+    M = layout.manifold
+    npt, ntg = flat_size(M.point_shape), flat_size(M.tangent_shape)
+    xs, s = ca.SX.sym("x", npt), ca.SX.sym("s")
+    p, w2, w3 = ca.SX.sym("p", npt), ca.SX.sym("w2", ntg), ca.SX.sym("w3", ntg)
+    k0, k1 = ca.SX.sym("k0"), ca.SX.sym("k1")
+    X = _shape(xs, M.point_shape)
+    phi = segment_derivatives(layout, X, p, w2, w3, k0, k1, s)[0]
+    inv_len = 1 / (k1 - k0)
+    t = (s - k0) * inv_len
+    u = 2 * (1 - t) * t * w2 + t * t * w3
+    du = (2 * (1 - 2 * t) * w2 + 2 * t * w3) * inv_len
+    P, U, dU = _shape(p, M.point_shape), _shape(u, M.tangent_shape), _shape(du, M.tangent_shape)
+    pi, vel = M.exp(P, U), _shape(M.dexp(P, U, dU), M.tangent_shape)
+    prop, conv = projection_for(M).field_maps(X, pi, vel)
+    return cse_function("cdsm_segment_field", [xs, s, p, w2, w3, k0, k1], [phi, pi, vel, prop, conv],
+                        ["x", "s", "p", "w2", "w3", "k0", "k1"], ["phi", "pi", "vel", "transport", "log"])
 
 
 @functools.lru_cache(maxsize=None)

@@ -289,7 +289,7 @@ class SPDProjection(ManifoldProjection):
 
     def field_maps(self, x, pi, v):
         """(transport(π, X, V), log(X, π)) from one eigen-decomposition S = L⁻¹πL⁻ᵀ = U Λ Uᵀ
-        (X = L Lᵀ, Jacobi sweeps): log(X, π) = L U log Λ Uᵀ Lᵀ and, as (X π⁻¹)^{1/2} =
+        (X = L Lᵀ from X's lower triangle, Jacobi sweeps): log(X, π) = L U log Λ Uᵀ Lᵀ and, as (X π⁻¹)^{1/2} =
         L S^{-1/2} L⁻¹, transport = L S^{-1/2} (L⁻¹VL⁻ᵀ) S^{-1/2} Lᵀ, the manifold's maps to
         ≈ 1e-13 for κ(S) ≤ 1e4 (31k → 9k operations on SPD(6)).  Values only: the Jacobi sweeps
         have wrong automatic derivatives where eigenvalues repeat (x = π), and the DS graphs
@@ -329,7 +329,10 @@ class SPDProjection(ManifoldProjection):
 def _spd_field_function(n: int) -> ca.Function:
     """SX (X, π, V) → (transport(π, X, V), log(X, π)) on SPD(n) (see SPDProjection.field_maps)."""
     X, Pi, V = (ca.SX.sym(k, n, n) for k in ("X", "pi", "V"))
-    L = la.cholesky(0.5 * (X + X.T))
+    # X's lower triangle, as projection_segment_derivatives reads it: on one segment point the
+    # two build the same Cholesky, whitening and Jacobi sweeps, which CSE then shares
+    # (:func:`~cdsm_casadi.symbolic.ds_graph.segment_field`)
+    L = la.cholesky(X)
     w, U = la.eigh_sym(la.whiten(L, Pi))            # L⁻¹ π L⁻ᵀ = U diag(w) Uᵀ
 
     def eig_fn(fn):
