@@ -207,6 +207,16 @@ PHI_TIE_ULPS = 64
 NEWTON_CONVERGED = 1e-10
 
 
+#: ... or where the error left after the last step Δₖ, predicted as Δₖ²/Δₖ₋₂, is at most this
+#: (the steps contracting: Δₖ ≤ Δₖ₋₁/2 ≤ Δₖ₋₂/4).  Secant steps converge as
+#: e_k ≈ C e_{k−1} e_{k−2}; with e_{k−1} ≈ Δₖ and C ≈ Δₖ/(Δₖ₋₁Δₖ₋₂) (the same relation one step
+#: earlier) the error left is e_k ≈ Δₖ²/Δₖ₋₂.  Not a guarantee (C varies, the first step is
+#: Gauss–Newton's): on the 15 SPD(6) bench queries the prediction is within a factor 3 of the
+#: next step taken, which is ≤ 1e-10 where this ends the iteration; it skips the step that
+#: would only confirm convergence (≈ 5 µs of 30 on SPD(6)).
+NEWTON_PREDICTED = 1e-10
+
+
 def phi_tie(a, b):
     """Rounding slack of a comparison between two projection objectives ``a``, ``b``."""
     return PHI_TIE_ULPS * np.finfo(float).eps * ca.fmax(ca.fabs(a), ca.fabs(b))
@@ -304,7 +314,7 @@ def ds_function(layout: DSLayout) -> ca.Function:
     else:
         newton, field_at = _newton_by_segment(layout, ssym, xs, curve, knots, Ps)
 
-    def step(s, s_best, phi_best, s_prev, g_prev, lo=lo, hi=hi):
+    def step(s, s_best, phi_best, s_prev, g_prev, d_prev, d_prev2, lo=lo, hi=hi):
         ph, g, h = newton(s, xs, Ps)
         if phi_best is None:
             phi_best = ph
@@ -322,22 +332,27 @@ def ds_function(layout: DSLayout) -> ca.Function:
             h = ca.if_else(ok * (sec > 0), sec, h)
         # positive curvature floor: the step goes downhill and is clamped to the bracket
         h_safe = ca.fmax(h, 1e-9 + 0 * h)
-        return ca.fmin(ca.fmax(s - g / h_safe, lo), hi), s_best, phi_best, s, g
+        # the sizes of the step before this one and of the one before that (0: none yet)
+        d, d2 = (0 * s, 0 * s) if s_prev is None else (ca.fabs(s - s_prev), d_prev)
+        return ca.fmin(ca.fmax(s - g / h_safe, lo), hi), s_best, phi_best, s, g, d, d2
 
-    state = (s0, s0, None, None, None)
+    state = (s0, s0, None, None, None, None, None)
     if sym is ca.MX and n_steps > 2:
-        # once converged (the last step moved s by ≤ NEWTON_CONVERGED) the remaining steps are
+        # once converged (the last step moved s by ≤ NEWTON_CONVERGED, or the step after it
+        # is predicted to: NEWTON_PREDICTED) the remaining steps are
         # skipped, in generated C by a branch: a conditional call of one step as a Function of
         # the iteration's state (MX graphs only; SX evaluates both sides of every if_else)
         # (the bracket is an argument, so that the grid scan behind it is not recomputed)
-        z, b = ca.MX.sym("state", 5), ca.MX.sym("bracket", 2)
+        z, b = ca.MX.sym("state", 7), ca.MX.sym("bracket", 2)
         stepped = ca.Function("cdsm_newton_step", [z, b, xs, Ps],
                               [ca.vertcat(*step(*ca.vertsplit(z), lo=b[0], hi=b[1]))])
         kept = ca.Function("cdsm_newton_kept", [z, b, xs, Ps], [z])
         skip = ca.Function.if_else("cdsm_newton_if", kept, stepped)
     for k in range(n_steps):
         if sym is ca.MX and k >= 2:
-            done = ca.fabs(state[0] - state[3]) <= NEWTON_CONVERGED
+            last, d1, d2 = ca.fabs(state[0] - state[3]), state[5], state[6]
+            predicted = (last * last <= NEWTON_PREDICTED * d2) * (2 * last <= d1) * (2 * d1 <= d2)
+            done = ca.logic_or(last <= NEWTON_CONVERGED, predicted)
             state = tuple(ca.vertsplit(skip(done, ca.vertcat(*state), ca.vertcat(lo, hi), xs, Ps)))
         else:
             state = step(*state)
