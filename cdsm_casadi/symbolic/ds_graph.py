@@ -362,7 +362,7 @@ def ds_function(layout: DSLayout) -> ca.Function:
         # MX: the last iterate's φ comes with π, γ' and the field maps at it (one SX call that
         # shares the segment point, the whitening and the eigen-decomposition: 21.6k instead
         # of 30.5k operations on SPD(6), ≈ 5 µs of 36); where an earlier iterate is better
-        # (4 of 60 random SPD(6) queries) the field is recomputed there by a conditional call
+        # (4 of 150 random SPD(6) queries) the field is recomputed there by a conditional call
         ph, out = field_at(s, xs, Ps)
         better = ph <= phi_best + phi_tie(ph, phi_best)
         b = ca.MX.sym("best", 1)
