@@ -289,8 +289,8 @@ class SPDProjection(ManifoldProjection):
 
     def field_maps(self, x, pi, v):
         """(transport(π, X, V), log(X, π)) from one eigen-decomposition S = L⁻¹πL⁻ᵀ = U Λ Uᵀ
-        (X = L Lᵀ from X's lower triangle, Jacobi sweeps): log(X, π) = L U log Λ Uᵀ Lᵀ and, as (X π⁻¹)^{1/2} =
-        L S^{-1/2} L⁻¹, transport = L S^{-1/2} (L⁻¹VL⁻ᵀ) S^{-1/2} Lᵀ, the manifold's maps to
+        (X = L Lᵀ from X's lower triangle, Jacobi sweeps): log(X, π) = L U log Λ Uᵀ Lᵀ and, as
+        (X π⁻¹)^{1/2} = L S^{-1/2} L⁻¹, transport = L S^{-1/2} (L⁻¹VL⁻ᵀ) S^{-1/2} Lᵀ, the manifold's maps to
         ≈ 1e-13 for κ(S) ≤ 1e4 (31k → 9k operations on SPD(6)).  Values only: the Jacobi sweeps
         have wrong automatic derivatives where eigenvalues repeat (x = π), and the DS graphs
         take no derivative of the field.  numpy inputs: the manifold's maps."""
