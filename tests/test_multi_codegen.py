@@ -16,7 +16,7 @@ import pytest
 import cdsm_casadi as cd
 from cdsm_casadi import SO3, Sphere
 from cdsm_casadi.frontends.datasets import synthetic_demos
-from cdsm_casadi.execution.multi_codegen import MultiEvaluator
+from cdsm_casadi.evaluators.multi_evaluator import MultiEvaluator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from conftest import TOL as TOLS  # noqa: E402

@@ -8,16 +8,10 @@ library's prefix, the warm-started loop of :mod:`cdsm_casadi.symbolic.multi_roll
 the library ``libname.so`` and writes its JSON manifest; :class:`cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator` (ctypes + numpy)
 loads it. It consumes the graph through its public interface only; the in-process compile
 (:mod:`cdsm_casadi.execution.multi_runtime`) is its sibling and neither imports the other.
-
-The names that lived here before the split (``MultiEvaluator``, ``block_rollout``,
-``compiled_functions``, ``combine_function``, ``build_functions``, ``hyper_vector``,
-``score_coefficients``, ``HYPER``, ``BATCH``, ``BLOCK``) are still found here, in the modules
-they moved to.
 """
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import os
 import time
 from pathlib import Path
@@ -35,19 +29,6 @@ from ..curves.curve import flat_size
 from ..symbolic import multi_rollout
 from ..symbolic.ds_graph import ProjectionSettings
 from ..symbolic.multi_graph import BATCH, BLOCK, HYPER, bound_rows, build_functions, combine_function
-
-#: where the names of this module before the split live now (resolved on first use)
-_MOVED = {"MultiEvaluator": "evaluators.multi_evaluator", "block_rollout": "evaluators.multi_evaluator",
-          "compiled_functions": "execution.multi_runtime", "combine_function": "symbolic.multi_graph",
-          "build_functions": "symbolic.multi_graph", "hyper_vector": "symbolic.multi_graph",
-          "score_coefficients": "symbolic.multi_graph", "HYPER": "symbolic.multi_graph",
-          "BATCH": "symbolic.multi_graph", "BLOCK": "symbolic.multi_graph"}
-
-
-def __getattr__(name):
-    if name in _MOVED:
-        return getattr(importlib.import_module(f"cdsm_casadi.{_MOVED[name]}"), name)
-    raise AttributeError(f"module {show(__name__)} has no attribute {show(name)}")
 
 
 # -- generated C ---------------------------------------------------------------------------------
