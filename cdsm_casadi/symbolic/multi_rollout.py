@@ -228,19 +228,20 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
       lb = A + (long long){M}NCO * ibest + 3 + {M}cell_of(P + {M}GSOFF[ibest], {M}GJ[ibest], S[ibest]);
       dbest = sqrt(D2[ibest]);
     }}
+    thr = -1.0;                                   /* exp(ubest + cut), once per value of ubest */
     if (!inball) for (j = 0; j < {M}NC; ++j) {{   /* left-out slots: back in where no longer proven 0 */
       if (st[j].active) continue;
       r = st[j].dref - st[j].moved;
       if (lb) {{ r2 = lb[(long long)j * {M}GW] - dbest; if (r2 > r) r = r2; }}
       if (r < 0.0) r = 0.0;
-      thr = exp(ubest + cut);                     /* log(a + c r^2) - ubest >= cut, without the log */
+      if (thr < 0.0) thr = exp(ubest + cut);      /* log(a + c r^2) - ubest >= cut, without the log */
       if (A[{M}NCO * j] + A[{M}NCO * j + 1] * r * r >= thr) continue;
       st[j].active = 1;
       if (stats) ++stats[7];
       if ({M}eval_slot(j, k, xk, P, A, lam, dt, S, F, D2, U, st, scratch, xtmp, stats, arg, res, iw, w))
         return {EVAL_FAILED};
       ACT[j] = 1.0;
-      if (U[j] < ubest) ubest = U[j];
+      if (U[j] < ubest) {{ ubest = U[j]; thr = -1.0; }}
     }}
     for (j = 0; j < {M}NC; ++j) {{
       if (ACT[j] == 0.0) {{                       /* weight exactly 0: any finite values */
@@ -316,19 +317,20 @@ _PROJ_C = r"""
  * check's certificate holds: s in the same grid cell, strictly inside, and x nearer than mu / 2
  * (less the slack) to the point xc where that check ran, in the proximity's metric (the bound
  * kernel with pfar = m is -d(x, xc)): every sample's distance has moved by less than mu / 2. */
-static int {M}check{j}(const double* x, const double* P, double s, {M}state* st, double* scratch,
+static int {M}check{j}(const double* x, const double* P, double s, {M}state* st, double* scratch, int fresh,
                        long long* stats, const double** arg, double** res, long long* iw, double* w) {{
   const double* gs = P + {OFF_GS};
   double mu = 0.0, zero = 0.0, nd;
   int a = {D}grid_cell(gs, s, &st->cell), ok;
   int inside = gs[a] < s && s < gs[a + 1];
 #if {BOUND}
-  if (inside && st->cert > 0.0 && a == st->cert_cell) {{
+  if (!fresh && inside && st->cert > 0.0 && a == st->cert_cell) {{
     arg[0] = x; arg[1] = st->xc; arg[2] = &zero; arg[3] = &zero; res[0] = &nd;
     if (!{F}bound(arg, res, iw, w, 0) && -nd < st->cert) return 1;   /* NaN: not proven */
   }}
 #endif
-  ok = {D}global_check(x, P, s, scratch, &st->have_ref, &st->cell, stats ? stats + 4 : 0, &mu, arg, res, iw, w);
+  ok = {D}global_check(x, P, s, scratch, &st->have_ref, &st->cell, stats ? stats + 4 : 0, &mu, fresh, arg, res,
+                          iw, w);
   st->cert = -1.0;
   if (ok && inside && mu > 0.0) {{
     st->cert = 0.5 * mu - {SLACK}; st->cert_cell = a; memcpy(st->xc, x, sizeof(double) * {NPT});
@@ -351,7 +353,7 @@ static int {M}proj{j}(const double* x, const double* P0, double* s, {M}state* st
     sp = st->nh >= 3 ? 3.0 * st->hist[0] - 3.0 * st->hist[1] + st->hist[2]
        : st->nh == 2 ? 2.0 * st->hist[0] - st->hist[1] : st->hist[0];
     ok = {D}warm_newton(x, P, &sp, win, scratch + {G}, arg, res, iw, w, stats ? stats + 2 : 0);
-    if (ok) ok = {M}check{j}(x, P, sp, st, scratch, stats, arg, res, iw, w);
+    if (ok) ok = {M}check{j}(x, P, sp, st, scratch, 0, stats, arg, res, iw, w);
     if (ok) {{ *s = sp; if (stats) ++stats[1]; }} else if (stats) ++stats[3];
   }}
   if (!ok) {{                                    /* the full projection's way: the nearest grid */
@@ -366,7 +368,7 @@ static int {M}proj{j}(const double* x, const double* P0, double* s, {M}state* st
     win = is < {G} - 1 ? gs[is + 1] - gs[is] : 0.0;
     if (is > 0 && gs[is] - gs[is - 1] > win) win = gs[is] - gs[is - 1];
     ok = best < HUGE_VAL && {D}warm_newton(x, P, &sp, win, scratch + {G}, arg, res, iw, w, stats ? stats + 2 : 0);
-    if (ok) ok = {M}check{j}(x, P, sp, st, scratch, stats, arg, res, iw, w);
+    if (ok) ok = {M}check{j}(x, P, sp, st, scratch, 1, stats, arg, res, iw, w);   /* prox[]: x's */
     if (ok) {{ *s = sp; if (stats) ++stats[5]; }}
   }}
   if (!ok) {{

@@ -300,7 +300,10 @@ static double {D}min_of(const double* p, int n) {{
  * sample closer than the bracket is a failure either way. *n_full counts the full checks. With
  * mu (may be NULL; BOUND only, else left as it is), a passed check also returns by how much (metric) every
  * sample outside the bracket is farther than the bracket's nearest, bounded from below: while x
- * moves by less than mu / 2 and s stays in its grid cell the check's answer cannot change. */
+ * moves by less than mu / 2 and s stays in its grid cell the check's answer cannot change.
+ * fresh: prox[] (scratch[0..G)) holds x's proximities to every grid sample already (a caller
+ * that has just computed them to restart from the nearest sample): the full check without
+ * recomputing them. */
 static int {D}in_bracket(const double* gs, double s, const double* prox, int off, int n, int a,
                          double* m, int* i0, int* i1) {{
   int i;
@@ -354,8 +357,8 @@ static double {D}metric_gap(const double* x, double m, double pout, const double
 #endif
 
 static int {D}global_check(const double* x, const double* P, double s, double* scratch, int* have_ref,
-                           int* cell, long long* n_full, double* mu, const double** arg, double** res, long long* iw,
-                           double* w) {{
+                           int* cell, long long* n_full, double* mu, int fresh, const double** arg, double** res,
+                           long long* iw, double* w) {{
   const double* gs = P + {OFF_GS};
   double* prox = scratch;
   double m = 0.0, below, above;
@@ -365,7 +368,7 @@ static int {D}global_check(const double* x, const double* P, double s, double* s
   double* suf = pre + {D}NB;
   double* xref = suf + {D}NB;
   double* pw = xref + {D}NPT;
-  if (*have_ref) {{
+  if (*have_ref && !fresh) {{
     int w0 = a - {D}W / 2 + 1;
     double pfar, margin;
     if (w0 > {D}G - {D}W) w0 = {D}G - {D}W;
@@ -391,8 +394,10 @@ static int {D}global_check(const double* x, const double* P, double s, double* s
   }}
 #endif
   if (n_full) ++*n_full;
-  arg[0] = x; arg[1] = P; res[0] = prox;
-  if ({F}prox(arg, res, iw, w, 0)) return 0;
+  if (!fresh) {{                                 /* fresh: prox[] holds x's proximities already */
+    arg[0] = x; arg[1] = P; res[0] = prox;
+    if ({F}prox(arg, res, iw, w, 0)) return 0;
+  }}
   ok = {D}in_bracket(gs, s, prox, 0, {D}G, a, &m, &i0, &i1);
   if (ok) {{
     below = {D}min_of(prox, i0);
@@ -441,8 +446,8 @@ int {D}rollout(const double* x0, const double* P, double dt, int n, int check_ev
       s = nh >= 3 ? 3.0 * hist[0] - 3.0 * hist[1] + hist[2] : nh == 2 ? 2.0 * hist[0] - hist[1] : hist[0];
       ok = {D}warm_newton(xk, P, &s, win, gh, arg, res, iw, w, stats ? stats + 2 : 0);
       if (ok && check_every > 0 && k % check_every == 0)
-        ok = {D}global_check(xk, P, s, scratch, &have_ref, &cell, stats ? stats + 4 : 0, 0, arg, res,
-                               iw, w);
+        ok = {D}global_check(xk, P, s, scratch, &have_ref, &cell, stats ? stats + 4 : 0, 0, 0, arg,
+                               res, iw, w);
       if (ok) {{
         arg[0] = xk; arg[1] = &s; {D}seg_args(arg, P, {D}segment(P + {OFF_KNOTS}, s)); arg[7] = P; arg[8] = &dt;
         res[0] = xn;
