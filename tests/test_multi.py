@@ -458,6 +458,45 @@ def test_pruning_bounds_are_lower_bounds_of_the_curves_distances(s2_setup):
     assert len(ratios) > 50 and np.median(ratios) >= 0.9, (len(ratios), np.median(ratios))
 
 
+def test_grid_radius_covers_the_curve(s2_setup):
+    """pruning_bounds' grid radius ρ_i (C's diagonal block, first row): every point of slot i's
+    curve (its own evaluation ``mds.slots[i]``, 4,000 phases: an independent path) lies within
+    ρ_i of one of the grid samples the C scan compares with (P's grid features) — a ρ that did
+    not would let the loop's grid proof leave out a slot that weighs; and ρ is not vacuous: at
+    most 1.2 × half the longest grid cell's chord (the midpoint of that cell is about that far
+    from both ends; ARC_MARGIN and half a sub-arc make ρ ≈ 1.08× it)."""
+    from cdsm_casadi.symbolic.rollout import driver_constants
+    _, _, curves, mds, _ = s2_setup
+    GW = (mds.coefficients.shape[0] - 3) // mds.n_slots
+    for i in range(mds.n_slots):
+        c = driver_constants(mds.systems[i].layout)
+        P = np.asarray(mds.parameter_list[i])
+        rho = mds.coefficients[3 + i * GW, i]
+        g = P[c["OFF_GF"]:c["OFF_GF"] + c["NF"] * c["G"]].reshape(c["G"], c["NF"])
+        Y = mds.slots[i](np.linspace(0.0, 1.0, 4000))
+        far = np.arccos(np.clip((Y @ g.T).max(axis=1), -1.0, 1.0)).max()   # geodesic, to the nearest
+        half_cell = 0.5 * S2.dist(g[:-1], g[1:]).max()
+        assert 0 < far <= rho <= 1.2 * half_cell, (i, rho, far, half_cell)
+
+
+def test_grid_proofs_keep_slots_out_exactly(s2_setup):
+    """A returning slot is first checked against its grid (d_j ≥ min_k d(x, g_k) − ρ_j): on the
+    fixture some stay out that way, and the rollout is the one where every slot is evaluated at
+    every step (test_multi_codegen's tolerance: the warm projections' Newton tolerance)."""
+    from cdsm_casadi.symbolic.multi_rollout import COUNTERS
+    _, _, _, mds, _ = s2_setup
+    x0 = S2.random_point(np.random.default_rng(21), 6)
+    st = np.zeros(len(COUNTERS), dtype=np.int64)
+    Xp = mds.rollout(x0, 0.01, 300, stats=st)
+    try:
+        mds.rollout_prune = 0.0
+        X0 = mds.rollout(x0, 0.01, 300)
+    finally:
+        del mds.rollout_prune
+    assert dict(zip(COUNTERS, st.tolist()))["grid_proofs"] > 0, dict(zip(COUNTERS, st.tolist()))
+    assert np.max(S2.dist(Xp.reshape(-1, 3), X0.reshape(-1, 3))) < 1e-8
+
+
 # -- (c) convergence: V decreasing, every start converges ---------------------------------------
 def test_whole_sphere_converges_and_lyapunov_decreases(s2_setup):
     _, _, curves, mds, _ = s2_setup

@@ -24,7 +24,7 @@ ROLLOUT_COUNTERS = ("cold", "warm", "newton", "rejected", "full_checks")
 #: the warm-started multi-curve rollout loop's counters, accumulated over curves and steps
 #: (:mod:`cdsm_casadi.symbolic.multi_rollout`)
 MULTI_ROLLOUT_COUNTERS = ("full_projections", "warm_steps", "newton_evaluations", "warm_rejected", "full_checks",
-                          "grid_restarts", "pruned", "reentries", "zero_weight_evaluations")
+                          "grid_restarts", "pruned", "reentries", "zero_weight_evaluations", "grid_proofs")
 #: the manifest format of generated multi-curve evaluators (written by
 #: :func:`cdsm_casadi.execution.multi_codegen.generate`, read by :class:`cdsm_casadi.evaluators.multi_evaluator.MultiEvaluator`;
 #: 2: the warm-started rollout loop NAME_rollout_batch; 3: its pruning threshold; 4: the library

@@ -77,6 +77,8 @@ def score_coefficients(n_curves: int, n_far: int, eps: float, reach: float, disc
 #: sub-steps per grid cell of the chord sums that bound a cell's arc length
 BOUND_DENSE = 64
 BOUND_SUBSTEPS = 4
+#: points per grid cell from which :func:`pruning_bounds` bounds the grid radius ρ
+GRID_SUBSTEPS = 16
 #: the chord sums' safety factor on arc lengths (a chord sum of n sub-steps underestimates the
 #: arc by ≈ κ²h²/24 relatively: ≤ 1e-4 for these curves; 2 % is margin)
 ARC_MARGIN = 1.02
@@ -122,6 +124,14 @@ def pruning_bounds(manifold, layouts, params) -> np.ndarray:
     distance to BOUND_DENSE samples per segment of γ_j less half their largest spacing (every
     point of γ_j is that close to a sample), ℓ_m ≥ the arc from y_m to y_{m+1} (their distance ×
     ARC_MARGIN), and L = min_m (D_m + D_{m+1} − ℓ_m) / 2, at least 0 (d(·, γ_j) is 1-Lipschitz).
+
+    The diagonal block (j = i, never read as a pair bound) holds in its first row slot i's grid
+    radius ρ_i: every point of γ_i lies within ρ_i of one of its grid samples (the ones its
+    projection's grid scan compares with), so d(x, γ_i) ≥ min_k d(x, g_k) − ρ_i, the loop's
+    cheap proof that a returning slot still weighs 0. ρ_i = ARC_MARGIN × the largest distance of
+    GRID_SUBSTEPS + 1 points per grid cell to their nearest grid sample, plus half the largest arc
+    between two of them (every point of the cell is that close to one of them); 0 (no proof)
+    where the grid does not span the extended curve's phases.
     S² and ℝⁿ only (elsewhere zeros: no bound, the loop keeps its path-length bound)."""
     K = len(layouts)
     G = max(lay.grid_phases_count for lay in layouts)
@@ -140,7 +150,7 @@ def pruning_bounds(manifold, layouts, params) -> np.ndarray:
         return np.arccos(np.clip(np.sum(A * B, axis=-1), -1.0, 1.0)) if sphere else np.linalg.norm(A - B, axis=-1)
 
     cs = [driver_constants(lay) for lay in layouts]
-    dense, rho, subs, arcs = [], [], [], []
+    dense, rho, subs, arcs, grid_rho = [], [], [], [], []
     for c, P in zip(cs, params):
         P = np.asarray(P, dtype=float)
         gs = P[c["OFF_GS"]:c["OFF_GS"] + c["G"]]
@@ -148,12 +158,21 @@ def pruning_bounds(manifold, layouts, params) -> np.ndarray:
         dense.append(q)
         # every point of γ_j is within half an arc between neighbouring dense samples of one of them
         rho.append(0.5 * ARC_MARGIN * float(edist(q[:-1], q[1:]).max()))
+        # the grid samples as the grid scan sees them (S², ℝⁿ: a sample's features are its point)
+        knots = P[c["OFF_KNOTS"]:c["OFF_KNOTS"] + c["K"] + 1]
+        gp = P[c["OFF_GF"]:c["OFF_GF"] + c["NF"] * c["G"]].reshape(c["G"], c["NF"])
+        fine = np.linspace(gs[:-1], gs[1:], GRID_SUBSTEPS + 1).T                    # (G − 1, n + 1)
+        fp = _curve_at(M, P, c, fine.ravel()).reshape(fine.shape + (c["NPT"],))
+        half = 0.5 * ARC_MARGIN * float(edist(fp[:, :-1], fp[:, 1:]).max())       # ≥ half a sub-arc
+        covered = c["NF"] == c["NPT"] and gs[0] <= knots[0] and gs[-1] >= knots[-1]
+        grid_rho.append(ARC_MARGIN * float(nearest(fp.reshape(-1, c["NPT"]), gp).max()) + half if covered else 0.0)
         sub = np.linspace(gs[:-1], gs[1:], BOUND_SUBSTEPS + 1).T            # (G − 1, n + 1)
         pts = _curve_at(M, P, c, sub.ravel()).reshape(sub.shape + (c["NPT"],))
         subs.append(pts)
         arcs.append(ARC_MARGIN * edist(pts[:, :-1], pts[:, 1:]))          # (G − 1, n)
     for i in range(K):
         Gi, n1 = subs[i].shape[0], subs[i].shape[1]
+        out[i * (G - 1), i] = grid_rho[i]
         Y = subs[i].reshape(Gi * n1, -1)
         for j in range(K):
             if j == i:

@@ -51,7 +51,7 @@ import casadi as ca
 
 from ..core._layout import MULTI_ROLLOUT_COUNTERS, RETURN_CODES
 from ..geometry.manifolds import SO3, SPD, Euclidean, Sphere
-from .ds_graph import renamed
+from .ds_graph import has_proximity_metric, renamed
 from .multi_graph import COEFFICIENT_ROWS, goal_distance_function
 from .rollout import (batch_threads_source, driver_constants, driver_source, phase_field, warm_functions,
                       warm_names)
@@ -89,6 +89,17 @@ def _cold_function(manifold, kernel, size, name):
     return ca.Function(name, [x, P, dt], [ca.vec(M.exp(X, v)), sigma], ["x", "P", "dt"], ["x_next", "sigma"])
 
 
+def _metric_function(layout, name):
+    """p → the metric of a proximity value (the projection adapter's ``proximity_metric``). Of the
+    smallest proximity of x to a slot's grid samples (the grid scan's ``prox``) it is a lower
+    bound of min_k d(x, g_k) on S² (the chordal distance, ≤ the geodesic one) and ℝⁿ (the
+    distance); with the slot's grid radius ρ (every point of its curve within ρ of a grid sample:
+    :func:`~cdsm_casadi.symbolic.multi_graph.pruning_bounds`), d(x, γ) ≥ that − ρ. For layouts
+    whose proximity has a metric (``has_proximity_metric``)."""
+    p = ca.SX.sym("p")
+    return ca.Function(name, [p], [layout.projection_adapter.proximity_metric(p)], ["p"], ["metric"])
+
+
 def _step_function(manifold, name):
     """(x, v, dt) → (x_next, step): exp_x(dt v) and its length d(x, x_next) (what the pruning bound
     of the loop adds up); the loop computes the weights and v = f = Σ w_j f_j itself."""
@@ -113,8 +124,10 @@ int {M}goal_dist_work(long long* a, long long* r, long long* i, long long* w);
 #define {M}NPT {NPT}
 #define {M}NTG {NTG}
 #define {M}NCO {NCO}
-/* scratch after the functions' w: per slot its check state, then x_tmp[NPT] */
-#define {M}SCRATCH ({SCRATCH_SUM} + {M}NPT)
+/* scratch after the functions' w: per slot its check state, then x_tmp[NPT], then the grid
+ * proof's proximities (the largest grid) */
+#define {M}GMAX {GMAX}
+#define {M}SCRATCH ({SCRATCH_SUM} + {M}NPT + {M}GMAX)
 
 static long long {M}fun_w(void) {{
   long long a, r, i, w, m = 0;
@@ -142,6 +155,9 @@ typedef int (*{M}evalfn)(const double*, const double*, double*, {M}state*, doubl
 
 {PROJ}
 static const {M}evalfn {M}evals[{M}NC] = {{{EVALS}}};
+typedef int (*{M}glbfn)(const double*, const double*, double*, double*, const double**, double**, long long*,
+                        double*);
+static const {M}glbfn {M}glbs[{M}NC] = {{{GLBS}}};
 /* per slot: its grid phases' count and offset in P; GW: the length of a block of C's pruning
  * bounds (multi_graph.pruning_bounds: column i, rows 3 + j GW + cell: slot j from slot i's cell) */
 static const int {M}GJ[{M}NC] = {{{GJ}}};
@@ -192,7 +208,7 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
   double S[{M}NC], F[{M}NC * {M}NTG], D2[{M}NC], U[{M}NC], ACT[{M}NC], Wt[{M}NC], fv[{M}NTG], step, ubest, r, dg;
   double thr, sw, sg, b, u, v, e, fw, tj;
   double beta = H[0], lam = H[1], r_in = H[6], r_out = H[6] >= 0.0 ? H[6] + 1.0 / H[7] : -1.0;
-  double cut = HUGE_VAL, dbest = 0.0, r2;
+  double cut = HUGE_VAL, dbest = 0.0, r2, rho, g;
   const double* lb = 0;
   int skip = prune > 0.0, inball, inshell, goal_j, ibest;
   {M}state st[{M}NC];
@@ -236,6 +252,16 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
       if (r < 0.0) r = 0.0;
       if (thr < 0.0) thr = exp(ubest + cut);      /* log(a + c r^2) - ubest >= cut, without the log */
       if (A[{M}NCO * j] + A[{M}NCO * j + 1] * r * r >= thr) continue;
+      rho = {M}GW > 0 ? A[(long long){M}NCO * j + 3 + (long long)j * {M}GW] : 0.0;
+      if (rho > 0.0) {{                           /* the grid proof: d_j >= min_k d(x, g_k) - rho_j */
+        if ({M}glbs[j](xk, P, &g, xtmp + {M}NPT, arg, res, iw, w)) return {EVAL_FAILED};
+        g -= rho;                                 /* NaN: not proven */
+        if (g > 0.0 && A[{M}NCO * j] + A[{M}NCO * j + 1] * g * g >= thr) {{
+          st[j].dref = g; st[j].moved = 0.0;      /* a new reference: still left out */
+          if (stats) ++stats[9];
+          continue;
+        }}
+      }}
       st[j].active = 1;
       if (stats) ++stats[7];
       if ({M}eval_slot(j, k, xk, P, A, lam, dt, S, F, D2, U, st, scratch, xtmp, stats, arg, res, iw, w))
@@ -384,6 +410,25 @@ static int {M}proj{j}(const double* x, const double* P0, double* s, {M}state* st
   return 0;
 }}
 
+/* slot {j}: a lower bound of its grid samples' smallest distance to x (prox, their smallest, its
+ * metric; -inf where its layout has none: its grid radius is 0 there and the loop does not ask) */
+static int {M}glb{j}(const double* x, const double* P0, double* lb, double* ptmp, const double** arg,
+                     double** res, long long* iw, double* w) {{
+#if {HAS_GLB}
+  double* prox = ptmp;                           /* not the slot's scratch: its check's state */
+  double pmin;
+  arg[0] = x; arg[1] = P0 + {POFF}; res[0] = prox;
+  if ({F}prox(arg, res, iw, w, 0)) return 1;
+  pmin = {D}min_of(prox, {G});
+  arg[0] = &pmin; res[0] = lb;
+  return {F}metric(arg, res, iw, w, 0);
+#else
+  (void)x; (void)P0; (void)ptmp; (void)arg; (void)res; (void)iw; (void)w;
+  *lb = -HUGE_VAL;
+  return 0;
+#endif
+}}
+
 /* slot {j}: its projection, then its field f and d^2(x, gamma(s)) at that phase */
 static int {M}eval{j}(const double* x, const double* P0, double* s, {M}state* st, double* scratch0,
                       double* xtmp, double dt, double* f, double* d2, long long* stats,
@@ -419,6 +464,10 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
         funcs += [renamed(warm[k], F + k) for k in warm_names(lay)]
         funcs.append(_cold_function(M, ker, n, F + "cold"))
         funcs.append(renamed(phase_field(lay), F + "pfield"))
+        if has_proximity_metric(lay.projection_manifold):
+            funcs.append(_metric_function(lay, F + "metric"))
+            decls.append(f"int {F}metric(const double** arg, double** res, long long* iw, double* w, int mem);\n"
+                         f"int {F}metric_work(long long* a, long long* r, long long* i, long long* w);\n")
         drivers.append(driver_source(lay, f"{prefix}_d{l}_", F, cold_name=F + "cold"))
         decls.append(f"int {F}pfield(const double** arg, double** res, long long* iw, double* w, int mem);\n"
                      f"int {F}pfield_work(long long* a, long long* r, long long* i, long long* w);\n")
@@ -433,7 +482,8 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
         l = distinct[lay][0]
         c = driver_constants(lay)
         proj.append(_PROJ_C.format(M=Mp, j=j, l=l, D=f"{prefix}_d{l}_", COLD=f"{prefix}_l{l}_cold", F=f"{prefix}_l{l}_",
-                                   FIELD=f"{prefix}_l{l}_pfield", POFF=poff, SOFF=total, WIN=repr(WARM_WINDOW), **c))
+                                   FIELD=f"{prefix}_l{l}_pfield", POFF=poff, SOFF=total, WIN=repr(WARM_WINDOW),
+                                   HAS_GLB=int(has_proximity_metric(lay.projection_manifold)), **c))
         total += c["G"] + 2 + 2 * ((c["G"] + 7) // 8) + c["NPT"] + c["W"]
         gj.append(str(c["G"]))
         gsoff.append(str(poff + c["OFF_GS"]))
@@ -442,15 +492,19 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
         D, F = f"{prefix}_d{l}_", f"{prefix}_l{l}_"
         fun_w.append(f"  w = {D}fun_w(); if (w > m) m = w;\n"
                      f"  {F}pfield_work(&a, &r, &i, &w); if (w > m) m = w;\n")
-        for fn in (f"{D}work_sizes", f"{F}pfield_work"):
+        glb = has_proximity_metric(lay.projection_manifold)
+        if glb:
+            fun_w.append(f"  {F}metric_work(&a, &r, &i, &w); if (w > m) m = w;\n")
+        for fn in (f"{D}work_sizes", f"{F}pfield_work") + ((f"{F}metric_work",) if glb else ()):
             work.append(f"  {fn}(&sa, &sr, &si, &sw); if (sa > a) a = sa; if (sr > r) r = sr; "
                         f"if (si > i) i = si;\n")
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
     codes = {k: RETURN_CODES[k] for k in ("EVAL_FAILED", "OUTPUT_NONFINITE", "STEP_OFF_MANIFOLD")}
     loop = _LOOP_C.format(M=Mp, **codes, NC=len(layouts), NCO=nco, GJ=", ".join(gj), GSOFF=", ".join(gsoff),
-                          GW=(nco - len(COEFFICIENT_ROWS)) // len(layouts), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
+                          GW=(nco - len(COEFFICIENT_ROWS)) // len(layouts), GMAX=max(int(g) for g in gj), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
                           WORK="".join(work), PROJ="".join(proj),
-                          EVALS=", ".join(f"{Mp}eval{j}" for j in range(len(layouts))))
+                          EVALS=", ".join(f"{Mp}eval{j}" for j in range(len(layouts))),
+                          GLBS=", ".join(f"{Mp}glb{j}" for j in range(len(layouts))))
     if threads:
         loop += batch_threads_source(Mp, npt, [("const double*", "P"), ("const double*", "H"), ("const double*", "A"),
                                                 ("double", "dt"), ("int", "n"), ("double", "prune")], len(COUNTERS))
