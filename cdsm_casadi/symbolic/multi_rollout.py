@@ -23,9 +23,13 @@ A step of :class:`~cdsm_casadi.extensions.multi.MultiCurveDS`'s rollout is, in C
    the first because its distance can have shrunk by at most the length of the path since it
    was left out, the second from the best slot i's point γ_i(σ_i) and the pair bounds of
    :func:`~cdsm_casadi.symbolic.multi_graph.pruning_bounds` (C's rows after the rule's; both
-   triangle inequalities). It is back in (projected from its last phase, or restarted) as
-   soon as the bound no longer excludes it; in the goal region's shell the goal slot is always
-   in. With the defaults the cutoff decides (T < −log(1e-9)/β): a rollout is the one with every
+   triangle inequalities). Where neither excludes it any more, its grid first: d_j ≥
+   min_k d(x, g_k) − ρ_j over its grid samples g_k (their distances in plain C: a dot product
+   each on S², no projection; ρ_j its grid radius, every point of γ_j within ρ_j of a sample,
+   from ``pruning_bounds``; S² and ℝⁿ), which when it excludes the slot becomes its new d_ref
+   (``grid_proofs``). Otherwise it is back in (projected from its last phase, or restarted; a
+   restart's full check reuses the proximities it restarted from); in the goal region's shell
+   the goal slot is always in. With the defaults the cutoff decides (T < −log(1e-9)/β): a rollout is the one with every
    slot at every step up to the projections' Newton tolerance (their histories differ);
 4. the weights (:func:`~cdsm_casadi.symbolic.multi_graph.rule_weights`' formulas, written out in
    C on the evaluated slots), f = Σ w_j f_j, and one generated function ``mstep`` (x, f, dt) →
@@ -51,7 +55,7 @@ import casadi as ca
 
 from ..core._layout import MULTI_ROLLOUT_COUNTERS, RETURN_CODES
 from ..geometry.manifolds import SO3, SPD, Euclidean, Sphere
-from .ds_graph import has_proximity_metric, renamed
+from .ds_graph import renamed
 from .multi_graph import COEFFICIENT_ROWS, goal_distance_function
 from .rollout import (batch_threads_source, driver_constants, driver_source, phase_field, warm_functions,
                       warm_names)
@@ -89,17 +93,6 @@ def _cold_function(manifold, kernel, size, name):
     return ca.Function(name, [x, P, dt], [ca.vec(M.exp(X, v)), sigma], ["x", "P", "dt"], ["x_next", "sigma"])
 
 
-def _metric_function(layout, name):
-    """p → the metric of a proximity value (the projection adapter's ``proximity_metric``). Of the
-    smallest proximity of x to a slot's grid samples (the grid scan's ``prox``) it is a lower
-    bound of min_k d(x, g_k) on S² (the chordal distance, ≤ the geodesic one) and ℝⁿ (the
-    distance); with the slot's grid radius ρ (every point of its curve within ρ of a grid sample:
-    :func:`~cdsm_casadi.symbolic.multi_graph.pruning_bounds`), d(x, γ) ≥ that − ρ. For layouts
-    whose proximity has a metric (``has_proximity_metric``)."""
-    p = ca.SX.sym("p")
-    return ca.Function(name, [p], [layout.projection_adapter.proximity_metric(p)], ["p"], ["metric"])
-
-
 def _step_function(manifold, name):
     """(x, v, dt) → (x_next, step): exp_x(dt v) and its length d(x, x_next) (what the pruning bound
     of the loop adds up); the loop computes the weights and v = f = Σ w_j f_j itself."""
@@ -124,10 +117,8 @@ int {M}goal_dist_work(long long* a, long long* r, long long* i, long long* w);
 #define {M}NPT {NPT}
 #define {M}NTG {NTG}
 #define {M}NCO {NCO}
-/* scratch after the functions' w: per slot its check state, then x_tmp[NPT], then the grid
- * proof's proximities (the largest grid) */
-#define {M}GMAX {GMAX}
-#define {M}SCRATCH ({SCRATCH_SUM} + {M}NPT + {M}GMAX)
+/* scratch after the functions' w: per slot its check state, then x_tmp[NPT] */
+#define {M}SCRATCH ({SCRATCH_SUM} + {M}NPT)
 
 static long long {M}fun_w(void) {{
   long long a, r, i, w, m = 0;
@@ -155,8 +146,7 @@ typedef int (*{M}evalfn)(const double*, const double*, double*, {M}state*, doubl
 
 {PROJ}
 static const {M}evalfn {M}evals[{M}NC] = {{{EVALS}}};
-typedef int (*{M}glbfn)(const double*, const double*, double*, double*, const double**, double**, long long*,
-                        double*);
+typedef void (*{M}glbfn)(const double*, const double*, double*);
 static const {M}glbfn {M}glbs[{M}NC] = {{{GLBS}}};
 /* per slot: its grid phases' count and offset in P; GW: the length of a block of C's pruning
  * bounds (multi_graph.pruning_bounds: column i, rows 3 + j GW + cell: slot j from slot i's cell) */
@@ -195,7 +185,8 @@ static int {M}eval_slot(int j, int k, const double* xk, const double* P, const d
  *    slot's by at least cut = min(T, -log(prune) / beta) (T = 1 / H[5], the rule's cutoff: weight
  *    exactly 0; the second: weight below prune times the best one's), from the next step on, while
  *    that stays proven from below: its distance can have shrunk by at most the length of the path
- *    since (triangle inequality), U_j >= log(a_j + c_j (dref - moved)^2); in the goal region's
+ *    since (triangle inequality), U_j >= log(a_j + c_j (dref - moved)^2), or by the best slot's
+ *    pair bounds, or else by its grid (d_j >= min_k d(x, g_k) - rho_j: the new dref); in the goal region's
  *    shell (r_in < d(x, goal) < r_out) the goal slot is always evaluated.
  * check: NULL, or a point check (0: on the manifold) of every new state: a non-finite one stops the
  * loop with {OUTPUT_NONFINITE}, one the check refuses with {STEP_OFF_MANIFOLD} (before it is used);
@@ -254,8 +245,8 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
       if (A[{M}NCO * j] + A[{M}NCO * j + 1] * r * r >= thr) continue;
       rho = {M}GW > 0 ? A[(long long){M}NCO * j + 3 + (long long)j * {M}GW] : 0.0;
       if (rho > 0.0) {{                           /* the grid proof: d_j >= min_k d(x, g_k) - rho_j */
-        if ({M}glbs[j](xk, P, &g, xtmp + {M}NPT, arg, res, iw, w)) return {EVAL_FAILED};
-        g -= rho;                                 /* NaN: not proven */
+        {M}glbs[j](xk, P, &g);
+        g -= rho + 1e-12;                         /* 1e-12: acos rounding at d >= rho; NaN: not proven */
         if (g > 0.0 && A[{M}NCO * j] + A[{M}NCO * j + 1] * g * g >= thr) {{
           st[j].dref = g; st[j].moved = 0.0;      /* a new reference: still left out */
           if (stats) ++stats[9];
@@ -410,22 +401,37 @@ static int {M}proj{j}(const double* x, const double* P0, double* s, {M}state* st
   return 0;
 }}
 
-/* slot {j}: a lower bound of its grid samples' smallest distance to x (prox, their smallest, its
- * metric; -inf where its layout has none: its grid radius is 0 there and the loop does not ask) */
-static int {M}glb{j}(const double* x, const double* P0, double* lb, double* ptmp, const double** arg,
-                     double** res, long long* iw, double* w) {{
-#if {HAS_GLB}
-  double* prox = ptmp;                           /* not the slot's scratch: its check's state */
-  double pmin;
-  arg[0] = x; arg[1] = P0 + {POFF}; res[0] = prox;
-  if ({F}prox(arg, res, iw, w, 0)) return 1;
-  pmin = {D}min_of(prox, {G});
-  arg[0] = &pmin; res[0] = lb;
-  return {F}metric(arg, res, iw, w, 0);
+/* slot {j}: the geodesic distance from x to its nearest grid sample (P's grid features are the
+ * samples' points on S^2 and R^n, the manifolds whose grid radius pruning_bounds sets; -inf
+ * elsewhere: the radius is 0 there and the loop does not ask). Four running extrema, no
+ * loop-carried chain; acos of the largest dot product on S^2 (acos is decreasing). */
+static void {M}glb{j}(const double* x, const double* P0, double* lb) {{
+#if {GLB} == 1
+  const double* g = P0 + {POFF} + {OFF_GF};
+  double m0 = -2.0, m1 = -2.0, m2 = -2.0, m3 = -2.0, d;
+  int k = 0;
+  for (; k + 4 <= {G}; k += 4, g += 12) {{
+    d = x[0] * g[0] + x[1] * g[1] + x[2] * g[2]; m0 = d > m0 ? d : m0;
+    d = x[0] * g[3] + x[1] * g[4] + x[2] * g[5]; m1 = d > m1 ? d : m1;
+    d = x[0] * g[6] + x[1] * g[7] + x[2] * g[8]; m2 = d > m2 ? d : m2;
+    d = x[0] * g[9] + x[1] * g[10] + x[2] * g[11]; m3 = d > m3 ? d : m3;
+  }}
+  for (; k < {G}; ++k, g += 3) {{ d = x[0] * g[0] + x[1] * g[1] + x[2] * g[2]; m0 = d > m0 ? d : m0; }}
+  m0 = m1 > m0 ? m1 : m0; m2 = m3 > m2 ? m3 : m2; m0 = m2 > m0 ? m2 : m0;
+  *lb = acos(m0 > 1.0 ? 1.0 : m0 < -1.0 ? -1.0 : m0);
+#elif {GLB} == 2
+  const double* g = P0 + {POFF} + {OFF_GF};
+  double m = HUGE_VAL, d, e;
+  int k, i;
+  for (k = 0; k < {G}; ++k, g += {NPT}) {{
+    d = 0.0;
+    for (i = 0; i < {NPT}; ++i) {{ e = x[i] - g[i]; d += e * e; }}
+    m = d < m ? d : m;
+  }}
+  *lb = sqrt(m);
 #else
-  (void)x; (void)P0; (void)ptmp; (void)arg; (void)res; (void)iw; (void)w;
+  (void)x; (void)P0;
   *lb = -HUGE_VAL;
-  return 0;
 #endif
 }}
 
@@ -464,10 +470,6 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
         funcs += [renamed(warm[k], F + k) for k in warm_names(lay)]
         funcs.append(_cold_function(M, ker, n, F + "cold"))
         funcs.append(renamed(phase_field(lay), F + "pfield"))
-        if has_proximity_metric(lay.projection_manifold):
-            funcs.append(_metric_function(lay, F + "metric"))
-            decls.append(f"int {F}metric(const double** arg, double** res, long long* iw, double* w, int mem);\n"
-                         f"int {F}metric_work(long long* a, long long* r, long long* i, long long* w);\n")
         drivers.append(driver_source(lay, f"{prefix}_d{l}_", F, cold_name=F + "cold"))
         decls.append(f"int {F}pfield(const double** arg, double** res, long long* iw, double* w, int mem);\n"
                      f"int {F}pfield_work(long long* a, long long* r, long long* i, long long* w);\n")
@@ -477,13 +479,15 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
     funcs.append(goal_distance_function(M, prefix))
     Mp = f"{prefix}_"
     proj, fun_w, work = [], [], []
+    # the grid proof's distance in C where pruning_bounds gives a grid radius (its features: points)
+    glb_kind = 1 if type(M) is Sphere else 2 if type(M) is Euclidean else 0
     poff = total = 0
     for j, (lay, n) in enumerate(zip(layouts, sizes)):
         l = distinct[lay][0]
         c = driver_constants(lay)
         proj.append(_PROJ_C.format(M=Mp, j=j, l=l, D=f"{prefix}_d{l}_", COLD=f"{prefix}_l{l}_cold", F=f"{prefix}_l{l}_",
                                    FIELD=f"{prefix}_l{l}_pfield", POFF=poff, SOFF=total, WIN=repr(WARM_WINDOW),
-                                   HAS_GLB=int(has_proximity_metric(lay.projection_manifold)), **c))
+                                   GLB=glb_kind, **c))
         total += c["G"] + 2 + 2 * ((c["G"] + 7) // 8) + c["NPT"] + c["W"]
         gj.append(str(c["G"]))
         gsoff.append(str(poff + c["OFF_GS"]))
@@ -492,16 +496,13 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
         D, F = f"{prefix}_d{l}_", f"{prefix}_l{l}_"
         fun_w.append(f"  w = {D}fun_w(); if (w > m) m = w;\n"
                      f"  {F}pfield_work(&a, &r, &i, &w); if (w > m) m = w;\n")
-        glb = has_proximity_metric(lay.projection_manifold)
-        if glb:
-            fun_w.append(f"  {F}metric_work(&a, &r, &i, &w); if (w > m) m = w;\n")
-        for fn in (f"{D}work_sizes", f"{F}pfield_work") + ((f"{F}metric_work",) if glb else ()):
+        for fn in (f"{D}work_sizes", f"{F}pfield_work"):
             work.append(f"  {fn}(&sa, &sr, &si, &sw); if (sa > a) a = sa; if (sr > r) r = sr; "
                         f"if (si > i) i = si;\n")
     npt, ntg = int(np.prod(M.point_shape)), int(np.prod(M.tangent_shape))
     codes = {k: RETURN_CODES[k] for k in ("EVAL_FAILED", "OUTPUT_NONFINITE", "STEP_OFF_MANIFOLD")}
     loop = _LOOP_C.format(M=Mp, **codes, NC=len(layouts), NCO=nco, GJ=", ".join(gj), GSOFF=", ".join(gsoff),
-                          GW=(nco - len(COEFFICIENT_ROWS)) // len(layouts), GMAX=max(int(g) for g in gj), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
+                          GW=(nco - len(COEFFICIENT_ROWS)) // len(layouts), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
                           WORK="".join(work), PROJ="".join(proj),
                           EVALS=", ".join(f"{Mp}eval{j}" for j in range(len(layouts))),
                           GLBS=", ".join(f"{Mp}glb{j}" for j in range(len(layouts))))
