@@ -327,8 +327,8 @@ class MultiCurveDS:
         self.hyper = hyper_vector(self.sharpness, self.phase_weight, self.lyapunov_width,
                                   self.k_nc, self.k_tc, self.cutoff, self.goal_radius, self.goal)
         #: (rows, n_slots): a_i, c_i of the scores U_i = log(a_i + c_i d_i²) + λ (1 − σ_i)², g_i
-        #: (1: the slot that takes over in the goal region), then the rollout's pruning bounds
-        #: (:func:`~cdsm_casadi.symbolic.multi_graph.pruning_bounds`)
+        #: (1: the slot that takes over in the goal region), then the rollout's pruning bounds and
+        #: grid radii (:func:`~cdsm_casadi.symbolic.multi_graph.pruning_bounds`)
         self.coefficients = np.vstack([
             score_coefficients(self.n_curves, len(self.far_curves), self.eps, self.reach, self.far_discount),
             pruning_bounds(self.manifold, [ds.layout for ds in self.systems], self.parameter_list)])

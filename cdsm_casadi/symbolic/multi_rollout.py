@@ -346,8 +346,9 @@ static int {M}check{j}(const double* x, const double* P, double s, {M}state* st,
     if (!{F}bound(arg, res, iw, w, 0) && -nd < st->cert) return 1;   /* NaN: not proven */
   }}
 #endif
-  ok = {D}global_check(x, P, s, scratch, &st->have_ref, &st->cell, stats ? stats + 4 : 0, &mu, fresh, arg, res,
-                          iw, w);
+  ok = fresh ? {D}global_check_fresh(x, P, s, scratch, &st->have_ref, &st->cell, stats ? stats + 4 : 0, &mu, arg,
+                                      res, iw, w)
+             : {D}global_check(x, P, s, scratch, &st->have_ref, &st->cell, stats ? stats + 4 : 0, &mu, arg, res, iw, w);
   st->cert = -1.0;
   if (ok && inside && mu > 0.0) {{
     st->cert = 0.5 * mu - {SLACK}; st->cert_cell = a; memcpy(st->xc, x, sizeof(double) * {NPT});

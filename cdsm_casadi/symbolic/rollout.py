@@ -356,9 +356,9 @@ static double {D}metric_gap(const double* x, double m, double pout, const double
 }}
 #endif
 
-static int {D}global_check(const double* x, const double* P, double s, double* scratch, int* have_ref,
-                           int* cell, long long* n_full, double* mu, int fresh, const double** arg, double** res,
-                           long long* iw, double* w) {{
+static inline int {D}global_check_core(const double* x, const double* P, double s, double* scratch,
+                                       int* have_ref, int* cell, long long* n_full, double* mu, int fresh,
+                                       const double** arg, double** res, long long* iw, double* w) {{
   const double* gs = P + {OFF_GS};
   double* prox = scratch;
   double m = 0.0, below, above;
@@ -422,6 +422,20 @@ static int {D}global_check(const double* x, const double* P, double s, double* s
   return ok;
 }}
 
+/* the check (fresh = 0; the single-curve loop's) and its fresh form (prox[] already x's): two
+ * specialised copies of the core, so neither pays for the other's branch */
+static int {D}global_check(const double* x, const double* P, double s, double* scratch, int* have_ref,
+                           int* cell, long long* n_full, double* mu, const double** arg, double** res, long long* iw,
+                           double* w) {{
+  return {D}global_check_core(x, P, s, scratch, have_ref, cell, n_full, mu, 0, arg, res, iw, w);
+}}
+
+static inline int {D}global_check_fresh(const double* x, const double* P, double s, double* scratch, int* have_ref,
+                                        int* cell, long long* n_full, double* mu, const double** arg, double** res,
+                                        long long* iw, double* w) {{
+  return {D}global_check_core(x, P, s, scratch, have_ref, cell, n_full, mu, 1, arg, res, iw, w);
+}}
+
 /* n steps from x0 into X ((n + 1) * NPT, X[0] = x0); sigma (n doubles, may be NULL) receives the
  * extended phase used at each step. check_every: < 0 full projection at every step; 0 warm
  * starts never checked (diagnostics); k >= 1 global check every k-th warm step.
@@ -446,8 +460,8 @@ int {D}rollout(const double* x0, const double* P, double dt, int n, int check_ev
       s = nh >= 3 ? 3.0 * hist[0] - 3.0 * hist[1] + hist[2] : nh == 2 ? 2.0 * hist[0] - hist[1] : hist[0];
       ok = {D}warm_newton(xk, P, &s, win, gh, arg, res, iw, w, stats ? stats + 2 : 0);
       if (ok && check_every > 0 && k % check_every == 0)
-        ok = {D}global_check(xk, P, s, scratch, &have_ref, &cell, stats ? stats + 4 : 0, 0, 0, arg,
-                               res, iw, w);
+        ok = {D}global_check(xk, P, s, scratch, &have_ref, &cell, stats ? stats + 4 : 0, 0, arg, res,
+                               iw, w);
       if (ok) {{
         arg[0] = xk; arg[1] = &s; {D}seg_args(arg, P, {D}segment(P + {OFF_KNOTS}, s)); arg[7] = P; arg[8] = &dt;
         res[0] = xn;
