@@ -29,8 +29,9 @@ A step of :class:`~cdsm_casadi.extensions.multi.MultiCurveDS`'s rollout is, in C
    from ``pruning_bounds``; S² and ℝⁿ), which when it excludes the slot becomes its new d_ref
    (``grid_proofs``). Otherwise it is back in (projected from its last phase, or restarted; a
    restart's full check reuses the proximities it restarted from); in the goal region's shell
-   the goal slot is always in. With the defaults the cutoff decides (T < −log(1e-9)/β): a rollout is the one with every
-   slot at every step up to the projections' Newton tolerance (their histories differ);
+   the goal slot is always in. With the defaults the cutoff decides (T < −log(1e-9)/β): a
+   rollout is the one with every slot at every step up to the projections' Newton tolerance
+   (their histories differ);
 4. the weights (:func:`~cdsm_casadi.symbolic.multi_graph.rule_weights`' formulas, written out in
    C on the evaluated slots), f = Σ w_j f_j, and one generated function ``mstep`` (x, f, dt) →
    (x_next, step length): the step exp_x(dt f) and its length.
@@ -186,8 +187,8 @@ static int {M}eval_slot(int j, int k, const double* xk, const double* P, const d
  *    exactly 0; the second: weight below prune times the best one's), from the next step on, while
  *    that stays proven from below: its distance can have shrunk by at most the length of the path
  *    since (triangle inequality), U_j >= log(a_j + c_j (dref - moved)^2), or by the best slot's
- *    pair bounds, or else by its grid (d_j >= min_k d(x, g_k) - rho_j: the new dref); in the goal region's
- *    shell (r_in < d(x, goal) < r_out) the goal slot is always evaluated.
+ *    pair bounds, or else by its grid (d_j >= min_k d(x, g_k) - rho_j: the new dref); in the
+ *    goal region's shell (r_in < d(x, goal) < r_out) the goal slot is always evaluated.
  * check: NULL, or a point check (0: on the manifold) of every new state: a non-finite one stops the
  * loop with {OUTPUT_NONFINITE}, one the check refuses with {STEP_OFF_MANIFOLD} (before it is used);
  * a failed function returns {EVAL_FAILED}. done (may be NULL): the steps completed, X[0..done] */
@@ -480,8 +481,10 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
     funcs.append(goal_distance_function(M, prefix))
     Mp = f"{prefix}_"
     proj, fun_w, work = [], [], []
-    # the grid proof's distance in C where pruning_bounds gives a grid radius (its features: points)
-    glb_kind = 1 if type(M) is Sphere else 2 if type(M) is Euclidean else 0
+    # the grid proof's distance in C where pruning_bounds gives a grid radius (its features: points;
+    # elsewhere -inf: never proven)
+    npt = int(np.prod(M.point_shape))
+    glb_kind = 1 if type(M) is Sphere and npt == 3 else 2 if type(M) is Euclidean else 0
     poff = total = 0
     for j, (lay, n) in enumerate(zip(layouts, sizes)):
         l = distinct[lay][0]
