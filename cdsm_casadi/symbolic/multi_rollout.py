@@ -23,10 +23,15 @@ A step of :class:`~cdsm_casadi.extensions.multi.MultiCurveDS`'s rollout is, in C
    the first because its distance can have shrunk by at most the length of the path since it
    was left out, the second from the best slot i's point γ_i(σ_i) and the pair bounds of
    :func:`~cdsm_casadi.symbolic.multi_graph.pruning_bounds` (C's rows after the rule's; both
-   triangle inequalities). It is back in (projected from its last phase, or restarted) as
-   soon as the bound no longer excludes it; in the goal region's shell the goal slot is always
-   in. With the defaults the cutoff decides (T < −log(1e-9)/β): a rollout is the one with every
-   slot at every step up to the projections' Newton tolerance (their histories differ);
+   triangle inequalities). Where neither excludes it any more, its grid first: d_j ≥
+   min_k d(x, g_k) − ρ_j over its grid samples g_k (their distances in plain C: a dot product
+   each on S², no projection; ρ_j its grid radius, every point of γ_j within ρ_j of a sample,
+   from ``pruning_bounds``; S² and ℝⁿ), which when it excludes the slot becomes its new d_ref
+   (``grid_proofs``). Otherwise it is back in (projected from its last phase, or restarted; a
+   restart's full check reuses the proximities it restarted from); in the goal region's shell
+   the goal slot is always in. With the defaults the cutoff decides (T < −log(1e-9)/β): a
+   rollout is the one with every slot at every step up to the projections' Newton tolerance
+   (their histories differ);
 4. the weights (:func:`~cdsm_casadi.symbolic.multi_graph.rule_weights`' formulas, written out in
    C on the evaluated slots), f = Σ w_j f_j, and one generated function ``mstep`` (x, f, dt) →
    (x_next, step length): the step exp_x(dt f) and its length.
@@ -142,6 +147,8 @@ typedef int (*{M}evalfn)(const double*, const double*, double*, {M}state*, doubl
 
 {PROJ}
 static const {M}evalfn {M}evals[{M}NC] = {{{EVALS}}};
+typedef void (*{M}glbfn)(const double*, const double*, double*);
+static const {M}glbfn {M}glbs[{M}NC] = {{{GLBS}}};
 /* per slot: its grid phases' count and offset in P; GW: the length of a block of C's pruning
  * bounds (multi_graph.pruning_bounds: column i, rows 3 + j GW + cell: slot j from slot i's cell) */
 static const int {M}GJ[{M}NC] = {{{GJ}}};
@@ -179,8 +186,9 @@ static int {M}eval_slot(int j, int k, const double* xk, const double* P, const d
  *    slot's by at least cut = min(T, -log(prune) / beta) (T = 1 / H[5], the rule's cutoff: weight
  *    exactly 0; the second: weight below prune times the best one's), from the next step on, while
  *    that stays proven from below: its distance can have shrunk by at most the length of the path
- *    since (triangle inequality), U_j >= log(a_j + c_j (dref - moved)^2); in the goal region's
- *    shell (r_in < d(x, goal) < r_out) the goal slot is always evaluated.
+ *    since (triangle inequality), U_j >= log(a_j + c_j (dref - moved)^2), or by the best slot's
+ *    pair bounds, or else by its grid (d_j >= min_k d(x, g_k) - rho_j: the new dref); in the
+ *    goal region's shell (r_in < d(x, goal) < r_out) the goal slot is always evaluated.
  * check: NULL, or a point check (0: on the manifold) of every new state: a non-finite one stops the
  * loop with {OUTPUT_NONFINITE}, one the check refuses with {STEP_OFF_MANIFOLD} (before it is used);
  * a failed function returns {EVAL_FAILED}. done (may be NULL): the steps completed, X[0..done] */
@@ -192,7 +200,7 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
   double S[{M}NC], F[{M}NC * {M}NTG], D2[{M}NC], U[{M}NC], ACT[{M}NC], Wt[{M}NC], fv[{M}NTG], step, ubest, r, dg;
   double thr, sw, sg, b, u, v, e, fw, tj;
   double beta = H[0], lam = H[1], r_in = H[6], r_out = H[6] >= 0.0 ? H[6] + 1.0 / H[7] : -1.0;
-  double cut = HUGE_VAL, dbest = 0.0, r2;
+  double cut = HUGE_VAL, dbest = 0.0, r2, rho, g;
   const double* lb = 0;
   int skip = prune > 0.0, inball, inshell, goal_j, ibest;
   {M}state st[{M}NC];
@@ -228,19 +236,30 @@ static int {M}rollout_run(const double* x0, const double* P, const double* H, co
       lb = A + (long long){M}NCO * ibest + 3 + {M}cell_of(P + {M}GSOFF[ibest], {M}GJ[ibest], S[ibest]);
       dbest = sqrt(D2[ibest]);
     }}
+    thr = -1.0;                                   /* exp(ubest + cut), once per value of ubest */
     if (!inball) for (j = 0; j < {M}NC; ++j) {{   /* left-out slots: back in where no longer proven 0 */
       if (st[j].active) continue;
       r = st[j].dref - st[j].moved;
       if (lb) {{ r2 = lb[(long long)j * {M}GW] - dbest; if (r2 > r) r = r2; }}
       if (r < 0.0) r = 0.0;
-      thr = exp(ubest + cut);                     /* log(a + c r^2) - ubest >= cut, without the log */
+      if (thr < 0.0) thr = exp(ubest + cut);      /* log(a + c r^2) - ubest >= cut, without the log */
       if (A[{M}NCO * j] + A[{M}NCO * j + 1] * r * r >= thr) continue;
+      rho = {M}GW > 0 ? A[(long long){M}NCO * j + 3 + (long long)j * {M}GW] : 0.0;
+      if (rho > 0.0) {{                           /* the grid proof: d_j >= min_k d(x, g_k) - rho_j */
+        {M}glbs[j](xk, P, &g);
+        g -= rho + 1e-12;                         /* 1e-12: acos rounding at d >= rho; NaN: not proven */
+        if (g > 0.0 && A[{M}NCO * j] + A[{M}NCO * j + 1] * g * g >= thr) {{
+          st[j].dref = g; st[j].moved = 0.0;      /* a new reference: still left out */
+          if (stats) ++stats[9];
+          continue;
+        }}
+      }}
       st[j].active = 1;
       if (stats) ++stats[7];
       if ({M}eval_slot(j, k, xk, P, A, lam, dt, S, F, D2, U, st, scratch, xtmp, stats, arg, res, iw, w))
         return {EVAL_FAILED};
       ACT[j] = 1.0;
-      if (U[j] < ubest) ubest = U[j];
+      if (U[j] < ubest) {{ ubest = U[j]; thr = -1.0; }}
     }}
     for (j = 0; j < {M}NC; ++j) {{
       if (ACT[j] == 0.0) {{                       /* weight exactly 0: any finite values */
@@ -316,19 +335,21 @@ _PROJ_C = r"""
  * check's certificate holds: s in the same grid cell, strictly inside, and x nearer than mu / 2
  * (less the slack) to the point xc where that check ran, in the proximity's metric (the bound
  * kernel with pfar = m is -d(x, xc)): every sample's distance has moved by less than mu / 2. */
-static int {M}check{j}(const double* x, const double* P, double s, {M}state* st, double* scratch,
+static int {M}check{j}(const double* x, const double* P, double s, {M}state* st, double* scratch, int fresh,
                        long long* stats, const double** arg, double** res, long long* iw, double* w) {{
   const double* gs = P + {OFF_GS};
   double mu = 0.0, zero = 0.0, nd;
   int a = {D}grid_cell(gs, s, &st->cell), ok;
   int inside = gs[a] < s && s < gs[a + 1];
 #if {BOUND}
-  if (inside && st->cert > 0.0 && a == st->cert_cell) {{
+  if (!fresh && inside && st->cert > 0.0 && a == st->cert_cell) {{
     arg[0] = x; arg[1] = st->xc; arg[2] = &zero; arg[3] = &zero; res[0] = &nd;
     if (!{F}bound(arg, res, iw, w, 0) && -nd < st->cert) return 1;   /* NaN: not proven */
   }}
 #endif
-  ok = {D}global_check(x, P, s, scratch, &st->have_ref, &st->cell, stats ? stats + 4 : 0, &mu, arg, res, iw, w);
+  ok = fresh ? {D}global_check_fresh(x, P, s, scratch, &st->have_ref, &st->cell, stats ? stats + 4 : 0, &mu, arg,
+                                      res, iw, w)
+             : {D}global_check(x, P, s, scratch, &st->have_ref, &st->cell, stats ? stats + 4 : 0, &mu, arg, res, iw, w);
   st->cert = -1.0;
   if (ok && inside && mu > 0.0) {{
     st->cert = 0.5 * mu - {SLACK}; st->cert_cell = a; memcpy(st->xc, x, sizeof(double) * {NPT});
@@ -351,7 +372,7 @@ static int {M}proj{j}(const double* x, const double* P0, double* s, {M}state* st
     sp = st->nh >= 3 ? 3.0 * st->hist[0] - 3.0 * st->hist[1] + st->hist[2]
        : st->nh == 2 ? 2.0 * st->hist[0] - st->hist[1] : st->hist[0];
     ok = {D}warm_newton(x, P, &sp, win, scratch + {G}, arg, res, iw, w, stats ? stats + 2 : 0);
-    if (ok) ok = {M}check{j}(x, P, sp, st, scratch, stats, arg, res, iw, w);
+    if (ok) ok = {M}check{j}(x, P, sp, st, scratch, 0, stats, arg, res, iw, w);
     if (ok) {{ *s = sp; if (stats) ++stats[1]; }} else if (stats) ++stats[3];
   }}
   if (!ok) {{                                    /* the full projection's way: the nearest grid */
@@ -366,7 +387,7 @@ static int {M}proj{j}(const double* x, const double* P0, double* s, {M}state* st
     win = is < {G} - 1 ? gs[is + 1] - gs[is] : 0.0;
     if (is > 0 && gs[is] - gs[is - 1] > win) win = gs[is] - gs[is - 1];
     ok = best < HUGE_VAL && {D}warm_newton(x, P, &sp, win, scratch + {G}, arg, res, iw, w, stats ? stats + 2 : 0);
-    if (ok) ok = {M}check{j}(x, P, sp, st, scratch, stats, arg, res, iw, w);
+    if (ok) ok = {M}check{j}(x, P, sp, st, scratch, 1, stats, arg, res, iw, w);   /* prox[]: x's */
     if (ok) {{ *s = sp; if (stats) ++stats[5]; }}
   }}
   if (!ok) {{
@@ -380,6 +401,40 @@ static int {M}proj{j}(const double* x, const double* P0, double* s, {M}state* st
   seg[0] = P + (long long)kk * {NPT}; seg[1] = P + {OFF_W2} + (long long)kk * {NTG};
   seg[2] = P + {OFF_W3} + (long long)kk * {NTG}; seg[3] = P + {OFF_KNOTS} + kk; seg[4] = seg[3] + 1;
   return 0;
+}}
+
+/* slot {j}: the geodesic distance from x to its nearest grid sample (P's grid features are the
+ * samples' points on S^2 and R^n, the manifolds whose grid radius pruning_bounds sets; -inf
+ * elsewhere: the radius is 0 there and the loop does not ask). Four running extrema, no
+ * loop-carried chain; acos of the largest dot product on S^2 (acos is decreasing). */
+static void {M}glb{j}(const double* x, const double* P0, double* lb) {{
+#if {GLB} == 1
+  const double* g = P0 + {POFF} + {OFF_GF};
+  double m0 = -2.0, m1 = -2.0, m2 = -2.0, m3 = -2.0, d;
+  int k = 0;
+  for (; k + 4 <= {G}; k += 4, g += 12) {{
+    d = x[0] * g[0] + x[1] * g[1] + x[2] * g[2]; m0 = d > m0 ? d : m0;
+    d = x[0] * g[3] + x[1] * g[4] + x[2] * g[5]; m1 = d > m1 ? d : m1;
+    d = x[0] * g[6] + x[1] * g[7] + x[2] * g[8]; m2 = d > m2 ? d : m2;
+    d = x[0] * g[9] + x[1] * g[10] + x[2] * g[11]; m3 = d > m3 ? d : m3;
+  }}
+  for (; k < {G}; ++k, g += 3) {{ d = x[0] * g[0] + x[1] * g[1] + x[2] * g[2]; m0 = d > m0 ? d : m0; }}
+  m0 = m1 > m0 ? m1 : m0; m2 = m3 > m2 ? m3 : m2; m0 = m2 > m0 ? m2 : m0;
+  *lb = acos(m0 > 1.0 ? 1.0 : m0 < -1.0 ? -1.0 : m0);
+#elif {GLB} == 2
+  const double* g = P0 + {POFF} + {OFF_GF};
+  double m = HUGE_VAL, d, e;
+  int k, i;
+  for (k = 0; k < {G}; ++k, g += {NPT}) {{
+    d = 0.0;
+    for (i = 0; i < {NPT}; ++i) {{ e = x[i] - g[i]; d += e * e; }}
+    m = d < m ? d : m;
+  }}
+  *lb = sqrt(m);
+#else
+  (void)x; (void)P0;
+  *lb = -HUGE_VAL;
+#endif
 }}
 
 /* slot {j}: its projection, then its field f and d^2(x, gamma(s)) at that phase */
@@ -426,12 +481,17 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
     funcs.append(goal_distance_function(M, prefix))
     Mp = f"{prefix}_"
     proj, fun_w, work = [], [], []
+    # the grid proof's distance in C where pruning_bounds gives a grid radius (its features: points;
+    # elsewhere -inf: never proven)
+    npt = int(np.prod(M.point_shape))
+    glb_kind = 1 if type(M) is Sphere and npt == 3 else 2 if type(M) is Euclidean else 0
     poff = total = 0
     for j, (lay, n) in enumerate(zip(layouts, sizes)):
         l = distinct[lay][0]
         c = driver_constants(lay)
         proj.append(_PROJ_C.format(M=Mp, j=j, l=l, D=f"{prefix}_d{l}_", COLD=f"{prefix}_l{l}_cold", F=f"{prefix}_l{l}_",
-                                   FIELD=f"{prefix}_l{l}_pfield", POFF=poff, SOFF=total, WIN=repr(WARM_WINDOW), **c))
+                                   FIELD=f"{prefix}_l{l}_pfield", POFF=poff, SOFF=total, WIN=repr(WARM_WINDOW),
+                                   GLB=glb_kind, **c))
         total += c["G"] + 2 + 2 * ((c["G"] + 7) // 8) + c["NPT"] + c["W"]
         gj.append(str(c["G"]))
         gsoff.append(str(poff + c["OFF_GS"]))
@@ -448,7 +508,8 @@ def sources(manifold, layouts, kernels, sizes, combine, prefix, threads: bool = 
     loop = _LOOP_C.format(M=Mp, **codes, NC=len(layouts), NCO=nco, GJ=", ".join(gj), GSOFF=", ".join(gsoff),
                           GW=(nco - len(COEFFICIENT_ROWS)) // len(layouts), NPT=npt, NTG=ntg, SCRATCH_SUM=total, FUN_W="".join(fun_w),
                           WORK="".join(work), PROJ="".join(proj),
-                          EVALS=", ".join(f"{Mp}eval{j}" for j in range(len(layouts))))
+                          EVALS=", ".join(f"{Mp}eval{j}" for j in range(len(layouts))),
+                          GLBS=", ".join(f"{Mp}glb{j}" for j in range(len(layouts))))
     if threads:
         loop += batch_threads_source(Mp, npt, [("const double*", "P"), ("const double*", "H"), ("const double*", "A"),
                                                 ("double", "dt"), ("int", "n"), ("double", "prune")], len(COUNTERS))

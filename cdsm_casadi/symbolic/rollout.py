@@ -300,7 +300,10 @@ static double {D}min_of(const double* p, int n) {{
  * sample closer than the bracket is a failure either way. *n_full counts the full checks. With
  * mu (may be NULL; BOUND only, else left as it is), a passed check also returns by how much (metric) every
  * sample outside the bracket is farther than the bracket's nearest, bounded from below: while x
- * moves by less than mu / 2 and s stays in its grid cell the check's answer cannot change. */
+ * moves by less than mu / 2 and s stays in its grid cell the check's answer cannot change.
+ * fresh: prox[] (scratch[0..G)) holds x's proximities to every grid sample already (a caller
+ * that has just computed them to restart from the nearest sample): the full check without
+ * recomputing them. */
 static int {D}in_bracket(const double* gs, double s, const double* prox, int off, int n, int a,
                          double* m, int* i0, int* i1) {{
   int i;
@@ -353,9 +356,9 @@ static double {D}metric_gap(const double* x, double m, double pout, const double
 }}
 #endif
 
-static int {D}global_check(const double* x, const double* P, double s, double* scratch, int* have_ref,
-                           int* cell, long long* n_full, double* mu, const double** arg, double** res, long long* iw,
-                           double* w) {{
+static inline int {D}global_check_core(const double* x, const double* P, double s, double* scratch,
+                                       int* have_ref, int* cell, long long* n_full, double* mu, int fresh,
+                                       const double** arg, double** res, long long* iw, double* w) {{
   const double* gs = P + {OFF_GS};
   double* prox = scratch;
   double m = 0.0, below, above;
@@ -365,7 +368,7 @@ static int {D}global_check(const double* x, const double* P, double s, double* s
   double* suf = pre + {D}NB;
   double* xref = suf + {D}NB;
   double* pw = xref + {D}NPT;
-  if (*have_ref) {{
+  if (*have_ref && !fresh) {{
     int w0 = a - {D}W / 2 + 1;
     double pfar, margin;
     if (w0 > {D}G - {D}W) w0 = {D}G - {D}W;
@@ -391,8 +394,10 @@ static int {D}global_check(const double* x, const double* P, double s, double* s
   }}
 #endif
   if (n_full) ++*n_full;
-  arg[0] = x; arg[1] = P; res[0] = prox;
-  if ({F}prox(arg, res, iw, w, 0)) return 0;
+  if (!fresh) {{                                 /* fresh: prox[] holds x's proximities already */
+    arg[0] = x; arg[1] = P; res[0] = prox;
+    if ({F}prox(arg, res, iw, w, 0)) return 0;
+  }}
   ok = {D}in_bracket(gs, s, prox, 0, {D}G, a, &m, &i0, &i1);
   if (ok) {{
     below = {D}min_of(prox, i0);
@@ -415,6 +420,20 @@ static int {D}global_check(const double* x, const double* P, double s, double* s
   (void)have_ref;
 #endif
   return ok;
+}}
+
+/* the check (fresh = 0; the single-curve loop's) and its fresh form (prox[] already x's): two
+ * specialised copies of the core, so neither pays for the other's branch */
+static int {D}global_check(const double* x, const double* P, double s, double* scratch, int* have_ref,
+                           int* cell, long long* n_full, double* mu, const double** arg, double** res, long long* iw,
+                           double* w) {{
+  return {D}global_check_core(x, P, s, scratch, have_ref, cell, n_full, mu, 0, arg, res, iw, w);
+}}
+
+static inline int {D}global_check_fresh(const double* x, const double* P, double s, double* scratch, int* have_ref,
+                                        int* cell, long long* n_full, double* mu, const double** arg, double** res,
+                                        long long* iw, double* w) {{
+  return {D}global_check_core(x, P, s, scratch, have_ref, cell, n_full, mu, 1, arg, res, iw, w);
 }}
 
 /* n steps from x0 into X ((n + 1) * NPT, X[0] = x0); sigma (n doubles, may be NULL) receives the
