@@ -84,7 +84,7 @@ def _codegen(args) -> int:
         raise SystemExit(f"cdsm codegen: {args.curve_file} holds a curve on {curve.manifold.name}, "
                          f"not {args.manifold}")
     ds = CurveDS(curve, k_tc=args.k_tc, k_nc=args.k_nc, k_g=args.k_g, duration=args.duration)
-    out = generate(ds, args.out, name=args.name, flags=tuple(args.flags.split()))
+    out = generate(ds, args.out, name=args.name, flags=None if args.flags == "pieces" else tuple(args.flags.split()))
     ev = load_evaluator(out)
     x = curve(0.5)
     print(f"wrote {out}/{args.name}.h, {args.name}.c, {args.name}_casadi.c, lib{args.name}.so, {args.name}.json "
@@ -430,7 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
     cg.add_argument("--k-nc", type=float, default=3.0)
     cg.add_argument("--k-g", type=float, default=8.0)
     cg.add_argument("--duration", type=float, default=1.0)
-    cg.add_argument("--flags", default="-O3", help="compiler flags, e.g. --flags='-O2 -march=native'")
+    cg.add_argument("--flags", default="pieces",
+                    help="'pieces' (default): each piece of the library its own flags, as cdsm fit builds "
+                         "(cdsm_casadi.execution.codegen.piece_flags); or compiler flags for every piece, "
+                         "e.g. --flags='-O2 -march=native'")
     cg.set_defaults(func=_codegen)
     _add_skill_commands(sub)
     _add_sim(sub)

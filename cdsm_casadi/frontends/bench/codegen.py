@@ -191,9 +191,10 @@ def add_arguments(p):
     p.add_argument("--shape", default="Angle", help="LASA shape for the S² DS")
     p.add_argument("--out", default="results/bench_codegen.json")
     p.add_argument("--reps", type=int, default=20000)
-    p.add_argument("--flags", default="-O3",
-                   help="gcc flags of every piece of the library, or 'pieces': each piece its own "
-                        "(cdsm_casadi.execution.codegen.piece_flags, what cdsm fit builds)")
+    p.add_argument("--flags", default="pieces",
+                   help="'pieces' (default): each piece of the library its own flags "
+                        "(cdsm_casadi.execution.codegen.piece_flags, what cdsm fit and CurveDS build); "
+                        "or gcc flags for every piece, e.g. -O3")
 
 
 def _c_loop(directory, name, ev, x, reps, flags):
