@@ -207,6 +207,20 @@ class _Obstacle:
             # the graph's ψ uses sin h (no atan2): its influence band is exact only for r < π/2
             raise ValueError(f"{type(self).__name__}: influence must be < π/2 rad, got {show(self.influence)}")
 
+    def _check_rigid_pose(self):
+        """``centre`` (3,), unit ``wxyz``, ``velocity`` and ``angular_velocity`` (3,) of a rigidly
+        moving ℝ³ obstacle (:class:`Ellipsoid`, :class:`Box`), checked and stored as arrays."""
+        n = type(self).__name__
+        object.__setattr__(self, "centre", _vec(f"{n}: centre", self.centre, 3))
+        object.__setattr__(self, "wxyz", _unit_quat(f"{n}: wxyz", self.wxyz))
+        object.__setattr__(self, "velocity", _vec(f"{n}: velocity", self.velocity, 3))
+        object.__setattr__(self, "angular_velocity", _vec(f"{n}: angular_velocity", self.angular_velocity, 3))
+
+    def _moved_rigidly(self, t: float):
+        """The obstacle after moving for t seconds at its constant velocities."""
+        q = np.asarray(quat_mul(_np_ops(), _rotvec_quat(self.angular_velocity * t), self.wxyz))
+        return replace(self, centre=self.centre + t * self.velocity, wxyz=q / np.linalg.norm(q))
+
 
 @dataclass(frozen=True)
 class Ellipsoid(_Obstacle):
@@ -229,25 +243,18 @@ class Ellipsoid(_Obstacle):
     kind: ClassVar[str] = "ellipsoid"
 
     def __post_init__(self):
-        n = type(self).__name__
-        object.__setattr__(self, "centre", _vec(f"{n}: centre", self.centre, 3))
-        ax = _vec(f"{n}: semi_axes", self.semi_axes, 3)
+        self._check_rigid_pose()
+        ax = _vec("Ellipsoid: semi_axes", self.semi_axes, 3)
         if np.any(ax <= 0):
-            raise ValueError(f"{n}: semi_axes must be positive, got {show(ax)}")
+            raise ValueError(f"Ellipsoid: semi_axes must be positive, got {show(ax)}")
         object.__setattr__(self, "semi_axes", ax)
-        object.__setattr__(self, "wxyz", _unit_quat(f"{n}: wxyz", self.wxyz))
-        object.__setattr__(self, "velocity", _vec(f"{n}: velocity", self.velocity, 3))
-        object.__setattr__(self, "angular_velocity", _vec(f"{n}: angular_velocity", self.angular_velocity, 3))
         self._check_influence()
 
     def row(self):
         return np.concatenate([[1.0, self.influence], self.centre, self.wxyz, self.semi_axes,
                                self.velocity, self.angular_velocity])
 
-    def moved(self, t: float):
-        """The obstacle after moving for t seconds at its constant velocities."""
-        q = np.asarray(quat_mul(_np_ops(), _rotvec_quat(self.angular_velocity * t), self.wxyz))
-        return replace(self, centre=self.centre + t * self.velocity, wxyz=q / np.linalg.norm(q))
+    moved = _Obstacle._moved_rigidly
 
 
 def Ball(centre, radius, velocity=(0.0, 0.0, 0.0), influence=0.1):
@@ -274,7 +281,7 @@ class Box(_Obstacle):
     kind: ClassVar[str] = "box"
 
     def __post_init__(self):
-        object.__setattr__(self, "centre", _vec("Box: centre", self.centre, 3))
+        self._check_rigid_pose()
         e = _vec("Box: half_extents", self.half_extents, 3)
         rho = float(self.rounding)
         if np.any(e < 0) or not (math.isfinite(rho) and rho >= 0) or (np.all(e == 0) and rho == 0):
@@ -282,16 +289,13 @@ class Box(_Obstacle):
                              f"{show(e)}, {show(rho)}")
         object.__setattr__(self, "half_extents", e)
         object.__setattr__(self, "rounding", rho)
-        object.__setattr__(self, "wxyz", _unit_quat("Box: wxyz", self.wxyz))
-        object.__setattr__(self, "velocity", _vec("Box: velocity", self.velocity, 3))
-        object.__setattr__(self, "angular_velocity", _vec("Box: angular_velocity", self.angular_velocity, 3))
         self._check_influence()
 
     def row(self):
         return np.concatenate([[1.0, self.influence], self.centre, self.wxyz, self.half_extents,
                                [self.rounding], self.velocity, self.angular_velocity])
 
-    moved = Ellipsoid.moved
+    moved = _Obstacle._moved_rigidly
 
 
 @dataclass(frozen=True)
