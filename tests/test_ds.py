@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 import cdsm_casadi as cd
+from cdsm_casadi.frontends.datasets import random_curve  # noqa: F401 (other test files import it from here)
 from cdsm_casadi import SE3, SO3, Euclidean, Sphere
-from cdsm_casadi.curves.curve import BezierCurve, next_segment
+from cdsm_casadi.curves.curve import BezierCurve
 
 RNG_SEED = 7
 BRUTE = 20001          # dense samples of the brute-force projection
@@ -16,23 +17,6 @@ TOL_ORTH = 1e-7        # Gauss' lemma, relative to the product of the norms (mea
 TOL_BACKEND = 1e-12    # compiled C vs CasADi VM
 
 
-def random_curve(M, J=3, scale=0.4, seed=0):
-    """A random continuous composite Bézier curve on M (exact C¹ via next_segment)."""
-    rng = np.random.default_rng(seed)
-    p = M.random_point(rng) if not isinstance(M, Euclidean) else np.zeros(M.n)
-    if isinstance(M, Sphere):
-        p = np.array([0.0, 0.0, 1.0])
-    ps, w2s, w3s = [p], [], []
-    w2 = M.to_tangent(p, M.random_tangent(p, rng, 0.5 * scale))
-    for j in range(J):
-        w3 = M.to_tangent(ps[j], M.random_tangent(ps[j], rng, scale))
-        w3 = w3 + 1.5 * w2          # keep the curve going roughly one way (no self-intersection)
-        w2s.append(w2)
-        w3s.append(w3)
-        if j < J - 1:
-            pn, w2 = next_segment(M, ps[j], w2, w3)
-            ps.append(pn)
-    return BezierCurve(M, np.array(ps), np.array(w2s), np.array(w3s))
 
 
 def _spd3():

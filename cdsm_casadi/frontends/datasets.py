@@ -43,7 +43,8 @@ import numpy as np
 
 from ..core._io import CurveFileError, atomic_write_json, load_json
 from ..core.messages import show
-from ..geometry.manifolds import SE3, SO3, Sphere
+from ..curves.curve import BezierCurve, next_segment
+from ..geometry.manifolds import SE3, SO3, Euclidean, Sphere
 from ..geometry.manifolds.base import Manifold
 import cdsm_casadi
 from ..geometry import manifolds
@@ -51,7 +52,7 @@ from ..geometry import manifolds
 __all__ = [
     "lasa_s2_names", "lasa_s2_multimodal_names", "lasa_s2", "lasa_2d",
     "S2TextData", "load_s2_txt", "save_s2_txt",
-    "SyntheticTruth", "synthetic_demos", "so3_demos", "se3_demos", "spd_demos",
+    "SyntheticTruth", "synthetic_demos", "so3_demos", "se3_demos", "spd_demos", "random_curve",
 ]
 
 NORTH_POLE = np.array([0.0, 0.0, 1.0])
@@ -470,3 +471,26 @@ def spd_demos(n: int = 2, n_demos: int = 5, n_samples: int = 200, noise: float =
     if spd_cls is None:
         raise ImportError("cdsm_casadi.SPD is not available in this version")
     return synthetic_demos(spd_cls(n), n_demos, n_samples, noise, rng, **kwargs)
+
+
+def random_curve(manifold: Manifold, J: int = 3, scale: float = 0.4, seed=0) -> BezierCurve:
+    """A seeded random continuous composite Bézier curve on ``manifold`` with ``J`` segments
+    (exact C¹ via :func:`~cdsm_casadi.curves.curve.next_segment`; each segment's end control
+    biased along its start velocity so the curve keeps going roughly one way): a test and
+    benchmark curve. Starts at ``random_point`` (ℝⁿ: the origin; S²: the north pole)."""
+    M = manifold
+    rng = np.random.default_rng(seed)
+    p = M.random_point(rng) if not isinstance(M, Euclidean) else np.zeros(M.n)
+    if isinstance(M, Sphere):
+        p = NORTH_POLE.copy()
+    ps, w2s, w3s = [p], [], []
+    w2 = M.to_tangent(p, M.random_tangent(p, rng, 0.5 * scale))
+    for j in range(J):
+        w3 = M.to_tangent(ps[j], M.random_tangent(ps[j], rng, scale))
+        w3 = w3 + 1.5 * w2          # keep the curve going roughly one way (no self-intersection)
+        w2s.append(w2)
+        w3s.append(w3)
+        if j < J - 1:
+            pn, w2 = next_segment(M, ps[j], w2, w3)
+            ps.append(pn)
+    return BezierCurve(M, np.array(ps), np.array(w2s), np.array(w3s))

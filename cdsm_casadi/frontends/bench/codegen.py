@@ -38,7 +38,6 @@ from cdsm_casadi.evaluators.evaluator import load_casadi_functions
 from cdsm_casadi.execution import codegen
 import cdsm_casadi as cd
 from cdsm_casadi.extensions.ds import ProjectionSettings
-from cdsm_casadi.curves.curve import BezierCurve, next_segment
 
 _ROLL_DRIVER = r"""
 #include <stdio.h>
@@ -133,21 +132,8 @@ int main(int argc, char** argv) {
 
 
 def spd_curve(n=6, J=3, scale=0.3, seed=6):
-    """A seeded continuous Bézier curve on SPD(n) (random controls, C¹ by next_segment): the
-    curve of the SPD(6) query row (the same construction as tests' random_curve)."""
-    M = cd.SPD(n)
-    rng = np.random.default_rng(seed)
-    p = M.random_point(rng)
-    ps, w2s, w3s = [p], [], []
-    w2 = M.to_tangent(p, M.random_tangent(p, rng, 0.5 * scale))
-    for j in range(J):
-        w3 = M.to_tangent(ps[j], M.random_tangent(ps[j], rng, scale)) + 1.5 * w2
-        w2s.append(w2)
-        w3s.append(w3)
-        if j < J - 1:
-            pn, w2 = next_segment(M, ps[j], w2, w3)
-            ps.append(pn)
-    return BezierCurve(M, np.array(ps), np.array(w2s), np.array(w3s))
+    """The seeded curve of the SPD(6) query row (:func:`~cdsm_casadi.frontends.datasets.random_curve`)."""
+    return cd.datasets.random_curve(cd.SPD(n), J=J, scale=scale, seed=seed)
 
 
 def spd_queries(curve, rng=0):
